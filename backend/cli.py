@@ -1,0 +1,135 @@
+"""The `experact` command line. Thin: each command parses, validates, calls the library, prints."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(
+    help="Ex-PerAct workbench: the PyBullet task suite, demos, and (as they land) training, "
+         "evaluation and the dashboard.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+bench_app = typer.Typer(help="The project's benchmarks (run on demand; they print figures, not pass/fail).",
+                        no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+JSON_HELP = "Print a machine-readable JSON result instead of the human-readable one."
+
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+def _tasks_or_fail(spec: str) -> list[str]:
+    from sim.tasks import UnknownTaskError, parse_tasks
+
+    try:
+        return parse_tasks(spec)
+    except UnknownTaskError as exc:
+        _fail(str(exc))
+
+
+@app.command()
+def tasks(as_json: bool = typer.Option(False, "--json", help=JSON_HELP)) -> None:
+    """List the tasks, their variation counts and instruction templates."""
+    from sim.tasks import TASK_NAMES, get_task
+
+    rows = []
+    for name in TASK_NAMES:
+        task = get_task(name)
+        rows.append({"name": name, "variations": task.variation_count(), "templates": list(task.templates)})
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return
+    for row in rows:
+        typer.secho(f"{row['name']}  ({row['variations']} variations)", bold=True)
+        for template in row["templates"]:
+            print(f"    {template}")
+
+
+@app.command()
+def collect(
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
+    demos: int = typer.Option(10, min=1, help="Demos per task."),
+    out: Path = typer.Option(..., help="Dataset root; one folder per episode is written under it."),
+    workers: int = typer.Option(2, min=1, help="Parallel simulator processes."),
+    image_size: int = typer.Option(128, min=16, max=512, help="Camera resolution (square)."),
+    frame_every: int = typer.Option(10, min=1, help="Also render every k-th step (keyframes always)."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Record scripted-expert demos (resumable: complete episodes already under OUT are kept)."""
+    from sim.collect import collect as run_collect
+
+    names = _tasks_or_fail(tasks)
+    if out.exists() and not out.is_dir():
+        _fail(f"--out {out} exists and is not a directory")
+    results = run_collect(names, demos, str(out), workers=workers, image_size=image_size,
+                          frame_every=frame_every, progress=not as_json)
+    failed = [r for r in results if r.path is None]
+    summary = {
+        "out": str(out),
+        "collected": sum(1 for r in results if r.path and not r.skipped),
+        "skipped_existing": sum(1 for r in results if r.skipped),
+        "failed": [{"task": r.task, "index": r.index, "error": r.error} for r in failed],
+        "episodes": [{"task": r.task, "index": r.index, "seed": r.seed, "path": r.path, "attempts": r.attempts}
+                     for r in results if r.path],
+    }
+    if as_json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"{summary['collected']} collected, {summary['skipped_existing']} already there, "
+              f"{len(failed)} failed, under {out}")
+        for row in summary["failed"]:
+            typer.secho(f"  {row['task']} #{row['index']}: {row['error']}", fg=typer.colors.RED, err=True)
+    if failed:
+        raise typer.Exit(1)
+
+
+@bench_app.command("sim")
+def bench_sim(
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
+    seeds: int = typer.Option(20, min=1, help="Held-out seeds per task for the expert success rate."),
+    demos: int = typer.Option(10, min=0, help="Demos per task for the collection timing (0 skips it)."),
+    workers: int = typer.Option(2, min=1, help="Worker processes."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Expert success per task, time to render the 4 cameras, wall time to collect demos."""
+    from sim import bench
+
+    report = bench.run(_tasks_or_fail(tasks), seeds=seeds, demos=demos, workers=workers, progress=not as_json)
+    if as_json:
+        print(json.dumps(report, indent=2))
+        return
+    print(f"{'task':32s} expert success ({seeds} seeds)")
+    for name, row in report["tasks"].items():
+        print(f"{name:32s} {row['expert_success']:6.0%}")
+        for failure in row["failures"][:3]:
+            print(f"{'':34s}seed {failure['seed']}: {failure['reason']}")
+    print(f"render 4 cameras: {report['render_ms']:.0f} ms")
+    if report["collect_s"] is not None:
+        print(f"collect {len(report['tasks'])} tasks x {demos} demos with {workers} workers: {report['collect_s']:.0f} s")
+
+
+@app.command()
+def serve() -> None:
+    """The dashboard and API (not built yet: this says what is ready instead of pretending)."""
+    from sim.tasks import TASK_NAMES
+
+    print("The Ex-PerAct dashboard is not built yet (the FastAPI service is a later issue).")
+    print("Ready now:")
+    print(f"  experact tasks                      the {len(TASK_NAMES)} tasks, variations and instructions")
+    print("  experact collect --out data/demos   scripted-expert demos (resumable, parallel)")
+    print("  experact bench sim                  expert success, render and collection timings")
+
+
+def main() -> None:  # pragma: no cover - the console entry point
+    try:
+        app()
+    except BrokenPipeError:
+        sys.exit(0)

@@ -1,0 +1,87 @@
+"""Collect scripted-expert demos for many tasks in parallel worker processes, resumably.
+
+Demo `i` of a task uses seed `i` (training seeds live below `EVAL_SEED_BASE`; evaluation
+draws its held-out seeds above it). When the expert fails on a seed (a layout it cannot
+solve, as happens in RLBench too), the next candidate `i + k * RETRY_STRIDE` is tried and
+the seed actually used is recorded in the episode.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from sim.demo import ExpertFailedError, episode_dir, is_complete, record_demo, save_demo
+from sim.env import TaskEnv
+
+EVAL_SEED_BASE = 1_000_000
+RETRY_STRIDE = 10_000
+MAX_ATTEMPTS = 5
+
+
+@dataclass
+class CollectResult:
+    task: str
+    index: int
+    seed: int | None
+    path: str | None
+    skipped: bool
+    attempts: int
+    seconds: float
+    error: str | None = None
+
+
+def candidate_seeds(index: int) -> list[int]:
+    return [index + k * RETRY_STRIDE for k in range(MAX_ATTEMPTS)]
+
+
+def existing_episode(root: Path, task: str, index: int) -> Path | None:
+    for seed in candidate_seeds(index):
+        path = episode_dir(root, task, seed)
+        if is_complete(path):
+            return path
+    return None
+
+
+def collect_one(task: str, index: int, root: str, image_size: int, frame_every: int) -> CollectResult:
+    start = time.perf_counter()
+    root_path = Path(root)
+    found = existing_episode(root_path, task, index)
+    if found is not None:
+        return CollectResult(task, index, None, str(found), True, 0, time.perf_counter() - start)
+    errors = []
+    with TaskEnv(task, image_size=image_size) as env:
+        for attempt, seed in enumerate(candidate_seeds(index), start=1):
+            try:
+                demo = record_demo(task, seed, image_size=image_size, frame_every=frame_every, env=env)
+            except ExpertFailedError as exc:
+                errors.append(str(exc))
+                continue
+            path = save_demo(demo, root_path)
+            return CollectResult(task, index, seed, str(path), False, attempt, time.perf_counter() - start)
+    return CollectResult(task, index, None, None, False, MAX_ATTEMPTS, time.perf_counter() - start,
+                         error="; ".join(errors))
+
+
+def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_size: int = 128,
+            frame_every: int = 10, progress: bool = True) -> list[CollectResult]:
+    jobs = [(task, index) for task in tasks for index in range(demos)]
+    results: list[CollectResult] = []
+    bar = tqdm(total=len(jobs), desc="collect", unit="demo", disable=not progress)
+    if workers <= 1:
+        for task, index in jobs:
+            results.append(collect_one(task, index, root, image_size, frame_every))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(collect_one, task, index, root, image_size, frame_every) for task, index in jobs]
+            for future in as_completed(futures):
+                results.append(future.result())
+                bar.set_postfix_str(results[-1].task)
+                bar.update()
+    bar.close()
+    return sorted(results, key=lambda r: (tasks.index(r.task), r.index))

@@ -1,0 +1,112 @@
+"""The environment an agent (or the expert) acts in: reset a task, step keyframe actions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+
+from sim.actions import Action, Failure
+from sim.cameras import CAMERA_NAMES
+from sim.observation import Observation
+from sim.scene import Scene
+from sim.tasks import get_task
+from sim.tasks.base import Task, Waypoint
+
+
+@dataclass
+class StepResult:
+    observation: Observation | None
+    success: bool
+    failure: Failure | None  # set when the action could not be executed; the episode is over
+
+    @property
+    def done(self) -> bool:
+        return self.success or self.failure is not None
+
+
+def default_variation(task_cls: type[Task], seed: int) -> int:
+    """The variation a seed gets when none is asked for: uniform, fixed by the seed."""
+    return int(np.random.default_rng([seed, 1]).integers(task_cls.variation_count()))
+
+
+class TaskEnv:
+    def __init__(self, task: str, image_size: int = 128, cameras: tuple[str, ...] = CAMERA_NAMES):
+        self.task_cls = get_task(task)
+        unknown = set(cameras) - set(CAMERA_NAMES)
+        if unknown:
+            raise ValueError(f"unknown cameras {sorted(unknown)}; choose from {CAMERA_NAMES}")
+        self.cameras = tuple(cameras)
+        self.scene = Scene(image_size=image_size)
+        self.task: Task | None = None
+        self.seed: int | None = None
+        self.timestep = 0
+
+    @property
+    def name(self) -> str:
+        return self.task_cls.name
+
+    @property
+    def variation(self) -> int:
+        return self.task.variation
+
+    @property
+    def instructions(self) -> list[str]:
+        return self.task_cls.instructions(self.task.variation)
+
+    def reset(self, seed: int, variation: int | None = None, render: bool = True) -> Observation | None:
+        if variation is None:
+            variation = default_variation(self.task_cls, seed)
+        self.task_cls.check_variation(variation)
+        self.scene.reset()
+        self.task = self.task_cls(self.scene, variation, np.random.default_rng(seed))
+        self.task.build()
+        self.scene.settle(0.3)
+        self.seed = int(seed)
+        self.timestep = 0
+        return self.observe() if render else None
+
+    def _require_reset(self) -> None:
+        if self.task is None:
+            raise RuntimeError("call reset() before stepping the environment")
+
+    def observe(self) -> Observation:
+        self._require_reset()
+        scene = self.scene
+        pos, quat = scene.robot.tcp_pose()
+        return Observation(
+            cameras=scene.render(self.cameras),
+            gripper_pose=np.concatenate([pos, quat]),
+            gripper_open=float(scene.gripper_open),
+            finger_positions=scene.finger_positions(),
+            timestep=self.timestep,
+        )
+
+    def step(self, action: Action, render: bool = True) -> StepResult:
+        """Execute one keyframe action; a failure to execute it ends the episode."""
+        self._require_reset()
+        if not isinstance(action, Action):
+            raise TypeError(f"expected an Action, got {type(action).__name__}")
+        failure = self.scene.execute(action)
+        self.timestep += 1
+        if failure is not None:
+            return StepResult(None, False, failure)
+        return StepResult(self.observe() if render else None, self.task.success(), None)
+
+    def success(self) -> bool:
+        self._require_reset()
+        return self.task.success()
+
+    def expert(self) -> Iterator[Waypoint]:
+        self._require_reset()
+        return self.task.expert()
+
+    def close(self) -> None:
+        self.scene.close()
+
+    def __enter__(self) -> "TaskEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,41 @@
+"""PerAct's keyframe heuristic: gripper changes, the last step, and places where the arm stops."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+
+def _is_stopped(gripper_open: Sequence[float], velocities: np.ndarray, i: int, stopped_buffer: int,
+                delta: float) -> bool:
+    n = len(gripper_open)
+    second_to_last = i == n - 2
+    gripper_unchanged = (
+        2 <= i < n - 2
+        and gripper_open[i] == gripper_open[i + 1]
+        and gripper_open[i] == gripper_open[i - 1]
+        and gripper_open[i - 2] == gripper_open[i - 1]
+    )
+    small_delta = bool(np.allclose(velocities[i], 0.0, atol=delta))
+    return stopped_buffer <= 0 and small_delta and not second_to_last and gripper_unchanged
+
+
+def discover_keyframes(gripper_open: Sequence[float], joint_velocities, stopping_delta: float = 0.1) -> list[int]:
+    """Step indices of keyframes: the gripper changed, it is the last step, or the arm stopped
+    (all joint velocities within `stopping_delta` with the gripper unchanged over i-2..i+1,
+    not the second-to-last step, at least 4 steps after the previous stop)."""
+    velocities = np.asarray(joint_velocities, dtype=float)
+    keyframes: list[int] = []
+    previous_open = gripper_open[0]
+    stopped_buffer = 0
+    for i in range(len(gripper_open)):
+        stopped = _is_stopped(gripper_open, velocities, i, stopped_buffer, stopping_delta)
+        stopped_buffer = 4 if stopped else stopped_buffer - 1
+        last = i == len(gripper_open) - 1
+        if i != 0 and (gripper_open[i] != previous_open or last or stopped):
+            keyframes.append(i)
+        previous_open = gripper_open[i]
+    if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
+        keyframes.pop(-2)
+    return keyframes

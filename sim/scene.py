@@ -1,0 +1,311 @@
+"""The PyBullet scene: table, Panda, task bodies, grasping, motion to a keyframe, cameras.
+
+One `Scene` owns one physics client. Motion to a keyframe works as RLBench's: a straight
+Cartesian path (linear in position, slerp in rotation) solved by IK every centimetre, checked
+for reachability and (unless collisions are ignored) for collisions before it runs, then
+executed with joint position control while physics steps. A closing gripper attaches what it
+closes on (a fixed constraint), as RLBench attaches grasped objects.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import pybullet as p
+from scipy.spatial.transform import Rotation, Slerp
+
+from sim import cameras as cams
+from sim.actions import Action, Failure
+from sim.geometry import SCENE_BOUNDS, TABLE_HEIGHT, angle_between, in_bounds
+from sim.objects import Part, make_body
+from sim.robot import (FINGER_CLOSED, FINGER_JOINTS, FINGER_OPEN, HOME, IK_POSITION_TOL, IK_ROTATION_TOL,
+                       TCP_LINK, Panda, PandaKinematics)
+
+PHYSICS_HZ = 240
+RECORD_EVERY = 12  # physics steps per recorded step: 20 Hz, about RLBench's path-step rate
+ROBOT_BASE = (-0.3, 0.0, TABLE_HEIGHT)
+LINEAR_SPEED = 0.35  # m/s, peak along a path
+ANGULAR_SPEED = 1.8  # rad/s
+MAX_JOINT_SPEED = 1.6  # rad/s
+PATH_STEP = 0.01  # metres between IK solutions along a path
+COLLISION_DEPTH = 0.004  # penetration (m) that counts as a collision when checking a path
+SETTLE_STEPS = 2 * RECORD_EVERY  # the arm rests this long at each keyframe
+
+
+@dataclass
+class Grasp:
+    body: int
+    link: int
+    constraint: int
+
+
+def _renderer() -> int:
+    """TinyRenderer on the CPU; the EGL plugin when asked for (EXPERACT_EGL=1) on a GPU machine."""
+    return p.ER_BULLET_HARDWARE_OPENGL if os.environ.get("EXPERACT_EGL") == "1" else p.ER_TINY_RENDERER
+
+
+class Scene:
+    def __init__(self, image_size: int = 128):
+        self.image_size = image_size
+        self.client = p.connect(p.DIRECT)
+        if os.environ.get("EXPERACT_EGL") == "1":
+            import pkgutil
+
+            egl = pkgutil.get_loader("eglRenderer")
+            if egl is not None:
+                p.loadPlugin(egl.get_filename(), "_eglRendererPlugin", physicsClientId=self.client)
+        self.renderer = _renderer()
+        self.kinematics = PandaKinematics(ROBOT_BASE)
+        self.robot: Panda | None = None
+        self.bodies: dict[str, int] = {}
+        self.graspable: set[int] = set()
+        self.grasp: Grasp | None = None
+        self.gripper_open = True
+        self.physics_steps = 0
+        self.step_hooks: list[Callable[[], None]] = []
+        self.recorder: Callable[[], None] | None = None
+
+    # ----------------------------------------------------------------- lifecycle
+    def reset(self) -> None:
+        """An empty table and the robot at home; tasks add their bodies after this."""
+        c = self.client
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setTimeStep(1.0 / PHYSICS_HZ, physicsClientId=c)
+        p.setPhysicsEngineParameter(numSolverIterations=80, deterministicOverlappingPairs=1, physicsClientId=c)
+        make_body(c, Part("box", (5.0, 5.0, 0.01), (0.35, 0.33, 0.3, 1.0)), (0.0, 0.0, -0.01))  # floor
+        make_body(c, Part("box", (0.75, 0.8, 0.025), (0.72, 0.58, 0.42, 1.0)),
+                  (0.15, 0.0, TABLE_HEIGHT - 0.025))
+        self.robot = Panda(c, ROBOT_BASE)
+        self.bodies = {}
+        self.graspable = set()
+        self.grasp = None
+        self.gripper_open = True
+        self.physics_steps = 0
+        self.step_hooks = []
+        self.recorder = None
+
+    def close(self) -> None:
+        if p.isConnected(self.client):
+            p.disconnect(self.client)
+        self.kinematics.close()
+
+    def add(self, name: str, body: int, graspable: bool = False) -> int:
+        self.bodies[name] = body
+        if graspable:
+            self.graspable.add(body)
+        return body
+
+    # ----------------------------------------------------------------- physics
+    def step(self, n: int = 1, record: bool = False) -> None:
+        """Advance physics; with `record`, the recorder sees every RECORD_EVERY-th step."""
+        for _ in range(n):
+            p.stepSimulation(physicsClientId=self.client)
+            self.physics_steps += 1
+            for hook in self.step_hooks:
+                hook()
+            if record and self.physics_steps % RECORD_EVERY == 0:
+                self.record()
+
+    def record(self) -> None:
+        if self.recorder is not None:
+            self.recorder()
+
+    def settle(self, seconds: float = 0.5) -> None:
+        """Let the world come to rest with the arm holding still."""
+        self.robot.command_arm(self.robot.arm_q())
+        self.step(int(seconds * PHYSICS_HZ))
+
+    # ----------------------------------------------------------------- motion
+    def execute(self, action: Action) -> Failure | None:
+        """Move to the action's pose, then open or close the gripper. None means it ran."""
+        if not in_bounds(action.position):
+            return Failure.OUT_OF_WORKSPACE
+        path = self._plan(np.asarray(action.position), np.asarray(action.quaternion))
+        if path is None:
+            return Failure.IK_FAILED
+        if not action.ignore_collisions and self._path_collides(path):
+            return Failure.COLLISION
+        self._follow(path)
+        if action.gripper_open != self.gripper_open:
+            self._actuate_gripper(action.gripper_open)
+        return None
+
+    def _plan(self, position: np.ndarray, quaternion: np.ndarray) -> list[np.ndarray] | None:
+        start_pos, start_quat = self.robot.tcp_pose()
+        distance = float(np.linalg.norm(position - start_pos))
+        angle = angle_between(start_quat, quaternion)
+        n = max(2, int(np.ceil(max(distance / PATH_STEP, angle / np.radians(4.0)))) + 1)
+        slerp = Slerp([0.0, 1.0], Rotation.from_quat([start_quat, quaternion]))
+        q = self.robot.arm_q()
+        path = [q]
+        for s in np.linspace(0.0, 1.0, n)[1:]:
+            target_pos = start_pos + s * (position - start_pos)
+            target_quat = slerp([s]).as_quat()[0]
+            q_next, pos_err, rot_err = self.kinematics.ik(target_pos, target_quat, q)
+            # A big jump between neighbouring solutions is a branch flip, not a path.
+            if pos_err > 2 * IK_POSITION_TOL or rot_err > 2 * IK_ROTATION_TOL or np.max(np.abs(q_next - q)) > 0.6:
+                return None
+            q = q_next
+            path.append(q)
+        if pos_err > IK_POSITION_TOL or rot_err > IK_ROTATION_TOL:
+            return None
+        return path
+
+    def _path_collides(self, path: list[np.ndarray]) -> bool:
+        """Check the path kinematically against everything but the robot and what it holds."""
+        c, robot = self.client, self.robot.id
+        saved = p.saveState(physicsClientId=c)
+        try:
+            others = [p.getBodyUniqueId(i, physicsClientId=c) for i in range(p.getNumBodies(physicsClientId=c))]
+            others = [body for body in others if body != robot]
+            held = self.grasp.body if self.grasp else None
+            for q in path[1:]:
+                for joint, value in enumerate(q):
+                    p.resetJointState(robot, joint, value, physicsClientId=c)
+                p.performCollisionDetection(physicsClientId=c)
+                for body in others:
+                    if body == held:
+                        continue
+                    for point in p.getClosestPoints(robot, body, 0.0, physicsClientId=c):
+                        if point[3] > 0 and point[8] < -COLLISION_DEPTH:  # links of the arm, not its base
+                            return True
+                    if held is not None:
+                        for point in p.getClosestPoints(held, body, 0.0, physicsClientId=c):
+                            if point[8] < -COLLISION_DEPTH:
+                                return True
+            return False
+        finally:
+            p.restoreState(saved, physicsClientId=c)
+            p.removeState(saved, physicsClientId=c)
+
+    def _follow(self, path: list[np.ndarray]) -> None:
+        waypoints = np.stack(path)
+        joint_travel = np.abs(np.diff(waypoints, axis=0)).sum(axis=0).max() if len(path) > 1 else 0.0
+        start_pos, start_quat = self.robot.tcp_pose()
+        end_pos, end_quat = self.kinematics.fk(waypoints[-1])
+        duration = max(
+            float(np.linalg.norm(end_pos - start_pos)) / LINEAR_SPEED * 1.5,
+            angle_between(start_quat, end_quat) / ANGULAR_SPEED * 1.5,
+            float(joint_travel) / MAX_JOINT_SPEED * 1.5,
+            0.25,
+        )
+        steps = int(np.ceil(duration * PHYSICS_HZ))
+        knots = np.linspace(0.0, 1.0, len(path))
+        for k in range(1, steps + 1):
+            s = 0.5 - 0.5 * np.cos(np.pi * k / steps)  # smooth start and stop
+            ds = 0.5 * np.pi / steps * np.sin(np.pi * k / steps) * PHYSICS_HZ
+            q = np.array([np.interp(s, knots, waypoints[:, j]) for j in range(7)])
+            dq_ds = np.array([np.interp(s, knots[1:], np.diff(waypoints[:, j]) / np.diff(knots)) for j in range(7)])
+            self.robot.command_arm(q, dq_ds * ds)
+            self.step(record=True)
+        # One recorded step for the rest at the end, one for each gripper action: PerAct's
+        # keyframe heuristic then finds each stop once, not once per frame spent standing.
+        self.robot.command_arm(waypoints[-1])
+        self.step(SETTLE_STEPS)
+        self.record()
+
+    def _actuate_gripper(self, open_: bool) -> None:
+        self.gripper_open = open_
+        if open_:
+            if self.grasp is not None:
+                p.removeConstraint(self.grasp.constraint, physicsClientId=self.client)
+                self.grasp = None
+            self.robot.command_fingers(FINGER_OPEN)
+            self.step(int(0.35 * PHYSICS_HZ))
+            self.record()
+            return
+        self.robot.command_fingers(FINGER_CLOSED)
+        self.step(int(0.4 * PHYSICS_HZ))
+        self._attach_grasped()
+        if self.grasp is not None:
+            # Hold the fingers where they stopped, so they do not squeeze through the object.
+            self.robot.command_fingers(float(self.robot.finger_q().mean()) - 0.002)
+        self.step(int(0.1 * PHYSICS_HZ))
+        self.record()
+
+    def _attach_grasped(self) -> None:
+        c, robot = self.client, self.robot.id
+        touching = [
+            {(pt[2], pt[4]) for pt in p.getContactPoints(robot, linkIndexA=finger, physicsClientId=c)}
+            for finger in FINGER_JOINTS
+        ]
+        for body, link in sorted(touching[0] & touching[1]):
+            if body in self.graspable:
+                tcp = p.getLinkState(robot, TCP_LINK, physicsClientId=c)
+                if link < 0:
+                    obj_pos, obj_quat = p.getBasePositionAndOrientation(body, physicsClientId=c)
+                else:
+                    obj_pos, obj_quat = p.getLinkState(body, link, physicsClientId=c)[:2]
+                inv_pos, inv_quat = p.invertTransform(tcp[0], tcp[1])
+                rel_pos, rel_quat = p.multiplyTransforms(inv_pos, inv_quat, obj_pos, obj_quat)
+                constraint = p.createConstraint(
+                    robot, TCP_LINK, body, link, p.JOINT_FIXED, [0, 0, 0],
+                    parentFramePosition=rel_pos, childFramePosition=[0, 0, 0],
+                    parentFrameOrientation=rel_quat, physicsClientId=c,
+                )
+                p.changeConstraint(constraint, maxForce=400, physicsClientId=c)
+                self.grasp = Grasp(body, link, constraint)
+                return
+
+    # ----------------------------------------------------------------- state
+    def finger_positions(self) -> np.ndarray:
+        return self.robot.finger_q()
+
+    def low_dim_state(self) -> dict:
+        """Everything needed to re-render this instant: robot joints, every body's pose and joints."""
+        c = self.client
+        pos, quat = self.robot.tcp_pose()
+        bodies = {}
+        for name, body in self.bodies.items():
+            base_pos, base_quat = p.getBasePositionAndOrientation(body, physicsClientId=c)
+            joints = [p.getJointState(body, j, physicsClientId=c)[0] for j in range(p.getNumJoints(body, physicsClientId=c))]
+            bodies[name] = {"pose": list(base_pos) + list(base_quat), "joints": joints}
+        return {
+            "joint_positions": self.robot.arm_q().tolist(),
+            "joint_velocities": self.robot.arm_qd().tolist(),
+            "finger_positions": self.robot.finger_q().tolist(),
+            "gripper_pose": pos.tolist() + quat.tolist(),
+            "gripper_open": float(self.gripper_open),
+            "grasped": self._body_name(self.grasp.body) if self.grasp else None,
+            "bodies": bodies,
+        }
+
+    def _body_name(self, body: int) -> str | None:
+        return next((name for name, b in self.bodies.items() if b == body), None)
+
+    def restore_visual_state(self, state: dict) -> None:
+        """Put robot and bodies where `state` says, for rendering a recorded step (no physics after)."""
+        c = self.client
+        for joint, value in enumerate(state["joint_positions"]):
+            p.resetJointState(self.robot.id, joint, value, physicsClientId=c)
+        for joint, value in zip(FINGER_JOINTS, state["finger_positions"]):
+            p.resetJointState(self.robot.id, joint, value, physicsClientId=c)
+        for name, body_state in state["bodies"].items():
+            body = self.bodies[name]
+            pose = body_state["pose"]
+            p.resetBasePositionAndOrientation(body, pose[:3], pose[3:], physicsClientId=c)
+            for joint, value in enumerate(body_state["joints"]):
+                p.resetJointState(body, joint, value, physicsClientId=c)
+
+    # ----------------------------------------------------------------- cameras
+    def camera_poses(self) -> dict[str, np.ndarray]:
+        poses = {name: cams.look_at(spec.eye, spec.target) for name, spec in cams.STATIC_CAMERAS.items()}
+        poses["wrist"] = cams.wrist_extrinsics(*self.robot.tcp_pose())
+        return poses
+
+    def render(self, names=cams.CAMERA_NAMES) -> dict[str, cams.CameraFrame]:
+        size = self.image_size
+        poses = self.camera_poses()
+        frames = {}
+        for name in names:
+            fov = cams.WRIST_FOV_DEG if name == "wrist" else cams.STATIC_CAMERAS[name].fov_deg
+            frames[name] = cams.render(self.client, poses[name], cams.intrinsics_for(fov, size, size), size, size,
+                                       self.renderer)
+        return frames
+
+
+__all__ = ["Scene", "SCENE_BOUNDS", "HOME", "RECORD_EVERY", "PHYSICS_HZ"]

@@ -1,0 +1,46 @@
+"""The eight tasks of the Ex-PerAct paper, by name (see shared/TASKS.md)."""
+
+from __future__ import annotations
+
+import importlib
+
+from sim.tasks.base import PHASES, Task, Waypoint
+
+TASK_NAMES = (
+    "open_drawer",
+    "meat_off_grill",
+    "slide_block_to_color_target",
+    "turn_tap",
+    "close_jar",
+    "stack_blocks",
+    "light_bulb_in",
+    "push_buttons",
+)
+
+_CLASS_NAMES = {name: "".join(part.capitalize() for part in name.split("_")) for name in TASK_NAMES}
+
+
+class UnknownTaskError(ValueError):
+    pass
+
+
+def get_task(name: str) -> type[Task]:
+    if name not in TASK_NAMES:
+        raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(TASK_NAMES)}")
+    module = importlib.import_module(f"sim.tasks.{name}")
+    return getattr(module, _CLASS_NAMES[name])
+
+
+def parse_tasks(spec: str) -> list[str]:
+    """'all' or a comma-separated list of task names, checked."""
+    if spec.strip() == "all":
+        return list(TASK_NAMES)
+    names = [part.strip() for part in spec.split(",") if part.strip()]
+    if not names:
+        raise UnknownTaskError("no task named; give 'all' or a comma-separated list")
+    for name in names:
+        get_task(name)
+    return names
+
+
+__all__ = ["TASK_NAMES", "PHASES", "Task", "Waypoint", "get_task", "parse_tasks", "UnknownTaskError"]
