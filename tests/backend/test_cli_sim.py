@@ -1,0 +1,67 @@
+"""The `experact` command line for the simulator: tasks, collect, and its errors."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXPERACT = str(Path(sys.executable).parent / "experact")
+
+
+def run(*args, check=True):
+    result = subprocess.run([EXPERACT, *args], capture_output=True, text=True, timeout=600)
+    if check:
+        assert result.returncode == 0, result.stderr
+    return result
+
+
+def test_tasks_json_lists_all_eight_with_templates():
+    rows = json.loads(run("tasks", "--json").stdout)
+    assert [r["name"] for r in rows] == [
+        "open_drawer", "meat_off_grill", "slide_block_to_color_target", "turn_tap",
+        "close_jar", "stack_blocks", "light_bulb_in", "push_buttons",
+    ]
+    counts = {r["name"]: r["variations"] for r in rows}
+    assert counts == {"open_drawer": 3, "meat_off_grill": 2, "slide_block_to_color_target": 4, "turn_tap": 2,
+                      "close_jar": 20, "stack_blocks": 60, "light_bulb_in": 20, "push_buttons": 50}
+    assert all(r["templates"] for r in rows)
+
+
+def test_collect_writes_episodes_and_resumes(tmp_path):
+    out = tmp_path / "demos"
+    first = json.loads(run("collect", "--tasks", "meat_off_grill", "--demos", "2", "--out", str(out),
+                           "--workers", "2", "--frame-every", "50", "--json").stdout)
+    assert first["collected"] == 2 and first["failed"] == []
+    episodes = sorted(p.name for p in (out / "meat_off_grill").iterdir())
+    assert episodes == ["seed_000000", "seed_000001"]
+    stamp = os.path.getmtime(out / "meat_off_grill" / "seed_000000" / "episode.json")
+    # A damaged episode is re-recorded, a complete one is kept.
+    (out / "meat_off_grill" / "seed_000001" / "episode.json").unlink()
+    second = json.loads(run("collect", "--tasks", "meat_off_grill", "--demos", "2", "--out", str(out),
+                            "--frame-every", "50", "--json").stdout)
+    assert second["skipped_existing"] == 1 and second["collected"] == 1
+    assert os.path.getmtime(out / "meat_off_grill" / "seed_000000" / "episode.json") == stamp
+
+
+@pytest.mark.parametrize("args, message", [
+    (("collect", "--tasks", "open_the_fridge", "--out", "unused"), "unknown task 'open_the_fridge'"),
+    (("collect", "--tasks", " , ", "--out", "unused"), "no task named"),
+    (("collect", "--demos", "0", "--out", "unused"), "demos"),
+    (("bench", "sim", "--tasks", "nope"), "unknown task"),
+])
+def test_bad_input_is_a_clear_error_and_writes_nothing(tmp_path, args, message):
+    result = subprocess.run([EXPERACT, *args], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert result.returncode != 0
+    assert message in result.stderr
+    assert not (tmp_path / "unused").exists()
+
+
+def test_collect_refuses_a_file_as_output(tmp_path):
+    target = tmp_path / "a_file"
+    target.write_text("keep me")
+    result = run("collect", "--tasks", "meat_off_grill", "--demos", "1", "--out", str(target), check=False)
+    assert result.returncode != 0 and "not a directory" in result.stderr
+    assert target.read_text() == "keep me"

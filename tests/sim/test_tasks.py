@@ -1,0 +1,104 @@
+"""Every task: the expert solves it, the success check is honest, the task metadata is complete."""
+
+import re
+
+import numpy as np
+import pytest
+
+from sim.collect import EVAL_SEED_BASE
+from sim.env import TaskEnv
+from sim.tasks import PHASES, TASK_NAMES, get_task
+
+SEEDS = (0, 1, EVAL_SEED_BASE + 3)
+VARIATION_COUNTS = {
+    "open_drawer": 3, "meat_off_grill": 2, "slide_block_to_color_target": 4, "turn_tap": 2,
+    "close_jar": 20, "stack_blocks": 60, "light_bulb_in": 20, "push_buttons": 50,
+}
+
+
+def run_expert(env, waypoints):
+    for waypoint in waypoints:
+        assert waypoint.phase in PHASES
+        result = env.step(waypoint.action, render=False)
+        assert result.failure is None, f"{waypoint.phase} failed: {result.failure}"
+    env.scene.settle(env.task.settle_seconds)
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_expert_solves_several_seeds_and_check_is_false_at_reset(task):
+    with TaskEnv(task) as env:
+        for seed in SEEDS:
+            env.reset(seed, render=False)
+            assert not env.success(), f"{task} seed {seed}: solved before the expert moved"
+            run_expert(env, env.expert())
+            assert env.success(), f"{task} seed {seed}: expert did not solve it"
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_half_an_expert_does_not_count_as_success(task):
+    with TaskEnv(task) as env:
+        env.reset(SEEDS[0], render=False)
+        waypoints = list_lazily_first_half(env)
+        run_expert(env, waypoints)
+        assert not env.success(), f"{task}: the first half of the expert already passes the check"
+
+
+def list_lazily_first_half(env):
+    """The expert's waypoints are computed as they are reached; count them on a copy first."""
+    with TaskEnv(env.name) as probe:
+        probe.reset(env.seed, env.variation, render=False)
+        total = 0
+        for waypoint in probe.expert():
+            probe.step(waypoint.action, render=False)
+            total += 1
+    generator = env.expert()
+    return [next(generator) for _ in range(total // 2)]
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_variations_and_instructions_are_complete(task):
+    cls = get_task(task)
+    assert cls.variation_count() == VARIATION_COUNTS[task]
+    assert cls.templates, "no instruction templates"
+    seen = set()
+    for variation in range(cls.variation_count()):
+        phrasings = cls.instructions(variation)
+        assert len(phrasings) >= 1
+        for text in phrasings:
+            assert "%" not in text and text.strip() == text and text
+        seen.add(phrasings[0])
+    assert len(seen) == cls.variation_count(), "two variations share a single-language instruction"
+    with pytest.raises(ValueError):
+        cls.instructions(cls.variation_count())
+
+
+def test_layouts_differ_between_seeds():
+    with TaskEnv("meat_off_grill") as env:
+        positions = []
+        for seed in (0, 1):
+            env.reset(seed, variation=0, render=False)
+            positions.append(np.asarray(env.scene.low_dim_state()["bodies"]["grill"]["pose"]))
+    assert not np.allclose(positions[0], positions[1])
+
+
+def test_mid_air_release_fails_the_check():
+    """Opening the gripper right after lifting the meat drops it: not a success."""
+    with TaskEnv("meat_off_grill") as env:
+        env.reset(0, render=False)
+        for waypoint in env.expert():
+            env.step(waypoint.action, render=False)
+            if waypoint.phase == "lift":
+                break
+        assert env.scene.grasp is not None
+        position, quaternion = env.scene.robot.tcp_pose()
+        from sim.actions import Action
+
+        env.step(Action.make(position, quaternion, gripper_open=True), render=False)
+        env.scene.settle(1.0)
+        assert env.scene.grasp is None
+        assert not env.success()
+
+
+def test_single_language_instruction_is_first_template():
+    cls = get_task("open_drawer")
+    assert cls.instructions(0)[0] == re.sub("%s", "bottom", cls.templates[0])
