@@ -9,6 +9,7 @@ closes on (a fixed constraint), as RLBench attaches grasped objects.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from dataclasses import dataclass
 from typing import Callable
@@ -42,22 +43,31 @@ class Grasp:
     constraint: int
 
 
-def _renderer() -> int:
-    """TinyRenderer on the CPU; the EGL plugin when asked for (EXPERACT_EGL=1) on a GPU machine."""
-    return p.ER_BULLET_HARDWARE_OPENGL if os.environ.get("EXPERACT_EGL") == "1" else p.ER_TINY_RENDERER
+def _choose_renderer(client: int) -> int:
+    """TinyRenderer (CPU) unless a GPU's EGL plugin loads.
+
+    EXPERACT_RENDERER=tiny|egl|auto (default auto: EGL when an NVIDIA device is present).
+    Frames from the two renderers differ slightly, so a dataset should use one of them.
+    """
+    choice = os.environ.get("EXPERACT_RENDERER", "auto")
+    if choice not in ("tiny", "egl", "auto"):
+        raise ValueError(f"EXPERACT_RENDERER must be tiny, egl or auto, got {choice!r}")
+    if choice == "tiny" or (choice == "auto" and not os.path.exists("/dev/nvidia0")):
+        return p.ER_TINY_RENDERER
+    egl = importlib.util.find_spec("eglRenderer")
+    plugin = p.loadPlugin(egl.origin, "_eglRendererPlugin", physicsClientId=client) if egl else -1
+    if plugin < 0:
+        if choice == "egl":
+            raise RuntimeError("EXPERACT_RENDERER=egl but PyBullet's EGL plugin did not load")
+        return p.ER_TINY_RENDERER
+    return p.ER_BULLET_HARDWARE_OPENGL
 
 
 class Scene:
     def __init__(self, image_size: int = 128):
         self.image_size = image_size
         self.client = p.connect(p.DIRECT)
-        if os.environ.get("EXPERACT_EGL") == "1":
-            import pkgutil
-
-            egl = pkgutil.get_loader("eglRenderer")
-            if egl is not None:
-                p.loadPlugin(egl.get_filename(), "_eglRendererPlugin", physicsClientId=self.client)
-        self.renderer = _renderer()
+        self.renderer = _choose_renderer(self.client)
         self.kinematics = PandaKinematics(ROBOT_BASE)
         self.robot: Panda | None = None
         self.bodies: dict[str, int] = {}
