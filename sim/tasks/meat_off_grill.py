@@ -5,15 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from sim.geometry import TABLE_HEIGHT, closest_grasp_yaw, rotate_z, yaw_of
-from sim.objects import Link, Part, make_body, rgba
-from sim.objects import base_pose
+from sim.objects import Link, Part, base_pose, make_body, rgba
 from sim.tasks.base import Task
 
 MEATS = ("chicken", "steak")
 GRILL_HALF = (0.11, 0.16, 0.04)  # the grill box; meats lie on its top, along its y axis
 GRILL_TOP = TABLE_HEIGHT + 2 * GRILL_HALF[2]
 MEAT_SLOTS = {"chicken": 0.07, "steak": -0.07}  # y of each meat in the grill frame
-PLACE_OFFSET = np.array([0.0, 0.0, 0.0])
 
 
 class MeatOffGrill(Task):
