@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from sim import cameras as cams
 from sim.actions import Action, Failure
 from sim.geometry import SCENE_BOUNDS, TABLE_HEIGHT, angle_between, in_bounds
-from sim.objects import Part, make_body
+from sim.objects import Part, make_body, rgba
 from sim.robot import (FINGER_CLOSED, FINGER_JOINTS, FINGER_OPEN, HOME, IK_POSITION_TOL, IK_ROTATION_TOL,
                        TCP_LINK, Panda, PandaKinematics)
 
@@ -72,6 +72,8 @@ class Scene:
         self.robot: Panda | None = None
         self.bodies: dict[str, int] = {}
         self.graspable: set[int] = set()
+        self.colors: dict[str, list[float]] = {}  # "body:link" -> rgba, for colours changed mid-episode
+        self.initial_colors: dict[str, list[float]] = {}
         self.grasp: Grasp | None = None
         self.gripper_open = True
         self.physics_steps = 0
@@ -92,6 +94,8 @@ class Scene:
         self.robot = Panda(c, ROBOT_BASE)
         self.bodies = {}
         self.graspable = set()
+        self.colors = {}
+        self.initial_colors = {}
         self.grasp = None
         self.gripper_open = True
         self.physics_steps = 0
@@ -108,6 +112,16 @@ class Scene:
         if graspable:
             self.graspable.add(body)
         return body
+
+    def set_color(self, name: str, link: int, color) -> None:
+        """Recolour a body's link (a pressed button, a lit bulb); recorded with every step."""
+        rgba_color = list(rgba(color))
+        key = f"{name}:{link}"
+        if key not in self.initial_colors:
+            shapes = p.getVisualShapeData(self.bodies[name], physicsClientId=self.client)
+            self.initial_colors[key] = next(list(s[7]) for s in shapes if s[1] == link)
+        p.changeVisualShape(self.bodies[name], link, rgbaColor=rgba_color, physicsClientId=self.client)
+        self.colors[key] = rgba_color
 
     # ----------------------------------------------------------------- physics
     def step(self, n: int = 1, record: bool = False) -> None:
@@ -282,6 +296,7 @@ class Scene:
             "gripper_open": float(self.gripper_open),
             "grasped": self._body_name(self.grasp.body) if self.grasp else None,
             "bodies": bodies,
+            "colors": dict(self.colors),
         }
 
     def _body_name(self, body: int) -> str | None:
@@ -300,6 +315,11 @@ class Scene:
             p.resetBasePositionAndOrientation(body, pose[:3], pose[3:], physicsClientId=c)
             for joint, value in enumerate(body_state["joints"]):
                 p.resetJointState(body, joint, value, physicsClientId=c)
+        # Colours changed later in the episode go back to their value at this step.
+        for key, original in self.initial_colors.items():
+            color = state.get("colors", {}).get(key, original)
+            name, link = key.rsplit(":", 1)
+            p.changeVisualShape(self.bodies[name], int(link), rgbaColor=color, physicsClientId=c)
 
     # ----------------------------------------------------------------- cameras
     def camera_poses(self) -> dict[str, np.ndarray]:

@@ -92,3 +92,22 @@ def test_keyframe_heuristic_on_a_synthetic_sequence():
     assert 11 in keyframes  # the gripper closed
     assert keyframes[-1] == len(gripper) - 1
     assert 12 not in keyframes  # the stop right after the gripper change is not a second keyframe
+
+
+def test_colour_changes_are_recorded_and_restored():
+    """A lit bulb or pressed button must not show in frames rendered for earlier steps."""
+    from sim.env import TaskEnv
+
+    with TaskEnv(TASK) as env:
+        env.reset(0, render=False)
+        scene = env.scene
+        before = scene.low_dim_state()
+        scene.set_color("grill", -1, (0.0, 1.0, 0.0))
+        after = scene.low_dim_state()
+        assert after["colors"] == {"grill:-1": [0.0, 1.0, 0.0, 1.0]}
+        green = scene.render(("front",))["front"].rgb
+        scene.restore_visual_state(before)
+        restored = scene.render(("front",))["front"].rgb
+        scene.restore_visual_state(after)
+        assert np.array_equal(scene.render(("front",))["front"].rgb, green)
+        assert not np.array_equal(restored, green)
