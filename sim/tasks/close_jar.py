@@ -1,0 +1,167 @@
+"""close_jar: pick the lid up from the table, put it on the jar of the named colour, screw it on.
+
+Two jars of different colours stand on the table (static: glued down, so a bump cannot topple
+them) with a flat lid beside them. The lid is a disc with a knob on top; the expert grasps the
+knob top-down, carries the lid over the target jar, lowers it onto the jar's neck, twists it a
+quarter turn clockwise (seen from above) while holding it, lets go and backs off. The lid is
+wider than the jar's neck, so a few millimetres of placement error still leave it resting flat
+on top.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from sim.geometry import TABLE_HEIGHT, quat_down, rotate_z
+from sim.objects import COLOR_NAMES, Link, Part, Placement, base_pose, make_body, rgba
+from sim.scene import ROBOT_BASE
+from sim.tasks.base import Task, waypoint
+
+JAR_RADIUS, JAR_HEIGHT = 0.03, 0.075  # the coloured body
+NECK_RADIUS, NECK_HEIGHT = 0.026, 0.008  # a grey thread ring on top, what the lid rests on
+JAR_TOP = TABLE_HEIGHT + JAR_HEIGHT + NECK_HEIGHT
+LID_RADIUS, LID_THICKNESS = 0.036, 0.01  # wider than the neck: forgiving to place
+KNOB_RADIUS, KNOB_HEIGHT = 0.014, 0.025  # fits between the open fingers
+LID_COLOR = (0.78, 0.62, 0.28)  # brass
+KNOB_COLOR = (0.2, 0.2, 0.22)
+GRASP_BELOW_KNOB_TOP = 0.007  # TCP depth on the knob; the fingertips reach ~11 mm below the TCP
+
+# Success: the lid's axis near the jar's axis, its underside on the neck, lying flat.
+AXIS_TOLERANCE = 0.02
+HEIGHT_TOLERANCE = (-0.005, 0.012)
+TILT_TOLERANCE = 0.3  # radians
+
+# Gripper yaws (relative to home) allowed at the grasp: the -90 degree twist then stays well inside
+# joint 7's range and in poses the IK solves accurately. The knob is round, so any of them grasps it.
+GRASP_YAWS = np.radians(np.arange(20.0, 111.0, 5.0))
+PREFERRED_YAW = np.pi / 4
+# The hand's footprint (half extents across and along the fingers' opening direction) around the
+# TCP. At the knob's height it is below the jars' tops, so it must not straddle a jar.
+HAND_HALF = (0.035, 0.105)
+TWIST = -np.pi / 2  # clockwise seen from above
+PLACE_CLEARANCE = 0.002  # the lid is twisted just above the neck, then dropped
+
+# Top-down grasps this low are solved to within the IK tolerance only at a comfortable
+# distance from the robot's base: too close the elbow folds up, too far the arm stretches.
+REACH = (0.42, 0.68)  # metres from the base, horizontally
+MAX_ABS_Y = 0.25
+
+
+def sample_layout(rng: np.random.Generator, radii, area, yaw_range: float):
+    """One spot per radius in `area` (layout frame), the layout turned by a random yaw about a random centre.
+
+    Resampled until every spot is within comfortable reach, so each seed still gives one layout.
+    """
+    for _ in range(200):
+        yaw = float(rng.uniform(-yaw_range, yaw_range))
+        center = np.array([rng.uniform(0.12, 0.24), rng.uniform(-0.08, 0.08)])
+        placement = Placement(*area)
+        spots = [center + rotate_z((*placement.sample(rng, radius), 0.0), yaw)[:2] for radius in radii]
+        if all(REACH[0] <= np.linalg.norm(xy - np.asarray(ROBOT_BASE[:2])) <= REACH[1] and abs(xy[1]) <= MAX_ABS_Y
+               for xy in spots):
+            return yaw, spots
+    raise RuntimeError("no reachable layout found")
+
+
+class CloseJar(Task):
+    name = "close_jar"
+    templates = (
+        "close the %s jar",
+        "screw on the %s jar lid",
+        "grasping the lid, lift it from the table and use it to seal the %s jar",
+        "pick up the lid from the table and put it on the %s jar",
+    )
+
+    @classmethod
+    def variation_count(cls) -> int:
+        return len(COLOR_NAMES)
+
+    @classmethod
+    def variation_words(cls, variation: int) -> tuple:
+        return (COLOR_NAMES[variation],)
+
+    def build(self) -> None:
+        c, rng = self.client, self.rng
+        target_color = COLOR_NAMES[self.variation]
+        others = [name for name in COLOR_NAMES if name != target_color]
+        distractor_color = others[int(rng.integers(len(others)))]
+
+        # RLBench rotates the whole layout within +-0.6 pi.
+        yaw, spots = sample_layout(rng, (0.055,) * 3, ((-0.1, -0.13), (0.1, 0.13)), 0.6 * np.pi)
+
+        self.jars = {}
+        for color, xy in zip((target_color, distractor_color), spots):
+            neck = Link(Part("cylinder", (NECK_RADIUS, NECK_HEIGHT), rgba((0.55, 0.55, 0.58))),
+                        origin=(0.0, 0.0, JAR_HEIGHT / 2 + NECK_HEIGHT / 2))
+            body = make_body(c, Part("cylinder", (JAR_RADIUS, JAR_HEIGHT), rgba(color)),
+                             (*xy, TABLE_HEIGHT + JAR_HEIGHT / 2), yaw, links=[neck])
+            self.jars[color] = self.scene.add(f"{color}_jar", body)
+        self.target_jar = self.jars[target_color]
+
+        knob = Link(Part("cylinder", (KNOB_RADIUS, KNOB_HEIGHT), rgba(KNOB_COLOR)), mass=0.02,
+                    origin=(0.0, 0.0, LID_THICKNESS / 2 + KNOB_HEIGHT / 2))
+        self.lid = self.scene.add("lid", make_body(
+            c, Part("cylinder", (LID_RADIUS, LID_THICKNESS), rgba(LID_COLOR)),
+            (*spots[2], TABLE_HEIGHT + LID_THICKNESS / 2 + 0.001), float(rng.uniform(-np.pi, np.pi)),
+            base_mass=0.05, links=[knob]), graspable=True)
+
+    # ------------------------------------------------------------------ success
+    def lid_on(self, jar: int) -> bool:
+        lid_pos, lid_quat = base_pose(self.client, self.lid)
+        jar_pos, _ = base_pose(self.client, jar)
+        off_axis = np.linalg.norm(lid_pos[:2] - jar_pos[:2])
+        height = lid_pos[2] - LID_THICKNESS / 2 - JAR_TOP  # the lid's underside above the neck
+        tilt = np.arccos(np.clip(Rotation.from_quat(lid_quat).as_matrix()[2, 2], -1.0, 1.0))
+        return bool(off_axis < AXIS_TOLERANCE and HEIGHT_TOLERANCE[0] < height < HEIGHT_TOLERANCE[1]
+                    and tilt < TILT_TOLERANCE)
+
+    def success(self) -> bool:
+        return self.lid_on(self.target_jar) and self.nothing_grasped()
+
+    # ------------------------------------------------------------------ expert
+    def _tcp_for(self, object_position, yaw: float) -> np.ndarray:
+        """The TCP position that puts the held lid's centre at `object_position` with the gripper at `yaw`.
+
+        Reads the lid's offset in the gripper frame live, so grasp offsets do not become placement errors.
+        """
+        tcp_pos, tcp_quat = self.scene.robot.tcp_pose()
+        lid_pos, _ = base_pose(self.client, self.lid)
+        local = Rotation.from_quat(tcp_quat).inv().apply(lid_pos - tcp_pos)
+        return np.asarray(object_position) - Rotation.from_quat(quat_down(yaw)).apply(local)
+
+    def _grasp_yaw(self, lid_xy) -> float:
+        """The allowed yaw whose hand footprint keeps farthest from the jars (ties: nearest PREFERRED_YAW)."""
+        jar_offsets = [base_pose(self.client, jar)[0][:2] - lid_xy for jar in self.jars.values()]
+
+        def clearance(yaw: float) -> float:
+            across = np.array([np.cos(yaw), np.sin(yaw)])  # the TCP x axis; the fingers open along y
+            along = np.array([-np.sin(yaw), np.cos(yaw)])
+            gaps = []
+            for offset in jar_offsets:
+                outside = np.maximum(np.abs([offset @ across, offset @ along]) - HAND_HALF, 0.0)
+                gaps.append(np.linalg.norm(outside) - JAR_RADIUS)
+            return min(gaps)
+
+        home = self.gripper_yaw()
+        scores = [min(clearance(home + y), 0.03) - 0.001 * abs(y - PREFERRED_YAW) for y in GRASP_YAWS]
+        return float(home + GRASP_YAWS[int(np.argmax(scores))])
+
+    def expert(self):
+        lid_pos, _ = base_pose(self.client, self.lid)
+        knob_top = lid_pos[2] + LID_THICKNESS / 2 + KNOB_HEIGHT
+        grasp_yaw = self._grasp_yaw(lid_pos[:2])
+        yield from self.pick((lid_pos[0], lid_pos[1], knob_top - GRASP_BELOW_KNOB_TOP), grasp_yaw, lift=0.15)
+
+        jar_pos, _ = base_pose(self.client, self.target_jar)
+        seat = np.array([jar_pos[0], jar_pos[1], JAR_TOP + LID_THICKNESS / 2 + PLACE_CLEARANCE])
+        above = seat + np.array([0.0, 0.0, 0.1])
+        yield waypoint("move", self._tcp_for(above, grasp_yaw), quat_down(grasp_yaw), False)
+        yield waypoint("place", self._tcp_for(seat, grasp_yaw), quat_down(grasp_yaw), False,
+                       ignore_collisions=True)
+        twisted = grasp_yaw + TWIST
+        twist_tcp = self._tcp_for(seat, twisted)  # same spot, the lid turned about its own axis
+        yield waypoint("rotate", twist_tcp, quat_down(twisted), False, ignore_collisions=True)
+        yield waypoint("release", twist_tcp, quat_down(twisted), True, ignore_collisions=True)
+        yield waypoint("retreat", twist_tcp + np.array([0.0, 0.0, 0.12]), quat_down(twisted), True,
+                       ignore_collisions=True)
