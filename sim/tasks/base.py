@@ -12,10 +12,12 @@ from dataclasses import dataclass
 from typing import Iterator
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from sim.actions import Action
-from sim.geometry import quat_down, yaw_of
-from sim.scene import Scene
+from sim.geometry import quat_down, rotate_z, yaw_of
+from sim.objects import Placement, base_pose
+from sim.scene import ROBOT_BASE, Scene
 
 # The shared vocabulary of expert sub-steps (stored per step in demos).
 PHASES = ("approach", "grasp", "lift", "move", "place", "release", "push", "rotate", "press", "pull", "retreat")
@@ -29,6 +31,29 @@ class Waypoint:
     def __post_init__(self):
         if self.phase not in PHASES:
             raise ValueError(f"unknown phase {self.phase!r}; use one of {PHASES}")
+
+
+# Low top-down grasps are solved accurately only at a comfortable distance from the robot's
+# base: too close the elbow folds up, too far the arm stretches.
+COMFORTABLE_REACH = (0.42, 0.68)  # metres from the base, horizontally
+MAX_ABS_Y = 0.25
+
+
+def sample_layout(rng: np.random.Generator, radii, area, yaw_range: float):
+    """One spot per radius in `area` (layout frame), the layout turned by a random yaw about a random centre.
+
+    Resampled until every spot is within comfortable reach, so each seed still gives one layout.
+    """
+    for _ in range(200):
+        yaw = float(rng.uniform(-yaw_range, yaw_range))
+        center = np.array([rng.uniform(0.12, 0.24), rng.uniform(-0.08, 0.08)])
+        placement = Placement(*area)
+        spots = [center + rotate_z((*placement.sample(rng, radius), 0.0), yaw)[:2] for radius in radii]
+        reach = [np.linalg.norm(xy - np.asarray(ROBOT_BASE[:2])) for xy in spots]
+        if all(COMFORTABLE_REACH[0] <= r <= COMFORTABLE_REACH[1] for r in reach) and \
+                all(abs(xy[1]) <= MAX_ABS_Y for xy in spots):
+            return yaw, spots
+    raise RuntimeError("no reachable layout found")
 
 
 def waypoint(phase: str, position, quaternion, gripper_open: bool, ignore_collisions: bool = False) -> Waypoint:
@@ -93,6 +118,17 @@ class Task(ABC):
 
     def gripper_yaw(self) -> float:
         return yaw_of(self.scene.robot.tcp_pose()[1])
+
+    def tcp_for_held(self, body: int, object_position, yaw: float) -> np.ndarray:
+        """The TCP position that puts the held `body`'s frame at `object_position`, gripper at `yaw` (down).
+
+        Reads the object's offset in the gripper frame live, so grasp offsets do not become
+        placement errors.
+        """
+        tcp_pos, tcp_quat = self.scene.robot.tcp_pose()
+        object_pos, _ = base_pose(self.client, body)
+        local = Rotation.from_quat(tcp_quat).inv().apply(object_pos - tcp_pos)
+        return np.asarray(object_position) - Rotation.from_quat(quat_down(yaw)).apply(local)
 
     @staticmethod
     def pick(position, yaw: float, approach: float = 0.12, lift: float = 0.15) -> Iterator[Waypoint]:

@@ -13,10 +13,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sim.geometry import TABLE_HEIGHT, quat_down, rotate_z
-from sim.objects import COLOR_NAMES, Link, Part, Placement, base_pose, make_body, rgba
-from sim.scene import ROBOT_BASE
-from sim.tasks.base import Task, waypoint
+from sim.geometry import TABLE_HEIGHT, quat_down
+from sim.objects import COLOR_NAMES, Link, Part, base_pose, make_body, rgba
+from sim.tasks.base import Task, sample_layout, waypoint
 
 JAR_RADIUS, JAR_HEIGHT = 0.03, 0.075  # the coloured body
 NECK_RADIUS, NECK_HEIGHT = 0.026, 0.008  # a grey thread ring on top, what the lid rests on
@@ -42,26 +41,6 @@ HAND_HALF = (0.035, 0.105)
 TWIST = -np.pi / 2  # clockwise seen from above
 PLACE_CLEARANCE = 0.002  # the lid is twisted just above the neck, then dropped
 
-# Top-down grasps this low are solved to within the IK tolerance only at a comfortable
-# distance from the robot's base: too close the elbow folds up, too far the arm stretches.
-REACH = (0.42, 0.68)  # metres from the base, horizontally
-MAX_ABS_Y = 0.25
-
-
-def sample_layout(rng: np.random.Generator, radii, area, yaw_range: float):
-    """One spot per radius in `area` (layout frame), the layout turned by a random yaw about a random centre.
-
-    Resampled until every spot is within comfortable reach, so each seed still gives one layout.
-    """
-    for _ in range(200):
-        yaw = float(rng.uniform(-yaw_range, yaw_range))
-        center = np.array([rng.uniform(0.12, 0.24), rng.uniform(-0.08, 0.08)])
-        placement = Placement(*area)
-        spots = [center + rotate_z((*placement.sample(rng, radius), 0.0), yaw)[:2] for radius in radii]
-        if all(REACH[0] <= np.linalg.norm(xy - np.asarray(ROBOT_BASE[:2])) <= REACH[1] and abs(xy[1]) <= MAX_ABS_Y
-               for xy in spots):
-            return yaw, spots
-    raise RuntimeError("no reachable layout found")
 
 
 class CloseJar(Task):
@@ -120,16 +99,6 @@ class CloseJar(Task):
         return self.lid_on(self.target_jar) and self.nothing_grasped()
 
     # ------------------------------------------------------------------ expert
-    def _tcp_for(self, object_position, yaw: float) -> np.ndarray:
-        """The TCP position that puts the held lid's centre at `object_position` with the gripper at `yaw`.
-
-        Reads the lid's offset in the gripper frame live, so grasp offsets do not become placement errors.
-        """
-        tcp_pos, tcp_quat = self.scene.robot.tcp_pose()
-        lid_pos, _ = base_pose(self.client, self.lid)
-        local = Rotation.from_quat(tcp_quat).inv().apply(lid_pos - tcp_pos)
-        return np.asarray(object_position) - Rotation.from_quat(quat_down(yaw)).apply(local)
-
     def _grasp_yaw(self, lid_xy) -> float:
         """The allowed yaw whose hand footprint keeps farthest from the jars (ties: nearest PREFERRED_YAW)."""
         jar_offsets = [base_pose(self.client, jar)[0][:2] - lid_xy for jar in self.jars.values()]
@@ -156,11 +125,11 @@ class CloseJar(Task):
         jar_pos, _ = base_pose(self.client, self.target_jar)
         seat = np.array([jar_pos[0], jar_pos[1], JAR_TOP + LID_THICKNESS / 2 + PLACE_CLEARANCE])
         above = seat + np.array([0.0, 0.0, 0.1])
-        yield waypoint("move", self._tcp_for(above, grasp_yaw), quat_down(grasp_yaw), False)
-        yield waypoint("place", self._tcp_for(seat, grasp_yaw), quat_down(grasp_yaw), False,
+        yield waypoint("move", self.tcp_for_held(self.lid, above, grasp_yaw), quat_down(grasp_yaw), False)
+        yield waypoint("place", self.tcp_for_held(self.lid, seat, grasp_yaw), quat_down(grasp_yaw), False,
                        ignore_collisions=True)
         twisted = grasp_yaw + TWIST
-        twist_tcp = self._tcp_for(seat, twisted)  # same spot, the lid turned about its own axis
+        twist_tcp = self.tcp_for_held(self.lid, seat, twisted)  # same spot, the lid turned about its own axis
         yield waypoint("rotate", twist_tcp, quat_down(twisted), False, ignore_collisions=True)
         yield waypoint("release", twist_tcp, quat_down(twisted), True, ignore_collisions=True)
         yield waypoint("retreat", twist_tcp + np.array([0.0, 0.0, 0.12]), quat_down(twisted), True,

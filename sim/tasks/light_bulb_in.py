@@ -7,22 +7,19 @@ its axis still drops in. The expert grasps the glass top-down, lifts the bulb, c
 above the lamp, lowers it into the socket, screws it a quarter turn clockwise (seen from
 above) while holding it, lets go and backs off.
 
-The bulb lights when seated: a bright yellow shell (a visual-only body) moves onto its glass
-while it sits in the socket and hides under the table otherwise. A body pose, unlike a colour
-change, is part of every recorded step, so demos re-rendered from their steps show the bulb
-lit exactly when it was.
+The bulb lights when seated: its glass turns bright yellow through `Scene.set_color`, which
+records the colour with every step, so demos re-rendered from their steps show the bulb lit
+exactly when it was.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import pybullet as p
 from scipy.spatial.transform import Rotation
 
-from sim.geometry import TABLE_HEIGHT, quat_down, quat_yaw, rotate_z
-from sim.objects import COLOR_NAMES, Link, Part, Placement, base_pose, make_body, rgba
-from sim.scene import ROBOT_BASE
-from sim.tasks.base import Task, waypoint
+from sim.geometry import TABLE_HEIGHT, quat_down, quat_yaw
+from sim.objects import COLOR_NAMES, Link, Part, base_pose, make_body, rgba
+from sim.tasks.base import Task, sample_layout, waypoint
 
 # The bulb, in its base frame (the centre of the screw base).
 SCREW_RADIUS, SCREW_HEIGHT = 0.011, 0.02
@@ -48,28 +45,7 @@ TILT_TOLERANCE = 0.35  # radians
 GRASP_YAW = np.pi / 4  # gripper yaw at the grasp; the twist turns it to -pi/4, well inside joint 7's range
 TWIST = -np.pi / 2  # clockwise seen from above
 PLACE_CLEARANCE = 0.003  # the bulb is screwed just above the floor, then dropped
-HIDDEN = (0.15, 0.0, 0.4)  # under the table, out of every camera's view
 
-# Top-down grasps this low are solved to within the IK tolerance only at a comfortable
-# distance from the robot's base: too close the elbow folds up, too far the arm stretches.
-REACH = (0.42, 0.68)  # metres from the base, horizontally
-MAX_ABS_Y = 0.25
-
-
-def sample_layout(rng: np.random.Generator, radii, area, yaw_range: float):
-    """One spot per radius in `area` (layout frame), the layout turned by a random yaw about a random centre.
-
-    Resampled until every spot is within comfortable reach, so each seed still gives one layout.
-    """
-    for _ in range(200):
-        yaw = float(rng.uniform(-yaw_range, yaw_range))
-        center = np.array([rng.uniform(0.12, 0.24), rng.uniform(-0.08, 0.08)])
-        placement = Placement(*area)
-        spots = [center + rotate_z((*placement.sample(rng, radius), 0.0), yaw)[:2] for radius in radii]
-        if all(REACH[0] <= np.linalg.norm(xy - np.asarray(ROBOT_BASE[:2])) <= REACH[1] and abs(xy[1]) <= MAX_ABS_Y
-               for xy in spots):
-            return yaw, spots
-    raise RuntimeError("no reachable layout found")
 
 
 def socket_ring(floor_z: float, color, parent: int = -1) -> list[Link]:
@@ -137,9 +113,7 @@ class LightBulbIn(Task):
             self.bulbs[color] = self.scene.add(f"{color}_bulb", bulb, graspable=True)
         self.bulb = self.bulbs[target_color]
 
-        # The light: a shell just outside the glass, shown on whichever bulb is seated.
-        self.glow = self.scene.add("bulb_glow", make_body(
-            c, Part("sphere", (GLASS_RADIUS * 1.04,), rgba(LIT_COLOR), collide=False), HIDDEN))
+        self.lit = {color: False for color in self.bulbs}
         self.scene.step_hooks.append(self._update_light)
 
     # ------------------------------------------------------------------ success
@@ -155,26 +129,14 @@ class LightBulbIn(Task):
         return self.seated(self.bulb) and self.nothing_grasped()
 
     def _update_light(self) -> None:
-        """Scene step hook: put the glow on a seated bulb's glass, or hide it."""
-        lit = next((bulb for bulb in self.bulbs.values() if self.seated(bulb)), None)
-        if lit is None:
-            position = HIDDEN
-        else:
-            base, quaternion = base_pose(self.client, lit)
-            position = base + Rotation.from_quat(quaternion).apply((0.0, 0.0, GLASS_CENTER))
-        p.resetBasePositionAndOrientation(self.glow, list(position), [0, 0, 0, 1], physicsClientId=self.client)
+        """Scene step hook: a seated bulb's glass glows; it goes dark again when taken out."""
+        for color, bulb in self.bulbs.items():
+            seated = self.seated(bulb)
+            if seated != self.lit[color]:
+                self.lit[color] = seated
+                self.scene.set_color(f"{color}_bulb", 0, LIT_COLOR if seated else GLASS_COLOR)
 
     # ------------------------------------------------------------------ expert
-    def _tcp_for(self, bulb_position, yaw: float) -> np.ndarray:
-        """The TCP position that puts the held bulb's base frame at `bulb_position` with the gripper at `yaw`.
-
-        Reads the bulb's offset in the gripper frame live, so grasp offsets do not become placement errors.
-        """
-        tcp_pos, tcp_quat = self.scene.robot.tcp_pose()
-        bulb_pos, _ = base_pose(self.client, self.bulb)
-        local = Rotation.from_quat(tcp_quat).inv().apply(bulb_pos - tcp_pos)
-        return np.asarray(bulb_position) - Rotation.from_quat(quat_down(yaw)).apply(local)
-
     def expert(self):
         bulb_pos, _ = base_pose(self.client, self.bulb)
         grasp_yaw = self.gripper_yaw() + GRASP_YAW
@@ -182,11 +144,11 @@ class LightBulbIn(Task):
 
         seat = np.array([*self.lamp_xy, LAMP_FLOOR - BULB_BOTTOM + PLACE_CLEARANCE])
         above = seat + np.array([0.0, 0.0, 0.1])
-        yield waypoint("move", self._tcp_for(above, grasp_yaw), quat_down(grasp_yaw), False)
-        yield waypoint("place", self._tcp_for(seat, grasp_yaw), quat_down(grasp_yaw), False,
+        yield waypoint("move", self.tcp_for_held(self.bulb, above, grasp_yaw), quat_down(grasp_yaw), False)
+        yield waypoint("place", self.tcp_for_held(self.bulb, seat, grasp_yaw), quat_down(grasp_yaw), False,
                        ignore_collisions=True)
         screwed = grasp_yaw + TWIST
-        screw_tcp = self._tcp_for(seat, screwed)  # same spot, the bulb turned about its own axis
+        screw_tcp = self.tcp_for_held(self.bulb, seat, screwed)  # same spot, the bulb turned about its own axis
         yield waypoint("rotate", screw_tcp, quat_down(screwed), False, ignore_collisions=True)
         yield waypoint("release", screw_tcp, quat_down(screwed), True, ignore_collisions=True)
         yield waypoint("retreat", screw_tcp + np.array([0.0, 0.0, 0.12]), quat_down(screwed), True,

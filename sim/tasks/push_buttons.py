@@ -72,7 +72,7 @@ class PushButtons(Task):
                 for head, tail in zip(FIRST_TEMPLATES, NEXT_TEMPLATES)]
 
     def build(self) -> None:
-        c, rng = self.client, self.rng
+        rng = self.rng
         self.yaw = float(rng.uniform(-np.pi, np.pi))
         center = np.array([rng.uniform(0.10, 0.22), rng.uniform(-0.10, 0.10)])
         # Spread in the layout frame; the spacing keeps plates apart at any yaw.
