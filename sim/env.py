@@ -92,11 +92,11 @@ class TaskEnv:
         self.timestep += 1
         if failure is not None:
             return StepResult(None, False, failure)
-        return StepResult(self.observe() if render else None, self.task.success(), None)
+        return StepResult(self.observe() if render else None, self.success(), None)
 
     def success(self) -> bool:
         self._require_reset()
-        return self.task.success()
+        return bool(self.task.success())  # tasks often compute it with numpy
 
     def expert(self) -> Iterator[Waypoint]:
         self._require_reset()
