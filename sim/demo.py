@@ -117,9 +117,8 @@ def record_demo(task: str, seed: int, variation: int | None = None, image_size: 
                 raise ExpertFailedError(f"{task} seed {seed}: expert {waypoint.phase} waypoint failed "
                                         f"({result.failure.value})")
             waypoints.append({"step": len(steps) - 1, "phase": waypoint.phase, "action": waypoint.action.to_dict()})
+        scene.recorder = None  # the last step is the end of the last waypoint, as in RLBench's keyframes
         scene.settle(env.task.settle_seconds)
-        scene.record()
-        scene.recorder = None
         success = env.success()
         if not success:
             raise ExpertFailedError(f"{task} seed {seed}: the expert ran but the success check is false")

@@ -64,13 +64,16 @@ class PandaKinematics:
         """Joint angles reaching the pose from `seed`, with the remaining position and angle error."""
         q = np.asarray(seed, dtype=float)
         best = (q, np.inf, np.inf)
-        for _ in range(6):
+        null_space = dict(lowerLimits=self.lower, upperLimits=self.upper, jointRanges=self.ranges,
+                          restPoses=self.rest)
+        for attempt in range(8):
             self._set(q)
+            # The null-space pull toward the rest pose keeps the arm tidy but costs millimetres;
+            # later rounds refine from the current solution without it.
             solution = p.calculateInverseKinematics(
                 self.robot, TCP_LINK, list(position), list(quaternion),
-                lowerLimits=self.lower, upperLimits=self.upper, jointRanges=self.ranges,
-                restPoses=self.rest, maxNumIterations=100, residualThreshold=1e-6,
-                physicsClientId=self.client,
+                maxNumIterations=100, residualThreshold=1e-6, physicsClientId=self.client,
+                **(null_space if attempt < 3 else {}),
             )
             q = np.clip(np.asarray(solution[:7]), self.lower[:7], self.upper[:7])
             reached_pos, reached_quat = self.fk(q)

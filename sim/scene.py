@@ -153,10 +153,16 @@ class Scene:
             return Failure.IK_FAILED
         if not action.ignore_collisions and self._path_collides(path):
             return Failure.COLLISION
-        self._follow(path)
+        if not self._already_at(action):
+            self._follow(path)  # a gripper-only action (same pose) neither moves nor waits
         if action.gripper_open != self.gripper_open:
             self._actuate_gripper(action.gripper_open)
         return None
+
+    def _already_at(self, action: Action) -> bool:
+        position, quaternion = self.robot.tcp_pose()
+        return (float(np.linalg.norm(position - np.asarray(action.position))) < 1.5 * IK_POSITION_TOL
+                and angle_between(quaternion, action.quaternion) < IK_ROTATION_TOL)
 
     def _plan(self, position: np.ndarray, quaternion: np.ndarray) -> list[np.ndarray] | None:
         start_pos, start_quat = self.robot.tcp_pose()

@@ -67,7 +67,13 @@ def test_variations_and_instructions_are_complete(task):
         for text in phrasings:
             assert "%" not in text and text.strip() == text and text
         seen.add(phrasings[0])
-    assert len(seen) == cls.variation_count(), "two variations share a single-language instruction"
+    if task == "push_buttons":
+        # As in RLBench, variations differ also in the buttons not pushed, which the instruction
+        # does not name: "push the maroon button" is variation 0, 3, 6, ... (other distractors).
+        scenes = {(cls.instructions(v)[0], cls.button_colors(v)) for v in range(cls.variation_count())}
+        assert len(scenes) == cls.variation_count()
+    else:
+        assert len(seen) == cls.variation_count(), "two variations share a single-language instruction"
     with pytest.raises(ValueError):
         cls.instructions(cls.variation_count())
 
