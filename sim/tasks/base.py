@@ -68,14 +68,18 @@ class Task(ABC):
     # Seconds of physics after the expert's last waypoint before success is read (RLBench steps on too).
     settle_seconds: float = 0.5
 
-    @classmethod
-    @abstractmethod
-    def variation_count(cls) -> int: ...
+    # The word that names each variation, for tasks a plain list describes (the others override
+    # `variation_count` and `variation_words`).
+    variation_names: tuple[str, ...] = ()
 
     @classmethod
-    @abstractmethod
+    def variation_count(cls) -> int:
+        return len(cls.variation_names)
+
+    @classmethod
     def variation_words(cls, variation: int) -> tuple:
         """The values that fill the templates' %s / %d for this variation."""
+        return (cls.variation_names[variation],)
 
     @classmethod
     def instructions(cls, variation: int) -> list[str]:

@@ -45,20 +45,13 @@ PLACE_CLEARANCE = 0.002  # the lid is twisted just above the neck, then dropped
 
 class CloseJar(Task):
     name = "close_jar"
+    variation_names = COLOR_NAMES
     templates = (
         "close the %s jar",
         "screw on the %s jar lid",
         "grasping the lid, lift it from the table and use it to seal the %s jar",
         "pick up the lid from the table and put it on the %s jar",
     )
-
-    @classmethod
-    def variation_count(cls) -> int:
-        return len(COLOR_NAMES)
-
-    @classmethod
-    def variation_words(cls, variation: int) -> tuple:
-        return (COLOR_NAMES[variation],)
 
     def build(self) -> None:
         c, rng = self.client, self.rng

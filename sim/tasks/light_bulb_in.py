@@ -64,6 +64,7 @@ def socket_ring(floor_z: float, color, parent: int = -1) -> list[Link]:
 
 class LightBulbIn(Task):
     name = "light_bulb_in"
+    variation_names = COLOR_NAMES
     templates = (
         "screw in the %s light bulb",
         "screw the light bulb from the %s holder into the lamp",
@@ -71,14 +72,6 @@ class LightBulbIn(Task):
         "the lamp in a clockwise fashion",
         "put the light bulb from the %s casing into the lamp",
     )
-
-    @classmethod
-    def variation_count(cls) -> int:
-        return len(COLOR_NAMES)
-
-    @classmethod
-    def variation_words(cls, variation: int) -> tuple:
-        return (COLOR_NAMES[variation],)
 
     def build(self) -> None:
         c, rng = self.client, self.rng

@@ -16,19 +16,12 @@ MEAT_SLOTS = {"chicken": 0.07, "steak": -0.07}  # y of each meat in the grill fr
 
 class MeatOffGrill(Task):
     name = "meat_off_grill"
+    variation_names = MEATS
     templates = (
         "take the %s off the grill",
         "pick up the %s and place it next to the grill",
         "remove the %s from the grill and set it down to the side",
     )
-
-    @classmethod
-    def variation_count(cls) -> int:
-        return len(MEATS)
-
-    @classmethod
-    def variation_words(cls, variation: int) -> tuple:
-        return (MEATS[variation],)
 
     def build(self) -> None:
         c, rng = self.client, self.rng

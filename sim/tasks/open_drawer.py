@@ -40,19 +40,12 @@ def _drawer_z(index: int) -> float:
 
 class OpenDrawer(Task):
     name = "open_drawer"
+    variation_names = DRAWERS
     templates = (
         "open the %s drawer",
         "grip the %s handle and pull the %s drawer open",
         "slide the %s drawer open",
     )
-
-    @classmethod
-    def variation_count(cls) -> int:
-        return len(DRAWERS)
-
-    @classmethod
-    def variation_words(cls, variation: int) -> tuple:
-        return (DRAWERS[variation],)
 
     def build(self) -> None:
         rng = self.rng

@@ -37,6 +37,7 @@ MAX_PUSHES = 3
 
 class SlideBlockToColorTarget(Task):
     name = "slide_block_to_color_target"
+    variation_names = TARGET_NAMES
     templates = (
         "slide the block to %s target",
         "slide the block onto the %s square",
@@ -44,14 +45,6 @@ class SlideBlockToColorTarget(Task):
         "slide the block towards the %s plane",
         "cover the %s target with the block by pushing the block in its direction",
     )
-
-    @classmethod
-    def variation_count(cls) -> int:
-        return len(TARGET_NAMES)
-
-    @classmethod
-    def variation_words(cls, variation: int) -> tuple:
-        return (TARGET_NAMES[variation],)
 
     def build(self) -> None:
         c, rng = self.client, self.rng

@@ -32,19 +32,12 @@ LEVER_COLOR = rgba("blue")  # stands out from the silver body, the table and the
 
 class TurnTap(Task):
     name = "turn_tap"
+    variation_names = TAPS
     templates = (
         "turn %s tap",
         "rotate the %s tap",
         "grasp the %s tap and turn it",
     )
-
-    @classmethod
-    def variation_count(cls) -> int:
-        return len(TAPS)
-
-    @classmethod
-    def variation_words(cls, variation: int) -> tuple:
-        return (TAPS[variation],)
 
     def build(self) -> None:
         rng = self.rng
