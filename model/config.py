@@ -1,0 +1,142 @@
+"""Every setting of the agent and its training, in one place.
+
+`paper` is the Ex-PerAct/PerAct size (100^3 voxels, 512 latents x 512, 6 layers); `cpu` is
+the default chosen to train on a 2-core machine. The ablation rows of the paper's Table 1 are
+switches on the same configuration (`use_language`, `use_skill`, `multi_language`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from sim.geometry import SCENE_BOUNDS
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    # --- observation and voxels
+    image_size: int = 128
+    bounds: tuple[float, ...] = SCENE_BOUNDS
+    voxel_size: int = 40  # voxels per side
+    patch_size: int = 5  # 3D-conv patchify kernel and stride: (voxel_size / patch_size)^3 tokens
+    voxel_feature_dim: int = 64  # after the 1x1x1 input conv (PerAct: 64)
+    # --- Perceiver IO (bottom level)
+    latents: int = 128
+    latent_dim: int = 128
+    cross_heads: int = 1
+    self_attention_layers: int = 4
+    heads: int = 4
+    head_dim: int = 32
+    dropout: float = 0.1
+    film: bool = True  # condition voxel features on language and skill before patchifying (see DESIGN.md)
+    rotation_bins: int = 72  # per Euler axis: 5 degrees
+    # --- language
+    language_dim: int = 512  # CLIP ViT-B-32 token width
+    language_tokens: int = 77
+    # --- skill model (top level)
+    skill_cnn_channels: tuple[int, ...] = (16, 32, 64)
+    skill_dim: int = 128  # transformer width
+    skill_heads: int = 4
+    skill_history: int = 4  # history observations sampled within the current snippet
+    max_timestep: int = 32  # positional embedding size for the keyframe timestep
+    codebook_size: int = 20
+    codebook_dim: int = 16
+    codebook_decay: float = 0.99
+    commitment_weight: float = 0.25
+    skill_embed_dim: int = 64  # the code's embedding as the policy sees it
+    # --- ablation switches (the rows of Table 1)
+    use_language: bool = True  # language into the bottom level
+    use_skill: bool = True  # the top level and its code into the bottom level
+
+    @property
+    def tokens_per_side(self) -> int:
+        return self.voxel_size // self.patch_size
+
+    def validate(self) -> None:
+        if self.voxel_size % self.patch_size:
+            raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
+        if len(self.bounds) != 6:
+            raise ValueError("bounds must have 6 values (x0, y0, z0, x1, y1, z1)")
+        if 360 % self.rotation_bins:
+            raise ValueError("rotation_bins must divide 360")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 3000
+    batch_size: int = 4
+    lr: float = 5e-4  # LAMB, as PerAct
+    weight_decay: float = 1e-6
+    warmup_steps: int = 100
+    seed: int = 0
+    multi_language: bool = True  # sample any phrasing of the variation (else the first template only)
+    augment: bool = True  # PerAct's SE(3) augmentation
+    augment_translation: float = 0.125  # fraction of the bounds per axis
+    augment_yaw_degrees: float = 45.0  # in rotation_bins steps
+    checkpoint_every: int = 250
+    log_every: int = 10
+    num_workers: int = 0
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Config":
+        def build(kind, values):
+            known = {f.name for f in fields(kind)}
+            unknown = set(values) - known
+            if unknown:
+                raise ValueError(f"unknown {kind.__name__} fields: {sorted(unknown)}")
+            values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+            return kind(**values)
+
+        return cls(name=data["name"], model=build(ModelConfig, data.get("model", {})),
+                   train=build(TrainConfig, data.get("train", {})))
+
+    def with_ablation(self, ablation: str) -> "Config":
+        model, train = self.model, self.train
+        rows = {
+            "obs_only": (dict(use_language=False, use_skill=False), dict(multi_language=False)),
+            "obs_skill": (dict(use_language=False, use_skill=True), dict(multi_language=False)),
+            "obs_lang": (dict(use_language=True, use_skill=False), dict(multi_language=False)),
+            "single_lang": (dict(use_language=True, use_skill=True), dict(multi_language=False)),
+            "multi_lang": (dict(use_language=True, use_skill=True), dict(multi_language=True)),
+        }
+        if ablation not in rows:
+            raise ValueError(f"unknown ablation {ablation!r}; choose from {sorted(rows)}")
+        model_changes, train_changes = rows[ablation]
+        return Config(f"{self.name}-{ablation}", replace(model, **model_changes), replace(train, **train_changes))
+
+
+ABLATIONS = ("obs_only", "obs_skill", "obs_lang", "single_lang", "multi_lang")
+
+CONFIGS: dict[str, Config] = {
+    "cpu": Config("cpu"),
+    "paper": Config(
+        "paper",
+        ModelConfig(voxel_size=100, patch_size=5, latents=512, latent_dim=512, self_attention_layers=6, heads=8,
+                    head_dim=64, skill_dim=512, skill_heads=8, skill_cnn_channels=(32, 64, 128)),
+        TrainConfig(steps=600_000, batch_size=16),
+    ),
+    # A minute-scale model for tests and smoke runs.
+    "tiny": Config(
+        "tiny",
+        ModelConfig(image_size=64, voxel_size=20, patch_size=5, voxel_feature_dim=16, latents=16, latent_dim=32,
+                    self_attention_layers=1, heads=2, head_dim=16, skill_cnn_channels=(8, 16), skill_dim=32,
+                    skill_heads=2, codebook_size=8, codebook_dim=8, skill_embed_dim=16),
+        TrainConfig(steps=50, batch_size=2, warmup_steps=5, checkpoint_every=25, log_every=5),
+    ),
+}
+
+
+def get_config(name: str) -> Config:
+    if name not in CONFIGS:
+        raise ValueError(f"unknown config {name!r}; known: {', '.join(CONFIGS)}")
+    return CONFIGS[name]

@@ -1,0 +1,91 @@
+"""Training samples from demo folders: (observation history, instruction) -> next keyframe action.
+
+As in PerAct, the input of a sample is the observation at a keyframe (or at the start), the
+target the gripper pose at the next keyframe; with demo augmentation, rendered steps between
+two keyframes are inputs too. The top level sees the observations at the keyframes the agent
+has passed, one per keyframe step; the observations sampled within the current snippet (the
+steps since the last keyframe, up to the input) are the ones whose codes vote.
+Sampling is task-balanced: a task, then a demo, then a transition, each uniformly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sim.cameras import CAMERA_NAMES
+from sim.demo import Demo, list_episodes, load_demo
+
+@dataclass(frozen=True)
+class Transition:
+    demo: int
+    step: int  # the input step (rendered)
+    target: int  # the keyframe step whose gripper pose is the target
+    timestep: int  # keyframe actions taken before the input
+
+
+def transitions(demo: Demo, index: int, demo_augmentation: bool = True) -> list[Transition]:
+    keyframes = demo.keyframes
+    rendered = demo.frame_steps
+    out = []
+    previous = 0
+    for timestep, target in enumerate(keyframes):
+        inputs = [s for s in rendered if previous <= s < target] if demo_augmentation else [previous]
+        out.extend(Transition(index, step, target, timestep) for step in inputs)
+        previous = target
+    return out
+
+
+class DemoDataset:
+    """All demos of the given tasks under `root`, held in memory."""
+
+    def __init__(self, root: str | Path, tasks: list[str] | None = None, demos_per_task: int | None = None,
+                 demo_augmentation: bool = True):
+        self.root = Path(root)
+        paths: list[Path] = []
+        for task in tasks or sorted(p.name for p in self.root.iterdir() if p.is_dir()):
+            found = list_episodes(self.root, task)[:demos_per_task]
+            if not found:
+                raise FileNotFoundError(f"no demos of task {task!r} under {self.root}")
+            paths.extend(found)
+        self.demos = [load_demo(path) for path in paths]
+        self.tasks = sorted({d.task for d in self.demos})
+        self.transitions = [t for i, d in enumerate(self.demos) for t in transitions(d, i, demo_augmentation)]
+        self._by_task = {task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
+                         for task in self.tasks}
+
+    def __len__(self) -> int:
+        return len(self.transitions)
+
+    def sample_indices(self, rng: np.random.Generator, batch_size: int) -> list[int]:
+        """Task-balanced: each sample draws a task uniformly, then one of its transitions."""
+        tasks = rng.choice(len(self.tasks), size=batch_size)
+        return [int(rng.choice(self._by_task[self.tasks[t]])) for t in tasks]
+
+    def instruction(self, transition: Transition, rng: np.random.Generator, multi_language: bool) -> str:
+        phrasings = self.demos[transition.demo].meta["instructions"]
+        return phrasings[int(rng.integers(len(phrasings)))] if multi_language else phrasings[0]
+
+    def history_steps(self, transition: Transition, max_history: int) -> list[int]:
+        """Observations the top level sees: the start and each keyframe passed, the input standing
+        in for the last of them (with demo augmentation it may lie later in that snippet)."""
+        demo = self.demos[transition.demo]
+        decisions = [0] + demo.keyframes[: transition.timestep]
+        return (decisions[:-1] + [transition.step])[-max_history:]
+
+    def snippet_steps(self, transition: Transition, count: int, rng: np.random.Generator) -> list[int]:
+        """Up to `count` rendered steps within the current snippet, ending with the input."""
+        demo = self.demos[transition.demo]
+        start = ([0] + demo.keyframes)[transition.timestep]
+        earlier = [s for s in demo.frame_steps if start <= s < transition.step]
+        picked = sorted(rng.choice(earlier, size=min(count - 1, len(earlier)), replace=False).tolist()) if earlier else []
+        return picked + [transition.step]
+
+    def cameras(self, demo_index: int, step: int) -> dict[str, np.ndarray]:
+        """rgb (4, H, W, 3) uint8, depth (4, H, W), intrinsics (4, 3, 3), extrinsics (4, 4, 4)."""
+        demo = self.demos[demo_index]
+        frame = demo.frame_steps.index(step)
+        return {kind: np.stack([demo.frames[f"{name}_{kind}"][frame] for name in CAMERA_NAMES])
+                for kind in ("rgb", "depth", "intrinsics", "extrinsics")}

@@ -1,0 +1,61 @@
+"""The whole Ex-PerAct network: the skill model (top level) feeding the Perceiver policy.
+
+`Batch` holds what both levels take; training (`model/train.py`) and the acting agent
+(`model/agent.py`) build it from demos and from live observations respectively.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch import nn
+
+from model.config import ModelConfig
+from model.policy import PerceiverPolicy
+from model.skill import SkillModel, SkillOutput, majority_vote
+
+
+@dataclass
+class Batch:
+    voxels: torch.Tensor  # (B, 10, D, D, D) the current observation
+    proprio: torch.Tensor  # (B, 4)
+    lang_tokens: torch.Tensor  # (B, 77, 512)
+    lang_mask: torch.Tensor  # (B, 77) bool
+    history_images: torch.Tensor  # (B, T, 16, h, w) the top level's observations, oldest first
+    history_proprio: torch.Tensor  # (B, T, 4)
+    history_timesteps: torch.Tensor  # (B, T) long
+    history_mask: torch.Tensor  # (B, T) bool, False for padding
+    vote_mask: torch.Tensor  # (B, T) bool: the observations within the current snippet
+
+    def to(self, device) -> "Batch":
+        return Batch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+
+class ExPerActNet(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        self.skill = SkillModel(cfg) if cfg.use_skill else None
+        self.policy = PerceiverPolicy(cfg)
+
+    def forward(self, batch: Batch, force_code: torch.Tensor | None = None
+                ) -> tuple[dict[str, torch.Tensor], SkillOutput | None]:
+        """Policy logits and the top level's output. `force_code` (B,) replaces the voted skill."""
+        skill_output, skill = None, None
+        if self.skill is not None:
+            skill_output = self.skill(batch.history_images, batch.history_proprio, batch.history_timesteps,
+                                      batch.lang_tokens, batch.lang_mask, batch.history_mask)
+            # The skill of this step: the majority over the observations of the current snippet.
+            in_snippet = torch.where(batch.vote_mask & batch.history_mask, skill_output.codes,
+                                     torch.full_like(skill_output.codes, -1))
+            skill_output.vote = majority_vote(in_snippet, self.cfg.codebook_size)
+            skill = (self.skill.embed_code(force_code) if force_code is not None
+                     else self.skill.skill_embedding(skill_output))
+        elif force_code is not None:
+            raise ValueError("this model has no skill level (use_skill is off): a code cannot be forced")
+        outputs = self.policy(batch.voxels, batch.proprio,
+                              batch.lang_tokens if self.cfg.use_language else None,
+                              batch.lang_mask if self.cfg.use_language else None, skill)
+        return outputs, skill_output

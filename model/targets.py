@@ -1,0 +1,70 @@
+"""Between keyframe actions and the policy's discrete heads, and PerAct's SE(3) augmentation.
+
+Rotation is three Euler angles (scipy's extrinsic "xyz"), each in bins of 360 / rotation_bins
+degrees centred on multiples of the bin width, as PerAct discretises them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from model.voxel import Voxelizer
+
+
+def quaternion_to_bins(quaternion, bins: int) -> np.ndarray:
+    """(4,) x, y, z, w -> (3,) Euler bin indices."""
+    resolution = 360 / bins
+    euler = Rotation.from_quat(quaternion).as_euler("xyz", degrees=True) + 180.0
+    return (np.round(euler / resolution).astype(int) % bins)
+
+
+def bins_to_quaternion(indices, bins: int) -> np.ndarray:
+    resolution = 360 / bins
+    euler = np.asarray(indices, dtype=float) * resolution - 180.0
+    return Rotation.from_euler("xyz", euler, degrees=True).as_quat()
+
+
+def translation_index(voxelizer: Voxelizer, position: torch.Tensor) -> torch.Tensor:
+    """(B, 3) world positions -> (B,) flat voxel indices (x * D^2 + y * D + z), clamped into the grid."""
+    d = voxelizer.size
+    index = voxelizer.indices(position).clamp(0, d - 1)
+    return (index[:, 0] * d + index[:, 1]) * d + index[:, 2]
+
+
+def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
+    """(B,) flat voxel indices -> (B, 3) voxel-centre world positions."""
+    d = voxelizer.size
+    index = torch.stack([flat // (d * d), (flat // d) % d, flat % d], dim=-1)
+    return voxelizer.voxel_centers(index)
+
+
+def augment_se3(points: torch.Tensor, positions: np.ndarray, quaternions: np.ndarray, bounds,
+                rng: np.random.Generator, max_translation: float, max_yaw_degrees: float, yaw_step: float,
+                tries: int = 10) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """PerAct's augmentation: a random shift and yaw about the bounds' centre, applied to the
+    point clouds (B, N, 3) and the target poses (B, 3), (B, 4) alike, so the target stays
+    inside the bounds (a sample whose tries all leave them is kept as it is)."""
+    bounds = np.asarray(bounds, dtype=float)
+    low, high = bounds[:3], bounds[3:]
+    center = (low + high) / 2
+    points = points.clone()
+    positions, quaternions = positions.copy(), quaternions.copy()
+    for b in range(points.shape[0]):
+        for _ in range(tries):
+            shift = rng.uniform(-1, 1, size=3) * max_translation * (high - low)
+            steps = int(max_yaw_degrees // yaw_step)
+            yaw = np.radians(rng.integers(-steps, steps + 1) * yaw_step)
+            rotation = Rotation.from_euler("z", yaw)
+            new_position = rotation.apply(positions[b] - center) + center + shift
+            if np.all(new_position >= low) and np.all(new_position <= high):
+                break
+        else:
+            continue
+        matrix = torch.as_tensor(rotation.as_matrix(), dtype=points.dtype)
+        offset = torch.as_tensor(center + shift, dtype=points.dtype)
+        points[b] = (points[b] - torch.as_tensor(center, dtype=points.dtype)) @ matrix.T + offset
+        positions[b] = new_position
+        quaternions[b] = (rotation * Rotation.from_quat(quaternions[b])).as_quat()
+    return points, positions, quaternions

@@ -1,0 +1,97 @@
+"""Voxelizer, text encoder and action targets: the pieces under the two networks."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from model.targets import augment_se3, bins_to_quaternion, index_to_position, quaternion_to_bins, translation_index
+from model.voxel import Voxelizer
+
+BOUNDS = (-0.3, -0.5, 0.6, 0.7, 0.5, 1.6)
+
+
+def test_voxelizer_averages_points_per_voxel_and_drops_outside():
+    vox = Voxelizer(BOUNDS, 10)  # 10 cm voxels
+    points = torch.tensor([[[0.01, 0.01, 0.61], [0.03, 0.05, 0.63], [0.55, -0.45, 1.55], [5.0, 0.0, 1.0]]])
+    colors = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 1.0]]])
+    grid = vox(points, colors)
+    assert grid.shape == (1, 10, 10, 10, 10)
+    assert grid[0, 9].sum() == 2  # two occupied voxels; the far point is dropped
+    ix, iy, iz = 3, 5, 0  # (0.01 + 0.3) / 0.1, (0.01 + 0.5) / 0.1, (0.61 - 0.6) / 0.1
+    assert torch.allclose(grid[0, :3, ix, iy, iz], torch.tensor([0.02, 0.03, 0.62]))
+    assert torch.allclose(grid[0, 3:6, ix, iy, iz], torch.tensor([0.0, -1.0, -1.0]))  # mean rgb in [-1, 1]
+    assert torch.allclose(grid[0, 6:9, ix, iy, iz], torch.tensor([0.3, 0.5, 0.0]))  # index / size
+    assert grid[0, :6, 0, 0, 0].abs().sum() == 0  # empty voxels hold zeros
+
+
+def test_voxelizer_keeps_samples_apart():
+    vox = Voxelizer(BOUNDS, 8)
+    points = torch.rand(2, 500, 3) * torch.tensor([1.0, 1.0, 1.0]) + torch.tensor([-0.3, -0.5, 0.6])
+    colors = torch.rand(2, 500, 3)
+    both = vox(points, colors)
+    assert torch.allclose(both[1], vox(points[1:], colors[1:])[0])
+
+
+def test_translation_index_round_trip():
+    vox = Voxelizer(BOUNDS, 40)
+    positions = torch.tensor([[0.1, 0.2, 0.9], [-0.29, 0.49, 1.59]])
+    back = index_to_position(vox, translation_index(vox, positions))
+    assert (back - positions).abs().max() <= 0.0125 + 1e-6  # half a 2.5 cm voxel
+
+
+@pytest.mark.parametrize("euler", [(180, 0, 30), (-180, 0, -90), (90, 0, 90), (180, 10, 5)])
+def test_rotation_bins_round_trip_within_half_a_bin(euler):
+    quat = Rotation.from_euler("xyz", euler, degrees=True).as_quat()
+    back = bins_to_quaternion(quaternion_to_bins(quat, 72), 72)
+    angle = (Rotation.from_quat(quat).inv() * Rotation.from_quat(back)).magnitude()
+    assert np.degrees(angle) <= 2.5 * np.sqrt(3) + 1e-6
+
+
+def test_augmentation_moves_points_and_targets_together():
+    rng = np.random.default_rng(0)
+    target = np.array([[0.2, 0.1, 0.9]])
+    quat = np.array([Rotation.from_euler("xyz", (180, 0, 0), degrees=True).as_quat()])
+    points = torch.tensor([[[0.2, 0.1, 0.9], [0.0, 0.0, 1.0]]], dtype=torch.float32)
+    new_points, new_target, new_quat = augment_se3(points, target, quat, BOUNDS, rng, 0.125, 45.0, 5.0)
+    assert np.allclose(new_points[0, 0].numpy(), new_target[0], atol=1e-5)
+    assert not np.allclose(new_target, target)
+    lo, hi = np.array(BOUNDS[:3]), np.array(BOUNDS[3:])
+    assert np.all(new_target >= lo) and np.all(new_target <= hi)
+    yaw = (Rotation.from_quat(new_quat[0]) * Rotation.from_quat(quat[0]).inv()).as_euler("xyz", degrees=True)[2]
+    assert abs(yaw) <= 45 + 1e-6 and abs(round(yaw / 5) * 5 - yaw) < 1e-6
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    from model.text import TextEncoder
+
+    with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):
+        return TextEncoder()
+
+
+def test_text_encoder_without_weights_is_random_loud_and_fingerprinted(encoder):
+    assert encoder.identity.source == "random:seed=0" and not encoder.identity.pretrained
+    tokens, mask = encoder.encode(["open the top drawer", "turn left tap"])
+    assert tokens.shape == (2, 77, 512) and mask.shape == (2, 77)
+    assert mask[0].sum() == 6  # start, four words, end
+    again, _ = encoder.encode(["open the top drawer"])
+    assert torch.equal(again[0], tokens[0])
+    assert not torch.allclose(tokens[0], tokens[1])
+
+
+def test_text_encoder_rejects_empty_instructions_and_foreign_checkpoints(encoder):
+    from model.text import TextEncoderMismatchError
+
+    with pytest.raises(ValueError, match="non-empty"):
+        encoder.encode(["  "])
+    encoder.check(encoder.identity.to_dict())
+    with pytest.raises(TextEncoderMismatchError, match="fingerprint"):
+        encoder.check({**encoder.identity.to_dict(), "fingerprint": "0" * 16})
+
+
+def test_text_encoder_missing_weights_file_is_an_error():
+    from model.text import TextEncoder
+
+    with pytest.raises(FileNotFoundError, match="not found"):
+        TextEncoder(weights="/nonexistent/clip.bin")
