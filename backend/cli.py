@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 
 app = typer.Typer(
-    help="Ex-PerAct workbench: the PyBullet task suite, demos, and (as they land) training, "
+    help="Ex-PerAct workbench: the PyBullet task suite, demos, training, and (as they land) "
          "evaluation and the dashboard.",
     no_args_is_help=True,
     add_completion=False,
@@ -89,6 +89,47 @@ def collect(
             typer.secho(f"  {row['task']} #{row['index']}: {row['error']}", fg=typer.colors.RED, err=True)
     if failed:
         raise typer.Exit(1)
+
+
+@app.command()
+def train(
+    config: str = typer.Option("cpu", help="Configuration: cpu (the CPU default), paper, or tiny (smoke tests)."),
+    data: Path = typer.Option(..., help="Dataset root written by `experact collect`."),
+    out: Path = typer.Option(..., help="Run folder: checkpoint.pt and metrics.jsonl are written here."),
+    ablation: str = typer.Option("multi_lang", help="Table 1 row: obs_only, obs_skill, obs_lang, single_lang, "
+                                                    "multi_lang."),
+    steps: int = typer.Option(None, min=1, help="Training steps (default: the config's)."),
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names to train on."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt after a stop."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Train an agent configuration on demos (progress bar, metrics log, periodic checkpoints).
+
+    Under `torchrun --nproc-per-node N` it trains data-parallel (gloo on CPUs, one process each).
+    """
+    from model.config import get_config
+    from model.train import train as run_train
+    from model.train import with_steps
+
+    try:
+        base = get_config(config)
+        chosen = with_steps(base.with_ablation(ablation), steps)
+    except ValueError as exc:
+        _fail(str(exc))
+    if not data.is_dir():
+        _fail(f"--data {data} is not a directory of demos")
+    names = None if tasks == "all" else _tasks_or_fail(tasks)
+    if (out / "checkpoint.pt").exists() and not resume:
+        _fail(f"{out / 'checkpoint.pt'} exists: pass --resume to continue it, or choose another --out")
+    try:
+        result = run_train(chosen, data, out, resume=resume, progress=not as_json, tasks=names)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    if as_json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"trained {chosen.name} for {result['steps']} steps in {result['train_seconds']:.0f} s: "
+              f"{result['checkpoint']}")
 
 
 @bench_app.command("sim")

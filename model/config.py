@@ -34,6 +34,7 @@ class ModelConfig:
     language_dim: int = 512  # CLIP ViT-B-32 token width
     language_tokens: int = 77
     # --- skill model (top level)
+    skill_image_size: int = 64  # camera images are resized to this for the skill CNN
     skill_cnn_channels: tuple[int, ...] = (16, 32, 64)
     skill_dim: int = 128  # transformer width
     skill_heads: int = 4
@@ -129,7 +130,7 @@ CONFIGS: dict[str, Config] = {
     "tiny": Config(
         "tiny",
         ModelConfig(image_size=64, voxel_size=20, patch_size=5, voxel_feature_dim=16, latents=16, latent_dim=32,
-                    self_attention_layers=1, heads=2, head_dim=16, skill_cnn_channels=(8, 16), skill_dim=32,
+                    self_attention_layers=1, heads=2, head_dim=16, skill_image_size=32, skill_cnn_channels=(8, 16), skill_dim=32,
                     skill_heads=2, codebook_size=8, codebook_dim=8, skill_embed_dim=16),
         TrainConfig(steps=50, batch_size=2, warmup_steps=5, checkpoint_every=25, log_every=5),
     ),

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from sim.cameras import CAMERA_NAMES, depth_to_world
 from sim.observation import Observation
 
 MAX_DEPTH = 3.0  # metres; farther depth (floor, background) is clipped for the image stacks
+MAX_HISTORY = 8  # decision observations the top level sees
 
 
 def camera_arrays(observation: Observation) -> dict[str, np.ndarray]:
@@ -45,3 +47,15 @@ def proprio_vector(gripper_open: float, finger_positions, timestep: int, max_tim
     t = min(timestep, max_timestep - 1) / max(1, max_timestep - 1) * 2.0 - 1.0
     fingers = np.asarray(finger_positions, dtype=np.float32) / 0.04
     return torch.tensor([float(gripper_open), fingers[0], fingers[1], t], dtype=torch.float32)
+
+
+def history_tensors(stacks: list[torch.Tensor], proprios: list[torch.Tensor], timesteps: list[int],
+                    image_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    images = torch.stack(stacks)
+    if images.shape[-1] != image_size:
+        images = F.interpolate(images, size=(image_size, image_size), mode="area")
+    return images, torch.stack(proprios), torch.tensor(timesteps, dtype=torch.long)
+
+
+def pad(tensors: list[torch.Tensor], length: int) -> torch.Tensor:
+    return torch.stack([F.pad(t, [0, 0] * (t.ndim - 1) + [0, length - len(t)]) for t in tensors])

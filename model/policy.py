@@ -133,7 +133,10 @@ class PerceiverPolicy(nn.Module):
         self.translation_conv = nn.Conv3d(feat, 1, kernel_size=3, padding=1)
         self.spatial_softmax = SpatialSoftmax3D(size)
         # PerAct: (spatial softmax xyz + max-pool) per channel -> 256 -> 64 -> logits, i.e. 4F -> 4F -> F.
-        self.head = nn.Sequential(nn.Linear(feat * 4, feat * 4), _act(), nn.Linear(feat * 4, feat), _act(),
+        # We also give the head the mean latent and the proprioception: from the pooled voxel
+        # features alone a small model could not tell the gripper and collision targets apart.
+        head_in = feat * 4 + dim + feat
+        self.head = nn.Sequential(nn.Linear(head_in, feat * 4), _act(), nn.Linear(feat * 4, feat), _act(),
                                   nn.Linear(feat, cfg.rotation_bins * 3 + 2 + 2))
 
     # --- input checks: a wrong shape deep inside the network gives an unreadable error
@@ -211,7 +214,8 @@ class PerceiverPolicy(nn.Module):
         upsampled = self.final_conv(torch.cat([self.upsample(grid), skip], dim=1))  # (B, F, D, D, D)
         translation = rearrange(self.translation_conv(upsampled), "b 1 x y z -> b x y z")
 
-        pooled = torch.cat([self.spatial_softmax(upsampled), upsampled.amax(dim=(2, 3, 4))], dim=-1)
+        pooled = torch.cat([self.spatial_softmax(upsampled), upsampled.amax(dim=(2, 3, 4)), latents.mean(dim=1),
+                            low_dim[:, 0]], dim=-1)
         logits = self.head(pooled)
         bins = cfg.rotation_bins * 3
         return {

@@ -1,0 +1,146 @@
+"""The agent that acts: load a checkpoint, keep the observation history, return actions with
+their skill trace (the code, distances to every codebook entry, the top translation voxels,
+per-head confidences), optionally with a forced skill code (the "what if this skill" probe).
+
+At run time the top level sees one observation per keyframe step, so the current snippet
+holds just the current observation and the vote is its code (in training, several
+observations sampled within the snippet vote).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.checkpoint import load_checkpoint
+from model.config import Config
+from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
+from model.network import Batch, ExPerActNet
+from model.targets import bins_to_quaternion, index_to_position
+from model.text import TextEncoder
+from model.voxel import Voxelizer
+from sim.actions import Action
+from sim.observation import Observation
+
+MAX_INSTRUCTION_CHARS = 500
+TOP_VOXELS = 10
+
+
+@dataclass
+class SkillTrace:
+    code: int | None  # None when the model has no skill level
+    forced: bool
+    distances: list[float]  # to every codebook entry
+    translation_top: list[dict]  # {"position": [x, y, z], "probability": p}, best first
+    confidences: dict[str, float]  # max probability of each head
+    timestep: int
+    history_codes: list[int] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class Agent:
+    def __init__(self, net: ExPerActNet, config: Config, encoder: TextEncoder, source: str = "memory",
+                 trained_steps: int = 0):
+        self.net = net.eval()
+        self.config = config
+        self.encoder = encoder
+        self.voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
+        self.source = source
+        self.trained_steps = trained_steps
+        self.reset()
+
+    @classmethod
+    def load(cls, path: str | Path, encoder: TextEncoder | None = None) -> "Agent":
+        """Load a checkpoint; the text encoder must be the one it was trained with."""
+        state = load_checkpoint(path)
+        config = Config.from_dict(state["config"])
+        encoder = encoder or TextEncoder()
+        encoder.check(state["text_encoder"])
+        net = ExPerActNet(config.model)
+        net.load_state_dict(state["weights"])
+        return cls(net, config, encoder, source=str(path), trained_steps=int(state["provenance"]["steps"]))
+
+    def reset(self) -> None:
+        """Forget the episode: a new instruction and scene follow."""
+        self.history: list[tuple[torch.Tensor, torch.Tensor, int]] = []
+        self.codes: list[int] = []
+        self.timestep = 0
+
+    @property
+    def codebook_size(self) -> int:
+        return self.config.model.codebook_size if self.config.model.use_skill else 0
+
+    def _check(self, observation: Observation, instruction: str, force_code: int | None) -> None:
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise ValueError("the instruction is empty")
+        if len(instruction) > MAX_INSTRUCTION_CHARS:
+            raise ValueError(f"the instruction has {len(instruction)} characters; at most {MAX_INSTRUCTION_CHARS}")
+        observation.validate(image_size=self.config.model.image_size)
+        if force_code is not None:
+            if not self.config.model.use_skill:
+                raise ValueError("this model has no skill level (use_skill is off): a code cannot be forced")
+            if not 0 <= int(force_code) < self.codebook_size:
+                raise ValueError(f"skill code {force_code} out of range: the codebook has codes "
+                                 f"0..{self.codebook_size - 1}")
+
+    @torch.no_grad()
+    def act(self, observation: Observation, instruction: str, force_code: int | None = None
+            ) -> tuple[Action, SkillTrace]:
+        self._check(observation, instruction, force_code)
+        cfg = self.config.model
+        cameras = camera_arrays(observation)
+        proprio = proprio_vector(observation.gripper_open, observation.finger_positions, self.timestep,
+                                 cfg.max_timestep)
+        self.history = (self.history + [(image_stack(cameras), proprio, self.timestep)])[-MAX_HISTORY:]
+        images, proprios, times = history_tensors([h[0] for h in self.history], [h[1] for h in self.history],
+                                                  [h[2] for h in self.history], cfg.skill_image_size)
+        points, colors = point_cloud(cameras)
+        tokens, mask = self.encoder.encode([instruction])
+        steps = len(self.history)
+        batch = Batch(
+            voxels=self.voxelizer(points[None], colors[None]), proprio=proprio[None], lang_tokens=tokens,
+            lang_mask=mask, history_images=images[None], history_proprio=proprios[None],
+            history_timesteps=times[None], history_mask=torch.ones(1, steps, dtype=torch.bool),
+            vote_mask=torch.arange(steps)[None] == steps - 1,
+        )
+        forced = torch.tensor([int(force_code)]) if force_code is not None else None
+        outputs, skill = self.net(batch, force_code=forced)
+        action, trace = self._decode(outputs, skill, force_code)
+        self.timestep += 1
+        return action, trace
+
+    def _decode(self, outputs: dict, skill, force_code) -> tuple[Action, SkillTrace]:
+        cfg = self.config.model
+        translation = outputs["translation"].flatten(1).softmax(-1)[0]
+        top = translation.topk(TOP_VOXELS)
+        positions = index_to_position(self.voxelizer, top.indices)
+        rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
+        gripper = outputs["gripper"].softmax(-1)[0]
+        collision = outputs["collision"].softmax(-1)[0]
+        action = Action.make(positions[0].tolist(), bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins),
+                             gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
+        code, distances = None, []
+        if skill is not None:
+            code = int(force_code) if force_code is not None else int(skill.vote[0])
+            distances = skill.distances[0, -1].tolist()
+            self.codes.append(code)
+        trace = SkillTrace(
+            code=code, forced=force_code is not None, distances=distances,
+            translation_top=[{"position": p.tolist(), "probability": float(q)} for p, q in zip(positions, top.values)],
+            confidences={"translation": float(top.values[0]), "rotation": float(rotation.max(-1).values.mean()),
+                         "gripper": float(gripper.max()), "collision": float(collision.max())},
+            timestep=self.timestep, history_codes=list(self.codes),
+        )
+        return action, trace
+
+
+def untrained_agent(config: Config, encoder: TextEncoder | None = None, seed: int = 0) -> Agent:
+    """A randomly initialised agent (for the dashboard before any training; it says so)."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    return Agent(ExPerActNet(config.model), config, encoder or TextEncoder(), source="untrained")

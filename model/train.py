@@ -1,0 +1,223 @@
+"""Training: task-balanced keyframe samples, CE losses + VQ commitment, one LAMB optimizer.
+
+Read top to bottom: `make_batch` turns sampled transitions into network inputs and targets;
+`train` is the loop (progress bar, metrics log, atomic periodic checkpoints, resume, seeds,
+and DDP when started under torchrun).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from timm.optim import Lamb
+from tqdm import tqdm
+
+from model.checkpoint import git_commit, load_checkpoint, save_checkpoint
+from model.config import Config
+from model.dataset import DemoDataset
+from model.inputs import MAX_HISTORY, history_tensors, image_stack, pad, point_cloud, proprio_vector
+from model.network import Batch, ExPerActNet
+from model.policy import losses
+from model.skill import codebook_stats
+from model.targets import augment_se3, quaternion_to_bins, translation_index
+from model.text import TextEncoder
+from model.voxel import Voxelizer
+
+CHECKPOINT = "checkpoint.pt"
+METRICS = "metrics.jsonl"
+
+
+def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generator, config: Config,
+               encoder: TextEncoder, voxelizer: Voxelizer, augment: bool) -> tuple[Batch, dict]:
+    cfg, tcfg = config.model, config.train
+    points, colors, positions, quaternions, gripper, collide, proprio, texts = [], [], [], [], [], [], [], []
+    histories = []
+    for index in indices:
+        transition = dataset.transitions[index]
+        demo = dataset.demos[transition.demo]
+        texts.append(dataset.instruction(transition, rng, tcfg.multi_language))
+        cloud, color = point_cloud(dataset.cameras(transition.demo, transition.step))
+        points.append(cloud)
+        colors.append(color)
+        action = demo.keyframe_action(transition.target)
+        positions.append(action.position)
+        quaternions.append(action.quaternion)
+        gripper.append(int(action.gripper_open))
+        collide.append(int(action.ignore_collisions))
+        state = demo.steps[transition.step]
+        proprio.append(proprio_vector(state["gripper_open"], state["finger_positions"], transition.timestep,
+                                      cfg.max_timestep))
+        # The top level: earlier decisions, then observations sampled within the current snippet.
+        decisions = dataset.history_steps(transition, MAX_HISTORY)[:-1]
+        snippet = dataset.snippet_steps(transition, cfg.skill_history, rng)
+        steps = decisions + snippet
+        times = list(range(len(decisions))) + [transition.timestep] * len(snippet)
+        stacks = [image_stack(dataset.cameras(transition.demo, s)) for s in steps]
+        proprios = [proprio_vector(demo.steps[s]["gripper_open"], demo.steps[s]["finger_positions"], t,
+                                   cfg.max_timestep) for s, t in zip(steps, times)]
+        histories.append((*history_tensors(stacks, proprios, times, cfg.skill_image_size), len(decisions)))
+
+    points_t = torch.stack(points)
+    positions_np, quaternions_np = np.asarray(positions), np.asarray(quaternions)
+    if augment:
+        points_t, positions_np, quaternions_np = augment_se3(
+            points_t, positions_np, quaternions_np, cfg.bounds, rng, tcfg.augment_translation,
+            tcfg.augment_yaw_degrees, 360 / cfg.rotation_bins)
+    voxels = voxelizer(points_t, torch.stack(colors))
+    lang_tokens, lang_mask = encoder.encode(texts)
+
+    length = max(len(h[0]) for h in histories)
+    history_mask = pad([torch.ones(len(h[0]), dtype=torch.bool) for h in histories], length)
+    vote_mask = pad([torch.arange(len(h[0])) >= h[3] for h in histories], length)
+    batch = Batch(
+        voxels=voxels, proprio=torch.stack(proprio), lang_tokens=lang_tokens, lang_mask=lang_mask,
+        history_images=pad([h[0] for h in histories], length), history_proprio=pad([h[1] for h in histories], length),
+        history_timesteps=pad([h[2] for h in histories], length), history_mask=history_mask,
+        vote_mask=vote_mask & history_mask,
+    )
+    positions_t = torch.as_tensor(positions_np, dtype=torch.float32)
+    targets = {
+        "translation": translation_index(voxelizer, positions_t),
+        "rotation": torch.as_tensor(np.stack([quaternion_to_bins(q, cfg.rotation_bins) for q in quaternions_np])),
+        "gripper": torch.tensor(gripper),
+        "collision": torch.tensor(collide),
+    }
+    return batch, targets
+
+
+@torch.no_grad()
+def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: TextEncoder,
+             batch_size: int = 8) -> dict:
+    """Over every transition of `dataset` (eval mode, no augmentation): the mean losses and
+    the skill code each transition gets (empty without a skill level)."""
+    voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
+    rng = np.random.default_rng(0)
+    was_training = net.training
+    net.eval()
+    sums: dict[str, float] = {}
+    codes: list[int] = []
+    for start in range(0, len(dataset), batch_size):
+        indices = list(range(start, min(start + batch_size, len(dataset))))
+        batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, augment=False)
+        outputs, skill = net(batch)
+        for key, value in losses(outputs, targets).items():
+            sums[key] = sums.get(key, 0.0) + float(value) * len(indices)
+        if skill is not None:
+            codes.extend(skill.vote.tolist())
+    net.train(was_training)
+    return {"loss": {key: value / len(dataset) for key, value in sums.items()}, "codes": codes}
+
+
+def _distributed() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("gloo")
+    rank = torch.distributed.get_rank() if world > 1 else 0
+    return rank, world
+
+
+def train(config: Config, data: str | Path, out: str | Path, resume: bool = False, progress: bool = True,
+          encoder: TextEncoder | None = None, tasks: list[str] | None = None, demo_augmentation: bool = True,
+          stop_at: int | None = None) -> dict:
+    """Train `config` on the demos under `data`; checkpoints and metrics go to `out`.
+
+    `stop_at` ends this run early at that step (after checkpointing), as a kill would.
+    """
+    rank, world = _distributed()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tcfg = config.train
+    torch.manual_seed(tcfg.seed + rank)
+    rng = np.random.default_rng([tcfg.seed, rank])
+    dataset = DemoDataset(data, tasks=tasks, demo_augmentation=demo_augmentation)
+    sizes = {d.meta["image_size"] for d in dataset.demos}
+    if sizes != {config.model.image_size}:
+        raise ValueError(f"the demos under {data} have images of size {sorted(sizes)}, the config "
+                         f"{config.name!r} expects {config.model.image_size}: collect with --image-size "
+                         f"{config.model.image_size}")
+    encoder = encoder or TextEncoder()
+    voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
+    net = ExPerActNet(config.model)
+    optimizer = Lamb(net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    start_step, elapsed = 0, 0.0
+
+    checkpoint_path = out / CHECKPOINT
+    if resume and checkpoint_path.exists():
+        state = load_checkpoint(checkpoint_path)
+        if Config.from_dict(state["config"]) != config:
+            raise ValueError(f"{checkpoint_path} was trained with another config; resume with the same one")
+        encoder.check(state["text_encoder"])
+        net.load_state_dict(state["weights"])
+        optimizer.load_state_dict(state["optimizer"])
+        start_step, elapsed = state["provenance"]["steps"], state["provenance"]["train_seconds"]
+        rng.bit_generator.state = state["rng"]["numpy"][rank] if rank < len(state["rng"]["numpy"]) else rng.bit_generator.state
+        torch.set_rng_state(state["rng"]["torch"])
+
+    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
+    provenance = {
+        "data": str(Path(data).resolve()), "demos": len(dataset.demos), "tasks": dataset.tasks,
+        "transitions": len(dataset), "seed": tcfg.seed, "world_size": world, "git_commit": git_commit(),
+    }
+
+    def checkpoint(step: int, seconds: float) -> None:
+        if rank != 0:
+            return
+        save_checkpoint(checkpoint_path, {
+            "weights": net.state_dict(), "optimizer": optimizer.state_dict(), "config": config.to_dict(),
+            "text_encoder": encoder.identity.to_dict(),
+            "provenance": {**provenance, "steps": step, "train_seconds": seconds},
+            "rng": {"numpy": [rng.bit_generator.state], "torch": torch.get_rng_state()},
+        })
+
+    metrics_file = open(out / METRICS, "a") if rank == 0 else None
+    bar = tqdm(range(start_step, tcfg.steps), initial=start_step, total=tcfg.steps, desc=f"train {config.name}",
+               disable=not progress or rank != 0)
+    last = {}
+    net.train()
+    for step in bar:
+        tick = time.perf_counter()
+        for group in optimizer.param_groups:  # linear warm-up, then constant
+            group["lr"] = tcfg.lr * min(1.0, (step + 1) / max(1, tcfg.warmup_steps))
+        batch, targets = make_batch(dataset, dataset.sample_indices(rng, tcfg.batch_size), rng, config, encoder,
+                                    voxelizer, tcfg.augment)
+        outputs, skill = model(batch)
+        loss = losses(outputs, targets)
+        total = loss["total"] + (skill.commit_loss if skill is not None else 0.0)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        elapsed += time.perf_counter() - tick
+
+        done = step + 1
+        if done % tcfg.log_every == 0 or done == tcfg.steps:
+            last = {"step": done, "loss": float(total.detach()), **{f"loss_{k}": float(v.detach()) for k, v in loss.items() if k != "total"},
+                    "translation_accuracy": float((outputs["translation"].flatten(1).argmax(1) == targets["translation"]).float().mean()),
+                    "seconds": round(elapsed, 2)}
+            if skill is not None:
+                stats = codebook_stats(skill.codes)
+                last.update(commit_loss=float(skill.commit_loss.detach()), codebook_usage=stats["usage"],
+                            codebook_perplexity=stats["perplexity"])
+            if metrics_file:
+                metrics_file.write(json.dumps(last) + "\n")
+                metrics_file.flush()
+            bar.set_postfix(loss=f"{last['loss']:.3f}", acc=f"{last['translation_accuracy']:.2f}")
+        if done % tcfg.checkpoint_every == 0 or done == tcfg.steps or done == stop_at:
+            checkpoint(done, elapsed)
+        if done == stop_at:
+            break
+    bar.close()
+    if metrics_file:
+        metrics_file.close()
+    if start_step >= tcfg.steps and rank == 0 and not checkpoint_path.exists():
+        checkpoint(start_step, elapsed)
+    return {"checkpoint": str(checkpoint_path), "steps": tcfg.steps, "train_seconds": elapsed, "last": last}
+
+
+def with_steps(config: Config, steps: int | None) -> Config:
+    return config if steps is None else replace(config, train=replace(config.train, steps=steps))

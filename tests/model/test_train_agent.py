@@ -1,0 +1,132 @@
+"""Training end to end on real (small) demos, checkpoints, resume, and the acting agent."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from model.agent import Agent
+from model.checkpoint import CheckpointError, load_checkpoint
+from model.config import CONFIGS
+from model.text import TextEncoder, TextEncoderMismatchError
+from model.dataset import DemoDataset
+from model.network import ExPerActNet
+from model.train import evaluate, train
+from sim.demo import record_demo, save_demo
+from sim.env import TaskEnv
+
+TASKS = ("meat_off_grill", "turn_tap")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    for task in TASKS:
+        save_demo(record_demo(task, 0, image_size=64, frame_every=20), root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    with pytest.warns(UserWarning):
+        return TextEncoder()
+
+
+def tiny(steps, **train_changes):
+    cfg = CONFIGS["tiny"]
+    return replace(cfg, model=replace(cfg.model, dropout=0.0),
+                   train=replace(cfg.train, steps=steps, **train_changes))
+
+
+def metrics(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def overfit_run(demos, encoder, tmp_path_factory):
+    run = tmp_path_factory.mktemp("overfit")
+    config = tiny(400, augment=False, multi_language=False, lr=1e-2, batch_size=4, log_every=10,
+                  checkpoint_every=100)
+    torch.manual_seed(config.train.seed)
+    before = evaluate(ExPerActNet(config.model), DemoDataset(demos, demo_augmentation=False), config, encoder)["loss"]
+    train(config, demos, run, progress=False, encoder=encoder, demo_augmentation=False)
+    return run, config, before
+
+
+def test_full_model_overfits_a_tiny_set(overfit_run, demos, encoder):
+    run, config, before = overfit_run
+    agent = Agent.load(run / "checkpoint.pt", encoder=encoder)
+    after = evaluate(agent.net, DemoDataset(demos, demo_augmentation=False), config, encoder)["loss"]
+    assert after["total"] <= 0.1 * before["total"], (before, after)
+    assert after["translation"] <= 0.1 * before["translation"], (before, after)
+
+
+def test_more_than_one_code_in_use_after_two_tasks(overfit_run, demos, encoder):
+    run, config, _ = overfit_run
+    agent = Agent.load(run / "checkpoint.pt", encoder=encoder)
+    dataset = DemoDataset(demos, demo_augmentation=False)
+    codes = evaluate(agent.net, dataset, config, encoder)["codes"]
+    assert len(codes) == len(dataset) and len(set(codes)) > 1
+
+
+def test_checkpoint_round_trips_to_identical_outputs(overfit_run, encoder):
+    run, config, _ = overfit_run
+    state = load_checkpoint(run / "checkpoint.pt")
+    assert state["config"] == config.to_dict()
+    assert state["text_encoder"] == encoder.identity.to_dict()
+    assert state["provenance"]["steps"] == 400 and state["provenance"]["demos"] == 2
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        observation = env.reset(3)
+        results = []
+        for _ in range(2):
+            agent = Agent.load(run / "checkpoint.pt", encoder=encoder)
+            results.append(agent.act(observation, env.instructions[0]))
+    (a1, t1), (a2, t2) = results
+    assert a1 == a2 and t1.to_dict() == t2.to_dict()
+
+
+def test_forcing_a_code_and_bad_inputs(overfit_run, encoder):
+    agent = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder)
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        observation = env.reset(0)
+        _, trace = agent.act(observation, env.instructions[0], force_code=2)
+        assert trace.code == 2 and trace.forced
+        with pytest.raises(ValueError, match="out of range"):
+            agent.act(observation, env.instructions[0], force_code=agent.codebook_size)
+        with pytest.raises(ValueError, match="empty"):
+            agent.act(observation, "   ")
+        wrong = TaskEnv("meat_off_grill", image_size=32)
+        with pytest.raises(ValueError, match="images must be 64 x 64"):
+            agent.act(wrong.reset(0), env.instructions[0])
+        wrong.close()
+
+
+def test_fingerprint_mismatch_is_a_clear_error(overfit_run, tmp_path):
+    state = load_checkpoint(overfit_run[0] / "checkpoint.pt")
+    state["text_encoder"]["fingerprint"] = "feedfacefeedface"
+    path = tmp_path / "foreign.pt"
+    torch.save(state, path)
+    with pytest.raises(TextEncoderMismatchError, match="feedfacefeedface"):
+        Agent.load(path, encoder=TextEncoder())
+
+
+def test_damaged_checkpoint_is_a_clear_error(tmp_path):
+    path = tmp_path / "broken.pt"
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="broken.pt"):
+        load_checkpoint(path)
+
+
+def test_resume_continues_where_a_stopped_run_left_off(demos, encoder, tmp_path):
+    config = tiny(20, checkpoint_every=5, log_every=5)
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    train(config, demos, straight, progress=False, encoder=encoder)
+    train(config, demos, stopped, progress=False, encoder=encoder, stop_at=10)
+    assert load_checkpoint(stopped / "checkpoint.pt")["provenance"]["steps"] == 10
+    train(config, demos, stopped, resume=True, progress=False, encoder=encoder)
+    assert [r["step"] for r in metrics(stopped)] == [5, 10, 15, 20]
+    assert metrics(stopped)[-1]["loss"] == pytest.approx(metrics(straight)[-1]["loss"], rel=1e-5)
+    with pytest.raises(ValueError, match="another config"):
+        train(tiny(30), demos, stopped, resume=True, progress=False, encoder=encoder)
