@@ -24,10 +24,18 @@ def make_batch(seed=0, batch=B, steps=T):
                 obs_mask=obs_mask)
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Bit-for-bit comparisons need one thread; give the others back afterwards."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture
 def model():
     torch.manual_seed(0)
-    torch.set_num_threads(1)
     m = SkillModel(CFG)
     m.train()
     m(**make_batch(seed=99))  # k-means initialises the codebook on a first training batch
@@ -187,7 +195,6 @@ def test_codebook_stats():
 def test_two_groups_learn_distinct_codes():
     """Two instructions with two scenes, a head on the skill embedding that must tell them apart."""
     torch.manual_seed(0)
-    torch.set_num_threads(1)
     size, steps, per_group = 32, 2, 4
     lang = torch.randn(2, L, CFG.language_dim)
     images = torch.stack([torch.full((steps, 16, size, size), 0.8), torch.full((steps, 16, size, size), -0.8)])

@@ -3,7 +3,6 @@
 import json
 from dataclasses import replace
 
-import numpy as np
 import pytest
 import torch
 
@@ -47,7 +46,7 @@ def metrics(run):
 @pytest.fixture(scope="module")
 def overfit_run(demos, encoder, tmp_path_factory):
     run = tmp_path_factory.mktemp("overfit")
-    config = tiny(400, augment=False, multi_language=False, lr=1e-2, batch_size=4, log_every=10,
+    config = tiny(500, augment=False, multi_language=False, lr=5e-3, batch_size=4, log_every=10,
                   checkpoint_every=100)
     torch.manual_seed(config.train.seed)
     before = evaluate(ExPerActNet(config.model), DemoDataset(demos, demo_augmentation=False), config, encoder)["loss"]
@@ -76,7 +75,7 @@ def test_checkpoint_round_trips_to_identical_outputs(overfit_run, encoder):
     state = load_checkpoint(run / "checkpoint.pt")
     assert state["config"] == config.to_dict()
     assert state["text_encoder"] == encoder.identity.to_dict()
-    assert state["provenance"]["steps"] == 400 and state["provenance"]["demos"] == 2
+    assert state["provenance"]["steps"] == 500 and state["provenance"]["demos"] == 2
     with TaskEnv("meat_off_grill", image_size=64) as env:
         observation = env.reset(3)
         results = []
