@@ -157,6 +157,40 @@ def bench_sim(
         print(f"collect {len(report['tasks'])} tasks x {demos} demos with {workers} workers: {report['collect_s']:.0f} s")
 
 
+@bench_app.command("model")
+def bench_model(
+    configs: str = typer.Option("cpu,paper", help="Comma-separated configurations to measure."),
+    repeats: int = typer.Option(10, min=1, help="Timed repeats for voxelize and act."),
+    train_steps: int = typer.Option(3, min=1, help="Timed training steps."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Voxelize ms (4 x 128 x 128 points), train step seconds and peak memory, act ms p50/p95,
+    parameter counts, for each configuration (each in its own process)."""
+    from model import bench
+    from model.config import get_config
+
+    names = [n.strip() for n in configs.split(",") if n.strip()]
+    try:
+        for name in names:
+            get_config(name)
+    except ValueError as exc:
+        _fail(str(exc))
+    report = bench.run(names, repeats=repeats, train_steps=train_steps)
+    if as_json:
+        print(json.dumps(report, indent=2))
+        return
+    for name, row in report["configs"].items():
+        print(f"{name}: {row['voxel_size']}^3 voxels, {row['parameters']['total']:,} parameters "
+              f"(policy {row['parameters']['policy']:,}, skill {row['parameters']['skill']:,})")
+        print(f"  voxelize {row['points']:,} points: {row['voxelize_ms']:.1f} ms")
+        print(f"  train step (batch {row['train_batch_size']}): {row['train_step_s']:.2f} s, "
+              f"peak memory {row['peak_memory_mb']:,.0f} MB")
+        print(f"  act: p50 {row['act_ms_p50']:.0f} ms, p95 {row['act_ms_p95']:.0f} ms")
+    if report["voxelize_paper_vs_target"] is not None:
+        print(f"voxelize at 100^3 is {report['voxelize_paper_vs_target']:.2f} x the {report['voxelize_target_ms']:.0f} "
+              "ms target")
+
+
 @app.command()
 def serve() -> None:
     """The dashboard and API (not built yet: this says what is ready instead of pretending)."""
@@ -167,6 +201,8 @@ def serve() -> None:
     print(f"  experact tasks                      the {len(TASK_NAMES)} tasks, variations and instructions")
     print("  experact collect --out data/demos   scripted-expert demos (resumable, parallel)")
     print("  experact bench sim                  expert success, render and collection timings")
+    print("  experact train --data DIR --out DIR train an agent configuration (no trained checkpoint ships yet)")
+    print("  experact bench model                voxelize, train step and act timings per configuration")
 
 
 def main() -> None:  # pragma: no cover - the console entry point

@@ -92,6 +92,15 @@ class Agent:
     def act(self, observation: Observation, instruction: str, force_code: int | None = None
             ) -> tuple[Action, SkillTrace]:
         self._check(observation, instruction, force_code)
+        batch = self.observe(observation, instruction)
+        forced = torch.tensor([int(force_code)]) if force_code is not None else None
+        outputs, skill = self.net(batch, force_code=forced)
+        action, trace = self._decode(outputs, skill, force_code)
+        self.timestep += 1
+        return action, trace
+
+    def observe(self, observation: Observation, instruction: str) -> Batch:
+        """Add the observation to the history and build the network input (a batch of one)."""
         cfg = self.config.model
         cameras = camera_arrays(observation)
         proprio = proprio_vector(observation.gripper_open, observation.finger_positions, self.timestep,
@@ -108,11 +117,7 @@ class Agent:
             history_timesteps=times[None], history_mask=torch.ones(1, steps, dtype=torch.bool),
             vote_mask=torch.arange(steps)[None] == steps - 1,
         )
-        forced = torch.tensor([int(force_code)]) if force_code is not None else None
-        outputs, skill = self.net(batch, force_code=forced)
-        action, trace = self._decode(outputs, skill, force_code)
-        self.timestep += 1
-        return action, trace
+        return batch
 
     def _decode(self, outputs: dict, skill, force_code) -> tuple[Action, SkillTrace]:
         cfg = self.config.model
