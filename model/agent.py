@@ -50,6 +50,8 @@ class Agent:
         self.config = config
         self.encoder = encoder
         self.voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
+        d = config.model.voxel_size
+        self._voxels = torch.empty(1, 10, d, d, d)  # reused every step (see Voxelizer)
         self.source = source
         self.trained_steps = trained_steps
         self.reset()
@@ -112,7 +114,8 @@ class Agent:
         tokens, mask = self.encoder.encode([instruction])
         steps = len(self.history)
         batch = Batch(
-            voxels=self.voxelizer(points[None], colors[None]), proprio=proprio[None], lang_tokens=tokens,
+            voxels=self.voxelizer(points[None], colors[None], out=self._voxels), proprio=proprio[None],
+            lang_tokens=tokens,
             lang_mask=mask, history_images=images[None], history_proprio=proprios[None],
             history_timesteps=times[None], history_mask=torch.ones(1, steps, dtype=torch.bool),
             vote_mask=torch.arange(steps)[None] == steps - 1,

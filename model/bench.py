@@ -47,7 +47,9 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
         instruction = env.instructions[0]
     points, colors = point_cloud(camera_arrays(observation))
     voxelizer = Voxelizer(cfg.bounds, cfg.voxel_size)
-    voxelize_ms, _ = _median_ms(lambda: voxelizer(points[None], colors[None]), repeats)
+    fresh_ms, _ = _median_ms(lambda: voxelizer(points[None], colors[None]), repeats)
+    buffer = torch.empty(1, 10, cfg.voxel_size, cfg.voxel_size, cfg.voxel_size)
+    voxelize_ms, _ = _median_ms(lambda: voxelizer(points[None], colors[None], out=buffer), repeats)
 
     encoder = TextEncoder()
     net = ExPerActNet(cfg)
@@ -84,7 +86,7 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
     }
     return {
         "config": name, "voxel_size": d, "points": int(points.shape[0]), "threads": torch.get_num_threads(),
-        "voxelize_ms": round(voxelize_ms, 2),
+        "voxelize_ms": round(voxelize_ms, 2), "voxelize_fresh_grid_ms": round(fresh_ms, 2),
         "train_step_s": round(step_ms / 1000, 3), "train_batch_size": batch_size,
         "peak_memory_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "act_ms_p50": round(float(np.percentile(act_times, 50)), 1),

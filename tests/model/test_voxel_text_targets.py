@@ -95,3 +95,15 @@ def test_text_encoder_missing_weights_file_is_an_error():
 
     with pytest.raises(FileNotFoundError, match="not found"):
         TextEncoder(weights="/nonexistent/clip.bin")
+
+
+def test_voxelizing_into_a_reused_buffer_gives_the_same_grid():
+    vox = Voxelizer(BOUNDS, 12)
+    buffer = torch.full((1, 10, 12, 12, 12), 7.0)  # stale contents must not survive
+    for seed in (0, 1):
+        g = torch.Generator().manual_seed(seed)
+        points = torch.rand(1, 300, 3, generator=g) + torch.tensor([-0.3, -0.5, 0.6])
+        colors = torch.rand(1, 300, 3, generator=g)
+        assert torch.equal(vox(points, colors, out=buffer), vox(points, colors))
+    with pytest.raises(ValueError, match="out must be"):
+        vox(points, colors, out=torch.empty(1, 10, 5, 5, 5))
