@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
+import time
 from pathlib import Path
 
 import typer
@@ -130,6 +132,59 @@ def train(
     else:
         print(f"trained {chosen.name} for {result['steps']} steps in {result['train_seconds']:.0f} s: "
               f"{result['checkpoint']}")
+
+
+@app.command("eval")
+def evaluate(
+    checkpoint: Path = typer.Option(None, help="A checkpoint from `experact train`."),
+    agent: str = typer.Option(None, help="Instead of a checkpoint: 'oracle' (the scripted expert) or 'random'."),
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
+    episodes: int = typer.Option(25, min=1, help="Episodes per task, on held-out seeds from 1,000,000."),
+    max_steps: int = typer.Option(25, min=1, help="Keyframe actions per episode before it counts as failed."),
+    workers: int = typer.Option(2, min=1, help="Parallel simulator processes."),
+    multi_lang: bool = typer.Option(False, "--multi-lang", help="A random phrasing per episode (else the first)."),
+    out: Path = typer.Option(Path("runs/eval"), help="Folder for results.md/.csv/.json, success.png, episodes.jsonl."),
+    json_path: Path = typer.Option(None, "--json", help="Also write the machine-readable result to this file."),
+) -> None:
+    """Closed-loop evaluation: success per task with 95% intervals and failures by reason."""
+    from backend import evaluation as ev
+
+    if (checkpoint is None) == (agent is None):
+        _fail("give either --checkpoint PATH or --agent oracle|random")
+    if agent is not None and agent not in ("oracle", "random"):
+        _fail(f"unknown --agent {agent!r}; use oracle or random")
+    names = _tasks_or_fail(tasks)
+    identity, image_size = {}, 128
+    if checkpoint is not None:
+        from model.checkpoint import CheckpointError
+
+        try:
+            identity = ev.checkpoint_identity(checkpoint)
+        except CheckpointError as exc:
+            _fail(str(exc))
+        image_size = identity["image_size"]
+    spec = ev.AgentSpec("checkpoint", path=str(checkpoint)) if checkpoint else ev.AgentSpec(agent)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    results = ev.evaluate(spec, names, episodes=episodes, max_steps=max_steps, workers=workers,
+                          multi_language=multi_lang, image_size=image_size, log_path=out / "episodes.jsonl")
+    summary = {**ev.summarize(results, spec, identity), "max_steps": max_steps, "multi_language": multi_lang,
+               "wall_seconds": round(time.perf_counter() - start, 1)}
+    markdown = ev.to_markdown(summary)
+    _write_atomic(out / "results.md", markdown + "\n")
+    _write_atomic(out / "results.csv", ev.to_csv(summary))
+    _write_atomic(out / "results.json", json.dumps(summary, indent=2))
+    ev.bar_chart(summary, out / "success.png")
+    if json_path is not None:
+        _write_atomic(json_path, json.dumps(summary, indent=2))
+    print(markdown)
+    print(f"written to {out} in {summary['wall_seconds']:.0f} s")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 @bench_app.command("sim")

@@ -1,0 +1,298 @@
+"""Closed-loop evaluation: agents act keyframe by keyframe in the simulator on held-out seeds.
+
+Each episode resets a task on a seed from `EVAL_SEED_BASE` up (never a training seed), gives
+the agent the instruction (the first template, or one drawn per episode with multi-language),
+executes its actions through the motion layer, and ends on success, on a failed action (the
+paper's classes: invalid path / IK failure, outside the workspace, collision) or at max steps.
+Episodes run in worker processes, each with its own simulator; an agent is built once per
+worker from an `AgentSpec`. A crashing worker marks its episode failed and the run goes on.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.actions import Action, Failure
+from sim.collect import EVAL_SEED_BASE
+from sim.env import TaskEnv
+from sim.geometry import SCENE_BOUNDS
+
+FAILURE_REASONS = (Failure.MAX_STEPS.value, Failure.IK_FAILED.value, Failure.OUT_OF_WORKSPACE.value,
+                   Failure.COLLISION.value, "agent_finished", "agent_error", "worker_crash")
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """How a worker builds its agent: a checkpoint, the scripted expert, uniform random
+    actions, or a picklable factory `make(env) -> agent` for agents of your own."""
+
+    kind: str  # checkpoint | oracle | random | factory
+    path: str | None = None
+    factory: Callable | None = None
+
+    def label(self) -> str:
+        return self.path if self.kind == "checkpoint" else self.kind
+
+
+@dataclass
+class EpisodeResult:
+    task: str
+    seed: int
+    variation: int | None = None
+    instruction: str | None = None
+    success: bool = False
+    failure: str | None = None
+    steps: int = 0
+    seconds: float = 0.0
+    codes: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    error: str | None = None
+
+
+class OracleAgent:
+    """The scripted expert replayed as keyframe actions (it reads the live scene, as it does
+    when recording demos); `StopIteration` when its waypoints are used up."""
+
+    needs_observation = False  # so episodes skip rendering the cameras
+
+    def __init__(self, env: TaskEnv):
+        self.env = env
+        self.waypoints = None
+
+    def reset(self) -> None:
+        self.waypoints = self.env.expert()
+
+    def act(self, observation, instruction):
+        return next(self.waypoints).action, None
+
+
+class RandomAgent:
+    """Uniform random poses in the scene bounds, random gripper state: a floor for the table."""
+
+    needs_observation = False
+
+    def __init__(self, seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, observation, instruction):
+        low, high = np.asarray(SCENE_BOUNDS[:3]), np.asarray(SCENE_BOUNDS[3:])
+        quaternion = self.rng.normal(size=4)
+        action = Action.make(self.rng.uniform(low, high), quaternion, bool(self.rng.integers(2)),
+                             bool(self.rng.integers(2)))
+        return action, None
+
+
+_AGENTS: dict = {}  # per worker process: the agent built for a spec, kept across episodes
+
+
+def build_agent(spec: AgentSpec, env: TaskEnv, seed: int):
+    if spec.kind == "oracle":
+        return OracleAgent(env)
+    if spec.kind == "random":
+        return RandomAgent(seed)
+    if spec.kind == "factory":
+        return spec.factory(env)
+    if spec.kind == "checkpoint":
+        if spec.path not in _AGENTS:
+            from model.agent import Agent
+
+            _AGENTS[spec.path] = Agent.load(spec.path)
+        return _AGENTS[spec.path]
+    raise ValueError(f"unknown agent kind {spec.kind!r}")
+
+
+def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_language: bool,
+                image_size: int) -> EpisodeResult:
+    start = time.perf_counter()
+    result = EpisodeResult(task=task, seed=seed)
+    try:
+        with TaskEnv(task, image_size=image_size) as env:
+            agent = build_agent(spec, env, seed)
+            render = getattr(agent, "needs_observation", True)
+            observation = env.reset(seed, render=render)
+            phrasings = env.instructions
+            rng = np.random.default_rng([seed, 2])
+            instruction = phrasings[int(rng.integers(len(phrasings)))] if multi_language else phrasings[0]
+            result.variation, result.instruction = env.variation, instruction
+            agent.reset()
+            finished = False
+            while result.steps < max_steps:
+                try:
+                    action, trace = agent.act(observation, instruction)
+                except StopIteration:
+                    finished = True
+                    break
+                step = env.step(action, render=render)
+                result.steps += 1
+                result.actions.append(action.to_dict())
+                result.codes.append(getattr(trace, "code", None))
+                if step.failure is not None:
+                    result.failure = step.failure.value
+                    break
+                if step.success:
+                    result.success = True
+                    break
+                observation = step.observation
+            if not result.success and result.failure is None:
+                # Let things come to rest before the last check, as RLBench steps on after the
+                # last waypoint.
+                env.scene.settle(env.task.settle_seconds)
+                result.success = env.success()
+                if not result.success:
+                    result.failure = "agent_finished" if finished else Failure.MAX_STEPS.value
+    except Exception as exc:  # the agent or the simulator broke: this episode fails, the run goes on
+        result.success, result.failure, result.error = False, "agent_error", f"{type(exc).__name__}: {exc}"
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+def checkpoint_identity(path: str | os.PathLike) -> dict:
+    """What identifies a checkpoint in a results file: its hash, config, text encoder, training."""
+    import hashlib
+
+    from model.checkpoint import load_checkpoint
+
+    state = load_checkpoint(path)
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return {"path": str(path), "sha256": digest, "config": state["config"]["name"],
+            "text_encoder": state["text_encoder"], "steps": state["provenance"]["steps"],
+            "image_size": state["config"]["model"]["image_size"]}
+
+
+def episode_plan(tasks: list[str], episodes: int, seed_base: int = EVAL_SEED_BASE) -> list[tuple[str, int]]:
+    return [(task, seed_base + i) for task in tasks for i in range(episodes)]
+
+
+def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: int = 25, workers: int = 2,
+             multi_language: bool = False, image_size: int = 128, seed_base: int = EVAL_SEED_BASE,
+             progress: bool = True, log_path: str | os.PathLike | None = None) -> list[EpisodeResult]:
+    """Run every (task, seed) of the plan; results in plan order (deterministic for a seed list)."""
+    plan = episode_plan(tasks, episodes, seed_base)
+    results: dict[int, EpisodeResult] = {}
+    bar = tqdm(total=len(plan), desc="eval", unit="episode", disable=not progress)
+    log = open(log_path, "a") if log_path else None
+
+    def record(index: int, result: EpisodeResult) -> None:
+        results[index] = result
+        if log:
+            log.write(json.dumps(asdict(result)) + "\n")
+            log.flush()
+        bar.update()
+
+    def submit_all(indices: list[int], pool_workers: int) -> list[int]:
+        """Run episodes in one pool; the indices a dead worker left unfinished come back."""
+        broken = []
+        with ProcessPoolExecutor(max_workers=pool_workers) as pool:
+            futures = {i: pool.submit(run_episode, spec, *plan[i], max_steps, multi_language, image_size)
+                       for i in indices}
+            for i, future in futures.items():
+                try:
+                    record(i, future.result())
+                except BrokenProcessPool:
+                    broken.append(i)
+        return broken
+
+    try:
+        # A dead worker takes its pool down with every unfinished episode; each of those runs
+        # again alone, so the one that kills its worker is told apart from its neighbours.
+        for i in submit_all(list(range(len(plan))), max(1, workers)):
+            if submit_all([i], 1):
+                task, seed = plan[i]
+                record(i, EpisodeResult(task=task, seed=seed, failure="worker_crash",
+                                        error="the worker process died during this episode"))
+    finally:
+        bar.close()
+        if log:
+            log.close()
+    return [results[i] for i in range(len(plan))]
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% confidence interval of a success rate (Wilson score; sound for small samples)."""
+    if n == 0:
+        return 0.0, 0.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | None = None) -> dict:
+    tasks = list(dict.fromkeys(r.task for r in results))
+    table = {}
+    for task in tasks:
+        rows = [r for r in results if r.task == task]
+        wins = sum(r.success for r in rows)
+        low, high = wilson_interval(wins, len(rows))
+        failures: dict[str, int] = {}
+        for r in rows:
+            if not r.success:
+                failures[r.failure or "unknown"] = failures.get(r.failure or "unknown", 0) + 1
+        table[task] = {"success": wins / len(rows), "episodes": len(rows), "ci95": [low, high],
+                       "failures": failures, "seeds": [r.seed for r in rows]}
+    return {
+        "agent": spec.label(), "agent_identity": identity or {}, "tasks": table,
+        "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,
+        "episodes": len(results),
+    }
+
+
+def to_markdown(summary: dict) -> str:
+    lines = ["| task | success | 95% CI | episodes | failures |", "|---|---|---|---|---|"]
+    for task, row in summary["tasks"].items():
+        failures = ", ".join(f"{k} {v}" for k, v in sorted(row["failures"].items())) or "-"
+        lines.append(f"| {task} | {row['success']:.0%} | {row['ci95'][0]:.0%}-{row['ci95'][1]:.0%} | "
+                     f"{row['episodes']} | {failures} |")
+    lines.append(f"| **mean** | **{summary['mean']:.1%}** | | {summary['episodes']} | |")
+    return "\n".join(lines)
+
+
+def to_csv(summary: dict) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(["task", "success", "ci95_low", "ci95_high", "episodes", *FAILURE_REASONS])
+    for task, row in summary["tasks"].items():
+        writer.writerow([task, row["success"], *row["ci95"], row["episodes"],
+                         *[row["failures"].get(r, 0) for r in FAILURE_REASONS]])
+    return buffer.getvalue()
+
+
+def bar_chart(summary: dict, path: str | os.PathLike) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(summary["tasks"])
+    rates = [summary["tasks"][t]["success"] * 100 for t in tasks]
+    low = [r - summary["tasks"][t]["ci95"][0] * 100 for r, t in zip(rates, tasks)]
+    high = [summary["tasks"][t]["ci95"][1] * 100 - r for r, t in zip(rates, tasks)]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.bar(tasks, rates, yerr=[low, high], capsize=4, color="#4C72B0")
+    ax.axhline(summary["mean"] * 100, color="#C44E52", linestyle="--", label=f"mean {summary['mean']:.0%}")
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("success (%)")
+    ax.set_title(f"closed-loop success: {Path(summary['agent']).name}")
+    ax.legend()
+    plt.setp(ax.get_xticklabels(), rotation=30, ha="right")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,114 @@
+"""The closed-loop evaluation harness, through its library entry point and `experact eval`."""
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+from backend.evaluation import AgentSpec, OracleAgent, evaluate, summarize, wilson_interval
+from sim.collect import EVAL_SEED_BASE
+from sim.tasks import TASK_NAMES
+
+EXPERACT = str(Path(sys.executable).parent / "experact")
+
+
+def crash_on_second_seed(env):
+    """A test agent whose worker process dies on one seed (as a segfault would)."""
+
+    class Crashing(OracleAgent):
+        def act(self, observation, instruction):
+            if env.seed == EVAL_SEED_BASE + 1:
+                os._exit(1)
+            return super().act(observation, instruction)
+
+    return Crashing(env)
+
+
+def test_oracle_agent_solves_every_task():
+    results = evaluate(AgentSpec("oracle"), list(TASK_NAMES), episodes=2, workers=2, progress=False)
+    summary = summarize(results, AgentSpec("oracle"))
+    assert summary["mean"] == 1.0, {t: r["failures"] for t, r in summary["tasks"].items()}
+    assert all(r.seed >= EVAL_SEED_BASE for r in results)  # held-out seeds only
+
+
+def test_random_agent_fails_with_reasons():
+    results = evaluate(AgentSpec("random"), ["meat_off_grill", "open_drawer"], episodes=3, max_steps=5,
+                       workers=2, progress=False)
+    summary = summarize(results, AgentSpec("random"))
+    assert summary["mean"] == 0.0
+    for row in summary["tasks"].values():
+        assert sum(row["failures"].values()) == row["episodes"]
+        assert set(row["failures"]) <= {"ik_failed", "out_of_workspace", "collision", "max_steps"}
+
+
+def test_a_worker_crash_fails_that_episode_and_the_run_goes_on():
+    results = evaluate(AgentSpec("factory", factory=crash_on_second_seed), ["meat_off_grill"], episodes=3,
+                       workers=2, progress=False)
+    assert [r.failure for r in results] == [None, "worker_crash", None]
+    assert [r.success for r in results] == [True, False, True]
+
+
+def test_results_are_identical_for_the_same_seeds():
+    runs = [evaluate(AgentSpec("oracle"), ["slide_block_to_color_target"], episodes=2, workers=w, progress=False)
+            for w in (1, 2)]
+    strip = [[{k: v for k, v in asdict(r).items() if k != "seconds"} for r in run] for run in runs]
+    assert strip[0] == strip[1]
+
+
+def test_wilson_interval():
+    low, high = wilson_interval(25, 25)
+    assert high == 1.0 and 0.86 < low < 0.87
+    assert wilson_interval(0, 25)[0] == 0.0
+
+
+def test_eval_command_writes_tables_chart_and_json(tmp_path):
+    out, json_path = tmp_path / "eval", tmp_path / "result.json"
+    result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--tasks", "meat_off_grill", "--episodes", "2",
+                             "--out", str(out), "--json", str(json_path)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    data = json.loads(json_path.read_text())
+    assert data["tasks"]["meat_off_grill"] == {**data["tasks"]["meat_off_grill"], "success": 1.0, "episodes": 2,
+                                               "failures": {}}
+    assert data["mean"] == 1.0
+    assert (out / "success.png").stat().st_size > 1000
+    assert "| meat_off_grill | 100% |" in (out / "results.md").read_text()
+    assert (out / "results.csv").read_text().startswith("task,success")
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 2
+
+
+@pytest.mark.parametrize("args, message", [
+    ((), "either --checkpoint"),
+    (("--agent", "oracle", "--checkpoint", "x.pt"), "either --checkpoint"),
+    (("--agent", "clever"), "unknown --agent"),
+    (("--checkpoint", "missing.pt"), "no such checkpoint"),
+    (("--agent", "oracle", "--tasks", "fly"), "unknown task"),
+])
+def test_eval_bad_input(tmp_path, args, message):
+    result = subprocess.run([EXPERACT, "eval", *args, "--out", str(tmp_path / "out")], capture_output=True,
+                            text=True, cwd=tmp_path, timeout=120)
+    assert result.returncode != 0 and message in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_eval_runs_a_trained_checkpoint(tmp_path):
+    from sim.demo import record_demo, save_demo
+
+    data = tmp_path / "demos"
+    save_demo(record_demo("meat_off_grill", 0, image_size=64, frame_every=20), data)
+    run = tmp_path / "run"
+    trained = subprocess.run([EXPERACT, "train", "--config", "tiny", "--data", str(data), "--out", str(run),
+                              "--steps", "4", "--json"], capture_output=True, text=True, timeout=300)
+    assert trained.returncode == 0, trained.stderr
+    json_path = tmp_path / "result.json"
+    result = subprocess.run([EXPERACT, "eval", "--checkpoint", str(run / "checkpoint.pt"), "--tasks", "meat_off_grill",
+                             "--episodes", "1", "--max-steps", "2", "--out", str(tmp_path / "eval"),
+                             "--json", str(json_path)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    data = json.loads(json_path.read_text())
+    assert data["agent_identity"]["config"] == "tiny-multi_lang" and len(data["agent_identity"]["sha256"]) == 64
+    row = data["tasks"]["meat_off_grill"]
+    assert row["episodes"] == 1 and "agent_error" not in row["failures"]
