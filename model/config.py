@@ -119,7 +119,14 @@ class Config:
 ABLATIONS = ("obs_only", "obs_skill", "obs_lang", "single_lang", "multi_lang")
 
 CONFIGS: dict[str, Config] = {
-    "cpu": Config("cpu"),
+    # Chosen by step time on the 2-core machine (docs/benchmarks.md): 0.79 s per step at batch 4,
+    # against 4.4 s for 40^3 with 64 voxel channels and 4 layers. Provisional until an hour-long
+    # train + eval sweep (issue 3) confirms it trains to good success.
+    "cpu": Config(
+        "cpu",
+        ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2),
+        TrainConfig(steps=4000, batch_size=4, lr=1e-3),
+    ),
     "paper": Config(
         "paper",
         ModelConfig(voxel_size=100, patch_size=5, latents=512, latent_dim=512, self_attention_layers=6, heads=8,
