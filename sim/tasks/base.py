@@ -134,6 +134,19 @@ class Task(ABC):
         local = Rotation.from_quat(tcp_quat).inv().apply(object_pos - tcp_pos)
         return np.asarray(object_position) - Rotation.from_quat(quat_down(yaw)).apply(local)
 
+    def place_and_twist(self, body: int, seat, yaw: float, twist: float) -> Iterator[Waypoint]:
+        """Carry the held `body` above `seat`, lower it there, turn it by `twist` about the
+        vertical while holding it (screwing), let go and back off."""
+        seat = np.asarray(seat, dtype=float)
+        above = seat + np.array([0.0, 0.0, 0.1])
+        yield waypoint("move", self.tcp_for_held(body, above, yaw), quat_down(yaw), False)
+        yield waypoint("place", self.tcp_for_held(body, seat, yaw), quat_down(yaw), False, ignore_collisions=True)
+        turned = yaw + twist
+        tcp = self.tcp_for_held(body, seat, turned)  # same spot, the object turned about its own axis
+        yield waypoint("rotate", tcp, quat_down(turned), False, ignore_collisions=True)
+        yield waypoint("release", tcp, quat_down(turned), True, ignore_collisions=True)
+        yield waypoint("retreat", tcp + np.array([0.0, 0.0, 0.12]), quat_down(turned), True, ignore_collisions=True)
+
     @staticmethod
     def pick(position, yaw: float, approach: float = 0.12, lift: float = 0.15) -> Iterator[Waypoint]:
         """Top-down grasp at `position` (the grasp point), then lift straight up."""

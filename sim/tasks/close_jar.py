@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sim.geometry import TABLE_HEIGHT, quat_down
+from sim.geometry import TABLE_HEIGHT
 from sim.objects import COLOR_NAMES, Link, Part, base_pose, make_body, rgba
-from sim.tasks.base import Task, sample_layout, waypoint
+from sim.tasks.base import Task, sample_layout
 
 JAR_RADIUS, JAR_HEIGHT = 0.03, 0.075  # the coloured body
 NECK_RADIUS, NECK_HEIGHT = 0.026, 0.008  # a grey thread ring on top, what the lid rests on
@@ -117,13 +117,4 @@ class CloseJar(Task):
 
         jar_pos, _ = base_pose(self.client, self.target_jar)
         seat = np.array([jar_pos[0], jar_pos[1], JAR_TOP + LID_THICKNESS / 2 + PLACE_CLEARANCE])
-        above = seat + np.array([0.0, 0.0, 0.1])
-        yield waypoint("move", self.tcp_for_held(self.lid, above, grasp_yaw), quat_down(grasp_yaw), False)
-        yield waypoint("place", self.tcp_for_held(self.lid, seat, grasp_yaw), quat_down(grasp_yaw), False,
-                       ignore_collisions=True)
-        twisted = grasp_yaw + TWIST
-        twist_tcp = self.tcp_for_held(self.lid, seat, twisted)  # same spot, the lid turned about its own axis
-        yield waypoint("rotate", twist_tcp, quat_down(twisted), False, ignore_collisions=True)
-        yield waypoint("release", twist_tcp, quat_down(twisted), True, ignore_collisions=True)
-        yield waypoint("retreat", twist_tcp + np.array([0.0, 0.0, 0.12]), quat_down(twisted), True,
-                       ignore_collisions=True)
+        yield from self.place_and_twist(self.lid, seat, grasp_yaw, TWIST)

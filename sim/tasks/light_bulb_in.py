@@ -17,9 +17,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sim.geometry import TABLE_HEIGHT, quat_down, quat_yaw
+from sim.geometry import TABLE_HEIGHT, quat_yaw
 from sim.objects import COLOR_NAMES, Link, Part, base_pose, make_body, rgba
-from sim.tasks.base import Task, sample_layout, waypoint
+from sim.tasks.base import Task, sample_layout
 
 # The bulb, in its base frame (the centre of the screw base).
 SCREW_RADIUS, SCREW_HEIGHT = 0.011, 0.02
@@ -136,13 +136,4 @@ class LightBulbIn(Task):
         yield from self.pick(bulb_pos + np.array([0.0, 0.0, GLASS_CENTER]), grasp_yaw, lift=0.15)
 
         seat = np.array([*self.lamp_xy, LAMP_FLOOR - BULB_BOTTOM + PLACE_CLEARANCE])
-        above = seat + np.array([0.0, 0.0, 0.1])
-        yield waypoint("move", self.tcp_for_held(self.bulb, above, grasp_yaw), quat_down(grasp_yaw), False)
-        yield waypoint("place", self.tcp_for_held(self.bulb, seat, grasp_yaw), quat_down(grasp_yaw), False,
-                       ignore_collisions=True)
-        screwed = grasp_yaw + TWIST
-        screw_tcp = self.tcp_for_held(self.bulb, seat, screwed)  # same spot, the bulb turned about its own axis
-        yield waypoint("rotate", screw_tcp, quat_down(screwed), False, ignore_collisions=True)
-        yield waypoint("release", screw_tcp, quat_down(screwed), True, ignore_collisions=True)
-        yield waypoint("retreat", screw_tcp + np.array([0.0, 0.0, 0.12]), quat_down(screwed), True,
-                       ignore_collisions=True)
+        yield from self.place_and_twist(self.bulb, seat, grasp_yaw, TWIST)
