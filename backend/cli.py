@@ -63,16 +63,24 @@ def collect(
     workers: int = typer.Option(2, min=1, help="Parallel simulator processes."),
     image_size: int = typer.Option(128, min=16, max=512, help="Camera resolution (square)."),
     frame_every: int = typer.Option(10, min=1, help="Also render every k-th step (keyframes always)."),
+    variation: int = typer.Option(None, help="Use this variation for every demo (default: each seed draws one)."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Record scripted-expert demos (resumable: complete episodes already under OUT are kept)."""
     from sim.collect import collect as run_collect
+    from sim.tasks import get_task
 
     names = _tasks_or_fail(tasks)
+    if variation is not None:
+        for name in names:
+            try:
+                get_task(name).check_variation(variation)
+            except ValueError as exc:
+                _fail(str(exc))
     if out.exists() and not out.is_dir():
         _fail(f"--out {out} exists and is not a directory")
     results = run_collect(names, demos, str(out), workers=workers, image_size=image_size,
-                          frame_every=frame_every, progress=not as_json)
+                          frame_every=frame_every, progress=not as_json, variation=variation)
     failed = [r for r in results if r.path is None]
     summary = {
         "out": str(out),
@@ -258,6 +266,7 @@ def serve() -> None:
     print("  experact bench sim                  expert success, render and collection timings")
     print("  experact train --data DIR --out DIR train an agent configuration (no trained checkpoint ships yet)")
     print("  experact bench model                voxelize, train step and act timings per configuration")
+    print("  experact eval --checkpoint PATH     closed-loop success per task (or --agent oracle|random)")
 
 
 def main() -> None:  # pragma: no cover - the console entry point

@@ -47,7 +47,8 @@ def existing_episode(root: Path, task: str, index: int) -> Path | None:
     return None
 
 
-def collect_one(task: str, index: int, root: str, image_size: int, frame_every: int) -> CollectResult:
+def collect_one(task: str, index: int, root: str, image_size: int, frame_every: int,
+                variation: int | None = None) -> CollectResult:
     start = time.perf_counter()
     root_path = Path(root)
     found = existing_episode(root_path, task, index)
@@ -57,7 +58,7 @@ def collect_one(task: str, index: int, root: str, image_size: int, frame_every: 
     with TaskEnv(task, image_size=image_size) as env:
         for attempt, seed in enumerate(candidate_seeds(index), start=1):
             try:
-                demo = record_demo(task, seed, image_size=image_size, frame_every=frame_every, env=env)
+                demo = record_demo(task, seed, variation, image_size=image_size, frame_every=frame_every, env=env)
             except ExpertFailedError as exc:
                 errors.append(str(exc))
                 continue
@@ -68,17 +69,19 @@ def collect_one(task: str, index: int, root: str, image_size: int, frame_every: 
 
 
 def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_size: int = 128,
-            frame_every: int = 10, progress: bool = True) -> list[CollectResult]:
+            frame_every: int = 10, progress: bool = True, variation: int | None = None) -> list[CollectResult]:
+    """`variation` None: each seed picks its own (uniformly); else every demo uses that one."""
     jobs = [(task, index) for task in tasks for index in range(demos)]
     results: list[CollectResult] = []
     bar = tqdm(total=len(jobs), desc="collect", unit="demo", disable=not progress)
     if workers <= 1:
         for task, index in jobs:
-            results.append(collect_one(task, index, root, image_size, frame_every))
+            results.append(collect_one(task, index, root, image_size, frame_every, variation))
             bar.update()
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(collect_one, task, index, root, image_size, frame_every) for task, index in jobs]
+            futures = [pool.submit(collect_one, task, index, root, image_size, frame_every, variation)
+                       for task, index in jobs]
             for future in as_completed(futures):
                 results.append(future.result())
                 bar.set_postfix_str(results[-1].task)

@@ -51,6 +51,7 @@ def test_collect_writes_episodes_and_resumes(tmp_path):
     (("collect", "--tasks", " , ", "--out", "unused"), "no task named"),
     (("collect", "--demos", "0", "--out", "unused"), "demos"),
     (("bench", "sim", "--tasks", "nope"), "unknown task"),
+    (("collect", "--tasks", "turn_tap", "--variation", "2", "--out", "unused"), "variations 0..1, got 2"),
 ])
 def test_bad_input_is_a_clear_error_and_writes_nothing(tmp_path, args, message):
     result = subprocess.run([EXPERACT, *args], capture_output=True, text=True, cwd=tmp_path, timeout=120)
