@@ -150,10 +150,6 @@ def cylinder(client: int, radius: float, height: float, position, color, yaw: fl
     return make_body(client, Part("cylinder", (radius, height), rgba(color)), position, yaw, mass)
 
 
-def set_color(client: int, body: int, link: int, color) -> None:
-    p.changeVisualShape(body, link, rgbaColor=rgba(color), physicsClientId=client)
-
-
 def joint_position(client: int, body: int, joint: int) -> float:
     return float(p.getJointState(body, joint, physicsClientId=client)[0])
 

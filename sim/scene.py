@@ -70,15 +70,7 @@ class Scene:
         self.renderer = _choose_renderer(self.client)
         self.kinematics = PandaKinematics(ROBOT_BASE)
         self.robot: Panda | None = None
-        self.bodies: dict[str, int] = {}
-        self.graspable: set[int] = set()
-        self.colors: dict[str, list[float]] = {}  # "body:link" -> rgba, for colours changed mid-episode
-        self.initial_colors: dict[str, list[float]] = {}
-        self.grasp: Grasp | None = None
-        self.gripper_open = True
-        self.physics_steps = 0
-        self.step_hooks: list[Callable[[], None]] = []
-        self.recorder: Callable[[], None] | None = None
+        self._clear_episode()
 
     # ----------------------------------------------------------------- lifecycle
     def reset(self) -> None:
@@ -92,15 +84,18 @@ class Scene:
         make_body(c, Part("box", (0.75, 0.8, 0.025), (0.72, 0.58, 0.42, 1.0)),
                   (0.15, 0.0, TABLE_HEIGHT - 0.025))
         self.robot = Panda(c, ROBOT_BASE)
-        self.bodies = {}
-        self.graspable = set()
-        self.colors = {}
-        self.initial_colors = {}
-        self.grasp = None
+        self._clear_episode()
+
+    def _clear_episode(self) -> None:
+        self.bodies: dict[str, int] = {}
+        self.graspable: set[int] = set()
+        self.colors: dict[str, list[float]] = {}  # "body:link" -> rgba, for colours changed mid-episode
+        self.initial_colors: dict[str, list[float]] = {}
+        self.grasp: Grasp | None = None
         self.gripper_open = True
         self.physics_steps = 0
-        self.step_hooks = []
-        self.recorder = None
+        self.step_hooks: list[Callable[[], None]] = []
+        self.recorder: Callable[[], None] | None = None
 
     def close(self) -> None:
         if p.isConnected(self.client):
