@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from model.checkpoint import load_checkpoint
@@ -146,9 +145,3 @@ class Agent:
         )
         return action, trace
 
-
-def untrained_agent(config: Config, encoder: TextEncoder | None = None, seed: int = 0) -> Agent:
-    """A randomly initialised agent (for the dashboard before any training; it says so)."""
-    torch.manual_seed(seed)
-    np.random.seed(seed)
-    return Agent(ExPerActNet(config.model), config, encoder or TextEncoder(), source="untrained")
