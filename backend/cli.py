@@ -11,8 +11,8 @@ from pathlib import Path
 import typer
 
 app = typer.Typer(
-    help="Ex-PerAct workbench: the PyBullet task suite, demos, training, and (as they land) "
-         "evaluation and the dashboard.",
+    help="Ex-PerAct workbench: the PyBullet task suite, demos, training, closed-loop evaluation, "
+         "and (as it lands) the dashboard.",
     no_args_is_help=True,
     add_completion=False,
 )
