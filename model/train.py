@@ -156,8 +156,9 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         net.load_state_dict(state["weights"])
         optimizer.load_state_dict(state["optimizer"])
         start_step, elapsed = state["provenance"]["steps"], state["provenance"]["train_seconds"]
-        rng.bit_generator.state = state["rng"]["numpy"][rank] if rank < len(state["rng"]["numpy"]) else rng.bit_generator.state
-        torch.set_rng_state(state["rng"]["torch"])
+        if rank == 0:  # the checkpoint holds rank 0's generators; other ranks keep their seeded ones
+            rng.bit_generator.state = state["rng"]["numpy"]
+            torch.set_rng_state(state["rng"]["torch"])
 
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     provenance = {
@@ -172,7 +173,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
             "weights": net.state_dict(), "optimizer": optimizer.state_dict(), "config": config.to_dict(),
             "text_encoder": encoder.identity.to_dict(),
             "provenance": {**provenance, "steps": step, "train_seconds": seconds},
-            "rng": {"numpy": [rng.bit_generator.state], "torch": torch.get_rng_state()},
+            "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
         })
 
     metrics_file = open(out / METRICS, "a") if rank == 0 else None
@@ -214,8 +215,6 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     bar.close()
     if metrics_file:
         metrics_file.close()
-    if start_step >= tcfg.steps and rank == 0 and not checkpoint_path.exists():
-        checkpoint(start_step, elapsed)
     return {"checkpoint": str(checkpoint_path), "steps": tcfg.steps, "train_seconds": elapsed, "last": last}
 
 
