@@ -255,18 +255,56 @@ def bench_model(
 
 
 @app.command()
-def serve() -> None:
-    """The dashboard and API (not built yet: this says what is ready instead of pretending)."""
-    from sim.tasks import TASK_NAMES
+def serve(
+    host: str = typer.Option("127.0.0.1", help="Address to bind. Anything but loopback needs $EXPERACT_API_TOKEN."),
+    port: int = typer.Option(8000, min=0, max=65535, help="Port of the dashboard and API."),
+    db: str = typer.Option(None, help="SQLAlchemy URL of the skill log (default: sqlite file data/experact.db)."),
+    checkpoint: Path = typer.Option(None, help="Agent checkpoint (default: the shipped one, else an untrained agent)."),
+    untrained: str = typer.Option(None, help="Serve a randomly initialised agent of this config (cpu, tiny) instead."),
+    workers: int = typer.Option(2, min=1, max=16, help="Simulator worker threads for live episodes."),
+    max_queue: int = typer.Option(64, min=1, help="Live episodes that may wait; more are refused with 503."),
+    viewer_port: int = typer.Option(8080, min=0, max=65535, help="Port of the Viser 3D viewer."),
+    no_viewer: bool = typer.Option(False, "--no-viewer", help="Do not start the 3D viewer."),
+) -> None:
+    """The dashboard and API: skill word clouds, live episodes, /predict and the 3D viewer.
 
-    print("The Ex-PerAct dashboard is not built yet (the FastAPI service is a later issue).")
-    print("Ready now:")
-    print(f"  experact tasks                      the {len(TASK_NAMES)} tasks, variations and instructions")
-    print("  experact collect --out data/demos   scripted-expert demos (resumable, parallel)")
-    print("  experact bench sim                  expert success, render and collection timings")
-    print("  experact train --data DIR --out DIR train an agent configuration (no trained checkpoint ships yet)")
-    print("  experact bench model                voxelize, train step and act timings per configuration")
-    print("  experact eval --checkpoint PATH     closed-loop success per task (or --agent oracle|random)")
+    Prints the URLs, then serves until Ctrl-C. API docs at /docs (see docs/api.md).
+    """
+    import uvicorn
+
+    from backend.app import create_app
+    from backend.service import DEFAULT_DB_URL, Settings
+
+    if checkpoint is not None and untrained is not None:
+        _fail("give --checkpoint or --untrained, not both")
+    if untrained is not None:
+        from model.config import CONFIGS
+
+        if untrained not in CONFIGS:
+            _fail(f"unknown config {untrained!r}; known: {', '.join(CONFIGS)}")
+    if checkpoint is not None and not checkpoint.is_file():
+        _fail(f"checkpoint {checkpoint} does not exist")
+    db_url = db or DEFAULT_DB_URL
+    if db is None:
+        Path(DEFAULT_DB_URL.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    settings = Settings.from_env(host=host, port=port, db_url=db_url, workers=workers, max_queue=max_queue,
+                                 checkpoint=str(checkpoint) if checkpoint else None, untrained_config=untrained,
+                                 viewer=not no_viewer, viewer_port=viewer_port)
+    def announce(services) -> None:
+        shown = "localhost" if host == "127.0.0.1" else host
+        model = services.agent
+        state = "TRAINED" if model.trained_steps else "UNTRAINED (random weights)"
+        typer.secho(f"Ex-PerAct workbench: {model.config.name}, {state}, from {model.source}", bold=True)
+        print(f"  dashboard  http://{shown}:{port}/")
+        print(f"  API docs   http://{shown}:{port}/docs")
+        print(f"  viewer     {services.viewer_url or 'off'}")
+        print(f"  database   {db_url}", flush=True)
+
+    try:
+        web = create_app(settings, on_ready=announce)
+    except ValueError as exc:
+        _fail(str(exc))
+    uvicorn.run(web, host=host, port=port, log_level="warning")
 
 
 def main() -> None:  # pragma: no cover - the console entry point

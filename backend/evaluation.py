@@ -117,6 +117,45 @@ def build_agent(spec: AgentSpec, env: TaskEnv, seed: int):
     raise ValueError(f"unknown agent kind {spec.kind!r}")
 
 
+@dataclass
+class Outcome:
+    success: bool = False
+    failure: str | None = None
+    steps: int = 0
+    observation: object = None  # the last observation (None after a failed action)
+
+
+def play(env: TaskEnv, agent, observation, instruction: str, max_steps: int, render: bool = True,
+         on_step: Callable | None = None, **act_options) -> Outcome:
+    """Let `agent` act keyframe by keyframe from `observation` until success, a failed action
+    or `max_steps`. `on_step(t, observation, action, trace, step_result)` sees every step."""
+    outcome = Outcome(observation=observation)
+    finished = False
+    while outcome.steps < max_steps:
+        try:
+            action, trace = agent.act(observation, instruction, **act_options)
+        except StopIteration:
+            finished = True
+            break
+        step = env.step(action, render=render)
+        if on_step is not None:
+            on_step(outcome.steps, observation, action, trace, step)
+        outcome.steps += 1
+        if step.failure is not None:
+            outcome.failure, outcome.observation = step.failure.value, None
+            return outcome
+        observation = outcome.observation = step.observation
+        if step.success:
+            outcome.success = True
+            return outcome
+    # Let things come to rest before the last check, as RLBench steps on after the last waypoint.
+    env.scene.settle(env.task.settle_seconds)
+    outcome.success = env.success()
+    if not outcome.success:
+        outcome.failure = "agent_finished" if finished else Failure.MAX_STEPS.value
+    return outcome
+
+
 def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_language: bool,
                 image_size: int) -> EpisodeResult:
     start = time.perf_counter()
@@ -131,31 +170,13 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
             instruction = phrasings[int(rng.integers(len(phrasings)))] if multi_language else phrasings[0]
             result.variation, result.instruction = env.variation, instruction
             agent.reset()
-            finished = False
-            while result.steps < max_steps:
-                try:
-                    action, trace = agent.act(observation, instruction)
-                except StopIteration:
-                    finished = True
-                    break
-                step = env.step(action, render=render)
-                result.steps += 1
+
+            def record(t, observation, action, trace, step):
                 result.actions.append(action.to_dict())
                 result.codes.append(getattr(trace, "code", None))
-                if step.failure is not None:
-                    result.failure = step.failure.value
-                    break
-                if step.success:
-                    result.success = True
-                    break
-                observation = step.observation
-            if not result.success and result.failure is None:
-                # Let things come to rest before the last check, as RLBench steps on after the
-                # last waypoint.
-                env.scene.settle(env.task.settle_seconds)
-                result.success = env.success()
-                if not result.success:
-                    result.failure = "agent_finished" if finished else Failure.MAX_STEPS.value
+
+            outcome = play(env, agent, observation, instruction, max_steps, render=render, on_step=record)
+            result.success, result.failure, result.steps = outcome.success, outcome.failure, outcome.steps
     except Exception as exc:  # the agent or the simulator broke: this episode fails, the run goes on
         result.success, result.failure, result.error = False, "agent_error", f"{type(exc).__name__}: {exc}"
     result.seconds = time.perf_counter() - start

@@ -73,6 +73,11 @@ class Agent:
         self.timestep = 0
 
     @property
+    def last_voxels(self) -> torch.Tensor:
+        """(10, D, D, D): the voxel grid of the last observation acted on (overwritten by the next)."""
+        return self._voxels[0]
+
+    @property
     def codebook_size(self) -> int:
         return self.config.model.codebook_size if self.config.model.use_skill else 0
 

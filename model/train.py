@@ -150,14 +150,18 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     checkpoint_path = out / CHECKPOINT
     if resume and checkpoint_path.exists():
         state = load_checkpoint(checkpoint_path)
-        if Config.from_dict(state["config"]) != config:
+        saved = Config.from_dict(state["config"])
+        # a longer (or shorter) run of the same recipe may resume; anything else would mix two recipes
+        if replace(saved, train=replace(saved.train, steps=tcfg.steps)) != config:
             raise ValueError(f"{checkpoint_path} was trained with another config; resume with the same one")
         encoder.check(state["text_encoder"])
         net.load_state_dict(state["weights"])
         optimizer.load_state_dict(state["optimizer"])
         start_step, elapsed = state["provenance"]["steps"], state["provenance"]["train_seconds"]
         if rank == 0:  # the checkpoint holds rank 0's generators; other ranks keep their seeded ones
-            rng.bit_generator.state = state["rng"]["numpy"]
+            numpy_state = state["rng"]["numpy"]
+            # checkpoints written before 2026-12-13 11:07 hold a one-element list
+            rng.bit_generator.state = numpy_state[0] if isinstance(numpy_state, list) else numpy_state
             torch.set_rng_state(state["rng"]["torch"])
 
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net

@@ -1,0 +1,50 @@
+"""The FastAPI application: `create_app(settings)` wires the routers to the resources that
+the lifespan opens once (database, agent, episode workers, viewer) and closes at shutdown."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from typing import Callable
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from backend.routers import episodes, health, pages, predict, skills, viewer
+from backend.resources import Services, close_services, open_services
+from backend.security import BodySizeLimit
+from backend.service import Settings
+from db import DatabaseError
+
+FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
+
+
+def create_app(settings: Settings | None = None, on_ready: Callable[[Services], None] | None = None) -> FastAPI:
+    settings = settings or Settings.from_env()
+    settings.validate()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        app.state.services = open_services(settings)
+        if on_ready is not None:
+            on_ready(app.state.services)
+        try:
+            yield
+        finally:
+            close_services(app.state.services)
+
+    app = FastAPI(title="Ex-PerAct workbench", version="0.1.0", lifespan=lifespan,
+                  description="Skill codes of a language-conditioned manipulation agent: predict, live episodes, "
+                              "word clouds, 3D viewer. See docs/api.md.")
+    app.state.settings = settings
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+
+    @app.exception_handler(DatabaseError)
+    async def database_error(request: Request, exc: DatabaseError):
+        return JSONResponse(status_code=503, content={"detail": f"database unavailable: {exc}"})
+
+    for module in (health, predict, episodes, skills, viewer, pages):
+        app.include_router(module.router)
+    app.mount("/static", StaticFiles(directory=FRONTEND), name="static")
+    return app

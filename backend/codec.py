@@ -1,0 +1,113 @@
+"""Images and depth maps to and from the wire: base64 PNG for RGB, base64 float32 or
+16-bit PNG in millimetres for depth (docs/api.md). Every decode checks what it got and
+raises `CodecError` with a message that names the field."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from sim.cameras import CameraFrame
+from sim.observation import Observation
+
+DEPTH_ENCODINGS = ("float32", "png16_mm")
+
+
+class CodecError(ValueError):
+    pass
+
+
+def _b64decode(data: str, field: str) -> bytes:
+    try:
+        return base64.b64decode(data, validate=True)
+    except (binascii.Error, ValueError) as exc:
+        raise CodecError(f"{field} is not valid base64: {exc}") from None
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(image).save(buffer, format="PNG", compress_level=3)
+    return buffer.getvalue()
+
+
+def encode_rgb(rgb: np.ndarray) -> str:
+    return base64.b64encode(png_bytes(rgb)).decode()
+
+
+def encode_depth(depth: np.ndarray, encoding: str = "float32") -> dict:
+    if encoding == "float32":
+        data = np.ascontiguousarray(depth, dtype="<f4").tobytes()
+    elif encoding == "png16_mm":
+        data = png_bytes(np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16))
+    else:
+        raise CodecError(f"unknown depth encoding {encoding!r}; choose from {DEPTH_ENCODINGS}")
+    return {"encoding": encoding, "data": base64.b64encode(data).decode()}
+
+
+def _open_png(data: bytes, field: str) -> Image.Image:
+    try:
+        image = Image.open(io.BytesIO(data))
+        if image.format != "PNG":
+            raise CodecError(f"{field} must be a PNG image, got {image.format}")
+        image.load()
+        return image
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        raise CodecError(f"{field} is not a readable PNG image: {exc}") from None
+
+
+def decode_rgb(data: str, field: str) -> np.ndarray:
+    image = _open_png(_b64decode(data, field), field)
+    if image.mode not in ("RGB", "RGBA"):
+        raise CodecError(f"{field} must be an RGB PNG, got mode {image.mode}")
+    return np.asarray(image.convert("RGB"), dtype=np.uint8)
+
+
+def decode_depth(depth: dict, shape: tuple[int, int], field: str) -> np.ndarray:
+    encoding, raw = depth.get("encoding"), _b64decode(depth.get("data", ""), f"{field}.data")
+    if encoding == "float32":
+        expected = shape[0] * shape[1] * 4
+        if len(raw) != expected:
+            raise CodecError(f"{field} has {len(raw)} bytes; a {shape[0]} x {shape[1]} float32 depth map has {expected}")
+        values = np.frombuffer(raw, dtype="<f4").reshape(shape).astype(np.float32)
+    elif encoding == "png16_mm":
+        image = _open_png(raw, field)
+        values = np.asarray(image, dtype=np.float32) / 1000.0
+        if values.shape != shape:
+            raise CodecError(f"{field} is {values.shape}, the rgb image is {shape}")
+    else:
+        raise CodecError(f"{field}.encoding must be one of {DEPTH_ENCODINGS}, got {encoding!r}")
+    if not np.all(np.isfinite(values)):
+        raise CodecError(f"{field} has non-finite values (NaN or infinity)")
+    return values
+
+
+def decode_observation(payload: dict) -> Observation:
+    """The API's observation JSON (already schema-checked for types) -> an Observation."""
+    cameras = {}
+    for name, camera in payload["cameras"].items():
+        rgb = decode_rgb(camera["rgb_png"], f"observation.cameras.{name}.rgb_png")
+        depth = decode_depth(camera["depth"], rgb.shape[:2], f"observation.cameras.{name}.depth")
+        cameras[name] = CameraFrame(rgb=rgb, depth=depth, intrinsics=np.asarray(camera["intrinsics"], dtype=np.float64),
+                                    extrinsics=np.asarray(camera["extrinsics"], dtype=np.float64))
+    return Observation(cameras=cameras, gripper_pose=np.asarray(payload["gripper_pose"], dtype=np.float64),
+                       gripper_open=float(payload["gripper_open"]),
+                       finger_positions=np.asarray(payload["finger_positions"], dtype=np.float64),
+                       timestep=int(payload["timestep"]))
+
+
+def encode_observation(observation: Observation, depth_encoding: str = "float32") -> dict:
+    """An Observation -> the API's JSON (what a client of `/predict` sends)."""
+    return {
+        "cameras": {name: {"rgb_png": encode_rgb(frame.rgb), "depth": encode_depth(frame.depth, depth_encoding),
+                           "intrinsics": np.asarray(frame.intrinsics).tolist(),
+                           "extrinsics": np.asarray(frame.extrinsics).tolist()}
+                    for name, frame in observation.cameras.items()},
+        "gripper_pose": np.asarray(observation.gripper_pose).tolist(),
+        "gripper_open": float(observation.gripper_open),
+        "finger_positions": np.asarray(observation.finger_positions).tolist(),
+        "timestep": int(observation.timestep),
+    }

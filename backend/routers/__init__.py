@@ -1,0 +1,1 @@
+"""One router per domain of the API (docs/api.md)."""

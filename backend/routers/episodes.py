@@ -1,0 +1,144 @@
+"""Live episodes: submit, list, inspect, frames, and a server-sent-events stream of steps."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException, Query
+from fastapi.responses import Response, StreamingResponse
+
+from backend.instructions import NoMatchingTaskError, match_instruction
+from backend.resources import Services
+from backend.routers.deps import services
+from backend.runner import QueueFullError
+from backend.schemas import EpisodeIn, EpisodeQueued
+from backend.security import require_token
+from sim.cameras import CAMERA_NAMES
+from sim.env import default_variation
+from sim.tasks import TASK_NAMES, UnknownTaskError, get_task
+
+router = APIRouter(prefix="/episodes", tags=["episodes"])
+LIVE_SEED_BASE = 2_000_000  # above training (0..) and evaluation (1,000,000..) seeds
+STREAM_POLL_S = 0.25
+
+
+def _check_code(s: Services, code: int | None) -> None:
+    if code is None:
+        return
+    if not s.agent.config.model.use_skill:
+        raise HTTPException(status_code=422, detail="this model has no skill level: a code cannot be forced")
+    if not 0 <= code < s.agent.codebook_size:
+        raise HTTPException(status_code=422, detail=f"skill code {code} out of range: the codebook has codes "
+                                                    f"0..{s.agent.codebook_size - 1}")
+
+
+@router.post("", status_code=202, response_model=EpisodeQueued, dependencies=[Depends(require_token)])
+def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
+    _check_code(s, body.force_code)
+    variation = body.variation
+    try:
+        if body.task == "auto":
+            task, matched, _ = match_instruction(body.instruction)
+            variation = matched if variation is None else variation
+        else:
+            task = get_task(body.task).name
+    except (NoMatchingTaskError, UnknownTaskError) as exc:
+        raise HTTPException(status_code=422, detail=str(exc)) from None
+    seed = body.seed if body.seed is not None else LIVE_SEED_BASE + int(np.random.default_rng().integers(1_000_000))
+    if variation is None:
+        variation = default_variation(get_task(task), seed)
+    try:
+        get_task(task).check_variation(variation)
+    except ValueError as exc:
+        raise HTTPException(status_code=422, detail=str(exc)) from None
+    try:
+        episode_id = s.runner.submit(task, variation, seed, body.instruction, body.max_steps, body.force_code,
+                                     run_id=s.run_id)
+    except QueueFullError as exc:
+        raise HTTPException(status_code=503, detail=str(exc)) from None
+    return {"id": episode_id, "status": "queued", "task": task, "variation": variation, "seed": seed,
+            "instruction": body.instruction}
+
+
+def _step_view(episode_id: int, step: dict) -> dict:
+    return {"t": step["t"], "skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"],
+            "confidences": step["confidences"], "phase": step["phase"],
+            "frame_url": f"/episodes/{episode_id}/frames/{step['t']}/front.png"}
+
+
+def _episode_view(episode: dict) -> dict:
+    """The summary with `steps` (a count there) replaced by the steps themselves."""
+    view = dict(episode)
+    steps, frame_ts = view.pop("steps_detail", []), view.pop("frame_ts", [])
+    view["steps"] = [_step_view(episode["id"], step) for step in steps]
+    done = episode["status"] in ("finished", "failed") and len(steps) in frame_ts
+    view["final_frame_url"] = f"/episodes/{episode['id']}/frames/{len(steps)}/front.png" if done else None
+    return view
+
+
+def _get(s: Services, episode_id: int) -> dict:
+    episode = s.store.get_episode(episode_id)
+    if episode is None:
+        raise HTTPException(status_code=404, detail=f"no episode {episode_id}")
+    return episode
+
+
+@router.get("")
+def list_episodes(s: Services = Depends(services), task: str | None = None,
+                  source: str | None = Query(None, pattern="^(live|eval|predict)$"),
+                  status: str | None = Query(None, pattern="^(queued|running|finished|failed)$"),
+                  success: bool | None = None, limit: int = Query(50, ge=1, le=500),
+                  offset: int = Query(0, ge=0)) -> dict:
+    if task is not None and task not in TASK_NAMES:
+        raise HTTPException(status_code=422, detail=f"unknown task {task!r}; known tasks: {', '.join(TASK_NAMES)}")
+    total, items = s.store.list_episodes(task=task, source=source, status=status, success=success, limit=limit,
+                                         offset=offset)
+    return {"total": total, "items": items}
+
+
+@router.get("/{episode_id}")
+def get_episode(episode_id: int, s: Services = Depends(services)) -> dict:
+    return _episode_view(_get(s, episode_id))
+
+
+@router.get("/{episode_id}/frames/{t}/{camera}.png", response_class=Response)
+def frame(episode_id: int, t: int, camera: str, s: Services = Depends(services)) -> Response:
+    if camera not in CAMERA_NAMES:  # a name from a fixed list, never a path
+        raise HTTPException(status_code=404, detail=f"unknown camera {camera!r}; cameras: {', '.join(CAMERA_NAMES)}")
+    _get(s, episode_id)
+    png = s.store.get_frame(episode_id, t, camera)
+    if png is None:
+        raise HTTPException(status_code=404, detail=f"episode {episode_id} has no frame {t} for {camera}")
+    return Response(png, media_type="image/png", headers={"Cache-Control": "max-age=86400, immutable"})
+
+
+def _sse(event: str, data) -> str:
+    return f"event: {event}\ndata: {json.dumps(data)}\n\n"
+
+
+@router.get("/{episode_id}/events")
+async def events(episode_id: int, s: Services = Depends(services)) -> StreamingResponse:
+    """Steps as they happen (the ones already taken first), then the finished episode."""
+    episode = await asyncio.to_thread(s.store.get_episode, episode_id, False)
+    if episode is None:
+        raise HTTPException(status_code=404, detail=f"no episode {episode_id}")
+
+    async def stream():
+        last_t, last_status = -1, None
+        while True:
+            episode = await asyncio.to_thread(s.store.get_episode, episode_id, False)
+            if episode["status"] != last_status:
+                last_status = episode["status"]
+                yield _sse("status", {"status": last_status})
+            for step in await asyncio.to_thread(s.store.get_steps_after, episode_id, last_t):
+                last_t = step["t"]
+                yield _sse("step", _step_view(episode_id, step))
+            if episode["status"] in ("finished", "failed"):
+                full = await asyncio.to_thread(s.store.get_episode, episode_id)
+                yield _sse("done", _episode_view(full))
+                return
+            await asyncio.sleep(STREAM_POLL_S)
+
+    return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})

@@ -1,0 +1,95 @@
+"""The skill log: what each code was used for, as counts, word clouds and heatmaps."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException
+from fastapi.responses import Response
+
+from backend import figures
+from backend.resources import Services
+from backend.routers.deps import services
+
+router = APIRouter(prefix="/skills", tags=["skills"])
+TOP_WORDS = 12
+MATRIX_WORDS = 40  # the most used words; the long tail would make the heatmap unreadable
+
+
+def _check_code(s: Services, code: int) -> None:
+    size = s.agent.codebook_size
+    if not 0 <= code < size:
+        detail = (f"skill code {code} out of range: the codebook has codes 0..{size - 1}" if size
+                  else "this model has no skill level (no codebook)")
+        raise HTTPException(status_code=404, detail=detail)
+
+
+@router.get("")
+def skills(s: Services = Depends(services)) -> dict:
+    words, tasks = s.store.skill_words(), s.store.skill_tasks()
+    codes = []
+    for code in sorted(set(words) | set(tasks)):
+        counts = tasks.get(code, {})
+        top = sorted(words.get(code, {}).items(), key=lambda kv: (-kv[1], kv[0]))[:TOP_WORDS]
+        codes.append({"code": code, "count": sum(counts.values()) or sum(words.get(code, {}).values()),
+                      "top_words": top, "tasks": dict(sorted(counts.items(), key=lambda kv: -kv[1])),
+                      "examples": s.store.skill_examples(code, limit=5)})
+    codes.sort(key=lambda row: -row["count"])
+    return {"codebook_size": s.agent.codebook_size, "trained": s.agent.trained_steps > 0, "codes": codes}
+
+
+def _frequencies(s: Services, code: int) -> dict[str, int]:
+    _check_code(s, code)
+    frequencies = s.store.skill_words(code).get(code, {})
+    if not frequencies:
+        raise HTTPException(status_code=404, detail=f"no words logged for skill code {code} yet")
+    return frequencies
+
+
+@router.get("/{code}/wordcloud.png", response_class=Response)
+def wordcloud_png(code: int, s: Services = Depends(services)) -> Response:
+    return Response(figures.wordcloud_png(_frequencies(s, code), code), media_type="image/png")
+
+
+@router.get("/{code}/wordcloud.svg", response_class=Response)
+def wordcloud_svg(code: int, s: Services = Depends(services)) -> Response:
+    return Response(figures.wordcloud_svg(_frequencies(s, code), code), media_type="image/svg+xml")
+
+
+def _matrix(counts: dict[int, dict[str, int]], limit: int | None = None) -> tuple[list[int], list[str], list[list[int]]]:
+    codes = sorted(counts)
+    totals: dict[str, int] = {}
+    for per_code in counts.values():
+        for key, n in per_code.items():
+            totals[key] = totals.get(key, 0) + n
+    keys = sorted(totals, key=lambda k: (-totals[k], k))[:limit]
+    return codes, keys, [[counts[c].get(k, 0) for c in codes] for k in keys]
+
+
+@router.get("/matrix")
+def matrix(s: Services = Depends(services)) -> dict:
+    words, tasks = s.store.skill_words(), s.store.skill_tasks()
+    codes = sorted(set(words) | set(tasks))
+    _, word_keys, _ = _matrix(words)
+    _, task_keys, _ = _matrix(tasks)
+    return {"codes": codes, "words": word_keys,
+            "word_counts": [[words.get(c, {}).get(w, 0) for c in codes] for w in word_keys],
+            "tasks": task_keys, "task_counts": [[tasks.get(c, {}).get(t, 0) for c in codes] for t in task_keys]}
+
+
+def _heatmap(counts: dict[int, dict[str, int]], what: str, limit: int | None) -> Response:
+    codes, keys, table = _matrix(counts, limit)
+    if not keys:
+        raise HTTPException(status_code=404, detail="no skill codes logged yet")
+    png = figures.heatmap_png(np.array(table), keys, [str(c) for c in codes], f"{what} x skill code",
+                              "skill code")
+    return Response(png, media_type="image/png")
+
+
+@router.get("/matrix/words.png", response_class=Response)
+def word_heatmap(s: Services = Depends(services)) -> Response:
+    return _heatmap(s.store.skill_words(), "word", MATRIX_WORDS)
+
+
+@router.get("/matrix/tasks.png", response_class=Response)
+def task_heatmap(s: Services = Depends(services)) -> Response:
+    return _heatmap(s.store.skill_tasks(), "task", None)

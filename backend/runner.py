@@ -1,0 +1,123 @@
+"""Live episodes: a bounded queue and a pool of simulator worker threads.
+
+Requests never run an episode themselves: `submit` writes the queued episode to the
+database and returns; a worker (each with its own PyBullet clients and its own agent over
+the shared network) plays it and writes every step as it happens, so the page's event
+stream and `GET /episodes/{id}` read progress from the database alone.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from dataclasses import dataclass
+
+from backend.codec import png_bytes
+from backend.evaluation import play
+from backend.service import sibling
+from db import Store
+from model.agent import Agent
+from sim.env import TaskEnv
+
+log = logging.getLogger(__name__)
+
+
+class QueueFullError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    id: int
+    task: str
+    variation: int
+    seed: int
+    instruction: str
+    max_steps: int = 25
+    force_code: int | None = None
+
+
+def frames_of(observation) -> dict[str, bytes]:
+    return {name: png_bytes(frame.rgb) for name, frame in observation.cameras.items()}
+
+
+class EpisodeRunner:
+    def __init__(self, store: Store, agent: Agent, workers: int = 2, max_queue: int = 64):
+        self.store = store
+        self.agent = agent
+        self._queue: queue.Queue[EpisodeJob | None] = queue.Queue(maxsize=max_queue)
+        self._threads = [threading.Thread(target=self._work, name=f"episode-worker-{i}", daemon=True)
+                         for i in range(workers)]
+        self._lock = threading.Lock()  # submit: the queued row and the queue entry go together
+
+    @property
+    def workers(self) -> int:
+        return len(self._threads)
+
+    @property
+    def queued(self) -> int:
+        return self._queue.qsize()
+
+    def start(self) -> None:
+        for thread in self._threads:
+            thread.start()
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Finish the episodes in progress; the ones still queued are marked failed on the next start."""
+        while True:  # drop what has not started
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        for _ in self._threads:
+            self._queue.put(None)
+        for thread in self._threads:
+            thread.join(timeout)
+
+    def submit(self, task: str, variation: int, seed: int, instruction: str, max_steps: int = 25,
+               force_code: int | None = None, run_id: int | None = None) -> int:
+        with self._lock:
+            if self._queue.full():
+                raise QueueFullError(f"{self._queue.maxsize} episodes are already queued; try again later")
+            episode_id = self.store.create_episode(task, instruction, "live", variation=variation, seed=seed,
+                                                   run_id=run_id, forced_code=force_code, max_steps=max_steps)
+            self._queue.put_nowait(EpisodeJob(episode_id, task, variation, seed, instruction, max_steps, force_code))
+        return episode_id
+
+    def _work(self) -> None:
+        agent = sibling(self.agent)
+        envs: dict[str, TaskEnv] = {}  # one simulator per task, reused across episodes
+        try:
+            while (job := self._queue.get()) is not None:
+                try:
+                    env = envs.get(job.task) or envs.setdefault(
+                        job.task, TaskEnv(job.task, image_size=agent.config.model.image_size))
+                    self._play(job, env, agent)
+                except Exception as exc:  # this episode fails; the worker serves the next one
+                    log.exception("episode %s crashed", job.id)
+                    envs.pop(job.task, None)  # the simulator may be in a bad state
+                    self.store.finish_episode(job.id, success=False, failure=f"agent_error: {type(exc).__name__}: {exc}",
+                                              status="failed")
+        finally:
+            for env in envs.values():
+                env.close()
+
+    def _play(self, job: EpisodeJob, env: TaskEnv, agent: Agent) -> None:
+        from backend.viewer import scene_from_voxels  # viser is heavy: import it on first use
+
+        self.store.start_episode(job.id)
+        observation = env.reset(job.seed, job.variation)
+        agent.reset()
+        bounds = agent.config.model.bounds
+
+        def record(t, observation, action, trace, step):
+            scene = scene_from_voxels(agent.last_voxels, bounds, action, trace, title=f"episode {job.id}, step {t}")
+            self.store.add_step(job.id, t, trace.code, trace.forced, action.to_dict(), trace.confidences,
+                                trace.to_dict(), frames=frames_of(observation), scene=scene.to_bytes())
+
+        outcome = play(env, agent, observation, job.instruction, job.max_steps, on_step=record,
+                       force_code=job.force_code)
+        final = outcome.observation if outcome.observation is not None else env.observe()
+        self.store.add_frames(job.id, outcome.steps, frames_of(final))
+        self.store.finish_episode(job.id, success=outcome.success, failure=outcome.failure)

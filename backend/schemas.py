@@ -1,0 +1,114 @@
+"""Request and response bodies of the HTTP API (pydantic v2); docs/api.md is the prose."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from model.agent import MAX_INSTRUCTION_CHARS
+from sim.cameras import CAMERA_NAMES
+
+Matrix3 = list[list[float]]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _instruction(value: str) -> str:
+    if not value.strip():
+        raise ValueError("the instruction is empty")
+    if len(value) > MAX_INSTRUCTION_CHARS:
+        raise ValueError(f"the instruction has {len(value)} characters; at most {MAX_INSTRUCTION_CHARS}")
+    return value
+
+
+class DepthIn(Strict):
+    encoding: Literal["float32", "png16_mm"] = Field(description="float32: raw little-endian float32 metres; "
+                                                                  "png16_mm: 16-bit grayscale PNG in millimetres")
+    data: str = Field(description="base64")
+
+
+class CameraIn(Strict):
+    rgb_png: str = Field(description="base64 PNG, H x W x 3 (the model's image_size square)")
+    depth: DepthIn
+    intrinsics: list[list[float]] = Field(min_length=3, max_length=3)
+    extrinsics: list[list[float]] = Field(min_length=4, max_length=4, description="camera-to-world, OpenCV axes")
+
+    @field_validator("intrinsics")
+    @classmethod
+    def _k(cls, value):
+        if any(len(row) != 3 for row in value):
+            raise ValueError("intrinsics must be 3 x 3")
+        return value
+
+    @field_validator("extrinsics")
+    @classmethod
+    def _e(cls, value):
+        if any(len(row) != 4 for row in value):
+            raise ValueError("extrinsics must be 4 x 4")
+        return value
+
+
+class ObservationIn(Strict):
+    cameras: dict[str, CameraIn]
+    gripper_pose: list[float] = Field(min_length=7, max_length=7, description="x, y, z, qx, qy, qz, qw")
+    gripper_open: float = Field(ge=0.0, le=1.0)
+    finger_positions: list[float] = Field(min_length=2, max_length=2)
+    timestep: int = Field(ge=0, le=10_000)
+
+    @field_validator("cameras")
+    @classmethod
+    def _cameras(cls, value):
+        if set(value) != set(CAMERA_NAMES):
+            raise ValueError(f"cameras must be exactly {list(CAMERA_NAMES)}, got {sorted(value)}")
+        return value
+
+
+class PredictIn(Strict):
+    instruction: str = Field(max_length=100_000)
+    observation: ObservationIn
+    force_code: int | None = Field(default=None, description="force this skill code into the bottom level")
+
+    _check_instruction = field_validator("instruction")(classmethod(lambda cls, v: _instruction(v)))
+
+
+class ActionOut(BaseModel):
+    position: list[float]
+    quaternion: list[float]
+    gripper_open: bool
+    ignore_collisions: bool
+
+
+class PredictOut(BaseModel):
+    id: int
+    action: ActionOut
+    skill_code: int | None
+    trace: dict
+    timing_ms: dict[str, float]
+
+
+class EpisodeIn(Strict):
+    instruction: str = Field(max_length=100_000)
+    task: str = Field(default="auto", description="a task name, or auto: the task whose phrasings match best")
+    variation: int | None = Field(default=None, ge=0)
+    seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
+    force_code: int | None = None
+    max_steps: int = Field(default=25, ge=1, le=50)
+
+    _check_instruction = field_validator("instruction")(classmethod(lambda cls, v: _instruction(v)))
+
+
+class EpisodeQueued(BaseModel):
+    id: int
+    status: str
+    task: str
+    variation: int
+    seed: int
+    instruction: str
+
+
+class ViewerIn(Strict):
+    episode_id: int = Field(ge=1)
+    t: int = Field(default=0, ge=0)

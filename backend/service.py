@@ -1,0 +1,95 @@
+"""What the service is configured with, and the agent it serves.
+
+`Settings` is the whole configuration of `experact serve` in one place (command-line flags
+fill it; environment variables give the secrets and limits). `load_agent` builds the
+served agent once: a checkpoint, or, when there is none, a randomly initialised agent that
+says so everywhere ("untrained agent") instead of pretending.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from model.agent import Agent
+from model.config import get_config
+from model.network import ExPerActNet
+from model.text import TextEncoder
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_CHECKPOINT = REPO / "checkpoints" / "default" / "checkpoint.pt"  # the shipped agent (issue 6)
+DEFAULT_DB_URL = f"sqlite:///{REPO / 'data' / 'experact.db'}"
+DEFAULT_MAX_BODY_BYTES = 16 * 1024 * 1024
+UNTRAINED = "untrained (random init)"
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class Settings:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    db_url: str = DEFAULT_DB_URL
+    checkpoint: str | None = None  # None: the shipped checkpoint if present, else untrained
+    untrained_config: str | None = None  # serve a random-init agent of this config (tests, demos)
+    workers: int = 2  # simulator worker threads for live episodes
+    max_queue: int = 64
+    viewer: bool = True
+    viewer_port: int = 8080
+    api_token: str | None = None
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES
+    run_name: str = "serve"
+
+    @classmethod
+    def from_env(cls, **values) -> "Settings":
+        token = os.environ.get("EXPERACT_API_TOKEN") or None
+        limit = int(os.environ.get("EXPERACT_MAX_BODY_BYTES", DEFAULT_MAX_BODY_BYTES))
+        return cls(api_token=token, max_body_bytes=limit, **values)
+
+    def validate(self) -> None:
+        if not is_loopback(self.host) and not self.api_token:
+            raise ValueError(f"binding {self.host} exposes the service beyond this machine: set "
+                             "EXPERACT_API_TOKEN so that every mutating request must carry it")
+        if self.workers < 1 or self.max_queue < 1:
+            raise ValueError("workers and max_queue must be at least 1")
+        if self.max_body_bytes < 1024:
+            raise ValueError("EXPERACT_MAX_BODY_BYTES must be at least 1024")
+
+
+def load_agent(settings: Settings) -> Agent:
+    if settings.untrained_config:
+        config = get_config(settings.untrained_config).with_ablation("multi_lang")
+        torch.manual_seed(0)  # the same untrained agent every start
+        return Agent(ExPerActNet(config.model), config, TextEncoder(), source=UNTRAINED, trained_steps=0)
+    path = Path(settings.checkpoint) if settings.checkpoint else DEFAULT_CHECKPOINT
+    if not path.exists():
+        if settings.checkpoint:
+            raise FileNotFoundError(f"checkpoint {path} does not exist")
+        return load_agent(Settings(untrained_config="cpu"))  # nothing shipped yet: say so, do not pretend
+    return Agent.load(path)
+
+
+def sibling(agent: Agent) -> Agent:
+    """Another agent over the same (read-only) network: own history, own buffers."""
+    return Agent(agent.net, agent.config, agent.encoder, source=agent.source, trained_steps=agent.trained_steps)
+
+
+def model_info(agent: Agent) -> dict:
+    cfg = agent.config.model
+    identity = agent.encoder.identity.to_dict()
+    return {
+        "config": agent.config.name, "trained": agent.trained_steps > 0, "trained_steps": agent.trained_steps,
+        "source": agent.source, "codebook_size": agent.codebook_size, "image_size": cfg.image_size,
+        "use_skill": cfg.use_skill, "use_language": cfg.use_language, "text_encoder": identity,
+    }

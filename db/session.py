@@ -1,0 +1,155 @@
+"""Engines (SQLite tuned for a multi-threaded server) and the versioned schema migration."""
+
+import json
+import re
+from collections.abc import Callable
+
+from sqlalchemy import (
+    Connection,
+    Engine,
+    create_engine,
+    delete,
+    event,
+    exc,
+    inspect,
+    select,
+)
+from sqlalchemy.engine import URL, make_url
+
+from .models import Base, SchemaVersion
+
+
+class DatabaseError(RuntimeError):
+    """The database cannot be opened or used: malformed URL, unreachable server, not a database..."""
+
+
+def mask_url(url: str | URL) -> str:
+    """The URL with any password replaced by ***, safe to show in logs and errors."""
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except (exc.ArgumentError, ValueError, TypeError):  # unparsable: mask what looks like user:password@
+        return re.sub(r"(://[^:/@]*:)[^@]*@", r"\1***@", str(url))
+
+
+def _parse(url: str) -> URL:
+    try:
+        return make_url(url)
+    except (exc.ArgumentError, ValueError, TypeError) as e:
+        raise DatabaseError(
+            f"malformed database URL {mask_url(url)!r}: expected e.g. 'sqlite:///path/to/file.db'"
+            " or 'postgresql://user@host/name'"
+        ) from e
+
+
+def url_kind(url: str) -> str:
+    """The backend name of a database URL: 'sqlite', 'postgresql', ..."""
+    return _parse(url).get_backend_name()
+
+
+def _json_default(obj):
+    # numpy arrays and scalars (confidences, positions) serialize as plain lists/numbers.
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
+
+
+def _dumps(obj) -> str:
+    return json.dumps(obj, default=_json_default)
+
+
+def make_engine(url: str) -> Engine:
+    """An engine for `url`; SQLite gets WAL, foreign keys, a busy timeout and real transactions."""
+    parsed = _parse(url)
+    kind = parsed.get_backend_name()
+    kwargs: dict = {}
+    if kind in ("sqlite", "postgresql", "mysql", "mariadb"):  # the dialects that take a JSON serializer
+        kwargs["json_serializer"] = _dumps
+    if kind == "sqlite":
+        kwargs["connect_args"] = {"check_same_thread": False}  # server threads share the pool
+    try:
+        engine = create_engine(parsed, **kwargs)
+    except (exc.ArgumentError, exc.NoSuchModuleError, ImportError, TypeError) as e:
+        raise DatabaseError(f"cannot use database URL {mask_url(parsed)!r}: {e}") from e
+    if kind == "sqlite":
+        _configure_sqlite(engine)
+    return engine
+
+
+def _configure_sqlite(engine: Engine) -> None:
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn, _record):
+        # pysqlite would not BEGIN before DDL (so migrations would not be atomic): SQLAlchemy does it below.
+        dbapi_conn.isolation_level = None
+        cursor = dbapi_conn.cursor()
+        try:
+            for pragma in ("busy_timeout=5000", "foreign_keys=ON", "journal_mode=WAL", "synchronous=NORMAL"):
+                cursor.execute(f"PRAGMA {pragma}")  # NORMAL is durable enough in WAL mode, and much faster
+        finally:
+            cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn: Connection):
+        # Writers BEGIN IMMEDIATE (see for_writes): they queue on busy_timeout for the write lock,
+        # instead of failing when a deferred read transaction tries to upgrade after another commit.
+        conn.exec_driver_sql("BEGIN " + conn.get_execution_options().get("sqlite_begin", "DEFERRED"))
+
+
+def for_writes(engine: Engine) -> Engine:
+    """The same engine (same pool) whose transactions take SQLite's write lock up front."""
+    return engine.execution_options(sqlite_begin="IMMEDIATE")
+
+
+# --- schema versions ---------------------------------------------------------------------------
+# MIGRATIONS[v] brings a database from version v to v + 1; the current version is len(MIGRATIONS).
+# A fresh database gets the current tables directly (create_all) and is stamped current.
+
+
+def _v0_to_v1(conn: Connection) -> None:
+    # Version 0: tables from before versioning, some maybe missing. Version 1 is the baseline schema.
+    # When version 2 changes a table, freeze version 1's DDL here instead of using the current metadata.
+    Base.metadata.create_all(conn)
+
+
+MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1]
+
+
+def _stamp(conn: Connection, version: int) -> None:
+    conn.execute(delete(SchemaVersion))
+    conn.execute(SchemaVersion.__table__.insert().values(version=version))
+
+
+def _current_version(conn: Connection) -> int:
+    """The database's version, creating the tables (and stamping) when it has none of ours."""
+    tables = set(inspect(conn).get_table_names())
+    if SchemaVersion.__tablename__ in tables:
+        return conn.scalar(select(SchemaVersion.version)) or 0
+    if tables & set(Base.metadata.tables):
+        SchemaVersion.__table__.create(conn)
+        _stamp(conn, 0)
+        return 0
+    Base.metadata.create_all(conn)
+    _stamp(conn, len(MIGRATIONS))
+    return len(MIGRATIONS)
+
+
+def _migrate(engine: Engine) -> None:
+    with engine.begin() as conn:
+        version = _current_version(conn)
+    if version > len(MIGRATIONS):
+        raise DatabaseError(
+            f"database {mask_url(engine.url)!r} has schema version {version}, newer than this code's "
+            f"{len(MIGRATIONS)}: upgrade the code"
+        )
+    for v in range(version, len(MIGRATIONS)):
+        with engine.begin() as conn:  # one transaction per step: a failure keeps version v intact
+            MIGRATIONS[v](conn)
+            _stamp(conn, v + 1)
+
+
+def init_db(engine: Engine) -> None:
+    """Create the tables of a fresh database, or migrate an older one to the current version."""
+    try:
+        _migrate(for_writes(engine))
+    except exc.SQLAlchemyError as e:
+        reason = str(getattr(e, "orig", None) or e).splitlines()[0]
+        raise DatabaseError(f"cannot open database {mask_url(engine.url)!r}: {reason}") from e

@@ -1,0 +1,355 @@
+"""The store: each write method is one transaction; reads return plain dicts (ISO UTC datetimes)."""
+
+from collections import Counter
+from contextlib import contextmanager
+from datetime import datetime
+
+from sqlalchemy import desc, exc, func, select
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.orm import Session, sessionmaker
+
+from .models import (
+    SOURCES,
+    STATUSES,
+    Episode,
+    Frame,
+    Prediction,
+    Run,
+    SkillTask,
+    SkillWord,
+    Step,
+    utcnow,
+)
+from .session import for_writes, init_db, make_engine, mask_url, url_kind
+from .words import instruction_words
+
+_STEP_COLUMNS = (Step.t, Step.skill_code, Step.forced, Step.action, Step.confidences, Step.trace, Step.phase)
+_UPSERT = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
+
+
+def _iso(dt: datetime | None) -> str | None:
+    return dt.isoformat() if dt is not None else None
+
+
+def _summary(ep: Episode, steps: int) -> dict:
+    return {
+        "id": ep.id,
+        "task": ep.task,
+        "variation": ep.variation,
+        "seed": ep.seed,
+        "instruction": ep.instruction,
+        "source": ep.source,
+        "status": ep.status,
+        "success": ep.success,
+        "failure": ep.failure,
+        "forced_code": ep.forced_code,
+        "steps": steps,
+        "created_at": _iso(ep.created_at),
+        "started_at": _iso(ep.started_at),
+        "finished_at": _iso(ep.finished_at),
+        "seconds": ep.seconds,
+        "max_steps": ep.max_steps,
+        "run_id": ep.run_id,
+    }
+
+
+def _check(value: str, allowed: tuple[str, ...], what: str) -> None:
+    if value not in allowed:
+        raise ValueError(f"{what} must be one of {', '.join(allowed)}, got {value!r}")
+
+
+class Store:
+    def __init__(self, url: str):
+        self._url = mask_url(url)
+        self._kind = url_kind(url)
+        self.engine = make_engine(url)
+        try:
+            init_db(self.engine)
+        except BaseException:
+            self.engine.dispose()
+            raise
+        self._reader = sessionmaker(self.engine)
+        self._writer = sessionmaker(for_writes(self.engine), expire_on_commit=False)
+
+    @property
+    def url(self) -> str:
+        """The database URL, password masked."""
+        return self._url
+
+    @property
+    def kind(self) -> str:
+        return self._kind
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    @contextmanager
+    def _tx(self):
+        """One write transaction: commits when the block ends, rolls everything back on any error."""
+        try:
+            with self._writer.begin() as s:
+                yield s
+        except exc.IntegrityError as e:
+            raise ValueError(f"rejected by the database: {e.orig}") from e
+
+    @staticmethod
+    def _episode(s: Session, episode_id: int) -> Episode:
+        ep = s.get(Episode, episode_id)
+        if ep is None:
+            raise KeyError(f"no episode {episode_id}")
+        return ep
+
+    # --- writes -------------------------------------------------------------------------------
+
+    def ensure_run(self, name: str, checkpoint: str, identity: dict) -> int:
+        """The id of the run called `name`, created if new (its checkpoint and identity updated)."""
+        with self._tx() as s:
+            run = s.scalar(select(Run).where(Run.name == name))
+            if run is None:
+                run = Run(name=name)
+                s.add(run)
+            run.checkpoint, run.identity = checkpoint, identity
+            s.flush()
+            return run.id
+
+    def create_episode(
+        self,
+        task: str,
+        instruction: str,
+        source: str,
+        variation: int | None = None,
+        seed: int | None = None,
+        run_id: int | None = None,
+        forced_code: int | None = None,
+        max_steps: int | None = None,
+        status: str = "queued",
+    ) -> int:
+        _check(source, SOURCES, "source")
+        _check(status, STATUSES, "status")
+        with self._tx() as s:
+            ep = Episode(
+                task=task, instruction=instruction, source=source, variation=variation, seed=seed,
+                run_id=run_id, forced_code=forced_code, max_steps=max_steps, status=status,
+            )
+            if status == "running":
+                ep.started_at = utcnow()
+            s.add(ep)
+            s.flush()
+            return ep.id
+
+    def start_episode(self, episode_id: int) -> None:
+        with self._tx() as s:
+            ep = self._episode(s, episode_id)
+            ep.status, ep.started_at = "running", utcnow()
+
+    def add_step(
+        self,
+        episode_id: int,
+        t: int,
+        skill_code: int | None,
+        forced: bool,
+        action: dict,
+        confidences: dict,
+        trace: dict,
+        frames: dict[str, bytes] | None = None,
+        phase: str | None = None,
+        scene: bytes | None = None,
+    ) -> None:
+        """The step, the frames seen before it (same t) and its code's word/task counts, together."""
+        with self._tx() as s:
+            ep = self._episode(s, episode_id)
+            s.add(Step(
+                episode_id=episode_id, t=t, skill_code=skill_code, forced=bool(forced), action=action,
+                confidences=confidences, trace=trace, phase=phase, scene=scene,
+            ))
+            self._put_frames(s, episode_id, t, frames or {})
+            if skill_code is not None:
+                self._count(s, skill_code, ep.instruction, ep.task)
+
+    def add_frames(self, episode_id: int, t: int, frames: dict[str, bytes]) -> None:
+        """Frames without a step: the final observation, after the last action."""
+        with self._tx() as s:
+            self._episode(s, episode_id)
+            self._put_frames(s, episode_id, t, frames)
+
+    def finish_episode(
+        self, episode_id: int, success: bool | None, failure: str | None, status: str = "finished"
+    ) -> None:
+        _check(status, ("finished", "failed"), "final status")
+        with self._tx() as s:
+            ep = self._episode(s, episode_id)
+            now = utcnow()
+            ep.status, ep.success, ep.failure, ep.finished_at = status, success, failure, now
+            ep.seconds = (now - ep.started_at).total_seconds() if ep.started_at else None
+
+    def add_prediction(
+        self,
+        instruction: str,
+        skill_code: int | None,
+        action: dict,
+        trace: dict,
+        latency_ms: float,
+        run_id: int | None = None,
+        task: str | None = None,
+    ) -> int:
+        with self._tx() as s:
+            p = Prediction(
+                instruction=instruction, skill_code=skill_code, action=action, trace=trace,
+                latency_ms=latency_ms, run_id=run_id,
+            )
+            s.add(p)
+            s.flush()
+            if skill_code is not None:
+                self._count(s, skill_code, instruction, task)
+            return p.id
+
+    def mark_interrupted(self) -> int:
+        """Fail the episodes a previous process left queued or running; returns how many."""
+        with self._tx() as s:
+            eps = s.scalars(select(Episode).where(Episode.status.in_(("queued", "running")))).all()
+            for ep in eps:
+                ep.status, ep.failure = "failed", "server_restart"
+            return len(eps)
+
+    @staticmethod
+    def _put_frames(s: Session, episode_id: int, t: int, frames: dict[str, bytes]) -> None:
+        for camera, png in frames.items():
+            if not isinstance(png, (bytes, bytearray, memoryview)):
+                raise TypeError(f"frame {camera!r} at t={t} must be PNG bytes, got {type(png).__name__}")
+            s.add(Frame(episode_id=episode_id, t=t, camera=camera, png=bytes(png)))
+        s.flush()  # constraint errors surface here, inside the transaction
+
+    def _count(self, s: Session, code: int, instruction: str, task: str | None) -> None:
+        self._bump(s, SkillWord, "word", code, Counter(instruction_words(instruction)))
+        if task:
+            self._bump(s, SkillTask, "task", code, Counter({task: 1}))
+
+    def _bump(self, s: Session, model, key: str, code: int, counts: Counter) -> None:
+        """Add `counts` to (code, key) rows; an upsert, so concurrent writers never collide."""
+        if not counts:
+            return
+        s.flush()
+        rows = [{"code": code, key: k, "count": n} for k, n in counts.items()]
+        if self.kind in _UPSERT:
+            ins = _UPSERT[self.kind](model.__table__)
+            s.execute(ins.on_conflict_do_update(
+                index_elements=["code", key], set_={"count": model.__table__.c.count + ins.excluded["count"]},
+            ), rows)
+            return
+        for row in rows:  # other databases: read-modify-write inside this transaction
+            existing = s.get(model, {"code": code, key: row[key]})
+            if existing is None:
+                s.add(model(**row))
+            else:
+                existing.count += row["count"]
+
+    # --- reads --------------------------------------------------------------------------------
+
+    def get_episode(self, episode_id: int, with_steps: bool = True) -> dict | None:
+        with self._reader() as s:
+            ep = s.get(Episode, episode_id)
+            if ep is None:
+                return None
+            n = s.scalar(select(func.count()).select_from(Step).where(Step.episode_id == episode_id))
+            out = _summary(ep, n)
+            if with_steps:
+                out["steps_detail"] = self._steps(s, episode_id, -1)
+                out["frame_ts"] = list(s.scalars(
+                    select(Frame.t).where(Frame.episode_id == episode_id).distinct().order_by(Frame.t)
+                ))
+            return out
+
+    def list_episodes(
+        self,
+        task: str | None = None,
+        source: str | None = None,
+        status: str | None = None,
+        success: bool | None = None,
+        limit: int = 50,
+        offset: int = 0,
+    ) -> tuple[int, list[dict]]:
+        """(total matching, one page of summaries newest first)."""
+        filters = [
+            column == value
+            for column, value in ((Episode.task, task), (Episode.source, source), (Episode.status, status),
+                                  (Episode.success, success))
+            if value is not None
+        ]
+        steps = select(func.count(Step.id)).where(Step.episode_id == Episode.id).scalar_subquery()
+        with self._reader() as s:
+            total = s.scalar(select(func.count()).select_from(Episode).where(*filters))
+            rows = s.execute(
+                select(Episode, steps).where(*filters).order_by(Episode.id.desc()).limit(limit).offset(offset)
+            ).all()
+            return total, [_summary(ep, n) for ep, n in rows]
+
+    def get_steps_after(self, episode_id: int, t: int) -> list[dict]:
+        """Steps with step.t > t, in order (for streaming)."""
+        with self._reader() as s:
+            return self._steps(s, episode_id, t)
+
+    @staticmethod
+    def _steps(s: Session, episode_id: int, after: int) -> list[dict]:
+        rows = s.execute(
+            select(*_STEP_COLUMNS).where(Step.episode_id == episode_id, Step.t > after).order_by(Step.t)
+        )
+        return [row._asdict() for row in rows]
+
+    def get_frame(self, episode_id: int, t: int, camera: str) -> bytes | None:
+        with self._reader() as s:
+            return s.scalar(
+                select(Frame.png).where(Frame.episode_id == episode_id, Frame.t == t, Frame.camera == camera)
+            )
+
+    def get_scene(self, episode_id: int, t: int) -> bytes | None:
+        with self._reader() as s:
+            return s.scalar(select(Step.scene).where(Step.episode_id == episode_id, Step.t == t))
+
+    def get_scenes(self, episode_id: int) -> list[tuple[int, bytes | None]]:
+        with self._reader() as s:
+            rows = s.execute(select(Step.t, Step.scene).where(Step.episode_id == episode_id).order_by(Step.t))
+            return [(t, scene) for t, scene in rows]
+
+    def count_predictions(self) -> int:
+        with self._reader() as s:
+            return s.scalar(select(func.count()).select_from(Prediction))
+
+    def count_episodes(self, source: str | None = None) -> int:
+        query = select(func.count()).select_from(Episode)
+        if source is not None:
+            query = query.where(Episode.source == source)
+        with self._reader() as s:
+            return s.scalar(query)
+
+    def skill_words(self, code: int | None = None) -> dict[int, dict[str, int]]:
+        """{code: {word: count}}, words most counted first; only codes with counts."""
+        return self._counts(SkillWord, SkillWord.word, code)
+
+    def skill_tasks(self) -> dict[int, dict[str, int]]:
+        return self._counts(SkillTask, SkillTask.task, None)
+
+    def _counts(self, model, key, code: int | None) -> dict[int, dict[str, int]]:
+        query = select(model.code, key, model.count).order_by(model.code, model.count.desc(), key)
+        if code is not None:
+            query = query.where(model.code == code)
+        out: dict[int, dict[str, int]] = {}
+        with self._reader() as s:
+            for c, k, n in s.execute(query):
+                out.setdefault(c, {})[k] = n
+        return out
+
+    def skill_examples(self, code: int, limit: int = 5) -> list[str]:
+        """Distinct instructions of episodes (via their steps) and predictions using `code`, newest first."""
+        used = select(Step.episode_id).where(Step.skill_code == code)
+        queries = [
+            select(Episode.instruction, func.max(Episode.created_at).label("at"))
+            .where(Episode.id.in_(used)).group_by(Episode.instruction),
+            select(Prediction.instruction, func.max(Prediction.created_at).label("at"))
+            .where(Prediction.skill_code == code).group_by(Prediction.instruction),
+        ]
+        latest: dict[str, datetime] = {}
+        with self._reader() as s:
+            for query in queries:  # the newest `limit` of each side hold the newest `limit` overall
+                for instruction, at in s.execute(query.order_by(desc("at")).limit(limit)):
+                    latest[instruction] = max(at, latest.get(instruction, at))
+        return sorted(latest, key=latest.__getitem__, reverse=True)[:limit]

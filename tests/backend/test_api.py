@@ -1,0 +1,229 @@
+"""The HTTP API through the real app (FastAPI TestClient) against a real SQLite file, with a
+small randomly initialised agent (the `tiny` config: 64 x 64 images)."""
+
+from __future__ import annotations
+
+import base64
+import json
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from backend.app import create_app
+from backend.codec import encode_depth, encode_observation, encode_rgb
+from backend.service import Settings
+from db import Store
+from sim.env import TaskEnv
+
+
+@pytest.fixture(scope="module")
+def db_url(tmp_path_factory):
+    return f"sqlite:///{tmp_path_factory.mktemp('api') / 'experact.db'}"
+
+
+@pytest.fixture(scope="module")
+def client(db_url):
+    app = create_app(Settings(db_url=db_url, untrained_config="tiny", viewer=False, workers=2))
+    with TestClient(app) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def observation():
+    with TaskEnv("open_drawer", image_size=64) as env:
+        return env.reset(seed=5)
+
+
+@pytest.fixture(scope="module")
+def observation_json(observation):
+    return encode_observation(observation)
+
+
+def wait_finished(client, episode_id, timeout=180.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        episode = client.get(f"/episodes/{episode_id}").json()
+        if episode["status"] in ("finished", "failed"):
+            return episode
+        time.sleep(0.2)
+    raise AssertionError(f"episode {episode_id} did not finish in {timeout} s")
+
+
+def predictions(db_url) -> int:
+    store = Store(db_url)
+    try:
+        return store.count_predictions()
+    finally:
+        store.close()
+
+
+def test_health_says_untrained_and_names_the_model(client):
+    health = client.get("/health").json()
+    assert health["status"] == "ok"
+    model = health["model"]
+    assert model["trained"] is False and model["source"].startswith("untrained")
+    assert model["config"].startswith("tiny") and model["codebook_size"] == 8 and model["image_size"] == 64
+    assert model["text_encoder"]["fingerprint"]
+    assert health["database"]["kind"] == "sqlite" and health["auth_required"] is False
+    assert client.get("/docs").status_code == 200
+
+
+def test_tasks_lists_the_eight(client):
+    tasks = client.get("/tasks").json()
+    assert len(tasks) == 8 and tasks[0]["name"] == "open_drawer"
+    assert tasks[0]["instructions"][2] == "open the top drawer"
+
+
+def test_predict_answers_and_logs(client, db_url, observation_json):
+    before = predictions(db_url)
+    reply = client.post("/predict", json={"instruction": "open the top drawer", "observation": observation_json})
+    assert reply.status_code == 200, reply.text
+    body = reply.json()
+    assert len(body["action"]["position"]) == 3 and len(body["action"]["quaternion"]) == 4
+    assert 0 <= body["skill_code"] < 8 and body["trace"]["code"] == body["skill_code"]
+    assert body["timing_ms"]["total"] >= body["timing_ms"]["act"] > 0
+    assert predictions(db_url) == before + 1
+
+
+def test_predict_accepts_png16_depth_and_forced_codes(client, observation):
+    obs = encode_observation(observation, depth_encoding="png16_mm")
+    body = client.post("/predict", json={"instruction": "open the top drawer", "observation": obs,
+                                         "force_code": 3}).json()
+    assert body["skill_code"] == 3 and body["trace"]["forced"] is True
+
+
+def _with(observation_json, mutate):
+    obs = json.loads(json.dumps(observation_json))
+    mutate(obs)
+    return obs
+
+
+def test_predict_bad_input_is_refused_clearly_and_logs_nothing(client, db_url, observation_json):
+    before = predictions(db_url)
+    nan = base64.b64encode(np.full(64 * 64, np.nan, dtype="<f4").tobytes()).decode()
+    big = np.zeros((32, 32, 3), np.uint8)
+    small_depth = encode_depth(np.ones((32, 32), np.float32))
+
+    cases = {
+        "malformed json": dict(content=b'{"instruction": "open', headers={"content-type": "application/json"}),
+        "empty instruction": dict(json={"instruction": "  ", "observation": observation_json}),
+        "10,000 characters": dict(json={"instruction": "open " * 2000, "observation": observation_json}),
+        "code out of range": dict(json={"instruction": "open the drawer", "observation": observation_json,
+                                        "force_code": 8}),
+        "nan depth": dict(json={"instruction": "open the drawer", "observation": _with(
+            observation_json, lambda o: o["cameras"]["front"]["depth"].update(data=nan))}),
+        "wrong image size": dict(json={"instruction": "open the drawer", "observation": _with(
+            observation_json, lambda o: o["cameras"]["wrist"].update(rgb_png=encode_rgb(big), depth=small_depth))}),
+        "depth unlike rgb": dict(json={"instruction": "open the drawer", "observation": _with(
+            observation_json, lambda o: o["cameras"]["wrist"].update(depth=small_depth))}),
+        "not a png": dict(json={"instruction": "open the drawer", "observation": _with(
+            observation_json, lambda o: o["cameras"]["wrist"].update(rgb_png=base64.b64encode(b"GIF89a").decode()))}),
+        "missing camera": dict(json={"instruction": "open the drawer", "observation": _with(
+            observation_json, lambda o: o["cameras"].pop("wrist"))}),
+    }
+    expected = {"nan depth": "non-finite", "wrong image size": "64 x 64", "not a png": "PNG",
+                "code out of range": "out of range", "empty instruction": "empty", "10,000 characters": "at most",
+                "missing camera": "cameras", "depth unlike rgb": "depth map"}
+    for name, request in cases.items():
+        reply = client.post("/predict", **request)
+        assert 400 <= reply.status_code < 500, (name, reply.status_code, reply.text)
+        if name in expected:
+            assert expected[name] in reply.text, (name, reply.text)
+    oversized = client.post("/predict", content=b"x" * (17 * 1024 * 1024), headers={"content-type": "application/json"})
+    assert oversized.status_code == 413 and "larger than" in oversized.json()["detail"]
+    assert predictions(db_url) == before
+    assert client.get("/health").status_code == 200
+
+
+def test_live_episode_runs_streams_and_fills_the_skill_log(client):
+    reply = client.post("/episodes", json={"instruction": "open the top drawer", "task": "auto", "seed": 7,
+                                           "max_steps": 4})
+    assert reply.status_code == 202, reply.text
+    queued = reply.json()
+    assert (queued["task"], queued["variation"], queued["seed"]) == ("open_drawer", 2, 7)
+    with client.stream("GET", f"/episodes/{queued['id']}/events") as stream:
+        events = [line.split(": ", 1)[1] for line in stream.iter_lines() if line.startswith("event: ")]
+    assert events[-1] == "done" and "step" in events
+    episode = wait_finished(client, queued["id"])
+    assert episode["status"] == "finished" and episode["success"] in (True, False)
+    assert episode["success"] or episode["failure"]
+    assert 1 <= len(episode["steps"]) <= 4 and len(episode["steps"]) == events.count("step")
+    first = episode["steps"][0]
+    assert 0 <= first["skill_code"] < 8
+    frame = client.get(first["frame_url"])
+    assert frame.status_code == 200 and frame.content[:8] == b"\x89PNG\r\n\x1a\n"
+    assert client.get(episode["final_frame_url"]).status_code == 200
+    assert client.get(f"/episodes/{queued['id']}/frames/0/wrist.png").status_code == 200
+
+    listed = client.get("/episodes", params={"task": "open_drawer", "source": "live"}).json()
+    assert listed["total"] >= 1 and listed["items"][0]["id"] == queued["id"]
+    assert client.get("/episodes", params={"task": "turn_tap"}).json()["total"] == 0
+
+    skills = client.get("/skills").json()
+    used = {row["code"] for row in skills["codes"]}
+    assert first["skill_code"] in used
+    row = next(r for r in skills["codes"] if r["code"] == first["skill_code"])
+    assert {"open", "top", "drawer"} <= {word for word, _ in row["top_words"]}
+    assert row["tasks"]["open_drawer"] >= 1 and "open the top drawer" in row["examples"]
+    cloud = client.get(f"/skills/{first['skill_code']}/wordcloud.png")
+    assert cloud.status_code == 200 and cloud.headers["content-type"] == "image/png"
+    assert "<svg" in client.get(f"/skills/{first['skill_code']}/wordcloud.svg").text
+    matrix = client.get("/skills/matrix").json()
+    assert "drawer" in matrix["words"] and matrix["tasks"] == ["open_drawer"]
+    assert len(matrix["word_counts"][0]) == len(matrix["codes"])
+    for kind in ("words", "tasks"):
+        assert client.get(f"/skills/matrix/{kind}.png").headers["content-type"] == "image/png"
+    unused = next(code for code in range(8) if code not in used) if len(used) < 8 else None
+    if unused is not None:
+        assert client.get(f"/skills/{unused}/wordcloud.png").status_code == 404
+    assert "out of range" in client.get("/skills/8/wordcloud.png").json()["detail"]
+
+
+def test_forced_code_reaches_every_step(client):
+    reply = client.post("/episodes", json={"instruction": "turn the left tap", "task": "turn_tap", "seed": 3,
+                                           "max_steps": 2, "force_code": 5})
+    episode = wait_finished(client, reply.json()["id"])
+    assert episode["forced_code"] == 5
+    assert all(step["skill_code"] == 5 and step["forced"] for step in episode["steps"])
+
+
+def test_episode_bad_input(client):
+    def post(**body):
+        return client.post("/episodes", json={"instruction": "open the top drawer", **body})
+
+    assert "unknown task" in post(task="fly_away").json()["detail"]
+    assert "out of range" in post(force_code=99).json()["detail"]
+    assert post(variation=7, task="open_drawer").status_code == 422
+    assert post(max_steps=0).status_code == 422
+    assert "share a word" in client.post("/episodes", json={"instruction": "zzz qqq"}).json()["detail"]
+    assert client.post("/episodes", json={"instruction": ""}).status_code == 422
+    assert client.get("/episodes/999999").status_code == 404
+    assert client.get("/episodes/999999/events").status_code == 404
+    assert client.get("/episodes/1/frames/0/..%2F..%2Fetc.png").status_code == 404
+    assert client.get("/episodes", params={"status": "bogus"}).status_code == 422
+
+
+def test_non_loopback_bind_needs_a_token_and_mutations_carry_it(tmp_path, observation_json):
+    with pytest.raises(ValueError, match="EXPERACT_API_TOKEN"):
+        create_app(Settings(host="0.0.0.0", db_url=f"sqlite:///{tmp_path / 'a.db'}", untrained_config="tiny"))
+    app = create_app(Settings(host="0.0.0.0", api_token="s3cret", db_url=f"sqlite:///{tmp_path / 'b.db'}",
+                              untrained_config="tiny", viewer=False, workers=1))
+    body = {"instruction": "open the top drawer", "observation": observation_json}
+    with TestClient(app) as client:
+        assert client.get("/health").json()["auth_required"] is True
+        assert client.post("/predict", json=body).status_code == 401
+        assert client.post("/predict", json=body, headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert client.post("/predict", json=body, headers={"Authorization": "Bearer s3cret"}).status_code == 200
+        assert client.post("/episodes", json={"instruction": "open the top drawer"}).status_code == 401
+
+
+def test_a_restart_marks_unfinished_episodes_failed(tmp_path):
+    url = f"sqlite:///{tmp_path / 'restart.db'}"
+    store = Store(url)
+    episode_id = store.create_episode("open_drawer", "open the top drawer", "live", variation=2, seed=1)
+    store.close()
+    with TestClient(create_app(Settings(db_url=url, untrained_config="tiny", viewer=False, workers=1))) as client:
+        episode = client.get(f"/episodes/{episode_id}").json()
+    assert episode["status"] == "failed" and episode["failure"] == "server_restart"

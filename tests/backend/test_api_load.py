@@ -1,0 +1,52 @@
+"""Load through real HTTP: concurrent /predict calls and a queue of live episodes."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import httpx
+
+from backend.codec import encode_observation
+from backend.live_server import running_server
+from backend.service import Settings
+from db import Store
+from sim.env import TaskEnv
+
+
+def test_50_concurrent_predicts_and_20_queued_episodes(tmp_path):
+    url = f"sqlite:///{tmp_path / 'load.db'}"
+    with TaskEnv("push_buttons", image_size=64) as env:
+        observation = encode_observation(env.reset(seed=11))
+    settings = Settings(db_url=url, untrained_config="tiny", viewer=False, workers=2, port=0)
+    with running_server(settings) as base:
+
+        async def predict_all() -> list[httpx.Response]:
+            async with httpx.AsyncClient(base_url=base, timeout=300) as client:
+                body = {"instruction": "push the red button", "observation": observation}
+                return await asyncio.gather(*[client.post("/predict", json=body) for _ in range(50)])
+
+        replies = asyncio.run(predict_all())
+        assert [r.status_code for r in replies] == [200] * 50
+        assert len({r.json()["id"] for r in replies}) == 50
+
+        with httpx.Client(base_url=base, timeout=60) as client:
+            ids = []
+            for i in range(20):
+                reply = client.post("/episodes", json={"instruction": "push the red button", "seed": i,
+                                                       "max_steps": 2})
+                assert reply.status_code == 202, reply.text
+                ids.append(reply.json()["id"])
+            deadline = time.monotonic() + 600
+            while time.monotonic() < deadline:
+                listed = client.get("/episodes", params={"source": "live", "limit": 50}).json()
+                if all(item["status"] in ("finished", "failed") for item in listed["items"]) and listed["total"] == 20:
+                    break
+                time.sleep(0.5)
+            statuses = {item["id"]: item for item in listed["items"]}
+    assert set(statuses) == set(ids)
+    assert all(item["status"] == "finished" for item in statuses.values()), statuses
+    assert all(item["success"] or item["failure"] for item in statuses.values())
+    store = Store(url)
+    assert store.count_predictions() == 50 and store.count_episodes(source="live") == 20
+    store.close()

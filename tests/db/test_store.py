@@ -1,0 +1,281 @@
+"""The store on SQLite files: atomic writes, counts, filters, migration, errors, threads."""
+
+import sqlite3
+import threading
+from datetime import datetime
+
+import pytest
+from sqlalchemy import inspect, text
+from wordcloud import STOPWORDS
+
+from db import DatabaseError, Store, instruction_words, make_engine, url_kind
+from db import session as db_session
+from db.models import Run
+from db.session import init_db
+
+PNG = b"\x89PNG\r\n\x1a\nfake"
+ACTION = {"position": [0.1, 0.2, 0.3], "quaternion": [0, 0, 0, 1], "gripper_open": True}
+
+
+@pytest.fixture
+def url(tmp_path):
+    return f"sqlite:///{tmp_path / 'experact.db'}"
+
+
+@pytest.fixture
+def store(url):
+    s = Store(url)
+    yield s
+    s.close()
+
+
+def _step(store, ep, t, code, **kw):
+    store.add_step(ep, t, code, False, ACTION, {"translation": 0.9}, {"code": code}, **kw)
+
+
+def _rows(url, table):
+    with sqlite3.connect(url.removeprefix("sqlite:///")) as conn:
+        return conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+
+
+def test_sqlite_pragmas(store):
+    with store.engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 5000
+    assert store.kind == "sqlite" and url_kind("postgresql+psycopg://u:p@h/db") == "postgresql"
+
+
+def test_foreign_keys_enforced_and_cascade(store, url):
+    with pytest.raises(ValueError):
+        store.create_episode("push_button", "push it", "live", run_id=999)
+    ep = store.create_episode("push_button", "push it", "live")
+    _step(store, ep, 0, 1, frames={"front": PNG})
+    with store.engine.begin() as conn:
+        conn.execute(text("DELETE FROM episodes WHERE id = :id"), {"id": ep})
+    assert _rows(url, "steps") == 0 and _rows(url, "frames") == 0
+
+
+def test_instruction_words():
+    assert {"the", "on", "a"} <= STOPWORDS and "put" not in STOPWORDS
+    words = instruction_words("Put the RED block, on the 2 green ones!")
+    assert words == ["put", "red", "block", "2", "green", "ones"]
+    assert instruction_words("Don't stack the red, red cube") == ["stack", "red", "red", "cube"]
+    assert instruction_words("") == []
+
+
+def test_step_with_code_counts_words_and_task(store):
+    ep = store.create_episode("stack_blocks", "Stack the red block on the red one", "live")
+    store.start_episode(ep)
+    _step(store, ep, 0, 4, frames={"front": PNG, "wrist": PNG}, phase="reach", scene=b"scene0")
+    _step(store, ep, 1, None)  # no code: no counts
+    assert store.skill_words() == {4: {"red": 2, "block": 1, "one": 1, "stack": 1}}
+    assert store.skill_words(4) == store.skill_words() and store.skill_words(5) == {}
+    assert store.skill_tasks() == {4: {"stack_blocks": 1}}
+    assert store.skill_examples(4) == ["Stack the red block on the red one"]
+    assert store.get_frame(ep, 0, "wrist") == PNG and store.get_frame(ep, 1, "wrist") is None
+    assert store.get_scene(ep, 0) == b"scene0" and store.get_scenes(ep) == [(0, b"scene0"), (1, None)]
+
+    detail = store.get_episode(ep)
+    assert detail["steps"] == 2 and detail["frame_ts"] == [0]
+    assert detail["steps_detail"][0] == {
+        "t": 0, "skill_code": 4, "forced": False, "action": ACTION, "confidences": {"translation": 0.9},
+        "trace": {"code": 4}, "phase": "reach",
+    }
+    assert [s["t"] for s in store.get_steps_after(ep, 0)] == [1]
+    assert "steps_detail" not in store.get_episode(ep, with_steps=False)
+    assert store.get_episode(12345) is None
+
+
+def test_failed_add_step_leaves_nothing(store, url):
+    ep = store.create_episode("push_button", "push the maroon button", "live")
+    _step(store, ep, 0, 1)
+    with pytest.raises(ValueError):  # duplicate t
+        _step(store, ep, 0, 2)
+    store.add_frames(ep, 1, {"front": PNG})
+    with pytest.raises(ValueError):  # the step and counts are written, then its frame collides
+        _step(store, ep, 1, 3, frames={"front": PNG})
+    with pytest.raises(TypeError):  # a frame that is not bytes
+        _step(store, ep, 2, 3, frames={"front": PNG, "wrist": "not a png"})
+    with pytest.raises(KeyError):
+        _step(store, 999, 0, 3)
+    assert _rows(url, "steps") == 1 and _rows(url, "frames") == 1
+    assert store.skill_words() == {1: {"push": 1, "maroon": 1, "button": 1}}
+    assert store.skill_tasks() == {1: {"push_button": 1}}
+
+
+def test_list_filters_and_pagination(store):
+    ids = []
+    for i in range(7):
+        task = "open_drawer" if i % 2 else "push_button"
+        ids.append(store.create_episode(task, f"do {i}", "eval" if i < 5 else "live", variation=i, seed=i))
+        store.start_episode(ids[-1])
+        store.finish_episode(ids[-1], success=i % 3 == 0, failure=None if i % 3 == 0 else "timeout")
+    total, items = store.list_episodes()
+    assert total == 7 and [e["id"] for e in items] == ids[::-1]
+    assert store.list_episodes(task="open_drawer")[0] == 3
+    assert store.list_episodes(source="live")[0] == 2 and store.count_episodes("live") == 2
+    assert {e["id"] for e in store.list_episodes(success=True)[1]} == {ids[0], ids[3], ids[6]}
+    assert store.list_episodes(success=False, task="push_button")[0] == 2  # i = 2, 4
+    total, page = store.list_episodes(limit=3, offset=3)
+    assert total == 7 and [e["id"] for e in page] == ids[3:0:-1]
+    assert store.list_episodes(status="queued") == (0, [])
+    assert set(items[0]) >= {"id", "task", "variation", "seed", "instruction", "source", "status", "success",
+                             "failure", "forced_code", "steps", "created_at", "started_at", "finished_at",
+                             "seconds", "max_steps", "run_id"}
+
+
+def test_validation(store):
+    with pytest.raises(ValueError):
+        store.create_episode("t", "i", "web")
+    with pytest.raises(ValueError):
+        store.create_episode("t", "i", "live", status="done")
+    with pytest.raises(ValueError):
+        store.finish_episode(store.create_episode("t", "i", "live"), True, None, status="queued")
+
+
+def test_finish_computes_seconds_and_iso_utc(store):
+    ep = store.create_episode("push_button", "push", "live", max_steps=25, forced_code=3)
+    queued = store.get_episode(ep)
+    assert queued["status"] == "queued" and queued["started_at"] is None and queued["seconds"] is None
+    store.start_episode(ep)
+    store.finish_episode(ep, success=False, failure="timeout")
+    e = store.get_episode(ep)
+    assert e["status"] == "finished" and e["success"] is False and e["failure"] == "timeout"
+    assert e["created_at"].endswith("+00:00") and e["max_steps"] == 25 and e["forced_code"] == 3
+    elapsed = datetime.fromisoformat(e["finished_at"]) - datetime.fromisoformat(e["started_at"])
+    assert e["seconds"] == pytest.approx(elapsed.total_seconds()) and e["seconds"] >= 0
+    crashed = store.create_episode("push_button", "push", "live")
+    store.finish_episode(crashed, None, "crash: boom", status="failed")
+    assert store.get_episode(crashed)["status"] == "failed" and store.get_episode(crashed)["seconds"] is None
+
+
+def test_mark_interrupted(url):
+    store = Store(url)
+    queued = store.create_episode("a", "x", "live")
+    running = store.create_episode("a", "x", "live")
+    store.start_episode(running)
+    done = store.create_episode("a", "x", "live")
+    store.finish_episode(done, True, None)
+    store.close()
+
+    store = Store(url)  # the next process
+    assert store.mark_interrupted() == 2
+    for ep in (queued, running):
+        e = store.get_episode(ep)
+        assert e["status"] == "failed" and e["failure"] == "server_restart"
+    assert store.get_episode(done)["status"] == "finished"
+    assert store.mark_interrupted() == 0
+    store.close()
+
+
+def test_runs_and_predictions(store):
+    run = store.ensure_run("cpu-multi_lang", "runs/a.pt", {"fingerprint": "abc"})
+    assert store.ensure_run("cpu-multi_lang", "runs/b.pt", {"fingerprint": "def"}) == run
+    assert store.ensure_run("other", "runs/c.pt", {}) != run
+    store.add_prediction("open the top drawer", 2, ACTION, {"code": 2}, 41.0, run_id=run, task="open_drawer")
+    store.add_prediction("close the drawer", 2, ACTION, {"code": 2}, 40.0)
+    store.add_prediction("anything", None, ACTION, {}, 40.0)
+    assert store.count_predictions() == 3
+    assert store.skill_words(2) == {2: {"drawer": 2, "close": 1, "open": 1, "top": 1}}
+    assert store.skill_tasks() == {2: {"open_drawer": 1}}
+    assert store.skill_examples(2) == ["close the drawer", "open the top drawer"]
+    assert store.skill_examples(2, limit=1) == ["close the drawer"]
+
+
+def _version(url):
+    with sqlite3.connect(url.removeprefix("sqlite:///")) as conn:
+        return conn.execute("SELECT version FROM schema_version").fetchone()[0]
+
+
+def _columns(url, table):
+    engine = make_engine(url)
+    try:
+        return {c["name"] for c in inspect(engine).get_columns(table)}
+    finally:
+        engine.dispose()
+
+
+def test_reopen_keeps_data(url):
+    store = Store(url)
+    ep = store.create_episode("push_button", "push", "live")
+    _step(store, ep, 0, 1)
+    store.close()
+    store = Store(url)
+    assert store.get_episode(ep)["steps"] == 1 and store.skill_words() == {1: {"push": 1}}
+    assert _version(url) == len(db_session.MIGRATIONS) == 1
+    store.close()
+
+
+def test_migrates_version_0_database(url):
+    engine = make_engine(url)  # a database from before versioning: only some tables, no version
+    Run.__table__.create(engine)
+    with engine.begin() as conn:
+        conn.execute(Run.__table__.insert().values(name="old", checkpoint="c.pt", identity={}))
+    engine.dispose()
+    store = Store(url)
+    assert _version(url) == 1
+    assert store.ensure_run("old", "c.pt", {}) == 1
+    assert store.create_episode("push_button", "push", "live") == 1
+    store.close()
+
+
+def test_migrations_apply_in_order_each_atomic(url, monkeypatch):
+    Store(url).close()  # a version-1 database
+    calls = []
+
+    def add_note(conn):
+        calls.append(2)
+        conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN note TEXT")
+
+    def broken(conn):
+        calls.append(3)
+        conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN other TEXT")
+        raise RuntimeError("migration bug")
+
+    monkeypatch.setattr(db_session, "MIGRATIONS", [*db_session.MIGRATIONS, add_note, broken])
+    engine = make_engine(url)
+    with pytest.raises(RuntimeError):
+        init_db(engine)
+    engine.dispose()
+    assert calls == [2, 3] and _version(url) == 2
+    assert "note" in _columns(url, "runs") and "other" not in _columns(url, "runs")  # step 3 rolled back
+
+    monkeypatch.setattr(db_session, "MIGRATIONS", db_session.MIGRATIONS[:1])
+    with pytest.raises(DatabaseError, match="newer"):
+        Store(url)
+
+
+def test_non_database_file_raises(tmp_path):
+    path = tmp_path / "notes.txt"
+    path.write_bytes(b"this is not a database\n" * 200)
+    with pytest.raises(DatabaseError, match="notes.txt.*not a database"):
+        Store(f"sqlite:///{path}")
+    with pytest.raises(DatabaseError, match="unable to open"):
+        Store(f"sqlite:///{tmp_path / 'missing' / 'x.db'}")
+    with pytest.raises(DatabaseError, match="malformed database URL"):
+        Store("not a url")
+    with pytest.raises(DatabaseError) as info:
+        Store("nosuchdb://user:hunter2@localhost/x")
+    assert "hunter2" not in str(info.value) and "***" in str(info.value)
+
+
+def test_concurrent_predictions_all_land(store):
+    errors = []
+
+    def work(i):
+        try:
+            for _ in range(20):
+                code = i % 3
+                store.add_prediction(f"push button {i}", code, ACTION, {"code": code}, 1.0, task="push_button")
+        except Exception as e:  # noqa: BLE001 - surfaced below: a thread's exception would otherwise be lost
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(8)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert errors == [] and store.count_predictions() == 160
+    assert sum(words["push"] for words in store.skill_words().values()) == 160
+    assert sum(tasks["push_button"] for tasks in store.skill_tasks().values()) == 160
