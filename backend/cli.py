@@ -153,6 +153,9 @@ def evaluate(
     multi_lang: bool = typer.Option(False, "--multi-lang", help="A random phrasing per episode (else the first)."),
     out: Path = typer.Option(Path("runs/eval"), help="Folder for results.md/.csv/.json, success.png, episodes.jsonl."),
     json_path: Path = typer.Option(None, "--json", help="Also write the machine-readable result to this file."),
+    db: str = typer.Option(None, envvar="EXPERACT_DB_URL",
+                           help="Also log every episode and step to this database (SQLAlchemy URL), so the "
+                                "dashboard's word clouds include the rollouts."),
 ) -> None:
     """Closed-loop evaluation: success per task with 95% intervals and failures by reason."""
     from backend import evaluation as ev
@@ -172,6 +175,14 @@ def evaluate(
             _fail(str(exc))
         image_size = identity["image_size"]
     spec = ev.AgentSpec("checkpoint", path=str(checkpoint)) if checkpoint else ev.AgentSpec(agent)
+    store = None
+    if db is not None:
+        from db import DatabaseError, Store
+
+        try:
+            store = Store(db)  # opened first: a bad URL fails before an hour of evaluation
+        except DatabaseError as exc:
+            _fail(str(exc))
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     results = ev.evaluate(spec, names, episodes=episodes, max_steps=max_steps, workers=workers,
@@ -183,6 +194,10 @@ def evaluate(
     _write_atomic(out / "results.csv", ev.to_csv(summary))
     _write_atomic(out / "results.json", json.dumps(summary, indent=2))
     ev.bar_chart(summary, out / "success.png")
+    if store is not None:
+        logged = ev.log_to_store(store, results, spec, identity, max_steps)
+        store.close()
+        print(f"logged {logged} episodes to {db}")
     if json_path is not None:
         _write_atomic(json_path, json.dumps(summary, indent=2))
     print(markdown)
@@ -252,6 +267,43 @@ def bench_model(
     if report["voxelize_paper_vs_target"] is not None:
         print(f"voxelize at 100^3 is {report['voxelize_paper_vs_target']:.2f} x the {report['voxelize_target_ms']:.0f} "
               "ms target")
+
+
+@bench_app.command("api")
+def bench_api(
+    checkpoint: Path = typer.Option(None, help="Agent checkpoint (default: the shipped one, else untrained cpu)."),
+    untrained: str = typer.Option(None, help="Measure a randomly initialised agent of this config instead."),
+    predicts: int = typer.Option(50, min=1, help="/predict calls per measurement."),
+    concurrency: int = typer.Option(10, min=1, help="Calls in flight for the concurrent measurement."),
+    episodes: int = typer.Option(10, min=1, help="Live episodes to queue."),
+    max_steps: int = typer.Option(5, min=1, max=50, help="Step limit of each live episode."),
+    workers: int = typer.Option(2, min=1, help="Simulator worker threads."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """/predict latency p50/p95 (sequential and concurrent) and live episodes per minute,
+    over real HTTP, against a throw-away database."""
+    import tempfile
+
+    from backend import bench
+    from backend.service import Settings
+
+    if checkpoint is not None and not checkpoint.is_file():
+        _fail(f"checkpoint {checkpoint} does not exist")
+    with tempfile.TemporaryDirectory() as folder:
+        settings = Settings(db_url=f"sqlite:///{folder}/bench.db", checkpoint=str(checkpoint) if checkpoint else None,
+                            untrained_config=untrained, viewer=False, workers=workers, port=0)
+        report = bench.run(settings, predicts=predicts, concurrency=concurrency, episodes=episodes,
+                           max_steps=max_steps)
+    if as_json:
+        print(json.dumps(report, indent=2))
+        return
+    p, c, e = report["predict_ms"], report["predict_concurrent_ms"], report["episodes"]
+    print(f"{report['model']} ({'trained' if report['trained'] else 'untrained'}, {report['image_size']} px)")
+    print(f"  /predict sequential: p50 {p['p50']:.0f} ms, p95 {p['p95']:.0f} ms ({p['n']} calls)")
+    print(f"  /predict {c['concurrency']} in flight: p50 {c['p50']:.0f} ms, p95 {c['p95']:.0f} ms, "
+          f"{c['per_second']:.1f} calls/s")
+    print(f"  live episodes: {e['count']} x <= {e['max_steps']} steps ({e['steps']} steps) in {e['seconds']:.1f} s "
+          f"with {e['workers']} workers = {e['per_minute']:.1f} episodes/min")
 
 
 @app.command()

@@ -244,6 +244,19 @@ def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: i
     return [results[i] for i in range(len(plan))]
 
 
+def log_to_store(store, results: list[EpisodeResult], spec: AgentSpec, identity: dict, max_steps: int) -> int:
+    """Every episode and its steps into the database (source `eval`), one transaction each."""
+    name = f"eval:{spec.label()}:{identity.get('text_encoder', {}).get('fingerprint', '-')}"
+    run_id = store.ensure_run(name, spec.label(), identity)
+    for result in results:
+        steps = [{"t": t, "skill_code": code, "action": action}
+                 for t, (code, action) in enumerate(zip(result.codes, result.actions))]
+        store.record_episode(result.task, result.instruction or "", "eval", steps, result.success, result.failure,
+                             result.seconds, variation=result.variation, seed=result.seed, run_id=run_id,
+                             max_steps=max_steps)
+    return len(results)
+
+
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """95% confidence interval of a success rate (Wilson score; sound for small samples)."""
     if n == 0:

@@ -2,7 +2,7 @@
 
 from collections import Counter
 from contextlib import contextmanager
-from datetime import datetime
+from datetime import datetime, timedelta
 
 from sqlalchemy import desc, exc, func, select
 from sqlalchemy.dialects import postgresql, sqlite
@@ -202,6 +202,40 @@ class Store:
             if skill_code is not None:
                 self._count(s, skill_code, instruction, task)
             return p.id
+
+    def record_episode(
+        self,
+        task: str,
+        instruction: str,
+        source: str,
+        steps: list[dict],
+        success: bool,
+        failure: str | None,
+        seconds: float,
+        variation: int | None = None,
+        seed: int | None = None,
+        run_id: int | None = None,
+        max_steps: int | None = None,
+    ) -> int:
+        """A finished episode and all its steps ({t, skill_code, action, confidences?, trace?,
+        phase?}) in one transaction: evaluation logs whole episodes, never half of one."""
+        _check(source, SOURCES, "source")
+        with self._tx() as s:
+            now = utcnow()
+            ep = Episode(task=task, instruction=instruction, source=source, variation=variation, seed=seed,
+                         run_id=run_id, max_steps=max_steps, status="finished", success=success, failure=failure,
+                         created_at=now, started_at=now - timedelta(seconds=seconds), finished_at=now,
+                         seconds=seconds)
+            s.add(ep)
+            s.flush()
+            for step in steps:
+                s.add(Step(episode_id=ep.id, t=int(step["t"]), skill_code=step.get("skill_code"),
+                           forced=bool(step.get("forced", False)), action=step["action"],
+                           confidences=step.get("confidences", {}), trace=step.get("trace", {}),
+                           phase=step.get("phase")))
+                if step.get("skill_code") is not None:
+                    self._count(s, step["skill_code"], instruction, task)
+            return ep.id
 
     def mark_interrupted(self) -> int:
         """Fail the episodes a previous process left queued or running; returns how many."""

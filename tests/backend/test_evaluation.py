@@ -86,6 +86,7 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
     (("--agent", "clever"), "unknown --agent"),
     (("--checkpoint", "missing.pt"), "no such checkpoint"),
     (("--agent", "oracle", "--tasks", "fly"), "unknown task"),
+    (("--agent", "oracle", "--db", "nosuchdialect://x"), "nosuchdialect"),
 ])
 def test_eval_bad_input(tmp_path, args, message):
     result = subprocess.run([EXPERACT, "eval", *args, "--out", str(tmp_path / "out")], capture_output=True,
@@ -103,12 +104,24 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
     trained = subprocess.run([EXPERACT, "train", "--config", "tiny", "--data", str(data), "--out", str(run),
                               "--steps", "4", "--json"], capture_output=True, text=True, timeout=300)
     assert trained.returncode == 0, trained.stderr
-    json_path = tmp_path / "result.json"
+    json_path, db_url = tmp_path / "result.json", f"sqlite:///{tmp_path / 'log.db'}"
     result = subprocess.run([EXPERACT, "eval", "--checkpoint", str(run / "checkpoint.pt"), "--tasks", "meat_off_grill",
                              "--episodes", "1", "--max-steps", "2", "--out", str(tmp_path / "eval"),
-                             "--json", str(json_path)], capture_output=True, text=True, timeout=300)
+                             "--json", str(json_path), "--db", db_url], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     data = json.loads(json_path.read_text())
     assert data["agent_identity"]["config"] == "tiny-multi_lang" and len(data["agent_identity"]["sha256"]) == 64
     row = data["tasks"]["meat_off_grill"]
     assert row["episodes"] == 1 and "agent_error" not in row["failures"]
+
+    from db import Store
+
+    store = Store(db_url)  # the rollout is in the skill log, words counted per code
+    total, items = store.list_episodes(source="eval")
+    episode = store.get_episode(items[0]["id"])
+    assert total == 1 and episode["seed"] == 1_000_000 and episode["success"] is (row["success"] == 1.0)
+    codes = [step["skill_code"] for step in episode["steps_detail"]]
+    assert codes and all(code is not None for code in codes)
+    assert store.skill_tasks()[codes[0]]["meat_off_grill"] >= 1
+    assert {"grill", "steak", "chicken"} & set(store.skill_words()[codes[0]])
+    store.close()
