@@ -163,7 +163,8 @@ class Store:
                 confidences=confidences, trace=trace, phase=phase, scene=scene,
             ))
             self._put_frames(s, episode_id, t, frames or {})
-            if skill_code is not None:
+            # A forced code was not chosen by the agent from these words: it does not count.
+            if skill_code is not None and not forced:
                 self._count(s, skill_code, ep.instruction, ep.task)
 
     def add_frames(self, episode_id: int, t: int, frames: dict[str, bytes]) -> None:
@@ -233,7 +234,7 @@ class Store:
                            forced=bool(step.get("forced", False)), action=step["action"],
                            confidences=step.get("confidences", {}), trace=step.get("trace", {}),
                            phase=step.get("phase")))
-                if step.get("skill_code") is not None:
+                if step.get("skill_code") is not None and not step.get("forced", False):
                     self._count(s, step["skill_code"], instruction, task)
             return ep.id
 

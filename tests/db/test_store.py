@@ -279,3 +279,14 @@ def test_concurrent_predictions_all_land(store):
     assert errors == [] and store.count_predictions() == 160
     assert sum(words["push"] for words in store.skill_words().values()) == 160
     assert sum(tasks["push_button"] for tasks in store.skill_tasks().values()) == 160
+
+
+def test_forced_codes_are_not_counted_as_the_agents_choice(store):
+    ep = store.create_episode("turn_tap", "turn the left tap", "live", forced_code=2)
+    store.add_step(ep, 0, 2, True, ACTION, {}, {})
+    assert store.skill_words() == {} and store.skill_tasks() == {}
+    store.record_episode("turn_tap", "turn the left tap", "eval", [{"t": 0, "skill_code": 2, "forced": True,
+                                                                  "action": ACTION}], False, "max_steps", 1.0)
+    assert store.skill_words() == {}
+    store.add_step(ep, 1, 3, False, ACTION, {}, {})
+    assert store.skill_words() == {3: {"turn": 1, "left": 1, "tap": 1}}

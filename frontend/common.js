@@ -1,0 +1,133 @@
+// Shared page furniture: the model banner, DOM helpers and skill-code chips.
+// Every piece of server or user text goes in through textContent (never innerHTML).
+import { getJSON, postJSON } from "./api.js";
+
+export const PALETTE_SIZE = 20;
+
+// el("div", {class: "x", text: "y"}, child, ...): a small DOM builder.
+export function el(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [key, value] of Object.entries(attrs)) {
+    if (value === null || value === undefined || value === false) continue;
+    if (key === "text") node.textContent = String(value);
+    else if (key === "class") node.className = value;
+    else if (key === "dataset") Object.assign(node.dataset, value);
+    else if (key.startsWith("on") && typeof value === "function") node.addEventListener(key.slice(2), value);
+    else node.setAttribute(key, value === true ? "" : String(value));
+  }
+  for (const child of children) {
+    if (child === null || child === undefined || child === false) continue;
+    node.append(child instanceof Node ? child : document.createTextNode(String(child)));
+  }
+  return node;
+}
+
+export function chip(code, { forced = false, title = null } = {}) {
+  if (code === null || code === undefined) return el("span", { class: "chip none", text: "-", title: title || "no code" });
+  const n = Number(code);
+  const cls = `chip code-${((n % PALETTE_SIZE) + PALETTE_SIZE) % PALETTE_SIZE}${forced ? " forced" : ""}`;
+  return el("span", { class: cls, text: String(n), title: title || `skill code ${n}${forced ? " (forced)" : ""}` });
+}
+
+export function showError(box, err) {
+  box.textContent = err ? (err.message || String(err)) : "";
+}
+
+export function formatDate(value) {
+  if (!value) return "";
+  const date = new Date(value);
+  return Number.isNaN(date.getTime()) ? String(value) : date.toLocaleString();
+}
+
+export function formatSeconds(value) {
+  return value === null || value === undefined ? "" : Number(value).toFixed(1);
+}
+
+// Only http(s) URLs (absolute, or relative to this page) go into src attributes.
+export function safeUrl(value) {
+  if (typeof value !== "string" || !value) return null;
+  try {
+    const url = new URL(value, window.location.href);
+    return url.protocol === "http:" || url.protocol === "https:" ? url.href : null;
+  } catch {
+    return null;
+  }
+}
+
+export function outcomeText(episode) {
+  if (episode.success === true) return "success";
+  if (episode.success === false || episode.status === "failed") {
+    return `failure: ${episode.failure || (episode.status === "failed" ? "the episode failed" : "task not completed")}`;
+  }
+  return episode.status || "";
+}
+
+export function outcomeClass(episode) {
+  if (episode.success === true) return "success";
+  if (episode.success === false || episode.status === "failed") return "failure";
+  return "";
+}
+
+function weightsLabel(weights) {
+  const source = String(weights || "");
+  if (!source) return { text: "text encoder weights unknown", warn: true };
+  if (source.startsWith("random")) return { text: "random text tower (no CLIP weights)", warn: true };
+  if (source.startsWith("hf-cache:")) return { text: `CLIP weights: ${source.slice(9)}`, warn: false };
+  if (source.startsWith("file:")) return { text: "CLIP weights: local file", warn: false, title: source.slice(5) };
+  return { text: `CLIP weights: ${source}`, warn: false };
+}
+
+let healthPromise = null;
+
+// GET /health once per page; fills the banner and returns the health JSON (null when unreachable).
+export function loadHealth() {
+  if (!healthPromise) {
+    const banner = document.getElementById("banner");
+    healthPromise = getJSON("/health").then((health) => {
+      if (banner) renderBanner(banner, health);
+      return health;
+    }).catch((err) => {
+      if (banner) banner.replaceChildren(el("span", { class: "tag error", text: `server: ${err.message}` }));
+      return null;
+    });
+  }
+  return healthPromise;
+}
+
+function renderBanner(banner, health) {
+  const model = health.model || {};
+  const tags = [el("span", { class: "tag", text: `model: ${model.config || "unknown"}` })];
+  if (model.trained === false) {
+    tags.push(el("span", { class: "tag warning", text: "untrained agent", title: model.source || "" }));
+  } else {
+    const steps = model.trained_steps != null ? ` (${model.trained_steps} steps)` : "";
+    tags.push(el("span", { class: "tag", text: `trained${steps}`, title: model.source || "" }));
+  }
+  const text = model.text_encoder || {};
+  const weights = weightsLabel(text.weights ?? text.source);  // docs/api.md: weights; older servers: source
+  tags.push(el("span", {
+    class: weights.warn ? "tag warning" : "tag", text: weights.text,
+    title: [text.name, weights.title, text.fingerprint && `fingerprint ${text.fingerprint}`].filter(Boolean).join(" | "),
+  }));
+  if (model.codebook_size != null) tags.push(el("span", { class: "tag", text: `${model.codebook_size} skill codes` }));
+  if (health.database && health.database.kind) tags.push(el("span", { class: "tag", text: `db: ${health.database.kind}` }));
+  if (health.workers != null) {
+    tags.push(el("span", { class: "tag", text: `workers: ${health.workers}, queued: ${health.queued ?? 0}` }));
+  }
+  banner.replaceChildren(...tags);
+}
+
+// "open in 3D": POST /viewer/show and point the iframe at the returned viewer URL.
+export async function openInViewer(iframe, errorBox, episodeId, t) {
+  showError(errorBox, null);
+  try {
+    const answer = await postJSON("/viewer/show", { episode_id: episodeId, t });
+    const url = safeUrl(answer && answer.viewer_url);
+    if (!url) throw new Error("the server gave no viewer URL");
+    iframe.classList.remove("hidden");
+    if (iframe.src !== url) iframe.src = url;
+    iframe.scrollIntoView({ behavior: "smooth", block: "nearest" });
+  } catch (err) {
+    showError(errorBox, err);
+  }
+}

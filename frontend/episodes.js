@@ -1,0 +1,166 @@
+// Episodes page: GET /episodes with filters and pagination; a row opens GET /episodes/{id}.
+import { getJSON, query } from "./api.js";
+import {
+  chip, el, formatDate, formatSeconds, loadHealth, openInViewer, outcomeClass, outcomeText, safeUrl, showError,
+} from "./common.js";
+
+const $ = (id) => document.getElementById(id);
+const errorBox = $("error");
+const FILTERS = ["task", "source", "status", "success", "limit"];
+let offset = 0;
+let total = 0;
+let selectedId = null;
+
+function filters() {
+  const values = {};
+  for (const name of FILTERS) values[name] = $(`filter-${name}`).value;
+  return values;
+}
+
+function syncUrl() {
+  const url = `${window.location.pathname}${query({ ...filters(), offset: offset || "" })}`;
+  window.history.replaceState(null, "", url);
+}
+
+function restoreFromUrl() {
+  const params = new URLSearchParams(window.location.search);
+  for (const name of FILTERS) {
+    const value = params.get(name);
+    const select = $(`filter-${name}`);
+    if (value === null) continue;
+    if (![...select.options].some((option) => option.value === value)) {
+      select.append(el("option", { value, text: value }));
+    }
+    select.value = value;
+  }
+  const start = Number(params.get("offset"));
+  offset = Number.isInteger(start) && start > 0 ? start : 0;
+}
+
+function row(episode) {
+  const outcome = outcomeText(episode);
+  const tr = el("tr", { tabindex: "0", dataset: { id: String(episode.id) } },
+    el("td", { class: "num", text: episode.id }),
+    el("td", { text: episode.task ?? "" }),
+    el("td", { class: "instruction", text: episode.instruction ?? "" }),
+    el("td", { text: episode.source ?? "" }),
+    el("td", { text: episode.status ?? "" }),
+    el("td", {}, outcome ? el("span", { class: `badge ${outcomeClass(episode)}`, text: outcome }) : ""),
+    el("td", { class: "num", text: episode.steps ?? "" }),
+    el("td", { class: "num", text: formatSeconds(episode.seconds) }),
+    el("td", { text: formatDate(episode.created_at) }),
+  );
+  if (episode.id === selectedId) tr.classList.add("selected");
+  const open = () => showEpisode(episode.id);
+  tr.addEventListener("click", open);
+  tr.addEventListener("keydown", (event) => {
+    if (event.key === "Enter" || event.key === " ") { event.preventDefault(); open(); }
+  });
+  return tr;
+}
+
+async function loadList() {
+  showError(errorBox, null);
+  syncUrl();
+  const f = filters();
+  try {
+    const page = await getJSON(`/episodes${query({ ...f, offset })}`);
+    const items = page.items || [];
+    total = Number(page.total) || 0;
+    if (!items.length && offset > 0 && total > 0) {  // past the end (e.g. after a filter change)
+      offset = Math.max(0, Math.floor((total - 1) / Number(f.limit)) * Number(f.limit));
+      return loadList();
+    }
+    document.querySelector("#episodes tbody").replaceChildren(...items.map(row));
+    $("empty").classList.toggle("hidden", items.length > 0);
+    $("page-info").textContent = items.length
+      ? `${offset + 1}-${offset + items.length} of ${total}` : `0 of ${total}`;
+    $("prev").disabled = offset <= 0;
+    $("next").disabled = offset + items.length >= total;
+  } catch (err) {
+    showError(errorBox, err);
+  }
+}
+
+function stepItem(episode, step) {
+  const action = step.action || {};
+  const open = action.gripper_open;
+  const frameUrl = safeUrl(step.frame_url);
+  const conf = Object.entries(step.confidences || {})
+    .map(([head, value]) => `${head} ${typeof value === "number" ? value.toFixed(2) : value}`).join(" | ");
+  return el("li", { class: "step", dataset: { t: String(step.t) } },
+    frameUrl ? el("img", { class: "frame", src: frameUrl, alt: `front camera before step ${step.t}`, width: 96, height: 96 })
+      : el("div", { class: "frame" }),
+    el("div", {},
+      el("div", { class: "meta" },
+        el("span", { class: "t", text: `t = ${step.t}` }),
+        chip(step.skill_code, { forced: Boolean(step.forced) }),
+        open === undefined || open === null ? null
+          : el("span", { class: `gripper ${open ? "open" : "closed"}`, text: `gripper ${open ? "open" : "closed"}` }),
+        step.phase ? el("span", { class: "muted", text: String(step.phase) }) : null,
+        el("button", {
+          type: "button", class: "small secondary", text: "open in 3D",
+          onclick: () => openInViewer($("viewer"), errorBox, episode.id, step.t)
+            .then(() => $("viewer-note").classList.add("hidden")),
+        })),
+      conf ? el("div", { class: "conf", text: `confidence: ${conf}` }) : null));
+}
+
+async function showEpisode(id) {
+  selectedId = id;
+  for (const tr of document.querySelectorAll("#episodes tbody tr")) {
+    tr.classList.toggle("selected", tr.dataset.id === String(id));
+  }
+  showError(errorBox, null);
+  try {
+    const episode = await getJSON(`/episodes/${encodeURIComponent(id)}`);
+    if (selectedId !== id) return;
+    const steps = episode.steps || [];
+    $("detail").classList.remove("hidden");
+    $("detail-title").textContent = `Episode #${episode.id}`;
+    const parts = [`task ${episode.task}`, `variation ${episode.variation}`, `seed ${episode.seed}`,
+      `source ${episode.source}`, outcomeText(episode)];
+    if (episode.forced_code !== null && episode.forced_code !== undefined) parts.push(`forced code ${episode.forced_code}`);
+    $("detail-info").replaceChildren(el("span", { text: `"${episode.instruction}"` }), " - ", parts.filter(Boolean).join(", "));
+    $("detail-timeline").replaceChildren(...steps.map((s) => chip(s.skill_code, { forced: Boolean(s.forced) })));
+    const items = steps.map((s) => stepItem(episode, s));
+    const finalUrl = safeUrl(episode.final_frame_url);
+    if (finalUrl) {
+      items.push(el("li", { class: "step" },
+        el("img", { class: "frame", src: finalUrl, alt: "front camera after the last step", width: 96, height: 96 }),
+        el("div", { class: "meta" }, el("span", { class: "t", text: "final observation" }))));
+    }
+    $("detail-steps").replaceChildren(...items);
+    if (!steps.length) $("detail-steps").append(el("li", { class: "muted", text: "no steps recorded" }));
+    $("detail").scrollIntoView({ behavior: "smooth", block: "start" });
+  } catch (err) {
+    showError(errorBox, err);
+  }
+}
+
+async function init() {
+  loadHealth();
+  restoreFromUrl();
+  $("filters").addEventListener("submit", (event) => { event.preventDefault(); offset = 0; loadList(); });
+  for (const name of FILTERS) $(`filter-${name}`).addEventListener("change", () => { offset = 0; loadList(); });
+  $("refresh").addEventListener("click", () => loadList());
+  $("prev").addEventListener("click", () => { offset = Math.max(0, offset - Number(filters().limit)); loadList(); });
+  $("next").addEventListener("click", () => { offset += Number(filters().limit); loadList(); });
+  const list = loadList();
+  try {
+    const tasks = await getJSON("/tasks");
+    const select = $("filter-task");
+    const chosen = select.value;
+    for (const task of tasks) {
+      if (![...select.options].some((option) => option.value === task.name)) {
+        select.append(el("option", { value: task.name, text: task.name }));
+      }
+    }
+    select.value = chosen;
+  } catch (err) {
+    showError(errorBox, err);
+  }
+  await list;
+}
+
+init();

@@ -1,0 +1,251 @@
+// Live page: start an episode (POST /episodes), stream its steps (GET /episodes/{id}/events),
+// show the skill-code timeline, the outcome, and a forced-code re-run side by side.
+import { getJSON, postJSON } from "./api.js";
+import { chip, el, loadHealth, openInViewer, outcomeClass, outcomeText, safeUrl, showError } from "./common.js";
+
+const $ = (id) => document.getElementById(id);
+const form = $("run-form");
+const errorBox = $("error");
+const runButton = $("run");
+const rerunButton = $("rerun");
+
+let baseRun = null;     // the last run started from the form: the reference for re-runs
+let shownRun = null;    // the run whose steps are on the page
+
+function optionalInt(input) {
+  const text = input.value.trim();
+  if (text === "") return null;
+  const value = Number(text);
+  return Number.isInteger(value) ? value : text;  // a non-integer goes to the server, which says what is wrong
+}
+
+function formRequest() {
+  const force = $("force-code").value;
+  const body = {
+    instruction: $("instruction").value,
+    task: $("task").value || "auto",
+    variation: optionalInt($("variation")),
+    seed: optionalInt($("seed")),
+    force_code: force === "" ? null : Number(force),
+  };
+  const maxSteps = optionalInt($("max-steps"));
+  if (maxSteps !== null) body.max_steps = maxSteps;
+  return body;
+}
+
+function stepItem(run, step) {
+  const forced = Boolean(step.forced);
+  const action = step.action || {};
+  const open = action.gripper_open;
+  const frameUrl = safeUrl(step.frame_url);
+  const conf = step.confidences || {};
+  const confText = Object.entries(conf)
+    .map(([head, value]) => `${head} ${typeof value === "number" ? value.toFixed(2) : value}`).join(" | ");
+  const position = Array.isArray(action.position) ? action.position.map((v) => Number(v).toFixed(3)).join(", ") : null;
+  return el("li", { class: "step", dataset: { t: String(step.t) } },
+    frameUrl ? el("img", { class: "frame", src: frameUrl, alt: `front camera before step ${step.t}`, width: 96, height: 96 })
+      : el("div", { class: "frame" }),
+    el("div", {},
+      el("div", { class: "meta" },
+        el("span", { class: "t", text: `t = ${step.t}` }),
+        chip(step.skill_code, { forced }),
+        forced ? el("span", { class: "muted", text: "forced" }) : null,
+        open === undefined || open === null ? null
+          : el("span", { class: `gripper ${open ? "open" : "closed"}`, text: `gripper ${open ? "open" : "closed"}` }),
+        step.phase ? el("span", { class: "muted", text: String(step.phase) }) : null,
+        el("button", {
+          type: "button", class: "small secondary", text: "open in 3D",
+          onclick: () => openInViewer($("viewer"), errorBox, run.id, step.t).then(() => $("viewer-note").classList.add("hidden")),
+        })),
+      position ? el("div", { class: "conf", text: `target (${position})${action.ignore_collisions ? ", ignoring collisions" : ""}` }) : null,
+      confText ? el("div", { class: "conf", text: `confidence: ${confText}` }) : null,
+    ));
+}
+
+function describe(run) {
+  const a = run.answer;
+  const parts = [`task ${a.task}`];
+  if (a.variation !== null && a.variation !== undefined) parts.push(`variation ${a.variation}`);
+  if (a.seed !== null && a.seed !== undefined) parts.push(`seed ${a.seed}`);
+  parts.push(run.request.force_code === null || run.request.force_code === undefined
+    ? "agent chooses the codes" : `skill code ${run.request.force_code} forced`);
+  return parts.join(", ");
+}
+
+// Show `run` in the main panel (timeline, steps, status, outcome).
+function display(run) {
+  shownRun = run;
+  $("run-panel").classList.remove("hidden");
+  $("run-title").textContent = `Episode #${run.id}`;
+  $("run-info").replaceChildren(
+    el("span", { text: `"${run.answer.instruction ?? run.request.instruction}"` }), " - ", describe(run));
+  $("status").textContent = run.status;
+  const outcome = $("outcome");
+  outcome.textContent = "";
+  outcome.className = "outcome";
+  $("final-frame").replaceChildren();
+  $("timeline").replaceChildren(...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
+  $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(run, s)));
+  if (run.episode) renderDone(run);
+}
+
+function addStep(run, step) {
+  if (step === null || typeof step !== "object" || run.steps.has(step.t)) return;  // replays are skipped
+  run.steps.set(step.t, step);
+  for (const timeline of run.timelines) timeline.append(chip(step.skill_code, { forced: step.forced }));
+  if (shownRun === run) {
+    $("timeline").append(chip(step.skill_code, { forced: step.forced }));
+    $("steps").append(stepItem(run, step));
+  }
+}
+
+function renderDone(run) {
+  const episode = run.episode;
+  for (const label of run.outcomes) {
+    label.textContent = outcomeText(episode);
+    label.className = `outcome ${outcomeClass(episode)}`;
+  }
+  if (shownRun !== run) return;
+  $("status").textContent = episode.status;
+  const outcome = $("outcome");
+  outcome.textContent = outcomeText(episode);
+  outcome.className = `outcome ${outcomeClass(episode)}`;
+  const finalUrl = safeUrl(episode.final_frame_url);
+  $("final-frame").replaceChildren(...(finalUrl ? [
+    el("h3", { text: "Final frame" }),
+    el("img", { src: finalUrl, alt: "front camera after the last step", width: 192, height: 192 }),
+  ] : []));
+}
+
+function finish(run, episode) {
+  if (run.episode) return;
+  for (const step of episode.steps || []) addStep(run, step);
+  run.episode = episode;
+  run.status = episode.status;
+  if (run.source) run.source.close();
+  renderDone(run);
+  if (run === baseRun) rerunButton.disabled = false;
+}
+
+function subscribe(run) {
+  const source = new EventSource(`/episodes/${encodeURIComponent(run.id)}/events`);
+  run.source = source;
+  const parse = (event) => {
+    try { return JSON.parse(event.data); } catch { return null; }
+  };
+  source.addEventListener("step", (event) => addStep(run, parse(event)));
+  source.addEventListener("status", (event) => {
+    const data = parse(event);
+    if (!data || !data.status) return;
+    run.status = data.status;
+    if (shownRun === run) $("status").textContent = data.status;
+  });
+  source.addEventListener("done", (event) => {
+    const episode = parse(event);
+    if (episode) finish(run, episode);
+  });
+  source.addEventListener("error", async () => {
+    if (run.episode) return;
+    // The stream broke (or the server closed it early): ask for the episode itself.
+    try {
+      const episode = await getJSON(`/episodes/${encodeURIComponent(run.id)}`);
+      if (episode.status === "finished" || episode.status === "failed") finish(run, episode);
+      else if (source.readyState === EventSource.CLOSED) setTimeout(() => !run.episode && subscribe(run), 1000);
+    } catch (err) {
+      if (source.readyState === EventSource.CLOSED) showError(errorBox, err);
+    }
+  });
+}
+
+async function start(request) {
+  showError(errorBox, null);
+  runButton.disabled = true;
+  rerunButton.disabled = true;
+  try {
+    const answer = await postJSON("/episodes", request);
+    const run = { id: answer.id, request, answer, status: answer.status || "queued", steps: new Map(),
+      timelines: [], outcomes: [], episode: null, source: null };
+    subscribe(run);
+    return run;
+  } catch (err) {
+    showError(errorBox, err);
+    return null;
+  } finally {
+    runButton.disabled = false;
+    if (baseRun && baseRun.episode) rerunButton.disabled = false;
+  }
+}
+
+// Stop streaming a run that is no longer on the page.
+function stop(run) {
+  if (run && run.source && !run.episode) run.source.close();
+}
+
+function compareColumn(run, title) {
+  const timeline = el("div", { class: "timeline" },
+    ...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
+  const outcome = el("span", { class: `outcome ${run.episode ? outcomeClass(run.episode) : ""}`,
+    text: run.episode ? outcomeText(run.episode) : "" });
+  run.timelines.push(timeline);
+  run.outcomes.push(outcome);
+  return el("div", { class: "column" },
+    el("h3", { text: `#${run.id}: ${title}` }), el("p", { class: "muted", text: describe(run) }), timeline, outcome);
+}
+
+form.addEventListener("submit", async (event) => {
+  event.preventDefault();
+  const request = formRequest();
+  const run = await start(request);
+  if (!run) return;
+  for (const old of new Set([baseRun, shownRun])) stop(old);
+  baseRun = run;
+  $("compare-section").classList.add("hidden");
+  $("compare").replaceChildren();
+  display(run);
+});
+
+rerunButton.addEventListener("click", async () => {
+  if (!baseRun) return;
+  const code = Number($("rerun-code").value);
+  const a = baseRun.answer;
+  const request = { ...baseRun.request, task: a.task ?? baseRun.request.task,
+    variation: a.variation ?? baseRun.request.variation, seed: a.seed ?? baseRun.request.seed, force_code: code };
+  const base = baseRun;
+  const run = await start(request);
+  if (!run) return;
+  if (shownRun !== base) stop(shownRun);
+  base.timelines = [];
+  base.outcomes = [];
+  $("compare").replaceChildren(
+    compareColumn(base, base.request.force_code == null ? "agent's own codes" : `forced code ${base.request.force_code}`),
+    compareColumn(run, `forced code ${code}`));
+  $("compare-section").classList.remove("hidden");
+  display(run);
+});
+
+async function init() {
+  const health = await loadHealth();
+  const size = (health && health.model && Number(health.model.codebook_size)) || 20;
+  const force = $("force-code");
+  const rerun = $("rerun-code");
+  for (let k = 0; k < size; k += 1) {
+    force.append(el("option", { value: String(k), text: `code ${k}` }));
+    rerun.append(el("option", { value: String(k), text: `code ${k}` }));
+  }
+  if (health && health.model && health.model.use_skill === false) {
+    $("form-note").textContent = "this model has no skill level: forcing a code has no effect";
+  }
+  try {
+    const tasks = await getJSON("/tasks");
+    const select = $("task");
+    const examples = $("instruction-examples");
+    for (const task of tasks) {
+      select.append(el("option", { value: task.name, text: `${task.name} (${task.variations} variations)` }));
+      for (const text of task.instructions || []) examples.append(el("option", { value: text }));
+    }
+  } catch (err) {
+    showError(errorBox, err);
+  }
+}
+
+init();

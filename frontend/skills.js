@@ -1,0 +1,78 @@
+// Skills page: a gallery of skill codes (GET /skills) and the word/task x code heatmaps.
+import { getJSON } from "./api.js";
+import { chip, el, loadHealth, showError } from "./common.js";
+
+const MAX_TASKS = 3;
+const MAX_EXAMPLES = 3;
+const MAX_WORDS = 8;
+
+function card(entry) {
+  const code = Number(entry.code);
+  const tasks = Object.entries(entry.tasks || {}).sort((a, b) => b[1] - a[1]).slice(0, MAX_TASKS);
+  const words = (entry.top_words || []).slice(0, MAX_WORDS);
+  const examples = (entry.examples || []).slice(0, MAX_EXAMPLES);
+  const count = Number(entry.count) || 0;
+
+  const image = el("img", {
+    class: "wordcloud", src: `/skills/${encodeURIComponent(code)}/wordcloud.png`,
+    alt: `word cloud of skill code ${code}`, width: 400, height: 200,
+  });
+  image.addEventListener("error", () => image.replaceWith(el("div", { class: "empty", text: "no word cloud yet" })));
+
+  return el("article", { class: "card", dataset: { code: String(code) } },
+    el("div", { class: "card-head" }, chip(code), el("h3", { text: `code ${code}` }),
+      el("span", { class: "count", text: `${count} use${count === 1 ? "" : "s"}` })),
+    image,
+    words.length ? el("div", {},
+      el("div", { class: "label", text: "top words" }),
+      el("div", { class: "muted", text: words.map(([word, n]) => `${word} (${n})`).join(", ") })) : null,
+    el("div", {},
+      el("div", { class: "label", text: "top tasks" }),
+      tasks.length ? el("ul", {}, ...tasks.map(([task, n]) => el("li", { text: `${task}: ${n}` })))
+        : el("div", { class: "muted", text: "none" })),
+    el("div", {},
+      el("div", { class: "label", text: "example instructions" }),
+      examples.length ? el("ul", {}, ...examples.map((text) => el("li", { text: `"${text}"` })))
+        : el("div", { class: "muted", text: "none" })),
+  );
+}
+
+function loadMatrix(id, url) {
+  const image = document.getElementById(id);
+  const figure = image.closest("figure");
+  image.addEventListener("error", () => {
+    image.classList.add("hidden");
+    if (!figure.querySelector(".empty")) figure.prepend(el("div", { class: "empty", text: "no heatmap yet" }));
+  }, { once: true });
+  image.src = `${url}?n=${Date.now()}`;  // the matrices change as codes are logged
+}
+
+async function main() {
+  loadHealth();
+  const errorBox = document.getElementById("error");
+  const gallery = document.getElementById("gallery");
+  const empty = document.getElementById("empty");
+  const summary = document.getElementById("summary");
+  const matrices = document.getElementById("matrices-section");
+  try {
+    const skills = await getJSON("/skills");
+    const codes = skills.codes || [];
+    if (!codes.length) {
+      empty.classList.remove("hidden");
+      matrices.classList.add("hidden");
+      summary.textContent = `codebook of ${skills.codebook_size} codes; none used yet`;
+      return;
+    }
+    const total = codes.reduce((sum, entry) => sum + (Number(entry.count) || 0), 0);
+    summary.textContent = `${codes.length} of ${skills.codebook_size} codes used, ${total} logged use${total === 1 ? "" : "s"}` +
+      (skills.trained === false ? " (untrained agent: the codes carry no learned meaning yet)" : "");
+    gallery.replaceChildren(...codes.map(card));
+    loadMatrix("matrix-words", "/skills/matrix/words.png");
+    loadMatrix("matrix-tasks", "/skills/matrix/tasks.png");
+  } catch (err) {
+    showError(errorBox, err);
+    matrices.classList.add("hidden");
+  }
+}
+
+main();

@@ -1,0 +1,280 @@
+"""The dashboard's pages in a real browser against the real server (`experact serve --untrained tiny`).
+
+One server for the module; the tests run in file order and share its database: the Live test
+runs an episode, the Skills and Episodes pages then show what it logged.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"),
+                                reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium")
+
+REPO = Path(__file__).resolve().parents[2]
+START_TIMEOUT_S = 120
+EPISODE_TIMEOUT_S = 120
+LIVE_MAX_STEPS = 8  # bounds the run time; the untrained agent usually fails sooner
+XSS = "<img src=x onerror=alert(1)>"
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def api(base: str, path: str, body: dict | None = None):
+    data = None if body is None else json.dumps(body).encode()
+    request = urllib.request.Request(base + path, data=data, headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(request, timeout=10) as response:
+        return json.loads(response.read())
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    """The real service on free ports with a fresh sqlite file; its log is shown if it dies."""
+    tmp = tmp_path_factory.mktemp("e2e-server")
+    port, viewer_port = free_port(), free_port()
+    command = [str(Path(sys.executable).parent / "experact"), "serve", "--host", "127.0.0.1", "--port", str(port),
+               "--viewer-port", str(viewer_port), "--db", f"sqlite:///{tmp / 'e2e.db'}", "--untrained", "tiny",
+               "--workers", "2"]
+    log_path = tmp / "server.log"
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+
+    def log_tail() -> str:
+        return log_path.read_text(errors="replace")[-4000:]
+
+    deadline = time.monotonic() + START_TIMEOUT_S
+    try:
+        while True:
+            if process.poll() is not None:
+                pytest.fail(f"experact serve exited with {process.returncode}:\n{log_tail()}")
+            try:
+                api(base, "/health")
+                break
+            except (urllib.error.URLError, ConnectionError, TimeoutError, json.JSONDecodeError):
+                if time.monotonic() > deadline:
+                    pytest.fail(f"experact serve did not answer /health within {START_TIMEOUT_S} s:\n{log_tail()}")
+                time.sleep(0.5)
+        yield {"base": base, "episodes": {}, "log": log_tail}
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=10)
+
+
+@pytest.fixture
+def page(browser, server):
+    """A fresh page; JavaScript exceptions and dialogs (alert) are recorded on it."""
+    context = browser.new_context(viewport={"width": 1280, "height": 1000})
+    page = context.new_page()
+    page.set_default_timeout(20_000)
+    page.js_errors = []
+    page.dialogs = []
+    page.on("pageerror", lambda exc: page.js_errors.append(str(exc)))
+
+    def on_dialog(dialog):
+        page.dialogs.append(dialog.message)
+        dialog.dismiss()
+
+    page.on("dialog", on_dialog)
+    yield page
+    context.close()
+
+
+def wait_episode(base: str, episode_id: int, timeout: float = EPISODE_TIMEOUT_S) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        episode = api(base, f"/episodes/{episode_id}")
+        if episode["status"] in ("finished", "failed"):
+            return episode
+        assert time.monotonic() < deadline, f"episode {episode_id} still {episode['status']} after {timeout} s"
+        time.sleep(0.5)
+
+
+def finished_episode(server) -> int:
+    """The Live test's episode, or (when that test did not run or failed) one made through the API."""
+    if "live" not in server["episodes"]:
+        answer = api(server["base"], "/episodes", {"instruction": "open the top drawer", "task": "auto",
+                                                   "max_steps": 3})
+        wait_episode(server["base"], answer["id"])
+        server["episodes"]["live"] = answer["id"]
+    return server["episodes"]["live"]
+
+
+def test_skills_page_empty_state_before_any_episode(page, server):
+    page.goto(server["base"] + "/")
+    page.wait_for_selector("#empty", state="visible")
+    assert page.text_content("#empty").startswith("no skill codes logged yet")
+    assert page.locator(".card").count() == 0
+    assert not page.js_errors, page.js_errors
+
+
+def test_live_runs_an_episode_and_streams_its_steps(page, server, artifacts_dir):
+    page.goto(server["base"] + "/live")
+    expect_banner(page)
+    page.fill("#instruction", "open the top drawer")
+    page.select_option("#task", "auto")
+    page.fill("#max-steps", str(LIVE_MAX_STEPS))
+    with page.expect_response(lambda r: r.url.endswith("/episodes") and r.request.method == "POST") as posted:
+        page.click("#run")
+    assert posted.value.status == 202, posted.value.text()
+    episode_id = posted.value.json()["id"]
+    server["episodes"]["live"] = episode_id
+
+    page.wait_for_selector("#steps .step", timeout=EPISODE_TIMEOUT_S * 1000)
+    page.wait_for_function("() => document.querySelector('#outcome').textContent.trim().length > 0",
+                           timeout=EPISODE_TIMEOUT_S * 1000)
+    outcome = page.text_content("#outcome").strip()
+    assert outcome.startswith(("success", "failure")), outcome
+    assert page.get_attribute("#outcome", "class").split()[-1] == ("success" if outcome == "success" else "failure")
+
+    episode = api(server["base"], f"/episodes/{episode_id}")
+    steps = page.locator("#steps .step")
+    assert steps.count() == len(episode["steps"]) >= 1  # each streamed step once (replays are not doubled)
+    assert page.locator("#timeline .chip").count() == len(episode["steps"])
+    first = episode["steps"][0]
+    if first["skill_code"] is not None:
+        assert page.text_content("#timeline .chip") == str(first["skill_code"])
+    # The frames the page shows are the server's images, loaded.
+    page.wait_for_function("() => [...document.querySelectorAll('#steps img.frame')].every("
+                           "i => i.complete && i.naturalWidth > 0)")
+    if episode["final_frame_url"]:
+        page.wait_for_function("() => { const i = document.querySelector('#final-frame img');"
+                               " return i && i.complete && i.naturalWidth > 0; }")
+
+    # Re-run with a forced code: same task, variation and seed; both timelines side by side.
+    forced = 1
+    page.select_option("#rerun-code", str(forced))
+    with page.expect_response(lambda r: r.url.endswith("/episodes") and r.request.method == "POST") as posted:
+        page.click("#rerun")
+    assert posted.value.status == 202, posted.value.text()
+    rerun = posted.value.json()
+    sent = posted.value.request.post_data_json
+    assert sent["force_code"] == forced
+    assert (rerun["task"], rerun["variation"], rerun["seed"]) == (episode["task"], episode["variation"], episode["seed"])
+    columns = page.locator("#compare .column")
+    assert columns.count() == 2
+    page.wait_for_function("() => document.querySelectorAll('#compare .column .outcome')[1].textContent.length > 0",
+                           timeout=EPISODE_TIMEOUT_S * 1000)
+    assert columns.nth(0).locator(".chip").count() == len(episode["steps"])
+    chips = columns.nth(1).locator(".chip").all_text_contents()
+    assert chips and set(chips) == {str(forced)}, chips
+    assert page.text_content("#outcome").startswith(("success", "failure"))
+    assert not page.js_errors, page.js_errors
+    page.screenshot(path=os.path.join(artifacts_dir, "live.png"), full_page=True)
+
+
+def test_skills_page_shows_word_clouds(page, server, artifacts_dir):
+    finished_episode(server)
+    page.goto(server["base"] + "/")
+    expect_banner(page)
+    page.wait_for_selector("img.wordcloud")
+    page.wait_for_function("() => [...document.querySelectorAll('img.wordcloud')].some("
+                           "i => i.complete && i.naturalWidth > 0)")
+    skills = api(server["base"], "/skills")
+    assert page.locator(".card").count() == len(skills["codes"]) >= 1
+    assert page.locator("#empty").is_hidden()
+    # "drawer" was logged with the codes of the episode: it is among the first card's words or examples.
+    assert "drawer" in page.text_content("#gallery")
+    page.wait_for_function("() => ['matrix-words', 'matrix-tasks'].every(id => {"
+                           " const i = document.getElementById(id); return i.complete && i.naturalWidth > 0; })")
+    assert not page.js_errors, page.js_errors
+    page.screenshot(path=os.path.join(artifacts_dir, "skills.png"), full_page=True)
+
+
+def test_bad_input_shows_server_errors_as_text(page, server):
+    page.goto(server["base"] + "/live")
+    page.wait_for_selector("#task option[value='open_drawer']", state="attached")
+
+    # An empty instruction: the server refuses it and the page says what the server said.
+    page.fill("#instruction", "")
+    with page.expect_response(lambda r: r.url.endswith("/episodes") and r.request.method == "POST") as posted:
+        page.click("#run")
+    assert posted.value.status == 422
+    detail = posted.value.json()["detail"]
+    page.wait_for_function("() => document.querySelector('#error').textContent.trim().length > 0")
+    shown = page.text_content("#error")
+    for message in [detail] if isinstance(detail, str) else [item["msg"] for item in detail]:
+        assert message in shown, (message, shown)
+
+    # Markup in an instruction that matches no task: echoed back in the error, as text.
+    page.fill("#instruction", XSS)
+    with page.expect_response(lambda r: r.url.endswith("/episodes") and r.request.method == "POST") as posted:
+        page.click("#run")
+    assert posted.value.status == 422
+    page.wait_for_function("text => document.querySelector('#error').textContent.includes(text)", arg=XSS)
+
+    # Markup in an instruction that runs: shown as text in the run panel.
+    page.fill("#instruction", f"open the top drawer {XSS}")
+    page.fill("#max-steps", "1")
+    with page.expect_response(lambda r: r.url.endswith("/episodes") and r.request.method == "POST") as posted:
+        page.click("#run")
+    assert posted.value.status == 202, posted.value.text()
+    server["episodes"]["xss"] = posted.value.json()["id"]
+    page.wait_for_function("text => document.querySelector('#run-info').textContent.includes(text)", arg=XSS)
+    page.wait_for_timeout(300)  # an injected onerror would have fired by now
+    assert page.locator("img[src='x']").count() == 0
+    assert page.dialogs == []
+    assert page.text_content("#error") == ""
+    assert not page.js_errors, page.js_errors
+
+
+def test_episodes_page_lists_the_episode(page, server, artifacts_dir):
+    episode_id = finished_episode(server)
+    page.goto(server["base"] + "/live")
+    page.click("nav >> text=Episodes")  # the nav leads to the Episodes page
+    page.wait_for_selector(f"#episodes tbody tr[data-id='{episode_id}']")
+    row = page.locator(f"#episodes tbody tr[data-id='{episode_id}']")
+    cells = row.locator("td").all_text_contents()
+    assert cells[0] == str(episode_id)
+    assert cells[1] == "open_drawer" and cells[2] == "open the top drawer" and cells[3] == "live"
+    assert cells[5].startswith(("success", "failure")), cells
+    if "xss" in server["episodes"]:  # the instruction with markup is a plain table cell
+        xss_row = page.locator(f"#episodes tbody tr[data-id='{server['episodes']['xss']}']")
+        assert XSS in xss_row.locator("td.instruction").text_content()
+        assert page.locator("img[src='x']").count() == 0
+
+    # Filters go to the server: a task with no episodes empties the table.
+    page.select_option("#filter-task", "turn_tap")
+    page.wait_for_selector("#empty", state="visible")
+    assert page.locator("#episodes tbody tr").count() == 0
+    page.select_option("#filter-task", "open_drawer")
+    page.wait_for_selector(f"#episodes tbody tr[data-id='{episode_id}']")
+
+    # A row opens the episode: its steps with frames, and "open in 3D" loads the viewer.
+    row = page.locator(f"#episodes tbody tr[data-id='{episode_id}']")
+    row.click()
+    page.wait_for_selector("#detail-steps .step")
+    episode = api(server["base"], f"/episodes/{episode_id}")
+    assert page.locator("#detail-steps .step[data-t]").count() == len(episode["steps"])
+    page.locator("#detail-steps .step button", has_text="open in 3D").first.click()
+    page.wait_for_function("() => document.querySelector('#viewer').src.startsWith('http')")
+    viewer_url = api(server["base"], "/viewer/show", {"episode_id": episode_id, "t": 0})["viewer_url"]
+    assert page.get_attribute("#viewer", "src").rstrip("/") == viewer_url.rstrip("/")
+    assert page.text_content("#error") == ""
+    assert page.dialogs == []
+    assert not page.js_errors, page.js_errors
+    page.screenshot(path=os.path.join(artifacts_dir, "episodes.png"), full_page=True)
+
+
+def expect_banner(page):
+    """The banner names the model and warns that the agent is untrained and the text tower random."""
+    page.wait_for_selector("#banner .tag.warning")
+    banner = page.text_content("#banner")
+    assert "model: tiny" in banner, banner
+    assert "untrained agent" in page.locator("#banner .tag.warning").all_text_contents()
