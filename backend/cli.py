@@ -106,7 +106,7 @@ def train(
     config: str = typer.Option("cpu", help="Configuration: cpu (the CPU default), paper, or tiny (smoke tests)."),
     data: Path = typer.Option(..., help="Dataset root written by `experact collect`."),
     out: Path = typer.Option(..., help="Run folder: checkpoint.pt and metrics.jsonl are written here."),
-    ablation: str = typer.Option("multi_lang", help="Table 1 row: obs_only, obs_skill, obs_lang, single_lang, "
+    ablation: str = typer.Option("multi_lang", help="Table 1 row: obs_only, obs_skill, obs_lang, single_lang, image_bc, "
                                                     "multi_lang."),
     steps: int = typer.Option(None, min=1, help="Training steps (default: the config's)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names to train on."),
@@ -202,6 +202,65 @@ def evaluate(
         _write_atomic(json_path, json.dumps(summary, indent=2))
     print(markdown)
     print(f"written to {out} in {summary['wall_seconds']:.0f} s")
+
+
+@app.command()
+def reproduce(
+    config: str = typer.Option("cpu", help="Configuration every row is trained with."),
+    demos: int = typer.Option(10, min=1, help="Demos per task (collected under OUT/demos unless --data is given)."),
+    data: Path = typer.Option(None, help="Reuse the demos under this dataset root (missing ones are collected)."),
+    budget: int = typer.Option(None, "--budget", "--steps", min=1,
+                               help="Training steps per row, the same for every row (default: the config's)."),
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
+    rows: str = typer.Option("all", help="'all' or comma-separated rows: image_bc, obs_only, obs_skill, obs_lang, "
+                                         "single_lang, multi_lang."),
+    episodes: int = typer.Option(25, min=1, help="Evaluation episodes per task and row (held-out seeds)."),
+    max_steps: int = typer.Option(25, min=1, help="Keyframe actions per episode."),
+    workers: int = typer.Option(2, min=1, help="Parallel simulator processes for demos and evaluation."),
+    out: Path = typer.Option(Path("runs/reproduce"), help="One run folder per row, table1.md and table1.json."),
+) -> None:
+    """The paper's Table 1 on our suite: train every row with the same budget, evaluate all,
+    print our table beside the paper's. Resumable: finished rows are reused."""
+    from backend.reproduce import reproduce as run_reproduce
+    from backend.reproduce import to_markdown
+    from model.config import ABLATIONS, get_config
+
+    try:
+        get_config(config)
+    except ValueError as exc:
+        _fail(str(exc))
+    chosen_rows = ABLATIONS if rows == "all" else tuple(r.strip() for r in rows.split(",") if r.strip())
+    unknown = [r for r in chosen_rows if r not in ABLATIONS]
+    if unknown or not chosen_rows:
+        _fail(f"unknown rows {unknown}; choose from {', '.join(ABLATIONS)}")
+    if data is not None and data.exists() and not data.is_dir():
+        _fail(f"--data {data} is not a directory of demos")
+    start = time.perf_counter()
+    try:
+        report = run_reproduce(config, out, _tasks_or_fail(tasks), demos=demos, data=data, steps=budget,
+                               episodes=episodes, max_steps=max_steps, workers=workers, rows=chosen_rows)
+    except (RuntimeError, ValueError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    print(to_markdown(report))
+    print(f"written to {out / 'table1.md'} in {time.perf_counter() - start:.0f} s")
+
+
+@app.command()
+def export(
+    checkpoint: Path = typer.Option(..., help="A training checkpoint from `experact train`."),
+    out: Path = typer.Option(..., help="Where to write the inference-only checkpoint."),
+) -> None:
+    """Write an inference-only copy of a checkpoint (weights, config, text-encoder identity,
+    provenance; no optimizer state): what ships under checkpoints/."""
+    from model.checkpoint import CheckpointError, export_for_inference
+
+    if out.resolve() == checkpoint.resolve():
+        _fail("--out must differ from --checkpoint")
+    try:
+        written = export_for_inference(checkpoint, out)
+    except CheckpointError as exc:
+        _fail(str(exc))
+    print(f"{written}: {written.stat().st_size / 1e6:.1f} MB (from {checkpoint}, {checkpoint.stat().st_size / 1e6:.1f} MB)")
 
 
 def _write_atomic(path: Path, text: str) -> None:

@@ -14,11 +14,12 @@ import csv
 import io
 import json
 import math
+import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable
 
@@ -219,7 +220,9 @@ def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: i
     def submit_all(indices: list[int], pool_workers: int) -> list[int]:
         """Run episodes in one pool; the indices a dead worker left unfinished come back."""
         broken = []
-        with ProcessPoolExecutor(max_workers=pool_workers) as pool:
+        # Fresh worker processes (forkserver, not fork): forking a process that has already run
+        # torch's thread pools (e.g. `reproduce`, which trains first) can deadlock the child.
+        with ProcessPoolExecutor(max_workers=pool_workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
             futures = {i: pool.submit(run_episode, spec, *plan[i], max_steps, multi_language, image_size)
                        for i in indices}
             for i, future in futures.items():
@@ -255,6 +258,19 @@ def log_to_store(store, results: list[EpisodeResult], spec: AgentSpec, identity:
                              result.seconds, variation=result.variation, seed=result.seed, run_id=run_id,
                              max_steps=max_steps)
     return len(results)
+
+
+def read_episode_log(path: str | os.PathLike) -> list[EpisodeResult]:
+    """The episodes.jsonl an evaluation wrote (for seeding a database from a shipped run)."""
+    names = {f.name for f in fields(EpisodeResult)}
+    results = []
+    for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        try:
+            row = json.loads(line)
+            results.append(EpisodeResult(**{k: v for k, v in row.items() if k in names}))
+        except (json.JSONDecodeError, TypeError) as exc:
+            raise ValueError(f"{path}:{number}: not an episode record ({exc})") from None
+    return results
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 
 from backend.runner import EpisodeRunner
 from backend.service import Settings, load_agent, model_info, sibling
@@ -13,6 +14,22 @@ from db import Store
 from model.agent import Agent
 
 log = logging.getLogger(__name__)
+SHIPPED_EVAL_LOG = "eval_episodes.jsonl"  # beside a shipped checkpoint: its evaluation rollouts
+
+
+def seed_skill_log(store: Store, agent: Agent) -> int:
+    """An empty database starts with the evaluation rollouts shipped beside the checkpoint,
+    so the Skills page shows what the codes meant in evaluation from the first start."""
+    log_path = Path(agent.source).parent / SHIPPED_EVAL_LOG if agent.trained_steps else None
+    if log_path is None or not log_path.is_file() or store.count_episodes() > 0:
+        return 0
+    from backend.evaluation import AgentSpec, checkpoint_identity, log_to_store, read_episode_log
+
+    results = read_episode_log(log_path)
+    spec = AgentSpec("checkpoint", path=agent.source)
+    count = log_to_store(store, results, spec, checkpoint_identity(agent.source), max_steps=25)
+    log.info("seeded the skill log with %d evaluation episodes from %s", count, log_path)
+    return count
 
 
 @dataclass
@@ -41,6 +58,7 @@ def open_services(settings: Settings) -> Services:
     agent = load_agent(settings)
     info = model_info(agent)
     run_id = store.ensure_run(f"serve:{agent.source}:{info['text_encoder']['fingerprint']}", agent.source, info)
+    seed_skill_log(store, agent)
     runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue)
     runner.start()
     view = None

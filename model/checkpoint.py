@@ -58,3 +58,12 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
         if key not in payload:
             raise CheckpointError(f"{path}: missing {key!r}")
     return payload
+
+
+def export_for_inference(source: str | os.PathLike, target: str | os.PathLike) -> Path:
+    """A copy without the optimizer and generator state (what resuming needs, acting does not):
+    about a third of the size, for shipping an agent."""
+    payload = load_checkpoint(source)
+    kept = {key: payload[key] for key in ("weights", "config", "text_encoder", "provenance")}
+    kept["provenance"] = {**kept["provenance"], "exported_from": str(source)}
+    return save_checkpoint(target, kept)

@@ -12,6 +12,9 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from sim.geometry import SCENE_BOUNDS
 
 
+POLICIES = ("perceiver", "image_bc")
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     # --- observation and voxels
@@ -46,6 +49,7 @@ class ModelConfig:
     commitment_weight: float = 0.25
     skill_embed_dim: int = 64  # the code's embedding as the policy sees it
     # --- ablation switches (the rows of Table 1)
+    policy: str = "perceiver"  # or "image_bc": the plain image behaviour-cloning baseline (model/bc.py)
     use_language: bool = True  # language into the bottom level
     use_skill: bool = True  # the top level and its code into the bottom level
 
@@ -60,6 +64,10 @@ class ModelConfig:
             raise ValueError("bounds must have 6 values (x0, y0, z0, x1, y1, z1)")
         if 360 % self.rotation_bins:
             raise ValueError("rotation_bins must divide 360")
+        if self.policy not in POLICIES:
+            raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
+        if self.policy == "image_bc" and self.use_skill:
+            raise ValueError("the image_bc baseline has no skill level: set use_skill off")
 
 
 @dataclass(frozen=True)
@@ -109,6 +117,9 @@ class Config:
             "obs_lang": (dict(use_language=True, use_skill=False), dict(multi_language=False)),
             "single_lang": (dict(use_language=True, use_skill=True), dict(multi_language=False)),
             "multi_lang": (dict(use_language=True, use_skill=True), dict(multi_language=True)),
+            # No SE(3) augmentation: it moves the points and targets, and the images would not follow.
+            "image_bc": (dict(policy="image_bc", use_language=True, use_skill=False),
+                         dict(multi_language=False, augment=False)),
         }
         if ablation not in rows:
             raise ValueError(f"unknown ablation {ablation!r}; choose from {sorted(rows)}")
@@ -116,7 +127,7 @@ class Config:
         return Config(f"{self.name}-{ablation}", replace(model, **model_changes), replace(train, **train_changes))
 
 
-ABLATIONS = ("obs_only", "obs_skill", "obs_lang", "single_lang", "multi_lang")
+ABLATIONS = ("obs_only", "obs_skill", "obs_lang", "single_lang", "multi_lang", "image_bc")
 
 CONFIGS: dict[str, Config] = {
     # Chosen by step time on the 2-core machine (docs/benchmarks.md): 0.79 s per step at batch 4,

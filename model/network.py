@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import nn
 
+from model.bc import ImageBCPolicy
 from model.config import ModelConfig
 from model.policy import PerceiverPolicy
 from model.skill import SkillModel, SkillOutput, majority_vote
@@ -38,7 +39,7 @@ class ExPerActNet(nn.Module):
         cfg.validate()
         self.cfg = cfg
         self.skill = SkillModel(cfg) if cfg.use_skill else None
-        self.policy = PerceiverPolicy(cfg)
+        self.policy = ImageBCPolicy(cfg) if cfg.policy == "image_bc" else PerceiverPolicy(cfg)
 
     def forward(self, batch: Batch, force_code: torch.Tensor | None = None
                 ) -> tuple[dict[str, torch.Tensor], SkillOutput | None]:
@@ -55,6 +56,12 @@ class ExPerActNet(nn.Module):
                      else self.skill.skill_embedding(skill_output))
         elif force_code is not None:
             raise ValueError("this model has no skill level (use_skill is off): a code cannot be forced")
+        if self.cfg.policy == "image_bc":
+            # The current observation: the last unpadded entry of the (right-padded) history.
+            last = batch.history_mask.long().sum(1) - 1
+            current = batch.history_images[torch.arange(len(last)), last]
+            language = (batch.lang_tokens, batch.lang_mask) if self.cfg.use_language else (None, None)
+            return self.policy(current, batch.proprio, *language), None
         outputs = self.policy(batch.voxels, batch.proprio,
                               batch.lang_tokens if self.cfg.use_language else None,
                               batch.lang_mask if self.cfg.use_language else None, skill)

@@ -56,6 +56,8 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         # The top level: earlier decisions, then observations sampled within the current snippet.
         decisions = dataset.history_steps(transition, MAX_HISTORY)[:-1]
         snippet = dataset.snippet_steps(transition, cfg.skill_history, rng)
+        if cfg.policy == "image_bc":  # the image baseline sees the current observation only
+            decisions, snippet = [], [transition.step]
         steps = decisions + snippet
         times = list(range(len(decisions))) + [transition.timestep] * len(snippet)
         stacks = [image_stack(dataset.cameras(transition.demo, s)) for s in steps]

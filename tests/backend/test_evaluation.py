@@ -125,3 +125,25 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
     assert store.skill_tasks()[codes[0]]["meat_off_grill"] >= 1
     assert {"grill", "steak", "chicken"} & set(store.skill_words()[codes[0]])
     store.close()
+
+
+def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
+    # Three of the six rows keep this test short; `--rows all` (the default) runs the same code for each.
+    out = tmp_path / "table"
+    args = [EXPERACT, "reproduce", "--config", "tiny", "--demos", "1", "--tasks", "meat_off_grill", "--budget", "3",
+            "--rows", "obs_lang,multi_lang,image_bc", "--episodes", "1", "--max-steps", "1", "--workers", "1",
+            "--out", str(out)]
+    result = subprocess.run(args, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr
+    report = json.loads((out / "table1.json").read_text())
+    assert list(report["rows"]) == ["obs_lang", "multi_lang", "image_bc"]
+    for row, summary in report["rows"].items():
+        assert summary["agent_identity"]["steps"] == 3 and summary["tasks"]["meat_off_grill"]["episodes"] == 1
+        assert summary["agent_identity"]["config"] == f"tiny-{row}"
+    assert "| Ex-PerAct multi lang |" in result.stdout and "| Image BC (CNN) |" in result.stdout
+    assert "| Obs + lang (PerAct) |" in result.stdout
+    again = subprocess.run(args, capture_output=True, text=True, timeout=600)  # everything is reused
+    assert again.returncode == 0 and "evaluate" not in again.stdout
+    bad = subprocess.run([EXPERACT, "reproduce", "--rows", "obs_only,teleport", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "teleport" in bad.stderr

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from model.agent import Agent
+from model.bc import ImageBCPolicy
 from model.checkpoint import CheckpointError, load_checkpoint
 from model.config import CONFIGS
 from model.text import TextEncoder, TextEncoderMismatchError
@@ -129,3 +130,23 @@ def test_resume_continues_where_a_stopped_run_left_off(demos, encoder, tmp_path)
     assert metrics(stopped)[-1]["loss"] == pytest.approx(metrics(straight)[-1]["loss"], rel=1e-5)
     with pytest.raises(ValueError, match="another config"):
         train(tiny(30), demos, stopped, resume=True, progress=False, encoder=encoder)
+
+
+def test_image_bc_baseline_learns_and_acts(demos, encoder, tmp_path):
+    base = tiny(150, multi_language=False, lr=5e-3, batch_size=4, log_every=10, checkpoint_every=150)
+    config = replace(base.with_ablation("image_bc"), name="tiny-image_bc")
+    assert config.model.policy == "image_bc" and not config.model.use_skill and not config.train.augment
+    dataset = DemoDataset(demos, demo_augmentation=False)
+    torch.manual_seed(0)
+    before = evaluate(ExPerActNet(config.model), dataset, config, encoder)["loss"]["total"]
+    train(config, demos, tmp_path, progress=False, encoder=encoder, demo_augmentation=False)
+    agent = Agent.load(tmp_path / "checkpoint.pt", encoder=encoder)
+    after = evaluate(agent.net, dataset, config, encoder)
+    assert after["loss"]["total"] < 0.5 * before and after["codes"] == []
+    assert isinstance(agent.net.policy, ImageBCPolicy) and agent.net.skill is None
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        observation = env.reset(seed=0)
+    action, trace = agent.act(observation, "take the chicken off the grill")
+    assert trace.code is None and len(action.position) == 3
+    with pytest.raises(ValueError, match="no skill level"):
+        agent.act(observation, "take the chicken off the grill", force_code=0)

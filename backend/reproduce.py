@@ -1,0 +1,100 @@
+"""`experact reproduce`: the paper's Table 1 on our task suite, every row with the same budget.
+
+Collects (or reuses) the demos, trains each row (obs only, obs + skill, obs + lang = PerAct,
+Ex-PerAct single and multi lang, and the image BC baseline) with the same configuration,
+steps and seed, evaluates them all on the same held-out seeds (first phrasing, so every row
+is asked the same thing), and puts our table beside the paper's. Every stage resumes: a run
+folder that already holds its checkpoint (at the asked steps) or its results is reused.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from backend import evaluation as ev
+from model.config import ABLATIONS, get_config
+from model.text import TextEncoder
+from model.train import train, with_steps
+from sim.collect import collect
+
+ROW_NAMES = {
+    "image_bc": "Image BC (CNN)", "obs_only": "Obs only", "obs_skill": "Obs + skill", "obs_lang": "Obs + lang (PerAct)",
+    "single_lang": "Ex-PerAct single lang", "multi_lang": "Ex-PerAct multi lang",
+}
+# Seed paper, Table 1 (success %, 10 demos and 25 episodes per task); DESIGN.md. No Image-BC row.
+PAPER_TABLE1 = {
+    "obs_only": [20, 40, 8, 36, 16, 0, 0, 60, 22.5],
+    "obs_skill": [28, 56, 16, 48, 16, 4, 20, 72, 32.5],
+    "obs_lang": [64, 68, 32, 60, 28, 8, 28, 56, 43.0],
+    "single_lang": [76, 80, 44, 60, 32, 0, 36, 92, 52.5],
+    "multi_lang": [72, 80, 44, 88, 40, 8, 24, 88, 55.5],
+}
+PAPER_TASKS = ("open_drawer", "meat_off_grill", "slide_block_to_color_target", "turn_tap", "close_jar",
+               "stack_blocks", "light_bulb_in", "push_buttons")
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)
+
+
+def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: Path | None = None,
+              steps: int | None = None, episodes: int = 25, max_steps: int = 25, workers: int = 2,
+              rows: tuple[str, ...] = ABLATIONS, progress: bool = True, log=print) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = get_config(config)
+    data = Path(data) if data is not None else out / "demos"
+    log(f"demos: {demos} per task under {data}")
+    failed = [r for r in collect(tasks, demos, str(data), workers=workers, image_size=base.model.image_size,
+                                 progress=progress) if r.path is None]
+    if failed:
+        raise RuntimeError(f"{len(failed)} demos could not be recorded: {failed[0].error}")
+    encoder = TextEncoder()  # one text tower for every row (building it is the slow part of a small run)
+    results = {}
+    for row in rows:
+        chosen = with_steps(base.with_ablation(row), steps)
+        run = out / row
+        log(f"{ROW_NAMES[row]}: train {chosen.name} for {chosen.train.steps} steps in {run}")
+        trained = train(chosen, data, run, resume=True, progress=progress, tasks=tasks, encoder=encoder)
+        result_file = run / "eval.json"
+        if result_file.exists() and json.loads(result_file.read_text()).get("agent_identity", {}).get("steps") == \
+                trained["steps"]:
+            summary = json.loads(result_file.read_text())
+        else:
+            log(f"{ROW_NAMES[row]}: evaluate {episodes} episodes per task")
+            spec = ev.AgentSpec("checkpoint", path=str(run / "checkpoint.pt"))
+            episodes_run = ev.evaluate(spec, tasks, episodes=episodes, max_steps=max_steps, workers=workers,
+                                       multi_language=False, image_size=chosen.model.image_size,
+                                       log_path=run / "episodes.jsonl", progress=progress)
+            summary = {**ev.summarize(episodes_run, spec, ev.checkpoint_identity(run / "checkpoint.pt")),
+                       "max_steps": max_steps, "train_seconds": trained["train_seconds"]}
+            _write_json(result_file, summary)
+        results[row] = summary
+    report = {"config": config, "steps": with_steps(base, steps).train.steps, "demos_per_task": demos,
+              "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "rows": results}
+    _write_json(out / "table1.json", report)
+    (out / "table1.md").write_text(to_markdown(report) + "\n")
+    return report
+
+
+def to_markdown(report: dict) -> str:
+    tasks = report["tasks"]
+    header = "| method | " + " | ".join(tasks) + " | mean |"
+    lines = [header, "|---" * (len(tasks) + 2) + "|"]
+    for row, summary in report["rows"].items():
+        ours = [f"{100 * summary['tasks'][t]['success']:.0f}" for t in tasks]
+        paper = PAPER_TABLE1.get(row)
+        if paper is not None and list(tasks) == list(PAPER_TASKS):
+            cells = [f"{o} ({p:g})" for o, p in zip(ours, paper[:-1])]
+            mean = f"**{100 * summary['mean']:.1f}** ({paper[-1]:g})"
+        else:
+            cells, mean = ours, f"**{100 * summary['mean']:.1f}**"
+        lines.append(f"| {ROW_NAMES[row]} | " + " | ".join(cells) + f" | {mean} |")
+    lines.append("")
+    lines.append(f"Ours (paper's in brackets), success % over {report['episodes_per_task']} held-out episodes per "
+                 f"task, {report['demos_per_task']} demos per task, {report['steps']} training steps per row, "
+                 f"config `{report['config']}`, at most {report['max_steps']} steps per episode.")
+    return "\n".join(lines)

@@ -1,0 +1,159 @@
+"""The Viser viewer: the StepScene record, building it from a voxel grid, and the live server."""
+
+import threading
+import urllib.request
+
+import numpy as np
+import pytest
+import torch
+
+from backend.viewer import StepScene, Viewer, scene_from_voxels
+from model.agent import SkillTrace
+from model.voxel import Voxelizer
+from sim.actions import Action
+
+
+def make_scene(n_voxels: int = 50, seed: int = 0, expert: bool = True, code: int | None = 4) -> StepScene:
+    rng = np.random.default_rng(seed)
+    return StepScene(
+        voxel_centers=rng.uniform(-0.3, 0.7, (n_voxels, 3)).astype(np.float32),
+        voxel_colors=rng.integers(0, 256, (n_voxels, 3), dtype=np.uint8),
+        voxel_edge=0.01,
+        top_positions=rng.uniform(0.0, 0.5, (5, 3)).astype(np.float32),
+        top_probabilities=np.float32([0.5, 0.2, 0.1, 0.05, 0.01]),
+        predicted_position=np.array([0.1, 0.0, 0.8]),
+        predicted_quaternion=np.array([1.0, 0.0, 0.0, 0.0]),
+        predicted_gripper_open=bool(seed % 2),
+        expert_position=np.array([0.12, 0.01, 0.79]) if expert else None,
+        expert_quaternion=np.array([1.0, 0.0, 0.0, 0.0]) if expert else None,
+        skill_code=code,
+        title=f"step {seed}: open the drawer",
+    )
+
+
+def assert_same(a: StepScene, b: StepScene) -> None:
+    for name, value in vars(a).items():
+        other = getattr(b, name)
+        if isinstance(value, np.ndarray):
+            assert other.dtype == value.dtype and np.array_equal(other, value), name
+        else:
+            assert other == value and type(other) is type(value), name
+
+
+@pytest.mark.parametrize("expert, code", [(True, 4), (False, None)])
+def test_step_scene_round_trips_exactly(expert, code):
+    scene = make_scene(expert=expert, code=code)
+    assert_same(StepScene.from_bytes(scene.to_bytes()), scene)
+
+
+@pytest.mark.parametrize("data", [b"", b"not an archive at all", b"PK\x03\x04truncated"])
+def test_from_bytes_rejects_garbage(data):
+    with pytest.raises(ValueError, match="StepScene"):
+        StepScene.from_bytes(data)
+
+
+def test_from_bytes_rejects_an_archive_with_missing_fields():
+    import io
+
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, format_version=np.int64(1), voxel_edge=np.float64(0.01))
+    with pytest.raises(ValueError, match="missing"):
+        StepScene.from_bytes(buffer.getvalue())
+
+
+def test_step_scene_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="voxel_colors"):
+        StepScene(np.zeros((3, 3)), np.zeros((2, 3)), 0.01, np.zeros((0, 3)), np.zeros(0),
+                  np.zeros(3), np.array([0, 0, 0, 1.0]), True)
+
+
+def test_scene_from_voxels_gives_cell_centres_and_mean_colours():
+    voxelizer = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), size=10)  # 10 cm cells
+    points = torch.tensor([[[0.05, 0.05, 0.05], [0.97, 0.55, 0.31],
+                            [0.51, 0.52, 0.53], [0.58, 0.51, 0.54]]])  # the last two share a cell
+    colors = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]]])
+    grid = voxelizer(points, colors)[0]  # (10, 10, 10, 10)
+    action = Action.make((0.5, 0.5, 0.5), (1.0, 0.0, 0.0, 0.0), gripper_open=False)
+    expert = Action.make((0.4, 0.5, 0.5), (0.0, 0.0, 0.0, 1.0), gripper_open=True)
+    trace = SkillTrace(code=7, forced=False, distances=[0.1] * 20, timestep=3, confidences={},
+                       translation_top=[{"position": [0.55, 0.55, 0.55], "probability": 0.9},
+                                        {"position": [0.05, 0.05, 0.05], "probability": 0.05}])
+
+    scene = scene_from_voxels(grid, voxelizer.bounds, action, trace, expert=expert, title="t")
+
+    order = np.lexsort(scene.voxel_centers.T[::-1])
+    np.testing.assert_allclose(scene.voxel_centers[order],
+                               [[0.05, 0.05, 0.05], [0.55, 0.55, 0.55], [0.95, 0.55, 0.35]], atol=1e-6)
+    np.testing.assert_array_equal(scene.voxel_colors[order], [[255, 0, 0], [128, 128, 255], [0, 255, 0]])
+    assert scene.voxel_edge == pytest.approx(0.1)
+    np.testing.assert_allclose(scene.top_positions, [[0.55, 0.55, 0.55], [0.05, 0.05, 0.05]])
+    np.testing.assert_allclose(scene.top_probabilities, [0.9, 0.05])
+    assert scene.skill_code == 7 and scene.predicted_gripper_open is False
+    np.testing.assert_allclose(scene.expert_position, (0.4, 0.5, 0.5))
+    # A batched (1, 10, D, D, D) ndarray gives the same scene.
+    again = scene_from_voxels(grid[None].numpy(), voxelizer.bounds, action, trace, expert=expert, title="t")
+    assert_same(again, scene)
+
+
+@pytest.fixture(scope="module")
+def viewer():
+    viewer = Viewer(port=0)
+    viewer.start()
+    yield viewer
+    viewer.stop()
+
+
+def test_viewer_serves_its_page(viewer):
+    assert viewer.url.startswith("http://127.0.0.1:") and not viewer.url.endswith(":0")
+    with urllib.request.urlopen(viewer.url + "/", timeout=10) as response:
+        assert response.status == 200
+        assert b"<html" in response.read(2000).lower()
+
+
+def test_show_sets_the_slider_and_it_scrubs(viewer):
+    scenes = [make_scene(30, seed=i, expert=i != 1) for i in range(3)]
+    viewer.show("episode 1", scenes, t=2)
+    assert viewer._slider.max == 2 and viewer._slider.value == 2 and viewer._t == 2
+    viewer.show("episode 1", scenes, t=0)
+    assert viewer._slider.value == 0
+    assert "step 0 of 3" in viewer._info.content and "skill code: 4" in viewer._info.content
+    viewer._slider.value = 1  # as a browser user would: on_update draws step 1
+    assert viewer._t == 1 and "step 1 of 3" in viewer._info.content
+    assert viewer._expert.frame.visible is False  # step 1 has no expert pose
+    with pytest.raises(ValueError):
+        viewer.show("episode 1", scenes, t=3)
+    with pytest.raises(ValueError):
+        viewer.show("empty", [])
+
+
+def test_show_handles_30000_voxels(viewer):
+    # How fast is for `experact bench`, not for a test: this checks that a large step draws at all.
+    scenes = [make_scene(30_000, seed=0), make_scene(20_000, seed=1)]
+    viewer.show("big", scenes, t=0)
+    viewer._slider.value = 1
+    assert viewer._slider.value == 1
+
+
+def test_show_from_several_threads(viewer):
+    scenes = [make_scene(200, seed=i) for i in range(4)]
+    errors = []
+
+    def worker(t):
+        try:
+            for _ in range(5):
+                viewer.show(f"thread {t}", scenes, t=t)
+        except Exception as error:  # noqa: BLE001 - reported below
+            errors.append(error)
+
+    threads = [threading.Thread(target=worker, args=(t,)) for t in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not errors
+    assert viewer._slider.value == viewer._t
+
+
+def test_show_before_start_is_an_error():
+    with pytest.raises(RuntimeError, match="start"):
+        Viewer(port=0).show("x", [make_scene(3)])
