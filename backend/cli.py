@@ -263,6 +263,31 @@ def export(
     print(f"{written}: {written.stat().st_size / 1e6:.1f} MB (from {checkpoint}, {checkpoint.stat().st_size / 1e6:.1f} MB)")
 
 
+@app.command()
+def analyze(
+    checkpoint: Path = typer.Option(..., help="A checkpoint with a skill level."),
+    data: Path = typer.Option(..., help="Demos to read the codes on (the simulator's task, variation, phase labels)."),
+    compare: Path = typer.Option(None, help="A second checkpoint (another training seed): code-to-word stability."),
+    out: Path = typer.Option(Path("runs/analysis"), help="Folder for analysis.json, analysis.md and the heatmaps."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Skill codes measured: usage and perplexity; NMI and purity of code vs task, variation and
+    expert phase beside a shuffled-code chance baseline; code x phase and code x task heatmaps."""
+    from backend.analysis import analyze as run_analyze
+    from backend.analysis import to_markdown
+    from model.checkpoint import CheckpointError
+
+    if not data.is_dir():
+        _fail(f"--data {data} is not a directory of demos")
+    try:
+        report = run_analyze(checkpoint, data, out, compare=compare)
+    except (CheckpointError, ValueError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    _write_atomic(out / "analysis.json", json.dumps(report, indent=2))
+    _write_atomic(out / "analysis.md", to_markdown(report) + "\n")
+    print(json.dumps(report, indent=2) if as_json else to_markdown(report))
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)

@@ -74,6 +74,13 @@ class PredictIn(Strict):
     _check_instruction = field_validator("instruction")(classmethod(lambda cls, v: _instruction(v)))
 
 
+class WhatIfIn(Strict):
+    instruction: str = Field(max_length=100_000)
+    observation: ObservationIn
+
+    _check_instruction = field_validator("instruction")(classmethod(lambda cls, v: _instruction(v)))
+
+
 class ActionOut(BaseModel):
     position: list[float]
     quaternion: list[float]

@@ -131,3 +131,30 @@ export async function openInViewer(iframe, errorBox, episodeId, t) {
     showError(errorBox, err);
   }
 }
+
+// One step of an episode: frame, code chip, gripper, target, confidences, "open in 3D".
+// `onOpen3d(t)` is called when the button is pressed.
+export function stepItem(step, onOpen3d) {
+  const forced = Boolean(step.forced);
+  const action = step.action || {};
+  const open = action.gripper_open;
+  const frameUrl = safeUrl(step.frame_url);
+  const confText = Object.entries(step.confidences || {})
+    .map(([head, value]) => `${head} ${typeof value === "number" ? value.toFixed(2) : value}`).join(" | ");
+  const position = Array.isArray(action.position) ? action.position.map((v) => Number(v).toFixed(3)).join(", ") : null;
+  return el("li", { class: "step", dataset: { t: String(step.t) } },
+    frameUrl ? el("img", { class: "frame", src: frameUrl, alt: `front camera before step ${step.t}`, width: 96, height: 96 })
+      : el("div", { class: "frame" }),
+    el("div", {},
+      el("div", { class: "meta" },
+        el("span", { class: "t", text: `t = ${step.t}` }),
+        chip(step.skill_code, { forced }),
+        forced ? el("span", { class: "muted", text: "forced" }) : null,
+        open === undefined || open === null ? null
+          : el("span", { class: `gripper ${open ? "open" : "closed"}`, text: `gripper ${open ? "open" : "closed"}` }),
+        step.phase ? el("span", { class: "muted", text: String(step.phase) }) : null,
+        el("button", { type: "button", class: "small secondary", text: "open in 3D", onclick: () => onOpen3d(step.t) })),
+      position ? el("div", { class: "conf", text: `target (${position})${action.ignore_collisions ? ", ignoring collisions" : ""}` }) : null,
+      confText ? el("div", { class: "conf", text: `confidence: ${confText}` }) : null,
+    ));
+}

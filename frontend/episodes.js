@@ -1,7 +1,7 @@
 // Episodes page: GET /episodes with filters and pagination; a row opens GET /episodes/{id}.
 import { getJSON, query } from "./api.js";
 import {
-  chip, el, formatDate, formatSeconds, loadHealth, openInViewer, outcomeClass, outcomeText, safeUrl, showError,
+  chip, el, formatDate, formatSeconds, loadHealth, openInViewer, outcomeClass, outcomeText, safeUrl, showError, stepItem,
 } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
@@ -82,30 +82,6 @@ async function loadList() {
   }
 }
 
-function stepItem(episode, step) {
-  const action = step.action || {};
-  const open = action.gripper_open;
-  const frameUrl = safeUrl(step.frame_url);
-  const conf = Object.entries(step.confidences || {})
-    .map(([head, value]) => `${head} ${typeof value === "number" ? value.toFixed(2) : value}`).join(" | ");
-  return el("li", { class: "step", dataset: { t: String(step.t) } },
-    frameUrl ? el("img", { class: "frame", src: frameUrl, alt: `front camera before step ${step.t}`, width: 96, height: 96 })
-      : el("div", { class: "frame" }),
-    el("div", {},
-      el("div", { class: "meta" },
-        el("span", { class: "t", text: `t = ${step.t}` }),
-        chip(step.skill_code, { forced: Boolean(step.forced) }),
-        open === undefined || open === null ? null
-          : el("span", { class: `gripper ${open ? "open" : "closed"}`, text: `gripper ${open ? "open" : "closed"}` }),
-        step.phase ? el("span", { class: "muted", text: String(step.phase) }) : null,
-        el("button", {
-          type: "button", class: "small secondary", text: "open in 3D",
-          onclick: () => openInViewer($("viewer"), errorBox, episode.id, step.t)
-            .then(() => $("viewer-note").classList.add("hidden")),
-        })),
-      conf ? el("div", { class: "conf", text: `confidence: ${conf}` }) : null));
-}
-
 async function showEpisode(id) {
   selectedId = id;
   for (const tr of document.querySelectorAll("#episodes tbody tr")) {
@@ -123,7 +99,8 @@ async function showEpisode(id) {
     if (episode.forced_code !== null && episode.forced_code !== undefined) parts.push(`forced code ${episode.forced_code}`);
     $("detail-info").replaceChildren(el("span", { text: `"${episode.instruction}"` }), " - ", parts.filter(Boolean).join(", "));
     $("detail-timeline").replaceChildren(...steps.map((s) => chip(s.skill_code, { forced: Boolean(s.forced) })));
-    const items = steps.map((s) => stepItem(episode, s));
+    const items = steps.map((s) => stepItem(s, (t) => openInViewer($("viewer"), errorBox, episode.id, t)
+      .then(() => $("viewer-note").classList.add("hidden"))));
     const finalUrl = safeUrl(episode.final_frame_url);
     if (finalUrl) {
       items.push(el("li", { class: "step" },

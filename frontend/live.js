@@ -1,7 +1,7 @@
 // Live page: start an episode (POST /episodes), stream its steps (GET /episodes/{id}/events),
 // show the skill-code timeline, the outcome, and a forced-code re-run side by side.
 import { getJSON, postJSON } from "./api.js";
-import { chip, el, loadHealth, openInViewer, outcomeClass, outcomeText, safeUrl, showError } from "./common.js";
+import { chip, el, loadHealth, openInViewer, outcomeClass, outcomeText, safeUrl, showError, stepItem } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
 const form = $("run-form");
@@ -33,33 +33,8 @@ function formRequest() {
   return body;
 }
 
-function stepItem(run, step) {
-  const forced = Boolean(step.forced);
-  const action = step.action || {};
-  const open = action.gripper_open;
-  const frameUrl = safeUrl(step.frame_url);
-  const conf = step.confidences || {};
-  const confText = Object.entries(conf)
-    .map(([head, value]) => `${head} ${typeof value === "number" ? value.toFixed(2) : value}`).join(" | ");
-  const position = Array.isArray(action.position) ? action.position.map((v) => Number(v).toFixed(3)).join(", ") : null;
-  return el("li", { class: "step", dataset: { t: String(step.t) } },
-    frameUrl ? el("img", { class: "frame", src: frameUrl, alt: `front camera before step ${step.t}`, width: 96, height: 96 })
-      : el("div", { class: "frame" }),
-    el("div", {},
-      el("div", { class: "meta" },
-        el("span", { class: "t", text: `t = ${step.t}` }),
-        chip(step.skill_code, { forced }),
-        forced ? el("span", { class: "muted", text: "forced" }) : null,
-        open === undefined || open === null ? null
-          : el("span", { class: `gripper ${open ? "open" : "closed"}`, text: `gripper ${open ? "open" : "closed"}` }),
-        step.phase ? el("span", { class: "muted", text: String(step.phase) }) : null,
-        el("button", {
-          type: "button", class: "small secondary", text: "open in 3D",
-          onclick: () => openInViewer($("viewer"), errorBox, run.id, step.t).then(() => $("viewer-note").classList.add("hidden")),
-        })),
-      position ? el("div", { class: "conf", text: `target (${position})${action.ignore_collisions ? ", ignoring collisions" : ""}` }) : null,
-      confText ? el("div", { class: "conf", text: `confidence: ${confText}` }) : null,
-    ));
+function open3d(episodeId, t) {
+  return openInViewer($("viewer"), errorBox, episodeId, t).then(() => $("viewer-note").classList.add("hidden"));
 }
 
 function describe(run) {
@@ -85,7 +60,7 @@ function display(run) {
   outcome.className = "outcome";
   $("final-frame").replaceChildren();
   $("timeline").replaceChildren(...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
-  $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(run, s)));
+  $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(s, (t) => open3d(run.id, t))));
   if (run.episode) renderDone(run);
 }
 
@@ -95,7 +70,7 @@ function addStep(run, step) {
   for (const timeline of run.timelines) timeline.append(chip(step.skill_code, { forced: step.forced }));
   if (shownRun === run) {
     $("timeline").append(chip(step.skill_code, { forced: step.forced }));
-    $("steps").append(stepItem(run, step));
+    $("steps").append(stepItem(step, (t) => open3d(run.id, t)));
   }
 }
 

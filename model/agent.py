@@ -12,7 +12,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from model.checkpoint import load_checkpoint
 from model.config import Config
@@ -105,6 +107,28 @@ class Agent:
         self.timestep += 1
         return action, trace
 
+    @torch.no_grad()
+    def what_if(self, observation: Observation, instruction: str) -> dict:
+        """The intervention probe for the current step: the action under the agent's own code
+        and under every code forced in turn, with how far each is from the agent's own
+        (translation metres, rotation degrees, gripper flip). The history is left untouched."""
+        if not self.config.model.use_skill:
+            raise ValueError("this model has no skill level (use_skill is off): there are no codes to force")
+        self._check(observation, instruction, None)
+        saved = (list(self.history), list(self.codes), self.timestep)
+        try:
+            batch = self.observe(observation, instruction)
+            outputs, skill = self.net(batch)
+            own, own_trace = self._decode(outputs, skill, None)
+            rows = []
+            for code in range(self.codebook_size):
+                forced_outputs, forced_skill = self.net(batch, force_code=torch.tensor([code]))
+                action, _ = self._decode(forced_outputs, forced_skill, code)
+                rows.append({"code": code, "action": action.to_dict(), **action_delta(own, action)})
+        finally:
+            self.history, self.codes, self.timestep = saved
+        return {"own": {"code": own_trace.code, "action": own.to_dict()}, "codes": rows}
+
     def observe(self, observation: Observation, instruction: str) -> Batch:
         """Add the observation to the history and build the network input (a batch of one)."""
         cfg = self.config.model
@@ -150,3 +174,11 @@ class Agent:
         )
         return action, trace
 
+
+
+def action_delta(a: Action, b: Action) -> dict:
+    """How far action b is from action a: translation (m), rotation (degrees), gripper flip."""
+    rotation = Rotation.from_quat(a.quaternion).inv() * Rotation.from_quat(b.quaternion)
+    return {"translation_m": float(np.linalg.norm(np.subtract(b.position, a.position))),
+            "rotation_deg": float(np.degrees(rotation.magnitude())),
+            "gripper_flip": bool(a.gripper_open != b.gripper_open)}

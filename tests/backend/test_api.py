@@ -94,6 +94,42 @@ def test_predict_accepts_png16_depth_and_forced_codes(client, observation):
     assert body["skill_code"] == 3 and body["trace"]["forced"] is True
 
 
+def test_what_if_forces_every_code_and_agrees_with_predict(client, db_url, observation_json):
+    before = predictions(db_url)
+    reply = client.post("/predict/what-if", json={"instruction": "open the top drawer",
+                                                  "observation": observation_json})
+    assert reply.status_code == 200, reply.text
+    probe = reply.json()
+    assert [row["code"] for row in probe["codes"]] == list(range(8)) and predictions(db_url) == before
+    own = next(row for row in probe["codes"] if row["code"] == probe["own"]["code"])
+    assert own["translation_m"] == 0.0 and own["rotation_deg"] < 1e-3 and own["gripper_flip"] is False
+    for code in (0, 5):
+        direct = client.post("/predict", json={"instruction": "open the top drawer", "observation": observation_json,
+                                               "force_code": code}).json()
+        row = probe["codes"][code]
+        assert np.allclose(direct["action"]["position"], row["action"]["position"])
+        assert direct["action"]["gripper_open"] == row["action"]["gripper_open"]
+        delta = np.linalg.norm(np.subtract(row["action"]["position"], probe["own"]["action"]["position"]))
+        assert abs(delta - row["translation_m"]) < 1e-6
+
+
+def test_word_attribution_drops_and_swaps_words_consistently(client, db_url, observation_json):
+    before = predictions(db_url)
+    reply = client.post("/predict/words", json={"instruction": "open the top drawer", "observation": observation_json})
+    assert reply.status_code == 200, reply.text
+    result = reply.json()
+    changes = {(v["word"], v["change"]) for v in result["variants"]}
+    assert ("top", "dropped") in changes and ("top", "swapped for bottom") in changes
+    assert ("drawer", "dropped") in changes and predictions(db_url) == before
+    swapped = next(v for v in result["variants"] if v["change"] == "swapped for bottom")
+    assert swapped["instruction"] == "open the bottom drawer"
+    direct = client.post("/predict", json={"instruction": "open the bottom drawer",
+                                           "observation": observation_json}).json()
+    assert direct["skill_code"] == swapped["code"]
+    assert np.allclose(direct["action"]["position"], swapped["action"]["position"])
+    assert swapped["code_changed"] == (swapped["code"] != result["code"])
+
+
 def _with(observation_json, mutate):
     obs = json.loads(json.dumps(observation_json))
     mutate(obs)

@@ -1,0 +1,46 @@
+"""The agent that ships under checkpoints/default: it loads, is what its model card says, acts
+in an episode end to end, and seeds an empty database with its evaluation rollouts."""
+
+from __future__ import annotations
+
+import json
+import time
+
+from fastapi.testclient import TestClient
+
+from backend.app import create_app
+from backend.service import DEFAULT_CHECKPOINT, Settings
+from model.agent import Agent
+from model.checkpoint import load_checkpoint
+from model.text import TextEncoder
+
+CARD = DEFAULT_CHECKPOINT.parent / "card.json"
+
+
+def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
+    card = json.loads(CARD.read_text())
+    state = load_checkpoint(DEFAULT_CHECKPOINT)
+    assert state["config"]["name"] == card["config"] and state["provenance"]["steps"] == card["training_steps"]
+    assert "optimizer" not in state and DEFAULT_CHECKPOINT.stat().st_size < 50e6
+    encoder = TextEncoder()
+    assert encoder.identity.fingerprint == state["text_encoder"]["fingerprint"] == card["text_encoder"]["fingerprint"]
+    agent = Agent.load(DEFAULT_CHECKPOINT, encoder=encoder)
+    assert agent.trained_steps == card["training_steps"] and agent.codebook_size == 20
+
+    url = f"sqlite:///{tmp_path / 'shipped.db'}"
+    with TestClient(create_app(Settings(db_url=url, viewer=False, workers=1))) as client:
+        health = client.get("/health").json()
+        assert health["model"]["trained"] and health["model"]["source"] == str(DEFAULT_CHECKPOINT)
+        evaluated = client.get("/episodes", params={"source": "eval", "limit": 1}).json()
+        assert evaluated["total"] == card["evaluation"]["episodes"]
+        assert client.get("/skills").json()["codes"], "the Skills page starts filled from the evaluation"
+        reply = client.post("/episodes", json={"instruction": "take the steak off the grill", "seed": 3,
+                                               "max_steps": 3})
+        assert reply.status_code == 202 and reply.json()["task"] == "meat_off_grill"
+        episode_id = reply.json()["id"]
+        for _ in range(600):
+            episode = client.get(f"/episodes/{episode_id}").json()
+            if episode["status"] in ("finished", "failed"):
+                break
+            time.sleep(0.25)
+    assert episode["status"] == "finished" and episode["steps"] and (episode["success"] or episode["failure"])
