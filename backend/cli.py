@@ -153,6 +153,9 @@ def evaluate(
     multi_lang: bool = typer.Option(False, "--multi-lang", help="A random phrasing per episode (else the first)."),
     out: Path = typer.Option(Path("runs/eval"), help="Folder for results.md/.csv/.json, success.png, episodes.jsonl."),
     json_path: Path = typer.Option(None, "--json", help="Also write the machine-readable result to this file."),
+    force_code: int = typer.Option(None, min=0, help="Intervention: force this skill code at every step."),
+    ban_code: list[int] = typer.Option(None, help="Intervention: never use this code (the nearest allowed one "
+                                                  "replaces it); repeat for several."),
     db: str = typer.Option(None, envvar="EXPERACT_DB_URL",
                            help="Also log every episode and step to this database (SQLAlchemy URL), so the "
                                 "dashboard's word clouds include the rollouts."),
@@ -174,7 +177,19 @@ def evaluate(
         except CheckpointError as exc:
             _fail(str(exc))
         image_size = identity["image_size"]
-    spec = ev.AgentSpec("checkpoint", path=str(checkpoint)) if checkpoint else ev.AgentSpec(agent)
+    bans = tuple(ban_code or ())
+    if (force_code is not None or bans) and checkpoint is None:
+        _fail("--force-code and --ban-code are interventions on a checkpoint's skill codes")
+    if force_code is not None and bans:
+        _fail("give --force-code or --ban-code, not both")
+    if checkpoint is not None:
+        state_codes = identity.get("codebook_size", 0)
+        out_of_range = [c for c in (*bans, *([force_code] if force_code is not None else [])) if c >= state_codes]
+        if out_of_range:
+            _fail(f"skill codes {out_of_range} out of range: the checkpoint has codes 0..{state_codes - 1}"
+                  if state_codes else "this checkpoint has no skill level: there are no codes to force or ban")
+    spec = (ev.AgentSpec("checkpoint", path=str(checkpoint), force_code=force_code, ban_codes=bans) if checkpoint
+            else ev.AgentSpec(agent))
     store = None
     if db is not None:
         from db import DatabaseError, Store

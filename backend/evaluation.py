@@ -43,6 +43,16 @@ class AgentSpec:
     kind: str  # checkpoint | oracle | random | factory
     path: str | None = None
     factory: Callable | None = None
+    force_code: int | None = None  # interventions over a whole evaluation (checkpoint agents)
+    ban_codes: tuple[int, ...] = ()
+
+    def act_options(self) -> dict:
+        options = {}
+        if self.force_code is not None:
+            options["force_code"] = self.force_code
+        if self.ban_codes:
+            options["ban_codes"] = tuple(self.ban_codes)
+        return options
 
     def label(self) -> str:
         return self.path if self.kind == "checkpoint" else self.kind
@@ -176,7 +186,8 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
                 result.actions.append(action.to_dict())
                 result.codes.append(getattr(trace, "code", None))
 
-            outcome = play(env, agent, observation, instruction, max_steps, render=render, on_step=record)
+            outcome = play(env, agent, observation, instruction, max_steps, render=render, on_step=record,
+                           **spec.act_options())
             result.success, result.failure, result.steps = outcome.success, outcome.failure, outcome.steps
     except Exception as exc:  # the agent or the simulator broke: this episode fails, the run goes on
         result.success, result.failure, result.error = False, "agent_error", f"{type(exc).__name__}: {exc}"
@@ -194,7 +205,8 @@ def checkpoint_identity(path: str | os.PathLike) -> dict:
     digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
     return {"path": str(path), "sha256": digest, "config": state["config"]["name"],
             "text_encoder": state["text_encoder"], "steps": state["provenance"]["steps"],
-            "image_size": state["config"]["model"]["image_size"]}
+            "image_size": state["config"]["model"]["image_size"],
+            "codebook_size": state["config"]["model"]["codebook_size"] if state["config"]["model"]["use_skill"] else 0}
 
 
 def episode_plan(tasks: list[str], episodes: int, seed_base: int = EVAL_SEED_BASE) -> list[tuple[str, int]]:
@@ -297,7 +309,7 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
         table[task] = {"success": wins / len(rows), "episodes": len(rows), "ci95": [low, high],
                        "failures": failures, "seeds": [r.seed for r in rows]}
     return {
-        "agent": spec.label(), "agent_identity": identity or {}, "tasks": table,
+        "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(), "tasks": table,
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,
         "episodes": len(results),
     }

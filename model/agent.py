@@ -97,12 +97,22 @@ class Agent:
                                  f"0..{self.codebook_size - 1}")
 
     @torch.no_grad()
-    def act(self, observation: Observation, instruction: str, force_code: int | None = None
-            ) -> tuple[Action, SkillTrace]:
+    def act(self, observation: Observation, instruction: str, force_code: int | None = None,
+            ban_codes: tuple[int, ...] = ()) -> tuple[Action, SkillTrace]:
+        """The next keyframe action. `force_code` puts that code into the bottom level; a code in
+        `ban_codes` is replaced by the nearest allowed one (both are interventions: the trace
+        says `forced`)."""
         self._check(observation, instruction, force_code)
+        if ban_codes and (force_code is not None or not set(range(self.codebook_size)) - set(ban_codes)):
+            raise ValueError("ban_codes needs a skill level, no forced code, and at least one code left")
         batch = self.observe(observation, instruction)
         forced = torch.tensor([int(force_code)]) if force_code is not None else None
         outputs, skill = self.net(batch, force_code=forced)
+        if ban_codes and int(skill.vote[0]) in ban_codes:
+            distances = skill.distances[0, -1].clone()
+            distances[list(ban_codes)] = float("inf")
+            force_code = int(distances.argmin())
+            outputs, skill = self.net(batch, force_code=torch.tensor([force_code]))
         action, trace = self._decode(outputs, skill, force_code)
         self.timestep += 1
         return action, trace

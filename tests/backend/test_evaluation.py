@@ -126,6 +126,21 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
     assert {"grill", "steak", "chicken"} & set(store.skill_words()[codes[0]])
     store.close()
 
+    def codes_with(*options):  # interventions over the evaluation: every code forced, or one banned
+        out = tmp_path / f"eval{'_'.join(options)}"
+        done = subprocess.run([EXPERACT, "eval", "--checkpoint", str(run / "checkpoint.pt"), "--tasks",
+                               "meat_off_grill", "--episodes", "1", "--max-steps", "2", "--out", str(out), *options],
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert json.loads((out / "results.json").read_text())["interventions"]
+        return [c for line in (out / "episodes.jsonl").read_text().splitlines() for c in json.loads(line)["codes"]]
+
+    assert set(codes_with("--force-code", "5")) == {5}
+    assert codes[0] not in codes_with("--ban-code", str(codes[0]))
+    bad = subprocess.run([EXPERACT, "eval", "--checkpoint", str(run / "checkpoint.pt"), "--force-code", "8",
+                          "--out", str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "out of range" in bad.stderr
+
 
 def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
     # Three of the six rows keep this test short; `--rows all` (the default) runs the same code for each.
