@@ -47,8 +47,30 @@ function loadMatrix(id, url) {
   image.src = `${url}?n=${Date.now()}`;  // the matrices change as codes are logged
 }
 
+async function loadAnalysis() {
+  let report;
+  try {
+    report = await getJSON("/skills/analysis");
+  } catch (err) {
+    return;  // no analysis ships with this agent: the section stays hidden
+  }
+  const fixed = (v) => (typeof v === "number" ? v.toFixed(3) : "-");
+  document.getElementById("analysis-summary").textContent =
+    `${report.codes_in_use} of ${report.codebook_size} codes in use over ${report.transitions} demo transitions, ` +
+    `perplexity ${fixed(report.perplexity)}`;
+  const rows = Object.entries(report.alignment || {}).map(([label, row]) => el("tr", {},
+    el("td", { text: label }), el("td", { text: String(row.classes) }), el("td", { text: fixed(row.nmi) }),
+    el("td", { text: fixed(row.nmi_chance) }), el("td", { text: fixed(row.purity) }),
+    el("td", { text: fixed(row.purity_chance) })));
+  document.querySelector("#analysis-table tbody").replaceChildren(...rows);
+  document.getElementById("analysis-phase").src = "/skills/analysis/phase.png";
+  document.getElementById("analysis-task").src = "/skills/analysis/task.png";
+  document.getElementById("analysis-section").classList.remove("hidden");
+}
+
 async function main() {
   loadHealth();
+  loadAnalysis();
   const errorBox = document.getElementById("error");
   const gallery = document.getElementById("gallery");
   const empty = document.getElementById("empty");

@@ -45,6 +45,42 @@ def _frequencies(s: Services, code: int) -> dict[str, int]:
     return frequencies
 
 
+ANALYSIS_FOLDER = "analysis"  # beside a checkpoint: what `experact analyze --out` wrote for it
+ANALYSIS_IMAGES = {"phase": "code_x_phase.png", "task": "code_x_task.png"}
+
+
+def _analysis_folder(s: Services):
+    from pathlib import Path
+
+    if not s.agent.trained_steps:
+        return None
+    folder = Path(s.agent.source).parent / ANALYSIS_FOLDER
+    return folder if (folder / "analysis.json").is_file() else None
+
+
+@router.get("/analysis")
+def analysis(s: Services = Depends(services)) -> dict:
+    """The served checkpoint's `experact analyze` report (NMI and purity of code vs task,
+    variation and expert phase, beside shuffled-code baselines), when one ships beside it."""
+    import json
+
+    folder = _analysis_folder(s)
+    if folder is None:
+        raise HTTPException(status_code=404, detail="no analysis ships with this agent: run experact analyze "
+                                                    "--checkpoint ... --out <checkpoint folder>/analysis")
+    report = json.loads((folder / "analysis.json").read_text())
+    report.pop("images", None)  # file paths of the machine that wrote it; the API serves the images
+    return {**report, "image_urls": {kind: f"/skills/analysis/{kind}.png" for kind in ANALYSIS_IMAGES}}
+
+
+@router.get("/analysis/{kind}.png", response_class=Response)
+def analysis_image(kind: str, s: Services = Depends(services)) -> Response:
+    folder = _analysis_folder(s)
+    if kind not in ANALYSIS_IMAGES or folder is None or not (folder / ANALYSIS_IMAGES[kind]).is_file():
+        raise HTTPException(status_code=404, detail=f"no analysis image {kind!r}")
+    return Response((folder / ANALYSIS_IMAGES[kind]).read_bytes(), media_type="image/png")
+
+
 @router.get("/{code}/wordcloud.png", response_class=Response)
 def wordcloud_png(code: int, s: Services = Depends(services)) -> Response:
     return Response(figures.wordcloud_png(_frequencies(s, code), code), media_type="image/png")

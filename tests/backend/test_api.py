@@ -215,6 +215,8 @@ def test_live_episode_runs_streams_and_fills_the_skill_log(client):
     if unused is not None:
         assert client.get(f"/skills/{unused}/wordcloud.png").status_code == 404
     assert "out of range" in client.get("/skills/8/wordcloud.png").json()["detail"]
+    assert "experact analyze" in client.get("/skills/analysis").json()["detail"]  # none for an untrained agent
+    assert client.get("/skills/analysis/phase.png").status_code == 404
 
 
 def test_forced_code_reaches_every_step(client):
