@@ -108,13 +108,19 @@ class EpisodeRunner:
 
         self.store.start_episode(job.id)
         observation = env.reset(job.seed, job.variation)
+        # The expert's first keyframe from this layout (its generator reads the scene, moves nothing).
+        # Only step 0 gets it: after the agent's own moves the expert's plan no longer applies.
+        first = next(iter(env.expert()), None)
         agent.reset()
         bounds = agent.config.model.bounds
 
         def record(t, observation, action, trace, step):
-            scene = scene_from_voxels(agent.last_voxels, bounds, action, trace, title=f"episode {job.id}, step {t}")
+            expert = first.action if first is not None and t == 0 else None
+            scene = scene_from_voxels(agent.last_voxels, bounds, action, trace, expert=expert,
+                                      title=f"episode {job.id}, step {t}")
             self.store.add_step(job.id, t, trace.code, trace.forced, action.to_dict(), trace.confidences,
-                                trace.to_dict(), frames=frames_of(observation), scene=scene.to_bytes())
+                                trace.to_dict(), frames=frames_of(observation),
+                                phase=first.phase if expert is not None else None, scene=scene.to_bytes())
 
         outcome = play(env, agent, observation, job.instruction, job.max_steps, on_step=record,
                        force_code=job.force_code)

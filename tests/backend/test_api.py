@@ -16,6 +16,7 @@ from backend.codec import encode_depth, encode_observation, encode_rgb
 from backend.service import Settings
 from db import Store
 from sim.env import TaskEnv
+from sim.tasks import PHASES
 
 
 @pytest.fixture(scope="module")
@@ -188,6 +189,7 @@ def test_live_episode_runs_streams_and_fills_the_skill_log(client):
     assert 1 <= len(episode["steps"]) <= 4 and len(episode["steps"]) == events.count("step")
     first = episode["steps"][0]
     assert 0 <= first["skill_code"] < 8
+    assert first["phase"] in PHASES  # the expert's first phase from this layout (the viewer shows its pose)
     frame = client.get(first["frame_url"])
     assert frame.status_code == 200 and frame.content[:8] == b"\x89PNG\r\n\x1a\n"
     assert client.get(episode["final_frame_url"]).status_code == 200
