@@ -34,6 +34,9 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
         evaluated = client.get("/episodes", params={"source": "eval", "limit": 1}).json()
         assert evaluated["total"] == card["evaluation"]["episodes"]
         assert client.get("/skills").json()["codes"], "the Skills page starts filled from the evaluation"
+        analysis = client.get("/skills/analysis").json()
+        assert set(analysis["alignment"]) == {"task", "variation", "phase"} and analysis["codebook_size"] == 20
+        assert client.get(analysis["image_urls"]["phase"]).headers["content-type"] == "image/png"
         reply = client.post("/episodes", json={"instruction": "take the steak off the grill", "seed": 3,
                                                "max_steps": 3})
         assert reply.status_code == 202 and reply.json()["task"] == "meat_off_grill"
