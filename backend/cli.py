@@ -451,6 +451,12 @@ def serve(
         print(f"  viewer     {services.viewer_url or 'off'}")
         print(f"  database   {db_url}", flush=True)
 
+    from db import DatabaseError, Store
+
+    try:
+        Store(db_url).close()  # a bad URL or file fails here with a sentence, not in a server traceback
+    except DatabaseError as exc:
+        _fail(str(exc))
     try:
         web = create_app(settings, on_ready=announce)
     except ValueError as exc:
