@@ -6,6 +6,7 @@ from fastapi import APIRouter, Depends
 
 from backend.resources import Services
 from backend.routers.deps import services
+from backend.service import model_info
 from db import url_kind
 from sim.tasks import TASK_NAMES, get_task
 
@@ -14,8 +15,6 @@ router = APIRouter(tags=["model"])
 
 @router.get("/health")
 def health(s: Services = Depends(services)) -> dict:
-    from backend.service import model_info
-
     return {
         "status": "ok", "model": model_info(s.agent), "database": {"kind": url_kind(s.settings.db_url)},
         "viewer_url": s.viewer_url, "auth_required": bool(s.settings.api_token),

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException
 from fastapi.responses import Response
@@ -49,9 +52,7 @@ ANALYSIS_FOLDER = "analysis"  # beside a checkpoint: what `experact analyze --ou
 ANALYSIS_IMAGES = {"phase": "code_x_phase.png", "task": "code_x_task.png"}
 
 
-def _analysis_folder(s: Services):
-    from pathlib import Path
-
+def _analysis_folder(s: Services) -> Path | None:
     if not s.agent.trained_steps:
         return None
     folder = Path(s.agent.source).parent / ANALYSIS_FOLDER
@@ -62,8 +63,6 @@ def _analysis_folder(s: Services):
 def analysis(s: Services = Depends(services)) -> dict:
     """The served checkpoint's `experact analyze` report (NMI and purity of code vs task,
     variation and expert phase, beside shuffled-code baselines), when one ships beside it."""
-    import json
-
     folder = _analysis_folder(s)
     if folder is None:
         raise HTTPException(status_code=404, detail="no analysis ships with this agent: run experact analyze "
