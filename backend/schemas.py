@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 
 from model.agent import MAX_INSTRUCTION_CHARS
 from sim.cameras import CAMERA_NAMES
 
-Matrix3 = list[list[float]]
 
 
 class Strict(BaseModel):
@@ -24,6 +23,18 @@ def _instruction(value: str) -> str:
     return value
 
 
+def _square(n: int):
+    def check(rows: list[list[float]]) -> list[list[float]]:
+        if len(rows) != n or any(len(row) != n for row in rows):
+            raise ValueError(f"must be {n} x {n}")
+        return rows
+    return AfterValidator(check)
+
+
+# The hard cap is far above the agent's limit so that a long instruction gets the agent's sentence.
+Instruction = Annotated[str, Field(max_length=100_000), AfterValidator(_instruction)]
+
+
 class DepthIn(Strict):
     encoding: Literal["float32", "png16_mm"] = Field(description="float32: raw little-endian float32 metres; "
                                                                   "png16_mm: 16-bit grayscale PNG in millimetres")
@@ -33,22 +44,8 @@ class DepthIn(Strict):
 class CameraIn(Strict):
     rgb_png: str = Field(description="base64 PNG, H x W x 3 (the model's image_size square)")
     depth: DepthIn
-    intrinsics: list[list[float]] = Field(min_length=3, max_length=3)
-    extrinsics: list[list[float]] = Field(min_length=4, max_length=4, description="camera-to-world, OpenCV axes")
-
-    @field_validator("intrinsics")
-    @classmethod
-    def _k(cls, value):
-        if any(len(row) != 3 for row in value):
-            raise ValueError("intrinsics must be 3 x 3")
-        return value
-
-    @field_validator("extrinsics")
-    @classmethod
-    def _e(cls, value):
-        if any(len(row) != 4 for row in value):
-            raise ValueError("extrinsics must be 4 x 4")
-        return value
+    intrinsics: Annotated[list[list[float]], _square(3)]
+    extrinsics: Annotated[list[list[float]], _square(4), Field(description="camera-to-world, OpenCV axes")]
 
 
 class ObservationIn(Strict):
@@ -67,18 +64,14 @@ class ObservationIn(Strict):
 
 
 class PredictIn(Strict):
-    instruction: str = Field(max_length=100_000)
+    instruction: Instruction
     observation: ObservationIn
     force_code: int | None = Field(default=None, description="force this skill code into the bottom level")
 
-    _check_instruction = field_validator("instruction")(classmethod(lambda cls, v: _instruction(v)))
-
 
 class WhatIfIn(Strict):
-    instruction: str = Field(max_length=100_000)
+    instruction: Instruction
     observation: ObservationIn
-
-    _check_instruction = field_validator("instruction")(classmethod(lambda cls, v: _instruction(v)))
 
 
 class ActionOut(BaseModel):
@@ -97,14 +90,12 @@ class PredictOut(BaseModel):
 
 
 class EpisodeIn(Strict):
-    instruction: str = Field(max_length=100_000)
+    instruction: Instruction
     task: str = Field(default="auto", description="a task name, or auto: the task whose phrasings match best")
     variation: int | None = Field(default=None, ge=0)
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
     force_code: int | None = None
     max_steps: int = Field(default=25, ge=1, le=50)
-
-    _check_instruction = field_validator("instruction")(classmethod(lambda cls, v: _instruction(v)))
 
 
 class EpisodeQueued(BaseModel):

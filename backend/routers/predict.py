@@ -3,32 +3,51 @@
 from __future__ import annotations
 
 import time
+from typing import Callable, TypeVar
 
 from fastapi import APIRouter, Depends, HTTPException
 
+from backend.attribution import attribute
 from backend.codec import CodecError, decode_observation
 from backend.resources import Services
 from backend.routers.deps import services
 from backend.schemas import PredictIn, PredictOut, WhatIfIn
 from backend.security import require_token
+from model.agent import Agent
+from sim.observation import Observation
 
 router = APIRouter(tags=["predict"])
+T = TypeVar("T")
+
+
+def _observation(body) -> Observation:
+    try:
+        return decode_observation(body.observation.model_dump())
+    except CodecError as exc:
+        raise HTTPException(status_code=422, detail=str(exc)) from None
+
+
+def _with_predictor(s: Services, call: Callable[[Agent], T]) -> T:
+    """One agent, one history, so one call at a time; the agent's own checks (image size, code
+    range, ...) become 422s."""
+    with s.predict_lock:
+        try:
+            return call(s.predictor)
+        except ValueError as exc:
+            raise HTTPException(status_code=422, detail=str(exc)) from None
 
 
 @router.post("/predict", response_model=PredictOut, dependencies=[Depends(require_token)])
 def predict(body: PredictIn, s: Services = Depends(services)) -> dict:
     start = time.perf_counter()
-    try:
-        observation = decode_observation(body.observation.model_dump())
-    except CodecError as exc:
-        raise HTTPException(status_code=422, detail=str(exc)) from None
+    observation = _observation(body)
     decoded = time.perf_counter()
-    with s.predict_lock:  # one agent, one history: each call is an episode of one observation
-        s.predictor.reset()
-        try:
-            action, trace = s.predictor.act(observation, body.instruction, force_code=body.force_code)
-        except ValueError as exc:  # the agent's own checks: image size, code range, ...
-            raise HTTPException(status_code=422, detail=str(exc)) from None
+
+    def act(agent: Agent):  # each call is an episode of one observation
+        agent.reset()
+        return agent.act(observation, body.instruction, force_code=body.force_code)
+
+    action, trace = _with_predictor(s, act)
     acted = time.perf_counter()
     timing = {"decode": (decoded - start) * 1e3, "act": (acted - decoded) * 1e3}
     timing["total"] = (time.perf_counter() - start) * 1e3
@@ -43,30 +62,18 @@ def predict(body: PredictIn, s: Services = Depends(services)) -> dict:
 def what_if(body: WhatIfIn, s: Services = Depends(services)) -> dict:
     """The intervention probe: the action under the agent's own code and under every code
     forced in turn, with the distance of each from the agent's own. A probe, not logged."""
-    try:
-        observation = decode_observation(body.observation.model_dump())
-    except CodecError as exc:
-        raise HTTPException(status_code=422, detail=str(exc)) from None
-    with s.predict_lock:
-        s.predictor.reset()
-        try:
-            return s.predictor.what_if(observation, body.instruction)
-        except ValueError as exc:
-            raise HTTPException(status_code=422, detail=str(exc)) from None
+    observation = _observation(body)
+
+    def probe(agent: Agent) -> dict:
+        agent.reset()
+        return agent.what_if(observation, body.instruction)
+
+    return _with_predictor(s, probe)
 
 
 @router.post("/predict/words", dependencies=[Depends(require_token)])
 def word_attribution(body: WhatIfIn, s: Services = Depends(services)) -> dict:
     """Word attribution: each word left out (and each colour, number, position, side or meat
     swapped for another of its kind), with the code and action each variant gets. Not logged."""
-    from backend.attribution import attribute
-
-    try:
-        observation = decode_observation(body.observation.model_dump())
-    except CodecError as exc:
-        raise HTTPException(status_code=422, detail=str(exc)) from None
-    with s.predict_lock:
-        try:
-            return attribute(s.predictor, observation, body.instruction)
-        except ValueError as exc:
-            raise HTTPException(status_code=422, detail=str(exc)) from None
+    observation = _observation(body)
+    return _with_predictor(s, lambda agent: attribute(agent, observation, body.instruction))
