@@ -13,6 +13,7 @@ from sim.geometry import SCENE_BOUNDS
 
 
 POLICIES = ("perceiver", "image_bc")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,9 @@ class TrainConfig:
     lr: float = 5e-4  # LAMB, as PerAct
     weight_decay: float = 1e-6
     warmup_steps: int = 100
+    # after warm-up: "constant", or "cosine" down to lr * min_lr_ratio at the last step
+    lr_schedule: str = "constant"
+    min_lr_ratio: float = 0.05
     seed: int = 0
     multi_language: bool = True  # sample any phrasing of the variation (else the first template only)
     augment: bool = True  # PerAct's SE(3) augmentation
@@ -85,6 +89,10 @@ class TrainConfig:
     checkpoint_every: int = 250
     log_every: int = 10
     num_workers: int = 0
+
+    def __post_init__(self):
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {LR_SCHEDULES}")
 
 
 @dataclass(frozen=True)
@@ -130,13 +138,15 @@ class Config:
 ABLATIONS = ("obs_only", "obs_skill", "obs_lang", "single_lang", "multi_lang", "image_bc")
 
 CONFIGS: dict[str, Config] = {
-    # Chosen by step time on the 2-core machine (docs/benchmarks.md): 0.79 s per step at batch 4,
-    # against 4.4 s for 40^3 with 64 voxel channels and 4 layers. Provisional until an hour-long
-    # train + eval sweep (issue 3) confirms it trains to good success.
+    # Size chosen by step time on the 2-core machine (docs/benchmarks.md): 0.79 s per step at
+    # batch 4, against 4.4 s for 40^3 with 64 voxel channels and 4 layers. Learning rate chosen by
+    # measurement (docs/results.md, "Why the first agents underfit"): LAMB changes each layer by
+    # about lr of its norm per step, so PerAct's 5e-4, made for 600k steps, barely moves a
+    # few-thousand-step run; at 1e-3 eight fixed samples were not fitted in 50 steps, at 1e-2 they were.
     "cpu": Config(
         "cpu",
         ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2),
-        TrainConfig(steps=4000, batch_size=4, lr=1e-3),
+        TrainConfig(steps=3000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
     ),
     "paper": Config(
         "paper",

@@ -8,6 +8,7 @@ and DDP when started under torchrun).
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import replace
@@ -19,7 +20,7 @@ from timm.optim import Lamb
 from tqdm import tqdm
 
 from model.checkpoint import git_commit, load_checkpoint, save_checkpoint
-from model.config import Config
+from model.config import Config, TrainConfig
 from model.dataset import DemoDataset
 from model.inputs import MAX_HISTORY, history_tensors, image_stack, pad, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
@@ -189,8 +190,8 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     net.train()
     for step in bar:
         tick = time.perf_counter()
-        for group in optimizer.param_groups:  # linear warm-up, then constant
-            group["lr"] = tcfg.lr * min(1.0, (step + 1) / max(1, tcfg.warmup_steps))
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(tcfg, step)
         batch, targets = make_batch(dataset, dataset.sample_indices(rng, tcfg.batch_size), rng, config, encoder,
                                     voxelizer, tcfg.augment)
         outputs, skill = model(batch)
@@ -222,6 +223,17 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     if metrics_file:
         metrics_file.close()
     return {"checkpoint": str(checkpoint_path), "steps": tcfg.steps, "train_seconds": elapsed, "last": last}
+
+
+def learning_rate(tcfg: TrainConfig, step: int) -> float:
+    """Linear warm-up over `warmup_steps`, then constant or a cosine decay to lr * min_lr_ratio."""
+    if step < tcfg.warmup_steps:
+        return tcfg.lr * (step + 1) / tcfg.warmup_steps
+    if tcfg.lr_schedule == "constant":
+        return tcfg.lr
+    progress = (step - tcfg.warmup_steps) / max(1, tcfg.steps - 1 - tcfg.warmup_steps)
+    floor = tcfg.lr * tcfg.min_lr_ratio
+    return floor + (tcfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
 def with_steps(config: Config, steps: int | None) -> Config:
