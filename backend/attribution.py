@@ -51,10 +51,13 @@ def variants(instruction: str) -> list[dict]:
 
 
 def attribute(agent: Agent, observation, instruction: str) -> dict:
-    """The original's code and action, then every variant's, with its change from the original."""
+    """The original's code and action, then every variant's, with its change from the original.
+
+    Every variant sees the same history (the agent's, which is left as it was): a fresh agent
+    makes each variant a one-observation episode, a replayed one probes a later step."""
     def act(text: str):
-        agent.reset()
-        return agent.act(observation, text)
+        with agent.probing():
+            return agent.act(observation, text)
 
     action, trace = act(instruction)
     rows = []
@@ -62,5 +65,4 @@ def attribute(agent: Agent, observation, instruction: str) -> dict:
         other, other_trace = act(variant["instruction"])
         rows.append({**variant, "code": other_trace.code, "code_changed": other_trace.code != trace.code,
                      "action": other.to_dict(), **action_delta(action, other)})
-    agent.reset()
     return {"instruction": instruction, "code": trace.code, "action": action.to_dict(), "variants": rows}

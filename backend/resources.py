@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from backend.runner import EpisodeRunner
@@ -44,6 +44,8 @@ class Services:
     predictor: Agent  # its own history, used under `predict_lock`
     predict_lock: threading.Lock
     viewer: object | None  # backend.viewer.Viewer when enabled
+    # step probes replay episodes in their own simulators: at most this many at once
+    probe_slots: threading.BoundedSemaphore = field(default_factory=lambda: threading.BoundedSemaphore(2))
 
     @property
     def viewer_url(self) -> str | None:

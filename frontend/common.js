@@ -134,7 +134,7 @@ export async function openInViewer(iframe, errorBox, episodeId, t) {
 
 // One step of an episode: frame, code chip, gripper, target, confidences, "open in 3D".
 // `onOpen3d(t)` is called when the button is pressed.
-export function stepItem(step, onOpen3d) {
+export function stepItem(step, onOpen3d, onProbe = null) {
   const forced = Boolean(step.forced);
   const action = step.action || {};
   const open = action.gripper_open;
@@ -153,8 +153,73 @@ export function stepItem(step, onOpen3d) {
         open === undefined || open === null ? null
           : el("span", { class: `gripper ${open ? "open" : "closed"}`, text: `gripper ${open ? "open" : "closed"}` }),
         step.phase ? el("span", { class: "muted", text: String(step.phase) }) : null,
-        el("button", { type: "button", class: "small secondary", text: "open in 3D", onclick: () => onOpen3d(step.t) })),
+        el("button", { type: "button", class: "small secondary", text: "open in 3D", onclick: () => onOpen3d(step.t) }),
+        onProbe ? el("button", { type: "button", class: "small secondary probe-button", text: "what if / words",
+          title: "replay the episode to this step, force every skill code and vary every word",
+          onclick: () => onProbe(step.t) }) : null),
       position ? el("div", { class: "conf", text: `target (${position})${action.ignore_collisions ? ", ignoring collisions" : ""}` }) : null,
       confText ? el("div", { class: "conf", text: `confidence: ${confText}` }) : null,
     ));
+}
+
+// A horizontal bar for a value in [0, max]: people compare lengths faster than digits.
+function bar(value, max, text) {
+  const width = max > 0 ? Math.min(100, (100 * value) / max) : 0;
+  return el("div", { class: "bar-cell" }, el("span", { class: "bar", style: `width: ${width.toFixed(1)}%` }),
+    el("span", { class: "bar-text", text }));
+}
+
+function deltaCells(row, maxTranslation, maxRotation) {
+  return [
+    el("td", {}, bar(row.translation_m, maxTranslation, `${(100 * row.translation_m).toFixed(1)} cm`)),
+    el("td", {}, bar(row.rotation_deg, maxRotation, `${row.rotation_deg.toFixed(0)} deg`)),
+    el("td", { text: row.gripper_flip ? "flips" : "" }),
+  ];
+}
+
+// The answer of POST /episodes/{id}/steps/{t}/probe as two tables: every code forced, every word varied.
+export function probeView(probe) {
+  const replay = probe.replay || {};
+  const replayText = replay.matches_log === true ? "the replay reproduced the logged camera image exactly"
+    : replay.matches_log === false ? `the replay differs from the log (mean ${replay.mean_abs_difference.toFixed(2)} of 255 per pixel)`
+      : "no logged image to compare the replay with";
+  const parts = [el("h3", { text: `Step ${probe.t}: what the agent would do` }),
+    el("p", { class: "muted", text: replayText })];
+  const whatIf = probe.what_if;
+  if (whatIf) {
+    const own = whatIf.own.code;
+    const maxT = Math.max(0.01, ...whatIf.codes.map((r) => r.translation_m));
+    const maxR = Math.max(1, ...whatIf.codes.map((r) => r.rotation_deg));
+    parts.push(el("h4", { text: "What if skill k: each code forced into the bottom level" }),
+      el("table", { class: "data probe-codes" },
+        el("thead", {}, el("tr", {}, ...["code", "translation change", "rotation change", "gripper"].map((h) => el("th", { text: h })))),
+        el("tbody", {}, ...whatIf.codes.map((row) => el("tr", { class: row.code === own ? "selected" : null },
+          el("td", {}, chip(row.code), row.code === own ? " agent's own" : ""), ...deltaCells(row, maxT, maxR))))));
+  }
+  const words = probe.words;
+  if (words) {
+    const maxT = Math.max(0.01, ...words.variants.map((r) => r.translation_m));
+    const maxR = Math.max(1, ...words.variants.map((r) => r.rotation_deg));
+    parts.push(el("h4", { text: "Words: each left out or swapped for one of its kind" }),
+      el("p", { class: "muted" }, "original code ", chip(words.code), ` for "${words.instruction}"`),
+      el("table", { class: "data probe-words" },
+        el("thead", {}, el("tr", {}, ...["word", "change", "code", "translation change", "rotation change", "gripper"].map((h) => el("th", { text: h })))),
+        el("tbody", {}, ...words.variants.map((row) => el("tr", { class: row.code_changed ? "selected" : null },
+          el("td", { text: row.word }), el("td", { text: row.change }), el("td", {}, chip(row.code)),
+          ...deltaCells(row, maxT, maxR))))));
+  }
+  return parts;
+}
+
+export async function probeStep(box, errorBox, episodeId, t) {
+  showError(errorBox, null);
+  box.classList.remove("hidden");
+  box.replaceChildren(el("p", { class: "muted", text: `Replaying episode #${episodeId} to step ${t} and probing it...` }));
+  try {
+    const probe = await postJSON(`/episodes/${encodeURIComponent(episodeId)}/steps/${encodeURIComponent(t)}/probe`, {});
+    box.replaceChildren(...probeView(probe));
+  } catch (err) {
+    box.replaceChildren();
+    showError(errorBox, err);
+  }
 }

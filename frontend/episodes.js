@@ -1,7 +1,7 @@
 // Episodes page: GET /episodes with filters and pagination; a row opens GET /episodes/{id}.
 import { getJSON, query } from "./api.js";
 import {
-  chip, el, formatDate, formatSeconds, loadHealth, openInViewer, outcomeClass, outcomeText, safeUrl, showError, stepItem,
+  chip, el, formatDate, formatSeconds, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, safeUrl, showError, stepItem,
 } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
@@ -100,7 +100,9 @@ async function showEpisode(id) {
     $("detail-info").replaceChildren(el("span", { text: `"${episode.instruction}"` }), " - ", parts.filter(Boolean).join(", "));
     $("detail-timeline").replaceChildren(...steps.map((s) => chip(s.skill_code, { forced: Boolean(s.forced) })));
     const items = steps.map((s) => stepItem(s, (t) => openInViewer($("viewer"), errorBox, episode.id, t)
-      .then(() => $("viewer-note").classList.add("hidden"))));
+      .then(() => $("viewer-note").classList.add("hidden")), (t) => probeStep($("probe"), errorBox, episode.id, t)));
+    $("probe").replaceChildren();
+    $("probe").classList.add("hidden");
     const finalUrl = safeUrl(episode.final_frame_url);
     if (finalUrl) {
       items.push(el("li", { class: "step" },

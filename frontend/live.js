@@ -1,7 +1,7 @@
 // Live page: start an episode (POST /episodes), stream its steps (GET /episodes/{id}/events),
 // show the skill-code timeline, the outcome, and a forced-code re-run side by side.
 import { getJSON, postJSON } from "./api.js";
-import { chip, el, loadHealth, openInViewer, outcomeClass, outcomeText, safeUrl, showError, stepItem } from "./common.js";
+import { chip, el, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, safeUrl, showError, stepItem } from "./common.js";
 
 const $ = (id) => document.getElementById(id);
 const form = $("run-form");
@@ -37,6 +37,10 @@ function open3d(episodeId, t) {
   return openInViewer($("viewer"), errorBox, episodeId, t).then(() => $("viewer-note").classList.add("hidden"));
 }
 
+function probe(episodeId, t) {
+  return probeStep($("probe"), errorBox, episodeId, t);
+}
+
 function describe(run) {
   const a = run.answer;
   const parts = [`task ${a.task}`];
@@ -60,7 +64,9 @@ function display(run) {
   outcome.className = "outcome";
   $("final-frame").replaceChildren();
   $("timeline").replaceChildren(...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
-  $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(s, (t) => open3d(run.id, t))));
+  $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(s, (t) => open3d(run.id, t), (t) => probe(run.id, t))));
+  $("probe").replaceChildren();
+  $("probe").classList.add("hidden");
   if (run.episode) renderDone(run);
 }
 
@@ -70,7 +76,7 @@ function addStep(run, step) {
   for (const timeline of run.timelines) timeline.append(chip(step.skill_code, { forced: step.forced }));
   if (shownRun === run) {
     $("timeline").append(chip(step.skill_code, { forced: step.forced }));
-    $("steps").append(stepItem(step, (t) => open3d(run.id, t)));
+    $("steps").append(stepItem(step, (t) => open3d(run.id, t), (t) => probe(run.id, t)));
   }
 }
 

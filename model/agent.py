@@ -9,6 +9,7 @@ observations sampled within the snippet vote).
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -125,8 +126,7 @@ class Agent:
         if not self.config.model.use_skill:
             raise ValueError("this model has no skill level (use_skill is off): there are no codes to force")
         self._check(observation, instruction, None)
-        saved = (list(self.history), list(self.codes), self.timestep)
-        try:
+        with self.probing():
             batch = self.observe(observation, instruction)
             outputs, skill = self.net(batch)
             own, own_trace = self._decode(outputs, skill, None)
@@ -135,17 +135,31 @@ class Agent:
                 forced_outputs, forced_skill = self.net(batch, force_code=torch.tensor([code]))
                 action, _ = self._decode(forced_outputs, forced_skill, code)
                 rows.append({"code": code, "action": action.to_dict(), **action_delta(own, action)})
+        return {"own": {"code": own_trace.code, "action": own.to_dict()}, "codes": rows}
+
+    @contextmanager
+    def probing(self):
+        """Whatever runs inside leaves the episode's history as it was (for probes)."""
+        saved = (list(self.history), list(self.codes), self.timestep)
+        try:
+            yield self
         finally:
             self.history, self.codes, self.timestep = saved
-        return {"own": {"code": own_trace.code, "action": own.to_dict()}, "codes": rows}
+
+    def advance(self, observation: Observation, code: int | None = None) -> None:
+        """Take in an observation as if the agent had acted on it with `code`: replaying a
+        logged episode rebuilds the history the agent had at a later step."""
+        observation.validate(image_size=self.config.model.image_size)
+        self._remember(camera_arrays(observation), observation)
+        if code is not None:
+            self.codes.append(int(code))
+        self.timestep += 1
 
     def observe(self, observation: Observation, instruction: str) -> Batch:
         """Add the observation to the history and build the network input (a batch of one)."""
         cfg = self.config.model
         cameras = camera_arrays(observation)
-        proprio = proprio_vector(observation.gripper_open, observation.finger_positions, self.timestep,
-                                 cfg.max_timestep)
-        self.history = (self.history + [(image_stack(cameras), proprio, self.timestep)])[-MAX_HISTORY:]
+        proprio = self._remember(cameras, observation)
         images, proprios, times = history_tensors([h[0] for h in self.history], [h[1] for h in self.history],
                                                   [h[2] for h in self.history], cfg.skill_image_size)
         points, colors = point_cloud(cameras)
@@ -159,6 +173,14 @@ class Agent:
             vote_mask=torch.arange(steps)[None] == steps - 1,
         )
         return batch
+
+    def _remember(self, cameras: dict, observation: Observation) -> torch.Tensor:
+        """Append the observation to the top level's history; its proprioception vector."""
+        cfg = self.config.model
+        proprio = proprio_vector(observation.gripper_open, observation.finger_positions, self.timestep,
+                                 cfg.max_timestep)
+        self.history = (self.history + [(image_stack(cameras), proprio, self.timestep)])[-MAX_HISTORY:]
+        return proprio
 
     def _decode(self, outputs: dict, skill, force_code) -> tuple[Action, SkillTrace]:
         cfg = self.config.model

@@ -10,11 +10,13 @@ from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import Response, StreamingResponse
 
 from backend.instructions import NoMatchingTaskError, match_instruction
+from backend.probe import COMPARE_CAMERA, probe_step
 from backend.resources import Services
 from backend.routers.deps import services
 from backend.runner import QueueFullError
 from backend.schemas import EpisodeIn, EpisodeQueued
 from backend.security import require_token
+from backend.service import sibling
 from sim.cameras import CAMERA_NAMES
 from sim.env import default_variation
 from sim.tasks import TASK_NAMES, UnknownTaskError, get_task
@@ -22,6 +24,7 @@ from sim.tasks import TASK_NAMES, UnknownTaskError, get_task
 router = APIRouter(prefix="/episodes", tags=["episodes"])
 LIVE_SEED_BASE = 2_000_000  # above training (0..) and evaluation (1,000,000..) seeds
 STREAM_POLL_S = 0.25
+PROBE_WAIT_S = 30.0  # a probe request waits this long for a free replay slot, then gets a 503
 
 
 def _check_code(s: Services, code: int | None) -> None:
@@ -112,6 +115,26 @@ def frame(episode_id: int, t: int, camera: str, s: Services = Depends(services))
     if png is None:
         raise HTTPException(status_code=404, detail=f"episode {episode_id} has no frame {t} for {camera}")
     return Response(png, media_type="image/png", headers={"Cache-Control": "max-age=86400, immutable"})
+
+
+@router.post("/{episode_id}/steps/{t}/probe", dependencies=[Depends(require_token)])
+def probe(episode_id: int, t: int, s: Services = Depends(services)) -> dict:
+    """At step t of a logged episode: the action under every skill code forced in turn, and
+    each word left out or swapped. The step is rebuilt by replaying the episode in a fresh
+    simulator (seconds); the answer says whether the replay matched the logged camera image.
+    A probe, not logged."""
+    episode = _get(s, episode_id)
+    if episode["task"] not in TASK_NAMES:
+        raise HTTPException(status_code=422, detail=f"episode {episode_id} is of unknown task {episode['task']!r}")
+    if not s.probe_slots.acquire(timeout=PROBE_WAIT_S):
+        raise HTTPException(status_code=503, detail="other probes are replaying episodes; try again shortly")
+    try:
+        return probe_step(sibling(s.agent), episode, t, s.store.get_frame(episode_id, t, COMPARE_CAMERA),
+                          s.agent.config.model.image_size)
+    except ValueError as exc:  # ReplayError, or the agent's own checks
+        raise HTTPException(status_code=422, detail=str(exc)) from None
+    finally:
+        s.probe_slots.release()
 
 
 def _sse(event: str, data) -> str:

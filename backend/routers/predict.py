@@ -76,4 +76,8 @@ def word_attribution(body: WhatIfIn, s: Services = Depends(services)) -> dict:
     """Word attribution: each word left out (and each colour, number, position, side or meat
     swapped for another of its kind), with the code and action each variant gets. Not logged."""
     observation = _observation(body)
-    return _with_predictor(s, lambda agent: attribute(agent, observation, body.instruction))
+    def probe(agent: Agent) -> dict:
+        agent.reset()  # each variant is an episode of one observation
+        return attribute(agent, observation, body.instruction)
+
+    return _with_predictor(s, probe)

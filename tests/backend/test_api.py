@@ -267,3 +267,44 @@ def test_a_restart_marks_unfinished_episodes_failed(tmp_path):
     with TestClient(create_app(Settings(db_url=url, untrained_config="tiny", viewer=False, workers=1))) as client:
         episode = client.get(f"/episodes/{episode_id}").json()
     assert episode["status"] == "failed" and episode["failure"] == "server_restart"
+
+
+def test_a_step_probe_replays_the_episode_to_the_logged_state(client, db_url):
+    """Probing step t rebuilds it by replaying the logged actions: the camera image matches
+    the logged one, every code and word variant is reported, and at step 0 the probe agrees
+    with a direct /predict on the same observation."""
+    from backend.codec import png_bytes
+
+    store = Store(db_url)  # an episode of the scripted expert's actions, logged as evaluation would
+    with TaskEnv("open_drawer", image_size=64) as env:
+        observation = first = env.reset(seed=11, variation=1)
+        episode_id = store.create_episode("open_drawer", "open the middle drawer", "eval", variation=1, seed=11)
+        store.start_episode(episode_id)
+        for t, waypoint in zip(range(3), env.expert()):
+            frames = {name: png_bytes(frame.rgb) for name, frame in observation.cameras.items()}
+            store.add_step(episode_id, t, None, False, waypoint.action.to_dict(), {}, {}, frames=frames,
+                           phase=waypoint.phase)
+            observation = env.step(waypoint.action).observation
+        store.finish_episode(episode_id, success=False, failure="max_steps")
+    store.close()
+
+    answer = client.post(f"/episodes/{episode_id}/steps/2/probe")
+    assert answer.status_code == 200, answer.text
+    probe = answer.json()
+    assert probe["replay"]["matches_log"] is True and probe["replay"]["mean_abs_difference"] == 0.0
+    own = probe["what_if"]["own"]
+    rows = probe["what_if"]["codes"]
+    assert [row["code"] for row in rows] == list(range(8))
+    assert rows[own["code"]]["translation_m"] < 1e-6 and not rows[own["code"]]["gripper_flip"]
+    words = probe["words"]  # the same history, so the same code as the what-if's own
+    assert words["code"] == own["code"] and words["instruction"] == "open the middle drawer"
+    assert {"dropped", "swapped for top"} <= {row["change"] for row in words["variants"] if row["word"] == "middle"}
+
+    at_start = client.post(f"/episodes/{episode_id}/steps/0/probe").json()
+    direct = client.post("/predict", json={"observation": encode_observation(first),
+                                           "instruction": "open the middle drawer"}).json()
+    assert at_start["what_if"]["own"]["code"] == direct["skill_code"]
+    assert np.allclose(at_start["what_if"]["own"]["action"]["position"], direct["action"]["position"], atol=1e-5)
+
+    assert "not step 3" in client.post(f"/episodes/{episode_id}/steps/3/probe").json()["detail"]
+    assert client.post("/episodes/999999/steps/0/probe").status_code == 404

@@ -157,6 +157,18 @@ def test_live_runs_an_episode_and_streams_its_steps(page, server, artifacts_dir)
         page.wait_for_function("() => { const i = document.querySelector('#final-frame img');"
                                " return i && i.complete && i.naturalWidth > 0; }")
 
+    # "What if / words" on the first step: the episode is replayed to it and probed there.
+    with page.expect_response(lambda r: r.url.endswith("/steps/0/probe")) as probed:
+        page.locator("#steps .step button", has_text="what if / words").first.click()
+    assert probed.value.status == 200, probed.value.text()
+    page.wait_for_selector("#probe table.probe-codes tbody tr")
+    assert page.locator("#probe table.probe-codes tbody tr").count() == 8  # the tiny codebook, each forced
+    assert "reproduced the logged camera image exactly" in page.text_content("#probe")
+    own = page.locator("#probe table.probe-codes tbody tr.selected .chip").text_content()
+    assert own == str(first["skill_code"])  # replayed to step 0, the agent chooses what it logged
+    words = page.locator("#probe table.probe-words tbody tr td:first-child").all_text_contents()
+    assert {"open", "top", "drawer"} <= set(words)
+
     # Re-run with a forced code: same task, variation and seed; both timelines side by side.
     forced = 1
     page.select_option("#rerun-code", str(forced))

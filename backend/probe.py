@@ -1,0 +1,76 @@
+"""Probing one step of a logged episode: "what if skill k" and word attribution at step t.
+
+The observation of step t is not stored (only its camera PNGs are), but the simulator is
+deterministic: reset the episode's task to its seed and variation, replay the logged actions
+0..t-1 while the agent takes in each observation (so its history is the one it had), and
+probe at step t. The replayed front camera is compared with the logged one, so the answer
+says whether the replay really reached the logged state.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+from PIL import Image
+
+from backend.attribution import attribute
+from model.agent import Agent
+from sim.actions import Action
+from sim.env import TaskEnv
+from sim.observation import Observation
+
+COMPARE_CAMERA = "front"
+
+
+class ReplayError(ValueError):
+    """The episode cannot be replayed to that step (no seed, no such step, a failed action)."""
+
+
+def replay_to(env: TaskEnv, agent: Agent, episode: dict, t: int) -> Observation:
+    """Reset `env` to the episode's layout and replay its first `t` actions; the agent's
+    history ends up as it was when it acted at step t."""
+    steps = episode.get("steps_detail") or []
+    if episode.get("seed") is None:
+        raise ReplayError(f"episode {episode['id']} has no seed: it cannot be replayed")
+    if not 0 <= t < len(steps):
+        raise ReplayError(f"episode {episode['id']} has steps 0..{len(steps) - 1}, not step {t}")
+    observation = env.reset(int(episode["seed"]), episode.get("variation"))
+    agent.reset()
+    for step in steps[:t]:
+        agent.advance(observation, step["skill_code"])
+        result = env.step(Action.from_dict(step["action"]))
+        if result.failure is not None:  # the logged episode went on, so the replay has diverged
+            raise ReplayError(f"replaying step {step['t']} of episode {episode['id']} failed "
+                              f"({result.failure.value}): the replay does not reach step {t}")
+        observation = result.observation
+    return observation
+
+
+def frame_difference(observation: Observation, logged_png: bytes | None) -> float | None:
+    """Mean absolute difference (0..255) between the replayed and the logged camera image."""
+    if logged_png is None:
+        return None
+    logged = np.asarray(Image.open(io.BytesIO(logged_png)).convert("RGB"), dtype=np.int16)
+    replayed = observation.cameras[COMPARE_CAMERA].rgb.astype(np.int16)
+    if logged.shape != replayed.shape:
+        return None
+    return float(np.abs(logged - replayed).mean())
+
+
+def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, image_size: int) -> dict:
+    """Replay `episode` to step `t`, then force every code in turn and vary every word there."""
+    with TaskEnv(episode["task"], image_size=image_size) as env:
+        observation = replay_to(env, agent, episode, t)
+    difference = frame_difference(observation, logged_png)
+    step = episode["steps_detail"][t]
+    result = {
+        "episode_id": episode["id"], "t": t, "instruction": episode["instruction"],
+        "logged": {"skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"]},
+        # 0 when the replay reproduced the logged camera image exactly; None when nothing to compare
+        "replay": {"camera": COMPARE_CAMERA, "mean_abs_difference": difference,
+                   "matches_log": None if difference is None else difference == 0.0},
+        "what_if": agent.what_if(observation, episode["instruction"]) if agent.codebook_size else None,
+        "words": attribute(agent, observation, episode["instruction"]),
+    }
+    return result
