@@ -159,6 +159,11 @@ def evaluate(
     db: str = typer.Option(None, envvar="EXPERACT_DB_URL",
                            help="Also log every episode and step to this database (SQLAlchemy URL), so the "
                                 "dashboard's word clouds include the rollouts."),
+    expert_phases: bool = typer.Option(False, "--expert-phases",
+                                       help="Label every step with the expert phase it matches (the nearest "
+                                            "waypoint of the scripted expert from the same layout, within 5 cm, "
+                                            "same gripper state); runs the expert once per episode. Without it "
+                                            "only step 0 is labelled."),
 ) -> None:
     """Closed-loop evaluation: success per task with 95% intervals and failures by reason."""
     from backend import evaluation as ev
@@ -201,7 +206,8 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     results = ev.evaluate(spec, names, episodes=episodes, max_steps=max_steps, workers=workers,
-                          multi_language=multi_lang, image_size=image_size, log_path=out / "episodes.jsonl")
+                          multi_language=multi_lang, image_size=image_size, log_path=out / "episodes.jsonl",
+                          expert_phases=expert_phases)
     summary = {**ev.summarize(results, spec, identity), "max_steps": max_steps, "multi_language": multi_lang,
                "wall_seconds": round(time.perf_counter() - start, 1)}
     markdown = ev.to_markdown(summary)

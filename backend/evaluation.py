@@ -29,6 +29,7 @@ from tqdm import tqdm
 from sim.actions import Action, Failure
 from sim.collect import EVAL_SEED_BASE
 from sim.env import TaskEnv
+from sim.tasks import Waypoint
 from sim.geometry import SCENE_BOUNDS
 
 FAILURE_REASONS = (Failure.MAX_STEPS.value, Failure.IK_FAILED.value, Failure.OUT_OF_WORKSPACE.value,
@@ -70,6 +71,8 @@ class EpisodeResult:
     seconds: float = 0.0
     codes: list = field(default_factory=list)
     actions: list = field(default_factory=list)
+    forced: list = field(default_factory=list)  # per step: the code was an intervention, not the agent's
+    phases: list = field(default_factory=list)  # per step: the expert phase it matches (see label_phase)
     error: str | None = None
 
 
@@ -167,8 +170,36 @@ def play(env: TaskEnv, agent, observation, instruction: str, max_steps: int, ren
     return outcome
 
 
+PHASE_RADIUS_M = 0.05  # an action labelled with an expert phase targets that waypoint within this
+
+
+def expert_plan(task: str, seed: int, variation: int, image_size: int) -> list[Waypoint]:
+    """The scripted expert's waypoints from this layout, run in a simulator of its own (no cameras)."""
+    with TaskEnv(task, image_size=image_size) as env:
+        env.reset(seed, variation, render=False)
+        plan = []
+        for waypoint in env.expert():
+            plan.append(waypoint)
+            if env.step(waypoint.action, render=False).failure is not None:
+                break
+    return plan
+
+
+def label_phase(action: Action, plan: list[Waypoint], radius: float = PHASE_RADIUS_M) -> str | None:
+    """The phase of the expert waypoint nearest to the action's target among those with the same
+    gripper state, when it is within `radius`; None when the action matches no expert step."""
+    best, best_distance = None, radius
+    for waypoint in plan:
+        if waypoint.action.gripper_open != action.gripper_open:
+            continue
+        distance = float(np.linalg.norm(np.subtract(waypoint.action.position, action.position)))
+        if distance <= best_distance:
+            best, best_distance = waypoint.phase, distance
+    return best
+
+
 def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_language: bool,
-                image_size: int) -> EpisodeResult:
+                image_size: int, expert_phases: bool = False) -> EpisodeResult:
     start = time.perf_counter()
     result = EpisodeResult(task=task, seed=seed)
     try:
@@ -180,11 +211,18 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
             rng = np.random.default_rng([seed, 2])
             instruction = phrasings[int(rng.integers(len(phrasings)))] if multi_language else phrasings[0]
             result.variation, result.instruction = env.variation, instruction
+            # Phase labels: every step against the expert's whole plan from this layout, or (cheap)
+            # step 0 only, with the expert's first waypoint (its generator reads the scene, moves nothing).
+            plan = expert_plan(task, seed, env.variation, image_size) if expert_phases else None
+            first = None if plan is not None else next(iter(env.expert()), None)
             agent.reset()
 
             def record(t, observation, action, trace, step):
                 result.actions.append(action.to_dict())
                 result.codes.append(getattr(trace, "code", None))
+                result.forced.append(bool(getattr(trace, "forced", False)))
+                result.phases.append(label_phase(action, plan) if plan is not None
+                                     else first.phase if t == 0 and first is not None else None)
 
             outcome = play(env, agent, observation, instruction, max_steps, render=render, on_step=record,
                            **spec.act_options())
@@ -215,8 +253,10 @@ def episode_plan(tasks: list[str], episodes: int, seed_base: int = EVAL_SEED_BAS
 
 def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: int = 25, workers: int = 2,
              multi_language: bool = False, image_size: int = 128, seed_base: int = EVAL_SEED_BASE,
-             progress: bool = True, log_path: str | os.PathLike | None = None) -> list[EpisodeResult]:
-    """Run every (task, seed) of the plan; results in plan order (deterministic for a seed list)."""
+             progress: bool = True, log_path: str | os.PathLike | None = None,
+             expert_phases: bool = False) -> list[EpisodeResult]:
+    """Run every (task, seed) of the plan; results in plan order (deterministic for a seed list).
+    `expert_phases` labels every step with the expert phase it matches (one expert run per episode)."""
     plan = episode_plan(tasks, episodes, seed_base)
     results: dict[int, EpisodeResult] = {}
     bar = tqdm(total=len(plan), desc="eval", unit="episode", disable=not progress)
@@ -235,8 +275,8 @@ def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: i
         # Fresh worker processes (forkserver, not fork): forking a process that has already run
         # torch's thread pools (e.g. `reproduce`, which trains first) can deadlock the child.
         with ProcessPoolExecutor(max_workers=pool_workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
-            futures = {i: pool.submit(run_episode, spec, *plan[i], max_steps, multi_language, image_size)
-                       for i in indices}
+            futures = {i: pool.submit(run_episode, spec, *plan[i], max_steps, multi_language, image_size,
+                                      expert_phases) for i in indices}
             for i, future in futures.items():
                 try:
                     record(i, future.result())
@@ -264,8 +304,11 @@ def log_to_store(store, results: list[EpisodeResult], spec: AgentSpec, identity:
     name = f"eval:{spec.label()}:{identity.get('text_encoder', {}).get('fingerprint', '-')}"
     run_id = store.ensure_run(name, spec.label(), identity)
     for result in results:
-        steps = [{"t": t, "skill_code": code, "action": action}
-                 for t, (code, action) in enumerate(zip(result.codes, result.actions))]
+        count = len(result.actions)  # logs written before the forced and phase fields have neither
+        forced = result.forced if len(result.forced) == count else [False] * count
+        phases = result.phases if len(result.phases) == count else [None] * count
+        steps = [{"t": t, "skill_code": code, "action": action, "forced": was_forced, "phase": phase}
+                 for t, (code, action, was_forced, phase) in enumerate(zip(result.codes, result.actions, forced, phases))]
         store.record_episode(result.task, result.instruction or "", "eval", steps, result.success, result.failure,
                              result.seconds, variation=result.variation, seed=result.seed, run_id=run_id,
                              max_steps=max_steps)

@@ -206,7 +206,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         if done % tcfg.log_every == 0 or done == tcfg.steps:
             last = {"step": done, "loss": float(total.detach()), **{f"loss_{k}": float(v.detach()) for k, v in loss.items() if k != "total"},
                     "translation_accuracy": float((outputs["translation"].flatten(1).argmax(1) == targets["translation"]).float().mean()),
-                    "seconds": round(elapsed, 2)}
+                    "lr": optimizer.param_groups[0]["lr"], "seconds": round(elapsed, 2)}
             if skill is not None:
                 stats = codebook_stats(skill.codes)
                 last.update(commit_loss=float(skill.commit_loss.detach()), codebook_usage=stats["usage"],

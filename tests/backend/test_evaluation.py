@@ -11,7 +11,7 @@ import pytest
 
 from backend.evaluation import AgentSpec, OracleAgent, evaluate, summarize, wilson_interval
 from sim.collect import EVAL_SEED_BASE
-from sim.tasks import TASK_NAMES
+from sim.tasks import PHASES, TASK_NAMES
 
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
@@ -57,6 +57,16 @@ def test_results_are_identical_for_the_same_seeds():
             for w in (1, 2)]
     strip = [[{k: v for k, v in asdict(r).items() if k != "seconds"} for r in run] for run in runs]
     assert strip[0] == strip[1]
+
+
+def test_expert_phases_label_the_steps_that_match_the_expert():
+    oracle = evaluate(AgentSpec("oracle"), ["open_drawer"], episodes=1, workers=1, progress=False,
+                      expert_phases=True)[0]
+    assert oracle.success and len(oracle.phases) == oracle.steps  # its actions are the expert's own waypoints
+    assert all(phase in PHASES for phase in oracle.phases) and "pull" in oracle.phases
+    random = evaluate(AgentSpec("random"), ["open_drawer"], episodes=1, max_steps=3, workers=1, progress=False)[0]
+    assert len(random.phases) == random.steps and random.phases[0] in PHASES  # step 0: the expert's first phase
+    assert all(phase is None for phase in random.phases[1:])
 
 
 def test_wilson_interval():
@@ -136,6 +146,13 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
         return [c for line in (out / "episodes.jsonl").read_text().splitlines() for c in json.loads(line)["codes"]]
 
     assert set(codes_with("--force-code", "5")) == {5}
+    forced_db = f"sqlite:///{tmp_path / 'forced.db'}"
+    codes_with("--force-code", "5", "--db", forced_db)
+    store = Store(forced_db)  # a forced code is logged as forced, and its words are not counted for it
+    _, items = store.list_episodes(source="eval")
+    assert all(step["forced"] and step["skill_code"] == 5 for step in store.get_episode(items[0]["id"])["steps_detail"])
+    assert 5 not in store.skill_words()
+    store.close()
     assert codes[0] not in codes_with("--ban-code", str(codes[0]))
     bad = subprocess.run([EXPERACT, "eval", "--checkpoint", str(run / "checkpoint.pt"), "--force-code", "8",
                           "--out", str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)

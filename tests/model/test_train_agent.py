@@ -132,6 +132,17 @@ def test_resume_continues_where_a_stopped_run_left_off(demos, encoder, tmp_path)
         train(tiny(30), demos, stopped, resume=True, progress=False, encoder=encoder)
 
 
+def test_cosine_schedule_warms_up_then_decays_to_the_floor(demos, encoder, tmp_path):
+    config = tiny(20, warmup_steps=5, lr=1e-2, lr_schedule="cosine", min_lr_ratio=0.1, log_every=1)
+    train(config, demos, tmp_path, progress=False, encoder=encoder)
+    lrs = [row["lr"] for row in metrics(tmp_path)]
+    assert lrs[:5] == pytest.approx([2e-3, 4e-3, 6e-3, 8e-3, 1e-2])  # linear warm-up
+    assert lrs[5] == pytest.approx(1e-2) and all(a > b for a, b in zip(lrs[5:], lrs[6:]))  # then strictly down
+    assert lrs[-1] == pytest.approx(1e-3)  # to lr * min_lr_ratio at the last step
+    with pytest.raises(ValueError, match="lr_schedule"):
+        tiny(5, lr_schedule="linear")
+
+
 def test_image_bc_baseline_learns_and_acts(demos, encoder, tmp_path):
     base = tiny(150, multi_language=False, lr=5e-3, batch_size=4, log_every=10, checkpoint_every=150)
     config = replace(base.with_ablation("image_bc"), name="tiny-image_bc")
