@@ -270,18 +270,36 @@ def reproduce(
 def export(
     checkpoint: Path = typer.Option(..., help="A training checkpoint from `experact train`."),
     out: Path = typer.Option(..., help="Where to write the inference-only checkpoint."),
+    results: Path = typer.Option(None, help="The `experact eval` results.json of this checkpoint: also write "
+                                            "card.json beside OUT (provenance, hash, evaluation, end of the "
+                                            "training log from metrics.jsonl beside CHECKPOINT)."),
 ) -> None:
     """Write an inference-only copy of a checkpoint (weights, config, text-encoder identity,
     provenance; no optimizer state): what ships under checkpoints/."""
+    from backend.evaluation import model_card
     from model.checkpoint import CheckpointError, export_for_inference
 
     if out.resolve() == checkpoint.resolve():
         _fail("--out must differ from --checkpoint")
+    evaluation = None
+    if results is not None:
+        try:
+            evaluation = json.loads(results.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            _fail(f"cannot read --results {results}: {exc}")
+        try:  # checked on the source first, so a wrong results file leaves nothing half-written
+            model_card(checkpoint, evaluation)
+        except (KeyError, TypeError, ValueError, CheckpointError) as exc:
+            _fail(f"--results {results} does not describe this checkpoint: {exc}")
     try:
         written = export_for_inference(checkpoint, out)
     except CheckpointError as exc:
         _fail(str(exc))
     print(f"{written}: {written.stat().st_size / 1e6:.1f} MB (from {checkpoint}, {checkpoint.stat().st_size / 1e6:.1f} MB)")
+    if evaluation is not None:
+        card = model_card(written, evaluation, checkpoint.parent / "metrics.jsonl", evaluated=checkpoint)
+        _write_atomic(written.parent / "card.json", json.dumps(card, indent=2) + "\n")
+        print(f"{written.parent / 'card.json'}: model card (evaluation mean {card['evaluation']['mean']:.1%})")
 
 
 @app.command()

@@ -247,6 +247,44 @@ def checkpoint_identity(path: str | os.PathLike) -> dict:
             "codebook_size": state["config"]["model"]["codebook_size"] if state["config"]["model"]["use_skill"] else 0}
 
 
+def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str | os.PathLike | None = None,
+               evaluated: str | os.PathLike | None = None, last: int = 200) -> dict:
+    """The facts a shipped checkpoint's card.json holds: training provenance, the text encoder,
+    the file's hash, the evaluation (`results`: an `experact eval` results.json of this
+    checkpoint or of `evaluated`, the training checkpoint it was exported from), and the end of
+    the training log when `metrics_path` is given."""
+    identity = checkpoint_identity(checkpoint)
+    hashes = {identity["sha256"]} | ({checkpoint_identity(evaluated)["sha256"]} if evaluated else set())
+    if results.get("agent_identity", {}).get("sha256") not in hashes:
+        raise ValueError("the evaluation results are of another checkpoint (its sha256 differs)")
+    from model.checkpoint import load_checkpoint
+
+    provenance = load_checkpoint(checkpoint)["provenance"]
+    card = {
+        "config": identity["config"], "training_steps": identity["steps"],
+        "train_seconds": round(provenance["train_seconds"]),
+        "data": {"demos": provenance["demos"], "tasks": provenance["tasks"], "transitions": provenance["transitions"]},
+        "seed": provenance["seed"], "git_commit_at_training": provenance.get("git_commit"),
+        "text_encoder": identity["text_encoder"], "sha256": identity["sha256"],
+        "size_bytes": Path(checkpoint).stat().st_size,
+        "evaluation": {
+            "episodes": results["episodes"], "mean": results["mean"], "max_steps": results["max_steps"],
+            "multi_language": results["multi_language"], "wall_seconds": results["wall_seconds"],
+            "per_task": {task: {"success": row["success"], "episodes": row["episodes"], "failures": row["failures"],
+                                "seeds": f"{min(row['seeds'])}..{max(row['seeds'])}"}
+                         for task, row in results["tasks"].items()},
+        },
+    }
+    if metrics_path is not None and Path(metrics_path).is_file():
+        rows = [json.loads(line) for line in Path(metrics_path).read_text().splitlines() if line.strip()]
+        tail = [row for row in rows if row["step"] > identity["steps"] - last]
+        if tail:
+            card[f"final_training_loss_mean_last_{last}_steps"] = round(float(np.mean([r["loss"] for r in tail])), 3)
+            if "codebook_usage" in tail[0]:
+                card[f"codebook_usage_last_{last}_steps"] = round(float(np.mean([r["codebook_usage"] for r in tail])), 1)
+    return card
+
+
 def episode_plan(tasks: list[str], episodes: int, seed_base: int = EVAL_SEED_BASE) -> list[tuple[str, int]]:
     return [(task, seed_base + i) for task in tasks for i in range(episodes)]
 

@@ -142,7 +142,8 @@ CONFIGS: dict[str, Config] = {
     # batch 4, against 4.4 s for 40^3 with 64 voxel channels and 4 layers. Learning rate chosen by
     # measurement (docs/results.md, "Why the first agents underfit"): LAMB changes each layer by
     # about lr of its norm per step, so PerAct's 5e-4, made for 600k steps, barely moves a
-    # few-thousand-step run; at 1e-3 eight fixed samples were not fitted in 50 steps, at 1e-2 they were.
+    # few-thousand-step run; at 1e-3, 16 fixed samples were barely touched in 50 steps, at 1e-2 eight
+    # were fitted in 75.
     "cpu": Config(
         "cpu",
         ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2),

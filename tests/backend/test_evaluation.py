@@ -1,5 +1,6 @@
 """The closed-loop evaluation harness, through its library entry point and `experact eval`."""
 
+import hashlib
 import json
 import os
 import subprocess
@@ -135,6 +136,25 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
     assert store.skill_tasks()[codes[0]]["meat_off_grill"] >= 1
     assert {"grill", "steak", "chicken"} & set(store.skill_words()[codes[0]])
     store.close()
+
+    # Shipping: the inference-only copy and its card.json, checked against the evaluation's checkpoint.
+    ship = tmp_path / "ship"
+    exported = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
+                               str(ship / "checkpoint.pt"), "--results", str(json_path)],
+                              capture_output=True, text=True, timeout=120)
+    assert exported.returncode == 0, exported.stderr
+    card = json.loads((ship / "card.json").read_text())
+    assert card["training_steps"] == 4 and card["evaluation"]["episodes"] == 1
+    assert card["evaluation"]["per_task"]["meat_off_grill"]["success"] == row["success"]
+    assert card["sha256"] == hashlib.sha256((ship / "checkpoint.pt").read_bytes()).hexdigest()
+    assert "final_training_loss_mean_last_200_steps" in card
+    other = dict(data, agent_identity={**data["agent_identity"], "sha256": "0" * 64})
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    refused = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
+                              str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(tmp_path / "other.json")],
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "another checkpoint" in refused.stderr
+    assert not (tmp_path / "nowhere").exists()
 
     def codes_with(*options):  # interventions over the evaluation: every code forced, or one banned
         out = tmp_path / f"eval{'_'.join(options)}"
