@@ -64,7 +64,7 @@ def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, im
         observation = replay_to(env, agent, episode, t)
     difference = frame_difference(observation, logged_png)
     step = episode["steps_detail"][t]
-    result = {
+    return {
         "episode_id": episode["id"], "t": t, "instruction": episode["instruction"],
         "logged": {"skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"]},
         # 0 when the replay reproduced the logged camera image exactly; None when nothing to compare
@@ -73,4 +73,3 @@ def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, im
         "what_if": agent.what_if(observation, episode["instruction"]) if agent.codebook_size else None,
         "words": attribute(agent, observation, episode["instruction"]),
     }
-    return result
