@@ -276,19 +276,19 @@ def export(
 ) -> None:
     """Write an inference-only copy of a checkpoint (weights, config, text-encoder identity,
     provenance; no optimizer state): what ships under checkpoints/."""
-    from backend.evaluation import model_card
+    from backend.evaluation import for_file, model_card
     from model.checkpoint import CheckpointError, export_for_inference
 
     if out.resolve() == checkpoint.resolve():
         _fail("--out must differ from --checkpoint")
-    evaluation = None
+    card = None
     if results is not None:
         try:
             evaluation = json.loads(results.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             _fail(f"cannot read --results {results}: {exc}")
-        try:  # checked on the source first, so a wrong results file leaves nothing half-written
-            model_card(checkpoint, evaluation)
+        try:  # made from the source first, so a wrong results file leaves nothing half-written
+            card = model_card(checkpoint, evaluation, checkpoint.parent / "metrics.jsonl")
         except (KeyError, TypeError, ValueError, CheckpointError) as exc:
             _fail(f"--results {results} does not describe this checkpoint: {exc}")
     try:
@@ -296,8 +296,8 @@ def export(
     except CheckpointError as exc:
         _fail(str(exc))
     print(f"{written}: {written.stat().st_size / 1e6:.1f} MB (from {checkpoint}, {checkpoint.stat().st_size / 1e6:.1f} MB)")
-    if evaluation is not None:
-        card = model_card(written, evaluation, checkpoint.parent / "metrics.jsonl", evaluated=checkpoint)
+    if card is not None:
+        card = for_file(card, written)
         _write_atomic(written.parent / "card.json", json.dumps(card, indent=2) + "\n")
         print(f"{written.parent / 'card.json'}: model card (evaluation mean {card['evaluation']['mean']:.1%})")
 

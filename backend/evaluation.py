@@ -11,6 +11,7 @@ worker from an `AgentSpec`. A crashing worker marks its episode failed and the r
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import math
@@ -29,8 +30,8 @@ from tqdm import tqdm
 from sim.actions import Action, Failure
 from sim.collect import EVAL_SEED_BASE
 from sim.env import TaskEnv
-from sim.tasks import Waypoint
 from sim.geometry import SCENE_BOUNDS
+from sim.tasks import Waypoint
 
 FAILURE_REASONS = (Failure.MAX_STEPS.value, Failure.IK_FAILED.value, Failure.OUT_OF_WORKSPACE.value,
                    Failure.COLLISION.value, "agent_finished", "agent_error", "worker_crash")
@@ -233,29 +234,29 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
     return result
 
 
+def file_sha256(path: str | os.PathLike) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def checkpoint_identity(path: str | os.PathLike) -> dict:
     """What identifies a checkpoint in a results file: its hash, config, text encoder, training."""
-    import hashlib
-
     from model.checkpoint import load_checkpoint
 
     state = load_checkpoint(path)
-    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    return {"path": str(path), "sha256": digest, "config": state["config"]["name"],
+    return {"path": str(path), "sha256": file_sha256(path), "config": state["config"]["name"],
             "text_encoder": state["text_encoder"], "steps": state["provenance"]["steps"],
             "image_size": state["config"]["model"]["image_size"],
             "codebook_size": state["config"]["model"]["codebook_size"] if state["config"]["model"]["use_skill"] else 0}
 
 
 def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str | os.PathLike | None = None,
-               evaluated: str | os.PathLike | None = None, last: int = 200) -> dict:
+               last: int = 200) -> dict:
     """The facts a shipped checkpoint's card.json holds: training provenance, the text encoder,
-    the file's hash, the evaluation (`results`: an `experact eval` results.json of this
-    checkpoint or of `evaluated`, the training checkpoint it was exported from), and the end of
-    the training log when `metrics_path` is given."""
+    the file's hash, the evaluation (`results`: an `experact eval` results.json of this very
+    checkpoint), and the end of the training log when `metrics_path` is given. For an exported
+    copy, `for_file` puts the copy's own hash and size in."""
     identity = checkpoint_identity(checkpoint)
-    hashes = {identity["sha256"]} | ({checkpoint_identity(evaluated)["sha256"]} if evaluated else set())
-    if results.get("agent_identity", {}).get("sha256") not in hashes:
+    if results.get("agent_identity", {}).get("sha256") != identity["sha256"]:
         raise ValueError("the evaluation results are of another checkpoint (its sha256 differs)")
     from model.checkpoint import load_checkpoint
 
@@ -283,6 +284,11 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
             if "codebook_usage" in tail[0]:
                 card[f"codebook_usage_last_{last}_steps"] = round(float(np.mean([r["codebook_usage"] for r in tail])), 1)
     return card
+
+
+def for_file(card: dict, path: str | os.PathLike) -> dict:
+    """The card of an exported copy of its checkpoint (same weights, another file)."""
+    return {**card, "sha256": file_sha256(path), "size_bytes": Path(path).stat().st_size}
 
 
 def episode_plan(tasks: list[str], episodes: int, seed_base: int = EVAL_SEED_BASE) -> list[tuple[str, int]]:
