@@ -103,7 +103,8 @@ def collect(
 
 @app.command()
 def train(
-    config: str = typer.Option("cpu", help="Configuration: cpu (the CPU default), paper, or tiny (smoke tests)."),
+    config: str = typer.Option("cpu", help="Configuration: cpu (the CPU default), paper, or tiny (smoke tests); "
+                                             "fields may be changed, e.g. cpu:final_conv_kernel=1:lr=0.01."),
     data: Path = typer.Option(..., help="Dataset root written by `experact collect`."),
     out: Path = typer.Option(..., help="Run folder: checkpoint.pt and metrics.jsonl are written here."),
     ablation: str = typer.Option("multi_lang", help="Table 1 row: obs_only, obs_skill, obs_lang, single_lang, image_bc, "
@@ -227,7 +228,8 @@ def evaluate(
 
 @app.command()
 def reproduce(
-    config: str = typer.Option("cpu", help="Configuration every row is trained with."),
+    config: str = typer.Option("cpu", help="Configuration every row is trained with (fields may be changed: "
+                                             "cpu:final_conv_kernel=1)."),
     demos: int = typer.Option(10, min=1, help="Demos per task (collected under OUT/demos unless --data is given)."),
     data: Path = typer.Option(None, help="Reuse the demos under this dataset root (missing ones are collected)."),
     budget: int = typer.Option(None, "--budget", "--steps", min=1,
@@ -360,7 +362,8 @@ def bench_sim(
 
 @bench_app.command("model")
 def bench_model(
-    configs: str = typer.Option("cpu,paper", help="Comma-separated configurations to measure."),
+    configs: str = typer.Option("cpu,paper", help="Comma-separated configurations to measure, each "
+                                          "NAME or NAME:FIELD=VALUE[:...] (e.g. cpu,cpu:final_conv_kernel=1)."),
     repeats: int = typer.Option(10, min=1, help="Timed repeats for voxelize and act."),
     train_steps: int = typer.Option(3, min=1, help="Timed training steps."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),

@@ -33,6 +33,9 @@ class ModelConfig:
     head_dim: int = 32
     dropout: float = 0.1
     film: bool = True  # condition voxel features on language and skill before patchifying (see DESIGN.md)
+    # The full-resolution conv over [upsampled, skip] features before the translation heatmap.
+    # PerAct's is 3^3; at 1 it costs 1/27 of that (about half the step on a CPU: docs/benchmarks.md).
+    final_conv_kernel: int = 3
     rotation_bins: int = 72  # per Euler axis: 5 degrees
     # --- language
     language_dim: int = 512  # CLIP ViT-B-32 token width
@@ -63,6 +66,8 @@ class ModelConfig:
             raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
         if len(self.bounds) != 6:
             raise ValueError("bounds must have 6 values (x0, y0, z0, x1, y1, z1)")
+        if self.final_conv_kernel not in (1, 3, 5):
+            raise ValueError(f"final_conv_kernel must be 1, 3 or 5, got {self.final_conv_kernel}")
         if 360 % self.rotation_bins:
             raise ValueError("rotation_bins must divide 360")
         if self.policy not in POLICIES:
@@ -166,7 +171,40 @@ CONFIGS: dict[str, Config] = {
 }
 
 
-def get_config(name: str) -> Config:
+def get_config(spec: str) -> Config:
+    """A named configuration, optionally with fields changed: "cpu" or "cpu:final_conv_kernel=1:lr=0.01".
+
+    Any ModelConfig or TrainConfig field may be set, its value read as the field's type; the
+    variant keeps the whole spec as its name, so runs, benchmarks and checkpoints say what they were.
+    """
+    name, *overrides = spec.split(":")
     if name not in CONFIGS:
         raise ValueError(f"unknown config {name!r}; known: {', '.join(CONFIGS)}")
-    return CONFIGS[name]
+    config = CONFIGS[name]
+    if not overrides:
+        return config
+    changes: dict[str, dict] = {"model": {}, "train": {}}
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        part = next((p for p, kind in (("model", ModelConfig), ("train", TrainConfig))
+                     if key in {f.name for f in fields(kind)}), None)
+        if not sep or part is None:
+            raise ValueError(f"config change {item!r} must be FIELD=VALUE with a field of ModelConfig or TrainConfig")
+        changes[part][key] = _parse_value(key, raw, getattr(getattr(config, part), key))
+    model, train = replace(config.model, **changes["model"]), replace(config.train, **changes["train"])
+    model.validate()
+    return Config(spec, model, train)
+
+
+def _parse_value(key: str, raw: str, current):
+    try:
+        if isinstance(current, bool):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return raw.lower() in ("true", "1")
+        if isinstance(current, tuple):
+            return tuple(type(current[0])(v) for v in raw.split("/"))
+        return type(current)(raw)
+    except ValueError:
+        kind = "a tuple (values separated by /)" if isinstance(current, tuple) else type(current).__name__
+        raise ValueError(f"config change {key}={raw!r}: expected {kind}") from None

@@ -14,7 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from model.inputs import image_stack, resize_stacks
 from sim.cameras import CAMERA_NAMES
 from sim.demo import Demo, list_episodes, load_demo
 
@@ -53,6 +55,7 @@ class DemoDataset:
         self.demos = [load_demo(path) for path in paths]
         self.tasks = sorted({d.task for d in self.demos})
         self.transitions = [t for i, d in enumerate(self.demos) for t in transitions(d, i, demo_augmentation)]
+        self._skill_images: dict[tuple[int, int, int], torch.Tensor] = {}
         self._by_task = {task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
                          for task in self.tasks}
 
@@ -89,3 +92,11 @@ class DemoDataset:
         frame = demo.frame_steps.index(step)
         return {kind: np.stack([demo.frames[f"{name}_{kind}"][frame] for name in CAMERA_NAMES])
                 for kind in ("rgb", "depth", "intrinsics", "extrinsics")}
+
+    def skill_image(self, demo_index: int, step: int, size: int) -> torch.Tensor:
+        """The top level's view of one rendered step, (16, size, size): built once, then reused
+        (each is read ~10 times a run, and resizing is a tenth of a CPU training step)."""
+        key = (demo_index, step, size)
+        if key not in self._skill_images:
+            self._skill_images[key] = resize_stacks(image_stack(self.cameras(demo_index, step))[None], size)[0]
+        return self._skill_images[key]

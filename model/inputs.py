@@ -49,12 +49,16 @@ def proprio_vector(gripper_open: float, finger_positions, timestep: int, max_tim
     return torch.tensor([float(gripper_open), fingers[0], fingers[1], t], dtype=torch.float32)
 
 
+def resize_stacks(images: torch.Tensor, image_size: int) -> torch.Tensor:
+    """(N, 16, H, W) image stacks -> (N, 16, image_size, image_size), area-averaged (the skill CNN's input)."""
+    if images.shape[-1] == image_size:
+        return images
+    return F.interpolate(images, size=(image_size, image_size), mode="area")
+
+
 def history_tensors(stacks: list[torch.Tensor], proprios: list[torch.Tensor], timesteps: list[int],
                     image_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    images = torch.stack(stacks)
-    if images.shape[-1] != image_size:
-        images = F.interpolate(images, size=(image_size, image_size), mode="area")
-    return images, torch.stack(proprios), torch.tensor(timesteps, dtype=torch.long)
+    return resize_stacks(torch.stack(stacks), image_size), torch.stack(proprios), torch.tensor(timesteps, dtype=torch.long)
 
 
 def pad(tensors: list[torch.Tensor], length: int) -> torch.Tensor:

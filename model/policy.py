@@ -129,7 +129,8 @@ class PerceiverPolicy(nn.Module):
         self.decoder_attn = Attention(dim, dim, heads=cfg.cross_heads, dim_head=cfg.head_dim, dropout=cfg.dropout)
 
         self.upsample = nn.Sequential(nn.ConvTranspose3d(dim, feat, kernel_size=patch, stride=patch), _act())
-        self.final_conv = nn.Sequential(nn.Conv3d(feat * 2, feat, kernel_size=3, padding=1), _act())
+        self.final_conv = nn.Sequential(nn.Conv3d(feat * 2, feat, kernel_size=cfg.final_conv_kernel,
+                                                  padding=cfg.final_conv_kernel // 2), _act())
         self.translation_conv = nn.Conv3d(feat, 1, kernel_size=3, padding=1)
         self.spatial_softmax = SpatialSoftmax3D(size)
         # PerAct: (spatial softmax xyz + max-pool) per channel -> 256 -> 64 -> logits, i.e. 4F -> 4F -> F.

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from model.checkpoint import git_commit, load_checkpoint, save_checkpoint
 from model.config import Config, TrainConfig
 from model.dataset import DemoDataset
-from model.inputs import MAX_HISTORY, history_tensors, image_stack, pad, point_cloud, proprio_vector
+from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import losses
 from model.skill import codebook_stats
@@ -61,7 +61,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
             decisions, snippet = [], [transition.step]
         steps = decisions + snippet
         times = list(range(len(decisions))) + [transition.timestep] * len(snippet)
-        stacks = [image_stack(dataset.cameras(transition.demo, s)) for s in steps]
+        stacks = [dataset.skill_image(transition.demo, s, cfg.skill_image_size) for s in steps]
         proprios = [proprio_vector(demo.steps[s]["gripper_open"], demo.steps[s]["finger_positions"], t,
                                    cfg.max_timestep) for s, t in zip(steps, times)]
         histories.append((*history_tensors(stacks, proprios, times, cfg.skill_image_size), len(decisions)))

@@ -161,8 +161,9 @@ def test_losses_reject_misshapen_targets():
         losses(outputs, {k: v for k, v in make_targets().items() if k != "gripper"})
 
 
-def test_a_tiny_policy_overfits_one_batch():
-    policy = make_policy(replace(CFG, dropout=0.0))
+@pytest.mark.parametrize("final_conv_kernel", [3, 1])  # PerAct's, and the cheap one
+def test_a_tiny_policy_overfits_one_batch(final_conv_kernel):
+    policy = make_policy(replace(CFG, dropout=0.0, final_conv_kernel=final_conv_kernel))
     inputs, targets = make_inputs(), make_targets()
     optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
     first = total = None
@@ -177,3 +178,8 @@ def test_a_tiny_policy_overfits_one_batch():
         optimizer.step()
     assert result["translation"].item() < 0.1 * first, (first, result["translation"].item())
     assert result["total"].item() < total  # the other heads learn along
+
+
+def test_an_unsupported_final_conv_kernel_is_a_clear_error():
+    with pytest.raises(ValueError, match="final_conv_kernel"):
+        make_policy(replace(CFG, final_conv_kernel=2))

@@ -161,3 +161,20 @@ def test_image_bc_baseline_learns_and_acts(demos, encoder, tmp_path):
     assert trace.code is None and len(action.position) == 3
     with pytest.raises(ValueError, match="no skill level"):
         agent.act(observation, "take the chicken off the grill", force_code=0)
+
+
+def test_a_config_variant_trains_and_its_checkpoint_rebuilds_it(demos, encoder, tmp_path):
+    from model.config import get_config
+
+    config = get_config("tiny:final_conv_kernel=1:steps=4:lr=0.01:augment=false")
+    assert config.name == "tiny:final_conv_kernel=1:steps=4:lr=0.01:augment=false"
+    assert (config.model.final_conv_kernel, config.train.steps, config.train.lr, config.train.augment) == (1, 4, 0.01, False)
+    assert CONFIGS["tiny"].model.final_conv_kernel == 3  # the named config is untouched
+    train(config, demos, tmp_path, progress=False, encoder=encoder)
+    agent = Agent.load(tmp_path / "checkpoint.pt", encoder=encoder)
+    assert agent.config == config and agent.net.policy.final_conv[0].kernel_size == (1, 1, 1)
+    for spec, message in [("tiny:no_such_field=1", "no_such_field"), ("tiny:lr=fast", "expected float"),
+                          ("tiny:augment=maybe", "expected bool"), ("tiny:final_conv_kernel=2", "final_conv_kernel"),
+                          ("tiny:steps", "FIELD=VALUE"), ("huge", "unknown config")]:
+        with pytest.raises(ValueError, match=message):
+            get_config(spec)
