@@ -329,6 +329,56 @@ def analyze(
     print(json.dumps(report, indent=2) if as_json else to_markdown(report))
 
 
+@app.command()
+def fit(
+    checkpoint: Path = typer.Option(..., help="A checkpoint from `experact train` (or an exported one)."),
+    data: Path = typer.Option(..., help="Demos to measure the fit on: usually the ones it was trained on."),
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Does the agent fit its training demos? Loss per head and translation error (median,
+    within 2 and 5 cm) on every keyframe transition, per task: no augmentation, first phrasing."""
+    from backend.fit import fit as run_fit
+    from backend.fit import to_markdown
+    from model.checkpoint import CheckpointError
+
+    if not data.is_dir():
+        _fail(f"--data {data} is not a directory of demos")
+    try:
+        report = run_fit(checkpoint, data, tasks=None if tasks == "all" else _tasks_or_fail(tasks))
+    except (CheckpointError, ValueError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    print(json.dumps(report, indent=2) if as_json else to_markdown(report))
+
+
+@app.command()
+def curves(
+    runs: list[Path] = typer.Argument(..., help="Run folders written by `experact train` (their metrics.jsonl)."),
+    out: Path = typer.Option(Path("runs/curves.png"), help="Where to write the plot (PNG)."),
+    window: int = typer.Option(20, min=1, help="Rolling mean over this many log rows."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Training runs side by side: translation loss against steps and against wall-clock hours
+    (a plot), and per run its steps, seconds per step and final losses."""
+    from backend import curves as training_curves
+
+    try:
+        summaries = [training_curves.summarize(run) for run in runs]
+        written = training_curves.plot(runs, out, window=window)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    except KeyError as exc:
+        _fail(f"a metrics row lacks {exc}: not a log written by `experact train`")
+    if as_json:
+        print(json.dumps({"runs": summaries, "plot": str(written)}, indent=2))
+        return
+    for row in summaries:
+        print(f"{row['run']}: {row['steps']} steps in {row['seconds']:.0f} s ({row['seconds_per_step']:.2f} s/step); "
+              f"loss {row['final_loss']:.2f}, translation {row['final_translation_loss']:.2f} "
+              f"(mean of steps {row['tail_steps'][0]}-{row['tail_steps'][1]})")
+    print(f"plot: {written}")
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)

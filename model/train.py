@@ -26,7 +26,7 @@ from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio
 from model.network import Batch, ExPerActNet
 from model.policy import losses
 from model.skill import codebook_stats
-from model.targets import augment_se3, quaternion_to_bins, translation_index
+from model.targets import augment_se3, index_to_position, quaternion_to_bins, translation_index
 from model.text import TextEncoder
 from model.voxel import Voxelizer
 
@@ -97,14 +97,16 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
 @torch.no_grad()
 def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: TextEncoder,
              batch_size: int = 8) -> dict:
-    """Over every transition of `dataset` (eval mode, no augmentation): the mean losses and
-    the skill code each transition gets (empty without a skill level)."""
+    """Over every transition of `dataset` (eval mode, no augmentation): the mean losses, the
+    skill code each transition gets (empty without a skill level), and each transition's
+    translation error in metres (the most likely voxel's centre against the target's)."""
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     rng = np.random.default_rng(0)
     was_training = net.training
     net.eval()
     sums: dict[str, float] = {}
     codes: list[int] = []
+    errors: list[float] = []
     for start in range(0, len(dataset), batch_size):
         indices = list(range(start, min(start + batch_size, len(dataset))))
         batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, augment=False)
@@ -113,8 +115,11 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
             sums[key] = sums.get(key, 0.0) + float(value) * len(indices)
         if skill is not None:
             codes.extend(skill.vote.tolist())
+        predicted = index_to_position(voxelizer, outputs["translation"].flatten(1).argmax(1))
+        errors.extend((predicted - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
     net.train(was_training)
-    return {"loss": {key: value / len(dataset) for key, value in sums.items()}, "codes": codes}
+    return {"loss": {key: value / len(dataset) for key, value in sums.items()}, "codes": codes,
+            "translation_error": errors}
 
 
 def _distributed() -> tuple[int, int]:

@@ -1,0 +1,86 @@
+"""`experact curves`: training runs side by side, from their metrics logs.
+
+Loss against steps says which recipe learns more per sample; loss against wall-clock hours
+says which learns more per hour on this machine, the budget that matters on 2 cores. Logged
+losses are of one batch each, so the curves are rolling means over `window` log rows.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from model.train import METRICS
+
+TAIL = 0.1  # the summary's final loss: the mean over the last tenth of the log
+
+
+def load_metrics(run: str | Path) -> list[dict]:
+    path = Path(run) / METRICS
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: a run folder written by `experact train`")
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            raise ValueError(f"{path} line {number} is not JSON") from None
+    if not rows:
+        raise ValueError(f"{path} is empty: the run has not logged a step yet")
+    # a resumed run may repeat steps it had logged before the kill: keep the last of each
+    by_step = {row["step"]: row for row in rows}
+    return [by_step[step] for step in sorted(by_step)]
+
+
+def summarize(run: str | Path) -> dict:
+    rows = load_metrics(run)
+    tail = rows[-max(1, int(len(rows) * TAIL)):]
+    last = rows[-1]
+    return {
+        "run": str(run), "steps": last["step"], "seconds": last["seconds"],
+        "seconds_per_step": round(last["seconds"] / last["step"], 3),
+        "final_loss": round(float(np.mean([r["loss"] for r in tail])), 3),
+        "final_translation_loss": round(float(np.mean([r["loss_translation"] for r in tail])), 3),
+        "tail_steps": [tail[0]["step"], last["step"]],
+    }
+
+
+def _smooth(values: list[float], window: int) -> np.ndarray:
+    values = np.asarray(values, dtype=float)
+    window = max(1, min(window, len(values)))
+    kernel = np.ones(window) / window
+    # 'valid' part only, so the start is not dragged towards zero
+    return np.convolve(values, kernel, mode="valid")
+
+
+def plot(runs: list[str | Path], path: str | Path, window: int = 20) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for run in runs:
+        rows = load_metrics(run)
+        label = Path(run).name
+        loss = _smooth([r["loss_translation"] for r in rows], window)
+        cut = len(rows) - len(loss)  # each smoothed point sits at the end of its window
+        axes[0].plot([r["step"] for r in rows][cut:], loss, label=label)
+        axes[1].plot([r["seconds"] / 3600 for r in rows][cut:], loss, label=label)
+    axes[0].set_xlabel("training step")
+    axes[1].set_xlabel("training time (hours, this machine)")
+    axes[0].set_ylabel(f"translation loss (nats, rolling mean of {window} logs)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)  # a reader never sees half a picture
+    return path

@@ -1,0 +1,56 @@
+"""`experact fit`: how well a checkpoint fits demos, usually the ones it was trained on.
+
+The question to ask before blaming generalisation: if an agent misses its targets on its own
+training transitions, it underfits, and more data or augmentation will not help; a cheaper
+step (more samples per hour), a better learning rate or a bigger model might. Every keyframe
+transition of the demos, eval mode, no augmentation, each demo's first phrasing: the loss per
+head and the translation error (the most likely voxel's centre against the target), overall
+and per task.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from model.agent import Agent
+from model.dataset import DemoDataset
+from model.train import evaluate
+
+WITHIN_M = (0.02, 0.05)
+
+
+def _errors(errors: list[float]) -> dict:
+    values = np.asarray(errors, dtype=float)
+    return {"transitions": int(values.size), "median_m": round(float(np.median(values)), 4),
+            **{f"within_{int(limit * 100)}cm": round(float((values < limit).mean()), 3) for limit in WITHIN_M}}
+
+
+def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None) -> dict:
+    agent = Agent.load(checkpoint)
+    dataset = DemoDataset(data, tasks=tasks, demo_augmentation=False)
+    config = replace(agent.config, train=replace(agent.config.train, multi_language=False))
+    result = evaluate(agent.net, dataset, config, agent.encoder)
+    by_task: dict[str, list[float]] = {}
+    for transition, error in zip(dataset.transitions, result["translation_error"]):
+        by_task.setdefault(dataset.demos[transition.demo].task, []).append(error)
+    return {
+        "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
+        "loss": {key: round(value, 3) for key, value in result["loss"].items()},
+        "translation_error": _errors(result["translation_error"]),
+        "tasks": {task: _errors(errors) for task, errors in sorted(by_task.items())},
+    }
+
+
+def to_markdown(report: dict) -> str:
+    loss, overall = report["loss"], report["translation_error"]
+    lines = [f"`{report['checkpoint']}` ({report['config']}) on {report['demos']} demos under `{report['data']}`, "
+             f"{overall['transitions']} keyframe transitions, no augmentation:", "",
+             "loss: " + ", ".join(f"{key} {value:.3f}" for key, value in loss.items()), "",
+             "| task | transitions | median translation error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
+    for task, row in [*report["tasks"].items(), ("**all**", overall)]:
+        lines.append(f"| {task} | {row['transitions']} | {100 * row['median_m']:.1f} cm | {row['within_2cm']:.0%} | "
+                     f"{row['within_5cm']:.0%} |")
+    return "\n".join(lines)

@@ -1,0 +1,71 @@
+"""`experact fit` (does a checkpoint fit its training demos?) and `experact curves` (runs side by side)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+EXPERACT = str(Path(sys.executable).parent / "experact")
+
+
+def experact(*args, timeout=300):
+    return subprocess.run([EXPERACT, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
+    from sim.demo import load_demo, record_demo, save_demo
+
+    data = tmp_path / "demos"
+    path = save_demo(record_demo("turn_tap", 0, image_size=64, frame_every=20), data)
+    run = tmp_path / "run"
+    trained = experact("train", "--config", "tiny", "--data", str(data), "--out", str(run), "--steps", "3")
+    assert trained.returncode == 0, trained.stderr
+    result = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    keyframes = len(load_demo(path).keyframes)
+    row = report["tasks"]["turn_tap"]
+    assert row["transitions"] == report["translation_error"]["transitions"] == keyframes
+    assert 0 <= row["within_2cm"] <= row["within_5cm"] <= 1 and row["median_m"] >= 0
+    assert set(report["loss"]) == {"translation", "rotation", "gripper", "collision", "total"}
+    table = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data))
+    assert table.returncode == 0 and "| turn_tap | " in table.stdout and "| **all** |" in table.stdout
+
+    missing = experact("fit", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data))
+    assert missing.returncode == 2 and "none.pt" in missing.stderr
+    not_demos = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(tmp_path / "nope"))
+    assert not_demos.returncode == 2 and "not a directory" in not_demos.stderr
+
+
+def write_log(run: Path, rows: list[dict]) -> Path:
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return run
+
+
+def row(step, loss, seconds):
+    return {"step": step, "loss": loss, "loss_translation": loss / 2, "seconds": seconds}
+
+
+def test_curves_plot_runs_side_by_side_and_keep_the_last_of_repeated_steps(tmp_path):
+    fast = write_log(tmp_path / "fast", [row(s, 10.0 - s / 10, s * 0.5) for s in range(10, 110, 10)])
+    # killed after step 30 and resumed from the step-20 checkpoint: step 30 is logged twice
+    slow = write_log(tmp_path / "slow", [row(10, 10.0, 1.0), row(20, 9.0, 2.0), row(30, 99.0, 3.0),
+                                         row(30, 8.0, 3.1), row(40, 7.0, 4.0)])
+    plot = tmp_path / "plots" / "curves.png"
+    result = experact("curves", str(fast), str(slow), "--out", str(plot), "--window", "2", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    by_run = {Path(r["run"]).name: r for r in report["runs"]}
+    assert by_run["fast"]["steps"] == 100 and by_run["fast"]["seconds_per_step"] == 0.5
+    assert by_run["slow"]["final_loss"] == 7.0 and by_run["slow"]["final_translation_loss"] == 3.5
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    empty = write_log(tmp_path / "empty", [])
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "metrics.jsonl").write_text('{"step": 1}\nnot json\n')
+    for folder, message in [(tmp_path / "absent", "not found"), (empty, "empty"), (broken, "line 2")]:
+        refused = experact("curves", str(folder), "--out", str(tmp_path / "x.png"), timeout=120)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+    assert not (tmp_path / "x.png").exists()
