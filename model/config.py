@@ -34,7 +34,8 @@ class ModelConfig:
     dropout: float = 0.1
     film: bool = True  # condition voxel features on language and skill before patchifying (see DESIGN.md)
     # The full-resolution conv over [upsampled, skip] features before the translation heatmap.
-    # PerAct's is 3^3; at 1 it costs 1/27 of that (about half the step on a CPU: docs/benchmarks.md).
+    # PerAct's is 3^3, half the cpu step (docs/benchmarks.md); at 1 the step is 1.55x faster but
+    # learns less per step and no more per hour (docs/results.md), so 3 stays the default.
     final_conv_kernel: int = 3
     rotation_bins: int = 72  # per Euler axis: 5 degrees
     # --- language
