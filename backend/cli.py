@@ -341,12 +341,13 @@ def fit(
     from backend.fit import fit as run_fit
     from backend.fit import to_markdown
     from model.checkpoint import CheckpointError
+    from model.text import TextEncoderMismatchError
 
     if not data.is_dir():
         _fail(f"--data {data} is not a directory of demos")
     try:
         report = run_fit(checkpoint, data, tasks=None if tasks == "all" else _tasks_or_fail(tasks))
-    except (CheckpointError, ValueError, FileNotFoundError) as exc:
+    except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     print(json.dumps(report, indent=2) if as_json else to_markdown(report))
 

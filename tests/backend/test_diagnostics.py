@@ -35,6 +35,10 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
     assert missing.returncode == 2 and "none.pt" in missing.stderr
     not_demos = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(tmp_path / "nope"))
     assert not_demos.returncode == 2 and "not a directory" in not_demos.stderr
+    other = tmp_path / "other"  # demos rendered at another size than the agent takes
+    save_demo(record_demo("turn_tap", 1, image_size=32, frame_every=40), other)
+    wrong_size = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(other))
+    assert wrong_size.returncode == 2 and "size [32]" in wrong_size.stderr
 
 
 def write_log(run: Path, rows: list[dict]) -> Path:
