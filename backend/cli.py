@@ -317,12 +317,13 @@ def analyze(
     from backend.analysis import analyze as run_analyze
     from backend.analysis import to_markdown
     from model.checkpoint import CheckpointError
+    from model.text import TextEncoderMismatchError
 
     if not data.is_dir():
         _fail(f"--data {data} is not a directory of demos")
     try:
         report = run_analyze(checkpoint, data, out, compare=compare)
-    except (CheckpointError, ValueError, FileNotFoundError) as exc:
+    except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     _write_atomic(out / "analysis.json", json.dumps(report, indent=2))
     _write_atomic(out / "analysis.md", to_markdown(report) + "\n")
