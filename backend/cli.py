@@ -365,8 +365,9 @@ def curves(
     from backend import curves as training_curves
 
     try:
-        summaries = [training_curves.summarize(run) for run in runs]
-        written = training_curves.plot(runs, out, window=window)
+        logs = {run: training_curves.load_metrics(run) for run in runs}  # each log read once
+        summaries = [training_curves.summarize(run, rows) for run, rows in logs.items()]
+        written = training_curves.plot({run.name: rows for run, rows in logs.items()}, out, window=window)
     except (FileNotFoundError, ValueError) as exc:
         _fail(str(exc))
     except KeyError as exc:

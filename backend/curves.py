@@ -35,8 +35,8 @@ def load_metrics(run: str | Path) -> list[dict]:
     return [by_step[step] for step in sorted(by_step)]
 
 
-def summarize(run: str | Path) -> dict:
-    rows = load_metrics(run)
+def summarize(run: str | Path, rows: list[dict]) -> dict:
+    """`rows`: the run's log as `load_metrics` reads it."""
     tail = rows[-max(1, int(len(rows) * TAIL)):]
     last = rows[-1]
     return {
@@ -56,16 +56,15 @@ def _smooth(values: list[float], window: int) -> np.ndarray:
     return np.convolve(values, kernel, mode="valid")
 
 
-def plot(runs: list[str | Path], path: str | Path, window: int = 20) -> Path:
+def plot(logs: dict[str, list[dict]], path: str | Path, window: int = 20) -> Path:
+    """`logs`: each run's label and its rows from `load_metrics`."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for run in runs:
-        rows = load_metrics(run)
-        label = Path(run).name
+    for label, rows in logs.items():
         loss = _smooth([r["loss_translation"] for r in rows], window)
         cut = len(rows) - len(loss)  # each smoothed point sits at the end of its window
         axes[0].plot([r["step"] for r in rows][cut:], loss, label=label)
