@@ -31,10 +31,7 @@ def _errors(errors: list[float]) -> dict:
 def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None) -> dict:
     agent = Agent.load(checkpoint)
     dataset = DemoDataset(data, tasks=tasks, demo_augmentation=False)
-    sizes = {d.meta["image_size"] for d in dataset.demos}
-    if sizes != {agent.config.model.image_size}:
-        raise ValueError(f"the demos under {data} have images of size {sorted(sizes)}, the agent "
-                         f"{agent.config.name!r} takes {agent.config.model.image_size}")
+    dataset.require_image_size(agent.config)
     config = replace(agent.config, train=replace(agent.config.train, multi_language=False))
     result = evaluate(agent.net, dataset, config, agent.encoder)
     by_task: dict[str, list[float]] = {}

@@ -59,6 +59,14 @@ class DemoDataset:
         self._by_task = {task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
                          for task in self.tasks}
 
+    def require_image_size(self, config) -> None:
+        """Raise unless every demo was rendered at the image size `config` (a Config) takes."""
+        sizes = {d.meta["image_size"] for d in self.demos}
+        if sizes != {config.model.image_size}:
+            raise ValueError(f"the demos under {self.root} have images of size {sorted(sizes)}, the config "
+                             f"{config.name!r} expects {config.model.image_size}: collect with --image-size "
+                             f"{config.model.image_size}")
+
     def __len__(self) -> int:
         return len(self.transitions)
 

@@ -144,11 +144,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     torch.manual_seed(tcfg.seed + rank)
     rng = np.random.default_rng([tcfg.seed, rank])
     dataset = DemoDataset(data, tasks=tasks, demo_augmentation=demo_augmentation)
-    sizes = {d.meta["image_size"] for d in dataset.demos}
-    if sizes != {config.model.image_size}:
-        raise ValueError(f"the demos under {data} have images of size {sorted(sizes)}, the config "
-                         f"{config.name!r} expects {config.model.image_size}: collect with --image-size "
-                         f"{config.model.image_size}")
+    dataset.require_image_size(config)
     encoder = encoder or TextEncoder()
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     net = ExPerActNet(config.model)
