@@ -7,32 +7,21 @@ losses are of one batch each, so the curves are rolling means over `window` log 
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 
-from model.train import METRICS
+from model.train import METRICS, read_metrics
 
 TAIL = 0.1  # the summary's final loss: the mean over the last tenth of the log
 
 
 def load_metrics(run: str | Path) -> list[dict]:
-    path = Path(run) / METRICS
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: a run folder written by `experact train`")
-    rows = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            raise ValueError(f"{path} line {number} is not JSON") from None
+    rows = read_metrics(Path(run) / METRICS)
     if not rows:
-        raise ValueError(f"{path} is empty: the run has not logged a step yet")
-    # a resumed run may repeat steps it had logged before the kill: keep the last of each
-    by_step = {row["step"]: row for row in rows}
-    return [by_step[step] for step in sorted(by_step)]
+        raise ValueError(f"{Path(run) / METRICS} is empty: the run has not logged a step yet")
+    return rows
 
 
 def summarize(run: str | Path, rows: list[dict]) -> dict:

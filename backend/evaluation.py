@@ -277,7 +277,9 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
         },
     }
     if metrics_path is not None and Path(metrics_path).is_file():
-        rows = [json.loads(line) for line in Path(metrics_path).read_text().splitlines() if line.strip()]
+        from model.train import read_metrics
+
+        rows = read_metrics(metrics_path)
         tail = [row for row in rows if row["step"] > identity["steps"] - last]
         if tail:
             card[f"final_training_loss_mean_last_{last}_steps"] = round(float(np.mean([r["loss"] for r in tail])), 3)

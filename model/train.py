@@ -34,6 +34,24 @@ CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
 
 
+def read_metrics(path: str | os.PathLike) -> list[dict]:
+    """A run's metrics log (one JSON object per logged step), in step order. A resumed run
+    appends, so it may repeat steps it had logged before the kill: the last of each is kept."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: a run folder written by `experact train`")
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            raise ValueError(f"{path} line {number} is not JSON") from None
+    by_step = {row["step"]: row for row in rows}
+    return [by_step[step] for step in sorted(by_step)]
+
+
 def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generator, config: Config,
                encoder: TextEncoder, voxelizer: Voxelizer, augment: bool) -> tuple[Batch, dict]:
     cfg, tcfg = config.model, config.train

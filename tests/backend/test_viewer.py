@@ -1,6 +1,6 @@
 """The Viser viewer: the StepScene record, building it from a voxel grid, and the live server."""
 
-import threading
+from concurrent.futures import ThreadPoolExecutor
 import urllib.request
 
 import numpy as np
@@ -136,21 +136,13 @@ def test_show_handles_30000_voxels(viewer):
 
 def test_show_from_several_threads(viewer):
     scenes = [make_scene(200, seed=i) for i in range(4)]
-    errors = []
 
     def worker(t):
-        try:
-            for _ in range(5):
-                viewer.show(f"thread {t}", scenes, t=t)
-        except Exception as error:  # noqa: BLE001 - reported below
-            errors.append(error)
+        for _ in range(5):
+            viewer.show(f"thread {t}", scenes, t=t)
 
-    threads = [threading.Thread(target=worker, args=(t,)) for t in range(4)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    assert not errors
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(worker, range(4)))  # re-raises here any worker's exception
     assert viewer._slider.value == viewer._t
 
 

@@ -1,7 +1,7 @@
 """The store on SQLite files: atomic writes, counts, filters, migration, errors, threads."""
 
 import sqlite3
-import threading
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 
 import pytest
@@ -261,22 +261,15 @@ def test_non_database_file_raises(tmp_path):
 
 
 def test_concurrent_predictions_all_land(store):
-    errors = []
 
     def work(i):
-        try:
-            for _ in range(20):
-                code = i % 3
-                store.add_prediction(f"push button {i}", code, ACTION, {"code": code}, 1.0, task="push_button")
-        except Exception as e:  # noqa: BLE001 - surfaced below: a thread's exception would otherwise be lost
-            errors.append(e)
+        for _ in range(20):
+            code = i % 3
+            store.add_prediction(f"push button {i}", code, ACTION, {"code": code}, 1.0, task="push_button")
 
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(8)]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join()
-    assert errors == [] and store.count_predictions() == 160
+    with ThreadPoolExecutor(8) as pool:
+        list(pool.map(work, range(8)))  # re-raises here any worker's exception
+    assert store.count_predictions() == 160
     assert sum(words["push"] for words in store.skill_words().values()) == 160
     assert sum(tasks["push_button"] for tasks in store.skill_tasks().values()) == 160
 
