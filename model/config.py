@@ -41,6 +41,10 @@ class ModelConfig:
     # --- language
     language_dim: int = 512  # CLIP ViT-B-32 token width
     language_tokens: int = 77
+    # Standardise each token feature by its mean and spread over the training instructions (stats
+    # kept with the weights). A randomly initialised text tower gives one task's instructions
+    # nearly the same features (pooled cosine 0.985); this takes out what they all share.
+    language_norm: bool = False
     # --- skill model (top level)
     skill_image_size: int = 64  # camera images are resized to this for the skill CNN
     skill_cnn_channels: tuple[int, ...] = (16, 32, 64)

@@ -59,6 +59,10 @@ class DemoDataset:
         self._by_task = {task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
                          for task in self.tasks}
 
+    def all_instructions(self) -> list[str]:
+        """Every phrasing of every demo's variation, once each."""
+        return list(dict.fromkeys(text for demo in self.demos for text in demo.meta["instructions"]))
+
     def require_image_size(self, config) -> None:
         """Raise unless every demo was rendered at the image size `config` (a Config) takes."""
         sizes = {d.meta["image_size"] for d in self.demos}

@@ -40,14 +40,33 @@ class ExPerActNet(nn.Module):
         self.cfg = cfg
         self.skill = SkillModel(cfg) if cfg.use_skill else None
         self.policy = ImageBCPolicy(cfg) if cfg.policy == "image_bc" else PerceiverPolicy(cfg)
+        if cfg.language_norm:  # the identity until `fit_language_norm` (saved with the weights)
+            self.register_buffer("lang_mean", torch.zeros(cfg.language_dim))
+            self.register_buffer("lang_std", torch.ones(cfg.language_dim))
+
+    @torch.no_grad()
+    def fit_language_norm(self, tokens: torch.Tensor, mask: torch.Tensor) -> None:
+        """Set the token standardisation from the training instructions' features: tokens (N, 77, 512),
+        mask (N, 77) of the real tokens."""
+        if not self.cfg.language_norm:
+            raise ValueError("this model has no language standardisation (language_norm is off)")
+        real = tokens[mask.bool()]  # (tokens, 512)
+        self.lang_mean.copy_(real.mean(dim=0))
+        self.lang_std.copy_(real.std(dim=0).clamp(min=1e-6))
+
+    def _language(self, batch: Batch) -> torch.Tensor:
+        if not self.cfg.language_norm:
+            return batch.lang_tokens
+        return (batch.lang_tokens - self.lang_mean) / self.lang_std
 
     def forward(self, batch: Batch, force_code: torch.Tensor | None = None
                 ) -> tuple[dict[str, torch.Tensor], SkillOutput | None]:
         """Policy logits and the top level's output. `force_code` (B,) replaces the voted skill."""
         skill_output, skill = None, None
+        lang_tokens = self._language(batch)
         if self.skill is not None:
             skill_output = self.skill(batch.history_images, batch.history_proprio, batch.history_timesteps,
-                                      batch.lang_tokens, batch.lang_mask, batch.history_mask)
+                                      lang_tokens, batch.lang_mask, batch.history_mask)
             # The skill of this step: the majority over the observations of the current snippet.
             in_snippet = torch.where(batch.vote_mask & batch.history_mask, skill_output.codes,
                                      torch.full_like(skill_output.codes, -1))
@@ -60,9 +79,9 @@ class ExPerActNet(nn.Module):
             # The current observation: the last unpadded entry of the (right-padded) history.
             last = batch.history_mask.long().sum(1) - 1
             current = batch.history_images[torch.arange(len(last)), last]
-            language = (batch.lang_tokens, batch.lang_mask) if self.cfg.use_language else (None, None)
+            language = (lang_tokens, batch.lang_mask) if self.cfg.use_language else (None, None)
             return self.policy(current, batch.proprio, *language), None
         outputs = self.policy(batch.voxels, batch.proprio,
-                              batch.lang_tokens if self.cfg.use_language else None,
+                              lang_tokens if self.cfg.use_language else None,
                               batch.lang_mask if self.cfg.use_language else None, skill)
         return outputs, skill_output

@@ -186,6 +186,9 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
             rng.bit_generator.state = numpy_state[0] if isinstance(numpy_state, list) else numpy_state
             torch.set_rng_state(state["rng"]["torch"])
 
+    elif config.model.language_norm:
+        net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
+
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     provenance = {
         "data": str(Path(data).resolve()), "demos": len(dataset.demos), "tasks": dataset.tasks,

@@ -178,3 +178,25 @@ def test_a_config_variant_trains_and_its_checkpoint_rebuilds_it(demos, encoder, 
                           ("tiny:steps", "FIELD=VALUE"), ("huge", "unknown config")]:
         with pytest.raises(ValueError, match=message):
             get_config(spec)
+
+
+def test_language_norm_standardises_the_training_instructions_and_travels_with_the_checkpoint(
+        demos, encoder, tmp_path):
+    from model.config import get_config
+
+    config = get_config("tiny:language_norm=true:steps=2")
+    train(config, demos, tmp_path, progress=False, encoder=encoder)
+    agent = Agent.load(tmp_path / "checkpoint.pt", encoder=encoder)
+    tokens, mask = encoder.encode(DemoDataset(demos).all_instructions())
+    real = ((tokens - agent.net.lang_mean) / agent.net.lang_std)[mask]
+    assert torch.allclose(real.mean(0), torch.zeros(512), atol=1e-4)
+    assert torch.allclose(real.std(0), torch.ones(512), atol=1e-3)
+    raw = tokens[mask]  # without it, what all instructions share dominates every feature
+    assert raw.mean(0).abs().mean() > 10 * real.mean(0).abs().mean()
+    # resuming keeps the statistics of the first start
+    train(replace(config, train=replace(config.train, steps=4)), demos, tmp_path, resume=True, progress=False,
+          encoder=encoder)
+    resumed = Agent.load(tmp_path / "checkpoint.pt", encoder=encoder)
+    assert torch.equal(resumed.net.lang_mean, agent.net.lang_mean)
+    with pytest.raises(ValueError, match="language_norm is off"):
+        ExPerActNet(CONFIGS["tiny"].model).fit_language_norm(tokens, mask)
