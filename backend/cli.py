@@ -59,6 +59,8 @@ def tasks(as_json: bool = typer.Option(False, "--json", help=JSON_HELP)) -> None
 def collect(
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
     demos: int = typer.Option(10, min=1, help="Demos per task."),
+    first: int = typer.Option(0, min=0, help="Index (= seed) of each task's first demo: e.g. --first 10 for "
+                                             "held-out demos of a model trained on the default 10."),
     out: Path = typer.Option(..., help="Dataset root; one folder per episode is written under it."),
     workers: int = typer.Option(2, min=1, help="Parallel simulator processes."),
     image_size: int = typer.Option(128, min=16, max=512, help="Camera resolution (square)."),
@@ -67,10 +69,15 @@ def collect(
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Record scripted-expert demos (resumable: complete episodes already under OUT are kept)."""
+    from sim.collect import check_indices
     from sim.collect import collect as run_collect
     from sim.tasks import get_task
 
     names = _tasks_or_fail(tasks)
+    try:
+        check_indices(first, demos)
+    except ValueError as exc:
+        _fail(f"--first/--demos: {exc}")
     if variation is not None:
         for name in names:
             try:
@@ -80,7 +87,7 @@ def collect(
     if out.exists() and not out.is_dir():
         _fail(f"--out {out} exists and is not a directory")
     results = run_collect(names, demos, str(out), workers=workers, image_size=image_size,
-                          frame_every=frame_every, progress=not as_json, variation=variation)
+                          frame_every=frame_every, progress=not as_json, variation=variation, first=first)
     failed = [r for r in results if r.path is None]
     summary = {
         "out": str(out),
@@ -333,7 +340,8 @@ def analyze(
 @app.command()
 def fit(
     checkpoint: Path = typer.Option(..., help="A checkpoint from `experact train` (or an exported one)."),
-    data: Path = typer.Option(..., help="Demos to measure the fit on: usually the ones it was trained on."),
+    data: Path = typer.Option(..., help="Demos to measure on: the training demos (does it fit them?) or held-out "
+                                        "ones, e.g. `collect --first 10` (does it generalise?)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:

@@ -1,7 +1,8 @@
 """Collect scripted-expert demos for many tasks in parallel worker processes, resumably.
 
 Demo `i` of a task uses seed `i` (training seeds live below `EVAL_SEED_BASE`; evaluation
-draws its held-out seeds above it). When the expert fails on a seed (a layout it cannot
+draws its held-out seeds above it). `first` starts the numbering elsewhere, so that demos of
+seeds a model was not trained on (a validation set for `experact fit`) are one command. When the expert fails on a seed (a layout it cannot
 solve, as happens in RLBench too), the next candidate `i + k * RETRY_STRIDE` is tried and
 the seed actually used is recorded in the episode.
 """
@@ -39,6 +40,12 @@ def candidate_seeds(index: int) -> list[int]:
     return [index + k * RETRY_STRIDE for k in range(MAX_ATTEMPTS)]
 
 
+def check_indices(first: int, demos: int) -> None:
+    """Demo indices must stay below RETRY_STRIDE, or one demo's retry seed would be another's seed."""
+    if first < 0 or demos < 1 or first + demos > RETRY_STRIDE:
+        raise ValueError(f"demo indices {first}..{first + demos - 1} must lie within 0..{RETRY_STRIDE - 1}")
+
+
 def existing_episode(root: Path, task: str, index: int) -> Path | None:
     for seed in candidate_seeds(index):
         path = episode_dir(root, task, seed)
@@ -69,9 +76,12 @@ def collect_one(task: str, index: int, root: str, image_size: int, frame_every: 
 
 
 def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_size: int = 128,
-            frame_every: int = 10, progress: bool = True, variation: int | None = None) -> list[CollectResult]:
-    """`variation` None: each seed picks its own (uniformly); else every demo uses that one."""
-    jobs = [(task, index) for task in tasks for index in range(demos)]
+            frame_every: int = 10, progress: bool = True, variation: int | None = None,
+            first: int = 0) -> list[CollectResult]:
+    """Demos `first .. first + demos - 1` of each task. `variation` None: each seed picks its own
+    (uniformly); else every demo uses that one."""
+    check_indices(first, demos)
+    jobs = [(task, index) for task in tasks for index in range(first, first + demos)]
     results: list[CollectResult] = []
     bar = tqdm(total=len(jobs), desc="collect", unit="demo", disable=not progress)
     if workers <= 1:

@@ -52,12 +52,21 @@ def test_collect_writes_episodes_and_resumes(tmp_path):
     (("collect", "--demos", "0", "--out", "unused"), "demos"),
     (("bench", "sim", "--tasks", "nope"), "unknown task"),
     (("collect", "--tasks", "turn_tap", "--variation", "2", "--out", "unused"), "variations 0..1, got 2"),
+    (("collect", "--first", "9999", "--demos", "2", "--out", "unused"), "must lie within 0..9999"),
 ])
 def test_bad_input_is_a_clear_error_and_writes_nothing(tmp_path, args, message):
     result = subprocess.run([EXPERACT, *args], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert result.returncode != 0
     assert message in result.stderr
     assert not (tmp_path / "unused").exists()
+
+
+def test_collect_from_a_first_index_gives_held_out_seeds(tmp_path):
+    out = tmp_path / "val"
+    result = json.loads(run("collect", "--tasks", "turn_tap", "--demos", "2", "--first", "10", "--out", str(out),
+                            "--workers", "1", "--frame-every", "50", "--json").stdout)
+    assert [(e["index"], e["seed"]) for e in result["episodes"]] == [(10, 10), (11, 11)]
+    assert sorted(p.name for p in (out / "turn_tap").iterdir()) == ["seed_000010", "seed_000011"]
 
 
 def test_collect_refuses_a_file_as_output(tmp_path):
