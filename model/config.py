@@ -43,7 +43,7 @@ class ModelConfig:
     language_tokens: int = 77
     # Standardise each token feature by its mean and spread over the training instructions (stats
     # kept with the weights). A randomly initialised text tower gives one task's instructions
-    # nearly the same features (pooled cosine 0.985); this takes out what they all share.
+    # nearly the same pooled features (cosine 0.977; 0.881 standardised: docs/results.md).
     language_norm: bool = False
     # --- skill model (top level)
     skill_image_size: int = 64  # camera images are resized to this for the skill CNN

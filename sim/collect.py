@@ -2,9 +2,9 @@
 
 Demo `i` of a task uses seed `i` (training seeds live below `EVAL_SEED_BASE`; evaluation
 draws its held-out seeds above it). `first` starts the numbering elsewhere, so that demos of
-seeds a model was not trained on (a validation set for `experact fit`) are one command. When the expert fails on a seed (a layout it cannot
-solve, as happens in RLBench too), the next candidate `i + k * RETRY_STRIDE` is tried and
-the seed actually used is recorded in the episode.
+seeds a model was not trained on (a validation set for `experact fit`) are one command. When
+the expert fails on a seed (a layout it cannot solve, as happens in RLBench too), the next
+candidate `i + k * RETRY_STRIDE` is tried and the seed actually used is recorded in the episode.
 """
 
 from __future__ import annotations
