@@ -43,7 +43,7 @@ class ModelConfig:
     language_tokens: int = 77
     # Standardise each token feature by its mean and spread over the training instructions (stats
     # kept with the weights). A randomly initialised text tower gives one task's instructions
-    # nearly the same pooled features (cosine 0.977; 0.881 standardised: docs/results.md).
+    # nearly the same pooled features (cosine 0.977; 0.881 standardised: docs/results.md). On in `cpu`.
     language_norm: bool = False
     # --- skill model (top level)
     skill_image_size: int = 64  # camera images are resized to this for the skill CNN
@@ -153,10 +153,11 @@ CONFIGS: dict[str, Config] = {
     # measurement (docs/results.md, "Why the first agents underfit"): LAMB changes each layer by
     # about lr of its norm per step, so PerAct's 5e-4, made for 600k steps, barely moves a
     # few-thousand-step run; at 1e-3, 16 fixed samples were barely touched in 50 steps, at 1e-2 eight
-    # were fitted in 75.
+    # were fitted in 75. language_norm: a lower held-out loss and more closed-loop successes than
+    # without it for both seeds tried (docs/results.md, "Standardised language features").
     "cpu": Config(
         "cpu",
-        ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2),
+        ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2, language_norm=True),
         TrainConfig(steps=3000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
     ),
     "paper": Config(
