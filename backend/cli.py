@@ -390,6 +390,38 @@ def curves(
     print(f"plot: {written}")
 
 
+@app.command()
+def compare(
+    evaluations: list[Path] = typer.Argument(..., help="Folders written by `experact eval` (or their results.json)."),
+    label: list[str] = typer.Option(None, help="A name per evaluation, in order (default: the folder's name)."),
+    paper: str = typer.Option(None, help="Add a row of the paper's Table 1: obs_only, obs_skill, obs_lang, "
+                                         "single_lang or multi_lang."),
+    out: Path = typer.Option(Path("runs/compare.png"), help="Where to write the grouped bar chart (PNG)."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Evaluations side by side: success per task with 95% intervals (a table and a grouped bar
+    chart), optionally beside a row of the paper's Table 1; says whether they share seeds."""
+    from backend import compare as comparing
+
+    labels = list(label or [])
+    if labels and len(labels) != len(evaluations):
+        _fail(f"give one --label per evaluation: {len(labels)} labels for {len(evaluations)} evaluations")
+    labels = labels or [(path.parent if path.suffix == ".json" else path).name for path in evaluations]
+    if len(set(labels)) != len(labels):
+        _fail(f"the evaluations need distinct names, got {labels}: give --label for each")
+    try:
+        comparison = comparing.compare({name: comparing.load_results(path) for name, path in zip(labels, evaluations)},
+                                       paper_row=paper)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    written = comparing.plot(comparison, out)
+    if as_json:
+        print(json.dumps({**comparison, "plot": str(written)}, indent=2))
+        return
+    print(comparing.to_markdown(comparison))
+    print(f"plot: {written}")
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)

@@ -199,3 +199,41 @@ def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
     bad = subprocess.run([EXPERACT, "reproduce", "--rows", "obs_only,teleport", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "teleport" in bad.stderr
+
+
+def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
+    def evaluate_cli(agent, task, out):  # the random agent never succeeds: three steps are enough
+        steps = "25" if agent == "oracle" else "3"
+        done = subprocess.run([EXPERACT, "eval", "--agent", agent, "--tasks", task, "--episodes", "2", "--max-steps",
+                               steps, "--workers", "1", "--out", str(tmp_path / out)], capture_output=True, text=True,
+                              timeout=300)
+        assert done.returncode == 0, done.stderr
+
+    evaluate_cli("oracle", "meat_off_grill", "oracle")
+    evaluate_cli("random", "meat_off_grill", "random")
+    png = tmp_path / "compare.png"
+    result = subprocess.run([EXPERACT, "compare", str(tmp_path / "oracle"), str(tmp_path / "random" / "results.json"),
+                             "--paper", "multi_lang", "--out", str(png), "--json"], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    comparison = json.loads(result.stdout)
+    assert list(comparison["rows"]) == ["oracle", "random"] and comparison["same_seeds"]
+    assert comparison["rows"]["oracle"]["tasks"]["meat_off_grill"]["successes"] == 2
+    assert comparison["rows"]["random"]["mean"] == 0.0
+    assert comparison["paper"]["tasks"] == {"meat_off_grill": 0.8} and comparison["paper"]["mean"] is None
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = subprocess.run([EXPERACT, "compare", str(tmp_path / "oracle"), str(tmp_path / "random"), "--label", "expert",
+                            "--label", "noise", "--out", str(png)], capture_output=True, text=True, timeout=120)
+    assert "| task | expert | noise |" in table.stdout and "| meat_off_grill | 100% | 0% |" in table.stdout
+
+    evaluate_cli("oracle", "turn_tap", "other")
+    for args, message in [
+        ((str(tmp_path / "oracle"), str(tmp_path / "other"), "--label", "a", "--label", "b"), "same tasks"),
+        ((str(tmp_path / "oracle"), str(tmp_path / "nothing")), "no evaluation results"),
+        ((str(tmp_path / "oracle"), "--label", "a", "--label", "b"), "one --label per evaluation"),
+        ((str(tmp_path / "oracle"), "--paper", "teleport"), "no row 'teleport'"),
+    ]:
+        refused = subprocess.run([EXPERACT, "compare", *args, "--out", str(tmp_path / "refused.png")],
+                                 capture_output=True, text=True, timeout=120)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+    assert not (tmp_path / "refused.png").exists()

@@ -1,0 +1,133 @@
+"""`experact compare`: evaluations side by side, per task, with their 95% intervals.
+
+Reads the `results.json` of several `experact eval` (or `reproduce`) runs, checks that they
+cover the same tasks, and gives one table and one grouped bar chart, optionally beside a row
+of the paper's Table 1. Whether the runs were played on the same seeds is reported: on the
+same seeds two agents met the same layouts, so a difference is a difference of agents.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from backend.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
+
+
+def load_results(path: str | Path) -> dict:
+    """A summary written by `experact eval`: the file itself, or the folder holding results.json."""
+    path = Path(path)
+    file = path / "results.json" if path.is_dir() else path
+    if not file.is_file():
+        raise FileNotFoundError(f"no evaluation results at {path} (expected results.json from `experact eval`)")
+    try:
+        summary = json.loads(file.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{file} is not JSON: {exc}") from None
+    if not isinstance(summary, dict) or not isinstance(summary.get("tasks"), dict) or not summary["tasks"]:
+        raise ValueError(f"{file} is not an `experact eval` result (it has no per-task table)")
+    for task, row in summary["tasks"].items():
+        if not {"success", "episodes", "ci95"} <= set(row):
+            raise ValueError(f"{file}: task {task!r} lacks success, episodes or ci95")
+    return summary
+
+
+def compare(summaries: dict[str, dict], paper_row: str | None = None) -> dict:
+    """`summaries`: label -> a loaded result. Every result must cover the same tasks."""
+    if not summaries:
+        raise ValueError("give at least one evaluation to compare")
+    labels = list(summaries)
+    tasks = list(summaries[labels[0]]["tasks"])
+    for label in labels[1:]:
+        other = list(summaries[label]["tasks"])
+        if set(other) != set(tasks):
+            raise ValueError(f"{label!r} covers tasks {sorted(other)}, {labels[0]!r} covers {sorted(tasks)}: "
+                             "compare evaluations of the same tasks")
+    paper = None
+    if paper_row is not None:
+        if paper_row not in PAPER_TABLE1:
+            raise ValueError(f"the paper has no row {paper_row!r}; choose from {sorted(PAPER_TABLE1)}")
+        values = dict(zip(PAPER_TASKS, PAPER_TABLE1[paper_row]))
+        missing = [t for t in tasks if t not in values]
+        if missing:
+            raise ValueError(f"the paper's table has no task {missing[0]!r}")
+        paper = {"row": paper_row, "name": ROW_NAMES[paper_row], "tasks": {t: values[t] / 100 for t in tasks},
+                 "mean": PAPER_TABLE1[paper_row][-1] / 100 if set(tasks) == set(PAPER_TASKS) else None}
+
+    def seeds(summary, task):
+        return summary["tasks"][task].get("seeds")
+
+    first = summaries[labels[0]]
+    same_seeds = all(seeds(s, t) is not None and seeds(s, t) == seeds(first, t)
+                     for s in summaries.values() for t in tasks)
+    rows = {}
+    for label, summary in summaries.items():
+        table = summary["tasks"]
+        rows[label] = {
+            "agent": summary.get("agent"),
+            "tasks": {t: {"success": table[t]["success"], "ci95": table[t]["ci95"], "episodes": table[t]["episodes"],
+                          "successes": round(table[t]["success"] * table[t]["episodes"])} for t in tasks},
+            "mean": sum(table[t]["success"] for t in tasks) / len(tasks),
+            "successes": sum(round(table[t]["success"] * table[t]["episodes"]) for t in tasks),
+            "episodes": sum(table[t]["episodes"] for t in tasks),
+        }
+    return {"tasks": tasks, "rows": rows, "same_seeds": same_seeds, "paper": paper}
+
+
+def to_markdown(comparison: dict) -> str:
+    labels, tasks, paper = list(comparison["rows"]), comparison["tasks"], comparison["paper"]
+    header = ["task", *labels] + ([f"paper: {paper['name']}"] if paper else [])
+    lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+    for task in tasks:
+        cells = [f"{comparison['rows'][label]['tasks'][task]['success']:.0%}" for label in labels]
+        if paper:
+            cells.append(f"{paper['tasks'][task]:.0%}")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    means = [f"**{row['mean']:.1%}** ({row['successes']} of {row['episodes']})" for row in comparison["rows"].values()]
+    if paper:
+        means.append(f"{paper['mean']:.1%}" if paper["mean"] is not None else "-")
+    lines.append("| **mean** | " + " | ".join(means) + " |")
+    lines.append("")
+    lines.append("The same seeds in every evaluation." if comparison["same_seeds"] else
+                 "Not the same seeds in every evaluation: the agents met different layouts.")
+    return "\n".join(lines)
+
+
+def plot(comparison: dict, path: str | Path) -> Path:
+    """Grouped bars per task, one colour per evaluation, whiskers for the 95% intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks, rows, paper = comparison["tasks"], comparison["rows"], comparison["paper"]
+    groups = len(rows) + (1 if paper else 0)
+    width = 0.8 / groups
+    x = np.arange(len(tasks))
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.3 * len(tasks) + 2), 4.2))
+    for i, (label, row) in enumerate(rows.items()):
+        rates = np.array([row["tasks"][t]["success"] for t in tasks]) * 100
+        low = rates - np.array([row["tasks"][t]["ci95"][0] for t in tasks]) * 100
+        high = np.array([row["tasks"][t]["ci95"][1] for t in tasks]) * 100 - rates
+        ax.bar(x + (i - (groups - 1) / 2) * width, rates, width, yerr=[low, high], capsize=2,
+               label=f"{label} (mean {row['mean']:.1%})")
+    if paper:
+        values = [paper["tasks"][t] * 100 for t in tasks]
+        mean = f" (mean {paper['mean']:.1%})" if paper["mean"] is not None else ""
+        ax.bar(x + (groups - 1) / 2 * width, values, width, color="white", edgecolor="0.4", hatch="//",
+               label=f"paper: {paper['name']}{mean}")
+    ax.set_xticks(x, tasks, rotation=30, ha="right")
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("success (%), 95% interval")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, frameon=False)  # above the bars
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)  # a reader never sees half a picture
+    return path
