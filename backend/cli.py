@@ -247,7 +247,8 @@ def reproduce(
     episodes: int = typer.Option(25, min=1, help="Evaluation episodes per task and row (held-out seeds)."),
     max_steps: int = typer.Option(25, min=1, help="Keyframe actions per episode."),
     workers: int = typer.Option(2, min=1, help="Parallel simulator processes for demos and evaluation."),
-    out: Path = typer.Option(Path("runs/reproduce"), help="One run folder per row, table1.md and table1.json."),
+    out: Path = typer.Option(Path("runs/reproduce"), help="One run folder per row, table1.md, table1.json and "
+                                                          "table1.png (bars beside the paper)."),
 ) -> None:
     """The paper's Table 1 on our suite: train every row with the same budget, evaluate all,
     print our table beside the paper's. Resumable: finished rows are reused."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from backend import compare
 from backend import evaluation as ev
 from backend.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
 from model.config import ABLATIONS, get_config
@@ -63,6 +64,9 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
               "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "rows": results}
     _write_json(out / "table1.json", report)
     (out / "table1.md").write_text(to_markdown(report) + "\n")
+    # The rows as grouped bars beside the paper's best row (`experact compare` draws the same).
+    compare.plot(compare.compare({ROW_NAMES[row]: summary for row, summary in results.items()},
+                                 paper_row="multi_lang"), out / "table1.png")
     return report
 
 

@@ -194,6 +194,7 @@ def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
         assert summary["agent_identity"]["config"] == f"tiny-{row}"
     assert "| Ex-PerAct multi lang |" in result.stdout and "| Image BC (CNN) |" in result.stdout
     assert "| Obs + lang (PerAct) |" in result.stdout
+    assert (out / "table1.png").read_bytes()[:4] == b"\x89PNG"
     again = subprocess.run(args, capture_output=True, text=True, timeout=600)  # everything is reused
     assert again.returncode == 0 and "evaluate" not in again.stdout
     bad = subprocess.run([EXPERACT, "reproduce", "--rows", "obs_only,teleport", "--out", str(tmp_path / "x")],
