@@ -9,7 +9,6 @@ same seeds two agents met the same layouts, so a difference is a difference of a
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 from backend.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
@@ -96,11 +95,9 @@ def to_markdown(comparison: dict) -> str:
 
 def plot(comparison: dict, path: str | Path) -> Path:
     """Grouped bars per task, one colour per evaluation, whiskers for the 95% intervals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    from backend.figures import plt, save_figure  # matplotlib, Agg backend (no display)
 
     tasks, rows, paper = comparison["tasks"], comparison["rows"], comparison["paper"]
     groups = len(rows) + (1 if paper else 0)
@@ -124,10 +121,4 @@ def plot(comparison: dict, path: str | Path) -> Path:
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, frameon=False)  # above the bars
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    os.replace(tmp, path)  # a reader never sees half a picture
-    return path
+    return save_figure(fig, path)

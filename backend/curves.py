@@ -7,7 +7,6 @@ losses are of one batch each, so the curves are rolling means over `window` log 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -47,10 +46,7 @@ def _smooth(values: list[float], window: int) -> np.ndarray:
 
 def plot(logs: dict[str, list[dict]], path: str | Path, window: int = 20) -> Path:
     """`logs`: each run's label and its rows from `load_metrics`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from backend.figures import plt, save_figure  # matplotlib, Agg backend (no display)
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for label, rows in logs.items():
@@ -65,10 +61,4 @@ def plot(logs: dict[str, list[dict]], path: str | Path, window: int = 20) -> Pat
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    os.replace(tmp, path)  # a reader never sees half a picture
-    return path
+    return save_figure(fig, path)

@@ -425,10 +425,7 @@ def to_csv(summary: dict) -> str:
 
 
 def bar_chart(summary: dict, path: str | os.PathLike) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from backend.figures import plt, save_figure  # matplotlib, Agg backend (no display)
 
     tasks = list(summary["tasks"])
     rates = [summary["tasks"][t]["success"] * 100 for t in tasks]
@@ -443,7 +440,4 @@ def bar_chart(summary: dict, path: str | os.PathLike) -> Path:
     ax.legend()
     plt.setp(ax.get_xticklabels(), rotation=30, ha="right")
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)

@@ -1,8 +1,11 @@
-"""Pictures of the skill log: word clouds per code (wordcloud) and count heatmaps (matplotlib)."""
+"""Pictures of the skill log: word clouds per code (wordcloud) and count heatmaps (matplotlib);
+`save_figure` writes any matplotlib figure to a file atomically."""
 
 from __future__ import annotations
 
 import io
+import os
+from pathlib import Path
 
 import matplotlib
 
@@ -47,3 +50,14 @@ def heatmap_png(counts: np.ndarray, rows: list[str], columns: list[str], title: 
     fig.savefig(buffer, format="png")
     plt.close(fig)
     return buffer.getvalue()
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
+    """Write `fig` as a PNG at `path` (folders made as needed) and close it; a reader never sees half a picture."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=dpi, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
