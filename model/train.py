@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from timm.optim import Lamb
+from timm.optim import Lamb, param_groups_weight_decay
 from tqdm import tqdm
 
 from model.checkpoint import git_commit, load_checkpoint, save_checkpoint
@@ -148,6 +148,17 @@ def _distributed() -> tuple[int, int]:
     return rank, world
 
 
+def make_optimizer(net: torch.nn.Module, tcfg: TrainConfig) -> Lamb:
+    """LAMB with the parameter groups timm intends: biases, norms and every parameter that starts
+    at zero (the FiLM layer, so conditioning starts as the identity) get no weight decay, and
+    timm's LAMB then skips their trust ratio. Under the trust ratio an update is scaled by the
+    parameter's own norm, so one that starts at zero stays there: trained that way, the shipped
+    agents' FiLM weights ended at most 2e-4 and every zero-initialised LayerNorm bias at 1e-4."""
+    zero_start = [name for name, p in net.named_parameters() if not p.detach().any()]  # call before loading weights
+    groups = param_groups_weight_decay(net, tcfg.weight_decay, no_weight_decay_list=zero_start)
+    return Lamb(groups, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+
+
 def train(config: Config, data: str | Path, out: str | Path, resume: bool = False, progress: bool = True,
           encoder: TextEncoder | None = None, tasks: list[str] | None = None, demo_augmentation: bool = True,
           stop_at: int | None = None) -> dict:
@@ -166,7 +177,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     encoder = encoder or TextEncoder()
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     net = ExPerActNet(config.model)
-    optimizer = Lamb(net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    optimizer = make_optimizer(net, tcfg)
     start_step, elapsed = 0, 0.0
 
     checkpoint_path = out / CHECKPOINT
@@ -178,6 +189,9 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
             raise ValueError(f"{checkpoint_path} was trained with another config; resume with the same one")
         encoder.check(state["text_encoder"])
         net.load_state_dict(state["weights"])
+        if len(state["optimizer"]["param_groups"]) != len(optimizer.param_groups):
+            raise ValueError(f"{checkpoint_path} was trained with one LAMB group for every parameter (before "
+                             "2026-12-14, see make_optimizer); this code would train it differently: start afresh")
         optimizer.load_state_dict(state["optimizer"])
         start_step, elapsed = state["provenance"]["steps"], state["provenance"]["train_seconds"]
         if rank == 0:  # the checkpoint holds rank 0's generators; other ranks keep their seeded ones

@@ -8,7 +8,7 @@ import torch
 
 from model.agent import Agent
 from model.bc import ImageBCPolicy
-from model.checkpoint import CheckpointError, load_checkpoint
+from model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from model.config import CONFIGS
 from model.text import TextEncoder, TextEncoderMismatchError
 from model.dataset import DemoDataset
@@ -119,6 +119,18 @@ def test_damaged_checkpoint_is_a_clear_error(tmp_path):
         load_checkpoint(path)
 
 
+def test_parameters_that_start_at_zero_learn(overfit_run):
+    # Under LAMB's trust ratio an update is scaled by the parameter's norm: one that starts at zero
+    # (the FiLM layer, LayerNorm biases) would stay at zero; they are trained without it.
+    run, config, _ = overfit_run
+    trained = load_checkpoint(run / "checkpoint.pt")["weights"]
+    zero_start = [name for name, p in ExPerActNet(config.model).named_parameters() if not p.detach().any()]
+    assert "policy.film.weight" in zero_start
+    # 500 steps here move each of them to at least 0.15 somewhere; with the trust ratio none passed 0.003
+    stuck = {name: float(trained[name].abs().max()) for name in zero_start if trained[name].abs().max() < 0.02}
+    assert not stuck, stuck
+
+
 def test_resume_continues_where_a_stopped_run_left_off(demos, encoder, tmp_path):
     config = tiny(20, checkpoint_every=5, log_every=5)
     straight, stopped = tmp_path / "straight", tmp_path / "stopped"
@@ -130,6 +142,13 @@ def test_resume_continues_where_a_stopped_run_left_off(demos, encoder, tmp_path)
     assert metrics(stopped)[-1]["loss"] == pytest.approx(metrics(straight)[-1]["loss"], rel=1e-5)
     with pytest.raises(ValueError, match="another config"):
         train(tiny(30), demos, stopped, resume=True, progress=False, encoder=encoder)
+    # a run whose optimizer had one group for every parameter (before make_optimizer) is refused
+    state = load_checkpoint(stopped / "checkpoint.pt")
+    groups = state["optimizer"]["param_groups"]
+    state["optimizer"]["param_groups"] = [{**groups[-1], "params": sorted(i for g in groups for i in g["params"])}]
+    save_checkpoint(stopped / "checkpoint.pt", state)
+    with pytest.raises(ValueError, match="one LAMB group for every parameter"):
+        train(tiny(25, checkpoint_every=5, log_every=5), demos, stopped, resume=True, progress=False, encoder=encoder)
 
 
 def test_cosine_schedule_warms_up_then_decays_to_the_floor(demos, encoder, tmp_path):
