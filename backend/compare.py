@@ -63,13 +63,13 @@ def compare(summaries: dict[str, dict], paper_row: str | None = None) -> dict:
     rows = {}
     for label, summary in summaries.items():
         table = summary["tasks"]
+        per_task = {t: {"success": table[t]["success"], "ci95": table[t]["ci95"], "episodes": table[t]["episodes"],
+                        "successes": round(table[t]["success"] * table[t]["episodes"])} for t in tasks}
         rows[label] = {
-            "agent": summary.get("agent"),
-            "tasks": {t: {"success": table[t]["success"], "ci95": table[t]["ci95"], "episodes": table[t]["episodes"],
-                          "successes": round(table[t]["success"] * table[t]["episodes"])} for t in tasks},
-            "mean": sum(table[t]["success"] for t in tasks) / len(tasks),
-            "successes": sum(round(table[t]["success"] * table[t]["episodes"]) for t in tasks),
-            "episodes": sum(table[t]["episodes"] for t in tasks),
+            "agent": summary.get("agent"), "tasks": per_task,
+            "mean": sum(row["success"] for row in per_task.values()) / len(tasks),
+            "successes": sum(row["successes"] for row in per_task.values()),
+            "episodes": sum(row["episodes"] for row in per_task.values()),
         }
     return {"tasks": tasks, "rows": rows, "same_seeds": same_seeds, "paper": paper}
 
