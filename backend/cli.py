@@ -66,6 +66,9 @@ def collect(
     image_size: int = typer.Option(128, min=16, max=512, help="Camera resolution (square)."),
     frame_every: int = typer.Option(10, min=1, help="Also render every k-th step (keyframes always)."),
     variation: int = typer.Option(None, help="Use this variation for every demo (default: each seed draws one)."),
+    partners: int = typer.Option(0, min=0, help="Also record each layout with up to this many other variations "
+                                                "that leave its scene unchanged (the other drawers of the same "
+                                                "cabinet): demos that differ only in the instruction."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Record scripted-expert demos (resumable: complete episodes already under OUT are kept)."""
@@ -87,21 +90,27 @@ def collect(
     if out.exists() and not out.is_dir():
         _fail(f"--out {out} exists and is not a directory")
     results = run_collect(names, demos, str(out), workers=workers, image_size=image_size,
-                          frame_every=frame_every, progress=not as_json, variation=variation, first=first)
+                          frame_every=frame_every, progress=not as_json, variation=variation, first=first,
+                          partners=partners)
     failed = [r for r in results if r.path is None]
     summary = {
         "out": str(out),
         "collected": sum(1 for r in results if r.path and not r.skipped),
         "skipped_existing": sum(1 for r in results if r.skipped),
         "failed": [{"task": r.task, "index": r.index, "error": r.error} for r in failed],
-        "episodes": [{"task": r.task, "index": r.index, "seed": r.seed, "path": r.path, "attempts": r.attempts}
-                     for r in results if r.path],
+        "episodes": [{"task": r.task, "index": r.index, "seed": r.seed, "path": r.path, "attempts": r.attempts,
+                      "partners": r.partners or []} for r in results if r.path],
+        "partners": sum(len(r.partners or []) for r in results),
     }
     if as_json:
         print(json.dumps(summary, indent=2))
     else:
         print(f"{summary['collected']} collected, {summary['skipped_existing']} already there, "
               f"{len(failed)} failed, under {out}")
+        if partners:
+            with_partners = sum(1 for r in results if r.partners)
+            print(f"{summary['partners']} layout partners (same scene, another variation) for {with_partners} of "
+                  f"{len(results)} layouts")
         for row in summary["failed"]:
             typer.secho(f"  {row['task']} #{row['index']}: {row['error']}", fg=typer.colors.RED, err=True)
     if failed:
@@ -357,6 +366,28 @@ def fit(
         _fail(f"--data {data} is not a directory of demos")
     try:
         report = run_fit(checkpoint, data, tasks=None if tasks == "all" else _tasks_or_fail(tasks))
+    except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    print(json.dumps(report, indent=2) if as_json else to_markdown(report))
+
+
+@app.command()
+def words(
+    checkpoint: Path = typer.Option(..., help="A checkpoint from `experact train` (or an exported one)."),
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
+    layouts: int = typer.Option(10, min=1, help="Held-out layouts per task (the evaluation's first seeds)."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Do the instruction's words reach the agent? On each task's first observation of held-out
+    layouts, every word is dropped and every word of a kind (colour, number, drawer position,
+    side, meat) swapped for another: how often the skill code changes, how far the first action moves."""
+    from backend.grounding import grounding, to_markdown
+    from model.checkpoint import CheckpointError
+    from model.text import TextEncoderMismatchError
+
+    names = _tasks_or_fail(tasks)
+    try:
+        report = grounding(checkpoint, names, layouts, progress=not as_json)
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     print(json.dumps(report, indent=2) if as_json else to_markdown(report))

@@ -5,6 +5,13 @@ draws its held-out seeds above it). `first` starts the numbering elsewhere, so t
 seeds a model was not trained on (a validation set for `experact fit`) are one command. When
 the expert fails on a seed (a layout it cannot solve, as happens in RLBench too), the next
 candidate `i + k * RETRY_STRIDE` is tried and the seed actually used is recorded in the episode.
+
+With `partners` K, each layout is also recorded with up to K other variations that leave its
+scene unchanged (the middle and top drawers of the same cabinet; `TaskEnv.same_layout_variations`):
+demos that differ only in the instruction and the target. With ten layouts and one variation
+each, the scene alone tells which demo is which, so a policy can fit every target without
+reading a word (measured with `experact words`); a partner makes the word the only cue.
+Partners are saved as `seed_NNNNNN_vK` beside their layout's demo.
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from sim.demo import ExpertFailedError, episode_dir, is_complete, record_demo, save_demo
+from sim.demo import ExpertFailedError, episode_dir, is_complete, read_meta, record_demo, save_demo
 from sim.env import TaskEnv
 
 EVAL_SEED_BASE = 1_000_000
@@ -34,6 +41,7 @@ class CollectResult:
     attempts: int
     seconds: float
     error: str | None = None
+    partners: list[str] | None = None  # the layout partners' folders (new or already there)
 
 
 def candidate_seeds(index: int) -> list[int]:
@@ -55,42 +63,74 @@ def existing_episode(root: Path, task: str, index: int) -> Path | None:
 
 
 def collect_one(task: str, index: int, root: str, image_size: int, frame_every: int,
-                variation: int | None = None) -> CollectResult:
+                variation: int | None = None, partners: int = 0) -> CollectResult:
     start = time.perf_counter()
     root_path = Path(root)
-    found = existing_episode(root_path, task, index)
-    if found is not None:
-        return CollectResult(task, index, None, str(found), True, 0, time.perf_counter() - start)
-    errors = []
     with TaskEnv(task, image_size=image_size) as env:
-        for attempt, seed in enumerate(candidate_seeds(index), start=1):
+        found = existing_episode(root_path, task, index)
+        if found is not None:
+            result = CollectResult(task, index, None, str(found), True, 0, 0.0)
+        else:
+            result = _record_layout(env, task, index, root_path, image_size, frame_every, variation)
+        if result.path is not None and partners > 0:
+            meta = read_meta(result.path)
+            result.partners = _record_partners(env, meta, root_path, image_size, frame_every, partners)
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+def _record_layout(env: TaskEnv, task: str, index: int, root: Path, image_size: int, frame_every: int,
+                   variation: int | None) -> CollectResult:
+    errors = []
+    for attempt, seed in enumerate(candidate_seeds(index), start=1):
+        try:
+            demo = record_demo(task, seed, variation, image_size=image_size, frame_every=frame_every, env=env)
+        except ExpertFailedError as exc:
+            errors.append(str(exc))
+            continue
+        return CollectResult(task, index, seed, str(save_demo(demo, root)), False, attempt, 0.0)
+    return CollectResult(task, index, None, None, False, MAX_ATTEMPTS, 0.0, error="; ".join(errors))
+
+
+def _record_partners(env: TaskEnv, meta: dict, root: Path, image_size: int, frame_every: int,
+                     limit: int) -> list[str]:
+    """Up to `limit` demos of other variations on the layout's seed and scene; a variation the
+    expert fails on is passed over for the next one."""
+    seed, own = meta["seed"], meta["variation"]
+    env.reset(seed, own, render=False)
+    paths = []
+    for other in env.same_layout_variations(seed):
+        if len(paths) >= limit:
+            break
+        path = episode_dir(root, meta["task"], seed, other)
+        if not is_complete(path):
             try:
-                demo = record_demo(task, seed, variation, image_size=image_size, frame_every=frame_every, env=env)
-            except ExpertFailedError as exc:
-                errors.append(str(exc))
+                demo = record_demo(meta["task"], seed, other, image_size=image_size, frame_every=frame_every, env=env)
+            except ExpertFailedError:
                 continue
-            path = save_demo(demo, root_path)
-            return CollectResult(task, index, seed, str(path), False, attempt, time.perf_counter() - start)
-    return CollectResult(task, index, None, None, False, MAX_ATTEMPTS, time.perf_counter() - start,
-                         error="; ".join(errors))
+            demo.meta["partner_of"] = own
+            path = save_demo(demo, root)
+        paths.append(str(path))
+    return paths
 
 
 def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_size: int = 128,
             frame_every: int = 10, progress: bool = True, variation: int | None = None,
-            first: int = 0) -> list[CollectResult]:
+            first: int = 0, partners: int = 0) -> list[CollectResult]:
     """Demos `first .. first + demos - 1` of each task. `variation` None: each seed picks its own
-    (uniformly); else every demo uses that one."""
+    (uniformly); else every demo uses that one. `partners`: up to that many same-scene variations
+    of each layout too."""
     check_indices(first, demos)
     jobs = [(task, index) for task in tasks for index in range(first, first + demos)]
     results: list[CollectResult] = []
     bar = tqdm(total=len(jobs), desc="collect", unit="demo", disable=not progress)
     if workers <= 1:
         for task, index in jobs:
-            results.append(collect_one(task, index, root, image_size, frame_every, variation))
+            results.append(collect_one(task, index, root, image_size, frame_every, variation, partners))
             bar.update()
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(collect_one, task, index, root, image_size, frame_every, variation)
+            futures = [pool.submit(collect_one, task, index, root, image_size, frame_every, variation, partners)
                        for task, index in jobs]
             for future in as_completed(futures):
                 results.append(future.result())

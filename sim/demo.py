@@ -160,13 +160,16 @@ def _render_steps(env: TaskEnv, steps: list[dict], frame_steps: list[int]) -> di
     return {key: np.stack(values) for key, values in out.items()}
 
 
-def episode_dir(root: str | os.PathLike, task: str, seed: int) -> Path:
-    return Path(root) / task / f"seed_{int(seed):06d}"
+def episode_dir(root: str | os.PathLike, task: str, seed: int, partner_variation: int | None = None) -> Path:
+    """`TASK/seed_NNNNNN`; a layout partner (the same seed's scene with another variation) adds `_vK`."""
+    suffix = "" if partner_variation is None else f"_v{int(partner_variation)}"
+    return Path(root) / task / f"seed_{int(seed):06d}{suffix}"
 
 
 def save_demo(demo: Demo, root: str | os.PathLike) -> Path:
     """Write the episode folder atomically: a temporary sibling folder, then one rename."""
-    final = episode_dir(root, demo.task, demo.meta["seed"])
+    partner = demo.meta["variation"] if demo.meta.get("partner_of") is not None else None
+    final = episode_dir(root, demo.task, demo.meta["seed"], partner)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
     try:

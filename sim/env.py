@@ -102,6 +102,30 @@ class TaskEnv:
         self._require_reset()
         return self.task.expert()
 
+    def layout(self) -> dict:
+        """Where every task body is and what colour it has, now: two resets with the same layout
+        show the agent the same scene (see `same_layout`)."""
+        self._require_reset()
+        state = self.scene.low_dim_state()
+        return {"bodies": state["bodies"], "colors": state["colors"]}
+
+    def same_layout_variations(self, seed: int, limit: int | None = None) -> list[int]:
+        """The other variations whose scene on this seed is the current one's (the three drawers of
+        one cabinet; not a jar task, where the variation's colour paints the jars), nearest first."""
+        self._require_reset()
+        own, count = self.variation, self.task_cls.variation_count()
+        reference = self.layout()
+        found = []
+        for offset in range(1, count):
+            if limit is not None and len(found) >= limit:
+                break
+            other = (own + offset) % count
+            self.reset(seed, other, render=False)
+            if same_layout(reference, self.layout()):
+                found.append(other)
+        self.reset(seed, own, render=False)
+        return found
+
     def close(self) -> None:
         self.scene.close()
 
@@ -110,3 +134,15 @@ class TaskEnv:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def same_layout(a: dict, b: dict, atol: float = 1e-6) -> bool:
+    """Two `TaskEnv.layout()`s show the same scene: the same bodies, poses, joints and colours."""
+    if a["bodies"].keys() != b["bodies"].keys() or a["colors"].keys() != b["colors"].keys():
+        return False
+    for name, body in a["bodies"].items():
+        other = b["bodies"][name]
+        if len(body["joints"]) != len(other["joints"]) or not np.allclose(body["pose"], other["pose"], atol=atol) \
+                or not np.allclose(body["joints"], other["joints"], atol=atol):
+            return False
+    return all(np.allclose(a["colors"][key], b["colors"][key]) for key in a["colors"])

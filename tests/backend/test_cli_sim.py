@@ -75,3 +75,34 @@ def test_collect_refuses_a_file_as_output(tmp_path):
     result = run("collect", "--tasks", "meat_off_grill", "--demos", "1", "--out", str(target), check=False)
     assert result.returncode != 0 and "not a directory" in result.stderr
     assert target.read_text() == "keep me"
+
+
+def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path):
+    from model.dataset import DemoDataset
+    from sim.demo import load_demo
+
+    out = tmp_path / "paired"
+    args = ("collect", "--tasks", "open_drawer,close_jar", "--demos", "1", "--partners", "2", "--out", str(out),
+            "--workers", "1", "--image-size", "32", "--frame-every", "50", "--json")
+    first = json.loads(run(*args).stdout)
+    assert first["collected"] == 2 and first["partners"] == 2
+    drawers = out / "open_drawer"
+    own = load_demo(drawers / "seed_000000", frames=False).meta
+    partners = sorted(p for p in drawers.iterdir() if p.name != "seed_000000")
+    assert len(partners) == 2 and all(p.name.startswith("seed_000000_v") for p in partners)
+    metas = [load_demo(p, frames=False).meta for p in partners]
+    # the other two drawers of the same cabinet: same seed and scene, another instruction and target
+    assert sorted(m["variation"] for m in metas) == sorted({0, 1, 2} - {own["variation"]})
+    for meta in metas:
+        assert meta["seed"] == own["seed"] and meta["partner_of"] == own["variation"]
+        assert meta["steps"][0]["bodies"] == own["steps"][0]["bodies"]
+        assert meta["instructions"][0] != own["instructions"][0]
+        assert meta["waypoints"][0]["action"]["position"] != own["waypoints"][0]["action"]["position"]
+    # a jar's colour is its variation: no other variation shows the same scene
+    assert [p.name for p in (out / "close_jar").iterdir()] == ["seed_000000"]
+    assert len(DemoDataset(out, tasks=["open_drawer"]).demos) == 3
+
+    stamp = os.path.getmtime(partners[0] / "episode.json")
+    again = json.loads(run(*args).stdout)  # resumable: nothing re-recorded
+    assert again["collected"] == 0 and again["skipped_existing"] == 2 and again["partners"] == 2
+    assert os.path.getmtime(partners[0] / "episode.json") == stamp

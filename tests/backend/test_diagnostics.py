@@ -73,3 +73,42 @@ def test_curves_plot_runs_side_by_side_and_keep_the_last_of_repeated_steps(tmp_p
         refused = experact("curves", str(folder), "--out", str(tmp_path / "x.png"), timeout=120)
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+def test_words_finds_no_word_moves_an_agent_without_language_and_knows_where_the_expert_goes(tmp_path):
+    from sim.demo import record_demo, save_demo
+
+    data = tmp_path / "demos"
+    save_demo(record_demo("turn_tap", 0, image_size=64, frame_every=20), data)
+    runs = {}
+    for ablation in ("obs_only", "multi_lang"):
+        runs[ablation] = tmp_path / ablation
+        trained = experact("train", "--config", "tiny", "--ablation", ablation, "--data", str(data),
+                           "--out", str(runs[ablation]), "--steps", "2")
+        assert trained.returncode == 0, trained.stderr
+    reports = {}
+    for ablation, run in runs.items():
+        result = experact("words", "--checkpoint", str(run / "checkpoint.pt"), "--tasks", "turn_tap",
+                          "--layouts", "2", "--json")
+        assert result.returncode == 0, result.stderr
+        reports[ablation] = json.loads(result.stdout)["tasks"]["turn_tap"]
+    blind = reports["obs_only"]
+    assert set(blind["instructions"]) <= {"turn left tap", "turn right tap"}
+    assert set(blind["changes"]) == {"side swapped", "side dropped", "other word dropped"}
+    for change in blind["changes"].values():  # no language, no skill level: nothing a word does reaches it
+        assert change["max_move_m"] == 0 and change["code_changed"] == 0 and change["gripper_flipped"] == 0
+    swapped = blind["changes"]["side swapped"]
+    assert swapped["variants"] == 2 and swapped["expert_known"] == 2
+    assert 0.1 < swapped["expert_move_m"] < 0.4  # the other tap of the same layout
+    assert blind["changes"]["side dropped"]["expert_move_m"] is None
+    # the language agent sees the same variants (one per changed word, per layout)
+    assert {k: v["variants"] for k, v in reports["multi_lang"]["changes"].items()} == \
+        {k: v["variants"] for k, v in blind["changes"].items()}
+
+    table = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
+                     "--layouts", "1")
+    assert table.returncode == 0 and "| turn_tap | side swapped | 1 |" in table.stdout
+    missing = experact("words", "--checkpoint", str(tmp_path / "none.pt"), "--tasks", "turn_tap")
+    assert missing.returncode == 2 and "none.pt" in missing.stderr
+    unknown = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "fridge")
+    assert unknown.returncode == 2 and "unknown task" in unknown.stderr
