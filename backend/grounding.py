@@ -41,9 +41,9 @@ def _first_target(env: TaskEnv) -> np.ndarray:
     return np.asarray(next(iter(env.expert())).action.position, dtype=float)
 
 
-def expert_moves(expert_env: TaskEnv, seed: int, variation: int, layout: dict, instructions: list[str]) -> dict:
-    """For each instruction that is another variation's first phrasing *in the same scene*, how far
-    the expert's first target moves from this variation's; instructions without one are left out."""
+def expert_targets(expert_env: TaskEnv, seed: int, variation: int, layout: dict, instructions: list[str]) -> dict:
+    """For each instruction that is another variation's first phrasing *in the same scene*, the
+    expert's first target for this variation and for that one; instructions without one are left out."""
     task_cls = expert_env.task_cls
     named = {task_cls.instructions(v)[0]: v for v in range(task_cls.variation_count()) if v != variation}
     wanted = {text: named[text] for text in instructions if text in named}
@@ -51,22 +51,34 @@ def expert_moves(expert_env: TaskEnv, seed: int, variation: int, layout: dict, i
         return {}
     expert_env.reset(seed, variation, render=False)
     origin = _first_target(expert_env)
-    moves = {}
+    targets = {}
     for text, other in wanted.items():
         expert_env.reset(seed, other, render=False)
         if same_layout(layout, expert_env.layout()):
-            moves[text] = float(np.linalg.norm(_first_target(expert_env) - origin))
-    return moves
+            targets[text] = (origin, _first_target(expert_env))
+    return targets
+
+
+def _against_expert(original: dict, changed: dict, targets: tuple[np.ndarray, np.ndarray] | None) -> dict:
+    """How far the expert moves, and whether the changed action came nearer the changed instruction's
+    target than the original action was (the word steered it that way; an agent blind to it never does)."""
+    if targets is None:
+        return {"expert_move_m": None, "toward_new_target": None}
+    origin, target = targets
+    before, after = (np.linalg.norm(np.asarray(a["position"], dtype=float) - target) for a in (original, changed))
+    return {"expert_move_m": float(np.linalg.norm(target - origin)), "toward_new_target": bool(after < before)}
 
 
 def _summary(rows: list[dict]) -> dict:
     moves = np.asarray([row["translation_m"] for row in rows], dtype=float)
-    expert = [row["expert_move_m"] for row in rows if row.get("expert_move_m") is not None]
+    known = [row for row in rows if row["expert_move_m"] is not None]
     return {"variants": len(rows), "layouts": len({row["seed"] for row in rows}),
             "code_changed": round(float(np.mean([row["code_changed"] for row in rows])), 3),
             "moved": round(float((moves > MOVED_M).mean()), 3),
             "mean_move_m": round(float(moves.mean()), 4), "max_move_m": round(float(moves.max()), 4),
-            "expert_move_m": round(float(np.mean(expert)), 4) if expert else None, "expert_known": len(expert),
+            "expert_known": len(known),
+            "expert_move_m": round(float(np.mean([r["expert_move_m"] for r in known])), 4) if known else None,
+            "toward_new_target": round(float(np.mean([r["toward_new_target"] for r in known])), 3) if known else None,
             "mean_rotation_deg": round(float(np.mean([row["rotation_deg"] for row in rows])), 1),
             "gripper_flipped": round(float(np.mean([row["gripper_flip"] for row in rows])), 3)}
 
@@ -88,12 +100,12 @@ def grounding(checkpoint: str | Path, tasks: list[str], layouts: int, seed_base:
                     instruction = env.instructions[0]
                     instructions[task].add(instruction)
                     agent.reset()
-                    variants = attribute(agent, observation, instruction)["variants"]
-                    expert = expert_moves(expert_env, seed, env.variation, env.layout(),
-                                          [v["instruction"] for v in variants if v["change"] != "dropped"])
-                    for variant in variants:
-                        by_task[task][change_of(variant)].append(
-                            {**variant, "seed": seed, "expert_move_m": expert.get(variant["instruction"])})
+                    probe = attribute(agent, observation, instruction)
+                    expert = expert_targets(expert_env, seed, env.variation, env.layout(),
+                                            [v["instruction"] for v in probe["variants"] if v["change"] != "dropped"])
+                    for variant in probe["variants"]:
+                        against = _against_expert(probe["action"], variant["action"], expert.get(variant["instruction"]))
+                        by_task[task][change_of(variant)].append({**variant, "seed": seed, **against})
                     bar.update()
     return {
         "checkpoint": str(checkpoint), "config": agent.config.name, "layouts": layouts,
@@ -122,4 +134,5 @@ def to_markdown(report: dict) -> str:
 def _expert_cell(summary: dict) -> str:
     if summary["expert_move_m"] is None:
         return "-"
-    return f"{100 * summary['expert_move_m']:.1f} cm ({summary['expert_known']} of {summary['variants']})"
+    return (f"{100 * summary['expert_move_m']:.1f} cm ({summary['expert_known']} of {summary['variants']}); "
+            f"agent toward it {summary['toward_new_target']:.0%}")

@@ -100,6 +100,7 @@ def test_words_finds_no_word_moves_an_agent_without_language_and_knows_where_the
     swapped = blind["changes"]["side swapped"]
     assert swapped["variants"] == 2 and swapped["expert_known"] == 2
     assert 0.1 < swapped["expert_move_m"] < 0.4  # the other tap of the same layout
+    assert swapped["toward_new_target"] == 0  # an agent blind to the word never comes nearer the other tap
     assert blind["changes"]["side dropped"]["expert_move_m"] is None
     # the language agent sees the same variants (one per changed word, per layout)
     assert {k: v["variants"] for k, v in reports["multi_lang"]["changes"].items()} == \
