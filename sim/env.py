@@ -106,8 +106,7 @@ class TaskEnv:
         """Where every task body is and what colour it has, now: two resets with the same layout
         show the agent the same scene (see `same_layout`)."""
         self._require_reset()
-        state = self.scene.low_dim_state()
-        return {"bodies": state["bodies"], "colors": state["colors"]}
+        return {"bodies": self.scene.low_dim_state()["bodies"], "colors": self.scene.visual_colors()}
 
     def same_layout_variations(self, seed: int, limit: int | None = None) -> list[int]:
         """The other variations whose scene on this seed is the current one's (the three drawers of
@@ -139,6 +138,8 @@ class TaskEnv:
 def same_layout(a: dict, b: dict, atol: float = 1e-6) -> bool:
     """Two `TaskEnv.layout()`s show the same scene: the same bodies, poses, joints and colours."""
     if a["bodies"].keys() != b["bodies"].keys() or a["colors"].keys() != b["colors"].keys():
+        return False
+    if any(len(a["colors"][name]) != len(b["colors"][name]) for name in a["colors"]):
         return False
     for name, body in a["bodies"].items():
         other = b["bodies"][name]

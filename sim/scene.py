@@ -118,6 +118,11 @@ class Scene:
         p.changeVisualShape(self.bodies[name], link, rgbaColor=rgba_color, physicsClientId=self.client)
         self.colors[key] = rgba_color
 
+    def visual_colors(self) -> dict[str, list[list[float]]]:
+        """Every task body's colours as drawn now, one rgba per visual shape (build-time paint included)."""
+        return {name: [list(shape[7]) for shape in p.getVisualShapeData(body, physicsClientId=self.client)]
+                for name, body in self.bodies.items()}
+
     # ----------------------------------------------------------------- physics
     def step(self, n: int = 1, record: bool = False) -> None:
         """Advance physics; with `record`, the recorder sees every RECORD_EVERY-th step."""

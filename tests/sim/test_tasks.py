@@ -108,3 +108,18 @@ def test_mid_air_release_fails_the_check():
 def test_single_language_instruction_is_first_template():
     cls = get_task("open_drawer")
     assert cls.instructions(0)[0] == re.sub("%s", "bottom", cls.templates[0])
+
+
+def test_same_layout_variations_change_the_instruction_but_not_the_scene():
+    with TaskEnv("open_drawer", image_size=32) as env:  # the cabinet does not depend on the drawer named
+        env.reset(0, 1, render=False)
+        assert env.same_layout_variations(0) == [2, 0] and env.variation == 1
+    with TaskEnv("stack_blocks", image_size=32) as env:  # the colour paints the blocks, the count does not
+        env.reset(0, 0, render=False)
+        count, color = get_task("stack_blocks").variation_words(0)
+        found = env.same_layout_variations(0)
+        words = [get_task("stack_blocks").variation_words(v) for v in found]
+        assert found and all(c == color and n != count for n, c in words)
+    with TaskEnv("close_jar", image_size=32) as env:  # the named jar's colour is the variation
+        env.reset(0, 0, render=False)
+        assert env.same_layout_variations(0, limit=3) == []
