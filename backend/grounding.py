@@ -120,8 +120,9 @@ def to_markdown(report: dict) -> str:
     lines = [f"`{report['checkpoint']}` ({report['config']}): each task's first observation on {report['layouts']} "
              f"held-out layouts (seeds {report['seeds']}), its first phrasing, one word changed at a time. "
              f"Moved: the first action's position changed by more than {100 * report['moved_threshold_m']:.0f} cm.",
-             "Expert move: how far the scripted expert's first target moves for the changed instruction, "
-             "where it names another variation of the same scene.",
+             "Expert move: how far the scripted expert's first target moves for the changed instruction, where it "
+             "names another variation of the same scene; toward: how often the agent's changed action came nearer "
+             "that target than its original action was.",
              "", "| task | change | variants | code changed | action moved | mean move | max move | expert move |",
              "|---|---|---|---|---|---|---|---|"]
     for task, row in report["tasks"].items():
