@@ -66,8 +66,10 @@ def collect_one(task: str, index: int, root: str, image_size: int, frame_every: 
                 variation: int | None = None, partners: int = 0) -> CollectResult:
     start = time.perf_counter()
     root_path = Path(root)
+    found = existing_episode(root_path, task, index)
+    if found is not None and partners == 0:  # nothing to record: no simulator needed
+        return CollectResult(task, index, None, str(found), True, 0, time.perf_counter() - start)
     with TaskEnv(task, image_size=image_size) as env:
-        found = existing_episode(root_path, task, index)
         if found is not None:
             result = CollectResult(task, index, None, str(found), True, 0, 0.0)
         else:
