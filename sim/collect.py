@@ -101,9 +101,7 @@ def _record_partners(env: TaskEnv, meta: dict, root: Path, image_size: int, fram
     seed, own = meta["seed"], meta["variation"]
     env.reset(seed, own, render=False)
     paths = []
-    for other in env.same_layout_variations(seed):
-        if len(paths) >= limit:
-            break
+    for other in env.iter_same_layout_variations(seed):  # lazily: stop at `limit`, not after all 60
         path = episode_dir(root, meta["task"], seed, other)
         if not is_complete(path):
             try:
@@ -113,6 +111,8 @@ def _record_partners(env: TaskEnv, meta: dict, root: Path, image_size: int, fram
             demo.meta["partner_of"] = own
             path = save_demo(demo, root)
         paths.append(str(path))
+        if len(paths) >= limit:
+            break
     return paths
 
 

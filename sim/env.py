@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import islice
 from typing import Iterator
 
 import numpy as np
@@ -110,20 +111,26 @@ class TaskEnv:
 
     def same_layout_variations(self, seed: int, limit: int | None = None) -> list[int]:
         """The other variations whose scene on this seed is the current one's (the three drawers of
-        one cabinet; not a jar task, where the variation's colour paints the jars), nearest first."""
+        one cabinet; not a jar task, where the variation's colour paints the jars), nearest first.
+        The env is back at its own variation afterwards."""
+        own = self.variation
+        try:
+            return list(islice(self.iter_same_layout_variations(seed), limit))
+        finally:
+            self.reset(seed, own, render=False)
+
+    def iter_same_layout_variations(self, seed: int) -> Iterator[int]:
+        """The same, lazily, for a caller that stops when it has enough (stack_blocks has 60
+        variations to try). Each candidate is tried by resetting this env to it, so between
+        yields the env is wherever the caller left it."""
         self._require_reset()
         own, count = self.variation, self.task_cls.variation_count()
         reference = self.layout()
-        found = []
         for offset in range(1, count):
-            if limit is not None and len(found) >= limit:
-                break
             other = (own + offset) % count
             self.reset(seed, other, render=False)
             if same_layout(reference, self.layout()):
-                found.append(other)
-        self.reset(seed, own, render=False)
-        return found
+                yield other
 
     def close(self) -> None:
         self.scene.close()
