@@ -376,6 +376,9 @@ def words(
     checkpoint: Path = typer.Option(..., help="A checkpoint from `experact train` (or an exported one)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
     layouts: int = typer.Option(10, min=1, help="Held-out layouts per task (the evaluation's first seeds)."),
+    first_seed: int = typer.Option(
+        None, min=0, help="Probe the layouts from this seed on instead: 0 gives the training demos' "
+        "layouts (demo i has seed i). Default: the held-out evaluation seeds."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Do the instruction's words reach the agent? On each task's first observation of held-out
@@ -387,7 +390,8 @@ def words(
 
     names = _tasks_or_fail(tasks)
     try:
-        report = grounding(checkpoint, names, layouts, progress=not as_json)
+        report = grounding(checkpoint, names, layouts, progress=not as_json,
+                           **({} if first_seed is None else {"seed_base": first_seed}))
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     print(json.dumps(report, indent=2) if as_json else to_markdown(report))

@@ -2,7 +2,7 @@
 
 The attribution probe (backend/attribution.py) answers for one observation. This runs it on the
 first observation of N held-out layouts per task (the evaluation's seeds, each layout's first
-phrasing) and counts, per kind of change (a word of a kind swapped for another of its kind, or a
+phrasing; `--first-seed 0` gives the training demos' layouts instead) and counts, per kind of change (a word of a kind swapped for another of its kind, or a
 word dropped), how often the skill code changes and how far the first action moves. A word that
 picks the target (the drawer's position, the button's colour) should move the action by about
 the distance between targets; a word an agent ignores moves nothing, and an agent without
@@ -118,7 +118,8 @@ def grounding(checkpoint: str | Path, tasks: list[str], layouts: int, seed_base:
 
 def to_markdown(report: dict) -> str:
     lines = [f"`{report['checkpoint']}` ({report['config']}): each task's first observation on {report['layouts']} "
-             f"held-out layouts (seeds {report['seeds']}), its first phrasing, one word changed at a time. "
+             f"{'held-out' if int(report['seeds'].split('..')[0]) >= EVAL_SEED_BASE else 'training-seed'} layouts "
+             f"(seeds {report['seeds']}), its first phrasing, one word changed at a time. "
              f"Moved: the first action's position changed by more than {100 * report['moved_threshold_m']:.0f} cm.",
              "Expert move: how far the scripted expert's first target moves for the changed instruction, where it "
              "names another variation of the same scene; toward: how often the agent's changed action came nearer "

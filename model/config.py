@@ -33,6 +33,9 @@ class ModelConfig:
     head_dim: int = 32
     dropout: float = 0.1
     film: bool = True  # condition voxel features on language and skill before patchifying (see DESIGN.md)
+    # FiLM the full-resolution features the translation heatmap is read from, on the same
+    # condition: the language then selects among the candidate targets right where they are scored.
+    late_film: bool = False
     # The full-resolution conv over [upsampled, skip] features before the translation heatmap.
     # PerAct's is 3^3, half the cpu step (docs/benchmarks.md); at 1 the step is 1.55x faster but
     # learns less per step and no more per hour (docs/results.md), so 3 stays the default.
@@ -94,6 +97,12 @@ class TrainConfig:
     seed: int = 0
     multi_language: bool = True  # sample any phrasing of the variation (else the first template only)
     augment: bool = True  # PerAct's SE(3) augmentation
+    # Batches of pairs: the same layout under two variations (demos from `collect --partners`),
+    # one augmentation per pair, so the words are all that tells the two targets apart.
+    paired_batches: bool = False
+    # Translation target: 0 = the one voxel (PerAct); > 0 = a Gaussian of this many voxels around
+    # it, so near misses are less wrong than far ones. `experact fit` always scores the one voxel.
+    translation_sigma: float = 0.0
     augment_translation: float = 0.125  # fraction of the bounds per axis
     augment_yaw_degrees: float = 45.0  # in rotation_bins steps
     checkpoint_every: int = 250
@@ -101,6 +110,10 @@ class TrainConfig:
     num_workers: int = 0
 
     def __post_init__(self):
+        if self.translation_sigma < 0:
+            raise ValueError(f"translation_sigma must be >= 0, got {self.translation_sigma}")
+        if self.paired_batches and self.batch_size % 2:
+            raise ValueError(f"paired_batches needs an even batch_size, got {self.batch_size}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {LR_SCHEDULES}")
 

@@ -5,7 +5,10 @@ target the gripper pose at the next keyframe; with demo augmentation, rendered s
 two keyframes are inputs too. The top level sees the observations at the keyframes the agent
 has passed, one per keyframe step; the observations sampled within the current snippet (the
 steps since the last keyframe, up to the input) are the ones whose codes vote.
-Sampling is task-balanced: a task, then a demo, then a transition, each uniformly.
+Sampling is task-balanced: a task, then a demo, then a transition, each uniformly. Paired
+sampling (for demos recorded with `collect --partners`) draws two at a time: a transition and
+one of the same keyframe step in a demo of the same layout under another variation, so a
+batch holds the same scene with two instructions and two targets.
 """
 
 from __future__ import annotations
@@ -58,6 +61,17 @@ class DemoDataset:
         self._skill_images: dict[tuple[int, int, int], torch.Tensor] = {}
         self._by_task = {task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
                          for task in self.tasks}
+        layouts: dict[tuple[str, int], list[int]] = {}
+        for i, demo in enumerate(self.demos):
+            layouts.setdefault((demo.task, demo.meta["seed"]), []).append(i)
+        # demo -> the other demos of its layout with another variation
+        self.partners = {i: [j for j in same if self.demos[j].meta["variation"] != self.demos[i].meta["variation"]]
+                         for same in layouts.values() for i in same}
+        self._by_demo_timestep: dict[tuple[int, int], list[int]] = {}
+        for i, t in enumerate(self.transitions):
+            self._by_demo_timestep.setdefault((t.demo, t.timestep), []).append(i)
+        self._paired_by_task = {task: [i for i in found if self._partner_transitions(i)]
+                                for task, found in self._by_task.items()}
 
     def all_instructions(self) -> list[str]:
         """Every phrasing of every demo's variation, once each."""
@@ -78,6 +92,30 @@ class DemoDataset:
         """Task-balanced: each sample draws a task uniformly, then one of its transitions."""
         tasks = rng.choice(len(self.tasks), size=batch_size)
         return [int(rng.choice(self._by_task[self.tasks[t]])) for t in tasks]
+
+    def sample_pairs(self, rng: np.random.Generator, batch_size: int) -> tuple[list[int], list[int]]:
+        """Task-balanced pairs: (indices, groups), the two members of a pair sharing a group.
+
+        A pair is a transition and one of the same keyframe timestep in a partner demo (same
+        layout, other variation); a task without partners gives two independent transitions.
+        """
+        if batch_size % 2:
+            raise ValueError(f"paired batches need an even batch size, got {batch_size}")
+        indices, groups = [], []
+        for pair, t in enumerate(rng.choice(len(self.tasks), size=batch_size // 2)):
+            task_indices = self._by_task[self.tasks[t]]
+            paired = self._paired_by_task[self.tasks[t]]
+            first = int(rng.choice(paired if paired else task_indices))
+            options = self._partner_transitions(first)
+            second = int(rng.choice(options)) if options else int(rng.choice(task_indices))
+            indices += [first, second]
+            groups += [2 * pair, 2 * pair] if options else [2 * pair, 2 * pair + 1]
+        return indices, groups
+
+    def _partner_transitions(self, index: int) -> list[int]:
+        transition = self.transitions[index]
+        return [j for demo in self.partners[transition.demo]
+                for j in self._by_demo_timestep.get((demo, transition.timestep), [])]
 
     def instruction(self, transition: Transition, rng: np.random.Generator, multi_language: bool) -> str:
         phrasings = self.demos[transition.demo].meta["instructions"]

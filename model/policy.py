@@ -112,6 +112,11 @@ class PerceiverPolicy(nn.Module):
             nn.init.zeros_(self.film.weight)
             nn.init.zeros_(self.film.bias)
 
+        self.late_film = nn.Linear(condition_dim, feat * 2) if cfg.late_film and condition_dim else None
+        if self.late_film is not None:
+            nn.init.zeros_(self.late_film.weight)
+            nn.init.zeros_(self.late_film.bias)
+
         self.patchify = nn.Sequential(nn.Conv3d(feat, feat, kernel_size=patch, stride=patch), _act())
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), _act())
         self.pos_embedding = nn.Parameter(torch.randn(side ** 3, feat * 2) * 0.02)
@@ -213,6 +218,9 @@ class PerceiverPolicy(nn.Module):
 
         grid = rearrange(decoded, "b (x y z) c -> b c x y z", x=side, y=side, z=side)
         upsampled = self.final_conv(torch.cat([self.upsample(grid), skip], dim=1))  # (B, F, D, D, D)
+        if self.late_film is not None:
+            scale, shift = rearrange(self.late_film(torch.cat(condition, dim=-1)), "b (two c) -> two b c 1 1 1", two=2)
+            upsampled = upsampled * (1 + scale) + shift
         translation = rearrange(self.translation_conv(upsampled), "b 1 x y z -> b x y z")
 
         pooled = torch.cat([self.spatial_softmax(upsampled), upsampled.amax(dim=(2, 3, 4)), latents.mean(dim=1),
@@ -227,12 +235,26 @@ class PerceiverPolicy(nn.Module):
         }
 
 
-def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def gaussian_heatmap(flat: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
+    """(B,) flat voxel indices -> (B, D^3) target distributions: a Gaussian of `sigma` voxels
+    around each index, normalised over the grid."""
+    index = torch.stack([flat // (size * size), (flat // size) % size, flat % size], dim=-1).float()  # (B, 3)
+    axis = torch.arange(size, dtype=torch.float32, device=flat.device)
+    per_axis = torch.exp(-(axis[None, None, :] - index[:, :, None]) ** 2 / (2 * sigma ** 2))  # (B, 3, D)
+    heat = torch.einsum("bx,by,bz->bxyz", per_axis[:, 0], per_axis[:, 1], per_axis[:, 2])
+    heat = rearrange(heat, "b x y z -> b (x y z)")
+    return heat / heat.sum(dim=-1, keepdim=True)
+
+
+def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
+           translation_sigma: float = 0.0) -> dict[str, torch.Tensor]:
     """Cross-entropy per head and their sum, equally weighted (PerAct).
 
     targets: "translation" (B,) flat voxel index x * D^2 + y * D + z (the (B, D, D, D) layout),
     "rotation" (B, 3) bin per Euler axis, "gripper" (B,), "collision" (B,) class indices.
-    The rotation loss is the sum over the three axes, as PerAct's.
+    The rotation loss is the sum over the three axes, as PerAct's. With `translation_sigma` > 0
+    the translation target is a Gaussian of that many voxels around the index instead of the
+    one voxel (its cross-entropy then cannot fall below the target's entropy).
     """
     batch = outputs["translation"].shape[0]
     expected = {"translation": (batch,), "rotation": (batch, 3), "gripper": (batch,), "collision": (batch,)}
@@ -242,8 +264,10 @@ def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -
             got = None if target is None else tuple(target.shape)
             raise ValueError(f"target {name!r} must have shape {shape}, got {got}")
     result = {
-        "translation": F.cross_entropy(rearrange(outputs["translation"], "b x y z -> b (x y z)"),
-                                       targets["translation"].long()),
+        "translation": F.cross_entropy(
+            rearrange(outputs["translation"], "b x y z -> b (x y z)"),
+            gaussian_heatmap(targets["translation"].long(), outputs["translation"].shape[1], translation_sigma)
+            if translation_sigma > 0 else targets["translation"].long()),
         "rotation": sum(F.cross_entropy(outputs["rotation"][:, axis], targets["rotation"][:, axis].long())
                         for axis in range(3)),
         "gripper": F.cross_entropy(outputs["gripper"], targets["gripper"].long()),

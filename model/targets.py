@@ -42,29 +42,38 @@ def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
 
 def augment_se3(points: torch.Tensor, positions: np.ndarray, quaternions: np.ndarray, bounds,
                 rng: np.random.Generator, max_translation: float, max_yaw_degrees: float, yaw_step: float,
-                tries: int = 10) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+                tries: int = 10, groups: list[int] | None = None) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """PerAct's augmentation: a random shift and yaw about the bounds' centre, applied to the
     point clouds (B, N, 3) and the target poses (B, 3), (B, 4) alike, so the target stays
-    inside the bounds (a sample whose tries all leave them is kept as it is)."""
+    inside the bounds (a group whose tries all leave them is kept as it is).
+
+    `groups` (B,) gives samples of one group one transform (paired batches: the same scene
+    under two instructions must differ only in the words); by default each sample is its own.
+    """
     bounds = np.asarray(bounds, dtype=float)
     low, high = bounds[:3], bounds[3:]
     center = (low + high) / 2
     points = points.clone()
     positions, quaternions = positions.copy(), quaternions.copy()
-    for b in range(points.shape[0]):
+    groups = list(range(points.shape[0])) if groups is None else list(groups)
+    if len(groups) != points.shape[0]:
+        raise ValueError(f"groups has {len(groups)} entries for a batch of {points.shape[0]}")
+    steps = int(max_yaw_degrees // yaw_step)
+    for group in dict.fromkeys(groups):
+        members = [b for b, g in enumerate(groups) if g == group]
         for _ in range(tries):
             shift = rng.uniform(-1, 1, size=3) * max_translation * (high - low)
-            steps = int(max_yaw_degrees // yaw_step)
             yaw = np.radians(rng.integers(-steps, steps + 1) * yaw_step)
             rotation = Rotation.from_euler("z", yaw)
-            new_position = rotation.apply(positions[b] - center) + center + shift
-            if np.all(new_position >= low) and np.all(new_position <= high):
+            moved = rotation.apply(positions[members] - center) + center + shift
+            if np.all(moved >= low) and np.all(moved <= high):
                 break
         else:
             continue
         matrix = torch.as_tensor(rotation.as_matrix(), dtype=points.dtype)
         offset = torch.as_tensor(center + shift, dtype=points.dtype)
-        points[b] = (points[b] - torch.as_tensor(center, dtype=points.dtype)) @ matrix.T + offset
-        positions[b] = new_position
-        quaternions[b] = (rotation * Rotation.from_quat(quaternions[b])).as_quat()
+        for b, new_position in zip(members, moved):
+            points[b] = (points[b] - torch.as_tensor(center, dtype=points.dtype)) @ matrix.T + offset
+            positions[b] = new_position
+            quaternions[b] = (rotation * Rotation.from_quat(quaternions[b])).as_quat()
     return points, positions, quaternions

@@ -53,7 +53,9 @@ def read_metrics(path: str | os.PathLike) -> list[dict]:
 
 
 def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generator, config: Config,
-               encoder: TextEncoder, voxelizer: Voxelizer, augment: bool) -> tuple[Batch, dict]:
+               encoder: TextEncoder, voxelizer: Voxelizer, augment: bool,
+               groups: list[int] | None = None) -> tuple[Batch, dict]:
+    """`groups`: samples sharing one SE(3) augmentation (paired batches); default one each."""
     cfg, tcfg = config.model, config.train
     points, colors, positions, quaternions, gripper, collide, proprio, texts = [], [], [], [], [], [], [], []
     histories = []
@@ -89,7 +91,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
     if augment:
         points_t, positions_np, quaternions_np = augment_se3(
             points_t, positions_np, quaternions_np, cfg.bounds, rng, tcfg.augment_translation,
-            tcfg.augment_yaw_degrees, 360 / cfg.rotation_bins)
+            tcfg.augment_yaw_degrees, 360 / cfg.rotation_bins, groups=groups)
     voxels = voxelizer(points_t, torch.stack(colors))
     lang_tokens, lang_mask = encoder.encode(texts)
 
@@ -228,10 +230,13 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         tick = time.perf_counter()
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(tcfg, step)
-        batch, targets = make_batch(dataset, dataset.sample_indices(rng, tcfg.batch_size), rng, config, encoder,
-                                    voxelizer, tcfg.augment)
+        if tcfg.paired_batches:
+            indices, groups = dataset.sample_pairs(rng, tcfg.batch_size)
+        else:
+            indices, groups = dataset.sample_indices(rng, tcfg.batch_size), None
+        batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, tcfg.augment, groups)
         outputs, skill = model(batch)
-        loss = losses(outputs, targets)
+        loss = losses(outputs, targets, tcfg.translation_sigma)
         total = loss["total"] + (skill.commit_loss if skill is not None else 0.0)
         optimizer.zero_grad(set_to_none=True)
         total.backward()

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 EXPERACT = str(Path(sys.executable).parent / "experact")
@@ -101,6 +102,22 @@ def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path)
     # a jar's colour is its variation: no other variation shows the same scene
     assert [p.name for p in (out / "close_jar").iterdir()] == ["seed_000000"]
     assert len(DemoDataset(out, tasks=["open_drawer"]).demos) == 3
+
+    # paired batches: the same cabinet under two instructions, at the same keyframe step
+    dataset = DemoDataset(out)
+    indices, groups = dataset.sample_pairs(np.random.default_rng(0), 40)
+    for first, second, group_a, group_b in zip(indices[::2], indices[1::2], groups[::2], groups[1::2]):
+        a, b = dataset.transitions[first], dataset.transitions[second]
+        demo_a, demo_b = dataset.demos[a.demo], dataset.demos[b.demo]
+        assert demo_a.task == demo_b.task
+        if demo_a.task == "open_drawer":
+            assert group_a == group_b and a.timestep == b.timestep and demo_a.meta["seed"] == demo_b.meta["seed"]
+            assert demo_a.meta["variation"] != demo_b.meta["variation"]
+        else:  # close_jar has no partner: two independent samples
+            assert group_a != group_b
+    assert {dataset.demos[dataset.transitions[i].demo].task for i in indices} == {"open_drawer", "close_jar"}
+    with pytest.raises(ValueError, match="even"):
+        dataset.sample_pairs(np.random.default_rng(0), 3)
 
     stamp = os.path.getmtime(partners[0] / "episode.json")
     again = json.loads(run(*args).stdout)  # resumable: nothing re-recorded

@@ -109,6 +109,9 @@ def test_words_finds_no_word_moves_an_agent_without_language_and_knows_where_the
     table = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
                      "--layouts", "1")
     assert table.returncode == 0 and "| turn_tap | side swapped | 1 |" in table.stdout
+    training = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
+                        "--layouts", "1", "--first-seed", "0", "--json")  # the training demo's own layout
+    assert training.returncode == 0 and json.loads(training.stdout)["seeds"] == "0..0"
     missing = experact("words", "--checkpoint", str(tmp_path / "none.pt"), "--tasks", "turn_tap")
     assert missing.returncode == 2 and "none.pt" in missing.stderr
     unknown = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "fridge")

@@ -126,6 +126,35 @@ def test_film_conditions_the_voxel_features_before_patchifying():
     assert torch.equal(patchify_input(no_film, inputs), patchify_input(no_film, other))
 
 
+def late_film_effect(policy, inputs):
+    """What the late FiLM did to the full-resolution features: translation conv input - final conv output."""
+    seen = {}
+    hooks = [policy.final_conv.register_forward_hook(lambda module, args, out: seen.update(before=out)),
+             policy.translation_conv.register_forward_pre_hook(lambda module, args: seen.update(after=args[0]))]
+    with torch.no_grad():
+        policy(**inputs)
+    for hook in hooks:
+        hook.remove()
+    return seen["after"] - seen["before"]
+
+
+def test_late_film_conditions_the_features_the_heatmap_is_read_from():
+    inputs, changed = make_inputs(seed=0), make_inputs(seed=1)
+    late, plain = make_policy(replace(CFG, late_film=True)).eval(), make_policy().eval()
+    assert plain.late_film is None
+    # zero-initialised, the late FiLM is the identity: the same weights give the same heatmap
+    plain.load_state_dict({k: v for k, v in late.state_dict().items() if not k.startswith("late_film.")})
+    with torch.no_grad():
+        assert torch.allclose(late(**inputs)["translation"], plain(**inputs)["translation"])
+        late.late_film.weight.normal_(std=0.1)
+    other_words = dict(inputs, lang_tokens=changed["lang_tokens"])
+    assert late_film_effect(late, inputs).abs().max() > 0
+    assert not torch.allclose(late_film_effect(late, inputs), late_film_effect(late, other_words))
+    late.train()
+    losses(late(**inputs), make_targets())["total"].backward()
+    assert late.late_film.weight.grad.abs().sum() > 0
+
+
 def test_eval_mode_is_deterministic():
     policy = make_policy().eval()
     inputs = make_inputs()
@@ -183,3 +212,24 @@ def test_a_tiny_policy_overfits_one_batch(final_conv_kernel):
 def test_an_unsupported_final_conv_kernel_is_a_clear_error():
     with pytest.raises(ValueError, match="final_conv_kernel"):
         make_policy(replace(CFG, final_conv_kernel=2))
+
+
+def test_gaussian_translation_target_counts_a_near_miss_as_less_wrong():
+    from model.policy import gaussian_heatmap
+
+    d = CFG.voxel_size
+    target = {**make_targets(batch=1), "translation": torch.tensor([(10 * d + 10) * d + 10])}
+
+    def blob_at(x):  # a prediction spread around voxel (x, 10, 10)
+        heat = gaussian_heatmap(torch.tensor([(x * d + 10) * d + 10]), d, 1.5)
+        return {"translation": heat.log().reshape(1, d, d, d), "rotation": torch.zeros(1, 3, CFG.rotation_bins),
+                "gripper": torch.zeros(1, 2), "collision": torch.zeros(1, 2)}
+
+    def loss(x, sigma):
+        return float(losses(blob_at(x), target, translation_sigma=sigma)["translation"])
+
+    exact, near, far = loss(10, 1.5), loss(11, 1.5), loss(15, 1.5)
+    assert exact < near < far
+    assert near - exact < (far - exact) / 10  # one voxel off costs far less than five
+    with pytest.raises(ValueError, match="translation_sigma"):
+        replace(CONFIGS["tiny"].train, translation_sigma=-1.0)

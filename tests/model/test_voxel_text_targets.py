@@ -62,6 +62,20 @@ def test_augmentation_moves_points_and_targets_together():
     assert abs(yaw) <= 45 + 1e-6 and abs(round(yaw / 5) * 5 - yaw) < 1e-6
 
 
+def test_augmentation_groups_share_one_transform():
+    rng = np.random.default_rng(1)
+    targets = np.array([[0.2, 0.1, 0.9], [0.3, -0.1, 0.8], [0.25, 0.0, 0.85]])
+    quats = np.tile(Rotation.from_euler("xyz", (180, 0, 0), degrees=True).as_quat(), (3, 1))
+    points = torch.tensor([[[0.2, 0.1, 0.9], [0.0, 0.0, 1.0]]] * 3, dtype=torch.float32)
+    new_points, new_targets, _ = augment_se3(points, targets, quats, BOUNDS, rng, 0.125, 45.0, 5.0, groups=[0, 0, 1])
+    assert torch.allclose(new_points[0], new_points[1])  # one scene, one transform
+    assert not torch.allclose(new_points[0], new_points[2])
+    # the two targets of a group keep their distance and relative place after the shared motion
+    assert np.isclose(np.linalg.norm(new_targets[0] - new_targets[1]), np.linalg.norm(targets[0] - targets[1]))
+    with pytest.raises(ValueError, match="groups"):
+        augment_se3(points, targets, quats, BOUNDS, rng, 0.125, 45.0, 5.0, groups=[0, 1])
+
+
 @pytest.fixture(scope="module")
 def encoder():
     from model.text import TextEncoder
