@@ -168,9 +168,12 @@ CONFIGS: dict[str, Config] = {
     # few-thousand-step run; at 1e-3, 16 fixed samples were barely touched in 50 steps, at 1e-2 eight
     # were fitted in 75. language_norm: a lower held-out loss and more closed-loop successes than
     # without it for both seeds tried (docs/results.md, "Standardised language features").
+    # late_film: held-out translation loss 4.47 against 5.31 on the same data and seed, and the
+    # first agent whose first action follows the drawer word (docs/results.md, "The shipped agent: late FiLM").
     "cpu": Config(
         "cpu",
-        ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2, language_norm=True),
+        ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2, language_norm=True,
+                    late_film=True),
         TrainConfig(steps=3000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
     ),
     "paper": Config(
