@@ -4,8 +4,9 @@ voxels (B, 10, D, D, D) -> 1x1x1 conv (skip features) -> FiLM on [pooled languag
 3D-conv patches (B, (D/p)^3, F) + tiled proprio + learned 3D positions -> sequence
 [voxel tokens, 77 language tokens, 1 skill token] -> Perceiver IO (cross-attention into
 latents, self-attention layers, cross-attention back to the voxel tokens) -> transposed-conv
-upsample, skip concat, two 3D convs -> translation logits (B, D, D, D); spatial softmax +
-max-pool of the same features -> MLP -> rotation (B, 3, bins), gripper (B, 2), collision (B, 2).
+upsample, skip concat, 3D conv -> (`late_film`: FiLM on the same condition) -> 3D conv ->
+translation logits (B, D, D, D); spatial softmax + max-pool of the same features -> MLP ->
+rotation (B, 3, bins), gripper (B, 2), collision (B, 2).
 
 `use_language` / `use_skill` switch the inputs off for the ablations; switched-off inputs are
 ignored, not required.
