@@ -384,14 +384,14 @@ def words(
     """Do the instruction's words reach the agent? On each task's first observation of held-out
     layouts, every word is dropped and every word of a kind (colour, number, drawer position,
     side, meat) swapped for another: how often the skill code changes, how far the first action moves."""
-    from backend.grounding import grounding, to_markdown
+    from backend.grounding import EVAL_SEED_BASE, grounding, to_markdown
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError
 
     names = _tasks_or_fail(tasks)
     try:
-        report = grounding(checkpoint, names, layouts, progress=not as_json,
-                           **({} if first_seed is None else {"seed_base": first_seed}))
+        report = grounding(checkpoint, names, layouts, EVAL_SEED_BASE if first_seed is None else first_seed,
+                           progress=not as_json)
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     print(json.dumps(report, indent=2) if as_json else to_markdown(report))

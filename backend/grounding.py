@@ -2,11 +2,12 @@
 
 The attribution probe (backend/attribution.py) answers for one observation. This runs it on the
 first observation of N held-out layouts per task (the evaluation's seeds, each layout's first
-phrasing; `--first-seed 0` gives the training demos' layouts instead) and counts, per kind of change (a word of a kind swapped for another of its kind, or a
-word dropped), how often the skill code changes and how far the first action moves. A word that
-picks the target (the drawer's position, the button's colour) should move the action by about
-the distance between targets; a word an agent ignores moves nothing, and an agent without
-language moves nothing for any word.
+phrasing; `--first-seed 0` gives the training demos' layouts instead) and counts, per kind of
+change (a word of a kind swapped for another of its kind, or a word dropped), how often the
+skill code changes and how far the first action moves. A word that picks the target (the
+drawer's position, the button's colour) should move the action by about the distance between
+targets; a word an agent ignores moves nothing, and an agent without language moves nothing for
+any word.
 
 Where the changed instruction names another variation of the same scene (the three drawers of
 one cabinet: the layout does not depend on the variation), the scripted expert's first target

@@ -20,6 +20,7 @@ from einops import rearrange, repeat
 from torch import nn
 
 from model.config import ModelConfig
+from model.targets import gaussian_heatmap
 from model.voxel import CHANNELS
 
 PROPRIO_DIM = 4  # gripper open, two finger joints, timestep (PerAct's low-dimensional state)
@@ -89,6 +90,23 @@ class SpatialSoftmax3D(nn.Module):
         return rearrange(weights @ self.grid, "b c k -> b (c k)")
 
 
+def _film_layer(condition_dim: int, channels: int) -> nn.Linear:
+    """condition -> per-channel (scale, shift), zero-initialised: it starts as the identity, so
+    conditioning is learned, not noise."""
+    layer = nn.Linear(condition_dim, channels * 2)
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def _apply_film(layer: nn.Linear | None, features: torch.Tensor, condition: torch.Tensor | None) -> torch.Tensor:
+    """features (B, C, X, Y, Z) * (1 + scale) + shift, or unchanged without a layer."""
+    if layer is None:
+        return features
+    scale, shift = rearrange(layer(condition), "b (two c) -> two b c 1 1 1", two=2)
+    return features * (1 + scale) + shift
+
+
 class PerceiverPolicy(nn.Module):
     """PerAct's Perceiver IO, sized by `ModelConfig`.
 
@@ -108,15 +126,9 @@ class PerceiverPolicy(nn.Module):
         # FiLM: early conditioning of the voxel features (DESIGN.md: late fusion alone grounds language
         # far too slowly on a CPU budget).
         condition_dim = (dim if cfg.use_language else 0) + (cfg.skill_embed_dim if cfg.use_skill else 0)
-        self.film = nn.Linear(condition_dim, feat * 2) if cfg.film and condition_dim else None
-        if self.film is not None:  # start as the identity, so conditioning is learned, not noise
-            nn.init.zeros_(self.film.weight)
-            nn.init.zeros_(self.film.bias)
-
-        self.late_film = nn.Linear(condition_dim, feat * 2) if cfg.late_film and condition_dim else None
-        if self.late_film is not None:
-            nn.init.zeros_(self.late_film.weight)
-            nn.init.zeros_(self.late_film.bias)
+        self.film = _film_layer(condition_dim, feat) if cfg.film and condition_dim else None
+        # and late, on the features the translation heatmap is read from (`late_film`)
+        self.late_film = _film_layer(condition_dim, feat) if cfg.late_film and condition_dim else None
 
         self.patchify = nn.Sequential(nn.Conv3d(feat, feat, kernel_size=patch, stride=patch), _act())
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), _act())
@@ -192,10 +204,8 @@ class PerceiverPolicy(nn.Module):
             extra_tokens.append(rearrange(self.skill_proj(skill), "b c -> b 1 c"))
             extra_mask.append(torch.ones(batch, 1, dtype=torch.bool, device=voxels.device))
 
-        features = skip
-        if self.film is not None:
-            scale, shift = rearrange(self.film(torch.cat(condition, dim=-1)), "b (two c) -> two b c 1 1 1", two=2)
-            features = features * (1 + scale) + shift
+        condition = torch.cat(condition, dim=-1) if condition else None
+        features = _apply_film(self.film, skip, condition)
 
         patches = rearrange(self.patchify(features), "b c x y z -> b (x y z) c")  # (B, N, F)
         low_dim = repeat(self.proprio(proprio), "b c -> b n c", n=patches.shape[1])
@@ -219,9 +229,7 @@ class PerceiverPolicy(nn.Module):
 
         grid = rearrange(decoded, "b (x y z) c -> b c x y z", x=side, y=side, z=side)
         upsampled = self.final_conv(torch.cat([self.upsample(grid), skip], dim=1))  # (B, F, D, D, D)
-        if self.late_film is not None:
-            scale, shift = rearrange(self.late_film(torch.cat(condition, dim=-1)), "b (two c) -> two b c 1 1 1", two=2)
-            upsampled = upsampled * (1 + scale) + shift
+        upsampled = _apply_film(self.late_film, upsampled, condition)
         translation = rearrange(self.translation_conv(upsampled), "b 1 x y z -> b x y z")
 
         pooled = torch.cat([self.spatial_softmax(upsampled), upsampled.amax(dim=(2, 3, 4)), latents.mean(dim=1),
@@ -234,17 +242,6 @@ class PerceiverPolicy(nn.Module):
             "gripper": logits[:, bins:bins + 2],
             "collision": logits[:, bins + 2:bins + 4],
         }
-
-
-def gaussian_heatmap(flat: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
-    """(B,) flat voxel indices -> (B, D^3) target distributions: a Gaussian of `sigma` voxels
-    around each index, normalised over the grid."""
-    index = torch.stack([flat // (size * size), (flat // size) % size, flat % size], dim=-1).float()  # (B, 3)
-    axis = torch.arange(size, dtype=torch.float32, device=flat.device)
-    per_axis = torch.exp(-(axis[None, None, :] - index[:, :, None]) ** 2 / (2 * sigma ** 2))  # (B, 3, D)
-    heat = torch.einsum("bx,by,bz->bxyz", per_axis[:, 0], per_axis[:, 1], per_axis[:, 2])
-    heat = rearrange(heat, "b x y z -> b (x y z)")
-    return heat / heat.sum(dim=-1, keepdim=True)
 
 
 def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],

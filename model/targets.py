@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from einops import rearrange
 from scipy.spatial.transform import Rotation
 
 from model.voxel import Voxelizer
@@ -33,11 +34,25 @@ def translation_index(voxelizer: Voxelizer, position: torch.Tensor) -> torch.Ten
     return (index[:, 0] * d + index[:, 1]) * d + index[:, 2]
 
 
+def flat_to_grid(flat: torch.Tensor, size: int) -> torch.Tensor:
+    """(B,) flat voxel indices -> (B, 3) grid indices (x, y, z) of a size^3 grid."""
+    return torch.stack([flat // (size * size), (flat // size) % size, flat % size], dim=-1)
+
+
 def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
     """(B,) flat voxel indices -> (B, 3) voxel-centre world positions."""
-    d = voxelizer.size
-    index = torch.stack([flat // (d * d), (flat // d) % d, flat % d], dim=-1)
-    return voxelizer.voxel_centers(index)
+    return voxelizer.voxel_centers(flat_to_grid(flat, voxelizer.size))
+
+
+def gaussian_heatmap(flat: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
+    """(B,) flat voxel indices -> (B, size^3) translation targets: a Gaussian of `sigma` voxels
+    around each index, normalised over the grid (`TrainConfig.translation_sigma`)."""
+    index = flat_to_grid(flat, size).float()  # (B, 3)
+    axis = torch.arange(size, dtype=torch.float32, device=flat.device)
+    per_axis = torch.exp(-(axis[None, None, :] - index[:, :, None]) ** 2 / (2 * sigma ** 2))  # (B, 3, D)
+    heat = torch.einsum("bx,by,bz->bxyz", per_axis[:, 0], per_axis[:, 1], per_axis[:, 2])
+    heat = rearrange(heat, "b x y z -> b (x y z)")
+    return heat / heat.sum(dim=-1, keepdim=True)
 
 
 def augment_se3(points: torch.Tensor, positions: np.ndarray, quaternions: np.ndarray, bounds,

@@ -215,7 +215,7 @@ def test_an_unsupported_final_conv_kernel_is_a_clear_error():
 
 
 def test_gaussian_translation_target_counts_a_near_miss_as_less_wrong():
-    from model.policy import gaussian_heatmap
+    from model.targets import gaussian_heatmap
 
     d = CFG.voxel_size
     target = {**make_targets(batch=1), "translation": torch.tensor([(10 * d + 10) * d + 10])}
