@@ -13,6 +13,7 @@ from sim.geometry import SCENE_BOUNDS
 
 
 POLICIES = ("perceiver", "image_bc")
+LANGUAGE_POOLS = ("mean", "attention")
 LR_SCHEDULES = ("constant", "cosine")
 
 
@@ -36,6 +37,10 @@ class ModelConfig:
     # FiLM the full-resolution features the translation heatmap is read from, on the same
     # condition: the language then selects among the candidate targets right where they are scored.
     late_film: bool = False
+    # How the FiLM condition summarises the instruction: "mean" of the projected language tokens
+    # (every token weighs the same, so the one word that picks the target is diluted by the
+    # rest), or "attention": learned queries attend over the tokens and can weigh that word most.
+    language_pool: str = "mean"
     # The full-resolution conv over [upsampled, skip] features before the translation heatmap.
     # PerAct's is 3^3, half the cpu step (docs/benchmarks.md); at 1 the step is 1.55x faster but
     # learns less per step and no more per hour (docs/results.md), so 3 stays the default.
@@ -78,6 +83,8 @@ class ModelConfig:
             raise ValueError(f"final_conv_kernel must be 1, 3 or 5, got {self.final_conv_kernel}")
         if 360 % self.rotation_bins:
             raise ValueError("rotation_bins must divide 360")
+        if self.language_pool not in LANGUAGE_POOLS:
+            raise ValueError(f"unknown language_pool {self.language_pool!r}; choose from {LANGUAGE_POOLS}")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
         if self.policy == "image_bc" and self.use_skill:

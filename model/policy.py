@@ -1,6 +1,7 @@
 """The bottom level: PerAct's Perceiver IO policy over a voxel grid, conditioned on language and skill.
 
-voxels (B, 10, D, D, D) -> 1x1x1 conv (skip features) -> FiLM on [pooled language, skill] ->
+voxels (B, 10, D, D, D) -> 1x1x1 conv (skip features) -> FiLM on [pooled language (mean, or
+`language_pool="attention"`: a learned query over the tokens), skill] ->
 3D-conv patches (B, (D/p)^3, F) + tiled proprio + learned 3D positions -> sequence
 [voxel tokens, 77 language tokens, 1 skill token] -> Perceiver IO (cross-attention into
 latents, self-attention layers, cross-attention back to the voxel tokens) -> transposed-conv
@@ -107,6 +108,28 @@ def _apply_film(layer: nn.Linear | None, features: torch.Tensor, condition: torc
     return features * (1 + scale) + shift
 
 
+class LanguagePool(nn.Module):
+    """Language tokens (B, 77, dim) + mask (B, 77) -> one summary (B, dim) for the FiLM condition.
+
+    "mean": the masked mean. "attention": a learned query attends over the real tokens (one
+    head per `heads`), so the summary can follow the word that picks the target.
+    """
+
+    def __init__(self, kind: str, dim: int, heads: int, dim_head: int):
+        super().__init__()
+        self.kind = kind
+        if kind == "attention":
+            self.query = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
+            self.attn = Attention(dim, dim, heads=heads, dim_head=dim_head)
+
+    def forward(self, lang: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        if self.kind == "attention":
+            query = repeat(self.query, "1 1 c -> b 1 c", b=lang.shape[0])
+            return rearrange(self.attn(query, lang, mask=mask), "b 1 c -> b c")
+        weights = rearrange(mask.to(lang.dtype), "b n -> b n 1")
+        return (lang * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)
+
+
 class PerceiverPolicy(nn.Module):
     """PerAct's Perceiver IO, sized by `ModelConfig`.
 
@@ -135,6 +158,8 @@ class PerceiverPolicy(nn.Module):
         self.pos_embedding = nn.Parameter(torch.randn(side ** 3, feat * 2) * 0.02)
         self.to_tokens = nn.Linear(feat * 2, dim)
         self.lang_proj = nn.Linear(cfg.language_dim, dim) if cfg.use_language else None
+        # the "mean" pool has no parameters: configs without the switch load and initialise as before
+        self.lang_pool = LanguagePool(cfg.language_pool, dim, cfg.heads, cfg.head_dim) if cfg.use_language else None
         self.skill_proj = nn.Linear(cfg.skill_embed_dim, dim) if cfg.use_skill else None
 
         self.latents = nn.Parameter(torch.randn(cfg.latents, dim) * 0.02)
@@ -195,8 +220,7 @@ class PerceiverPolicy(nn.Module):
         if cfg.use_language:
             lang_mask = lang_mask.bool()
             lang = self.lang_proj(lang_tokens)  # (B, 77, dim)
-            weights = rearrange(lang_mask.to(lang.dtype), "b n -> b n 1")
-            condition.append((lang * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0))
+            condition.append(self.lang_pool(lang, lang_mask))
             extra_tokens.append(lang)
             extra_mask.append(lang_mask)
         if cfg.use_skill:

@@ -155,6 +155,42 @@ def test_late_film_conditions_the_features_the_heatmap_is_read_from():
     assert late.late_film.weight.grad.abs().sum() > 0
 
 
+def film_condition(policy, inputs):
+    """The condition the early FiLM reads: [pooled language, skill]."""
+    seen = {}
+    hook = policy.film.register_forward_hook(lambda module, args, out: seen.update(condition=args[0]))
+    with torch.no_grad():
+        policy(**inputs)
+    hook.remove()
+    return seen["condition"]
+
+
+def test_attention_pool_weighs_the_words_and_ignores_padding():
+    cfg = replace(CFG, language_pool="attention")
+    pooled, meaned = make_policy(cfg).eval(), make_policy().eval()
+    assert not list(meaned.lang_pool.parameters())  # the mean pool adds nothing to old checkpoints
+    inputs = make_inputs()
+    padding_changed = dict(inputs, lang_tokens=inputs["lang_tokens"].clone())
+    padding_changed["lang_tokens"][:, 7:] += 5.0
+    one_word_changed = dict(inputs, lang_tokens=inputs["lang_tokens"].clone())
+    one_word_changed["lang_tokens"][:, 3] += 5.0
+    dim = cfg.latent_dim
+    base = film_condition(pooled, inputs)[:, :dim]
+    assert torch.allclose(film_condition(pooled, padding_changed)[:, :dim], base, atol=1e-5)
+    assert not torch.allclose(film_condition(pooled, one_word_changed)[:, :dim], base, atol=1e-3)
+    with torch.no_grad():
+        pooled.film.weight.normal_(std=0.1)
+    pooled.train()
+    losses(pooled(**inputs), make_targets())["total"].backward()
+    assert pooled.lang_pool.query.grad.abs().sum() > 0
+    assert pooled.lang_pool.attn.to_kv.weight.grad.abs().sum() > 0
+
+
+def test_unknown_language_pool_is_a_clear_error():
+    with pytest.raises(ValueError, match="language_pool"):
+        make_policy(replace(CFG, language_pool="max"))
+
+
 def test_eval_mode_is_deterministic():
     policy = make_policy().eval()
     inputs = make_inputs()
