@@ -4,8 +4,8 @@ The question to ask before blaming generalisation: if an agent misses its target
 training transitions, it underfits, and more data or augmentation will not help; a cheaper
 step (more samples per hour), a better learning rate or a bigger model might. Every keyframe
 transition of the demos, eval mode, no augmentation, each demo's first phrasing: the loss per
-head and the translation error (the most likely voxel's centre against the target), overall
-and per task.
+head and the translation error (the most likely voxel's centre against the target), overall,
+per task and per expert phase of the target keyframe.
 """
 
 from __future__ import annotations
@@ -35,13 +35,20 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
     config = replace(agent.config, train=replace(agent.config.train, multi_language=False))
     result = evaluate(agent.net, dataset, config, agent.encoder)
     by_task: dict[str, list[float]] = {}
+    # and per expert phase of the target keyframe (approach, grasp, pull...): which step it misses
+    by_phase: dict[str, dict[str, list[float]]] = {}
     for transition, error in zip(dataset.transitions, result["translation_error"]):
-        by_task.setdefault(dataset.demos[transition.demo].task, []).append(error)
+        demo = dataset.demos[transition.demo]
+        by_task.setdefault(demo.task, []).append(error)
+        phase = demo.steps[transition.target].get("phase") or "unlabelled"
+        by_phase.setdefault(demo.task, {}).setdefault(phase, []).append(error)
     return {
         "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
         "loss": {key: round(value, 3) for key, value in result["loss"].items()},
         "translation_error": _errors(result["translation_error"]),
-        "tasks": {task: _errors(errors) for task, errors in sorted(by_task.items())},
+        "tasks": {task: {**_errors(errors), "phases": {phase: _errors(values) for phase, values in
+                                                       by_phase[task].items()}}
+                  for task, errors in sorted(by_task.items())},
     }
 
 
@@ -52,6 +59,15 @@ def to_markdown(report: dict) -> str:
              "loss: " + ", ".join(f"{key} {value:.3f}" for key, value in loss.items()), "",
              "| task | transitions | median translation error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
     for task, row in [*report["tasks"].items(), ("**all**", overall)]:
-        lines.append(f"| {task} | {row['transitions']} | {100 * row['median_m']:.1f} cm | {row['within_2cm']:.0%} | "
-                     f"{row['within_5cm']:.0%} |")
+        lines.append(_row(task, row))
+    lines += ["", "Per phase of the target keyframe (the expert's plan):", "",
+              "| task | phase | transitions | median translation error | within 2 cm | within 5 cm |",
+              "|---|---|---|---|---|---|"]
+    for task, row in report["tasks"].items():
+        lines.extend(_row(f"{task} | {phase}", values) for phase, values in row["phases"].items())
     return "\n".join(lines)
+
+
+def _row(label: str, row: dict) -> str:
+    return (f"| {label} | {row['transitions']} | {100 * row['median_m']:.1f} cm | {row['within_2cm']:.0%} | "
+            f"{row['within_5cm']:.0%} |")

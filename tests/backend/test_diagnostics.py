@@ -28,8 +28,14 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
     assert row["transitions"] == report["translation_error"]["transitions"] == keyframes
     assert 0 <= row["within_2cm"] <= row["within_5cm"] <= 1 and row["median_m"] >= 0
     assert set(report["loss"]) == {"translation", "rotation", "gripper", "collision", "total"}
+    # per phase of the target keyframe: the expert's phases, which together hold every transition
+    demo = load_demo(path)
+    expected = {demo.steps[k]["phase"] for k in demo.keyframes}
+    assert set(row["phases"]) == expected and len(expected) > 1
+    assert sum(p["transitions"] for p in row["phases"].values()) == keyframes
     table = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data))
     assert table.returncode == 0 and "| turn_tap | " in table.stdout and "| **all** |" in table.stdout
+    assert all(f"| turn_tap | {phase} | " in table.stdout for phase in expected)
 
     missing = experact("fit", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data))
     assert missing.returncode == 2 and "none.pt" in missing.stderr
