@@ -40,8 +40,7 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
     for transition, error in zip(dataset.transitions, result["translation_error"]):
         demo = dataset.demos[transition.demo]
         by_task.setdefault(demo.task, []).append(error)
-        phase = demo.steps[transition.target].get("phase") or "unlabelled"
-        by_phase.setdefault(demo.task, {}).setdefault(phase, []).append(error)
+        by_phase.setdefault(demo.task, {}).setdefault(demo.steps[transition.target]["phase"], []).append(error)
     return {
         "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
         "loss": {key: round(value, 3) for key, value in result["loss"].items()},
