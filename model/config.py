@@ -41,6 +41,10 @@ class ModelConfig:
     # (every token weighs the same, so the one word that picks the target is diluted by the
     # rest), or "attention": learned queries attend over the tokens and can weigh that word most.
     language_pool: str = "mean"
+    # Token-level grounding: after the Perceiver decodes the voxel tokens, each attends to the
+    # language tokens (residual), so every location can read the word that names it ("top",
+    # "red") instead of one pooled summary for the whole scene.
+    decoder_language: bool = False
     # The full-resolution conv over [upsampled, skip] features before the translation heatmap.
     # PerAct's is 3^3, half the cpu step (docs/benchmarks.md); at 1 the step is 1.55x faster but
     # learns less per step and no more per hour (docs/results.md), so 3 stays the default.

@@ -4,7 +4,8 @@ voxels (B, 10, D, D, D) -> 1x1x1 conv (skip features) -> FiLM on [pooled languag
 `language_pool="attention"`: a learned query over the tokens), skill] ->
 3D-conv patches (B, (D/p)^3, F) + tiled proprio + learned 3D positions -> sequence
 [voxel tokens, 77 language tokens, 1 skill token] -> Perceiver IO (cross-attention into
-latents, self-attention layers, cross-attention back to the voxel tokens) -> transposed-conv
+latents, self-attention layers, cross-attention back to the voxel tokens; `decoder_language`:
+then from each voxel token to the language tokens) -> transposed-conv
 upsample, skip concat, 3D conv -> (`late_film`: FiLM on the same condition) -> 3D conv ->
 translation logits (B, D, D, D); spatial softmax + max-pool of the same features -> MLP ->
 rotation (B, 3, bins), gripper (B, 2), collision (B, 2).
@@ -170,6 +171,8 @@ class PerceiverPolicy(nn.Module):
                            FeedForward(dim, dropout=cfg.dropout)])
             for _ in range(cfg.self_attention_layers)])
         self.decoder_attn = Attention(dim, dim, heads=cfg.cross_heads, dim_head=cfg.head_dim, dropout=cfg.dropout)
+        self.decoder_language = (Attention(dim, dim, heads=cfg.heads, dim_head=cfg.head_dim, dropout=cfg.dropout)
+                                 if cfg.decoder_language and cfg.use_language else None)
 
         self.upsample = nn.Sequential(nn.ConvTranspose3d(dim, feat, kernel_size=patch, stride=patch), _act())
         self.final_conv = nn.Sequential(nn.Conv3d(feat * 2, feat, kernel_size=cfg.final_conv_kernel,
@@ -250,6 +253,8 @@ class PerceiverPolicy(nn.Module):
         # PerAct decodes with the input tokens as queries and no residual; the skip concat below
         # brings the local detail back.
         decoded = self.decoder_attn(tokens, latents)  # (B, N, dim)
+        if self.decoder_language is not None:
+            decoded = decoded + self.decoder_language(decoded, lang, mask=lang_mask)
 
         grid = rearrange(decoded, "b (x y z) c -> b c x y z", x=side, y=side, z=side)
         upsampled = self.final_conv(torch.cat([self.upsample(grid), skip], dim=1))  # (B, F, D, D, D)

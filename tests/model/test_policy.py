@@ -186,6 +186,29 @@ def test_attention_pool_weighs_the_words_and_ignores_padding():
     assert pooled.lang_pool.attn.to_kv.weight.grad.abs().sum() > 0
 
 
+def test_decoder_language_reads_the_real_words_at_every_voxel():
+    plain = make_policy()
+    assert plain.decoder_language is None  # off: old checkpoints keep their parameter names
+    policy = make_policy(replace(CFG, decoder_language=True)).eval()
+    inputs = make_inputs()
+    padding_changed = dict(inputs, lang_tokens=inputs["lang_tokens"].clone())
+    padding_changed["lang_tokens"][:, 7:] += 5.0
+    seen = {}
+    hook = policy.decoder_language.register_forward_hook(lambda module, args, out: seen.update(out=out))
+    with torch.no_grad():
+        base = policy(**inputs)["translation"]
+        words = seen["out"]
+        assert torch.allclose(policy(**padding_changed)["translation"], base, atol=1e-5)
+    hook.remove()
+    side = CFG.tokens_per_side
+    assert words.shape == (B, side ** 3, CFG.latent_dim)
+    assert words.std(dim=1).mean() > 0  # each voxel token reads the words its own way
+    policy.train()
+    losses(policy(**inputs), make_targets())["total"].backward()
+    assert policy.decoder_language.to_kv.weight.grad.abs().sum() > 0
+    assert policy.decoder_language.to_q.weight.grad.abs().sum() > 0
+
+
 def test_unknown_language_pool_is_a_clear_error():
     with pytest.raises(ValueError, match="language_pool"):
         make_policy(replace(CFG, language_pool="max"))
