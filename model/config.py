@@ -181,11 +181,13 @@ CONFIGS: dict[str, Config] = {
     # without it for both seeds tried (docs/results.md, "Standardised language features").
     # late_film: held-out translation loss 4.47 against 5.31 on the same data and seed, and the
     # first agent whose first action follows the drawer word (docs/results.md, "The shipped agent: late FiLM").
+    # 6,000 steps: twice the closed-loop success of 3,000 (24.0% against 12.0%, docs/results.md,
+    # "Training longer"); about 2 h on the 2-core machine, not the hour once aimed for.
     "cpu": Config(
         "cpu",
         ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2, language_norm=True,
                     late_film=True),
-        TrainConfig(steps=3000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
+        TrainConfig(steps=6000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
     ),
     "paper": Config(
         "paper",

@@ -26,6 +26,13 @@ def make_inputs(cfg=CFG, batch=B, seed=0):
     }
 
 
+def with_tokens_shifted(inputs, tokens, by=5.0):
+    """The same inputs with the language features of some token positions (a slice) moved."""
+    lang = inputs["lang_tokens"].clone()
+    lang[:, tokens] += by
+    return dict(inputs, lang_tokens=lang)
+
+
 def make_targets(cfg=CFG, batch=B, seed=0):
     g = torch.Generator().manual_seed(seed)
     return {
@@ -170,10 +177,8 @@ def test_attention_pool_weighs_the_words_and_ignores_padding():
     pooled, meaned = make_policy(cfg).eval(), make_policy().eval()
     assert not list(meaned.lang_pool.parameters())  # the mean pool adds nothing to old checkpoints
     inputs = make_inputs()
-    padding_changed = dict(inputs, lang_tokens=inputs["lang_tokens"].clone())
-    padding_changed["lang_tokens"][:, 7:] += 5.0
-    one_word_changed = dict(inputs, lang_tokens=inputs["lang_tokens"].clone())
-    one_word_changed["lang_tokens"][:, 3] += 5.0
+    padding_changed = with_tokens_shifted(inputs, slice(7, None))  # make_inputs: 7 real tokens
+    one_word_changed = with_tokens_shifted(inputs, 3)
     dim = cfg.latent_dim
     base = film_condition(pooled, inputs)[:, :dim]
     assert torch.allclose(film_condition(pooled, padding_changed)[:, :dim], base, atol=1e-5)
@@ -191,8 +196,7 @@ def test_decoder_language_reads_the_real_words_at_every_voxel():
     assert plain.decoder_language is None  # off: old checkpoints keep their parameter names
     policy = make_policy(replace(CFG, decoder_language=True)).eval()
     inputs = make_inputs()
-    padding_changed = dict(inputs, lang_tokens=inputs["lang_tokens"].clone())
-    padding_changed["lang_tokens"][:, 7:] += 5.0
+    padding_changed = with_tokens_shifted(inputs, slice(7, None))
     seen = {}
     hook = policy.decoder_language.register_forward_hook(lambda module, args, out: seen.update(out=out))
     with torch.no_grad():
