@@ -40,10 +40,12 @@ class ModelConfig:
     # How the FiLM condition summarises the instruction: "mean" of the projected language tokens
     # (every token weighs the same, so the one word that picks the target is diluted by the
     # rest), or "attention": learned queries attend over the tokens and can weigh that word most.
+    # Worse held out on the small bench (docs/results.md, "An attention-pooled language condition").
     language_pool: str = "mean"
     # Token-level grounding: after the Perceiver decodes the voxel tokens, each attends to the
     # language tokens (residual), so every location can read the word that names it ("top",
-    # "red") instead of one pooled summary for the whole scene.
+    # "red") instead of one pooled summary for the whole scene. Worse held out on the small bench
+    # (docs/results.md, "The decoded voxels reading the words"): off.
     decoder_language: bool = False
     # The full-resolution conv over [upsampled, skip] features before the translation heatmap.
     # PerAct's is 3^3, half the cpu step (docs/benchmarks.md); at 1 the step is 1.55x faster but
