@@ -127,7 +127,8 @@ def train(
                                                     "multi_lang."),
     steps: int = typer.Option(None, min=1, help="Training steps (default: the config's)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names to train on."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt after a stop."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt after a stop, or extend a "
+                                "finished run to more steps (the same recipe; its provenance keeps the earlier schedule)."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Train an agent configuration on demos (progress bar, metrics log, periodic checkpoints).

@@ -266,6 +266,7 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
         "train_seconds": round(provenance["train_seconds"]),
         "data": {"demos": provenance["demos"], "tasks": provenance["tasks"], "transitions": provenance["transitions"]},
         "seed": provenance["seed"], "git_commit_at_training": provenance.get("git_commit"),
+        **({"extended_from": provenance["extended_from"]} if "extended_from" in provenance else {}),
         "text_encoder": identity["text_encoder"], "sha256": identity["sha256"],
         "size_bytes": Path(checkpoint).stat().st_size,
         "evaluation": {

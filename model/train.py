@@ -181,14 +181,21 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     net = ExPerActNet(config.model)
     optimizer = make_optimizer(net, tcfg)
     start_step, elapsed = 0, 0.0
+    extended = []  # earlier segments trained under another schedule length, kept in the provenance
 
     checkpoint_path = out / CHECKPOINT
     if resume and checkpoint_path.exists():
         state = load_checkpoint(checkpoint_path)
         saved = Config.from_dict(state["config"])
-        # a longer (or shorter) run of the same recipe may resume; anything else would mix two recipes
-        if replace(saved, train=replace(saved.train, steps=tcfg.steps)) != config:
+        # a longer (or shorter) run of the same recipe may resume, under its new name ("cpu:steps=12000"
+        # continuing "cpu:steps=6000"); anything else would mix two recipes
+        if replace(saved, name=config.name, train=replace(saved.train, steps=tcfg.steps)) != config:
             raise ValueError(f"{checkpoint_path} was trained with another config; resume with the same one")
+        extended = state["provenance"].get("extended_from", [])
+        if saved.train.steps != tcfg.steps:
+            # its schedule so far was shaped for saved.train.steps: a warm restart, not one long cosine
+            extended = [*extended, {"config": saved.name, "schedule_steps": saved.train.steps,
+                                    "until_step": state["provenance"]["steps"]}]
         encoder.check(state["text_encoder"])
         net.load_state_dict(state["weights"])
         if len(state["optimizer"]["param_groups"]) != len(optimizer.param_groups):
@@ -209,6 +216,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     provenance = {
         "data": str(Path(data).resolve()), "demos": len(dataset.demos), "tasks": dataset.tasks,
         "transitions": len(dataset), "seed": tcfg.seed, "world_size": world, "git_commit": git_commit(),
+        **({"extended_from": extended} if extended else {}),
     }
 
     def checkpoint(step: int, seconds: float) -> None:

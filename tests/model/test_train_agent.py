@@ -9,7 +9,7 @@ import torch
 from model.agent import Agent
 from model.bc import ImageBCPolicy
 from model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from model.config import CONFIGS
+from model.config import CONFIGS, get_config
 from model.text import TextEncoder, TextEncoderMismatchError
 from model.dataset import DemoDataset
 from model.network import ExPerActNet
@@ -151,6 +151,22 @@ def test_resume_continues_where_a_stopped_run_left_off(demos, encoder, tmp_path)
         train(tiny(25, checkpoint_every=5, log_every=5), demos, stopped, resume=True, progress=False, encoder=encoder)
 
 
+def test_a_run_extended_to_more_steps_records_its_earlier_schedule(demos, encoder, tmp_path):
+    short = get_config("tiny:steps=10:checkpoint_every=5:log_every=5:lr_schedule=cosine")
+    longer = get_config("tiny:steps=20:checkpoint_every=5:log_every=5:lr_schedule=cosine")
+    train(short, demos, tmp_path, progress=False, encoder=encoder)
+    assert "extended_from" not in load_checkpoint(tmp_path / "checkpoint.pt")["provenance"]
+    train(longer, demos, tmp_path, resume=True, progress=False, encoder=encoder)  # another name, same recipe
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["provenance"]["steps"] == 20 and state["config"]["name"] == longer.name
+    assert state["provenance"]["extended_from"] == [{"config": short.name, "schedule_steps": 10, "until_step": 10}]
+    assert [r["step"] for r in metrics(tmp_path)] == [5, 10, 15, 20]
+    assert metrics(tmp_path)[2]["lr"] > metrics(tmp_path)[1]["lr"]  # the longer cosine restarts higher
+    with pytest.raises(ValueError, match="another config"):  # a different recipe under any name is refused
+        train(get_config("tiny:steps=30:checkpoint_every=5:log_every=5"), demos, tmp_path, resume=True,
+              progress=False, encoder=encoder)
+
+
 def test_cosine_schedule_warms_up_then_decays_to_the_floor(demos, encoder, tmp_path):
     config = tiny(20, warmup_steps=5, lr=1e-2, lr_schedule="cosine", min_lr_ratio=0.1, log_every=1)
     train(config, demos, tmp_path, progress=False, encoder=encoder)
@@ -183,8 +199,6 @@ def test_image_bc_baseline_learns_and_acts(demos, encoder, tmp_path):
 
 
 def test_a_config_variant_trains_and_its_checkpoint_rebuilds_it(demos, encoder, tmp_path):
-    from model.config import get_config
-
     config = get_config("tiny:final_conv_kernel=1:steps=4:lr=0.01:augment=false")
     assert config.name == "tiny:final_conv_kernel=1:steps=4:lr=0.01:augment=false"
     assert (config.model.final_conv_kernel, config.train.steps, config.train.lr, config.train.augment) == (1, 4, 0.01, False)
@@ -201,8 +215,6 @@ def test_a_config_variant_trains_and_its_checkpoint_rebuilds_it(demos, encoder, 
 
 def test_language_norm_standardises_the_training_instructions_and_travels_with_the_checkpoint(
         demos, encoder, tmp_path):
-    from model.config import get_config
-
     config = get_config("tiny:language_norm=true:steps=2")
     train(config, demos, tmp_path, progress=False, encoder=encoder)
     agent = Agent.load(tmp_path / "checkpoint.pt", encoder=encoder)
