@@ -129,12 +129,16 @@ def train(
     tasks: str = typer.Option("all", help="'all' or comma-separated task names to train on."),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt after a stop, or extend a "
                                 "finished run to more steps (the same recipe; its provenance keeps the earlier schedule)."),
+    init_from: Path = typer.Option(None, help="Fine-tune: start from this checkpoint's weights (parts the config "
+                                              "adds, such as translation_offset, start fresh) with a new optimizer "
+                                              "and schedule; the provenance records it."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Train an agent configuration on demos (progress bar, metrics log, periodic checkpoints).
 
     Under `torchrun --nproc-per-node N` it trains data-parallel (gloo on CPUs, one process each).
     """
+    from model.checkpoint import CheckpointError
     from model.config import get_config
     from model.train import train as run_train
     from model.train import with_steps
@@ -149,9 +153,11 @@ def train(
     names = None if tasks == "all" else _tasks_or_fail(tasks)
     if (out / "checkpoint.pt").exists() and not resume:
         _fail(f"{out / 'checkpoint.pt'} exists: pass --resume to continue it, or choose another --out")
+    if init_from is not None and not init_from.is_file():
+        _fail(f"--init-from {init_from}: no such checkpoint")
     try:
-        result = run_train(chosen, data, out, resume=resume, progress=not as_json, tasks=names)
-    except (FileNotFoundError, ValueError) as exc:
+        result = run_train(chosen, data, out, resume=resume, progress=not as_json, tasks=names, init_from=init_from)
+    except (FileNotFoundError, ValueError, CheckpointError) as exc:
         _fail(str(exc))
     if as_json:
         print(json.dumps(result, indent=2))
@@ -182,6 +188,10 @@ def evaluate(
                                             "waypoint of the scripted expert from the same layout, within 5 cm, "
                                             "same gripper state); runs the expert once per episode. Without it "
                                             "only step 0 is labelled."),
+    discretize: str = typer.Option(None, help="With --agent oracle: snap the expert's actions to this "
+                                              "configuration's voxel centres and rotation bins (cpu, paper, "
+                                              "cpu:voxel_size=48), the ceiling that action representation puts "
+                                              "on any agent of it."),
 ) -> None:
     """Closed-loop evaluation: success per task with 95% intervals and failures by reason."""
     from backend import evaluation as ev
@@ -190,6 +200,15 @@ def evaluate(
         _fail("give either --checkpoint PATH or --agent oracle|random")
     if agent is not None and agent not in ("oracle", "random"):
         _fail(f"unknown --agent {agent!r}; use oracle or random")
+    if discretize is not None:
+        if agent != "oracle":
+            _fail("--discretize snaps the scripted expert's actions: use it with --agent oracle")
+        from model.config import get_config
+
+        try:
+            get_config(discretize)
+        except ValueError as exc:
+            _fail(str(exc))
     names = _tasks_or_fail(tasks)
     identity, image_size = {}, 128
     if checkpoint is not None:
@@ -212,7 +231,7 @@ def evaluate(
             _fail(f"skill codes {out_of_range} out of range: the checkpoint has codes 0..{state_codes - 1}"
                   if state_codes else "this checkpoint has no skill level: there are no codes to force or ban")
     spec = (ev.AgentSpec("checkpoint", path=str(checkpoint), force_code=force_code, ban_codes=bans) if checkpoint
-            else ev.AgentSpec(agent))
+            else ev.AgentSpec(agent, discretize=discretize))
     store = None
     if db is not None:
         from db import DatabaseError, Store

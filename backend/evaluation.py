@@ -47,6 +47,7 @@ class AgentSpec:
     factory: Callable | None = None
     force_code: int | None = None  # interventions over a whole evaluation (checkpoint agents)
     ban_codes: tuple[int, ...] = ()
+    discretize: str | None = None  # oracle only: a config spec whose voxel grid and rotation bins it snaps to
 
     def act_options(self) -> dict:
         options = {}
@@ -57,7 +58,9 @@ class AgentSpec:
         return options
 
     def label(self) -> str:
-        return self.path if self.kind == "checkpoint" else self.kind
+        if self.kind == "checkpoint":
+            return self.path
+        return f"{self.kind} on {self.discretize}'s grid" if self.discretize else self.kind
 
 
 @dataclass
@@ -94,6 +97,32 @@ class OracleAgent:
         return next(self.waypoints).action, None
 
 
+class DiscretizedOracleAgent(OracleAgent):
+    """The scripted expert with each action snapped to what a policy of `config` can output:
+    the centre of the voxel holding its position and the nearest rotation bin per Euler axis.
+    Its success is the ceiling the action representation puts on any agent of that config."""
+
+    def __init__(self, env: TaskEnv, config_spec: str):
+        from model.config import get_config
+        from model.voxel import Voxelizer
+
+        super().__init__(env)
+        model = get_config(config_spec).model
+        self.voxelizer = Voxelizer(model.bounds, model.voxel_size)
+        self.rotation_bins = model.rotation_bins
+
+    def act(self, observation, instruction):
+        import torch
+
+        from model.targets import bins_to_quaternion, index_to_position, quaternion_to_bins, translation_index
+
+        action = next(self.waypoints).action
+        flat = translation_index(self.voxelizer, torch.tensor([action.position], dtype=torch.float32))
+        position = index_to_position(self.voxelizer, flat)[0].numpy()
+        quaternion = bins_to_quaternion(quaternion_to_bins(action.quaternion, self.rotation_bins), self.rotation_bins)
+        return Action.make(position, quaternion, action.gripper_open, action.ignore_collisions), None
+
+
 class RandomAgent:
     """Uniform random poses in the scene bounds, random gripper state: a floor for the table."""
 
@@ -118,7 +147,7 @@ _AGENTS: dict = {}  # per worker process: the agent built for a spec, kept acros
 
 def build_agent(spec: AgentSpec, env: TaskEnv, seed: int):
     if spec.kind == "oracle":
-        return OracleAgent(env)
+        return DiscretizedOracleAgent(env, spec.discretize) if spec.discretize else OracleAgent(env)
     if spec.kind == "random":
         return RandomAgent(seed)
     if spec.kind == "factory":
@@ -266,7 +295,7 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
         "train_seconds": round(provenance["train_seconds"]),
         "data": {"demos": provenance["demos"], "tasks": provenance["tasks"], "transitions": provenance["transitions"]},
         "seed": provenance["seed"], "git_commit_at_training": provenance.get("git_commit"),
-        **({"extended_from": provenance["extended_from"]} if "extended_from" in provenance else {}),
+        **{key: provenance[key] for key in ("extended_from", "init_from") if key in provenance},
         "text_encoder": identity["text_encoder"], "sha256": identity["sha256"],
         "size_bytes": Path(checkpoint).stat().st_size,
         "evaluation": {

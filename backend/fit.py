@@ -5,7 +5,8 @@ training transitions, it underfits, and more data or augmentation will not help;
 step (more samples per hour), a better learning rate or a bigger model might. Every keyframe
 transition of the demos, eval mode, no augmentation, each demo's first phrasing: the loss per
 head and the translation error (the most likely voxel's centre against the target), overall,
-per task and per expert phase of the target keyframe.
+per task and per expert phase of the target keyframe; and the position error, from the position
+the agent would act on (with the offset head's sub-voxel offset, if it has one) to the demo's own.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
     config = replace(agent.config, train=replace(agent.config.train, multi_language=False))
     result = evaluate(agent.net, dataset, config, agent.encoder)
     by_task: dict[str, list[float]] = {}
+    positions: dict[str, list[float]] = {}
+    for transition, error in zip(dataset.transitions, result["position_error"]):
+        positions.setdefault(dataset.demos[transition.demo].task, []).append(error)
     # and per expert phase of the target keyframe (approach, grasp, pull...): which step it misses
     by_phase: dict[str, dict[str, list[float]]] = {}
     for transition, error in zip(dataset.transitions, result["translation_error"]):
@@ -45,8 +49,9 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
         "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
         "loss": {key: round(value, 3) for key, value in result["loss"].items()},
         "translation_error": _errors(result["translation_error"]),
-        "tasks": {task: {**_errors(errors), "phases": {phase: _errors(values) for phase, values in
-                                                       by_phase[task].items()}}
+        "position_error": _errors(result["position_error"]),
+        "tasks": {task: {**_errors(errors), "position_error": _errors(positions[task]),
+                         "phases": {phase: _errors(values) for phase, values in by_phase[task].items()}}
                   for task, errors in sorted(by_task.items())},
     }
 
@@ -58,6 +63,12 @@ def to_markdown(report: dict) -> str:
              "loss: " + ", ".join(f"{key} {value:.3f}" for key, value in loss.items()), "",
              "| task | transitions | median translation error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
     for task, row in [*report["tasks"].items(), ("**all**", overall)]:
+        lines.append(_row(task, row))
+    lines += ["", "Position error (the position it would act on, sub-voxel offset included if the model has "
+              "one, against the demo's own):", "",
+              "| task | transitions | median position error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
+    for task, row in [*((t, r["position_error"]) for t, r in report["tasks"].items()),
+                      ("**all**", report["position_error"])]:
         lines.append(_row(task, row))
     lines += ["", "Per phase of the target keyframe (the expert's plan):", "",
               "| task | phase | transitions | median translation error | within 2 cm | within 5 cm |",

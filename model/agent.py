@@ -21,6 +21,7 @@ from model.checkpoint import load_checkpoint
 from model.config import Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
+from model.policy import offset_at
 from model.targets import bins_to_quaternion, index_to_position
 from model.text import TextEncoder
 from model.voxel import Voxelizer
@@ -187,6 +188,8 @@ class Agent:
         translation = outputs["translation"].flatten(1).softmax(-1)[0]
         top = translation.topk(TOP_VOXELS)
         positions = index_to_position(self.voxelizer, top.indices)
+        if "offset" in outputs:  # where in each voxel the target lies
+            positions = positions + offset_at(outputs["offset"], top.indices[None])[0] * self.voxelizer.voxel_size
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
         gripper = outputs["gripper"].softmax(-1)[0]
         collision = outputs["collision"].softmax(-1)[0]

@@ -52,6 +52,12 @@ class ModelConfig:
     # learns less per step and no more per hour (docs/results.md), so 3 stays the default.
     final_conv_kernel: int = 3
     rotation_bins: int = 72  # per Euler axis: 5 degrees
+    # A sub-voxel offset head: 3 more channels on the heatmap's features give, at each voxel, where
+    # in it (-0.5..0.5 voxel per axis) the target lies, so the action is the voxel centre plus
+    # that offset. PerAct has none (its 1 cm voxels are fine enough); at cpu's 3.1 cm, the
+    # scripted expert snapped to voxel centres succeeds in 72.5% of episodes (0% push_buttons,
+    # 16% light_bulb_in; docs/results.md, "What the voxel grid allows").
+    translation_offset: bool = False
     # --- language
     language_dim: int = 512  # CLIP ViT-B-32 token width
     language_tokens: int = 77

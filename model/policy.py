@@ -178,6 +178,10 @@ class PerceiverPolicy(nn.Module):
         self.final_conv = nn.Sequential(nn.Conv3d(feat * 2, feat, kernel_size=cfg.final_conv_kernel,
                                                   padding=cfg.final_conv_kernel // 2), _act())
         self.translation_conv = nn.Conv3d(feat, 1, kernel_size=3, padding=1)
+        self.offset_conv = nn.Conv3d(feat, 3, kernel_size=1) if cfg.translation_offset else None
+        if self.offset_conv is not None:  # starts at the voxel centre: a warm start acts as before
+            nn.init.zeros_(self.offset_conv.weight)
+            nn.init.zeros_(self.offset_conv.bias)
         self.spatial_softmax = SpatialSoftmax3D(size)
         # PerAct: (spatial softmax xyz + max-pool) per channel -> 256 -> 64 -> logits, i.e. 4F -> 4F -> F.
         # We also give the head the mean latent and the proprioception: from the pooled voxel
@@ -265,12 +269,23 @@ class PerceiverPolicy(nn.Module):
                             low_dim[:, 0]], dim=-1)
         logits = self.head(pooled)
         bins = cfg.rotation_bins * 3
-        return {
+        outputs = {
             "translation": translation,
             "rotation": rearrange(logits[:, :bins], "b (r k) -> b r k", r=3),
             "gripper": logits[:, bins:bins + 2],
             "collision": logits[:, bins + 2:bins + 4],
         }
+        if self.offset_conv is not None:
+            outputs["offset"] = 0.5 * torch.tanh(self.offset_conv(upsampled))  # (B, 3, D, D, D) in voxels
+        return outputs
+
+
+def offset_at(offset: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
+    """The offset head's (B, 3, D, D, D) read at flat voxel indices (B,) or (B, K) -> (B, 3) or (B, K, 3)."""
+    values = rearrange(offset, "b k x y z -> b (x y z) k")
+    index = flat if flat.dim() == 2 else flat[:, None]
+    picked = torch.gather(values, 1, repeat(index.long(), "b n -> b n k", k=3))
+    return picked if flat.dim() == 2 else picked[:, 0]
 
 
 def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
@@ -281,7 +296,9 @@ def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
     "rotation" (B, 3) bin per Euler axis, "gripper" (B,), "collision" (B,) class indices.
     The rotation loss is the sum over the three axes, as PerAct's. With `translation_sigma` > 0
     the translation target is a Gaussian of that many voxels around the index instead of the
-    one voxel (its cross-entropy then cannot fall below the target's entropy).
+    one voxel (its cross-entropy then cannot fall below the target's entropy). With an "offset"
+    output, targets["offset"] (B, 3) is where in the target voxel the position lies (in voxels,
+    -0.5..0.5); its loss is the L1 distance of the offset read at the target voxel, summed over axes.
     """
     batch = outputs["translation"].shape[0]
     expected = {"translation": (batch,), "rotation": (batch, 3), "gripper": (batch,), "collision": (batch,)}
@@ -300,5 +317,10 @@ def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
         "gripper": F.cross_entropy(outputs["gripper"], targets["gripper"].long()),
         "collision": F.cross_entropy(outputs["collision"], targets["collision"].long()),
     }
-    result["total"] = result["translation"] + result["rotation"] + result["gripper"] + result["collision"]
+    if "offset" in outputs:
+        if targets.get("offset") is None or tuple(targets["offset"].shape) != (batch, 3):
+            raise ValueError(f"target 'offset' must have shape {(batch, 3)} for a model with an offset head")
+        predicted = offset_at(outputs["offset"], targets["translation"])
+        result["offset"] = (predicted - targets["offset"]).abs().sum(dim=-1).mean()
+    result["total"] = sum(result.values())
     return result

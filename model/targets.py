@@ -44,6 +44,13 @@ def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
     return voxelizer.voxel_centers(flat_to_grid(flat, voxelizer.size))
 
 
+def voxel_offset(voxelizer: Voxelizer, position: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
+    """(B, 3) world positions and their (B,) flat voxel indices -> (B, 3) where in the voxel each
+    lies, in voxels from its centre (-0.5..0.5; clamped for positions outside the grid)."""
+    centre = index_to_position(voxelizer, flat)
+    return ((position - centre) / voxelizer.voxel_size.to(position.device)).clamp(-0.5, 0.5)
+
+
 def gaussian_heatmap(flat: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
     """(B,) flat voxel indices -> (B, size^3) translation targets: a Gaussian of `sigma` voxels
     around each index, normalised over the grid (`TrainConfig.translation_sigma`)."""

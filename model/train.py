@@ -26,7 +26,8 @@ from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio
 from model.network import Batch, ExPerActNet
 from model.policy import losses
 from model.skill import codebook_stats
-from model.targets import augment_se3, index_to_position, quaternion_to_bins, translation_index
+from model.policy import offset_at
+from model.targets import augment_se3, index_to_position, quaternion_to_bins, translation_index, voxel_offset
 from model.text import TextEncoder
 from model.voxel import Voxelizer
 
@@ -105,12 +106,15 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         vote_mask=vote_mask & history_mask,
     )
     positions_t = torch.as_tensor(positions_np, dtype=torch.float32)
+    flat = translation_index(voxelizer, positions_t)
     targets = {
-        "translation": translation_index(voxelizer, positions_t),
+        "translation": flat,
         "rotation": torch.as_tensor(np.stack([quaternion_to_bins(q, cfg.rotation_bins) for q in quaternions_np])),
         "gripper": torch.tensor(gripper),
         "collision": torch.tensor(collide),
     }
+    if cfg.translation_offset:
+        targets["offset"] = voxel_offset(voxelizer, positions_t, flat)
     return batch, targets
 
 
@@ -119,7 +123,9 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
              batch_size: int = 8) -> dict:
     """Over every transition of `dataset` (eval mode, no augmentation): the mean losses, the
     skill code each transition gets (empty without a skill level), and each transition's
-    translation error in metres (the most likely voxel's centre against the target's)."""
+    translation error in metres: "translation_error" from the most likely voxel's centre to the
+    target voxel's (the heatmap alone), "position_error" from the predicted position (that centre,
+    plus the offset head's offset if the model has one) to the demo's own position."""
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     rng = np.random.default_rng(0)
     was_training = net.training
@@ -127,6 +133,7 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
     sums: dict[str, float] = {}
     codes: list[int] = []
     errors: list[float] = []
+    position_errors: list[float] = []
     for start in range(0, len(dataset), batch_size):
         indices = list(range(start, min(start + batch_size, len(dataset))))
         batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, augment=False)
@@ -135,11 +142,17 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
             sums[key] = sums.get(key, 0.0) + float(value) * len(indices)
         if skill is not None:
             codes.extend(skill.vote.tolist())
-        predicted = index_to_position(voxelizer, outputs["translation"].flatten(1).argmax(1))
+        best = outputs["translation"].flatten(1).argmax(1)
+        predicted = index_to_position(voxelizer, best)
         errors.extend((predicted - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
+        if "offset" in outputs:
+            predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
+        truth = torch.tensor(np.asarray([dataset.demos[dataset.transitions[i].demo].keyframe_action(
+            dataset.transitions[i].target).position for i in indices]), dtype=torch.float32)
+        position_errors.extend((predicted - truth).norm(dim=-1).tolist())
     net.train(was_training)
     return {"loss": {key: value / len(dataset) for key, value in sums.items()}, "codes": codes,
-            "translation_error": errors}
+            "translation_error": errors, "position_error": position_errors}
 
 
 def _distributed() -> tuple[int, int]:
@@ -163,10 +176,13 @@ def make_optimizer(net: torch.nn.Module, tcfg: TrainConfig) -> Lamb:
 
 def train(config: Config, data: str | Path, out: str | Path, resume: bool = False, progress: bool = True,
           encoder: TextEncoder | None = None, tasks: list[str] | None = None, demo_augmentation: bool = True,
-          stop_at: int | None = None) -> dict:
+          stop_at: int | None = None, init_from: str | Path | None = None) -> dict:
     """Train `config` on the demos under `data`; checkpoints and metrics go to `out`.
 
     `stop_at` ends this run early at that step (after checkpointing), as a kill would.
+    `init_from` starts a new run from another checkpoint's weights (a fine-tune, e.g. with a head
+    that run lacked): its parameters are loaded, parameters it does not have start as a fresh
+    model's, the optimizer and schedule start afresh, and the provenance says so.
     """
     rank, world = _distributed()
     out = Path(out)
@@ -181,6 +197,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     net = ExPerActNet(config.model)
     optimizer = make_optimizer(net, tcfg)
     start_step, elapsed = 0, 0.0
+    initialised_from = None  # the warm start's own provenance, when there is one
     extended = []  # earlier segments trained under another schedule length, kept in the provenance
 
     checkpoint_path = out / CHECKPOINT
@@ -192,6 +209,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         if replace(saved, name=config.name, train=replace(saved.train, steps=tcfg.steps)) != config:
             raise ValueError(f"{checkpoint_path} was trained with another config; resume with the same one")
         extended = state["provenance"].get("extended_from", [])
+        initialised_from = state["provenance"].get("init_from")
         if saved.train.steps != tcfg.steps:
             # its schedule so far was shaped for saved.train.steps: a warm restart, not one long cosine
             extended = [*extended, {"config": saved.name, "schedule_steps": saved.train.steps,
@@ -209,6 +227,10 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
             rng.bit_generator.state = numpy_state[0] if isinstance(numpy_state, list) else numpy_state
             torch.set_rng_state(state["rng"]["torch"])
 
+    elif init_from is not None:
+        initialised_from = warm_start(net, init_from, encoder)
+        if "lang_mean" in initialised_from["fresh_parameters"]:  # it had no standardisation: fit one
+            net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
     elif config.model.language_norm:
         net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
 
@@ -217,6 +239,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         "data": str(Path(data).resolve()), "demos": len(dataset.demos), "tasks": dataset.tasks,
         "transitions": len(dataset), "seed": tcfg.seed, "world_size": world, "git_commit": git_commit(),
         **({"extended_from": extended} if extended else {}),
+        **({"init_from": initialised_from} if initialised_from else {}),
     }
 
     def checkpoint(step: int, seconds: float) -> None:
@@ -272,6 +295,24 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     if metrics_file:
         metrics_file.close()
     return {"checkpoint": str(checkpoint_path), "steps": tcfg.steps, "train_seconds": elapsed, "last": last}
+
+
+def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict:
+    """Load another run's weights into `net` for a fine-tune; what it was, for the provenance."""
+    state = load_checkpoint(path)
+    encoder.check(state["text_encoder"])
+    weights, own = state["weights"], net.state_dict()
+    unexpected = sorted(set(weights) - set(own))
+    mismatched = sorted(k for k in weights if k in own and weights[k].shape != own[k].shape)
+    if unexpected or mismatched:
+        raise ValueError(f"--init-from {path}: its weights do not fit this config (parameters this model lacks: "
+                         f"{unexpected[:5]}, of another shape: {mismatched[:5]}); only adding parts is supported")
+    fresh = sorted(set(own) - set(weights))
+    net.load_state_dict(weights, strict=False)
+    saved = state["provenance"]
+    return {"checkpoint": str(path), "config": state["config"]["name"], "steps": saved["steps"],
+            "train_seconds": saved["train_seconds"], "fresh_parameters": fresh,
+            **{key: saved[key] for key in ("extended_from", "init_from", "git_commit") if key in saved}}
 
 
 def learning_rate(tcfg: TrainConfig, step: int) -> float:

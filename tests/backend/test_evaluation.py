@@ -70,6 +70,24 @@ def test_expert_phases_label_the_steps_that_match_the_expert():
     assert all(phase is None for phase in random.phases[1:])
 
 
+def test_discretized_oracle_acts_on_voxel_centres_and_a_coarse_grid_costs_success(tmp_path):
+    # 3.1 cm voxels keep the expert's drawer pull; 25 cm voxels (4 per side) cannot hold a handle.
+    runs = {}
+    for grid in ("cpu", "cpu:voxel_size=4:patch_size=1"):
+        out = tmp_path / grid.replace(":", "-")
+        result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--discretize", grid, "--tasks", "open_drawer",
+                                 "--episodes", "2", "--out", str(out)], capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+        runs[grid] = json.loads((out / "results.json").read_text())
+        episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+        size = 1.0 / int(grid.split("voxel_size=")[1].split(":")[0]) if "voxel_size" in grid else 1.0 / 32
+        for action in episodes[0]["actions"]:  # every position is a voxel centre of the 1 m scene cube
+            offsets = [(x - low) / size - 0.5 for x, low in zip(action["position"], (-0.3, -0.5, 0.6))]
+            assert all(abs(o - round(o)) < 1e-3 for o in offsets), action["position"]
+    assert runs["cpu"]["mean"] == 1.0 and "cpu's grid" in runs["cpu"]["agent"]
+    assert runs["cpu:voxel_size=4:patch_size=1"]["mean"] == 0.0
+
+
 def test_wilson_interval():
     low, high = wilson_interval(25, 25)
     assert high == 1.0 and 0.86 < low < 0.87
@@ -98,6 +116,8 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
     (("--checkpoint", "missing.pt"), "no such checkpoint"),
     (("--agent", "oracle", "--tasks", "fly"), "unknown task"),
     (("--agent", "oracle", "--db", "nosuchdialect://x"), "nosuchdialect"),
+    (("--agent", "random", "--discretize", "cpu"), "use it with --agent oracle"),
+    (("--agent", "oracle", "--discretize", "cpu:voxel_size=33"), "multiple of patch_size"),
 ])
 def test_eval_bad_input(tmp_path, args, message):
     result = subprocess.run([EXPERACT, "eval", *args, "--out", str(tmp_path / "out")], capture_output=True,

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from model.config import CONFIGS
-from model.policy import PerceiverPolicy, losses
+from model.policy import PerceiverPolicy, losses, offset_at
 
 CFG = CONFIGS["tiny"].model
 B = 2
@@ -296,3 +296,27 @@ def test_gaussian_translation_target_counts_a_near_miss_as_less_wrong():
     assert near - exact < (far - exact) / 10  # one voxel off costs far less than five
     with pytest.raises(ValueError, match="translation_sigma"):
         replace(CONFIGS["tiny"].train, translation_sigma=-1.0)
+
+
+def test_offset_head_starts_at_the_voxel_centre_and_learns_where_in_the_voxel_the_target_is():
+    policy = make_policy(replace(CFG, dropout=0.0, translation_offset=True))
+    inputs, targets = make_inputs(), make_targets()
+    outputs = policy(**inputs)
+    d = CFG.voxel_size
+    assert outputs["offset"].shape == (B, 3, d, d, d) and not outputs["offset"].any()  # the centre, at first
+    targets["offset"] = torch.tensor([[0.4, -0.3, 0.1], [-0.45, 0.2, 0.35]])
+    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    first = losses(outputs, targets)["offset"].item()
+    for _ in range(100):
+        result = losses(policy(**inputs), targets)
+        optimizer.zero_grad()
+        result["total"].backward()
+        optimizer.step()
+    assert result["offset"].item() < 0.2 * first, (first, result["offset"].item())
+    assert result["total"].item() == pytest.approx(sum(v.item() for k, v in result.items() if k != "total"), rel=1e-5)
+    outputs = policy(**inputs)
+    assert outputs["offset"].abs().max() <= 0.5  # within the voxel
+    assert torch.allclose(offset_at(outputs["offset"], targets["translation"]), targets["offset"], atol=0.1)
+    with pytest.raises(ValueError, match="target 'offset'"):
+        losses(outputs, make_targets())
+    assert "offset" not in make_policy()(**inputs)  # off by default: earlier checkpoints load as they were

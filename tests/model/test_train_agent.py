@@ -13,7 +13,7 @@ from model.config import CONFIGS, get_config
 from model.text import TextEncoder, TextEncoderMismatchError
 from model.dataset import DemoDataset
 from model.network import ExPerActNet
-from model.train import evaluate, train
+from model.train import evaluate, train, warm_start
 from sim.demo import record_demo, save_demo
 from sim.env import TaskEnv
 
@@ -231,3 +231,27 @@ def test_language_norm_standardises_the_training_instructions_and_travels_with_t
     assert torch.equal(resumed.net.lang_mean, agent.net.lang_mean)
     with pytest.raises(ValueError, match="language_norm is off"):
         ExPerActNet(CONFIGS["tiny"].model).fit_language_norm(tokens, mask)
+
+
+def test_a_fine_tune_starts_from_another_runs_weights_and_adds_the_offset_head(demos, encoder, tmp_path):
+    source, tuned = tmp_path / "source", tmp_path / "tuned"
+    train(tiny(10, log_every=5), demos, source, progress=False, encoder=encoder)
+    with_offset = get_config("tiny:steps=10:log_every=5:translation_offset=true:dropout=0.0")
+    net = ExPerActNet(with_offset.model)
+    made = warm_start(net, source / "checkpoint.pt", encoder)
+    assert made["fresh_parameters"] == ["policy.offset_conv.bias", "policy.offset_conv.weight"]
+    saved = load_checkpoint(source / "checkpoint.pt")["weights"]
+    assert all(torch.equal(value, saved[key]) for key, value in net.state_dict().items() if key in saved)
+
+    train(with_offset, demos, tuned, progress=False, encoder=encoder, init_from=source / "checkpoint.pt")
+    state = load_checkpoint(tuned / "checkpoint.pt")
+    assert state["provenance"]["steps"] == 10 and state["provenance"]["init_from"]["steps"] == 10
+    assert state["provenance"]["init_from"]["config"] == tiny(10).name
+    assert "loss_offset" in metrics(tuned)[-1]
+    agent = Agent.load(tuned / "checkpoint.pt", encoder=encoder)
+    dataset = DemoDataset(demos, demo_augmentation=False)
+    result = evaluate(agent.net, dataset, agent.config, encoder)
+    assert len(result["position_error"]) == len(dataset) and "offset" in result["loss"]
+    with pytest.raises(ValueError, match="do not fit this config"):  # another size is not a fine-tune
+        train(get_config("tiny:steps=2:voxel_feature_dim=12"), demos, tmp_path / "other", progress=False,
+              encoder=encoder, init_from=source / "checkpoint.pt")
