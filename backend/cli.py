@@ -188,6 +188,9 @@ def evaluate(
                                             "waypoint of the scripted expert from the same layout, within 5 cm, "
                                             "same gripper state); runs the expert once per episode. Without it "
                                             "only step 0 is labelled."),
+    readout: str = typer.Option("argmax", help="With --checkpoint: how the action's position is read from the "
+                                               "heatmap: argmax (the best voxel's centre, PerAct) or local_mean "
+                                               "(the probability-weighted mean of the centres around it)."),
     discretize: str = typer.Option(None, help="With --agent oracle: snap the expert's actions to this "
                                               "configuration's voxel centres and rotation bins (cpu, paper, "
                                               "cpu:voxel_size=48), the ceiling that action representation puts "
@@ -200,6 +203,12 @@ def evaluate(
         _fail("give either --checkpoint PATH or --agent oracle|random")
     if agent is not None and agent not in ("oracle", "random"):
         _fail(f"unknown --agent {agent!r}; use oracle or random")
+    from model.agent import READOUTS
+
+    if readout not in READOUTS:
+        _fail(f"unknown --readout {readout!r}; choose from {', '.join(READOUTS)}")
+    if readout != "argmax" and checkpoint is None:
+        _fail("--readout reads a checkpoint's heatmap: use it with --checkpoint")
     if discretize is not None:
         if agent != "oracle":
             _fail("--discretize snaps the scripted expert's actions: use it with --agent oracle")
@@ -230,7 +239,8 @@ def evaluate(
         if out_of_range:
             _fail(f"skill codes {out_of_range} out of range: the checkpoint has codes 0..{state_codes - 1}"
                   if state_codes else "this checkpoint has no skill level: there are no codes to force or ban")
-    spec = (ev.AgentSpec("checkpoint", path=str(checkpoint), force_code=force_code, ban_codes=bans) if checkpoint
+    spec = (ev.AgentSpec("checkpoint", path=str(checkpoint), force_code=force_code, ban_codes=bans, readout=readout)
+            if checkpoint
             else ev.AgentSpec(agent, discretize=discretize))
     store = None
     if db is not None:

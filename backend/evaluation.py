@@ -48,6 +48,7 @@ class AgentSpec:
     force_code: int | None = None  # interventions over a whole evaluation (checkpoint agents)
     ban_codes: tuple[int, ...] = ()
     discretize: str | None = None  # oracle only: a config spec whose voxel grid and rotation bins it snaps to
+    readout: str = "argmax"  # checkpoint agents: how the position is read from the heatmap (model.agent.READOUTS)
 
     def act_options(self) -> dict:
         options = {}
@@ -59,7 +60,7 @@ class AgentSpec:
 
     def label(self) -> str:
         if self.kind == "checkpoint":
-            return self.path
+            return self.path if self.readout == "argmax" else f"{self.path} ({self.readout} readout)"
         return f"{self.kind} on {self.discretize}'s grid" if self.discretize else self.kind
 
 
@@ -157,6 +158,7 @@ def build_agent(spec: AgentSpec, env: TaskEnv, seed: int):
             from model.agent import Agent
 
             _AGENTS[spec.path] = Agent.load(spec.path)
+        _AGENTS[spec.path].readout = spec.readout
         return _AGENTS[spec.path]
     raise ValueError(f"unknown agent kind {spec.kind!r}")
 
@@ -428,7 +430,8 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
         table[task] = {"success": wins / len(rows), "episodes": len(rows), "ci95": [low, high],
                        "failures": failures, "seeds": [r.seed for r in rows]}
     return {
-        "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(), "tasks": table,
+        "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(),
+        **({"readout": spec.readout} if spec.kind == "checkpoint" else {}), "tasks": table,
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,
         "episodes": len(results),
     }

@@ -22,7 +22,7 @@ from model.config import Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
-from model.targets import bins_to_quaternion, index_to_position
+from model.targets import bins_to_quaternion, index_to_position, local_mean_position
 from model.text import TextEncoder
 from model.voxel import Voxelizer
 from sim.actions import Action
@@ -30,6 +30,10 @@ from sim.observation import Observation
 
 MAX_INSTRUCTION_CHARS = 500
 TOP_VOXELS = 10
+# How the action's position is read from the translation heatmap: the best voxel's centre
+# (PerAct), or the probability-weighted mean of the centres around it, a sub-voxel position
+# (`local_mean_position`; docs/results.md, "What the voxel grid allows").
+READOUTS = ("argmax", "local_mean")
 
 
 @dataclass
@@ -48,7 +52,10 @@ class SkillTrace:
 
 class Agent:
     def __init__(self, net: ExPerActNet, config: Config, encoder: TextEncoder, source: str = "memory",
-                 trained_steps: int = 0):
+                 trained_steps: int = 0, readout: str = "argmax"):
+        if readout not in READOUTS:
+            raise ValueError(f"unknown readout {readout!r}; choose from {READOUTS}")
+        self.readout = readout
         self.net = net.eval()
         self.config = config
         self.encoder = encoder
@@ -60,7 +67,7 @@ class Agent:
         self.reset()
 
     @classmethod
-    def load(cls, path: str | Path, encoder: TextEncoder | None = None) -> "Agent":
+    def load(cls, path: str | Path, encoder: TextEncoder | None = None, readout: str = "argmax") -> "Agent":
         """Load a checkpoint; the text encoder must be the one it was trained with."""
         state = load_checkpoint(path)
         config = Config.from_dict(state["config"])
@@ -68,7 +75,8 @@ class Agent:
         encoder.check(state["text_encoder"])
         net = ExPerActNet(config.model)
         net.load_state_dict(state["weights"])
-        return cls(net, config, encoder, source=str(path), trained_steps=int(state["provenance"]["steps"]))
+        return cls(net, config, encoder, source=str(path), trained_steps=int(state["provenance"]["steps"]),
+                   readout=readout)
 
     def reset(self) -> None:
         """Forget the episode: a new instruction and scene follow."""
@@ -190,10 +198,13 @@ class Agent:
         positions = index_to_position(self.voxelizer, top.indices)
         if "offset" in outputs:  # where in each voxel the target lies
             positions = positions + offset_at(outputs["offset"], top.indices[None])[0] * self.voxelizer.voxel_size
+        target = positions[0]
+        if self.readout == "local_mean":
+            target = local_mean_position(self.voxelizer, outputs["translation"][:1], top.indices[:1])[0]
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
         gripper = outputs["gripper"].softmax(-1)[0]
         collision = outputs["collision"].softmax(-1)[0]
-        action = Action.make(positions[0].tolist(), bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins),
+        action = Action.make(target.tolist(), bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins),
                              gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
         code, distances = None, []
         if skill is not None:

@@ -44,6 +44,23 @@ def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
     return voxelizer.voxel_centers(flat_to_grid(flat, voxelizer.size))
 
 
+def local_mean_position(voxelizer: Voxelizer, logits: torch.Tensor, flat: torch.Tensor, radius: int = 1
+                        ) -> torch.Tensor:
+    """A sub-voxel position from the heatmap alone: the probability-weighted mean of the voxel
+    centres in the (2 radius + 1)^3 window around each flat index (the softmax renormalised
+    over the window's voxels inside the grid). logits (B, D, D, D), flat (B,) -> (B, 3) metres."""
+    d = voxelizer.size
+    steps = torch.arange(-radius, radius + 1, device=flat.device)
+    window = torch.stack(torch.meshgrid(steps, steps, steps, indexing="ij"), dim=-1).reshape(-1, 3)  # (K, 3)
+    cells = flat_to_grid(flat, d)[:, None, :] + window[None]  # (B, K, 3)
+    inside = ((cells >= 0) & (cells < d)).all(dim=-1)
+    cells = cells.clamp(0, d - 1)
+    index = (cells[..., 0] * d + cells[..., 1]) * d + cells[..., 2]
+    scores = torch.gather(logits.flatten(1), 1, index).masked_fill(~inside, float("-inf"))
+    weights = scores.softmax(dim=-1)  # (B, K)
+    return torch.einsum("bk,bkc->bc", weights, voxelizer.voxel_centers(cells))
+
+
 def voxel_offset(voxelizer: Voxelizer, position: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
     """(B, 3) world positions and their (B,) flat voxel indices -> (B, 3) where in the voxel each
     lies, in voxels from its centre (-0.5..0.5; clamped for positions outside the grid)."""

@@ -117,6 +117,8 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
     (("--agent", "oracle", "--tasks", "fly"), "unknown task"),
     (("--agent", "oracle", "--db", "nosuchdialect://x"), "nosuchdialect"),
     (("--agent", "random", "--discretize", "cpu"), "use it with --agent oracle"),
+    (("--agent", "oracle", "--readout", "local_mean"), "use it with --checkpoint"),
+    (("--agent", "oracle", "--readout", "mode"), "unknown --readout"),
     (("--agent", "oracle", "--discretize", "cpu:voxel_size=33"), "multiple of patch_size"),
 ])
 def test_eval_bad_input(tmp_path, args, message):

@@ -103,6 +103,21 @@ def test_forcing_a_code_and_bad_inputs(overfit_run, encoder):
         wrong.close()
 
 
+def test_local_mean_readout_acts_within_a_voxel_of_the_best_voxels_centre(overfit_run, encoder):
+    centre_agent = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder)
+    local_agent = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, readout="local_mean")
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        observation = env.reset(0)
+        centre, trace = centre_agent.act(observation, env.instructions[0])
+        local, _ = local_agent.act(observation, env.instructions[0])
+    assert centre.position == pytest.approx(trace.translation_top[0]["position"])  # argmax: the voxel centre
+    step = float(local_agent.voxelizer.voxel_size.max())
+    assert all(abs(a - b) <= step for a, b in zip(local.position, centre.position))
+    assert local.quaternion == pytest.approx(centre.quaternion) and local.gripper_open == centre.gripper_open
+    with pytest.raises(ValueError, match="unknown readout"):
+        Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, readout="mode")
+
+
 def test_fingerprint_mismatch_is_a_clear_error(overfit_run, tmp_path):
     state = load_checkpoint(overfit_run[0] / "checkpoint.pt")
     state["text_encoder"]["fingerprint"] = "feedfacefeedface"

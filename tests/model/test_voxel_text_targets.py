@@ -5,7 +5,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.targets import augment_se3, bins_to_quaternion, index_to_position, quaternion_to_bins, translation_index
+from model.targets import (augment_se3, bins_to_quaternion, index_to_position, local_mean_position, quaternion_to_bins,
+                           translation_index)
 from model.voxel import Voxelizer
 
 BOUNDS = (-0.3, -0.5, 0.6, 0.7, 0.5, 1.6)
@@ -38,6 +39,21 @@ def test_translation_index_round_trip():
     positions = torch.tensor([[0.1, 0.2, 0.9], [-0.29, 0.49, 1.59]])
     back = index_to_position(vox, translation_index(vox, positions))
     assert (back - positions).abs().max() <= 0.0125 + 1e-6  # half a 2.5 cm voxel
+
+
+def test_local_mean_readout_is_the_centre_of_a_sure_voxel_and_between_two_equal_ones():
+    vox = Voxelizer(BOUNDS, 10)
+    flat = torch.tensor([(3 * 10 + 5) * 10 + 4, 0])  # an inner voxel, and the grid's corner
+    logits = torch.full((2, 10, 10, 10), -50.0)
+    logits[0, 3, 5, 4] = 50.0  # sure of one voxel
+    logits[1, 0, 0, 0] = logits[1, 1, 0, 0] = 10.0  # split between the corner and its x neighbour
+    sure, split = local_mean_position(vox, logits, flat)
+    assert torch.allclose(sure, index_to_position(vox, flat[:1])[0], atol=1e-5)
+    corner, neighbour = index_to_position(vox, torch.tensor([0, 100]))
+    assert torch.allclose(split, (corner + neighbour) / 2, atol=1e-5)  # half a voxel along x, inside the grid
+    far = torch.full((1, 10, 10, 10), -50.0)
+    far[0, 9, 9, 9] = 50.0  # outside the window around the corner: it does not count
+    assert torch.allclose(local_mean_position(vox, far, flat[1:])[0], corner, atol=0.06)
 
 
 @pytest.mark.parametrize("euler", [(180, 0, 30), (-180, 0, -90), (90, 0, 90), (180, 10, 5)])
