@@ -383,6 +383,8 @@ def fit(
     data: Path = typer.Option(..., help="Demos to measure on: the training demos (does it fit them?) or held-out "
                                         "ones, e.g. `collect --first 10` (does it generalise?)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
+    readout: str = typer.Option("argmax", help="How the position error reads the heatmap: argmax or local_mean "
+                                               "(as `experact eval --readout`)."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Does the agent fit its training demos? Loss per head and translation error (median,
@@ -393,10 +395,14 @@ def fit(
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError
 
+    from model.agent import READOUTS
+
     if not data.is_dir():
         _fail(f"--data {data} is not a directory of demos")
+    if readout not in READOUTS:
+        _fail(f"unknown --readout {readout!r}; choose from {', '.join(READOUTS)}")
     try:
-        report = run_fit(checkpoint, data, tasks=None if tasks == "all" else _tasks_or_fail(tasks))
+        report = run_fit(checkpoint, data, tasks=None if tasks == "all" else _tasks_or_fail(tasks), readout=readout)
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     print(json.dumps(report, indent=2) if as_json else to_markdown(report))

@@ -29,12 +29,12 @@ def _errors(errors: list[float]) -> dict:
             **{f"within_{int(limit * 100)}cm": round(float((values < limit).mean()), 3) for limit in WITHIN_M}}
 
 
-def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None) -> dict:
+def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None, readout: str = "argmax") -> dict:
     agent = Agent.load(checkpoint)
     dataset = DemoDataset(data, tasks=tasks, demo_augmentation=False)
     dataset.require_image_size(agent.config)
     config = replace(agent.config, train=replace(agent.config.train, multi_language=False))
-    result = evaluate(agent.net, dataset, config, agent.encoder)
+    result = evaluate(agent.net, dataset, config, agent.encoder, readout=readout)
     by_task: dict[str, list[float]] = {}
     positions: dict[str, list[float]] = {}
     for transition, error in zip(dataset.transitions, result["position_error"]):
@@ -47,6 +47,7 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
         by_phase.setdefault(demo.task, {}).setdefault(demo.steps[transition.target]["phase"], []).append(error)
     return {
         "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
+        "readout": readout,
         "loss": {key: round(value, 3) for key, value in result["loss"].items()},
         "translation_error": _errors(result["translation_error"]),
         "position_error": _errors(result["position_error"]),
@@ -64,8 +65,8 @@ def to_markdown(report: dict) -> str:
              "| task | transitions | median translation error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
     for task, row in [*report["tasks"].items(), ("**all**", overall)]:
         lines.append(_row(task, row))
-    lines += ["", "Position error (the position it would act on, sub-voxel offset included if the model has "
-              "one, against the demo's own):", "",
+    lines += ["", f"Position error (the position it would act on, {report['readout']} readout, sub-voxel offset "
+              "included if the model has one, against the demo's own):", "",
               "| task | transitions | median position error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
     for task, row in [*((t, r["position_error"]) for t, r in report["tasks"].items()),
                       ("**all**", report["position_error"])]:

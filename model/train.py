@@ -27,7 +27,8 @@ from model.network import Batch, ExPerActNet
 from model.policy import losses
 from model.skill import codebook_stats
 from model.policy import offset_at
-from model.targets import augment_se3, index_to_position, quaternion_to_bins, translation_index, voxel_offset
+from model.targets import (augment_se3, index_to_position, local_mean_position, quaternion_to_bins,
+                           translation_index, voxel_offset)
 from model.text import TextEncoder
 from model.voxel import Voxelizer
 
@@ -120,12 +121,13 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
 
 @torch.no_grad()
 def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: TextEncoder,
-             batch_size: int = 8) -> dict:
+             batch_size: int = 8, readout: str = "argmax") -> dict:
     """Over every transition of `dataset` (eval mode, no augmentation): the mean losses, the
     skill code each transition gets (empty without a skill level), and each transition's
     translation error in metres: "translation_error" from the most likely voxel's centre to the
     target voxel's (the heatmap alone), "position_error" from the predicted position (that centre,
-    plus the offset head's offset if the model has one) to the demo's own position."""
+    plus the offset head's offset if the model has one; with `readout="local_mean"` the mean of
+    the centres around it, as the agent reads it) to the demo's own position."""
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     rng = np.random.default_rng(0)
     was_training = net.training
@@ -147,6 +149,8 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         errors.extend((predicted - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
         if "offset" in outputs:
             predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
+        if readout == "local_mean":
+            predicted = local_mean_position(voxelizer, outputs["translation"], best)
         truth = torch.tensor(np.asarray([dataset.demos[dataset.transitions[i].demo].keyframe_action(
             dataset.transitions[i].target).position for i in indices]), dtype=torch.float32)
         position_errors.extend((predicted - truth).norm(dim=-1).tolist())

@@ -36,6 +36,15 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
     table = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data))
     assert table.returncode == 0 and "| turn_tap | " in table.stdout and "| **all** |" in table.stdout
     assert all(f"| turn_tap | {phase} | " in table.stdout for phase in expected)
+    # the position error, against the demo's own position, as the agent reads the heatmap
+    local = json.loads(experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data),
+                                "--readout", "local_mean", "--json").stdout)
+    assert report["readout"] == "argmax" and local["readout"] == "local_mean"
+    assert local["position_error"]["transitions"] == keyframes and local["translation_error"] == report["translation_error"]
+    voxel_diagonal = 3 ** 0.5 / 20  # tiny: 20 voxels over the 1 m cube; the local mean stays near its voxel
+    assert abs(local["position_error"]["median_m"] - report["position_error"]["median_m"]) <= voxel_diagonal
+    bad = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--readout", "mode")
+    assert bad.returncode == 2 and "unknown --readout" in bad.stderr
 
     missing = experact("fit", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data))
     assert missing.returncode == 2 and "none.pt" in missing.stderr
