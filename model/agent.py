@@ -199,7 +199,7 @@ class Agent:
         if "offset" in outputs:  # where in each voxel the target lies
             positions = positions + offset_at(outputs["offset"], top.indices[None])[0] * self.voxelizer.voxel_size
         target = positions[0]
-        if self.readout == "local_mean":
+        if self.readout == "local_mean":  # read from the heatmap alone (an offset head is then not used)
             target = local_mean_position(self.voxelizer, outputs["translation"][:1], top.indices[:1])[0]
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
         gripper = outputs["gripper"].softmax(-1)[0]

@@ -24,9 +24,8 @@ from model.config import Config, TrainConfig
 from model.dataset import DemoDataset
 from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
-from model.policy import losses
+from model.policy import losses, offset_at
 from model.skill import codebook_stats
-from model.policy import offset_at
 from model.targets import (augment_se3, index_to_position, local_mean_position, quaternion_to_bins,
                            translation_index, voxel_offset)
 from model.text import TextEncoder
