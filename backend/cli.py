@@ -28,6 +28,13 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _readout_or_fail(readout: str) -> None:
+    from model.agent import READOUTS
+
+    if readout not in READOUTS:
+        _fail(f"unknown --readout {readout!r}; choose from {', '.join(READOUTS)}")
+
+
 def _tasks_or_fail(spec: str) -> list[str]:
     from sim.tasks import UnknownTaskError, parse_tasks
 
@@ -203,10 +210,7 @@ def evaluate(
         _fail("give either --checkpoint PATH or --agent oracle|random")
     if agent is not None and agent not in ("oracle", "random"):
         _fail(f"unknown --agent {agent!r}; use oracle or random")
-    from model.agent import READOUTS
-
-    if readout not in READOUTS:
-        _fail(f"unknown --readout {readout!r}; choose from {', '.join(READOUTS)}")
+    _readout_or_fail(readout)
     if readout != "argmax" and checkpoint is None:
         _fail("--readout reads a checkpoint's heatmap: use it with --checkpoint")
     if discretize is not None:
@@ -395,12 +399,9 @@ def fit(
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError
 
-    from model.agent import READOUTS
-
     if not data.is_dir():
         _fail(f"--data {data} is not a directory of demos")
-    if readout not in READOUTS:
-        _fail(f"unknown --readout {readout!r}; choose from {', '.join(READOUTS)}")
+    _readout_or_fail(readout)
     try:
         report = run_fit(checkpoint, data, tasks=None if tasks == "all" else _tasks_or_fail(tasks), readout=readout)
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:

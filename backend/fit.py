@@ -37,13 +37,13 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
     result = evaluate(agent.net, dataset, config, agent.encoder, readout=readout)
     by_task: dict[str, list[float]] = {}
     positions: dict[str, list[float]] = {}
-    for transition, error in zip(dataset.transitions, result["position_error"]):
-        positions.setdefault(dataset.demos[transition.demo].task, []).append(error)
     # and per expert phase of the target keyframe (approach, grasp, pull...): which step it misses
     by_phase: dict[str, dict[str, list[float]]] = {}
-    for transition, error in zip(dataset.transitions, result["translation_error"]):
+    for transition, error, position_error in zip(dataset.transitions, result["translation_error"],
+                                                 result["position_error"]):
         demo = dataset.demos[transition.demo]
         by_task.setdefault(demo.task, []).append(error)
+        positions.setdefault(demo.task, []).append(position_error)
         by_phase.setdefault(demo.task, {}).setdefault(demo.steps[transition.target]["phase"], []).append(error)
     return {
         "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),

@@ -146,10 +146,10 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         best = outputs["translation"].flatten(1).argmax(1)
         predicted = index_to_position(voxelizer, best)
         errors.extend((predicted - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
-        if "offset" in outputs:
-            predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
-        if readout == "local_mean":
+        if readout == "local_mean":  # as the agent reads it: the heatmap alone
             predicted = local_mean_position(voxelizer, outputs["translation"], best)
+        elif "offset" in outputs:
+            predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
         truth = torch.tensor(np.asarray([dataset.demos[dataset.transitions[i].demo].keyframe_action(
             dataset.transitions[i].target).position for i in indices]), dtype=torch.float32)
         position_errors.extend((predicted - truth).norm(dim=-1).tolist())
