@@ -192,7 +192,8 @@ CONFIGS: dict[str, Config] = {
     # 6,000 steps: twice the closed-loop success of 3,000 (24.0% against 12.0%, docs/results.md,
     # "Training longer"); about an hour on the 2-core machine at 2026-12-16's 0.57 s per step, two at
     # the 1.18 s of earlier sessions (docs/benchmarks.md). A Perceiver twice as wide and deep
-    # (latent_dim=256, 4 layers) did worse in the same steps (17.5%; docs/results.md, "A wider, deeper Perceiver").
+    # (latent_dim=256, 4 layers) did worse in the same steps (17.5% against 24.0%; docs/results.md, "A wider, deeper
+    # Perceiver").
     "cpu": Config(
         "cpu",
         ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2, language_norm=True,
