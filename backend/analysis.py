@@ -23,6 +23,7 @@ from sklearn.metrics import normalized_mutual_info_score
 from backend.figures import heatmap_png
 from db import instruction_words
 from model.agent import Agent
+from model.checkpoint import load_checkpoint
 from model.dataset import DemoDataset
 from model.skill import codebook_stats
 from model.train import evaluate
@@ -118,7 +119,10 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
         path.write_bytes(heatmap_png(table, names, [str(c) for c in used], f"{label} x skill code", "skill code"))
         report["images"][label] = str(path)
     if compare is not None:
-        other = transition_codes(Agent.load(compare, encoder=agent.encoder), dataset)
+        features = load_checkpoint(compare)["config"]["model"].get("text_features", "tower")
+        # the same encoder saves building a second, unless the other model reads other features
+        other_agent = Agent.load(compare, encoder=agent.encoder if features == agent.encoder.features else None)
+        other = transition_codes(other_agent, dataset)
         report["stability"] = {"compare": str(compare), **word_stability(report["top_words"], top_words(other))}
     return report
 

@@ -39,7 +39,7 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
                                  progress=progress) if r.path is None]
     if failed:
         raise RuntimeError(f"{len(failed)} demos could not be recorded: {failed[0].error}")
-    encoder = TextEncoder()  # one text tower for every row (building it is the slow part of a small run)
+    encoder = TextEncoder(features=base.model.text_features)  # one for every row (building it is the slow part)
     results = {}
     for row in rows:
         chosen = with_steps(base.with_ablation(row), steps)

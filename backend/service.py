@@ -71,7 +71,8 @@ def load_agent(settings: Settings) -> Agent:
     if settings.untrained_config:
         config = get_config(settings.untrained_config).with_ablation("multi_lang")
         torch.manual_seed(0)  # the same untrained agent every start
-        return Agent(ExPerActNet(config.model), config, TextEncoder(), source=UNTRAINED, trained_steps=0)
+        return Agent(ExPerActNet(config.model), config, TextEncoder(features=config.model.text_features),
+                     source=UNTRAINED, trained_steps=0)
     path = Path(settings.checkpoint) if settings.checkpoint else DEFAULT_CHECKPOINT
     if not path.exists():
         if settings.checkpoint:

@@ -107,7 +107,8 @@ function renderBanner(banner, health) {
   const weights = weightsLabel(text.weights ?? text.source);  // docs/api.md: weights; older servers: source
   tags.push(el("span", {
     class: weights.warn ? "tag warning" : "tag", text: weights.text,
-    title: [text.name, weights.title, text.fingerprint && `fingerprint ${text.fingerprint}`].filter(Boolean).join(" | "),
+    title: [text.name, weights.title, text.features && `${text.features} features`,
+            text.fingerprint && `fingerprint ${text.fingerprint}`].filter(Boolean).join(" | "),
   }));
   if (model.codebook_size != null) tags.push(el("span", { class: "tag", text: `${model.codebook_size} skill codes` }));
   if (health.database && health.database.kind) tags.push(el("span", { class: "tag", text: `db: ${health.database.kind}` }));

@@ -23,7 +23,7 @@ from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stac
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
 from model.targets import bins_to_quaternion, index_to_position, local_mean_position
-from model.text import TextEncoder
+from model.text import TextEncoder, TextEncoderMismatchError
 from model.voxel import Voxelizer
 from sim.actions import Action
 from sim.observation import Observation
@@ -55,6 +55,9 @@ class Agent:
                  trained_steps: int = 0, readout: str = "argmax"):
         if readout not in READOUTS:
             raise ValueError(f"unknown readout {readout!r}; choose from {READOUTS}")
+        if encoder.features != config.model.text_features:
+            raise TextEncoderMismatchError(f"the model reads the text encoder's {config.model.text_features!r} "
+                                           f"features, the encoder given reads {encoder.features!r}")
         self.readout = readout
         self.net = net.eval()
         self.config = config
@@ -71,7 +74,7 @@ class Agent:
         """Load a checkpoint; the text encoder must be the one it was trained with."""
         state = load_checkpoint(path)
         config = Config.from_dict(state["config"])
-        encoder = encoder or TextEncoder()
+        encoder = encoder or TextEncoder(features=config.model.text_features)
         encoder.check(state["text_encoder"])
         net = ExPerActNet(config.model)
         net.load_state_dict(state["weights"])

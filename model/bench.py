@@ -51,7 +51,7 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
     buffer = torch.empty(1, 10, cfg.voxel_size, cfg.voxel_size, cfg.voxel_size)
     voxelize_ms, _ = _median_ms(lambda: voxelizer(points[None], colors[None], out=buffer), repeats)
 
-    encoder = TextEncoder()
+    encoder = TextEncoder(features=cfg.text_features)
     net = ExPerActNet(cfg)
     agent = Agent(net, config, encoder, source="bench")
 

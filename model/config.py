@@ -15,6 +15,7 @@ from sim.geometry import SCENE_BOUNDS
 POLICIES = ("perceiver", "image_bc")
 LANGUAGE_POOLS = ("mean", "attention")
 LR_SCHEDULES = ("constant", "cosine")
+TEXT_FEATURES = ("tower", "embedding")  # where model/text.py reads the language features
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,10 @@ class ModelConfig:
     # kept with the weights). A randomly initialised text tower gives one task's instructions
     # nearly the same pooled features (cosine 0.977; 0.881 standardised: docs/results.md). On in `cpu`.
     language_norm: bool = False
+    # Where the text features are read (model/text.py): "tower", the CLIP tower's last layer (the
+    # paper's), or "embedding", the tower's input (token + position embeddings), for when only a
+    # randomly initialised tower exists and its transformer blurs the words together.
+    text_features: str = "tower"
     # --- skill model (top level)
     skill_image_size: int = 64  # camera images are resized to this for the skill CNN
     skill_cnn_channels: tuple[int, ...] = (16, 32, 64)
@@ -97,6 +102,8 @@ class ModelConfig:
             raise ValueError("rotation_bins must divide 360")
         if self.language_pool not in LANGUAGE_POOLS:
             raise ValueError(f"unknown language_pool {self.language_pool!r}; choose from {LANGUAGE_POOLS}")
+        if self.text_features not in TEXT_FEATURES:
+            raise ValueError(f"unknown text_features {self.text_features!r}; choose from {TEXT_FEATURES}")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
         if self.policy == "image_bc" and self.use_skill:

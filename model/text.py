@@ -1,5 +1,12 @@
 """The language encoder: open_clip's ViT-B-32 text tower, per-token features (77 x 512), frozen.
 
+`features` picks where the features are read: "tower" (the paper's: the tower's last layer) or
+"embedding" (its input: token + position embeddings, the transformer skipped). The second is for
+when no pretrained weights exist: a randomly initialised transformer mixes every token into
+nearly the same vector, so the one word that picks the target ("top", "left") is ~4x closer
+between two instructions after it than before it (docs/results.md, "Reading the words before
+the random tower"); with pretrained weights the tower is what the paper uses.
+
 Weights come from, in order: an explicit file (argument or $EXPERACT_CLIP_WEIGHTS), the local
 Hugging Face cache (open_clip's `openai` tag), or, failing both, a seeded random
 initialisation with a loud warning. Nothing is ever downloaded. The identity (which source,
@@ -16,6 +23,8 @@ import warnings
 from dataclasses import asdict, dataclass
 
 import torch
+
+from model.config import TEXT_FEATURES as FEATURES
 
 MODEL_NAME = "ViT-B-32"
 PRETRAINED_TAG = "openai"
@@ -37,6 +46,7 @@ class TextEncoderIdentity:
     name: str
     source: str  # "file:<path>", "hf-cache:<tag>" or "random:seed=<n>"
     fingerprint: str
+    features: str = "tower"  # checkpoints from before 2026-12-16 hold no such key: they used the tower
 
     @property
     def pretrained(self) -> bool:
@@ -66,8 +76,13 @@ def _cached_pretrained_file() -> str | None:
 class TextEncoder:
     """Frozen CLIP text tower with a cache of embeddings per instruction string."""
 
-    def __init__(self, weights: str | None = None, seed: int = 0, allow_random: bool = True):
+    def __init__(self, weights: str | None = None, seed: int = 0, allow_random: bool = True,
+                 features: str = "tower"):
         import open_clip
+
+        if features not in FEATURES:
+            raise ValueError(f"unknown text features {features!r}; choose from {FEATURES}")
+        self.features = features
 
         weights = weights or os.environ.get(WEIGHTS_ENV) or None
         if weights is not None and not os.path.isfile(weights):
@@ -95,7 +110,7 @@ class TextEncoder:
         self.model = model.eval().requires_grad_(False)
         self.tokenizer = open_clip.get_tokenizer(MODEL_NAME)
         self._cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
-        self.identity = TextEncoderIdentity(MODEL_NAME, source, self._fingerprint())
+        self.identity = TextEncoderIdentity(MODEL_NAME, source, self._fingerprint(), features)
 
     def _fingerprint(self) -> str:
         tokens, _ = self._encode([PROBE])
@@ -107,8 +122,9 @@ class TextEncoder:
         model = self.model
         ids = self.tokenizer(texts)
         x = model.token_embedding(ids) + model.positional_embedding
-        x = model.transformer(x, attn_mask=model.attn_mask)
-        x = model.ln_final(x)
+        if self.features == "tower":
+            x = model.transformer(x, attn_mask=model.attn_mask)
+            x = model.ln_final(x)
         eot = ids.argmax(dim=-1)  # the end-of-text token has the largest id
         mask = torch.arange(CONTEXT_LENGTH)[None, :] <= eot[:, None]
         return x.float(), mask
@@ -127,6 +143,11 @@ class TextEncoder:
 
     def check(self, expected: dict) -> None:
         """Raise unless this encoder is the one a checkpoint was trained with."""
+        trained_features = expected.get("features", "tower")
+        if trained_features != self.features:
+            raise TextEncoderMismatchError(
+                f"the checkpoint was trained on the text encoder's {trained_features!r} features, but the one "
+                f"loaded now gives {self.features!r} features (ModelConfig.text_features)")
         if expected.get("fingerprint") != self.identity.fingerprint or expected.get("name") != self.identity.name:
             raise TextEncoderMismatchError(
                 f"the checkpoint was trained with text encoder {expected.get('name')} from "

@@ -195,7 +195,10 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     rng = np.random.default_rng([tcfg.seed, rank])
     dataset = DemoDataset(data, tasks=tasks, demo_augmentation=demo_augmentation)
     dataset.require_image_size(config)
-    encoder = encoder or TextEncoder()
+    encoder = encoder or TextEncoder(features=config.model.text_features)
+    if encoder.features != config.model.text_features:
+        raise ValueError(f"the config reads the text encoder's {config.model.text_features!r} features, "
+                         f"the encoder given reads {encoder.features!r}")
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     net = ExPerActNet(config.model)
     optimizer = make_optimizer(net, tcfg)

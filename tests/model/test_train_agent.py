@@ -127,6 +127,25 @@ def test_fingerprint_mismatch_is_a_clear_error(overfit_run, tmp_path):
         Agent.load(path, encoder=TextEncoder())
 
 
+def test_a_model_on_embedding_features_brings_its_own_encoder(demos, encoder, tmp_path):
+    config = tiny(2)
+    config = replace(config, name="tiny:text_features=embedding",
+                     model=replace(config.model, text_features="embedding"))
+    with pytest.raises(ValueError, match="'embedding' features"):
+        train(config, demos, tmp_path / "wrong", progress=False, encoder=encoder)
+    with pytest.warns(UserWarning):
+        train(config, demos, tmp_path / "run", progress=False)
+    state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert state["text_encoder"]["features"] == "embedding"
+    with pytest.warns(UserWarning):
+        agent = Agent.load(tmp_path / "run" / "checkpoint.pt")  # builds the encoder the model reads
+    assert agent.encoder.features == "embedding"
+    with pytest.raises(TextEncoderMismatchError, match="'embedding' features"):
+        Agent.load(tmp_path / "run" / "checkpoint.pt", encoder=encoder)
+    with pytest.raises(ValueError, match="unknown text_features"):
+        get_config("tiny:text_features=middle")
+
+
 def test_damaged_checkpoint_is_a_clear_error(tmp_path):
     path = tmp_path / "broken.pt"
     path.write_bytes(b"not a checkpoint")

@@ -120,6 +120,31 @@ def test_text_encoder_rejects_empty_instructions_and_foreign_checkpoints(encoder
         encoder.check({**encoder.identity.to_dict(), "fingerprint": "0" * 16})
 
 
+def test_embedding_features_skip_the_tower_and_are_told_apart_from_it(encoder):
+    from model.text import TextEncoder, TextEncoderMismatchError
+
+    with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):
+        embedding = TextEncoder(features="embedding")
+    assert embedding.identity.features == "embedding" and encoder.identity.features == "tower"
+    assert embedding.identity.fingerprint != encoder.identity.fingerprint
+    texts = ["open the top drawer", "open the bottom drawer"]
+    raw, mask = embedding.encode(texts)
+    mixed, _ = encoder.encode(texts)
+    assert torch.equal(mask, encoder.encode(texts)[1])
+    # token 4 ("drawer") follows the differing word: the tower's causal attention mixes that word
+    # in, the embedding is of "drawer" at position 4 alone
+    assert torch.equal(raw[0, 4], raw[1, 4]) and not torch.allclose(mixed[0, 4], mixed[1, 4])
+    assert not torch.allclose(raw[0, 3], raw[1, 3])
+    with pytest.raises(TextEncoderMismatchError, match="'tower' features"):
+        embedding.check(encoder.identity.to_dict())
+    old = {k: v for k, v in encoder.identity.to_dict().items() if k != "features"}  # a checkpoint from before
+    encoder.check(old)
+    with pytest.raises(TextEncoderMismatchError, match="'tower' features"):
+        embedding.check(old)
+    with pytest.raises(ValueError, match="unknown text features"):
+        TextEncoder(features="middle")
+
+
 def test_text_encoder_missing_weights_file_is_an_error():
     from model.text import TextEncoder
 
