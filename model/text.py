@@ -2,10 +2,10 @@
 
 `features` picks where the features are read: "tower" (the paper's: the tower's last layer) or
 "embedding" (its input: token + position embeddings, the transformer skipped). The second is for
-when no pretrained weights exist: a randomly initialised transformer mixes every token into
-nearly the same vector, so the one word that picks the target ("top", "left") is ~4x closer
-between two instructions after it than before it (docs/results.md, "Reading the words before
-the random tower"); with pretrained weights the tower is what the paper uses.
+when no pretrained weights exist: a randomly initialised transformer mixes the tokens together,
+so the one word that picks the target ("top" against "bottom") has standardised cosine 0.60
+between the two instructions after it, 0.17 before it (docs/results.md, "Reading the words
+before the random tower"); with pretrained weights the tower is what the paper uses.
 
 Weights come from, in order: an explicit file (argument or $EXPERACT_CLIP_WEIGHTS), the local
 Hugging Face cache (open_clip's `openai` tag), or, failing both, a seeded random
