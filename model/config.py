@@ -68,7 +68,8 @@ class ModelConfig:
     language_norm: bool = False
     # Where the text features are read (model/text.py): "tower", the CLIP tower's last layer (the
     # paper's), or "embedding", the tower's input (token + position embeddings), for when only a
-    # randomly initialised tower exists and its transformer blurs the words together.
+    # randomly initialised tower exists and its transformer blurs the words together. No better
+    # in closed loop (23.0% against 24.0% and 20.5% for two tower seeds at 6,000 steps; docs/results.md).
     text_features: str = "tower"
     # --- skill model (top level)
     skill_image_size: int = 64  # camera images are resized to this for the skill CNN

@@ -5,7 +5,8 @@
 when no pretrained weights exist: a randomly initialised transformer mixes the tokens together,
 so the one word that picks the target ("top" against "bottom") has standardised cosine 0.60
 between the two instructions after it, 0.17 before it (docs/results.md, "Reading the words
-before the random tower"); with pretrained weights the tower is what the paper uses.
+before the random tower"; in closed loop no better than the tower so far); with pretrained
+weights the tower is what the paper uses.
 
 Weights come from, in order: an explicit file (argument or $EXPERACT_CLIP_WEIGHTS), the local
 Hugging Face cache (open_clip's `openai` tag), or, failing both, a seeded random

@@ -22,7 +22,8 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
     state = load_checkpoint(DEFAULT_CHECKPOINT)
     assert state["config"]["name"] == card["config"] and state["provenance"]["steps"] == card["training_steps"]
     assert "optimizer" not in state and DEFAULT_CHECKPOINT.stat().st_size < 50e6
-    encoder = TextEncoder()
+    encoder = TextEncoder(features=state["config"]["model"].get("text_features", "tower"))
+    assert state["text_encoder"].get("features", "tower") == encoder.features
     assert encoder.identity.fingerprint == state["text_encoder"]["fingerprint"] == card["text_encoder"]["fingerprint"]
     agent = Agent.load(DEFAULT_CHECKPOINT, encoder=encoder)
     assert agent.trained_steps == card["training_steps"] and agent.codebook_size == 20
