@@ -24,6 +24,7 @@ from backend.figures import heatmap_png
 from db import instruction_words
 from model.agent import Agent
 from model.checkpoint import load_checkpoint
+from model.config import Config
 from model.dataset import DemoDataset
 from model.skill import codebook_stats
 from model.train import evaluate
@@ -119,7 +120,7 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
         path.write_bytes(heatmap_png(table, names, [str(c) for c in used], f"{label} x skill code", "skill code"))
         report["images"][label] = str(path)
     if compare is not None:
-        features = load_checkpoint(compare)["config"]["model"].get("text_features", "tower")
+        features = Config.from_dict(load_checkpoint(compare)["config"]).model.text_features
         # the same encoder saves building a second, unless the other model reads other features
         other_agent = Agent.load(compare, encoder=agent.encoder if features == agent.encoder.features else None)
         other = transition_codes(other_agent, dataset)
