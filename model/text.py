@@ -11,17 +11,21 @@ weights the tower is what the paper uses.
 Weights come from, in order: an explicit file (argument or $EXPERACT_CLIP_WEIGHTS), the local
 Hugging Face cache (open_clip's `openai` tag), or, failing both, a seeded random
 initialisation with a loud warning. Nothing is ever downloaded. The identity (which source,
-plus a fingerprint of a probe embedding) goes into every checkpoint, so a model trained on one
-encoder is never silently run on another.
+plus a probe embedding and its fingerprint) goes into every checkpoint, so a model trained on
+one encoder is never silently run on another. The check compares the probe's values within a
+tolerance, not the fingerprint: the same weights on another CPU give features a few 1e-7 apart
+(other matmul kernels), and that is enough to flip a rounded value and so the hash (seen
+2026-12-17: 3 of the 4,096 rounded values, on a machine with AVX2 where training had AVX-512).
 """
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 import os
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 
@@ -34,6 +38,10 @@ WIDTH = 512
 WEIGHTS_ENV = "EXPERACT_CLIP_WEIGHTS"
 PROBE = "pick up the red block and put it in the top drawer"
 HF_FILES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin")
+# Two encoders are the same if their probe features agree within this: float noise across CPUs
+# is ~1e-6, another seed or other weights differ by ~1e-2 (embedding features) to ~1 (tower).
+PROBE_TOLERANCE = 1e-3
+PROBE_SHAPE = (8, 8)  # the probe values kept: the first 8 tokens' first 8 channels
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +54,11 @@ class TextEncoderMismatchError(RuntimeError):
 class TextEncoderIdentity:
     name: str
     source: str  # "file:<path>", "hf-cache:<tag>" or "random:seed=<n>"
-    fingerprint: str
+    fingerprint: str  # names the encoder (a hash of the rounded probe features)
     features: str = "tower"  # checkpoints from before 2026-12-16 hold no such key: they used the tower
+    # The probe features themselves (PROBE_SHAPE, row-major), compared within PROBE_TOLERANCE;
+    # checkpoints from before 2026-12-17 hold only the fingerprint.
+    probe: tuple[float, ...] = field(default=())
 
     @property
     def pretrained(self) -> bool:
@@ -111,12 +122,11 @@ class TextEncoder:
         self.model = model.eval().requires_grad_(False)
         self.tokenizer = open_clip.get_tokenizer(MODEL_NAME)
         self._cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
-        self.identity = TextEncoderIdentity(MODEL_NAME, source, self._fingerprint(), features)
-
-    def _fingerprint(self) -> str:
         tokens, _ = self._encode([PROBE])
-        rounded = torch.round(tokens[0, :8] * 1e3).to(torch.int64)  # robust to float noise across machines
-        return hashlib.sha256(rounded.numpy().tobytes()).hexdigest()[:16]
+        self._probe_tokens = tokens[0, :8]
+        rows, cols = PROBE_SHAPE
+        probe = tuple(round(float(v), 6) for v in self._probe_tokens[:rows, :cols].flatten())
+        self.identity = TextEncoderIdentity(MODEL_NAME, source, _fingerprint(self._probe_tokens), features, probe)
 
     @torch.no_grad()
     def _encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -149,9 +159,42 @@ class TextEncoder:
             raise TextEncoderMismatchError(
                 f"the checkpoint was trained on the text encoder's {trained_features!r} features, but the one "
                 f"loaded now gives {self.features!r} features (ModelConfig.text_features)")
-        if expected.get("fingerprint") != self.identity.fingerprint or expected.get("name") != self.identity.name:
+        if expected.get("name") != self.identity.name or not self._same_probe(expected):
             raise TextEncoderMismatchError(
                 f"the checkpoint was trained with text encoder {expected.get('name')} from "
                 f"{expected.get('source')} (fingerprint {expected.get('fingerprint')}), but the one loaded now is "
                 f"{self.identity.name} from {self.identity.source} (fingerprint {self.identity.fingerprint}). "
                 f"Point ${WEIGHTS_ENV} at the weights used in training.")
+
+    def _same_probe(self, expected: dict) -> bool:
+        if expected.get("probe"):
+            theirs = torch.tensor(expected["probe"], dtype=torch.float32)
+            ours = torch.tensor(self.identity.probe, dtype=torch.float32)
+            return theirs.shape == ours.shape and bool((theirs - ours).abs().max() <= PROBE_TOLERANCE)
+        # an older checkpoint keeps only the hash: allow the roundings float noise could have flipped
+        return _fingerprint_within_noise(self._probe_tokens, expected.get("fingerprint"))
+
+
+def _fingerprint(probe_tokens: torch.Tensor) -> str:
+    rounded = torch.round(probe_tokens * 1e3).to(torch.int64)
+    return hashlib.sha256(rounded.numpy().tobytes()).hexdigest()[:16]
+
+
+def _fingerprint_within_noise(probe_tokens: torch.Tensor, fingerprint: str | None, noise: float = 1e-5,
+                              most: int = 12) -> bool:
+    """Whether `fingerprint` is the hash of these probe features with some of the values that lie
+    within `noise` of a rounding boundary rounded the other way (at most `most` such values tried)."""
+    scaled = (probe_tokens.double() * 1e3).flatten()
+    rounded = torch.round(scaled).to(torch.int64)
+    margin = (scaled - scaled.floor() - 0.5).abs()  # 0: on a boundary
+    near = torch.nonzero(margin < noise * 1e3).flatten()
+    near = near[margin[near].argsort()][:most]
+    other = torch.where(rounded[near] > scaled[near], rounded[near] - 1, rounded[near] + 1)
+    shape = probe_tokens.shape
+    for flips in itertools.product((False, True), repeat=len(near)):
+        flipped = torch.tensor(flips, dtype=torch.bool)
+        candidate = rounded.clone()
+        candidate[near[flipped]] = other[flipped]
+        if hashlib.sha256(candidate.reshape(shape).numpy().tobytes()).hexdigest()[:16] == fingerprint:
+            return True
+    return False

@@ -24,7 +24,8 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
     assert "optimizer" not in state and DEFAULT_CHECKPOINT.stat().st_size < 50e6
     encoder = TextEncoder(features=state["config"]["model"].get("text_features", "tower"))
     assert state["text_encoder"].get("features", "tower") == encoder.features
-    assert encoder.identity.fingerprint == state["text_encoder"]["fingerprint"] == card["text_encoder"]["fingerprint"]
+    assert state["text_encoder"]["fingerprint"] == card["text_encoder"]["fingerprint"]
+    encoder.check(state["text_encoder"])  # the same encoder, within float noise across machines
     agent = Agent.load(DEFAULT_CHECKPOINT, encoder=encoder)
     assert agent.trained_steps == card["training_steps"] and agent.codebook_size == 20
 

@@ -121,6 +121,7 @@ def test_local_mean_readout_acts_within_a_voxel_of_the_best_voxels_centre(overfi
 def test_fingerprint_mismatch_is_a_clear_error(overfit_run, tmp_path):
     state = load_checkpoint(overfit_run[0] / "checkpoint.pt")
     state["text_encoder"]["fingerprint"] = "feedfacefeedface"
+    state["text_encoder"]["probe"] = tuple(v + 0.01 for v in state["text_encoder"]["probe"])  # another encoder
     path = tmp_path / "foreign.pt"
     torch.save(state, path)
     with pytest.raises(TextEncoderMismatchError, match="feedfacefeedface"):

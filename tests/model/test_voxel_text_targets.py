@@ -1,5 +1,7 @@
 """Voxelizer, text encoder and action targets: the pieces under the two networks."""
 
+import hashlib
+
 import numpy as np
 import pytest
 import torch
@@ -116,8 +118,29 @@ def test_text_encoder_rejects_empty_instructions_and_foreign_checkpoints(encoder
     with pytest.raises(ValueError, match="non-empty"):
         encoder.encode(["  "])
     encoder.check(encoder.identity.to_dict())
+    probe = encoder.identity.probe
+    encoder.check({**encoder.identity.to_dict(), "probe": tuple(v + 1e-5 for v in probe)})  # float noise
     with pytest.raises(TextEncoderMismatchError, match="fingerprint"):
-        encoder.check({**encoder.identity.to_dict(), "fingerprint": "0" * 16})
+        encoder.check({**encoder.identity.to_dict(), "probe": tuple(v + 0.01 for v in probe)})
+
+
+def test_an_older_checkpoint_s_fingerprint_is_matched_within_float_noise(encoder):
+    """Checkpoints from before the probe was kept hold only the hash of the rounded probe features;
+    on another CPU one of those values can round the other way, and that is still the same encoder."""
+    from model.text import PROBE, TextEncoderMismatchError
+
+    tokens, _ = encoder.encode([PROBE])
+    scaled = tokens[0, :8].double() * 1e3
+    nearest = int((scaled - scaled.floor() - 0.5).abs().argmin())  # the value nearest a rounding boundary
+    rounded = torch.round(scaled).to(torch.int64).flatten()
+    rounded[nearest] += -1 if rounded[nearest] > scaled.flatten()[nearest] else 1
+    noisy = hashlib.sha256(rounded.reshape(8, -1).numpy().tobytes()).hexdigest()[:16]
+    older = {key: value for key, value in encoder.identity.to_dict().items() if key not in ("probe", "features")}
+    assert noisy != encoder.identity.fingerprint
+    encoder.check({**older, "fingerprint": noisy})
+    encoder.check(older)
+    with pytest.raises(TextEncoderMismatchError, match="fingerprint"):
+        encoder.check({**older, "fingerprint": "0" * 16})
 
 
 def test_embedding_features_skip_the_tower_and_are_told_apart_from_it(encoder):
