@@ -7,6 +7,8 @@ transition of the demos, eval mode, no augmentation, each demo's first phrasing:
 head and the translation error (the most likely voxel's centre against the target), overall,
 per task and per expert phase of the target keyframe; and the position error, from the position
 the agent would act on (with the offset head's sub-voxel offset, if it has one) to the demo's own.
+Beside each phase, the error of a guess that ignores the scene: the mean target of that task and
+phase over the other demos. An agent no better than it is not finding the object it is told of.
 """
 
 from __future__ import annotations
@@ -39,12 +41,16 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
     positions: dict[str, list[float]] = {}
     # and per expert phase of the target keyframe (approach, grasp, pull...): which step it misses
     by_phase: dict[str, dict[str, list[float]]] = {}
+    targets: dict[tuple[str, str], list[tuple[int, np.ndarray]]] = {}  # (task, phase) -> (demo, position)
     for transition, error, position_error in zip(dataset.transitions, result["translation_error"],
                                                  result["position_error"]):
         demo = dataset.demos[transition.demo]
+        phase = demo.steps[transition.target]["phase"]
         by_task.setdefault(demo.task, []).append(error)
         positions.setdefault(demo.task, []).append(position_error)
-        by_phase.setdefault(demo.task, {}).setdefault(demo.steps[transition.target]["phase"], []).append(error)
+        by_phase.setdefault(demo.task, {}).setdefault(phase, []).append(error)
+        targets.setdefault((demo.task, phase), []).append(
+            (transition.demo, np.asarray(demo.keyframe_action(transition.target).position, dtype=float)))
     return {
         "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
         "readout": readout,
@@ -52,9 +58,17 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
         "translation_error": _errors(result["translation_error"]),
         "position_error": _errors(result["position_error"]),
         "tasks": {task: {**_errors(errors), "position_error": _errors(positions[task]),
-                         "phases": {phase: _errors(values) for phase, values in by_phase[task].items()}}
+                         "phases": {phase: {**_errors(values), "guess_median_m": _mean_guess(targets[task, phase])}
+                                    for phase, values in by_phase[task].items()}}
                   for task, errors in sorted(by_task.items())},
     }
+
+
+def _mean_guess(targets: list[tuple[int, np.ndarray]]) -> float | None:
+    """Median error of guessing each target as the mean of the other demos' (None with one demo)."""
+    errors = [float(np.linalg.norm(np.mean([p for d, p in targets if d != demo], axis=0) - position))
+              for demo, position in targets if any(d != demo for d, _ in targets)]
+    return round(float(np.median(errors)), 4) if errors else None
 
 
 def to_markdown(report: dict) -> str:
@@ -71,12 +85,18 @@ def to_markdown(report: dict) -> str:
     for task, row in [*((t, r["position_error"]) for t, r in report["tasks"].items()),
                       ("**all**", report["position_error"])]:
         lines.append(_row(task, row))
-    lines += ["", "Per phase of the target keyframe (the expert's plan):", "",
-              "| task | phase | transitions | median translation error | within 2 cm | within 5 cm |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "Per phase of the target keyframe (the expert's plan; the mean-target guess ignores the scene: "
+              "each target guessed as the mean of the other demos' for that task and phase):", "",
+              "| task | phase | transitions | median translation error | within 2 cm | within 5 cm | mean-target guess |",
+              "|---|---|---|---|---|---|---|"]
     for task, row in report["tasks"].items():
-        lines.extend(_row(f"{task} | {phase}", values) for phase, values in row["phases"].items())
+        lines.extend(f"{_row(f'{task} | {phase}', values)} {_cm(values['guess_median_m'])} |"
+                     for phase, values in row["phases"].items())
     return "\n".join(lines)
+
+
+def _cm(metres: float | None) -> str:
+    return "-" if metres is None else f"{100 * metres:.1f} cm"
 
 
 def _row(label: str, row: dict) -> str:

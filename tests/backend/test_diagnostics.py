@@ -5,6 +5,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
 
@@ -17,25 +20,33 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
 
     data = tmp_path / "demos"
     path = save_demo(record_demo("turn_tap", 0, image_size=64, frame_every=20), data)
+    second = save_demo(record_demo("turn_tap", 1, image_size=64, frame_every=20), data)
     run = tmp_path / "run"
     trained = experact("train", "--config", "tiny", "--data", str(data), "--out", str(run), "--steps", "3")
     assert trained.returncode == 0, trained.stderr
     result = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
-    keyframes = len(load_demo(path).keyframes)
+    demos = [load_demo(path), load_demo(second)]
+    keyframes = sum(len(d.keyframes) for d in demos)
     row = report["tasks"]["turn_tap"]
     assert row["transitions"] == report["translation_error"]["transitions"] == keyframes
     assert 0 <= row["within_2cm"] <= row["within_5cm"] <= 1 and row["median_m"] >= 0
     assert set(report["loss"]) == {"translation", "rotation", "gripper", "collision", "total"}
     # per phase of the target keyframe: the expert's phases, which together hold every transition
-    demo = load_demo(path)
+    demo = demos[0]
     expected = {demo.steps[k]["phase"] for k in demo.keyframes}
     assert set(row["phases"]) == expected and len(expected) > 1
     assert sum(p["transitions"] for p in row["phases"].values()) == keyframes
+    # the scene-blind guess: with two demos, each target guessed as the other demo's
+    phase = demo.steps[demo.keyframes[0]]["phase"]
+    (a,), (b,) = ([k for k in d.keyframes if d.steps[k]["phase"] == phase] for d in demos)
+    apart = np.linalg.norm(np.subtract(demos[0].keyframe_action(a).position, demos[1].keyframe_action(b).position))
+    assert row["phases"][phase]["guess_median_m"] == pytest.approx(apart, abs=1e-4)
     table = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data))
     assert table.returncode == 0 and "| turn_tap | " in table.stdout and "| **all** |" in table.stdout
     assert all(f"| turn_tap | {phase} | " in table.stdout for phase in expected)
+    assert "mean-target guess" in table.stdout
     # the position error, against the demo's own position, as the agent reads the heatmap
     local = json.loads(experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data),
                                 "--readout", "local_mean", "--json").stdout)
