@@ -176,7 +176,11 @@ class TextEncoder:
 
 
 def _fingerprint(probe_tokens: torch.Tensor) -> str:
-    rounded = torch.round(probe_tokens * 1e3).to(torch.int64)
+    return _hash_rounded(torch.round(probe_tokens * 1e3).to(torch.int64))
+
+
+def _hash_rounded(rounded: torch.Tensor) -> str:
+    """The fingerprint of the probe features rounded to 1e-3 (int64, the probe tokens' shape)."""
     return hashlib.sha256(rounded.numpy().tobytes()).hexdigest()[:16]
 
 
@@ -195,6 +199,6 @@ def _fingerprint_within_noise(probe_tokens: torch.Tensor, fingerprint: str | Non
         flipped = torch.tensor(flips, dtype=torch.bool)
         candidate = rounded.clone()
         candidate[near[flipped]] = other[flipped]
-        if hashlib.sha256(candidate.reshape(shape).numpy().tobytes()).hexdigest()[:16] == fingerprint:
+        if _hash_rounded(candidate.reshape(shape)) == fingerprint:
             return True
     return False
