@@ -392,8 +392,8 @@ def fit(
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Does the agent fit its training demos? Loss per head and translation error (median,
-    within 2 and 5 cm) on every keyframe transition, per task and per expert phase of the target (approach, grasp...):
-    no augmentation, first phrasing."""
+    within 2 and 5 cm) on every keyframe transition, per task and per expert phase of the target (approach, grasp...),
+    beside a scene-blind guess and how often it stays put where it should move: no augmentation, first phrasing."""
     from backend.fit import fit as run_fit
     from backend.fit import to_markdown
     from model.checkpoint import CheckpointError

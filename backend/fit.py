@@ -9,6 +9,11 @@ per task and per expert phase of the target keyframe; and the position error, fr
 the agent would act on (with the offset head's sub-voxel offset, if it has one) to the demo's own.
 Beside each phase, the error of a guess that ignores the scene: the mean target of that task and
 phase over the other demos. An agent no better than it is not finding the object it is told of.
+And how often it stays put: of the transitions whose target is more than 5 cm from the gripper,
+the share it answers with a position within 3 cm of where the gripper already is. In closed loop
+such an agent repeats the step it has just finished until the episode runs out (the shipped
+agent did so on every carry of close_jar and light_bulb_in: the observation at the end of a lift
+looks like the in-between steps of that lift, whose target is where the gripper now is).
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ from model.dataset import DemoDataset
 from model.train import evaluate
 
 WITHIN_M = (0.02, 0.05)
+MOVES_M = 0.05  # a target farther than this from the gripper asks it to move...
+STAYS_M = 0.03  # ...and an answer within this of the gripper (about a cpu voxel) stays put
 
 
 def _errors(errors: list[float]) -> dict:
@@ -42,15 +49,20 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
     # and per expert phase of the target keyframe (approach, grasp, pull...): which step it misses
     by_phase: dict[str, dict[str, list[float]]] = {}
     targets: dict[tuple[str, str], list[tuple[int, np.ndarray]]] = {}  # (task, phase) -> (demo, position)
-    for transition, error, position_error in zip(dataset.transitions, result["translation_error"],
-                                                 result["position_error"]):
+    stays: dict[tuple[str, str], list[bool]] = {}  # (task, phase) -> stayed put, for targets away from the gripper
+    for transition, error, position_error, predicted in zip(dataset.transitions, result["translation_error"],
+                                                            result["position_error"], result["predicted_position"]):
         demo = dataset.demos[transition.demo]
         phase = demo.steps[transition.target]["phase"]
         by_task.setdefault(demo.task, []).append(error)
         positions.setdefault(demo.task, []).append(position_error)
         by_phase.setdefault(demo.task, {}).setdefault(phase, []).append(error)
-        targets.setdefault((demo.task, phase), []).append(
-            (transition.demo, np.asarray(demo.keyframe_action(transition.target).position, dtype=float)))
+        target = np.asarray(demo.keyframe_action(transition.target).position, dtype=float)
+        targets.setdefault((demo.task, phase), []).append((transition.demo, target))
+        gripper = np.asarray(demo.steps[transition.step]["gripper_pose"][:3], dtype=float)
+        stays.setdefault((demo.task, phase), [])
+        if np.linalg.norm(target - gripper) > MOVES_M:
+            stays[demo.task, phase].append(bool(np.linalg.norm(np.asarray(predicted) - gripper) < STAYS_M))
     return {
         "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
         "readout": readout,
@@ -58,10 +70,16 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
         "translation_error": _errors(result["translation_error"]),
         "position_error": _errors(result["position_error"]),
         "tasks": {task: {**_errors(errors), "position_error": _errors(positions[task]),
-                         "phases": {phase: {**_errors(values), "guess_median_m": _mean_guess(targets[task, phase])}
+                         "phases": {phase: {**_errors(values), "guess_median_m": _mean_guess(targets[task, phase]),
+                                            **_stays(stays[task, phase])}
                                     for phase, values in by_phase[task].items()}}
                   for task, errors in sorted(by_task.items())},
     }
+
+
+def _stays(stayed: list[bool]) -> dict:
+    """Of the transitions asking the gripper to move ("moves"), the share answered in place."""
+    return {"moves": len(stayed), "stays_put": round(float(np.mean(stayed)), 3) if stayed else None}
 
 
 def _mean_guess(targets: list[tuple[int, np.ndarray]]) -> float | None:
@@ -86,13 +104,21 @@ def to_markdown(report: dict) -> str:
                       ("**all**", report["position_error"])]:
         lines.append(_row(task, row))
     lines += ["", "Per phase of the target keyframe (the expert's plan; the mean-target guess ignores the scene: "
-              "each target guessed as the mean of the other demos' for that task and phase):", "",
-              "| task | phase | transitions | median translation error | within 2 cm | within 5 cm | mean-target guess |",
-              "|---|---|---|---|---|---|---|"]
+              "each target guessed as the mean of the other demos' for that task and phase; stays put: of the "
+              f"transitions whose target is over {MOVES_M * 100:.0f} cm from the gripper, those answered within "
+              f"{STAYS_M * 100:.0f} cm of it):", "",
+              "| task | phase | transitions | median translation error | within 2 cm | within 5 cm | mean-target guess "
+              "| stays put |", "|---|---|---|---|---|---|---|---|"]
     for task, row in report["tasks"].items():
-        lines.extend(f"{_row(f'{task} | {phase}', values)} {_cm(values['guess_median_m'])} |"
+        lines.extend(f"{_row(f'{task} | {phase}', values)} {_cm(values['guess_median_m'])} | {_stayed(values)} |"
                      for phase, values in row["phases"].items())
     return "\n".join(lines)
+
+
+def _stayed(values: dict) -> str:
+    if not values["moves"]:
+        return "-"
+    return f"{round(values['stays_put'] * values['moves'])} of {values['moves']}"
 
 
 def _cm(metres: float | None) -> str:

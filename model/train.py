@@ -126,7 +126,8 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
     translation error in metres: "translation_error" from the most likely voxel's centre to the
     target voxel's (the heatmap alone), "position_error" from the predicted position (that centre,
     plus the offset head's offset if the model has one; with `readout="local_mean"` the mean of
-    the centres around it, as the agent reads it) to the demo's own position."""
+    the centres around it, as the agent reads it) to the demo's own position; "predicted_position",
+    that position."""
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     rng = np.random.default_rng(0)
     was_training = net.training
@@ -135,6 +136,7 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
     codes: list[int] = []
     errors: list[float] = []
     position_errors: list[float] = []
+    positions: list[list[float]] = []
     for start in range(0, len(dataset), batch_size):
         indices = list(range(start, min(start + batch_size, len(dataset))))
         batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, augment=False)
@@ -153,9 +155,10 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         truth = torch.tensor(np.asarray([dataset.demos[dataset.transitions[i].demo].keyframe_action(
             dataset.transitions[i].target).position for i in indices]), dtype=torch.float32)
         position_errors.extend((predicted - truth).norm(dim=-1).tolist())
+        positions.extend(predicted.tolist())
     net.train(was_training)
     return {"loss": {key: value / len(dataset) for key, value in sums.items()}, "codes": codes,
-            "translation_error": errors, "position_error": position_errors}
+            "translation_error": errors, "position_error": position_errors, "predicted_position": positions}
 
 
 def _distributed() -> tuple[int, int]:

@@ -43,10 +43,17 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
     (a,), (b,) = ([k for k in d.keyframes if d.steps[k]["phase"] == phase] for d in demos)
     apart = np.linalg.norm(np.subtract(demos[0].keyframe_action(a).position, demos[1].keyframe_action(b).position))
     assert row["phases"][phase]["guess_median_m"] == pytest.approx(apart, abs=1e-4)
+    # stays put: counted over the transitions whose target is over 5 cm from the gripper at the input
+    for name, values in row["phases"].items():
+        moves = sum(np.linalg.norm(np.subtract(d.keyframe_action(k).position, d.steps[s]["gripper_pose"][:3])) > 0.05
+                    for d in demos for s, k in zip([0, *d.keyframes[:-1]], d.keyframes) if d.steps[k]["phase"] == name)
+        assert values["moves"] == moves
+        assert (values["stays_put"] is None) == (moves == 0) and (moves == 0 or 0 <= values["stays_put"] <= 1)
+    assert any(values["moves"] for values in row["phases"].values())
     table = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data))
     assert table.returncode == 0 and "| turn_tap | " in table.stdout and "| **all** |" in table.stdout
     assert all(f"| turn_tap | {phase} | " in table.stdout for phase in expected)
-    assert "mean-target guess" in table.stdout
+    assert "mean-target guess" in table.stdout and "| stays put |" in table.stdout
     # the position error, against the demo's own position, as the agent reads the heatmap
     local = json.loads(experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data),
                                 "--readout", "local_mean", "--json").stdout)
