@@ -33,6 +33,8 @@ from sim.env import TaskEnv
 from sim.geometry import SCENE_BOUNDS
 from sim.tasks import Waypoint
 
+# An episode is "stuck" when the agent repeats its position (within a cpu voxel) this many times in a row.
+STUCK_RADIUS_M, STUCK_REPEATS = 0.03, 3
 FAILURE_REASONS = (Failure.MAX_STEPS.value, Failure.IK_FAILED.value, Failure.OUT_OF_WORKSPACE.value,
                    Failure.COLLISION.value, "agent_finished", "agent_error", "worker_crash")
 
@@ -416,6 +418,19 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def repeats_itself(result: EpisodeResult, radius: float = STUCK_RADIUS_M, times: int = STUCK_REPEATS) -> bool:
+    """Did the agent answer `times` times in a row (after a first action) with a position within
+    `radius` of its previous one? Such an agent redoes the step it has just finished (`experact fit`'s
+    "stays put") until the episode runs out."""
+    positions = np.asarray([a["position"] for a in result.actions], dtype=float)
+    run = 0
+    for step in np.linalg.norm(np.diff(positions, axis=0), axis=1) if len(positions) > 1 else []:
+        run = run + 1 if step < radius else 0
+        if run >= times:
+            return True
+    return False
+
+
 def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | None = None) -> dict:
     tasks = list(dict.fromkeys(r.task for r in results))
     table = {}
@@ -428,7 +443,8 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
             if not r.success:
                 failures[r.failure or "unknown"] = failures.get(r.failure or "unknown", 0) + 1
         table[task] = {"success": wins / len(rows), "episodes": len(rows), "ci95": [low, high],
-                       "failures": failures, "seeds": [r.seed for r in rows]}
+                       "failures": failures, "stuck": sum(not r.success and repeats_itself(r) for r in rows),
+                       "seeds": [r.seed for r in rows]}
     return {
         "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(),
         **({"readout": spec.readout} if spec.kind == "checkpoint" else {}), "tasks": table,
@@ -438,12 +454,16 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
 
 
 def to_markdown(summary: dict) -> str:
-    lines = ["| task | success | 95% CI | episodes | failures |", "|---|---|---|---|---|"]
+    lines = ["| task | success | 95% CI | episodes | failures | stuck |", "|---|---|---|---|---|---|"]
     for task, row in summary["tasks"].items():
         failures = ", ".join(f"{k} {v}" for k, v in sorted(row["failures"].items())) or "-"
         lines.append(f"| {task} | {row['success']:.0%} | {row['ci95'][0]:.0%}-{row['ci95'][1]:.0%} | "
-                     f"{row['episodes']} | {failures} |")
-    lines.append(f"| **mean** | **{summary['mean']:.1%}** | | {summary['episodes']} | |")
+                     f"{row['episodes']} | {failures} | {row.get('stuck', '-')} |")
+    lines.append(f"| **mean** | **{summary['mean']:.1%}** | | {summary['episodes']} | | "
+                 f"{sum(row.get('stuck', 0) for row in summary['tasks'].values())} |")
+    lines.append("")
+    lines.append(f"stuck: failed episodes in which the agent answered {STUCK_REPEATS} times in a row with a position "
+                 f"within {STUCK_RADIUS_M * 100:.0f} cm of its previous one (it redoes the step it has just finished).")
     return "\n".join(lines)
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from backend.evaluation import AgentSpec, OracleAgent, evaluate, summarize, wilson_interval
+from backend.evaluation import AgentSpec, EpisodeResult, OracleAgent, evaluate, summarize, to_markdown, wilson_interval
 from sim.collect import EVAL_SEED_BASE
 from sim.tasks import PHASES, TASK_NAMES
 
@@ -44,6 +44,25 @@ def test_random_agent_fails_with_reasons():
     for row in summary["tasks"].values():
         assert sum(row["failures"].values()) == row["episodes"]
         assert set(row["failures"]) <= {"ik_failed", "out_of_workspace", "collision", "max_steps"}
+
+
+def test_an_agent_repeating_its_position_is_counted_stuck():
+    def episode(positions, success=False):
+        actions = [{"position": list(p), "quaternion": [0, 0, 0, 1], "gripper_open": True, "ignore_collisions": False}
+                   for p in positions]
+        return EpisodeResult(task="close_jar", seed=1, success=success, failure=None if success else "max_steps",
+                             steps=len(actions), actions=actions)
+    here, there = (0.2, 0.0, 0.9), (0.2, 0.2, 0.9)
+    nudged = (0.21, 0.01, 0.9)  # within 3 cm of `here`: the same place for a 3.1 cm voxel grid
+    results = [
+        episode([there, here, nudged, here, here]),  # three repeats in a row after arriving: stuck
+        episode([here, here, there, here, here, there]),  # never three in a row
+        episode([there, here, here, here, here], success=True),  # a success is not a failure to count
+    ]
+    summary = summarize(results, AgentSpec("random"))
+    assert summary["tasks"]["close_jar"]["stuck"] == 1
+    table = to_markdown(summary)
+    assert "| stuck |" in table and "| close_jar | 33% |" in table and table.splitlines()[2].endswith("| 1 |")
 
 
 def test_a_worker_crash_fails_that_episode_and_the_run_goes_on():
