@@ -130,6 +130,10 @@ class TrainConfig:
     # Translation target: 0 = the one voxel (PerAct); > 0 = a Gaussian of this many voxels around
     # it, so near misses are less wrong than far ones. `experact fit` always scores the one voxel.
     translation_sigma: float = 0.0
+    # Fraction of the samples drawn from the decision transitions only (inputs at the start or at a
+    # keyframe, what the agent acts from in closed loop); 0 = uniform over all, where demo
+    # augmentation's in-between inputs outnumber them (model/dataset.py).
+    decision_fraction: float = 0.0
     augment_translation: float = 0.125  # fraction of the bounds per axis
     augment_yaw_degrees: float = 45.0  # in rotation_bins steps
     checkpoint_every: int = 250
@@ -139,6 +143,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.translation_sigma < 0:
             raise ValueError(f"translation_sigma must be >= 0, got {self.translation_sigma}")
+        if not 0.0 <= self.decision_fraction <= 1.0:
+            raise ValueError(f"decision_fraction must be in [0, 1], got {self.decision_fraction}")
         if self.paired_batches and self.batch_size % 2:
             raise ValueError(f"paired_batches needs an even batch_size, got {self.batch_size}")
         if self.lr_schedule not in LR_SCHEDULES:

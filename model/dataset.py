@@ -5,7 +5,10 @@ target the gripper pose at the next keyframe; with demo augmentation, rendered s
 two keyframes are inputs too. The top level sees the observations at the keyframes the agent
 has passed, one per keyframe step; the observations sampled within the current snippet (the
 steps since the last keyframe, up to the input) are the ones whose codes vote.
-Sampling is task-balanced: a task, then a demo, then a transition, each uniformly. Paired
+Sampling is task-balanced: a task, then one of its transitions, uniformly; optionally a fixed
+fraction of the samples is drawn from the decision transitions only (inputs at the start or at
+a keyframe: what the agent acts from in closed loop), which demo augmentation's in-between
+inputs otherwise outnumber (meat_off_grill: 7 of 17, the first one 1 of 17). Paired
 sampling (for demos recorded with `collect --partners`) draws two at a time: a transition and
 one of the same keyframe step in a demo of the same layout under another variation, so a
 batch holds the same scene with two instructions and two targets.
@@ -29,6 +32,9 @@ class Transition:
     step: int  # the input step (rendered)
     target: int  # the keyframe step whose gripper pose is the target
     timestep: int  # keyframe actions taken before the input
+    # the input is the observation the agent acts from in closed loop (the start or a keyframe),
+    # not one of demo augmentation's in-between steps
+    decision: bool = True
 
 
 def transitions(demo: Demo, index: int, demo_augmentation: bool = True) -> list[Transition]:
@@ -38,7 +44,7 @@ def transitions(demo: Demo, index: int, demo_augmentation: bool = True) -> list[
     previous = 0
     for timestep, target in enumerate(keyframes):
         inputs = [s for s in rendered if previous <= s < target] if demo_augmentation else [previous]
-        out.extend(Transition(index, step, target, timestep) for step in inputs)
+        out.extend(Transition(index, step, target, timestep, step == previous) for step in inputs)
         previous = target
     return out
 
@@ -61,6 +67,8 @@ class DemoDataset:
         self._skill_images: dict[tuple[int, int, int], torch.Tensor] = {}
         self._by_task = {task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
                          for task in self.tasks}
+        self._decisions_by_task = {task: [i for i in found if self.transitions[i].decision]
+                                   for task, found in self._by_task.items()}
         layouts: dict[tuple[str, int], list[int]] = {}
         for i, demo in enumerate(self.demos):
             layouts.setdefault((demo.task, demo.meta["seed"]), []).append(i)
@@ -72,6 +80,8 @@ class DemoDataset:
             self._by_demo_timestep.setdefault((t.demo, t.timestep), []).append(i)
         self._paired_by_task = {task: [i for i in found if self._partner_transitions(i)]
                                 for task, found in self._by_task.items()}
+        self._paired_decisions_by_task = {task: [i for i in found if self.transitions[i].decision]
+                                          for task, found in self._paired_by_task.items()}
 
     def all_instructions(self) -> list[str]:
         """Every phrasing of every demo's variation, once each."""
@@ -88,29 +98,47 @@ class DemoDataset:
     def __len__(self) -> int:
         return len(self.transitions)
 
-    def sample_indices(self, rng: np.random.Generator, batch_size: int) -> list[int]:
-        """Task-balanced: each sample draws a task uniformly, then one of its transitions."""
+    def sample_indices(self, rng: np.random.Generator, batch_size: int, decision_fraction: float = 0.0) -> list[int]:
+        """Task-balanced: each sample draws a task uniformly, then one of its transitions (with
+        probability `decision_fraction`, one of its decision transitions)."""
         tasks = rng.choice(len(self.tasks), size=batch_size)
-        return [int(rng.choice(self._by_task[self.tasks[t]])) for t in tasks]
+        return [int(rng.choice(self._pool(self._by_task, self._decisions_by_task, self.tasks[t], rng,
+                                          decision_fraction))) for t in tasks]
 
-    def sample_pairs(self, rng: np.random.Generator, batch_size: int) -> tuple[list[int], list[int]]:
+    def sample_pairs(self, rng: np.random.Generator, batch_size: int,
+                     decision_fraction: float = 0.0) -> tuple[list[int], list[int]]:
         """Task-balanced pairs: (indices, groups), the two members of a pair sharing a group.
 
         A pair is a transition and one of the same keyframe timestep in a partner demo (same
-        layout, other variation); a task without partners gives two independent transitions.
+        layout, other variation), a decision transition when the first is one; a task without
+        partners gives two independent transitions.
         """
         if batch_size % 2:
             raise ValueError(f"paired batches need an even batch size, got {batch_size}")
         indices, groups = [], []
         for pair, t in enumerate(rng.choice(len(self.tasks), size=batch_size // 2)):
-            task_indices = self._by_task[self.tasks[t]]
-            paired = self._paired_by_task[self.tasks[t]]
-            first = int(rng.choice(paired if paired else task_indices))
+            task = self.tasks[t]
+            if self._paired_by_task[task]:
+                first = int(rng.choice(self._pool(self._paired_by_task, self._paired_decisions_by_task, task, rng,
+                                                  decision_fraction)))
+            else:
+                first = int(rng.choice(self._pool(self._by_task, self._decisions_by_task, task, rng,
+                                                  decision_fraction)))
             options = self._partner_transitions(first)
-            second = int(rng.choice(options)) if options else int(rng.choice(task_indices))
+            if decision_fraction > 0 and options and self.transitions[first].decision:
+                options = [j for j in options if self.transitions[j].decision] or options
+            second = int(rng.choice(options)) if options else int(
+                rng.choice(self._pool(self._by_task, self._decisions_by_task, task, rng, decision_fraction)))
             indices += [first, second]
             groups += [2 * pair, 2 * pair] if options else [2 * pair, 2 * pair + 1]
         return indices, groups
+
+    @staticmethod
+    def _pool(every: dict, decisions: dict, task: str, rng: np.random.Generator, decision_fraction: float) -> list[int]:
+        # no draw at all when the fraction is 0, so runs from before the option sample as they did
+        if decision_fraction > 0 and decisions[task] and rng.random() < decision_fraction:
+            return decisions[task]
+        return every[task]
 
     def _partner_transitions(self, index: int) -> list[int]:
         transition = self.transitions[index]

@@ -271,9 +271,9 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(tcfg, step)
         if tcfg.paired_batches:
-            indices, groups = dataset.sample_pairs(rng, tcfg.batch_size)
+            indices, groups = dataset.sample_pairs(rng, tcfg.batch_size, tcfg.decision_fraction)
         else:
-            indices, groups = dataset.sample_indices(rng, tcfg.batch_size), None
+            indices, groups = dataset.sample_indices(rng, tcfg.batch_size, tcfg.decision_fraction), None
         batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, tcfg.augment, groups)
         outputs, skill = model(batch)
         loss = losses(outputs, targets, tcfg.translation_sigma)

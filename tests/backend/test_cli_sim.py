@@ -119,6 +119,25 @@ def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path)
     with pytest.raises(ValueError, match="even"):
         dataset.sample_pairs(np.random.default_rng(0), 3)
 
+    # decision_fraction: samples drawn from the inputs the agent acts from (the start, a keyframe)
+    def starts(transition):
+        return transition.step == ([0] + dataset.demos[transition.demo].keyframes)[transition.timestep]
+    uniform = [dataset.transitions[i] for i in dataset.sample_indices(np.random.default_rng(0), 200)]
+    assert not all(t.decision for t in uniform)  # demo augmentation's in-between inputs are there too
+    assert all(t.decision == starts(t) for t in uniform)
+    decisions = [dataset.transitions[i] for i in dataset.sample_indices(np.random.default_rng(0), 200, 1.0)]
+    assert all(t.decision and starts(t) for t in decisions)
+    indices, groups = dataset.sample_pairs(np.random.default_rng(0), 40, 1.0)
+    for first, second, group_a, group_b in zip(indices[::2], indices[1::2], groups[::2], groups[1::2]):
+        a, b = dataset.transitions[first], dataset.transitions[second]
+        assert a.decision and b.decision
+        if group_a == group_b:  # the same cabinet, both acting from the same keyframe step
+            assert a.timestep == b.timestep
+    refused = run("train", "--config", "tiny:decision_fraction=1.5", "--data", str(out), "--out",
+                  str(tmp_path / "refused"), check=False)
+    assert refused.returncode != 0 and "decision_fraction must be in [0, 1]" in refused.stderr
+    assert not (tmp_path / "refused").exists()
+
     stamp = os.path.getmtime(partners[0] / "episode.json")
     again = json.loads(run(*args).stdout)  # resumable: nothing re-recorded
     assert again["collected"] == 0 and again["skipped_existing"] == 2 and again["partners"] == 2
