@@ -420,8 +420,8 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 def repeats_itself(result: EpisodeResult, radius: float = STUCK_RADIUS_M, times: int = STUCK_REPEATS) -> bool:
     """Did the agent answer `times` times in a row (after a first action) with a position within
-    `radius` of its previous one? Such an agent redoes the step it has just finished (`experact fit`'s
-    "stays put") until the episode runs out."""
+    `radius` of its previous one? Such an agent keeps asking for the pose it is in, typically the
+    end of the step it has just finished (`experact fit`'s "stays put"), until the episode runs out."""
     positions = np.asarray([a["position"] for a in result.actions], dtype=float)
     run = 0
     for step in np.linalg.norm(np.diff(positions, axis=0), axis=1) if len(positions) > 1 else []:
@@ -463,7 +463,7 @@ def to_markdown(summary: dict) -> str:
                  f"{sum(row.get('stuck', 0) for row in summary['tasks'].values())} |")
     lines.append("")
     lines.append(f"stuck: failed episodes in which the agent answered {STUCK_REPEATS} times in a row with a position "
-                 f"within {STUCK_RADIUS_M * 100:.0f} cm of its previous one (it redoes the step it has just finished).")
+                 f"within {STUCK_RADIUS_M * 100:.0f} cm of its previous one (among the failures; they may end in any of them).")
     return "\n".join(lines)
 
 
