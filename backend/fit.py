@@ -11,8 +11,8 @@ Beside each phase, the error of a guess that ignores the scene: the mean target 
 phase over the other demos. An agent no better than it is not finding the object it is told of.
 And how often it stays put: of the transitions whose target is more than 5 cm from the gripper,
 the share it answers with a position within 3 cm of where the gripper already is. In closed loop
-such an agent repeats the step it has just finished until the episode runs out (the shipped
-agent did so on every carry of close_jar and light_bulb_in: the observation at the end of a lift
+such an agent repeats the step it has just finished until the episode runs out (the agent shipped
+until 2026-12-17 did so on every carry of close_jar and light_bulb_in: the observation at the end of a lift
 looks like the in-between steps of that lift, whose target is where the gripper now is).
 """
 
@@ -79,7 +79,8 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
 
 def _stays(stayed: list[bool]) -> dict:
     """Of the transitions asking the gripper to move ("moves"), the share answered in place."""
-    return {"moves": len(stayed), "stays_put": round(float(np.mean(stayed)), 3) if stayed else None}
+    return {"moves": len(stayed), "stayed": int(sum(stayed)),
+            "stays_put": round(float(np.mean(stayed)), 3) if stayed else None}
 
 
 def _mean_guess(targets: list[tuple[int, np.ndarray]]) -> float | None:
@@ -118,7 +119,7 @@ def to_markdown(report: dict) -> str:
 def _stayed(values: dict) -> str:
     if not values["moves"]:
         return "-"
-    return f"{round(values['stays_put'] * values['moves'])} of {values['moves']}"
+    return f"{values['stayed']} of {values['moves']}"
 
 
 def _cm(metres: float | None) -> str:

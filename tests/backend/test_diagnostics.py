@@ -48,7 +48,8 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
         moves = sum(np.linalg.norm(np.subtract(d.keyframe_action(k).position, d.steps[s]["gripper_pose"][:3])) > 0.05
                     for d in demos for s, k in zip([0, *d.keyframes[:-1]], d.keyframes) if d.steps[k]["phase"] == name)
         assert values["moves"] == moves
-        assert (values["stays_put"] is None) == (moves == 0) and (moves == 0 or 0 <= values["stays_put"] <= 1)
+        assert (values["stays_put"] is None) == (moves == 0) and 0 <= values["stayed"] <= moves
+        assert moves == 0 or values["stays_put"] == pytest.approx(values["stayed"] / moves, abs=1e-3)
     assert any(values["moves"] for values in row["phases"].values())
     table = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data))
     assert table.returncode == 0 and "| turn_tap | " in table.stdout and "| **all** |" in table.stdout
