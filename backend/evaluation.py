@@ -422,9 +422,9 @@ def repeats_itself(result: EpisodeResult, radius: float = STUCK_RADIUS_M, times:
     """Did the agent answer `times` times in a row (after a first action) with a position within
     `radius` of its previous one? Such an agent keeps asking for the pose it is in, typically the
     end of the step it has just finished (`experact fit`'s "stays put"), until the episode runs out."""
-    positions = np.asarray([a["position"] for a in result.actions], dtype=float)
+    positions = np.asarray([a["position"] for a in result.actions], dtype=float).reshape(-1, 3)
     run = 0
-    for step in np.linalg.norm(np.diff(positions, axis=0), axis=1) if len(positions) > 1 else []:
+    for step in np.linalg.norm(np.diff(positions, axis=0), axis=1):
         run = run + 1 if step < radius else 0
         if run >= times:
             return True

@@ -102,8 +102,7 @@ class DemoDataset:
         """Task-balanced: each sample draws a task uniformly, then one of its transitions (with
         probability `decision_fraction`, one of its decision transitions)."""
         tasks = rng.choice(len(self.tasks), size=batch_size)
-        return [int(rng.choice(self._pool(self._by_task, self._decisions_by_task, self.tasks[t], rng,
-                                          decision_fraction))) for t in tasks]
+        return [self._draw(self.tasks[t], rng, decision_fraction) for t in tasks]
 
     def sample_pairs(self, rng: np.random.Generator, batch_size: int,
                      decision_fraction: float = 0.0) -> tuple[list[int], list[int]]:
@@ -118,27 +117,24 @@ class DemoDataset:
         indices, groups = [], []
         for pair, t in enumerate(rng.choice(len(self.tasks), size=batch_size // 2)):
             task = self.tasks[t]
-            if self._paired_by_task[task]:
-                first = int(rng.choice(self._pool(self._paired_by_task, self._paired_decisions_by_task, task, rng,
-                                                  decision_fraction)))
-            else:
-                first = int(rng.choice(self._pool(self._by_task, self._decisions_by_task, task, rng,
-                                                  decision_fraction)))
+            first = self._draw(task, rng, decision_fraction, paired=bool(self._paired_by_task[task]))
             options = self._partner_transitions(first)
             if decision_fraction > 0 and options and self.transitions[first].decision:
                 options = [j for j in options if self.transitions[j].decision] or options
-            second = int(rng.choice(options)) if options else int(
-                rng.choice(self._pool(self._by_task, self._decisions_by_task, task, rng, decision_fraction)))
+            second = int(rng.choice(options)) if options else self._draw(task, rng, decision_fraction)
             indices += [first, second]
             groups += [2 * pair, 2 * pair] if options else [2 * pair, 2 * pair + 1]
         return indices, groups
 
-    @staticmethod
-    def _pool(every: dict, decisions: dict, task: str, rng: np.random.Generator, decision_fraction: float) -> list[int]:
-        # no draw at all when the fraction is 0, so runs from before the option sample as they did
+    def _draw(self, task: str, rng: np.random.Generator, decision_fraction: float, paired: bool = False) -> int:
+        """One of the task's transitions (only those with a partner when `paired`), with probability
+        `decision_fraction` one of its decisions."""
+        every, decisions = ((self._paired_by_task, self._paired_decisions_by_task) if paired
+                            else (self._by_task, self._decisions_by_task))
+        # no extra draw when the fraction is 0, so runs from before the option sample as they did
         if decision_fraction > 0 and decisions[task] and rng.random() < decision_fraction:
-            return decisions[task]
-        return every[task]
+            return int(rng.choice(decisions[task]))
+        return int(rng.choice(every[task]))
 
     def _partner_transitions(self, index: int) -> list[int]:
         transition = self.transitions[index]
