@@ -134,6 +134,9 @@ class TrainConfig:
     # keyframe, what the agent acts from in closed loop); 0 = uniform over all, where demo
     # augmentation's in-between inputs outnumber them (model/dataset.py).
     decision_fraction: float = 0.0
+    # Metres: demo augmentation's in-between inputs already this close to their target are dropped
+    # (unless the snippet started there too); 0 = keep all (model/dataset.py, `transitions`).
+    arrived_radius: float = 0.0
     augment_translation: float = 0.125  # fraction of the bounds per axis
     augment_yaw_degrees: float = 45.0  # in rotation_bins steps
     checkpoint_every: int = 250
@@ -145,6 +148,8 @@ class TrainConfig:
             raise ValueError(f"translation_sigma must be >= 0, got {self.translation_sigma}")
         if not 0.0 <= self.decision_fraction <= 1.0:
             raise ValueError(f"decision_fraction must be in [0, 1], got {self.decision_fraction}")
+        if self.arrived_radius < 0:
+            raise ValueError(f"arrived_radius must be >= 0 (metres), got {self.arrived_radius}")
         if self.paired_batches and self.batch_size % 2:
             raise ValueError(f"paired_batches needs an even batch_size, got {self.batch_size}")
         if self.lr_schedule not in LR_SCHEDULES:

@@ -37,23 +37,40 @@ class Transition:
     decision: bool = True
 
 
-def transitions(demo: Demo, index: int, demo_augmentation: bool = True) -> list[Transition]:
+def transitions(demo: Demo, index: int, demo_augmentation: bool = True,
+                arrived_radius: float = 0.0) -> list[Transition]:
+    """The demo's (input step, target keyframe) pairs.
+
+    `arrived_radius` (metres, 0 = keep all) drops the in-between inputs already that close to their
+    target when the snippet started farther away: the last steps of a lift, labelled "stay about
+    here", look like the keyframe that ends it, whose target is the carry (docs/results.md, "The
+    agent stays where it is after a lift"). Snippets that start at their target (a rotation or a
+    release in place) keep every input.
+    """
     keyframes = demo.keyframes
     rendered = demo.frame_steps
     out = []
     previous = 0
     for timestep, target in enumerate(keyframes):
         inputs = [s for s in rendered if previous <= s < target] if demo_augmentation else [previous]
+        if arrived_radius > 0 and _distance(demo, previous, target) >= arrived_radius:
+            inputs = [s for s in inputs if s == previous or _distance(demo, s, target) >= arrived_radius]
         out.extend(Transition(index, step, target, timestep, step == previous) for step in inputs)
         previous = target
     return out
+
+
+def _distance(demo: Demo, step: int, other: int) -> float:
+    """Metres between the gripper positions at two steps."""
+    a, b = (np.asarray(demo.steps[s]["gripper_pose"][:3]) for s in (step, other))
+    return float(np.linalg.norm(a - b))
 
 
 class DemoDataset:
     """All demos of the given tasks under `root`, held in memory."""
 
     def __init__(self, root: str | Path, tasks: list[str] | None = None, demos_per_task: int | None = None,
-                 demo_augmentation: bool = True):
+                 demo_augmentation: bool = True, arrived_radius: float = 0.0):
         self.root = Path(root)
         paths: list[Path] = []
         for task in tasks or sorted(p.name for p in self.root.iterdir() if p.is_dir()):
@@ -63,7 +80,7 @@ class DemoDataset:
             paths.extend(found)
         self.demos = [load_demo(path) for path in paths]
         self.tasks = sorted({d.task for d in self.demos})
-        self.transitions = [t for i, d in enumerate(self.demos) for t in transitions(d, i, demo_augmentation)]
+        self.transitions = [t for i, d in enumerate(self.demos) for t in transitions(d, i, demo_augmentation, arrived_radius)]
         self._skill_images: dict[tuple[int, int, int], torch.Tensor] = {}
         self._by_task = {task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
                          for task in self.tasks}

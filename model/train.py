@@ -196,7 +196,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     tcfg = config.train
     torch.manual_seed(tcfg.seed + rank)
     rng = np.random.default_rng([tcfg.seed, rank])
-    dataset = DemoDataset(data, tasks=tasks, demo_augmentation=demo_augmentation)
+    dataset = DemoDataset(data, tasks=tasks, demo_augmentation=demo_augmentation, arrived_radius=tcfg.arrived_radius)
     dataset.require_image_size(config)
     encoder = encoder or TextEncoder(features=config.model.text_features)
     if encoder.features != config.model.text_features:

@@ -138,6 +138,21 @@ def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path)
     assert refused.returncode != 0 and "decision_fraction must be in [0, 1]" in refused.stderr
     assert not (tmp_path / "refused").exists()
 
+    # arrived_radius: the in-between inputs already near their target go, unless the snippet
+    # started there too; every decision stays
+    def gap(demo, a, b):
+        return np.linalg.norm(np.subtract(demo.steps[a]["gripper_pose"][:3], demo.steps[b]["gripper_pose"][:3]))
+    radius = 0.05
+    kept = DemoDataset(out, arrived_radius=radius).transitions
+    assert set(kept) < set(dataset.transitions)
+    assert [t for t in kept if t.decision] == [t for t in dataset.transitions if t.decision]
+    for t in set(dataset.transitions) - set(kept):
+        demo, start = dataset.demos[t.demo], ([0] + dataset.demos[t.demo].keyframes)[t.timestep]
+        assert not t.decision and gap(demo, t.step, t.target) < radius <= gap(demo, start, t.target)
+    refused = run("train", "--config", "tiny:arrived_radius=-0.01", "--data", str(out), "--out",
+                  str(tmp_path / "refused"), check=False)
+    assert refused.returncode != 0 and "arrived_radius must be >= 0" in refused.stderr
+
     stamp = os.path.getmtime(partners[0] / "episode.json")
     again = json.loads(run(*args).stdout)  # resumable: nothing re-recorded
     assert again["collected"] == 0 and again["skipped_existing"] == 2 and again["partners"] == 2
