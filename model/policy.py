@@ -28,6 +28,9 @@ from model.voxel import CHANNELS
 PROPRIO_DIM = 4  # gripper open, two finger joints, timestep (PerAct's low-dimensional state)
 SPATIAL_SOFTMAX_TEMPERATURE = 0.01  # PerAct's SpatialSoftmax3D
 LEAKY_SLOPE = 0.02  # PerAct's LeakyReLU slope
+# oneDNN's 3D convolutions run forward + backward about 1.7x faster on this CPU when weights and
+# inputs are channels-last (docs/benchmarks.md, "Channels-last 3D convolutions"); the maths is the same.
+CONV_FORMAT = torch.channels_last_3d
 
 
 def _act() -> nn.Module:
@@ -189,6 +192,9 @@ class PerceiverPolicy(nn.Module):
         head_in = feat * 4 + dim + feat
         self.head = nn.Sequential(nn.Linear(head_in, feat * 4), _act(), nn.Linear(feat * 4, feat), _act(),
                                   nn.Linear(feat, cfg.rotation_bins * 3 + 2 + 2))
+        for module in self.modules():  # load_state_dict copies into these, keeping the layout
+            if isinstance(module, (nn.Conv3d, nn.ConvTranspose3d)):
+                module.weight.data = module.weight.data.contiguous(memory_format=CONV_FORMAT)
 
     # --- input checks: a wrong shape deep inside the network gives an unreadable error
     def _check(self, name: str, tensor, shape: tuple, why: str = "") -> None:
@@ -221,7 +227,7 @@ class PerceiverPolicy(nn.Module):
         batch = self._check_inputs(voxels, proprio, lang_tokens, lang_mask, skill)
         side = cfg.tokens_per_side
 
-        skip = self.input_conv(voxels)  # (B, F, D, D, D)
+        skip = self.input_conv(voxels.contiguous(memory_format=CONV_FORMAT))  # (B, F, D, D, D)
 
         extra_tokens, extra_mask, condition = [], [], []
         if cfg.use_language:
