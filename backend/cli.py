@@ -474,7 +474,9 @@ def compare(
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Evaluations side by side: success per task with 95% intervals (a table and a grouped bar
-    chart), optionally beside a row of the paper's Table 1; says whether they share seeds."""
+    chart), optionally beside a row of the paper's Table 1; says whether they share seeds, and
+    where they do and their episode logs are there, compares each with the first episode by
+    episode (wins, losses, sign test)."""
     from backend import compare as comparing
 
     labels = list(label or [])
@@ -485,7 +487,9 @@ def compare(
         _fail(f"the evaluations need distinct names, got {labels}: give --label for each")
     try:
         comparison = comparing.compare({name: comparing.load_results(path) for name, path in zip(labels, evaluations)},
-                                       paper_row=paper)
+                                       paper_row=paper,
+                                       episodes={name: comparing.load_episodes(path)
+                                                 for name, path in zip(labels, evaluations)})
     except (FileNotFoundError, ValueError) as exc:
         _fail(str(exc))
     written = comparing.plot(comparison, out)

@@ -3,7 +3,10 @@
 Reads the `results.json` of several `experact eval` (or `reproduce`) runs, checks that they
 cover the same tasks, and gives one table and one grouped bar chart, optionally beside a row
 of the paper's Table 1. Whether the runs were played on the same seeds is reported: on the
-same seeds two agents met the same layouts, so a difference is a difference of agents.
+same seeds two agents met the same layouts, so a difference is a difference of agents, and where
+their episode logs are there too, each is compared with the first episode by episode (wins,
+losses and a two-sided sign test), which tells a real difference from noise far better than
+two overlapping intervals do.
 """
 
 from __future__ import annotations
@@ -32,8 +35,50 @@ def load_results(path: str | Path) -> dict:
     return summary
 
 
-def compare(summaries: dict[str, dict], paper_row: str | None = None) -> dict:
-    """`summaries`: label -> a loaded result. Every result must cover the same tasks."""
+def load_episodes(path: str | Path) -> dict[tuple[str, int], bool] | None:
+    """The episode log beside a summary (`episodes.jsonl`, written by `experact eval`) as
+    (task, seed) -> success, or None where the folder has none."""
+    path = Path(path)
+    file = (path if path.is_dir() else path.parent) / "episodes.jsonl"
+    if not file.is_file():
+        return None
+    outcomes = {}
+    for number, line in enumerate(file.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            episode = json.loads(line)
+            key, success = (str(episode["task"]), int(episode["seed"])), episode["success"]
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise ValueError(f"{file}, line {number}: not an episode of `experact eval` "
+                             "(expected JSON with task, seed and success)") from None
+        if not isinstance(success, bool):
+            raise ValueError(f"{file}, line {number}: success must be true or false, got {success!r}")
+        outcomes[key] = success
+    return outcomes
+
+
+def _sign_test(wins: int, losses: int) -> float:
+    """Two-sided exact sign test over the episodes where the two agents differ (ties drop out)."""
+    from scipy.stats import binomtest
+
+    return 1.0 if wins + losses == 0 else float(binomtest(wins, wins + losses, 0.5).pvalue)
+
+
+def _paired(baseline: dict, other: dict, keys_by_task: dict[str, list]) -> dict:
+    per_task, wins, losses = {}, 0, 0
+    for task, keys in keys_by_task.items():
+        won = sum(other[k] and not baseline[k] for k in keys)
+        lost = sum(baseline[k] and not other[k] for k in keys)
+        per_task[task] = {"wins": won, "losses": lost, "sign_test_p": _sign_test(won, lost)}
+        wins, losses = wins + won, losses + lost
+    return {"wins": wins, "losses": losses, "sign_test_p": _sign_test(wins, losses), "tasks": per_task}
+
+
+def compare(summaries: dict[str, dict], paper_row: str | None = None,
+            episodes: dict[str, dict | None] | None = None) -> dict:
+    """`summaries`: label -> a loaded result. Every result must cover the same tasks.
+    `episodes`: label -> its episode log (`load_episodes`), for the paired comparison."""
     if not summaries:
         raise ValueError("give at least one evaluation to compare")
     labels = list(summaries)
@@ -71,7 +116,29 @@ def compare(summaries: dict[str, dict], paper_row: str | None = None) -> dict:
             "successes": sum(row["successes"] for row in per_task.values()),
             "episodes": sum(row["episodes"] for row in per_task.values()),
         }
-    return {"tasks": tasks, "rows": rows, "same_seeds": same_seeds, "paper": paper}
+    return {"tasks": tasks, "rows": rows, "same_seeds": same_seeds, "paper": paper,
+            "paired": _paired_rows(summaries, episodes or {}, tasks) if same_seeds else None}
+
+
+def _paired_rows(summaries: dict[str, dict], episodes: dict[str, dict | None], tasks: list[str]) -> dict | None:
+    """Each evaluation against the first, episode by episode; None unless every one has its log."""
+    labels = list(summaries)
+    if len(labels) < 2 or any(episodes.get(label) is None for label in labels):
+        return None
+    first = summaries[labels[0]]["tasks"]
+    keys_by_task = {t: [(t, int(seed)) for seed in first[t]["seeds"]] for t in tasks}
+    for label in labels:  # a log that is not its summary's (a stale or cut copy) must not be paired
+        log, table = episodes[label], summaries[label]["tasks"]
+        for task, keys in keys_by_task.items():
+            missing = [k for k in keys if k not in log]
+            if missing:
+                raise ValueError(f"{label!r}: its episodes.jsonl lacks {len(missing)} of the {task} episodes its "
+                                 f"results.json counts (seed {missing[0][1]} first)")
+            if sum(log[k] for k in keys) != round(table[task]["success"] * table[task]["episodes"]):
+                raise ValueError(f"{label!r}: its episodes.jsonl and results.json disagree on {task}'s successes")
+    baseline = episodes[labels[0]]
+    return {"baseline": labels[0],
+            "rows": {label: _paired(baseline, episodes[label], keys_by_task) for label in labels[1:]}}
 
 
 def to_markdown(comparison: dict) -> str:
@@ -90,7 +157,21 @@ def to_markdown(comparison: dict) -> str:
     lines.append("")
     lines.append("The same seeds in every evaluation." if comparison["same_seeds"] else
                  "Not the same seeds in every evaluation: the agents met different layouts.")
+    paired = comparison.get("paired")
+    if paired:
+        others = list(paired["rows"])
+        lines += ["", f"Episode by episode against {paired['baseline']}: episodes won (+) and lost (-) where "
+                      "it lost or won them, two-sided sign test p.", "",
+                  "| task | " + " | ".join(others) + " |", "|---" * (len(others) + 1) + "|"]
+        for task in tasks:
+            cells = [_wins_losses(paired["rows"][o]["tasks"][task]) for o in others]
+            lines.append(f"| {task} | " + " | ".join(cells) + " |")
+        lines.append("| **all** | " + " | ".join(f"**{_wins_losses(paired['rows'][o])}**" for o in others) + " |")
     return "\n".join(lines)
+
+
+def _wins_losses(row: dict) -> str:
+    return f"+{row['wins']} / -{row['losses']} (p = {row['sign_test_p']:.2g})"
 
 
 def plot(comparison: dict, path: str | Path) -> Path:

@@ -264,9 +264,27 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
     assert comparison["rows"]["random"]["mean"] == 0.0
     assert comparison["paper"]["tasks"] == {"meat_off_grill": 0.8} and comparison["paper"]["mean"] is None
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # same seeds and both episode logs: the second against the first, episode by episode
+    assert comparison["paired"]["baseline"] == "oracle"
+    paired = comparison["paired"]["rows"]["random"]
+    assert (paired["wins"], paired["losses"]) == (0, 2) and paired["sign_test_p"] == pytest.approx(0.5)
+    assert paired["tasks"]["meat_off_grill"]["losses"] == 2
     table = subprocess.run([EXPERACT, "compare", str(tmp_path / "oracle"), str(tmp_path / "random"), "--label", "expert",
                             "--label", "noise", "--out", str(png)], capture_output=True, text=True, timeout=120)
     assert "| task | expert | noise |" in table.stdout and "| meat_off_grill | 100% | 0% |" in table.stdout
+    assert "Episode by episode against expert" in table.stdout and "| **all** | **+0 / -2 (p = 0.5)** |" in table.stdout
+
+    # without an episode log there is no paired comparison, and the rest still works
+    unlogged, broken, stale = (tmp_path / name for name in ("unlogged", "broken", "stale"))
+    for folder in (unlogged, broken, stale):
+        folder.mkdir()
+        (folder / "results.json").write_bytes((tmp_path / "random" / "results.json").read_bytes())
+    log = (tmp_path / "random" / "episodes.jsonl").read_text().splitlines()
+    (broken / "episodes.jsonl").write_text(log[0] + "\n{not json\n")
+    (stale / "episodes.jsonl").write_text("\n".join(line.replace('"success": false', '"success": true') for line in log))
+    alone = subprocess.run([EXPERACT, "compare", str(tmp_path / "oracle"), str(unlogged), "--out", str(png), "--json"],
+                           capture_output=True, text=True, timeout=120)
+    assert alone.returncode == 0 and json.loads(alone.stdout)["paired"] is None
 
     evaluate_cli("oracle", "turn_tap", "other")
     for args, message in [
@@ -274,6 +292,8 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
         ((str(tmp_path / "oracle"), str(tmp_path / "nothing")), "no evaluation results"),
         ((str(tmp_path / "oracle"), "--label", "a", "--label", "b"), "one --label per evaluation"),
         ((str(tmp_path / "oracle"), "--paper", "teleport"), "no row 'teleport'"),
+        ((str(tmp_path / "oracle"), str(broken)), "line 2: not an episode"),
+        ((str(tmp_path / "oracle"), str(stale)), "disagree on meat_off_grill's successes"),
     ]:
         refused = subprocess.run([EXPERACT, "compare", *args, "--out", str(tmp_path / "refused.png")],
                                  capture_output=True, text=True, timeout=120)
