@@ -206,9 +206,8 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
         assert json.loads((out / "results.json").read_text())["interventions"]
         return [c for line in (out / "episodes.jsonl").read_text().splitlines() for c in json.loads(line)["codes"]]
 
-    assert set(codes_with("--force-code", "5")) == {5}
     forced_db = f"sqlite:///{tmp_path / 'forced.db'}"
-    codes_with("--force-code", "5", "--db", forced_db)
+    assert set(codes_with("--force-code", "5", "--db", forced_db)) == {5}  # one evaluation for both checks
     store = Store(forced_db)  # a forced code is logged as forced, and its words are not counted for it
     _, items = store.list_episodes(source="eval")
     assert all(step["forced"] and step["skill_code"] == 5 for step in store.get_episode(items[0]["id"])["steps_detail"])
