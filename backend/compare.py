@@ -38,23 +38,18 @@ def load_results(path: str | Path) -> dict:
 def load_episodes(path: str | Path) -> dict[tuple[str, int], bool] | None:
     """The episode log beside a summary (`episodes.jsonl`, written by `experact eval`) as
     (task, seed) -> success, or None where the folder has none."""
+    from backend.evaluation import read_episode_log
+
     path = Path(path)
     file = (path if path.is_dir() else path.parent) / "episodes.jsonl"
     if not file.is_file():
         return None
     outcomes = {}
-    for number, line in enumerate(file.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            episode = json.loads(line)
-            key, success = (str(episode["task"]), int(episode["seed"])), episode["success"]
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            raise ValueError(f"{file}, line {number}: not an episode of `experact eval` "
-                             "(expected JSON with task, seed and success)") from None
-        if not isinstance(success, bool):
-            raise ValueError(f"{file}, line {number}: success must be true or false, got {success!r}")
-        outcomes[key] = success
+    for number, episode in enumerate(read_episode_log(file), start=1):
+        if not isinstance(episode.seed, int) or not isinstance(episode.success, bool):
+            raise ValueError(f"{file}:{number}: seed must be a whole number and success true or false, "
+                             f"got {episode.seed!r} and {episode.success!r}")
+        outcomes[(episode.task, episode.seed)] = episode.success
     return outcomes
 
 

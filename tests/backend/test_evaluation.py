@@ -291,7 +291,7 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
         ((str(tmp_path / "oracle"), str(tmp_path / "nothing")), "no evaluation results"),
         ((str(tmp_path / "oracle"), "--label", "a", "--label", "b"), "one --label per evaluation"),
         ((str(tmp_path / "oracle"), "--paper", "teleport"), "no row 'teleport'"),
-        ((str(tmp_path / "oracle"), str(broken)), "line 2: not an episode"),
+        ((str(tmp_path / "oracle"), str(broken)), "episodes.jsonl:2: not an episode record"),
         ((str(tmp_path / "oracle"), str(stale)), "disagree on meat_off_grill's successes"),
     ]:
         refused = subprocess.run([EXPERACT, "compare", *args, "--out", str(tmp_path / "refused.png")],
