@@ -28,7 +28,7 @@ from model.voxel import CHANNELS
 PROPRIO_DIM = 4  # gripper open, two finger joints, timestep (PerAct's low-dimensional state)
 SPATIAL_SOFTMAX_TEMPERATURE = 0.01  # PerAct's SpatialSoftmax3D
 LEAKY_SLOPE = 0.02  # PerAct's LeakyReLU slope
-# oneDNN's 3D convolutions run forward + backward about 1.7x faster on this CPU when weights and
+# oneDNN's 3D convolutions run a training step about 1.4x faster on this CPU when weights and
 # inputs are channels-last (docs/benchmarks.md, "Channels-last 3D convolutions"); the maths is the same.
 CONV_FORMAT = torch.channels_last_3d
 
