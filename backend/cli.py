@@ -198,6 +198,12 @@ def evaluate(
     readout: str = typer.Option("argmax", help="With --checkpoint: how the action's position is read from the "
                                                "heatmap: argmax (the best voxel's centre, PerAct) or local_mean "
                                                "(the probability-weighted mean of the centres around it)."),
+    no_op_radius: float = typer.Option(0.0, min=0.0, help="With --checkpoint: when the decoded action would leave the "
+                                                         "arm where it is (moves less than this many metres, turns "
+                                                         "less than 10 degrees, keeps the gripper state), act on the "
+                                                         "heatmap's best voxel farther than this instead; 0 is off "
+                                                         "(PerAct's readout). The expert never moves less than 7 cm "
+                                                         "without turning or using the gripper."),
     discretize: str = typer.Option(None, help="With --agent oracle: snap the expert's actions to this "
                                               "configuration's voxel centres and rotation bins (cpu, paper, "
                                               "cpu:voxel_size=48), the ceiling that action representation puts "
@@ -213,6 +219,8 @@ def evaluate(
     _readout_or_fail(readout)
     if readout != "argmax" and checkpoint is None:
         _fail("--readout reads a checkpoint's heatmap: use it with --checkpoint")
+    if no_op_radius and checkpoint is None:
+        _fail("--no-op-radius changes how a checkpoint's actions are decoded: use it with --checkpoint")
     if discretize is not None:
         if agent != "oracle":
             _fail("--discretize snaps the scripted expert's actions: use it with --agent oracle")
@@ -243,7 +251,8 @@ def evaluate(
         if out_of_range:
             _fail(f"skill codes {out_of_range} out of range: the checkpoint has codes 0..{state_codes - 1}"
                   if state_codes else "this checkpoint has no skill level: there are no codes to force or ban")
-    spec = (ev.AgentSpec("checkpoint", path=str(checkpoint), force_code=force_code, ban_codes=bans, readout=readout)
+    spec = (ev.AgentSpec("checkpoint", path=str(checkpoint), force_code=force_code, ban_codes=bans, readout=readout,
+                            no_op_radius=no_op_radius)
             if checkpoint
             else ev.AgentSpec(agent, discretize=discretize))
     store = None

@@ -51,6 +51,7 @@ class AgentSpec:
     ban_codes: tuple[int, ...] = ()
     discretize: str | None = None  # oracle only: a config spec whose voxel grid and rotation bins it snaps to
     readout: str = "argmax"  # checkpoint agents: how the position is read from the heatmap (model.agent.READOUTS)
+    no_op_radius: float = 0.0  # checkpoint agents: a no-op action goes to the best voxel farther than this (m)
 
     def act_options(self) -> dict:
         options = {}
@@ -62,7 +63,9 @@ class AgentSpec:
 
     def label(self) -> str:
         if self.kind == "checkpoint":
-            return self.path if self.readout == "argmax" else f"{self.path} ({self.readout} readout)"
+            notes = ([f"{self.readout} readout"] if self.readout != "argmax" else []) + (
+                [f"no-op radius {self.no_op_radius:g} m"] if self.no_op_radius else [])
+            return f"{self.path} ({', '.join(notes)})" if notes else self.path
         return f"{self.kind} on {self.discretize}'s grid" if self.discretize else self.kind
 
 
@@ -80,6 +83,7 @@ class EpisodeResult:
     actions: list = field(default_factory=list)
     forced: list = field(default_factory=list)  # per step: the code was an intervention, not the agent's
     phases: list = field(default_factory=list)  # per step: the expert phase it matches (see label_phase)
+    no_op_avoided: list = field(default_factory=list)  # per step: a no-op was moved away (AgentSpec.no_op_radius)
     error: str | None = None
 
 
@@ -161,6 +165,7 @@ def build_agent(spec: AgentSpec, env: TaskEnv, seed: int):
 
             _AGENTS[spec.path] = Agent.load(spec.path)
         _AGENTS[spec.path].readout = spec.readout
+        _AGENTS[spec.path].no_op_radius = spec.no_op_radius
         return _AGENTS[spec.path]
     raise ValueError(f"unknown agent kind {spec.kind!r}")
 
@@ -255,6 +260,7 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
                 result.actions.append(action.to_dict())
                 result.codes.append(getattr(trace, "code", None))
                 result.forced.append(bool(getattr(trace, "forced", False)))
+                result.no_op_avoided.append(bool(getattr(trace, "no_op_avoided", False)))
                 result.phases.append(label_phase(action, plan) if plan is not None
                                      else first.phase if t == 0 and first is not None else None)
 
@@ -447,7 +453,8 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
                        "seeds": [r.seed for r in rows]}
     return {
         "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(),
-        **({"readout": spec.readout} if spec.kind == "checkpoint" else {}), "tasks": table,
+        **({"readout": spec.readout, "no_op_radius": spec.no_op_radius} if spec.kind == "checkpoint" else {}),
+        "tasks": table,
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,
         "episodes": len(results),
     }

@@ -34,6 +34,12 @@ TOP_VOXELS = 10
 # (PerAct), or the probability-weighted mean of the centres around it, a sub-voxel position
 # (`local_mean_position`; docs/results.md, "What the voxel grid allows").
 READOUTS = ("argmax", "local_mean")
+# A keyframe action never leaves the arm where it is: in the expert's demos (data/demos, 649
+# keyframes) every keyframe that keeps the gripper state and turns less than NO_OP_DEGREES moves
+# at least 7 cm. An action that does none of the three is a no-op the agent can repeat forever
+# (docs/results.md, "The agent stays where it is after a lift"); with `no_op_radius` set, the
+# agent then acts on the heatmap's best voxel farther than that from the gripper instead.
+NO_OP_DEGREES = 10.0
 
 
 @dataclass
@@ -45,6 +51,7 @@ class SkillTrace:
     confidences: dict[str, float]  # max probability of each head
     timestep: int
     history_codes: list[int] = field(default_factory=list)
+    no_op_avoided: bool = False  # the decoded action was a no-op and was moved (Agent.no_op_radius)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -52,17 +59,21 @@ class SkillTrace:
 
 class Agent:
     def __init__(self, net: ExPerActNet, config: Config, encoder: TextEncoder, source: str = "memory",
-                 trained_steps: int = 0, readout: str = "argmax"):
+                 trained_steps: int = 0, readout: str = "argmax", no_op_radius: float = 0.0):
         if readout not in READOUTS:
             raise ValueError(f"unknown readout {readout!r}; choose from {READOUTS}")
+        if not no_op_radius >= 0:
+            raise ValueError(f"no_op_radius must be >= 0 metres, got {no_op_radius}")
         if encoder.features != config.model.text_features:
             raise TextEncoderMismatchError(f"the model reads the text encoder's {config.model.text_features!r} "
                                            f"features, the encoder given reads {encoder.features!r}")
         self.readout = readout
+        self.no_op_radius = float(no_op_radius)  # 0: act on the heatmap's best voxel always (PerAct)
         self.net = net.eval()
         self.config = config
         self.encoder = encoder
         self.voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
+        self._centre_cache: torch.Tensor | None = None
         d = config.model.voxel_size
         self._voxels = torch.empty(1, 10, d, d, d)  # reused every step (see Voxelizer)
         self.source = source
@@ -70,7 +81,8 @@ class Agent:
         self.reset()
 
     @classmethod
-    def load(cls, path: str | Path, encoder: TextEncoder | None = None, readout: str = "argmax") -> "Agent":
+    def load(cls, path: str | Path, encoder: TextEncoder | None = None, readout: str = "argmax",
+             no_op_radius: float = 0.0) -> "Agent":
         """Load a checkpoint; the text encoder must be the one it was trained with."""
         state = load_checkpoint(path)
         config = Config.from_dict(state["config"])
@@ -79,7 +91,7 @@ class Agent:
         net = ExPerActNet(config.model)
         net.load_state_dict(state["weights"])
         return cls(net, config, encoder, source=str(path), trained_steps=int(state["provenance"]["steps"]),
-                   readout=readout)
+                   readout=readout, no_op_radius=no_op_radius)
 
     def reset(self) -> None:
         """Forget the episode: a new instruction and scene follow."""
@@ -126,7 +138,7 @@ class Agent:
             distances[list(ban_codes)] = float("inf")
             force_code = int(distances.argmin())
             outputs, skill = self.net(batch, force_code=torch.tensor([force_code]))
-        action, trace = self._decode(outputs, skill, force_code)
+        action, trace = self._decode(outputs, skill, force_code, observation)
         self.timestep += 1
         return action, trace
 
@@ -141,11 +153,11 @@ class Agent:
         with self.probing():
             batch = self.observe(observation, instruction)
             outputs, skill = self.net(batch)
-            own, own_trace = self._decode(outputs, skill, None)
+            own, own_trace = self._decode(outputs, skill, None, observation)
             rows = []
             for code in range(self.codebook_size):
                 forced_outputs, forced_skill = self.net(batch, force_code=torch.tensor([code]))
-                action, _ = self._decode(forced_outputs, forced_skill, code)
+                action, _ = self._decode(forced_outputs, forced_skill, code, observation)
                 rows.append({"code": code, "action": action.to_dict(), **action_delta(own, action)})
         return {"own": {"code": own_trace.code, "action": own.to_dict()}, "codes": rows}
 
@@ -194,21 +206,23 @@ class Agent:
         self.history = (self.history + [(image_stack(cameras), proprio, self.timestep)])[-MAX_HISTORY:]
         return proprio
 
-    def _decode(self, outputs: dict, skill, force_code) -> tuple[Action, SkillTrace]:
+    def _decode(self, outputs: dict, skill, force_code, observation: Observation) -> tuple[Action, SkillTrace]:
         cfg = self.config.model
         translation = outputs["translation"].flatten(1).softmax(-1)[0]
         top = translation.topk(TOP_VOXELS)
-        positions = index_to_position(self.voxelizer, top.indices)
-        if "offset" in outputs:  # where in each voxel the target lies
-            positions = positions + offset_at(outputs["offset"], top.indices[None])[0] * self.voxelizer.voxel_size
-        target = positions[0]
-        if self.readout == "local_mean":  # read from the heatmap alone (an offset head is then not used)
-            target = local_mean_position(self.voxelizer, outputs["translation"][:1], top.indices[:1])[0]
+        positions = self._positions(outputs, top.indices)  # the trace's top voxels
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
         gripper = outputs["gripper"].softmax(-1)[0]
         collision = outputs["collision"].softmax(-1)[0]
-        action = Action.make(target.tolist(), bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins),
-                             gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
+        quaternion = bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins)
+        gripper_open = bool(gripper.argmax() == 1)
+        target, avoided = self._target(outputs, top.indices[:1]), False
+        if self.no_op_radius > 0 and _is_no_op(target, quaternion, gripper_open, observation, self.no_op_radius):
+            far = (self._centres - torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32)).norm(dim=-1)
+            target = self._target(outputs, translation.masked_fill(far <= self.no_op_radius, -1.0).argmax()[None])
+            avoided = True
+        action = Action.make(target.tolist(), quaternion, gripper_open=gripper_open,
+                             ignore_collisions=bool(collision.argmax() == 1))
         code, distances = None, []
         if skill is not None:
             code = int(force_code) if force_code is not None else int(skill.vote[0])
@@ -219,10 +233,38 @@ class Agent:
             translation_top=[{"position": p.tolist(), "probability": float(q)} for p, q in zip(positions, top.values)],
             confidences={"translation": float(top.values[0]), "rotation": float(rotation.max(-1).values.mean()),
                          "gripper": float(gripper.max()), "collision": float(collision.max())},
-            timestep=self.timestep, history_codes=list(self.codes),
+            timestep=self.timestep, history_codes=list(self.codes), no_op_avoided=avoided,
         )
         return action, trace
 
+    def _target(self, outputs: dict, flat: torch.Tensor) -> torch.Tensor:
+        """(1,) a flat voxel index -> (3,) the position the agent acts on for it (`readout`)."""
+        if self.readout == "local_mean":  # read from the heatmap alone (an offset head is then not used)
+            return local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
+        return self._positions(outputs, flat)[0]
+
+    def _positions(self, outputs: dict, flat: torch.Tensor) -> torch.Tensor:
+        """(K,) flat voxel indices -> (K, 3) their centres, plus the offset head's sub-voxel offset."""
+        positions = index_to_position(self.voxelizer, flat)
+        if "offset" in outputs:  # where in each voxel the target lies
+            positions = positions + offset_at(outputs["offset"], flat[None])[0] * self.voxelizer.voxel_size
+        return positions
+
+    @property
+    def _centres(self) -> torch.Tensor:
+        """(D^3, 3) every voxel's centre, flat-index order (built once)."""
+        if self._centre_cache is None:
+            self._centre_cache = index_to_position(self.voxelizer, torch.arange(self.config.model.voxel_size ** 3))
+        return self._centre_cache
+
+
+def _is_no_op(position: torch.Tensor, quaternion, gripper_open: bool, observation: Observation,
+              radius: float) -> bool:
+    """An action that moves less than `radius`, turns less than NO_OP_DEGREES and keeps the gripper state."""
+    pose = np.asarray(observation.gripper_pose, dtype=float)
+    turn = np.degrees((Rotation.from_quat(pose[3:]).inv() * Rotation.from_quat(quaternion)).magnitude())
+    return (float(np.linalg.norm(position.numpy() - pose[:3])) < radius and turn < NO_OP_DEGREES
+            and gripper_open == (float(observation.gripper_open) > 0.5))
 
 
 def action_delta(a: Action, b: Action) -> dict:

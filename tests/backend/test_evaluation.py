@@ -138,6 +138,7 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
     (("--agent", "random", "--discretize", "cpu"), "use it with --agent oracle"),
     (("--agent", "oracle", "--readout", "local_mean"), "use it with --checkpoint"),
     (("--agent", "oracle", "--readout", "mode"), "unknown --readout"),
+    (("--agent", "oracle", "--no-op-radius", "0.05"), "use it with --checkpoint"),
     (("--agent", "oracle", "--discretize", "cpu:voxel_size=33"), "multiple of patch_size"),
 ])
 def test_eval_bad_input(tmp_path, args, message):
@@ -203,8 +204,12 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
                                "meat_off_grill", "--episodes", "1", "--max-steps", "2", "--out", str(out), *options],
                               capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr
-        assert json.loads((out / "results.json").read_text())["interventions"]
-        return [c for line in (out / "episodes.jsonl").read_text().splitlines() for c in json.loads(line)["codes"]]
+        results = json.loads((out / "results.json").read_text())
+        assert results["interventions"]
+        assert results["no_op_radius"] == (0.05 if "--no-op-radius" in options else 0.0)
+        episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+        assert all(len(e["no_op_avoided"]) == len(e["actions"]) for e in episodes)
+        return [c for e in episodes for c in e["codes"]]
 
     forced_db = f"sqlite:///{tmp_path / 'forced.db'}"
     assert set(codes_with("--force-code", "5", "--db", forced_db)) == {5}  # one evaluation for both checks
@@ -213,7 +218,7 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
     assert all(step["forced"] and step["skill_code"] == 5 for step in store.get_episode(items[0]["id"])["steps_detail"])
     assert 5 not in store.skill_words()
     store.close()
-    assert codes[0] not in codes_with("--ban-code", str(codes[0]))
+    assert codes[0] not in codes_with("--ban-code", str(codes[0]), "--no-op-radius", "0.05")
     bad = subprocess.run([EXPERACT, "eval", "--checkpoint", str(run / "checkpoint.pt"), "--force-code", "8",
                           "--out", str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "out of range" in bad.stderr

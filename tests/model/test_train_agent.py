@@ -3,6 +3,7 @@
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -116,6 +117,29 @@ def test_local_mean_readout_acts_within_a_voxel_of_the_best_voxels_centre(overfi
     assert local.quaternion == pytest.approx(centre.quaternion) and local.gripper_open == centre.gripper_open
     with pytest.raises(ValueError, match="unknown readout"):
         Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, readout="mode")
+
+
+def test_an_action_that_would_leave_the_arm_where_it_is_goes_to_the_best_voxel_beyond_the_radius(overfit_run,
+                                                                                                  encoder):
+    plain = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder)
+    moving = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, no_op_radius=0.05)
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        observation, instruction = env.reset(0), env.instructions[0]
+        first, _ = plain.act(observation, instruction)
+        assert first.gripper_open == (observation.gripper_open > 0.5)  # so only the pose decides
+        # The same images with the arm already at the pose the agent asks for: the network's
+        # inputs are unchanged (the gripper pose is not one), so it asks for it again.
+        there = replace(observation, gripper_pose=np.array([*first.position, *first.quaternion]))
+        plain.reset()
+        again, plain_trace = plain.act(there, instruction)
+        moved, trace = moving.act(there, instruction)
+    assert again.position == pytest.approx(first.position) and not plain_trace.no_op_avoided
+    assert trace.no_op_avoided
+    assert np.linalg.norm(np.subtract(moved.position, first.position)) > 0.05
+    assert moved.quaternion == pytest.approx(first.quaternion) and moved.gripper_open == first.gripper_open
+    assert trace.translation_top == pytest.approx(plain_trace.translation_top)  # the heatmap is the same
+    with pytest.raises(ValueError, match="no_op_radius"):
+        Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, no_op_radius=-0.1)
 
 
 def test_fingerprint_mismatch_is_a_clear_error(overfit_run, tmp_path):
