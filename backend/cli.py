@@ -29,7 +29,7 @@ def _fail(message: str, code: int = 2) -> None:
 
 
 def _readout_or_fail(readout: str) -> None:
-    from model.agent import READOUTS
+    from model.config import READOUTS
 
     if readout not in READOUTS:
         _fail(f"unknown --readout {readout!r}; choose from {', '.join(READOUTS)}")
@@ -403,14 +403,15 @@ def fit(
     """Does the agent fit its training demos? Loss per head and translation error (median,
     within 2 and 5 cm) on every keyframe transition, per task and per expert phase of the target (approach, grasp...),
     beside a scene-blind guess and how often it stays put where it should move: no augmentation, first phrasing."""
+    if not checkpoint.is_file():  # the cheap checks first: the imports below take seconds
+        _fail(f"{checkpoint}: no such checkpoint")
+    if not data.is_dir():
+        _fail(f"--data {data} is not a directory of demos")
+    _readout_or_fail(readout)
     from backend.fit import fit as run_fit
     from backend.fit import to_markdown
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError
-
-    if not data.is_dir():
-        _fail(f"--data {data} is not a directory of demos")
-    _readout_or_fail(readout)
     try:
         report = run_fit(checkpoint, data, tasks=None if tasks == "all" else _tasks_or_fail(tasks), readout=readout)
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:

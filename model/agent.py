@@ -18,7 +18,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from model.checkpoint import load_checkpoint
-from model.config import Config
+from model.config import READOUTS, Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
@@ -30,10 +30,6 @@ from sim.observation import Observation
 
 MAX_INSTRUCTION_CHARS = 500
 TOP_VOXELS = 10
-# How the action's position is read from the translation heatmap: the best voxel's centre
-# (PerAct), or the probability-weighted mean of the centres around it, a sub-voxel position
-# (`local_mean_position`; docs/results.md, "What the voxel grid allows").
-READOUTS = ("argmax", "local_mean")
 # A keyframe action never leaves the arm where it is: in the expert's demos (data/demos, 649
 # keyframes) every keyframe that keeps the gripper state and turns less than NO_OP_DEGREES moves
 # at least 7 cm. An action that does none of the three is a no-op the agent can repeat forever

@@ -16,6 +16,11 @@ POLICIES = ("perceiver", "image_bc")
 LANGUAGE_POOLS = ("mean", "attention")
 LR_SCHEDULES = ("constant", "cosine")
 TEXT_FEATURES = ("tower", "embedding")  # where model/text.py reads the language features
+# How model/agent.py reads the action's position from the translation heatmap: the best voxel's
+# centre (PerAct), or the probability-weighted mean of the centres around it, a sub-voxel position
+# (`local_mean_position`; docs/results.md, "What the voxel grid allows"). Here, not in agent.py,
+# so that the command line checks a flag without importing torch.
+READOUTS = ("argmax", "local_mean")
 
 
 @dataclass(frozen=True)
