@@ -432,11 +432,13 @@ def words(
     """Do the instruction's words reach the agent? On each task's first observation of held-out
     layouts, every word is dropped and every word of a kind (colour, number, drawer position,
     side, meat) swapped for another: how often the skill code changes, how far the first action moves."""
+    names = _tasks_or_fail(tasks)  # the cheap checks first: the imports below take seconds
+    if not checkpoint.is_file():
+        _fail(f"{checkpoint}: no such checkpoint")
     from backend.grounding import EVAL_SEED_BASE, grounding, to_markdown
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError
 
-    names = _tasks_or_fail(tasks)
     try:
         report = grounding(checkpoint, names, layouts, EVAL_SEED_BASE if first_seed is None else first_seed,
                            progress=not as_json)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.train import METRICS, read_metrics
+from model.runlog import METRICS, read_metrics
 
 TAIL = 0.1  # the summary's final loss: the mean over the last tenth of the log
 

@@ -317,7 +317,7 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
         },
     }
     if metrics_path is not None and Path(metrics_path).is_file():
-        from model.train import read_metrics
+        from model.runlog import read_metrics
 
         rows = read_metrics(metrics_path)
         tail = [row for row in rows if row["step"] > identity["steps"] - last]

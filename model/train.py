@@ -25,6 +25,7 @@ from model.dataset import DemoDataset
 from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import losses, offset_at
+from model.runlog import METRICS
 from model.skill import codebook_stats
 from model.targets import (augment_se3, index_to_position, local_mean_position, quaternion_to_bins,
                            translation_index, voxel_offset)
@@ -32,25 +33,6 @@ from model.text import TextEncoder
 from model.voxel import Voxelizer
 
 CHECKPOINT = "checkpoint.pt"
-METRICS = "metrics.jsonl"
-
-
-def read_metrics(path: str | os.PathLike) -> list[dict]:
-    """A run's metrics log (one JSON object per logged step), in step order. A resumed run
-    appends, so it may repeat steps it had logged before the kill: the last of each is kept."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: a run folder written by `experact train`")
-    rows = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            raise ValueError(f"{path} line {number} is not JSON") from None
-    by_step = {row["step"]: row for row in rows}
-    return [by_step[step] for step in sorted(by_step)]
 
 
 def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generator, config: Config,
