@@ -50,7 +50,7 @@ class AgentSpec:
     force_code: int | None = None  # interventions over a whole evaluation (checkpoint agents)
     ban_codes: tuple[int, ...] = ()
     discretize: str | None = None  # oracle only: a config spec whose voxel grid and rotation bins it snaps to
-    readout: str = "argmax"  # checkpoint agents: how the position is read from the heatmap (model.agent.READOUTS)
+    readout: str = "argmax"  # checkpoint agents: how the position is read from the heatmap (model.config.READOUTS)
     no_op_radius: float = 0.0  # checkpoint agents: a no-op action goes to the best voxel farther than this (m)
 
     def act_options(self) -> dict:
