@@ -137,7 +137,9 @@ def test_an_action_that_would_leave_the_arm_where_it_is_goes_to_the_best_voxel_b
     assert trace.no_op_avoided
     assert np.linalg.norm(np.subtract(moved.position, first.position)) > 0.05
     assert moved.quaternion == pytest.approx(first.quaternion) and moved.gripper_open == first.gripper_open
-    assert trace.translation_top == pytest.approx(plain_trace.translation_top)  # the heatmap is the same
+    for mine, theirs in zip(trace.translation_top, plain_trace.translation_top, strict=True):  # the same heatmap
+        assert mine["position"] == pytest.approx(theirs["position"])
+        assert mine["probability"] == pytest.approx(theirs["probability"])
     with pytest.raises(ValueError, match="no_op_radius"):
         Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, no_op_radius=-0.1)
 
