@@ -28,6 +28,12 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _checkpoint_or_fail(path: Path, flag: str | None = None) -> None:
+    """Refuse a checkpoint path that is not a file, before any slow import."""
+    if not path.is_file():
+        _fail(f"{flag + ' ' if flag else ''}{path}: no such checkpoint")
+
+
 def _readout_or_fail(readout: str) -> None:
     from model.config import READOUTS
 
@@ -160,8 +166,8 @@ def train(
     names = None if tasks == "all" else _tasks_or_fail(tasks)
     if (out / "checkpoint.pt").exists() and not resume:
         _fail(f"{out / 'checkpoint.pt'} exists: pass --resume to continue it, or choose another --out")
-    if init_from is not None and not init_from.is_file():
-        _fail(f"--init-from {init_from}: no such checkpoint")
+    if init_from is not None:
+        _checkpoint_or_fail(init_from, "--init-from")
     try:
         result = run_train(chosen, data, out, resume=resume, progress=not as_json, tasks=names, init_from=init_from)
     except (FileNotFoundError, ValueError, CheckpointError) as exc:
@@ -403,8 +409,7 @@ def fit(
     """Does the agent fit its training demos? Loss per head and translation error (median,
     within 2 and 5 cm) on every keyframe transition, per task and per expert phase of the target (approach, grasp...),
     beside a scene-blind guess and how often it stays put where it should move: no augmentation, first phrasing."""
-    if not checkpoint.is_file():  # the cheap checks first: the imports below take seconds
-        _fail(f"{checkpoint}: no such checkpoint")
+    _checkpoint_or_fail(checkpoint)  # the cheap checks first: the imports below take seconds
     if not data.is_dir():
         _fail(f"--data {data} is not a directory of demos")
     _readout_or_fail(readout)
@@ -433,8 +438,7 @@ def words(
     layouts, every word is dropped and every word of a kind (colour, number, drawer position,
     side, meat) swapped for another: how often the skill code changes, how far the first action moves."""
     names = _tasks_or_fail(tasks)  # the cheap checks first: the imports below take seconds
-    if not checkpoint.is_file():
-        _fail(f"{checkpoint}: no such checkpoint")
+    _checkpoint_or_fail(checkpoint)
     from backend.grounding import EVAL_SEED_BASE, grounding, to_markdown
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError

@@ -210,15 +210,14 @@ class Agent:
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
         gripper = outputs["gripper"].softmax(-1)[0]
         collision = outputs["collision"].softmax(-1)[0]
-        quaternion = bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins)
-        gripper_open = bool(gripper.argmax() == 1)
-        target, avoided = self._target(outputs, top.indices[:1]), False
-        if self.no_op_radius > 0 and _is_no_op(target, quaternion, gripper_open, observation, self.no_op_radius):
+        action = Action.make(self._target(outputs, top.indices[:1]).tolist(),
+                             bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins),
+                             gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
+        avoided = self.no_op_radius > 0 and _is_no_op(action, observation, self.no_op_radius)
+        if avoided:
             far = (self._centres - torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32)).norm(dim=-1)
             target = self._target(outputs, translation.masked_fill(far <= self.no_op_radius, -1.0).argmax()[None])
-            avoided = True
-        action = Action.make(target.tolist(), quaternion, gripper_open=gripper_open,
-                             ignore_collisions=bool(collision.argmax() == 1))
+            action = Action.make(target.tolist(), action.quaternion, action.gripper_open, action.ignore_collisions)
         code, distances = None, []
         if skill is not None:
             code = int(force_code) if force_code is not None else int(skill.vote[0])
@@ -254,13 +253,11 @@ class Agent:
         return self._centre_cache
 
 
-def _is_no_op(position: torch.Tensor, quaternion, gripper_open: bool, observation: Observation,
-              radius: float) -> bool:
+def _is_no_op(action: Action, observation: Observation, radius: float) -> bool:
     """An action that moves less than `radius`, turns less than NO_OP_DEGREES and keeps the gripper state."""
-    pose = np.asarray(observation.gripper_pose, dtype=float)
-    turn = np.degrees((Rotation.from_quat(pose[3:]).inv() * Rotation.from_quat(quaternion)).magnitude())
-    return (float(np.linalg.norm(position.numpy() - pose[:3])) < radius and turn < NO_OP_DEGREES
-            and gripper_open == (float(observation.gripper_open) > 0.5))
+    pose = observation.gripper_pose
+    delta = action_delta(Action.make(pose[:3], pose[3:], float(observation.gripper_open) > 0.5), action)
+    return delta["translation_m"] < radius and delta["rotation_deg"] < NO_OP_DEGREES and not delta["gripper_flip"]
 
 
 def action_delta(a: Action, b: Action) -> dict:
