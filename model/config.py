@@ -83,6 +83,12 @@ class ModelConfig:
     skill_heads: int = 4
     skill_history: int = 4  # history observations sampled within the current snippet
     max_timestep: int = 32  # positional embedding size for the keyframe timestep
+    # The keyframe timestep as a learned embedding on every voxel token of the policy, beside
+    # PerAct's one scalar in the proprioception (2 / 31 apart from one keyframe to the next). The
+    # last in-between inputs of a lift (target: the lift, "stay") look like the keyframe that ends it
+    # (target: the carry) and differ only in that scalar (docs/results.md, "The agent stays where it
+    # is after a lift"). Zero at first, so a warm start acts as before.
+    policy_timestep: bool = False
     codebook_size: int = 20
     codebook_dim: int = 16
     codebook_decay: float = 0.99

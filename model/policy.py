@@ -134,6 +134,11 @@ class LanguagePool(nn.Module):
         return (lang * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)
 
 
+def keyframe_timestep(scaled: torch.Tensor, max_timestep: int) -> torch.Tensor:
+    """The keyframe timestep back from proprioception's [-1, 1] scalar (model.inputs.proprio_vector), as long."""
+    return torch.round((scaled + 1.0) / 2.0 * (max_timestep - 1)).long().clamp(0, max_timestep - 1)
+
+
 class PerceiverPolicy(nn.Module):
     """PerAct's Perceiver IO, sized by `ModelConfig`.
 
@@ -159,6 +164,9 @@ class PerceiverPolicy(nn.Module):
 
         self.patchify = nn.Sequential(nn.Conv3d(feat, feat, kernel_size=patch, stride=patch), _act())
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), _act())
+        self.timestep_embedding = nn.Embedding(cfg.max_timestep, feat) if cfg.policy_timestep else None
+        if self.timestep_embedding is not None:
+            nn.init.zeros_(self.timestep_embedding.weight)
         self.pos_embedding = nn.Parameter(torch.randn(side ** 3, feat * 2) * 0.02)
         self.to_tokens = nn.Linear(feat * 2, dim)
         self.lang_proj = nn.Linear(cfg.language_dim, dim) if cfg.use_language else None
@@ -245,7 +253,10 @@ class PerceiverPolicy(nn.Module):
         features = _apply_film(self.film, skip, condition)
 
         patches = rearrange(self.patchify(features), "b c x y z -> b (x y z) c")  # (B, N, F)
-        low_dim = repeat(self.proprio(proprio), "b c -> b n c", n=patches.shape[1])
+        low_dim = self.proprio(proprio)  # (B, F)
+        if self.timestep_embedding is not None:
+            low_dim = low_dim + self.timestep_embedding(keyframe_timestep(proprio[:, 3], cfg.max_timestep))
+        low_dim = repeat(low_dim, "b c -> b n c", n=patches.shape[1])
         tokens = self.to_tokens(torch.cat([patches, low_dim], dim=-1) + self.pos_embedding)  # (B, N, dim)
 
         sequence = torch.cat([tokens, *extra_tokens], dim=1)

@@ -320,3 +320,47 @@ def test_offset_head_starts_at_the_voxel_centre_and_learns_where_in_the_voxel_th
     with pytest.raises(ValueError, match="target 'offset'"):
         losses(outputs, make_targets())
     assert "offset" not in make_policy()(**inputs)  # off by default: earlier checkpoints load as they were
+
+
+
+def _fit_translation(policy, inputs, targets, steps=150):
+    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    policy.train()
+    for _ in range(steps):
+        result = losses(policy(**inputs), targets)
+        optimizer.zero_grad()
+        result["total"].backward()
+        optimizer.step()
+    with torch.no_grad():
+        return policy.eval()(**inputs)["translation"].flatten(1).argmax(1).tolist()
+
+
+def test_timestep_embedding_starts_as_the_policy_without_it_and_tells_apart_look_alike_inputs():
+    from model.inputs import proprio_vector
+    from model.policy import keyframe_timestep
+
+    cfg = replace(CFG, dropout=0.0, policy_timestep=True)
+    steps = torch.arange(cfg.max_timestep + 3)  # past the end clamps to the last embedding
+    scaled = torch.stack([proprio_vector(1.0, [0.04, 0.04], int(t), cfg.max_timestep)[3] for t in steps])
+    assert keyframe_timestep(scaled, cfg.max_timestep).tolist() == steps.clamp(max=cfg.max_timestep - 1).tolist()
+
+    # the last in-between input of a lift and the keyframe that ends it: one scene, two targets,
+    # told apart only by the keyframe timestep
+    inputs = {k: v[:1].repeat(2, *[1] * (v.dim() - 1)) for k, v in make_inputs().items()}
+    inputs["proprio"] = torch.stack([proprio_vector(0.0, [0.01, 0.01], t, cfg.max_timestep) for t in (3, 4)])
+    targets = make_targets()
+    targets["translation"] = torch.tensor([5, cfg.voxel_size ** 3 - 7])
+
+    without = make_policy(replace(cfg, policy_timestep=False)).eval()
+    policy = make_policy(cfg)
+    missing = policy.load_state_dict(without.state_dict(), strict=False).missing_keys
+    assert missing == ["timestep_embedding.weight"]
+    policy.eval()
+    with torch.no_grad():
+        assert torch.equal(policy(**inputs)["translation"], without(**inputs)["translation"])  # a warm start acts as before
+
+    # from the same weights and the same steps: PerAct's scalar alone leaves both at one target
+    # (the loss stays at ln 2), the embedding gives each its own
+    assert _fit_translation(policy, inputs, targets) == targets["translation"].tolist()
+    answers = _fit_translation(without, inputs, targets)
+    assert answers[0] == answers[1]
