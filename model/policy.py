@@ -26,6 +26,7 @@ from model.targets import gaussian_heatmap
 from model.voxel import CHANNELS
 
 PROPRIO_DIM = 4  # gripper open, two finger joints, timestep (PerAct's low-dimensional state)
+PROPRIO_TIMESTEP = 3  # the timestep's index in it (model.inputs.proprio_vector)
 SPATIAL_SOFTMAX_TEMPERATURE = 0.01  # PerAct's SpatialSoftmax3D
 LEAKY_SLOPE = 0.02  # PerAct's LeakyReLU slope
 # oneDNN's 3D convolutions run a training step about 1.4x faster on this CPU when weights and
@@ -255,7 +256,7 @@ class PerceiverPolicy(nn.Module):
         patches = rearrange(self.patchify(features), "b c x y z -> b (x y z) c")  # (B, N, F)
         low_dim = self.proprio(proprio)  # (B, F)
         if self.timestep_embedding is not None:
-            low_dim = low_dim + self.timestep_embedding(keyframe_timestep(proprio[:, 3], cfg.max_timestep))
+            low_dim = low_dim + self.timestep_embedding(keyframe_timestep(proprio[:, PROPRIO_TIMESTEP], cfg.max_timestep))
         low_dim = repeat(low_dim, "b c -> b n c", n=patches.shape[1])
         tokens = self.to_tokens(torch.cat([patches, low_dim], dim=-1) + self.pos_embedding)  # (B, N, dim)
 

@@ -322,7 +322,6 @@ def test_offset_head_starts_at_the_voxel_centre_and_learns_where_in_the_voxel_th
     assert "offset" not in make_policy()(**inputs)  # off by default: earlier checkpoints load as they were
 
 
-
 def _fit_translation(policy, inputs, targets, steps=150):
     optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
     policy.train()
