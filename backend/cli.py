@@ -432,11 +432,16 @@ def words(
     first_seed: int = typer.Option(
         None, min=0, help="Probe the layouts from this seed on instead: 0 gives the training demos' "
         "layouts (demo i has seed i). Default: the held-out evaluation seeds."),
+    expert_steps: int = typer.Option(
+        0, min=0, help="Probe a later decision: execute the scripted expert's first K waypoints (the agent "
+        "acting on each observation before them) and probe the observation after them. 1 asks about the "
+        "grasp, where the named object must be picked out; 0 (default) the first observation, mostly an approach."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Do the instruction's words reach the agent? On each task's first observation of held-out
-    layouts, every word is dropped and every word of a kind (colour, number, drawer position,
-    side, meat) swapped for another: how often the skill code changes, how far the first action moves."""
+    layouts (or after the expert's first K waypoints), every word is dropped and every word of a
+    kind (colour, number, drawer position, side, meat) swapped for another: how often the skill
+    code changes, how far the action moves."""
     names = _tasks_or_fail(tasks)  # the cheap checks first: the imports below take seconds
     _checkpoint_or_fail(checkpoint)
     from backend.grounding import EVAL_SEED_BASE, grounding, to_markdown
@@ -445,7 +450,7 @@ def words(
 
     try:
         report = grounding(checkpoint, names, layouts, EVAL_SEED_BASE if first_seed is None else first_seed,
-                           progress=not as_json)
+                           progress=not as_json, expert_steps=expert_steps)
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     print(json.dumps(report, indent=2) if as_json else to_markdown(report))

@@ -12,6 +12,12 @@ any word.
 Where the changed instruction names another variation of the same scene (the three drawers of
 one cabinet: the layout does not depend on the variation), the scripted expert's first target
 for it says how far the action *should* move: "expert move", beside the agent's.
+
+`expert_steps=K` probes a later decision instead: the scripted expert's first K waypoints are
+executed (the agent acting on each observation before them, so its history is an episode's) and
+the observation after them is probed, against the expert's next target. Why: the first target
+is mostly an approach, a pose in free space above the object, which the agents here miss for
+every word; with K=1 the probe asks about the grasp, where the object must be picked out.
 """
 
 from __future__ import annotations
@@ -38,25 +44,43 @@ def change_of(variant: dict) -> str:
     return f"{kind} swapped"
 
 
-def _first_target(env: TaskEnv) -> np.ndarray:
-    return np.asarray(next(iter(env.expert())).action.position, dtype=float)
+def after_expert(env: TaskEnv, seed: int, variation: int | None, steps: int, render: bool = True,
+                 on_observation=None):
+    """Reset, execute the expert's first `steps` waypoints (calling `on_observation` with each
+    observation before one is executed); the observation after them and the expert's next target."""
+    observation = env.reset(seed, variation, render=render)
+    waypoints = iter(env.expert())
+    for done in range(steps + 1):
+        waypoint = next(waypoints, None)
+        if waypoint is None:
+            raise ValueError(f"{env.name} seed {seed}: the expert has only {done} waypoints, "
+                             f"fewer than expert_steps + 1 = {steps + 1}")
+        if done == steps:
+            return observation, np.asarray(waypoint.action.position, dtype=float)
+        if on_observation is not None:
+            on_observation(observation)
+        result = env.step(waypoint.action, render=render)
+        if result.failure is not None:
+            raise ValueError(f"{env.name} seed {seed}: the expert's waypoint {done + 1} failed ({result.failure})")
+        observation = result.observation
 
 
-def expert_targets(expert_env: TaskEnv, seed: int, variation: int, layout: dict, instructions: list[str]) -> dict:
+def expert_targets(expert_env: TaskEnv, seed: int, variation: int, layout: dict, instructions: list[str],
+                   steps: int = 0) -> dict:
     """For each instruction that is another variation's first phrasing *in the same scene*, the
-    expert's first target for this variation and for that one; instructions without one are left out."""
+    expert's target after `steps` waypoints for this variation and for that one; instructions
+    without one are left out."""
     task_cls = expert_env.task_cls
     named = {task_cls.instructions(v)[0]: v for v in range(task_cls.variation_count()) if v != variation}
     wanted = {text: named[text] for text in instructions if text in named}
     if not wanted:
         return {}
-    expert_env.reset(seed, variation, render=False)
-    origin = _first_target(expert_env)
+    _, origin = after_expert(expert_env, seed, variation, steps, render=False)
     targets = {}
     for text, other in wanted.items():
         expert_env.reset(seed, other, render=False)
         if same_layout(layout, expert_env.layout()):
-            targets[text] = (origin, _first_target(expert_env))
+            targets[text] = (origin, after_expert(expert_env, seed, other, steps, render=False)[1])
     return targets
 
 
@@ -85,10 +109,13 @@ def _summary(rows: list[dict]) -> dict:
 
 
 def grounding(checkpoint: str | Path, tasks: list[str], layouts: int, seed_base: int = EVAL_SEED_BASE,
-              progress: bool = False) -> dict:
-    """Per task and kind of change, what the changed words do to the first code and action."""
+              progress: bool = False, expert_steps: int = 0) -> dict:
+    """Per task and kind of change, what the changed words do to the code and action, at the
+    first observation or after the expert's first `expert_steps` waypoints."""
     if layouts < 1:
         raise ValueError(f"layouts must be at least 1, got {layouts}")
+    if expert_steps < 0:
+        raise ValueError(f"expert_steps must be at least 0, got {expert_steps}")
     agent = Agent.load(checkpoint)
     by_task: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     instructions: dict[str, set[str]] = defaultdict(set)
@@ -97,19 +124,23 @@ def grounding(checkpoint: str | Path, tasks: list[str], layouts: int, seed_base:
             size = agent.config.model.image_size
             with TaskEnv(task, image_size=size) as env, TaskEnv(task, image_size=size) as expert_env:
                 for seed in range(seed_base, seed_base + layouts):
-                    observation = env.reset(seed)
+                    env.reset(seed, render=False)
+                    layout = env.layout()  # as reset: the expert's waypoints may move things
                     instruction = env.instructions[0]
                     instructions[task].add(instruction)
                     agent.reset()
+                    observation, _ = after_expert(env, seed, env.variation, expert_steps,
+                                                  on_observation=lambda seen: agent.act(seen, instruction))
                     probe = attribute(agent, observation, instruction)
-                    expert = expert_targets(expert_env, seed, env.variation, env.layout(),
-                                            [v["instruction"] for v in probe["variants"] if v["change"] != "dropped"])
+                    expert = expert_targets(expert_env, seed, env.variation, layout,
+                                            [v["instruction"] for v in probe["variants"] if v["change"] != "dropped"],
+                                            steps=expert_steps)
                     for variant in probe["variants"]:
                         against = _against_expert(probe["action"], variant["action"], expert.get(variant["instruction"]))
                         by_task[task][change_of(variant)].append({**variant, "seed": seed, **against})
                     bar.update()
     return {
-        "checkpoint": str(checkpoint), "config": agent.config.name, "layouts": layouts,
+        "checkpoint": str(checkpoint), "config": agent.config.name, "layouts": layouts, "expert_steps": expert_steps,
         "seeds": f"{seed_base}..{seed_base + layouts - 1}", "moved_threshold_m": MOVED_M,
         "tasks": {task: {"instructions": sorted(instructions[task]),
                          "changes": {change: _summary(rows) for change, rows in sorted(by_task[task].items())}}
@@ -118,11 +149,13 @@ def grounding(checkpoint: str | Path, tasks: list[str], layouts: int, seed_base:
 
 
 def to_markdown(report: dict) -> str:
-    lines = [f"`{report['checkpoint']}` ({report['config']}): each task's first observation on {report['layouts']} "
+    where = ("first observation" if not report["expert_steps"] else
+             f"observation after the expert's first {report['expert_steps']} waypoint(s)")
+    lines = [f"`{report['checkpoint']}` ({report['config']}): each task's {where} on {report['layouts']} "
              f"{'held-out' if int(report['seeds'].split('..')[0]) >= EVAL_SEED_BASE else 'training-seed'} layouts "
              f"(seeds {report['seeds']}), its first phrasing, one word changed at a time. "
-             f"Moved: the first action's position changed by more than {100 * report['moved_threshold_m']:.0f} cm.",
-             "Expert move: how far the scripted expert's first target moves for the changed instruction, where it "
+             f"Moved: the action's position changed by more than {100 * report['moved_threshold_m']:.0f} cm.",
+             "Expert move: how far the scripted expert's target there moves for the changed instruction, where it "
              "names another variation of the same scene; toward: how often the agent's changed action came nearer "
              "that target than its original action was.",
              "", "| task | change | variants | code changed | action moved | mean move | max move | expert move |",

@@ -146,6 +146,18 @@ def test_words_finds_no_word_moves_an_agent_without_language_and_knows_where_the
     training = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
                         "--layouts", "1", "--first-seed", "0", "--json")  # the training demo's own layout
     assert training.returncode == 0 and json.loads(training.stdout)["seeds"] == "0..0"
+    # a later decision: after the expert's approach the agent is asked for the grasp of the named tap
+    later = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
+                     "--layouts", "2", "--expert-steps", "1", "--json")
+    assert later.returncode == 0, later.stderr
+    later = json.loads(later.stdout)
+    assert later["expert_steps"] == 1
+    grasp = later["tasks"]["turn_tap"]["changes"]["side swapped"]
+    assert grasp["expert_known"] == 2 and 0.1 < grasp["expert_move_m"] < 0.4 and grasp["toward_new_target"] == 0
+    assert grasp["max_move_m"] == 0
+    negative = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
+                        "--expert-steps", "-1")
+    assert negative.returncode == 2 and "expert-steps" in negative.stderr
     missing = experact("words", "--checkpoint", str(tmp_path / "none.pt"), "--tasks", "turn_tap")
     assert missing.returncode == 2 and "none.pt" in missing.stderr
     unknown = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "fridge")
