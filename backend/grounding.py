@@ -44,16 +44,15 @@ def change_of(variant: dict) -> str:
     return f"{kind} swapped"
 
 
-def after_expert(env: TaskEnv, seed: int, variation: int | None, steps: int, render: bool = True,
-                 on_observation=None):
-    """Reset, execute the expert's first `steps` waypoints (calling `on_observation` with each
-    observation before one is executed); the observation after them and the expert's next target."""
-    observation = env.reset(seed, variation, render=render)
+def follow_expert(env: TaskEnv, observation, steps: int, render: bool = True, on_observation=None):
+    """From a fresh reset (`observation` its observation), execute the expert's first `steps`
+    waypoints, calling `on_observation` with each observation before one is executed; the
+    observation after them and the expert's next target."""
     waypoints = iter(env.expert())
     for done in range(steps + 1):
         waypoint = next(waypoints, None)
         if waypoint is None:
-            raise ValueError(f"{env.name} seed {seed}: the expert has only {done} waypoints, "
+            raise ValueError(f"{env.name} seed {env.seed}: the expert has only {done} waypoints, "
                              f"fewer than expert_steps + 1 = {steps + 1}")
         if done == steps:
             return observation, np.asarray(waypoint.action.position, dtype=float)
@@ -61,7 +60,7 @@ def after_expert(env: TaskEnv, seed: int, variation: int | None, steps: int, ren
             on_observation(observation)
         result = env.step(waypoint.action, render=render)
         if result.failure is not None:
-            raise ValueError(f"{env.name} seed {seed}: the expert's waypoint {done + 1} failed ({result.failure})")
+            raise ValueError(f"{env.name} seed {env.seed}: the expert's waypoint {done + 1} failed ({result.failure})")
         observation = result.observation
 
 
@@ -75,12 +74,13 @@ def expert_targets(expert_env: TaskEnv, seed: int, variation: int, layout: dict,
     wanted = {text: named[text] for text in instructions if text in named}
     if not wanted:
         return {}
-    _, origin = after_expert(expert_env, seed, variation, steps, render=False)
+    expert_env.reset(seed, variation, render=False)
+    _, origin = follow_expert(expert_env, None, steps, render=False)
     targets = {}
     for text, other in wanted.items():
         expert_env.reset(seed, other, render=False)
         if same_layout(layout, expert_env.layout()):
-            targets[text] = (origin, after_expert(expert_env, seed, other, steps, render=False)[1])
+            targets[text] = (origin, follow_expert(expert_env, None, steps, render=False)[1])
     return targets
 
 
@@ -124,13 +124,13 @@ def grounding(checkpoint: str | Path, tasks: list[str], layouts: int, seed_base:
             size = agent.config.model.image_size
             with TaskEnv(task, image_size=size) as env, TaskEnv(task, image_size=size) as expert_env:
                 for seed in range(seed_base, seed_base + layouts):
-                    env.reset(seed, render=False)
+                    observation = env.reset(seed)
                     layout = env.layout()  # as reset: the expert's waypoints may move things
                     instruction = env.instructions[0]
                     instructions[task].add(instruction)
                     agent.reset()
-                    observation, _ = after_expert(env, seed, env.variation, expert_steps,
-                                                  on_observation=lambda seen: agent.act(seen, instruction))
+                    observation, _ = follow_expert(env, observation, expert_steps,
+                                                   on_observation=lambda seen: agent.act(seen, instruction))
                     probe = attribute(agent, observation, instruction)
                     expert = expert_targets(expert_env, seed, env.variation, layout,
                                             [v["instruction"] for v in probe["variants"] if v["change"] != "dropped"],
