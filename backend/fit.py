@@ -4,9 +4,10 @@ The question to ask before blaming generalisation: if an agent misses its target
 training transitions, it underfits, and more data or augmentation will not help; a cheaper
 step (more samples per hour), a better learning rate or a bigger model might. Every keyframe
 transition of the demos, eval mode, no augmentation, each demo's first phrasing: the loss per
-head and the translation error (the most likely voxel's centre against the target), overall,
-per task and per expert phase of the target keyframe; and the position error, from the position
-the agent would act on (with the offset head's sub-voxel offset, if it has one) to the demo's own.
+head and the translation error (the most likely voxel's centre against the target), overall and
+per task; and the position error, from the position the agent would act on (with the offset
+head's sub-voxel offset and the hover height, if it has them) to the demo's own, overall, per task
+and per expert phase of the target keyframe.
 Beside each phase, the error of a guess that ignores the scene: the mean target of that task and
 phase over the other demos. An agent no better than it is not finding the object it is told of.
 And how often it stays put: of the transitions whose target is more than 5 cm from the gripper,
@@ -56,7 +57,9 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
         phase = demo.steps[transition.target]["phase"]
         by_task.setdefault(demo.task, []).append(error)
         positions.setdefault(demo.task, []).append(position_error)
-        by_phase.setdefault(demo.task, {}).setdefault(phase, []).append(error)
+        # the action's position against the demo's own target: for a model with hover heights the
+        # heatmap's target (translation_error) is the keyframe below a hover, not the hover itself
+        by_phase.setdefault(demo.task, {}).setdefault(phase, []).append(position_error)
         target = np.asarray(demo.keyframe_action(transition.target).position, dtype=float)
         targets.setdefault((demo.task, phase), []).append((transition.demo, target))
         gripper = np.asarray(demo.steps[transition.step]["gripper_pose"][:3], dtype=float)
@@ -108,7 +111,7 @@ def to_markdown(report: dict) -> str:
               "each target guessed as the mean of the other demos' for that task and phase; stays put: of the "
               f"transitions whose target is over {MOVES_M * 100:.0f} cm from the gripper, those answered within "
               f"{STAYS_M * 100:.0f} cm of it):", "",
-              "| task | phase | transitions | median translation error | within 2 cm | within 5 cm | mean-target guess "
+              "| task | phase | transitions | median position error | within 2 cm | within 5 cm | mean-target guess "
               "| stays put |", "|---|---|---|---|---|---|---|---|"]
     for task, row in report["tasks"].items():
         lines.extend(f"{_row(f'{task} | {phase}', values)} {_cm(values['guess_median_m'])} | {_stayed(values)} |"

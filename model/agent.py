@@ -22,7 +22,7 @@ from model.config import READOUTS, Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
-from model.targets import bins_to_quaternion, index_to_position, local_mean_position
+from model.targets import bins_to_quaternion, hover_height, index_to_position, local_mean_position
 from model.text import TextEncoder, TextEncoderMismatchError
 from model.voxel import Voxelizer
 from sim.actions import Action
@@ -233,10 +233,15 @@ class Agent:
         return action, trace
 
     def _target(self, outputs: dict, flat: torch.Tensor) -> torch.Tensor:
-        """(1,) a flat voxel index -> (3,) the position the agent acts on for it (`readout`)."""
+        """(1,) a flat voxel index -> (3,) the position the agent acts on for it (`readout`), raised by
+        the predicted hover height if the model has hover heights."""
         if self.readout == "local_mean":  # read from the heatmap alone (an offset head is then not used)
-            return local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
-        return self._positions(outputs, flat)[0]
+            position = local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
+        else:
+            position = self._positions(outputs, flat)[0]
+        if "hover" in outputs:
+            position = position + hover_height(self.config.model.hover_heights, outputs["hover"][:1].argmax(-1))[0]
+        return position
 
     def _positions(self, outputs: dict, flat: torch.Tensor) -> torch.Tensor:
         """(K,) flat voxel indices -> (K, 3) their centres, plus the offset head's sub-voxel offset."""

@@ -58,6 +58,14 @@ class ModelConfig:
     # learns less per step and no more per hour (docs/results.md), so 3 stays the default.
     final_conv_kernel: int = 3
     rotation_bins: int = 72  # per Euler axis: 5 degrees
+    # Hover keyframes read from the point below them. The expert's approach is a pose in free space
+    # straight above its grasp, its carry one straight above its place (sim/tasks/base.py: 7 to
+    # 12 cm up), and those are the targets the heatmap misses even on its training demos, while it
+    # finds the grasps and places themselves (docs/results.md). With heights here, a keyframe that
+    # lies straight above the next by one of them is learned as that next keyframe's position
+    # (the heatmap) plus a class "hover this high" (a head beside the gripper's); the agent acts
+    # on the voxel raised by the predicted height. () = off (PerAct: every target in the heatmap).
+    hover_heights: tuple[float, ...] = ()
     # A sub-voxel offset head: 3 more channels on the heatmap's features give, at each voxel, where
     # in it (-0.5..0.5 voxel per axis) the target lies, so the action is the voxel centre plus
     # that offset. PerAct has none (its 1 cm voxels are fine enough); at cpu's 3.1 cm, the
@@ -110,6 +118,8 @@ class ModelConfig:
             raise ValueError("bounds must have 6 values (x0, y0, z0, x1, y1, z1)")
         if self.final_conv_kernel not in (1, 3, 5):
             raise ValueError(f"final_conv_kernel must be 1, 3 or 5, got {self.final_conv_kernel}")
+        if any(not 0 < h <= 0.5 for h in self.hover_heights) or len(set(self.hover_heights)) != len(self.hover_heights):
+            raise ValueError(f"hover_heights must be distinct heights in metres in (0, 0.5], got {self.hover_heights}")
         if 360 % self.rotation_bins:
             raise ValueError("rotation_bins must divide 360")
         if self.language_pool not in LANGUAGE_POOLS:
@@ -279,7 +289,8 @@ def _parse_value(key: str, raw: str, current):
                 raise ValueError
             return raw.lower() in ("true", "1")
         if isinstance(current, tuple):
-            return tuple(type(current[0])(v) for v in raw.split("/"))
+            element = type(current[0]) if current else float  # the one empty default, hover_heights, holds floats
+            return tuple(element(v) for v in raw.split("/") if v)
         return type(current)(raw)
     except ValueError:
         kind = "a tuple (values separated by /)" if isinstance(current, tuple) else type(current).__name__

@@ -201,6 +201,9 @@ class PerceiverPolicy(nn.Module):
         head_in = feat * 4 + dim + feat
         self.head = nn.Sequential(nn.Linear(head_in, feat * 4), _act(), nn.Linear(feat * 4, feat), _act(),
                                   nn.Linear(feat, cfg.rotation_bins * 3 + 2 + 2))
+        # "hover this high above the heatmap's voxel" (class 0: not at all), from the same hidden
+        # features as the gripper's head; a separate layer, so a warm start keeps the head's weights
+        self.hover_head = nn.Linear(feat, len(cfg.hover_heights) + 1) if cfg.hover_heights else None
         for module in self.modules():  # load_state_dict copies into these, keeping the layout
             if isinstance(module, (nn.Conv3d, nn.ConvTranspose3d)):
                 module.weight.data = module.weight.data.contiguous(memory_format=CONV_FORMAT)
@@ -285,7 +288,8 @@ class PerceiverPolicy(nn.Module):
 
         pooled = torch.cat([self.spatial_softmax(upsampled), upsampled.amax(dim=(2, 3, 4)), latents.mean(dim=1),
                             low_dim[:, 0]], dim=-1)
-        logits = self.head(pooled)
+        hidden = self.head[:-1](pooled)
+        logits = self.head[-1](hidden)
         bins = cfg.rotation_bins * 3
         outputs = {
             "translation": translation,
@@ -295,6 +299,8 @@ class PerceiverPolicy(nn.Module):
         }
         if self.offset_conv is not None:
             outputs["offset"] = 0.5 * torch.tanh(self.offset_conv(upsampled))  # (B, 3, D, D, D) in voxels
+        if self.hover_head is not None:
+            outputs["hover"] = self.hover_head(hidden)  # (B, heights + 1)
         return outputs
 
 
@@ -317,6 +323,7 @@ def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
     one voxel (its cross-entropy then cannot fall below the target's entropy). With an "offset"
     output, targets["offset"] (B, 3) is where in the target voxel the position lies (in voxels,
     -0.5..0.5); its loss is the L1 distance of the offset read at the target voxel, summed over axes.
+    With a "hover" output, targets["hover"] (B,) is the hover class (model/targets.py, `hover_target`).
     """
     batch = outputs["translation"].shape[0]
     expected = {"translation": (batch,), "rotation": (batch, 3), "gripper": (batch,), "collision": (batch,)}
@@ -340,5 +347,9 @@ def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
             raise ValueError(f"target 'offset' must have shape {(batch, 3)} for a model with an offset head")
         predicted = offset_at(outputs["offset"], targets["translation"])
         result["offset"] = (predicted - targets["offset"]).abs().sum(dim=-1).mean()
+    if "hover" in outputs:
+        if targets.get("hover") is None or tuple(targets["hover"].shape) != (batch,):
+            raise ValueError(f"target 'hover' must have shape {(batch,)} for a model with hover heights")
+        result["hover"] = F.cross_entropy(outputs["hover"], targets["hover"].long())
     result["total"] = sum(result.values())
     return result

@@ -68,6 +68,34 @@ def voxel_offset(voxelizer: Voxelizer, position: torch.Tensor, flat: torch.Tenso
     return ((position - centre) / voxelizer.voxel_size.to(position.device)).clamp(-0.5, 0.5)
 
 
+HOVER_TOLERANCE_M = 0.01  # how straight above, and how close to a listed height, a hover keyframe lies
+
+
+def hover_target(position, following, heights: tuple[float, ...]) -> tuple[np.ndarray, int]:
+    """A keyframe's translation target for a model with hover heights (`ModelConfig.hover_heights`).
+
+    A keyframe straight above the `following` one (within 1 cm across) by one of `heights`
+    (within 1 cm), as the expert's approach above its grasp and its carry above its place, is
+    learned as the following keyframe's position and the class 1 + that height's index; any other
+    (or the last, `following` None) as its own position and class 0.
+    """
+    position = np.asarray(position, dtype=float)
+    if following is not None:
+        below = np.asarray(following, dtype=float)
+        across, up = np.linalg.norm(position[:2] - below[:2]), position[2] - below[2]
+        gaps = np.abs(np.asarray(heights, dtype=float) - up)
+        if len(heights) and across < HOVER_TOLERANCE_M and gaps.min() < HOVER_TOLERANCE_M:
+            return below, int(gaps.argmin()) + 1
+    return position, 0
+
+
+def hover_height(heights: tuple[float, ...], hover_class: torch.Tensor) -> torch.Tensor:
+    """(B,) hover classes -> (B, 3) the offset to add to the heatmap's position (0 for class 0)."""
+    table = torch.tensor((0.0, *heights), dtype=torch.float32, device=hover_class.device)
+    lift = table[hover_class.long()]
+    return torch.stack([torch.zeros_like(lift), torch.zeros_like(lift), lift], dim=-1)
+
+
 def gaussian_heatmap(flat: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
     """(B,) flat voxel indices -> (B, size^3) translation targets: a Gaussian of `sigma` voxels
     around each index, normalised over the grid (`TrainConfig.translation_sigma`)."""

@@ -27,8 +27,8 @@ from model.network import Batch, ExPerActNet
 from model.policy import losses, offset_at
 from model.runlog import METRICS
 from model.skill import codebook_stats
-from model.targets import (augment_se3, index_to_position, local_mean_position, quaternion_to_bins,
-                           translation_index, voxel_offset)
+from model.targets import (augment_se3, hover_height, hover_target, index_to_position, local_mean_position,
+                           quaternion_to_bins, translation_index, voxel_offset)
 from model.text import TextEncoder
 from model.voxel import Voxelizer
 
@@ -41,6 +41,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
     """`groups`: samples sharing one SE(3) augmentation (paired batches); default one each."""
     cfg, tcfg = config.model, config.train
     points, colors, positions, quaternions, gripper, collide, proprio, texts = [], [], [], [], [], [], [], []
+    hovers = []
     histories = []
     for index in indices:
         transition = dataset.transitions[index]
@@ -50,7 +51,13 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         points.append(cloud)
         colors.append(color)
         action = demo.keyframe_action(transition.target)
-        positions.append(action.position)
+        position = action.position
+        if cfg.hover_heights:  # a hover keyframe: the heatmap learns the keyframe below it
+            following = demo.keyframes[transition.timestep + 1:transition.timestep + 2]
+            below = demo.keyframe_action(following[0]).position if following else None
+            position, hover = hover_target(action.position, below, cfg.hover_heights)
+            hovers.append(hover)
+        positions.append(position)
         quaternions.append(action.quaternion)
         gripper.append(int(action.gripper_open))
         collide.append(int(action.ignore_collisions))
@@ -97,6 +104,8 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
     }
     if cfg.translation_offset:
         targets["offset"] = voxel_offset(voxelizer, positions_t, flat)
+    if cfg.hover_heights:
+        targets["hover"] = torch.tensor(hovers)
     return batch, targets
 
 
@@ -108,7 +117,9 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
     translation error in metres: "translation_error" from the most likely voxel's centre to the
     target voxel's (the heatmap alone), "position_error" from the predicted position (that centre,
     plus the offset head's offset if the model has one; with `readout="local_mean"` the mean of
-    the centres around it, as the agent reads it) to the demo's own position; "predicted_position",
+    the centres around it, as the agent reads it; raised by the predicted hover height if the model
+    has hover heights, whose heatmap target for a hover keyframe is the keyframe below it) to the
+    demo's own position; "predicted_position",
     that position."""
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     rng = np.random.default_rng(0)
@@ -134,6 +145,8 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
             predicted = local_mean_position(voxelizer, outputs["translation"], best)
         elif "offset" in outputs:
             predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
+        if "hover" in outputs:  # raised by the predicted hover height, as the agent acts
+            predicted = predicted + hover_height(config.model.hover_heights, outputs["hover"].argmax(-1))
         truth = torch.tensor(np.asarray([dataset.demos[dataset.transitions[i].demo].keyframe_action(
             dataset.transitions[i].target).position for i in indices]), dtype=torch.float32)
         position_errors.extend((predicted - truth).norm(dim=-1).tolist())

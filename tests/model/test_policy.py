@@ -322,6 +322,26 @@ def test_offset_head_starts_at_the_voxel_centre_and_learns_where_in_the_voxel_th
     assert "offset" not in make_policy()(**inputs)  # off by default: earlier checkpoints load as they were
 
 
+def test_hover_head_learns_how_high_above_the_voxel_to_act():
+    policy = make_policy(replace(CFG, dropout=0.0, hover_heights=(0.08, 0.12)))
+    inputs, targets = make_inputs(), make_targets()
+    assert policy(**inputs)["hover"].shape == (B, 3)  # none, 8 cm, 12 cm
+    targets["hover"] = torch.tensor([2, 0])
+    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    for _ in range(60):
+        result = losses(policy(**inputs), targets)
+        optimizer.zero_grad()
+        result["total"].backward()
+        optimizer.step()
+    assert torch.equal(policy(**inputs)["hover"].argmax(-1), targets["hover"])
+    assert result["hover"].item() < 0.1
+    with pytest.raises(ValueError, match="target 'hover'"):
+        losses(policy(**inputs), make_targets())
+    assert "hover" not in make_policy()(**inputs)  # off by default: earlier checkpoints load as they were
+    with pytest.raises(ValueError, match="hover_heights"):
+        make_policy(replace(CFG, hover_heights=(0.1, -0.1)))
+
+
 def _fit_translation(policy, inputs, targets, steps=150):
     optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
     policy.train()

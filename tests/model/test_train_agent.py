@@ -14,7 +14,9 @@ from model.config import CONFIGS, get_config
 from model.text import TextEncoder, TextEncoderMismatchError
 from model.dataset import DemoDataset
 from model.network import ExPerActNet
-from model.train import evaluate, train, warm_start
+from model.targets import translation_index
+from model.train import evaluate, make_batch, train, warm_start
+from model.voxel import Voxelizer
 from sim.demo import record_demo, save_demo
 from sim.env import TaskEnv
 
@@ -316,3 +318,35 @@ def test_a_fine_tune_starts_from_another_runs_weights_and_adds_the_offset_head(d
     with pytest.raises(ValueError, match="do not fit this config"):  # another size is not a fine-tune
         train(get_config("tiny:steps=2:voxel_feature_dim=12"), demos, tmp_path / "other", progress=False,
               encoder=encoder, init_from=source / "checkpoint.pt")
+
+
+def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(demos, encoder, tmp_path):
+    # both tasks' experts approach 10 (turn_tap) or 12 cm (meat_off_grill) straight above the grasp,
+    # and meat_off_grill's carry ends 12 cm above where the meat is put down
+    config = get_config("tiny:steps=10:log_every=5:dropout=0.0:hover_heights=0.1/0.12")
+    dataset = DemoDataset(demos, demo_augmentation=False)
+    voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
+    indices = list(range(len(dataset)))
+    _, targets = make_batch(dataset, indices, np.random.default_rng(0), config, encoder, voxelizer, augment=False)
+    phases = {}
+    for i, transition in enumerate(dataset.transitions):
+        demo = dataset.demos[transition.demo]
+        phase = demo.steps[transition.target]["phase"]
+        own = demo.keyframe_action(transition.target).position
+        below = demo.keyframe_action(demo.keyframes[transition.timestep + 1]).position if phase in ("approach", "move") else own
+        assert int(targets["translation"][i]) == int(translation_index(voxelizer, torch.tensor([below]))[0])
+        phases.setdefault(phase, set()).add((demo.task, int(targets["hover"][i])))
+    assert phases["approach"] == {("turn_tap", 1), ("meat_off_grill", 2)}
+    assert phases["move"] == {("meat_off_grill", 2)}
+    assert phases["grasp"] == {("turn_tap", 0), ("meat_off_grill", 0)}
+
+    train(config, demos, tmp_path, progress=False, encoder=encoder)
+    assert "loss_hover" in metrics(tmp_path)[-1]
+    agent = Agent.load(tmp_path / "checkpoint.pt", encoder=encoder)
+    assert agent.config.model.hover_heights == (0.1, 0.12)
+    demo = dataset.demos[0]
+    agent.reset()
+    action, trace = agent.act(demo.observation(0), demo.meta["instructions"][0])
+    raised = np.subtract(action.position, trace.translation_top[0]["position"])
+    assert np.allclose(raised[:2], 0.0, atol=1e-6) and min(abs(raised[2] - h) for h in (0.0, 0.1, 0.12)) < 1e-6
+    assert len(evaluate(agent.net, dataset, agent.config, encoder)["position_error"]) == len(dataset)
