@@ -48,6 +48,7 @@ class SkillTrace:
     timestep: int
     history_codes: list[int] = field(default_factory=list)
     no_op_avoided: bool = False  # the decoded action was a no-op and was moved (Agent.no_op_radius)
+    hover_m: float = 0.0  # metres the action lies above the heatmap's voxel (ModelConfig.hover_heights)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -227,8 +228,10 @@ class Agent:
             code=code, forced=force_code is not None, distances=distances,
             translation_top=[{"position": p.tolist(), "probability": float(q)} for p, q in zip(positions, top.values)],
             confidences={"translation": float(top.values[0]), "rotation": float(rotation.max(-1).values.mean()),
-                         "gripper": float(gripper.max()), "collision": float(collision.max())},
+                         "gripper": float(gripper.max()), "collision": float(collision.max()),
+                         **({"hover": float(outputs["hover"].softmax(-1)[0].max())} if "hover" in outputs else {})},
             timestep=self.timestep, history_codes=list(self.codes), no_op_avoided=avoided,
+            hover_m=self._hover(outputs),
         )
         return action, trace
 
@@ -239,9 +242,13 @@ class Agent:
             position = local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
         else:
             position = self._positions(outputs, flat)[0]
-        if "hover" in outputs:
-            position = position + hover_height(self.config.model.hover_heights, outputs["hover"][:1].argmax(-1))[0]
-        return position
+        return position + torch.tensor([0.0, 0.0, self._hover(outputs)])
+
+    def _hover(self, outputs: dict) -> float:
+        """Metres the action is raised above the heatmap's position: the predicted hover height."""
+        if "hover" not in outputs:
+            return 0.0
+        return float(hover_height(self.config.model.hover_heights, outputs["hover"][:1].argmax(-1))[0, 2])
 
     def _positions(self, outputs: dict, flat: torch.Tensor) -> torch.Tensor:
         """(K,) flat voxel indices -> (K, 3) their centres, plus the offset head's sub-voxel offset."""

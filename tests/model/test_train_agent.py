@@ -349,4 +349,5 @@ def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(d
     action, trace = agent.act(demo.observation(0), demo.meta["instructions"][0])
     raised = np.subtract(action.position, trace.translation_top[0]["position"])
     assert np.allclose(raised[:2], 0.0, atol=1e-6) and min(abs(raised[2] - h) for h in (0.0, 0.1, 0.12)) < 1e-6
+    assert trace.hover_m == pytest.approx(raised[2], abs=1e-6) and 0 < trace.confidences["hover"] <= 1
     assert len(evaluate(agent.net, dataset, agent.config, encoder)["position_error"]) == len(dataset)
