@@ -211,13 +211,14 @@ class Agent:
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
         gripper = outputs["gripper"].softmax(-1)[0]
         collision = outputs["collision"].softmax(-1)[0]
-        action = Action.make(self._target(outputs, top.indices[:1]).tolist(),
+        hover = self._hover(outputs)
+        action = Action.make(self._target(outputs, top.indices[:1], hover).tolist(),
                              bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins),
                              gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
         avoided = self.no_op_radius > 0 and _is_no_op(action, observation, self.no_op_radius)
         if avoided:
             far = (self._centres - torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32)).norm(dim=-1)
-            target = self._target(outputs, translation.masked_fill(far <= self.no_op_radius, -1.0).argmax()[None])
+            target = self._target(outputs, translation.masked_fill(far <= self.no_op_radius, -1.0).argmax()[None], hover)
             action = Action.make(target.tolist(), action.quaternion, action.gripper_open, action.ignore_collisions)
         code, distances = None, []
         if skill is not None:
@@ -231,18 +232,18 @@ class Agent:
                          "gripper": float(gripper.max()), "collision": float(collision.max()),
                          **({"hover": float(outputs["hover"].softmax(-1)[0].max())} if "hover" in outputs else {})},
             timestep=self.timestep, history_codes=list(self.codes), no_op_avoided=avoided,
-            hover_m=self._hover(outputs),
+            hover_m=hover,
         )
         return action, trace
 
-    def _target(self, outputs: dict, flat: torch.Tensor) -> torch.Tensor:
+    def _target(self, outputs: dict, flat: torch.Tensor, hover: float) -> torch.Tensor:
         """(1,) a flat voxel index -> (3,) the position the agent acts on for it (`readout`), raised by
-        the predicted hover height if the model has hover heights."""
+        `hover` metres (the predicted hover height, `_hover`)."""
         if self.readout == "local_mean":  # read from the heatmap alone (an offset head is then not used)
             position = local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
         else:
             position = self._positions(outputs, flat)[0]
-        return position + torch.tensor([0.0, 0.0, self._hover(outputs)])
+        return position + torch.tensor([0.0, 0.0, hover])
 
     def _hover(self, outputs: dict) -> float:
         """Metres the action is raised above the heatmap's position: the predicted hover height."""

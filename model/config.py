@@ -290,7 +290,7 @@ def _parse_value(key: str, raw: str, current):
             return raw.lower() in ("true", "1")
         if isinstance(current, tuple):
             element = type(current[0]) if current else float  # the one empty default, hover_heights, holds floats
-            return tuple(element(v) for v in raw.split("/") if v)
+            return tuple(element(v) for v in raw.split("/")) if raw else ()  # "name=" clears it
         return type(current)(raw)
     except ValueError:
         kind = "a tuple (values separated by /)" if isinstance(current, tuple) else type(current).__name__
