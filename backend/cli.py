@@ -201,9 +201,11 @@ def evaluate(
                                             "waypoint of the scripted expert from the same layout, within 5 cm, "
                                             "same gripper state); runs the expert once per episode. Without it "
                                             "only step 0 is labelled."),
-    readout: str = typer.Option("argmax", help="With --checkpoint: how the action's position is read from the "
-                                               "heatmap: argmax (the best voxel's centre, PerAct) or local_mean "
-                                               "(the probability-weighted mean of the centres around it)."),
+    readout: str = typer.Option(None, help="With --checkpoint: how the action's position is read from the "
+                                           "heatmap: argmax (the best voxel's centre, PerAct) or local_mean "
+                                           "(the probability-weighted mean of the centres around it); default: "
+                                           "the checkpoint's own (`experact export --readout`; argmax when it "
+                                           "names none)."),
     no_op_radius: float = typer.Option(0.0, min=0.0, help="With --checkpoint: when the decoded action would leave the "
                                                          "arm where it is (moves less than this many metres, turns "
                                                          "less than 10 degrees, keeps the gripper state), act on the "
@@ -222,9 +224,10 @@ def evaluate(
         _fail("give either --checkpoint PATH or --agent oracle|random")
     if agent is not None and agent not in ("oracle", "random"):
         _fail(f"unknown --agent {agent!r}; use oracle or random")
-    _readout_or_fail(readout)
-    if readout != "argmax" and checkpoint is None:
-        _fail("--readout reads a checkpoint's heatmap: use it with --checkpoint")
+    if readout is not None:
+        _readout_or_fail(readout)
+        if checkpoint is None:
+            _fail("--readout reads a checkpoint's heatmap: use it with --checkpoint")
     if no_op_radius and checkpoint is None:
         _fail("--no-op-radius changes how a checkpoint's actions are decoded: use it with --checkpoint")
     if discretize is not None:
@@ -246,6 +249,7 @@ def evaluate(
         except CheckpointError as exc:
             _fail(str(exc))
         image_size = identity["image_size"]
+        readout = readout or identity["readout"]
     bans = tuple(ban_code or ())
     if (force_code is not None or bans) and checkpoint is None:
         _fail("--force-code and --ban-code are interventions on a checkpoint's skill codes")
@@ -341,26 +345,41 @@ def export(
     results: Path = typer.Option(None, help="The `experact eval` results.json of this checkpoint: also write "
                                             "card.json beside OUT (provenance, hash, evaluation, end of the "
                                             "training log from metrics.jsonl beside CHECKPOINT)."),
+    readout: str = typer.Option(None, help="How the exported agent reads the action's position from its heatmap "
+                                           "unless told otherwise (Agent.load, `make serve`, `experact eval`): "
+                                           "argmax or local_mean; default: the source checkpoint's (argmax when "
+                                           "it names none). With --results, the evaluation must have used it."),
 ) -> None:
     """Write an inference-only copy of a checkpoint (weights, config, text-encoder identity,
-    provenance; no optimizer state): what ships under checkpoints/."""
-    from backend.evaluation import for_file, model_card
-    from model.checkpoint import CheckpointError, export_for_inference
-
+    provenance, default readout; no optimizer state): what ships under checkpoints/."""
     if out.resolve() == checkpoint.resolve():
         _fail("--out must differ from --checkpoint")
+    if readout is not None:
+        _readout_or_fail(readout)
+    _checkpoint_or_fail(checkpoint)
+    from backend.evaluation import for_file, model_card
+    from model.checkpoint import CheckpointError, decoding_of, export_for_inference, load_checkpoint
+
+    try:
+        readout = readout or decoding_of(load_checkpoint(checkpoint))["readout"]
+    except CheckpointError as exc:
+        _fail(str(exc))
     card = None
     if results is not None:
         try:
             evaluation = json.loads(results.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             _fail(f"cannot read --results {results}: {exc}")
+        if isinstance(evaluation, dict) and evaluation.get("readout", "argmax") != readout:
+            _fail(f"--results {results} was measured with the {evaluation.get('readout', 'argmax')} readout, the "
+                  f"export reads {readout}: evaluate with `--readout {readout}` or export with `--readout "
+                  f"{evaluation.get('readout', 'argmax')}`")
         try:  # made from the source first, so a wrong results file leaves nothing half-written
             card = model_card(checkpoint, evaluation, checkpoint.parent / "metrics.jsonl")
         except (KeyError, TypeError, ValueError, CheckpointError) as exc:
             _fail(f"--results {results} does not describe this checkpoint: {exc}")
     try:
-        written = export_for_inference(checkpoint, out)
+        written = export_for_inference(checkpoint, out, decoding={"readout": readout})
     except CheckpointError as exc:
         _fail(str(exc))
     print(f"{written}: {written.stat().st_size / 1e6:.1f} MB (from {checkpoint}, {checkpoint.stat().st_size / 1e6:.1f} MB)")
@@ -402,8 +421,8 @@ def fit(
     data: Path = typer.Option(..., help="Demos to measure on: the training demos (does it fit them?) or held-out "
                                         "ones, e.g. `collect --first 10` (does it generalise?)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
-    readout: str = typer.Option("argmax", help="How the position error reads the heatmap: argmax or local_mean "
-                                               "(as `experact eval --readout`)."),
+    readout: str = typer.Option(None, help="How the position error reads the heatmap: argmax or local_mean "
+                                           "(as `experact eval --readout`); default: the checkpoint's own."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Does the agent fit its training demos? Loss per head and translation error (median,
@@ -412,7 +431,8 @@ def fit(
     _checkpoint_or_fail(checkpoint)  # the cheap checks first: the imports below take seconds
     if not data.is_dir():
         _fail(f"--data {data} is not a directory of demos")
-    _readout_or_fail(readout)
+    if readout is not None:
+        _readout_or_fail(readout)
     from backend.fit import fit as run_fit
     from backend.fit import to_markdown
     from model.checkpoint import CheckpointError

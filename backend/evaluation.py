@@ -50,7 +50,7 @@ class AgentSpec:
     force_code: int | None = None  # interventions over a whole evaluation (checkpoint agents)
     ban_codes: tuple[int, ...] = ()
     discretize: str | None = None  # oracle only: a config spec whose voxel grid and rotation bins it snaps to
-    readout: str = "argmax"  # checkpoint agents: how the position is read from the heatmap (model.config.READOUTS)
+    readout: str | None = None  # checkpoint agents: how the position is read from the heatmap (model.config.READOUTS); None: the checkpoint's
     no_op_radius: float = 0.0  # checkpoint agents: a no-op action goes to the best voxel farther than this (m)
 
     def act_options(self) -> dict:
@@ -63,7 +63,7 @@ class AgentSpec:
 
     def label(self) -> str:
         if self.kind == "checkpoint":
-            notes = ([f"{self.readout} readout"] if self.readout != "argmax" else []) + (
+            notes = ([f"{self.readout} readout"] if self.readout not in (None, "argmax") else []) + (
                 [f"no-op radius {self.no_op_radius:g} m"] if self.no_op_radius else [])
             return f"{self.path} ({', '.join(notes)})" if notes else self.path
         return f"{self.kind} on {self.discretize}'s grid" if self.discretize else self.kind
@@ -160,13 +160,12 @@ def build_agent(spec: AgentSpec, env: TaskEnv, seed: int):
     if spec.kind == "factory":
         return spec.factory(env)
     if spec.kind == "checkpoint":
-        if spec.path not in _AGENTS:
+        key = (spec.path, spec.readout, spec.no_op_radius)
+        if key not in _AGENTS:
             from model.agent import Agent
 
-            _AGENTS[spec.path] = Agent.load(spec.path)
-        _AGENTS[spec.path].readout = spec.readout
-        _AGENTS[spec.path].no_op_radius = spec.no_op_radius
-        return _AGENTS[spec.path]
+            _AGENTS[key] = Agent.load(spec.path, readout=spec.readout, no_op_radius=spec.no_op_radius)
+        return _AGENTS[key]
     raise ValueError(f"unknown agent kind {spec.kind!r}")
 
 
@@ -279,10 +278,11 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 def checkpoint_identity(path: str | os.PathLike) -> dict:
     """What identifies a checkpoint in a results file: its hash, config, text encoder, training."""
-    from model.checkpoint import load_checkpoint
+    from model.checkpoint import decoding_of, load_checkpoint
 
     state = load_checkpoint(path)
     return {"path": str(path), "sha256": file_sha256(path), "config": state["config"]["name"],
+            "readout": decoding_of(state)["readout"],
             "text_encoder": state["text_encoder"], "steps": state["provenance"]["steps"],
             "image_size": state["config"]["model"]["image_size"],
             "codebook_size": state["config"]["model"]["codebook_size"] if state["config"]["model"]["use_skill"] else 0}
@@ -311,6 +311,7 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
         "evaluation": {
             "episodes": results["episodes"], "mean": results["mean"], "max_steps": results["max_steps"],
             "multi_language": results["multi_language"], "wall_seconds": results["wall_seconds"],
+            "readout": results.get("readout", "argmax"),
             "per_task": {task: {"success": row["success"], "episodes": row["episodes"], "failures": row["failures"],
                                 "seeds": f"{min(row['seeds'])}..{max(row['seeds'])}"}
                          for task, row in results["tasks"].items()},
@@ -453,7 +454,8 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
                        "seeds": [r.seed for r in rows]}
     return {
         "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(),
-        **({"readout": spec.readout, "no_op_radius": spec.no_op_radius} if spec.kind == "checkpoint" else {}),
+        **({"readout": spec.readout or (identity or {}).get("readout", "argmax"), "no_op_radius": spec.no_op_radius}
+           if spec.kind == "checkpoint" else {}),
         "tasks": table,
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,
         "episodes": len(results),

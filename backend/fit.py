@@ -39,8 +39,9 @@ def _errors(errors: list[float]) -> dict:
             **{f"within_{int(limit * 100)}cm": round(float((values < limit).mean()), 3) for limit in WITHIN_M}}
 
 
-def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None, readout: str = "argmax") -> dict:
-    agent = Agent.load(checkpoint)
+def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None, readout: str | None = None) -> dict:
+    agent = Agent.load(checkpoint, readout=readout)  # None: the checkpoint's own
+    readout = agent.readout
     dataset = DemoDataset(data, tasks=tasks, demo_augmentation=False)
     dataset.require_image_size(agent.config)
     config = replace(agent.config, train=replace(agent.config.train, multi_language=False))

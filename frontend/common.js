@@ -101,7 +101,8 @@ function renderBanner(banner, health) {
     tags.push(el("span", { class: "tag warning", text: "untrained agent", title: model.source || "" }));
   } else {
     const steps = model.trained_steps != null ? ` (${model.trained_steps} steps)` : "";
-    tags.push(el("span", { class: "tag", text: `trained${steps}`, title: model.source || "" }));
+    const readout = model.readout ? ` | ${model.readout} readout` : "";
+    tags.push(el("span", { class: "tag", text: `trained${steps}`, title: `${model.source || ""}${readout}` }));
   }
   const text = model.text_encoder || {};
   const weights = weightsLabel(text.weights ?? text.source);  // docs/api.md: weights; older servers: source

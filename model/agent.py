@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.checkpoint import load_checkpoint
+from model.checkpoint import decoding_of, load_checkpoint
 from model.config import READOUTS, Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
@@ -78,9 +78,10 @@ class Agent:
         self.reset()
 
     @classmethod
-    def load(cls, path: str | Path, encoder: TextEncoder | None = None, readout: str = "argmax",
+    def load(cls, path: str | Path, encoder: TextEncoder | None = None, readout: str | None = None,
              no_op_radius: float = 0.0) -> "Agent":
-        """Load a checkpoint; the text encoder must be the one it was trained with."""
+        """Load a checkpoint; the text encoder must be the one it was trained with. `readout`
+        None is the checkpoint's own (`experact export --readout`; argmax when it names none)."""
         state = load_checkpoint(path)
         config = Config.from_dict(state["config"])
         encoder = encoder or TextEncoder(features=config.model.text_features)
@@ -88,7 +89,7 @@ class Agent:
         net = ExPerActNet(config.model)
         net.load_state_dict(state["weights"])
         return cls(net, config, encoder, source=str(path), trained_steps=int(state["provenance"]["steps"]),
-                   readout=readout, no_op_radius=no_op_radius)
+                   readout=readout or decoding_of(state)["readout"], no_op_radius=no_op_radius)
 
     def reset(self) -> None:
         """Forget the episode: a new instruction and scene follow."""

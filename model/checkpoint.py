@@ -60,10 +60,25 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     return payload
 
 
-def export_for_inference(source: str | os.PathLike, target: str | os.PathLike) -> Path:
+def export_for_inference(source: str | os.PathLike, target: str | os.PathLike,
+                         decoding: dict | None = None) -> Path:
     """A copy without the optimizer and generator state (what resuming needs, acting does not):
-    about a third of the size, for shipping an agent."""
+    about a third of the size, for shipping an agent. `decoding` (e.g. {"readout": "local_mean"})
+    is how the agent loaded from the copy reads its heads unless told otherwise (`decoding_of`);
+    without it the source's is kept."""
     payload = load_checkpoint(source)
     kept = {key: payload[key] for key in ("weights", "config", "text_encoder", "provenance")}
     kept["provenance"] = {**kept["provenance"], "exported_from": str(source)}
+    chosen = {**decoding_of(payload), **(decoding or {})}
+    if chosen != DEFAULT_DECODING:
+        kept["decoding"] = chosen
     return save_checkpoint(target, kept)
+
+
+DEFAULT_DECODING = {"readout": "argmax"}  # what a checkpoint without a "decoding" entry is read with (PerAct's)
+
+
+def decoding_of(payload: dict) -> dict:
+    """How a loaded checkpoint's agent reads its heads by default: its "decoding" entry over the
+    defaults (training checkpoints and older exports have none)."""
+    return {**DEFAULT_DECODING, **payload.get("decoding", {})}

@@ -197,6 +197,23 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
                              capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "another checkpoint" in refused.stderr
     assert not (tmp_path / "nowhere").exists()
+    assert card["evaluation"]["readout"] == data["readout"] == "argmax"
+    mismatched = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
+                                 str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(json_path),
+                                 "--readout", "local_mean"], capture_output=True, text=True, timeout=120)
+    assert mismatched.returncode == 2 and "measured with the argmax readout" in mismatched.stderr
+    assert not (tmp_path / "nowhere").exists()
+    # An export that names its readout is evaluated with it unless --readout says otherwise.
+    local = tmp_path / "local" / "checkpoint.pt"
+    exported = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out", str(local),
+                               "--readout", "local_mean"], capture_output=True, text=True, timeout=120)
+    assert exported.returncode == 0, exported.stderr
+    for options, expected in (((), "local_mean"), (("--readout", "argmax"), "argmax")):
+        done = subprocess.run([EXPERACT, "eval", "--checkpoint", str(local), "--tasks", "meat_off_grill",
+                               "--episodes", "1", "--max-steps", "1", "--out", str(tmp_path / f"eval-{expected}"),
+                               *options], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert json.loads((tmp_path / f"eval-{expected}" / "results.json").read_text())["readout"] == expected
 
     def codes_with(*options):  # interventions over the evaluation: every code forced, or one banned
         out = tmp_path / f"eval{'_'.join(options)}"

@@ -33,6 +33,8 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
     with TestClient(create_app(Settings(db_url=url, viewer=False, workers=1))) as client:
         health = client.get("/health").json()
         assert health["model"]["trained"] and health["model"]["source"] == str(DEFAULT_CHECKPOINT)
+        # the server reads the heatmap as the evaluation that the card reports did
+        assert health["model"]["readout"] == agent.readout == card["evaluation"]["readout"]
         evaluated = client.get("/episodes", params={"source": "eval", "limit": 1}).json()
         assert evaluated["total"] == card["evaluation"]["episodes"]
         assert client.get("/skills").json()["codes"], "the Skills page starts filled from the evaluation"

@@ -9,7 +9,7 @@ import torch
 
 from model.agent import Agent
 from model.bc import ImageBCPolicy
-from model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from model.checkpoint import CheckpointError, export_for_inference, load_checkpoint, save_checkpoint
 from model.config import CONFIGS, get_config
 from model.text import TextEncoder, TextEncoderMismatchError
 from model.dataset import DemoDataset
@@ -119,6 +119,28 @@ def test_local_mean_readout_acts_within_a_voxel_of_the_best_voxels_centre(overfi
     assert local.quaternion == pytest.approx(centre.quaternion) and local.gripper_open == centre.gripper_open
     with pytest.raises(ValueError, match="unknown readout"):
         Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, readout="mode")
+
+
+def test_an_exported_checkpoint_carries_its_readout(overfit_run, encoder, tmp_path):
+    # untrained weights: a flat heatmap, so the local mean lies well away from the best voxel's centre
+    state = load_checkpoint(overfit_run[0] / "checkpoint.pt")
+    torch.manual_seed(1)
+    source = save_checkpoint(tmp_path / "source.pt", {**state, "weights": ExPerActNet(overfit_run[1].model).state_dict()})
+    local = export_for_inference(source, tmp_path / "local.pt", {"readout": "local_mean"})
+    again = export_for_inference(local, tmp_path / "again.pt")  # a copy of the copy keeps it
+    plain = export_for_inference(source, tmp_path / "plain.pt")
+    assert Agent.load(source, encoder=encoder).readout == "argmax"  # a training checkpoint names none
+    assert Agent.load(plain, encoder=encoder).readout == "argmax"
+    assert Agent.load(local, encoder=encoder).readout == Agent.load(again, encoder=encoder).readout == "local_mean"
+    told = Agent.load(local, encoder=encoder, readout="argmax")
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        observation = env.reset(0)
+        carried, _ = Agent.load(local, encoder=encoder).act(observation, env.instructions[0])
+        chosen, _ = Agent.load(plain, encoder=encoder, readout="local_mean").act(observation, env.instructions[0])
+        centre, trace = told.act(observation, env.instructions[0])
+    assert carried.position == pytest.approx(chosen.position)
+    assert centre.position == pytest.approx(trace.translation_top[0]["position"])
+    assert max(abs(a - b) for a, b in zip(carried.position, centre.position)) > 1e-5  # float32 noise: ~1e-7
 
 
 def test_an_action_that_would_leave_the_arm_where_it_is_goes_to_the_best_voxel_beyond_the_radius(overfit_run,
