@@ -22,7 +22,7 @@ from model.config import READOUTS, Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
-from model.targets import bins_to_quaternion, hover_height, index_to_position, local_mean_position
+from model.targets import bins_to_quaternion, hover_back, hover_height, index_to_position, local_mean_position
 from model.text import TextEncoder, TextEncoderMismatchError
 from model.voxel import Voxelizer
 from sim.actions import Action
@@ -48,7 +48,7 @@ class SkillTrace:
     timestep: int
     history_codes: list[int] = field(default_factory=list)
     no_op_avoided: bool = False  # the decoded action was a no-op and was moved (Agent.no_op_radius)
-    hover_m: float = 0.0  # metres the action lies above the heatmap's voxel (ModelConfig.hover_heights)
+    hover_m: float = 0.0  # metres the action lies from the heatmap's voxel (ModelConfig.hover_heights, hover_axis)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -212,14 +212,15 @@ class Agent:
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
         gripper = outputs["gripper"].softmax(-1)[0]
         collision = outputs["collision"].softmax(-1)[0]
+        quaternion = bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins)
         hover = self._hover(outputs)
-        action = Action.make(self._target(outputs, top.indices[:1], hover).tolist(),
-                             bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins),
+        lift = hover * hover_back(cfg.hover_axis, quaternion)[0]  # up, or back along the gripper's approach axis
+        action = Action.make(self._target(outputs, top.indices[:1], lift).tolist(), quaternion,
                              gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
         avoided = self.no_op_radius > 0 and _is_no_op(action, observation, self.no_op_radius)
         if avoided:
             far = (self._centres - torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32)).norm(dim=-1)
-            target = self._target(outputs, translation.masked_fill(far <= self.no_op_radius, -1.0).argmax()[None], hover)
+            target = self._target(outputs, translation.masked_fill(far <= self.no_op_radius, -1.0).argmax()[None], lift)
             action = Action.make(target.tolist(), action.quaternion, action.gripper_open, action.ignore_collisions)
         code, distances = None, []
         if skill is not None:
@@ -237,20 +238,20 @@ class Agent:
         )
         return action, trace
 
-    def _target(self, outputs: dict, flat: torch.Tensor, hover: float) -> torch.Tensor:
-        """(1,) a flat voxel index -> (3,) the position the agent acts on for it (`readout`), raised by
-        `hover` metres (the predicted hover height, `_hover`)."""
+    def _target(self, outputs: dict, flat: torch.Tensor, lift: torch.Tensor) -> torch.Tensor:
+        """(1,) a flat voxel index -> (3,) the position the agent acts on for it (`readout`), moved by
+        `lift` (3,): the predicted hover height (`_hover`) along the hover's direction."""
         if self.readout == "local_mean":  # read from the heatmap alone (an offset head is then not used)
             position = local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
         else:
             position = self._positions(outputs, flat)[0]
-        return position + torch.tensor([0.0, 0.0, hover])
+        return position + lift
 
     def _hover(self, outputs: dict) -> float:
-        """Metres the action is raised above the heatmap's position: the predicted hover height."""
+        """Metres the action lies from the heatmap's position: the predicted hover height."""
         if "hover" not in outputs:
             return 0.0
-        return float(hover_height(self.config.model.hover_heights, outputs["hover"][:1].argmax(-1))[0, 2])
+        return float(hover_height(self.config.model.hover_heights, outputs["hover"][:1].argmax(-1))[0])
 
     def _positions(self, outputs: dict, flat: torch.Tensor) -> torch.Tensor:
         """(K,) flat voxel indices -> (K, 3) their centres, plus the offset head's sub-voxel offset."""

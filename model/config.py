@@ -16,6 +16,7 @@ POLICIES = ("perceiver", "image_bc")
 LANGUAGE_POOLS = ("mean", "attention")
 LR_SCHEDULES = ("constant", "cosine")
 TEXT_FEATURES = ("tower", "embedding")  # where model/text.py reads the language features
+HOVER_AXES = ("up", "gripper")  # ModelConfig.hover_axis
 # How model/agent.py reads the action's position from the translation heatmap: the best voxel's
 # centre (PerAct), or the probability-weighted mean of the centres around it, a sub-voxel position
 # (`local_mean_position`; docs/results.md, "What the voxel grid allows"). Here, not in agent.py,
@@ -66,6 +67,12 @@ class ModelConfig:
     # (the heatmap) plus a class "hover this high" (a head beside the gripper's); the agent acts
     # on the voxel raised by the predicted height. () = off (PerAct: every target in the heatmap).
     hover_heights: tuple[float, ...] = ()
+    # Which way a hover lies from the keyframe below it: "up" (world z, straight above) or
+    # "gripper" (back along the gripper's approach axis, its z, in the pose it holds there), so
+    # open_drawer's approach 10 cm in front of the handle is a hover too; for the top-down grasps
+    # and places of the other tasks both are the same. Under the SE(3) augmentation the axis turns
+    # with the scene.
+    hover_axis: str = "up"
     # A sub-voxel offset head: 3 more channels on the heatmap's features give, at each voxel, where
     # in it (-0.5..0.5 voxel per axis) the target lies, so the action is the voxel centre plus
     # that offset. PerAct has none (its 1 cm voxels are fine enough); at cpu's 3.1 cm, the
@@ -120,6 +127,8 @@ class ModelConfig:
             raise ValueError(f"final_conv_kernel must be 1, 3 or 5, got {self.final_conv_kernel}")
         if any(not 0 < h <= 0.5 for h in self.hover_heights) or len(set(self.hover_heights)) != len(self.hover_heights):
             raise ValueError(f"hover_heights must be distinct heights in metres in (0, 0.5], got {self.hover_heights}")
+        if self.hover_axis not in HOVER_AXES:
+            raise ValueError(f"hover_axis must be one of {HOVER_AXES}, got {self.hover_axis!r}")
         if 360 % self.rotation_bins:
             raise ValueError("rotation_bins must divide 360")
         if self.language_pool not in LANGUAGE_POOLS:

@@ -71,29 +71,44 @@ def voxel_offset(voxelizer: Voxelizer, position: torch.Tensor, flat: torch.Tenso
 HOVER_TOLERANCE_M = 0.01  # how straight above, and how close to a listed height, a hover keyframe lies
 
 
-def hover_target(position, following, heights: tuple[float, ...]) -> tuple[np.ndarray, int]:
+UP = (0.0, 0.0, 1.0)
+
+
+def hover_target(position, following, heights: tuple[float, ...], back=UP) -> tuple[np.ndarray, int]:
     """A keyframe's translation target for a model with hover heights (`ModelConfig.hover_heights`).
 
-    A keyframe straight above the `following` one (within 1 cm across) by one of `heights`
-    (within 1 cm), as the expert's approach above its grasp and its carry above its place, is
-    learned as the following keyframe's position and the class 1 + that height's index; any other
-    (or the last, `following` None) as its own position and class 0.
+    A keyframe that lies from the `following` one along the unit direction `back` (within 1 cm
+    across it) by one of `heights` (within 1 cm), as the expert's approach above its grasp and its
+    carry above its place (`back` up), or in front of the drawer's handle (`back` against the
+    gripper's approach axis, `hover_axis="gripper"`), is learned as the following keyframe's
+    position and the class 1 + that height's index; any other (or the last, `following` None) as
+    its own position and class 0.
     """
     position = np.asarray(position, dtype=float)
     if following is not None:
-        below = np.asarray(following, dtype=float)
-        across, up = np.linalg.norm(position[:2] - below[:2]), position[2] - below[2]
-        gaps = np.abs(np.asarray(heights, dtype=float) - up)
+        below, back = np.asarray(following, dtype=float), np.asarray(back, dtype=float)
+        offset = position - below
+        along = float(offset @ back)
+        across = np.linalg.norm(offset - along * back)
+        gaps = np.abs(np.asarray(heights, dtype=float) - along)
         if len(heights) and across < HOVER_TOLERANCE_M and gaps.min() < HOVER_TOLERANCE_M:
             return below, int(gaps.argmin()) + 1
     return position, 0
 
 
 def hover_height(heights: tuple[float, ...], hover_class: torch.Tensor) -> torch.Tensor:
-    """(B,) hover classes -> (B, 3) the offset to add to the heatmap's position (0 for class 0)."""
+    """(B,) hover classes -> (B,) the height in metres (0 for class 0)."""
     table = torch.tensor((0.0, *heights), dtype=torch.float32, device=hover_class.device)
-    lift = table[hover_class.long()]
-    return torch.stack([torch.zeros_like(lift), torch.zeros_like(lift), lift], dim=-1)
+    return table[hover_class.long()]
+
+
+def hover_back(axis: str, quaternions) -> torch.Tensor:
+    """(B, 4) the hover keyframes' orientations -> (B, 3) the unit direction a hover lies in from
+    the point below it (`ModelConfig.hover_axis`): up, or against the gripper's approach axis."""
+    quaternions = np.asarray(quaternions, dtype=float).reshape(-1, 4)
+    if axis == "up":
+        return torch.tensor(UP, dtype=torch.float32).expand(len(quaternions), 3)
+    return -torch.as_tensor(Rotation.from_quat(quaternions).apply(UP), dtype=torch.float32)
 
 
 def gaussian_heatmap(flat: torch.Tensor, size: int, sigma: float) -> torch.Tensor:

@@ -27,8 +27,9 @@ from model.network import Batch, ExPerActNet
 from model.policy import losses, offset_at
 from model.runlog import METRICS
 from model.skill import codebook_stats
-from model.targets import (augment_se3, hover_height, hover_target, index_to_position, local_mean_position,
-                           quaternion_to_bins, translation_index, voxel_offset)
+from model.targets import (augment_se3, bins_to_quaternion, hover_back, hover_height, hover_target,
+                           index_to_position, local_mean_position, quaternion_to_bins, translation_index,
+                           voxel_offset)
 from model.text import TextEncoder
 from model.voxel import Voxelizer
 
@@ -55,7 +56,8 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         if cfg.hover_heights:  # a hover keyframe: the heatmap learns the keyframe below it
             following = demo.keyframes[transition.timestep + 1:transition.timestep + 2]
             below = demo.keyframe_action(following[0]).position if following else None
-            position, hover = hover_target(action.position, below, cfg.hover_heights)
+            back = hover_back(cfg.hover_axis, action.quaternion)[0].numpy()  # in the pose the agent will act with
+            position, hover = hover_target(action.position, below, cfg.hover_heights, back)
             hovers.append(hover)
         positions.append(position)
         quaternions.append(action.quaternion)
@@ -145,8 +147,11 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
             predicted = local_mean_position(voxelizer, outputs["translation"], best)
         elif "offset" in outputs:
             predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
-        if "hover" in outputs:  # raised by the predicted hover height, as the agent acts
-            predicted = predicted + hover_height(config.model.hover_heights, outputs["hover"].argmax(-1))
+        if "hover" in outputs:  # moved by the predicted hover height, as the agent acts
+            cfg = config.model
+            quaternions = [bins_to_quaternion(r, cfg.rotation_bins) for r in outputs["rotation"].argmax(-1).numpy()]
+            lift = hover_height(cfg.hover_heights, outputs["hover"].argmax(-1))
+            predicted = predicted + lift[:, None] * hover_back(cfg.hover_axis, quaternions)
         truth = torch.tensor(np.asarray([dataset.demos[dataset.transitions[i].demo].keyframe_action(
             dataset.transitions[i].target).position for i in indices]), dtype=torch.float32)
         position_errors.extend((predicted - truth).norm(dim=-1).tolist())

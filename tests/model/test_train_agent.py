@@ -6,6 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from model.agent import Agent
 from model.bc import ImageBCPolicy
@@ -373,3 +374,36 @@ def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(d
     assert np.allclose(raised[:2], 0.0, atol=1e-6) and min(abs(raised[2] - h) for h in (0.0, 0.1, 0.12)) < 1e-6
     assert trace.hover_m == pytest.approx(raised[2], abs=1e-6) and 0 < trace.confidences["hover"] <= 1
     assert len(evaluate(agent.net, dataset, agent.config, encoder)["position_error"]) == len(dataset)
+
+
+def test_hover_axis_gripper_makes_the_drawers_approach_in_front_of_the_handle_a_hover(encoder, tmp_path):
+    # open_drawer's expert approaches 10 cm in front of the handle, the gripper pointing into the
+    # cabinet: not straight above anything, but back along its own approach axis
+    save_demo(record_demo("open_drawer", 0, image_size=64, frame_every=20), tmp_path / "demos")
+    dataset = DemoDataset(tmp_path / "demos", demo_augmentation=False)
+    demo, indices = dataset.demos[0], list(range(len(dataset)))
+    approach = [i for i, t in enumerate(dataset.transitions) if demo.steps[t.target]["phase"] == "approach"]
+    grasp = demo.keyframe_action(demo.keyframes[1]).position
+    classes = {}
+    for axis in ("up", "gripper"):
+        config = get_config(f"tiny:steps=4:dropout=0.0:hover_heights=0.1/0.12:hover_axis={axis}")
+        voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
+        _, targets = make_batch(dataset, indices, np.random.default_rng(0), config, encoder, voxelizer, augment=False)
+        classes[axis] = {int(targets["hover"][i]) for i in approach}
+        if axis == "gripper":
+            assert {int(targets["translation"][i]) for i in approach} == {
+                int(translation_index(voxelizer, torch.tensor([grasp]))[0])}  # the heatmap learns the handle
+    assert approach and classes == {"up": {0}, "gripper": {1}}
+    with pytest.raises(ValueError, match="hover_axis"):
+        get_config("tiny:hover_heights=0.1:hover_axis=sideways")
+
+    train(config, tmp_path / "demos", tmp_path / "run", progress=False, encoder=encoder)
+    agent = Agent.load(tmp_path / "run" / "checkpoint.pt", encoder=encoder)
+    assert agent.config.model.hover_axis == "gripper"
+    torch.nn.init.zeros_(agent.net.policy.hover_head.weight)
+    with torch.no_grad():  # make it sure of the 12 cm class, to see where the agent puts a hover
+        agent.net.policy.hover_head.bias.copy_(torch.tensor([0.0, 0.0, 50.0]))
+    action, trace = agent.act(demo.observation(0), demo.meta["instructions"][0])
+    moved = np.subtract(action.position, trace.translation_top[0]["position"])
+    fingers = Rotation.from_quat(action.quaternion).apply((0.0, 0.0, 1.0))
+    assert trace.hover_m == pytest.approx(0.12) and np.allclose(moved, -0.12 * fingers, atol=1e-5)
