@@ -71,7 +71,8 @@ class ModelConfig:
     # "gripper" (back along the gripper's approach axis, its z, in the pose it holds there), so
     # open_drawer's approach 10 cm in front of the handle is a hover too; for the top-down grasps
     # and places of the other tasks both are the same. Under the SE(3) augmentation the axis turns
-    # with the scene.
+    # with the scene. Measured as the shipped agent's fine-tune: 40.5% against 43.5% for "up" (the
+    # drawer's first action lands, its success barely moves; docs/results.md), so "up" stays.
     hover_axis: str = "up"
     # A sub-voxel offset head: 3 more channels on the heatmap's features give, at each voxel, where
     # in it (-0.5..0.5 voxel per axis) the target lies, so the action is the voxel centre plus
