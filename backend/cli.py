@@ -358,28 +358,20 @@ def export(
         _readout_or_fail(readout)
     _checkpoint_or_fail(checkpoint)
     from backend.evaluation import for_file, model_card
-    from model.checkpoint import CheckpointError, decoding_of, export_for_inference, load_checkpoint
+    from model.checkpoint import CheckpointError, export_for_inference
 
-    try:
-        readout = readout or decoding_of(load_checkpoint(checkpoint))["readout"]
-    except CheckpointError as exc:
-        _fail(str(exc))
     card = None
     if results is not None:
         try:
             evaluation = json.loads(results.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             _fail(f"cannot read --results {results}: {exc}")
-        if isinstance(evaluation, dict) and evaluation.get("readout", "argmax") != readout:
-            _fail(f"--results {results} was measured with the {evaluation.get('readout', 'argmax')} readout, the "
-                  f"export reads {readout}: evaluate with `--readout {readout}` or export with `--readout "
-                  f"{evaluation.get('readout', 'argmax')}`")
         try:  # made from the source first, so a wrong results file leaves nothing half-written
-            card = model_card(checkpoint, evaluation, checkpoint.parent / "metrics.jsonl")
+            card = model_card(checkpoint, evaluation, checkpoint.parent / "metrics.jsonl", readout=readout)
         except (KeyError, TypeError, ValueError, CheckpointError) as exc:
             _fail(f"--results {results} does not describe this checkpoint: {exc}")
     try:
-        written = export_for_inference(checkpoint, out, decoding={"readout": readout})
+        written = export_for_inference(checkpoint, out, decoding={"readout": readout} if readout else None)
     except CheckpointError as exc:
         _fail(str(exc))
     print(f"{written}: {written.stat().st_size / 1e6:.1f} MB (from {checkpoint}, {checkpoint.stat().st_size / 1e6:.1f} MB)")

@@ -289,7 +289,7 @@ def checkpoint_identity(path: str | os.PathLike) -> dict:
 
 
 def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str | os.PathLike | None = None,
-               last: int = 200) -> dict:
+               last: int = 200, readout: str | None = None) -> dict:
     """The facts a shipped checkpoint's card.json holds: training provenance, the text encoder,
     the file's hash, the evaluation (`results`: an `experact eval` results.json of this very
     checkpoint), and the end of the training log when `metrics_path` is given. For an exported
@@ -297,6 +297,10 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
     identity = checkpoint_identity(checkpoint)
     if results.get("agent_identity", {}).get("sha256") != identity["sha256"]:
         raise ValueError("the evaluation results are of another checkpoint (its sha256 differs)")
+    measured, acts = results.get("readout", "argmax"), readout or identity["readout"]
+    if measured != acts:
+        raise ValueError(f"it was measured with the {measured} readout, the export reads {acts}: evaluate with "
+                         f"`--readout {acts}` or export with `--readout {measured}`")
     from model.checkpoint import load_checkpoint
 
     provenance = load_checkpoint(checkpoint)["provenance"]
@@ -311,7 +315,7 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
         "evaluation": {
             "episodes": results["episodes"], "mean": results["mean"], "max_steps": results["max_steps"],
             "multi_language": results["multi_language"], "wall_seconds": results["wall_seconds"],
-            "readout": results.get("readout", "argmax"),
+            "readout": measured,
             "per_task": {task: {"success": row["success"], "episodes": row["episodes"], "failures": row["failures"],
                                 "seeds": f"{min(row['seeds'])}..{max(row['seeds'])}"}
                          for task, row in results["tasks"].items()},

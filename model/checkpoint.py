@@ -60,6 +60,15 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     return payload
 
 
+DEFAULT_DECODING = {"readout": "argmax"}  # what a checkpoint without a "decoding" entry is read with (PerAct's)
+
+
+def decoding_of(payload: dict) -> dict:
+    """How a loaded checkpoint's agent reads its heads by default: its "decoding" entry over the
+    defaults (training checkpoints and older exports have none)."""
+    return {**DEFAULT_DECODING, **payload.get("decoding", {})}
+
+
 def export_for_inference(source: str | os.PathLike, target: str | os.PathLike,
                          decoding: dict | None = None) -> Path:
     """A copy without the optimizer and generator state (what resuming needs, acting does not):
@@ -74,11 +83,3 @@ def export_for_inference(source: str | os.PathLike, target: str | os.PathLike,
         kept["decoding"] = chosen
     return save_checkpoint(target, kept)
 
-
-DEFAULT_DECODING = {"readout": "argmax"}  # what a checkpoint without a "decoding" entry is read with (PerAct's)
-
-
-def decoding_of(payload: dict) -> dict:
-    """How a loaded checkpoint's agent reads its heads by default: its "decoding" entry over the
-    defaults (training checkpoints and older exports have none)."""
-    return {**DEFAULT_DECODING, **payload.get("decoding", {})}
