@@ -366,9 +366,11 @@ def export(
             evaluation = json.loads(results.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             _fail(f"cannot read --results {results}: {exc}")
+        if not isinstance(evaluation, dict):
+            _fail(f"--results {results} is not an `experact eval` results.json (a JSON object)")
         try:  # made from the source first, so a wrong results file leaves nothing half-written
             card = model_card(checkpoint, evaluation, checkpoint.parent / "metrics.jsonl", readout=readout)
-        except (KeyError, TypeError, ValueError, CheckpointError) as exc:
+        except (KeyError, TypeError, AttributeError, ValueError, CheckpointError) as exc:
             _fail(f"--results {results} does not describe this checkpoint: {exc}")
     try:
         written = export_for_inference(checkpoint, out, decoding={"readout": readout} if readout else None)

@@ -197,6 +197,12 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
                              capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "another checkpoint" in refused.stderr
     assert not (tmp_path / "nowhere").exists()
+    (tmp_path / "list.json").write_text("[1, 2]")  # valid JSON, not a results object
+    refused = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
+                              str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(tmp_path / "list.json")],
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "not an `experact eval` results.json" in refused.stderr
+    assert not (tmp_path / "nowhere").exists()
     assert card["evaluation"]["readout"] == data["readout"] == "argmax"
     mismatched = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
                                  str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(json_path),
