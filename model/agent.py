@@ -10,7 +10,7 @@ observations sampled within the snippet vote).
 from __future__ import annotations
 
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,8 @@ from model.config import READOUTS, Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
-from model.targets import bins_to_quaternion, hover_back, hover_height, index_to_position, local_mean_position
+from model.targets import (bins_to_quaternion, fine_heatmap, fine_mean_position, half_voxel_shift, hover_back,
+                           hover_height, index_to_position, local_mean_position)
 from model.text import TextEncoder, TextEncoderMismatchError
 from model.voxel import Voxelizer
 from sim.actions import Action
@@ -59,6 +60,8 @@ class Agent:
                  trained_steps: int = 0, readout: str = "argmax", no_op_radius: float = 0.0):
         if readout not in READOUTS:
             raise ValueError(f"unknown readout {readout!r}; choose from {READOUTS}")
+        if readout == "shift_mean" and config.model.policy != "perceiver":
+            raise ValueError("the shift_mean readout shifts the voxel grid's scene: this policy reads no voxels")
         if not no_op_radius >= 0:
             raise ValueError(f"no_op_radius must be >= 0 metres, got {no_op_radius}")
         if encoder.features != config.model.text_features:
@@ -73,6 +76,10 @@ class Agent:
         self._centre_cache: torch.Tensor | None = None
         d = config.model.voxel_size
         self._voxels = torch.empty(1, 10, d, d, d)  # reused every step (see Voxelizer)
+        self._cloud: tuple[torch.Tensor, torch.Tensor] | None = None  # the last observation's points, colours
+        # shift_mean: the grid twice as fine its two heatmaps are combined on (model/targets.py)
+        self._fine = Voxelizer(config.model.bounds, 2 * d) if readout == "shift_mean" else None
+        self._fine_centre_cache: torch.Tensor | None = None
         self.source = source
         self.trained_steps = trained_steps
         self.reset()
@@ -130,12 +137,12 @@ class Agent:
             raise ValueError("ban_codes needs a skill level, no forced code, and at least one code left")
         batch = self.observe(observation, instruction)
         forced = torch.tensor([int(force_code)]) if force_code is not None else None
-        outputs, skill = self.net(batch, force_code=forced)
+        outputs, skill = self._forward(batch, forced)
         if ban_codes and int(skill.vote[0]) in ban_codes:
             distances = skill.distances[0, -1].clone()
             distances[list(ban_codes)] = float("inf")
             force_code = int(distances.argmin())
-            outputs, skill = self.net(batch, force_code=torch.tensor([force_code]))
+            outputs, skill = self._forward(batch, torch.tensor([force_code]))
         action, trace = self._decode(outputs, skill, force_code, observation)
         self.timestep += 1
         return action, trace
@@ -150,14 +157,25 @@ class Agent:
         self._check(observation, instruction, None)
         with self.probing():
             batch = self.observe(observation, instruction)
-            outputs, skill = self.net(batch)
+            outputs, skill = self._forward(batch)
             own, own_trace = self._decode(outputs, skill, None, observation)
             rows = []
             for code in range(self.codebook_size):
-                forced_outputs, forced_skill = self.net(batch, force_code=torch.tensor([code]))
+                forced_outputs, forced_skill = self._forward(batch, torch.tensor([code]))
                 action, _ = self._decode(forced_outputs, forced_skill, code, observation)
                 rows.append({"code": code, "action": action.to_dict(), **action_delta(own, action)})
         return {"own": {"code": own_trace.code, "action": own.to_dict()}, "codes": rows}
+
+    def _forward(self, batch: Batch, force_code: torch.Tensor | None = None) -> tuple[dict, object]:
+        """The network on the observation `observe` built; for the shift_mean readout also the
+        translation heatmap of the same step with the scene shifted by half a voxel (the top
+        level sees camera images, not voxels, so it votes the same code both times)."""
+        outputs, skill = self.net(batch, force_code=force_code)
+        if self.readout == "shift_mean":
+            points, colors = self._cloud
+            voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None])
+            outputs["translation_shifted"] = self.net(replace(batch, voxels=voxels), force_code=force_code)[0]["translation"]
+        return outputs, skill
 
     @contextmanager
     def probing(self):
@@ -185,6 +203,7 @@ class Agent:
         images, proprios, times = history_tensors([h[0] for h in self.history], [h[1] for h in self.history],
                                                   [h[2] for h in self.history], cfg.skill_image_size)
         points, colors = point_cloud(cameras)
+        self._cloud = (points, colors)
         tokens, mask = self.encoder.encode([instruction])
         steps = len(self.history)
         batch = Batch(
@@ -215,12 +234,11 @@ class Agent:
         quaternion = bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins)
         hover = self._hover(outputs)
         lift = hover * hover_back(cfg.hover_axis, quaternion)[0]  # up, or back along the gripper's approach axis
-        action = Action.make(self._target(outputs, top.indices[:1], lift).tolist(), quaternion,
+        action = Action.make(self._target(outputs, lift).tolist(), quaternion,
                              gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
         avoided = self.no_op_radius > 0 and _is_no_op(action, observation, self.no_op_radius)
         if avoided:
-            far = (self._centres - torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32)).norm(dim=-1)
-            target = self._target(outputs, translation.masked_fill(far <= self.no_op_radius, -1.0).argmax()[None], lift)
+            target = self._target(outputs, lift, away_from=torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32))
             action = Action.make(target.tolist(), action.quaternion, action.gripper_open, action.ignore_collisions)
         code, distances = None, []
         if skill is not None:
@@ -238,9 +256,21 @@ class Agent:
         )
         return action, trace
 
-    def _target(self, outputs: dict, flat: torch.Tensor, lift: torch.Tensor) -> torch.Tensor:
-        """(1,) a flat voxel index -> (3,) the position the agent acts on for it (`readout`), moved by
-        `lift` (3,): the predicted hover height (`_hover`) along the hover's direction."""
+    def _target(self, outputs: dict, lift: torch.Tensor, away_from: torch.Tensor | None = None) -> torch.Tensor:
+        """(3,) the position the agent acts on (`readout`) for the heatmap's best voxel, or with
+        `away_from` (3,) its best farther than no_op_radius from there, moved by `lift` (3,): the
+        predicted hover height (`_hover`) along the hover's direction."""
+        if self.readout == "shift_mean":  # the best fine cell of the two heatmaps (model/targets.py)
+            heat = fine_heatmap(_probabilities(outputs["translation"][:1]),
+                                _probabilities(outputs["translation_shifted"][:1]))
+            scores = heat.flatten(1)[0]
+            if away_from is not None:
+                scores = scores.masked_fill((self._fine_centres - away_from).norm(dim=-1) <= self.no_op_radius, -1.0)
+            return fine_mean_position(self._fine, heat, scores.argmax()[None])[0] + lift
+        scores = outputs["translation"].flatten(1)[0]
+        if away_from is not None:
+            scores = scores.masked_fill((self._centres - away_from).norm(dim=-1) <= self.no_op_radius, float("-inf"))
+        flat = scores.argmax()[None]
         if self.readout == "local_mean":  # read from the heatmap alone (an offset head is then not used)
             position = local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
         else:
@@ -261,11 +291,23 @@ class Agent:
         return positions
 
     @property
+    def _fine_centres(self) -> torch.Tensor:
+        """((2D)^3, 3) every fine cell's centre (shift_mean; built once, when the no-op rule needs it)."""
+        if self._fine_centre_cache is None:
+            self._fine_centre_cache = index_to_position(self._fine, torch.arange(self._fine.size ** 3))
+        return self._fine_centre_cache
+
+    @property
     def _centres(self) -> torch.Tensor:
         """(D^3, 3) every voxel's centre, flat-index order (built once)."""
         if self._centre_cache is None:
             self._centre_cache = index_to_position(self.voxelizer, torch.arange(self.config.model.voxel_size ** 3))
         return self._centre_cache
+
+
+def _probabilities(logits: torch.Tensor) -> torch.Tensor:
+    """(B, D, D, D) translation logits -> their softmax over the whole grid, same shape."""
+    return logits.flatten(1).softmax(-1).reshape(logits.shape)
 
 
 def _is_no_op(action: Action, observation: Observation, radius: float) -> bool:

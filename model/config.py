@@ -19,9 +19,11 @@ TEXT_FEATURES = ("tower", "embedding")  # where model/text.py reads the language
 HOVER_AXES = ("up", "gripper")  # ModelConfig.hover_axis
 # How model/agent.py reads the action's position from the translation heatmap: the best voxel's
 # centre (PerAct), or the probability-weighted mean of the centres around it, a sub-voxel position
-# (`local_mean_position`; docs/results.md, "What the voxel grid allows"). Here, not in agent.py,
-# so that the command line checks a flag without importing torch.
-READOUTS = ("argmax", "local_mean")
+# (`local_mean_position`; docs/results.md, "What the voxel grid allows"), or "shift_mean": the same
+# read on a grid twice as fine, from the heatmaps of the scene and of the scene shifted by half a
+# voxel (two policy passes a step; `fine_heatmap`). Here, not in agent.py, so that the command
+# line checks a flag without importing torch.
+READOUTS = ("argmax", "local_mean", "shift_mean")
 
 
 @dataclass(frozen=True)

@@ -61,6 +61,42 @@ def local_mean_position(voxelizer: Voxelizer, logits: torch.Tensor, flat: torch.
     return torch.einsum("bk,bkc->bc", weights, voxelizer.voxel_centers(cells))
 
 
+def half_voxel_shift(voxelizer: Voxelizer) -> torch.Tensor:
+    """(3,) metres: the shift of the scene the `shift_mean` readout reads a second heatmap of."""
+    return voxelizer.voxel_size / 2
+
+
+def fine_heatmap(probabilities: torch.Tensor, shifted: torch.Tensor) -> torch.Tensor:
+    """The `shift_mean` readout's heatmap: (B, D, D, D) probabilities of the scene and of the scene
+    shifted by `half_voxel_shift` along +x, +y, +z -> (B, 2D, 2D, 2D) their sum on a grid twice as
+    fine (each voxel covers 2^3 fine cells; the shifted grid's voxels straddle the plain grid's,
+    so the two together tell which half of a voxel the target lies in). A point p lands in the
+    shifted grid's voxel i when p + h is in voxel i, i.e. fine cells 2i - 1 and 2i."""
+    def fine(p: torch.Tensor) -> torch.Tensor:
+        return p.repeat_interleave(2, 1).repeat_interleave(2, 2).repeat_interleave(2, 3)
+
+    heat = fine(probabilities)
+    heat[:, :-1, :-1, :-1] += fine(shifted)[:, 1:, 1:, 1:]  # the shifted grid's last half voxel lies outside
+    return heat
+
+
+def fine_mean_position(fine_voxelizer: Voxelizer, heat: torch.Tensor, flat: torch.Tensor, radius: int = 2
+                       ) -> torch.Tensor:
+    """(B, 2D, 2D, 2D) a `fine_heatmap` and (B,) flat fine-cell indices -> (B, 3) metres: the
+    probability-weighted mean of the fine cells' centres in the (2 radius + 1)^3 window around
+    each (radius 2: about the 3^3 voxels `local_mean_position` weighs)."""
+    d = fine_voxelizer.size
+    steps = torch.arange(-radius, radius + 1, device=flat.device)
+    window = torch.stack(torch.meshgrid(steps, steps, steps, indexing="ij"), dim=-1).reshape(-1, 3)
+    cells = flat_to_grid(flat, d)[:, None, :] + window[None]  # (B, K, 3)
+    inside = ((cells >= 0) & (cells < d)).all(dim=-1)
+    cells = cells.clamp(0, d - 1)
+    index = (cells[..., 0] * d + cells[..., 1]) * d + cells[..., 2]
+    weights = torch.gather(heat.flatten(1), 1, index) * inside
+    weights = weights / weights.sum(dim=-1, keepdim=True)
+    return torch.einsum("bk,bkc->bc", weights, fine_voxelizer.voxel_centers(cells))
+
+
 def voxel_offset(voxelizer: Voxelizer, position: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
     """(B, 3) world positions and their (B,) flat voxel indices -> (B, 3) where in the voxel each
     lies, in voxels from its centre (-0.5..0.5; clamped for positions outside the grid)."""

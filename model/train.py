@@ -7,6 +7,7 @@ and DDP when started under torchrun).
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -27,9 +28,9 @@ from model.network import Batch, ExPerActNet
 from model.policy import losses, offset_at
 from model.runlog import METRICS
 from model.skill import codebook_stats
-from model.targets import (augment_se3, bins_to_quaternion, hover_back, hover_height, hover_target,
-                           index_to_position, local_mean_position, quaternion_to_bins, translation_index,
-                           voxel_offset)
+from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, half_voxel_shift,
+                           hover_back, hover_height, hover_target, index_to_position, local_mean_position,
+                           quaternion_to_bins, translation_index, voxel_offset)
 from model.text import TextEncoder
 from model.voxel import Voxelizer
 
@@ -38,8 +39,10 @@ CHECKPOINT = "checkpoint.pt"
 
 def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generator, config: Config,
                encoder: TextEncoder, voxelizer: Voxelizer, augment: bool,
-               groups: list[int] | None = None) -> tuple[Batch, dict]:
-    """`groups`: samples sharing one SE(3) augmentation (paired batches); default one each."""
+               groups: list[int] | None = None, shift: torch.Tensor | None = None) -> tuple[Batch, dict]:
+    """`groups`: samples sharing one SE(3) augmentation (paired batches); default one each.
+    `shift` (3,) metres moves every point cloud before voxelizing (the shift_mean readout's second
+    pass; the targets stay where they are)."""
     cfg, tcfg = config.model, config.train
     points, colors, positions, quaternions, gripper, collide, proprio, texts = [], [], [], [], [], [], [], []
     hovers = []
@@ -84,7 +87,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         points_t, positions_np, quaternions_np = augment_se3(
             points_t, positions_np, quaternions_np, cfg.bounds, rng, tcfg.augment_translation,
             tcfg.augment_yaw_degrees, 360 / cfg.rotation_bins, groups=groups)
-    voxels = voxelizer(points_t, torch.stack(colors))
+    voxels = voxelizer(points_t if shift is None else points_t + shift, torch.stack(colors))
     lang_tokens, lang_mask = encoder.encode(texts)
 
     length = max(len(h[0]) for h in histories)
@@ -124,6 +127,7 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
     demo's own position; "predicted_position",
     that position."""
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
+    fine = Voxelizer(config.model.bounds, 2 * config.model.voxel_size) if readout == "shift_mean" else None
     rng = np.random.default_rng(0)
     was_training = net.training
     net.eval()
@@ -134,6 +138,7 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
     positions: list[list[float]] = []
     for start in range(0, len(dataset), batch_size):
         indices = list(range(start, min(start + batch_size, len(dataset))))
+        replay = copy.deepcopy(rng)  # the shifted pass samples the same instructions and histories
         batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, augment=False)
         outputs, skill = net(batch)
         for key, value in losses(outputs, targets).items():
@@ -145,6 +150,12 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         errors.extend((predicted - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
         if readout == "local_mean":  # as the agent reads it: the heatmap alone
             predicted = local_mean_position(voxelizer, outputs["translation"], best)
+        elif readout == "shift_mean":
+            shifted, _ = make_batch(dataset, indices, replay, config, encoder, voxelizer, augment=False,
+                                    shift=half_voxel_shift(voxelizer))
+            heat = fine_heatmap(*(logits.flatten(1).softmax(-1).reshape(logits.shape)
+                                  for logits in (outputs["translation"], net(shifted)[0]["translation"])))
+            predicted = fine_mean_position(fine, heat, heat.flatten(1).argmax(1))
         elif "offset" in outputs:
             predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
         if "hover" in outputs:  # moved by the predicted hover height, as the agent acts

@@ -62,6 +62,11 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
     assert local["position_error"]["transitions"] == keyframes and local["translation_error"] == report["translation_error"]
     voxel_diagonal = 3 ** 0.5 / 20  # tiny: 20 voxels over the 1 m cube; the local mean stays near its voxel
     assert abs(local["position_error"]["median_m"] - report["position_error"]["median_m"]) <= voxel_diagonal
+    shifted = json.loads(experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data),
+                                  "--readout", "shift_mean", "--json").stdout)  # a second pass, half a voxel over
+    assert shifted["readout"] == "shift_mean" and shifted["position_error"]["transitions"] == keyframes
+    assert shifted["translation_error"] == report["translation_error"]  # the plain heatmap's best voxel, as before
+    assert abs(shifted["position_error"]["median_m"] - report["position_error"]["median_m"]) <= voxel_diagonal
     bad = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--readout", "mode")
     assert bad.returncode == 2 and "unknown --readout" in bad.stderr
 

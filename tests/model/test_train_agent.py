@@ -122,6 +122,27 @@ def test_local_mean_readout_acts_within_a_voxel_of_the_best_voxels_centre(overfi
         Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, readout="mode")
 
 
+def test_shift_mean_readout_adds_a_pass_over_the_scene_shifted_by_half_a_voxel(overfit_run, encoder):
+    centre_agent = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder)
+    shift_agent = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, readout="shift_mean")
+    passes = []
+    forward = shift_agent.net.forward
+    shift_agent.net.forward = lambda batch, **kw: passes.append(batch.voxels.clone()) or forward(batch, **kw)
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        observation = env.reset(0)
+        centre, centre_trace = centre_agent.act(observation, env.instructions[0])
+        shifted, trace = shift_agent.act(observation, env.instructions[0])
+    assert len(passes) == 2 and not torch.equal(passes[0], passes[1])  # the second grid holds the shifted scene
+    assert torch.equal(passes[0][0], centre_agent.last_voxels)
+    step = float(shift_agent.voxelizer.voxel_size.max())
+    assert all(abs(a - b) <= step for a, b in zip(shifted.position, centre.position))
+    assert shifted.quaternion == pytest.approx(centre.quaternion) and shifted.gripper_open == centre.gripper_open
+    assert trace.code == centre_trace.code  # the top level sees images: one code for both passes
+    bc = replace(CONFIGS["tiny"], model=replace(CONFIGS["tiny"].model, policy="image_bc", use_skill=False))
+    with pytest.raises(ValueError, match="reads no voxels"):
+        Agent(ExPerActNet(bc.model), bc, encoder, readout="shift_mean")
+
+
 def test_an_exported_checkpoint_carries_its_readout(overfit_run, encoder, tmp_path):
     # untrained weights: a flat heatmap, so the local mean lies well away from the best voxel's centre
     state = load_checkpoint(overfit_run[0] / "checkpoint.pt")
@@ -144,10 +165,11 @@ def test_an_exported_checkpoint_carries_its_readout(overfit_run, encoder, tmp_pa
     assert max(abs(a - b) for a, b in zip(carried.position, centre.position)) > 1e-5  # float32 noise: ~1e-7
 
 
+@pytest.mark.parametrize("readout", ["argmax", "shift_mean"])
 def test_an_action_that_would_leave_the_arm_where_it_is_goes_to_the_best_voxel_beyond_the_radius(overfit_run,
-                                                                                                  encoder):
-    plain = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder)
-    moving = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, no_op_radius=0.05)
+                                                                                                  encoder, readout):
+    plain = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, readout=readout)
+    moving = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, no_op_radius=0.05, readout=readout)
     with TaskEnv("meat_off_grill", image_size=64) as env:
         observation, instruction = env.reset(0), env.instructions[0]
         first, _ = plain.act(observation, instruction)

@@ -7,7 +7,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.targets import (augment_se3, bins_to_quaternion, index_to_position, local_mean_position, quaternion_to_bins,
+from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, half_voxel_shift,
+                           index_to_position, local_mean_position, quaternion_to_bins,
                            translation_index)
 from model.voxel import Voxelizer
 
@@ -56,6 +57,29 @@ def test_local_mean_readout_is_the_centre_of_a_sure_voxel_and_between_two_equal_
     far = torch.full((1, 10, 10, 10), -50.0)
     far[0, 9, 9, 9] = 50.0  # outside the window around the corner: it does not count
     assert torch.allclose(local_mean_position(vox, far, flat[1:])[0], corner, atol=0.06)
+
+
+def test_fine_heatmap_of_a_scene_and_its_half_voxel_shift_finds_the_half_voxel_a_point_lies_in():
+    vox, fine = Voxelizer(BOUNDS, 10), Voxelizer(BOUNDS, 20)
+    rng = np.random.default_rng(0)
+    low, high = np.asarray(BOUNDS[:3]), np.asarray(BOUNDS[3:])
+    points = torch.as_tensor(rng.uniform(low + 0.11, high - 0.11, size=(16, 3)), dtype=torch.float32)
+
+    def sure_of(cells):  # a heatmap certain of each point's voxel
+        heat = torch.zeros(len(points), 10, 10, 10)
+        heat[torch.arange(len(points)), cells[:, 0], cells[:, 1], cells[:, 2]] = 1.0
+        return heat
+
+    plain = sure_of(vox.indices(points))
+    shifted = sure_of(vox.indices(points + half_voxel_shift(vox)))  # where the shifted scene puts it
+    heat = fine_heatmap(plain, shifted)
+    best = heat.flatten(1).argmax(1)
+    assert torch.equal(heat.flatten(1).max(1).values, torch.full((len(points),), 2.0))  # both agree on one fine cell
+    cell = index_to_position(fine, best)
+    assert (cell - points).abs().max() <= float(fine.voxel_size.max()) / 2 + 1e-6  # the fine cell holds the point
+    read = fine_mean_position(fine, heat, best)
+    assert (read - points).abs().max() <= float(vox.voxel_size.max()) / 2  # a quarter voxel better than the plain grid
+    assert (index_to_position(vox, translation_index(vox, points)) - points).abs().max() > float(fine.voxel_size.max()) / 2
 
 
 @pytest.mark.parametrize("euler", [(180, 0, 30), (-180, 0, -90), (90, 0, 90), (180, 10, 5)])
