@@ -21,8 +21,10 @@ HOVER_AXES = ("up", "gripper")  # ModelConfig.hover_axis
 # centre (PerAct), or the probability-weighted mean of the centres around it, a sub-voxel position
 # (`local_mean_position`; docs/results.md, "What the voxel grid allows"), or "shift_mean": the same
 # read on a grid twice as fine, from the heatmaps of the scene and of the scene shifted by half a
-# voxel (two policy passes a step; `fine_heatmap`). Here, not in agent.py, so that the command
-# line checks a flag without importing torch.
+# voxel (two policy passes a step; `fine_heatmap`): on the shipped agent 44.5% against local_mean's
+# 43.5%, push_buttons 24% -> 68% but turn_tap and close_jar down (docs/results.md), so the shipped
+# checkpoint keeps local_mean. Here, not in agent.py, so that the command line checks a flag
+# without importing torch.
 READOUTS = ("argmax", "local_mean", "shift_mean")
 
 
