@@ -22,8 +22,8 @@ from model.config import READOUTS, Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
-from model.targets import (bins_to_quaternion, fine_heatmap, fine_mean_position, half_voxel_shift, hover_back,
-                           hover_height, index_to_position, local_mean_position)
+from model.targets import (bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
+                           half_voxel_shift, hover_back, hover_height, index_to_position, local_mean_position)
 from model.text import TextEncoder, TextEncoderMismatchError
 from model.voxel import Voxelizer
 from sim.actions import Action
@@ -79,6 +79,7 @@ class Agent:
         self._cloud: tuple[torch.Tensor, torch.Tensor] | None = None  # the last observation's points, colours
         # shift_mean: the grid twice as fine its two heatmaps are combined on (model/targets.py)
         self._fine = Voxelizer(config.model.bounds, 2 * d) if readout == "shift_mean" else None
+        self._shifted_voxels = torch.empty(1, 10, d, d, d) if readout == "shift_mean" else None  # its second grid
         self._fine_centre_cache: torch.Tensor | None = None
         self.source = source
         self.trained_steps = trained_steps
@@ -173,8 +174,10 @@ class Agent:
         outputs, skill = self.net(batch, force_code=force_code)
         if self.readout == "shift_mean":
             points, colors = self._cloud
-            voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None])
-            outputs["translation_shifted"] = self.net(replace(batch, voxels=voxels), force_code=force_code)[0]["translation"]
+            voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None],
+                                    out=self._shifted_voxels)
+            shifted, _ = self.net(replace(batch, voxels=voxels), force_code=force_code)
+            outputs["translation_shifted"] = shifted["translation"]
         return outputs, skill
 
     @contextmanager
@@ -238,7 +241,8 @@ class Agent:
                              gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
         avoided = self.no_op_radius > 0 and _is_no_op(action, observation, self.no_op_radius)
         if avoided:
-            target = self._target(outputs, lift, away_from=torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32))
+            gripper_at = torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32)
+            target = self._target(outputs, lift, away_from=gripper_at)
             action = Action.make(target.tolist(), action.quaternion, action.gripper_open, action.ignore_collisions)
         code, distances = None, []
         if skill is not None:
@@ -261,8 +265,8 @@ class Agent:
         `away_from` (3,) its best farther than no_op_radius from there, moved by `lift` (3,): the
         predicted hover height (`_hover`) along the hover's direction."""
         if self.readout == "shift_mean":  # the best fine cell of the two heatmaps (model/targets.py)
-            heat = fine_heatmap(_probabilities(outputs["translation"][:1]),
-                                _probabilities(outputs["translation_shifted"][:1]))
+            heat = fine_heatmap(grid_probabilities(outputs["translation"][:1]),
+                                grid_probabilities(outputs["translation_shifted"][:1]))
             scores = heat.flatten(1)[0]
             if away_from is not None:
                 scores = scores.masked_fill((self._fine_centres - away_from).norm(dim=-1) <= self.no_op_radius, -1.0)
@@ -303,11 +307,6 @@ class Agent:
         if self._centre_cache is None:
             self._centre_cache = index_to_position(self.voxelizer, torch.arange(self.config.model.voxel_size ** 3))
         return self._centre_cache
-
-
-def _probabilities(logits: torch.Tensor) -> torch.Tensor:
-    """(B, D, D, D) translation logits -> their softmax over the whole grid, same shape."""
-    return logits.flatten(1).softmax(-1).reshape(logits.shape)
 
 
 def _is_no_op(action: Action, observation: Observation, radius: float) -> bool:

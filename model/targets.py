@@ -61,6 +61,11 @@ def local_mean_position(voxelizer: Voxelizer, logits: torch.Tensor, flat: torch.
     return torch.einsum("bk,bkc->bc", weights, voxelizer.voxel_centers(cells))
 
 
+def grid_probabilities(logits: torch.Tensor) -> torch.Tensor:
+    """(B, D, D, D) translation logits -> their softmax over the whole grid, same shape."""
+    return logits.flatten(1).softmax(-1).reshape(logits.shape)
+
+
 def half_voxel_shift(voxelizer: Voxelizer) -> torch.Tensor:
     """(3,) metres: the shift of the scene the `shift_mean` readout reads a second heatmap of."""
     return voxelizer.voxel_size / 2
@@ -84,17 +89,10 @@ def fine_mean_position(fine_voxelizer: Voxelizer, heat: torch.Tensor, flat: torc
                        ) -> torch.Tensor:
     """(B, 2D, 2D, 2D) a `fine_heatmap` and (B,) flat fine-cell indices -> (B, 3) metres: the
     probability-weighted mean of the fine cells' centres in the (2 radius + 1)^3 window around
-    each (radius 2: about the 3^3 voxels `local_mean_position` weighs)."""
-    d = fine_voxelizer.size
-    steps = torch.arange(-radius, radius + 1, device=flat.device)
-    window = torch.stack(torch.meshgrid(steps, steps, steps, indexing="ij"), dim=-1).reshape(-1, 3)
-    cells = flat_to_grid(flat, d)[:, None, :] + window[None]  # (B, K, 3)
-    inside = ((cells >= 0) & (cells < d)).all(dim=-1)
-    cells = cells.clamp(0, d - 1)
-    index = (cells[..., 0] * d + cells[..., 1]) * d + cells[..., 2]
-    weights = torch.gather(heat.flatten(1), 1, index) * inside
-    weights = weights / weights.sum(dim=-1, keepdim=True)
-    return torch.einsum("bk,bkc->bc", weights, fine_voxelizer.voxel_centers(cells))
+    each (radius 2: about the 3^3 voxels `local_mean_position` weighs), which is
+    `local_mean_position` on the fine grid (the window's softmax of log-probabilities is the
+    probabilities renormalised over it)."""
+    return local_mean_position(fine_voxelizer, heat.log(), flat, radius)
 
 
 def voxel_offset(voxelizer: Voxelizer, position: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:

@@ -28,9 +28,9 @@ from model.network import Batch, ExPerActNet
 from model.policy import losses, offset_at
 from model.runlog import METRICS
 from model.skill import codebook_stats
-from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, half_voxel_shift,
-                           hover_back, hover_height, hover_target, index_to_position, local_mean_position,
-                           quaternion_to_bins, translation_index, voxel_offset)
+from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
+                           half_voxel_shift, hover_back, hover_height, hover_target, index_to_position,
+                           local_mean_position, quaternion_to_bins, translation_index, voxel_offset)
 from model.text import TextEncoder
 from model.voxel import Voxelizer
 
@@ -153,8 +153,8 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         elif readout == "shift_mean":
             shifted, _ = make_batch(dataset, indices, replay, config, encoder, voxelizer, augment=False,
                                     shift=half_voxel_shift(voxelizer))
-            heat = fine_heatmap(*(logits.flatten(1).softmax(-1).reshape(logits.shape)
-                                  for logits in (outputs["translation"], net(shifted)[0]["translation"])))
+            heat = fine_heatmap(grid_probabilities(outputs["translation"]),
+                                grid_probabilities(net(shifted)[0]["translation"]))
             predicted = fine_mean_position(fine, heat, heat.flatten(1).argmax(1))
         elif "offset" in outputs:
             predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
