@@ -172,6 +172,9 @@ class TrainConfig:
     # Metres: demo augmentation's in-between inputs already this close to their target are dropped
     # (unless the snippet started there too); 0 = keep all (model/dataset.py, `transitions`).
     arrived_radius: float = 0.0
+    # Probability that a sample's nameable colours are permuted, pixels and words alike (model/colors.py;
+    # needs demos recorded with palette images; augmented samples only); 0 = never.
+    color_swap: float = 0.0
     augment_translation: float = 0.125  # fraction of the bounds per axis
     augment_yaw_degrees: float = 45.0  # in rotation_bins steps
     checkpoint_every: int = 250
@@ -183,6 +186,8 @@ class TrainConfig:
             raise ValueError(f"translation_sigma must be >= 0, got {self.translation_sigma}")
         if not 0.0 <= self.decision_fraction <= 1.0:
             raise ValueError(f"decision_fraction must be in [0, 1], got {self.decision_fraction}")
+        if not 0.0 <= self.color_swap <= 1.0:
+            raise ValueError(f"color_swap must be in [0, 1], got {self.color_swap}")
         if self.arrived_radius < 0:
             raise ValueError(f"arrived_radius must be >= 0 (metres), got {self.arrived_radius}")
         if self.paired_batches and self.batch_size % 2:

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.colors import ColorSwap
 from model.inputs import image_stack, resize_stacks
 from sim.cameras import CAMERA_NAMES
 from sim.demo import Demo, list_episodes, load_demo
@@ -177,16 +178,24 @@ class DemoDataset:
         picked = sorted(rng.choice(earlier, size=min(count - 1, len(earlier)), replace=False).tolist()) if earlier else []
         return picked + [transition.step]
 
-    def cameras(self, demo_index: int, step: int) -> dict[str, np.ndarray]:
-        """rgb (4, H, W, 3) uint8, depth (4, H, W), intrinsics (4, 3, 3), extrinsics (4, 4, 4)."""
+    def cameras(self, demo_index: int, step: int, swap: ColorSwap | None = None) -> dict[str, np.ndarray]:
+        """rgb (4, H, W, 3) uint8, depth (4, H, W), intrinsics (4, 3, 3), extrinsics (4, 4, 4);
+        with `swap`, the rgb repainted under it (demos without palette images stay as they are)."""
         demo = self.demos[demo_index]
         frame = demo.frame_steps.index(step)
-        return {kind: np.stack([demo.frames[f"{name}_{kind}"][frame] for name in CAMERA_NAMES])
-                for kind in ("rgb", "depth", "intrinsics", "extrinsics")}
+        arrays = {kind: np.stack([demo.frames[f"{name}_{kind}"][frame] for name in CAMERA_NAMES])
+                  for kind in ("rgb", "depth", "intrinsics", "extrinsics")}
+        if swap is not None and "palette" in demo.meta:
+            palette = np.stack([demo.frames[f"{name}_palette"][frame] for name in CAMERA_NAMES])
+            arrays["rgb"] = swap.repaint(arrays["rgb"], palette)
+        return arrays
 
-    def skill_image(self, demo_index: int, step: int, size: int) -> torch.Tensor:
+    def skill_image(self, demo_index: int, step: int, size: int, swap: ColorSwap | None = None) -> torch.Tensor:
         """The top level's view of one rendered step, (16, size, size): built once, then reused
-        (each is read ~10 times a run, and resizing is a tenth of a CPU training step)."""
+        (each is read ~10 times a run, and resizing is a tenth of a CPU training step); a
+        colour-swapped view is built each time."""
+        if swap is not None:
+            return resize_stacks(image_stack(self.cameras(demo_index, step, swap))[None], size)[0]
         key = (demo_index, step, size)
         if key not in self._skill_images:
             self._skill_images[key] = resize_stacks(image_stack(self.cameras(demo_index, step))[None], size)[0]

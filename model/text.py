@@ -140,17 +140,21 @@ class TextEncoder:
         mask = torch.arange(CONTEXT_LENGTH)[None, :] <= eot[:, None]
         return x.float(), mask
 
-    def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-token features (B, 77, 512) and a mask (B, 77) of the real tokens (start..end)."""
+    def encode(self, texts: list[str], cache: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-token features (B, 77, 512) and a mask (B, 77) of the real tokens (start..end).
+        `cache=False` still reads the cache but does not add to it (colour-swapped phrasings)."""
         for text in texts:
             if not isinstance(text, str) or not text.strip():
                 raise ValueError("an instruction must be a non-empty string")
         missing = [t for t in dict.fromkeys(texts) if t not in self._cache]
+        fresh: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         if missing:
             tokens, mask = self._encode(missing)
-            for i, text in enumerate(missing):
-                self._cache[text] = (tokens[i], mask[i])
-        return (torch.stack([self._cache[t][0] for t in texts]), torch.stack([self._cache[t][1] for t in texts]))
+            fresh = {text: (tokens[i], mask[i]) for i, text in enumerate(missing)}
+            if cache:
+                self._cache.update(fresh)
+        rows = [fresh[t] if t in fresh else self._cache[t] for t in texts]
+        return torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows])
 
     def check(self, expected: dict) -> None:
         """Raise unless this encoder is the one a checkpoint was trained with."""

@@ -21,6 +21,7 @@ from timm.optim import Lamb, param_groups_weight_decay
 from tqdm import tqdm
 
 from model.checkpoint import git_commit, load_checkpoint, save_checkpoint
+from model.colors import draw_swap
 from model.config import Config, TrainConfig
 from model.dataset import DemoDataset
 from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio_vector
@@ -47,11 +48,17 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
     points, colors, positions, quaternions, gripper, collide, proprio, texts = [], [], [], [], [], [], [], []
     hovers = []
     histories = []
+    swapped = False
     for index in indices:
         transition = dataset.transitions[index]
         demo = dataset.demos[transition.demo]
-        texts.append(dataset.instruction(transition, rng, tcfg.multi_language))
-        cloud, color = point_cloud(dataset.cameras(transition.demo, transition.step))
+        text = dataset.instruction(transition, rng, tcfg.multi_language)
+        swap = None  # no draw without the option, so earlier runs sample as they did
+        if augment and tcfg.color_swap > 0 and "palette" in demo.meta and rng.random() < tcfg.color_swap:
+            swap = draw_swap(demo.meta["palette"], rng)
+            text, swapped = swap.instruction(text), True
+        texts.append(text)
+        cloud, color = point_cloud(dataset.cameras(transition.demo, transition.step, swap))
         points.append(cloud)
         colors.append(color)
         action = demo.keyframe_action(transition.target)
@@ -76,7 +83,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
             decisions, snippet = [], [transition.step]
         steps = decisions + snippet
         times = list(range(len(decisions))) + [transition.timestep] * len(snippet)
-        stacks = [dataset.skill_image(transition.demo, s, cfg.skill_image_size) for s in steps]
+        stacks = [dataset.skill_image(transition.demo, s, cfg.skill_image_size, swap) for s in steps]
         proprios = [proprio_vector(demo.steps[s]["gripper_open"], demo.steps[s]["finger_positions"], t,
                                    cfg.max_timestep) for s, t in zip(steps, times)]
         histories.append((*history_tensors(stacks, proprios, times, cfg.skill_image_size), len(decisions)))
@@ -88,7 +95,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
             points_t, positions_np, quaternions_np, cfg.bounds, rng, tcfg.augment_translation,
             tcfg.augment_yaw_degrees, 360 / cfg.rotation_bins, groups=groups)
     voxels = voxelizer(points_t if shift is None else points_t + shift, torch.stack(colors))
-    lang_tokens, lang_mask = encoder.encode(texts)
+    lang_tokens, lang_mask = encoder.encode(texts, cache=not swapped)  # swapped phrasings are too many to keep
 
     length = max(len(h[0]) for h in histories)
     history_mask = pad([torch.ones(len(h[0]), dtype=torch.bool) for h in histories], length)

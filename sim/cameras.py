@@ -22,6 +22,9 @@ class CameraFrame:
     depth: np.ndarray  # float32 metres (H, W)
     intrinsics: np.ndarray  # (3, 3)
     extrinsics: np.ndarray  # camera-to-world (4, 4)
+    # PyBullet's (H, W) int32 object-and-link mask (`ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX`),
+    # only when asked for (demo recording); None otherwise
+    segmentation: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -82,17 +85,27 @@ def _view_matrix(extrinsics: np.ndarray) -> list[float]:
 
 
 def render(client: int, extrinsics: np.ndarray, intrinsics: np.ndarray, width: int, height: int,
-           renderer: int) -> CameraFrame:
+           renderer: int, segmentation: bool = False) -> CameraFrame:
     fov = np.degrees(2 * np.arctan(0.5 * height / intrinsics[1, 1]))
     projection = p.computeProjectionMatrixFOV(fov, width / height, NEAR, FAR, physicsClientId=client)
-    _, _, rgba, zbuffer, _ = p.getCameraImage(
-        width, height, _view_matrix(extrinsics), projection, renderer=renderer,
-        flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client,
+    flags = p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation else p.ER_NO_SEGMENTATION_MASK
+    _, _, rgba, zbuffer, mask = p.getCameraImage(
+        width, height, _view_matrix(extrinsics), projection, renderer=renderer, flags=flags, physicsClientId=client,
     )
     rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
     zbuffer = np.asarray(zbuffer, dtype=np.float32).reshape(height, width)
     depth = (FAR * NEAR / (FAR - (FAR - NEAR) * zbuffer)).astype(np.float32)
-    return CameraFrame(rgb=rgb, depth=depth, intrinsics=intrinsics.copy(), extrinsics=extrinsics.copy())
+    seg = np.asarray(mask, dtype=np.int32).reshape(height, width) if segmentation else None
+    return CameraFrame(rgb=rgb, depth=depth, intrinsics=intrinsics.copy(), extrinsics=extrinsics.copy(),
+                       segmentation=seg)
+
+
+def split_segmentation(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(body ids, link indices) of an object-and-link mask; body -1 where no object was hit."""
+    hit = mask >= 0
+    body = np.where(hit, mask & ((1 << 24) - 1), -1)
+    link = np.where(hit, (mask >> 24) - 1, -1)
+    return body, link
 
 
 def depth_to_world(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:

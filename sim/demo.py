@@ -5,7 +5,9 @@ On disk an episode is a folder `ROOT/TASK/seed_NNNNNN/` holding
   expert's waypoints (action + phase), and the low-dimensional state of every step
   (robot joints, gripper, every task body's pose and joints: enough to re-render any step);
 - `frames.npz`: the four cameras (rgb uint8, depth float32 metres, intrinsics, extrinsics)
-  for the keyframes, the first step and every k-th step.
+  for the keyframes, the first step and every k-th step; for tasks whose instructions name
+  colours, also `CAMERA_palette` (uint8): per pixel, 1 + the index in `meta["palette"]` of the
+  nameable colour painted there, 0 elsewhere (so training can swap colours, model/colors.py).
 The folder is written under a temporary name and renamed when complete, and `episode.json`
 records the SHA-256 of `frames.npz`, so a partial or damaged episode fails on load.
 """
@@ -22,9 +24,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pybullet as p
 
 from sim.actions import Action
-from sim.cameras import CAMERA_NAMES, CameraFrame
+from sim.cameras import CAMERA_NAMES, CameraFrame, split_segmentation
 from sim.env import TaskEnv
 from sim.keyframes import discover_keyframes
 from sim.observation import Observation
@@ -125,7 +128,8 @@ def record_demo(task: str, seed: int, variation: int | None = None, image_size: 
 
         keyframes = discover_keyframes([s["gripper_open"] for s in steps], [s["joint_velocities"] for s in steps])
         frame_steps = sorted({0, *keyframes, *range(0, len(steps), max(1, frame_every))})
-        frames = _render_steps(env, steps, frame_steps)
+        colors = env.task_cls.colors
+        frames = _render_steps(env, steps, frame_steps, colors)
         meta = {
             "format": FORMAT,
             "task": task,
@@ -141,23 +145,51 @@ def record_demo(task: str, seed: int, variation: int | None = None, image_size: 
             "steps": steps,
             "frames": {"file": FRAMES_FILE, "steps": frame_steps},
         }
+        if colors:
+            meta["palette"] = {"names": list(colors), "rgb": [list(map(float, rgb)) for rgb in colors.values()]}
         return Demo(meta=meta, frames=frames)
     finally:
         if own_env:
             env.close()
 
 
-def _render_steps(env: TaskEnv, steps: list[dict], frame_steps: list[int]) -> dict[str, np.ndarray]:
-    """Re-render recorded steps by restoring each step's poses (the episode is over by now)."""
+def _render_steps(env: TaskEnv, steps: list[dict], frame_steps: list[int],
+                  colors: dict[str, tuple] | None = None) -> dict[str, np.ndarray]:
+    """Re-render recorded steps by restoring each step's poses (the episode is over by now);
+    with `colors`, also where each of them is painted (`CAMERA_palette`)."""
     out: dict[str, list] = {}
     for step in frame_steps:
         env.scene.restore_visual_state(steps[step])
-        for name, frame in env.scene.render(CAMERA_NAMES).items():
+        painted = _painted_links(env.scene, colors) if colors else None
+        for name, frame in env.scene.render(CAMERA_NAMES, segmentation=bool(colors)).items():
+            if painted is not None:
+                out.setdefault(f"{name}_palette", []).append(_palette_image(frame.segmentation, painted))
             out.setdefault(f"{name}_rgb", []).append(frame.rgb)
             out.setdefault(f"{name}_depth", []).append(frame.depth)
             out.setdefault(f"{name}_intrinsics", []).append(frame.intrinsics.astype(np.float32))
             out.setdefault(f"{name}_extrinsics", []).append(frame.extrinsics.astype(np.float32))
     return {key: np.stack(values) for key, values in out.items()}
+
+
+def _painted_links(scene, colors: dict[str, tuple]) -> dict[tuple[int, int], int]:
+    """(body, link) -> 1 + index in `colors` of the task bodies' links painted in one of them now
+    (a pressed button's or a lit bulb's new paint is not one: it is looked up at every step)."""
+    wanted = {tuple(np.round(rgb, 6)): k + 1 for k, rgb in enumerate(colors.values())}
+    painted = {}
+    for body in scene.bodies.values():
+        for shape in p.getVisualShapeData(body, physicsClientId=scene.client):
+            key = tuple(np.round(shape[7][:3], 6))
+            if key in wanted and shape[7][3] > 0:
+                painted[(int(shape[0]), int(shape[1]))] = wanted[key]
+    return painted
+
+
+def _palette_image(segmentation: np.ndarray, painted: dict[tuple[int, int], int]) -> np.ndarray:
+    body, link = split_segmentation(segmentation)
+    index = np.zeros(segmentation.shape, dtype=np.uint8)
+    for (b, l), k in painted.items():
+        index[(body == b) & (link == l)] = k
+    return index
 
 
 def episode_dir(root: str | os.PathLike, task: str, seed: int, partner_variation: int | None = None) -> Path:
@@ -235,8 +267,9 @@ def load_demo(path: str | os.PathLike, frames: bool = True) -> Demo:
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
         raise DemoError(f"{frames_path}: cannot be read ({exc})") from exc
     count = len(meta["frames"]["steps"])
+    kinds = ("rgb", "depth", "intrinsics", "extrinsics") + (("palette",) if "palette" in meta else ())
     for name in meta["cameras"]:
-        for kind in ("rgb", "depth", "intrinsics", "extrinsics"):
+        for kind in kinds:
             key = f"{name}_{kind}"
             if key not in arrays or len(arrays[key]) != count:
                 raise DemoError(f"{frames_path}: array {key} missing or of the wrong length")

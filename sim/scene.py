@@ -333,14 +333,14 @@ class Scene:
         poses["wrist"] = cams.wrist_extrinsics(*self.robot.tcp_pose())
         return poses
 
-    def render(self, names=cams.CAMERA_NAMES) -> dict[str, cams.CameraFrame]:
+    def render(self, names=cams.CAMERA_NAMES, segmentation: bool = False) -> dict[str, cams.CameraFrame]:
         size = self.image_size
         poses = self.camera_poses()
         frames = {}
         for name in names:
             fov = cams.WRIST_FOV_DEG if name == "wrist" else cams.STATIC_CAMERAS[name].fov_deg
             frames[name] = cams.render(self.client, poses[name], cams.intrinsics_for(fov, size, size), size, size,
-                                       self.renderer)
+                                       self.renderer, segmentation)
         return frames
 
 

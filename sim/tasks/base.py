@@ -71,6 +71,9 @@ class Task(ABC):
     # The word that names each variation, for tasks a plain list describes (the others override
     # `variation_count` and `variation_words`).
     variation_names: tuple[str, ...] = ()
+    # The colours the instructions can name (name -> rgb, as painted on the bodies they name): a demo
+    # records where each is seen, so training may swap them, words and pixels alike.
+    colors: dict[str, tuple[float, float, float]] = {}
 
     @classmethod
     def variation_count(cls) -> int:

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from sim.geometry import TABLE_HEIGHT
-from sim.objects import COLOR_NAMES, Link, Part, base_pose, make_body, rgba
+from sim.objects import COLOR_NAMES, COLORS, Link, Part, base_pose, make_body, rgba
 from sim.tasks.base import Task, sample_layout
 
 JAR_RADIUS, JAR_HEIGHT = 0.03, 0.075  # the coloured body
@@ -46,6 +46,7 @@ PLACE_CLEARANCE = 0.002  # the lid is twisted just above the neck, then dropped
 class CloseJar(Task):
     name = "close_jar"
     variation_names = COLOR_NAMES
+    colors = COLORS  # the two jars
     templates = (
         "close the %s jar",
         "screw on the %s jar lid",

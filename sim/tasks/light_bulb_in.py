@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from sim.geometry import TABLE_HEIGHT, quat_yaw
-from sim.objects import COLOR_NAMES, Link, Part, base_pose, make_body, rgba
+from sim.objects import COLOR_NAMES, COLORS, Link, Part, base_pose, make_body, rgba
 from sim.tasks.base import Task, sample_layout
 
 # The bulb, in its base frame (the centre of the screw base).
@@ -65,6 +65,7 @@ def socket_ring(floor_z: float, color, parent: int = -1) -> list[Link]:
 class LightBulbIn(Task):
     name = "light_bulb_in"
     variation_names = COLOR_NAMES
+    colors = COLORS  # the two holders
     templates = (
         "screw in the %s light bulb",
         "screw the light bulb from the %s holder into the lamp",

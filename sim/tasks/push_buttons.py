@@ -14,7 +14,7 @@ import numpy as np
 import pybullet as p
 
 from sim.geometry import TABLE_HEIGHT, closest_grasp_yaw, quat_down, rotate_z
-from sim.objects import COLOR_NAMES, Link, Part, Placement, base_pose, joint_position, make_body, rgba
+from sim.objects import COLOR_NAMES, COLORS, Link, Part, Placement, base_pose, joint_position, make_body, rgba
 from sim.tasks.base import Task, waypoint
 
 # RLBench's colours less the two a cap shows (red unpressed, lime pressed).
@@ -45,6 +45,7 @@ APPROACH_HEIGHT = 0.06  # above the cap top for the approach and the retreat
 class PushButtons(Task):
     name = "push_buttons"
     templates = FIRST_TEMPLATES + NEXT_TEMPLATES
+    colors = {name: COLORS[name] for name in BUTTON_COLORS}  # the plates under the buttons (red caps and the pressed lime stay)
 
     @classmethod
     def variation_count(cls) -> int:

@@ -38,6 +38,7 @@ MAX_PUSHES = 3
 class SlideBlockToColorTarget(Task):
     name = "slide_block_to_color_target"
     variation_names = TARGET_NAMES
+    colors = TARGET_COLORS  # the four target plates
     templates = (
         "slide the block to %s target",
         "slide the block onto the %s square",

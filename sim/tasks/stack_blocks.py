@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from sim.geometry import TABLE_HEIGHT, closest_grasp_yaw, rotate_z, yaw_of
-from sim.objects import COLOR_NAMES, Part, Placement, base_pose, make_body, rgba
+from sim.objects import COLOR_NAMES, COLORS, Part, Placement, base_pose, make_body, rgba
 from sim.tasks.base import Task
 
 COUNTS = (2, 3, 4)
@@ -32,6 +32,7 @@ PLACE_CLEARANCE = 0.004  # a placed block is released this far above what it lan
 
 class StackBlocks(Task):
     name = "stack_blocks"
+    colors = COLORS  # the target blocks and the distractors
     templates = (
         "stack %d %s blocks",
         "place %d of the %s cubes on top of each other",
