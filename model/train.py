@@ -216,6 +216,10 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     rng = np.random.default_rng([tcfg.seed, rank])
     dataset = DemoDataset(data, tasks=tasks, demo_augmentation=demo_augmentation, arrived_radius=tcfg.arrived_radius)
     dataset.require_image_size(config)
+    if tcfg.color_swap > 0 and not any("palette" in demo.meta for demo in dataset.demos):
+        raise ValueError(f"color_swap needs demos that record where their colours are painted; none under {data} "
+                         "does (demos collected before the palette images, or tasks that name no colour): "
+                         "collect them again")
     encoder = encoder or TextEncoder(features=config.model.text_features)
     if encoder.features != config.model.text_features:
         raise ValueError(f"the config reads the text encoder's {config.model.text_features!r} features, "

@@ -10,7 +10,7 @@ from model.colors import ColorSwap, draw_swap
 from model.config import CONFIGS
 from model.dataset import DemoDataset
 from model.text import TextEncoder
-from model.train import make_batch
+from model.train import make_batch, train
 from model.voxel import Voxelizer
 from sim.cameras import CAMERA_NAMES
 from sim.demo import load_demo, record_demo, save_demo
@@ -116,6 +116,9 @@ def test_make_batch_swaps_colours_in_the_voxels_and_the_words(root):
     assert np.array_equal(unswapped.voxels, reference.voxels)
 
 
-def test_colour_swap_must_be_a_probability():
+def test_colour_swap_must_be_a_probability_and_needs_palette_images(root, tmp_path):
     with pytest.raises(ValueError, match="color_swap"):
         replace(CONFIGS["tiny"].train, color_swap=1.5)
+    config = replace(CONFIGS["tiny"], train=replace(CONFIGS["tiny"].train, color_swap=0.5))
+    with pytest.raises(ValueError, match="collect them again"):
+        train(config, root, tmp_path / "run", progress=False, tasks=["open_drawer"])
