@@ -169,16 +169,18 @@ class Agent:
 
     def _forward(self, batch: Batch, force_code: torch.Tensor | None = None) -> tuple[dict, object]:
         """The network on the observation `observe` built; for the shift_mean readout also the
-        translation heatmap of the same step with the scene shifted by half a voxel (the top
-        level sees camera images, not voxels, so it votes the same code both times)."""
-        outputs, skill = self.net(batch, force_code=force_code)
-        if self.readout == "shift_mean":
-            points, colors = self._cloud
-            voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None],
-                                    out=self._shifted_voxels)
-            shifted, _ = self.net(replace(batch, voxels=voxels), force_code=force_code)
-            outputs["translation_shifted"] = shifted["translation"]
-        return outputs, skill
+        translation heatmap of the same step with the scene shifted by half a voxel, from the
+        policy alone (the top level sees camera images, not voxels: its code stands for both)."""
+        if self.readout != "shift_mean":
+            return self.net(batch, force_code=force_code)
+        lang_tokens, skill, skill_output = self.net.top_level(batch, force_code)
+        outputs = self.net.bottom_level(batch, lang_tokens, skill)
+        points, colors = self._cloud
+        voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None],
+                                out=self._shifted_voxels)
+        outputs["translation_shifted"] = self.net.bottom_level(replace(batch, voxels=voxels), lang_tokens,
+                                                               skill)["translation"]
+        return outputs, skill_output
 
     @contextmanager
     def probing(self):

@@ -62,6 +62,19 @@ class ExPerActNet(nn.Module):
     def forward(self, batch: Batch, force_code: torch.Tensor | None = None
                 ) -> tuple[dict[str, torch.Tensor], SkillOutput | None]:
         """Policy logits and the top level's output. `force_code` (B,) replaces the voted skill."""
+        lang_tokens, skill, skill_output = self.top_level(batch, force_code)
+        if self.cfg.policy == "image_bc":
+            # The current observation: the last unpadded entry of the (right-padded) history.
+            last = batch.history_mask.long().sum(1) - 1
+            current = batch.history_images[torch.arange(len(last)), last]
+            language = (lang_tokens, batch.lang_mask) if self.cfg.use_language else (None, None)
+            return self.policy(current, batch.proprio, *language), None
+        return self.bottom_level(batch, lang_tokens, skill), skill_output
+
+    def top_level(self, batch: Batch, force_code: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor | None, SkillOutput | None]:
+        """(the standardised language tokens, the skill embedding the policy is given, the top
+        level's output); the two skill values are None without a skill level."""
         skill_output, skill = None, None
         lang_tokens = self._language(batch)
         if self.skill is not None:
@@ -75,13 +88,11 @@ class ExPerActNet(nn.Module):
                      else self.skill.skill_embedding(skill_output))
         elif force_code is not None:
             raise ValueError("this model has no skill level (use_skill is off): a code cannot be forced")
-        if self.cfg.policy == "image_bc":
-            # The current observation: the last unpadded entry of the (right-padded) history.
-            last = batch.history_mask.long().sum(1) - 1
-            current = batch.history_images[torch.arange(len(last)), last]
-            language = (lang_tokens, batch.lang_mask) if self.cfg.use_language else (None, None)
-            return self.policy(current, batch.proprio, *language), None
-        outputs = self.policy(batch.voxels, batch.proprio,
-                              lang_tokens if self.cfg.use_language else None,
-                              batch.lang_mask if self.cfg.use_language else None, skill)
-        return outputs, skill_output
+        return lang_tokens, skill, skill_output
+
+    def bottom_level(self, batch: Batch, lang_tokens: torch.Tensor, skill: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """The voxel policy's logits for `batch.voxels`, given what `top_level` returned (so a second
+        pass over other voxels of the same step need not run the top level again)."""
+        use = self.cfg.use_language
+        return self.policy(batch.voxels, batch.proprio, lang_tokens if use else None,
+                           batch.lang_mask if use else None, skill)

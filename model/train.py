@@ -147,7 +147,11 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         indices = list(range(start, min(start + batch_size, len(dataset))))
         replay = copy.deepcopy(rng)  # the shifted pass samples the same instructions and histories
         batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, augment=False)
-        outputs, skill = net(batch)
+        if readout == "shift_mean":  # the top level once: its code stands for both passes
+            lang_tokens, embedding, skill = net.top_level(batch)
+            outputs = net.bottom_level(batch, lang_tokens, embedding)
+        else:
+            outputs, skill = net(batch)
         for key, value in losses(outputs, targets).items():
             sums[key] = sums.get(key, 0.0) + float(value) * len(indices)
         if skill is not None:
@@ -161,13 +165,15 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
             shifted, _ = make_batch(dataset, indices, replay, config, encoder, voxelizer, augment=False,
                                     shift=half_voxel_shift(voxelizer))
             heat = fine_heatmap(grid_probabilities(outputs["translation"]),
-                                grid_probabilities(net(shifted)[0]["translation"]))
+                                grid_probabilities(net.bottom_level(shifted, lang_tokens, embedding)["translation"]))
             predicted = fine_mean_position(fine, heat, heat.flatten(1).argmax(1))
         elif "offset" in outputs:
             predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
         if "hover" in outputs:  # moved by the predicted hover height, as the agent acts
             cfg = config.model
-            quaternions = [bins_to_quaternion(r, cfg.rotation_bins) for r in outputs["rotation"].argmax(-1).numpy()]
+            # the predicted orientation only matters for hovers along the gripper's axis
+            quaternions = ([bins_to_quaternion(r, cfg.rotation_bins) for r in outputs["rotation"].argmax(-1).numpy()]
+                           if cfg.hover_axis == "gripper" else np.zeros((len(indices), 4)))
             lift = hover_height(cfg.hover_heights, outputs["hover"].argmax(-1))
             predicted = predicted + lift[:, None] * hover_back(cfg.hover_axis, quaternions)
         truth = torch.tensor(np.asarray([dataset.demos[dataset.transitions[i].demo].keyframe_action(

@@ -125,14 +125,16 @@ def test_local_mean_readout_acts_within_a_voxel_of_the_best_voxels_centre(overfi
 def test_shift_mean_readout_adds_a_pass_over_the_scene_shifted_by_half_a_voxel(overfit_run, encoder):
     centre_agent = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder)
     shift_agent = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, readout="shift_mean")
-    passes = []
-    forward = shift_agent.net.forward
-    shift_agent.net.forward = lambda batch, **kw: passes.append(batch.voxels.clone()) or forward(batch, **kw)
+    passes, tops = [], []
+    bottom, top = shift_agent.net.bottom_level, shift_agent.net.top_level
+    shift_agent.net.bottom_level = lambda batch, *args: passes.append(batch.voxels.clone()) or bottom(batch, *args)
+    shift_agent.net.top_level = lambda batch, *args: tops.append(1) or top(batch, *args)
     with TaskEnv("meat_off_grill", image_size=64) as env:
         observation = env.reset(0)
         centre, centre_trace = centre_agent.act(observation, env.instructions[0])
         shifted, trace = shift_agent.act(observation, env.instructions[0])
     assert len(passes) == 2 and not torch.equal(passes[0], passes[1])  # the second grid holds the shifted scene
+    assert len(tops) == 1  # the top level once: its code stands for both passes
     assert torch.equal(passes[0][0], centre_agent.last_voxels)
     step = float(shift_agent.voxelizer.voxel_size.max())
     assert all(abs(a - b) <= step for a, b in zip(shifted.position, centre.position))
