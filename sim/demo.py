@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
 
 from sim.actions import Action
 from sim.cameras import CAMERA_NAMES, CameraFrame, split_segmentation
@@ -175,13 +174,8 @@ def _painted_links(scene, colors: dict[str, tuple]) -> dict[tuple[int, int], int
     """(body, link) -> 1 + index in `colors` of the task bodies' links painted in one of them now
     (a pressed button's or a lit bulb's new paint is not one: it is looked up at every step)."""
     wanted = {tuple(np.round(rgb, 6)): k + 1 for k, rgb in enumerate(colors.values())}
-    painted = {}
-    for body in scene.bodies.values():
-        for shape in p.getVisualShapeData(body, physicsClientId=scene.client):
-            key = tuple(np.round(shape[7][:3], 6))
-            if key in wanted and shape[7][3] > 0:
-                painted[(int(shape[0]), int(shape[1]))] = wanted[key]
-    return painted
+    return {link: wanted[key] for link, rgba in scene.link_colors().items()
+            if (key := tuple(np.round(rgba[:3], 6))) in wanted and rgba[3] > 0}
 
 
 def _palette_image(segmentation: np.ndarray, painted: dict[tuple[int, int], int]) -> np.ndarray:

@@ -123,6 +123,11 @@ class Scene:
         return {name: [list(shape[7]) for shape in p.getVisualShapeData(body, physicsClientId=self.client)]
                 for name, body in self.bodies.items()}
 
+    def link_colors(self) -> dict[tuple[int, int], list[float]]:
+        """(body id, link index) -> rgba of each task body's visual shapes as drawn now (-1: the base)."""
+        return {(int(shape[0]), int(shape[1])): list(shape[7]) for body in self.bodies.values()
+                for shape in p.getVisualShapeData(body, physicsClientId=self.client)}
+
     # ----------------------------------------------------------------- physics
     def step(self, n: int = 1, record: bool = False) -> None:
         """Advance physics; with `record`, the recorder sees every RECORD_EVERY-th step."""

@@ -38,7 +38,8 @@ def test_a_demo_records_where_each_nameable_colour_is_painted(root):
     assert set(named) <= seen and len(seen) == 3  # the three plates on the table, no other body
     # TinyRenderer shades paint by one intensity per pixel: a swap of every colour with itself
     # repaints each painted pixel as it was (to the rounding of uint8).
-    identity = ColorSwap({n: n for n in BUTTON_COLORS}, *(np.asarray(push.meta["palette"]["rgb"]),) * 2)
+    paint = np.asarray(push.meta["palette"]["rgb"])
+    identity = ColorSwap({name: name for name in BUTTON_COLORS}, paint, paint)
     for name in CAMERA_NAMES:
         rgb, palette = push.frames[f"{name}_rgb"], push.frames[f"{name}_palette"]
         assert palette.shape == rgb.shape[:3] and palette.dtype == np.uint8
