@@ -5,8 +5,8 @@ agent goes to an object, not the named one"), too few to learn what it looks lik
 task whose instructions name colours records, per pixel, which of those colours is painted there
 (sim/demo.py, `CAMERA_palette`), so a training sample can repaint the scene under a permutation of
 the colours and say the permuted words. PyBullet's TinyRenderer shades a pixel as its paint times
-one light intensity, the same for the three channels (checked on the eight tasks' demos: under
-0.003 off on every painted pixel), so repainting is the pixel's intensity times the new paint.
+one light intensity, the same for the three channels (checked on a demo of each of the five
+tasks that name colours: under 0.003 off on every painted pixel), so repainting is the pixel's intensity times the new paint.
 Black paint keeps no intensity: it is repainted at the median intensity of the image's other
 painted pixels.
 """
