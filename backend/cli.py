@@ -185,6 +185,10 @@ def evaluate(
     agent: str = typer.Option(None, help="Instead of a checkpoint: 'oracle' (the scripted expert) or 'random'."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
     episodes: int = typer.Option(25, min=1, help="Episodes per task, on held-out seeds from 1,000,000."),
+    first_seed: int = typer.Option(
+        None, min=0, help="Each task's episodes on seeds from this one on instead: a second held-out set "
+        "(e.g. 2000000) checks a choice made on the first. Seeds below 1,000,000 may be training layouts "
+        "(demo i has seed i). Default: 1,000,000."),
     max_steps: int = typer.Option(25, min=1, help="Keyframe actions per episode before it counts as failed."),
     workers: int = typer.Option(2, min=1, help="Parallel simulator processes."),
     multi_lang: bool = typer.Option(False, "--multi-lang", help="A random phrasing per episode (else the first)."),
@@ -203,9 +207,11 @@ def evaluate(
                                             "only step 0 is labelled."),
     readout: str = typer.Option(None, help="With --checkpoint: how the action's position is read from the "
                                            "heatmap: argmax (the best voxel's centre, PerAct), local_mean "
-                                           "(the probability-weighted mean of the centres around it) or "
+                                           "(the probability-weighted mean of the centres around it), "
                                            "shift_mean (the same on a grid twice as fine, from a second pass "
-                                           "over the scene shifted by half a voxel); default: "
+                                           "over the scene shifted by half a voxel) or shift_closed "
+                                           "(shift_mean where the gripper is closed and stays closed: "
+                                           "presses, pushes, carries; local_mean elsewhere); default: "
                                            "the checkpoint's own (`experact export --readout`; argmax when it "
                                            "names none)."),
     no_op_radius: float = typer.Option(0.0, min=0.0, help="With --checkpoint: when the decoded action would leave the "
@@ -279,7 +285,8 @@ def evaluate(
     start = time.perf_counter()
     results = ev.evaluate(spec, names, episodes=episodes, max_steps=max_steps, workers=workers,
                           multi_language=multi_lang, image_size=image_size, log_path=out / "episodes.jsonl",
-                          expert_phases=expert_phases)
+                          expert_phases=expert_phases,
+                          seed_base=ev.EVAL_SEED_BASE if first_seed is None else first_seed)
     summary = {**ev.summarize(results, spec, identity), "max_steps": max_steps, "multi_language": multi_lang,
                "wall_seconds": round(time.perf_counter() - start, 1)}
     markdown = ev.to_markdown(summary)
@@ -349,7 +356,7 @@ def export(
                                             "training log from metrics.jsonl beside CHECKPOINT)."),
     readout: str = typer.Option(None, help="How the exported agent reads the action's position from its heatmap "
                                            "unless told otherwise (Agent.load, `make serve`, `experact eval`): "
-                                           "argmax, local_mean or shift_mean; default: the source checkpoint's (argmax when "
+                                           "argmax, local_mean, shift_mean or shift_closed; default: the source checkpoint's (argmax when "
                                            "it names none). With --results, the evaluation must have used it."),
 ) -> None:
     """Write an inference-only copy of a checkpoint (weights, config, text-encoder identity,
@@ -417,7 +424,7 @@ def fit(
     data: Path = typer.Option(..., help="Demos to measure on: the training demos (does it fit them?) or held-out "
                                         "ones, e.g. `collect --first 10` (does it generalise?)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
-    readout: str = typer.Option(None, help="How the position error reads the heatmap: argmax, local_mean or shift_mean "
+    readout: str = typer.Option(None, help="How the position error reads the heatmap: argmax, local_mean, shift_mean or shift_closed "
                                            "(as `experact eval --readout`); default: the checkpoint's own."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:

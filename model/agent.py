@@ -18,7 +18,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from model.checkpoint import decoding_of, load_checkpoint
-from model.config import READOUTS, Config
+from model.config import READOUTS, SHIFTED_READOUTS, Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
@@ -60,8 +60,8 @@ class Agent:
                  trained_steps: int = 0, readout: str = "argmax", no_op_radius: float = 0.0):
         if readout not in READOUTS:
             raise ValueError(f"unknown readout {readout!r}; choose from {READOUTS}")
-        if readout == "shift_mean" and config.model.policy != "perceiver":
-            raise ValueError("the shift_mean readout shifts the voxel grid's scene: this policy reads no voxels")
+        if readout in SHIFTED_READOUTS and config.model.policy != "perceiver":
+            raise ValueError(f"the {readout} readout shifts the voxel grid's scene: this policy reads no voxels")
         if not no_op_radius >= 0:
             raise ValueError(f"no_op_radius must be >= 0 metres, got {no_op_radius}")
         if encoder.features != config.model.text_features:
@@ -77,9 +77,11 @@ class Agent:
         d = config.model.voxel_size
         self._voxels = torch.empty(1, 10, d, d, d)  # reused every step (see Voxelizer)
         self._cloud: tuple[torch.Tensor, torch.Tensor] | None = None  # the last observation's points, colours
-        # shift_mean: the grid twice as fine its two heatmaps are combined on (model/targets.py)
-        self._fine = Voxelizer(config.model.bounds, 2 * d) if readout == "shift_mean" else None
-        self._shifted_voxels = torch.empty(1, 10, d, d, d) if readout == "shift_mean" else None  # its second grid
+        self._observed_open = True  # the last observation's gripper (the shift_closed readout)
+        # shift_mean, shift_closed: the grid twice as fine their two heatmaps are combined on (model/targets.py)
+        shifted = readout in SHIFTED_READOUTS
+        self._fine = Voxelizer(config.model.bounds, 2 * d) if shifted else None
+        self._shifted_voxels = torch.empty(1, 10, d, d, d) if shifted else None  # its second grid
         self._fine_centre_cache: torch.Tensor | None = None
         self.source = source
         self.trained_steps = trained_steps
@@ -168,19 +170,26 @@ class Agent:
         return {"own": {"code": own_trace.code, "action": own.to_dict()}, "codes": rows}
 
     def _forward(self, batch: Batch, force_code: torch.Tensor | None = None) -> tuple[dict, object]:
-        """The network on the observation `observe` built; for the shift_mean readout also the
-        translation heatmap of the same step with the scene shifted by half a voxel, from the
-        policy alone (the top level sees camera images, not voxels: its code stands for both)."""
-        if self.readout != "shift_mean":
+        """The network on the observation `observe` built; for the shift_mean readout (shift_closed:
+        on a step that holds the gripper closed) also the translation heatmap of the same step with
+        the scene shifted by half a voxel, from the policy alone (the top level sees camera images,
+        not voxels: its code stands for both)."""
+        if self.readout not in SHIFTED_READOUTS:
             return self.net(batch, force_code=force_code)
         lang_tokens, skill, skill_output = self.net.top_level(batch, force_code)
         outputs = self.net.bottom_level(batch, lang_tokens, skill)
+        if self.readout == "shift_closed" and not self._holds_closed(outputs):
+            return outputs, skill_output
         points, colors = self._cloud
         voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None],
                                 out=self._shifted_voxels)
         outputs["translation_shifted"] = self.net.bottom_level(replace(batch, voxels=voxels), lang_tokens,
                                                                skill)["translation"]
         return outputs, skill_output
+
+    def _holds_closed(self, outputs: dict) -> bool:
+        """The gripper was closed in the last observation and the action keeps it closed."""
+        return not self._observed_open and int(outputs["gripper"][0].argmax()) == 0
 
     @contextmanager
     def probing(self):
@@ -209,6 +218,7 @@ class Agent:
                                                   [h[2] for h in self.history], cfg.skill_image_size)
         points, colors = point_cloud(cameras)
         self._cloud = (points, colors)
+        self._observed_open = bool(observation.gripper_open >= 0.5)
         tokens, mask = self.encoder.encode([instruction])
         steps = len(self.history)
         batch = Batch(
@@ -266,7 +276,7 @@ class Agent:
         """(3,) the position the agent acts on (`readout`) for the heatmap's best voxel, or with
         `away_from` (3,) its best farther than no_op_radius from there, moved by `lift` (3,): the
         predicted hover height (`_hover`) along the hover's direction."""
-        if self.readout == "shift_mean":  # the best fine cell of the two heatmaps (model/targets.py)
+        if "translation_shifted" in outputs:  # the best fine cell of the two heatmaps (model/targets.py)
             heat = fine_heatmap(grid_probabilities(outputs["translation"][:1]),
                                 grid_probabilities(outputs["translation_shifted"][:1]))
             scores = heat.flatten(1)[0]

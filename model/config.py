@@ -23,9 +23,13 @@ HOVER_AXES = ("up", "gripper")  # ModelConfig.hover_axis
 # read on a grid twice as fine, from the heatmaps of the scene and of the scene shifted by half a
 # voxel (two policy passes a step; `fine_heatmap`): on the shipped agent 44.5% against local_mean's
 # 43.5%, push_buttons 24% -> 68% but turn_tap and close_jar down (docs/results.md), so the shipped
-# checkpoint keeps local_mean. Here, not in agent.py, so that the command line checks a flag
-# without importing torch.
-READOUTS = ("argmax", "local_mean", "shift_mean")
+# checkpoint keeps local_mean. "shift_closed" reads with shift_mean only where the gripper is
+# closed before the action and stays closed after it (presses, pushes, carries, twists: where
+# millimetres count and shift_mean won), with local_mean elsewhere (approaches and grasps, where
+# shift_mean lost); the second pass runs only on those steps. Here, not in agent.py, so that the
+# command line checks a flag without importing torch.
+READOUTS = ("argmax", "local_mean", "shift_mean", "shift_closed")
+SHIFTED_READOUTS = ("shift_mean", "shift_closed")  # those that may read a second, shifted heatmap
 
 
 @dataclass(frozen=True)

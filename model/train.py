@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from model.checkpoint import git_commit, load_checkpoint, save_checkpoint
 from model.colors import draw_swap
-from model.config import Config, TrainConfig
+from model.config import SHIFTED_READOUTS, Config, TrainConfig
 from model.dataset import DemoDataset
 from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
@@ -134,7 +134,8 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
     demo's own position; "predicted_position",
     that position."""
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
-    fine = Voxelizer(config.model.bounds, 2 * config.model.voxel_size) if readout == "shift_mean" else None
+    shifted_readout = readout in SHIFTED_READOUTS
+    fine = Voxelizer(config.model.bounds, 2 * config.model.voxel_size) if shifted_readout else None
     rng = np.random.default_rng(0)
     was_training = net.training
     net.eval()
@@ -147,7 +148,7 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         indices = list(range(start, min(start + batch_size, len(dataset))))
         replay = copy.deepcopy(rng)  # the shifted pass samples the same instructions and histories
         batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, augment=False)
-        if readout == "shift_mean":  # the top level once: its code stands for both passes
+        if shifted_readout:  # the top level once: its code stands for both passes
             lang_tokens, embedding, skill = net.top_level(batch)
             outputs = net.bottom_level(batch, lang_tokens, embedding)
         else:
@@ -159,15 +160,20 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         best = outputs["translation"].flatten(1).argmax(1)
         predicted = index_to_position(voxelizer, best)
         errors.extend((predicted - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
-        if readout == "local_mean":  # as the agent reads it: the heatmap alone
+        if readout in ("local_mean", "shift_closed"):  # as the agent reads it: the heatmap alone
             predicted = local_mean_position(voxelizer, outputs["translation"], best)
-        elif readout == "shift_mean":
+        if shifted_readout:
             shifted, _ = make_batch(dataset, indices, replay, config, encoder, voxelizer, augment=False,
                                     shift=half_voxel_shift(voxelizer))
             heat = fine_heatmap(grid_probabilities(outputs["translation"]),
                                 grid_probabilities(net.bottom_level(shifted, lang_tokens, embedding)["translation"]))
-            predicted = fine_mean_position(fine, heat, heat.flatten(1).argmax(1))
-        elif "offset" in outputs:
+            fine_predicted = fine_mean_position(fine, heat, heat.flatten(1).argmax(1))
+            if readout == "shift_mean":
+                predicted = fine_predicted
+            else:  # shift_closed: the fine read where the gripper was closed and the action keeps it so
+                holds = (batch.proprio[:, 0] < 0.5) & (outputs["gripper"].argmax(-1) == 0)
+                predicted = torch.where(holds[:, None], fine_predicted, predicted)
+        elif readout == "argmax" and "offset" in outputs:
             predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
         if "hover" in outputs:  # moved by the predicted hover height, as the agent acts
             cfg = config.model

@@ -125,7 +125,16 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
     assert (out / "success.png").stat().st_size > 1000
     assert "| meat_off_grill | 100% |" in (out / "results.md").read_text()
     assert (out / "results.csv").read_text().startswith("task,success")
-    assert len((out / "episodes.jsonl").read_text().splitlines()) == 2
+    seeds = [json.loads(line)["seed"] for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert seeds == [1_000_000, 1_000_001]
+    # a second held-out set, to check a choice made on the first
+    other = tmp_path / "other"
+    result = subprocess.run([EXPERACT, "eval", "--agent", "random", "--tasks", "meat_off_grill", "--episodes", "2",
+                             "--max-steps", "1", "--first-seed", "2000000", "--out", str(other)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert json.loads((other / "results.json").read_text())["tasks"]["meat_off_grill"]["seeds"] == [
+        2_000_000, 2_000_001]
 
 
 @pytest.mark.parametrize("args, message", [
@@ -140,6 +149,7 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
     (("--agent", "oracle", "--readout", "mode"), "unknown --readout"),
     (("--agent", "oracle", "--no-op-radius", "0.05"), "use it with --checkpoint"),
     (("--agent", "oracle", "--discretize", "cpu:voxel_size=33"), "multiple of patch_size"),
+    (("--agent", "oracle", "--first-seed", "-1"), "--first-seed"),
 ])
 def test_eval_bad_input(tmp_path, args, message):
     result = subprocess.run([EXPERACT, "eval", *args, "--out", str(tmp_path / "out")], capture_output=True,

@@ -145,6 +145,43 @@ def test_shift_mean_readout_adds_a_pass_over_the_scene_shifted_by_half_a_voxel(o
         Agent(ExPerActNet(bc.model), bc, encoder, readout="shift_mean")
 
 
+def test_shift_closed_reads_the_shifted_heatmap_only_where_the_gripper_stays_closed(overfit_run, demos, encoder):
+    path = overfit_run[0] / "checkpoint.pt"
+    agents = {readout: Agent.load(path, encoder=encoder, readout=readout)
+              for readout in ("local_mean", "shift_mean", "shift_closed")}
+    passes = []
+    for readout, agent in agents.items():  # the gripper head told what to say: closed (0) or open (1)
+        def bottom(batch, *args, _own=agent.net.bottom_level, _readout=readout):
+            passes.append(_readout)
+            outputs = _own(batch, *args)
+            return {**outputs, "gripper": torch.tensor([[-5.0, 5.0] if wants_open else [5.0, -5.0]])}
+        agent.net.bottom_level = bottom
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        opened, instruction = env.reset(0), env.instructions[0]
+    closed = replace(opened, gripper_open=0.0)
+    for observation, wants_open, fine in ((opened, False, False), (closed, True, False), (closed, False, True)):
+        actions = {}
+        for readout, agent in agents.items():
+            agent.reset()
+            actions[readout], _ = agent.act(observation, instruction)
+        assert passes.count("shift_closed") == (2 if fine else 1)  # the second pass only where it is read
+        passes.clear()
+        expected = actions["shift_mean" if fine else "local_mean"]
+        assert actions["shift_closed"].position == pytest.approx(expected.position, abs=1e-6)
+        assert actions["shift_closed"].gripper_open == wants_open
+    assert max(abs(a - b) for a, b in zip(actions["shift_mean"].position, actions["local_mean"].position)) > 1e-5
+    # offline (`experact fit --readout`): each transition read one way or the other, both kinds present
+    config = overfit_run[1]
+    dataset = DemoDataset(demos, demo_augmentation=False)
+    net = Agent.load(path, encoder=encoder).net  # its own gripper head this time
+    reads = {readout: np.array(evaluate(net, dataset, config, encoder,
+                                        readout=readout)["predicted_position"])
+             for readout in ("local_mean", "shift_mean", "shift_closed")}
+    as_local = np.abs(reads["shift_closed"] - reads["local_mean"]).max(1) < 1e-6
+    as_shift = np.abs(reads["shift_closed"] - reads["shift_mean"]).max(1) < 1e-6
+    assert (as_local | as_shift).all() and (as_local & ~as_shift).any() and (as_shift & ~as_local).any()
+
+
 def test_an_exported_checkpoint_carries_its_readout(overfit_run, encoder, tmp_path):
     # untrained weights: a flat heatmap, so the local mean lies well away from the best voxel's centre
     state = load_checkpoint(overfit_run[0] / "checkpoint.pt")
