@@ -209,9 +209,9 @@ def evaluate(
                                            "heatmap: argmax (the best voxel's centre, PerAct), local_mean "
                                            "(the probability-weighted mean of the centres around it), "
                                            "shift_mean (the same on a grid twice as fine, from a second pass "
-                                           "over the scene shifted by half a voxel) or shift_closed "
-                                           "(shift_mean where the gripper is closed and stays closed: "
-                                           "presses, pushes, carries; local_mean elsewhere); default: "
+                                           "over the scene shifted by half a voxel) or shift_press "
+                                           "(shift_mean where a gripper closed on nothing stays closed: "
+                                           "presses and pushes; local_mean elsewhere); default: "
                                            "the checkpoint's own (`experact export --readout`; argmax when it "
                                            "names none)."),
     no_op_radius: float = typer.Option(0.0, min=0.0, help="With --checkpoint: when the decoded action would leave the "
@@ -356,7 +356,7 @@ def export(
                                             "training log from metrics.jsonl beside CHECKPOINT)."),
     readout: str = typer.Option(None, help="How the exported agent reads the action's position from its heatmap "
                                            "unless told otherwise (Agent.load, `make serve`, `experact eval`): "
-                                           "argmax, local_mean, shift_mean or shift_closed; default: the source checkpoint's (argmax when "
+                                           "argmax, local_mean, shift_mean or shift_press; default: the source checkpoint's (argmax when "
                                            "it names none). With --results, the evaluation must have used it."),
 ) -> None:
     """Write an inference-only copy of a checkpoint (weights, config, text-encoder identity,
@@ -424,7 +424,7 @@ def fit(
     data: Path = typer.Option(..., help="Demos to measure on: the training demos (does it fit them?) or held-out "
                                         "ones, e.g. `collect --first 10` (does it generalise?)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
-    readout: str = typer.Option(None, help="How the position error reads the heatmap: argmax, local_mean, shift_mean or shift_closed "
+    readout: str = typer.Option(None, help="How the position error reads the heatmap: argmax, local_mean, shift_mean or shift_press "
                                            "(as `experact eval --readout`); default: the checkpoint's own."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:

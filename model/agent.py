@@ -18,7 +18,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from model.checkpoint import decoding_of, load_checkpoint
-from model.config import READOUTS, SHIFTED_READOUTS, Config
+from model.config import EMPTY_GRIP_M, READOUTS, SHIFTED_READOUTS, Config
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
@@ -77,8 +77,8 @@ class Agent:
         d = config.model.voxel_size
         self._voxels = torch.empty(1, 10, d, d, d)  # reused every step (see Voxelizer)
         self._cloud: tuple[torch.Tensor, torch.Tensor] | None = None  # the last observation's points, colours
-        self._observed_open = True  # the last observation's gripper (the shift_closed readout)
-        # shift_mean, shift_closed: the grid twice as fine their two heatmaps are combined on (model/targets.py)
+        self._pressing = False  # the last observation's gripper closed on nothing (the shift_press readout)
+        # shift_mean, shift_press: the grid twice as fine their two heatmaps are combined on (model/targets.py)
         shifted = readout in SHIFTED_READOUTS
         self._fine = Voxelizer(config.model.bounds, 2 * d) if shifted else None
         self._shifted_voxels = torch.empty(1, 10, d, d, d) if shifted else None  # its second grid
@@ -170,15 +170,15 @@ class Agent:
         return {"own": {"code": own_trace.code, "action": own.to_dict()}, "codes": rows}
 
     def _forward(self, batch: Batch, force_code: torch.Tensor | None = None) -> tuple[dict, object]:
-        """The network on the observation `observe` built; for the shift_mean readout (shift_closed:
-        on a step that holds the gripper closed) also the translation heatmap of the same step with
+        """The network on the observation `observe` built; for the shift_mean readout (shift_press:
+        on a step that keeps a gripper closed on nothing closed) also the translation heatmap of the same step with
         the scene shifted by half a voxel, from the policy alone (the top level sees camera images,
         not voxels: its code stands for both)."""
         if self.readout not in SHIFTED_READOUTS:
             return self.net(batch, force_code=force_code)
         lang_tokens, skill, skill_output = self.net.top_level(batch, force_code)
         outputs = self.net.bottom_level(batch, lang_tokens, skill)
-        if self.readout == "shift_closed" and not self._holds_closed(outputs):
+        if self.readout == "shift_press" and not self._presses(outputs):
             return outputs, skill_output
         points, colors = self._cloud
         voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None],
@@ -187,9 +187,9 @@ class Agent:
                                                                skill)["translation"]
         return outputs, skill_output
 
-    def _holds_closed(self, outputs: dict) -> bool:
-        """The gripper was closed in the last observation and the action keeps it closed."""
-        return not self._observed_open and int(outputs["gripper"][0].argmax()) == 0
+    def _presses(self, outputs: dict) -> bool:
+        """The gripper was closed on nothing in the last observation and the action keeps it closed."""
+        return self._pressing and int(outputs["gripper"][0].argmax()) == 0
 
     @contextmanager
     def probing(self):
@@ -218,7 +218,7 @@ class Agent:
                                                   [h[2] for h in self.history], cfg.skill_image_size)
         points, colors = point_cloud(cameras)
         self._cloud = (points, colors)
-        self._observed_open = bool(observation.gripper_open >= 0.5)
+        self._pressing = bool(observation.gripper_open < 0.5 and sum(observation.finger_positions) < EMPTY_GRIP_M)
         tokens, mask = self.encoder.encode([instruction])
         steps = len(self.history)
         batch = Batch(
@@ -287,7 +287,7 @@ class Agent:
         if away_from is not None:
             scores = scores.masked_fill((self._centres - away_from).norm(dim=-1) <= self.no_op_radius, float("-inf"))
         flat = scores.argmax()[None]
-        if self.readout == "local_mean":  # read from the heatmap alone (an offset head is then not used)
+        if self.readout in ("local_mean", "shift_press"):  # the heatmap alone (an offset head is then not used)
             position = local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
         else:
             position = self._positions(outputs, flat)[0]

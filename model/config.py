@@ -23,13 +23,16 @@ HOVER_AXES = ("up", "gripper")  # ModelConfig.hover_axis
 # read on a grid twice as fine, from the heatmaps of the scene and of the scene shifted by half a
 # voxel (two policy passes a step; `fine_heatmap`): on the shipped agent 44.5% against local_mean's
 # 43.5%, push_buttons 24% -> 68% but turn_tap and close_jar down (docs/results.md), so the shipped
-# checkpoint keeps local_mean. "shift_closed" reads with shift_mean only where the gripper is
-# closed before the action and stays closed after it (presses, pushes, carries, twists: where
-# millimetres count and shift_mean won), with local_mean elsewhere (approaches and grasps, where
-# shift_mean lost); the second pass runs only on those steps. Here, not in agent.py, so that the
-# command line checks a flag without importing torch.
-READOUTS = ("argmax", "local_mean", "shift_mean", "shift_closed")
-SHIFTED_READOUTS = ("shift_mean", "shift_closed")  # those that may read a second, shifted heatmap
+# checkpoint keeps local_mean. "shift_press" reads with shift_mean only where the gripper is
+# closed on nothing before the action and stays closed after it (presses and pushes, the closed
+# fingers the tool: there millimetres count and shift_mean won), with local_mean elsewhere
+# (approaches, grasps and carries, where shift_mean lost); the second pass runs only on those steps.
+# Here, not in agent.py, so that the command line checks a flag without importing torch.
+READOUTS = ("argmax", "local_mean", "shift_mean", "shift_press")
+# Both fingers' openings summed, metres, below which a closed gripper holds nothing: closed on
+# nothing they read 0 mm; on the thinnest thing the experts grasp (the drawer handle) 16 mm.
+EMPTY_GRIP_M = 0.005
+SHIFTED_READOUTS = ("shift_mean", "shift_press")  # those that may read a second, shifted heatmap
 
 
 @dataclass(frozen=True)

@@ -145,41 +145,58 @@ def test_shift_mean_readout_adds_a_pass_over_the_scene_shifted_by_half_a_voxel(o
         Agent(ExPerActNet(bc.model), bc, encoder, readout="shift_mean")
 
 
-def test_shift_closed_reads_the_shifted_heatmap_only_where_the_gripper_stays_closed(overfit_run, demos, encoder):
-    path = overfit_run[0] / "checkpoint.pt"
-    agents = {readout: Agent.load(path, encoder=encoder, readout=readout)
-              for readout in ("local_mean", "shift_mean", "shift_closed")}
-    passes = []
+def test_shift_press_reads_the_shifted_heatmap_only_where_an_empty_closed_gripper_stays_closed(
+        overfit_run, demos, encoder, tmp_path):
+    # untrained weights: a flat heatmap, so that every readout reads another position
+    torch.manual_seed(1)
+    path = save_checkpoint(tmp_path / "flat.pt", {**load_checkpoint(overfit_run[0] / "checkpoint.pt"),
+                                                  "weights": ExPerActNet(overfit_run[1].model).state_dict()})
+    readouts = ("argmax", "local_mean", "shift_mean", "shift_press")
+    agents = {readout: Agent.load(path, encoder=encoder, readout=readout) for readout in readouts}
+    passes, says = [], {"open": False}
     for readout, agent in agents.items():  # the gripper head told what to say: closed (0) or open (1)
         def bottom(batch, *args, _own=agent.net.bottom_level, _readout=readout):
             passes.append(_readout)
             outputs = _own(batch, *args)
-            return {**outputs, "gripper": torch.tensor([[-5.0, 5.0] if wants_open else [5.0, -5.0]])}
+            opens = torch.tensor([-5.0, 5.0] if says["open"] else [5.0, -5.0])
+            return {**outputs, "gripper": opens.expand(len(batch.proprio), 2)}
         agent.net.bottom_level = bottom
     with TaskEnv("meat_off_grill", image_size=64) as env:
         opened, instruction = env.reset(0), env.instructions[0]
-    closed = replace(opened, gripper_open=0.0)
-    for observation, wants_open, fine in ((opened, False, False), (closed, True, False), (closed, False, True)):
+    pressing = replace(opened, gripper_open=0.0, finger_positions=np.zeros(2))  # closed on nothing
+    holding = replace(opened, gripper_open=0.0, finger_positions=np.full(2, 0.01))  # closed on a 2 cm thing
+    for observation, opens, fine in ((opened, False, False), (pressing, True, False), (pressing, False, True),
+                                     (holding, False, False)):
+        says["open"] = opens
         actions = {}
         for readout, agent in agents.items():
             agent.reset()
             actions[readout], _ = agent.act(observation, instruction)
-        assert passes.count("shift_closed") == (2 if fine else 1)  # the second pass only where it is read
+        assert passes.count("shift_press") == (2 if fine else 1)  # the second pass only where it is read
         passes.clear()
         expected = actions["shift_mean" if fine else "local_mean"]
-        assert actions["shift_closed"].position == pytest.approx(expected.position, abs=1e-6)
-        assert actions["shift_closed"].gripper_open == wants_open
-    assert max(abs(a - b) for a, b in zip(actions["shift_mean"].position, actions["local_mean"].position)) > 1e-5
-    # offline (`experact fit --readout`): each transition read one way or the other, both kinds present
-    config = overfit_run[1]
-    dataset = DemoDataset(demos, demo_augmentation=False)
-    net = Agent.load(path, encoder=encoder).net  # its own gripper head this time
-    reads = {readout: np.array(evaluate(net, dataset, config, encoder,
-                                        readout=readout)["predicted_position"])
-             for readout in ("local_mean", "shift_mean", "shift_closed")}
-    as_local = np.abs(reads["shift_closed"] - reads["local_mean"]).max(1) < 1e-6
-    as_shift = np.abs(reads["shift_closed"] - reads["shift_mean"]).max(1) < 1e-6
-    assert (as_local | as_shift).all() and (as_local & ~as_shift).any() and (as_shift & ~as_local).any()
+        assert actions["shift_press"].position == pytest.approx(expected.position, abs=1e-6)
+        assert actions["shift_press"].gripper_open == opens
+        apart = {readout: max(abs(a - b) for a, b in zip(action.position, actions["shift_press"].position))
+                 for readout, action in actions.items()}
+        assert min(apart[r] for r in readouts if r not in ("shift_press", "shift_mean" if fine else "local_mean")) > 1e-5
+    # offline (`experact fit --readout`): the fine read exactly on the transitions whose input has
+    # the gripper closed on nothing (push_buttons presses; never meat_off_grill or turn_tap)
+    save_demo(record_demo("push_buttons", 0, image_size=64, frame_every=20), tmp_path / "with_presses")
+    for task in TASKS:
+        (tmp_path / "with_presses" / task).symlink_to(demos / task)
+    dataset = DemoDataset(tmp_path / "with_presses", demo_augmentation=False)
+    says["open"] = False
+    net = agents["local_mean"].net
+    reads = {readout: np.array(evaluate(net, dataset, overfit_run[1], encoder, readout=readout)["predicted_position"])
+             for readout in readouts}
+    as_shift = np.abs(reads["shift_press"] - reads["shift_mean"]).max(1) < 1e-6
+    as_local = np.abs(reads["shift_press"] - reads["local_mean"]).max(1) < 1e-6
+    steps = [dataset.demos[t.demo].steps[t.step] for t in dataset.transitions]
+    presses = np.array([s["gripper_open"] < 0.5 and sum(s["finger_positions"]) < 0.005 for s in steps])
+    assert presses.any() and not presses.all()
+    assert as_shift[presses].all() and as_local[~presses].all()
+    assert not as_local[presses].all()  # the two reads differ there
 
 
 def test_an_exported_checkpoint_carries_its_readout(overfit_run, encoder, tmp_path):
