@@ -292,8 +292,9 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
                last: int = 200, readout: str | None = None) -> dict:
     """The facts a shipped checkpoint's card.json holds: training provenance, the text encoder,
     the file's hash, the evaluation (`results`: an `experact eval` results.json of this very
-    checkpoint), and the end of the training log when `metrics_path` is given. For an exported
-    copy, `for_file` puts the copy's own hash and size in."""
+    checkpoint), and the end of the training log when `metrics_path` is given (else, for an exported
+    copy whose card.json lies beside it, that card's). For an exported copy, `for_file` puts the
+    copy's own hash and size in."""
     identity = checkpoint_identity(checkpoint)
     if results.get("agent_identity", {}).get("sha256") != identity["sha256"]:
         raise ValueError("the evaluation results are of another checkpoint (its sha256 differs)")
@@ -330,6 +331,12 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
             card[f"final_training_loss_mean_last_{last}_steps"] = round(float(np.mean([r["loss"] for r in tail])), 3)
             if "codebook_usage" in tail[0]:
                 card[f"codebook_usage_last_{last}_steps"] = round(float(np.mean([r["codebook_usage"] for r in tail])), 1)
+    elif (beside := Path(checkpoint).parent / "card.json").is_file():
+        # a shipped copy exported again (another readout): its own card kept the training log's end
+        earlier = json.loads(beside.read_text())
+        if isinstance(earlier, dict) and earlier.get("sha256") == identity["sha256"]:
+            card.update({key: value for key, value in earlier.items()
+                         if key.startswith(("final_training_loss_mean_last_", "codebook_usage_last_"))})
     return card
 
 

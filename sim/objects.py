@@ -182,3 +182,15 @@ class Placement:
                 self.taken.append((xy, radius))
                 return xy
         raise RuntimeError("could not place an object without overlap; enlarge the area")
+
+    def sample_many(self, rng: np.random.Generator, radii, tries: int = 200, restarts: int = 50) -> list[np.ndarray]:
+        """One position per radius. Placed one after another, the first few can leave no room for
+        the next: then the whole set starts again (a set placed at the first attempt draws exactly
+        what `sample` one by one would, so only layouts that used to fail change)."""
+        kept = list(self.taken)
+        for _ in range(restarts):
+            try:
+                return [self.sample(rng, radius, tries) for radius in radii]
+            except RuntimeError:
+                self.taken = list(kept)
+        raise RuntimeError("could not place the objects without overlap; enlarge the area")

@@ -47,8 +47,10 @@ def sample_layout(rng: np.random.Generator, radii, area, yaw_range: float):
     for _ in range(200):
         yaw = float(rng.uniform(-yaw_range, yaw_range))
         center = np.array([rng.uniform(0.12, 0.24), rng.uniform(-0.08, 0.08)])
-        placement = Placement(*area)
-        spots = [center + rotate_z((*placement.sample(rng, radius), 0.0), yaw)[:2] for radius in radii]
+        try:
+            spots = [center + rotate_z((*xy, 0.0), yaw)[:2] for xy in Placement(*area).sample_many(rng, radii)]
+        except RuntimeError:  # no room for them all: another centre and yaw
+            continue
         reach = [np.linalg.norm(xy - np.asarray(ROBOT_BASE[:2])) for xy in spots]
         if all(COMFORTABLE_REACH[0] <= r <= COMFORTABLE_REACH[1] for r in reach) and \
                 all(abs(xy[1]) <= MAX_ABS_Y for xy in spots):

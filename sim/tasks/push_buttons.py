@@ -82,8 +82,8 @@ class PushButtons(Task):
         self.targets = list(self.colors[: self.presses(self.variation)])
         self.buttons: dict[str, int] = {}
         self.names: dict[str, str] = {}
-        for color in self.colors:
-            local = placement.sample(rng, 0.055)
+        spots = placement.sample_many(rng, [0.055] * len(self.colors))
+        for color, local in zip(self.colors, spots):
             xy = center + rotate_z((*local, 0.0), self.yaw)[:2]
             self.names[color] = f"{color}_button"
             self.buttons[color] = self.scene.add(self.names[color], self._make_button(xy, color))

@@ -230,6 +230,19 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
                                *options], capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr
         assert json.loads((tmp_path / f"eval-{expected}" / "results.json").read_text())["readout"] == expected
+    # A shipped copy exported again with another readout keeps its card's training-log facts
+    done = subprocess.run([EXPERACT, "eval", "--checkpoint", str(ship / "checkpoint.pt"), "--tasks", "meat_off_grill",
+                           "--episodes", "1", "--max-steps", "1", "--readout", "local_mean", "--out",
+                           str(tmp_path / "eval-ship-local")], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    again = subprocess.run([EXPERACT, "export", "--checkpoint", str(ship / "checkpoint.pt"), "--out",
+                            str(tmp_path / "reship" / "checkpoint.pt"), "--readout", "local_mean", "--results",
+                            str(tmp_path / "eval-ship-local" / "results.json")], capture_output=True, text=True,
+                           timeout=120)
+    assert again.returncode == 0, again.stderr
+    recard = json.loads((tmp_path / "reship" / "card.json").read_text())
+    assert recard["evaluation"]["readout"] == "local_mean" and recard["sha256"] != card["sha256"]
+    assert recard["final_training_loss_mean_last_200_steps"] == card["final_training_loss_mean_last_200_steps"]
 
     def codes_with(*options):  # interventions over the evaluation: every code forced, or one banned
         out = tmp_path / f"eval{'_'.join(options)}"

@@ -87,6 +87,17 @@ def test_layouts_differ_between_seeds():
     assert not np.allclose(positions[0], positions[1])
 
 
+def test_a_crowded_layout_is_placed_again_rather_than_failing_the_reset():
+    # Seed 2,000,014's first three buttons left no room for a fourth one after another: the
+    # reset raised, and `experact eval --first-seed 2000000` counted it as a failed episode.
+    with TaskEnv("push_buttons") as env:
+        env.reset(2_000_014, render=False)
+        bodies = env.scene.low_dim_state()["bodies"]
+        spots = [np.asarray(bodies[f"{color}_button"]["pose"][:2]) for color in env.task.colors]
+    apart = [np.linalg.norm(a - b) for i, a in enumerate(spots) for b in spots[i + 1:]]
+    assert len(spots) >= 3 and min(apart) >= 0.11 - 1e-6  # the spacing every layout keeps
+
+
 def test_mid_air_release_fails_the_check():
     """Opening the gripper right after lifting the meat drops it: not a success."""
     with TaskEnv("meat_off_grill") as env:
