@@ -22,11 +22,12 @@ HOVER_AXES = ("up", "gripper")  # ModelConfig.hover_axis
 # (`local_mean_position`; docs/results.md, "What the voxel grid allows"), or "shift_mean": the same
 # read on a grid twice as fine, from the heatmaps of the scene and of the scene shifted by half a
 # voxel (two policy passes a step; `fine_heatmap`): on the shipped agent 44.5% against local_mean's
-# 43.5%, push_buttons 24% -> 68% but turn_tap and close_jar down (docs/results.md), so the shipped
-# checkpoint keeps local_mean. "shift_press" reads with shift_mean only where the gripper is
-# closed on nothing before the action and stays closed after it (presses and pushes, the closed
-# fingers the tool: there millimetres count and shift_mean won), with local_mean elsewhere
-# (approaches, grasps and carries, where shift_mean lost); the second pass runs only on those steps.
+# 43.5%, push_buttons 24% -> 68% but turn_tap and close_jar down (docs/results.md). "shift_press"
+# reads with shift_mean only where the gripper is closed on nothing before the action and stays
+# closed after it (presses and pushes, the closed fingers the tool: there millimetres count and
+# shift_mean won), with local_mean elsewhere (approaches, grasps and carries, where shift_mean
+# lost); the second pass runs only on those steps. The shipped checkpoint reads with it: 49.0%
+# (push_buttons 76%, slide_block 16% -> 8%).
 # Here, not in agent.py, so that the command line checks a flag without importing torch.
 READOUTS = ("argmax", "local_mean", "shift_mean", "shift_press")
 # Both fingers' openings summed, metres, below which a closed gripper holds nothing: closed on
