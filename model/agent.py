@@ -171,9 +171,9 @@ class Agent:
 
     def _forward(self, batch: Batch, force_code: torch.Tensor | None = None) -> tuple[dict, object]:
         """The network on the observation `observe` built; for the shift_mean readout (shift_press:
-        on a step that keeps a gripper closed on nothing closed) also the translation heatmap of the same step with
-        the scene shifted by half a voxel, from the policy alone (the top level sees camera images,
-        not voxels: its code stands for both)."""
+        only where a gripper closed on nothing stays closed) also the translation heatmap of the
+        same step with the scene shifted by half a voxel, from the policy alone (the top level sees
+        camera images, not voxels: its code stands for both)."""
         if self.readout not in SHIFTED_READOUTS:
             return self.net(batch, force_code=force_code)
         lang_tokens, skill, skill_output = self.net.top_level(batch, force_code)
