@@ -18,8 +18,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from model.checkpoint import decoding_of, load_checkpoint
-from model.config import EMPTY_GRIP_M, READOUTS, SHIFTED_READOUTS, Config
-from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
+from model.config import LOCAL_MEAN_READOUTS, READOUTS, SHIFTED_READOUTS, Config
+from model.inputs import (MAX_HISTORY, camera_arrays, closed_on_nothing, history_tensors, image_stack, point_cloud,
+                          proprio_vector)
 from model.network import Batch, ExPerActNet
 from model.policy import offset_at
 from model.targets import (bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
@@ -77,7 +78,6 @@ class Agent:
         d = config.model.voxel_size
         self._voxels = torch.empty(1, 10, d, d, d)  # reused every step (see Voxelizer)
         self._cloud: tuple[torch.Tensor, torch.Tensor] | None = None  # the last observation's points, colours
-        self._pressing = False  # the last observation's gripper closed on nothing (the shift_press readout)
         # shift_mean, shift_press: the grid twice as fine their two heatmaps are combined on (model/targets.py)
         shifted = readout in SHIFTED_READOUTS
         self._fine = Voxelizer(config.model.bounds, 2 * d) if shifted else None
@@ -178,7 +178,7 @@ class Agent:
             return self.net(batch, force_code=force_code)
         lang_tokens, skill, skill_output = self.net.top_level(batch, force_code)
         outputs = self.net.bottom_level(batch, lang_tokens, skill)
-        if self.readout == "shift_press" and not self._presses(outputs):
+        if self.readout == "shift_press" and not self._presses(batch, outputs):
             return outputs, skill_output
         points, colors = self._cloud
         voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None],
@@ -187,9 +187,10 @@ class Agent:
                                                                skill)["translation"]
         return outputs, skill_output
 
-    def _presses(self, outputs: dict) -> bool:
-        """The gripper was closed on nothing in the last observation and the action keeps it closed."""
-        return self._pressing and int(outputs["gripper"][0].argmax()) == 0
+    @staticmethod
+    def _presses(batch: Batch, outputs: dict) -> bool:
+        """The gripper was closed on nothing in the observation and the action keeps it closed."""
+        return bool(closed_on_nothing(batch.proprio)[0]) and int(outputs["gripper"][0].argmax()) == 0
 
     @contextmanager
     def probing(self):
@@ -218,7 +219,6 @@ class Agent:
                                                   [h[2] for h in self.history], cfg.skill_image_size)
         points, colors = point_cloud(cameras)
         self._cloud = (points, colors)
-        self._pressing = bool(observation.gripper_open < 0.5 and sum(observation.finger_positions) < EMPTY_GRIP_M)
         tokens, mask = self.encoder.encode([instruction])
         steps = len(self.history)
         batch = Batch(
@@ -287,7 +287,7 @@ class Agent:
         if away_from is not None:
             scores = scores.masked_fill((self._centres - away_from).norm(dim=-1) <= self.no_op_radius, float("-inf"))
         flat = scores.argmax()[None]
-        if self.readout in ("local_mean", "shift_press"):  # the heatmap alone (an offset head is then not used)
+        if self.readout in LOCAL_MEAN_READOUTS:  # the heatmap alone (an offset head is then not used)
             position = local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
         else:
             position = self._positions(outputs, flat)[0]

@@ -30,10 +30,8 @@ HOVER_AXES = ("up", "gripper")  # ModelConfig.hover_axis
 # (push_buttons 76%, slide_block 16% -> 8%).
 # Here, not in agent.py, so that the command line checks a flag without importing torch.
 READOUTS = ("argmax", "local_mean", "shift_mean", "shift_press")
-# Both fingers' openings summed, metres, below which a closed gripper holds nothing: closed on
-# nothing they read 0 mm; on the thinnest thing the experts grasp (the drawer handle) 16 mm.
-EMPTY_GRIP_M = 0.005
 SHIFTED_READOUTS = ("shift_mean", "shift_press")  # those that may read a second, shifted heatmap
+LOCAL_MEAN_READOUTS = ("local_mean", "shift_press")  # those that read one heatmap with local_mean
 
 
 @dataclass(frozen=True)

@@ -42,11 +42,23 @@ def image_stack(cameras: dict[str, np.ndarray]) -> torch.Tensor:
     return torch.cat([rgb, depth], dim=1).reshape(-1, *rgb.shape[2:])
 
 
+FINGER_OPEN_M = 0.04  # a Panda finger joint fully open: proprio_vector's scale
+# Both fingers' openings summed, metres, below which a closed gripper holds nothing: closed on
+# nothing they read 0 mm; on the thinnest thing the experts grasp (the drawer handle) 16 mm.
+EMPTY_GRIP_M = 0.005
+
+
 def proprio_vector(gripper_open: float, finger_positions, timestep: int, max_timestep: int) -> torch.Tensor:
     """(4,): gripper open, the two finger joints scaled to 0..1, the keyframe timestep in [-1, 1]."""
     t = min(timestep, max_timestep - 1) / max(1, max_timestep - 1) * 2.0 - 1.0
-    fingers = np.asarray(finger_positions, dtype=np.float32) / 0.04
+    fingers = np.asarray(finger_positions, dtype=np.float32) / FINGER_OPEN_M
     return torch.tensor([float(gripper_open), fingers[0], fingers[1], t], dtype=torch.float32)
+
+
+def closed_on_nothing(proprio: torch.Tensor) -> torch.Tensor:
+    """(B, 4) proprio vectors -> (B,) bool: the gripper closed with nothing between its fingers
+    (pressing or pushing with them; the shift_press readout's steps)."""
+    return (proprio[:, 0] < 0.5) & (proprio[:, 1:3].sum(-1) * FINGER_OPEN_M < EMPTY_GRIP_M)
 
 
 def resize_stacks(images: torch.Tensor, image_size: int) -> torch.Tensor:

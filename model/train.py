@@ -22,9 +22,9 @@ from tqdm import tqdm
 
 from model.checkpoint import git_commit, load_checkpoint, save_checkpoint
 from model.colors import draw_swap
-from model.config import EMPTY_GRIP_M, SHIFTED_READOUTS, Config, TrainConfig
+from model.config import LOCAL_MEAN_READOUTS, SHIFTED_READOUTS, Config, TrainConfig
 from model.dataset import DemoDataset
-from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio_vector
+from model.inputs import MAX_HISTORY, closed_on_nothing, history_tensors, pad, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
 from model.policy import losses, offset_at
 from model.runlog import METRICS
@@ -160,7 +160,7 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         best = outputs["translation"].flatten(1).argmax(1)
         predicted = index_to_position(voxelizer, best)
         errors.extend((predicted - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
-        if readout in ("local_mean", "shift_press"):  # as the agent reads it: the heatmap alone
+        if readout in LOCAL_MEAN_READOUTS:  # as the agent reads it: the heatmap alone
             predicted = local_mean_position(voxelizer, outputs["translation"], best)
         if shifted_readout:
             shifted, _ = make_batch(dataset, indices, replay, config, encoder, voxelizer, augment=False,
@@ -171,8 +171,7 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
             if readout == "shift_mean":
                 predicted = fine_predicted
             else:  # shift_press: the fine read where the gripper was closed on nothing and stays closed
-                fingers = batch.proprio[:, 1:3].sum(-1) * 0.04  # proprio_vector scales each finger by 0.04 m
-                presses = (batch.proprio[:, 0] < 0.5) & (fingers < EMPTY_GRIP_M) & (outputs["gripper"].argmax(-1) == 0)
+                presses = closed_on_nothing(batch.proprio) & (outputs["gripper"].argmax(-1) == 0)
                 predicted = torch.where(presses[:, None], fine_predicted, predicted)
         elif readout == "argmax" and "offset" in outputs:
             predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
