@@ -50,8 +50,9 @@ def variants(instruction: str) -> list[dict]:
     return rows
 
 
-def attribute(agent: Agent, observation, instruction: str) -> dict:
-    """The original's code and action, then every variant's, with its change from the original.
+def attribute(agent: Agent, observation, instruction: str, extra: list[dict] = ()) -> dict:
+    """The original's code and action, then every variant's (`variants` and the `extra` ones, each
+    with "word", "change" and "instruction"), with its change from the original.
 
     Every variant sees the same history (the agent's, which is left as it was): a fresh agent
     makes each variant a one-observation episode, a replayed one probes a later step."""
@@ -61,7 +62,9 @@ def attribute(agent: Agent, observation, instruction: str) -> dict:
 
     action, trace = act(instruction)
     rows = []
-    for variant in variants(instruction):
+    own = variants(instruction)
+    seen = {variant["instruction"] for variant in own}
+    for variant in [*own, *(v for v in extra if v["instruction"] not in seen)]:  # no variant twice
         other, other_trace = act(variant["instruction"])
         rows.append({**variant, "code": other_trace.code, "code_changed": other_trace.code != trace.code,
                      "action": other.to_dict(), **action_delta(action, other)})

@@ -463,8 +463,9 @@ def words(
 ) -> None:
     """Do the instruction's words reach the agent? On each task's first observation of held-out
     layouts (or after the expert's first K waypoints), every word is dropped and every word of a
-    kind (colour, number, drawer position, side, meat) swapped for another: how often the skill
-    code changes, how far the action moves."""
+    kind (colour, number, drawer position, side, meat) swapped for another, and the instruction of
+    another target in the same scene named (the other jar of the two): how often the skill code
+    changes, how far the action moves, and whether it moves toward the expert's new target."""
     names = _tasks_or_fail(tasks)  # the cheap checks first: the imports below take seconds
     _checkpoint_or_fail(checkpoint)
     from backend.grounding import EVAL_SEED_BASE, grounding, to_markdown

@@ -10,8 +10,9 @@ targets; a word an agent ignores moves nothing, and an agent without language mo
 any word.
 
 Where the changed instruction names another variation of the same scene (the three drawers of
-one cabinet: the layout does not depend on the variation), the scripted expert's first target
-for it says how far the action *should* move: "expert move", beside the agent's.
+one cabinet; the other of the two jars: `TaskEnv.reset`'s `layout_variation`), the scripted
+expert's first target for it says how far the action *should* move: "expert move", beside the
+agent's.
 
 `expert_steps=K` probes a later decision instead: the scripted expert's first K waypoints are
 executed (the agent acting on each observation before them, so its history is an episode's) and
@@ -32,12 +33,19 @@ from backend.attribution import attribute, kind_of
 from model.agent import Agent
 from sim.collect import EVAL_SEED_BASE
 from sim.env import TaskEnv, same_layout
+from sim.tasks.base import NotInLayoutError
 
 MOVED_M = 0.01  # an action "moved" when its position changed by more than a centimetre (a third of a voxel)
 
 
+PARTNER = "partner named"  # the instruction of a layout partner: another target of the same scene
+
+
 def change_of(variant: dict) -> str:
-    """The kind of change a variant is: 'position swapped', 'colour dropped', 'other word dropped'."""
+    """The kind of change a variant is: 'position swapped', 'colour dropped', 'other word dropped',
+    'partner named'."""
+    if variant["change"] == PARTNER:
+        return PARTNER
     kind = variant.get("kind") or kind_of(variant["word"])
     if variant["change"] == "dropped":
         return f"{kind or 'other word'} dropped"
@@ -78,10 +86,24 @@ def expert_targets(expert_env: TaskEnv, seed: int, variation: int, layout: dict,
     _, origin = follow_expert(expert_env, None, steps, render=False)
     targets = {}
     for text, other in wanted.items():
-        expert_env.reset(seed, other, render=False)
+        try:
+            expert_env.reset(seed, other, render=False,
+                             layout_variation=variation if task_cls.partners_by_name else None)
+        except NotInLayoutError:  # names no jar of this scene
+            continue
         if same_layout(layout, expert_env.layout()):
             targets[text] = (origin, follow_expert(expert_env, None, steps, render=False)[1])
     return targets
+
+
+def partner_variants(env: TaskEnv, seed: int, variation: int) -> list[dict]:
+    """The first phrasing of the nearest layout partner (the other jar of the same two; the next
+    drawer), as a variant: where the word swaps name something not in the scene (most colours for
+    a jar), this one names the other target there is. None where the layout has no partner."""
+    env.reset(seed, variation, render=False)
+    partners = env.same_layout_variations(seed, limit=1)
+    return [{"word": " ".join(map(str, env.task_cls.variation_words(other))), "change": PARTNER,
+             "instruction": env.task_cls.instructions(other)[0]} for other in partners]
 
 
 def _against_expert(original: dict, changed: dict, targets: tuple[np.ndarray, np.ndarray] | None) -> dict:
@@ -131,7 +153,7 @@ def grounding(checkpoint: str | Path, tasks: list[str], layouts: int, seed_base:
                     agent.reset()
                     observation, _ = follow_expert(env, observation, expert_steps,
                                                    on_observation=lambda seen: agent.act(seen, instruction))
-                    probe = attribute(agent, observation, instruction)
+                    probe = attribute(agent, observation, instruction, partner_variants(expert_env, seed, env.variation))
                     expert = expert_targets(expert_env, seed, env.variation, layout,
                                             [v["instruction"] for v in probe["variants"] if v["change"] != "dropped"],
                                             steps=expert_steps)
@@ -153,7 +175,8 @@ def to_markdown(report: dict) -> str:
              f"observation after the expert's first {report['expert_steps']} waypoint(s)")
     lines = [f"`{report['checkpoint']}` ({report['config']}): each task's {where} on {report['layouts']} "
              f"{'held-out' if int(report['seeds'].split('..')[0]) >= EVAL_SEED_BASE else 'training-seed'} layouts "
-             f"(seeds {report['seeds']}), its first phrasing, one word changed at a time. "
+             f"(seeds {report['seeds']}), its first phrasing, one word changed at a time (partner named: the "
+             f"instruction of another target in the same scene, the other jar of the two). "
              f"Moved: the action's position changed by more than {100 * report['moved_threshold_m']:.0f} cm.",
              "Expert move: how far the scripted expert's target there moves for the changed instruction, where it "
              "names another variation of the same scene; toward: how often the agent's changed action came nearer "

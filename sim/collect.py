@@ -6,8 +6,9 @@ seeds a model was not trained on (a validation set for `experact fit`) are one c
 the expert fails on a seed (a layout it cannot solve, as happens in RLBench too), the next
 candidate `i + k * RETRY_STRIDE` is tried and the seed actually used is recorded in the episode.
 
-With `partners` K, each layout is also recorded with up to K other variations that leave its
-scene unchanged (the middle and top drawers of the same cabinet; `TaskEnv.same_layout_variations`):
+With `partners` K, each layout is also recorded with up to K other variations that name
+something in its scene (the middle and top drawers of the same cabinet; the other of the two
+jars, or of the two bulb holders; `TaskEnv.same_layout_variations`):
 demos that differ only in the instruction and the target. With ten layouts and one variation
 each, the scene alone tells which demo is which, so a policy can fit every target without
 reading a word (measured with `experact words`); a partner makes the word the only cue.
@@ -105,7 +106,8 @@ def _record_partners(env: TaskEnv, meta: dict, root: Path, image_size: int, fram
         path = episode_dir(root, meta["task"], seed, other)
         if not is_complete(path):
             try:
-                demo = record_demo(meta["task"], seed, other, image_size=image_size, frame_every=frame_every, env=env)
+                demo = record_demo(meta["task"], seed, other, image_size=image_size, frame_every=frame_every, env=env,
+                                   layout_variation=own if env.task_cls.partners_by_name else None)
             except ExpertFailedError:
                 continue
             demo.meta["partner_of"] = own

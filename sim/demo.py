@@ -96,12 +96,13 @@ class Demo:
 
 
 def record_demo(task: str, seed: int, variation: int | None = None, image_size: int = 128,
-                frame_every: int = 10, env: TaskEnv | None = None) -> Demo:
-    """Run the scripted expert on (task, seed) and return the demo; raise if it fails."""
+                frame_every: int = 10, env: TaskEnv | None = None, layout_variation: int | None = None) -> Demo:
+    """Run the scripted expert on (task, seed) and return the demo; raise if it fails.
+    `layout_variation`: in that variation's scene (a layout partner, `TaskEnv.reset`)."""
     own_env = env is None
     env = env or TaskEnv(task, image_size=image_size)
     try:
-        env.reset(seed, variation, render=False)
+        env.reset(seed, variation, render=False, layout_variation=layout_variation)
         scene = env.scene
         steps: list[dict] = []
         current = {"phase": "approach", "ignore_collisions": False}
@@ -133,6 +134,7 @@ def record_demo(task: str, seed: int, variation: int | None = None, image_size: 
             "format": FORMAT,
             "task": task,
             "variation": env.variation,
+            "layout_variation": env.layout_variation,  # whose scene: the variation's own unless a partner
             "seed": int(seed),
             "instructions": env.instructions,
             "image_size": image_size,

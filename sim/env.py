@@ -13,7 +13,7 @@ from sim.cameras import CAMERA_NAMES
 from sim.observation import Observation
 from sim.scene import Scene
 from sim.tasks import get_task
-from sim.tasks.base import Task, Waypoint
+from sim.tasks.base import NotInLayoutError, Task, Waypoint
 
 
 @dataclass
@@ -56,12 +56,21 @@ class TaskEnv:
     def instructions(self) -> list[str]:
         return self.task_cls.instructions(self.task.variation)
 
-    def reset(self, seed: int, variation: int | None = None, render: bool = True) -> Observation | None:
+    @property
+    def layout_variation(self) -> int:
+        """The variation whose scene this is (the variation itself unless reset as a layout partner)."""
+        return self.task.layout_variation
+
+    def reset(self, seed: int, variation: int | None = None, render: bool = True,
+              layout_variation: int | None = None) -> Observation | None:
+        """`layout_variation`: the scene `layout_variation` gets on this seed, with `variation`'s
+        instruction and target in it (a layout partner); `NotInLayoutError` where that scene has
+        nothing the variation names."""
         if variation is None:
             variation = default_variation(self.task_cls, seed)
         self.task_cls.check_variation(variation)
         self.scene.reset()
-        self.task = self.task_cls(self.scene, variation, np.random.default_rng(seed))
+        self.task = self.task_cls(self.scene, variation, np.random.default_rng(seed), layout_variation)
         self.task.build()
         self.scene.settle(0.3)
         self.seed = int(seed)
@@ -110,25 +119,30 @@ class TaskEnv:
         return {"bodies": self.scene.low_dim_state()["bodies"], "colors": self.scene.visual_colors()}
 
     def same_layout_variations(self, seed: int, limit: int | None = None) -> list[int]:
-        """The other variations whose scene on this seed is the current one's (the three drawers of
-        one cabinet; not a jar task, where the variation's colour paints the jars), nearest first.
-        The env is back at its own variation afterwards."""
-        own = self.variation
+        """The other variations that name something in the current scene on this seed, nearest
+        first: reset with `layout_variation` set to the current one, each shows this scene (the
+        three drawers of one cabinet; the other of the two jars). The env is back at its own
+        variation afterwards."""
+        own, layout = self.variation, self.layout_variation
         try:
             return list(islice(self.iter_same_layout_variations(seed), limit))
         finally:
-            self.reset(seed, own, render=False)
+            self.reset(seed, own, render=False, layout_variation=layout)
 
     def iter_same_layout_variations(self, seed: int) -> Iterator[int]:
         """The same, lazily, for a caller that stops when it has enough (stack_blocks has 60
         variations to try). Each candidate is tried by resetting this env to it, so between
         yields the env is wherever the caller left it."""
         self._require_reset()
-        own, count = self.variation, self.task_cls.variation_count()
+        own, layout, count = self.variation, self.layout_variation, self.task_cls.variation_count()
         reference = self.layout()
         for offset in range(1, count):
             other = (own + offset) % count
-            self.reset(seed, other, render=False)
+            try:
+                self.reset(seed, other, render=False,
+                           layout_variation=layout if self.task_cls.partners_by_name else None)
+            except NotInLayoutError:
+                continue
             if same_layout(reference, self.layout()):
                 yield other
 

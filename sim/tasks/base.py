@@ -62,6 +62,19 @@ def waypoint(phase: str, position, quaternion, gripper_open: bool, ignore_collis
     return Waypoint(Action.make(position, quaternion, gripper_open, ignore_collisions), phase)
 
 
+class NotInLayoutError(ValueError):
+    """The variation names a body the layout's scene does not have (a jar colour not on the table)."""
+
+
+def named_in_layout(task: "Task", colors: tuple[str, ...]) -> str:
+    """The colour `task.variation` names, which must be one of the layout's `colors`."""
+    named = task.variation_names[task.variation]
+    if named not in colors:
+        raise NotInLayoutError(f"{task.name} variation {task.variation} names {named}, but the layout of "
+                               f"variation {task.layout_variation} has only {', '.join(colors)}")
+    return named
+
+
 class Task(ABC):
     """One task family. A fresh instance is built for every episode."""
 
@@ -73,6 +86,9 @@ class Task(ABC):
     # The word that names each variation, for tasks a plain list describes (the others override
     # `variation_count` and `variation_words`).
     variation_names: tuple[str, ...] = ()
+    # True where the variation draws the scene (its colour paints the first jar) and a layout partner
+    # is that scene with another of its bodies named (`layout_variation`, `named_in_layout`).
+    partners_by_name: bool = False
     # The colours the instructions can name (name -> rgb, as painted on the bodies they name): a demo
     # records where each is seen, so training may swap them, words and pixels alike.
     colors: dict[str, tuple[float, float, float]] = {}
@@ -104,11 +120,20 @@ class Task(ABC):
         if not isinstance(variation, (int, np.integer)) or not 0 <= variation < count:
             raise ValueError(f"task {cls.name!r} has variations 0..{count - 1}, got {variation!r}")
 
-    def __init__(self, scene: Scene, variation: int, rng: np.random.Generator):
+    def __init__(self, scene: Scene, variation: int, rng: np.random.Generator, layout_variation: int | None = None):
+        """`layout_variation`: build the scene that variation gets on this seed, and name in it the
+        body `variation` names (a layout partner; see `NotInLayoutError`); only for tasks whose
+        scene depends on the variation (`partners_by_name`)."""
         self.check_variation(variation)
+        if layout_variation is not None:
+            self.check_variation(layout_variation)
+            if layout_variation != variation and not self.partners_by_name:
+                raise ValueError(f"task {self.name!r} builds each variation's own scene: layout_variation "
+                                 f"{layout_variation} for variation {variation} would name nothing")
         self.scene = scene
         self.client = scene.client
         self.variation = int(variation)
+        self.layout_variation = self.variation if layout_variation is None else int(layout_variation)
         self.rng = rng
 
     @abstractmethod

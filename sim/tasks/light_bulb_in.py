@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from sim.geometry import TABLE_HEIGHT, quat_yaw
 from sim.objects import COLOR_NAMES, COLORS, Link, Part, base_pose, make_body, rgba
-from sim.tasks.base import Task, sample_layout
+from sim.tasks.base import Task, named_in_layout, sample_layout
 
 # The bulb, in its base frame (the centre of the screw base).
 SCREW_RADIUS, SCREW_HEIGHT = 0.011, 0.02
@@ -66,6 +66,7 @@ class LightBulbIn(Task):
     name = "light_bulb_in"
     variation_names = COLOR_NAMES
     colors = COLORS  # the two holders
+    partners_by_name = True
     templates = (
         "screw in the %s light bulb",
         "screw the light bulb from the %s holder into the lamp",
@@ -76,9 +77,12 @@ class LightBulbIn(Task):
 
     def build(self) -> None:
         c, rng = self.client, self.rng
-        target_color = COLOR_NAMES[self.variation]
-        others = [name for name in COLOR_NAMES if name != target_color]
+        # The layout's variation paints the first holder; a partner (another variation, the same scene)
+        # names the second.
+        first_color = COLOR_NAMES[self.layout_variation]
+        others = [name for name in COLOR_NAMES if name != first_color]
         distractor_color = others[int(rng.integers(len(others)))]
+        target_color = named_in_layout(self, (first_color, distractor_color))
 
         # The layout turns freely about z; the lamp needs a little more room than a holder.
         yaw, (lamp_xy, *holder_xys) = sample_layout(rng, (0.07, 0.06, 0.06), ((-0.11, -0.14), (0.11, 0.14)), np.pi)
@@ -96,7 +100,7 @@ class LightBulbIn(Task):
             links=lamp_links))
 
         self.bulbs = {}
-        for color, xy in zip((target_color, distractor_color), holder_xys):
+        for color, xy in zip((first_color, distractor_color), holder_xys):
             holder = make_body(c, Part("box", HOLDER_HALF, rgba(color)), (*xy, TABLE_HEIGHT + HOLDER_HALF[2]),
                                yaw + float(rng.uniform(-0.4, 0.4)), links=socket_ring(HOLDER_HALF[2], color))
             self.scene.add(f"{color}_holder", holder)

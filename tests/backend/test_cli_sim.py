@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -86,7 +87,7 @@ def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path)
     args = ("collect", "--tasks", "open_drawer,close_jar", "--demos", "1", "--partners", "2", "--out", str(out),
             "--workers", "1", "--image-size", "32", "--frame-every", "50", "--json")
     first = json.loads(run(*args).stdout)
-    assert first["collected"] == 2 and first["partners"] == 2
+    assert first["collected"] == 2 and first["partners"] == 3  # two drawers, one jar
     drawers = out / "open_drawer"
     own = load_demo(drawers / "seed_000000", frames=False).meta
     partners = sorted(p for p in drawers.iterdir() if p.name != "seed_000000")
@@ -99,9 +100,17 @@ def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path)
         assert meta["steps"][0]["bodies"] == own["steps"][0]["bodies"]
         assert meta["instructions"][0] != own["instructions"][0]
         assert meta["waypoints"][0]["action"]["position"] != own["waypoints"][0]["action"]["position"]
-    # a jar's colour is its variation: no other variation shows the same scene
-    assert [p.name for p in (out / "close_jar").iterdir()] == ["seed_000000"]
+    # the jars: the variation's colour paints the first jar; the partner names the other one
+    jar = load_demo(out / "close_jar" / "seed_000000", frames=False).meta
+    jar_partners = [p for p in (out / "close_jar").iterdir() if p.name != "seed_000000"]
+    assert len(jar_partners) == 1
+    other = load_demo(jar_partners[0], frames=False).meta
+    assert other["seed"] == jar["seed"] and other["partner_of"] == jar["variation"] != other["variation"]
+    assert other["layout_variation"] == jar["variation"] == jar["layout_variation"]
+    assert other["steps"][0]["bodies"] == jar["steps"][0]["bodies"]  # the same scene
+    assert other["waypoints"][-1]["action"]["position"] != jar["waypoints"][-1]["action"]["position"]
     assert len(DemoDataset(out, tasks=["open_drawer"]).demos) == 3
+    shutil.rmtree(jar_partners[0])  # a layout without a partner, for the pairs below
 
     # paired batches: the same cabinet under two instructions, at the same keyframe step
     dataset = DemoDataset(out)
@@ -155,5 +164,6 @@ def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path)
 
     stamp = os.path.getmtime(partners[0] / "episode.json")
     again = json.loads(run(*args).stdout)  # resumable: nothing re-recorded
-    assert again["collected"] == 0 and again["skipped_existing"] == 2 and again["partners"] == 2
+    assert again["collected"] == 0 and again["skipped_existing"] == 2 and again["partners"] == 3
     assert os.path.getmtime(partners[0] / "episode.json") == stamp
+    assert jar_partners[0].is_dir()  # the one missing is recorded again

@@ -160,6 +160,16 @@ def test_words_finds_no_word_moves_an_agent_without_language_and_knows_where_the
     grasp = later["tasks"]["turn_tap"]["changes"]["side swapped"]
     assert grasp["expert_known"] == 2 and 0.1 < grasp["expert_move_m"] < 0.4 and grasp["toward_new_target"] == 0
     assert grasp["max_move_m"] == 0
+    # the jars, after the lid's pick-up (approach, grasp, lift): a colour swap names a jar not on the
+    # table, the layout's partner the other jar, where the expert now carries the lid instead
+    jars = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "close_jar",
+                    "--layouts", "1", "--expert-steps", "3", "--json")
+    assert jars.returncode == 0, jars.stderr
+    jars = json.loads(jars.stdout)["tasks"]["close_jar"]["changes"]
+    assert jars["colour swapped"]["expert_known"] == 0
+    partner = jars["partner named"]
+    assert partner["variants"] == 1 and partner["expert_known"] == 1 and partner["toward_new_target"] == 0
+    assert partner["expert_move_m"] > 0.06 and partner["max_move_m"] == 0  # another jar; a blind agent stays
     negative = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
                         "--expert-steps", "-1")
     assert negative.returncode == 2 and "expert-steps" in negative.stderr

@@ -6,7 +6,10 @@ import numpy as np
 import pytest
 
 from sim.collect import EVAL_SEED_BASE
-from sim.env import TaskEnv
+from sim.demo import record_demo
+from sim.env import TaskEnv, same_layout
+from sim.objects import COLOR_NAMES
+from sim.tasks.base import NotInLayoutError
 from sim.tasks import PHASES, TASK_NAMES, get_task
 
 SEEDS = (0, 1, EVAL_SEED_BASE + 3)
@@ -125,12 +128,40 @@ def test_same_layout_variations_change_the_instruction_but_not_the_scene():
     with TaskEnv("open_drawer", image_size=32) as env:  # the cabinet does not depend on the drawer named
         env.reset(0, 1, render=False)
         assert env.same_layout_variations(0) == [2, 0] and env.variation == 1
+        with pytest.raises(ValueError, match="builds each variation's own scene"):
+            env.reset(0, 1, render=False, layout_variation=2)  # its partners need no other layout
     with TaskEnv("stack_blocks", image_size=32) as env:  # the colour paints the blocks, the count does not
         env.reset(0, 0, render=False)
         count, color = get_task("stack_blocks").variation_words(0)
         found = env.same_layout_variations(0)
         words = [get_task("stack_blocks").variation_words(v) for v in found]
         assert found and all(c == color and n != count for n, c in words)
-    with TaskEnv("close_jar", image_size=32) as env:  # the named jar's colour is the variation
-        env.reset(0, 0, render=False)
-        assert env.same_layout_variations(0, limit=3) == []
+
+@pytest.mark.parametrize("task, bodies", [("close_jar", "jars"), ("light_bulb_in", "bulbs")])
+def test_a_two_colour_layout_has_a_partner_naming_the_other_colour(task, bodies):
+    """The variation paints the first jar (holder) and the seed draws the second: the partner is
+    the same scene with the second named, and the expert then serves the second."""
+    with TaskEnv(task, image_size=32) as env:
+        env.reset(3, 5, render=False)
+        layout = env.layout()
+        first, second = getattr(env.task, bodies)  # colour names, in the order they were placed
+        assert first == COLOR_NAMES[5]
+        partners = env.same_layout_variations(3)
+        assert partners == [COLOR_NAMES.index(second)] and env.variation == 5 and same_layout(layout, env.layout())
+
+        other = partners[0]
+        env.reset(3, other, render=False, layout_variation=5)
+        assert same_layout(layout, env.layout()) and env.variation == other and env.layout_variation == 5
+        assert second in env.instructions[0] and first not in env.instructions[0]
+        assert env.same_layout_variations(3) == [5]  # and back: the layout's own variation
+        assert env.layout_variation == 5
+
+        demo = record_demo(task, 3, other, image_size=32, frame_every=50, env=env, layout_variation=5)
+        assert demo.meta["variation"] == other and demo.meta["layout_variation"] == 5
+        served = env.task.target_jar if task == "close_jar" else env.task.bulb
+        assert served == getattr(env.task, bodies)[second]
+        assert env.reset(3, 5, render=False) is None and same_layout(layout, env.layout())  # the default scene
+
+        stranger = next(i for i, name in enumerate(COLOR_NAMES) if name not in (first, second))
+        with pytest.raises(NotInLayoutError, match=f"names {COLOR_NAMES[stranger]}.*has only {first}, {second}"):
+            env.reset(3, stranger, render=False, layout_variation=5)
