@@ -36,8 +36,6 @@ from sim.env import TaskEnv, same_layout
 from sim.tasks.base import NotInLayoutError
 
 MOVED_M = 0.01  # an action "moved" when its position changed by more than a centimetre (a third of a voxel)
-
-
 PARTNER = "partner named"  # the instruction of a layout partner: another target of the same scene
 
 
@@ -99,7 +97,7 @@ def expert_targets(expert_env: TaskEnv, seed: int, variation: int, layout: dict,
 def partner_variants(env: TaskEnv, seed: int, variation: int) -> list[dict]:
     """The first phrasing of the nearest layout partner (the other jar of the same two; the next
     drawer), as a variant: where the word swaps name something not in the scene (most colours for
-    a jar), this one names the other target there is. None where the layout has no partner."""
+    a jar), this one names the other target there is. Empty where the layout has no partner."""
     env.reset(seed, variation, render=False)
     partners = env.same_layout_variations(seed, limit=1)
     return [{"word": " ".join(map(str, env.task_cls.variation_words(other))), "change": PARTNER,
