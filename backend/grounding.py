@@ -32,8 +32,7 @@ from tqdm import tqdm
 from backend.attribution import attribute, kind_of
 from model.agent import Agent
 from sim.collect import EVAL_SEED_BASE
-from sim.env import TaskEnv, same_layout
-from sim.tasks.base import NotInLayoutError
+from sim.env import TaskEnv
 
 MOVED_M = 0.01  # an action "moved" when its position changed by more than a centimetre (a third of a voxel)
 PARTNER = "partner named"  # the instruction of a layout partner: another target of the same scene
@@ -84,12 +83,7 @@ def expert_targets(expert_env: TaskEnv, seed: int, variation: int, layout: dict,
     _, origin = follow_expert(expert_env, None, steps, render=False)
     targets = {}
     for text, other in wanted.items():
-        try:
-            expert_env.reset(seed, other, render=False,
-                             layout_variation=variation if task_cls.partners_by_name else None)
-        except NotInLayoutError:  # names no jar of this scene
-            continue
-        if same_layout(layout, expert_env.layout()):
+        if expert_env.reset_in_layout(seed, other, variation, layout):
             targets[text] = (origin, follow_expert(expert_env, None, steps, render=False)[1])
     return targets
 

@@ -106,8 +106,9 @@ def _record_partners(env: TaskEnv, meta: dict, root: Path, image_size: int, fram
         path = episode_dir(root, meta["task"], seed, other)
         if not is_complete(path):
             try:
+                # the iterator left the env reset as this partner: its layout_variation is the one to build
                 demo = record_demo(meta["task"], seed, other, image_size=image_size, frame_every=frame_every, env=env,
-                                   layout_variation=own if env.task_cls.partners_by_name else None)
+                                   layout_variation=env.layout_variation)
             except ExpertFailedError:
                 continue
             demo.meta["partner_of"] = own

@@ -138,13 +138,19 @@ class TaskEnv:
         reference = self.layout()
         for offset in range(1, count):
             other = (own + offset) % count
-            try:
-                self.reset(seed, other, render=False,
-                           layout_variation=layout if self.task_cls.partners_by_name else None)
-            except NotInLayoutError:
-                continue
-            if same_layout(reference, self.layout()):
+            if self.reset_in_layout(seed, other, layout, reference):
                 yield other
+
+    def reset_in_layout(self, seed: int, variation: int, layout_variation: int, reference: dict) -> bool:
+        """Reset to `variation` in the scene `layout_variation` has on this seed (a task that builds
+        each variation's own scene: in its own); whether that is the scene `reference` (a
+        `layout()`) records. False, too, where the scene has nothing the variation names."""
+        try:
+            self.reset(seed, variation, render=False,
+                       layout_variation=layout_variation if self.task_cls.partners_by_name else None)
+        except NotInLayoutError:
+            return False
+        return same_layout(reference, self.layout())
 
     def close(self) -> None:
         self.scene.close()

@@ -66,13 +66,18 @@ class NotInLayoutError(ValueError):
     """The variation names a body the layout's scene does not have (a jar colour not on the table)."""
 
 
-def named_in_layout(task: "Task", colors: tuple[str, ...]) -> str:
-    """The colour `task.variation` names, which must be one of the layout's `colors`."""
+def two_colors(task: "Task") -> tuple[tuple[str, str], str]:
+    """The two jars' (holders') paints, in placement order, and the one the variation names: the
+    layout's variation paints the first, the seed draws the second, and a layout partner names
+    the second (`NotInLayoutError` for a colour that is neither)."""
+    first = task.variation_names[task.layout_variation]
+    others = [name for name in task.variation_names if name != first]
+    pair = (first, others[int(task.rng.integers(len(others)))])
     named = task.variation_names[task.variation]
-    if named not in colors:
+    if named not in pair:
         raise NotInLayoutError(f"{task.name} variation {task.variation} names {named}, but the layout of "
-                               f"variation {task.layout_variation} has only {', '.join(colors)}")
-    return named
+                               f"variation {task.layout_variation} has only {', '.join(pair)}")
+    return pair, named
 
 
 class Task(ABC):
@@ -87,7 +92,7 @@ class Task(ABC):
     # `variation_count` and `variation_words`).
     variation_names: tuple[str, ...] = ()
     # True where the variation draws the scene (its colour paints the first jar) and a layout partner
-    # is that scene with another of its bodies named (`layout_variation`, `named_in_layout`).
+    # is that scene with another of its bodies named (`layout_variation`, `two_colors`).
     partners_by_name: bool = False
     # The colours the instructions can name (name -> rgb, as painted on the bodies they name): a demo
     # records where each is seen, so training may swap them, words and pixels alike.

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from sim.geometry import TABLE_HEIGHT
 from sim.objects import COLOR_NAMES, COLORS, Link, Part, base_pose, make_body, rgba
-from sim.tasks.base import Task, named_in_layout, sample_layout
+from sim.tasks.base import Task, sample_layout, two_colors
 
 JAR_RADIUS, JAR_HEIGHT = 0.03, 0.075  # the coloured body
 NECK_RADIUS, NECK_HEIGHT = 0.026, 0.008  # a grey thread ring on top, what the lid rests on
@@ -57,12 +57,7 @@ class CloseJar(Task):
 
     def build(self) -> None:
         c, rng = self.client, self.rng
-        # The layout's variation paints the first jar; a partner (another variation, the same scene)
-        # names the second.
-        first_color = COLOR_NAMES[self.layout_variation]
-        others = [name for name in COLOR_NAMES if name != first_color]
-        distractor_color = others[int(rng.integers(len(others)))]
-        target_color = named_in_layout(self, (first_color, distractor_color))
+        (first_color, distractor_color), target_color = two_colors(self)
 
         # RLBench rotates the whole layout within +-0.6 pi.
         yaw, spots = sample_layout(rng, (0.055,) * 3, ((-0.1, -0.13), (0.1, 0.13)), 0.6 * np.pi)

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from sim.geometry import TABLE_HEIGHT, quat_yaw
 from sim.objects import COLOR_NAMES, COLORS, Link, Part, base_pose, make_body, rgba
-from sim.tasks.base import Task, named_in_layout, sample_layout
+from sim.tasks.base import Task, sample_layout, two_colors
 
 # The bulb, in its base frame (the centre of the screw base).
 SCREW_RADIUS, SCREW_HEIGHT = 0.011, 0.02
@@ -77,12 +77,7 @@ class LightBulbIn(Task):
 
     def build(self) -> None:
         c, rng = self.client, self.rng
-        # The layout's variation paints the first holder; a partner (another variation, the same scene)
-        # names the second.
-        first_color = COLOR_NAMES[self.layout_variation]
-        others = [name for name in COLOR_NAMES if name != first_color]
-        distractor_color = others[int(rng.integers(len(others)))]
-        target_color = named_in_layout(self, (first_color, distractor_color))
+        (first_color, distractor_color), target_color = two_colors(self)
 
         # The layout turns freely about z; the lamp needs a little more room than a holder.
         yaw, (lamp_xy, *holder_xys) = sample_layout(rng, (0.07, 0.06, 0.06), ((-0.11, -0.14), (0.11, 0.14)), np.pi)
