@@ -64,6 +64,13 @@ class ModelConfig:
     # "red") instead of one pooled summary for the whole scene. Worse held out on the small bench
     # (docs/results.md, "The decoded voxels reading the words"): off.
     decoder_language: bool = False
+    # Word-to-voxel matching on the heatmap (CLIPort's dense language matching, here in 3D): each
+    # full-resolution voxel's features are compared with every language token, and the soft
+    # maximum over the tokens is added to the voxel's translation logit. A voxel can then score
+    # high because it looks like the one word that names it ("red") rather than through a pooled
+    # summary the whole scene shares. Its key projection starts at zero, so a warm start acts as before.
+    language_match: bool = False
+    language_match_dim: int = 32
     # The full-resolution conv over [upsampled, skip] features before the translation heatmap.
     # PerAct's is 3^3, half the cpu step (docs/benchmarks.md); at 1 the step is 1.55x faster but
     # learns less per step and no more per hour (docs/results.md), so 3 stays the default.

@@ -7,7 +7,8 @@ voxels (B, 10, D, D, D) -> 1x1x1 conv (skip features) -> FiLM on [pooled languag
 latents, self-attention layers, cross-attention back to the voxel tokens; `decoder_language`:
 then from each voxel token to the language tokens) -> transposed-conv
 upsample, skip concat, 3D conv -> (`late_film`: FiLM on the same condition) -> 3D conv ->
-translation logits (B, D, D, D); spatial softmax + max-pool of the same features -> MLP ->
+translation logits (B, D, D, D) (`language_match`: plus each voxel's match with its best-matching
+language token); spatial softmax + max-pool of the same features -> MLP ->
 rotation (B, 3, bins), gripper (B, 2), collision (B, 2).
 
 `use_language` / `use_skill` switch the inputs off for the ablations; switched-off inputs are
@@ -140,6 +141,32 @@ def keyframe_timestep(scaled: torch.Tensor, max_timestep: int) -> torch.Tensor:
     return torch.round((scaled + 1.0) / 2.0 * (max_timestep - 1)).long().clamp(0, max_timestep - 1)
 
 
+class LanguageMatch(nn.Module):
+    """Voxel features (B, F, D, D, D) x language tokens (B, T, dim) + mask (B, T) -> (B, D, D, D):
+    the soft maximum over the real tokens of a scaled dot product between each voxel's query and
+    the token's key. The key projection is zero-initialised, so the match starts at the same
+    constant everywhere (no effect on the heatmap's softmax) and is learned from there."""
+
+    def __init__(self, voxel_dim: int, lang_dim: int, dim: int):
+        super().__init__()
+        self.scale = dim ** -0.5
+        self.to_query = nn.Conv3d(voxel_dim, dim, kernel_size=1)
+        self.to_key = nn.Linear(lang_dim, dim)
+        nn.init.zeros_(self.to_key.weight)
+        nn.init.zeros_(self.to_key.bias)
+
+    def forward(self, voxels: torch.Tensor, lang: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        side = voxels.shape[-1]
+        used = mask.any(dim=0)  # token positions that are padding in every sample add nothing
+        lang, mask = lang[:, used], mask[:, used]
+        query = rearrange(self.to_query(voxels), "b k x y z -> b (x y z) k")
+        key = self.to_key(lang)  # (B, T, k)
+        scores = torch.einsum("bnk,btk->bnt", query, key) * self.scale
+        scores = scores.masked_fill(~mask[:, None, :], float("-inf"))
+        match = torch.logsumexp(scores, dim=-1)  # (B, N)
+        return rearrange(match, "b (x y z) -> b x y z", x=side, y=side, z=side)
+
+
 class PerceiverPolicy(nn.Module):
     """PerAct's Perceiver IO, sized by `ModelConfig`.
 
@@ -190,6 +217,8 @@ class PerceiverPolicy(nn.Module):
         self.final_conv = nn.Sequential(nn.Conv3d(feat * 2, feat, kernel_size=cfg.final_conv_kernel,
                                                   padding=cfg.final_conv_kernel // 2), _act())
         self.translation_conv = nn.Conv3d(feat, 1, kernel_size=3, padding=1)
+        self.language_match = (LanguageMatch(feat, dim, cfg.language_match_dim)
+                               if cfg.language_match and cfg.use_language else None)
         self.offset_conv = nn.Conv3d(feat, 3, kernel_size=1) if cfg.translation_offset else None
         if self.offset_conv is not None:  # starts at the voxel centre: a warm start acts as before
             nn.init.zeros_(self.offset_conv.weight)
@@ -285,6 +314,8 @@ class PerceiverPolicy(nn.Module):
         upsampled = self.final_conv(torch.cat([self.upsample(grid), skip], dim=1))  # (B, F, D, D, D)
         upsampled = _apply_film(self.late_film, upsampled, condition)
         translation = rearrange(self.translation_conv(upsampled), "b 1 x y z -> b x y z")
+        if self.language_match is not None:
+            translation = translation + self.language_match(upsampled, lang, lang_mask)
 
         pooled = torch.cat([self.spatial_softmax(upsampled), upsampled.amax(dim=(2, 3, 4)), latents.mean(dim=1),
                             low_dim[:, 0]], dim=-1)

@@ -213,6 +213,33 @@ def test_decoder_language_reads_the_real_words_at_every_voxel():
     assert policy.decoder_language.to_q.weight.grad.abs().sum() > 0
 
 
+def test_language_match_starts_as_the_plain_heatmap_then_scores_voxels_by_their_words():
+    assert make_policy().language_match is None  # off: old checkpoints keep their parameter names
+    cfg = replace(CFG, language_match=True)
+    policy = make_policy(cfg).eval()
+    inputs = make_inputs()
+    with torch.no_grad():
+        start = policy(**inputs)["translation"]
+        matcher, policy.language_match = policy.language_match, None
+        plain = policy(**inputs)["translation"]
+        policy.language_match = matcher
+    # a zero key: the same constant on every voxel, so the heatmap's softmax is unchanged
+    assert torch.allclose(start.flatten(1).softmax(-1), plain.flatten(1).softmax(-1), atol=1e-6)
+
+    policy.train()
+    losses(policy(**inputs), make_targets())["total"].backward()
+    assert policy.language_match.to_key.weight.grad.abs().sum() > 0  # it learns from zero
+    with torch.no_grad():
+        policy.language_match.to_key.weight.normal_(std=0.5)
+    policy.eval()
+    with torch.no_grad():
+        base = policy(**inputs)["translation"]
+        assert torch.allclose(policy(**with_tokens_shifted(inputs, slice(7, None)))["translation"], base, atol=1e-5)
+        moved = policy(**with_tokens_shifted(inputs, 3))["translation"] - base
+    # one word changed moves the logits of voxels by different amounts (not one shared shift)
+    assert moved.flatten(1).std(dim=1).min() > 1e-3
+
+
 def test_unknown_language_pool_is_a_clear_error():
     with pytest.raises(ValueError, match="language_pool"):
         make_policy(replace(CFG, language_pool="max"))
