@@ -32,7 +32,7 @@ from model.skill import codebook_stats
 from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
                            half_voxel_shift, hover_back, hover_height, hover_target, index_to_position,
                            local_mean_position, quaternion_to_bins, translation_index, voxel_offset)
-from model.text import TextEncoder
+from model.text import TextEncoder, TextEncoderMismatchError
 from model.voxel import Voxelizer
 
 CHECKPOINT = "checkpoint.pt"
@@ -272,7 +272,9 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
 
     elif init_from is not None:
         initialised_from = warm_start(net, init_from, encoder)
-        if "lang_mean" in initialised_from["fresh_parameters"]:  # it had no standardisation: fit one
+        # it had no standardisation, or one of other features: fit one
+        if config.model.language_norm and ("lang_mean" in initialised_from["fresh_parameters"]
+                                           or "text_features_from" in initialised_from):
             net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
     elif config.model.language_norm:
         net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
@@ -341,9 +343,20 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
 
 
 def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict:
-    """Load another run's weights into `net` for a fine-tune; what it was, for the provenance."""
+    """Load another run's weights into `net` for a fine-tune; what it was, for the provenance.
+
+    The encoder must be the checkpoint's, or the same one read at another place (`text_features`:
+    the run then learns the language path again from the new features, and the provenance says
+    `text_features_from`); any other encoder is an error."""
     state = load_checkpoint(path)
-    encoder.check(state["text_encoder"])
+    trained = state["text_encoder"]
+    features_from = trained.get("features", "tower")
+    if features_from == encoder.features:
+        encoder.check(trained)
+    elif trained.get("source") != encoder.identity.source:
+        raise TextEncoderMismatchError(
+            f"--init-from {path}: trained with text encoder {trained.get('source')}, this run reads "
+            f"{encoder.identity.source}: only the place features are read from (text_features) may change")
     weights, own = state["weights"], net.state_dict()
     unexpected = sorted(set(weights) - set(own))
     mismatched = sorted(k for k in weights if k in own and weights[k].shape != own[k].shape)
@@ -355,6 +368,7 @@ def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict
     saved = state["provenance"]
     return {"checkpoint": str(path), "config": state["config"]["name"], "steps": saved["steps"],
             "train_seconds": saved["train_seconds"], "fresh_parameters": fresh,
+            **({"text_features_from": features_from} if features_from != encoder.features else {}),
             **{key: saved[key] for key in ("extended_from", "init_from", "git_commit") if key in saved}}
 
 

@@ -421,6 +421,27 @@ def test_a_fine_tune_starts_from_another_runs_weights_and_adds_the_offset_head(d
               encoder=encoder, init_from=source / "checkpoint.pt")
 
 
+def test_a_fine_tune_may_read_the_same_encoder_elsewhere_and_refits_the_standardisation(demos, tmp_path):
+    source, tuned = tmp_path / "source", tmp_path / "tuned"
+    tower = TextEncoder()
+    base = tiny(4)
+    base = replace(base, model=replace(base.model, language_norm=True))
+    train(base, demos, source, progress=False, encoder=tower)
+    embedding = TextEncoder(features="embedding")
+    config = replace(base, model=replace(base.model, text_features="embedding"))
+    train(config, demos, tuned, progress=False, encoder=embedding, init_from=source / "checkpoint.pt")
+    state = load_checkpoint(tuned / "checkpoint.pt")
+    assert state["provenance"]["init_from"]["text_features_from"] == "tower"
+    assert state["text_encoder"]["features"] == "embedding"
+    agent = Agent.load(tuned / "checkpoint.pt")  # loads with the features it was tuned on
+    tokens, mask = embedding.encode(DemoDataset(demos).all_instructions())
+    real = ((tokens - agent.net.lang_mean) / agent.net.lang_std)[mask]
+    assert torch.allclose(real.mean(0), torch.zeros(512), atol=1e-4)  # fitted to the new features
+    other_seed = TextEncoder(features="embedding", seed=1)
+    with pytest.raises(TextEncoderMismatchError, match="only the place"):
+        train(config, demos, tmp_path / "other", progress=False, encoder=other_seed, init_from=source / "checkpoint.pt")
+
+
 def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(demos, encoder, tmp_path):
     # both tasks' experts approach 10 (turn_tap) or 12 cm (meat_off_grill) straight above the grasp,
     # and meat_off_grill's carry ends 12 cm above where the meat is put down
