@@ -144,7 +144,9 @@ def train(
                                 "finished run to more steps (the same recipe; its provenance keeps the earlier schedule)."),
     init_from: Path = typer.Option(None, help="Fine-tune: start from this checkpoint's weights (parts the config "
                                               "adds, such as translation_offset, start fresh) with a new optimizer "
-                                              "and schedule; the provenance records it."),
+                                              "and schedule; the provenance records it. The config may read the "
+                                              "text encoder elsewhere (text_features=embedding): the language "
+                                              "standardisation is then fitted again."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Train an agent configuration on demos (progress bar, metrics log, periodic checkpoints).
