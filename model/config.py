@@ -69,6 +69,8 @@ class ModelConfig:
     # maximum over the tokens is added to the voxel's translation logit. A voxel can then score
     # high because it looks like the one word that names it ("red") rather than through a pooled
     # summary the whole scene shares. Its key projection starts at zero, so a warm start acts as before.
+    # Worse: the shipped agent fine-tuned with it, 38.0% against 49.0% (docs/results.md, "The colour
+    # word is a different feature in every phrasing"): off.
     language_match: bool = False
     language_match_dim: int = 32
     # The full-resolution conv over [upsampled, skip] features before the translation heatmap.
