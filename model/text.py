@@ -156,9 +156,18 @@ class TextEncoder:
         rows = [fresh[t] if t in fresh else self._cache[t] for t in texts]
         return torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows])
 
-    def check(self, expected: dict) -> None:
-        """Raise unless this encoder is the one a checkpoint was trained with."""
+    def check(self, expected: dict, other_features: bool = False) -> None:
+        """Raise unless this encoder is the one a checkpoint was trained with. `other_features`
+        (a fine-tune that reads it at another place) also accepts the same encoder's other
+        features; their probes differ, so then only its name and source are compared."""
         trained_features = expected.get("features", "tower")
+        if trained_features != self.features and other_features:
+            if (expected.get("name"), expected.get("source")) != (self.identity.name, self.identity.source):
+                raise TextEncoderMismatchError(
+                    f"the checkpoint was trained with text encoder {expected.get('name')} from "
+                    f"{expected.get('source')}, this one is {self.identity.name} from {self.identity.source}: "
+                    "only the place features are read from (text_features) may change")
+            return
         if trained_features != self.features:
             raise TextEncoderMismatchError(
                 f"the checkpoint was trained on the text encoder's {trained_features!r} features, but the one "

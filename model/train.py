@@ -32,7 +32,7 @@ from model.skill import codebook_stats
 from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
                            half_voxel_shift, hover_back, hover_height, hover_target, index_to_position,
                            local_mean_position, quaternion_to_bins, translation_index, voxel_offset)
-from model.text import TextEncoder, TextEncoderMismatchError
+from model.text import TextEncoder
 from model.voxel import Voxelizer
 
 CHECKPOINT = "checkpoint.pt"
@@ -349,14 +349,8 @@ def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict
     the run then learns the language path again from the new features, and the provenance says
     `text_features_from`); any other encoder is an error."""
     state = load_checkpoint(path)
-    trained = state["text_encoder"]
-    features_from = trained.get("features", "tower")
-    if features_from == encoder.features:
-        encoder.check(trained)
-    elif trained.get("source") != encoder.identity.source:
-        raise TextEncoderMismatchError(
-            f"--init-from {path}: trained with text encoder {trained.get('source')}, this run reads "
-            f"{encoder.identity.source}: only the place features are read from (text_features) may change")
+    encoder.check(state["text_encoder"], other_features=True)
+    features_from = state["text_encoder"].get("features", "tower")
     weights, own = state["weights"], net.state_dict()
     unexpected = sorted(set(weights) - set(own))
     mismatched = sorted(k for k in weights if k in own and weights[k].shape != own[k].shape)

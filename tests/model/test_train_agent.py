@@ -421,12 +421,11 @@ def test_a_fine_tune_starts_from_another_runs_weights_and_adds_the_offset_head(d
               encoder=encoder, init_from=source / "checkpoint.pt")
 
 
-def test_a_fine_tune_may_read_the_same_encoder_elsewhere_and_refits_the_standardisation(demos, tmp_path):
+def test_a_fine_tune_may_read_the_same_encoder_elsewhere_and_refits_the_standardisation(demos, encoder, tmp_path):
     source, tuned = tmp_path / "source", tmp_path / "tuned"
-    tower = TextEncoder()
     base = tiny(4)
     base = replace(base, model=replace(base.model, language_norm=True))
-    train(base, demos, source, progress=False, encoder=tower)
+    train(base, demos, source, progress=False, encoder=encoder)  # the tower's features
     embedding = TextEncoder(features="embedding")
     config = replace(base, model=replace(base.model, text_features="embedding"))
     train(config, demos, tuned, progress=False, encoder=embedding, init_from=source / "checkpoint.pt")
