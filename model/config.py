@@ -15,7 +15,7 @@ from sim.geometry import SCENE_BOUNDS
 POLICIES = ("perceiver", "image_bc")
 LANGUAGE_POOLS = ("mean", "attention")
 LR_SCHEDULES = ("constant", "cosine")
-TEXT_FEATURES = ("tower", "embedding")  # where model/text.py reads the language features
+TEXT_FEATURES = ("tower", "embedding", "both")  # where model/text.py reads the language features
 HOVER_AXES = ("up", "gripper")  # ModelConfig.hover_axis
 # How model/agent.py reads the action's position from the translation heatmap: the best voxel's
 # centre (PerAct), or the probability-weighted mean of the centres around it, a sub-voxel position
@@ -100,7 +100,7 @@ class ModelConfig:
     # 16% light_bulb_in; docs/results.md, "What the voxel grid allows").
     translation_offset: bool = False
     # --- language
-    language_dim: int = 512  # CLIP ViT-B-32 token width
+    language_dim: int = 512  # CLIP ViT-B-32 token width (1024 with text_features="both")
     language_tokens: int = 77
     # Standardise each token feature by its mean and spread over the training instructions (stats
     # kept with the weights). A randomly initialised text tower gives one task's instructions
@@ -110,6 +110,9 @@ class ModelConfig:
     # paper's), or "embedding", the tower's input (token + position embeddings), for when only a
     # randomly initialised tower exists and its transformer blurs the words together. No better
     # in closed loop (23.0% against 24.0% and 20.5% for two tower seeds at 6,000 steps; docs/results.md).
+    # "both": the two side by side (1024 features a token; set language_dim=1024), so that a
+    # tower-trained agent can be fine-tuned onto the embedding's features starting exactly as it
+    # was (model/train.py `warm_start` widens its language inputs with zeros).
     text_features: str = "tower"
     # --- skill model (top level)
     skill_image_size: int = 64  # camera images are resized to this for the skill CNN
@@ -155,6 +158,10 @@ class ModelConfig:
             raise ValueError(f"unknown language_pool {self.language_pool!r}; choose from {LANGUAGE_POOLS}")
         if self.text_features not in TEXT_FEATURES:
             raise ValueError(f"unknown text_features {self.text_features!r}; choose from {TEXT_FEATURES}")
+        width = 1024 if self.text_features == "both" else 512
+        if self.language_dim != width:
+            raise ValueError(f"text_features={self.text_features!r} gives {width} features a token, but "
+                             f"language_dim is {self.language_dim}: set language_dim={width}")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
         if self.policy == "image_bc" and self.use_skill:

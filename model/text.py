@@ -1,7 +1,8 @@
 """The language encoder: open_clip's ViT-B-32 text tower, per-token features (77 x 512), frozen.
 
-`features` picks where the features are read: "tower" (the paper's: the tower's last layer) or
-"embedding" (its input: token + position embeddings, the transformer skipped). The second is for
+`features` picks where the features are read: "tower" (the paper's: the tower's last layer),
+"embedding" (its input: token + position embeddings, the transformer skipped), or "both" side by
+side (77 x 1024: tower first, so a tower-trained agent can be widened onto both). The second is for
 when no pretrained weights exist: a randomly initialised transformer mixes the tokens together,
 so the one word that picks the target ("top" against "bottom") has standardised cosine 0.60
 between the two instructions after it, 0.17 before it (docs/results.md, "Reading the words
@@ -132,16 +133,18 @@ class TextEncoder:
     def _encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         model = self.model
         ids = self.tokenizer(texts)
-        x = model.token_embedding(ids) + model.positional_embedding
-        if self.features == "tower":
-            x = model.transformer(x, attn_mask=model.attn_mask)
-            x = model.ln_final(x)
+        embedded = model.token_embedding(ids) + model.positional_embedding
+        x = embedded
+        if self.features in ("tower", "both"):
+            x = model.ln_final(model.transformer(embedded, attn_mask=model.attn_mask))
+        if self.features == "both":
+            x = torch.cat([x, embedded], dim=-1)
         eot = ids.argmax(dim=-1)  # the end-of-text token has the largest id
         mask = torch.arange(CONTEXT_LENGTH)[None, :] <= eot[:, None]
         return x.float(), mask
 
     def encode(self, texts: list[str], cache: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-token features (B, 77, 512) and a mask (B, 77) of the real tokens (start..end).
+        """Per-token features (B, 77, 512; 1024 for "both") and a mask (B, 77) of the real tokens (start..end).
         `cache=False` still reads the cache but does not add to it (colour-swapped phrasings)."""
         for text in texts:
             if not isinstance(text, str) or not text.strip():

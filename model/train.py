@@ -272,9 +272,12 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
 
     elif init_from is not None:
         initialised_from = warm_start(net, init_from, encoder)
-        # it had no standardisation, or one of other features: fit one
-        if config.model.language_norm and ("lang_mean" in initialised_from["fresh_parameters"]
-                                           or "text_features_from" in initialised_from):
+        # it had no standardisation, or one of other features: fit one (widened onto "both": fit the
+        # new features only, so the tower's keep the statistics the agent was trained with)
+        if config.model.language_norm and "lang_mean" in initialised_from.get("widened_parameters", []):
+            net.fit_language_norm(*encoder.encode(dataset.all_instructions()), channels=slice(512, None))
+        elif config.model.language_norm and ("lang_mean" in initialised_from["fresh_parameters"]
+                                             or "text_features_from" in initialised_from):
             net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
     elif config.model.language_norm:
         net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
@@ -352,6 +355,11 @@ def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict
     encoder.check(state["text_encoder"], other_features=True)
     features_from = state["text_encoder"].get("features", "tower")
     weights, own = state["weights"], net.state_dict()
+    widened = []
+    if features_from == "tower" and encoder.features == "both":
+        # the tower's features come first in "both": the language inputs keep their weights on them
+        # and start at zero on the embedding's, so the fine-tune starts acting exactly as the agent
+        weights, widened = _widen_language_inputs(weights, own)
     unexpected = sorted(set(weights) - set(own))
     mismatched = sorted(k for k in weights if k in own and weights[k].shape != own[k].shape)
     if unexpected or mismatched:
@@ -362,8 +370,25 @@ def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict
     saved = state["provenance"]
     return {"checkpoint": str(path), "config": state["config"]["name"], "steps": saved["steps"],
             "train_seconds": saved["train_seconds"], "fresh_parameters": fresh,
+            **({"widened_parameters": widened} if widened else {}),
             **({"text_features_from": features_from} if features_from != encoder.features else {}),
             **{key: saved[key] for key in ("extended_from", "init_from", "git_commit") if key in saved}}
+
+
+def _widen_language_inputs(weights: dict, own: dict) -> tuple[dict, list[str]]:
+    """Tower-trained weights for a model reading "both": every tensor whose last axis was the
+    tower's 512 features and is 1024 now gets its old values first and zeros after (the
+    standardisation's mean 0 and spread 1 there, until `train` fits them)."""
+    weights, widened = dict(weights), []
+    for key, value in weights.items():
+        target = own.get(key)
+        if target is None or target.shape == value.shape or target.shape[:-1] != value.shape[:-1] \
+                or target.shape[-1] != 2 * value.shape[-1]:
+            continue
+        extra = torch.ones_like(value) if key == "lang_std" else torch.zeros_like(value)
+        weights[key] = torch.cat([value, extra], dim=-1)
+        widened.append(key)
+    return weights, sorted(widened)
 
 
 def learning_rate(tcfg: TrainConfig, step: int) -> float:

@@ -441,6 +441,42 @@ def test_a_fine_tune_may_read_the_same_encoder_elsewhere_and_refits_the_standard
         train(config, demos, tmp_path / "other", progress=False, encoder=other_seed, init_from=source / "checkpoint.pt")
 
 
+def test_a_tower_agent_widened_onto_both_features_starts_acting_exactly_as_it_was(demos, encoder, tmp_path):
+    source, tuned = tmp_path / "source", tmp_path / "tuned"
+    base = tiny(4)
+    base = replace(base, model=replace(base.model, language_norm=True))
+    train(base, demos, source, progress=False, encoder=encoder)  # the tower's features
+    both = TextEncoder(features="both")
+    config = replace(base, model=replace(base.model, text_features="both", language_dim=1024))
+    with pytest.raises(ValueError, match="set language_dim=1024"):
+        get_config("tiny:text_features=both")
+
+    net = ExPerActNet(config.model)
+    made = warm_start(net, source / "checkpoint.pt", both)
+    assert made["fresh_parameters"] == [] and made["text_features_from"] == "tower"
+    assert made["widened_parameters"] == ["lang_mean", "lang_std", "policy.lang_proj.weight", "skill.language.weight"]
+    # before any training step its outputs are the tower agent's, whatever the new features are
+    net.lang_mean[512:] = 3.0
+    agent = Agent.load(source / "checkpoint.pt", encoder=encoder)
+    dataset = DemoDataset(demos, demo_augmentation=False)
+    voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
+    indices = list(range(6))
+    ours, _ = net.eval()(make_batch(dataset, indices, np.random.default_rng(0), config, both, voxelizer, False)[0])
+    theirs, _ = agent.net.eval()(make_batch(dataset, indices, np.random.default_rng(0), base, encoder, voxelizer,
+                                            False)[0])
+    for head in ("translation", "rotation", "gripper", "collision"):
+        assert torch.allclose(ours[head], theirs[head], atol=1e-5), head
+
+    train(config, demos, tuned, progress=False, encoder=both, init_from=source / "checkpoint.pt")
+    tuned_agent = Agent.load(tuned / "checkpoint.pt")  # rebuilds the "both" encoder itself
+    assert tuned_agent.config.model.text_features == "both"
+    assert torch.equal(tuned_agent.net.lang_mean[:512], agent.net.lang_mean)  # the tower's statistics kept
+    tokens, mask = both.encode(dataset.all_instructions())
+    real = ((tokens - tuned_agent.net.lang_mean) / tuned_agent.net.lang_std)[mask]
+    assert torch.allclose(real[:, 512:].mean(0), torch.zeros(512), atol=1e-4)  # the new ones fitted
+    assert tuned_agent.net.policy.lang_proj.weight[:, 512:].abs().sum() > 0  # and learned from
+
+
 def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(demos, encoder, tmp_path):
     # both tasks' experts approach 10 (turn_tap) or 12 cm (meat_off_grill) straight above the grasp,
     # and meat_off_grill's carry ends 12 cm above where the meat is put down
