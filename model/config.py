@@ -112,7 +112,8 @@ class ModelConfig:
     # in closed loop (23.0% against 24.0% and 20.5% for two tower seeds at 6,000 steps; docs/results.md).
     # "both": the two side by side (1024 features a token; set language_dim=1024), so that a
     # tower-trained agent can be fine-tuned onto the embedding's features starting exactly as it
-    # was (model/train.py `warm_start` widens its language inputs with zeros).
+    # was (model/train.py `warm_start` widens its language inputs with zeros). The shipped agent
+    # fine-tuned so for 3,000 steps: 46.0%, not better (docs/results.md, thirty-second session).
     text_features: str = "tower"
     # --- skill model (top level)
     skill_image_size: int = 64  # camera images are resized to this for the skill CNN
