@@ -421,11 +421,18 @@ def test_a_fine_tune_starts_from_another_runs_weights_and_adds_the_offset_head(d
               encoder=encoder, init_from=source / "checkpoint.pt")
 
 
-def test_a_fine_tune_may_read_the_same_encoder_elsewhere_and_refits_the_standardisation(demos, encoder, tmp_path):
-    source, tuned = tmp_path / "source", tmp_path / "tuned"
+@pytest.fixture(scope="module")
+def tower_run(demos, encoder, tmp_path_factory):
+    """A short run on the tower's features with the standardisation, to fine-tune from."""
+    source = tmp_path_factory.mktemp("tower")
     base = tiny(4)
     base = replace(base, model=replace(base.model, language_norm=True))
-    train(base, demos, source, progress=False, encoder=encoder)  # the tower's features
+    train(base, demos, source, progress=False, encoder=encoder)
+    return source, base
+
+
+def test_a_fine_tune_may_read_the_same_encoder_elsewhere_and_refits_the_standardisation(demos, tower_run, tmp_path):
+    (source, base), tuned = tower_run, tmp_path / "tuned"
     embedding = TextEncoder(features="embedding")
     config = replace(base, model=replace(base.model, text_features="embedding"))
     train(config, demos, tuned, progress=False, encoder=embedding, init_from=source / "checkpoint.pt")
@@ -441,11 +448,9 @@ def test_a_fine_tune_may_read_the_same_encoder_elsewhere_and_refits_the_standard
         train(config, demos, tmp_path / "other", progress=False, encoder=other_seed, init_from=source / "checkpoint.pt")
 
 
-def test_a_tower_agent_widened_onto_both_features_starts_acting_exactly_as_it_was(demos, encoder, tmp_path):
-    source, tuned = tmp_path / "source", tmp_path / "tuned"
-    base = tiny(4)
-    base = replace(base, model=replace(base.model, language_norm=True))
-    train(base, demos, source, progress=False, encoder=encoder)  # the tower's features
+def test_a_tower_agent_widened_onto_both_features_starts_acting_exactly_as_it_was(demos, encoder, tower_run,
+                                                                                  tmp_path):
+    (source, base), tuned = tower_run, tmp_path / "tuned"
     both = TextEncoder(features="both")
     config = replace(base, model=replace(base.model, text_features="both", language_dim=1024))
     with pytest.raises(ValueError, match="set language_dim=1024"):
