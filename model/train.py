@@ -32,7 +32,7 @@ from model.skill import codebook_stats
 from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
                            half_voxel_shift, hover_back, hover_height, hover_target, index_to_position,
                            local_mean_position, quaternion_to_bins, translation_index, voxel_offset)
-from model.text import TextEncoder
+from model.text import WIDTH as TEXT_WIDTH, TextEncoder
 from model.voxel import Voxelizer
 
 CHECKPOINT = "checkpoint.pt"
@@ -274,11 +274,11 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         initialised_from = warm_start(net, init_from, encoder)
         # it had no standardisation, or one of other features: fit one (widened onto "both": fit the
         # new features only, so the tower's keep the statistics the agent was trained with)
-        if config.model.language_norm and "lang_mean" in initialised_from.get("widened_parameters", []):
-            net.fit_language_norm(*encoder.encode(dataset.all_instructions()), channels=slice(512, None))
-        elif config.model.language_norm and ("lang_mean" in initialised_from["fresh_parameters"]
-                                             or "text_features_from" in initialised_from):
-            net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
+        widened = "lang_mean" in initialised_from.get("widened_parameters", [])
+        if config.model.language_norm and ("lang_mean" in initialised_from["fresh_parameters"]
+                                           or "text_features_from" in initialised_from):
+            net.fit_language_norm(*encoder.encode(dataset.all_instructions()),
+                                  channels=slice(TEXT_WIDTH, None) if widened else slice(None))
     elif config.model.language_norm:
         net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
 
@@ -377,13 +377,13 @@ def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict
 
 def _widen_language_inputs(weights: dict, own: dict) -> tuple[dict, list[str]]:
     """Tower-trained weights for a model reading "both": every tensor whose last axis was the
-    tower's 512 features and is 1024 now gets its old values first and zeros after (the
+    tower's TEXT_WIDTH features and is twice that now gets its old values first and zeros after (the
     standardisation's mean 0 and spread 1 there, until `train` fits them)."""
     weights, widened = dict(weights), []
     for key, value in weights.items():
         target = own.get(key)
-        if target is None or target.shape == value.shape or target.shape[:-1] != value.shape[:-1] \
-                or target.shape[-1] != 2 * value.shape[-1]:
+        if target is None or value.dim() == 0 or value.shape[-1] != TEXT_WIDTH \
+                or target.shape != (*value.shape[:-1], 2 * TEXT_WIDTH):
             continue
         extra = torch.ones_like(value) if key == "lang_std" else torch.zeros_like(value)
         weights[key] = torch.cat([value, extra], dim=-1)
