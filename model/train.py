@@ -162,17 +162,18 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         errors.extend((predicted - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
         if readout in LOCAL_MEAN_READOUTS:  # as the agent reads it: the heatmap alone
             predicted = local_mean_position(voxelizer, outputs["translation"], best)
-        if shifted_readout:
+        # shift_press reads the fine way only where the gripper was closed on nothing and stays
+        # closed; a batch without such a step needs no second pass (as the agent skips it)
+        fine_steps = torch.full((len(indices),), readout == "shift_mean")
+        if readout == "shift_press":
+            fine_steps = closed_on_nothing(batch.proprio) & (outputs["gripper"].argmax(-1) == 0)
+        if fine_steps.any():
             shifted, _ = make_batch(dataset, indices, replay, config, encoder, voxelizer, augment=False,
                                     shift=half_voxel_shift(voxelizer))
             heat = fine_heatmap(grid_probabilities(outputs["translation"]),
                                 grid_probabilities(net.bottom_level(shifted, lang_tokens, embedding)["translation"]))
             fine_predicted = fine_mean_position(fine, heat, heat.flatten(1).argmax(1))
-            if readout == "shift_mean":
-                predicted = fine_predicted
-            else:  # shift_press: the fine read where the gripper was closed on nothing and stays closed
-                presses = closed_on_nothing(batch.proprio) & (outputs["gripper"].argmax(-1) == 0)
-                predicted = torch.where(presses[:, None], fine_predicted, predicted)
+            predicted = torch.where(fine_steps[:, None], fine_predicted, predicted)
         elif readout == "argmax" and "offset" in outputs:
             predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
         if "hover" in outputs:  # moved by the predicted hover height, as the agent acts
@@ -360,17 +361,22 @@ def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict
         # the tower's features come first in "both": the language inputs keep their weights on them
         # and start at zero on the embedding's, so the fine-tune starts acting exactly as the agent
         weights, widened = _widen_language_inputs(weights, own)
+    # another grid with the same tokens (e.g. 32^3 in patches of 4 -> 48^3 in patches of 6): the
+    # patch layers' kernels are resampled to the new patch, so each token still sees its cube
+    weights, resampled = _resample_patch_kernels(weights, net)
     unexpected = sorted(set(weights) - set(own))
     mismatched = sorted(k for k in weights if k in own and weights[k].shape != own[k].shape)
     if unexpected or mismatched:
         raise ValueError(f"--init-from {path}: its weights do not fit this config (parameters this model lacks: "
-                         f"{unexpected[:5]}, of another shape: {mismatched[:5]}); only adding parts is supported")
+                         f"{unexpected[:5]}, of another shape: {mismatched[:5]}); supported are: adding parts, "
+                         f"the language inputs widened onto 'both', another grid with the same tokens")
     fresh = sorted(set(own) - set(weights))
     net.load_state_dict(weights, strict=False)
     saved = state["provenance"]
     return {"checkpoint": str(path), "config": state["config"]["name"], "steps": saved["steps"],
             "train_seconds": saved["train_seconds"], "fresh_parameters": fresh,
             **({"widened_parameters": widened} if widened else {}),
+            **({"resampled_parameters": resampled} if resampled else {}),
             **({"text_features_from": features_from} if features_from != encoder.features else {}),
             **{key: saved[key] for key in ("extended_from", "init_from", "git_commit") if key in saved}}
 
@@ -389,6 +395,29 @@ def _widen_language_inputs(weights: dict, own: dict) -> tuple[dict, list[str]]:
         weights[key] = torch.cat([value, extra], dim=-1)
         widened.append(key)
     return weights, sorted(widened)
+
+
+def _resample_patch_kernels(weights: dict, net: torch.nn.Module) -> tuple[dict, list[str]]:
+    """Weights from a grid patched at p voxels a side for `net`'s patches of q: each patch layer's
+    kernel (a 3D convolution whose stride is its kernel; (out, in, p, p, p)) is resampled
+    trilinearly to q^3. The patchify convolution's is also scaled by (p/q)^3, so that a token reads
+    the same sum over its cube (of q^3 voxels now instead of p^3); the transposed one that paints
+    voxels back from a token keeps its values, each voxel still getting one token's pattern."""
+    weights, resampled = dict(weights), []
+    for name, module in net.named_modules():
+        if not isinstance(module, (torch.nn.Conv3d, torch.nn.ConvTranspose3d)) or module.stride != module.kernel_size:
+            continue
+        key, size = f"{name}.weight", tuple(module.weight.shape[2:])
+        value = weights.get(key)
+        if value is None or value.dim() != 5 or value.shape[:2] != module.weight.shape[:2] \
+                or tuple(value.shape[2:]) == size:
+            continue
+        kernel = torch.nn.functional.interpolate(value.float(), size=size, mode="trilinear", align_corners=False)
+        if isinstance(module, torch.nn.Conv3d):
+            kernel = kernel * (math.prod(value.shape[2:]) / math.prod(size))
+        weights[key] = kernel.to(value.dtype)
+        resampled.append(key)
+    return weights, sorted(resampled)
 
 
 def learning_rate(tcfg: TrainConfig, step: int) -> float:

@@ -482,6 +482,33 @@ def test_a_tower_agent_widened_onto_both_features_starts_acting_exactly_as_it_wa
     assert tuned_agent.net.policy.lang_proj.weight[:, 512:].abs().sum() > 0  # and learned from
 
 
+def test_a_fine_tune_onto_a_finer_grid_with_the_same_tokens_resamples_the_patch_kernels(demos, encoder, tower_run,
+                                                                                       tmp_path):
+    (source, base), tuned = tower_run, tmp_path / "tuned"
+    finer = replace(base, model=replace(base.model, voxel_size=40, patch_size=10))  # 4^3 tokens, as 20 / 5
+    net = ExPerActNet(finer.model)
+    made = warm_start(net, source / "checkpoint.pt", encoder)
+    assert made["resampled_parameters"] == ["policy.patchify.0.weight", "policy.upsample.0.weight"]
+    assert made["fresh_parameters"] == []
+    saved = load_checkpoint(source / "checkpoint.pt")["weights"]
+    assert all(torch.equal(value, saved[key]) for key, value in net.state_dict().items()
+               if not key.startswith(("policy.patchify.0.weight", "policy.upsample.0.weight")))
+    # a feature field constant over each token's cube gives that token about what it gave at 5^3
+    coarse = Agent.load(source / "checkpoint.pt", encoder=encoder).net.policy.patchify
+    field = torch.randn(1, base.model.voxel_feature_dim, 4, 4, 4)
+    ours = net.policy.patchify(field.repeat_interleave(10, 2).repeat_interleave(10, 3).repeat_interleave(10, 4))
+    theirs = coarse(field.repeat_interleave(5, 2).repeat_interleave(5, 3).repeat_interleave(5, 4))
+    assert (ours - theirs).abs().max() < 0.05 * theirs.abs().max()
+
+    train(replace(finer, train=replace(finer.train, steps=2)), demos, tuned, progress=False, encoder=encoder,
+          init_from=source / "checkpoint.pt")
+    agent = Agent.load(tuned / "checkpoint.pt", encoder=encoder)
+    assert agent.config.model.voxel_size == 40
+    assert load_checkpoint(tuned / "checkpoint.pt")["provenance"]["init_from"]["resampled_parameters"]
+    with pytest.raises(ValueError, match="do not fit this config"):  # other tokens: not resampled
+        warm_start(ExPerActNet(replace(base.model, voxel_size=40, patch_size=5)), source / "checkpoint.pt", encoder)
+
+
 def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(demos, encoder, tmp_path):
     # both tasks' experts approach 10 (turn_tap) or 12 cm (meat_off_grill) straight above the grasp,
     # and meat_off_grill's carry ends 12 cm above where the meat is put down
