@@ -190,12 +190,15 @@ class DemoDataset:
             arrays["rgb"] = swap.repaint(arrays["rgb"], palette)
         return arrays
 
-    def skill_image(self, demo_index: int, step: int, size: int, swap: ColorSwap | None = None) -> torch.Tensor:
+    def skill_image(self, demo_index: int, step: int, size: int, swap: ColorSwap | None = None,
+                    cameras: dict[str, np.ndarray] | None = None) -> torch.Tensor:
         """The top level's view of one rendered step, (16, size, size): built once, then reused
         (each is read ~10 times a run, and resizing is a tenth of a CPU training step); a
-        colour-swapped view is built each time."""
+        colour-swapped view is built each time, from `cameras` where the caller has already
+        repainted this step (`cameras(demo_index, step, swap)`)."""
         if swap is not None:
-            return resize_stacks(image_stack(self.cameras(demo_index, step, swap))[None], size)[0]
+            seen = cameras if cameras is not None else self.cameras(demo_index, step, swap)
+            return resize_stacks(image_stack(seen)[None], size)[0]
         key = (demo_index, step, size)
         if key not in self._skill_images:
             self._skill_images[key] = resize_stacks(image_stack(self.cameras(demo_index, step))[None], size)[0]

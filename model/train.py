@@ -58,7 +58,8 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
             swap = draw_swap(demo.meta["palette"], rng)
             text, swapped = swap.instruction(text), True
         texts.append(text)
-        cloud, color = point_cloud(dataset.cameras(transition.demo, transition.step, swap))
+        seen = dataset.cameras(transition.demo, transition.step, swap)
+        cloud, color = point_cloud(seen)
         points.append(cloud)
         colors.append(color)
         action = demo.keyframe_action(transition.target)
@@ -83,7 +84,9 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
             decisions, snippet = [], [transition.step]
         steps = decisions + snippet
         times = list(range(len(decisions))) + [transition.timestep] * len(snippet)
-        stacks = [dataset.skill_image(transition.demo, s, cfg.skill_image_size, swap) for s in steps]
+        # a swapped current view is repainted once, for the voxels and the top level alike
+        stacks = [dataset.skill_image(transition.demo, s, cfg.skill_image_size, swap,
+                                      seen if s == transition.step else None) for s in steps]
         proprios = [proprio_vector(demo.steps[s]["gripper_open"], demo.steps[s]["finger_positions"], t,
                                    cfg.max_timestep) for s, t in zip(steps, times)]
         histories.append((*history_tensors(stacks, proprios, times, cfg.skill_image_size), len(decisions)))

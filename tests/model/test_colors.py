@@ -109,6 +109,9 @@ def test_make_batch_swaps_colours_in_the_voxels_and_the_words(root):
     assert np.array_equal(plain.voxels[:, 9], swapped.voxels[:, 9])  # the same points
     assert not np.allclose(plain.voxels[:, 3:6], swapped.voxels[:, 3:6])  # other colours
     assert not np.allclose(plain.lang_tokens, swapped.lang_tokens)  # other words
+    for b in range(len(decisions)):  # the top level's current view (its last real one) is repainted too
+        current = int(swapped.history_mask[b].nonzero().max())
+        assert not np.allclose(plain.history_images[b, current], swapped.history_images[b, current])
     # without augmentation (fit, evaluation) nothing is swapped
     config = replace(cfg, train=replace(base, color_swap=1.0))
     unswapped, _ = make_batch(dataset, decisions, np.random.default_rng(0), config, encoder, voxelizer, augment=False)
