@@ -136,8 +136,11 @@ class TaskEnv:
         self._require_reset()
         own, layout, count = self.variation, self.layout_variation, self.task_cls.variation_count()
         reference = self.layout()
+        candidates = self.task.partner_candidates()  # each try is a reset: skip those that cannot pass
         for offset in range(1, count):
             other = (own + offset) % count
+            if candidates is not None and other not in candidates:
+                continue
             if self.reset_in_layout(seed, other, layout, reference):
                 yield other
 

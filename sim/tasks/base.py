@@ -74,6 +74,7 @@ def two_colors(task: "Task") -> tuple[tuple[str, str], str]:
     others = [name for name in task.variation_names if name != first]
     pair = (first, others[int(task.rng.integers(len(others)))])
     named = task.variation_names[task.variation]
+    task.painted = pair  # for `partner_candidates`
     if named not in pair:
         raise NotInLayoutError(f"{task.name} variation {task.variation} names {named}, but the layout of "
                                f"variation {task.layout_variation} has only {', '.join(pair)}")
@@ -140,6 +141,13 @@ class Task(ABC):
         self.variation = int(variation)
         self.layout_variation = self.variation if layout_variation is None else int(layout_variation)
         self.rng = rng
+
+    def partner_candidates(self) -> list[int] | None:
+        """After `build`: the variations that can name something in this scene, where the task
+        knows them (the two jars' colours: one reset to try instead of all 19); None where any may."""
+        if not self.partners_by_name:
+            return None
+        return [self.variation_names.index(name) for name in self.painted]
 
     @abstractmethod
     def build(self) -> None:

@@ -50,6 +50,10 @@ class StackBlocks(Task):
     def variation_words(cls, variation: int) -> tuple:
         return (COUNTS[variation % len(COUNTS)], COLOR_NAMES[variation // len(COUNTS)])
 
+    def partner_candidates(self) -> list[int]:
+        """The scene is drawn from the colour alone: only its other counts can share it."""
+        return [v for v in range(self.variation_count()) if self.variation_words(v)[1] == self.color]
+
     def build(self) -> None:
         c, rng = self.client, self.rng
         self.count, self.color = self.variation_words(self.variation)

@@ -137,6 +137,18 @@ def test_same_layout_variations_change_the_instruction_but_not_the_scene():
         words = [get_task("stack_blocks").variation_words(v) for v in found]
         assert found and all(c == color and n != count for n, c in words)
 
+@pytest.mark.parametrize("task", ["close_jar", "light_bulb_in", "stack_blocks"])
+def test_the_partner_search_skips_only_variations_that_cannot_share_the_scene(task):
+    """`Task.partner_candidates` spares resets; trying every variation finds the same partners."""
+    with TaskEnv(task, image_size=32) as env:
+        env.reset(3, 5, render=False)
+        reference, count = env.layout(), env.task_cls.variation_count()
+        tried = [(5 + offset) % count for offset in range(1, count)]
+        every = [v for v in tried if env.reset_in_layout(3, v, 5, reference)]
+        env.reset(3, 5, render=False)
+        assert every and env.same_layout_variations(3) == every
+
+
 @pytest.mark.parametrize("task, bodies", [("close_jar", "jars"), ("light_bulb_in", "bulbs")])
 def test_a_two_colour_layout_has_a_partner_naming_the_other_colour(task, bodies):
     """The variation paints the first jar (holder) and the seed draws the second: the partner is
