@@ -137,6 +137,7 @@ def test_same_layout_variations_change_the_instruction_but_not_the_scene():
         words = [get_task("stack_blocks").variation_words(v) for v in found]
         assert found and all(c == color and n != count for n, c in words)
 
+
 @pytest.mark.parametrize("task", ["close_jar", "light_bulb_in", "stack_blocks"])
 def test_the_partner_search_skips_only_variations_that_cannot_share_the_scene(task):
     """`Task.partner_candidates` spares resets; trying every variation finds the same partners."""
