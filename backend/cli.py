@@ -41,6 +41,11 @@ def _readout_or_fail(readout: str) -> None:
         _fail(f"unknown --readout {readout!r}; choose from {', '.join(READOUTS)}")
 
 
+def _grasp_axis_or_fail(grasp_axis: float) -> None:
+    if not 0 <= grasp_axis < float("inf"):  # typer's min= lets inf through
+        _fail(f"--grasp-axis must be a finite spread >= 0 metres, got {grasp_axis}")
+
+
 def _tasks_or_fail(spec: str) -> list[str]:
     from sim.tasks import UnknownTaskError, parse_tasks
 
@@ -222,6 +227,12 @@ def evaluate(
                                                          "heatmap's best voxel farther than this instead; 0 is off "
                                                          "(PerAct's readout). The expert never moves less than 7 cm "
                                                          "without turning or using the gripper."),
+    grasp_axis: float = typer.Option(None, min=0.0, help=(
+        "With --checkpoint: on a grasp step (the gripper open, the action closing it) read the heatmap "
+        "under a prior that the grasp lies on the approach's axis ahead of the gripper, as every grasp "
+        "of the expert's demos does: each voxel's log-probability less (its distance from that axis)^2 "
+        "/ (2 x this^2), voxels 2 cm behind to 20 cm ahead; 0 is off (PerAct's); default: the "
+        "checkpoint's own (`experact export --grasp-axis`; off when it names none).")),
     discretize: str = typer.Option(None, help="With --agent oracle: snap the expert's actions to this "
                                               "configuration's voxel centres and rotation bins (cpu, paper, "
                                               "cpu:voxel_size=48), the ceiling that action representation puts "
@@ -240,6 +251,10 @@ def evaluate(
             _fail("--readout reads a checkpoint's heatmap: use it with --checkpoint")
     if no_op_radius and checkpoint is None:
         _fail("--no-op-radius changes how a checkpoint's actions are decoded: use it with --checkpoint")
+    if grasp_axis is not None:
+        _grasp_axis_or_fail(grasp_axis)
+        if checkpoint is None:
+            _fail("--grasp-axis changes how a checkpoint's grasps are decoded: use it with --checkpoint")
     if discretize is not None:
         if agent != "oracle":
             _fail("--discretize snaps the scripted expert's actions: use it with --agent oracle")
@@ -260,6 +275,7 @@ def evaluate(
             _fail(str(exc))
         image_size = identity["image_size"]
         readout = readout or identity["readout"]
+        grasp_axis = identity["grasp_axis"] if grasp_axis is None else grasp_axis
     bans = tuple(ban_code or ())
     if (force_code is not None or bans) and checkpoint is None:
         _fail("--force-code and --ban-code are interventions on a checkpoint's skill codes")
@@ -272,7 +288,7 @@ def evaluate(
             _fail(f"skill codes {out_of_range} out of range: the checkpoint has codes 0..{state_codes - 1}"
                   if state_codes else "this checkpoint has no skill level: there are no codes to force or ban")
     spec = (ev.AgentSpec("checkpoint", path=str(checkpoint), force_code=force_code, ban_codes=bans, readout=readout,
-                            no_op_radius=no_op_radius)
+                            no_op_radius=no_op_radius, grasp_axis=grasp_axis)
             if checkpoint
             else ev.AgentSpec(agent, discretize=discretize))
     store = None
@@ -360,13 +376,19 @@ def export(
                                            "unless told otherwise (Agent.load, `make serve`, `experact eval`): "
                                            "argmax, local_mean, shift_mean or shift_press; default: the source checkpoint's (argmax when "
                                            "it names none). With --results, the evaluation must have used it."),
+    grasp_axis: float = typer.Option(None, min=0.0, help="The exported agent's approach-axis prior on grasps "
+                                                         "unless told otherwise (metres; 0 off; see `experact eval "
+                                                         "--grasp-axis`); default: the source checkpoint's. With "
+                                                         "--results, the evaluation must have used it."),
 ) -> None:
     """Write an inference-only copy of a checkpoint (weights, config, text-encoder identity,
-    provenance, default readout; no optimizer state): what ships under checkpoints/."""
+    provenance, default readout and grasp prior; no optimizer state): what ships under checkpoints/."""
     if out.resolve() == checkpoint.resolve():
         _fail("--out must differ from --checkpoint")
     if readout is not None:
         _readout_or_fail(readout)
+    if grasp_axis is not None:
+        _grasp_axis_or_fail(grasp_axis)
     _checkpoint_or_fail(checkpoint)
     from backend.evaluation import for_file, model_card
     from model.checkpoint import CheckpointError, export_for_inference
@@ -380,11 +402,14 @@ def export(
         if not isinstance(evaluation, dict):
             _fail(f"--results {results} is not an `experact eval` results.json (a JSON object)")
         try:  # made from the source first, so a wrong results file leaves nothing half-written
-            card = model_card(checkpoint, evaluation, checkpoint.parent / "metrics.jsonl", readout=readout)
+            card = model_card(checkpoint, evaluation, checkpoint.parent / "metrics.jsonl", readout=readout,
+                              grasp_axis=grasp_axis)
         except (KeyError, TypeError, AttributeError, ValueError, CheckpointError) as exc:
             _fail(f"--results {results} does not describe this checkpoint: {exc}")
     try:
-        written = export_for_inference(checkpoint, out, decoding={"readout": readout} if readout else None)
+        chosen = {**({"readout": readout} if readout else {}),
+                  **({"grasp_axis": grasp_axis} if grasp_axis is not None else {})}
+        written = export_for_inference(checkpoint, out, decoding=chosen or None)
     except CheckpointError as exc:
         _fail(str(exc))
     print(f"{written}: {written.stat().st_size / 1e6:.1f} MB (from {checkpoint}, {checkpoint.stat().st_size / 1e6:.1f} MB)")

@@ -52,6 +52,7 @@ class AgentSpec:
     discretize: str | None = None  # oracle only: a config spec whose voxel grid and rotation bins it snaps to
     readout: str | None = None  # checkpoint agents: how the position is read from the heatmap (model.config.READOUTS); None: the checkpoint's
     no_op_radius: float = 0.0  # checkpoint agents: a no-op action goes to the best voxel farther than this (m)
+    grasp_axis: float | None = None  # checkpoint agents: the grasp's approach-axis prior (m; 0 off); None: the checkpoint's
 
     def act_options(self) -> dict:
         options = {}
@@ -64,7 +65,8 @@ class AgentSpec:
     def label(self) -> str:
         if self.kind == "checkpoint":
             notes = ([f"{self.readout} readout"] if self.readout not in (None, "argmax") else []) + (
-                [f"no-op radius {self.no_op_radius:g} m"] if self.no_op_radius else [])
+                [f"no-op radius {self.no_op_radius:g} m"] if self.no_op_radius else []) + (
+                [f"grasp-axis prior {self.grasp_axis:g} m"] if self.grasp_axis else [])
             return f"{self.path} ({', '.join(notes)})" if notes else self.path
         return f"{self.kind} on {self.discretize}'s grid" if self.discretize else self.kind
 
@@ -84,6 +86,7 @@ class EpisodeResult:
     forced: list = field(default_factory=list)  # per step: the code was an intervention, not the agent's
     phases: list = field(default_factory=list)  # per step: the expert phase it matches (see label_phase)
     no_op_avoided: list = field(default_factory=list)  # per step: a no-op was moved away (AgentSpec.no_op_radius)
+    grasp_axis_prior: list = field(default_factory=list)  # per step: a grasp read under the prior (AgentSpec.grasp_axis)
     error: str | None = None
 
 
@@ -160,11 +163,12 @@ def build_agent(spec: AgentSpec, env: TaskEnv, seed: int):
     if spec.kind == "factory":
         return spec.factory(env)
     if spec.kind == "checkpoint":
-        key = (spec.path, spec.readout, spec.no_op_radius)
+        key = (spec.path, spec.readout, spec.no_op_radius, spec.grasp_axis)
         if key not in _AGENTS:
             from model.agent import Agent
 
-            _AGENTS[key] = Agent.load(spec.path, readout=spec.readout, no_op_radius=spec.no_op_radius)
+            _AGENTS[key] = Agent.load(spec.path, readout=spec.readout, no_op_radius=spec.no_op_radius,
+                                      grasp_axis=spec.grasp_axis)
         return _AGENTS[key]
     raise ValueError(f"unknown agent kind {spec.kind!r}")
 
@@ -260,6 +264,7 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
                 result.codes.append(getattr(trace, "code", None))
                 result.forced.append(bool(getattr(trace, "forced", False)))
                 result.no_op_avoided.append(bool(getattr(trace, "no_op_avoided", False)))
+                result.grasp_axis_prior.append(bool(getattr(trace, "grasp_axis_prior", False)))
                 result.phases.append(label_phase(action, plan) if plan is not None
                                      else first.phase if t == 0 and first is not None else None)
 
@@ -282,14 +287,14 @@ def checkpoint_identity(path: str | os.PathLike) -> dict:
 
     state = load_checkpoint(path)
     return {"path": str(path), "sha256": file_sha256(path), "config": state["config"]["name"],
-            "readout": decoding_of(state)["readout"],
+            "readout": decoding_of(state)["readout"], "grasp_axis": decoding_of(state)["grasp_axis"],
             "text_encoder": state["text_encoder"], "steps": state["provenance"]["steps"],
             "image_size": state["config"]["model"]["image_size"],
             "codebook_size": state["config"]["model"]["codebook_size"] if state["config"]["model"]["use_skill"] else 0}
 
 
 def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str | os.PathLike | None = None,
-               last: int = 200, readout: str | None = None) -> dict:
+               last: int = 200, readout: str | None = None, grasp_axis: float | None = None) -> dict:
     """The facts a shipped checkpoint's card.json holds: training provenance, the text encoder,
     the file's hash, the evaluation (`results`: an `experact eval` results.json of this very
     checkpoint), and the end of the training log when `metrics_path` is given (else, for an exported
@@ -302,6 +307,12 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
     if measured != acts:
         raise ValueError(f"it was measured with the {measured} readout, the export reads {acts}: evaluate with "
                          f"`--readout {acts}` or export with `--readout {measured}`")
+    measured_axis = results.get("grasp_axis", 0.0)
+    acts_axis = identity["grasp_axis"] if grasp_axis is None else grasp_axis
+    if measured_axis != acts_axis:
+        raise ValueError(f"it was measured with grasp-axis prior {measured_axis:g} m, the export reads "
+                         f"{acts_axis:g} m: evaluate with `--grasp-axis {acts_axis:g}` or export with "
+                         f"`--grasp-axis {measured_axis:g}`")
     from model.checkpoint import load_checkpoint
 
     provenance = load_checkpoint(checkpoint)["provenance"]
@@ -316,7 +327,7 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
         "evaluation": {
             "episodes": results["episodes"], "mean": results["mean"], "max_steps": results["max_steps"],
             "multi_language": results["multi_language"], "wall_seconds": results["wall_seconds"],
-            "readout": measured,
+            "readout": measured, "grasp_axis": measured_axis,
             "per_task": {task: {"success": row["success"], "episodes": row["episodes"], "failures": row["failures"],
                                 "seeds": f"{min(row['seeds'])}..{max(row['seeds'])}"}
                          for task, row in results["tasks"].items()},
@@ -465,7 +476,8 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
                        "seeds": [r.seed for r in rows]}
     return {
         "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(),
-        **({"readout": spec.readout or (identity or {}).get("readout", "argmax"), "no_op_radius": spec.no_op_radius}
+        **({"readout": spec.readout or (identity or {}).get("readout", "argmax"), "no_op_radius": spec.no_op_radius,
+            "grasp_axis": (identity or {}).get("grasp_axis", 0.0) if spec.grasp_axis is None else spec.grasp_axis}
            if spec.kind == "checkpoint" else {}),
         "tasks": table,
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,

@@ -38,6 +38,14 @@ TOP_VOXELS = 10
 # (docs/results.md, "The agent stays where it is after a lift"); with `no_op_radius` set, the
 # agent then acts on the heatmap's best voxel farther than that from the gripper instead.
 NO_OP_DEGREES = 10.0
+# Every grasp of the expert's demos (data/demos: 82, six tasks) lies on its approach's axis, the
+# gripper's z, 10 or 12 cm ahead of it. With `grasp_axis` set (a spread in metres), a grasp step (the
+# gripper open in the observation, the action closing it) reads the heatmap under that prior: each
+# voxel's log-probability less (distance from the gripper's axis)^2 / (2 grasp_axis^2), only voxels
+# from GRASP_AXIS_BEHIND behind the gripper to GRASP_AXIS_REACH ahead of it (docs/results.md,
+# "A grasp follows its approach").
+GRASP_AXIS_BEHIND = 0.02
+GRASP_AXIS_REACH = 0.20
 
 
 @dataclass
@@ -50,6 +58,7 @@ class SkillTrace:
     timestep: int
     history_codes: list[int] = field(default_factory=list)
     no_op_avoided: bool = False  # the decoded action was a no-op and was moved (Agent.no_op_radius)
+    grasp_axis_prior: bool = False  # a grasp step: read under the approach-axis prior (Agent.grasp_axis)
     hover_m: float = 0.0  # metres the action lies from the heatmap's voxel (ModelConfig.hover_heights, hover_axis)
 
     def to_dict(self) -> dict:
@@ -58,18 +67,22 @@ class SkillTrace:
 
 class Agent:
     def __init__(self, net: ExPerActNet, config: Config, encoder: TextEncoder, source: str = "memory",
-                 trained_steps: int = 0, readout: str = "argmax", no_op_radius: float = 0.0):
+                 trained_steps: int = 0, readout: str = "argmax", no_op_radius: float = 0.0,
+                 grasp_axis: float = 0.0):
         if readout not in READOUTS:
             raise ValueError(f"unknown readout {readout!r}; choose from {READOUTS}")
         if readout in SHIFTED_READOUTS and config.model.policy != "perceiver":
             raise ValueError(f"the {readout} readout shifts the voxel grid's scene: this policy reads no voxels")
         if not no_op_radius >= 0:
             raise ValueError(f"no_op_radius must be >= 0 metres, got {no_op_radius}")
+        if not 0 <= grasp_axis < float("inf"):
+            raise ValueError(f"grasp_axis must be a finite spread >= 0 metres, got {grasp_axis}")
         if encoder.features != config.model.text_features:
             raise TextEncoderMismatchError(f"the model reads the text encoder's {config.model.text_features!r} "
                                            f"features, the encoder given reads {encoder.features!r}")
         self.readout = readout
         self.no_op_radius = float(no_op_radius)  # 0: act on the heatmap's best voxel always (PerAct)
+        self.grasp_axis = float(grasp_axis)  # 0: a grasp reads the heatmap as any step does (PerAct)
         self.net = net.eval()
         self.config = config
         self.encoder = encoder
@@ -89,17 +102,20 @@ class Agent:
 
     @classmethod
     def load(cls, path: str | Path, encoder: TextEncoder | None = None, readout: str | None = None,
-             no_op_radius: float = 0.0) -> "Agent":
-        """Load a checkpoint; the text encoder must be the one it was trained with. `readout`
-        None is the checkpoint's own (`experact export --readout`; argmax when it names none)."""
+             no_op_radius: float = 0.0, grasp_axis: float | None = None) -> "Agent":
+        """Load a checkpoint; the text encoder must be the one it was trained with. `readout` and
+        `grasp_axis` None are the checkpoint's own (`experact export --readout --grasp-axis`;
+        argmax and off when it names none)."""
         state = load_checkpoint(path)
         config = Config.from_dict(state["config"])
         encoder = encoder or TextEncoder(features=config.model.text_features)
         encoder.check(state["text_encoder"])
         net = ExPerActNet(config.model)
         net.load_state_dict(state["weights"])
+        decoding = decoding_of(state)
         return cls(net, config, encoder, source=str(path), trained_steps=int(state["provenance"]["steps"]),
-                   readout=readout or decoding_of(state)["readout"], no_op_radius=no_op_radius)
+                   readout=readout or decoding["readout"], no_op_radius=no_op_radius,
+                   grasp_axis=decoding["grasp_axis"] if grasp_axis is None else grasp_axis)
 
     def reset(self) -> None:
         """Forget the episode: a new instruction and scene follow."""
@@ -249,12 +265,13 @@ class Agent:
         quaternion = bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins)
         hover = self._hover(outputs)
         lift = hover * hover_back(cfg.hover_axis, quaternion)[0]  # up, or back along the gripper's approach axis
-        action = Action.make(self._target(outputs, lift).tolist(), quaternion,
+        prior = self._grasp_prior(observation) if self._reads_grasp_prior(observation, gripper) else None
+        action = Action.make(self._target(outputs, lift, prior=prior).tolist(), quaternion,
                              gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
         avoided = self.no_op_radius > 0 and _is_no_op(action, observation, self.no_op_radius)
         if avoided:
             gripper_at = torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32)
-            target = self._target(outputs, lift, away_from=gripper_at)
+            target = self._target(outputs, lift, away_from=gripper_at, prior=prior)
             action = Action.make(target.tolist(), action.quaternion, action.gripper_open, action.ignore_collisions)
         code, distances = None, []
         if skill is not None:
@@ -268,22 +285,47 @@ class Agent:
                          "gripper": float(gripper.max()), "collision": float(collision.max()),
                          **({"hover": float(outputs["hover"].softmax(-1)[0].max())} if "hover" in outputs else {})},
             timestep=self.timestep, history_codes=list(self.codes), no_op_avoided=avoided,
-            hover_m=hover,
+            grasp_axis_prior=prior is not None, hover_m=hover,
         )
         return action, trace
 
-    def _target(self, outputs: dict, lift: torch.Tensor, away_from: torch.Tensor | None = None) -> torch.Tensor:
+    def _reads_grasp_prior(self, observation: Observation, gripper: torch.Tensor) -> bool:
+        """A grasp step with the prior on: the gripper open in the observation, the action closing it."""
+        return self.grasp_axis > 0 and float(observation.gripper_open) > 0.5 and int(gripper.argmax()) == 0
+
+    def _grasp_prior(self, observation: Observation):
+        """The approach-axis prior of a grasp from the gripper's pose: a function of (N, 3) voxel
+        centres to their log-prior, -inf outside the reach (see GRASP_AXIS_REACH)."""
+        pose = np.asarray(observation.gripper_pose, dtype=float)
+        origin = torch.as_tensor(pose[:3], dtype=torch.float32)
+        axis = torch.as_tensor(Rotation.from_quat(pose[3:]).apply([0.0, 0.0, 1.0]), dtype=torch.float32)
+
+        def log_prior(centres: torch.Tensor) -> torch.Tensor:
+            rel = centres - origin
+            along = rel @ axis
+            off_axis = (rel - along[:, None] * axis).norm(dim=-1)
+            reach = (along >= -GRASP_AXIS_BEHIND) & (along <= GRASP_AXIS_REACH)
+            return (-off_axis.square() / (2 * self.grasp_axis ** 2)).masked_fill(~reach, float("-inf"))
+        return log_prior
+
+    def _target(self, outputs: dict, lift: torch.Tensor, away_from: torch.Tensor | None = None,
+                prior=None) -> torch.Tensor:
         """(3,) the position the agent acts on (`readout`) for the heatmap's best voxel, or with
         `away_from` (3,) its best farther than no_op_radius from there, moved by `lift` (3,): the
-        predicted hover height (`_hover`) along the hover's direction."""
+        predicted hover height (`_hover`) along the hover's direction. `prior` (`_grasp_prior`)
+        adds its log-prior to the heatmap's before the best is taken (where it leaves any voxel)."""
         if "translation_shifted" in outputs:  # the best fine cell of the two heatmaps (model/targets.py)
             heat = fine_heatmap(grid_probabilities(outputs["translation"][:1]),
                                 grid_probabilities(outputs["translation_shifted"][:1]))
             scores = heat.flatten(1)[0]
+            if prior is not None and bool(torch.isfinite(log_prior := prior(self._fine_centres)).any()):
+                scores = scores * log_prior.exp()  # probabilities here: the prior multiplies
             if away_from is not None:
                 scores = scores.masked_fill((self._fine_centres - away_from).norm(dim=-1) <= self.no_op_radius, -1.0)
             return fine_mean_position(self._fine, heat, scores.argmax()[None])[0] + lift
         scores = outputs["translation"].flatten(1)[0]
+        if prior is not None and bool(torch.isfinite(log_prior := prior(self._centres)).any()):
+            scores = scores + log_prior  # logits: the log-prior adds
         if away_from is not None:
             scores = scores.masked_fill((self._centres - away_from).norm(dim=-1) <= self.no_op_radius, float("-inf"))
         flat = scores.argmax()[None]
@@ -308,7 +350,8 @@ class Agent:
 
     @property
     def _fine_centres(self) -> torch.Tensor:
-        """((2D)^3, 3) every fine cell's centre (shift_mean; built once, when the no-op rule needs it)."""
+        """((2D)^3, 3) every fine cell's centre (shift_mean; built once, when the no-op rule or the
+        grasp prior needs it)."""
         if self._fine_centre_cache is None:
             self._fine_centre_cache = index_to_position(self._fine, torch.arange(self._fine.size ** 3))
         return self._fine_centre_cache

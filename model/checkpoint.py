@@ -60,7 +60,9 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     return payload
 
 
-DEFAULT_DECODING = {"readout": "argmax"}  # what a checkpoint without a "decoding" entry is read with (PerAct's)
+# What a checkpoint without a "decoding" entry is read with (PerAct's): the best voxel's centre, and
+# no approach-axis prior on grasps (model/agent.py, GRASP_AXIS_REACH).
+DEFAULT_DECODING = {"readout": "argmax", "grasp_axis": 0.0}
 
 
 def decoding_of(payload: dict) -> dict:

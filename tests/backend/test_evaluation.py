@@ -148,6 +148,8 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
     (("--agent", "oracle", "--readout", "local_mean"), "use it with --checkpoint"),
     (("--agent", "oracle", "--readout", "mode"), "unknown --readout"),
     (("--agent", "oracle", "--no-op-radius", "0.05"), "use it with --checkpoint"),
+    (("--agent", "oracle", "--grasp-axis", "0.05"), "use it with --checkpoint"),
+    (("--agent", "oracle", "--grasp-axis", "inf"), "finite spread"),
     (("--agent", "oracle", "--discretize", "cpu:voxel_size=33"), "multiple of patch_size"),
     (("--agent", "oracle", "--first-seed", "-1"), "--first-seed"),
 ])
@@ -219,17 +221,27 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
                                  "--readout", "local_mean"], capture_output=True, text=True, timeout=120)
     assert mismatched.returncode == 2 and "measured with the argmax readout" in mismatched.stderr
     assert not (tmp_path / "nowhere").exists()
+    mismatched = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
+                                 str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(json_path),
+                                 "--grasp-axis", "0.05"], capture_output=True, text=True, timeout=120)
+    assert mismatched.returncode == 2 and "measured with grasp-axis prior 0 m" in mismatched.stderr
+    assert not (tmp_path / "nowhere").exists()
     # An export that names its readout is evaluated with it unless --readout says otherwise.
     local = tmp_path / "local" / "checkpoint.pt"
     exported = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out", str(local),
-                               "--readout", "local_mean"], capture_output=True, text=True, timeout=120)
+                               "--readout", "local_mean", "--grasp-axis", "0.05"], capture_output=True, text=True,
+                              timeout=120)
     assert exported.returncode == 0, exported.stderr
-    for options, expected in (((), "local_mean"), (("--readout", "argmax"), "argmax")):
+    for options, expected, axis in (((), "local_mean", 0.05), (("--readout", "argmax", "--grasp-axis", "0"),
+                                                               "argmax", 0.0)):
         done = subprocess.run([EXPERACT, "eval", "--checkpoint", str(local), "--tasks", "meat_off_grill",
                                "--episodes", "1", "--max-steps", "1", "--out", str(tmp_path / f"eval-{expected}"),
                                *options], capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr
-        assert json.loads((tmp_path / f"eval-{expected}" / "results.json").read_text())["readout"] == expected
+        results = json.loads((tmp_path / f"eval-{expected}" / "results.json").read_text())
+        assert results["readout"] == expected and results["grasp_axis"] == axis
+        episodes = [json.loads(line) for line in (tmp_path / f"eval-{expected}" / "episodes.jsonl").read_text().splitlines()]
+        assert all(len(e["grasp_axis_prior"]) == len(e["actions"]) for e in episodes)
     # A shipped copy exported again with another readout keeps its card's training-log facts
     done = subprocess.run([EXPERACT, "eval", "--checkpoint", str(ship / "checkpoint.pt"), "--tasks", "meat_off_grill",
                            "--episodes", "1", "--max-steps", "1", "--readout", "local_mean", "--out",

@@ -35,6 +35,7 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
         assert health["model"]["trained"] and health["model"]["source"] == str(DEFAULT_CHECKPOINT)
         # the server reads the heatmap as the evaluation that the card reports did
         assert health["model"]["readout"] == agent.readout == card["evaluation"]["readout"]
+        assert health["model"]["grasp_axis"] == agent.grasp_axis == card["evaluation"]["grasp_axis"]
         evaluated = client.get("/episodes", params={"source": "eval", "limit": 1}).json()
         assert evaluated["total"] == card["evaluation"]["episodes"]
         assert client.get("/skills").json()["codes"], "the Skills page starts filled from the evaluation"

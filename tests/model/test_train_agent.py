@@ -48,6 +48,18 @@ def metrics(run):
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+def steer_gripper(agent, says, calls=None, name=None):
+    """Make the agent's gripper head say what `says["open"]` tells it: closed (0) or open (1);
+    each policy pass appends `name` to `calls`."""
+    def bottom(batch, *args, _own=agent.net.bottom_level):
+        if calls is not None:
+            calls.append(name)
+        outputs = _own(batch, *args)
+        opens = torch.tensor([-5.0, 5.0] if says["open"] else [5.0, -5.0])
+        return {**outputs, "gripper": opens.expand(len(batch.proprio), 2)}
+    agent.net.bottom_level = bottom
+
+
 @pytest.fixture(scope="module")
 def overfit_run(demos, encoder, tmp_path_factory):
     run = tmp_path_factory.mktemp("overfit")
@@ -154,13 +166,8 @@ def test_shift_press_reads_the_shifted_heatmap_only_where_an_empty_closed_grippe
     readouts = ("argmax", "local_mean", "shift_mean", "shift_press")
     agents = {readout: Agent.load(path, encoder=encoder, readout=readout) for readout in readouts}
     passes, says = [], {"open": False}
-    for readout, agent in agents.items():  # the gripper head told what to say: closed (0) or open (1)
-        def bottom(batch, *args, _own=agent.net.bottom_level, _readout=readout):
-            passes.append(_readout)
-            outputs = _own(batch, *args)
-            opens = torch.tensor([-5.0, 5.0] if says["open"] else [5.0, -5.0])
-            return {**outputs, "gripper": opens.expand(len(batch.proprio), 2)}
-        agent.net.bottom_level = bottom
+    for readout, agent in agents.items():
+        steer_gripper(agent, says, passes, readout)
     with TaskEnv("meat_off_grill", image_size=64) as env:
         opened, instruction = env.reset(0), env.instructions[0]
     pressing = replace(opened, gripper_open=0.0, finger_positions=np.zeros(2))  # closed on nothing
@@ -219,6 +226,49 @@ def test_an_exported_checkpoint_carries_its_readout(overfit_run, encoder, tmp_pa
     assert carried.position == pytest.approx(chosen.position)
     assert centre.position == pytest.approx(trace.translation_top[0]["position"])
     assert max(abs(a - b) for a, b in zip(carried.position, centre.position)) > 1e-5  # float32 noise: ~1e-7
+
+
+def test_the_grasp_axis_prior_reads_a_grasp_on_the_approach_axis_and_nothing_else(overfit_run, encoder, tmp_path):
+    # untrained weights: a nearly flat heatmap, so a tight prior decides where a grasp goes
+    torch.manual_seed(1)
+    state = load_checkpoint(overfit_run[0] / "checkpoint.pt")
+    path = save_checkpoint(tmp_path / "flat.pt", {**state, "weights": ExPerActNet(overfit_run[1].model).state_dict()})
+    plain = Agent.load(path, encoder=encoder)
+    prior = Agent.load(path, encoder=encoder, grasp_axis=0.01)
+    says = {"open": False}
+    for agent in (plain, prior):
+        steer_gripper(agent, says)
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        opened, instruction = env.reset(0), env.instructions[0]
+    assert opened.gripper_open > 0.5
+    closed = replace(opened, gripper_open=0.0, finger_positions=np.zeros(2))
+
+    def both(observation):
+        plain.reset(), prior.reset()
+        return plain.act(observation, instruction), prior.act(observation, instruction)
+
+    (free, free_trace), (grasp, trace) = both(opened)  # open now, the action closes: a grasp
+    origin = np.asarray(opened.gripper_pose[:3])
+    axis = Rotation.from_quat(opened.gripper_pose[3:]).apply([0.0, 0.0, 1.0])
+
+    def on_axis(action):
+        rel = np.asarray(action.position) - origin
+        return float(rel @ axis), float(np.linalg.norm(rel - (rel @ axis) * axis))
+    along, off = on_axis(grasp)
+    voxel = float(prior.voxelizer.voxel_size.max())
+    assert -0.02 <= along <= 0.20 and off <= voxel * 3 ** 0.5 / 2  # the voxel nearest the axis, within reach
+    assert on_axis(free)[1] > off and trace.grasp_axis_prior and not free_trace.grasp_axis_prior
+    assert grasp.quaternion == pytest.approx(free.quaternion) and not grasp.gripper_open
+    for observation, opens in ((opened, True), (closed, False)):  # no grasp: the prior reads nothing
+        says["open"] = opens
+        (a, _), (b, trace) = both(observation)
+        assert b.position == pytest.approx(a.position) and not trace.grasp_axis_prior
+    for bad in (-0.01, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="grasp_axis"):
+            Agent.load(path, encoder=encoder, grasp_axis=bad)
+    carried = export_for_inference(path, tmp_path / "carried.pt", {"grasp_axis": 0.01})
+    assert Agent.load(carried, encoder=encoder).grasp_axis == 0.01 and plain.grasp_axis == 0.0
+    assert Agent.load(carried, encoder=encoder, grasp_axis=0.0).grasp_axis == 0.0
 
 
 @pytest.mark.parametrize("readout", ["argmax", "shift_mean"])
