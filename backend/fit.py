@@ -70,6 +70,8 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
     return {
         "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
         "readout": readout,
+        # the acting agent's grasp prior needs its own gripper pose and grasp call: not read offline
+        "grasp_axis_not_applied": agent.grasp_axis,
         "loss": {key: round(value, 3) for key, value in result["loss"].items()},
         "translation_error": _errors(result["translation_error"]),
         "position_error": _errors(result["position_error"]),
@@ -102,8 +104,10 @@ def to_markdown(report: dict) -> str:
              "| task | transitions | median translation error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
     for task, row in [*report["tasks"].items(), ("**all**", overall)]:
         lines.append(_row(task, row))
+    unapplied = (f"; its grasp-axis prior ({report['grasp_axis_not_applied']:g} m) not applied offline"
+                 if report.get("grasp_axis_not_applied") else "")
     lines += ["", f"Position error (the position it would act on, {report['readout']} readout, sub-voxel offset "
-              "included if the model has one, against the demo's own):", "",
+              f"included if the model has one{unapplied}, against the demo's own):", "",
               "| task | transitions | median position error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
     for task, row in [*((t, r["position_error"]) for t, r in report["tasks"].items()),
                       ("**all**", report["position_error"])]:
