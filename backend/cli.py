@@ -42,8 +42,12 @@ def _readout_or_fail(readout: str) -> None:
 
 
 def _grasp_axis_or_fail(grasp_axis: float) -> None:
-    if not 0 <= grasp_axis < float("inf"):  # typer's min= lets inf through
-        _fail(f"--grasp-axis must be a finite spread >= 0 metres, got {grasp_axis}")
+    from model.config import check_grasp_axis
+
+    try:  # typer's min= lets inf through
+        check_grasp_axis(grasp_axis, "--grasp-axis")
+    except ValueError as exc:
+        _fail(str(exc))
 
 
 def _tasks_or_fail(spec: str) -> list[str]:

@@ -286,8 +286,9 @@ def checkpoint_identity(path: str | os.PathLike) -> dict:
     from model.checkpoint import decoding_of, load_checkpoint
 
     state = load_checkpoint(path)
+    decoding = decoding_of(state)
     return {"path": str(path), "sha256": file_sha256(path), "config": state["config"]["name"],
-            "readout": decoding_of(state)["readout"], "grasp_axis": decoding_of(state)["grasp_axis"],
+            "readout": decoding["readout"], "grasp_axis": decoding["grasp_axis"],
             "text_encoder": state["text_encoder"], "steps": state["provenance"]["steps"],
             "image_size": state["config"]["model"]["image_size"],
             "codebook_size": state["config"]["model"]["codebook_size"] if state["config"]["model"]["use_skill"] else 0}

@@ -18,7 +18,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from model.checkpoint import decoding_of, load_checkpoint
-from model.config import LOCAL_MEAN_READOUTS, READOUTS, SHIFTED_READOUTS, Config
+from model.config import LOCAL_MEAN_READOUTS, READOUTS, SHIFTED_READOUTS, Config, check_grasp_axis
 from model.inputs import (MAX_HISTORY, camera_arrays, closed_on_nothing, history_tensors, image_stack, point_cloud,
                           proprio_vector)
 from model.network import Batch, ExPerActNet
@@ -75,14 +75,12 @@ class Agent:
             raise ValueError(f"the {readout} readout shifts the voxel grid's scene: this policy reads no voxels")
         if not no_op_radius >= 0:
             raise ValueError(f"no_op_radius must be >= 0 metres, got {no_op_radius}")
-        if not 0 <= grasp_axis < float("inf"):
-            raise ValueError(f"grasp_axis must be a finite spread >= 0 metres, got {grasp_axis}")
         if encoder.features != config.model.text_features:
             raise TextEncoderMismatchError(f"the model reads the text encoder's {config.model.text_features!r} "
                                            f"features, the encoder given reads {encoder.features!r}")
         self.readout = readout
         self.no_op_radius = float(no_op_radius)  # 0: act on the heatmap's best voxel always (PerAct)
-        self.grasp_axis = float(grasp_axis)  # 0: a grasp reads the heatmap as any step does (PerAct)
+        self.grasp_axis = check_grasp_axis(grasp_axis)  # 0: a grasp reads the heatmap as any step does (PerAct)
         self.net = net.eval()
         self.config = config
         self.encoder = encoder

@@ -34,6 +34,14 @@ SHIFTED_READOUTS = ("shift_mean", "shift_press")  # those that may read a second
 LOCAL_MEAN_READOUTS = ("local_mean", "shift_press")  # those that read one heatmap with local_mean
 
 
+def check_grasp_axis(value: float, name: str = "grasp_axis") -> float:
+    """The grasp-axis prior's spread (model/agent.py, GRASP_AXIS_REACH): metres, finite, >= 0 (0: off).
+    Here, like READOUTS, so that the command line checks it without importing torch."""
+    if not 0 <= value < float("inf"):
+        raise ValueError(f"{name} must be a finite spread >= 0 metres, got {value}")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     # --- observation and voxels
