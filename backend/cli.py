@@ -479,6 +479,42 @@ def fit(
 
 
 @app.command()
+def replay(
+    episodes: Path = typer.Argument(..., help="An episode log: `experact eval`'s episodes.jsonl (or its folder)."),
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names: replay only these."),
+    seed: list[int] = typer.Option(None, help="Replay only the episode(s) with this seed (repeatable)."),
+    steps: bool = typer.Option(True, "--steps/--summary", help="Print every step of every episode, or the "
+                                                               "per-task summary alone."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """What logged episodes did in the scene: each is stepped again in the simulator from its seed
+    (deterministic; no cameras), and per step it says which body the action went nearest and which
+    body (and link) the gripper holds after it; per task, the first body held. Says where a replay
+    does not reproduce the logged outcome."""
+    from tqdm import tqdm
+
+    from backend import replay as replaying
+
+    try:
+        rows = replaying.load_episodes(episodes)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    if tasks != "all":
+        chosen = set(_tasks_or_fail(tasks))
+        rows = [row for row in rows if row["task"] in chosen]
+    if seed:
+        rows = [row for row in rows if int(row["seed"]) in set(seed)]
+    if not rows:
+        _fail(f"{episodes}: no episode of the tasks and seeds asked for")
+    replayed = replaying.replay(rows, progress=lambda items, desc: tqdm(items, desc=desc, unit="episode",
+                                                                         file=sys.stderr))
+    if as_json:
+        print(json.dumps({"summary": replaying.summary(replayed), "episodes": replayed}, indent=2))
+        return
+    print(replaying.to_markdown(replayed, show_steps=steps))
+
+
+@app.command()
 def words(
     checkpoint: Path = typer.Option(..., help="A checkpoint from `experact train` (or an exported one)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
