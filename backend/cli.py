@@ -503,7 +503,8 @@ def replay(
         chosen = set(_tasks_or_fail(tasks))
         rows = [row for row in rows if row["task"] in chosen]
     if seed:
-        rows = [row for row in rows if int(row["seed"]) in set(seed)]
+        seeds = set(seed)
+        rows = [row for row in rows if int(row["seed"]) in seeds]
     if not rows:
         _fail(f"{episodes}: no episode of the tasks and seeds asked for")
     replayed = replaying.replay(rows, progress=lambda items, desc: tqdm(items, desc=desc, unit="episode",

@@ -56,20 +56,21 @@ def load_episodes(path: str | Path) -> list[dict]:
 
 def part_name(env: TaskEnv, body: int, link: int = -1) -> str:
     """A body by the name the task gave it, `name#link` for a link other than the base."""
-    name = next((n for n, b in env.scene.bodies.items() if b == body), f"body {body}")
+    name = env.scene.body_name(body) or f"body {body}"
     return name if link < 0 else f"{name}#{link}"
 
 
 def nearest_part(env: TaskEnv, point: np.ndarray) -> tuple[str, float]:
     """The task's body (or link) whose bounding box lies nearest `point`, and how far (m; 0 inside)."""
-    client, best = env.scene.client, ("", float("inf"))
+    client, best = env.scene.client, (float("inf"), -1, -1)
     for body in env.scene.bodies.values():
         for link in range(-1, p.getNumJoints(body, physicsClientId=client)):
             low, high = (np.asarray(corner) for corner in p.getAABB(body, link, physicsClientId=client))
             distance = float(np.linalg.norm(np.maximum(0.0, np.maximum(low - point, point - high))))
-            if distance < best[1]:
-                best = (part_name(env, body, link), distance)
-    return best
+            if distance < best[0]:
+                best = (distance, body, link)
+    distance, body, link = best
+    return part_name(env, body, link), distance
 
 
 def replay_episode(env: TaskEnv, row: dict) -> dict:

@@ -305,12 +305,13 @@ class Scene:
             "finger_positions": self.robot.finger_q().tolist(),
             "gripper_pose": pos.tolist() + quat.tolist(),
             "gripper_open": float(self.gripper_open),
-            "grasped": self._body_name(self.grasp.body) if self.grasp else None,
+            "grasped": self.body_name(self.grasp.body) if self.grasp else None,
             "bodies": bodies,
             "colors": dict(self.colors),
         }
 
-    def _body_name(self, body: int) -> str | None:
+    def body_name(self, body: int) -> str | None:
+        """The name a task gave `body` (Scene.add), None for one it did not add (the robot, the table)."""
         return next((name for name, b in self.bodies.items() if b == body), None)
 
     def restore_visual_state(self, state: dict) -> None:
