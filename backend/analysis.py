@@ -120,9 +120,11 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
         path.write_bytes(heatmap_png(table, names, [str(c) for c in used], f"{label} x skill code", "skill code"))
         report["images"][label] = str(path)
     if compare is not None:
-        features = Config.from_dict(load_checkpoint(compare)["config"]).model.text_features
-        # the same encoder saves building a second, unless the other model reads other features
-        other_agent = Agent.load(compare, encoder=agent.encoder if features == agent.encoder.features else None)
+        other_model = Config.from_dict(load_checkpoint(compare)["config"]).model
+        # the same encoder saves building a second, unless the other model reads another encoder
+        same = (other_model.text_encoder, other_model.text_features) == (agent.config.model.text_encoder,
+                                                                         agent.encoder.features)
+        other_agent = Agent.load(compare, encoder=agent.encoder if same else None)
         other = transition_codes(other_agent, dataset)
         report["stability"] = {"compare": str(compare), **word_stability(report["top_words"], top_words(other))}
     return report

@@ -679,6 +679,86 @@ def bench_model(
               "ms target")
 
 
+@bench_app.command("text")
+def bench_text(
+    encoders: str = typer.Option("available", help="Comma-separated text encoders: minilm, clip, clip-random, or "
+                                                   "'available' (every one this machine has weights for)."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Does each text encoder keep a word the same across phrasings? Per word kind (colour, drawer,
+    number, side, object): same word in other phrasings against other words in the same phrasing
+    (centred cosine), and how often a word's nearest neighbour in other phrasings is itself."""
+    from model.config import TEXT_ENCODERS
+
+    names = [n.strip() for n in encoders.split(",") if n.strip()]
+    if names != ["available"] and (not names or any(n not in TEXT_ENCODERS for n in names)):
+        _fail(f"--encoders takes 'available' or names from {', '.join(TEXT_ENCODERS)}, got {encoders!r}")
+    import warnings
+
+    from model import word_probe
+    from model.text import ClipTextEncoder, MiniLMTextEncoder, TextEncoderWeightsError, clip_weights_available
+
+    if names == ["available"]:
+        names = ["minilm", *(["clip"] if clip_weights_available() else []), "clip-random"]
+    built = {}
+    for name in names:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the random tower's warning: it is asked for here
+                built[name] = (MiniLMTextEncoder() if name == "minilm" else
+                               ClipTextEncoder(random_seed=0) if name == "clip-random" else ClipTextEncoder())
+        except (TextEncoderWeightsError, FileNotFoundError) as exc:
+            _fail(str(exc))
+    report = word_probe.run(built)
+    if as_json:
+        print(json.dumps(report, indent=2))
+        return
+    for name, row in report.items():
+        identity = row["identity"]
+        typer.secho(f"{name}: {identity['name']} from {identity['source']}", bold=True)
+        print(f"  {'kind':8s} {'words':>5s} {'same word':>10s} {'other word':>11s} {'nearest = same':>15s}")
+        for kind, cells in row["kinds"].items():
+            print(f"  {kind:8s} {cells['words']:5d} {cells['same_word_cos']:10.2f} {cells['other_word_cos']:11.2f} "
+                  f"{cells['nearest_neighbour_accuracy']:15.0%}")
+
+
+@bench_app.command("grounding")
+def bench_grounding(
+    levels: str = typer.Option("direct,relational", help="Comma-separated levels: direct, relational."),
+    config: str = typer.Option("cpu", help="Configuration to train (NAME or NAME:FIELD=VALUE[:...])."),
+    demos: int = typer.Option(40, min=1, help="Training demos per level."),
+    steps: int = typer.Option(600, min=1, help="Training steps per level."),
+    episodes: int = typer.Option(40, min=1, help="Held-out layouts scored per level."),
+    out: Path = typer.Option(Path("runs/grounding"), help="Folder for the demos and runs (resumed if there)."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Can the policy pick its target by the words? Per level (direct: the named block;
+    relational: behind the named block, away from the named target), demos are collected, the
+    policy trained with the training loop, and the first action scored on held-out layouts: the
+    share within one block (5 cm) of the expert's keyframe, and the seconds it all took."""
+    from backend.grounding_levels import LEVELS
+    from model.config import get_config
+
+    chosen = [name.strip() for name in levels.split(",") if name.strip()]
+    if not chosen or any(name not in LEVELS for name in chosen):
+        _fail(f"--levels takes names from {', '.join(LEVELS)}, got {levels!r}")
+    try:
+        spec = get_config(f"{config}:steps={steps}")
+    except ValueError as exc:
+        _fail(str(exc))
+    from backend import grounding_levels
+
+    report = grounding_levels.run(chosen, out, spec.with_ablation("multi_lang"), demos, episodes,
+                                  progress=not as_json)
+    if as_json:
+        print(json.dumps(report, indent=2))
+        return
+    for level, row in report.items():
+        print(f"{level}: {row['accuracy']:.0%} of {row['episodes']} held-out layouts within {row['hit_radius_m'] * 100:.0f} cm "
+              f"(median error {row['median_error_m'] * 100:.1f} cm), {row['demos']} demos, {row['steps']} steps of "
+              f"{row['config']} on {row['text_encoder']}, {row['seconds']:.0f} s")
+
+
 @bench_app.command("api")
 def bench_api(
     checkpoint: Path = typer.Option(None, help="Agent checkpoint (default: the shipped one, else untrained cpu)."),

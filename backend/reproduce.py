@@ -16,7 +16,7 @@ from backend import compare
 from backend import evaluation as ev
 from backend.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
 from model.config import ABLATIONS, get_config
-from model.text import TextEncoder
+from model.text import load_text_encoder
 from model.train import train, with_steps
 from sim.collect import collect
 
@@ -39,7 +39,7 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
                                  progress=progress) if r.path is None]
     if failed:
         raise RuntimeError(f"{len(failed)} demos could not be recorded: {failed[0].error}")
-    encoder = TextEncoder(features=base.model.text_features)  # one for every row (building it is the slow part)
+    encoder = load_text_encoder(base.model)  # one for every row (building it is the slow part)
     results = {}
     for row in rows:
         chosen = with_steps(base.with_ablation(row), steps)

@@ -18,7 +18,7 @@ import torch
 from model.agent import Agent
 from model.config import get_config
 from model.network import ExPerActNet
-from model.text import TextEncoder
+from model.text import load_text_encoder
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_CHECKPOINT = REPO / "checkpoints" / "default" / "checkpoint.pt"  # the shipped agent (issue 6)
@@ -71,7 +71,7 @@ def load_agent(settings: Settings) -> Agent:
     if settings.untrained_config:
         config = get_config(settings.untrained_config).with_ablation("multi_lang")
         torch.manual_seed(0)  # the same untrained agent every start
-        return Agent(ExPerActNet(config.model), config, TextEncoder(features=config.model.text_features),
+        return Agent(ExPerActNet(config.model), config, load_text_encoder(config.model),
                      source=UNTRAINED, trained_steps=0)
     path = Path(settings.checkpoint) if settings.checkpoint else DEFAULT_CHECKPOINT
     if not path.exists():

@@ -25,7 +25,7 @@ from model.network import Batch, ExPerActNet
 from model.policy import offset_at
 from model.targets import (bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
                            half_voxel_shift, hover_back, hover_height, index_to_position, local_mean_position)
-from model.text import TextEncoder, TextEncoderMismatchError
+from model.text import TextEncoder, TextEncoderMismatchError, load_text_encoder
 from model.voxel import Voxelizer
 from sim.actions import Action
 from sim.observation import Observation
@@ -78,6 +78,10 @@ class Agent:
         if encoder.features != config.model.text_features:
             raise TextEncoderMismatchError(f"the model reads the text encoder's {config.model.text_features!r} "
                                            f"features, the encoder given reads {encoder.features!r}")
+        if encoder.width != config.model.language_dim:
+            raise TextEncoderMismatchError(
+                f"the model reads text_encoder={config.model.text_encoder!r} ({config.model.language_dim} features a "
+                f"token), the encoder given is {encoder.identity.name} ({encoder.width})")
         self.readout = readout
         self.no_op_radius = float(no_op_radius)  # 0: act on the heatmap's best voxel always (PerAct)
         self.grasp_axis = check_grasp_axis(grasp_axis)  # 0: a grasp reads the heatmap as any step does (PerAct)
@@ -106,7 +110,7 @@ class Agent:
         argmax and off when it names none)."""
         state = load_checkpoint(path)
         config = Config.from_dict(state["config"])
-        encoder = encoder or TextEncoder(features=config.model.text_features)
+        encoder = encoder or load_text_encoder(config.model, state["text_encoder"])
         encoder.check(state["text_encoder"])
         net = ExPerActNet(config.model)
         net.load_state_dict(state["weights"])

@@ -17,7 +17,7 @@ from model.config import get_config
 from model.inputs import camera_arrays, point_cloud
 from model.network import Batch, ExPerActNet
 from model.policy import losses
-from model.text import TextEncoder
+from model.text import load_text_encoder
 from model.voxel import Voxelizer
 from sim.env import TaskEnv
 
@@ -51,7 +51,7 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
     buffer = torch.empty(1, 10, cfg.voxel_size, cfg.voxel_size, cfg.voxel_size)
     voxelize_ms, _ = _median_ms(lambda: voxelizer(points[None], colors[None], out=buffer), repeats)
 
-    encoder = TextEncoder(features=cfg.text_features)
+    encoder = load_text_encoder(cfg)
     net = ExPerActNet(cfg)
     agent = Agent(net, config, encoder, source="bench")
 

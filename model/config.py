@@ -15,7 +15,11 @@ from sim.geometry import SCENE_BOUNDS
 POLICIES = ("perceiver", "image_bc")
 LANGUAGE_POOLS = ("mean", "attention")
 LR_SCHEDULES = ("constant", "cosine")
-TEXT_FEATURES = ("tower", "embedding", "both")  # where model/text.py reads the language features
+TEXT_FEATURES = ("tower", "embedding", "both")  # where model/text.py reads CLIP's language features
+# The text encoders (model/text.py) and their features a token: MiniLM is pretrained and installs
+# with pip; CLIP needs its weights on disk; "clip-random" is CLIP's tower seeded at random (tests,
+# comparisons, and the agents trained before MiniLM).
+TEXT_ENCODERS = {"minilm": 384, "clip": 512, "clip-random": 512}
 HOVER_AXES = ("up", "gripper")  # ModelConfig.hover_axis
 # How model/agent.py reads the action's position from the translation heatmap: the best voxel's
 # centre (PerAct), or the probability-weighted mean of the centres around it, a sub-voxel position
@@ -108,20 +112,23 @@ class ModelConfig:
     # 16% light_bulb_in; docs/results.md, "What the voxel grid allows").
     translation_offset: bool = False
     # --- language
-    language_dim: int = 512  # CLIP ViT-B-32 token width (1024 with text_features="both")
+    # Which frozen text encoder reads the instruction (TEXT_ENCODERS): "minilm" (all-MiniLM-L6-v2,
+    # whose weights ship in a PyPI package), "clip" (the paper's ViT-B-32 tower; its weights must be
+    # on disk) or "clip-random" (that tower seeded at random: its words carry no meaning).
+    text_encoder: str = "minilm"
     language_tokens: int = 77
     # Standardise each token feature by its mean and spread over the training instructions (stats
     # kept with the weights). A randomly initialised text tower gives one task's instructions
     # nearly the same pooled features (cosine 0.977; 0.881 standardised: docs/results.md). On in `cpu`.
     language_norm: bool = False
-    # Where the text features are read (model/text.py): "tower", the CLIP tower's last layer (the
-    # paper's), or "embedding", the tower's input (token + position embeddings), for when only a
-    # randomly initialised tower exists and its transformer blurs the words together. No better
-    # in closed loop (23.0% against 24.0% and 20.5% for two tower seeds at 6,000 steps; docs/results.md).
-    # "both": the two side by side (1024 features a token; set language_dim=1024), so that a
-    # tower-trained agent can be fine-tuned onto the embedding's features starting exactly as it
-    # was (model/train.py `warm_start` widens its language inputs with zeros). The shipped agent
-    # fine-tuned so for 3,000 steps: 46.0%, not better (docs/results.md, thirty-second session).
+    # Where CLIP's features are read (model/text.py): "tower", its last layer (the paper's), or
+    # "embedding", its input (token + position embeddings), for when only a randomly initialised
+    # tower exists and its transformer blurs the words together. No better in closed loop (23.0%
+    # against 24.0% and 20.5% for two tower seeds at 6,000 steps; docs/results.md). "both": the two
+    # side by side (1024 features a token), so that a tower-trained agent can be fine-tuned onto the
+    # embedding's features starting exactly as it was (model/train.py `warm_start` widens its
+    # language inputs with zeros). The shipped agent fine-tuned so for 3,000 steps: 46.0%, not
+    # better (docs/results.md, thirty-second session). MiniLM has "tower" only (its last layer).
     text_features: str = "tower"
     # --- skill model (top level)
     skill_image_size: int = 64  # camera images are resized to this for the skill CNN
@@ -150,6 +157,12 @@ class ModelConfig:
     def tokens_per_side(self) -> int:
         return self.voxel_size // self.patch_size
 
+    @property
+    def language_dim(self) -> int:
+        """Features a language token has: the encoder's width, twice CLIP's for text_features="both"."""
+        width = TEXT_ENCODERS.get(self.text_encoder, 0)
+        return 2 * width if self.text_features == "both" else width
+
     def validate(self) -> None:
         if self.voxel_size % self.patch_size:
             raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
@@ -167,10 +180,11 @@ class ModelConfig:
             raise ValueError(f"unknown language_pool {self.language_pool!r}; choose from {LANGUAGE_POOLS}")
         if self.text_features not in TEXT_FEATURES:
             raise ValueError(f"unknown text_features {self.text_features!r}; choose from {TEXT_FEATURES}")
-        width = 1024 if self.text_features == "both" else 512
-        if self.language_dim != width:
-            raise ValueError(f"text_features={self.text_features!r} gives {width} features a token, but "
-                             f"language_dim is {self.language_dim}: set language_dim={width}")
+        if self.text_encoder not in TEXT_ENCODERS:
+            raise ValueError(f"unknown text_encoder {self.text_encoder!r}; choose from {tuple(TEXT_ENCODERS)}")
+        if self.text_encoder == "minilm" and self.text_features != "tower":
+            raise ValueError(f"text_features={self.text_features!r} is CLIP's; MiniLM is read at its last layer "
+                             "(text_features=tower)")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
         if self.policy == "image_bc" and self.use_skill:
@@ -239,6 +253,10 @@ class Config:
     @classmethod
     def from_dict(cls, data: dict) -> "Config":
         def build(kind, values):
+            if kind is ModelConfig:
+                # language_dim follows from the encoder now; a config without text_encoder is from
+                # before MiniLM, when CLIP's tower was the only encoder
+                values = {"text_encoder": "clip", **{k: v for k, v in values.items() if k != "language_dim"}}
             known = {f.name for f in fields(kind)}
             unknown = set(values) - known
             if unknown:

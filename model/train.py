@@ -32,7 +32,7 @@ from model.skill import codebook_stats
 from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
                            half_voxel_shift, hover_back, hover_height, hover_target, index_to_position,
                            local_mean_position, quaternion_to_bins, translation_index, voxel_offset)
-from model.text import WIDTH as TEXT_WIDTH, TextEncoder
+from model.text import CLIP_WIDTH as TEXT_WIDTH, TextEncoder, load_text_encoder
 from model.voxel import Voxelizer
 
 CHECKPOINT = "checkpoint.pt"
@@ -236,10 +236,13 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         raise ValueError(f"color_swap needs demos that record where their colours are painted; none under {data} "
                          "does (demos collected before the palette images, or tasks that name no colour): "
                          "collect them again")
-    encoder = encoder or TextEncoder(features=config.model.text_features)
+    encoder = encoder or load_text_encoder(config.model)
     if encoder.features != config.model.text_features:
         raise ValueError(f"the config reads the text encoder's {config.model.text_features!r} features, "
                          f"the encoder given reads {encoder.features!r}")
+    if encoder.width != config.model.language_dim:
+        raise ValueError(f"the config reads text_encoder={config.model.text_encoder!r} ({config.model.language_dim} "
+                         f"features a token), the encoder given is {encoder.identity.name} ({encoder.width})")
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     net = ExPerActNet(config.model)
     optimizer = make_optimizer(net, tcfg)

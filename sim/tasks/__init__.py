@@ -17,7 +17,10 @@ TASK_NAMES = (
     "push_buttons",
 )
 
-_CLASS_NAMES = {name: "".join(part.capitalize() for part in name.split("_")) for name in TASK_NAMES}
+# Probe tasks, not among the eight (nor in "all"): one keyframe each, for `experact bench grounding`.
+PROBE_TASKS = ("reach_named_block", "reach_behind_block")
+_MODULES = {**{name: name for name in TASK_NAMES}, **{name: "grounding" for name in PROBE_TASKS}}
+_CLASS_NAMES = {name: "".join(part.capitalize() for part in name.split("_")) for name in _MODULES}
 
 
 class UnknownTaskError(ValueError):
@@ -25,9 +28,9 @@ class UnknownTaskError(ValueError):
 
 
 def get_task(name: str) -> type[Task]:
-    if name not in TASK_NAMES:
+    if name not in _MODULES:
         raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(TASK_NAMES)}")
-    module = importlib.import_module(f"sim.tasks.{name}")
+    module = importlib.import_module(f"sim.tasks.{_MODULES[name]}")
     return getattr(module, _CLASS_NAMES[name])
 
 

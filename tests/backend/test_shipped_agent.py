@@ -12,7 +12,8 @@ from backend.app import create_app
 from backend.service import DEFAULT_CHECKPOINT, Settings
 from model.agent import Agent
 from model.checkpoint import load_checkpoint
-from model.text import TextEncoder
+from model.config import Config
+from model.text import load_text_encoder
 
 CARD = DEFAULT_CHECKPOINT.parent / "card.json"
 
@@ -22,7 +23,7 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
     state = load_checkpoint(DEFAULT_CHECKPOINT)
     assert state["config"]["name"] == card["config"] and state["provenance"]["steps"] == card["training_steps"]
     assert "optimizer" not in state and DEFAULT_CHECKPOINT.stat().st_size < 50e6
-    encoder = TextEncoder(features=state["config"]["model"].get("text_features", "tower"))
+    encoder = load_text_encoder(Config.from_dict(state["config"]).model, state["text_encoder"])
     assert state["text_encoder"].get("features", "tower") == encoder.features
     assert state["text_encoder"]["fingerprint"] == card["text_encoder"]["fingerprint"]
     encoder.check(state["text_encoder"])  # the same encoder, within float noise across machines

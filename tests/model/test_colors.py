@@ -9,7 +9,7 @@ import pytest
 from model.colors import ColorSwap, draw_swap
 from model.config import CONFIGS
 from model.dataset import DemoDataset
-from model.text import TextEncoder
+from model.text import load_text_encoder
 from model.train import make_batch, train
 from model.voxel import Voxelizer
 from sim.cameras import CAMERA_NAMES
@@ -96,8 +96,7 @@ def test_make_batch_swaps_colours_in_the_voxels_and_the_words(root):
     cfg = CONFIGS["tiny"]
     # SE(3) augmentation off (its draws would differ), so only the swap tells the batches apart
     base = replace(cfg.train, augment_translation=0.0, augment_yaw_degrees=0.0, multi_language=False)
-    with pytest.warns(UserWarning):
-        encoder = TextEncoder()
+    encoder = load_text_encoder(cfg.model)
     voxelizer = Voxelizer(cfg.model.bounds, cfg.model.voxel_size)
     decisions = [i for i, t in enumerate(dataset.transitions) if t.decision][:2]
     batches = {}

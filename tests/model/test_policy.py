@@ -261,7 +261,7 @@ def test_eval_mode_is_deterministic():
     ({"voxels": torch.zeros(10, 20, 20, 20)}, "voxels must be a"),
     ({"proprio": torch.zeros(B, 5)}, "proprio must have shape (B, 4)"),
     ({"proprio": torch.zeros(B + 1, 4)}, "proprio must have shape (B, 4) with B=2"),
-    ({"lang_tokens": torch.zeros(B, 77, 256)}, "lang_tokens must have shape (B, 77, 512)"),
+    ({"lang_tokens": torch.zeros(B, 77, 256)}, "lang_tokens must have shape (B, 77, 384)"),
     ({"skill": torch.zeros(B, 3)}, "skill must have shape"),
 ])
 def test_missing_or_misshapen_input_raises_a_clear_error(change, message):
@@ -385,14 +385,16 @@ def test_timestep_embedding_starts_as_the_policy_without_it_and_tells_apart_look
     from model.inputs import proprio_vector
     from model.policy import keyframe_timestep
 
-    cfg = replace(CFG, dropout=0.0, policy_timestep=True)
+    # 512-wide language inputs, as when this fit's 150 steps were calibrated (the inputs are random
+    # tokens: the encoder plays no part here)
+    cfg = replace(CFG, dropout=0.0, policy_timestep=True, text_encoder="clip-random")
     steps = torch.arange(cfg.max_timestep + 3)  # past the end clamps to the last embedding
     scaled = torch.stack([proprio_vector(1.0, [0.04, 0.04], int(t), cfg.max_timestep)[3] for t in steps])
     assert keyframe_timestep(scaled, cfg.max_timestep).tolist() == steps.clamp(max=cfg.max_timestep - 1).tolist()
 
     # the last in-between input of a lift and the keyframe that ends it: one scene, two targets,
     # told apart only by the keyframe timestep
-    inputs = {k: v[:1].repeat(2, *[1] * (v.dim() - 1)) for k, v in make_inputs().items()}
+    inputs = {k: v[:1].repeat(2, *[1] * (v.dim() - 1)) for k, v in make_inputs(cfg).items()}
     inputs["proprio"] = torch.stack([proprio_vector(0.0, [0.01, 0.01], t, cfg.max_timestep) for t in (3, 4)])
     targets = make_targets()
     targets["translation"] = torch.tensor([5, cfg.voxel_size ** 3 - 7])

@@ -12,7 +12,7 @@ from model.agent import Agent
 from model.bc import ImageBCPolicy
 from model.checkpoint import CheckpointError, export_for_inference, load_checkpoint, save_checkpoint
 from model.config import CONFIGS, get_config
-from model.text import TextEncoder, TextEncoderMismatchError
+from model.text import ClipTextEncoder, MiniLMTextEncoder, TextEncoderMismatchError
 from model.dataset import DemoDataset
 from model.network import ExPerActNet
 from model.targets import translation_index
@@ -34,14 +34,25 @@ def demos(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def encoder():
-    with pytest.warns(UserWarning):
-        return TextEncoder()
+    return MiniLMTextEncoder()  # the default configs' encoder
+
+
+@pytest.fixture(scope="module")
+def clip():
+    """CLIP's tower seeded at random: the text_features choices (embedding, both) are CLIP's."""
+    with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):
+        return ClipTextEncoder(random_seed=0)
 
 
 def tiny(steps, **train_changes):
     cfg = CONFIGS["tiny"]
     return replace(cfg, model=replace(cfg.model, dropout=0.0),
                    train=replace(cfg.train, steps=steps, **train_changes))
+
+
+def clip_tiny(steps, **model_changes):
+    config = tiny(steps)
+    return replace(config, model=replace(config.model, text_encoder="clip-random", **model_changes))
 
 
 def metrics(run):
@@ -304,15 +315,14 @@ def test_fingerprint_mismatch_is_a_clear_error(overfit_run, tmp_path):
     path = tmp_path / "foreign.pt"
     torch.save(state, path)
     with pytest.raises(TextEncoderMismatchError, match="feedfacefeedface"):
-        Agent.load(path, encoder=TextEncoder())
+        Agent.load(path, encoder=MiniLMTextEncoder())
 
 
-def test_a_model_on_embedding_features_brings_its_own_encoder(demos, encoder, tmp_path):
-    config = tiny(2)
-    config = replace(config, name="tiny:text_features=embedding",
-                     model=replace(config.model, text_features="embedding"))
+def test_a_model_on_embedding_features_brings_its_own_encoder(demos, clip, tmp_path):
+    config = clip_tiny(2, text_features="embedding")
+    config = replace(config, name="tiny:text_encoder=clip-random:text_features=embedding")
     with pytest.raises(ValueError, match="'embedding' features"):
-        train(config, demos, tmp_path / "wrong", progress=False, encoder=encoder)
+        train(config, demos, tmp_path / "wrong", progress=False, encoder=clip)
     with pytest.warns(UserWarning):
         train(config, demos, tmp_path / "run", progress=False)
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
@@ -321,9 +331,22 @@ def test_a_model_on_embedding_features_brings_its_own_encoder(demos, encoder, tm
         agent = Agent.load(tmp_path / "run" / "checkpoint.pt")  # builds the encoder the model reads
     assert agent.encoder.features == "embedding"
     with pytest.raises(TextEncoderMismatchError, match="'embedding' features"):
-        Agent.load(tmp_path / "run" / "checkpoint.pt", encoder=encoder)
+        Agent.load(tmp_path / "run" / "checkpoint.pt", encoder=clip)
     with pytest.raises(ValueError, match="unknown text_features"):
-        get_config("tiny:text_features=middle")
+        get_config("tiny:text_encoder=clip-random:text_features=middle")
+    with pytest.raises(ValueError, match="MiniLM is read at its last layer"):
+        get_config("tiny:text_features=embedding")
+
+
+def test_a_checkpoint_trained_on_one_encoder_refuses_another(demos, encoder, clip, tmp_path):
+    train(tiny(2), demos, tmp_path, progress=False, encoder=encoder)
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["text_encoder"]["name"] == "all-MiniLM-L6-v2" and state["text_encoder"]["weights_sha256"]
+    with pytest.raises(TextEncoderMismatchError, match="all-MiniLM-L6-v2"):
+        Agent.load(tmp_path / "checkpoint.pt", encoder=clip)
+    with pytest.raises(ValueError, match="384"):  # a config on one encoder, trained with another
+        train(tiny(2), demos, tmp_path / "other", progress=False, encoder=clip)
+    assert Agent.load(tmp_path / "checkpoint.pt").encoder.identity.name == "all-MiniLM-L6-v2"
 
 
 def test_damaged_checkpoint_is_a_clear_error(tmp_path):
@@ -434,8 +457,9 @@ def test_language_norm_standardises_the_training_instructions_and_travels_with_t
     agent = Agent.load(tmp_path / "checkpoint.pt", encoder=encoder)
     tokens, mask = encoder.encode(DemoDataset(demos).all_instructions())
     real = ((tokens - agent.net.lang_mean) / agent.net.lang_std)[mask]
-    assert torch.allclose(real.mean(0), torch.zeros(512), atol=1e-4)
-    assert torch.allclose(real.std(0), torch.ones(512), atol=1e-3)
+    assert torch.allclose(real.mean(0), torch.zeros(384), atol=1e-4)
+    live = tokens[mask].std(0) > 1e-6  # MiniLM has a feature these few instructions leave constant
+    assert live.sum() > 370 and torch.allclose(real.std(0)[live], torch.ones(int(live.sum())), atol=1e-3)
     raw = tokens[mask]  # without it, what all instructions share dominates every feature
     assert raw.mean(0).abs().mean() > 10 * real.mean(0).abs().mean()
     # resuming keeps the statistics of the first start
@@ -472,18 +496,18 @@ def test_a_fine_tune_starts_from_another_runs_weights_and_adds_the_offset_head(d
 
 
 @pytest.fixture(scope="module")
-def tower_run(demos, encoder, tmp_path_factory):
-    """A short run on the tower's features with the standardisation, to fine-tune from."""
+def tower_run(demos, clip, tmp_path_factory):
+    """A short run on CLIP's tower features with the standardisation, to fine-tune from."""
     source = tmp_path_factory.mktemp("tower")
-    base = tiny(4)
-    base = replace(base, model=replace(base.model, language_norm=True))
-    train(base, demos, source, progress=False, encoder=encoder)
+    base = clip_tiny(4, language_norm=True)
+    train(base, demos, source, progress=False, encoder=clip)
     return source, base
 
 
 def test_a_fine_tune_may_read_the_same_encoder_elsewhere_and_refits_the_standardisation(demos, tower_run, tmp_path):
     (source, base), tuned = tower_run, tmp_path / "tuned"
-    embedding = TextEncoder(features="embedding")
+    with pytest.warns(UserWarning):
+        embedding = ClipTextEncoder(random_seed=0, features="embedding")
     config = replace(base, model=replace(base.model, text_features="embedding"))
     train(config, demos, tuned, progress=False, encoder=embedding, init_from=source / "checkpoint.pt")
     state = load_checkpoint(tuned / "checkpoint.pt")
@@ -493,18 +517,20 @@ def test_a_fine_tune_may_read_the_same_encoder_elsewhere_and_refits_the_standard
     tokens, mask = embedding.encode(DemoDataset(demos).all_instructions())
     real = ((tokens - agent.net.lang_mean) / agent.net.lang_std)[mask]
     assert torch.allclose(real.mean(0), torch.zeros(512), atol=1e-4)  # fitted to the new features
-    other_seed = TextEncoder(features="embedding", seed=1)
+    with pytest.warns(UserWarning):
+        other_seed = ClipTextEncoder(random_seed=1, features="embedding")
     with pytest.raises(TextEncoderMismatchError, match="only the place"):
         train(config, demos, tmp_path / "other", progress=False, encoder=other_seed, init_from=source / "checkpoint.pt")
 
 
-def test_a_tower_agent_widened_onto_both_features_starts_acting_exactly_as_it_was(demos, encoder, tower_run,
+def test_a_tower_agent_widened_onto_both_features_starts_acting_exactly_as_it_was(demos, clip, tower_run,
                                                                                   tmp_path):
     (source, base), tuned = tower_run, tmp_path / "tuned"
-    both = TextEncoder(features="both")
-    config = replace(base, model=replace(base.model, text_features="both", language_dim=1024))
-    with pytest.raises(ValueError, match="set language_dim=1024"):
-        get_config("tiny:text_features=both")
+    encoder = clip
+    with pytest.warns(UserWarning):
+        both = ClipTextEncoder(random_seed=0, features="both")
+    config = replace(base, model=replace(base.model, text_features="both"))
+    assert config.model.language_dim == 1024
 
     net = ExPerActNet(config.model)
     made = warm_start(net, source / "checkpoint.pt", both)
@@ -532,9 +558,10 @@ def test_a_tower_agent_widened_onto_both_features_starts_acting_exactly_as_it_wa
     assert tuned_agent.net.policy.lang_proj.weight[:, 512:].abs().sum() > 0  # and learned from
 
 
-def test_a_fine_tune_onto_a_finer_grid_with_the_same_tokens_resamples_the_patch_kernels(demos, encoder, tower_run,
+def test_a_fine_tune_onto_a_finer_grid_with_the_same_tokens_resamples_the_patch_kernels(demos, clip, tower_run,
                                                                                        tmp_path):
     (source, base), tuned = tower_run, tmp_path / "tuned"
+    encoder = clip
     finer = replace(base, model=replace(base.model, voxel_size=40, patch_size=10))  # 4^3 tokens, as 20 / 5
     net = ExPerActNet(finer.model)
     made = warm_start(net, source / "checkpoint.pt", encoder)

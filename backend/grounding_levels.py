@@ -1,0 +1,103 @@
+"""`experact bench grounding`: can the policy pick its target by the words, in the real simulator?
+
+Two levels, each a one-keyframe probe task (sim/tasks/grounding.py) whose target only the words
+tell: **direct** (the block the instruction names, 3-5 blocks of distinct colours) and
+**relational** (behind the named block on the line away from the named target: both words set
+it). Each level collects its demos with the scripted expert (rendered cameras), trains the
+real policy with the real training loop (`model.train.train`) for a step budget, and scores the
+first action on held-out layouts: a hit when it lies within one block (5 cm) of the expert's
+keyframe. The relational level is scored on colour pairings no training demo had; the direct
+level names every colour in training (its held-out part is the layouts and the blocks beside
+the named one).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.collect import EVAL_SEED_BASE, collect_one
+from sim.env import TaskEnv
+from sim.objects import COLOR_NAMES
+from sim.tasks.grounding import BLOCK_HALF, COLOR_PAIRS
+
+LEVELS = {"direct": "reach_named_block", "relational": "reach_behind_block"}
+HIT_RADIUS = 2 * BLOCK_HALF  # one block
+FRAME_EVERY = 10
+
+
+def held_out_pair(variation: int) -> bool:
+    """About a fifth of the (block, target) colour pairings never appear in relational training."""
+    block, target = COLOR_PAIRS[variation]
+    return (7 * block + 3 * target) % 5 == 0
+
+
+def variation_for(level: str, seed: int, held_out: bool) -> int:
+    """Training demos name every colour in turn (direct) or draw a pairing left in (relational);
+    held-out layouts draw any colour (direct) or a held-out pairing (relational)."""
+    rng = np.random.default_rng([seed, 17])
+    if level == "direct":
+        return int(rng.integers(len(COLOR_NAMES))) if held_out else seed % len(COLOR_NAMES)
+    pool = [v for v in range(len(COLOR_PAIRS)) if held_out_pair(v) == held_out]
+    return pool[int(rng.integers(len(pool)))]
+
+
+def collect_level(level: str, root: Path, demos: int, image_size: int, progress: bool = True) -> list[str]:
+    """The level's training demos under `root` (resumable: demos already there are kept)."""
+    task = LEVELS[level]
+    paths = []
+    for index in tqdm(range(demos), desc=f"{level}: demos", disable=not progress):
+        result = collect_one(task, index, str(root), image_size, FRAME_EVERY, variation_for(level, index, False))
+        if result.path is None:
+            raise RuntimeError(f"{task} demo {index}: the expert failed ({result.error})")
+        paths.append(result.path)
+    return paths
+
+
+def score(agent, level: str, episodes: int, first_seed: int = EVAL_SEED_BASE, progress: bool = True) -> dict:
+    """The first action on `episodes` held-out layouts, against the expert's keyframe."""
+    task = LEVELS[level]
+    errors = []
+    with TaskEnv(task, image_size=agent.config.model.image_size) as env:
+        for i in tqdm(range(episodes), desc=f"{level}: held out", disable=not progress):
+            seed = first_seed + i
+            observation = env.reset(seed, variation_for(level, seed, True))
+            instruction = env.instructions[i % len(env.instructions)]  # every phrasing in turn
+            agent.reset()
+            action, _ = agent.act(observation, instruction)
+            errors.append(float(np.linalg.norm(np.asarray(action.position) - env.task.goal)))
+    errors = np.asarray(errors)
+    return {"episodes": episodes, "accuracy": round(float((errors <= HIT_RADIUS).mean()), 4),
+            "median_error_m": round(float(np.median(errors)), 4), "hit_radius_m": HIT_RADIUS}
+
+
+def run_level(level: str, out: Path, config, demos: int, episodes: int, progress: bool = True,
+              encoder=None) -> dict:
+    """Collect, train and score one level; `seconds` is the whole of it, wall clock."""
+    from model.agent import Agent
+    from model.train import train
+
+    start = time.perf_counter()
+    data = out / level / "demos"
+    collect_level(level, data, demos, config.model.image_size, progress)
+    collected = time.perf_counter() - start
+    run = out / level / "run"
+    train(config, data, run, resume=True, progress=progress, encoder=encoder)
+    trained = time.perf_counter() - start - collected
+    agent = Agent.load(run / "checkpoint.pt", encoder=encoder)
+    result = score(agent, level, episodes, progress=progress)
+    return {**result, "task": LEVELS[level], "demos": demos, "steps": config.train.steps, "config": config.name,
+            "text_encoder": agent.encoder.identity.name, "collect_seconds": round(collected, 1),
+            "train_seconds": round(trained, 1), "seconds": round(time.perf_counter() - start, 1)}
+
+
+def run(levels: list[str], out: Path, config, demos: int, episodes: int, progress: bool = True) -> dict:
+    from model.text import load_text_encoder
+
+    encoder = load_text_encoder(config.model)
+    config = replace(config, train=replace(config.train, checkpoint_every=max(50, config.train.steps // 4)))
+    return {level: run_level(level, out, config, demos, episodes, progress, encoder) for level in levels}
