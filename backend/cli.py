@@ -195,11 +195,13 @@ def evaluate(
     checkpoint: Path = typer.Option(None, help="A checkpoint from `experact train`."),
     agent: str = typer.Option(None, help="Instead of a checkpoint: 'oracle' (the scripted expert) or 'random'."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
-    episodes: int = typer.Option(25, min=1, help="Episodes per task, on held-out seeds from 1,000,000."),
+    episodes: int = typer.Option(25, min=1, help="Episodes per task, on held-out seeds (--seed-set)."),
+    seed_set: str = typer.Option("selection", help="Which held-out seeds (sim/seeds.py): 'selection' "
+                                 "(1,000,000..: every choice is made here), 'report' (3,000,000..: the figure "
+                                 "reported, evaluated once at the end), 'live' (2,000,000..)."),
     first_seed: int = typer.Option(
-        None, min=0, help="Each task's episodes on seeds from this one on instead: a second held-out set "
-        "(e.g. 2000000) checks a choice made on the first. Seeds below 1,000,000 may be training layouts "
-        "(demo i has seed i). Default: 1,000,000."),
+        None, min=0, help="Each task's episodes on seeds from this one on instead of --seed-set's. Seeds "
+        "below 1,000,000 may be training layouts (demo i has seed i)."),
     max_steps: int = typer.Option(25, min=1, help="Keyframe actions per episode before it counts as failed."),
     workers: int = typer.Option(2, min=1, help="Parallel simulator processes."),
     multi_lang: bool = typer.Option(False, "--multi-lang", help="A random phrasing per episode (else the first)."),
@@ -245,8 +247,12 @@ def evaluate(
     """Closed-loop evaluation: success per task with 95% intervals and failures by reason."""
     from backend import evaluation as ev
 
+    from sim.seeds import SEED_SETS
+
     if (checkpoint is None) == (agent is None):
         _fail("give either --checkpoint PATH or --agent oracle|random")
+    if seed_set not in SEED_SETS:
+        _fail(f"unknown --seed-set {seed_set!r}; choose from {', '.join(SEED_SETS)}")
     if agent is not None and agent not in ("oracle", "random"):
         _fail(f"unknown --agent {agent!r}; use oracle or random")
     if readout is not None:
@@ -308,7 +314,7 @@ def evaluate(
     results = ev.evaluate(spec, names, episodes=episodes, max_steps=max_steps, workers=workers,
                           multi_language=multi_lang, image_size=image_size, log_path=out / "episodes.jsonl",
                           expert_phases=expert_phases,
-                          seed_base=ev.EVAL_SEED_BASE if first_seed is None else first_seed)
+                          seed_base=SEED_SETS[seed_set] if first_seed is None else first_seed)
     summary = {**ev.summarize(results, spec, identity), "max_steps": max_steps, "multi_language": multi_lang,
                "wall_seconds": round(time.perf_counter() - start, 1)}
     markdown = ev.to_markdown(summary)
@@ -627,16 +633,21 @@ def bench_sim(
     workers: int = typer.Option(2, min=1, help="Worker processes."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
-    """Expert success per task, time to render the 4 cameras, wall time to collect demos."""
+    """Expert success per task with its keyframes (mean, most) and motion planning (time p50/p95,
+    share of motions planned), time to render the 4 cameras, wall time to collect demos."""
     from sim import bench
 
     report = bench.run(_tasks_or_fail(tasks), seeds=seeds, demos=demos, workers=workers, progress=not as_json)
     if as_json:
         print(json.dumps(report, indent=2))
         return
-    print(f"{'task':32s} expert success ({seeds} seeds)")
+    print(f"{'task':32s} {'expert':>7s} {'keyframes':>9s} {'most':>5s} {'planned':>8s} {'plan p50':>9s} {'p95':>7s}"
+          f"  ({seeds} seeds)")
     for name, row in report["tasks"].items():
-        print(f"{name:32s} {row['expert_success']:6.0%}")
+        p50 = f"{row['plan_ms_p50']:.0f} ms" if row["plan_ms_p50"] is not None else "-"
+        p95 = f"{row['plan_ms_p95']:.0f} ms" if row["plan_ms_p95"] is not None else "-"
+        print(f"{name:32s} {row['expert_success']:7.0%} {row['mean_keyframes']:9.1f} {row['max_keyframes']:5d} "
+              f"{row['planned_share']:8.0%} {p50:>9s} {p95:>7s}")
         for failure in row["failures"][:3]:
             print(f"{'':34s}seed {failure['seed']}: {failure['reason']}")
     print(f"render 4 cameras: {report['render_ms']:.0f} ms")
@@ -726,7 +737,9 @@ def bench_text(
 def bench_grounding(
     levels: str = typer.Option("direct,relational", help="Comma-separated levels: direct, relational."),
     config: str = typer.Option("cpu", help="Configuration to train (NAME or NAME:FIELD=VALUE[:...])."),
-    demos: int = typer.Option(40, min=1, help="Training demos per level."),
+    demos: int = typer.Option(40, min=1, help="Training layouts per level."),
+    partners: int = typer.Option(0, min=0, help="Per layout, up to this many more demos of the same scene with "
+                                                "another block (or target) named: the words the only difference."),
     steps: int = typer.Option(600, min=1, help="Training steps per level."),
     episodes: int = typer.Option(40, min=1, help="Held-out layouts scored per level."),
     out: Path = typer.Option(Path("runs/grounding"), help="Folder for the demos and runs (resumed if there)."),
@@ -748,14 +761,15 @@ def bench_grounding(
         _fail(str(exc))
     from backend import grounding_levels
 
-    report = grounding_levels.run(chosen, out, spec.with_ablation("multi_lang"), demos, episodes,
+    report = grounding_levels.run(chosen, out, spec.with_ablation("multi_lang"), demos, episodes, partners,
                                   progress=not as_json)
     if as_json:
         print(json.dumps(report, indent=2))
         return
     for level, row in report.items():
         print(f"{level}: {row['accuracy']:.0%} of {row['episodes']} held-out layouts within {row['hit_radius_m'] * 100:.0f} cm "
-              f"(median error {row['median_error_m'] * 100:.1f} cm), {row['demos']} demos, {row['steps']} steps of "
+              f"(median error {row['median_error_m'] * 100:.1f} cm), {row['demos']} demos ({row['layouts']} layouts), "
+              f"{row['steps']} steps of "
               f"{row['config']} on {row['text_encoder']}, {row['seconds']:.0f} s")
 
 

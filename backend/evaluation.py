@@ -29,14 +29,15 @@ from tqdm import tqdm
 
 from sim.actions import Action, Failure
 from sim.collect import EVAL_SEED_BASE
+from sim.scene import MOTION_RULES
 from sim.env import TaskEnv
 from sim.geometry import SCENE_BOUNDS
 from sim.tasks import Waypoint
 
 # An episode is "stuck" when the agent repeats its position (within a cpu voxel) this many times in a row.
 STUCK_RADIUS_M, STUCK_REPEATS = 0.03, 3
-FAILURE_REASONS = (Failure.MAX_STEPS.value, Failure.IK_FAILED.value, Failure.OUT_OF_WORKSPACE.value,
-                   Failure.COLLISION.value, "agent_finished", "agent_error", "worker_crash")
+FAILURE_REASONS = (Failure.MAX_STEPS.value, Failure.INVALID_PATH.value, Failure.OUT_OF_WORKSPACE.value,
+                   Failure.IK_FAILED.value, Failure.COLLISION.value, "agent_finished", "agent_error", "worker_crash")
 
 
 @dataclass(frozen=True)
@@ -483,6 +484,7 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
         "tasks": table,
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,
         "episodes": len(results),
+        "episode_rules": MOTION_RULES,  # how actions were executed (sim/scene.py): figures under other rules differ
     }
 
 

@@ -13,6 +13,7 @@ the named one).
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -21,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sim.collect import EVAL_SEED_BASE, collect_one
+from sim.demo import read_meta
 from sim.env import TaskEnv
 from sim.objects import COLOR_NAMES
 from sim.tasks.grounding import BLOCK_HALF, COLOR_PAIRS
@@ -46,15 +48,23 @@ def variation_for(level: str, seed: int, held_out: bool) -> int:
     return pool[int(rng.integers(len(pool)))]
 
 
-def collect_level(level: str, root: Path, demos: int, image_size: int, progress: bool = True) -> list[str]:
-    """The level's training demos under `root` (resumable: demos already there are kept)."""
+def collect_level(level: str, root: Path, demos: int, image_size: int, partners: int = 0,
+                  progress: bool = True) -> list[str]:
+    """The level's training demos under `root`, each layout with up to `partners` more demos of
+    the same scene with another block (or target) named (resumable: demos already there are kept)."""
     task = LEVELS[level]
     paths = []
     for index in tqdm(range(demos), desc=f"{level}: demos", disable=not progress):
-        result = collect_one(task, index, str(root), image_size, FRAME_EVERY, variation_for(level, index, False))
+        result = collect_one(task, index, str(root), image_size, FRAME_EVERY, variation_for(level, index, False),
+                             partners=partners)
         if result.path is None:
             raise RuntimeError(f"{task} demo {index}: the expert failed ({result.error})")
-        paths.append(result.path)
+        paths += [result.path, *(result.partners or [])]
+    if level == "relational":  # a partner may name a held-out pairing: it must not be trained on
+        for path in paths:
+            if held_out_pair(read_meta(path)["variation"]):
+                shutil.rmtree(path)
+        paths = [p for p in paths if Path(p).exists()]
     return paths
 
 
@@ -75,7 +85,7 @@ def score(agent, level: str, episodes: int, first_seed: int = EVAL_SEED_BASE, pr
             "median_error_m": round(float(np.median(errors)), 4), "hit_radius_m": HIT_RADIUS}
 
 
-def run_level(level: str, out: Path, config, demos: int, episodes: int, progress: bool = True,
+def run_level(level: str, out: Path, config, demos: int, episodes: int, partners: int = 0, progress: bool = True,
               encoder=None) -> dict:
     """Collect, train and score one level; `seconds` is the whole of it, wall clock."""
     from model.agent import Agent
@@ -83,21 +93,23 @@ def run_level(level: str, out: Path, config, demos: int, episodes: int, progress
 
     start = time.perf_counter()
     data = out / level / "demos"
-    collect_level(level, data, demos, config.model.image_size, progress)
+    collected_demos = len(collect_level(level, data, demos, config.model.image_size, partners, progress))
     collected = time.perf_counter() - start
     run = out / level / "run"
     train(config, data, run, resume=True, progress=progress, encoder=encoder)
     trained = time.perf_counter() - start - collected
     agent = Agent.load(run / "checkpoint.pt", encoder=encoder)
     result = score(agent, level, episodes, progress=progress)
-    return {**result, "task": LEVELS[level], "demos": demos, "steps": config.train.steps, "config": config.name,
+    return {**result, "task": LEVELS[level], "layouts": demos, "demos": collected_demos, "partners": partners,
+            "paired_batches": config.train.paired_batches, "steps": config.train.steps, "config": config.name,
             "text_encoder": agent.encoder.identity.name, "collect_seconds": round(collected, 1),
             "train_seconds": round(trained, 1), "seconds": round(time.perf_counter() - start, 1)}
 
 
-def run(levels: list[str], out: Path, config, demos: int, episodes: int, progress: bool = True) -> dict:
+def run(levels: list[str], out: Path, config, demos: int, episodes: int, partners: int = 0,
+        progress: bool = True) -> dict:
     from model.text import load_text_encoder
 
     encoder = load_text_encoder(config.model)
     config = replace(config, train=replace(config.train, checkpoint_every=max(50, config.train.steps // 4)))
-    return {level: run_level(level, out, config, demos, episodes, progress, encoder) for level in levels}
+    return {level: run_level(level, out, config, demos, episodes, partners, progress, encoder) for level in levels}

@@ -15,9 +15,13 @@ class InvalidActionError(ValueError):
 class Failure(str, Enum):
     """Why executing an action ended the episode (the paper's failure classes)."""
 
-    IK_FAILED = "ik_failed"  # no joint configuration reaches the pose (invalid path)
+    # No path reaches the pose: out of the arm's reach, reached only in collision, or no
+    # collision-free path found within the planner's budget (RLBench's "invalid path").
+    INVALID_PATH = "invalid_path"
     OUT_OF_WORKSPACE = "out_of_workspace"  # the target lies outside the scene bounds
-    COLLISION = "collision"  # the straight path hits the scene and collisions were not ignored
+    # Reasons of episodes from before the planner (2026-12-20), kept so older logs still read:
+    IK_FAILED = "ik_failed"  # the straight path had no IK solution
+    COLLISION = "collision"  # the straight path hit the scene and collisions were not ignored
     MAX_STEPS = "max_steps"  # the episode ran out of keyframe steps (set by the runner)
 
 

@@ -11,36 +11,60 @@ from tqdm import tqdm
 
 from sim.collect import EVAL_SEED_BASE, collect
 from sim.env import TaskEnv
+from sim.keyframes import discover_keyframes
 
 
-def expert_episode(task: str, seed: int) -> tuple[bool, str | None]:
-    """Run the expert once without rendering; (solved, why not)."""
+def expert_episode(task: str, seed: int, variation: int | None = None) -> dict:
+    """Run the expert once without rendering: solved (and why not), its keyframes as PerAct's
+    heuristic finds them in the recorded steps, and how each motion was found."""
     with TaskEnv(task) as env:
-        env.reset(seed, render=False)
-        if env.success():
-            return False, "success check true at reset"
-        for waypoint in env.expert():
+        env.reset(seed, variation, render=False)
+        steps: list[dict] = []
+        env.scene.recorder = lambda: steps.append({"open": env.scene.gripper_open,
+                                                   "velocity": env.scene.robot.arm_qd().tolist()})
+        env.scene.record()
+        why = "success check true at reset" if env.success() else None
+        for waypoint in env.expert() if why is None else ():
             result = env.step(waypoint.action, render=False)
             if result.failure is not None:
-                return False, f"{waypoint.phase}: {result.failure.value}"
-        env.scene.settle(env.task.settle_seconds)
-        return env.success(), None if env.success() else "success check false after the expert"
+                why = f"{waypoint.phase}: {result.failure.value}"
+                break
+        env.scene.recorder = None
+        if why is None:
+            env.scene.settle(env.task.settle_seconds)
+            why = None if env.success() else "success check false after the expert"
+        keyframes = discover_keyframes([float(s["open"]) for s in steps], [s["velocity"] for s in steps])
+        motions = env.scene.motions
+        return {"seed": seed, "variation": env.variation, "solved": why is None, "why": why,
+                "keyframes": len(keyframes), "planned": sum(m.planned for m in motions), "motions": len(motions),
+                "plan_ms": [m.plan_ms for m in motions]}
 
 
 def expert_success(tasks: list[str], seeds: int, workers: int, progress: bool = True) -> dict[str, dict]:
-    """Expert success over `seeds` held-out seeds per task (no retries, unlike collection)."""
+    """Expert success over `seeds` held-out seeds per task (no retries, unlike collection), with
+    its keyframe counts (mean and most) and how its motions were found (planning time p50/p95,
+    the share of motions that needed a plan)."""
     jobs = [(task, EVAL_SEED_BASE + i) for task in tasks for i in range(seeds)]
     outcomes: dict[str, list] = {task: [] for task in tasks}
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
         results = pool.map(expert_episode, [j[0] for j in jobs], [j[1] for j in jobs])
-        for (task, seed), (ok, why) in tqdm(zip(jobs, results), total=len(jobs), desc="expert", disable=not progress):
-            outcomes[task].append((seed, ok, why))
+        for (task, _), row in tqdm(zip(jobs, results), total=len(jobs), desc="expert", disable=not progress):
+            outcomes[task].append(row)
+    return {task: summarize_episodes(rows) for task, rows in outcomes.items()}
+
+
+def summarize_episodes(rows: list[dict]) -> dict:
+    keyframes = [r["keyframes"] for r in rows]
+    plan_ms = [ms for r in rows for ms in r["plan_ms"]]
+    motions = sum(r["motions"] for r in rows)
     return {
-        task: {
-            "expert_success": sum(ok for _, ok, _ in rows) / len(rows),
-            "failures": [{"seed": seed, "reason": why} for seed, ok, why in rows if not ok],
-        }
-        for task, rows in outcomes.items()
+        "expert_success": sum(r["solved"] for r in rows) / len(rows),
+        "mean_keyframes": round(float(np.mean(keyframes)), 2),
+        "max_keyframes": int(max(keyframes)),
+        "plan_ms_p50": round(float(np.percentile(plan_ms, 50)), 1) if plan_ms else None,
+        "plan_ms_p95": round(float(np.percentile(plan_ms, 95)), 1) if plan_ms else None,
+        "planned_share": round(sum(r["planned"] for r in rows) / motions, 4) if motions else 0.0,
+        "failures": [{"seed": r["seed"], "reason": r["why"]} for r in rows if not r["solved"]],
     }
 
 

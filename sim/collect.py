@@ -25,9 +25,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from sim.demo import ExpertFailedError, episode_dir, is_complete, read_meta, record_demo, save_demo
+from sim import seeds
 from sim.env import TaskEnv
 
-EVAL_SEED_BASE = 1_000_000
+EVAL_SEED_BASE = seeds.SELECTION  # held-out seeds start here (sim/seeds.py)
 RETRY_STRIDE = 10_000
 MAX_ATTEMPTS = 5
 

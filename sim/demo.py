@@ -119,7 +119,10 @@ def record_demo(task: str, seed: int, variation: int | None = None, image_size: 
             if result.failure is not None:
                 raise ExpertFailedError(f"{task} seed {seed}: expert {waypoint.phase} waypoint failed "
                                         f"({result.failure.value})")
-            waypoints.append({"step": len(steps) - 1, "phase": waypoint.phase, "action": waypoint.action.to_dict()})
+            motion = scene.motions[-1]
+            waypoints.append({"step": len(steps) - 1, "phase": waypoint.phase, "action": waypoint.action.to_dict(),
+                              "planned": motion.planned, "plan_ms": motion.plan_ms,
+                              **({"path": [list(q) for q in motion.path]} if motion.planned else {})})
         scene.recorder = None  # the last step is the end of the last waypoint, as in RLBench's keyframes
         scene.settle(env.task.settle_seconds)
         success = env.success()

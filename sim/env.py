@@ -69,7 +69,7 @@ class TaskEnv:
         if variation is None:
             variation = default_variation(self.task_cls, seed)
         self.task_cls.check_variation(variation)
-        self.scene.reset()
+        self.scene.reset(seed)
         self.task = self.task_cls(self.scene, variation, np.random.default_rng(seed), layout_variation)
         self.task.build()
         self.scene.settle(0.3)

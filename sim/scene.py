@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -22,6 +23,7 @@ from sim import cameras as cams
 from sim.actions import Action, Failure
 from sim.geometry import SCENE_BOUNDS, TABLE_HEIGHT, angle_between, in_bounds
 from sim.objects import Part, make_body, rgba
+from sim.planning import plan_joint_path
 from sim.robot import (FINGER_CLOSED, FINGER_JOINTS, FINGER_OPEN, HOME, IK_POSITION_TOL, IK_ROTATION_TOL,
                        TCP_LINK, Panda, PandaKinematics)
 
@@ -34,6 +36,12 @@ MAX_JOINT_SPEED = 1.6  # rad/s
 PATH_STEP = 0.01  # metres between IK solutions along a path
 COLLISION_DEPTH = 0.004  # penetration (m) that counts as a collision when checking a path
 SETTLE_STEPS = 2 * RECORD_EVERY  # the arm rests this long at each keyframe
+# The episode rules a figure was measured under. "planned" (from 2026-12-20): a blocked straight
+# path is planned around, a pose no path reaches is invalid_path. Before it, "straight": the
+# straight path only, and any collision on it ended the episode.
+MOTION_RULES = "planned"
+OVER_LIFT = 0.1  # metres above the higher end of a blocked straight path, for the way over
+GOAL_SEEDS = 6  # random IK seeds tried for a planned motion's goal, after the current joints and home
 
 
 @dataclass
@@ -41,6 +49,18 @@ class Grasp:
     body: int
     link: int
     constraint: int
+    # the held body's pose in the TCP frame, so a kinematic check can carry it along a path
+    relative: tuple = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+@dataclass(frozen=True)
+class Motion:
+    """How one action's motion was found (for `experact bench sim` and the demos)."""
+
+    planned: bool  # the straight path was not free, so a joint path was planned
+    plan_ms: float  # time spent finding the path (straight or planned)
+    found: bool  # a path was found
+    path: tuple = ()  # a planned path's joint configurations (none for a straight one)
 
 
 def _choose_renderer(client: int) -> int:
@@ -73,8 +93,9 @@ class Scene:
         self._clear_episode()
 
     # ----------------------------------------------------------------- lifecycle
-    def reset(self) -> None:
-        """An empty table and the robot at home; tasks add their bodies after this."""
+    def reset(self, seed: int = 0) -> None:
+        """An empty table and the robot at home; tasks add their bodies after this. `seed` (the
+        episode's) seeds the motion planner, one generator per action, so plans repeat."""
         c = self.client
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -85,6 +106,7 @@ class Scene:
                   (0.15, 0.0, TABLE_HEIGHT - 0.025))
         self.robot = Panda(c, ROBOT_BASE)
         self._clear_episode()
+        self.seed = int(seed)
 
     def _clear_episode(self) -> None:
         self.bodies: dict[str, int] = {}
@@ -96,6 +118,7 @@ class Scene:
         self.physics_steps = 0
         self.step_hooks: list[Callable[[], None]] = []
         self.recorder: Callable[[], None] | None = None
+        self.motions: list[Motion] = []  # one per executed action, in order
 
     def close(self) -> None:
         if p.isConnected(self.client):
@@ -150,32 +173,69 @@ class Scene:
 
     # ----------------------------------------------------------------- motion
     def execute(self, action: Action) -> Failure | None:
-        """Move to the action's pose, then open or close the gripper. None means it ran."""
+        """Move to the action's pose, then open or close the gripper. None means it ran.
+
+        As RLBench: the straight Cartesian path when it is free (or collisions are ignored), else
+        a planned joint path (around obstacles unless `ignore_collisions`); a pose no path reaches
+        is INVALID_PATH."""
         if not in_bounds(action.position):
             return Failure.OUT_OF_WORKSPACE
-        path = self._plan(np.asarray(action.position), np.asarray(action.quaternion))
+        position, quaternion = np.asarray(action.position), np.asarray(action.quaternion)
+        began = time.perf_counter()
+        path = self._plan(position, quaternion)
+        planned = path is None or (not action.ignore_collisions and self._path_collides(path))
+        if planned:
+            path = self._plan_around(position, quaternion, action.ignore_collisions)
+        motion = Motion(planned, round(1000 * (time.perf_counter() - began), 2), path is not None,
+                        tuple(tuple(float(v) for v in q) for q in path) if planned and path is not None else ())
+        self.motions.append(motion)
         if path is None:
-            return Failure.IK_FAILED
-        if not action.ignore_collisions and self._path_collides(path):
-            return Failure.COLLISION
+            return Failure.INVALID_PATH
         if not self._already_at(action):
             self._follow(path)  # a gripper-only action (same pose) neither moves nor waits
         if action.gripper_open != self.gripper_open:
             self._actuate_gripper(action.gripper_open)
         return None
 
+    def _plan_around(self, position: np.ndarray, quaternion: np.ndarray,
+                     ignore_collisions: bool) -> list[np.ndarray] | None:
+        """A path to the pose when the straight one is blocked: first straight up, across and down
+        (the way over what stands between), if that is free; else a joint path, an IK goal (seeded
+        from the current joints, home, then random configurations) that is free and RRT-Connect
+        to it; None when neither is found."""
+        if not ignore_collisions:
+            over = self._over_the_top(position, quaternion)
+            if over is not None:
+                return over
+        rng = np.random.default_rng([self.seed, len(self.motions)])
+        kin = self.kinematics
+        lower, upper = np.asarray(kin.lower[:7]), np.asarray(kin.upper[:7])
+        free = (lambda q: False) if ignore_collisions else self._collides_at
+        seeds = [self.robot.arm_q(), np.asarray(HOME)] + [rng.uniform(lower, upper) for _ in range(GOAL_SEEDS)]
+        for seed in seeds:
+            goal, pos_err, rot_err = kin.ik(position, quaternion, seed)
+            if pos_err <= IK_POSITION_TOL and rot_err <= IK_ROTATION_TOL and not free(goal):
+                break
+        else:
+            return None  # the pose is out of reach, or only reached in collision
+        start = self.robot.arm_q()
+        result = plan_joint_path(start, goal, lower, upper, free, seed=[self.seed, len(self.motions), 1])
+        return result.path
+
     def _already_at(self, action: Action) -> bool:
         position, quaternion = self.robot.tcp_pose()
         return (float(np.linalg.norm(position - np.asarray(action.position))) < 1.5 * IK_POSITION_TOL
                 and angle_between(quaternion, action.quaternion) < IK_ROTATION_TOL)
 
-    def _plan(self, position: np.ndarray, quaternion: np.ndarray) -> list[np.ndarray] | None:
-        start_pos, start_quat = self.robot.tcp_pose()
+    def _plan(self, position: np.ndarray, quaternion: np.ndarray,
+              start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> list[np.ndarray] | None:
+        """The straight Cartesian path by IK, from the arm as it is or from `start` (position,
+        quaternion, joints); None where IK loses the path."""
+        start_pos, start_quat, q = start if start is not None else (*self.robot.tcp_pose(), self.robot.arm_q())
         distance = float(np.linalg.norm(position - start_pos))
         angle = angle_between(start_quat, quaternion)
         n = max(2, int(np.ceil(max(distance / PATH_STEP, angle / np.radians(4.0)))) + 1)
         slerp = Slerp([0.0, 1.0], Rotation.from_quat([start_quat, quaternion]))
-        q = self.robot.arm_q()
         path = [q]
         for s in np.linspace(0.0, 1.0, n)[1:]:
             target_pos = start_pos + s * (position - start_pos)
@@ -190,28 +250,53 @@ class Scene:
             return None
         return path
 
+    def _over_the_top(self, position: np.ndarray, quaternion: np.ndarray) -> list[np.ndarray] | None:
+        """Straight up to OVER_LIFT above the higher of the two poses, across, and straight down
+        to the target; the joint path when every leg is found and free, else None."""
+        start_pos, start_quat = self.robot.tcp_pose()
+        height = min(max(start_pos[2], position[2]) + OVER_LIFT, SCENE_BOUNDS[5] - 0.02)
+        legs = ((np.array([*start_pos[:2], height]), start_quat), (np.array([*position[:2], height]), quaternion),
+                (position, quaternion))
+        path, pose, q = [self.robot.arm_q()], (start_pos, start_quat), self.robot.arm_q()
+        for leg_pos, leg_quat in legs:
+            leg = self._plan(leg_pos, leg_quat, start=(*pose, q))
+            if leg is None or self._path_collides(leg):
+                return None
+            path.extend(leg[1:])
+            pose, q = (leg_pos, leg_quat), leg[-1]
+        return path
+
     def _path_collides(self, path: list[np.ndarray]) -> bool:
         """Check the path kinematically against everything but the robot and what it holds."""
+        return any(self._collides_at(q) for q in path[1:])
+
+    def _collides_at(self, q: np.ndarray) -> bool:
+        """Whether the arm at joints `q` (and a held body, carried along) penetrates another body
+        deeper than COLLISION_DEPTH; a kinematic check on a copy of the state."""
         c, robot = self.client, self.robot.id
         saved = p.saveState(physicsClientId=c)
         try:
             others = [p.getBodyUniqueId(i, physicsClientId=c) for i in range(p.getNumBodies(physicsClientId=c))]
             others = [body for body in others if body != robot]
             held = self.grasp.body if self.grasp else None
-            for q in path[1:]:
-                for joint, value in enumerate(q):
-                    p.resetJointState(robot, joint, value, physicsClientId=c)
-                p.performCollisionDetection(physicsClientId=c)
-                for body in others:
-                    if body == held:
-                        continue
-                    for point in p.getClosestPoints(robot, body, 0.0, physicsClientId=c):
-                        if point[3] > 0 and point[8] < -COLLISION_DEPTH:  # links of the arm, not its base
+            carried = held is not None and self.grasp.link < 0  # a free body moves with the hand, a link does not
+            for joint, value in enumerate(q):
+                p.resetJointState(robot, joint, value, physicsClientId=c)
+            if carried:
+                tcp = p.getLinkState(robot, TCP_LINK, computeForwardKinematics=True, physicsClientId=c)
+                pose = p.multiplyTransforms(tcp[0], tcp[1], *self.grasp.relative)  # as _attach_grasped took it
+                p.resetBasePositionAndOrientation(held, pose[0], pose[1], physicsClientId=c)
+            p.performCollisionDetection(physicsClientId=c)
+            for body in others:
+                if body == held:
+                    continue
+                for point in p.getClosestPoints(robot, body, 0.0, physicsClientId=c):
+                    if point[3] > 0 and point[8] < -COLLISION_DEPTH:  # links of the arm, not its base
+                        return True
+                if carried:
+                    for point in p.getClosestPoints(held, body, 0.0, physicsClientId=c):
+                        if point[8] < -COLLISION_DEPTH:
                             return True
-                    if held is not None:
-                        for point in p.getClosestPoints(held, body, 0.0, physicsClientId=c):
-                            if point[8] < -COLLISION_DEPTH:
-                                return True
             return False
         finally:
             p.restoreState(saved, physicsClientId=c)
@@ -236,7 +321,9 @@ class Scene:
             q = np.array([np.interp(s, knots, waypoints[:, j]) for j in range(7)])
             dq_ds = np.array([np.interp(s, knots[1:], np.diff(waypoints[:, j]) / np.diff(knots)) for j in range(7)])
             self.robot.command_arm(q, dq_ds * ds)
-            self.step(record=True)
+            # The slow last stretch is not recorded: the one step recorded at the rest stands for
+            # it, so the heuristic finds one stop there, not a near-stop and then a gripper change.
+            self.step(record=k <= steps - RECORD_EVERY)
         # One recorded step for the rest at the end, one for each gripper action: PerAct's
         # keyframe heuristic then finds each stop once, not once per frame spent standing.
         self.robot.command_arm(waypoints[-1])
@@ -283,7 +370,7 @@ class Scene:
                     parentFrameOrientation=rel_quat, physicsClientId=c,
                 )
                 p.changeConstraint(constraint, maxForce=400, physicsClientId=c)
-                self.grasp = Grasp(body, link, constraint)
+                self.grasp = Grasp(body, link, constraint, (tuple(rel_pos), tuple(rel_quat)))
                 return
 
     # ----------------------------------------------------------------- state

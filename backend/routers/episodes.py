@@ -18,11 +18,12 @@ from backend.schemas import EpisodeIn, EpisodeQueued
 from backend.security import require_token
 from backend.service import sibling
 from sim.cameras import CAMERA_NAMES
+from sim import seeds
 from sim.env import default_variation
 from sim.tasks import TASK_NAMES, UnknownTaskError, get_task
 
 router = APIRouter(prefix="/episodes", tags=["episodes"])
-LIVE_SEED_BASE = 2_000_000  # above training (0..) and evaluation (1,000,000..) seeds
+LIVE_SEED_BASE = seeds.LIVE  # sim/seeds.py: apart from training, selection and report seeds
 STREAM_POLL_S = 0.25
 PROBE_WAIT_S = 30.0  # a probe request waits this long for a free replay slot, then gets a 503
 

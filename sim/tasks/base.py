@@ -201,12 +201,13 @@ class Task(ABC):
         yield waypoint("lift", position + lift * up, quat, False, ignore_collisions=True)
 
     @staticmethod
-    def place(position, yaw: float, approach: float = 0.12, retreat: float = 0.12) -> Iterator[Waypoint]:
-        """Carry to above `position`, lower, release, and back off upwards."""
+    def place(position, yaw: float, approach: float = 0.12, retreat: float | None = 0.12) -> Iterator[Waypoint]:
+        """Carry to above `position`, lower, release, and back off upwards (`retreat` None: stay)."""
         position = np.asarray(position, dtype=float)
         up = np.array([0.0, 0.0, 1.0])
         quat = quat_down(yaw)
         yield waypoint("move", position + approach * up, quat, False)
         yield waypoint("place", position, quat, False, ignore_collisions=True)
         yield waypoint("release", position, quat, True, ignore_collisions=True)
-        yield waypoint("retreat", position + retreat * up, quat, True, ignore_collisions=True)
+        if retreat is not None:
+            yield waypoint("retreat", position + retreat * up, quat, True, ignore_collisions=True)

@@ -18,7 +18,7 @@ import numpy as np
 
 from sim.geometry import TABLE_HEIGHT, closest_grasp_yaw, quat_down, yaw_of
 from sim.objects import COLOR_NAMES, COLORS, Part, base_pose, make_body, rgba
-from sim.tasks.base import Task, sample_layout, waypoint
+from sim.tasks.base import NotInLayoutError, Task, sample_layout, waypoint
 
 BLOCK_HALF = 0.025  # 5 cm cubes, as the eight tasks' blocks
 ABOVE = 0.05  # the direct keyframe: the TCP this far above the block's top
@@ -56,11 +56,17 @@ class ReachNamedBlock(_Blocks):
     name = "reach_named_block"
     variation_names = COLOR_NAMES
     templates = ("move above the %s block", "go to the %s cube", "reach for the %s block")
+    # a layout partner is the same blocks with another of them named: the words are all that differ
+    partners_by_name = True
 
     def build(self) -> None:
-        named = self.variation_names[self.variation]
+        first = self.variation_names[self.layout_variation]
         count = int(self.rng.integers(3, 6))
-        colors = [named, *self._others({named}, count - 1)]
+        colors = [first, *self._others({first}, count - 1)]
+        self.painted = tuple(colors)
+        named = self.variation_names[self.variation]
+        if named not in colors:
+            raise NotInLayoutError(f"{self.name} variation {self.variation} names {named}, not on the table")
         yaw, spots = sample_layout(self.rng, [0.055] * count, ((-0.14, -0.14), (0.14, 0.14)), np.pi)
         self.blocks = {c: self._block(c, xy, yaw + float(self.rng.uniform(-0.6, 0.6))) for c, xy in zip(colors, spots)}
         self.named = named
@@ -77,6 +83,8 @@ class ReachBehindBlock(_Blocks):
     templates = ("push the %s block toward the %s target", "slide the %s cube to the %s square",
                  "move the %s block onto the %s target")
 
+    partners_by_name = True  # the same two blocks and two targets, another block or target named
+
     @classmethod
     def variation_count(cls) -> int:
         return len(COLOR_PAIRS)
@@ -86,12 +94,21 @@ class ReachBehindBlock(_Blocks):
         block, target = COLOR_PAIRS[variation]
         return COLOR_NAMES[block], COLOR_NAMES[target]
 
+    def partner_candidates(self) -> list[int]:
+        index = COLOR_NAMES.index
+        return [COLOR_PAIRS.index((index(b), index(t))) for b in self.block_colors for t in self.target_colors]
+
     def build(self) -> None:
+        first_block, first_target = self.variation_words(self.layout_variation)
+        other_block, other_target = self._others({first_block, first_target}, 2)
+        self.block_colors, self.target_colors = (first_block, other_block), (first_target, other_target)
         block, target = self.variation_words(self.variation)
-        other_block, other_target = self._others({block, target}, 2)
+        if block not in self.block_colors or target not in self.target_colors:
+            raise NotInLayoutError(f"{self.name} variation {self.variation} names the {block} block and the "
+                                   f"{target} target, not both on the table")
         yaw, spots = sample_layout(self.rng, [0.06] * 4, ((-0.16, -0.16), (0.16, 0.16)), np.pi)
-        blocks = {block: spots[0], other_block: spots[1]}
-        targets = {target: spots[2], other_target: spots[3]}
+        blocks = {first_block: spots[0], other_block: spots[1]}
+        targets = {first_target: spots[2], other_target: spots[3]}
         self.blocks = {c: self._block(c, xy, yaw + float(self.rng.uniform(-0.6, 0.6))) for c, xy in blocks.items()}
         for color, xy in targets.items():
             self._target(color, xy, yaw)

@@ -40,21 +40,66 @@ def test_target_outside_the_workspace_fails_with_reason(env):
     assert result.failure is Failure.OUT_OF_WORKSPACE and result.done and not result.success
 
 
-def test_unreachable_target_is_ik_failure(env):
+def test_unreachable_target_is_an_invalid_path(env):
     env.reset(0, render=False)
     # Inside the scene bounds but 0.95 m from the shoulder: beyond the Panda's reach.
     result = env.step(Action.make((0.68, 0.45, 0.8), quat_down(), True), render=False)
-    assert result.failure is Failure.IK_FAILED
+    assert result.failure is Failure.INVALID_PATH and result.done
 
 
-def test_path_through_the_grill_is_a_collision_unless_ignored(env):
+def test_a_pose_inside_the_grill_is_an_invalid_path_even_by_planning(env):
     env.reset(0, render=False)
     grill = env.task.center
     inside = (grill[0], grill[1], TABLE_HEIGHT + 0.03)  # inside the grill box
-    assert env.step(Action.make(inside, quat_down(), True), render=False).failure is Failure.COLLISION
-    # The check ran on a copy of the state: the arm has not moved.
+    assert env.step(Action.make(inside, quat_down(), True), render=False).failure is Failure.INVALID_PATH
+    # The checks ran on a copy of the state: the arm has not moved.
     position, _ = env.scene.robot.tcp_pose()
     assert position[2] > TABLE_HEIGHT + 0.3
+
+
+def _beside_the_grill(env, side: float) -> np.ndarray:
+    """A pose low beside the grill, past its long side (`side` +1 or -1), in the grill's frame."""
+    from sim.geometry import rotate_z
+    from sim.tasks.meat_off_grill import GRILL_HALF
+
+    xy = env.task.center + rotate_z((0.0, side * (GRILL_HALF[1] + 0.12), 0.0), env.task.yaw)[:2]
+    return np.array([*xy, TABLE_HEIGHT + 0.06])
+
+
+def _poses(env) -> dict:
+    from sim.objects import base_pose
+
+    return {name: base_pose(env.scene.client, body)[0] for name, body in env.scene.bodies.items()}
+
+
+def test_a_straight_path_through_the_grill_is_planned_around_it(env):
+    env.reset(0, render=False)
+    near, far = _beside_the_grill(env, -1.0), _beside_the_grill(env, 1.0)
+    assert env.step(Action.make(near, quat_down(env.task.yaw), True, ignore_collisions=True),
+                    render=False).failure is None
+    before = _poses(env)
+    # the same move ignoring collisions would drive through the grill and the meat on it
+    result = env.step(Action.make(far, quat_down(env.task.yaw), True), render=False)
+    assert result.failure is None and env.scene.motions[-1].planned and len(env.scene.motions[-1].path) > 2
+    position, _ = env.scene.robot.tcp_pose()
+    assert np.linalg.norm(position - far) < 0.01
+    after = _poses(env)
+    assert all(np.linalg.norm(after[name] - before[name]) < 0.005 for name in before)  # nothing was pushed
+    # on a free straight line no plan is needed
+    assert env.step(Action.make(far + [0, 0, 0.1], quat_down(env.task.yaw), True), render=False).failure is None
+    assert not env.scene.motions[-1].planned
+
+
+def test_a_plan_is_the_same_for_the_same_seed():
+    paths = []
+    for _ in range(2):
+        with TaskEnv("meat_off_grill") as fresh:
+            fresh.reset(0, render=False)
+            near, far = _beside_the_grill(fresh, -1.0), _beside_the_grill(fresh, 1.0)
+            fresh.step(Action.make(near, quat_down(fresh.task.yaw), True, ignore_collisions=True), render=False)
+            fresh.step(Action.make(far, quat_down(fresh.task.yaw), True), render=False)
+            paths.append((fresh.scene.motions[-1].path, fresh.scene.robot.arm_q().tolist()))
+    assert paths[0][0] and paths[0] == paths[1]
 
 
 @pytest.mark.parametrize("position, quaternion", [
@@ -85,3 +130,27 @@ def test_unknown_task_and_variation_are_clear_errors():
     with TaskEnv("meat_off_grill") as env:
         with pytest.raises(ValueError, match="variations 0..1"):
             env.reset(0, variation=2)
+
+
+def _wall(q) -> bool:
+    """A made-up obstacle in joint space: joint 0 cannot pass 0.5 rad while joint 1 is below 0.6."""
+    return bool(0.4 < q[0] < 0.6 and q[1] < 0.6)
+
+
+def test_rrt_connect_goes_around_an_obstacle_and_repeats_for_a_seed():
+    from sim.planning import plan_joint_path, segment_free
+
+    low, high = -np.ones(7), np.ones(7)
+    start, goal = np.zeros(7), np.r_[1.0, np.zeros(6)]
+    assert not segment_free(start, goal, _wall)  # the straight joint path is blocked
+    first = plan_joint_path(start, goal, low, high, _wall, seed=[7, 0])
+    again = plan_joint_path(start, goal, low, high, _wall, seed=[7, 0])
+    other = plan_joint_path(start, goal, low, high, _wall, seed=[8, 0])
+    assert first.path is not None and other.path is not None
+    assert np.allclose(first.path[0], start) and np.allclose(first.path[-1], goal)
+    assert not any(_wall(q) for q in first.path)
+    assert all(np.max(np.abs(b - a)) <= 0.03 + 1e-9 for a, b in zip(first.path, first.path[1:]))
+    assert len(first.path) == len(again.path) and all(np.array_equal(a, b) for a, b in zip(first.path, again.path))
+    assert len(first.path) != len(other.path) or any(not np.array_equal(a, b) for a, b in zip(first.path, other.path))
+    enclosed = plan_joint_path(start, goal, low, high, lambda q: bool(q[0] > 0.4), seed=0, max_iterations=50)
+    assert enclosed.path is None  # no way through: no path within the budget

@@ -178,3 +178,22 @@ def test_a_two_colour_layout_has_a_partner_naming_the_other_colour(task, bodies)
         stranger = next(i for i, name in enumerate(COLOR_NAMES) if name not in (first, second))
         with pytest.raises(NotInLayoutError, match=f"names {COLOR_NAMES[stranger]}.*has only {first}, {second}"):
             env.reset(3, stranger, render=False, layout_variation=5)
+
+
+def test_every_stack_blocks_variation_finishes_within_25_keyframes():
+    """The 4-block variations are the longest (RLBench's five keyframes a block: 20); the count
+    sets the length, the colour the layout, so every colour's 4-block variation is run."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from sim.bench import expert_episode
+    from sim.tasks.stack_blocks import COUNTS
+
+    task = get_task("stack_blocks")
+    variations = [v for v in range(task.variation_count()) if task.variation_words(v)[0] == max(COUNTS)]
+    variations += [v for v in range(len(COUNTS)) if task.variation_words(v)[0] != max(COUNTS)]  # 2 and 3 blocks
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        rows = list(pool.map(expert_episode, ["stack_blocks"] * len(variations), [EVAL_SEED_BASE] * len(variations),
+                             variations))
+    assert len(rows) == len(COLOR_NAMES) + 2
+    assert all(row["solved"] for row in rows), [row["why"] for row in rows if not row["solved"]]
+    assert max(row["keyframes"] for row in rows) <= 25
