@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve test bench clean
+.PHONY: install serve test bench agent clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,11 @@ test: install
 
 bench: install
 	$(BIN)/experact bench sim
+
+# The shipped agent from nothing (backend/recipe.py): collect, train, choose on the selection
+# seeds, evaluate once on the report seeds, card; resumes where a killed run stopped.
+agent: install
+	$(BIN)/experact recipe default --out runs/recipe-default --ship checkpoints/default
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

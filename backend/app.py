@@ -10,6 +10,7 @@ from pathlib import Path
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 
 from backend.routers import episodes, health, pages, predict, skills, viewer
 from backend.resources import Services, close_services, open_services
@@ -34,9 +35,12 @@ def create_app(settings: Settings | None = None, on_ready: Callable[[Services], 
         finally:
             close_services(app.state.services)
 
-    app = FastAPI(title="Ex-PerAct workbench", version="0.1.0", lifespan=lifespan,
-                  description="Skill codes of a language-conditioned manipulation agent: predict, live episodes, "
-                              "word clouds, 3D viewer. See docs/api.md.")
+    # Swagger UI and ReDoc from the assets fastapi-offline installs, never a CDN: /docs and /redoc
+    # render on a machine without a network, as the lab machines are.
+    app = FastAPIOffline(title="Ex-PerAct workbench", version="0.1.0", lifespan=lifespan,
+                         favicon_url="/favicon.ico", static_url="/static-docs",
+                         description="Skill codes of a language-conditioned manipulation agent: predict, live "
+                                     "episodes, word clouds, 3D viewer. See docs/api.md.")
     app.state.settings = settings
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
 

@@ -205,6 +205,8 @@ def evaluate(
     max_steps: int = typer.Option(25, min=1, help="Keyframe actions per episode before it counts as failed."),
     workers: int = typer.Option(2, min=1, help="Parallel simulator processes."),
     multi_lang: bool = typer.Option(False, "--multi-lang", help="A random phrasing per episode (else the first)."),
+    phrasings: str = typer.Option("templates", help="The instructions given: 'templates' (the tasks' own, "
+                                  "as in training) or 'paraphrases' (each task's phrasings that no template has)."),
     out: Path = typer.Option(Path("runs/eval"), help="Folder for results.md/.csv/.json, success.png, episodes.jsonl."),
     json_path: Path = typer.Option(None, "--json", help="Also write the machine-readable result to this file."),
     force_code: int = typer.Option(None, min=0, help="Intervention: force this skill code at every step."),
@@ -253,6 +255,8 @@ def evaluate(
         _fail("give either --checkpoint PATH or --agent oracle|random")
     if seed_set not in SEED_SETS:
         _fail(f"unknown --seed-set {seed_set!r}; choose from {', '.join(SEED_SETS)}")
+    if phrasings not in ev.PHRASINGS:
+        _fail(f"unknown --phrasings {phrasings!r}; choose from {', '.join(ev.PHRASINGS)}")
     if agent is not None and agent not in ("oracle", "random"):
         _fail(f"unknown --agent {agent!r}; use oracle or random")
     if readout is not None:
@@ -313,9 +317,10 @@ def evaluate(
     start = time.perf_counter()
     results = ev.evaluate(spec, names, episodes=episodes, max_steps=max_steps, workers=workers,
                           multi_language=multi_lang, image_size=image_size, log_path=out / "episodes.jsonl",
-                          expert_phases=expert_phases,
+                          expert_phases=expert_phases, phrasings=phrasings,
                           seed_base=SEED_SETS[seed_set] if first_seed is None else first_seed)
     summary = {**ev.summarize(results, spec, identity), "max_steps": max_steps, "multi_language": multi_lang,
+               "phrasings": phrasings, "seed_set": seed_set if first_seed is None else f"from {first_seed}",
                "wall_seconds": round(time.perf_counter() - start, 1)}
     markdown = ev.to_markdown(summary)
     _write_atomic(out / "results.md", markdown + "\n")
@@ -373,6 +378,40 @@ def reproduce(
         _fail(str(exc))
     print(to_markdown(report))
     print(f"written to {out / 'table1.md'} in {time.perf_counter() - start:.0f} s")
+
+
+@app.command()
+def recipe(
+    name: str = typer.Argument("default", help="Which recipe (backend/recipe.py): default, tiny."),
+    out: Path = typer.Option(None, help="Working folder (default runs/recipe-NAME); a killed run resumes from it."),
+    ship: Path = typer.Option(None, help="Also copy the finished agent (checkpoint.pt, card.json, its report "
+                                         "episodes) into this folder, e.g. checkpoints/default."),
+    workers: int = typer.Option(2, min=1, help="Parallel simulator processes for collection and evaluation."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Make an agent from nothing: collect the demos, train every stage, choose the decoding on the
+    selection seeds, export, evaluate once on the report seeds (templates and paraphrases), and
+    write its model card. Every stage resumes."""
+    import shutil
+
+    from backend.recipe import RECIPES, run as run_recipe
+
+    if name not in RECIPES:
+        _fail(f"unknown recipe {name!r}; choose from {', '.join(RECIPES)}")
+    out = out or Path(f"runs/recipe-{name}")
+    try:
+        card = run_recipe(name, out, workers=workers, progress=not as_json,
+                          log=(lambda message: None) if as_json else print)
+    except (RuntimeError, ValueError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    if ship is not None:
+        ship.mkdir(parents=True, exist_ok=True)
+        for file in ("checkpoint.pt", "card.json", "eval_episodes.jsonl"):
+            tmp = ship / f".{file}.tmp"
+            shutil.copyfile(out / "agent" / file, tmp)
+            tmp.replace(ship / file)
+    if as_json:
+        print(json.dumps(card, indent=2))
 
 
 @app.command()

@@ -32,7 +32,7 @@ from sim.collect import EVAL_SEED_BASE
 from sim.scene import MOTION_RULES
 from sim.env import TaskEnv
 from sim.geometry import SCENE_BOUNDS
-from sim.tasks import Waypoint
+from sim.tasks import Waypoint, get_task
 
 # An episode is "stuck" when the agent repeats its position (within a cpu voxel) this many times in a row.
 STUCK_RADIUS_M, STUCK_REPEATS = 0.03, 3
@@ -241,8 +241,11 @@ def label_phase(action: Action, plan: list[Waypoint], radius: float = PHASE_RADI
     return best
 
 
+PHRASINGS = ("templates", "paraphrases")  # the instructions an evaluation gives (sim/tasks: Task.paraphrases)
+
+
 def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_language: bool,
-                image_size: int, expert_phases: bool = False) -> EpisodeResult:
+                image_size: int, expert_phases: bool = False, phrasings: str = "templates") -> EpisodeResult:
     start = time.perf_counter()
     result = EpisodeResult(task=task, seed=seed)
     try:
@@ -250,9 +253,9 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
             agent = build_agent(spec, env, seed)
             render = getattr(agent, "needs_observation", True)
             observation = env.reset(seed, render=render)
-            phrasings = env.instructions
+            said = env.instructions if phrasings == "templates" else env.task_cls.paraphrased(env.variation)
             rng = np.random.default_rng([seed, 2])
-            instruction = phrasings[int(rng.integers(len(phrasings)))] if multi_language else phrasings[0]
+            instruction = said[int(rng.integers(len(said)))] if multi_language else said[0]
             result.variation, result.instruction = env.variation, instruction
             # Phase labels: every step against the expert's whole plan from this layout, or (cheap)
             # step 0 only, with the expert's first waypoint (its generator reads the scene, moves nothing).
@@ -365,9 +368,15 @@ def episode_plan(tasks: list[str], episodes: int, seed_base: int = EVAL_SEED_BAS
 def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: int = 25, workers: int = 2,
              multi_language: bool = False, image_size: int = 128, seed_base: int = EVAL_SEED_BASE,
              progress: bool = True, log_path: str | os.PathLike | None = None,
-             expert_phases: bool = False) -> list[EpisodeResult]:
+             expert_phases: bool = False, phrasings: str = "templates") -> list[EpisodeResult]:
     """Run every (task, seed) of the plan; results in plan order (deterministic for a seed list).
-    `expert_phases` labels every step with the expert phase it matches (one expert run per episode)."""
+    `expert_phases` labels every step with the expert phase it matches (one expert run per episode);
+    `phrasings` "paraphrases" gives each task's paraphrases instead of its templates."""
+    if phrasings not in PHRASINGS:
+        raise ValueError(f"unknown phrasings {phrasings!r}; choose from {PHRASINGS}")
+    missing = [task for task in tasks if phrasings == "paraphrases" and not get_task(task).paraphrases]
+    if missing:
+        raise ValueError(f"no paraphrases for {', '.join(missing)}")
     plan = episode_plan(tasks, episodes, seed_base)
     results: dict[int, EpisodeResult] = {}
     bar = tqdm(total=len(plan), desc="eval", unit="episode", disable=not progress)
@@ -387,7 +396,7 @@ def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: i
         # torch's thread pools (e.g. `reproduce`, which trains first) can deadlock the child.
         with ProcessPoolExecutor(max_workers=pool_workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
             futures = {i: pool.submit(run_episode, spec, *plan[i], max_steps, multi_language, image_size,
-                                      expert_phases) for i in indices}
+                                      expert_phases, phrasings) for i in indices}
             for i, future in futures.items():
                 try:
                     record(i, future.result())
@@ -486,6 +495,37 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
         "episodes": len(results),
         "episode_rules": MOTION_RULES,  # how actions were executed (sim/scene.py): figures under other rules differ
     }
+
+
+def colour_split(results: list[EpisodeResult], demos: str | os.PathLike) -> dict:
+    """For the tasks whose instructions name colours: success on episodes whose named colours all
+    appear in that task's training demos (`seen_colours`) and on the others (`unseen_colours`)."""
+    from sim.demo import DemoError, read_meta
+
+    def colours(task: str, variation: int) -> set[str]:
+        cls = get_task(task)  # a task's nameable colours are its `colors` (none: it names no colour)
+        return {w for w in map(str, cls.variation_words(variation)) if w in cls.colors}
+
+    seen: dict[str, set[str]] = {}
+    for meta_dir in sorted(p for p in Path(demos).glob("*/*") if p.is_dir()):
+        try:
+            meta = read_meta(meta_dir)
+        except DemoError:  # an unfinished write: not a training demo
+            continue
+        seen.setdefault(meta["task"], set()).update(colours(meta["task"], meta["variation"]))
+    split: dict[str, dict] = {"seen_colours": {}, "unseen_colours": {}}
+    for result in results:
+        named = colours(result.task, result.variation)
+        if not named:
+            continue  # a task that names no colour
+        kind = "seen_colours" if named <= seen.get(result.task, set()) else "unseen_colours"
+        row = split[kind].setdefault(result.task, {"successes": 0, "episodes": 0})
+        row["successes"] += int(result.success)
+        row["episodes"] += 1
+    for rows in split.values():
+        for row in rows.values():
+            row["success"] = row["successes"] / row["episodes"]
+    return split
 
 
 def to_markdown(summary: dict) -> str:

@@ -85,6 +85,11 @@ export function loadHealth() {
     const banner = document.getElementById("banner");
     healthPromise = getJSON("/health").then((health) => {
       if (banner) renderBanner(banner, health);
+      const viewer = document.getElementById("viewer-link");
+      if (viewer && health.viewer_url) {  // the nav's link to the 3D viewer, where the server runs one
+        viewer.href = health.viewer_url;
+        viewer.hidden = false;
+      }
       return health;
     }).catch((err) => {
       if (banner) banner.replaceChildren(el("span", { class: "tag error", text: `server: ${err.message}` }));

@@ -24,3 +24,8 @@ def live_page() -> FileResponse:
 @router.get("/history")
 def episodes_page() -> FileResponse:
     return FileResponse(FRONTEND / "episodes.html")
+
+
+@router.get("/favicon.ico")
+def favicon() -> FileResponse:
+    return FileResponse(FRONTEND / "favicon.svg", media_type="image/svg+xml")

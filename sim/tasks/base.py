@@ -86,6 +86,10 @@ class Task(ABC):
 
     name: str = ""
     templates: tuple[str, ...] = ()
+    # Phrasings that are not among the templates (plain requests, synonyms, reordered clauses),
+    # with the templates' slots: whether an agent reads language it was not trained on
+    # (`experact eval --phrasings paraphrases`). Never used in training.
+    paraphrases: tuple[str, ...] = ()
     # Seconds of physics after the expert's last waypoint before success is read (RLBench steps on too).
     settle_seconds: float = 0.5
 
@@ -111,10 +115,19 @@ class Task(ABC):
     @classmethod
     def instructions(cls, variation: int) -> list[str]:
         """Every phrasing of the variation; the first is the "single language" one."""
+        return cls._fill(cls.templates, variation)
+
+    @classmethod
+    def paraphrased(cls, variation: int) -> list[str]:
+        """The variation in the paraphrases' words (none of them a template's)."""
+        return cls._fill(cls.paraphrases, variation)
+
+    @classmethod
+    def _fill(cls, templates: tuple[str, ...], variation: int) -> list[str]:
         cls.check_variation(variation)
         words = cls.variation_words(variation)
         phrasings = []
-        for template in cls.templates:
+        for template in templates:
             slots = template.count("%")
             values = words if slots == len(words) else words * slots  # "%s ... %s" repeats one word
             phrasings.append(template % tuple(values[:slots]))

@@ -54,6 +54,11 @@ class CloseJar(Task):
         "grasping the lid, lift it from the table and use it to seal the %s jar",
         "pick up the lid from the table and put it on the %s jar",
     )
+    paraphrases = (
+        "cap the %s jar",
+        "seal the %s jar with the lid",
+        "could you close the %s jar with its lid",
+    )
 
     def build(self) -> None:
         c, rng = self.client, self.rng

@@ -74,6 +74,11 @@ class LightBulbIn(Task):
         "the lamp in a clockwise fashion",
         "put the light bulb from the %s casing into the lamp",
     )
+    paraphrases = (
+        "take the bulb out of the %s holder and screw it into the lamp",
+        "move the bulb from the %s stand to the lamp",
+        "fit the bulb in the %s holder into the lamp",
+    )
 
     def build(self) -> None:
         c, rng = self.client, self.rng

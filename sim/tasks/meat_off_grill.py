@@ -22,6 +22,11 @@ class MeatOffGrill(Task):
         "pick up the %s and place it next to the grill",
         "remove the %s from the grill and set it down to the side",
     )
+    paraphrases = (
+        "get the %s off the grill",
+        "lift the %s from the grill and put it beside it",
+        "the %s should not stay on the grill",
+    )
 
     def build(self) -> None:
         c, rng = self.client, self.rng

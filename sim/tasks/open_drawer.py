@@ -46,6 +46,11 @@ class OpenDrawer(Task):
         "grip the %s handle and pull the %s drawer open",
         "slide the %s drawer open",
     )
+    paraphrases = (
+        "could you pull the %s drawer open",
+        "I want the %s drawer opened",
+        "pull on the handle of the %s drawer until it comes out",
+    )
 
     def build(self) -> None:
         rng = self.rng

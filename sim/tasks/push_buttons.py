@@ -24,6 +24,8 @@ VARIATIONS = 50  # RLBench caps the 18 * 17 * 16 * 3 combinations at 50
 
 FIRST_TEMPLATES = ("push the %s button", "press the %s button", "push down the button with the %s base")
 NEXT_TEMPLATES = (", then push the %s button", ", then press the %s button", ", then the %s one")
+PARAPHRASE_FIRST = ("could you hit the %s button", "I need the %s button pressed", "press down on the %s button")
+PARAPHRASE_NEXT = (", and after that the %s one", ", followed by the %s button", " and next the %s button")
 
 PLATE_HALF = (0.035, 0.035, 0.008)  # the coloured base plate (half extents)
 PLATE_TOP = 2 * PLATE_HALF[2]  # in the button frame (z = 0 on the table)
@@ -45,6 +47,7 @@ APPROACH_HEIGHT = 0.06  # above the cap top for the approach and the retreat
 class PushButtons(Task):
     name = "push_buttons"
     templates = FIRST_TEMPLATES + NEXT_TEMPLATES
+    paraphrases = PARAPHRASE_FIRST + PARAPHRASE_NEXT
     colors = {name: COLORS[name] for name in BUTTON_COLORS}  # the plates under the buttons (red caps and the pressed lime stay)
 
     @classmethod
@@ -66,11 +69,18 @@ class PushButtons(Task):
 
     @classmethod
     def instructions(cls, variation: int) -> list[str]:
-        # Template k for the first button goes with continuation k for the others.
+        return cls._chain(FIRST_TEMPLATES, NEXT_TEMPLATES, variation)
+
+    @classmethod
+    def paraphrased(cls, variation: int) -> list[str]:
+        return cls._chain(PARAPHRASE_FIRST, PARAPHRASE_NEXT, variation)
+
+    @classmethod
+    def _chain(cls, heads: tuple[str, ...], tails: tuple[str, ...], variation: int) -> list[str]:
+        # Head k for the first button goes with continuation k for the others.
         cls.check_variation(variation)
         first, *rest = cls.variation_words(variation)
-        return [head % first + "".join(tail % color for color in rest)
-                for head, tail in zip(FIRST_TEMPLATES, NEXT_TEMPLATES)]
+        return [head % first + "".join(tail % color for color in rest) for head, tail in zip(heads, tails)]
 
     def build(self) -> None:
         rng = self.rng

@@ -46,6 +46,11 @@ class SlideBlockToColorTarget(Task):
         "slide the block towards the %s plane",
         "cover the %s target with the block by pushing the block in its direction",
     )
+    paraphrases = (
+        "push the block over to the %s square",
+        "move the block so that it covers the %s target",
+        "nudge the block onto the %s patch",
+    )
 
     def build(self) -> None:
         c, rng = self.client, self.rng

@@ -41,6 +41,11 @@ class StackBlocks(Task):
         "arrange %d %s blocks in a vertical stack on the table top",
         "set %d %s cubes on top of each other",
     )
+    paraphrases = (
+        "make a tower of %d %s blocks",
+        "pile %d %s cubes up",
+        "put %d %s blocks one on another",
+    )
 
     @classmethod
     def variation_count(cls) -> int:

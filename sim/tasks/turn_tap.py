@@ -38,6 +38,11 @@ class TurnTap(Task):
         "rotate the %s tap",
         "grasp the %s tap and turn it",
     )
+    paraphrases = (
+        "twist the %s tap",
+        "could you turn the %s faucet",
+        "give the %s tap a turn",
+    )
 
     def build(self) -> None:
         rng = self.rng

@@ -43,7 +43,7 @@ def test_random_agent_fails_with_reasons():
     assert summary["mean"] == 0.0
     for row in summary["tasks"].values():
         assert sum(row["failures"].values()) == row["episodes"]
-        assert set(row["failures"]) <= {"ik_failed", "out_of_workspace", "collision", "max_steps"}
+        assert set(row["failures"]) <= {"invalid_path", "out_of_workspace", "max_steps"}
 
 
 def test_an_agent_repeating_its_position_is_counted_stuck():
@@ -361,3 +361,24 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
                                  capture_output=True, text=True, timeout=120)
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
     assert not (tmp_path / "refused.png").exists()
+
+
+def test_paraphrases_are_given_instead_of_the_templates_when_asked(tmp_path):
+    from sim.tasks import get_task
+
+    result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--tasks", "meat_off_grill,push_buttons",
+                             "--episodes", "2", "--multi-lang", "--phrasings", "paraphrases", "--seed-set", "report",
+                             "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "results.json").read_text())
+    assert summary["phrasings"] == "paraphrases" and summary["seed_set"] == "report" and summary["mean"] == 1.0
+    assert summary["episode_rules"] == "planned"
+    for line in (tmp_path / "episodes.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        task = get_task(row["task"])
+        assert row["seed"] >= 3_000_000
+        assert row["instruction"] in task.paraphrased(row["variation"])
+        assert row["instruction"] not in task.instructions(row["variation"])
+    bad = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--phrasings", "poetry"], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "--phrasings" in bad.stderr

@@ -290,3 +290,32 @@ def expect_banner(page):
     banner = page.text_content("#banner")
     assert "model: tiny" in banner, banner
     assert "untrained agent" in page.locator("#banner .tag.warning").all_text_contents()
+
+
+def test_api_docs_render_with_the_network_off_and_every_page_links_them(page, server):
+    base = server["base"]
+    outside, missing = [], []
+
+    def route(route):  # nothing but the server itself may be reached, as on a machine offline
+        if route.request.url.startswith(base):
+            return route.continue_()
+        outside.append((route.request.resource_type, route.request.url))
+        return route.abort()
+
+    page.route("**/*", route)
+    page.on("response", lambda r: missing.append(r.url) if r.status >= 400 and
+            r.url.startswith((f"{base}/static-docs", f"{base}/favicon", f"{base}/docs", f"{base}/redoc")) else None)
+    page.goto(base + "/docs")
+    page.wait_for_selector(".swagger-ui .info .title")
+    assert "Ex-PerAct workbench" in page.text_content(".swagger-ui .info .title")
+    page.wait_for_selector("text=/predict")  # the operations, read from /openapi.json
+    page.goto(base + "/redoc")
+    page.wait_for_selector("text=Ex-PerAct workbench")
+    page.wait_for_selector("text=/predict")
+    for path in ("/", "/live", "/history"):
+        page.goto(base + path)
+        assert page.locator("nav a", has_text="API docs").get_attribute("href") == "/docs"
+    # the one thing asked of the network is ReDoc's "powered by" logo, an image the page does without
+    assert all(kind == "image" for kind, _ in outside), outside
+    assert not missing, missing  # every docs asset and the favicon served locally
+    assert not page.js_errors, page.js_errors

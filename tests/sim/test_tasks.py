@@ -197,3 +197,14 @@ def test_every_stack_blocks_variation_finishes_within_25_keyframes():
     assert len(rows) == len(COLOR_NAMES) + 2
     assert all(row["solved"] for row in rows), [row["why"] for row in rows if not row["solved"]]
     assert max(row["keyframes"] for row in rows) <= 25
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_each_task_has_three_paraphrases_that_no_template_says(task):
+    cls = get_task(task)
+    assert len(cls.paraphrases) >= 3
+    for variation in range(cls.variation_count()):
+        said = cls.paraphrased(variation)
+        assert len(said) >= 3 and not set(said) & set(cls.instructions(variation))
+        words = [str(w) for w in cls.variation_words(variation)]
+        assert all(all(word in phrase for word in words) for phrase in said), said

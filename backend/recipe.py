@@ -1,0 +1,192 @@
+"""`experact recipe NAME`: a shipped agent made from nothing by one command, resumable at any stage.
+
+Stages, each skipped when its output is already there (a killed run starts again where it was):
+
+1. **collect** the paper's data: `demos` per task (10: 80 demos, as every row of Table 1 had);
+2. **train** each training stage in order (a later stage fine-tunes from the one before);
+3. **choose** the decoding (readout and grasp prior) among the recipe's candidates on the
+   *selection* seeds only;
+4. **export** the inference-only checkpoint with the chosen decoding;
+5. **report**: the one evaluation on the *report* seeds, no choice ever saw them, with the
+   templates and with the paraphrases;
+6. **card**: `card.json` with both evaluations (`selection`, `report`, each with `mean`,
+   `per_task` and `seeds`), the report's success on colours the task's training demos named
+   and on those they did not, and the recipe's wall time.
+
+Every figure it writes is measured by this run; nothing is copied from elsewhere.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from sim import seeds
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    config: str  # a get_config spec
+    steps: int
+
+
+@dataclass(frozen=True)
+class Recipe:
+    stages: tuple[Stage, ...]
+    demos: int = 10  # per task
+    # The decodings tried on the selection seeds: {"readout", "grasp_axis"}; the first wins ties.
+    decodings: tuple[dict, ...] = ({"readout": "argmax", "grasp_axis": 0.0},)
+    selection_episodes: int = 10  # per task and candidate
+    report_episodes: int = 25  # per task
+    tasks: tuple[str, ...] = ()  # () = all eight
+    description: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+RECIPES: dict[str, Recipe] = {
+    # The shipped agent's recipe on the pretrained text encoder (MiniLM, the cpu default).
+    "default": Recipe(
+        stages=(Stage("train", "cpu", 6000),),
+        decodings=({"readout": "local_mean", "grasp_axis": 0.0}, {"readout": "argmax", "grasp_axis": 0.0},
+                   {"readout": "shift_press", "grasp_axis": 0.05}),
+        description="cpu (MiniLM) for 6,000 steps on 80 demos; decoding chosen on the selection seeds"),
+    # Minutes, for tests and smoke runs.
+    "tiny": Recipe(stages=(Stage("train", "tiny", 20), Stage("tune", "tiny:lr=0.0002", 25)), demos=1,
+                   decodings=({"readout": "argmax", "grasp_axis": 0.0}, {"readout": "local_mean", "grasp_axis": 0.0}),
+                   selection_episodes=1, report_episodes=1, tasks=("meat_off_grill",),
+                   description="tiny, two stages, one task: the recipe machinery end to end"),
+}
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def _evaluated(path: Path, evaluate, **expected) -> dict:
+    """An evaluation's summary from `path`, run (and written atomically) only when absent or made otherwise."""
+    if path.is_file():
+        summary = json.loads(path.read_text())
+        if all(summary.get(k) == v for k, v in expected.items()):
+            return summary
+    summary = evaluate()
+    _write_json(path, summary)
+    return summary
+
+
+def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print) -> dict:
+    from backend import evaluation as ev
+    from model.checkpoint import export_for_inference
+    from model.config import get_config
+    from model.text import load_text_encoder
+    from model.train import train, with_steps
+    from sim.collect import collect
+    from sim.tasks import TASK_NAMES
+
+    recipe = RECIPES[name]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    began = time.perf_counter()
+    timings = json.loads((out / "timings.json").read_text()) if (out / "timings.json").is_file() else {}
+    tasks = list(recipe.tasks or TASK_NAMES)
+    configs = [get_config(stage.config) for stage in recipe.stages]  # every spec checked before any work
+
+    def timed(stage: str, started: float) -> None:
+        timings[stage] = round(timings.get(stage, 0.0) + time.perf_counter() - started, 1)
+        _write_json(out / "timings.json", timings)
+
+    started = time.perf_counter()
+    log(f"collect: {recipe.demos} demos per task under {out / 'demos'}")
+    failed = [r for r in collect(tasks, recipe.demos, str(out / "demos"), workers=workers,
+                                 image_size=configs[0].model.image_size, progress=progress) if r.path is None]
+    if failed:
+        raise RuntimeError(f"{len(failed)} demos could not be recorded: {failed[0].error}")
+    timed("collect", started)
+
+    encoder = load_text_encoder(configs[0].model)
+    previous = None
+    for stage, config in zip(recipe.stages, configs):
+        started = time.perf_counter()
+        config = with_steps(config.with_ablation("multi_lang"), stage.steps)
+        log(f"{stage.name}: {config.name} for {stage.steps} steps in {out / stage.name}")
+        train(config, out / "demos", out / stage.name, resume=True, progress=progress, tasks=tasks, encoder=encoder,
+              init_from=previous)
+        previous = out / stage.name / "checkpoint.pt"
+        timed(stage.name, started)
+    trained = previous
+
+    started = time.perf_counter()
+    identity = ev.checkpoint_identity(trained)
+    candidates = []
+    for decoding in recipe.decodings:
+        label = f"{decoding['readout']}-axis{decoding['grasp_axis']:g}"
+        log(f"choose: {label} on {recipe.selection_episodes} selection episodes per task")
+        spec = ev.AgentSpec("checkpoint", path=str(trained), readout=decoding["readout"],
+                            grasp_axis=decoding["grasp_axis"])
+
+        def selection(spec=spec, label=label):
+            results = ev.evaluate(spec, tasks, episodes=recipe.selection_episodes, workers=workers,
+                                  multi_language=True, seed_base=seeds.SELECTION, progress=progress,
+                                  log_path=out / f"selection-{label}.jsonl")
+            return {**ev.summarize(results, spec, identity), "max_steps": 25, "multi_language": True,
+                    "phrasings": "templates", "seed_set": "selection", "wall_seconds": 0.0}
+
+        summary = _evaluated(out / f"selection-{label}.json", selection, readout=decoding["readout"],
+                             grasp_axis=decoding["grasp_axis"])
+        candidates.append((summary["mean"], -len(candidates), decoding, summary))
+    best_mean, _, chosen, selection_summary = max(candidates, key=lambda c: (c[0], c[1]))
+    log(f"choose: {chosen} ({best_mean:.1%} on the selection seeds)")
+    timed("choose", started)
+
+    started = time.perf_counter()
+    shipped = out / "agent" / "checkpoint.pt"
+    export_for_inference(trained, shipped, decoding=chosen)
+    shipped_identity = ev.checkpoint_identity(shipped)
+    reports = {}
+    for phrasings in ("templates", "paraphrases"):
+        log(f"report: {recipe.report_episodes} episodes per task on the report seeds, {phrasings}")
+        spec = ev.AgentSpec("checkpoint", path=str(shipped))
+        log_path = out / "agent" / ("eval_episodes.jsonl" if phrasings == "templates" else "eval_paraphrases.jsonl")
+
+        def report(spec=spec, phrasings=phrasings, log_path=log_path):
+            log_path.unlink(missing_ok=True)
+            run_started = time.perf_counter()
+            results = ev.evaluate(spec, tasks, episodes=recipe.report_episodes, workers=workers,
+                                  multi_language=True, seed_base=seeds.REPORT, progress=progress,
+                                  log_path=log_path, phrasings=phrasings)
+            return {**ev.summarize(results, spec, shipped_identity), "max_steps": 25, "multi_language": True,
+                    "phrasings": phrasings, "seed_set": "report",
+                    "wall_seconds": round(time.perf_counter() - run_started, 1),
+                    "colours": ev.colour_split(results, out / "demos")}
+
+        reports[phrasings] = _evaluated(out / f"report-{phrasings}.json", report, phrasings=phrasings,
+                                        agent_identity=shipped_identity)
+    timed("report", started)
+
+    card = ev.model_card(shipped, reports["templates"], out / recipe.stages[-1].name / "metrics.jsonl")
+    card.update({
+        "recipe": {"name": name, "description": recipe.description,
+                   "stages": [stage.__dict__ for stage in recipe.stages], "demos_per_task": recipe.demos,
+                   "decoding_candidates": list(recipe.decodings), "chosen_decoding": chosen,
+                   "wall_seconds": {**timings, "total": round(sum(timings.values()), 1)},
+                   "this_invocation_seconds": round(time.perf_counter() - began, 1)},
+        "selection": _card_evaluation(selection_summary),
+        "report": {**_card_evaluation(reports["templates"]),
+                   "paraphrases": _card_evaluation(reports["paraphrases"]),
+                   **reports["templates"].get("colours", {})},
+    })
+    _write_json(out / "agent" / "card.json", card)
+    log(f"card: {out / 'agent' / 'card.json'} (report {reports['templates']['mean']:.1%}, "
+        f"paraphrases {reports['paraphrases']['mean']:.1%})")
+    return card
+
+
+def _card_evaluation(summary: dict) -> dict:
+    return {"mean": summary["mean"], "episodes": summary["episodes"], "phrasings": summary.get("phrasings"),
+            "seed_set": summary.get("seed_set"),
+            "per_task": {task: row["success"] for task, row in summary["tasks"].items()},
+            "seeds": {task: f"{min(row['seeds'])}..{max(row['seeds'])}" for task, row in summary["tasks"].items()}}

@@ -1,0 +1,47 @@
+"""`experact recipe`: an agent from nothing by one command, resumable after a kill at any stage."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+EXPERACT = str(Path(sys.executable).parent / "experact")
+
+
+def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
+    out, ship = tmp_path / "recipe", tmp_path / "shipped"
+    command = [EXPERACT, "recipe", "tiny", "--out", str(out), "--json"]
+    # killed hard in the middle of its second training stage, then run again to the end
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while not (out / "tune" / "checkpoint.pt").exists():
+        assert process.poll() is None and time.monotonic() < deadline, "the recipe ended before its second stage"
+        time.sleep(0.2)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert not (out / "agent" / "card.json").exists()
+    finished = subprocess.run([*command, "--ship", str(ship)], capture_output=True, text=True, timeout=900)
+    assert finished.returncode == 0, finished.stderr
+    card = json.loads(finished.stdout)
+
+    assert card["training_steps"] == 25 and card["init_from"]["steps"] == 20  # the tune started from the train
+    assert card["text_encoder"]["name"] == "all-MiniLM-L6-v2" and card["text_encoder"]["weights_sha256"]
+    assert card["recipe"]["chosen_decoding"] in card["recipe"]["decoding_candidates"]
+    assert {"collect", "train", "tune", "choose", "report", "total"} <= set(card["recipe"]["wall_seconds"])
+    for part in ("selection", "report"):
+        assert set(card[part]) >= {"mean", "per_task", "seeds"} and 0.0 <= card[part]["mean"] <= 1.0
+    assert card["selection"]["seeds"]["meat_off_grill"].startswith("1000000")
+    assert card["report"]["seeds"]["meat_off_grill"].startswith("3000000")
+    assert card["report"]["paraphrases"]["phrasings"] == "paraphrases"
+    assert sorted(p.name for p in ship.iterdir()) == ["card.json", "checkpoint.pt", "eval_episodes.jsonl"]
+    assert json.loads((ship / "card.json").read_text()) == card
+
+    # run again: every stage's output is there, nothing is redone, the card is the same
+    again = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout)["report"] == card["report"]
+    bad = subprocess.run([EXPERACT, "recipe", "huge"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "unknown recipe" in bad.stderr
