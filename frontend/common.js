@@ -68,13 +68,16 @@ export function outcomeClass(episode) {
   return "";
 }
 
-function weightsLabel(weights) {
-  const source = String(weights || "");
-  if (!source) return { text: "text encoder weights unknown", warn: true };
-  if (source.startsWith("random")) return { text: "random text tower (no CLIP weights)", warn: true };
-  if (source.startsWith("hf-cache:")) return { text: `CLIP weights: ${source.slice(9)}`, warn: false };
-  if (source.startsWith("file:")) return { text: "CLIP weights: local file", warn: false, title: source.slice(5) };
-  return { text: `CLIP weights: ${source}`, warn: false };
+// The banner's text-encoder tag: which encoder the agent reads, and whether its words mean anything.
+function encoderLabel(text) {
+  const source = String(text.weights ?? text.source ?? "");  // docs/api.md: weights; older servers: source
+  const name = text.name || "text encoder";
+  if (!source) return { text: `${name}: weights unknown`, warn: true };
+  if (source.startsWith("random")) return { text: `random ${name} text tower (its words carry no meaning)`, warn: true };
+  if (source.startsWith("package:")) return { text: `text encoder: ${name} (pretrained)`, warn: false, title: source.slice(8) };
+  if (source.startsWith("hf-cache:")) return { text: `text encoder: ${name} (pretrained, ${source.slice(9)})`, warn: false };
+  if (source.startsWith("file:")) return { text: `text encoder: ${name} (pretrained, local file)`, warn: false, title: source.slice(5) };
+  return { text: `text encoder: ${name} (${source})`, warn: false };
 }
 
 let healthPromise = null;
@@ -111,10 +114,11 @@ function renderBanner(banner, health) {
     tags.push(el("span", { class: "tag", text: `trained${steps}`, title: `${model.source || ""}${readout}` }));
   }
   const text = model.text_encoder || {};
-  const weights = weightsLabel(text.weights ?? text.source);  // docs/api.md: weights; older servers: source
+  const weights = encoderLabel(text);
   tags.push(el("span", {
     class: weights.warn ? "tag warning" : "tag", text: weights.text,
     title: [text.name, weights.title, text.features && `${text.features} features`,
+            text.weights_sha256 && `weights sha256 ${text.weights_sha256.slice(0, 12)}...`,
             text.fingerprint && `fingerprint ${text.fingerprint}`].filter(Boolean).join(" | "),
   }));
   if (model.codebook_size != null) tags.push(el("span", { class: "tag", text: `${model.codebook_size} skill codes` }));

@@ -315,6 +315,8 @@ def test_api_docs_render_with_the_network_off_and_every_page_links_them(page, se
     for path in ("/", "/live", "/history"):
         page.goto(base + path)
         assert page.locator("nav a", has_text="API docs").get_attribute("href") == "/docs"
+        # the banner says which text encoder the agent reads (the untrained tiny agent: MiniLM)
+        page.wait_for_selector("#banner .tag >> text=text encoder: all-MiniLM-L6-v2 (pretrained)")
     # the one thing asked of the network is ReDoc's "powered by" logo, an image the page does without
     assert all(kind == "image" for kind, _ in outside), outside
     assert not missing, missing  # every docs asset and the favicon served locally
