@@ -11,7 +11,6 @@ worker from an `AgentSpec`. A crashing worker marks its episode failed and the r
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import json
 import math
@@ -29,6 +28,7 @@ from tqdm import tqdm
 
 from sim.actions import Action, Failure
 from sim.collect import EVAL_SEED_BASE
+from sim.demo import file_sha256
 from sim.scene import MOTION_RULES
 from sim.env import TaskEnv
 from sim.geometry import SCENE_BOUNDS
@@ -279,10 +279,6 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
         result.success, result.failure, result.error = False, "agent_error", f"{type(exc).__name__}: {exc}"
     result.seconds = time.perf_counter() - start
     return result
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def checkpoint_identity(path: str | os.PathLike) -> dict:

@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from sim import seeds
 
+MAX_STEPS = 25  # keyframe actions per episode, the paper's limit
 
 @dataclass(frozen=True)
 class Stage:
@@ -43,7 +44,6 @@ class Recipe:
     report_episodes: int = 25  # per task
     tasks: tuple[str, ...] = ()  # () = all eight
     description: str = ""
-    extra: dict = field(default_factory=dict)
 
 
 RECIPES: dict[str, Recipe] = {
@@ -67,13 +67,29 @@ def _write_json(path: Path, data) -> None:
     tmp.replace(path)
 
 
-def _evaluated(path: Path, evaluate, **expected) -> dict:
-    """An evaluation's summary from `path`, run (and written atomically) only when absent or made otherwise."""
+def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: int, seed_set: str, log_path: Path,
+                workers: int, progress: bool, phrasings: str = "templates", demos: Path | None = None) -> dict:
+    """The summary of one evaluation (multi-language, on `seed_set`'s seeds) kept at `path`: read
+    back when a run made the same way is there, else run (its episode log written afresh) and
+    written atomically. With `demos`, the colours seen in them and not (`colours`)."""
     if path.is_file():
         summary = json.loads(path.read_text())
-        if all(summary.get(k) == v for k, v in expected.items()):
+        if (summary.get("agent_identity", {}).get("sha256"), summary.get("readout"), summary.get("grasp_axis"),
+                summary.get("phrasings")) == (identity["sha256"], spec.readout or identity["readout"],
+                                              identity["grasp_axis"] if spec.grasp_axis is None else spec.grasp_axis,
+                                              phrasings):
             return summary
-    summary = evaluate()
+    from backend import evaluation as ev
+
+    log_path.unlink(missing_ok=True)  # evaluate appends: a stale log would be counted twice
+    started = time.perf_counter()
+    results = ev.evaluate(spec, tasks, episodes=episodes, max_steps=MAX_STEPS, workers=workers, multi_language=True,
+                          seed_base=seeds.SEED_SETS[seed_set], progress=progress, log_path=log_path,
+                          phrasings=phrasings)
+    summary = {**ev.summarize(results, spec, identity), "max_steps": MAX_STEPS, "multi_language": True,
+               "phrasings": phrasings, "seed_set": seed_set,
+               "wall_seconds": round(time.perf_counter() - started, 1),
+               **({"colours": ev.colour_split(results, demos)} if demos is not None else {})}
     _write_json(path, summary)
     return summary
 
@@ -127,16 +143,8 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
         log(f"choose: {label} on {recipe.selection_episodes} selection episodes per task")
         spec = ev.AgentSpec("checkpoint", path=str(trained), readout=decoding["readout"],
                             grasp_axis=decoding["grasp_axis"])
-
-        def selection(spec=spec, label=label):
-            results = ev.evaluate(spec, tasks, episodes=recipe.selection_episodes, workers=workers,
-                                  multi_language=True, seed_base=seeds.SELECTION, progress=progress,
-                                  log_path=out / f"selection-{label}.jsonl")
-            return {**ev.summarize(results, spec, identity), "max_steps": 25, "multi_language": True,
-                    "phrasings": "templates", "seed_set": "selection", "wall_seconds": 0.0}
-
-        summary = _evaluated(out / f"selection-{label}.json", selection, readout=decoding["readout"],
-                             grasp_axis=decoding["grasp_axis"])
+        summary = _evaluation(out / f"selection-{label}.json", spec, identity, tasks, recipe.selection_episodes,
+                              "selection", out / f"selection-{label}.jsonl", workers, progress)
         candidates.append((summary["mean"], -len(candidates), decoding, summary))
     best_mean, _, chosen, selection_summary = max(candidates, key=lambda c: (c[0], c[1]))
     log(f"choose: {chosen} ({best_mean:.1%} on the selection seeds)")
@@ -146,25 +154,13 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
     shipped = out / "agent" / "checkpoint.pt"
     export_for_inference(trained, shipped, decoding=chosen)
     shipped_identity = ev.checkpoint_identity(shipped)
+    spec = ev.AgentSpec("checkpoint", path=str(shipped))
     reports = {}
-    for phrasings in ("templates", "paraphrases"):
+    for phrasings, log_name in (("templates", "eval_episodes.jsonl"), ("paraphrases", "eval_paraphrases.jsonl")):
         log(f"report: {recipe.report_episodes} episodes per task on the report seeds, {phrasings}")
-        spec = ev.AgentSpec("checkpoint", path=str(shipped))
-        log_path = out / "agent" / ("eval_episodes.jsonl" if phrasings == "templates" else "eval_paraphrases.jsonl")
-
-        def report(spec=spec, phrasings=phrasings, log_path=log_path):
-            log_path.unlink(missing_ok=True)
-            run_started = time.perf_counter()
-            results = ev.evaluate(spec, tasks, episodes=recipe.report_episodes, workers=workers,
-                                  multi_language=True, seed_base=seeds.REPORT, progress=progress,
-                                  log_path=log_path, phrasings=phrasings)
-            return {**ev.summarize(results, spec, shipped_identity), "max_steps": 25, "multi_language": True,
-                    "phrasings": phrasings, "seed_set": "report",
-                    "wall_seconds": round(time.perf_counter() - run_started, 1),
-                    "colours": ev.colour_split(results, out / "demos")}
-
-        reports[phrasings] = _evaluated(out / f"report-{phrasings}.json", report, phrasings=phrasings,
-                                        agent_identity=shipped_identity)
+        reports[phrasings] = _evaluation(out / f"report-{phrasings}.json", spec, shipped_identity, tasks,
+                                         recipe.report_episodes, "report", out / "agent" / log_name, workers,
+                                         progress, phrasings, demos=out / "demos")
     timed("report", started)
 
     card = ev.model_card(shipped, reports["templates"], out / recipe.stages[-1].name / "metrics.jsonl")

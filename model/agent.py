@@ -75,13 +75,8 @@ class Agent:
             raise ValueError(f"the {readout} readout shifts the voxel grid's scene: this policy reads no voxels")
         if not no_op_radius >= 0:
             raise ValueError(f"no_op_radius must be >= 0 metres, got {no_op_radius}")
-        if encoder.features != config.model.text_features:
-            raise TextEncoderMismatchError(f"the model reads the text encoder's {config.model.text_features!r} "
-                                           f"features, the encoder given reads {encoder.features!r}")
-        if encoder.width != config.model.language_dim:
-            raise TextEncoderMismatchError(
-                f"the model reads text_encoder={config.model.text_encoder!r} ({config.model.language_dim} features a "
-                f"token), the encoder given is {encoder.identity.name} ({encoder.width})")
+        if why := encoder.mismatch(config.model):
+            raise TextEncoderMismatchError(why)
         self.readout = readout
         self.no_op_radius = float(no_op_radius)  # 0: act on the heatmap's best voxel always (PerAct)
         self.grasp_axis = check_grasp_axis(grasp_axis)  # 0: a grasp reads the heatmap as any step does (PerAct)

@@ -237,12 +237,8 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
                          "does (demos collected before the palette images, or tasks that name no colour): "
                          "collect them again")
     encoder = encoder or load_text_encoder(config.model)
-    if encoder.features != config.model.text_features:
-        raise ValueError(f"the config reads the text encoder's {config.model.text_features!r} features, "
-                         f"the encoder given reads {encoder.features!r}")
-    if encoder.width != config.model.language_dim:
-        raise ValueError(f"the config reads text_encoder={config.model.text_encoder!r} ({config.model.language_dim} "
-                         f"features a token), the encoder given is {encoder.identity.name} ({encoder.width})")
+    if why := encoder.mismatch(config.model):
+        raise ValueError(why)
     voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     net = ExPerActNet(config.model)
     optimizer = make_optimizer(net, tcfg)

@@ -24,11 +24,12 @@ def expert_episode(task: str, seed: int, variation: int | None = None) -> dict:
                                                    "velocity": env.scene.robot.arm_qd().tolist()})
         env.scene.record()
         why = "success check true at reset" if env.success() else None
-        for waypoint in env.expert() if why is None else ():
-            result = env.step(waypoint.action, render=False)
-            if result.failure is not None:
-                why = f"{waypoint.phase}: {result.failure.value}"
-                break
+        if why is None:
+            for waypoint in env.expert():
+                result = env.step(waypoint.action, render=False)
+                if result.failure is not None:
+                    why = f"{waypoint.phase}: {result.failure.value}"
+                    break
         env.scene.recorder = None
         if why is None:
             env.scene.settle(env.task.settle_seconds)

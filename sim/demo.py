@@ -209,7 +209,7 @@ def save_demo(demo: Demo, root: str | os.PathLike) -> Path:
             np.savez_compressed(handle, **demo.frames)
             handle.flush()
             os.fsync(handle.fileno())
-        meta = {**demo.meta, "frames": {**demo.meta["frames"], "sha256": _sha256(frames_path)}}
+        meta = {**demo.meta, "frames": {**demo.meta["frames"], "sha256": file_sha256(frames_path)}}
         with open(tmp / EPISODE_FILE, "w") as handle:
             json.dump(meta, handle)
             handle.flush()
@@ -223,7 +223,8 @@ def save_demo(demo: Demo, root: str | os.PathLike) -> Path:
     return final
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file, read in 1 MiB blocks."""
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
         for chunk in iter(lambda: handle.read(1 << 20), b""):
@@ -258,7 +259,7 @@ def load_demo(path: str | os.PathLike, frames: bool = True) -> Demo:
     frames_path = path / FRAMES_FILE
     if not frames_path.is_file():
         raise DemoError(f"{frames_path}: missing")
-    if _sha256(frames_path) != meta["frames"].get("sha256"):
+    if file_sha256(frames_path) != meta["frames"].get("sha256"):
         raise DemoError(f"{frames_path}: checksum mismatch (truncated or modified)")
     try:
         with np.load(frames_path) as archive:

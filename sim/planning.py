@@ -16,7 +16,6 @@ the global `random`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
@@ -24,13 +23,6 @@ import numpy as np
 JOINT_STEP = 0.03  # rad: the largest joint change between two checked configurations (about 2 cm at the hand)
 MAX_ITERATIONS = 2000  # RRT-Connect iterations before a plan counts as not found
 MAX_SECONDS = 10.0  # and a wall-clock cap, for safety only (the iteration budget is the rule)
-
-
-@dataclass(frozen=True)
-class PlanResult:
-    path: list[np.ndarray] | None  # joint configurations from the start to the goal, None: no path
-    iterations_budget: int
-    seconds: float
 
 
 def interpolate(a: np.ndarray, b: np.ndarray, step: float = JOINT_STEP) -> list[np.ndarray]:
@@ -57,14 +49,12 @@ def shortcut(path: list[np.ndarray], collides: Callable[[np.ndarray], bool]) -> 
 
 def plan_joint_path(start: Sequence[float], goal: Sequence[float], lower: Sequence[float], upper: Sequence[float],
                     collides: Callable[[np.ndarray], bool], seed: int | Sequence[int],
-                    max_iterations: int = MAX_ITERATIONS, max_seconds: float = MAX_SECONDS) -> PlanResult:
+                    max_iterations: int = MAX_ITERATIONS,
+                    max_seconds: float = MAX_SECONDS) -> list[np.ndarray] | None:
     """A collision-free joint path from `start` to `goal` within the joint limits, densified to
     JOINT_STEP, or None when RRT-Connect finds none within its budget."""
-    import time
-
     from pybullet_planning.motion_planners.rrt_connect import rrt_connect
 
-    began = time.perf_counter()
     rng = np.random.default_rng(seed)
     low, high = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
     start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
@@ -84,9 +74,9 @@ def plan_joint_path(start: Sequence[float], goal: Sequence[float], lower: Sequen
     raw = rrt_connect(start, goal, distance, sample, extend, check, max_iterations=max_iterations,
                       max_time=max_seconds)
     if raw is None:
-        return PlanResult(None, max_iterations, time.perf_counter() - began)
+        return None
     waypoints = shortcut([np.asarray(q, dtype=float) for q in raw], check)
     dense = [waypoints[0]]
     for a, b in zip(waypoints, waypoints[1:]):
         dense.extend(interpolate(a, b))
-    return PlanResult(dense, max_iterations, time.perf_counter() - began)
+    return dense

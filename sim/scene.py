@@ -12,8 +12,9 @@ from __future__ import annotations
 import importlib.util
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import pybullet as p
@@ -210,17 +211,17 @@ class Scene:
         rng = np.random.default_rng([self.seed, len(self.motions)])
         kin = self.kinematics
         lower, upper = np.asarray(kin.lower[:7]), np.asarray(kin.upper[:7])
-        free = (lambda q: False) if ignore_collisions else self._collides_at
-        seeds = [self.robot.arm_q(), np.asarray(HOME)] + [rng.uniform(lower, upper) for _ in range(GOAL_SEEDS)]
-        for seed in seeds:
-            goal, pos_err, rot_err = kin.ik(position, quaternion, seed)
-            if pos_err <= IK_POSITION_TOL and rot_err <= IK_ROTATION_TOL and not free(goal):
-                break
-        else:
-            return None  # the pose is out of reach, or only reached in collision
         start = self.robot.arm_q()
-        result = plan_joint_path(start, goal, lower, upper, free, seed=[self.seed, len(self.motions), 1])
-        return result.path
+        seeds = [start, np.asarray(HOME)] + [rng.uniform(lower, upper) for _ in range(GOAL_SEEDS)]
+        with self._kinematic_check() as collides:
+            blocked = (lambda q: False) if ignore_collisions else collides
+            for seed in seeds:
+                goal, pos_err, rot_err = kin.ik(position, quaternion, seed)
+                if pos_err <= IK_POSITION_TOL and rot_err <= IK_ROTATION_TOL and not blocked(goal):
+                    break
+            else:
+                return None  # the pose is out of reach, or only reached in collision
+            return plan_joint_path(start, goal, lower, upper, blocked, seed=[self.seed, len(self.motions), 1])
 
     def _already_at(self, action: Action) -> bool:
         position, quaternion = self.robot.tcp_pose()
@@ -268,36 +269,41 @@ class Scene:
 
     def _path_collides(self, path: list[np.ndarray]) -> bool:
         """Check the path kinematically against everything but the robot and what it holds."""
-        return any(self._collides_at(q) for q in path[1:])
+        with self._kinematic_check() as collides:
+            return any(collides(q) for q in path[1:])
 
-    def _collides_at(self, q: np.ndarray) -> bool:
-        """Whether the arm at joints `q` (and a held body, carried along) penetrates another body
-        deeper than COLLISION_DEPTH; a kinematic check on a copy of the state."""
+    @contextmanager
+    def _kinematic_check(self) -> Iterator[Callable[[np.ndarray], bool]]:
+        """Yields `collides(q)`: whether the arm at joints `q` (and a held body, carried along)
+        penetrates another body deeper than COLLISION_DEPTH. Kinematic, on a copy of the state
+        saved once for all the configurations checked inside and restored after them."""
         c, robot = self.client, self.robot.id
         saved = p.saveState(physicsClientId=c)
         try:
             others = [p.getBodyUniqueId(i, physicsClientId=c) for i in range(p.getNumBodies(physicsClientId=c))]
-            others = [body for body in others if body != robot]
             held = self.grasp.body if self.grasp else None
+            others = [body for body in others if body not in (robot, held)]
             carried = held is not None and self.grasp.link < 0  # a free body moves with the hand, a link does not
-            for joint, value in enumerate(q):
-                p.resetJointState(robot, joint, value, physicsClientId=c)
-            if carried:
-                tcp = p.getLinkState(robot, TCP_LINK, computeForwardKinematics=True, physicsClientId=c)
-                pose = p.multiplyTransforms(tcp[0], tcp[1], *self.grasp.relative)  # as _attach_grasped took it
-                p.resetBasePositionAndOrientation(held, pose[0], pose[1], physicsClientId=c)
-            p.performCollisionDetection(physicsClientId=c)
-            for body in others:
-                if body == held:
-                    continue
-                for point in p.getClosestPoints(robot, body, 0.0, physicsClientId=c):
-                    if point[3] > 0 and point[8] < -COLLISION_DEPTH:  # links of the arm, not its base
-                        return True
+
+            def collides(q: np.ndarray) -> bool:
+                for joint, value in enumerate(q):
+                    p.resetJointState(robot, joint, value, physicsClientId=c)
                 if carried:
-                    for point in p.getClosestPoints(held, body, 0.0, physicsClientId=c):
-                        if point[8] < -COLLISION_DEPTH:
+                    tcp = p.getLinkState(robot, TCP_LINK, computeForwardKinematics=True, physicsClientId=c)
+                    pose = p.multiplyTransforms(tcp[0], tcp[1], *self.grasp.relative)  # as _attach_grasped took it
+                    p.resetBasePositionAndOrientation(held, pose[0], pose[1], physicsClientId=c)
+                p.performCollisionDetection(physicsClientId=c)
+                for body in others:
+                    for point in p.getClosestPoints(robot, body, 0.0, physicsClientId=c):
+                        if point[3] > 0 and point[8] < -COLLISION_DEPTH:  # links of the arm, not its base
                             return True
-            return False
+                    if carried:
+                        for point in p.getClosestPoints(held, body, 0.0, physicsClientId=c):
+                            if point[8] < -COLLISION_DEPTH:
+                                return True
+                return False
+
+            yield collides
         finally:
             p.restoreState(saved, physicsClientId=c)
             p.removeState(saved, physicsClientId=c)

@@ -146,11 +146,11 @@ def test_rrt_connect_goes_around_an_obstacle_and_repeats_for_a_seed():
     first = plan_joint_path(start, goal, low, high, _wall, seed=[7, 0])
     again = plan_joint_path(start, goal, low, high, _wall, seed=[7, 0])
     other = plan_joint_path(start, goal, low, high, _wall, seed=[8, 0])
-    assert first.path is not None and other.path is not None
-    assert np.allclose(first.path[0], start) and np.allclose(first.path[-1], goal)
-    assert not any(_wall(q) for q in first.path)
-    assert all(np.max(np.abs(b - a)) <= 0.03 + 1e-9 for a, b in zip(first.path, first.path[1:]))
-    assert len(first.path) == len(again.path) and all(np.array_equal(a, b) for a, b in zip(first.path, again.path))
-    assert len(first.path) != len(other.path) or any(not np.array_equal(a, b) for a, b in zip(first.path, other.path))
+    assert first is not None and other is not None
+    assert np.allclose(first[0], start) and np.allclose(first[-1], goal)
+    assert not any(_wall(q) for q in first)
+    assert all(np.max(np.abs(b - a)) <= 0.03 + 1e-9 for a, b in zip(first, first[1:]))
+    assert len(first) == len(again) and all(np.array_equal(a, b) for a, b in zip(first, again))
+    assert len(first) != len(other) or any(not np.array_equal(a, b) for a, b in zip(first, other))
     enclosed = plan_joint_path(start, goal, low, high, lambda q: bool(q[0] > 0.4), seed=0, max_iterations=50)
-    assert enclosed.path is None  # no way through: no path within the budget
+    assert enclosed is None  # no way through: no path within the budget
