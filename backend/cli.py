@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import sys
 import time
 from pathlib import Path
@@ -165,6 +166,7 @@ def train(
     from model.checkpoint import CheckpointError
     from model.config import get_config
     from model.train import train as run_train
+    from sim.demo import DemoError
     from model.train import with_steps
 
     try:
@@ -181,7 +183,7 @@ def train(
         _checkpoint_or_fail(init_from, "--init-from")
     try:
         result = run_train(chosen, data, out, resume=resume, progress=not as_json, tasks=names, init_from=init_from)
-    except (FileNotFoundError, ValueError, CheckpointError) as exc:
+    except (FileNotFoundError, ValueError, CheckpointError, DemoError) as exc:
         _fail(str(exc))
     if as_json:
         print(json.dumps(result, indent=2))
@@ -807,7 +809,8 @@ def bench_grounding(
         return
     for level, row in report.items():
         print(f"{level}: {row['accuracy']:.0%} of {row['episodes']} held-out layouts within {row['hit_radius_m'] * 100:.0f} cm "
-              f"(median error {row['median_error_m'] * 100:.1f} cm), {row['demos']} demos ({row['layouts']} layouts), "
+              f"(median error {row['median_error_m'] * 100:.1f} cm; nearest the named one: {row['chose_named']:.0%}), "
+              f"{row['demos']} demos ({row['layouts']} layouts), "
               f"{row['steps']} steps of "
               f"{row['config']} on {row['text_encoder']}, {row['seconds']:.0f} s")
 
@@ -892,20 +895,30 @@ def serve(
         typer.secho(f"Ex-PerAct workbench: {model.config.name}, {state}, from {model.source}", bold=True)
         print(f"  dashboard  http://{shown}:{port}/")
         print(f"  API docs   http://{shown}:{port}/docs")
-        print(f"  viewer     {services.viewer_url or 'off'}")
+        viewer = services.viewer_url
+        print(f"  viewer     {viewer + ' (this machine only)' if viewer and host != '127.0.0.1' else viewer or 'off'}")
         print(f"  database   {db_url}", flush=True)
 
+    from backend.service import load_agent
     from db import DatabaseError, Store
+    from model.checkpoint import CheckpointError
 
     try:
         Store(db_url).close()  # a bad URL or file fails here with a sentence, not in a server traceback
     except DatabaseError as exc:
         _fail(str(exc))
     try:
-        web = create_app(settings, on_ready=announce)
-    except ValueError as exc:
+        settings.validate()
+        agent = load_agent(settings)  # a damaged checkpoint fails here, before the port or the log is touched
+    except (CheckpointError, ValueError, OSError, RuntimeError) as exc:
         _fail(str(exc))
-    uvicorn.run(web, host=host, port=port, log_level="warning")
+    try:  # bound before the server registers in the log: a second server on a busy port changes nothing there
+        sock = socket.create_server((host, port))
+    except OSError as exc:
+        _fail(f"cannot listen on {host}:{port}: {os.strerror(exc.errno) if exc.errno else exc}")
+    port = sock.getsockname()[1]  # --port 0: the one the system chose, for the banner
+    web = create_app(settings, on_ready=announce, agent=agent)
+    uvicorn.Server(uvicorn.Config(web, log_level="warning")).run(sockets=[sock])
 
 
 def main() -> None:  # pragma: no cover - the console entry point

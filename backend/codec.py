@@ -48,19 +48,24 @@ def encode_depth(depth: np.ndarray, encoding: str = "float32") -> dict:
     return {"encoding": encoding, "data": base64.b64encode(data).decode()}
 
 
-def _open_png(data: bytes, field: str) -> Image.Image:
+def _open_png(data: bytes, field: str, shape: tuple[int, int] | None) -> Image.Image:
+    """The PNG, decoded only once its header's size is `shape` (rows, columns): a 20000 x 20000
+    image is refused from its first bytes, never decompressed."""
     try:
-        image = Image.open(io.BytesIO(data))
+        image = Image.open(io.BytesIO(data))  # lazy: reads the header only
         if image.format != "PNG":
             raise CodecError(f"{field} must be a PNG image, got {image.format}")
+        width, height = image.size
+        if shape is not None and (height, width) != tuple(shape):
+            raise CodecError(f"{field} is {height} x {width}; this model takes {shape[0]} x {shape[1]} images")
         image.load()
         return image
-    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+    except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as exc:
         raise CodecError(f"{field} is not a readable PNG image: {exc}") from None
 
 
-def decode_rgb(data: str, field: str) -> np.ndarray:
-    image = _open_png(_b64decode(data, field), field)
+def decode_rgb(data: str, field: str, shape: tuple[int, int] | None = None) -> np.ndarray:
+    image = _open_png(_b64decode(data, field), field, shape)
     if image.mode not in ("RGB", "RGBA"):
         raise CodecError(f"{field} must be an RGB PNG, got mode {image.mode}")
     return np.asarray(image.convert("RGB"), dtype=np.uint8)
@@ -74,10 +79,7 @@ def decode_depth(depth: dict, shape: tuple[int, int], field: str) -> np.ndarray:
             raise CodecError(f"{field} has {len(raw)} bytes; a {shape[0]} x {shape[1]} float32 depth map has {expected}")
         values = np.frombuffer(raw, dtype="<f4").reshape(shape).astype(np.float32)
     elif encoding == "png16_mm":
-        image = _open_png(raw, field)
-        values = np.asarray(image, dtype=np.float32) / 1000.0
-        if values.shape != shape:
-            raise CodecError(f"{field} is {values.shape}, the rgb image is {shape}")
+        values = np.asarray(_open_png(raw, field, shape), dtype=np.float32) / 1000.0
     else:
         raise CodecError(f"{field}.encoding must be one of {DEPTH_ENCODINGS}, got {encoding!r}")
     if not np.all(np.isfinite(values)):
@@ -85,11 +87,14 @@ def decode_depth(depth: dict, shape: tuple[int, int], field: str) -> np.ndarray:
     return values
 
 
-def decode_observation(payload: dict) -> Observation:
-    """The API's observation JSON (already schema-checked for types) -> an Observation."""
+def decode_observation(payload: dict, image_size: int | None = None) -> Observation:
+    """The API's observation JSON (already schema-checked for types) -> an Observation. With
+    `image_size`, every image must be that square, checked from its header before it is decoded,
+    so a request costs at most four such images of memory whatever it claims."""
     cameras = {}
+    shape = None if image_size is None else (image_size, image_size)
     for name, camera in payload["cameras"].items():
-        rgb = decode_rgb(camera["rgb_png"], f"observation.cameras.{name}.rgb_png")
+        rgb = decode_rgb(camera["rgb_png"], f"observation.cameras.{name}.rgb_png", shape)
         depth = decode_depth(camera["depth"], rgb.shape[:2], f"observation.cameras.{name}.depth")
         cameras[name] = CameraFrame(rgb=rgb, depth=depth, intrinsics=np.asarray(camera["intrinsics"], dtype=np.float64),
                                     extrinsics=np.asarray(camera["extrinsics"], dtype=np.float64))

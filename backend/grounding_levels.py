@@ -71,7 +71,7 @@ def collect_level(level: str, root: Path, demos: int, image_size: int, partners:
 def score(agent, level: str, episodes: int, first_seed: int = EVAL_SEED_BASE, progress: bool = True) -> dict:
     """The first action on `episodes` held-out layouts, against the expert's keyframe."""
     task = LEVELS[level]
-    errors = []
+    errors, named = [], []
     with TaskEnv(task, image_size=agent.config.model.image_size) as env:
         for i in tqdm(range(episodes), desc=f"{level}: held out", disable=not progress):
             seed = first_seed + i
@@ -79,10 +79,16 @@ def score(agent, level: str, episodes: int, first_seed: int = EVAL_SEED_BASE, pr
             instruction = env.instructions[i % len(env.instructions)]  # every phrasing in turn
             agent.reset()
             action, _ = agent.act(observation, instruction)
-            errors.append(float(np.linalg.norm(np.asarray(action.position) - env.task.goal)))
+            position = np.asarray(action.position)
+            errors.append(float(np.linalg.norm(position - env.task.goal)))
+            candidates = env.task.candidate_goals()  # the named one first
+            named.append(int(np.argmin([np.linalg.norm(position - goal) for goal in candidates])) == 0)
     errors = np.asarray(errors)
+    # a miss nearest the named keyframe is imprecision; one nearer another block's (or pairing's) is
+    # the wrong choice
     return {"episodes": episodes, "accuracy": round(float((errors <= HIT_RADIUS).mean()), 4),
-            "median_error_m": round(float(np.median(errors)), 4), "hit_radius_m": HIT_RADIUS}
+            "median_error_m": round(float(np.median(errors)), 4), "hit_radius_m": HIT_RADIUS,
+            "chose_named": round(float(np.mean(named)), 4)}
 
 
 def run_level(level: str, out: Path, config, demos: int, episodes: int, partners: int = 0, progress: bool = True,

@@ -4,6 +4,8 @@ and closes at shutdown; routers reach them through `routers.deps.services`."""
 from __future__ import annotations
 
 import logging
+import os
+import socket
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,34 +48,81 @@ class Services:
     viewer: object | None  # backend.viewer.Viewer when enabled
     # step probes replay episodes in their own simulators: at most this many at once
     probe_slots: threading.BoundedSemaphore = field(default_factory=lambda: threading.BoundedSemaphore(2))
+    server_id: int | None = None  # this server's row in the log's servers table
+    heartbeat: "Heartbeat | None" = None
 
     @property
     def viewer_url(self) -> str | None:
         return self.viewer.url if self.viewer is not None else None
 
 
-def open_services(settings: Settings) -> Services:
+def open_services(settings: Settings, agent: Agent | None = None) -> Services:
+    """Everything a server needs, in an order that harms no one if a step fails: the agent loads
+    before this server registers, and only then are the episodes of servers that are gone (no
+    heartbeat for STALE_AFTER_S) failed; a live server's are never touched."""
     store = Store(settings.db_url)
-    interrupted = store.mark_interrupted()
+    try:
+        agent = agent or load_agent(settings)
+    except BaseException:
+        store.close()
+        raise
+    server_id = store.register_server(socket.gethostname(), os.getpid())
+    heartbeat = Heartbeat(store, server_id)
+    heartbeat.start()
+    interrupted = store.mark_interrupted(server_id, STALE_AFTER_S)
     if interrupted:
-        log.warning("%d episodes left unfinished by a previous server were marked failed", interrupted)
-    agent = load_agent(settings)
+        log.warning("%d episodes left unfinished by a server that is gone were marked failed", interrupted)
     info = model_info(agent)
     run_id = store.ensure_run(f"serve:{agent.source}:{info['text_encoder']['fingerprint']}", agent.source, info)
     seed_skill_log(store, agent)
-    runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue)
+    runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue, server_id=server_id)
     runner.start()
     view = None
     if settings.viewer:
         from backend.viewer import Viewer
 
-        view = Viewer(host=settings.host, port=settings.viewer_port)
+        # Viser has no authentication: off loopback anyone could watch, so the viewer stays on
+        # loopback whatever the API binds (the banner says so).
+        view = Viewer(host=LOOPBACK, port=settings.viewer_port)
         view.start()
-    return Services(settings, store, agent, run_id, runner, sibling(agent), threading.Lock(), view)
+    return Services(settings, store, agent, run_id, runner, sibling(agent), threading.Lock(), view,
+                    server_id=server_id, heartbeat=heartbeat)
 
 
 def close_services(services: Services) -> None:
     services.runner.stop()
     if services.viewer is not None:
         services.viewer.stop()
+    if services.heartbeat is not None:
+        services.heartbeat.stop()
+    if services.server_id is not None:
+        services.store.retire_server(services.server_id)
     services.store.close()
+
+
+LOOPBACK = "127.0.0.1"
+HEARTBEAT_S = 5.0
+STALE_AFTER_S = 30.0  # six missed beats: the server is gone (killed, or its machine is)
+
+
+class Heartbeat:
+    """A daemon thread that tells the log this server still lives, every HEARTBEAT_S."""
+
+    def __init__(self, store: Store, server_id: int, every_s: float = HEARTBEAT_S):
+        self.store, self.server_id, self.every_s = store, server_id, every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="server-heartbeat", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):
+            try:
+                self.store.beat(self.server_id)
+            except Exception:  # a database hiccup: the next beat tries again
+                log.warning("heartbeat of server %d failed", self.server_id, exc_info=True)

@@ -43,9 +43,11 @@ def frames_of(observation) -> dict[str, bytes]:
 
 
 class EpisodeRunner:
-    def __init__(self, store: Store, agent: Agent, workers: int = 2, max_queue: int = 64):
+    def __init__(self, store: Store, agent: Agent, workers: int = 2, max_queue: int = 64,
+                 server_id: int | None = None):
         self.store = store
         self.agent = agent
+        self.server_id = server_id  # the episodes it queues are this server's (db: servers)
         self._queue: queue.Queue[EpisodeJob | None] = queue.Queue(maxsize=max_queue)
         self._threads = [threading.Thread(target=self._work, name=f"episode-worker-{i}", daemon=True)
                          for i in range(workers)]
@@ -64,7 +66,7 @@ class EpisodeRunner:
             thread.start()
 
     def stop(self, timeout: float = 30.0) -> None:
-        """Finish the episodes in progress; the ones still queued are marked failed on the next start."""
+        """Finish the episodes in progress; the ones still queued fail when the server retires."""
         while True:  # drop what has not started
             try:
                 self._queue.get_nowait()
@@ -81,7 +83,8 @@ class EpisodeRunner:
             if self._queue.full():
                 raise QueueFullError(f"{self._queue.maxsize} episodes are already queued; try again later")
             episode_id = self.store.create_episode(task, instruction, "live", variation=variation, seed=seed,
-                                                   run_id=run_id, forced_code=force_code, max_steps=max_steps)
+                                                   run_id=run_id, forced_code=force_code, max_steps=max_steps,
+                                                   server_id=self.server_id)
             self._queue.put_nowait(EpisodeJob(episode_id, task, variation, seed, instruction, max_steps, force_code))
         return episode_id
 

@@ -4,15 +4,28 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
+from fastapi import Path
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictInt, field_validator
 
 from model.agent import MAX_INSTRUCTION_CHARS
 from sim.cameras import CAMERA_NAMES
 
 
 
+# Every integer the API takes fits the database's 64-bit columns, so none reaches SQLite as an
+# OverflowError: ids and offsets up to this, steps and codes far below.
+MAX_ID = 2**63 - 1
+MAX_STEP = 10_000
+MAX_CODE = 4096
+
+EpisodeId = Annotated[int, Path(ge=1, le=MAX_ID, description="an episode's id")]
+StepIndex = Annotated[int, Path(ge=0, le=MAX_STEP, description="a step of the episode, from 0")]
+SkillCode = Annotated[int, Path(ge=0, le=MAX_CODE, description="a skill code")]
+
+
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: `true` is not the integer 1 nor "3" the integer 3; no NaN or infinity anywhere
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
 def _instruction(value: str) -> str:
@@ -66,7 +79,8 @@ class ObservationIn(Strict):
 class PredictIn(Strict):
     instruction: Instruction
     observation: ObservationIn
-    force_code: int | None = Field(default=None, description="force this skill code into the bottom level")
+    force_code: StrictInt | None = Field(default=None, ge=0, le=MAX_CODE,
+                                         description="force this skill code into the bottom level")
 
 
 class WhatIfIn(Strict):
@@ -92,9 +106,9 @@ class PredictOut(BaseModel):
 class EpisodeIn(Strict):
     instruction: Instruction
     task: str = Field(default="auto", description="a task name, or auto: the task whose phrasings match best")
-    variation: int | None = Field(default=None, ge=0)
+    variation: int | None = Field(default=None, ge=0, le=MAX_STEP)
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
-    force_code: int | None = None
+    force_code: int | None = Field(default=None, ge=0, le=MAX_CODE)
     max_steps: int = Field(default=25, ge=1, le=50)
 
 
@@ -108,5 +122,5 @@ class EpisodeQueued(BaseModel):
 
 
 class ViewerIn(Strict):
-    episode_id: int = Field(ge=1)
-    t: int = Field(default=0, ge=0)
+    episode_id: int = Field(ge=1, le=MAX_ID)
+    t: int = Field(default=0, ge=0, le=MAX_STEP)

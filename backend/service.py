@@ -87,12 +87,27 @@ def sibling(agent: Agent) -> Agent:
                  readout=agent.readout, no_op_radius=agent.no_op_radius, grasp_axis=agent.grasp_axis)
 
 
+def public_path(value: str) -> str:
+    """A file path as a client may see it: relative to the working folder when inside it, else its
+    last two parts; never the server's absolute layout. Anything not an absolute path is kept."""
+    path = Path(value)
+    if not path.is_absolute():
+        return value
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(Path(*path.parts[-2:]))
+
+
 def model_info(agent: Agent) -> dict:
+    """What /health and the pages say about the model (paths shortened by `public_path`)."""
     cfg = agent.config.model
     identity = agent.encoder.identity.to_dict()
+    if isinstance(identity.get("source"), str):
+        identity["source"] = public_path(identity["source"])
     return {
         "config": agent.config.name, "trained": agent.trained_steps > 0, "trained_steps": agent.trained_steps,
-        "source": agent.source, "codebook_size": agent.codebook_size, "image_size": cfg.image_size,
+        "source": public_path(agent.source), "codebook_size": agent.codebook_size, "image_size": cfg.image_size,
         "use_skill": cfg.use_skill, "use_language": cfg.use_language, "text_encoder": identity,
         "readout": agent.readout, "grasp_axis": agent.grasp_axis,
     }

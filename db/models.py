@@ -57,6 +57,19 @@ class Run(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
+class Server(Base):
+    """A running `experact serve` (or any process that runs episodes): it beats while it lives, so
+    a starting server fails only the episodes of servers that stopped beating, never a live one's."""
+
+    __tablename__ = "servers"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    host: Mapped[str] = mapped_column(Text)
+    pid: Mapped[int]
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    heartbeat_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
 class Episode(Base):
     __tablename__ = "episodes"
     __table_args__ = (
@@ -68,6 +81,7 @@ class Episode(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="SET NULL"))
+    server_id: Mapped[int | None] = mapped_column(ForeignKey("servers.id", ondelete="SET NULL"))  # who runs it
     task: Mapped[str]
     variation: Mapped[int | None]
     seed: Mapped[int | None]

@@ -16,7 +16,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import URL, make_url
 
-from .models import Base, SchemaVersion
+from .models import Base, SchemaVersion, Server
 
 
 class DatabaseError(RuntimeError):
@@ -110,7 +110,17 @@ def _v0_to_v1(conn: Connection) -> None:
     Base.metadata.create_all(conn)
 
 
-MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1]
+def _v1_to_v2(conn: Connection) -> None:
+    # Servers own the episodes they run (issue: a second server failed the first one's episodes).
+    # Guarded: a version-0 database went through create_all above, which made both already.
+    tables = set(inspect(conn).get_table_names())
+    if "servers" not in tables:
+        Server.__table__.create(conn)
+    if "server_id" not in {column["name"] for column in inspect(conn).get_columns("episodes")}:
+        conn.exec_driver_sql("ALTER TABLE episodes ADD COLUMN server_id INTEGER REFERENCES servers(id) ON DELETE SET NULL")
+
+
+MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2]
 
 
 def _stamp(conn: Connection, version: int) -> None:

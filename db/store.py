@@ -4,7 +4,7 @@ from collections import Counter
 from contextlib import contextmanager
 from datetime import datetime, timedelta
 
-from sqlalchemy import desc, exc, func, select
+from sqlalchemy import delete, desc, exc, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -15,6 +15,7 @@ from .models import (
     Frame,
     Prediction,
     Run,
+    Server,
     SkillTask,
     SkillWord,
     Step,
@@ -123,13 +124,14 @@ class Store:
         forced_code: int | None = None,
         max_steps: int | None = None,
         status: str = "queued",
+        server_id: int | None = None,
     ) -> int:
         _check(source, SOURCES, "source")
         _check(status, STATUSES, "status")
         with self._tx() as s:
             ep = Episode(
                 task=task, instruction=instruction, source=source, variation=variation, seed=seed,
-                run_id=run_id, forced_code=forced_code, max_steps=max_steps, status=status,
+                run_id=run_id, forced_code=forced_code, max_steps=max_steps, status=status, server_id=server_id,
             )
             if status == "running":
                 ep.started_at = utcnow()
@@ -238,13 +240,47 @@ class Store:
                     self._count(s, step["skill_code"], instruction, task)
             return ep.id
 
-    def mark_interrupted(self) -> int:
-        """Fail the episodes a previous process left queued or running; returns how many."""
+    # --- servers: who runs which episode ------------------------------------------------------
+
+    def register_server(self, host: str, pid: int) -> int:
+        """A new server's id; it must `beat` at least every `stale_after_s` of `mark_interrupted`."""
         with self._tx() as s:
-            eps = s.scalars(select(Episode).where(Episode.status.in_(("queued", "running")))).all()
-            for ep in eps:
-                ep.status, ep.failure = "failed", "server_restart"
-            return len(eps)
+            server = Server(host=host, pid=pid)
+            s.add(server)
+            s.flush()
+            return server.id
+
+    def beat(self, server_id: int) -> None:
+        with self._tx() as s:
+            s.execute(update(Server).where(Server.id == server_id).values(heartbeat_at=utcnow()))
+
+    def retire_server(self, server_id: int, failure: str = "server_stopped") -> int:
+        """A server that stops: its unfinished episodes fail now (not at someone's next start), and it
+        leaves the table. Returns how many episodes it failed."""
+        with self._tx() as s:
+            failed = self._fail_unfinished(s, Episode.server_id == server_id, failure)
+            s.execute(delete(Server).where(Server.id == server_id))
+            return failed
+
+    def mark_interrupted(self, server_id: int | None = None, stale_after_s: float = 30.0) -> int:
+        """Fail the unfinished episodes of servers that are gone: no server, or one whose last beat is
+        older than `stale_after_s` (a live server's, and `server_id`'s own, are left alone). Returns how many."""
+        with self._tx() as s:
+            cutoff = utcnow() - timedelta(seconds=stale_after_s)
+            live = select(Server.id).where(or_(Server.heartbeat_at >= cutoff, Server.id == (server_id or 0)))
+            failed = self._fail_unfinished(s, or_(Episode.server_id.is_(None), Episode.server_id.not_in(live)),
+                                           "server_restart")
+            s.execute(delete(Server).where(Server.id.not_in(live)))
+            return failed
+
+    @staticmethod
+    def _fail_unfinished(s: Session, which, failure: str) -> int:
+        now = utcnow()
+        eps = s.scalars(select(Episode).where(Episode.status.in_(("queued", "running")), which)).all()
+        for ep in eps:
+            ep.status, ep.failure, ep.finished_at = "failed", failure, now
+            ep.seconds = (now - ep.started_at).total_seconds() if ep.started_at else None
+        return len(eps)
 
     @staticmethod
     def _put_frames(s: Session, episode_id: int, t: int, frames: dict[str, bytes]) -> None:

@@ -74,11 +74,13 @@ class DemoDataset:
                  demo_augmentation: bool = True, arrived_radius: float = 0.0):
         self.root = Path(root)
         paths: list[Path] = []
-        for task in tasks or sorted(p.name for p in self.root.iterdir() if p.is_dir()):
+        for task in tasks or sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")):
             found = list_episodes(self.root, task)[:demos_per_task]
             if not found:
                 raise FileNotFoundError(f"no demos of task {task!r} under {self.root}")
             paths.extend(found)
+        if not paths:
+            raise FileNotFoundError(f"no demos under {self.root}: record some with `experact collect --out {self.root}`")
         self.demos = [load_demo(path) for path in paths]
         self.tasks = sorted({d.task for d in self.demos})
         self.transitions = [t for i, d in enumerate(self.demos) for t in transitions(d, i, demo_augmentation, arrived_radius)]

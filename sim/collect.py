@@ -17,11 +17,15 @@ Partners are saved as `seed_NNNNNN_vK` beside their layout's demo.
 
 from __future__ import annotations
 
+import os
+import shutil
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
+from filelock import FileLock
 from tqdm import tqdm
 
 from sim.demo import ExpertFailedError, episode_dir, is_complete, read_meta, record_demo, save_demo
@@ -31,6 +35,7 @@ from sim.env import TaskEnv
 EVAL_SEED_BASE = seeds.SELECTION  # held-out seeds start here (sim/seeds.py)
 RETRY_STRIDE = 10_000
 MAX_ATTEMPTS = 5
+LOCKS = ".locks"  # under the dataset root: one lock file per task and demo index (hidden: not a task)
 
 
 @dataclass
@@ -66,8 +71,29 @@ def existing_episode(root: Path, task: str, index: int) -> Path | None:
 
 def collect_one(task: str, index: int, root: str, image_size: int, frame_every: int,
                 variation: int | None = None, partners: int = 0) -> CollectResult:
-    start = time.perf_counter()
+    """Demo `index` of `task` (and its partners), unless complete already. One process at a time
+    records a given index (a lock file under OUT/.locks), so two runs never write one seed."""
     root_path = Path(root)
+    locks = root_path / LOCKS / task
+    locks.mkdir(parents=True, exist_ok=True)
+    with FileLock(locks / f"index_{index:06d}.lock"):
+        _clean_leftovers(root_path, task, index)
+        return _collect_locked(task, index, root_path, image_size, frame_every, variation, partners)
+
+
+def _clean_leftovers(root: Path, task: str, index: int) -> None:
+    """Temporary folders of this index's seeds that a killed writer left (under the lock no one
+    else is writing them)."""
+    for seed in candidate_seeds(index):
+        final = episode_dir(root, task, seed)
+        for pattern in (f".{final.name}.*.tmp", f".{final.name}_v*.tmp"):  # its own and its partners'
+            for leftover in final.parent.glob(pattern):
+                shutil.rmtree(leftover, ignore_errors=True)
+
+
+def _collect_locked(task: str, index: int, root_path: Path, image_size: int, frame_every: int,
+                    variation: int | None, partners: int) -> CollectResult:
+    start = time.perf_counter()
     found = existing_episode(root_path, task, index)
     if found is not None and partners == 0:  # nothing to record: no simulator needed
         return CollectResult(task, index, None, str(found), True, 0, time.perf_counter() - start)
@@ -135,7 +161,7 @@ def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_siz
             results.append(collect_one(task, index, root, image_size, frame_every, variation, partners))
             bar.update()
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ProcessPoolExecutor(max_workers=workers, initializer=_die_with, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(collect_one, task, index, root, image_size, frame_every, variation, partners)
                        for task, index in jobs]
             for future in as_completed(futures):
@@ -144,3 +170,15 @@ def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_siz
                 bar.update()
     bar.close()
     return sorted(results, key=lambda r: (tasks.index(r.task), r.index))
+
+
+def _die_with(parent: int) -> None:
+    """In each worker: exit when the collecting process is gone (killed with -9, it cannot stop
+    its pool), rather than record on with no one to report to."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+

@@ -277,9 +277,12 @@ def load_demo(path: str | os.PathLike, frames: bool = True) -> Demo:
 
 
 def is_complete(path: str | os.PathLike) -> bool:
+    """The folder holds a whole episode: its JSON reads and its frames match their recorded
+    checksum (a truncated or altered demo is not complete, so `collect` records it again)."""
     try:
-        load_demo(path, frames=False)
-        return (Path(path) / FRAMES_FILE).is_file()
+        meta = read_meta(path)
+        frames = Path(path) / FRAMES_FILE
+        return frames.is_file() and file_sha256(frames) == meta["frames"].get("sha256")
     except DemoError:
         return False
 

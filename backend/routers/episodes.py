@@ -14,7 +14,7 @@ from backend.probe import COMPARE_CAMERA, probe_step
 from backend.resources import Services
 from backend.routers.deps import services
 from backend.runner import QueueFullError
-from backend.schemas import EpisodeIn, EpisodeQueued
+from backend.schemas import MAX_ID, EpisodeId, EpisodeIn, EpisodeQueued, StepIndex
 from backend.security import require_token
 from backend.service import sibling
 from sim.cameras import CAMERA_NAMES
@@ -94,7 +94,7 @@ def list_episodes(s: Services = Depends(services), task: str | None = None,
                   source: str | None = Query(None, pattern="^(live|eval|predict)$"),
                   status: str | None = Query(None, pattern="^(queued|running|finished|failed)$"),
                   success: bool | None = None, limit: int = Query(50, ge=1, le=500),
-                  offset: int = Query(0, ge=0)) -> dict:
+                  offset: int = Query(0, ge=0, le=MAX_ID)) -> dict:
     if task is not None and task not in TASK_NAMES:
         raise HTTPException(status_code=422, detail=f"unknown task {task!r}; known tasks: {', '.join(TASK_NAMES)}")
     total, items = s.store.list_episodes(task=task, source=source, status=status, success=success, limit=limit,
@@ -103,12 +103,12 @@ def list_episodes(s: Services = Depends(services), task: str | None = None,
 
 
 @router.get("/{episode_id}")
-def get_episode(episode_id: int, s: Services = Depends(services)) -> dict:
+def get_episode(episode_id: EpisodeId, s: Services = Depends(services)) -> dict:
     return _episode_view(_get(s, episode_id))
 
 
 @router.get("/{episode_id}/frames/{t}/{camera}.png", response_class=Response)
-def frame(episode_id: int, t: int, camera: str, s: Services = Depends(services)) -> Response:
+def frame(episode_id: EpisodeId, t: StepIndex, camera: str, s: Services = Depends(services)) -> Response:
     if camera not in CAMERA_NAMES:  # a name from a fixed list, never a path
         raise HTTPException(status_code=404, detail=f"unknown camera {camera!r}; cameras: {', '.join(CAMERA_NAMES)}")
     _get(s, episode_id)
@@ -119,7 +119,7 @@ def frame(episode_id: int, t: int, camera: str, s: Services = Depends(services))
 
 
 @router.post("/{episode_id}/steps/{t}/probe", dependencies=[Depends(require_token)])
-def probe(episode_id: int, t: int, s: Services = Depends(services)) -> dict:
+def probe(episode_id: EpisodeId, t: StepIndex, s: Services = Depends(services)) -> dict:
     """At step t of a logged episode: the action under every skill code forced in turn, and
     each word left out or swapped. The step is rebuilt by replaying the episode in a fresh
     simulator (seconds); the answer says whether the replay matched the logged camera image.
@@ -143,7 +143,7 @@ def _sse(event: str, data) -> str:
 
 
 @router.get("/{episode_id}/events")
-async def events(episode_id: int, s: Services = Depends(services)) -> StreamingResponse:
+async def events(episode_id: EpisodeId, s: Services = Depends(services)) -> StreamingResponse:
     """Steps as they happen (the ones already taken first), then the finished episode."""
     episode = await asyncio.to_thread(s.store.get_episode, episode_id, False)
     if episode is None:

@@ -20,11 +20,17 @@ router = APIRouter(tags=["predict"])
 T = TypeVar("T")
 
 
-def _observation(body) -> Observation:
+def _observation(body, s: Services) -> Observation:
+    """The body's observation decoded and checked (sizes from the PNG headers first, then what a
+    real camera and gripper can give), before the agent is waited for."""
     try:
-        return decode_observation(body.observation.model_dump())
-    except CodecError as exc:
+        observation = decode_observation(body.observation.model_dump(), s.predictor.config.model.image_size)
+        observation.validate(image_size=s.predictor.config.model.image_size)
+        return observation
+    except CodecError as exc:  # names its field already
         raise HTTPException(status_code=422, detail=str(exc)) from None
+    except ValueError as exc:
+        raise HTTPException(status_code=422, detail=f"observation: {exc}") from None
 
 
 def _with_predictor(s: Services, call: Callable[[Agent], T]) -> T:
@@ -40,7 +46,7 @@ def _with_predictor(s: Services, call: Callable[[Agent], T]) -> T:
 @router.post("/predict", response_model=PredictOut, dependencies=[Depends(require_token)])
 def predict(body: PredictIn, s: Services = Depends(services)) -> dict:
     start = time.perf_counter()
-    observation = _observation(body)
+    observation = _observation(body, s)
     decoded = time.perf_counter()
 
     def act(agent: Agent):  # each call is an episode of one observation
@@ -62,7 +68,7 @@ def predict(body: PredictIn, s: Services = Depends(services)) -> dict:
 def what_if(body: WhatIfIn, s: Services = Depends(services)) -> dict:
     """The intervention probe: the action under the agent's own code and under every code
     forced in turn, with the distance of each from the agent's own. A probe, not logged."""
-    observation = _observation(body)
+    observation = _observation(body, s)
 
     def probe(agent: Agent) -> dict:
         agent.reset()
@@ -75,7 +81,7 @@ def what_if(body: WhatIfIn, s: Services = Depends(services)) -> dict:
 def word_attribution(body: WhatIfIn, s: Services = Depends(services)) -> dict:
     """Word attribution: each word left out (and each colour, number, position, side or meat
     swapped for another of its kind), with the code and action each variant gets. Not logged."""
-    observation = _observation(body)
+    observation = _observation(body, s)
     def probe(agent: Agent) -> dict:
         agent.reset()  # each variant is an episode of one observation
         return attribute(agent, observation, body.instruction)

@@ -12,6 +12,7 @@ from fastapi.responses import Response
 from backend import figures
 from backend.resources import Services
 from backend.routers.deps import services
+from backend.schemas import SkillCode
 
 router = APIRouter(prefix="/skills", tags=["skills"])
 TOP_WORDS = 12
@@ -81,12 +82,12 @@ def analysis_image(kind: str, s: Services = Depends(services)) -> Response:
 
 
 @router.get("/{code}/wordcloud.png", response_class=Response)
-def wordcloud_png(code: int, s: Services = Depends(services)) -> Response:
+def wordcloud_png(code: SkillCode, s: Services = Depends(services)) -> Response:
     return Response(figures.wordcloud_png(_frequencies(s, code), code), media_type="image/png")
 
 
 @router.get("/{code}/wordcloud.svg", response_class=Response)
-def wordcloud_svg(code: int, s: Services = Depends(services)) -> Response:
+def wordcloud_svg(code: SkillCode, s: Services = Depends(services)) -> Response:
     return Response(figures.wordcloud_svg(_frequencies(s, code), code), media_type="image/svg+xml")
 
 

@@ -48,6 +48,11 @@ class _Blocks(Task):
         pool = [name for name in COLOR_NAMES if name not in exclude]
         return [pool[i] for i in self.rng.choice(len(pool), size=count, replace=False)]
 
+    def candidate_goals(self) -> list[np.ndarray]:
+        """The keyframe for every block (direct) or block and target (relational) the words could
+        name here, `self.goal` first: the bench tells a wrong choice from an imprecise one by it."""
+        raise NotImplementedError
+
     def success(self) -> bool:
         return bool(np.linalg.norm(self.scene.robot.tcp_pose()[0] - self.goal) < DONE_RADIUS)
 
@@ -70,8 +75,14 @@ class ReachNamedBlock(_Blocks):
         yaw, spots = sample_layout(self.rng, [0.055] * count, ((-0.14, -0.14), (0.14, 0.14)), np.pi)
         self.blocks = {c: self._block(c, xy, yaw + float(self.rng.uniform(-0.6, 0.6))) for c, xy in zip(colors, spots)}
         self.named = named
-        position, _ = base_pose(self.client, self.blocks[named])
-        self.goal = position + np.array([0.0, 0.0, BLOCK_HALF + ABOVE])
+        self.goal = self._above(named)
+
+    def _above(self, color: str) -> np.ndarray:
+        position, _ = base_pose(self.client, self.blocks[color])
+        return position + np.array([0.0, 0.0, BLOCK_HALF + ABOVE])
+
+    def candidate_goals(self) -> list[np.ndarray]:
+        return [self.goal] + [self._above(c) for c in self.blocks if c != self.named]
 
     def expert(self):
         _, quat = base_pose(self.client, self.blocks[self.named])
@@ -112,10 +123,21 @@ class ReachBehindBlock(_Blocks):
         self.blocks = {c: self._block(c, xy, yaw + float(self.rng.uniform(-0.6, 0.6))) for c, xy in blocks.items()}
         for color, xy in targets.items():
             self._target(color, xy, yaw)
+        self.spots = blocks, targets
+        self.goal, self.heading = self._behind(block, target)
+
+    def _behind(self, block: str, target: str) -> tuple[np.ndarray, float]:
+        """The keyframe behind `block` on the line away from `target`, and the push's heading."""
+        blocks, targets = self.spots
         away = np.asarray(blocks[block]) - np.asarray(targets[target])
         away /= np.linalg.norm(away)
-        self.heading = float(np.arctan2(-away[1], -away[0]))  # the push's direction
-        self.goal = np.array([*(np.asarray(blocks[block]) + BEHIND * away), TABLE_HEIGHT + HOVER])
+        heading = float(np.arctan2(-away[1], -away[0]))
+        return np.array([*(np.asarray(blocks[block]) + BEHIND * away), TABLE_HEIGHT + HOVER]), heading
+
+    def candidate_goals(self) -> list[np.ndarray]:
+        named = self.variation_words(self.variation)
+        return [self.goal] + [self._behind(b, t)[0] for b in self.block_colors for t in self.target_colors
+                              if (b, t) != named]
 
     def expert(self):
         quat = quat_down(closest_grasp_yaw(self.heading, 0.0, np.pi))

@@ -5,6 +5,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -167,3 +168,78 @@ def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path)
     assert again["collected"] == 0 and again["skipped_existing"] == 2 and again["partners"] == 3
     assert os.path.getmtime(partners[0] / "episode.json") == stamp
     assert jar_partners[0].is_dir()  # the one missing is recorded again
+
+
+def test_collect_records_a_corrupt_demo_again_and_clears_what_a_killed_writer_left(tmp_path):
+    from sim.demo import load_demo
+
+    out = tmp_path / "demos"
+    args = ("collect", "--tasks", "turn_tap", "--demos", "2", "--out", str(out), "--workers", "1",
+            "--image-size", "32", "--frame-every", "50", "--json")
+    run(*args)
+    frames = out / "turn_tap" / "seed_000001" / "frames.npz"
+    data = bytearray(frames.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte: the checksum no longer matches
+    frames.write_bytes(bytes(data))
+    leftover = out / "turn_tap" / ".seed_000000.abc123.tmp"
+    leftover.mkdir()
+    (leftover / "frames.npz").write_bytes(b"half a write")
+    again = json.loads(run(*args).stdout)
+    assert again["collected"] == 1 and again["skipped_existing"] == 1
+    load_demo(out / "turn_tap" / "seed_000001")  # whole again
+    assert not leftover.exists()
+
+
+def test_killing_collect_takes_its_workers_with_it(tmp_path):
+    out = tmp_path / "demos"
+    collect = subprocess.Popen([EXPERACT, "collect", "--tasks", "stack_blocks", "--demos", "8", "--out", str(out),
+                                "--workers", "2", "--image-size", "32"], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    workers: list[int] = []
+    while len(workers) < 2 and time.monotonic() < deadline:
+        time.sleep(0.5)
+        workers = children(collect.pid)
+    assert len(workers) >= 2, "the pool never started"
+    collect.kill()  # kill -9: the parent cannot stop its pool
+    collect.wait()
+    deadline = time.monotonic() + 30
+    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not any(alive(pid) for pid in workers), "orphaned workers kept recording"
+
+
+def children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def alive(pid: int) -> bool:
+    """Running, as opposed to gone or a zombie waiting for its reaper."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+def test_train_says_in_one_line_what_is_wrong_with_its_data(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    nothing = run("train", "--data", str(empty), "--out", str(tmp_path / "run"), "--config", "tiny", check=False)
+    assert nothing.returncode != 0 and "no demos under" in nothing.stderr and "Traceback" not in nothing.stderr
+    out = tmp_path / "demos"
+    run("collect", "--tasks", "turn_tap", "--demos", "1", "--out", str(out), "--workers", "1", "--image-size", "64",
+        "--frame-every", "50")
+    frames = out / "turn_tap" / "seed_000000" / "frames.npz"
+    frames.write_bytes(frames.read_bytes()[:1000])
+    corrupt = run("train", "--data", str(out), "--out", str(tmp_path / "run2"), "--config", "tiny", check=False)
+    assert corrupt.returncode != 0 and "checksum mismatch" in corrupt.stderr and "Traceback" not in corrupt.stderr

@@ -1,6 +1,7 @@
 """The store on SQLite files: atomic writes, counts, filters, migration, errors, threads."""
 
 import sqlite3
+import time
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 
@@ -10,7 +11,7 @@ from wordcloud import STOPWORDS
 
 from db import DatabaseError, Store, instruction_words, make_engine, url_kind
 from db import session as db_session
-from db.models import Run
+from db.models import Base, Run
 from db.session import init_db
 
 PNG = b"\x89PNG\r\n\x1a\nfake"
@@ -150,23 +151,38 @@ def test_finish_computes_seconds_and_iso_utc(store):
     assert store.get_episode(crashed)["status"] == "failed" and store.get_episode(crashed)["seconds"] is None
 
 
-def test_mark_interrupted(url):
+def test_a_new_server_fails_only_the_episodes_of_servers_that_are_gone(url):
     store = Store(url)
-    queued = store.create_episode("a", "x", "live")
-    running = store.create_episode("a", "x", "live")
+    legacy = store.create_episode("a", "x", "live")  # from before servers were recorded: no owner
+    first = store.register_server("lab-1", 101)
+    queued = store.create_episode("a", "x", "live", server_id=first)
+    running = store.create_episode("a", "x", "live", server_id=first)
     store.start_episode(running)
-    done = store.create_episode("a", "x", "live")
+    done = store.create_episode("a", "x", "live", server_id=first)
     store.finish_episode(done, True, None)
+
+    second = Store(url)  # another server on the same log while the first still beats
+    me = second.register_server("lab-2", 202)
+    assert second.mark_interrupted(me, stale_after_s=30) == 1  # only the ownerless one
+    assert second.get_episode(legacy)["status"] == "failed"
+    assert {store.get_episode(e)["status"] for e in (queued, running)} == {"queued", "running"}
+
+    time.sleep(0.05)
+    second.beat(me)
+    assert second.mark_interrupted(me, stale_after_s=0.02) == 2  # the first stopped beating: it is gone
+    for ep in (queued, running):
+        e = second.get_episode(ep)
+        assert e["status"] == "failed" and e["failure"] == "server_restart" and e["finished_at"]
+    assert second.get_episode(running)["seconds"] >= 0 and second.get_episode(queued)["seconds"] is None
+    assert second.get_episode(done)["status"] == "finished"
+    assert second.mark_interrupted(me, stale_after_s=0.02) == 0
     store.close()
 
-    store = Store(url)  # the next process
-    assert store.mark_interrupted() == 2
-    for ep in (queued, running):
-        e = store.get_episode(ep)
-        assert e["status"] == "failed" and e["failure"] == "server_restart"
-    assert store.get_episode(done)["status"] == "finished"
-    assert store.mark_interrupted() == 0
-    store.close()
+    mine = second.create_episode("a", "x", "live", server_id=me)
+    assert second.retire_server(me) == 1  # a clean stop fails what it still had, at once
+    e = second.get_episode(mine)
+    assert e["failure"] == "server_stopped" and e["finished_at"]
+    second.close()
 
 
 def test_runs_and_predictions(store):
@@ -203,7 +219,28 @@ def test_reopen_keeps_data(url):
     store.close()
     store = Store(url)
     assert store.get_episode(ep)["steps"] == 1 and store.skill_words() == {1: {"push": 1}}
-    assert _version(url) == len(db_session.MIGRATIONS) == 1
+    assert _version(url) == len(db_session.MIGRATIONS) == 2
+    store.close()
+
+
+def test_a_version_1_log_gains_servers_and_keeps_its_episodes(url):
+    engine = make_engine(url)  # version 1: the episodes table before servers owned them
+    others = [t for t in Base.metadata.sorted_tables if t.name not in ("episodes", "servers", "schema_version")]
+    with engine.begin() as conn:
+        Base.metadata.create_all(conn, tables=others)
+        conn.exec_driver_sql("CREATE TABLE episodes (id INTEGER PRIMARY KEY, run_id INTEGER, task VARCHAR NOT NULL, "
+                             "variation INTEGER, seed INTEGER, instruction TEXT NOT NULL, source VARCHAR NOT NULL, "
+                             "status VARCHAR NOT NULL, success BOOLEAN, failure TEXT, forced_code INTEGER, "
+                             "max_steps INTEGER, created_at DATETIME, started_at DATETIME, finished_at DATETIME, "
+                             "seconds FLOAT)")
+        conn.exec_driver_sql("INSERT INTO episodes (task, instruction, source, status) VALUES ('a', 'x', 'live', 'running')")
+        conn.exec_driver_sql("CREATE TABLE schema_version (version INTEGER NOT NULL PRIMARY KEY)")
+        conn.exec_driver_sql("INSERT INTO schema_version VALUES (1)")
+    engine.dispose()
+    store = Store(url)
+    assert _version(url) == 2 and "server_id" in _columns(url, "episodes")
+    server = store.register_server("lab", 1)
+    assert store.mark_interrupted(server) == 1 and store.get_episode(1)["status"] == "failed"
     store.close()
 
 
@@ -214,22 +251,22 @@ def test_migrates_version_0_database(url):
         conn.execute(Run.__table__.insert().values(name="old", checkpoint="c.pt", identity={}))
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 1
+    assert _version(url) == 2
     assert store.ensure_run("old", "c.pt", {}) == 1
     assert store.create_episode("push_button", "push", "live") == 1
     store.close()
 
 
 def test_migrations_apply_in_order_each_atomic(url, monkeypatch):
-    Store(url).close()  # a version-1 database
+    Store(url).close()  # a version-2 database
     calls = []
 
     def add_note(conn):
-        calls.append(2)
+        calls.append(3)
         conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN note TEXT")
 
     def broken(conn):
-        calls.append(3)
+        calls.append(4)
         conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN other TEXT")
         raise RuntimeError("migration bug")
 
@@ -238,8 +275,8 @@ def test_migrations_apply_in_order_each_atomic(url, monkeypatch):
     with pytest.raises(RuntimeError):
         init_db(engine)
     engine.dispose()
-    assert calls == [2, 3] and _version(url) == 2
-    assert "note" in _columns(url, "runs") and "other" not in _columns(url, "runs")  # step 3 rolled back
+    assert calls == [3, 4] and _version(url) == 3
+    assert "note" in _columns(url, "runs") and "other" not in _columns(url, "runs")  # step 4 rolled back
 
     monkeypatch.setattr(db_session, "MIGRATIONS", db_session.MIGRATIONS[:1])
     with pytest.raises(DatabaseError, match="newer"):

@@ -1,0 +1,156 @@
+"""Hostile input through the real app: every refusal is a 4xx with a sentence, nothing is
+logged for it, and the server stays up (issue: 500s on hostile input)."""
+
+from __future__ import annotations
+
+import base64
+import copy
+import io
+import json
+import struct
+import zlib
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from PIL import Image
+
+from backend.app import create_app
+from backend.codec import encode_observation
+from backend.service import Settings
+from db import Store
+from sim.env import TaskEnv
+
+MAX_BODY = 2 * 1024 * 1024
+
+
+@pytest.fixture(scope="module")
+def db_url(tmp_path_factory):
+    return f"sqlite:///{tmp_path_factory.mktemp('hostile') / 'experact.db'}"
+
+
+@pytest.fixture(scope="module")
+def client(db_url):
+    app = create_app(Settings(db_url=db_url, untrained_config="tiny", viewer=False, workers=1,
+                              max_body_bytes=MAX_BODY))
+    with TestClient(app, raise_server_exceptions=False) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def body():
+    with TaskEnv("open_drawer", image_size=64) as env:
+        observation = env.reset(seed=5)
+    return {"instruction": "open the top drawer", "observation": encode_observation(observation)}
+
+
+def logged(db_url) -> int:
+    store = Store(db_url)
+    try:
+        return store.count_predictions()
+    finally:
+        store.close()
+
+
+def post_raw(client, path: str, text: str):
+    return client.post(path, content=text.encode(), headers={"content-type": "application/json"})
+
+
+def refused(response, status=422, *fragments):
+    assert response.status_code == status, response.text
+    detail = json.dumps(response.json()["detail"])
+    for fragment in fragments:
+        assert fragment in detail, detail
+    return detail
+
+
+def png_header_only(width: int, height: int) -> bytes:
+    """A PNG that claims width x height (RGB) with one tiny IDAT: what a decompression bomb looks
+    like before anyone decodes it."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
+
+
+def with_camera(body, **changes):
+    changed = copy.deepcopy(body)
+    changed["observation"]["cameras"]["front"].update(changes)
+    return changed
+
+
+def test_a_decompression_bomb_and_oversized_images_are_refused_from_their_header(client, body, db_url):
+    bomb = base64.b64encode(png_header_only(20000, 20000)).decode()
+    refused(client.post("/predict", json=with_camera(body, rgb_png=bomb)), 422, "front.rgb_png")
+    buffer = io.BytesIO()
+    Image.new("RGB", (1024, 1024)).save(buffer, format="PNG")
+    big = base64.b64encode(buffer.getvalue()).decode()
+    refused(client.post("/predict", json=with_camera(body, rgb_png=big)), 422, "1024 x 1024", "64 x 64")
+    assert logged(db_url) == 0
+    assert client.get("/health").status_code == 200
+
+
+def test_nan_and_infinity_literals_get_a_422_that_is_valid_json(client, body, db_url):
+    text = json.dumps(body)
+    for literal in ("NaN", "Infinity", "-Infinity"):
+        bad = text.replace('"timestep": 0', f'"timestep": {literal}').replace(
+            '"gripper_open": 1.0', f'"gripper_open": {literal}')
+        assert bad != text
+        refused(post_raw(client, "/predict", bad), 422, "gripper_open")
+        refused(post_raw(client, "/episodes", f'{{"instruction": "open the drawer", "seed": {literal}}}'), 422, "seed")
+    extrinsics = copy.deepcopy(body)
+    extrinsics["observation"]["cameras"]["front"]["extrinsics"][0][3] = 1e308
+    refused(client.post("/predict", json=extrinsics), 422, "front.extrinsics")
+    assert logged(db_url) == 0
+
+
+def test_integers_past_64_bits_are_a_422_on_every_route_that_takes_one(client):
+    huge = 10**30
+    for path in (f"/episodes/{huge}", f"/episodes/{huge}/events", f"/episodes/1/frames/{huge}/front.png",
+                 f"/episodes?offset={huge}", f"/skills/{huge}/wordcloud.png", f"/skills/{huge}/wordcloud.svg"):
+        refused(client.get(path), 422)
+    refused(client.post(f"/episodes/{huge}/steps/0/probe"), 422)
+    refused(client.post("/viewer/show", json={"episode_id": huge}), 422, "episode_id")
+    refused(client.post("/episodes", json={"instruction": "open the drawer", "variation": huge}), 422, "variation")
+    assert client.get(f"/episodes/{2**63 - 1}").status_code == 404  # the largest id is a fine question
+
+
+def test_observations_that_no_camera_or_gripper_gives_are_refused(client, body, db_url):
+    observation = body["observation"]
+    front = observation["cameras"]["front"]
+    depth = np.frombuffer(base64.b64decode(front["depth"]["data"]), dtype="<f4").copy()
+    depth[0] = -0.5
+    negative = {"encoding": "float32", "data": base64.b64encode(depth.tobytes()).decode()}
+    refused(client.post("/predict", json=with_camera(body, depth=negative)), 422, "negative")
+    refused(client.post("/predict", json=with_camera(body, intrinsics=[[0.0] * 3] * 3)), 422, "intrinsics")
+    sheared = copy.deepcopy(front["extrinsics"])
+    sheared[0][1] += 0.5
+    refused(client.post("/predict", json=with_camera(body, extrinsics=sheared)), 422, "rigid")
+    for pose in ([0.3, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [0.3, 0.0, 0.5, 0.0, 0.0, 0.0, 3.0]):
+        bad = copy.deepcopy(body)
+        bad["observation"]["gripper_pose"] = pose
+        refused(client.post("/predict", json=bad), 422, "quaternion")
+    for code in (True, "3", 2.5):
+        refused(client.post("/predict", json={**body, "force_code": code}), 422, "force_code")
+    assert logged(db_url) == 0
+    assert client.post("/predict", json={**body, "force_code": 3}).status_code == 200  # the real thing still works
+
+
+def test_a_422_neither_echoes_a_long_paste_nor_says_value_error(client):
+    paste = "open the drawer " * 400
+    detail = refused(client.post("/episodes", json={"instruction": paste}), 422, "characters")
+    assert len(detail) < 1000 and "Value error" not in detail
+
+
+def test_a_chunked_body_over_the_limit_is_a_413(client):
+    def chunks():
+        for _ in range(40):
+            yield b" " * (128 * 1024)
+    response = client.post("/predict", content=chunks(), headers={"content-type": "application/json"})
+    assert response.status_code == 413 and str(MAX_BODY) in response.json()["detail"]
+    assert client.get("/health").status_code == 200
+
+
+def test_health_shows_no_absolute_paths(client):
+    text = json.dumps(client.get("/health").json())
+    assert "/work/" not in text and "/home/" not in text and "/usr/" not in text and "site-packages" not in text

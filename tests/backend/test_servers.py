@@ -1,0 +1,106 @@
+"""Servers on one skill log: each owns the episodes it runs; a start fails only the episodes of
+servers that are gone, and only once it has its port and its agent."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from datetime import timedelta
+from pathlib import Path
+
+from fastapi.testclient import TestClient
+from sqlalchemy import update
+
+from backend.app import create_app
+from backend.service import Settings
+from db import Store
+from db.models import Server, utcnow
+
+EXPERACT = str(Path(sys.executable).parent / "experact")
+
+
+def settings(db_url: str) -> Settings:
+    return Settings(db_url=db_url, untrained_config="tiny", viewer=False, workers=1)
+
+
+def wait_status(client, episode_id, wanted, timeout=240.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        episode = client.get(f"/episodes/{episode_id}").json()
+        if episode["status"] in wanted:
+            return episode
+        time.sleep(0.2)
+    raise AssertionError(f"episode {episode_id} never reached {wanted}")
+
+
+def a_running_episode_of_a_live_server(db_url: str) -> tuple[int, int]:
+    store = Store(db_url)
+    server = store.register_server("elsewhere", 4242)
+    episode = store.create_episode("open_drawer", "open the top drawer", "live", server_id=server)
+    store.start_episode(episode)
+    store.close()
+    return server, episode
+
+
+def status_of(db_url: str, episode: int) -> str:
+    store = Store(db_url)
+    try:
+        return store.get_episode(episode, with_steps=False)["status"]
+    finally:
+        store.close()
+
+
+def test_two_live_servers_on_one_log_leave_each_other_alone(tmp_path):
+    db_url = f"sqlite:///{tmp_path / 'shared.db'}"
+    with TestClient(create_app(settings(db_url))) as first:
+        episode = first.post("/episodes", json={"instruction": "open the top drawer", "task": "open_drawer",
+                                                "seed": 1, "max_steps": 12}).json()["id"]
+        wait_status(first, episode, ("running", "finished", "failed"))
+        with TestClient(create_app(settings(db_url))) as second:
+            assert second.get("/health").status_code == 200
+            assert second.get(f"/episodes/{episode}").json()["failure"] != "server_restart"
+            done = wait_status(first, episode, ("finished", "failed"))
+            assert done["status"] == "finished" and done["finished_at"], done
+
+
+def test_a_start_fails_the_episodes_of_a_server_that_stopped_beating(tmp_path):
+    db_url = f"sqlite:///{tmp_path / 'shared.db'}"
+    server, episode = a_running_episode_of_a_live_server(db_url)
+    store = Store(db_url)
+    with store._tx() as s:  # its last beat a minute ago: killed, or its machine is gone
+        s.execute(update(Server).where(Server.id == server).values(heartbeat_at=utcnow() - timedelta(minutes=1)))
+    store.close()
+    with TestClient(create_app(settings(db_url))) as client:
+        gone = client.get(f"/episodes/{episode}").json()
+        assert gone["status"] == "failed" and gone["failure"] == "server_restart" and gone["finished_at"]
+        assert gone["seconds"] is not None
+
+
+def serve(*args):
+    return subprocess.run([EXPERACT, "serve", "--no-viewer", *args], capture_output=True, text=True, timeout=180,
+                          env={**os.environ, "EXPERACT_API_TOKEN": ""})
+
+
+def test_a_serve_that_cannot_start_changes_nothing_in_the_log_and_says_why_in_a_line(tmp_path):
+    db_url = f"sqlite:///{tmp_path / 'shared.db'}"
+    _, episode = a_running_episode_of_a_live_server(db_url)
+    store = Store(db_url)
+    orphan = store.create_episode("open_drawer", "open the top drawer", "live")  # no owner: a gone server's
+    store.close()
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        taken = serve("--untrained", "tiny", "--db", db_url, "--port", str(port))
+    assert taken.returncode == 2 and "cannot listen on 127.0.0.1" in taken.stderr, taken.stderr
+    assert "Traceback" not in taken.stderr and taken.stderr.count("error:") == 1
+
+    damaged = tmp_path / "damaged.pt"
+    damaged.write_bytes(Path(__file__).read_bytes()[:300])
+    broken = serve("--checkpoint", str(damaged), "--db", db_url, "--port", "0")
+    assert broken.returncode == 2 and "not a readable checkpoint" in broken.stderr, broken.stderr
+    assert "Traceback" not in broken.stderr
+    assert status_of(db_url, episode) == "running" and status_of(db_url, orphan) == "queued"
