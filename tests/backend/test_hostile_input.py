@@ -154,3 +154,12 @@ def test_a_chunked_body_over_the_limit_is_a_413(client):
 def test_health_shows_no_absolute_paths(client):
     text = json.dumps(client.get("/health").json())
     assert "/work/" not in text and "/home/" not in text and "/usr/" not in text and "site-packages" not in text
+
+
+def test_the_viewer_stays_on_loopback_when_the_api_binds_every_address(tmp_path):
+    # Viser has no authentication: the API's token cannot guard it, so it must not listen off loopback
+    app = create_app(Settings(host="0.0.0.0", api_token="secret", db_url=f"sqlite:///{tmp_path / 'v.db'}",
+                              untrained_config="tiny", viewer=True, viewer_port=0, workers=1))
+    with TestClient(app) as client:
+        assert client.get("/health").json()["viewer_url"].startswith("http://127.0.0.1:")
+        assert app.state.services.viewer.host == "127.0.0.1"

@@ -53,8 +53,9 @@ def status_of(db_url: str, episode: int) -> str:
         store.close()
 
 
-def test_two_live_servers_on_one_log_leave_each_other_alone(tmp_path):
-    db_url = f"sqlite:///{tmp_path / 'shared.db'}"
+def test_two_live_servers_on_one_log_leave_each_other_alone(db_url_any):
+    """On SQLite and on a real PostgreSQL server: a lab's shared log."""
+    db_url = db_url_any
     with TestClient(create_app(settings(db_url))) as first:
         episode = first.post("/episodes", json={"instruction": "open the top drawer", "task": "open_drawer",
                                                 "seed": 1, "max_steps": 12}).json()["id"]
@@ -62,8 +63,17 @@ def test_two_live_servers_on_one_log_leave_each_other_alone(tmp_path):
         with TestClient(create_app(settings(db_url))) as second:
             assert second.get("/health").status_code == 200
             assert second.get(f"/episodes/{episode}").json()["failure"] != "server_restart"
+            second_episode = second.post("/episodes", json={"instruction": "turn the left tap", "task": "turn_tap",
+                                                            "seed": 2, "max_steps": 3}).json()["id"]
             done = wait_status(first, episode, ("finished", "failed"))
             assert done["status"] == "finished" and done["finished_at"], done
+            assert wait_status(second, second_episode, ("finished", "failed"))["status"] == "finished"
+            # each sees both: one log
+            assert {e["id"] for e in first.get("/episodes").json()["items"]} >= {episode, second_episode}
+            steps = first.get(f"/episodes/{second_episode}").json()["steps"]
+            assert steps and first.get(f"/episodes/{second_episode}/frames/0/front.png").status_code == 200
+            codes = second.get("/skills").json()
+            assert codes["codes"] and any(card["top_words"] for card in codes["codes"])
 
 
 def test_a_start_fails_the_episodes_of_a_server_that_stopped_beating(tmp_path):

@@ -1,6 +1,6 @@
-"""The store on SQLite files: atomic writes, counts, filters, migration, errors, threads."""
+"""The store on a SQLite file and on a real PostgreSQL server (tests/conftest.py): atomic writes,
+counts, filters, migration, errors, threads; SQLite's own settings on SQLite alone."""
 
-import sqlite3
 import time
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
@@ -19,7 +19,12 @@ ACTION = {"position": [0.1, 0.2, 0.3], "quaternion": [0, 0, 0, 1], "gripper_open
 
 
 @pytest.fixture
-def url(tmp_path):
+def url(db_url_any):
+    return db_url_any
+
+
+@pytest.fixture
+def sqlite_url(tmp_path):
     return f"sqlite:///{tmp_path / 'experact.db'}"
 
 
@@ -34,17 +39,27 @@ def _step(store, ep, t, code, **kw):
     store.add_step(ep, t, code, False, ACTION, {"translation": 0.9}, {"code": code}, **kw)
 
 
+def _scalar(url, sql):
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            return conn.execute(text(sql)).scalar()
+    finally:
+        engine.dispose()
+
+
 def _rows(url, table):
-    with sqlite3.connect(url.removeprefix("sqlite:///")) as conn:
-        return conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+    return _scalar(url, f"SELECT COUNT(*) FROM {table}")
 
 
-def test_sqlite_pragmas(store):
+def test_sqlite_pragmas(sqlite_url):
+    store = Store(sqlite_url)
     with store.engine.connect() as conn:
         assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 5000
     assert store.kind == "sqlite" and url_kind("postgresql+psycopg://u:p@h/db") == "postgresql"
+    store.close()
 
 
 def test_foreign_keys_enforced_and_cascade(store, url):
@@ -200,8 +215,7 @@ def test_runs_and_predictions(store):
 
 
 def _version(url):
-    with sqlite3.connect(url.removeprefix("sqlite:///")) as conn:
-        return conn.execute("SELECT version FROM schema_version").fetchone()[0]
+    return _scalar(url, "SELECT version FROM schema_version")
 
 
 def _columns(url, table):
@@ -223,7 +237,8 @@ def test_reopen_keeps_data(url):
     store.close()
 
 
-def test_a_version_1_log_gains_servers_and_keeps_its_episodes(url):
+def test_a_version_1_log_gains_servers_and_keeps_its_episodes(sqlite_url):
+    url = sqlite_url  # version 1's DDL as SQLite wrote it
     engine = make_engine(url)  # version 1: the episodes table before servers owned them
     others = [t for t in Base.metadata.sorted_tables if t.name not in ("episodes", "servers", "schema_version")]
     with engine.begin() as conn:
