@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve test bench agent clean
+.PHONY: install serve test test-unit bench agent clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +19,10 @@ serve: install
 
 test: install
 	$(BIN)/python -m pytest -q
+
+# The unit tier: everything but the slow tests (tests/conftest.py), under a minute.
+test-unit: install
+	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: install
 	$(BIN)/experact bench sim

@@ -4,7 +4,12 @@ knows: the task, the variation and the expert's phase of every demo step.
 Each keyframe transition of the demos gets the code the agent's top level gives it (no
 augmentation, first phrasing); then per label kind: normalised mutual information and purity
 of code vs label, each beside a chance baseline (the same codes shuffled over the
-transitions), and code x label heatmaps. With a second checkpoint (another training seed),
+transitions), and code x label heatmaps. Beside them, the baselines that could explain codes
+without meaning: the keyframe index alone (a clock: codes that only count steps score high
+against phase too), so I(code; phase | step) with codes shuffled within each step as its
+baseline; and the information the instruction's words carry about the code against the same
+instructions shuffled within each task (words that only name the task). A one-line verdict says
+which explains the codes. With a second checkpoint (another training seed),
 how stable the code-to-word mapping is: codes are matched one to one (Hungarian) by the
 overlap of their top instruction words.
 """
@@ -18,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
-from sklearn.metrics import normalized_mutual_info_score
+from sklearn.metrics import mutual_info_score, normalized_mutual_info_score
 
 from backend.figures import heatmap_png
 from db import instruction_words
@@ -29,7 +34,7 @@ from model.dataset import DemoDataset
 from model.skill import codebook_stats
 from model.train import evaluate
 
-LABELS = ("task", "variation", "phase")
+LABELS = ("task", "variation", "phase", "step")  # step: the keyframe index, a clock
 CHANCE_REPEATS = 20
 TOP_WORDS = 5
 
@@ -53,6 +58,67 @@ def chance(metric, codes, labels, seed: int = 0, repeats: int = CHANCE_REPEATS) 
     return float(np.mean([metric(rng.permutation(codes), labels) for _ in range(repeats)]))
 
 
+def shuffled_within(values, groups, rng: np.random.Generator) -> np.ndarray:
+    """`values` permuted among the items of each group only (what a group alone would explain)."""
+    values, groups = np.asarray(values, dtype=object), np.asarray(groups, dtype=object)
+    out = values.copy()
+    for group in set(groups.tolist()):
+        where = np.flatnonzero(groups == group)
+        out[where] = values[rng.permutation(where)]
+    return out
+
+
+def conditional_mi(codes, labels, given) -> float:
+    """I(code; label | given) in nats: what the code says about the label beyond `given`."""
+    codes, labels, given = (np.asarray(x, dtype=object) for x in (codes, labels, given))
+    total = 0.0
+    for value in set(given.tolist()):
+        where = given == value
+        total += where.mean() * mutual_info_score(labels[where].astype(str), codes[where].astype(str))
+    return float(total)
+
+
+def word_information(codes, instructions) -> float:
+    """Sum over words of I(code; the word is in the instruction), in nats."""
+    codes = [str(c) for c in codes]
+    word_sets = [set(instruction_words(text)) for text in instructions]
+    vocabulary = sorted(set().union(*word_sets)) if word_sets else []
+    return float(sum(mutual_info_score(codes, [word in words for words in word_sets]) for word in vocabulary))
+
+
+def baselines(rows: list[dict], seed: int = 0, repeats: int = CHANCE_REPEATS) -> dict:
+    """The clock and the task as explanations of the codes, each against its shuffled baseline."""
+    rng = np.random.default_rng(seed)
+    codes = [r["code"] for r in rows]
+    phase, step, task = ([r[k] for r in rows] for k in ("phase", "step", "task"))
+    instructions = [r["instruction"] for r in rows]
+    cmi = conditional_mi(codes, phase, step)
+    cmi_chance = float(np.mean([conditional_mi(shuffled_within(codes, step, rng), phase, step)
+                                for _ in range(repeats)]))
+    words = word_information(codes, instructions)
+    words_chance = float(np.mean([word_information(codes, shuffled_within(instructions, task, rng))
+                                  for _ in range(repeats)]))
+    return {"phase_given_step_cmi": cmi, "phase_given_step_cmi_chance": cmi_chance,
+            "word_information": words, "word_information_task_shuffled": words_chance}
+
+
+def verdict(alignment: dict, extra: dict) -> str:
+    """One line: what explains these codes best, said plainly when it is not meaning."""
+    phase, step = alignment["phase"]["nmi"], alignment["step"]["nmi"]
+    beyond_clock = extra["phase_given_step_cmi"] > 2 * extra["phase_given_step_cmi_chance"] + 0.01
+    beyond_task = extra["word_information"] > 1.1 * extra["word_information_task_shuffled"] + 0.01
+    parts = []
+    if step >= phase and not beyond_clock:
+        parts.append("codes here follow the step index more than the phase (a clock)")
+    elif beyond_clock:
+        parts.append("codes say something about the phase beyond the step index")
+    else:
+        parts.append("codes follow the phase, but barely beyond what the step index gives")
+    parts.append("the words say more about the code than the task alone does" if beyond_task
+                 else "the words say no more about the code than the task they name")
+    return "; ".join(parts)
+
+
 def transition_codes(agent: Agent, dataset: DemoDataset) -> list[dict]:
     """One row per keyframe transition: its code and what the simulator knows of it."""
     if not agent.config.model.use_skill:
@@ -63,7 +129,8 @@ def transition_codes(agent: Agent, dataset: DemoDataset) -> list[dict]:
     for transition, code in zip(dataset.transitions, codes):
         demo = dataset.demos[transition.demo]
         rows.append({"code": int(code), "task": demo.task, "variation": f"{demo.task}/{demo.meta['variation']}",
-                     "phase": demo.steps[transition.target]["phase"], "instruction": demo.meta["instructions"][0]})
+                     "phase": demo.steps[transition.target]["phase"], "step": transition.timestep,
+                     "instruction": demo.meta["instructions"][0]})
     return rows
 
 
@@ -114,6 +181,8 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
             "purity": purity(codes, labels), "purity_chance": chance(purity, codes, labels),
             "classes": len(set(labels)),
         }
+    report["baselines"] = baselines(rows)
+    report["verdict"] = verdict(report["alignment"], report["baselines"])
     for label in ("phase", "task"):
         names, used, table = _table(rows, label)
         path = out / f"code_x_{label}.png"
@@ -137,6 +206,11 @@ def to_markdown(report: dict) -> str:
     for label, row in report["alignment"].items():
         lines.append(f"| {label} | {row['classes']} | {row['nmi']:.3f} | {row['nmi_chance']:.3f} | "
                      f"{row['purity']:.3f} | {row['purity_chance']:.3f} |")
+    extra = report["baselines"]
+    lines += ["", f"I(code; phase | step) = {extra['phase_given_step_cmi']:.3f} nats (codes shuffled within each "
+                  f"step: {extra['phase_given_step_cmi_chance']:.3f}); information of the words about the code "
+                  f"{extra['word_information']:.3f} nats (instructions shuffled within each task: "
+                  f"{extra['word_information_task_shuffled']:.3f})", "", f"Verdict: {report['verdict']}."]
     if "stability" in report:
         lines += ["", f"code-to-word stability against {report['stability']['compare']}: mean top-{TOP_WORDS} "
                       f"word overlap of matched codes {report['stability']['mean_overlap']:.2f}"]

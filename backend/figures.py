@@ -15,20 +15,20 @@ import numpy as np  # noqa: E402
 from wordcloud import WordCloud  # noqa: E402
 
 
-def _cloud(frequencies: dict[str, int], code: int) -> WordCloud:
+def _cloud(frequencies: dict[str, float], code: int) -> WordCloud:
     # A fixed random_state per code: the same counts always draw the same picture.
     cloud = WordCloud(width=480, height=320, background_color="white", random_state=code, prefer_horizontal=0.9,
                       max_words=60, colormap="viridis")
     return cloud.generate_from_frequencies(frequencies)
 
 
-def wordcloud_png(frequencies: dict[str, int], code: int) -> bytes:
+def wordcloud_png(frequencies: dict[str, float], code: int) -> bytes:
     buffer = io.BytesIO()
     _cloud(frequencies, code).to_image().save(buffer, format="PNG")
     return buffer.getvalue()
 
 
-def wordcloud_svg(frequencies: dict[str, int], code: int) -> str:
+def wordcloud_svg(frequencies: dict[str, float], code: int) -> str:
     return _cloud(frequencies, code).to_svg(embed_font=False)
 
 

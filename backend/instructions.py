@@ -1,40 +1,165 @@
-"""Which task and variation an instruction typed by a person asks for ("auto" on the Live page)."""
+"""Which task and variation an instruction typed by a person asks for ("auto" on the Live page),
+and how sure that is.
+
+Words are normalised first (number words to digits, a few synonyms: "press" is "push", "cube"
+is "block", "highest" is "top"). A task is a candidate only when the instruction has one of the
+words that name it (TASK_WORDS: "drawer", "button", "jar"; never "table", "put" or a colour): a
+shared "the" or "table" is not a match, and an instruction with none is refused with
+suggestions. Among the candidates each variation scores its best phrasing by word overlap
+(Jaccard) and, where the agent reads a pretrained text encoder, its task by the best cosine of
+the sentence's mean-pooled features with the task's phrasings (half each: the encoder knows that
+"pull the drawer open" is "open the drawer", the words tell "top" from "bottom" and 2 from 3). The answer names the match, its score, its
+instruction text and the runner-up from another task.
+"""
 
 from __future__ import annotations
 
+import re
+import threading
+from dataclasses import asdict, dataclass
 from functools import lru_cache
+
+import torch
 
 from db import instruction_words
 from sim.tasks import TASK_NAMES, get_task
+
+NUMBER_WORDS = {"one": "1", "two": "2", "three": "3", "four": "4", "five": "5", "six": "6", "seven": "7",
+                "eight": "8", "nine": "9", "ten": "10", "single": "1", "pair": "2", "couple": "2"}
+SYNONYMS = {"press": "push", "cube": "block", "cubes": "blocks", "highest": "top", "upper": "top",
+            "uppermost": "top", "topmost": "top", "lowest": "bottom", "lower": "bottom", "bottommost": "bottom",
+            "centre": "middle", "center": "middle", "faucet": "tap", "valve": "tap", "lightbulb": "bulb",
+            "beef": "steak", "square": "target", "shut": "close", "seal": "close", "drawers": "drawer",
+            "buttons": "button", "jars": "jar", "taps": "tap", "bulbs": "bulb"}
+# The words that name each task (after SYNONYMS); every phrasing of a task has one of them
+# (tests/backend/test_instructions.py keeps it so).
+TASK_WORDS = {
+    "open_drawer": {"drawer", "handle"},
+    "meat_off_grill": {"grill", "chicken", "steak", "meat"},
+    "slide_block_to_color_target": {"slide", "target", "nudge", "block"},
+    "turn_tap": {"tap"},
+    "close_jar": {"jar", "lid", "cap"},
+    "stack_blocks": {"stack", "pile", "tower", "blocks"},
+    "light_bulb_in": {"bulb", "lamp", "holder"},
+    "push_buttons": {"button"},
+}
+SUGGESTIONS = 3
 
 
 class NoMatchingTaskError(ValueError):
     pass
 
 
+@dataclass(frozen=True)
+class Candidate:
+    task: str
+    variation: int
+    instruction: str  # the variation's own first phrasing: what the episode will be scored on
+    score: float
+
+
+@dataclass(frozen=True)
+class Match(Candidate):
+    runner_up: Candidate | None
+    method: str  # "words" or "words+encoder"
+    shared_words: tuple[str, ...]  # the words of TASK_WORDS that made the task a candidate
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def normalised_words(text: str) -> list[str]:
+    words = re.sub(r"(\d+)", r" \1 ", text.lower())
+    return [SYNONYMS.get(w, NUMBER_WORDS.get(w, w)) for w in instruction_words(words)]
+
+
 @lru_cache(maxsize=1)
-def _phrasings() -> list[tuple[str, int, frozenset[str]]]:
+def _phrasings() -> list[tuple[str, int, str, frozenset[str]]]:
     rows = []
     for name in TASK_NAMES:
         task = get_task(name)
         for variation in range(task.variation_count()):
-            for phrasing in task.instructions(variation):
-                rows.append((name, variation, frozenset(instruction_words(phrasing))))
+            for phrasing in dict.fromkeys([*task.instructions(variation), *task.paraphrased(variation)]):
+                rows.append((name, variation, phrasing, frozenset(normalised_words(phrasing))))
     return rows
 
 
-def match_instruction(instruction: str, task: str | None = None) -> tuple[str, int, float]:
-    """The (task, variation) whose phrasings share the most words with `instruction`
-    (Jaccard overlap of content words), optionally within one task; ties go to the first."""
-    words = frozenset(instruction_words(instruction))
-    best = None
-    for name, variation, phrasing in _phrasings():
+@lru_cache(maxsize=1)
+def _task_phrasings() -> list[tuple[str, str]]:
+    """Each task's phrasings of its first variation: what the encoder compares a sentence with."""
+    task_rows = []
+    for name in TASK_NAMES:
+        task = get_task(name)
+        for phrasing in dict.fromkeys([*task.instructions(0), *task.paraphrased(0)]):
+            task_rows.append((name, phrasing))
+    return task_rows
+
+
+def sentence_features(encoder, texts: list[str]) -> torch.Tensor:
+    """Mean-pooled, unit-length features of each text (sentence-transformers' pooling for MiniLM)."""
+    tokens, mask = encoder.encode(texts, cache=False)
+    weights = mask.unsqueeze(-1).to(tokens.dtype)
+    pooled = (tokens * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)
+    return torch.nn.functional.normalize(pooled, dim=-1)
+
+
+_TASK_FEATURES: dict[str, torch.Tensor] = {}  # encoder fingerprint -> features of _task_phrasings()
+_TASK_FEATURES_LOCK = threading.Lock()
+
+
+def task_phrasing_features(encoder) -> torch.Tensor:
+    """The tasks' phrasings' sentence features under `encoder`, computed once per encoder."""
+    key = encoder.identity.fingerprint
+    with _TASK_FEATURES_LOCK:
+        if key not in _TASK_FEATURES:
+            _TASK_FEATURES[key] = sentence_features(encoder, [text for _, text in _task_phrasings()])
+        return _TASK_FEATURES[key]
+
+
+def warm(encoder) -> None:
+    """Compute the phrasings' sentence features now (the service does this at start, off the request path)."""
+    if encoder is not None and encoder.identity.pretrained:
+        task_phrasing_features(encoder)
+
+
+def match_instruction(instruction: str, task: str | None = None, encoder=None) -> Match:
+    """The (task, variation) an instruction asks for, optionally within one task. `encoder`: the
+    agent's text encoder; used for similarity only when pretrained (a random tower's cosine says
+    nothing about meaning)."""
+    words = frozenset(normalised_words(instruction))
+    shared = {name: words & TASK_WORDS[name] for name in TASK_NAMES}
+    allowed = {name for name in TASK_NAMES if shared[name] and (task is None or name == task)}
+    if task is not None and task not in TASK_NAMES:
+        raise NoMatchingTaskError(f"unknown task {task!r}")
+    use_encoder = encoder is not None and encoder.identity.pretrained
+    rows = _phrasings()
+    task_cosine: dict[str, float] = {}
+    if use_encoder:
+        cosines = (task_phrasing_features(encoder) @ sentence_features(encoder, [instruction])[0]).tolist()
+        for (name, _), cosine in zip(_task_phrasings(), cosines):
+            task_cosine[name] = max(task_cosine.get(name, 0.0), cosine)
+    best: dict[tuple[str, int], Candidate] = {}
+    for name, variation, phrasing, phrasing_words in rows:
         if task is not None and name != task:
             continue
-        score = len(words & phrasing) / max(1, len(words | phrasing))
-        if best is None or score > best[2]:
-            best = (name, variation, score)
-    if best is None or best[2] == 0.0:
-        raise NoMatchingTaskError(f"no task's instructions share a word with {instruction[:80]!r}; "
-                                  f"name a task, or use words of its instructions (GET /tasks)")
-    return best
+        overlap = len(words & phrasing_words) / max(1, len(words | phrasing_words))
+        score = 0.5 * overlap + 0.5 * task_cosine[name] if use_encoder else overlap
+        key = (name, variation)
+        if key not in best or score > best[key].score:
+            best[key] = Candidate(name, variation, get_task(name).instructions(variation)[0], round(score, 4))
+    ranked = sorted(best.values(), key=lambda c: (-c.score, TASK_NAMES.index(c.task), c.variation))
+    chosen = next((c for c in ranked if c.task in allowed), None)
+    if chosen is None:
+        suggestions = []
+        for candidate in ranked:
+            if candidate.task not in {s.task for s in suggestions}:
+                suggestions.append(candidate)
+            if len(suggestions) == SUGGESTIONS:
+                break
+        what = f"task {task} (its words: {', '.join(sorted(TASK_WORDS[task]))})" if task else "a task"
+        raise NoMatchingTaskError(
+            f"no word of {instruction[:80]!r} names {what}; a shared 'the' or 'table' is not a match; "
+            f"did you mean: " + "; ".join(f"'{s.instruction}'" for s in suggestions))
+    runner_up = next((c for c in ranked if c.task != chosen.task), None)
+    return Match(chosen.task, chosen.variation, chosen.instruction, chosen.score, runner_up,
+                 "words+encoder" if use_encoder else "words", tuple(sorted(shared[chosen.task])))

@@ -1,4 +1,4 @@
-"""The seed paper's Table 1 (DESIGN.md, "Facts from the anchors") and the names of its rows."""
+"""The Ex-PerAct paper's Table 1 (Zheng, Zhou, Chen) and the names of its rows."""
 
 ROW_NAMES = {
     "image_bc": "Image BC (CNN)", "obs_only": "Obs only", "obs_skill": "Obs + skill", "obs_lang": "Obs + lang (PerAct)",

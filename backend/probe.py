@@ -58,6 +58,20 @@ def frame_difference(observation: Observation, logged_png: bytes | None) -> floa
     return float(np.abs(logged - replayed).mean())
 
 
+def predict_request(agent: Agent, episode: dict, t: int, logged_png: bytes | None, image_size: int) -> tuple[dict, dict]:
+    """The body of a POST /predict for step `t` of a logged episode (its instruction and the
+    replayed observation, depth as float32: lossless, so /predict sees what the agent saw), and the
+    replay's check against the log."""
+    from backend.codec import encode_observation  # the wire format is the service's
+
+    with TaskEnv(episode["task"], image_size=image_size) as env:
+        observation = replay_to(env, agent, episode, t)
+    difference = frame_difference(observation, logged_png)
+    check = {"camera": COMPARE_CAMERA, "mean_abs_difference": difference,
+             "matches_log": None if difference is None else difference == 0.0}
+    return {"instruction": episode["instruction"], "observation": encode_observation(observation, "float32")}, check
+
+
 def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, image_size: int) -> dict:
     """Replay `episode` to step `t`, then force every code in turn and vary every word there."""
     with TaskEnv(episode["task"], image_size=image_size) as env:

@@ -77,6 +77,10 @@ def open_services(settings: Settings, agent: Agent | None = None) -> Services:
     seed_skill_log(store, agent)
     runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue, server_id=server_id)
     runner.start()
+    from backend import instructions
+
+    # the phrasings' sentence features for task=auto, off the request path (seconds on a CPU)
+    threading.Thread(target=instructions.warm, args=(agent.encoder,), name="match-warm", daemon=True).start()
     view = None
     if settings.viewer:
         from backend.viewer import Viewer

@@ -112,6 +112,19 @@ class EpisodeIn(Strict):
     max_steps: int = Field(default=25, ge=1, le=50)
 
 
+class MatchCandidate(BaseModel):
+    task: str
+    variation: int
+    instruction: str
+    score: float
+
+
+class MatchOut(MatchCandidate):
+    runner_up: MatchCandidate | None
+    method: str = Field(description="words, or words+encoder where the agent reads a pretrained text encoder")
+    shared_words: list[str] = Field(description="the instruction's words that name this task (drawer, jar, button, ...)")
+
+
 class EpisodeQueued(BaseModel):
     id: int
     status: str
@@ -119,6 +132,8 @@ class EpisodeQueued(BaseModel):
     variation: int
     seed: int
     instruction: str
+    variation_instruction: str | None = Field(description="the variation's own words, which the episode is scored on")
+    match: MatchOut | None = Field(description="how task=auto chose the task and variation; null when named")
 
 
 class ViewerIn(Strict):

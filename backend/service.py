@@ -103,8 +103,9 @@ def model_info(agent: Agent) -> dict:
     """What /health and the pages say about the model (paths shortened by `public_path`)."""
     cfg = agent.config.model
     identity = agent.encoder.identity.to_dict()
-    if isinstance(identity.get("source"), str):
-        identity["source"] = public_path(identity["source"])
+    kind, sep, where = str(identity.get("source", "")).partition(":")
+    if sep and kind == "file":
+        identity["source"] = f"file:{public_path(where)}"
     return {
         "config": agent.config.name, "trained": agent.trained_steps > 0, "trained_steps": agent.trained_steps,
         "source": public_path(agent.source), "codebook_size": agent.codebook_size, "image_size": cfg.image_size,

@@ -146,7 +146,8 @@ export async function openInViewer(iframe, errorBox, episodeId, t) {
 
 // One step of an episode: frame, code chip, gripper, target, confidences, "open in 3D".
 // `onOpen3d(t)` is called when the button is pressed.
-export function stepItem(step, onOpen3d, onProbe = null) {
+// `episodeId`: the step's /predict body can be downloaded, and a curl line that posts it copied.
+export function stepItem(step, onOpen3d, onProbe = null, episodeId = null) {
   const forced = Boolean(step.forced);
   const action = step.action || {};
   const open = action.gripper_open;
@@ -168,10 +169,30 @@ export function stepItem(step, onOpen3d, onProbe = null) {
         el("button", { type: "button", class: "small secondary", text: "open in 3D", onclick: () => onOpen3d(step.t) }),
         onProbe ? el("button", { type: "button", class: "small secondary probe-button", text: "what if / words",
           title: "replay the episode to this step, force every skill code and vary every word",
-          onclick: () => onProbe(step.t) }) : null),
+          onclick: () => onProbe(step.t) }) : null,
+        episodeId !== null ? requestLinks(episodeId, step.t) : null),
       position ? el("div", { class: "conf", text: `target (${position})${action.ignore_collisions ? ", ignoring collisions" : ""}` }) : null,
       confText ? el("div", { class: "conf", text: `confidence: ${confText}` }) : null,
     ));
+}
+
+function requestLinks(episodeId, t) {
+  const file = `episode-${episodeId}-step-${t}.json`;
+  const curl = `curl -X POST ${location.origin}/predict -H 'Content-Type: application/json' --data @${file}`;
+  const copy = el("button", { type: "button", class: "small secondary", text: "copy as curl",
+    title: `download the body, then run: ${curl}` });
+  copy.addEventListener("click", async () => {
+    try {
+      await navigator.clipboard.writeText(curl);
+      copy.textContent = "copied";
+    } catch {
+      copy.textContent = "select the line in the tooltip";  // no clipboard (plain http off localhost)
+    }
+  });
+  return el("span", { class: "request-links" },
+    el("a", { href: `/episodes/${encodeURIComponent(episodeId)}/steps/${encodeURIComponent(t)}/request`,
+      download: file, class: "small", text: "/predict body", title: "this step as a ready POST /predict body (replayed: seconds)" }),
+    copy);
 }
 
 // A horizontal bar for a value in [0, max]: people compare lengths faster than digits.

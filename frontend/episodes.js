@@ -93,14 +93,17 @@ async function showEpisode(id) {
     if (selectedId !== id) return;
     const steps = episode.steps || [];
     $("detail").classList.remove("hidden");
-    $("detail-title").textContent = `Episode #${episode.id}`;
-    const parts = [`task ${episode.task}`, `variation ${episode.variation}`, `seed ${episode.seed}`,
+    $("detail-title").replaceChildren(`Episode #${episode.id} `,
+      el("a", { href: `/live?episode=${encodeURIComponent(episode.id)}`, text: "open on the Live page" }));
+    const variation = episode.variation_instruction
+      ? `variation ${episode.variation}: "${episode.variation_instruction}"` : `variation ${episode.variation}`;
+    const parts = [`task ${episode.task}`, variation, `seed ${episode.seed}`,
       `source ${episode.source}`, outcomeText(episode)];
     if (episode.forced_code !== null && episode.forced_code !== undefined) parts.push(`forced code ${episode.forced_code}`);
     $("detail-info").replaceChildren(el("span", { text: `"${episode.instruction}"` }), " - ", parts.filter(Boolean).join(", "));
     $("detail-timeline").replaceChildren(...steps.map((s) => chip(s.skill_code, { forced: Boolean(s.forced) })));
     const items = steps.map((s) => stepItem(s, (t) => openInViewer($("viewer"), errorBox, episode.id, t)
-      .then(() => $("viewer-note").classList.add("hidden")), (t) => probeStep($("probe"), errorBox, episode.id, t)));
+      .then(() => $("viewer-note").classList.add("hidden")), (t) => probeStep($("probe"), errorBox, episode.id, t), episode.id));
     $("probe").replaceChildren();
     $("probe").classList.add("hidden");
     const finalUrl = safeUrl(episode.final_frame_url);

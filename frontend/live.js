@@ -9,6 +9,17 @@ const errorBox = $("error");
 const runButton = $("run");
 const rerunButton = $("rerun");
 
+const MAX_INSTRUCTION_CHARS = 500;  // the agent's limit (model/agent.py); longer is refused, never cut
+
+// A paste longer than the limit is kept whole and said so, not truncated silently.
+function countInstruction() {
+  const length = $("instruction").value.length;
+  const counter = $("instruction-count");
+  counter.textContent = length > MAX_INSTRUCTION_CHARS * 0.8 ? `${length} / ${MAX_INSTRUCTION_CHARS} characters` : "";
+  counter.classList.toggle("failure", length > MAX_INSTRUCTION_CHARS);
+}
+$("instruction").addEventListener("input", countInstruction);
+
 let baseRun = null;     // the last run started from the form: the reference for re-runs
 let shownRun = null;    // the run whose steps are on the page
 
@@ -44,7 +55,14 @@ function probe(episodeId, t) {
 function describe(run) {
   const a = run.answer;
   const parts = [`task ${a.task}`];
-  if (a.variation !== null && a.variation !== undefined) parts.push(`variation ${a.variation}`);
+  const m = a.match;
+  if (m) {
+    const runnerUp = m.runner_up ? `; runner-up ${m.runner_up.task} ${m.runner_up.score.toFixed(2)}` : "";
+    parts[0] += ` (matched on "${m.shared_words.join('", "')}", score ${m.score.toFixed(2)} by ${m.method}${runnerUp})`;
+  }
+  if (a.variation !== null && a.variation !== undefined) {
+    parts.push(a.variation_instruction ? `variation ${a.variation}: "${a.variation_instruction}"` : `variation ${a.variation}`);
+  }
   if (a.seed !== null && a.seed !== undefined) parts.push(`seed ${a.seed}`);
   parts.push(run.request.force_code === null || run.request.force_code === undefined
     ? "agent chooses the codes" : `skill code ${run.request.force_code} forced`);
@@ -64,7 +82,7 @@ function display(run) {
   outcome.className = "outcome";
   $("final-frame").replaceChildren();
   $("timeline").replaceChildren(...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
-  $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(s, (t) => open3d(run.id, t), (t) => probe(run.id, t))));
+  $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(s, (t) => open3d(run.id, t), (t) => probe(run.id, t), run.id)));
   $("probe").replaceChildren();
   $("probe").classList.add("hidden");
   if (run.episode) renderDone(run);
@@ -76,7 +94,7 @@ function addStep(run, step) {
   for (const timeline of run.timelines) timeline.append(chip(step.skill_code, { forced: step.forced }));
   if (shownRun === run) {
     $("timeline").append(chip(step.skill_code, { forced: step.forced }));
-    $("steps").append(stepItem(step, (t) => open3d(run.id, t), (t) => probe(run.id, t)));
+    $("steps").append(stepItem(step, (t) => open3d(run.id, t), (t) => probe(run.id, t), run.id));
   }
 }
 
@@ -173,12 +191,35 @@ function compareColumn(run, title) {
     el("h3", { text: `#${run.id}: ${title}` }), el("p", { class: "muted", text: describe(run) }), timeline, outcome);
 }
 
+// The page's URL names the episode shown (/live?episode=ID): a reload or a shared link shows it again.
+function remember(run) {
+  history.replaceState(null, "", `/live?episode=${encodeURIComponent(run.id)}`);
+}
+
+// An episode already logged (a reload, a link): shown as it stands, streamed on if it still runs.
+async function restore(episodeId) {
+  const episode = await getJSON(`/episodes/${encodeURIComponent(episodeId)}`);
+  const request = { instruction: episode.instruction, task: episode.task, variation: episode.variation,
+    seed: episode.seed, force_code: episode.forced_code, max_steps: episode.max_steps };
+  const answer = { id: episode.id, task: episode.task, variation: episode.variation, seed: episode.seed,
+    instruction: episode.instruction, variation_instruction: episode.variation_instruction, match: null };
+  const run = { id: episode.id, request, answer, status: episode.status, steps: new Map(), timelines: [],
+    outcomes: [], episode: null, source: null };
+  for (const step of episode.steps || []) run.steps.set(step.t, step);
+  $("instruction").value = episode.instruction;
+  baseRun = run;
+  display(run);
+  if (episode.status === "finished" || episode.status === "failed") finish(run, episode);
+  else subscribe(run);
+}
+
 form.addEventListener("submit", async (event) => {
   event.preventDefault();
   const request = formRequest();
   const run = await start(request);
   if (!run) return;
   for (const old of new Set([baseRun, shownRun])) stop(old);
+  remember(run);
   baseRun = run;
   $("compare-section").classList.add("hidden");
   $("compare").replaceChildren();
@@ -201,6 +242,7 @@ rerunButton.addEventListener("click", async () => {
     compareColumn(base, base.request.force_code == null ? "agent's own codes" : `forced code ${base.request.force_code}`),
     compareColumn(run, `forced code ${code}`));
   $("compare-section").classList.remove("hidden");
+  remember(run);
   display(run);
 });
 
@@ -226,6 +268,14 @@ async function init() {
     }
   } catch (err) {
     showError(errorBox, err);
+  }
+  const linked = new URLSearchParams(location.search).get("episode");
+  if (linked !== null) {
+    try {
+      await restore(linked);
+    } catch (err) {
+      showError(errorBox, err);
+    }
   }
 }
 

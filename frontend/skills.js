@@ -6,25 +6,41 @@ const MAX_TASKS = 3;
 const MAX_EXAMPLES = 3;
 const MAX_WORDS = 8;
 
+// How the clouds size their words: by how specific a word is to the code (log-odds z against all
+// other codes; Monroe et al. 2008), or by raw count (where "the button" tops every code).
+function weighting() {
+  return document.getElementById("weighting").value;
+}
+
+function cloud(code) {
+  const src = (kind) => `/skills/${encodeURIComponent(code)}/wordcloud.png?weighting=${kind}`;
+  const image = el("img", { class: "wordcloud", src: src(weighting()), alt: `word cloud of skill code ${code}`,
+    width: 400, height: 200 });
+  image.addEventListener("error", () => {
+    if (image.src.endsWith("weighting=specific")) image.src = src("count");  // one code: nothing to contrast
+    else image.replaceWith(el("div", { class: "empty", text: "no word cloud yet" }));
+  });
+  return image;
+}
+
 function card(entry) {
   const code = Number(entry.code);
   const tasks = Object.entries(entry.tasks || {}).sort((a, b) => b[1] - a[1]).slice(0, MAX_TASKS);
   const words = (entry.top_words || []).slice(0, MAX_WORDS);
+  const specific = (entry.specific_words || []).slice(0, MAX_WORDS);
   const examples = (entry.examples || []).slice(0, MAX_EXAMPLES);
   const count = Number(entry.count) || 0;
-
-  const image = el("img", {
-    class: "wordcloud", src: `/skills/${encodeURIComponent(code)}/wordcloud.png`,
-    alt: `word cloud of skill code ${code}`, width: 400, height: 200,
-  });
-  image.addEventListener("error", () => image.replaceWith(el("div", { class: "empty", text: "no word cloud yet" })));
+  const image = cloud(code);
 
   return el("article", { class: "card", dataset: { code: String(code) } },
     el("div", { class: "card-head" }, chip(code), el("h3", { text: `code ${code}` }),
       el("span", { class: "count", text: `${count} use${count === 1 ? "" : "s"}` })),
     image,
+    specific.length ? el("div", {},
+      el("div", { class: "label", text: "most specific words (log-odds z)" }),
+      el("div", { class: "muted", text: specific.map(([word, z]) => `${word} (${Number(z).toFixed(1)})`).join(", ") })) : null,
     words.length ? el("div", {},
-      el("div", { class: "label", text: "top words" }),
+      el("div", { class: "label", text: "most used words" }),
       el("div", { class: "muted", text: words.map(([word, n]) => `${word} (${n})`).join(", ") })) : null,
     el("div", {},
       el("div", { class: "label", text: "top tasks" }),
@@ -63,6 +79,13 @@ async function loadAnalysis() {
     el("td", { text: fixed(row.nmi_chance) }), el("td", { text: fixed(row.purity) }),
     el("td", { text: fixed(row.purity_chance) })));
   document.querySelector("#analysis-table tbody").replaceChildren(...rows);
+  const extra = report.baselines;
+  if (extra) document.getElementById("analysis-baselines").textContent = (
+    `beyond the step index, the code tells ${fixed(extra.phase_given_step_cmi)} nats about the phase ` +
+    `(codes shuffled within each step: ${fixed(extra.phase_given_step_cmi_chance)}); the words tell ` +
+    `${fixed(extra.word_information)} nats about the code (instructions shuffled within each task: ` +
+    `${fixed(extra.word_information_task_shuffled)})`);
+  document.getElementById("analysis-verdict").textContent = report.verdict ? `Verdict: ${report.verdict}.` : "";
   document.getElementById("analysis-phase").src = "/skills/analysis/phase.png";
   document.getElementById("analysis-task").src = "/skills/analysis/task.png";
   document.getElementById("analysis-section").classList.remove("hidden");
@@ -89,6 +112,11 @@ async function main() {
     summary.textContent = `${codes.length} of ${skills.codebook_size} codes used, ${total} logged use${total === 1 ? "" : "s"}` +
       (skills.trained === false ? " (untrained agent: the codes carry no learned meaning yet)" : "");
     gallery.replaceChildren(...codes.map(card));
+    document.getElementById("weighting").addEventListener("change", () => {
+      for (const image of gallery.querySelectorAll("article.card")) {
+        image.querySelector(".wordcloud, .empty").replaceWith(cloud(Number(image.dataset.code)));
+      }
+    });
     loadMatrix("matrix-words", "/skills/matrix/words.png");
     loadMatrix("matrix-tasks", "/skills/matrix/tasks.png");
   } catch (err) {

@@ -183,7 +183,7 @@ class PerceiverPolicy(nn.Module):
                                         cfg.tokens_per_side)
 
         self.input_conv = nn.Sequential(nn.Conv3d(CHANNELS, feat, kernel_size=1), _act())
-        # FiLM: early conditioning of the voxel features (DESIGN.md: late fusion alone grounds language
+        # FiLM: early conditioning of the voxel features (docs/architecture.md: late fusion alone grounds language
         # far too slowly on a CPU budget).
         condition_dim = (dim if cfg.use_language else 0) + (cfg.skill_embed_dim if cfg.use_skill else 0)
         self.film = _film_layer(condition_dim, feat) if cfg.film and condition_dim else None

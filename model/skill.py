@@ -5,7 +5,7 @@ cameras, proprioception, keyframe timestep) -> a small CNN -> one token. One cau
 transformer layer over [language tokens, observation tokens] -> a linear layer -> a continuous
 skill estimate per observation -> EMA vector quantization (vector-quantize-pytorch, straight-
 through gradients) -> a code per observation. The skill of the step is the majority vote over
-the codes of the history observations (Ex-PerAct; causal here, see DESIGN.md).
+the codes of the history observations (Ex-PerAct; causal here, see docs/architecture.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The keyframe action (DESIGN.md contract) and the ways executing one can fail."""
+"""The keyframe action (the agent's output contract, docs/architecture.md) and the ways executing one can fail."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The observation contract of DESIGN.md: four cameras plus proprioception."""
+"""The observation contract (docs/architecture.md): four cameras plus proprioception."""
 
 from __future__ import annotations
 

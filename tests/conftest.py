@@ -8,6 +8,41 @@ import tempfile
 
 import pytest
 
+# Two tiers. The slow one: the modules that train, evaluate, serve, collect or drive a browser, and
+# single tests of a few seconds and more (measured with --durations=0 on the 2-core machine).
+# `pytest -m "not slow"` (make test-unit) is the unit tier, under a minute; `make test` runs both.
+SLOW_MODULES = {
+    "tests/backend/test_analysis.py", "tests/backend/test_api.py", "tests/backend/test_api_load.py",
+    "tests/backend/test_cli_serve.py", "tests/backend/test_cli_sim.py", "tests/backend/test_diagnostics.py",
+    "tests/backend/test_evaluation.py", "tests/backend/test_grounding_levels.py", "tests/backend/test_recipe.py",
+    "tests/backend/test_replay.py", "tests/backend/test_servers.py", "tests/backend/test_shipped_agent.py",
+    "tests/e2e/test_pages.py", "tests/e2e/test_viewer_browser.py", "tests/model/test_ddp.py",
+    "tests/model/test_train_agent.py",
+}
+SLOW_TESTS = {
+    "tests/sim/test_tasks.py::" + name for name in (
+        "test_every_stack_blocks_variation_finishes_within_25_keyframes",
+        "test_expert_solves_several_seeds_and_check_is_false_at_reset",
+        "test_half_an_expert_does_not_count_as_success",
+        "test_the_partner_search_skips_only_variations_that_cannot_share_the_scene",
+        "test_a_two_colour_layout_has_a_partner_naming_the_other_colour")
+} | {
+    "tests/model/test_policy.py::test_timestep_embedding_starts_as_the_policy_without_it_and_tells_apart_look_alike_inputs",
+    "tests/model/test_policy.py::test_offset_head_starts_at_the_voxel_centre_and_learns_where_in_the_voxel_the_target_is",
+    "tests/model/test_policy.py::test_hover_head_learns_how_high_above_the_voxel_to_act",
+    "tests/sim/test_demos.py::test_same_seed_gives_an_identical_demo",
+    "tests/model/test_colors.py::test_a_demo_records_where_each_nameable_colour_is_painted",
+    "tests/sim/test_motion.py::test_a_plan_is_the_same_for_the_same_seed",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.nodeid.split("::")[0]
+        if module in SLOW_MODULES or f"{module}::{item.originalname or item.name}" in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
+
+
 ARTIFACTS = os.path.join(os.path.dirname(__file__), "..", "artifacts")
 # .ci/run sets this: there the PostgreSQL tests must run, never skip for want of a server
 REQUIRE_POSTGRES = os.environ.get("EXPERACT_REQUIRE_POSTGRES") == "1"

@@ -7,10 +7,10 @@ import json
 
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query
-from fastapi.responses import Response, StreamingResponse
+from fastapi.responses import JSONResponse, Response, StreamingResponse
 
 from backend.instructions import NoMatchingTaskError, match_instruction
-from backend.probe import COMPARE_CAMERA, probe_step
+from backend.probe import COMPARE_CAMERA, predict_request, probe_step
 from backend.resources import Services
 from backend.routers.deps import services
 from backend.runner import QueueFullError
@@ -41,11 +41,12 @@ def _check_code(s: Services, code: int | None) -> None:
 @router.post("", status_code=202, response_model=EpisodeQueued, dependencies=[Depends(require_token)])
 def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
     _check_code(s, body.force_code)
-    variation = body.variation
+    variation, match = body.variation, None
     try:
         if body.task == "auto":
-            task, matched, _ = match_instruction(body.instruction)
-            variation = matched if variation is None else variation
+            match = match_instruction(body.instruction, encoder=s.agent.encoder)
+            task = match.task
+            variation = match.variation if variation is None else variation
         else:
             task = get_task(body.task).name
     except (NoMatchingTaskError, UnknownTaskError) as exc:
@@ -63,7 +64,18 @@ def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
     except QueueFullError as exc:
         raise HTTPException(status_code=503, detail=str(exc)) from None
     return {"id": episode_id, "status": "queued", "task": task, "variation": variation, "seed": seed,
-            "instruction": body.instruction}
+            "instruction": body.instruction, "variation_instruction": variation_instruction(task, variation),
+            "match": match.to_dict() if match is not None else None}
+
+
+def variation_instruction(task: str, variation: int | None) -> str | None:
+    """The words of the variation itself (its first template): what the episode is scored on."""
+    if task not in TASK_NAMES or variation is None:
+        return None
+    try:
+        return get_task(task).instructions(variation)[0]
+    except ValueError:
+        return None
 
 
 def _step_view(episode_id: int, step: dict) -> dict:
@@ -77,6 +89,7 @@ def _episode_view(episode: dict) -> dict:
     view = dict(episode)
     steps, frame_ts = view.pop("steps_detail", []), view.pop("frame_ts", [])
     view["steps"] = [_step_view(episode["id"], step) for step in steps]
+    view["variation_instruction"] = variation_instruction(episode["task"], episode.get("variation"))
     done = episode["status"] in ("finished", "failed") and len(steps) in frame_ts
     view["final_frame_url"] = f"/episodes/{episode['id']}/frames/{len(steps)}/front.png" if done else None
     return view
@@ -136,6 +149,30 @@ def probe(episode_id: EpisodeId, t: StepIndex, s: Services = Depends(services)) 
         raise HTTPException(status_code=422, detail=str(exc)) from None
     finally:
         s.probe_slots.release()
+
+
+@router.get("/{episode_id}/steps/{t}/request")
+def step_request(episode_id: EpisodeId, t: StepIndex, s: Services = Depends(services)) -> JSONResponse:
+    """Step t of a logged episode as a ready POST /predict body (its instruction and the observation
+    rebuilt by replaying the episode, as the step probe does). /predict acts with no history, as at
+    an episode's first step, so past step 0 its answer may differ from the logged action. Headers
+    say whether the replay matched the logged camera image."""
+    episode = _get(s, episode_id)
+    if episode["task"] not in TASK_NAMES:
+        raise HTTPException(status_code=422, detail=f"episode {episode_id} is of unknown task {episode['task']!r}")
+    if not s.probe_slots.acquire(timeout=PROBE_WAIT_S):
+        raise HTTPException(status_code=503, detail="other probes are replaying episodes; try again shortly")
+    try:
+        body, check = predict_request(sibling(s.agent), episode, t, s.store.get_frame(episode_id, t, COMPARE_CAMERA),
+                                      s.agent.config.model.image_size)
+    except ValueError as exc:
+        raise HTTPException(status_code=422, detail=str(exc)) from None
+    finally:
+        s.probe_slots.release()
+    matches = check["matches_log"]
+    return JSONResponse(body, headers={
+        "X-Replay-Matches-Log": "unknown" if matches is None else str(matches).lower(),
+        "Content-Disposition": f'attachment; filename="episode-{episode_id}-step-{t}.json"'})
 
 
 def _sse(event: str, data) -> str:

@@ -6,13 +6,14 @@ import json
 from pathlib import Path
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException
+from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import Response
 
 from backend import figures
 from backend.resources import Services
 from backend.routers.deps import services
 from backend.schemas import SkillCode
+from backend.word_odds import log_odds_z
 
 router = APIRouter(prefix="/skills", tags=["skills"])
 TOP_WORDS = 12
@@ -30,23 +31,39 @@ def _check_code(s: Services, code: int) -> None:
 @router.get("")
 def skills(s: Services = Depends(services)) -> dict:
     words, tasks = s.store.skill_words(), s.store.skill_tasks()
+    specificity = log_odds_z(words)
     codes = []
     for code in sorted(set(words) | set(tasks)):
         counts = tasks.get(code, {})
         top = sorted(words.get(code, {}).items(), key=lambda kv: (-kv[1], kv[0]))[:TOP_WORDS]
+        specific = sorted(((w, round(z, 2)) for w, z in specificity.get(code, {}).items()
+                           if z > 0 and words[code].get(w)), key=lambda kv: (-kv[1], kv[0]))[:TOP_WORDS]
         codes.append({"code": code, "count": sum(counts.values()) or sum(words.get(code, {}).values()),
-                      "top_words": top, "tasks": dict(sorted(counts.items(), key=lambda kv: -kv[1])),
+                      "top_words": top, "specific_words": specific,
+                      "tasks": dict(sorted(counts.items(), key=lambda kv: -kv[1])),
                       "examples": s.store.skill_examples(code, limit=5)})
     codes.sort(key=lambda row: -row["count"])
     return {"codebook_size": s.agent.codebook_size, "trained": s.agent.trained_steps > 0, "codes": codes}
 
 
-def _frequencies(s: Services, code: int) -> dict[str, int]:
+Weighting = Query("specific", pattern="^(specific|count)$",
+                  description="specific: sized by the word's log-odds z-score for this code against all others "
+                              "(Monroe et al. 2008); count: by raw count")
+
+
+def _frequencies(s: Services, code: int, weighting: str) -> dict[str, float]:
     _check_code(s, code)
-    frequencies = s.store.skill_words(code).get(code, {})
+    words = s.store.skill_words()
+    frequencies = words.get(code, {})
     if not frequencies:
         raise HTTPException(status_code=404, detail=f"no words logged for skill code {code} yet")
-    return frequencies
+    if weighting == "count":
+        return frequencies
+    specific = {w: z for w, z in log_odds_z(words)[code].items() if z > 0 and frequencies.get(w)}
+    if not specific:  # one code in the log: nothing to contrast it with
+        raise HTTPException(status_code=404, detail=f"no word is more specific to code {code} than to the others "
+                                                    "(try weighting=count)")
+    return specific
 
 
 ANALYSIS_FOLDER = "analysis"  # beside a checkpoint: what `experact analyze --out` wrote for it
@@ -82,13 +99,13 @@ def analysis_image(kind: str, s: Services = Depends(services)) -> Response:
 
 
 @router.get("/{code}/wordcloud.png", response_class=Response)
-def wordcloud_png(code: SkillCode, s: Services = Depends(services)) -> Response:
-    return Response(figures.wordcloud_png(_frequencies(s, code), code), media_type="image/png")
+def wordcloud_png(code: SkillCode, weighting: str = Weighting, s: Services = Depends(services)) -> Response:
+    return Response(figures.wordcloud_png(_frequencies(s, code, weighting), code), media_type="image/png")
 
 
 @router.get("/{code}/wordcloud.svg", response_class=Response)
-def wordcloud_svg(code: SkillCode, s: Services = Depends(services)) -> Response:
-    return Response(figures.wordcloud_svg(_frequencies(s, code), code), media_type="image/svg+xml")
+def wordcloud_svg(code: SkillCode, weighting: str = Weighting, s: Services = Depends(services)) -> Response:
+    return Response(figures.wordcloud_svg(_frequencies(s, code, weighting), code), media_type="image/svg+xml")
 
 
 def _matrix(counts: dict[int, dict[str, int]], limit: int | None = None) -> tuple[list[int], list[str], list[list[int]]]:

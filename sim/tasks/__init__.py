@@ -1,4 +1,4 @@
-"""The eight tasks of the Ex-PerAct paper, by name (see shared/TASKS.md)."""
+"""The eight tasks of the Ex-PerAct paper, by name (RLBench's, as the paper uses them; docs/architecture.md)."""
 
 from __future__ import annotations
 

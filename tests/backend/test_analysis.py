@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.analysis import chance, nmi, purity, word_stability
+from backend.analysis import baselines, chance, conditional_mi, nmi, purity, verdict, word_stability
 
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
@@ -24,6 +24,47 @@ def test_nmi_and_purity_are_one_for_a_code_that_is_the_phase_and_near_chance_whe
     assert nmi(shuffled, phases) < 0.01
     assert chance(nmi, codes, phases) < 0.01
     assert abs(chance(purity, codes, phases) - max(phases.count(p) for p in names) / len(phases)) < 0.03
+
+
+def clock_rows(rng, code_of):
+    """Episodes whose phases follow their steps loosely; `code_of(step, phase, task)` gives the code."""
+    rows = []
+    for episode in range(120):
+        task = ["open_drawer", "turn_tap"][episode % 2]
+        for step in range(4):
+            phase = ["approach", "grasp", "lift", "place"][step] if rng.random() < 0.7 else "grasp"
+            rows.append({"code": code_of(step, phase, task), "phase": phase, "step": step, "task": task,
+                         "instruction": f"{task.replace('_', ' ')} {'left' if rng.random() < 0.5 else 'top'}"})
+    return rows
+
+
+def test_a_code_that_counts_steps_is_called_a_clock_and_one_that_reads_the_phase_is_not():
+    rng = np.random.default_rng(0)
+    clock = clock_rows(rng, lambda step, phase, task: step)
+    extra = baselines(clock)
+    # beyond the step index a clock says nothing about the phase: as much as codes shuffled within steps
+    assert extra["phase_given_step_cmi"] < 1e-9 and extra["phase_given_step_cmi_chance"] < 1e-9
+    alignment = {label: {"nmi": nmi([r["code"] for r in clock], [r[label] for r in clock])} for label in ("phase", "step")}
+    assert alignment["step"]["nmi"] == 1.0 and alignment["phase"]["nmi"] < 1.0
+    assert verdict(alignment, extra).startswith("codes here follow the step index more than the phase")
+
+    reader = clock_rows(rng, lambda step, phase, task: ["approach", "grasp", "lift", "place"].index(phase))
+    extra = baselines(reader)
+    assert extra["phase_given_step_cmi"] > 0.2 > extra["phase_given_step_cmi_chance"]
+    assert conditional_mi([r["code"] for r in reader], [r["phase"] for r in reader],
+                          [r["step"] for r in reader]) == extra["phase_given_step_cmi"]
+    alignment = {label: {"nmi": nmi([r["code"] for r in reader], [r[label] for r in reader])} for label in ("phase", "step")}
+    assert verdict(alignment, extra).startswith("codes say something about the phase beyond the step index")
+
+
+def test_words_that_only_name_the_task_carry_nothing_beyond_it():
+    rng = np.random.default_rng(1)
+    by_task = clock_rows(rng, lambda step, phase, task: ["open_drawer", "turn_tap"].index(task))
+    extra = baselines(by_task)
+    assert abs(extra["word_information"] - extra["word_information_task_shuffled"]) < 1e-6
+    by_word = [{**row, "code": int("left" in row["instruction"])} for row in by_task]
+    extra = baselines(by_word)
+    assert extra["word_information"] > 2 * extra["word_information_task_shuffled"]
 
 
 def test_word_stability_matches_codes_one_to_one():
@@ -51,7 +92,10 @@ def test_analyze_runs_end_to_end_on_a_trained_tiny_agent(tmp_path):
     assert result.returncode == 0, result.stderr
     report = json.loads((out / "analysis.json").read_text())
     assert report["transitions"] > 4 and 1 <= report["codes_in_use"] <= 8
-    assert set(report["alignment"]) == {"task", "variation", "phase"}
+    assert set(report["alignment"]) == {"task", "variation", "phase", "step"}
+    assert set(report["baselines"]) == {"phase_given_step_cmi", "phase_given_step_cmi_chance", "word_information",
+                                        "word_information_task_shuffled"}
+    assert report["verdict"] and "Verdict:" in result.stdout
     assert report["alignment"]["task"]["classes"] == 2 and report["alignment"]["phase"]["classes"] >= 3
     assert 0.0 <= report["alignment"]["phase"]["nmi"] <= 1.0
     assert report["stability"]["mean_overlap"] == 1.0  # a run against itself

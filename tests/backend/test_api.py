@@ -205,9 +205,10 @@ def test_live_episode_runs_streams_and_fills_the_skill_log(client):
     row = next(r for r in skills["codes"] if r["code"] == first["skill_code"])
     assert {"open", "top", "drawer"} <= {word for word, _ in row["top_words"]}
     assert row["tasks"]["open_drawer"] >= 1 and "open the top drawer" in row["examples"]
-    cloud = client.get(f"/skills/{first['skill_code']}/wordcloud.png")
+    cloud = client.get(f"/skills/{first['skill_code']}/wordcloud.png", params={"weighting": "count"})
     assert cloud.status_code == 200 and cloud.headers["content-type"] == "image/png"
-    assert "<svg" in client.get(f"/skills/{first['skill_code']}/wordcloud.svg").text
+    assert "<svg" in client.get(f"/skills/{first['skill_code']}/wordcloud.svg", params={"weighting": "count"}).text
+    assert client.get(f"/skills/{first['skill_code']}/wordcloud.png", params={"weighting": "size"}).status_code == 422
     matrix = client.get("/skills/matrix").json()
     assert "drawer" in matrix["words"] and matrix["tasks"] == ["open_drawer"]
     assert len(matrix["word_counts"][0]) == len(matrix["codes"])
@@ -237,7 +238,7 @@ def test_episode_bad_input(client):
     assert "out of range" in post(force_code=99).json()["detail"]
     assert post(variation=7, task="open_drawer").status_code == 422
     assert post(max_steps=0).status_code == 422
-    assert "share a word" in client.post("/episodes", json={"instruction": "zzz qqq"}).json()["detail"]
+    assert "names a task" in client.post("/episodes", json={"instruction": "zzz qqq"}).json()["detail"]
     assert client.post("/episodes", json={"instruction": ""}).status_code == 422
     assert client.get("/episodes/999999").status_code == 404
     assert client.get("/episodes/999999/events").status_code == 404
@@ -308,3 +309,19 @@ def test_a_step_probe_replays_the_episode_to_the_logged_state(client, db_url):
 
     assert "not step 3" in client.post(f"/episodes/{episode_id}/steps/3/probe").json()["detail"]
     assert client.post("/episodes/999999/steps/0/probe").status_code == 404
+
+
+def test_a_logged_step_comes_back_as_a_ready_predict_body(client):
+    reply = client.post("/episodes", json={"instruction": "open the middle drawer", "task": "open_drawer", "seed": 11,
+                                           "max_steps": 2})
+    episode = wait_finished(client, reply.json()["id"])
+    body = client.get(f"/episodes/{episode['id']}/steps/0/request")
+    assert body.status_code == 200 and body.headers["x-replay-matches-log"] == "true"
+    assert "episode-" in body.headers["content-disposition"]
+    request = body.json()
+    assert request["instruction"] == "open the middle drawer"
+    answer = client.post("/predict", json=request)
+    assert answer.status_code == 200, answer.text
+    # /predict has no history, as at step 0: the same action the episode logged there
+    assert answer.json()["action"]["position"] == pytest.approx(episode["steps"][0]["action"]["position"], abs=1e-6)
+    assert client.get(f"/episodes/{episode['id']}/steps/{len(episode['steps']) + 5}/request").status_code == 422

@@ -9,7 +9,7 @@ import time
 from fastapi.testclient import TestClient
 
 from backend.app import create_app
-from backend.service import DEFAULT_CHECKPOINT, Settings
+from backend.service import DEFAULT_CHECKPOINT, Settings, public_path
 from model.agent import Agent
 from model.checkpoint import load_checkpoint
 from model.config import Config
@@ -33,7 +33,7 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
     url = f"sqlite:///{tmp_path / 'shipped.db'}"
     with TestClient(create_app(Settings(db_url=url, viewer=False, workers=1))) as client:
         health = client.get("/health").json()
-        assert health["model"]["trained"] and health["model"]["source"] == str(DEFAULT_CHECKPOINT)
+        assert health["model"]["trained"] and health["model"]["source"] == public_path(str(DEFAULT_CHECKPOINT))
         # the server reads the heatmap as the evaluation that the card reports did
         assert health["model"]["readout"] == agent.readout == card["evaluation"]["readout"]
         assert health["model"]["grasp_axis"] == agent.grasp_axis == card["evaluation"]["grasp_axis"]

@@ -321,3 +321,48 @@ def test_api_docs_render_with_the_network_off_and_every_page_links_them(page, se
     assert all(kind == "image" for kind, _ in outside), outside
     assert not missing, missing  # every docs asset and the favicon served locally
     assert not page.js_errors, page.js_errors
+
+
+def test_live_says_how_auto_matched_and_refuses_what_names_no_task(page, server):
+    page.goto(server["base"] + "/live")
+    page.select_option("#task", "auto")
+    page.fill("#max-steps", "1")
+    page.fill("#instruction", "make me a sandwich on the table")
+    with page.expect_response(lambda r: r.url.endswith("/episodes") and r.request.method == "POST") as posted:
+        page.click("#run")
+    assert posted.value.status == 422
+    page.wait_for_function("() => document.querySelector('#error').textContent.includes('did you mean')")
+    assert "names a task" in page.text_content("#error")
+
+    page.fill("#instruction", "make a stack of three red blocks")
+    with page.expect_response(lambda r: r.url.endswith("/episodes") and r.request.method == "POST") as posted:
+        page.click("#run")
+    assert posted.value.status == 202, posted.value.text()
+    answer = posted.value.json()
+    assert answer["task"] == "stack_blocks" and answer["variation_instruction"] == "stack 3 red blocks"
+    assert answer["match"]["runner_up"]["task"] != "stack_blocks"
+    page.wait_for_function("() => document.querySelector('#run-info').textContent.includes('stack 3 red blocks')")
+    info = page.text_content("#run-info")
+    assert "score" in info and "runner-up" in info and '"stack"' in info
+    assert not page.js_errors, page.js_errors
+
+
+def test_a_live_episode_has_a_link_that_survives_a_reload(page, server):
+    episode_id = server["episodes"]["live"]
+    episode = api(server["base"], f"/episodes/{episode_id}")
+    page.goto(f"{server['base']}/live?episode={episode_id}")
+    page.wait_for_function("id => document.querySelector('#run-title').textContent === `Episode #${id}`",
+                           arg=episode_id)
+    page.wait_for_function("() => document.querySelector('#outcome').textContent.trim().length > 0")
+    assert page.locator("#steps .step").count() == len(episode["steps"])
+    assert page.input_value("#instruction") == episode["instruction"]
+    assert f'"{episode["variation_instruction"]}"' in page.text_content("#run-info")
+    page.reload()  # the page's own URL names it
+    page.wait_for_function("id => document.querySelector('#run-title').textContent === `Episode #${id}`",
+                           arg=episode_id)
+    page.goto(f"{server['base']}/history")
+    page.locator(f"#episodes tbody tr[data-id='{episode_id}']").click()
+    assert page.locator("#detail-title a").get_attribute("href") == f"/live?episode={episode_id}"
+    page.goto(f"{server['base']}/live?episode=999999")
+    page.wait_for_function("() => document.querySelector('#error').textContent.includes('no episode 999999')")
+    assert not page.js_errors, page.js_errors

@@ -1,0 +1,50 @@
+"""Task matching for typed instructions (task=auto): what it chose, how sure, and refusals."""
+
+import pytest
+
+from backend.instructions import TASK_WORDS, NoMatchingTaskError, match_instruction
+from model.text import MiniLMTextEncoder
+from sim.tasks import TASK_NAMES, get_task
+
+
+@pytest.fixture(scope="module")
+def minilm():
+    return MiniLMTextEncoder()
+
+
+def test_every_phrasing_of_every_task_has_a_word_that_names_it():
+    for name in TASK_NAMES:
+        task = get_task(name)
+        for variation in range(task.variation_count()):
+            for phrasing in [*task.instructions(variation), *task.paraphrased(variation)]:
+                match = match_instruction(phrasing, task=name)
+                assert set(match.shared_words) <= TASK_WORDS[name] and match.shared_words, phrasing
+
+
+@pytest.mark.parametrize("use_encoder", [False, True])
+@pytest.mark.parametrize("instruction, task, variation_text", [
+    ("make a stack of three red blocks", "stack_blocks", "stack 3 red blocks"),
+    ("open the highest drawer", "open_drawer", "open the top drawer"),
+    ("could you pull the top drawer open", "open_drawer", "open the top drawer"),
+    ("put the lid on the green jar", "close_jar", "close the green jar"),
+    ("take the steak off the grill", "meat_off_grill", "take the steak off the grill"),
+])
+def test_number_words_and_synonyms_are_understood(instruction, task, variation_text, use_encoder, request):
+    encoder = request.getfixturevalue("minilm") if use_encoder else None
+    match = match_instruction(instruction, encoder=encoder)
+    assert (match.task, match.instruction) == (task, variation_text)
+    assert match.method == ("words+encoder" if use_encoder else "words")
+    assert match.runner_up is not None and match.runner_up.task != task and match.runner_up.score < match.score
+
+
+def test_a_shared_table_or_the_is_no_match_and_the_refusal_suggests(minilm):
+    for encoder in (None, minilm):
+        with pytest.raises(NoMatchingTaskError, match="did you mean: '"):
+            match_instruction("make me a sandwich on the table", encoder=encoder)
+    with pytest.raises(NoMatchingTaskError, match="names task turn_tap"):
+        match_instruction("open the top drawer", task="turn_tap")
+
+
+def test_press_is_push_and_the_match_says_which_variation_it_took():
+    match = match_instruction("press the blue button")
+    assert match.task == "push_buttons" and "blue button" in match.instruction and 0 < match.score <= 1

@@ -1,0 +1,51 @@
+"""Word specificity per skill code (log-odds with an informative Dirichlet prior)."""
+
+from backend.word_odds import log_odds_z, specific_words
+
+
+def test_a_word_every_code_uses_alike_is_not_specific_and_a_codes_own_word_is():
+    counts = {
+        0: {"push": 40, "button": 40, "maroon": 30, "blue": 2},
+        1: {"push": 40, "button": 40, "blue": 30, "maroon": 2},
+        2: {"open": 40, "drawer": 40, "top": 25},
+    }
+    z = log_odds_z(counts)
+    assert z[0]["maroon"] > 3 and z[1]["blue"] > 3  # what tells the two button codes apart
+    assert z[0]["maroon"] > z[0]["button"] and z[1]["blue"] > z[1]["button"]
+    assert z[0]["open"] < 0  # never used by code 0
+    assert [w for w, _ in specific_words(counts, 0)][0] == "maroon"
+    assert all(counts[2].get(w) for w, _ in specific_words(counts, 2))  # only words the code used
+
+
+def test_a_word_seen_twice_is_not_called_specific_by_chance():
+    counts = {0: {"push": 200, "rare": 2}, 1: {"push": 200}}
+    z = log_odds_z(counts)
+    assert z[0]["rare"] < 1.5  # the prior keeps two sightings modest
+    assert log_odds_z({}) == {} and log_odds_z({0: {}}) == {0: {}}
+
+
+def test_the_skills_api_sizes_clouds_by_specificity_with_counts_as_a_toggle(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+    from backend.service import Settings
+    from db import Store
+
+    db_url = f"sqlite:///{tmp_path / 'log.db'}"
+    store = Store(db_url)
+    action = {"position": [0.1, 0.2, 0.3], "quaternion": [0, 0, 0, 1], "gripper_open": True}
+    for _ in range(20):
+        store.add_prediction("push the maroon button", 0, action, {}, 1.0)
+        store.add_prediction("push the blue button", 1, action, {}, 1.0)
+    store.close()
+    app = create_app(Settings(db_url=db_url, untrained_config="tiny", viewer=False, workers=1))
+    with TestClient(app) as client:
+        cards = {card["code"]: card for card in client.get("/skills").json()["codes"]}
+        assert cards[0]["specific_words"][0][0] == "maroon" and cards[1]["specific_words"][0][0] == "blue"
+        assert {"push", "button"} <= {w for w, _ in cards[0]["top_words"]}  # raw counts: the shared words too
+        assert "push" not in {w for w, _ in cards[0]["specific_words"]}  # said by both codes alike
+        for weighting in ("specific", "count"):
+            cloud = client.get("/skills/0/wordcloud.svg", params={"weighting": weighting})
+            assert cloud.status_code == 200 and "maroon" in cloud.text
+        assert client.get("/skills/0/wordcloud.svg").text == client.get(
+            "/skills/0/wordcloud.svg", params={"weighting": "specific"}).text  # the default
