@@ -243,3 +243,22 @@ def test_train_says_in_one_line_what_is_wrong_with_its_data(tmp_path):
     frames.write_bytes(frames.read_bytes()[:1000])
     corrupt = run("train", "--data", str(out), "--out", str(tmp_path / "run2"), "--config", "tiny", check=False)
     assert corrupt.returncode != 0 and "checksum mismatch" in corrupt.stderr and "Traceback" not in corrupt.stderr
+
+
+def test_two_collects_on_one_folder_write_each_demo_once(tmp_path):
+    from sim.demo import load_demo
+
+    out = tmp_path / "demos"
+    command = [EXPERACT, "collect", "--tasks", "turn_tap", "--demos", "3", "--out", str(out), "--workers", "1",
+               "--image-size", "32", "--frame-every", "50", "--json"]
+    runs = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    reports = []
+    for run_ in runs:
+        stdout, stderr = run_.communicate(timeout=600)
+        assert run_.returncode == 0, stderr
+        reports.append(json.loads(stdout))
+    # each index recorded by one of the two; the other found it complete
+    assert sum(r["collected"] for r in reports) == 3 and sum(r["skipped_existing"] for r in reports) == 3
+    assert sorted(p.name for p in (out / "turn_tap").iterdir()) == ["seed_000000", "seed_000001", "seed_000002"]
+    for path in (out / "turn_tap").iterdir():
+        load_demo(path)  # whole: checksums match
