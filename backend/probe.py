@@ -58,6 +58,13 @@ def frame_difference(observation: Observation, logged_png: bytes | None) -> floa
     return float(np.abs(logged - replayed).mean())
 
 
+def replay_check(observation: Observation, logged_png: bytes | None) -> dict:
+    """How the replayed camera image compares with the logged one (0 and True: identical)."""
+    difference = frame_difference(observation, logged_png)
+    return {"camera": COMPARE_CAMERA, "mean_abs_difference": difference,
+            "matches_log": None if difference is None else difference == 0.0}
+
+
 def predict_request(agent: Agent, episode: dict, t: int, logged_png: bytes | None, image_size: int) -> tuple[dict, dict]:
     """The body of a POST /predict for step `t` of a logged episode (its instruction and the
     replayed observation, depth as float32: lossless, so /predict sees what the agent saw), and the
@@ -66,24 +73,18 @@ def predict_request(agent: Agent, episode: dict, t: int, logged_png: bytes | Non
 
     with TaskEnv(episode["task"], image_size=image_size) as env:
         observation = replay_to(env, agent, episode, t)
-    difference = frame_difference(observation, logged_png)
-    check = {"camera": COMPARE_CAMERA, "mean_abs_difference": difference,
-             "matches_log": None if difference is None else difference == 0.0}
-    return {"instruction": episode["instruction"], "observation": encode_observation(observation, "float32")}, check
+    return {"instruction": episode["instruction"], "observation": encode_observation(observation, "float32")}, replay_check(observation, logged_png)
 
 
 def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, image_size: int) -> dict:
     """Replay `episode` to step `t`, then force every code in turn and vary every word there."""
     with TaskEnv(episode["task"], image_size=image_size) as env:
         observation = replay_to(env, agent, episode, t)
-    difference = frame_difference(observation, logged_png)
     step = episode["steps_detail"][t]
     return {
         "episode_id": episode["id"], "t": t, "instruction": episode["instruction"],
         "logged": {"skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"]},
-        # 0 when the replay reproduced the logged camera image exactly; None when nothing to compare
-        "replay": {"camera": COMPARE_CAMERA, "mean_abs_difference": difference,
-                   "matches_log": None if difference is None else difference == 0.0},
+        "replay": replay_check(observation, logged_png),
         "what_if": agent.what_if(observation, episode["instruction"]) if agent.codebook_size else None,
         "words": attribute(agent, observation, episode["instruction"]),
     }

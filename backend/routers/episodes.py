@@ -131,24 +131,30 @@ def frame(episode_id: EpisodeId, t: StepIndex, camera: str, s: Services = Depend
     return Response(png, media_type="image/png", headers={"Cache-Control": "max-age=86400, immutable"})
 
 
-@router.post("/{episode_id}/steps/{t}/probe", dependencies=[Depends(require_token)])
-def probe(episode_id: EpisodeId, t: StepIndex, s: Services = Depends(services)) -> dict:
-    """At step t of a logged episode: the action under every skill code forced in turn, and
-    each word left out or swapped. The step is rebuilt by replaying the episode in a fresh
-    simulator (seconds); the answer says whether the replay matched the logged camera image.
-    A probe, not logged."""
+def _replayed(s: Services, episode_id: int, t: int, build):
+    """`build(agent, episode, t, logged_png, image_size)` over a replay of the episode to step t, in
+    one of the probe slots; a failed replay or the agent's own checks become 422s."""
     episode = _get(s, episode_id)
     if episode["task"] not in TASK_NAMES:
         raise HTTPException(status_code=422, detail=f"episode {episode_id} is of unknown task {episode['task']!r}")
     if not s.probe_slots.acquire(timeout=PROBE_WAIT_S):
         raise HTTPException(status_code=503, detail="other probes are replaying episodes; try again shortly")
     try:
-        return probe_step(sibling(s.agent), episode, t, s.store.get_frame(episode_id, t, COMPARE_CAMERA),
-                          s.agent.config.model.image_size)
+        return build(sibling(s.agent), episode, t, s.store.get_frame(episode_id, t, COMPARE_CAMERA),
+                     s.agent.config.model.image_size)
     except ValueError as exc:  # ReplayError, or the agent's own checks
         raise HTTPException(status_code=422, detail=str(exc)) from None
     finally:
         s.probe_slots.release()
+
+
+@router.post("/{episode_id}/steps/{t}/probe", dependencies=[Depends(require_token)])
+def probe(episode_id: EpisodeId, t: StepIndex, s: Services = Depends(services)) -> dict:
+    """At step t of a logged episode: the action under every skill code forced in turn, and
+    each word left out or swapped. The step is rebuilt by replaying the episode in a fresh
+    simulator (seconds); the answer says whether the replay matched the logged camera image.
+    A probe, not logged."""
+    return _replayed(s, episode_id, t, probe_step)
 
 
 @router.get("/{episode_id}/steps/{t}/request")
@@ -157,18 +163,7 @@ def step_request(episode_id: EpisodeId, t: StepIndex, s: Services = Depends(serv
     rebuilt by replaying the episode, as the step probe does). /predict acts with no history, as at
     an episode's first step, so past step 0 its answer may differ from the logged action. Headers
     say whether the replay matched the logged camera image."""
-    episode = _get(s, episode_id)
-    if episode["task"] not in TASK_NAMES:
-        raise HTTPException(status_code=422, detail=f"episode {episode_id} is of unknown task {episode['task']!r}")
-    if not s.probe_slots.acquire(timeout=PROBE_WAIT_S):
-        raise HTTPException(status_code=503, detail="other probes are replaying episodes; try again shortly")
-    try:
-        body, check = predict_request(sibling(s.agent), episode, t, s.store.get_frame(episode_id, t, COMPARE_CAMERA),
-                                      s.agent.config.model.image_size)
-    except ValueError as exc:
-        raise HTTPException(status_code=422, detail=str(exc)) from None
-    finally:
-        s.probe_slots.release()
+    body, check = _replayed(s, episode_id, t, predict_request)
     matches = check["matches_log"]
     return JSONResponse(body, headers={
         "X-Replay-Matches-Log": "unknown" if matches is None else str(matches).lower(),
