@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve test test-unit bench agent clean
+.PHONY: install serve test test-fast test-unit test-integration test-e2e bench agent clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,12 +17,21 @@ install: $(BIN)/.installed
 serve: install
 	$(BIN)/experact serve
 
+# The whole suite, all three tiers (tests/conftest.py): what CI runs (.ci/run).
 test: install
 	$(BIN)/python -m pytest -q
 
-# The unit tier: everything but the slow tests (tests/conftest.py), under a minute.
-test-unit: install
-	$(BIN)/python -m pytest -q -m "not slow"
+# One tier at a time. The unit tier (pure code, well under a minute) is the one to run while editing.
+test-fast: install
+	$(BIN)/python -m pytest -q -m unit
+
+test-unit: test-fast
+
+test-integration: install
+	$(BIN)/python -m pytest -q -m integration
+
+test-e2e: install
+	$(BIN)/python -m pytest -q -m e2e
 
 bench: install
 	$(BIN)/experact bench sim

@@ -191,8 +191,7 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
     if compare is not None:
         other_model = Config.from_dict(load_checkpoint(compare)["config"]).model
         # the same encoder saves building a second, unless the other model reads another encoder
-        same = (other_model.text_encoder, other_model.text_features) == (agent.config.model.text_encoder,
-                                                                         agent.encoder.features)
+        same = other_model.text_encoder == agent.config.model.text_encoder
         other_agent = Agent.load(compare, encoder=agent.encoder if same else None)
         other = transition_codes(other_agent, dataset)
         report["stability"] = {"compare": str(compare), **word_stability(report["top_words"], top_words(other))}

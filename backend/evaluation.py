@@ -21,18 +21,20 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 from tqdm import tqdm
 
 from sim.actions import Action, Failure
 from sim.collect import EVAL_SEED_BASE
-from sim.demo import file_sha256
 from sim.scene import MOTION_RULES
 from sim.env import TaskEnv
 from sim.geometry import SCENE_BOUNDS
 from sim.tasks import Waypoint, get_task
+
+if TYPE_CHECKING:
+    from model.decoding import Decoding
 
 # An episode is "stuck" when the agent repeats its position (within a cpu voxel) this many times in a row.
 STUCK_RADIUS_M, STUCK_REPEATS = 0.03, 3
@@ -51,9 +53,7 @@ class AgentSpec:
     force_code: int | None = None  # interventions over a whole evaluation (checkpoint agents)
     ban_codes: tuple[int, ...] = ()
     discretize: str | None = None  # oracle only: a config spec whose voxel grid and rotation bins it snaps to
-    readout: str | None = None  # checkpoint agents: how the position is read from the heatmap (model.config.READOUTS); None: the checkpoint's
-    no_op_radius: float = 0.0  # checkpoint agents: a no-op action goes to the best voxel farther than this (m)
-    grasp_axis: float | None = None  # checkpoint agents: the grasp's approach-axis prior (m; 0 off); None: the checkpoint's
+    decoding: "Decoding | None" = None  # checkpoint agents: how heads become actions (model/decoding.py); None: the checkpoint's
 
     def act_options(self) -> dict:
         options = {}
@@ -65,10 +65,7 @@ class AgentSpec:
 
     def label(self) -> str:
         if self.kind == "checkpoint":
-            notes = ([f"{self.readout} readout"] if self.readout not in (None, "argmax") else []) + (
-                [f"no-op radius {self.no_op_radius:g} m"] if self.no_op_radius else []) + (
-                [f"grasp-axis prior {self.grasp_axis:g} m"] if self.grasp_axis else [])
-            return f"{self.path} ({', '.join(notes)})" if notes else self.path
+            return f"{self.path} ({self.decoding.label})" if self.decoding is not None else self.path
         return f"{self.kind} on {self.discretize}'s grid" if self.discretize else self.kind
 
 
@@ -86,8 +83,8 @@ class EpisodeResult:
     actions: list = field(default_factory=list)
     forced: list = field(default_factory=list)  # per step: the code was an intervention, not the agent's
     phases: list = field(default_factory=list)  # per step: the expert phase it matches (see label_phase)
-    no_op_avoided: list = field(default_factory=list)  # per step: a no-op was moved away (AgentSpec.no_op_radius)
-    grasp_axis_prior: list = field(default_factory=list)  # per step: a grasp read under the prior (AgentSpec.grasp_axis)
+    no_op_avoided: list = field(default_factory=list)  # per step: a no-op was moved away (Decoding.no_op_radius)
+    grasp_axis_prior: list = field(default_factory=list)  # per step: a grasp read under the prior (Decoding.grasp_axis)
     error: str | None = None
 
 
@@ -164,12 +161,11 @@ def build_agent(spec: AgentSpec, env: TaskEnv, seed: int):
     if spec.kind == "factory":
         return spec.factory(env)
     if spec.kind == "checkpoint":
-        key = (spec.path, spec.readout, spec.no_op_radius, spec.grasp_axis)
+        key = (spec.path, spec.decoding)
         if key not in _AGENTS:
             from model.agent import Agent
 
-            _AGENTS[key] = Agent.load(spec.path, readout=spec.readout, no_op_radius=spec.no_op_radius,
-                                      grasp_axis=spec.grasp_axis)
+            _AGENTS[key] = Agent.load(spec.path, decoding=spec.decoding)
         return _AGENTS[key]
     raise ValueError(f"unknown agent kind {spec.kind!r}")
 
@@ -279,82 +275,6 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
         result.success, result.failure, result.error = False, "agent_error", f"{type(exc).__name__}: {exc}"
     result.seconds = time.perf_counter() - start
     return result
-
-
-def checkpoint_identity(path: str | os.PathLike) -> dict:
-    """What identifies a checkpoint in a results file: its hash, config, text encoder, training."""
-    from model.checkpoint import decoding_of, load_checkpoint
-
-    state = load_checkpoint(path)
-    decoding = decoding_of(state)
-    return {"path": str(path), "sha256": file_sha256(path), "config": state["config"]["name"],
-            "readout": decoding["readout"], "grasp_axis": decoding["grasp_axis"],
-            "text_encoder": state["text_encoder"], "steps": state["provenance"]["steps"],
-            "image_size": state["config"]["model"]["image_size"],
-            "codebook_size": state["config"]["model"]["codebook_size"] if state["config"]["model"]["use_skill"] else 0}
-
-
-def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str | os.PathLike | None = None,
-               last: int = 200, readout: str | None = None, grasp_axis: float | None = None) -> dict:
-    """The facts a shipped checkpoint's card.json holds: training provenance, the text encoder,
-    the file's hash, the evaluation (`results`: an `experact eval` results.json of this very
-    checkpoint), and the end of the training log when `metrics_path` is given (else, for an exported
-    copy whose card.json lies beside it, that card's). For an exported copy, `for_file` puts the
-    copy's own hash and size in."""
-    identity = checkpoint_identity(checkpoint)
-    if results.get("agent_identity", {}).get("sha256") != identity["sha256"]:
-        raise ValueError("the evaluation results are of another checkpoint (its sha256 differs)")
-    measured, acts = results.get("readout", "argmax"), readout or identity["readout"]
-    if measured != acts:
-        raise ValueError(f"it was measured with the {measured} readout, the export reads {acts}: evaluate with "
-                         f"`--readout {acts}` or export with `--readout {measured}`")
-    measured_axis = results.get("grasp_axis", 0.0)
-    acts_axis = identity["grasp_axis"] if grasp_axis is None else grasp_axis
-    if measured_axis != acts_axis:
-        raise ValueError(f"it was measured with grasp-axis prior {measured_axis:g} m, the export reads "
-                         f"{acts_axis:g} m: evaluate with `--grasp-axis {acts_axis:g}` or export with "
-                         f"`--grasp-axis {measured_axis:g}`")
-    from model.checkpoint import load_checkpoint
-
-    provenance = load_checkpoint(checkpoint)["provenance"]
-    card = {
-        "config": identity["config"], "training_steps": identity["steps"],
-        "train_seconds": round(provenance["train_seconds"]),
-        "data": {"demos": provenance["demos"], "tasks": provenance["tasks"], "transitions": provenance["transitions"]},
-        "seed": provenance["seed"], "git_commit_at_training": provenance.get("git_commit"),
-        **{key: provenance[key] for key in ("extended_from", "init_from") if key in provenance},
-        "text_encoder": identity["text_encoder"], "sha256": identity["sha256"],
-        "size_bytes": Path(checkpoint).stat().st_size,
-        "evaluation": {
-            "episodes": results["episodes"], "mean": results["mean"], "max_steps": results["max_steps"],
-            "multi_language": results["multi_language"], "wall_seconds": results["wall_seconds"],
-            "readout": measured, "grasp_axis": measured_axis,
-            "per_task": {task: {"success": row["success"], "episodes": row["episodes"], "failures": row["failures"],
-                                "seeds": f"{min(row['seeds'])}..{max(row['seeds'])}"}
-                         for task, row in results["tasks"].items()},
-        },
-    }
-    if metrics_path is not None and Path(metrics_path).is_file():
-        from model.runlog import read_metrics
-
-        rows = read_metrics(metrics_path)
-        tail = [row for row in rows if row["step"] > identity["steps"] - last]
-        if tail:
-            card[f"final_training_loss_mean_last_{last}_steps"] = round(float(np.mean([r["loss"] for r in tail])), 3)
-            if "codebook_usage" in tail[0]:
-                card[f"codebook_usage_last_{last}_steps"] = round(float(np.mean([r["codebook_usage"] for r in tail])), 1)
-    elif (beside := Path(checkpoint).parent / "card.json").is_file():
-        # a shipped copy exported again (another readout): its own card kept the training log's end
-        earlier = json.loads(beside.read_text())
-        if isinstance(earlier, dict) and earlier.get("sha256") == identity["sha256"]:
-            card.update({key: value for key, value in earlier.items()
-                         if key.startswith(("final_training_loss_mean_last_", "codebook_usage_last_"))})
-    return card
-
-
-def for_file(card: dict, path: str | os.PathLike) -> dict:
-    """The card of an exported copy of its checkpoint (same weights, another file)."""
-    return {**card, "sha256": file_sha256(path), "size_bytes": Path(path).stat().st_size}
 
 
 def episode_plan(tasks: list[str], episodes: int, seed_base: int = EVAL_SEED_BASE) -> list[tuple[str, int]]:
@@ -483,8 +403,8 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
                        "seeds": [r.seed for r in rows]}
     return {
         "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(),
-        **({"readout": spec.readout or (identity or {}).get("readout", "argmax"), "no_op_radius": spec.no_op_radius,
-            "grasp_axis": (identity or {}).get("grasp_axis", 0.0) if spec.grasp_axis is None else spec.grasp_axis}
+        **({"decoding": spec.decoding.to_dict() if spec.decoding is not None
+            else (identity or {}).get("decoding", {"readout": "argmax", "grasp_axis": 0.0, "no_op_radius": 0.0})}
            if spec.kind == "checkpoint" else {}),
         "tasks": table,
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,

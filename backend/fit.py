@@ -5,8 +5,8 @@ training transitions, it underfits, and more data or augmentation will not help;
 step (more samples per hour), a better learning rate or a bigger model might. Every keyframe
 transition of the demos, eval mode, no augmentation, each demo's first phrasing: the loss per
 head and the translation error (the most likely voxel's centre against the target), overall and
-per task; and the position error, from the position the agent would act on (with the offset
-head's sub-voxel offset and the hover height, if it has them) to the demo's own, overall, per task
+per task; and the position error, from the position the agent would act on (decoded as the agent
+decodes it, model/decoding.py: readout, priors, hover height) to the demo's own, overall, per task
 and per expert phase of the target keyframe.
 Beside each phase, the error of a guess that ignores the scene: the mean target of that task and
 phase over the other demos. An agent no better than it is not finding the object it is told of.
@@ -26,6 +26,7 @@ import numpy as np
 
 from model.agent import Agent
 from model.dataset import DemoDataset
+from model.decoding import Decoding
 from model.train import evaluate
 
 WITHIN_M = (0.02, 0.05)
@@ -39,13 +40,13 @@ def _errors(errors: list[float]) -> dict:
             **{f"within_{int(limit * 100)}cm": round(float((values < limit).mean()), 3) for limit in WITHIN_M}}
 
 
-def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None, readout: str | None = None) -> dict:
-    agent = Agent.load(checkpoint, readout=readout)  # None: the checkpoint's own
-    readout = agent.readout
+def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None,
+        decoding: Decoding | None = None) -> dict:
+    agent = Agent.load(checkpoint, decoding=decoding)  # None: the checkpoint's own
     dataset = DemoDataset(data, tasks=tasks, demo_augmentation=False)
     dataset.require_image_size(agent.config)
     config = replace(agent.config, train=replace(agent.config.train, multi_language=False))
-    result = evaluate(agent.net, dataset, config, agent.encoder, readout=readout)
+    result = evaluate(agent.net, dataset, config, agent.encoder, decoding=agent.decoding)
     by_task: dict[str, list[float]] = {}
     positions: dict[str, list[float]] = {}
     # and per expert phase of the target keyframe (approach, grasp, pull...): which step it misses
@@ -69,9 +70,7 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
             stays[demo.task, phase].append(bool(np.linalg.norm(np.asarray(predicted) - gripper) < STAYS_M))
     return {
         "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
-        "readout": readout,
-        # the acting agent's grasp prior needs its own gripper pose and grasp call: not read offline
-        "grasp_axis_not_applied": agent.grasp_axis,
+        "decoding": agent.decoding.to_dict(),
         "loss": {key: round(value, 3) for key, value in result["loss"].items()},
         "translation_error": _errors(result["translation_error"]),
         "position_error": _errors(result["position_error"]),
@@ -104,10 +103,9 @@ def to_markdown(report: dict) -> str:
              "| task | transitions | median translation error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
     for task, row in [*report["tasks"].items(), ("**all**", overall)]:
         lines.append(_row(task, row))
-    unapplied = (f"; its grasp-axis prior ({report['grasp_axis_not_applied']:g} m) not applied offline"
-                 if report.get("grasp_axis_not_applied") else "")
-    lines += ["", f"Position error (the position it would act on, {report['readout']} readout, sub-voxel offset "
-              f"included if the model has one{unapplied}, against the demo's own):", "",
+    decoding = Decoding.from_dict(report["decoding"])
+    lines += ["", f"Position error (the position it would act on, decoded as the agent does: {decoding.label}, "
+              "against the demo's own):", "",
               "| task | transitions | median position error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
     for task, row in [*((t, r["position_error"]) for t, r in report["tasks"].items()),
                       ("**all**", report["position_error"])]:

@@ -107,7 +107,7 @@ def run_level(level: str, out: Path, config, demos: int, episodes: int, partners
     agent = Agent.load(run / "checkpoint.pt", encoder=encoder)
     result = score(agent, level, episodes, progress=progress)
     return {**result, "task": LEVELS[level], "layouts": demos, "demos": collected_demos, "partners": partners,
-            "paired_batches": config.train.paired_batches, "steps": config.train.steps, "config": config.name,
+            "steps": config.train.steps, "config": config.name,
             "text_encoder": agent.encoder.identity.name, "collect_seconds": round(collected, 1),
             "train_seconds": round(trained, 1), "seconds": round(time.perf_counter() - start, 1)}
 

@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from model.decoding import Decoding
 from sim import seeds
 
 MAX_STEPS = 25  # keyframe actions per episode, the paper's limit
@@ -38,8 +39,8 @@ class Stage:
 class Recipe:
     stages: tuple[Stage, ...]
     demos: int = 10  # per task
-    # The decodings tried on the selection seeds: {"readout", "grasp_axis"}; the first wins ties.
-    decodings: tuple[dict, ...] = ({"readout": "argmax", "grasp_axis": 0.0},)
+    # The decodings tried on the selection seeds; the first wins ties.
+    decodings: tuple[Decoding, ...] = (Decoding("argmax"),)
     selection_episodes: int = 10  # per task and candidate
     report_episodes: int = 25  # per task
     tasks: tuple[str, ...] = ()  # () = all eight
@@ -50,12 +51,11 @@ RECIPES: dict[str, Recipe] = {
     # The shipped agent's recipe on the pretrained text encoder (MiniLM, the cpu default).
     "default": Recipe(
         stages=(Stage("train", "cpu", 6000),),
-        decodings=({"readout": "local_mean", "grasp_axis": 0.0}, {"readout": "argmax", "grasp_axis": 0.0},
-                   {"readout": "shift_press", "grasp_axis": 0.05}),
+        decodings=(Decoding("local_mean"), Decoding("argmax"), Decoding("shift_press", grasp_axis=0.05)),
         description="cpu (MiniLM) for 6,000 steps on 80 demos; decoding chosen on the selection seeds"),
     # Minutes, for tests and smoke runs.
     "tiny": Recipe(stages=(Stage("train", "tiny", 20), Stage("tune", "tiny:lr=0.0002", 25)), demos=1,
-                   decodings=({"readout": "argmax", "grasp_axis": 0.0}, {"readout": "local_mean", "grasp_axis": 0.0}),
+                   decodings=(Decoding("argmax"), Decoding("local_mean")),
                    selection_episodes=1, report_episodes=1, tasks=("meat_off_grill",),
                    description="tiny, two stages, one task: the recipe machinery end to end"),
 }
@@ -72,14 +72,14 @@ def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: in
     """The summary of one evaluation (multi-language, on `seed_set`'s seeds) kept at `path`: read
     back when a run made the same way is there, else run (its episode log written afresh) and
     written atomically. With `demos`, the colours seen in them and not (`colours`)."""
+    from backend import card as card_facts, evaluation as ev
+
     if path.is_file():
         summary = json.loads(path.read_text())
-        if (summary.get("agent_identity", {}).get("sha256"), summary.get("readout"), summary.get("grasp_axis"),
-                summary.get("phrasings")) == (identity["sha256"], spec.readout or identity["readout"],
-                                              identity["grasp_axis"] if spec.grasp_axis is None else spec.grasp_axis,
-                                              phrasings):
+        decoding = spec.decoding.to_dict() if spec.decoding is not None else identity["decoding"]
+        if (summary.get("agent_identity", {}).get("sha256"), card_facts.decoding_in(summary), summary.get("phrasings")) == (
+                identity["sha256"], decoding, phrasings):
             return summary
-    from backend import evaluation as ev
 
     log_path.unlink(missing_ok=True)  # evaluate appends: a stale log would be counted twice
     started = time.perf_counter()
@@ -95,7 +95,7 @@ def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: in
 
 
 def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print) -> dict:
-    from backend import evaluation as ev
+    from backend import card as card_facts, evaluation as ev
     from model.checkpoint import export_for_inference
     from model.config import get_config
     from model.text import load_text_encoder
@@ -136,24 +136,23 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
     trained = previous
 
     started = time.perf_counter()
-    identity = ev.checkpoint_identity(trained)
+    identity = card_facts.checkpoint_identity(trained)
     candidates = []
     for decoding in recipe.decodings:
-        label = f"{decoding['readout']}-axis{decoding['grasp_axis']:g}"
-        log(f"choose: {label} on {recipe.selection_episodes} selection episodes per task")
-        spec = ev.AgentSpec("checkpoint", path=str(trained), readout=decoding["readout"],
-                            grasp_axis=decoding["grasp_axis"])
+        label = f"{decoding.readout}-axis{decoding.grasp_axis:g}"
+        log(f"choose: {decoding.label} on {recipe.selection_episodes} selection episodes per task")
+        spec = ev.AgentSpec("checkpoint", path=str(trained), decoding=decoding)
         summary = _evaluation(out / f"selection-{label}.json", spec, identity, tasks, recipe.selection_episodes,
                               "selection", out / f"selection-{label}.jsonl", workers, progress)
         candidates.append((summary["mean"], -len(candidates), decoding, summary))
     best_mean, _, chosen, selection_summary = max(candidates, key=lambda c: (c[0], c[1]))
-    log(f"choose: {chosen} ({best_mean:.1%} on the selection seeds)")
+    log(f"choose: {chosen.label} ({best_mean:.1%} on the selection seeds)")
     timed("choose", started)
 
     started = time.perf_counter()
     shipped = out / "agent" / "checkpoint.pt"
     export_for_inference(trained, shipped, decoding=chosen)
-    shipped_identity = ev.checkpoint_identity(shipped)
+    shipped_identity = card_facts.checkpoint_identity(shipped)
     spec = ev.AgentSpec("checkpoint", path=str(shipped))
     reports = {}
     for phrasings, log_name in (("templates", "eval_episodes.jsonl"), ("paraphrases", "eval_paraphrases.jsonl")):
@@ -163,11 +162,11 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
                                          progress, phrasings, demos=out / "demos")
     timed("report", started)
 
-    card = ev.model_card(shipped, reports["templates"], out / recipe.stages[-1].name / "metrics.jsonl")
+    card = card_facts.model_card(shipped, reports["templates"], out / recipe.stages[-1].name / "metrics.jsonl")
     card.update({
         "recipe": {"name": name, "description": recipe.description,
                    "stages": [stage.__dict__ for stage in recipe.stages], "demos_per_task": recipe.demos,
-                   "decoding_candidates": list(recipe.decodings), "chosen_decoding": chosen,
+                   "decoding_candidates": [d.to_dict() for d in recipe.decodings], "chosen_decoding": chosen.to_dict(),
                    "wall_seconds": {**timings, "total": round(sum(timings.values()), 1)},
                    "this_invocation_seconds": round(time.perf_counter() - began, 1)},
         "selection": _card_evaluation(selection_summary),

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from backend import compare
 from backend import evaluation as ev
+from backend.card import checkpoint_identity
 from backend.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
 from model.config import ABLATIONS, get_config
 from model.text import load_text_encoder
@@ -56,7 +57,7 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
             episodes_run = ev.evaluate(spec, tasks, episodes=episodes, max_steps=max_steps, workers=workers,
                                        multi_language=False, image_size=chosen.model.image_size,
                                        log_path=run / "episodes.jsonl", progress=progress)
-            summary = {**ev.summarize(episodes_run, spec, ev.checkpoint_identity(run / "checkpoint.pt")),
+            summary = {**ev.summarize(episodes_run, spec, checkpoint_identity(run / "checkpoint.pt")),
                        "max_steps": max_steps, "train_seconds": trained["train_seconds"]}
             _write_json(result_file, summary)
         results[row] = summary

@@ -25,7 +25,8 @@ def seed_skill_log(store: Store, agent: Agent) -> int:
     log_path = Path(agent.source).parent / SHIPPED_EVAL_LOG if agent.trained_steps else None
     if log_path is None or not log_path.is_file() or store.count_episodes() > 0:
         return 0
-    from backend.evaluation import AgentSpec, checkpoint_identity, log_to_store, read_episode_log
+    from backend.card import checkpoint_identity
+    from backend.evaluation import AgentSpec, log_to_store, read_episode_log
 
     results = read_episode_log(log_path)
     spec = AgentSpec("checkpoint", path=agent.source)

@@ -84,7 +84,7 @@ def load_agent(settings: Settings) -> Agent:
 def sibling(agent: Agent) -> Agent:
     """Another agent over the same (read-only) network: own history, own buffers."""
     return Agent(agent.net, agent.config, agent.encoder, source=agent.source, trained_steps=agent.trained_steps,
-                 readout=agent.readout, no_op_radius=agent.no_op_radius, grasp_axis=agent.grasp_axis)
+                 decoding=agent.decoding)
 
 
 def public_path(value: str) -> str:
@@ -110,5 +110,5 @@ def model_info(agent: Agent) -> dict:
         "config": agent.config.name, "trained": agent.trained_steps > 0, "trained_steps": agent.trained_steps,
         "source": public_path(agent.source), "codebook_size": agent.codebook_size, "image_size": cfg.image_size,
         "use_skill": cfg.use_skill, "use_language": cfg.use_language, "text_encoder": identity,
-        "readout": agent.readout, "grasp_axis": agent.grasp_axis,
+        "decoding": agent.decoding.to_dict(),
     }

@@ -109,8 +109,10 @@ function renderBanner(banner, health) {
     tags.push(el("span", { class: "tag warning", text: "untrained agent", title: model.source || "" }));
   } else {
     const steps = model.trained_steps != null ? ` (${model.trained_steps} steps)` : "";
-    const readout = (model.readout ? ` | ${model.readout} readout` : "") +
-      (model.grasp_axis ? ` | grasp-axis prior ${model.grasp_axis} m` : "");
+    const d = model.decoding || {};
+    const readout = (d.readout ? ` | ${d.readout} readout` : "") +
+      (d.grasp_axis ? ` | grasp-axis prior ${d.grasp_axis} m` : "") +
+      (d.no_op_radius ? ` | no-op radius ${d.no_op_radius} m` : "");
     tags.push(el("span", { class: "tag", text: `trained${steps}`, title: `${model.source || ""}${readout}` }));
   }
   const text = model.text_encoder || {};

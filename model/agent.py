@@ -13,39 +13,20 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
 
 from model.checkpoint import decoding_of, load_checkpoint
-from model.config import LOCAL_MEAN_READOUTS, READOUTS, SHIFTED_READOUTS, Config, check_grasp_axis
-from model.inputs import (MAX_HISTORY, camera_arrays, closed_on_nothing, history_tensors, image_stack, point_cloud,
-                          proprio_vector)
+from model.config import Config
+from model.decoding import SHIFTED_READOUTS as SHIFTED
+from model.decoding import Decoder, Decoding, GripperState, action_delta, needs_shifted_pass
+from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
-from model.policy import offset_at
-from model.targets import (bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
-                           half_voxel_shift, hover_back, hover_height, index_to_position, local_mean_position)
+from model.targets import half_voxel_shift
 from model.text import TextEncoder, TextEncoderMismatchError, load_text_encoder
-from model.voxel import Voxelizer
 from sim.actions import Action
 from sim.observation import Observation
 
 MAX_INSTRUCTION_CHARS = 500
-TOP_VOXELS = 10
-# A keyframe action never leaves the arm where it is: in the expert's demos (data/demos, 649
-# keyframes) every keyframe that keeps the gripper state and turns less than NO_OP_DEGREES moves
-# at least 7 cm. An action that does none of the three is a no-op the agent can repeat forever
-# (docs/results.md, "The agent stays where it is after a lift"); with `no_op_radius` set, the
-# agent then acts on the heatmap's best voxel farther than that from the gripper instead.
-NO_OP_DEGREES = 10.0
-# Every grasp of the expert's demos (data/demos: 82, six tasks) lies on its approach's axis, the
-# gripper's z, 10 or 12 cm ahead of it. With `grasp_axis` set (a spread in metres), a grasp step (the
-# gripper open in the observation, the action closing it) reads the heatmap under that prior: each
-# voxel's log-probability less (distance from the gripper's axis)^2 / (2 grasp_axis^2), only voxels
-# from GRASP_AXIS_BEHIND behind the gripper to GRASP_AXIS_REACH ahead of it (docs/results.md,
-# "A grasp follows its approach").
-GRASP_AXIS_BEHIND = 0.02
-GRASP_AXIS_REACH = 0.20
 
 
 @dataclass
@@ -57,9 +38,9 @@ class SkillTrace:
     confidences: dict[str, float]  # max probability of each head
     timestep: int
     history_codes: list[int] = field(default_factory=list)
-    no_op_avoided: bool = False  # the decoded action was a no-op and was moved (Agent.no_op_radius)
-    grasp_axis_prior: bool = False  # a grasp step: read under the approach-axis prior (Agent.grasp_axis)
-    hover_m: float = 0.0  # metres the action lies from the heatmap's voxel (ModelConfig.hover_heights, hover_axis)
+    no_op_avoided: bool = False  # the decoded action was a no-op and was moved (Decoding.no_op_radius)
+    grasp_axis_prior: bool = False  # a grasp step: read under the approach-axis prior (Decoding.grasp_axis)
+    hover_m: float = 0.0  # metres the action lies above the heatmap's position (ModelConfig.hover_heights)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -67,52 +48,37 @@ class SkillTrace:
 
 class Agent:
     def __init__(self, net: ExPerActNet, config: Config, encoder: TextEncoder, source: str = "memory",
-                 trained_steps: int = 0, readout: str = "argmax", no_op_radius: float = 0.0,
-                 grasp_axis: float = 0.0):
-        if readout not in READOUTS:
-            raise ValueError(f"unknown readout {readout!r}; choose from {READOUTS}")
-        if readout in SHIFTED_READOUTS and config.model.policy != "perceiver":
-            raise ValueError(f"the {readout} readout shifts the voxel grid's scene: this policy reads no voxels")
-        if not no_op_radius >= 0:
-            raise ValueError(f"no_op_radius must be >= 0 metres, got {no_op_radius}")
+                 trained_steps: int = 0, decoding: Decoding = Decoding()):
+        if decoding.readout in SHIFTED and config.model.policy != "perceiver":
+            raise ValueError(f"the {decoding.readout} readout shifts the voxel grid's scene: this policy reads no voxels")
         if why := encoder.mismatch(config.model):
             raise TextEncoderMismatchError(why)
-        self.readout = readout
-        self.no_op_radius = float(no_op_radius)  # 0: act on the heatmap's best voxel always (PerAct)
-        self.grasp_axis = check_grasp_axis(grasp_axis)  # 0: a grasp reads the heatmap as any step does (PerAct)
+        self.decoding = decoding
+        self.decoder = Decoder(config.model)
         self.net = net.eval()
         self.config = config
         self.encoder = encoder
-        self.voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
-        self._centre_cache: torch.Tensor | None = None
+        self.voxelizer = self.decoder.voxelizer
         d = config.model.voxel_size
-        self._voxels = torch.empty(1, 10, d, d, d)  # reused every step (see Voxelizer)
+        self._voxels = torch.empty(1, 10, d, d, d)  # reused every step (see model/voxel.py)
+        self._shifted_voxels = torch.empty(1, 10, d, d, d)  # the shifted readout's second grid
         self._cloud: tuple[torch.Tensor, torch.Tensor] | None = None  # the last observation's points, colours
-        # shift_mean, shift_press: the grid twice as fine their two heatmaps are combined on (model/targets.py)
-        shifted = readout in SHIFTED_READOUTS
-        self._fine = Voxelizer(config.model.bounds, 2 * d) if shifted else None
-        self._shifted_voxels = torch.empty(1, 10, d, d, d) if shifted else None  # its second grid
-        self._fine_centre_cache: torch.Tensor | None = None
         self.source = source
         self.trained_steps = trained_steps
         self.reset()
 
     @classmethod
-    def load(cls, path: str | Path, encoder: TextEncoder | None = None, readout: str | None = None,
-             no_op_radius: float = 0.0, grasp_axis: float | None = None) -> "Agent":
-        """Load a checkpoint; the text encoder must be the one it was trained with. `readout` and
-        `grasp_axis` None are the checkpoint's own (`experact export --readout --grasp-axis`;
-        argmax and off when it names none)."""
+    def load(cls, path: str | Path, encoder: TextEncoder | None = None, decoding: Decoding | None = None) -> "Agent":
+        """Load a checkpoint; the text encoder must be the one it was trained with. `decoding` None
+        is the checkpoint's own (`experact export --readout --grasp-axis`; PerAct's when it has none)."""
         state = load_checkpoint(path)
         config = Config.from_dict(state["config"])
         encoder = encoder or load_text_encoder(config.model, state["text_encoder"])
         encoder.check(state["text_encoder"])
         net = ExPerActNet(config.model)
         net.load_state_dict(state["weights"])
-        decoding = decoding_of(state)
         return cls(net, config, encoder, source=str(path), trained_steps=int(state["provenance"]["steps"]),
-                   readout=readout or decoding["readout"], no_op_radius=no_op_radius,
-                   grasp_axis=decoding["grasp_axis"] if grasp_axis is None else grasp_axis)
+                   decoding=decoding or decoding_of(state))
 
     def reset(self) -> None:
         """Forget the episode: a new instruction and scene follow."""
@@ -159,7 +125,7 @@ class Agent:
             distances[list(ban_codes)] = float("inf")
             force_code = int(distances.argmin())
             outputs, skill = self._forward(batch, torch.tensor([force_code]))
-        action, trace = self._decode(outputs, skill, force_code, observation)
+        action, trace = self._decode(outputs, skill, force_code, observation, batch)
         self.timestep += 1
         return action, trace
 
@@ -174,24 +140,23 @@ class Agent:
         with self.probing():
             batch = self.observe(observation, instruction)
             outputs, skill = self._forward(batch)
-            own, own_trace = self._decode(outputs, skill, None, observation)
+            own, own_trace = self._decode(outputs, skill, None, observation, batch)
             rows = []
             for code in range(self.codebook_size):
                 forced_outputs, forced_skill = self._forward(batch, torch.tensor([code]))
-                action, _ = self._decode(forced_outputs, forced_skill, code, observation)
+                action, _ = self._decode(forced_outputs, forced_skill, code, observation, batch)
                 rows.append({"code": code, "action": action.to_dict(), **action_delta(own, action)})
         return {"own": {"code": own_trace.code, "action": own.to_dict()}, "codes": rows}
 
     def _forward(self, batch: Batch, force_code: torch.Tensor | None = None) -> tuple[dict, object]:
-        """The network on the observation `observe` built; for the shift_mean readout (shift_press:
-        only where a gripper closed on nothing stays closed) also the translation heatmap of the
-        same step with the scene shifted by half a voxel, from the policy alone (the top level sees
-        camera images, not voxels: its code stands for both)."""
-        if self.readout not in SHIFTED_READOUTS:
+        """The network on the observation `observe` built; where the decoding reads the scene shifted
+        by half a voxel too (`needs_shifted_pass`), also that translation heatmap, from the policy
+        alone (the top level sees camera images, not voxels: its code stands for both)."""
+        if self.decoding.readout not in SHIFTED:
             return self.net(batch, force_code=force_code)
         lang_tokens, skill, skill_output = self.net.top_level(batch, force_code)
         outputs = self.net.bottom_level(batch, lang_tokens, skill)
-        if self.readout == "shift_press" and not self._presses(batch, outputs):
+        if not bool(needs_shifted_pass(self.decoding, batch.proprio, outputs)[0]):
             return outputs, skill_output
         points, colors = self._cloud
         voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None],
@@ -199,11 +164,6 @@ class Agent:
         outputs["translation_shifted"] = self.net.bottom_level(replace(batch, voxels=voxels), lang_tokens,
                                                                skill)["translation"]
         return outputs, skill_output
-
-    @staticmethod
-    def _presses(batch: Batch, outputs: dict) -> bool:
-        """The gripper was closed on nothing in the observation and the action keeps it closed."""
-        return bool(closed_on_nothing(batch.proprio)[0]) and int(outputs["gripper"][0].argmax()) == 0
 
     @contextmanager
     def probing(self):
@@ -251,126 +211,25 @@ class Agent:
         self.history = (self.history + [(image_stack(cameras), proprio, self.timestep)])[-MAX_HISTORY:]
         return proprio
 
-    def _decode(self, outputs: dict, skill, force_code, observation: Observation) -> tuple[Action, SkillTrace]:
-        cfg = self.config.model
-        translation = outputs["translation"].flatten(1).softmax(-1)[0]
-        top = translation.topk(TOP_VOXELS)
-        positions = self._positions(outputs, top.indices)  # the trace's top voxels
+    def _decode(self, outputs: dict, skill, force_code, observation: Observation, batch: Batch
+                ) -> tuple[Action, SkillTrace]:
+        state = GripperState.of(observation.gripper_pose, observation.gripper_open, batch.proprio)
+        decoded = self.decoder.decode(outputs, state, self.decoding)[0]
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
         gripper = outputs["gripper"].softmax(-1)[0]
         collision = outputs["collision"].softmax(-1)[0]
-        quaternion = bins_to_quaternion(rotation.argmax(-1).numpy(), cfg.rotation_bins)
-        hover = self._hover(outputs)
-        lift = hover * hover_back(cfg.hover_axis, quaternion)[0]  # up, or back along the gripper's approach axis
-        prior = self._grasp_prior(observation) if self._reads_grasp_prior(observation, gripper) else None
-        action = Action.make(self._target(outputs, lift, prior=prior).tolist(), quaternion,
-                             gripper_open=bool(gripper.argmax() == 1), ignore_collisions=bool(collision.argmax() == 1))
-        avoided = self.no_op_radius > 0 and _is_no_op(action, observation, self.no_op_radius)
-        if avoided:
-            gripper_at = torch.as_tensor(observation.gripper_pose[:3], dtype=torch.float32)
-            target = self._target(outputs, lift, away_from=gripper_at, prior=prior)
-            action = Action.make(target.tolist(), action.quaternion, action.gripper_open, action.ignore_collisions)
+        top = self.decoder.top_voxels(outputs)
         code, distances = None, []
         if skill is not None:
             code = int(force_code) if force_code is not None else int(skill.vote[0])
             distances = skill.distances[0, -1].tolist()
             self.codes.append(code)
         trace = SkillTrace(
-            code=code, forced=force_code is not None, distances=distances,
-            translation_top=[{"position": p.tolist(), "probability": float(q)} for p, q in zip(positions, top.values)],
-            confidences={"translation": float(top.values[0]), "rotation": float(rotation.max(-1).values.mean()),
+            code=code, forced=force_code is not None, distances=distances, translation_top=top,
+            confidences={"translation": top[0]["probability"], "rotation": float(rotation.max(-1).values.mean()),
                          "gripper": float(gripper.max()), "collision": float(collision.max()),
                          **({"hover": float(outputs["hover"].softmax(-1)[0].max())} if "hover" in outputs else {})},
-            timestep=self.timestep, history_codes=list(self.codes), no_op_avoided=avoided,
-            grasp_axis_prior=prior is not None, hover_m=hover,
+            timestep=self.timestep, history_codes=list(self.codes), no_op_avoided=decoded.no_op_avoided,
+            grasp_axis_prior=decoded.grasp_axis_prior, hover_m=decoded.hover_m,
         )
-        return action, trace
-
-    def _reads_grasp_prior(self, observation: Observation, gripper: torch.Tensor) -> bool:
-        """A grasp step with the prior on: the gripper open in the observation, the action closing it."""
-        return self.grasp_axis > 0 and float(observation.gripper_open) > 0.5 and int(gripper.argmax()) == 0
-
-    def _grasp_prior(self, observation: Observation):
-        """The approach-axis prior of a grasp from the gripper's pose: a function of (N, 3) voxel
-        centres to their log-prior, -inf outside the reach (see GRASP_AXIS_REACH)."""
-        pose = np.asarray(observation.gripper_pose, dtype=float)
-        origin = torch.as_tensor(pose[:3], dtype=torch.float32)
-        axis = torch.as_tensor(Rotation.from_quat(pose[3:]).apply([0.0, 0.0, 1.0]), dtype=torch.float32)
-
-        def log_prior(centres: torch.Tensor) -> torch.Tensor:
-            rel = centres - origin
-            along = rel @ axis
-            off_axis = (rel - along[:, None] * axis).norm(dim=-1)
-            reach = (along >= -GRASP_AXIS_BEHIND) & (along <= GRASP_AXIS_REACH)
-            return (-off_axis.square() / (2 * self.grasp_axis ** 2)).masked_fill(~reach, float("-inf"))
-        return log_prior
-
-    def _target(self, outputs: dict, lift: torch.Tensor, away_from: torch.Tensor | None = None,
-                prior=None) -> torch.Tensor:
-        """(3,) the position the agent acts on (`readout`) for the heatmap's best voxel, or with
-        `away_from` (3,) its best farther than no_op_radius from there, moved by `lift` (3,): the
-        predicted hover height (`_hover`) along the hover's direction. `prior` (`_grasp_prior`)
-        adds its log-prior to the heatmap's before the best is taken (where it leaves any voxel)."""
-        if "translation_shifted" in outputs:  # the best fine cell of the two heatmaps (model/targets.py)
-            heat = fine_heatmap(grid_probabilities(outputs["translation"][:1]),
-                                grid_probabilities(outputs["translation_shifted"][:1]))
-            scores = heat.flatten(1)[0]
-            if prior is not None and bool(torch.isfinite(log_prior := prior(self._fine_centres)).any()):
-                scores = scores * log_prior.exp()  # probabilities here: the prior multiplies
-            if away_from is not None:
-                scores = scores.masked_fill((self._fine_centres - away_from).norm(dim=-1) <= self.no_op_radius, -1.0)
-            return fine_mean_position(self._fine, heat, scores.argmax()[None])[0] + lift
-        scores = outputs["translation"].flatten(1)[0]
-        if prior is not None and bool(torch.isfinite(log_prior := prior(self._centres)).any()):
-            scores = scores + log_prior  # logits: the log-prior adds
-        if away_from is not None:
-            scores = scores.masked_fill((self._centres - away_from).norm(dim=-1) <= self.no_op_radius, float("-inf"))
-        flat = scores.argmax()[None]
-        if self.readout in LOCAL_MEAN_READOUTS:  # the heatmap alone (an offset head is then not used)
-            position = local_mean_position(self.voxelizer, outputs["translation"][:1], flat)[0]
-        else:
-            position = self._positions(outputs, flat)[0]
-        return position + lift
-
-    def _hover(self, outputs: dict) -> float:
-        """Metres the action lies from the heatmap's position: the predicted hover height."""
-        if "hover" not in outputs:
-            return 0.0
-        return float(hover_height(self.config.model.hover_heights, outputs["hover"][:1].argmax(-1))[0])
-
-    def _positions(self, outputs: dict, flat: torch.Tensor) -> torch.Tensor:
-        """(K,) flat voxel indices -> (K, 3) their centres, plus the offset head's sub-voxel offset."""
-        positions = index_to_position(self.voxelizer, flat)
-        if "offset" in outputs:  # where in each voxel the target lies
-            positions = positions + offset_at(outputs["offset"], flat[None])[0] * self.voxelizer.voxel_size
-        return positions
-
-    @property
-    def _fine_centres(self) -> torch.Tensor:
-        """((2D)^3, 3) every fine cell's centre (shift_mean; built once, when the no-op rule or the
-        grasp prior needs it)."""
-        if self._fine_centre_cache is None:
-            self._fine_centre_cache = index_to_position(self._fine, torch.arange(self._fine.size ** 3))
-        return self._fine_centre_cache
-
-    @property
-    def _centres(self) -> torch.Tensor:
-        """(D^3, 3) every voxel's centre, flat-index order (built once)."""
-        if self._centre_cache is None:
-            self._centre_cache = index_to_position(self.voxelizer, torch.arange(self.config.model.voxel_size ** 3))
-        return self._centre_cache
-
-
-def _is_no_op(action: Action, observation: Observation, radius: float) -> bool:
-    """An action that moves less than `radius`, turns less than NO_OP_DEGREES and keeps the gripper state."""
-    pose = observation.gripper_pose
-    delta = action_delta(Action.make(pose[:3], pose[3:], float(observation.gripper_open) > 0.5), action)
-    return delta["translation_m"] < radius and delta["rotation_deg"] < NO_OP_DEGREES and not delta["gripper_flip"]
-
-
-def action_delta(a: Action, b: Action) -> dict:
-    """How far action b is from action a: translation (m), rotation (degrees), gripper flip."""
-    rotation = Rotation.from_quat(a.quaternion).inv() * Rotation.from_quat(b.quaternion)
-    return {"translation_m": float(np.linalg.norm(np.subtract(b.position, a.position))),
-            "rotation_deg": float(np.degrees(rotation.magnitude())),
-            "gripper_flip": bool(a.gripper_open != b.gripper_open)}
+        return decoded.action, trace

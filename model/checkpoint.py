@@ -14,6 +14,8 @@ from pathlib import Path
 
 import torch
 
+from model.decoding import Decoding
+
 FORMAT = "experact-checkpoint/1"
 
 
@@ -60,28 +62,22 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     return payload
 
 
-# What a checkpoint without a "decoding" entry is read with (PerAct's): the best voxel's centre, and
-# no approach-axis prior on grasps (model/agent.py, GRASP_AXIS_REACH).
-DEFAULT_DECODING = {"readout": "argmax", "grasp_axis": 0.0}
-
-
-def decoding_of(payload: dict) -> dict:
-    """How a loaded checkpoint's agent reads its heads by default: its "decoding" entry over the
-    defaults (training checkpoints and older exports have none)."""
-    return {**DEFAULT_DECODING, **payload.get("decoding", {})}
+def decoding_of(payload: dict) -> Decoding:
+    """How a loaded checkpoint's agent reads its heads by default: its "decoding" entry (training
+    checkpoints and older exports have none: PerAct's, the best voxel's centre and no priors)."""
+    return Decoding.from_dict(payload.get("decoding"))
 
 
 def export_for_inference(source: str | os.PathLike, target: str | os.PathLike,
-                         decoding: dict | None = None) -> Path:
+                         decoding: Decoding | None = None) -> Path:
     """A copy without the optimizer and generator state (what resuming needs, acting does not):
-    about a third of the size, for shipping an agent. `decoding` (e.g. {"readout": "local_mean"})
-    is how the agent loaded from the copy reads its heads unless told otherwise (`decoding_of`);
-    without it the source's is kept."""
+    about a third of the size, for shipping an agent. `decoding` is how the agent loaded from the
+    copy reads its heads unless told otherwise (`decoding_of`); without it the source's is kept."""
     payload = load_checkpoint(source)
     kept = {key: payload[key] for key in ("weights", "config", "text_encoder", "provenance")}
     kept["provenance"] = {**kept["provenance"], "exported_from": str(source)}
-    chosen = {**decoding_of(payload), **(decoding or {})}
-    if chosen != DEFAULT_DECODING:
-        kept["decoding"] = chosen
+    chosen = decoding or decoding_of(payload)
+    if chosen != Decoding():
+        kept["decoding"] = chosen.to_dict()
     return save_checkpoint(target, kept)
 

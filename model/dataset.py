@@ -38,40 +38,25 @@ class Transition:
     decision: bool = True
 
 
-def transitions(demo: Demo, index: int, demo_augmentation: bool = True,
-                arrived_radius: float = 0.0) -> list[Transition]:
-    """The demo's (input step, target keyframe) pairs.
-
-    `arrived_radius` (metres, 0 = keep all) drops the in-between inputs already that close to their
-    target when the snippet started farther away: the last steps of a lift, labelled "stay about
-    here", look like the keyframe that ends it, whose target is the carry (docs/results.md, "The
-    agent stays where it is after a lift"). Snippets that start at their target (a rotation or a
-    release in place) keep every input.
-    """
+def transitions(demo: Demo, index: int, demo_augmentation: bool = True) -> list[Transition]:
+    """The demo's (input step, target keyframe) pairs: every rendered step of each snippet (demo
+    augmentation), or only the snippets' first steps."""
     keyframes = demo.keyframes
     rendered = demo.frame_steps
     out = []
     previous = 0
     for timestep, target in enumerate(keyframes):
         inputs = [s for s in rendered if previous <= s < target] if demo_augmentation else [previous]
-        if arrived_radius > 0 and _distance(demo, previous, target) >= arrived_radius:
-            inputs = [s for s in inputs if s == previous or _distance(demo, s, target) >= arrived_radius]
         out.extend(Transition(index, step, target, timestep, step == previous) for step in inputs)
         previous = target
     return out
-
-
-def _distance(demo: Demo, step: int, other: int) -> float:
-    """Metres between the gripper positions at two steps."""
-    a, b = (np.asarray(demo.steps[s]["gripper_pose"][:3]) for s in (step, other))
-    return float(np.linalg.norm(a - b))
 
 
 class DemoDataset:
     """All demos of the given tasks under `root`, held in memory."""
 
     def __init__(self, root: str | Path, tasks: list[str] | None = None, demos_per_task: int | None = None,
-                 demo_augmentation: bool = True, arrived_radius: float = 0.0):
+                 demo_augmentation: bool = True):
         self.root = Path(root)
         paths: list[Path] = []
         for task in tasks or sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")):
@@ -83,25 +68,12 @@ class DemoDataset:
             raise FileNotFoundError(f"no demos under {self.root}: record some with `experact collect --out {self.root}`")
         self.demos = [load_demo(path) for path in paths]
         self.tasks = sorted({d.task for d in self.demos})
-        self.transitions = [t for i, d in enumerate(self.demos) for t in transitions(d, i, demo_augmentation, arrived_radius)]
+        self.transitions = [t for i, d in enumerate(self.demos) for t in transitions(d, i, demo_augmentation)]
         self._skill_images: dict[tuple[int, int, int], torch.Tensor] = {}
         self._by_task = {task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
                          for task in self.tasks}
         self._decisions_by_task = {task: [i for i in found if self.transitions[i].decision]
                                    for task, found in self._by_task.items()}
-        layouts: dict[tuple[str, int], list[int]] = {}
-        for i, demo in enumerate(self.demos):
-            layouts.setdefault((demo.task, demo.meta["seed"]), []).append(i)
-        # demo -> the other demos of its layout with another variation
-        self.partners = {i: [j for j in same if self.demos[j].meta["variation"] != self.demos[i].meta["variation"]]
-                         for same in layouts.values() for i in same}
-        self._by_demo_timestep: dict[tuple[int, int], list[int]] = {}
-        for i, t in enumerate(self.transitions):
-            self._by_demo_timestep.setdefault((t.demo, t.timestep), []).append(i)
-        self._paired_by_task = {task: [i for i in found if self._partner_transitions(i)]
-                                for task, found in self._by_task.items()}
-        self._paired_decisions_by_task = {task: [i for i in found if self.transitions[i].decision]
-                                          for task, found in self._paired_by_task.items()}
 
     def all_instructions(self) -> list[str]:
         """Every phrasing of every demo's variation, once each."""
@@ -124,42 +96,12 @@ class DemoDataset:
         tasks = rng.choice(len(self.tasks), size=batch_size)
         return [self._draw(self.tasks[t], rng, decision_fraction) for t in tasks]
 
-    def sample_pairs(self, rng: np.random.Generator, batch_size: int,
-                     decision_fraction: float = 0.0) -> tuple[list[int], list[int]]:
-        """Task-balanced pairs: (indices, groups), the two members of a pair sharing a group.
-
-        A pair is a transition and one of the same keyframe timestep in a partner demo (same
-        layout, other variation), a decision transition when the first is one; a task without
-        partners gives two independent transitions.
-        """
-        if batch_size % 2:
-            raise ValueError(f"paired batches need an even batch size, got {batch_size}")
-        indices, groups = [], []
-        for pair, t in enumerate(rng.choice(len(self.tasks), size=batch_size // 2)):
-            task = self.tasks[t]
-            first = self._draw(task, rng, decision_fraction, paired=bool(self._paired_by_task[task]))
-            options = self._partner_transitions(first)
-            if decision_fraction > 0 and options and self.transitions[first].decision:
-                options = [j for j in options if self.transitions[j].decision] or options
-            second = int(rng.choice(options)) if options else self._draw(task, rng, decision_fraction)
-            indices += [first, second]
-            groups += [2 * pair, 2 * pair] if options else [2 * pair, 2 * pair + 1]
-        return indices, groups
-
-    def _draw(self, task: str, rng: np.random.Generator, decision_fraction: float, paired: bool = False) -> int:
-        """One of the task's transitions (only those with a partner when `paired`), with probability
-        `decision_fraction` one of its decisions."""
-        every, decisions = ((self._paired_by_task, self._paired_decisions_by_task) if paired
-                            else (self._by_task, self._decisions_by_task))
+    def _draw(self, task: str, rng: np.random.Generator, decision_fraction: float) -> int:
+        """One of the task's transitions, with probability `decision_fraction` one of its decisions."""
         # no extra draw when the fraction is 0, so runs from before the option sample as they did
-        if decision_fraction > 0 and decisions[task] and rng.random() < decision_fraction:
-            return int(rng.choice(decisions[task]))
-        return int(rng.choice(every[task]))
-
-    def _partner_transitions(self, index: int) -> list[int]:
-        transition = self.transitions[index]
-        return [j for demo in self.partners[transition.demo]
-                for j in self._by_demo_timestep.get((demo, transition.timestep), [])]
+        if decision_fraction > 0 and self._decisions_by_task[task] and rng.random() < decision_fraction:
+            return int(rng.choice(self._decisions_by_task[task]))
+        return int(rng.choice(self._by_task[task]))
 
     def instruction(self, transition: Transition, rng: np.random.Generator, multi_language: bool) -> str:
         phrasings = self.demos[transition.demo].meta["instructions"]

@@ -45,14 +45,14 @@ class ExPerActNet(nn.Module):
             self.register_buffer("lang_std", torch.ones(cfg.language_dim))
 
     @torch.no_grad()
-    def fit_language_norm(self, tokens: torch.Tensor, mask: torch.Tensor, channels: slice = slice(None)) -> None:
+    def fit_language_norm(self, tokens: torch.Tensor, mask: torch.Tensor) -> None:
         """Set the token standardisation from the training instructions' features: tokens (N, 77, C),
-        mask (N, 77) of the real tokens; `channels` fits only those features, keeping the rest."""
+        mask (N, 77) of the real tokens."""
         if not self.cfg.language_norm:
             raise ValueError("this model has no language standardisation (language_norm is off)")
-        real = tokens[mask.bool()][:, channels]  # (tokens, channels)
-        self.lang_mean[channels] = real.mean(dim=0)
-        self.lang_std[channels] = real.std(dim=0).clamp(min=1e-6)
+        real = tokens[mask.bool()]  # (tokens, channels)
+        self.lang_mean[:] = real.mean(dim=0)
+        self.lang_std[:] = real.std(dim=0).clamp(min=1e-6)
 
     def _language(self, batch: Batch) -> torch.Tensor:
         if not self.cfg.language_norm:

@@ -1,15 +1,15 @@
 """The bottom level: PerAct's Perceiver IO policy over a voxel grid, conditioned on language and skill.
 
-voxels (B, 10, D, D, D) -> 1x1x1 conv (skip features) -> FiLM on [pooled language (mean, or
-`language_pool="attention"`: a learned query over the tokens), skill] ->
+voxels (B, 10, D, D, D) -> 1x1x1 conv (skip features) -> FiLM on [mean-pooled language, skill] ->
 3D-conv patches (B, (D/p)^3, F) + tiled proprio + learned 3D positions -> sequence
 [voxel tokens, 77 language tokens, 1 skill token] -> Perceiver IO (cross-attention into
-latents, self-attention layers, cross-attention back to the voxel tokens; `decoder_language`:
-then from each voxel token to the language tokens) -> transposed-conv
+latents, self-attention layers, cross-attention back to the voxel tokens) -> transposed-conv
 upsample, skip concat, 3D conv -> (`late_film`: FiLM on the same condition) -> 3D conv ->
-translation logits (B, D, D, D) (`language_match`: plus each voxel's match with its best-matching
-language token); spatial softmax + max-pool of the same features -> MLP ->
-rotation (B, 3, bins), gripper (B, 2), collision (B, 2).
+translation logits (B, D, D, D); spatial softmax + max-pool of the same features -> MLP ->
+rotation (B, 3, bins), gripper (B, 2), collision (B, 2) (and, with hover heights, the hover class).
+Measured and left off (the lab tag `lab/before-prune-48` keeps them): attention-pooled language,
+voxel tokens cross-attending to the words, dense word-to-voxel matching, a per-token timestep
+embedding, a sub-voxel offset head, Gaussian translation targets (docs/lab/language.md, training.md).
 
 `use_language` / `use_skill` switch the inputs off for the ablations; switched-off inputs are
 ignored, not required.
@@ -23,11 +23,9 @@ from einops import rearrange, repeat
 from torch import nn
 
 from model.config import ModelConfig
-from model.targets import gaussian_heatmap
 from model.voxel import CHANNELS
 
 PROPRIO_DIM = 4  # gripper open, two finger joints, timestep (PerAct's low-dimensional state)
-PROPRIO_TIMESTEP = 3  # the timestep's index in it (model.inputs.proprio_vector)
 SPATIAL_SOFTMAX_TEMPERATURE = 0.01  # PerAct's SpatialSoftmax3D
 LEAKY_SLOPE = 0.02  # PerAct's LeakyReLU slope
 # oneDNN's 3D convolutions run a training step about 1.4x faster on this CPU when weights and
@@ -114,57 +112,10 @@ def _apply_film(layer: nn.Linear | None, features: torch.Tensor, condition: torc
     return features * (1 + scale) + shift
 
 
-class LanguagePool(nn.Module):
-    """Language tokens (B, 77, dim) + mask (B, 77) -> one summary (B, dim) for the FiLM condition.
-
-    "mean": the masked mean. "attention": a learned query attends over the real tokens (one
-    head per `heads`), so the summary can follow the word that picks the target.
-    """
-
-    def __init__(self, kind: str, dim: int, heads: int, dim_head: int):
-        super().__init__()
-        self.kind = kind
-        if kind == "attention":
-            self.query = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
-            self.attn = Attention(dim, dim, heads=heads, dim_head=dim_head)
-
-    def forward(self, lang: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        if self.kind == "attention":
-            query = repeat(self.query, "1 1 c -> b 1 c", b=lang.shape[0])
-            return rearrange(self.attn(query, lang, mask=mask), "b 1 c -> b c")
-        weights = rearrange(mask.to(lang.dtype), "b n -> b n 1")
-        return (lang * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)
-
-
-def keyframe_timestep(scaled: torch.Tensor, max_timestep: int) -> torch.Tensor:
-    """The keyframe timestep back from proprioception's [-1, 1] scalar (model.inputs.proprio_vector), as long."""
-    return torch.round((scaled + 1.0) / 2.0 * (max_timestep - 1)).long().clamp(0, max_timestep - 1)
-
-
-class LanguageMatch(nn.Module):
-    """Voxel features (B, F, D, D, D) x language tokens (B, T, dim) + mask (B, T) -> (B, D, D, D):
-    the soft maximum over the real tokens of a scaled dot product between each voxel's query and
-    the token's key. The key projection is zero-initialised, so the match starts at the same
-    constant everywhere (no effect on the heatmap's softmax) and is learned from there."""
-
-    def __init__(self, voxel_dim: int, lang_dim: int, dim: int):
-        super().__init__()
-        self.scale = dim ** -0.5
-        self.to_query = nn.Conv3d(voxel_dim, dim, kernel_size=1)
-        self.to_key = nn.Linear(lang_dim, dim)
-        nn.init.zeros_(self.to_key.weight)
-        nn.init.zeros_(self.to_key.bias)
-
-    def forward(self, voxels: torch.Tensor, lang: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        side = voxels.shape[-1]
-        used = mask.any(dim=0)  # token positions that are padding in every sample add nothing
-        lang, mask = lang[:, used], mask[:, used]
-        query = rearrange(self.to_query(voxels), "b k x y z -> b (x y z) k")
-        key = self.to_key(lang)  # (B, T, k)
-        scores = torch.einsum("bnk,btk->bnt", query, key) * self.scale
-        scores = scores.masked_fill(~mask[:, None, :], float("-inf"))
-        match = torch.logsumexp(scores, dim=-1)  # (B, N)
-        return rearrange(match, "b (x y z) -> b x y z", x=side, y=side, z=side)
+def mean_pool(lang: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Language tokens (B, T, dim) + mask (B, T) -> their masked mean (B, dim): the FiLM condition's words."""
+    weights = rearrange(mask.to(lang.dtype), "b n -> b n 1")
+    return (lang * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)
 
 
 class PerceiverPolicy(nn.Module):
@@ -192,14 +143,9 @@ class PerceiverPolicy(nn.Module):
 
         self.patchify = nn.Sequential(nn.Conv3d(feat, feat, kernel_size=patch, stride=patch), _act())
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), _act())
-        self.timestep_embedding = nn.Embedding(cfg.max_timestep, feat) if cfg.policy_timestep else None
-        if self.timestep_embedding is not None:
-            nn.init.zeros_(self.timestep_embedding.weight)
         self.pos_embedding = nn.Parameter(torch.randn(side ** 3, feat * 2) * 0.02)
         self.to_tokens = nn.Linear(feat * 2, dim)
         self.lang_proj = nn.Linear(cfg.language_dim, dim) if cfg.use_language else None
-        # the "mean" pool has no parameters: configs without the switch load and initialise as before
-        self.lang_pool = LanguagePool(cfg.language_pool, dim, cfg.heads, cfg.head_dim) if cfg.use_language else None
         self.skill_proj = nn.Linear(cfg.skill_embed_dim, dim) if cfg.use_skill else None
 
         self.latents = nn.Parameter(torch.randn(cfg.latents, dim) * 0.02)
@@ -210,19 +156,11 @@ class PerceiverPolicy(nn.Module):
                            FeedForward(dim, dropout=cfg.dropout)])
             for _ in range(cfg.self_attention_layers)])
         self.decoder_attn = Attention(dim, dim, heads=cfg.cross_heads, dim_head=cfg.head_dim, dropout=cfg.dropout)
-        self.decoder_language = (Attention(dim, dim, heads=cfg.heads, dim_head=cfg.head_dim, dropout=cfg.dropout)
-                                 if cfg.decoder_language and cfg.use_language else None)
 
         self.upsample = nn.Sequential(nn.ConvTranspose3d(dim, feat, kernel_size=patch, stride=patch), _act())
         self.final_conv = nn.Sequential(nn.Conv3d(feat * 2, feat, kernel_size=cfg.final_conv_kernel,
                                                   padding=cfg.final_conv_kernel // 2), _act())
         self.translation_conv = nn.Conv3d(feat, 1, kernel_size=3, padding=1)
-        self.language_match = (LanguageMatch(feat, dim, cfg.language_match_dim)
-                               if cfg.language_match and cfg.use_language else None)
-        self.offset_conv = nn.Conv3d(feat, 3, kernel_size=1) if cfg.translation_offset else None
-        if self.offset_conv is not None:  # starts at the voxel centre: a warm start acts as before
-            nn.init.zeros_(self.offset_conv.weight)
-            nn.init.zeros_(self.offset_conv.bias)
         self.spatial_softmax = SpatialSoftmax3D(size)
         # PerAct: (spatial softmax xyz + max-pool) per channel -> 256 -> 64 -> logits, i.e. 4F -> 4F -> F.
         # We also give the head the mean latent and the proprioception: from the pooled voxel
@@ -274,7 +212,7 @@ class PerceiverPolicy(nn.Module):
         if cfg.use_language:
             lang_mask = lang_mask.bool()
             lang = self.lang_proj(lang_tokens)  # (B, 77, dim)
-            condition.append(self.lang_pool(lang, lang_mask))
+            condition.append(mean_pool(lang, lang_mask))
             extra_tokens.append(lang)
             extra_mask.append(lang_mask)
         if cfg.use_skill:
@@ -287,8 +225,6 @@ class PerceiverPolicy(nn.Module):
 
         patches = rearrange(self.patchify(features), "b c x y z -> b (x y z) c")  # (B, N, F)
         low_dim = self.proprio(proprio)  # (B, F)
-        if self.timestep_embedding is not None:
-            low_dim = low_dim + self.timestep_embedding(keyframe_timestep(proprio[:, PROPRIO_TIMESTEP], cfg.max_timestep))
         low_dim = repeat(low_dim, "b c -> b n c", n=patches.shape[1])
         tokens = self.to_tokens(torch.cat([patches, low_dim], dim=-1) + self.pos_embedding)  # (B, N, dim)
 
@@ -307,15 +243,11 @@ class PerceiverPolicy(nn.Module):
         # PerAct decodes with the input tokens as queries and no residual; the skip concat below
         # brings the local detail back.
         decoded = self.decoder_attn(tokens, latents)  # (B, N, dim)
-        if self.decoder_language is not None:
-            decoded = decoded + self.decoder_language(decoded, lang, mask=lang_mask)
 
         grid = rearrange(decoded, "b (x y z) c -> b c x y z", x=side, y=side, z=side)
         upsampled = self.final_conv(torch.cat([self.upsample(grid), skip], dim=1))  # (B, F, D, D, D)
         upsampled = _apply_film(self.late_film, upsampled, condition)
         translation = rearrange(self.translation_conv(upsampled), "b 1 x y z -> b x y z")
-        if self.language_match is not None:
-            translation = translation + self.language_match(upsampled, lang, lang_mask)
 
         pooled = torch.cat([self.spatial_softmax(upsampled), upsampled.amax(dim=(2, 3, 4)), latents.mean(dim=1),
                             low_dim[:, 0]], dim=-1)
@@ -328,32 +260,17 @@ class PerceiverPolicy(nn.Module):
             "gripper": logits[:, bins:bins + 2],
             "collision": logits[:, bins + 2:bins + 4],
         }
-        if self.offset_conv is not None:
-            outputs["offset"] = 0.5 * torch.tanh(self.offset_conv(upsampled))  # (B, 3, D, D, D) in voxels
         if self.hover_head is not None:
             outputs["hover"] = self.hover_head(hidden)  # (B, heights + 1)
         return outputs
 
 
-def offset_at(offset: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
-    """The offset head's (B, 3, D, D, D) read at flat voxel indices (B,) or (B, K) -> (B, 3) or (B, K, 3)."""
-    values = rearrange(offset, "b k x y z -> b (x y z) k")
-    index = flat if flat.dim() == 2 else flat[:, None]
-    picked = torch.gather(values, 1, repeat(index.long(), "b n -> b n k", k=3))
-    return picked if flat.dim() == 2 else picked[:, 0]
-
-
-def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
-           translation_sigma: float = 0.0) -> dict[str, torch.Tensor]:
+def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Cross-entropy per head and their sum, equally weighted (PerAct).
 
     targets: "translation" (B,) flat voxel index x * D^2 + y * D + z (the (B, D, D, D) layout),
     "rotation" (B, 3) bin per Euler axis, "gripper" (B,), "collision" (B,) class indices.
-    The rotation loss is the sum over the three axes, as PerAct's. With `translation_sigma` > 0
-    the translation target is a Gaussian of that many voxels around the index instead of the
-    one voxel (its cross-entropy then cannot fall below the target's entropy). With an "offset"
-    output, targets["offset"] (B, 3) is where in the target voxel the position lies (in voxels,
-    -0.5..0.5); its loss is the L1 distance of the offset read at the target voxel, summed over axes.
+    The rotation loss is the sum over the three axes, as PerAct's.
     With a "hover" output, targets["hover"] (B,) is the hover class (model/targets.py, `hover_target`).
     """
     batch = outputs["translation"].shape[0]
@@ -364,20 +281,13 @@ def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor],
             got = None if target is None else tuple(target.shape)
             raise ValueError(f"target {name!r} must have shape {shape}, got {got}")
     result = {
-        "translation": F.cross_entropy(
-            rearrange(outputs["translation"], "b x y z -> b (x y z)"),
-            gaussian_heatmap(targets["translation"].long(), outputs["translation"].shape[1], translation_sigma)
-            if translation_sigma > 0 else targets["translation"].long()),
+        "translation": F.cross_entropy(rearrange(outputs["translation"], "b x y z -> b (x y z)"),
+                                       targets["translation"].long()),
         "rotation": sum(F.cross_entropy(outputs["rotation"][:, axis], targets["rotation"][:, axis].long())
                         for axis in range(3)),
         "gripper": F.cross_entropy(outputs["gripper"], targets["gripper"].long()),
         "collision": F.cross_entropy(outputs["collision"], targets["collision"].long()),
     }
-    if "offset" in outputs:
-        if targets.get("offset") is None or tuple(targets["offset"].shape) != (batch, 3):
-            raise ValueError(f"target 'offset' must have shape {(batch, 3)} for a model with an offset head")
-        predicted = offset_at(outputs["offset"], targets["translation"])
-        result["offset"] = (predicted - targets["offset"]).abs().sum(dim=-1).mean()
     if "hover" in outputs:
         if targets.get("hover") is None or tuple(targets["hover"].shape) != (batch,):
             raise ValueError(f"target 'hover' must have shape {(batch,)} for a model with hover heights")

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from einops import rearrange
 from scipy.spatial.transform import Rotation
 
 from model.voxel import Voxelizer
@@ -67,12 +66,12 @@ def grid_probabilities(logits: torch.Tensor) -> torch.Tensor:
 
 
 def half_voxel_shift(voxelizer: Voxelizer) -> torch.Tensor:
-    """(3,) metres: the shift of the scene the `shift_mean` readout reads a second heatmap of."""
+    """(3,) metres: the shift of the scene the shift_press readout reads a second heatmap of (model/decoding.py)."""
     return voxelizer.voxel_size / 2
 
 
 def fine_heatmap(probabilities: torch.Tensor, shifted: torch.Tensor) -> torch.Tensor:
-    """The `shift_mean` readout's heatmap: (B, D, D, D) probabilities of the scene and of the scene
+    """The shift_press readout's fine heatmap: (B, D, D, D) probabilities of the scene and of the scene
     shifted by `half_voxel_shift` along +x, +y, +z -> (B, 2D, 2D, 2D) their sum on a grid twice as
     fine (each voxel covers 2^3 fine cells; the shifted grid's voxels straddle the plain grid's,
     so the two together tell which half of a voxel the target lies in). A point p lands in the
@@ -95,32 +94,23 @@ def fine_mean_position(fine_voxelizer: Voxelizer, heat: torch.Tensor, flat: torc
     return local_mean_position(fine_voxelizer, heat.log(), flat, radius)
 
 
-def voxel_offset(voxelizer: Voxelizer, position: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
-    """(B, 3) world positions and their (B,) flat voxel indices -> (B, 3) where in the voxel each
-    lies, in voxels from its centre (-0.5..0.5; clamped for positions outside the grid)."""
-    centre = index_to_position(voxelizer, flat)
-    return ((position - centre) / voxelizer.voxel_size.to(position.device)).clamp(-0.5, 0.5)
-
-
 HOVER_TOLERANCE_M = 0.01  # how straight above, and how close to a listed height, a hover keyframe lies
 
 
-UP = (0.0, 0.0, 1.0)
+UP = np.array([0.0, 0.0, 1.0])
 
 
-def hover_target(position, following, heights: tuple[float, ...], back=UP) -> tuple[np.ndarray, int]:
+def hover_target(position, following, heights: tuple[float, ...]) -> tuple[np.ndarray, int]:
     """A keyframe's translation target for a model with hover heights (`ModelConfig.hover_heights`).
 
-    A keyframe that lies from the `following` one along the unit direction `back` (within 1 cm
-    across it) by one of `heights` (within 1 cm), as the expert's approach above its grasp and its
-    carry above its place (`back` up), or in front of the drawer's handle (`back` against the
-    gripper's approach axis, `hover_axis="gripper"`), is learned as the following keyframe's
-    position and the class 1 + that height's index; any other (or the last, `following` None) as
-    its own position and class 0.
+    A keyframe straight above the `following` one (within 1 cm across) by one of `heights` (within
+    1 cm), as the expert's approach above its grasp and its carry above its place, is learned as
+    the following keyframe's position and the class 1 + that height's index; any other (or the
+    last, `following` None) as its own position and class 0.
     """
     position = np.asarray(position, dtype=float)
     if following is not None:
-        below, back = np.asarray(following, dtype=float), np.asarray(back, dtype=float)
+        below, back = np.asarray(following, dtype=float), UP
         offset = position - below
         along = float(offset @ back)
         across = np.linalg.norm(offset - along * back)
@@ -136,47 +126,21 @@ def hover_height(heights: tuple[float, ...], hover_class: torch.Tensor) -> torch
     return table[hover_class.long()]
 
 
-def hover_back(axis: str, quaternions) -> torch.Tensor:
-    """(B, 4) the hover keyframes' orientations -> (B, 3) the unit direction a hover lies in from
-    the point below it (`ModelConfig.hover_axis`): up, or against the gripper's approach axis."""
-    quaternions = np.asarray(quaternions, dtype=float).reshape(-1, 4)
-    if axis == "up":
-        return torch.tensor(UP, dtype=torch.float32).expand(len(quaternions), 3)
-    return -torch.as_tensor(Rotation.from_quat(quaternions).apply(UP), dtype=torch.float32)
-
-
-def gaussian_heatmap(flat: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
-    """(B,) flat voxel indices -> (B, size^3) translation targets: a Gaussian of `sigma` voxels
-    around each index, normalised over the grid (`TrainConfig.translation_sigma`)."""
-    index = flat_to_grid(flat, size).float()  # (B, 3)
-    axis = torch.arange(size, dtype=torch.float32, device=flat.device)
-    per_axis = torch.exp(-(axis[None, None, :] - index[:, :, None]) ** 2 / (2 * sigma ** 2))  # (B, 3, D)
-    heat = torch.einsum("bx,by,bz->bxyz", per_axis[:, 0], per_axis[:, 1], per_axis[:, 2])
-    heat = rearrange(heat, "b x y z -> b (x y z)")
-    return heat / heat.sum(dim=-1, keepdim=True)
-
-
 def augment_se3(points: torch.Tensor, positions: np.ndarray, quaternions: np.ndarray, bounds,
                 rng: np.random.Generator, max_translation: float, max_yaw_degrees: float, yaw_step: float,
-                tries: int = 10, groups: list[int] | None = None) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+                tries: int = 10) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """PerAct's augmentation: a random shift and yaw about the bounds' centre, applied to the
     point clouds (B, N, 3) and the target poses (B, 3), (B, 4) alike, so the target stays
-    inside the bounds (a group whose tries all leave them is kept as it is).
-
-    `groups` (B,) gives samples of one group one transform (paired batches: the same scene
-    under two instructions must differ only in the words); by default each sample is its own.
+    inside the bounds (a sample whose tries all leave them is kept as it is), each its own transform.
     """
     bounds = np.asarray(bounds, dtype=float)
     low, high = bounds[:3], bounds[3:]
     center = (low + high) / 2
     points = points.clone()
     positions, quaternions = positions.copy(), quaternions.copy()
-    groups = list(range(points.shape[0])) if groups is None else list(groups)
-    if len(groups) != points.shape[0]:
-        raise ValueError(f"groups has {len(groups)} entries for a batch of {points.shape[0]}")
     steps = int(max_yaw_degrees // yaw_step)
-    for group in dict.fromkeys(groups):
-        members = [b for b, g in enumerate(groups) if g == group]
+    for b in range(points.shape[0]):
+        members = [b]
         for _ in range(tries):
             shift = rng.uniform(-1, 1, size=3) * max_translation * (high - low)
             yaw = np.radians(rng.integers(-steps, steps + 1) * yaw_step)
@@ -188,8 +152,7 @@ def augment_se3(points: torch.Tensor, positions: np.ndarray, quaternions: np.nda
             continue
         matrix = torch.as_tensor(rotation.as_matrix(), dtype=points.dtype)
         offset = torch.as_tensor(center + shift, dtype=points.dtype)
-        for b, new_position in zip(members, moved):
-            points[b] = (points[b] - torch.as_tensor(center, dtype=points.dtype)) @ matrix.T + offset
-            positions[b] = new_position
-            quaternions[b] = (rotation * Rotation.from_quat(quaternions[b])).as_quat()
+        points[b] = (points[b] - torch.as_tensor(center, dtype=points.dtype)) @ matrix.T + offset
+        positions[b] = moved[0]
+        quaternions[b] = (rotation * Rotation.from_quat(quaternions[b])).as_quat()
     return points, positions, quaternions

@@ -7,8 +7,7 @@
   against the published file's (MINILM_SHA256).
 - "clip": open_clip's ViT-B-32 text tower (512 a token, the paper's), weights from
   $EXPERACT_CLIP_WEIGHTS or the local Hugging Face cache (open_clip's `openai` tag); an error
-  without them. `text_features` reads it at its last layer ("tower"), at its input ("embedding":
-  token + position, the transformer skipped) or both side by side ("both", 1024 a token).
+  without them. Read at its last layer, as the paper does.
 - "clip-random": the same tower randomly initialised from a seed, with a loud warning: its
   features carry no meaning (a colour word's feature is set by the sentence around it: `experact
   bench text`). Only for tests and comparisons, and for the agents trained on it before MiniLM.
@@ -33,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from model.config import TEXT_FEATURES as FEATURES, ModelConfig
+from model.config import ModelConfig
 from sim.demo import file_sha256
 
 CONTEXT_LENGTH = 77  # tokens a instruction is padded or cut to, for every encoder (CLIP's context)
@@ -72,7 +71,7 @@ class TextEncoderIdentity:
     name: str
     source: str  # "package:<name>==<version>", "file:<path>", "hf-cache:<tag>" or "random:seed=<n>"
     fingerprint: str  # names the encoder (a hash of the rounded probe features)
-    features: str = "tower"  # checkpoints from before 2026-12-16 hold no such key: they used the tower
+    features: str = "tower"  # where the features are read: the last layer (others were measured and left off)
     # The probe features themselves (PROBE_SHAPE, row-major), compared within PROBE_TOLERANCE;
     # checkpoints from before 2026-12-17 hold only the fingerprint.
     probe: tuple[float, ...] = field(default=())
@@ -88,10 +87,9 @@ class TextEncoderIdentity:
 
 class TextEncoder:
     """Frozen per-token features with a cache per instruction string. Subclasses set `identity`
-    (via `_finish`), `features`, `width` and implement `_encode` and `count_tokens`."""
+    (via `_finish`) and `width` and implement `_encode` and `count_tokens`."""
 
     identity: TextEncoderIdentity
-    features: str = "tower"
     width: int
 
     def _encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -103,10 +101,7 @@ class TextEncoder:
         raise NotImplementedError
 
     def mismatch(self, model: ModelConfig) -> str | None:
-        """Why this encoder cannot feed a model of that config (other features or width), else None."""
-        if self.features != model.text_features:
-            return (f"the model reads the text encoder's {model.text_features!r} features, the encoder given "
-                    f"reads {self.features!r}")
+        """Why this encoder cannot feed a model of that config (another width), else None."""
         if self.width != model.language_dim:
             return (f"the model reads text_encoder={model.text_encoder!r} ({model.language_dim} features a token), "
                     f"the encoder given is {self.identity.name} ({self.width})")
@@ -118,7 +113,7 @@ class TextEncoder:
         self._probe_tokens = tokens[0, :8]
         rows, cols = PROBE_SHAPE
         probe = tuple(round(float(v), 6) for v in self._probe_tokens[:rows, :cols].flatten())
-        self.identity = TextEncoderIdentity(name, source, _fingerprint(self._probe_tokens), self.features, probe,
+        self.identity = TextEncoderIdentity(name, source, _fingerprint(self._probe_tokens), "tower", probe,
                                             weights_sha256)
 
     def encode(self, texts: list[str], cache: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,22 +132,13 @@ class TextEncoder:
         rows = [fresh[t] if t in fresh else self._cache[t] for t in texts]
         return torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows])
 
-    def check(self, expected: dict, other_features: bool = False) -> None:
-        """Raise unless this encoder is the one a checkpoint was trained with. `other_features`
-        (a fine-tune that reads it at another place) also accepts the same encoder's other
-        features; their probes differ, so then only its name and source are compared."""
+    def check(self, expected: dict) -> None:
+        """Raise unless this encoder is the one a checkpoint was trained with."""
         trained_features = expected.get("features", "tower")
-        if trained_features != self.features and other_features:
-            if (expected.get("name"), expected.get("source")) != (self.identity.name, self.identity.source):
-                raise TextEncoderMismatchError(
-                    f"the checkpoint was trained with text encoder {expected.get('name')} from "
-                    f"{expected.get('source')}, this one is {self.identity.name} from {self.identity.source}: "
-                    "only the place features are read from (text_features) may change")
-            return
-        if trained_features != self.features:
+        if trained_features != "tower":
             raise TextEncoderMismatchError(
-                f"the checkpoint was trained on the text encoder's {trained_features!r} features, but the one "
-                f"loaded now gives {self.features!r} features (ModelConfig.text_features)")
+                f"the checkpoint was trained on the text encoder's {trained_features!r} features, measured and "
+                "left off: the code that reads them is at the git tag lab/before-prune-48")
         theirs_sha = expected.get("weights_sha256") or ""
         if (expected.get("name") != self.identity.name
                 or (theirs_sha and self.identity.weights_sha256 and theirs_sha != self.identity.weights_sha256)
@@ -261,13 +247,10 @@ class ClipTextEncoder(TextEncoder):
     """Frozen CLIP ViT-B-32 text tower: pretrained weights (`weights`, $EXPERACT_CLIP_WEIGHTS or the
     HF cache), or with `random_seed` a randomly initialised tower, loudly."""
 
-    def __init__(self, weights: str | None = None, random_seed: int | None = None, features: str = "tower"):
+    def __init__(self, weights: str | None = None, random_seed: int | None = None):
         import open_clip
 
-        if features not in FEATURES:
-            raise ValueError(f"unknown text features {features!r}; choose from {FEATURES}")
-        self.features = features
-        self.width = 2 * CLIP_WIDTH if features == "both" else CLIP_WIDTH
+        self.width = CLIP_WIDTH
         if random_seed is None:
             weights = weights or os.environ.get(CLIP_WEIGHTS_ENV) or None
             if weights is not None and not os.path.isfile(weights):
@@ -299,11 +282,7 @@ class ClipTextEncoder(TextEncoder):
         model = self.model
         ids = self.tokenizer(texts)
         embedded = model.token_embedding(ids) + model.positional_embedding
-        x = embedded
-        if self.features in ("tower", "both"):
-            x = model.ln_final(model.transformer(embedded, attn_mask=model.attn_mask))
-        if self.features == "both":
-            x = torch.cat([x, embedded], dim=-1)
+        x = model.ln_final(model.transformer(embedded, attn_mask=model.attn_mask))
         eot = ids.argmax(dim=-1)  # the end-of-text token has the largest id
         mask = torch.arange(CONTEXT_LENGTH)[None, :] <= eot[:, None]
         return x.float(), mask
@@ -320,8 +299,8 @@ def load_text_encoder(model: ModelConfig, trained: dict | None = None) -> TextEn
     source = (trained or {}).get("source", "")
     if model.text_encoder == "clip-random" or source.startswith("random:"):
         seed = int(source.partition("seed=")[2] or 0) if source.startswith("random:") else 0
-        return ClipTextEncoder(random_seed=seed, features=model.text_features)
-    return ClipTextEncoder(features=model.text_features)
+        return ClipTextEncoder(random_seed=seed)
+    return ClipTextEncoder()
 
 
 def _fingerprint(probe_tokens: torch.Tensor) -> str:

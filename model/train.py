@@ -22,17 +22,17 @@ from tqdm import tqdm
 
 from model.checkpoint import git_commit, load_checkpoint, save_checkpoint
 from model.colors import draw_swap
-from model.config import LOCAL_MEAN_READOUTS, SHIFTED_READOUTS, Config, TrainConfig
+from model.config import Config, TrainConfig
 from model.dataset import DemoDataset
-from model.inputs import MAX_HISTORY, closed_on_nothing, history_tensors, pad, point_cloud, proprio_vector
+from model.decoding import SHIFTED_READOUTS, Decoder, Decoding, GripperState, needs_shifted_pass
+from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
-from model.policy import losses, offset_at
+from model.policy import losses
 from model.runlog import METRICS
 from model.skill import codebook_stats
-from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities,
-                           half_voxel_shift, hover_back, hover_height, hover_target, index_to_position,
-                           local_mean_position, quaternion_to_bins, translation_index, voxel_offset)
-from model.text import CLIP_WIDTH as TEXT_WIDTH, TextEncoder, load_text_encoder
+from model.targets import (augment_se3, half_voxel_shift, hover_target, index_to_position, quaternion_to_bins,
+                           translation_index)
+from model.text import TextEncoder, load_text_encoder
 from model.voxel import Voxelizer
 
 CHECKPOINT = "checkpoint.pt"
@@ -40,9 +40,8 @@ CHECKPOINT = "checkpoint.pt"
 
 def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generator, config: Config,
                encoder: TextEncoder, voxelizer: Voxelizer, augment: bool,
-               groups: list[int] | None = None, shift: torch.Tensor | None = None) -> tuple[Batch, dict]:
-    """`groups`: samples sharing one SE(3) augmentation (paired batches); default one each.
-    `shift` (3,) metres moves every point cloud before voxelizing (the shift_mean readout's second
+               shift: torch.Tensor | None = None) -> tuple[Batch, dict]:
+    """`shift` (3,) metres moves every point cloud before voxelizing (the shift_press readout's second
     pass; the targets stay where they are)."""
     cfg, tcfg = config.model, config.train
     points, colors, positions, quaternions, gripper, collide, proprio, texts = [], [], [], [], [], [], [], []
@@ -67,8 +66,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         if cfg.hover_heights:  # a hover keyframe: the heatmap learns the keyframe below it
             following = demo.keyframes[transition.timestep + 1:transition.timestep + 2]
             below = demo.keyframe_action(following[0]).position if following else None
-            back = hover_back(cfg.hover_axis, action.quaternion)[0].numpy()  # in the pose the agent will act with
-            position, hover = hover_target(action.position, below, cfg.hover_heights, back)
+            position, hover = hover_target(action.position, below, cfg.hover_heights)
             hovers.append(hover)
         positions.append(position)
         quaternions.append(action.quaternion)
@@ -96,7 +94,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
     if augment:
         points_t, positions_np, quaternions_np = augment_se3(
             points_t, positions_np, quaternions_np, cfg.bounds, rng, tcfg.augment_translation,
-            tcfg.augment_yaw_degrees, 360 / cfg.rotation_bins, groups=groups)
+            tcfg.augment_yaw_degrees, 360 / cfg.rotation_bins)
     voxels = voxelizer(points_t if shift is None else points_t + shift, torch.stack(colors))
     lang_tokens, lang_mask = encoder.encode(texts, cache=not swapped)  # swapped phrasings are too many to keep
 
@@ -117,8 +115,6 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         "gripper": torch.tensor(gripper),
         "collision": torch.tensor(collide),
     }
-    if cfg.translation_offset:
-        targets["offset"] = voxel_offset(voxelizer, positions_t, flat)
     if cfg.hover_heights:
         targets["hover"] = torch.tensor(hovers)
     return batch, targets
@@ -126,19 +122,15 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
 
 @torch.no_grad()
 def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: TextEncoder,
-             batch_size: int = 8, readout: str = "argmax") -> dict:
+             batch_size: int = 8, decoding: Decoding = Decoding()) -> dict:
     """Over every transition of `dataset` (eval mode, no augmentation): the mean losses, the
     skill code each transition gets (empty without a skill level), and each transition's
     translation error in metres: "translation_error" from the most likely voxel's centre to the
-    target voxel's (the heatmap alone), "position_error" from the predicted position (that centre,
-    plus the offset head's offset if the model has one; with `readout="local_mean"` the mean of
-    the centres around it, as the agent reads it; raised by the predicted hover height if the model
-    has hover heights, whose heatmap target for a hover keyframe is the keyframe below it) to the
-    demo's own position; "predicted_position",
-    that position."""
-    voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
-    shifted_readout = readout in SHIFTED_READOUTS
-    fine = Voxelizer(config.model.bounds, 2 * config.model.voxel_size) if shifted_readout else None
+    target voxel's (the heatmap alone); "predicted_position", the action's position as the agent
+    decodes it (model/decoding.py, under `decoding`: readout, priors, hover lift, from the recorded
+    gripper state of the input step), and "position_error" from there to the demo's own position."""
+    decoder = Decoder(config.model)
+    voxelizer = decoder.voxelizer
     rng = np.random.default_rng(0)
     was_training = net.training
     net.eval()
@@ -151,7 +143,7 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         indices = list(range(start, min(start + batch_size, len(dataset))))
         replay = copy.deepcopy(rng)  # the shifted pass samples the same instructions and histories
         batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, augment=False)
-        if shifted_readout:  # the top level once: its code stands for both passes
+        if decoding.readout in SHIFTED_READOUTS:  # the top level once: its code stands for both passes
             lang_tokens, embedding, skill = net.top_level(batch)
             outputs = net.bottom_level(batch, lang_tokens, embedding)
         else:
@@ -160,32 +152,15 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
             sums[key] = sums.get(key, 0.0) + float(value) * len(indices)
         if skill is not None:
             codes.extend(skill.vote.tolist())
-        best = outputs["translation"].flatten(1).argmax(1)
-        predicted = index_to_position(voxelizer, best)
-        errors.extend((predicted - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
-        if readout in LOCAL_MEAN_READOUTS:  # as the agent reads it: the heatmap alone
-            predicted = local_mean_position(voxelizer, outputs["translation"], best)
-        # shift_press reads the fine way only where the gripper was closed on nothing and stays
-        # closed; a batch without such a step needs no second pass (as the agent skips it)
-        fine_steps = torch.full((len(indices),), readout == "shift_mean")
-        if readout == "shift_press":
-            fine_steps = closed_on_nothing(batch.proprio) & (outputs["gripper"].argmax(-1) == 0)
-        if fine_steps.any():
+        errors.extend((decoder.best_voxels(outputs)
+                       - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
+        if needs_shifted_pass(decoding, batch.proprio, outputs).any():
             shifted, _ = make_batch(dataset, indices, replay, config, encoder, voxelizer, augment=False,
                                     shift=half_voxel_shift(voxelizer))
-            heat = fine_heatmap(grid_probabilities(outputs["translation"]),
-                                grid_probabilities(net.bottom_level(shifted, lang_tokens, embedding)["translation"]))
-            fine_predicted = fine_mean_position(fine, heat, heat.flatten(1).argmax(1))
-            predicted = torch.where(fine_steps[:, None], fine_predicted, predicted)
-        elif readout == "argmax" and "offset" in outputs:
-            predicted = predicted + offset_at(outputs["offset"], best) * voxelizer.voxel_size
-        if "hover" in outputs:  # moved by the predicted hover height, as the agent acts
-            cfg = config.model
-            # the predicted orientation only matters for hovers along the gripper's axis
-            quaternions = ([bins_to_quaternion(r, cfg.rotation_bins) for r in outputs["rotation"].argmax(-1).numpy()]
-                           if cfg.hover_axis == "gripper" else np.zeros((len(indices), 4)))
-            lift = hover_height(cfg.hover_heights, outputs["hover"].argmax(-1))
-            predicted = predicted + lift[:, None] * hover_back(cfg.hover_axis, quaternions)
+            outputs["translation_shifted"] = net.bottom_level(shifted, lang_tokens, embedding)["translation"]
+        steps = [dataset.demos[dataset.transitions[i].demo].steps[dataset.transitions[i].step] for i in indices]
+        state = GripperState.of([s["gripper_pose"] for s in steps], [s["gripper_open"] for s in steps], batch.proprio)
+        predicted = torch.tensor([d.action.position for d in decoder.decode(outputs, state, decoding)])
         truth = torch.tensor(np.asarray([dataset.demos[dataset.transitions[i].demo].keyframe_action(
             dataset.transitions[i].target).position for i in indices]), dtype=torch.float32)
         position_errors.extend((predicted - truth).norm(dim=-1).tolist())
@@ -230,7 +205,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     tcfg = config.train
     torch.manual_seed(tcfg.seed + rank)
     rng = np.random.default_rng([tcfg.seed, rank])
-    dataset = DemoDataset(data, tasks=tasks, demo_augmentation=demo_augmentation, arrived_radius=tcfg.arrived_radius)
+    dataset = DemoDataset(data, tasks=tasks, demo_augmentation=demo_augmentation)
     dataset.require_image_size(config)
     if tcfg.color_swap > 0 and not any("palette" in demo.meta for demo in dataset.demos):
         raise ValueError(f"color_swap needs demos that record where their colours are painted; none under {data} "
@@ -275,13 +250,8 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
 
     elif init_from is not None:
         initialised_from = warm_start(net, init_from, encoder)
-        # it had no standardisation, or one of other features: fit one (widened onto "both": fit the
-        # new features only, so the tower's keep the statistics the agent was trained with)
-        widened = "lang_mean" in initialised_from.get("widened_parameters", [])
-        if config.model.language_norm and ("lang_mean" in initialised_from["fresh_parameters"]
-                                           or "text_features_from" in initialised_from):
-            net.fit_language_norm(*encoder.encode(dataset.all_instructions()),
-                                  channels=slice(TEXT_WIDTH, None) if widened else slice(None))
+        if config.model.language_norm and "lang_mean" in initialised_from["fresh_parameters"]:
+            net.fit_language_norm(*encoder.encode(dataset.all_instructions()))  # it had no standardisation
     elif config.model.language_norm:
         net.fit_language_norm(*encoder.encode(dataset.all_instructions()))
 
@@ -312,13 +282,10 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         tick = time.perf_counter()
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(tcfg, step)
-        if tcfg.paired_batches:
-            indices, groups = dataset.sample_pairs(rng, tcfg.batch_size, tcfg.decision_fraction)
-        else:
-            indices, groups = dataset.sample_indices(rng, tcfg.batch_size, tcfg.decision_fraction), None
-        batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, tcfg.augment, groups)
+        indices = dataset.sample_indices(rng, tcfg.batch_size, tcfg.decision_fraction)
+        batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, tcfg.augment)
         outputs, skill = model(batch)
-        loss = losses(outputs, targets, tcfg.translation_sigma)
+        loss = losses(outputs, targets)
         total = loss["total"] + (skill.commit_loss if skill is not None else 0.0)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -350,76 +317,21 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
 
 def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict:
     """Load another run's weights into `net` for a fine-tune; what it was, for the provenance.
-
-    The encoder must be the checkpoint's, or the same one read at another place (`text_features`:
-    the run then learns the language path again from the new features, and the provenance says
-    `text_features_from`); any other encoder is an error."""
+    The encoder must be the checkpoint's; `net` may add parts (they start as a fresh model's)."""
     state = load_checkpoint(path)
-    encoder.check(state["text_encoder"], other_features=True)
-    features_from = state["text_encoder"].get("features", "tower")
+    encoder.check(state["text_encoder"])
     weights, own = state["weights"], net.state_dict()
-    widened = []
-    if features_from == "tower" and encoder.features == "both":
-        # the tower's features come first in "both": the language inputs keep their weights on them
-        # and start at zero on the embedding's, so the fine-tune starts acting exactly as the agent
-        weights, widened = _widen_language_inputs(weights, own)
-    # another grid with the same tokens (e.g. 32^3 in patches of 4 -> 48^3 in patches of 6): the
-    # patch layers' kernels are resampled to the new patch, so each token still sees its cube
-    weights, resampled = _resample_patch_kernels(weights, net)
     unexpected = sorted(set(weights) - set(own))
     mismatched = sorted(k for k in weights if k in own and weights[k].shape != own[k].shape)
     if unexpected or mismatched:
         raise ValueError(f"--init-from {path}: its weights do not fit this config (parameters this model lacks: "
-                         f"{unexpected[:5]}, of another shape: {mismatched[:5]}); supported are: adding parts, "
-                         f"the language inputs widened onto 'both', another grid with the same tokens")
+                         f"{unexpected[:5]}, of another shape: {mismatched[:5]}); a fine-tune may only add parts")
     fresh = sorted(set(own) - set(weights))
     net.load_state_dict(weights, strict=False)
     saved = state["provenance"]
     return {"checkpoint": str(path), "config": state["config"]["name"], "steps": saved["steps"],
             "train_seconds": saved["train_seconds"], "fresh_parameters": fresh,
-            **({"widened_parameters": widened} if widened else {}),
-            **({"resampled_parameters": resampled} if resampled else {}),
-            **({"text_features_from": features_from} if features_from != encoder.features else {}),
             **{key: saved[key] for key in ("extended_from", "init_from", "git_commit") if key in saved}}
-
-
-def _widen_language_inputs(weights: dict, own: dict) -> tuple[dict, list[str]]:
-    """Tower-trained weights for a model reading "both": every tensor whose last axis was the
-    tower's TEXT_WIDTH features and is twice that now gets its old values first and zeros after (the
-    standardisation's mean 0 and spread 1 there, until `train` fits them)."""
-    weights, widened = dict(weights), []
-    for key, value in weights.items():
-        target = own.get(key)
-        if target is None or value.dim() == 0 or value.shape[-1] != TEXT_WIDTH \
-                or target.shape != (*value.shape[:-1], 2 * TEXT_WIDTH):
-            continue
-        extra = torch.ones_like(value) if key == "lang_std" else torch.zeros_like(value)
-        weights[key] = torch.cat([value, extra], dim=-1)
-        widened.append(key)
-    return weights, sorted(widened)
-
-
-def _resample_patch_kernels(weights: dict, net: torch.nn.Module) -> tuple[dict, list[str]]:
-    """Weights from a grid patched at p voxels a side for `net`'s patches of q: each patch layer's
-    kernel (a 3D convolution whose stride is its kernel; (out, in, p, p, p)) is resampled
-    trilinearly to q^3. The patchify convolution's is also scaled by (p/q)^3, so that a token reads
-    the same sum over its cube (of q^3 voxels now instead of p^3); the transposed one that paints
-    voxels back from a token keeps its values, each voxel still getting one token's pattern."""
-    weights, resampled = dict(weights), []
-    for name, module in net.named_modules():
-        if not isinstance(module, (torch.nn.Conv3d, torch.nn.ConvTranspose3d)) or module.stride != module.kernel_size:
-            continue
-        key, size = f"{name}.weight", tuple(module.weight.shape[2:])
-        value = weights.get(key)
-        if value is None or value.dim() != 5 or value.shape[:2] != module.weight.shape[:2] \
-                or tuple(value.shape[2:]) == size:
-            continue
-        kernel = torch.nn.functional.interpolate(value.float(), size=size, mode="trilinear", align_corners=False)
-        if isinstance(module, torch.nn.Conv3d):
-            kernel = kernel * (math.prod(value.shape[2:]) / math.prod(size))
-        weights[key] = kernel.to(value.dtype)
-        resampled.append(key)
-    return weights, sorted(resampled)
 
 
 def learning_rate(tcfg: TrainConfig, step: int) -> float:

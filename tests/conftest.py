@@ -8,39 +8,42 @@ import tempfile
 
 import pytest
 
-# Two tiers. The slow one: the modules that train, evaluate, serve, collect or drive a browser, and
-# single tests of a few seconds and more (measured with --durations=0 on the 2-core machine).
-# `pytest -m "not slow"` (make test-unit) is the unit tier, under a minute; `make test` runs both.
-SLOW_MODULES = {
-    "tests/backend/test_analysis.py", "tests/backend/test_api.py", "tests/backend/test_api_load.py",
-    "tests/backend/test_cli_serve.py", "tests/backend/test_cli_sim.py", "tests/backend/test_diagnostics.py",
-    "tests/backend/test_evaluation.py", "tests/backend/test_grounding_levels.py", "tests/backend/test_recipe.py",
-    "tests/backend/test_replay.py", "tests/backend/test_servers.py", "tests/backend/test_shipped_agent.py",
-    "tests/e2e/test_pages.py", "tests/e2e/test_viewer_browser.py", "tests/model/test_ddp.py",
-    "tests/model/test_train_agent.py",
-}
-SLOW_TESTS = {
-    "tests/sim/test_tasks.py::" + name for name in (
-        "test_every_stack_blocks_variation_finishes_within_25_keyframes",
-        "test_expert_solves_several_seeds_and_check_is_false_at_reset",
-        "test_half_an_expert_does_not_count_as_success",
-        "test_the_partner_search_skips_only_variations_that_cannot_share_the_scene",
-        "test_a_two_colour_layout_has_a_partner_naming_the_other_colour")
-} | {
-    "tests/model/test_policy.py::test_timestep_embedding_starts_as_the_policy_without_it_and_tells_apart_look_alike_inputs",
-    "tests/model/test_policy.py::test_offset_head_starts_at_the_voxel_centre_and_learns_where_in_the_voxel_the_target_is",
-    "tests/model/test_policy.py::test_hover_head_learns_how_high_above_the_voxel_to_act",
-    "tests/sim/test_demos.py::test_same_seed_gives_an_identical_demo",
-    "tests/model/test_colors.py::test_a_demo_records_where_each_nameable_colour_is_painted",
-    "tests/sim/test_motion.py::test_a_plan_is_the_same_for_the_same_seed",
-}
+# Three tiers, one marker each (registered in pyproject.toml); every test has exactly one:
+#   unit         pure: no simulator episodes, no training beyond a few steps, no text encoder
+#                (MiniLM, CLIP's tower), no subprocesses, servers or browsers; the whole tier well
+#                under a minute (make test-fast)
+#   integration  the simulator, tiny training runs, the text encoders, the app in process
+#                (FastAPI's TestClient, the Viser viewer on a loopback port)
+#   e2e          the `experact` command line as a subprocess, torchrun, uvicorn, a browser
+#                (Playwright), a PostgreSQL server
+# A module names its tier with `pytestmark = pytest.mark.<tier>`; a test of another tier carries its
+# own mark, and a parameter may carry one too (db_url_any's PostgreSQL case is e2e). The nearest
+# mark wins: parameter, then test, then class, then module. `make test` runs all three (CI).
+TIERS = ("unit", "integration", "e2e")
 
 
+def _tier_of(item) -> str:
+    """The tier mark nearest to the test; a usage error for none, or two at one level."""
+    callspec = getattr(item, "callspec", None)
+    from_params = list(callspec.marks) if callspec is not None else []
+    from_test = [m for m in item.own_markers if all(m is not p for p in from_params)]
+    for marks in (from_params, from_test, *(node.own_markers for node in reversed(item.listchain()[:-1]))):
+        names = sorted({m.name for m in marks if m.name in TIERS})
+        if len(names) > 1:
+            raise pytest.UsageError(f"{item.nodeid} is marked {' and '.join(names)}: a test has one tier")
+        if names:
+            return names[0]
+    raise pytest.UsageError(f"{item.nodeid} has no tier: give its module `pytestmark = pytest.mark.unit` "
+                            "(or integration, or e2e), or the test its own mark")
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects, so that -m sees each test's one tier
 def pytest_collection_modifyitems(config, items):
-    for item in items:
-        module = item.nodeid.split("::")[0]
-        if module in SLOW_MODULES or f"{module}::{item.originalname or item.name}" in SLOW_TESTS:
-            item.add_marker(pytest.mark.slow)
+    tiers = [(item, _tier_of(item)) for item in items]
+    for item, tier in tiers:  # the module's (or class's) mark moves down onto each of its tests
+        for node in item.listchain():
+            node.own_markers[:] = [m for m in node.own_markers if m.name not in TIERS]
+        item.add_marker(tier)
 
 
 ARTIFACTS = os.path.join(os.path.dirname(__file__), "..", "artifacts")
@@ -106,9 +109,9 @@ def postgres_server():
         shutil.rmtree(folder, ignore_errors=True)
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.e2e)])
 def db_url_any(request, tmp_path):
-    """The same test on a SQLite file and on a real PostgreSQL database."""
+    """The same test on a SQLite file (the test's own tier) and on a real PostgreSQL database (e2e)."""
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'experact.db'}"
     return request.getfixturevalue("postgres_server")()

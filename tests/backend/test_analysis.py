@@ -8,8 +8,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from backend.analysis import baselines, chance, conditional_mi, nmi, purity, verdict, word_stability
+
+pytestmark = pytest.mark.unit
 
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
@@ -75,6 +78,7 @@ def test_word_stability_matches_codes_one_to_one():
     assert result["mean_overlap"] == (1.0 + 0.5) / 2
 
 
+@pytest.mark.e2e
 def test_analyze_runs_end_to_end_on_a_trained_tiny_agent(tmp_path):
     from sim.demo import record_demo, save_demo
 

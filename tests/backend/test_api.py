@@ -15,8 +15,11 @@ from backend.app import create_app
 from backend.codec import encode_depth, encode_observation, encode_rgb
 from backend.service import Settings
 from db import Store
+from sim.actions import Failure
 from sim.env import TaskEnv
 from sim.tasks import PHASES
+
+pytestmark = pytest.mark.integration
 
 
 @pytest.fixture(scope="module")
@@ -181,12 +184,19 @@ def test_live_episode_runs_streams_and_fills_the_skill_log(client):
     queued = reply.json()
     assert (queued["task"], queued["variation"], queued["seed"]) == ("open_drawer", 2, 7)
     with client.stream("GET", f"/episodes/{queued['id']}/events") as stream:
-        events = [line.split(": ", 1)[1] for line in stream.iter_lines() if line.startswith("event: ")]
+        lines = list(stream.iter_lines())
+    events = [line.split(": ", 1)[1] for line in lines if line.startswith("event: ")]
+    done = json.loads([line for line in lines if line.startswith("data: ")][-1].split(": ", 1)[1])
     assert events[-1] == "done" and "step" in events
     episode = wait_finished(client, queued["id"])
-    assert episode["status"] == "finished" and episode["success"] in (True, False)
-    assert episode["success"] or episode["failure"]
-    assert 1 <= len(episode["steps"]) <= 4 and len(episode["steps"]) == events.count("step")
+    assert episode["status"] == "finished" and 1 <= len(episode["steps"]) <= 4
+    assert (done["status"], done["success"], done["failure"]) == ("finished", episode["success"], episode["failure"])
+    if episode["success"]:  # a success names no failure; anything else says why it ended
+        assert episode["success"] is True and episode["failure"] is None
+    else:
+        assert episode["success"] is False and episode["failure"] in {failure.value for failure in Failure}
+        assert episode["failure"] != "max_steps" or len(episode["steps"]) == 4  # ran out only at the limit
+    assert len(episode["steps"]) == events.count("step")
     first = episode["steps"][0]
     assert 0 <= first["skill_code"] < 8
     assert first["phase"] in PHASES  # the expert's first phase from this layout (the viewer shows its pose)

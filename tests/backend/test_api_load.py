@@ -6,12 +6,16 @@ import asyncio
 import time
 
 import httpx
+import pytest
 
 from backend.codec import encode_observation
 from backend.live_server import running_server
 from backend.service import Settings
 from db import Store
+from sim.actions import Failure
 from sim.env import TaskEnv
+
+pytestmark = pytest.mark.e2e
 
 
 def test_50_concurrent_predicts_and_20_queued_episodes(tmp_path):
@@ -46,7 +50,10 @@ def test_50_concurrent_predicts_and_20_queued_episodes(tmp_path):
             statuses = {item["id"]: item for item in listed["items"]}
     assert set(statuses) == set(ids)
     assert all(item["status"] == "finished" for item in statuses.values()), statuses
-    assert all(item["success"] or item["failure"] for item in statuses.values())
+    # each ended one way: a success with no failure, or a failure that says why (2 steps: max_steps at most)
+    for item in statuses.values():
+        assert (item["success"], item["failure"]) == (True, None) or (
+            item["success"] is False and item["failure"] in {failure.value for failure in Failure}), item
     store = Store(url)
     assert store.count_predictions() == 50 and store.count_episodes(source="live") == 20
     store.close()

@@ -5,6 +5,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.e2e
+
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
 

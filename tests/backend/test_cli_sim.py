@@ -2,7 +2,6 @@
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -10,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+pytestmark = pytest.mark.e2e
 
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
@@ -111,23 +112,7 @@ def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path)
     assert other["steps"][0]["bodies"] == jar["steps"][0]["bodies"]  # the same scene
     assert other["waypoints"][-1]["action"]["position"] != jar["waypoints"][-1]["action"]["position"]
     assert len(DemoDataset(out, tasks=["open_drawer"]).demos) == 3
-    shutil.rmtree(jar_partners[0])  # a layout without a partner, for the pairs below
-
-    # paired batches: the same cabinet under two instructions, at the same keyframe step
     dataset = DemoDataset(out)
-    indices, groups = dataset.sample_pairs(np.random.default_rng(0), 40)
-    for first, second, group_a, group_b in zip(indices[::2], indices[1::2], groups[::2], groups[1::2]):
-        a, b = dataset.transitions[first], dataset.transitions[second]
-        demo_a, demo_b = dataset.demos[a.demo], dataset.demos[b.demo]
-        assert demo_a.task == demo_b.task
-        if demo_a.task == "open_drawer":
-            assert group_a == group_b and a.timestep == b.timestep and demo_a.meta["seed"] == demo_b.meta["seed"]
-            assert demo_a.meta["variation"] != demo_b.meta["variation"]
-        else:  # close_jar has no partner: two independent samples
-            assert group_a != group_b
-    assert {dataset.demos[dataset.transitions[i].demo].task for i in indices} == {"open_drawer", "close_jar"}
-    with pytest.raises(ValueError, match="even"):
-        dataset.sample_pairs(np.random.default_rng(0), 3)
 
     # decision_fraction: samples drawn from the inputs the agent acts from (the start, a keyframe)
     def starts(transition):
@@ -137,37 +122,20 @@ def test_collect_partners_record_the_same_scene_with_another_variation(tmp_path)
     assert all(t.decision == starts(t) for t in uniform)
     decisions = [dataset.transitions[i] for i in dataset.sample_indices(np.random.default_rng(0), 200, 1.0)]
     assert all(t.decision and starts(t) for t in decisions)
-    indices, groups = dataset.sample_pairs(np.random.default_rng(0), 40, 1.0)
-    for first, second, group_a, group_b in zip(indices[::2], indices[1::2], groups[::2], groups[1::2]):
-        a, b = dataset.transitions[first], dataset.transitions[second]
-        assert a.decision and b.decision
-        if group_a == group_b:  # the same cabinet, both acting from the same keyframe step
-            assert a.timestep == b.timestep
     refused = run("train", "--config", "tiny:decision_fraction=1.5", "--data", str(out), "--out",
                   str(tmp_path / "refused"), check=False)
     assert refused.returncode != 0 and "decision_fraction must be in [0, 1]" in refused.stderr
     assert not (tmp_path / "refused").exists()
 
-    # arrived_radius: the in-between inputs already near their target go, unless the snippet
-    # started there too; every decision stays
-    def gap(demo, a, b):
-        return np.linalg.norm(np.subtract(demo.steps[a]["gripper_pose"][:3], demo.steps[b]["gripper_pose"][:3]))
-    radius = 0.05
-    kept = DemoDataset(out, arrived_radius=radius).transitions
-    assert set(kept) < set(dataset.transitions)
-    assert [t for t in kept if t.decision] == [t for t in dataset.transitions if t.decision]
-    for t in set(dataset.transitions) - set(kept):
-        demo, start = dataset.demos[t.demo], ([0] + dataset.demos[t.demo].keyframes)[t.timestep]
-        assert not t.decision and gap(demo, t.step, t.target) < radius <= gap(demo, start, t.target)
-    refused = run("train", "--config", "tiny:arrived_radius=-0.01", "--data", str(out), "--out",
-                  str(tmp_path / "refused"), check=False)
-    assert refused.returncode != 0 and "arrived_radius must be >= 0" in refused.stderr
+    removed = run("train", "--config", "tiny:arrived_radius=0.05", "--data", str(out), "--out",
+                  str(tmp_path / "refused"), check=False)  # measured and left off: no longer a field
+    assert removed.returncode != 0 and "must be FIELD=VALUE with a field" in removed.stderr
 
     stamp = os.path.getmtime(partners[0] / "episode.json")
     again = json.loads(run(*args).stdout)  # resumable: nothing re-recorded
     assert again["collected"] == 0 and again["skipped_existing"] == 2 and again["partners"] == 3
     assert os.path.getmtime(partners[0] / "episode.json") == stamp
-    assert jar_partners[0].is_dir()  # the one missing is recorded again
+    assert jar_partners[0].is_dir()
 
 
 def test_collect_records_a_corrupt_demo_again_and_clears_what_a_killed_writer_left(tmp_path):

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.e2e
+
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
 
@@ -58,13 +60,13 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
     # the position error, against the demo's own position, as the agent reads the heatmap
     local = json.loads(experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data),
                                 "--readout", "local_mean", "--json").stdout)
-    assert report["readout"] == "argmax" and local["readout"] == "local_mean"
+    assert report["decoding"]["readout"] == "argmax" and local["decoding"]["readout"] == "local_mean"
     assert local["position_error"]["transitions"] == keyframes and local["translation_error"] == report["translation_error"]
     voxel_diagonal = 3 ** 0.5 / 20  # tiny: 20 voxels over the 1 m cube; the local mean stays near its voxel
     assert abs(local["position_error"]["median_m"] - report["position_error"]["median_m"]) <= voxel_diagonal
     shifted = json.loads(experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data),
-                                  "--readout", "shift_mean", "--json").stdout)  # a second pass, half a voxel over
-    assert shifted["readout"] == "shift_mean" and shifted["position_error"]["transitions"] == keyframes
+                                  "--readout", "shift_press", "--json").stdout)  # presses: a second pass, half a voxel over
+    assert shifted["decoding"]["readout"] == "shift_press" and shifted["position_error"]["transitions"] == keyframes
     assert shifted["translation_error"] == report["translation_error"]  # the plain heatmap's best voxel, as before
     assert abs(shifted["position_error"]["median_m"] - report["position_error"]["median_m"]) <= voxel_diagonal
     bad = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--readout", "mode")

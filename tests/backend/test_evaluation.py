@@ -14,6 +14,8 @@ from backend.evaluation import AgentSpec, EpisodeResult, OracleAgent, evaluate, 
 from sim.collect import EVAL_SEED_BASE
 from sim.tasks import PHASES, TASK_NAMES
 
+pytestmark = pytest.mark.e2e
+
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
 
@@ -29,6 +31,7 @@ def crash_on_second_seed(env):
     return Crashing(env)
 
 
+@pytest.mark.integration
 def test_oracle_agent_solves_every_task():
     results = evaluate(AgentSpec("oracle"), list(TASK_NAMES), episodes=2, workers=2, progress=False)
     summary = summarize(results, AgentSpec("oracle"))
@@ -36,6 +39,7 @@ def test_oracle_agent_solves_every_task():
     assert all(r.seed >= EVAL_SEED_BASE for r in results)  # held-out seeds only
 
 
+@pytest.mark.integration
 def test_random_agent_fails_with_reasons():
     results = evaluate(AgentSpec("random"), ["meat_off_grill", "open_drawer"], episodes=3, max_steps=5,
                        workers=2, progress=False)
@@ -46,6 +50,7 @@ def test_random_agent_fails_with_reasons():
         assert set(row["failures"]) <= {"invalid_path", "out_of_workspace", "max_steps"}
 
 
+@pytest.mark.unit
 def test_an_agent_repeating_its_position_is_counted_stuck():
     def episode(positions, success=False):
         actions = [{"position": list(p), "quaternion": [0, 0, 0, 1], "gripper_open": True, "ignore_collisions": False}
@@ -65,6 +70,7 @@ def test_an_agent_repeating_its_position_is_counted_stuck():
     assert "| stuck |" in table and "| close_jar | 33% |" in table and table.splitlines()[2].endswith("| 1 |")
 
 
+@pytest.mark.integration
 def test_a_worker_crash_fails_that_episode_and_the_run_goes_on():
     results = evaluate(AgentSpec("factory", factory=crash_on_second_seed), ["meat_off_grill"], episodes=3,
                        workers=2, progress=False)
@@ -72,6 +78,7 @@ def test_a_worker_crash_fails_that_episode_and_the_run_goes_on():
     assert [r.success for r in results] == [True, False, True]
 
 
+@pytest.mark.integration
 def test_results_are_identical_for_the_same_seeds():
     runs = [evaluate(AgentSpec("oracle"), ["slide_block_to_color_target"], episodes=2, workers=w, progress=False)
             for w in (1, 2)]
@@ -79,6 +86,7 @@ def test_results_are_identical_for_the_same_seeds():
     assert strip[0] == strip[1]
 
 
+@pytest.mark.integration
 def test_expert_phases_label_the_steps_that_match_the_expert():
     oracle = evaluate(AgentSpec("oracle"), ["open_drawer"], episodes=1, workers=1, progress=False,
                       expert_phases=True)[0]
@@ -107,6 +115,7 @@ def test_discretized_oracle_acts_on_voxel_centres_and_a_coarse_grid_costs_succes
     assert runs["cpu:voxel_size=4:patch_size=1"]["mean"] == 0.0
 
 
+@pytest.mark.unit
 def test_wilson_interval():
     low, high = wilson_interval(25, 25)
     assert high == 1.0 and 0.86 < low < 0.87
@@ -149,7 +158,7 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
     (("--agent", "oracle", "--readout", "mode"), "unknown --readout"),
     (("--agent", "oracle", "--no-op-radius", "0.05"), "use it with --checkpoint"),
     (("--agent", "oracle", "--grasp-axis", "0.05"), "use it with --checkpoint"),
-    (("--agent", "oracle", "--grasp-axis", "inf"), "finite spread"),
+    (("--agent", "oracle", "--grasp-axis", "inf"), "--grasp-axis must be a finite distance"),
     (("--agent", "oracle", "--discretize", "cpu:voxel_size=33"), "multiple of patch_size"),
     (("--agent", "oracle", "--first-seed", "-1"), "--first-seed"),
 ])
@@ -215,16 +224,16 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
                              capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "not an `experact eval` results.json" in refused.stderr
     assert not (tmp_path / "nowhere").exists()
-    assert card["evaluation"]["readout"] == data["readout"] == "argmax"
+    assert card["evaluation"]["decoding"] == data["decoding"] == {"readout": "argmax", "grasp_axis": 0.0, "no_op_radius": 0.0}
     mismatched = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
                                  str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(json_path),
                                  "--readout", "local_mean"], capture_output=True, text=True, timeout=120)
-    assert mismatched.returncode == 2 and "measured with the argmax readout" in mismatched.stderr
+    assert mismatched.returncode == 2 and "measured with argmax, the export acts with local_mean" in mismatched.stderr
     assert not (tmp_path / "nowhere").exists()
     mismatched = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
                                  str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(json_path),
                                  "--grasp-axis", "0.05"], capture_output=True, text=True, timeout=120)
-    assert mismatched.returncode == 2 and "measured with grasp-axis prior 0 m" in mismatched.stderr
+    assert mismatched.returncode == 2 and "the export acts with argmax, grasp-axis 0.05 m" in mismatched.stderr
     assert not (tmp_path / "nowhere").exists()
     # An export that names its readout is evaluated with it unless --readout says otherwise.
     local = tmp_path / "local" / "checkpoint.pt"
@@ -239,7 +248,7 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
                                *options], capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr
         results = json.loads((tmp_path / f"eval-{expected}" / "results.json").read_text())
-        assert results["readout"] == expected and results["grasp_axis"] == axis
+        assert results["decoding"] == {"readout": expected, "grasp_axis": axis, "no_op_radius": 0.0}
         episodes = [json.loads(line) for line in (tmp_path / f"eval-{expected}" / "episodes.jsonl").read_text().splitlines()]
         assert all(len(e["grasp_axis_prior"]) == len(e["actions"]) for e in episodes)
     # A shipped copy exported again with another readout keeps its card's training-log facts
@@ -253,7 +262,7 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
                            timeout=120)
     assert again.returncode == 0, again.stderr
     recard = json.loads((tmp_path / "reship" / "card.json").read_text())
-    assert recard["evaluation"]["readout"] == "local_mean" and recard["sha256"] != card["sha256"]
+    assert recard["evaluation"]["decoding"]["readout"] == "local_mean" and recard["sha256"] != card["sha256"]
     assert recard["final_training_loss_mean_last_200_steps"] == card["final_training_loss_mean_last_200_steps"]
 
     def codes_with(*options):  # interventions over the evaluation: every code forced, or one banned
@@ -264,7 +273,7 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
         assert done.returncode == 0, done.stderr
         results = json.loads((out / "results.json").read_text())
         assert results["interventions"]
-        assert results["no_op_radius"] == (0.05 if "--no-op-radius" in options else 0.0)
+        assert results["decoding"]["no_op_radius"] == (0.05 if "--no-op-radius" in options else 0.0)
         episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
         assert all(len(e["no_op_avoided"]) == len(e["actions"]) for e in episodes)
         return [c for e in episodes for c in e["codes"]]

@@ -13,6 +13,8 @@ from sim.env import TaskEnv
 from sim.tasks import TASK_NAMES, get_task
 from sim.tasks.grounding import COLOR_PAIRS
 
+pytestmark = pytest.mark.e2e
+
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
 
@@ -22,6 +24,7 @@ def run(*args):
     return result
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("task", ["reach_named_block", "reach_behind_block"])
 def test_each_probe_is_one_keyframe_that_only_the_named_block_is_a_hit_for(task):
     from sim.objects import base_pose
@@ -47,6 +50,7 @@ def test_each_probe_is_one_keyframe_that_only_the_named_block_is_a_hit_for(task)
                 assert np.dot(goal[:2] - blocks[named[0]][:2], to_target) < 0
 
 
+@pytest.mark.unit
 def test_relational_held_out_pairings_never_appear_in_training():
     training = {variation_for("relational", seed, held_out=False) for seed in range(200)}
     held = {variation_for("relational", seed, held_out=True) for seed in range(1_000_000, 1_000_200)}

@@ -21,6 +21,8 @@ from backend.service import Settings
 from db import Store
 from sim.env import TaskEnv
 
+pytestmark = pytest.mark.integration
+
 MAX_BODY = 2 * 1024 * 1024
 
 

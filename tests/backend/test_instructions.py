@@ -6,6 +6,8 @@ from backend.instructions import TASK_WORDS, NoMatchingTaskError, match_instruct
 from model.text import MiniLMTextEncoder
 from sim.tasks import TASK_NAMES, get_task
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.fixture(scope="module")
 def minilm():
@@ -21,7 +23,7 @@ def test_every_phrasing_of_every_task_has_a_word_that_names_it():
                 assert set(match.shared_words) <= TASK_WORDS[name] and match.shared_words, phrasing
 
 
-@pytest.mark.parametrize("use_encoder", [False, True])
+@pytest.mark.parametrize("use_encoder", [False, pytest.param(True, marks=pytest.mark.integration)])
 @pytest.mark.parametrize("instruction, task, variation_text", [
     ("make a stack of three red blocks", "stack_blocks", "stack 3 red blocks"),
     ("open the highest drawer", "open_drawer", "open the top drawer"),
@@ -37,6 +39,7 @@ def test_number_words_and_synonyms_are_understood(instruction, task, variation_t
     assert match.runner_up is not None and match.runner_up.task != task and match.runner_up.score < match.score
 
 
+@pytest.mark.integration
 def test_a_shared_table_or_the_is_no_match_and_the_refusal_suggests(minilm):
     for encoder in (None, minilm):
         with pytest.raises(NoMatchingTaskError, match="did you mean: '"):

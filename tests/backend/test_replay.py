@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.e2e
+
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
 

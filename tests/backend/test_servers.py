@@ -11,6 +11,7 @@ import time
 from datetime import timedelta
 from pathlib import Path
 
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import update
 
@@ -18,6 +19,8 @@ from backend.app import create_app
 from backend.service import Settings
 from db import Store
 from db.models import Server, utcnow
+
+pytestmark = pytest.mark.integration
 
 EXPERACT = str(Path(sys.executable).parent / "experact")
 
@@ -80,8 +83,8 @@ def test_a_start_fails_the_episodes_of_a_server_that_stopped_beating(tmp_path):
     db_url = f"sqlite:///{tmp_path / 'shared.db'}"
     server, episode = a_running_episode_of_a_live_server(db_url)
     store = Store(db_url)
-    with store._tx() as s:  # its last beat a minute ago: killed, or its machine is gone
-        s.execute(update(Server).where(Server.id == server).values(heartbeat_at=utcnow() - timedelta(minutes=1)))
+    with store.engine.begin() as conn:  # its last beat a minute ago: killed, or its machine is gone
+        conn.execute(update(Server).where(Server.id == server).values(heartbeat_at=utcnow() - timedelta(minutes=1)))
     store.close()
     with TestClient(create_app(settings(db_url))) as client:
         gone = client.get(f"/episodes/{episode}").json()
@@ -94,6 +97,7 @@ def serve(*args):
                           env={**os.environ, "EXPERACT_API_TOKEN": ""})
 
 
+@pytest.mark.e2e
 def test_a_serve_that_cannot_start_changes_nothing_in_the_log_and_says_why_in_a_line(tmp_path):
     db_url = f"sqlite:///{tmp_path / 'shared.db'}"
     _, episode = a_running_episode_of_a_live_server(db_url)

@@ -6,14 +6,19 @@ from __future__ import annotations
 import json
 import time
 
+import pytest
 from fastapi.testclient import TestClient
 
 from backend.app import create_app
 from backend.service import DEFAULT_CHECKPOINT, Settings, public_path
+from backend.card import decoding_in
 from model.agent import Agent
 from model.checkpoint import load_checkpoint
 from model.config import Config
 from model.text import load_text_encoder
+from sim.actions import Failure
+
+pytestmark = pytest.mark.integration
 
 CARD = DEFAULT_CHECKPOINT.parent / "card.json"
 
@@ -24,7 +29,7 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
     assert state["config"]["name"] == card["config"] and state["provenance"]["steps"] == card["training_steps"]
     assert "optimizer" not in state and DEFAULT_CHECKPOINT.stat().st_size < 50e6
     encoder = load_text_encoder(Config.from_dict(state["config"]).model, state["text_encoder"])
-    assert state["text_encoder"].get("features", "tower") == encoder.features
+    assert state["text_encoder"].get("features", "tower") == encoder.identity.features == "tower"
     assert state["text_encoder"]["fingerprint"] == card["text_encoder"]["fingerprint"]
     encoder.check(state["text_encoder"])  # the same encoder, within float noise across machines
     agent = Agent.load(DEFAULT_CHECKPOINT, encoder=encoder)
@@ -35,8 +40,7 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
         health = client.get("/health").json()
         assert health["model"]["trained"] and health["model"]["source"] == public_path(str(DEFAULT_CHECKPOINT))
         # the server reads the heatmap as the evaluation that the card reports did
-        assert health["model"]["readout"] == agent.readout == card["evaluation"]["readout"]
-        assert health["model"]["grasp_axis"] == agent.grasp_axis == card["evaluation"]["grasp_axis"]
+        assert health["model"]["decoding"] == agent.decoding.to_dict() == decoding_in(card["evaluation"])
         evaluated = client.get("/episodes", params={"source": "eval", "limit": 1}).json()
         assert evaluated["total"] == card["evaluation"]["episodes"]
         assert client.get("/skills").json()["codes"], "the Skills page starts filled from the evaluation"
@@ -52,4 +56,7 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
             if episode["status"] in ("finished", "failed"):
                 break
             time.sleep(0.25)
-    assert episode["status"] == "finished" and episode["steps"] and (episode["success"] or episode["failure"])
+    assert episode["status"] == "finished" and 1 <= len(episode["steps"]) <= 3
+    # a success names no failure; anything else says why it ended
+    assert (episode["success"], episode["failure"]) == (True, None) or (
+        episode["success"] is False and episode["failure"] in {failure.value for failure in Failure}), episode

@@ -1,6 +1,5 @@
-"""The Viser viewer: the StepScene record, building it from a voxel grid, and the live server."""
+"""The Viser viewer: the StepScene record, building it from a voxel grid, and the live server's refusals."""
 
-from concurrent.futures import ThreadPoolExecutor
 import urllib.request
 
 import numpy as np
@@ -11,6 +10,8 @@ from backend.viewer import StepScene, Viewer, scene_from_voxels
 from model.agent import SkillTrace
 from model.voxel import Voxelizer
 from sim.actions import Action
+
+pytestmark = pytest.mark.unit
 
 
 def make_scene(n_voxels: int = 50, seed: int = 0, expert: bool = True, code: int | None = 4) -> StepScene:
@@ -103,6 +104,10 @@ def viewer():
     viewer.stop()
 
 
+# In process: the page is served and bad calls are refused. What show() and the slider draw (the
+# step described, the poses shown) is checked where a user sees it, in chromium
+# (tests/e2e/test_viewer_browser.py).
+@pytest.mark.integration
 def test_viewer_serves_its_page(viewer):
     assert viewer.url.startswith("http://127.0.0.1:") and not viewer.url.endswith(":0")
     with urllib.request.urlopen(viewer.url + "/", timeout=10) as response:
@@ -110,42 +115,19 @@ def test_viewer_serves_its_page(viewer):
         assert b"<html" in response.read(2000).lower()
 
 
-def test_show_sets_the_slider_and_it_scrubs(viewer):
-    scenes = [make_scene(30, seed=i, expert=i != 1) for i in range(3)]
-    viewer.show("episode 1", scenes, t=2)
-    assert viewer._slider.max == 2 and viewer._slider.value == 2 and viewer._t == 2
-    viewer.show("episode 1", scenes, t=0)
-    assert viewer._slider.value == 0
-    assert "step 0 of 3" in viewer._info.content and "skill code: 4" in viewer._info.content
-    viewer._slider.value = 1  # as a browser user would: on_update draws step 1
-    assert viewer._t == 1 and "step 1 of 3" in viewer._info.content
-    assert viewer._expert.frame.visible is False  # step 1 has no expert pose
-    with pytest.raises(ValueError):
-        viewer.show("episode 1", scenes, t=3)
-    with pytest.raises(ValueError):
+@pytest.mark.integration
+def test_show_refuses_a_step_outside_the_episode_and_an_empty_episode(viewer):
+    scenes = [make_scene(30, seed=i) for i in range(3)]
+    for t in (3, -1):
+        with pytest.raises(ValueError, match="outside the episode's steps 0..2"):
+            viewer.show("episode 1", scenes, t=t)
+    with pytest.raises(ValueError, match="at least one step"):
         viewer.show("empty", [])
-
-
-def test_show_handles_30000_voxels(viewer):
-    # How fast is for `experact bench`, not for a test: this checks that a large step draws at all.
-    scenes = [make_scene(30_000, seed=0), make_scene(20_000, seed=1)]
-    viewer.show("big", scenes, t=0)
-    viewer._slider.value = 1
-    assert viewer._slider.value == 1
-
-
-def test_show_from_several_threads(viewer):
-    scenes = [make_scene(200, seed=i) for i in range(4)]
-
-    def worker(t):
-        for _ in range(5):
-            viewer.show(f"thread {t}", scenes, t=t)
-
-    with ThreadPoolExecutor(4) as pool:
-        list(pool.map(worker, range(4)))  # re-raises here any worker's exception
-    assert viewer._slider.value == viewer._t
+    viewer.show("episode 1", scenes, t=2)  # refusals leave it working
 
 
 def test_show_before_start_is_an_error():
     with pytest.raises(RuntimeError, match="start"):
         Viewer(port=0).show("x", [make_scene(3)])
+    with pytest.raises(RuntimeError, match="not started"):
+        assert Viewer(port=0).url

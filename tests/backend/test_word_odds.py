@@ -1,6 +1,10 @@
 """Word specificity per skill code (log-odds with an informative Dirichlet prior)."""
 
+import pytest
+
 from backend.word_odds import log_odds_z, specific_words
+
+pytestmark = pytest.mark.unit
 
 
 def test_a_word_every_code_uses_alike_is_not_specific_and_a_codes_own_word_is():
@@ -24,6 +28,7 @@ def test_a_word_seen_twice_is_not_called_specific_by_chance():
     assert log_odds_z({}) == {} and log_odds_z({0: {}}) == {0: {}}
 
 
+@pytest.mark.integration
 def test_the_skills_api_sizes_clouds_by_specificity_with_counts_as_a_toggle(tmp_path):
     from fastapi.testclient import TestClient
 

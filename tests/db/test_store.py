@@ -14,6 +14,8 @@ from db import session as db_session
 from db.models import Base, Run
 from db.session import init_db
 
+pytestmark = pytest.mark.unit
+
 PNG = b"\x89PNG\r\n\x1a\nfake"
 ACTION = {"position": [0.1, 0.2, 0.3], "quaternion": [0, 0, 0, 1], "gripper_open": True}
 

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"),
-                                reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium")
+pytestmark = [pytest.mark.e2e,
+              pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"),
+                                 reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium")]
 
 REPO = Path(__file__).resolve().parents[2]
 START_TIMEOUT_S = 120

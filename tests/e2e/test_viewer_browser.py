@@ -1,8 +1,12 @@
-"""The Viser viewer in a real browser: the page loads, WebGL draws the voxels."""
+"""The Viser viewer in a real browser: the page loads, WebGL draws the voxels, the slider scrubs
+the steps and the panel describes the step shown."""
 
 import io
 import os
+import re
 import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,8 +14,9 @@ from PIL import Image
 
 from backend.viewer import StepScene, Viewer
 
-pytestmark = pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"),
-                                reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium")
+pytestmark = [pytest.mark.e2e,
+              pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"),
+                                 reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium")]
 
 EDGE = 0.01
 
@@ -35,6 +40,34 @@ def block_on_slab() -> StepScene:
 def red_share(pixels: np.ndarray) -> float:
     r, g, b = (pixels[..., i].astype(int) for i in range(3))
     return float(np.mean((r > g + 60) & (r > b + 60)))
+
+
+def green_share(pixels: np.ndarray) -> float:
+    """The expert's glyph (and every pose frame's y axis) is green."""
+    r, g, b = (pixels[..., i].astype(int) for i in range(3))
+    return float(np.mean((g > r + 60) & (g > b + 60)))
+
+
+def canvas_pixels(page) -> np.ndarray:
+    png = page.screenshot(clip=page.locator("canvas").first.bounding_box(), timeout=10_000)
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))  # (H, W, 3)
+
+
+def wait_until(condition, timeout: float = 20.0, every: float = 0.25):
+    """Poll `condition()` until it is true (returned) or the time is up (its last value returned)."""
+    deadline = time.monotonic() + timeout
+    while not (value := condition()) and time.monotonic() < deadline:
+        time.sleep(every)
+    return value
+
+
+def three_steps() -> list[StepScene]:
+    """Steps 0 and 2 with the expert's pose 12 cm beside the predicted one, step 1 without it."""
+    base = block_on_slab()
+    expert = replace(base, expert_position=base.predicted_position + [0.0, 0.12, 0.03])
+    without = replace(base, expert_position=None, expert_quaternion=None)
+    return [replace(expert, skill_code=3, title="reach"), replace(without, skill_code=5, title="grasp"),
+            replace(expert, skill_code=7, title="lift")]
 
 
 @pytest.fixture
@@ -69,3 +102,93 @@ def test_viewer_renders_voxels_in_chromium(browser, viewer, artifacts_dir):
     assert pixels.std() > 10, "the canvas is blank"
     assert len(np.unique(pixels.reshape(-1, 3) // 32, axis=0)) > 5, "the canvas has only one colour region"
     assert red_share(pixels) > 0.005, "the red voxels are not visible on the canvas"
+
+
+def shown_step(page) -> tuple[int, int, int]:
+    """(the slider's value, its maximum, the step the panel describes), as the page shows them."""
+    slider = page.locator("[role=slider]")  # the thumb; get_by_role would skip a disabled one
+    described = re.search(r"step (\d+) of \d+ \(0\.\.\d+\)", page.inner_text("body"))
+    return (int(slider.get_attribute("aria-valuenow")), int(slider.get_attribute("aria-valuemax")),
+            int(described.group(1)) if described else -1)
+
+
+def test_the_slider_scrubs_the_steps_and_the_panel_describes_the_one_shown(browser, viewer):
+    viewer.show("scrub test", three_steps(), t=2)
+    page = browser.new_page(viewport={"width": 1024, "height": 768})
+    try:
+        page.goto(viewer.url, timeout=20_000)
+        page.wait_for_selector("text=step 2 of 3 (0..2)", timeout=20_000)
+        assert shown_step(page) == (2, 2, 2)
+        panel = page.inner_text("body")
+        assert "scrub test" in panel and "skill code: 7" in panel and "lift" in panel and "expert pose: green" in panel
+        with_expert = wait_until(lambda: green_share(canvas_pixels(page)))  # the scene arrives after the page
+        assert with_expert > 0, "no pose is drawn"
+
+        slider = page.locator("[role=slider]")
+        assert slider.get_attribute("aria-disabled") == "false"
+        slider.focus()
+        page.keyboard.press("ArrowLeft")  # as a user scrubs: the server draws step 1
+        page.wait_for_selector("text=step 1 of 3 (0..2)", timeout=10_000)
+        assert shown_step(page) == (1, 2, 1)
+        panel = page.inner_text("body")
+        assert "skill code: 5" in panel and "grasp" in panel and "expert pose" not in panel
+        # step 1 has no expert pose: its green glyph and frame are hidden, the predicted frame's axis stays
+        assert wait_until(lambda: green_share(canvas_pixels(page)) < 0.7 * with_expert), "the expert pose stayed"
+
+        for _ in range(3):
+            page.keyboard.press("ArrowRight")
+        page.wait_for_selector("text=step 2 of 3 (0..2)", timeout=10_000)
+        assert wait_until(lambda: shown_step(page) == (2, 2, 2), timeout=5)  # the last step is as far as it goes
+
+        # show() from the server side: an open page follows it, and a one-step episode has nothing to scrub
+        viewer.show("another episode", three_steps()[:1], t=0)
+        page.wait_for_selector("text=step 0 of 1 (0..0)", timeout=10_000)
+        assert "another episode" in page.inner_text("body") and shown_step(page) == (0, 0, 0)
+        assert slider.get_attribute("aria-disabled") == "true"
+    finally:
+        page.close()
+
+
+def test_shows_from_several_threads_leave_the_slider_on_the_step_described(browser, viewer):
+    steps = three_steps() + [replace(block_on_slab(), title="release")]
+
+    def worker(t):
+        for _ in range(5):
+            viewer.show(f"thread {t}", steps, t=t)
+
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(worker, range(4)))  # re-raises here any worker's exception
+    viewer.show("after the threads", steps, t=1)  # still working after them
+    page = browser.new_page(viewport={"width": 1024, "height": 768})
+    try:
+        page.goto(viewer.url, timeout=20_000)
+        page.wait_for_selector("text=step 1 of 4 (0..3)", timeout=20_000)
+        assert shown_step(page) == (1, 3, 1) and "after the threads" in page.inner_text("body")
+        with ThreadPoolExecutor(4) as pool:  # and with a page open, the last show wins on it too
+            list(pool.map(worker, range(4)))
+        viewer.show("settled", steps, t=3)
+        page.wait_for_selector("text=settled", timeout=10_000)
+        assert wait_until(lambda: shown_step(page) == (3, 3, 3), timeout=10), shown_step(page)
+    finally:
+        page.close()
+
+
+def test_a_30000_voxel_episode_is_drawn_and_scrubbed(browser, viewer):
+    rng = np.random.default_rng(0)
+
+    def big(n, code):
+        centers = rng.uniform((0.0, -0.3, 0.75), (0.6, 0.3, 1.1), (n, 3))
+        return replace(block_on_slab(), voxel_centers=centers, voxel_colors=rng.integers(0, 256, (n, 3), dtype=np.uint8),
+                       skill_code=code)
+
+    viewer.show("big", [big(30_000, 1), big(20_000, 2)], t=0)
+    page = browser.new_page(viewport={"width": 1024, "height": 768})
+    try:
+        page.goto(viewer.url, timeout=20_000)
+        page.wait_for_selector("text=step 0 of 2 (0..1)", timeout=20_000)
+        page.locator("[role=slider]").focus()
+        page.keyboard.press("ArrowRight")
+        page.wait_for_selector("text=step 1 of 2 (0..1)", timeout=20_000)
+        assert "skill code: 2" in page.inner_text("body")  # written once the server has drawn the step
+    finally:
+        page.close()

@@ -18,6 +18,8 @@ from sim.objects import COLORS
 from sim.tasks import get_task
 from sim.tasks.push_buttons import BUTTON_COLORS
 
+pytestmark = pytest.mark.integration
+
 COLOR_TASKS = ("close_jar", "light_bulb_in", "push_buttons", "slide_block_to_color_target", "stack_blocks")
 
 
@@ -70,6 +72,7 @@ def test_a_swap_repaints_only_the_painted_pixels_with_the_new_paint(root):
     assert np.array_equal(dataset.skill_image(0, step, 32), view)
 
 
+@pytest.mark.unit
 def test_a_swap_renames_every_colour_word_at_once():
     rgb = np.eye(3, dtype=np.float32)
     swap = ColorSwap({"maroon": "green", "green": "olive", "olive": "maroon"}, rgb, rgb[[1, 2, 0]])
@@ -78,6 +81,7 @@ def test_a_swap_renames_every_colour_word_at_once():
     assert swap.instruction("push the greenish maroons") == "push the greenish maroons"  # whole words only
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("task", COLOR_TASKS)
 def test_every_phrasing_names_only_its_own_colours(task):
     """So a swap renames exactly the colours the scene shows for that variation."""

@@ -5,8 +5,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from model.checkpoint import load_checkpoint
 from sim.demo import record_demo, save_demo
+
+pytestmark = pytest.mark.e2e
 
 BIN = Path(sys.executable).parent
 

@@ -6,7 +6,9 @@ import pytest
 import torch
 
 from model.config import CONFIGS
-from model.policy import PerceiverPolicy, losses, offset_at
+from model.policy import PerceiverPolicy, losses
+
+pytestmark = pytest.mark.unit
 
 CFG = CONFIGS["tiny"].model
 B = 2
@@ -172,79 +174,6 @@ def film_condition(policy, inputs):
     return seen["condition"]
 
 
-def test_attention_pool_weighs_the_words_and_ignores_padding():
-    cfg = replace(CFG, language_pool="attention")
-    pooled, meaned = make_policy(cfg).eval(), make_policy().eval()
-    assert not list(meaned.lang_pool.parameters())  # the mean pool adds nothing to old checkpoints
-    inputs = make_inputs()
-    padding_changed = with_tokens_shifted(inputs, slice(7, None))  # make_inputs: 7 real tokens
-    one_word_changed = with_tokens_shifted(inputs, 3)
-    dim = cfg.latent_dim
-    base = film_condition(pooled, inputs)[:, :dim]
-    assert torch.allclose(film_condition(pooled, padding_changed)[:, :dim], base, atol=1e-5)
-    assert not torch.allclose(film_condition(pooled, one_word_changed)[:, :dim], base, atol=1e-3)
-    with torch.no_grad():
-        pooled.film.weight.normal_(std=0.1)
-    pooled.train()
-    losses(pooled(**inputs), make_targets())["total"].backward()
-    assert pooled.lang_pool.query.grad.abs().sum() > 0
-    assert pooled.lang_pool.attn.to_kv.weight.grad.abs().sum() > 0
-
-
-def test_decoder_language_reads_the_real_words_at_every_voxel():
-    plain = make_policy()
-    assert plain.decoder_language is None  # off: old checkpoints keep their parameter names
-    policy = make_policy(replace(CFG, decoder_language=True)).eval()
-    inputs = make_inputs()
-    padding_changed = with_tokens_shifted(inputs, slice(7, None))
-    seen = {}
-    hook = policy.decoder_language.register_forward_hook(lambda module, args, out: seen.update(out=out))
-    with torch.no_grad():
-        base = policy(**inputs)["translation"]
-        words = seen["out"]
-        assert torch.allclose(policy(**padding_changed)["translation"], base, atol=1e-5)
-    hook.remove()
-    side = CFG.tokens_per_side
-    assert words.shape == (B, side ** 3, CFG.latent_dim)
-    assert words.std(dim=1).mean() > 0  # each voxel token reads the words its own way
-    policy.train()
-    losses(policy(**inputs), make_targets())["total"].backward()
-    assert policy.decoder_language.to_kv.weight.grad.abs().sum() > 0
-    assert policy.decoder_language.to_q.weight.grad.abs().sum() > 0
-
-
-def test_language_match_starts_as_the_plain_heatmap_then_scores_voxels_by_their_words():
-    assert make_policy().language_match is None  # off: old checkpoints keep their parameter names
-    cfg = replace(CFG, language_match=True)
-    policy = make_policy(cfg).eval()
-    inputs = make_inputs()
-    with torch.no_grad():
-        start = policy(**inputs)["translation"]
-        matcher, policy.language_match = policy.language_match, None
-        plain = policy(**inputs)["translation"]
-        policy.language_match = matcher
-    # a zero key: the same constant on every voxel, so the heatmap's softmax is unchanged
-    assert torch.allclose(start.flatten(1).softmax(-1), plain.flatten(1).softmax(-1), atol=1e-6)
-
-    policy.train()
-    losses(policy(**inputs), make_targets())["total"].backward()
-    assert policy.language_match.to_key.weight.grad.abs().sum() > 0  # it learns from zero
-    with torch.no_grad():
-        policy.language_match.to_key.weight.normal_(std=0.5)
-    policy.eval()
-    with torch.no_grad():
-        base = policy(**inputs)["translation"]
-        assert torch.allclose(policy(**with_tokens_shifted(inputs, slice(7, None)))["translation"], base, atol=1e-5)
-        moved = policy(**with_tokens_shifted(inputs, 3))["translation"] - base
-    # one word changed moves the logits of voxels by different amounts (not one shared shift)
-    assert moved.flatten(1).std(dim=1).min() > 1e-3
-
-
-def test_unknown_language_pool_is_a_clear_error():
-    with pytest.raises(ValueError, match="language_pool"):
-        make_policy(replace(CFG, language_pool="max"))
-
-
 def test_eval_mode_is_deterministic():
     policy = make_policy().eval()
     inputs = make_inputs()
@@ -280,6 +209,7 @@ def test_losses_reject_misshapen_targets():
         losses(outputs, {k: v for k, v in make_targets().items() if k != "gripper"})
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("final_conv_kernel", [3, 1])  # PerAct's, and the cheap one
 def test_a_tiny_policy_overfits_one_batch(final_conv_kernel):
     policy = make_policy(replace(CFG, dropout=0.0, final_conv_kernel=final_conv_kernel))
@@ -304,51 +234,7 @@ def test_an_unsupported_final_conv_kernel_is_a_clear_error():
         make_policy(replace(CFG, final_conv_kernel=2))
 
 
-def test_gaussian_translation_target_counts_a_near_miss_as_less_wrong():
-    from model.targets import gaussian_heatmap
-
-    d = CFG.voxel_size
-    target = {**make_targets(batch=1), "translation": torch.tensor([(10 * d + 10) * d + 10])}
-
-    def blob_at(x):  # a prediction spread around voxel (x, 10, 10)
-        heat = gaussian_heatmap(torch.tensor([(x * d + 10) * d + 10]), d, 1.5)
-        return {"translation": heat.log().reshape(1, d, d, d), "rotation": torch.zeros(1, 3, CFG.rotation_bins),
-                "gripper": torch.zeros(1, 2), "collision": torch.zeros(1, 2)}
-
-    def loss(x, sigma):
-        return float(losses(blob_at(x), target, translation_sigma=sigma)["translation"])
-
-    exact, near, far = loss(10, 1.5), loss(11, 1.5), loss(15, 1.5)
-    assert exact < near < far
-    assert near - exact < (far - exact) / 10  # one voxel off costs far less than five
-    with pytest.raises(ValueError, match="translation_sigma"):
-        replace(CONFIGS["tiny"].train, translation_sigma=-1.0)
-
-
-def test_offset_head_starts_at_the_voxel_centre_and_learns_where_in_the_voxel_the_target_is():
-    policy = make_policy(replace(CFG, dropout=0.0, translation_offset=True))
-    inputs, targets = make_inputs(), make_targets()
-    outputs = policy(**inputs)
-    d = CFG.voxel_size
-    assert outputs["offset"].shape == (B, 3, d, d, d) and not outputs["offset"].any()  # the centre, at first
-    targets["offset"] = torch.tensor([[0.4, -0.3, 0.1], [-0.45, 0.2, 0.35]])
-    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
-    first = losses(outputs, targets)["offset"].item()
-    for _ in range(100):
-        result = losses(policy(**inputs), targets)
-        optimizer.zero_grad()
-        result["total"].backward()
-        optimizer.step()
-    assert result["offset"].item() < 0.2 * first, (first, result["offset"].item())
-    assert result["total"].item() == pytest.approx(sum(v.item() for k, v in result.items() if k != "total"), rel=1e-5)
-    outputs = policy(**inputs)
-    assert outputs["offset"].abs().max() <= 0.5  # within the voxel
-    assert torch.allclose(offset_at(outputs["offset"], targets["translation"]), targets["offset"], atol=0.1)
-    with pytest.raises(ValueError, match="target 'offset'"):
-        losses(outputs, make_targets())
-    assert "offset" not in make_policy()(**inputs)  # off by default: earlier checkpoints load as they were
-
-
+@pytest.mark.integration
 def test_hover_head_learns_how_high_above_the_voxel_to_act():
     policy = make_policy(replace(CFG, dropout=0.0, hover_heights=(0.08, 0.12)))
     inputs, targets = make_inputs(), make_targets()
@@ -379,36 +265,3 @@ def _fit_translation(policy, inputs, targets, steps=150):
         optimizer.step()
     with torch.no_grad():
         return policy.eval()(**inputs)["translation"].flatten(1).argmax(1).tolist()
-
-
-def test_timestep_embedding_starts_as_the_policy_without_it_and_tells_apart_look_alike_inputs():
-    from model.inputs import proprio_vector
-    from model.policy import keyframe_timestep
-
-    # 512-wide language inputs, as when this fit's 150 steps were calibrated (the inputs are random
-    # tokens: the encoder plays no part here)
-    cfg = replace(CFG, dropout=0.0, policy_timestep=True, text_encoder="clip-random")
-    steps = torch.arange(cfg.max_timestep + 3)  # past the end clamps to the last embedding
-    scaled = torch.stack([proprio_vector(1.0, [0.04, 0.04], int(t), cfg.max_timestep)[3] for t in steps])
-    assert keyframe_timestep(scaled, cfg.max_timestep).tolist() == steps.clamp(max=cfg.max_timestep - 1).tolist()
-
-    # the last in-between input of a lift and the keyframe that ends it: one scene, two targets,
-    # told apart only by the keyframe timestep
-    inputs = {k: v[:1].repeat(2, *[1] * (v.dim() - 1)) for k, v in make_inputs(cfg).items()}
-    inputs["proprio"] = torch.stack([proprio_vector(0.0, [0.01, 0.01], t, cfg.max_timestep) for t in (3, 4)])
-    targets = make_targets()
-    targets["translation"] = torch.tensor([5, cfg.voxel_size ** 3 - 7])
-
-    without = make_policy(replace(cfg, policy_timestep=False)).eval()
-    policy = make_policy(cfg)
-    missing = policy.load_state_dict(without.state_dict(), strict=False).missing_keys
-    assert missing == ["timestep_embedding.weight"]
-    policy.eval()
-    with torch.no_grad():
-        assert torch.equal(policy(**inputs)["translation"], without(**inputs)["translation"])  # a warm start acts as before
-
-    # from the same weights and the same steps: PerAct's scalar alone leaves both at one target
-    # (the loss stays at ln 2), the embedding gives each its own
-    assert _fit_translation(policy, inputs, targets) == targets["translation"].tolist()
-    answers = _fit_translation(without, inputs, targets)
-    assert answers[0] == answers[1]

@@ -7,6 +7,8 @@ import torch.nn.functional as F
 from model.config import CONFIGS
 from model.skill import SkillModel, attention_mask, codebook_stats, majority_vote
 
+pytestmark = pytest.mark.unit
+
 CFG = CONFIGS["tiny"].model
 B, T, L = 3, 4, CFG.language_tokens
 

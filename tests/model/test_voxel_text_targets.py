@@ -12,6 +12,8 @@ from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_m
                            translation_index)
 from model.voxel import Voxelizer
 
+pytestmark = pytest.mark.unit
+
 BOUNDS = (-0.3, -0.5, 0.6, 0.7, 0.5, 1.6)
 
 
@@ -104,20 +106,6 @@ def test_augmentation_moves_points_and_targets_together():
     assert abs(yaw) <= 45 + 1e-6 and abs(round(yaw / 5) * 5 - yaw) < 1e-6
 
 
-def test_augmentation_groups_share_one_transform():
-    rng = np.random.default_rng(1)
-    targets = np.array([[0.2, 0.1, 0.9], [0.3, -0.1, 0.8], [0.25, 0.0, 0.85]])
-    quats = np.tile(Rotation.from_euler("xyz", (180, 0, 0), degrees=True).as_quat(), (3, 1))
-    points = torch.tensor([[[0.2, 0.1, 0.9], [0.0, 0.0, 1.0]]] * 3, dtype=torch.float32)
-    new_points, new_targets, _ = augment_se3(points, targets, quats, BOUNDS, rng, 0.125, 45.0, 5.0, groups=[0, 0, 1])
-    assert torch.allclose(new_points[0], new_points[1])  # one scene, one transform
-    assert not torch.allclose(new_points[0], new_points[2])
-    # the two targets of a group keep their distance and relative place after the shared motion
-    assert np.isclose(np.linalg.norm(new_targets[0] - new_targets[1]), np.linalg.norm(targets[0] - targets[1]))
-    with pytest.raises(ValueError, match="groups"):
-        augment_se3(points, targets, quats, BOUNDS, rng, 0.125, 45.0, 5.0, groups=[0, 1])
-
-
 @pytest.fixture(scope="module")
 def encoder():
     from model.text import ClipTextEncoder
@@ -126,6 +114,7 @@ def encoder():
         return ClipTextEncoder(random_seed=0)
 
 
+@pytest.mark.integration
 def test_the_random_clip_tower_is_loud_and_fingerprinted(encoder):
     assert encoder.identity.source == "random:seed=0" and not encoder.identity.pretrained
     tokens, mask = encoder.encode(["open the top drawer", "turn left tap"])
@@ -136,6 +125,7 @@ def test_the_random_clip_tower_is_loud_and_fingerprinted(encoder):
     assert not torch.allclose(tokens[0], tokens[1])
 
 
+@pytest.mark.integration
 def test_text_encoder_rejects_empty_instructions_and_foreign_checkpoints(encoder):
     from model.text import TextEncoderMismatchError
 
@@ -148,6 +138,7 @@ def test_text_encoder_rejects_empty_instructions_and_foreign_checkpoints(encoder
         encoder.check({**encoder.identity.to_dict(), "probe": tuple(v + 0.01 for v in probe)})
 
 
+@pytest.mark.integration
 def test_an_older_checkpoint_s_fingerprint_is_matched_within_float_noise(encoder):
     """Checkpoints from before the probe was kept hold only the hash of the rounded probe features;
     on another CPU one of those values can round the other way, and that is still the same encoder."""
@@ -167,29 +158,13 @@ def test_an_older_checkpoint_s_fingerprint_is_matched_within_float_noise(encoder
         encoder.check({**older, "fingerprint": "0" * 16})
 
 
-def test_embedding_features_skip_the_tower_and_are_told_apart_from_it(encoder):
-    from model.text import ClipTextEncoder, TextEncoderMismatchError
+def test_a_checkpoint_read_at_another_place_of_the_encoder_is_refused(encoder):
+    from model.text import TextEncoderMismatchError
 
-    with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):
-        embedding = ClipTextEncoder(random_seed=0, features="embedding")
-    assert embedding.identity.features == "embedding" and encoder.identity.features == "tower"
-    assert embedding.identity.fingerprint != encoder.identity.fingerprint
-    texts = ["open the top drawer", "open the bottom drawer"]
-    raw, mask = embedding.encode(texts)
-    mixed, _ = encoder.encode(texts)
-    assert torch.equal(mask, encoder.encode(texts)[1])
-    # token 4 ("drawer") follows the differing word: the tower's causal attention mixes that word
-    # in, the embedding is of "drawer" at position 4 alone
-    assert torch.equal(raw[0, 4], raw[1, 4]) and not torch.allclose(mixed[0, 4], mixed[1, 4])
-    assert not torch.allclose(raw[0, 3], raw[1, 3])
-    with pytest.raises(TextEncoderMismatchError, match="'tower' features"):
-        embedding.check(encoder.identity.to_dict())
-    old = {k: v for k, v in encoder.identity.to_dict().items() if k != "features"}  # a checkpoint from before
-    encoder.check(old)
-    with pytest.raises(TextEncoderMismatchError, match="'tower' features"):
-        embedding.check(old)
-    with pytest.raises(ValueError, match="unknown text features"):
-        ClipTextEncoder(random_seed=0, features="middle")
+    elsewhere = {**encoder.identity.to_dict(), "features": "embedding"}  # measured and left off
+    with pytest.raises(TextEncoderMismatchError, match="'embedding' features, measured and left off"):
+        encoder.check(elsewhere)
+    encoder.check({k: v for k, v in encoder.identity.to_dict().items() if k != "features"})  # from before: the tower
 
 
 def test_clip_without_its_weights_is_an_error_not_a_random_tower(monkeypatch, tmp_path):
@@ -210,6 +185,7 @@ def minilm():
     return MiniLMTextEncoder()
 
 
+@pytest.mark.integration
 def test_minilm_loads_offline_from_its_package_with_the_pinned_weights(minilm, monkeypatch):
     from model.text import MINILM_SHA256, MiniLMTextEncoder
 
@@ -231,6 +207,7 @@ def test_minilm_loads_offline_from_its_package_with_the_pinned_weights(minilm, m
     assert cos(red_a, red_b, dim=0) > cos(red_a, blue_a, dim=0)
 
 
+@pytest.mark.integration
 def test_tampered_minilm_weights_are_refused(tmp_path):
     import shutil
 

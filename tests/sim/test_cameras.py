@@ -1,12 +1,15 @@
 """Cameras: the observation contract, and depth lifted to the world lands on the object."""
 
 import numpy as np
+import pytest
 
 from sim.cameras import CAMERA_NAMES, depth_to_world
 from sim.env import TaskEnv
 from sim.geometry import TABLE_HEIGHT
 from sim.objects import box
 from sim.scene import Scene
+
+pytestmark = pytest.mark.integration
 
 
 def test_observation_contract():

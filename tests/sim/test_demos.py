@@ -8,6 +8,8 @@ import pytest
 from sim.demo import DemoError, load_demo, record_demo, save_demo
 from sim.keyframes import discover_keyframes
 
+pytestmark = pytest.mark.integration
+
 TASK = "meat_off_grill"
 
 
@@ -83,6 +85,7 @@ def test_corrupt_or_missing_episode_file_fails_clearly(demo, tmp_path):
         load_demo(path)
 
 
+@pytest.mark.unit
 def test_keyframe_heuristic_on_a_synthetic_sequence():
     moving, still = [0.5] * 7, [0.0] * 7
     velocities = [moving] * 5 + [still] + [moving] * 5 + [still] * 2 + [moving] * 4 + [still]

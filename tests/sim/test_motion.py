@@ -7,6 +7,8 @@ from sim.actions import Action, Failure, InvalidActionError
 from sim.env import TaskEnv
 from sim.geometry import TABLE_HEIGHT, quat_down
 
+pytestmark = pytest.mark.integration
+
 
 @pytest.fixture(scope="module")
 def env():
@@ -102,6 +104,7 @@ def test_a_plan_is_the_same_for_the_same_seed():
     assert paths[0][0] and paths[0] == paths[1]
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("position, quaternion", [
     ((np.nan, 0.0, 1.0), (0, 0, 0, 1)),
     ((0.1, 0.0, 1.0), (0, 0, 0, 0)),
@@ -137,6 +140,7 @@ def _wall(q) -> bool:
     return bool(0.4 < q[0] < 0.6 and q[1] < 0.6)
 
 
+@pytest.mark.unit
 def test_rrt_connect_goes_around_an_obstacle_and_repeats_for_a_seed():
     from sim.planning import plan_joint_path, segment_free
 

@@ -12,6 +12,8 @@ from sim.objects import COLOR_NAMES
 from sim.tasks.base import NotInLayoutError
 from sim.tasks import PHASES, TASK_NAMES, get_task
 
+pytestmark = pytest.mark.integration
+
 SEEDS = (0, 1, EVAL_SEED_BASE + 3)
 VARIATION_COUNTS = {
     "open_drawer": 3, "meat_off_grill": 2, "slide_block_to_color_target": 4, "turn_tap": 2,
@@ -58,6 +60,7 @@ def list_lazily_first_half(env):
     return [next(generator) for _ in range(total // 2)]
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_variations_and_instructions_are_complete(task):
     cls = get_task(task)
@@ -119,6 +122,7 @@ def test_mid_air_release_fails_the_check():
         assert not env.success()
 
 
+@pytest.mark.unit
 def test_single_language_instruction_is_first_template():
     cls = get_task("open_drawer")
     assert cls.instructions(0)[0] == re.sub("%s", "bottom", cls.templates[0])
@@ -199,6 +203,7 @@ def test_every_stack_blocks_variation_finishes_within_25_keyframes():
     assert max(row["keyframes"] for row in rows) <= 25
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_each_task_has_three_paraphrases_that_no_template_says(task):
     cls = get_task(task)

@@ -1,0 +1,149 @@
+"""Making agents: `experact train`, `experact recipe`, `experact export`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from backend.cli import app
+from backend.cli.common import fail, checkpoint_or_fail, decoding_or_fail, tasks_or_fail, write_atomic, JSON_HELP
+
+
+@app.command()
+def train(
+    config: str = typer.Option("cpu", help="Configuration: cpu (the CPU default), paper, or tiny (smoke tests); "
+                                             "fields may be changed, e.g. cpu:final_conv_kernel=1:lr=0.01."),
+    data: Path = typer.Option(..., help="Dataset root written by `experact collect`."),
+    out: Path = typer.Option(..., help="Run folder: checkpoint.pt and metrics.jsonl are written here."),
+    ablation: str = typer.Option("multi_lang", help="Table 1 row: obs_only, obs_skill, obs_lang, single_lang, image_bc, "
+                                                    "multi_lang."),
+    steps: int = typer.Option(None, min=1, help="Training steps (default: the config's)."),
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names to train on."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt after a stop, or extend a "
+                                "finished run to more steps (the same recipe; its provenance keeps the earlier schedule)."),
+    init_from: Path = typer.Option(None, help="Fine-tune: start from this checkpoint's weights (parts the config "
+                                              "adds, such as hover_heights' head, start fresh) with a new optimizer "
+                                              "and schedule; the provenance records it."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Train an agent configuration on demos (progress bar, metrics log, periodic checkpoints).
+
+    Under `torchrun --nproc-per-node N` it trains data-parallel (gloo on CPUs, one process each).
+    """
+    from model.checkpoint import CheckpointError
+    from model.config import get_config
+    from model.train import train as run_train
+    from sim.demo import DemoError
+    from model.train import with_steps
+
+    try:
+        base = get_config(config)
+        chosen = with_steps(base.with_ablation(ablation), steps)
+    except ValueError as exc:
+        fail(str(exc))
+    if not data.is_dir():
+        fail(f"--data {data} is not a directory of demos")
+    names = None if tasks == "all" else tasks_or_fail(tasks)
+    if (out / "checkpoint.pt").exists() and not resume:
+        fail(f"{out / 'checkpoint.pt'} exists: pass --resume to continue it, or choose another --out")
+    if init_from is not None:
+        checkpoint_or_fail(init_from, "--init-from")
+    try:
+        result = run_train(chosen, data, out, resume=resume, progress=not as_json, tasks=names, init_from=init_from)
+    except (FileNotFoundError, ValueError, CheckpointError, DemoError) as exc:
+        fail(str(exc))
+    if as_json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"trained {chosen.name} for {result['steps']} steps in {result['train_seconds']:.0f} s: "
+              f"{result['checkpoint']}")
+
+
+@app.command()
+def recipe(
+    name: str = typer.Argument("default", help="Which recipe (backend/recipe.py): default, tiny."),
+    out: Path = typer.Option(None, help="Working folder (default runs/recipe-NAME); a killed run resumes from it."),
+    ship: Path = typer.Option(None, help="Also copy the finished agent (checkpoint.pt, card.json, its report "
+                                         "episodes) into this folder, e.g. checkpoints/default."),
+    workers: int = typer.Option(2, min=1, help="Parallel simulator processes for collection and evaluation."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Make an agent from nothing: collect the demos, train every stage, choose the decoding on the
+    selection seeds, export, evaluate once on the report seeds (templates and paraphrases), and
+    write its model card. Every stage resumes."""
+    import shutil
+
+    from backend.recipe import RECIPES, run as run_recipe
+
+    if name not in RECIPES:
+        fail(f"unknown recipe {name!r}; choose from {', '.join(RECIPES)}")
+    out = out or Path(f"runs/recipe-{name}")
+    try:
+        card = run_recipe(name, out, workers=workers, progress=not as_json,
+                          log=(lambda message: None) if as_json else print)
+    except (RuntimeError, ValueError, FileNotFoundError) as exc:
+        fail(str(exc))
+    if ship is not None:
+        ship.mkdir(parents=True, exist_ok=True)
+        for file in ("checkpoint.pt", "card.json", "eval_episodes.jsonl"):
+            tmp = ship / f".{file}.tmp"
+            shutil.copyfile(out / "agent" / file, tmp)
+            tmp.replace(ship / file)
+    if as_json:
+        print(json.dumps(card, indent=2))
+
+
+@app.command()
+def export(
+    checkpoint: Path = typer.Option(..., help="A training checkpoint from `experact train`."),
+    out: Path = typer.Option(..., help="Where to write the inference-only checkpoint."),
+    results: Path = typer.Option(None, help="The `experact eval` results.json of this checkpoint: also write "
+                                            "card.json beside OUT (provenance, hash, evaluation, end of the "
+                                            "training log from metrics.jsonl beside CHECKPOINT)."),
+    readout: str = typer.Option(None, help="How the exported agent reads the action's position from its heatmap "
+                                           "unless told otherwise (Agent.load, `make serve`, `experact eval`): "
+                                           "argmax, local_mean or shift_press; default: the source checkpoint's (argmax when "
+                                           "it names none). With --results, the evaluation must have used it."),
+    grasp_axis: float = typer.Option(None, min=0.0, help="The exported agent's approach-axis prior on grasps "
+                                                         "unless told otherwise (metres; 0 off; see `experact eval "
+                                                         "--grasp-axis`); default: the source checkpoint's. With "
+                                                         "--results, the evaluation must have used it."),
+) -> None:
+    """Write an inference-only copy of a checkpoint (weights, config, text-encoder identity,
+    provenance, default readout and grasp prior; no optimizer state): what ships under checkpoints/."""
+    if out.resolve() == checkpoint.resolve():
+        fail("--out must differ from --checkpoint")
+    decoding_or_fail(readout=readout, grasp_axis=grasp_axis)  # a bad value fails before any slow work
+    checkpoint_or_fail(checkpoint)
+    from backend.card import checkpoint_identity, for_file, model_card
+    from model.checkpoint import CheckpointError, export_for_inference
+
+    try:
+        decoding = decoding_or_fail(checkpoint_identity(checkpoint)["decoding"], readout=readout,
+                                     grasp_axis=grasp_axis)
+    except CheckpointError as exc:
+        fail(str(exc))
+    card = None
+    if results is not None:
+        try:
+            evaluation = json.loads(results.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            fail(f"cannot read --results {results}: {exc}")
+        if not isinstance(evaluation, dict):
+            fail(f"--results {results} is not an `experact eval` results.json (a JSON object)")
+        try:  # made from the source first, so a wrong results file leaves nothing half-written
+            card = model_card(checkpoint, evaluation, checkpoint.parent / "metrics.jsonl",
+                              decoding=decoding.to_dict())
+        except (KeyError, TypeError, AttributeError, ValueError, CheckpointError) as exc:
+            fail(f"--results {results} does not describe this checkpoint: {exc}")
+    try:
+        written = export_for_inference(checkpoint, out, decoding=decoding)
+    except CheckpointError as exc:
+        fail(str(exc))
+    print(f"{written}: {written.stat().st_size / 1e6:.1f} MB (from {checkpoint}, {checkpoint.stat().st_size / 1e6:.1f} MB)")
+    if card is not None:
+        card = for_file(card, written)
+        write_atomic(written.parent / "card.json", json.dumps(card, indent=2) + "\n")
+        print(f"{written.parent / 'card.json'}: model card (evaluation mean {card['evaluation']['mean']:.1%})")
