@@ -36,7 +36,7 @@ test-e2e: install
 bench: install
 	$(BIN)/experact bench sim
 
-# The shipped agent from nothing (backend/recipe.py): collect, train, choose on the selection
+# The shipped agent from nothing (backend/evaluation/recipe.py): collect, train, choose on the selection
 # seeds, evaluate once on the report seeds, card; resumes where a killed run stopped.
 agent: install
 	$(BIN)/experact recipe default --out runs/recipe-default --ship checkpoints/default

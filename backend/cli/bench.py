@@ -135,7 +135,7 @@ def bench_grounding(
     relational: behind the named block, away from the named target), demos are collected, the
     policy trained with the training loop, and the first action scored on held-out layouts: the
     share within one block (5 cm) of the expert's keyframe, and the seconds it all took."""
-    from backend.grounding_levels import LEVELS
+    from backend.lab.grounding_levels import LEVELS
     from model.config import get_config
 
     chosen = [name.strip() for name in levels.split(",") if name.strip()]
@@ -145,7 +145,7 @@ def bench_grounding(
         spec = get_config(f"{config}:steps={steps}")
     except ValueError as exc:
         fail(str(exc))
-    from backend import grounding_levels
+    from backend.lab import grounding_levels
 
     report = grounding_levels.run(chosen, out, spec.with_ablation("multi_lang"), demos, episodes, partners,
                                   progress=not as_json)
@@ -175,8 +175,8 @@ def bench_api(
     over real HTTP, against a throw-away database."""
     import tempfile
 
-    from backend import bench
-    from backend.service import Settings
+    from backend.service import bench
+    from backend.service.settings import Settings
 
     if checkpoint is not None and not checkpoint.is_file():
         fail(f"checkpoint {checkpoint} does not exist")

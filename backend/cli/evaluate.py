@@ -68,8 +68,8 @@ def evaluate(
                                               "on any agent of it."),
 ) -> None:
     """Closed-loop evaluation: success per task with 95% intervals and failures by reason."""
-    from backend import evaluation as ev
-    from backend.card import checkpoint_identity
+    from backend.evaluation import rollout as ev
+    from backend.evaluation.card import checkpoint_identity
 
     from sim.seeds import SEED_SETS
 
@@ -170,8 +170,8 @@ def reproduce(
 ) -> None:
     """The paper's Table 1 on our suite: train every row with the same budget, evaluate all,
     print our table beside the paper's. Resumable: finished rows are reused."""
-    from backend.reproduce import reproduce as run_reproduce
-    from backend.reproduce import to_markdown
+    from backend.lab.reproduce import reproduce as run_reproduce
+    from backend.lab.reproduce import to_markdown
     from model.config import ABLATIONS, get_config
 
     try:

@@ -22,8 +22,8 @@ def analyze(
 ) -> None:
     """Skill codes measured: usage and perplexity; NMI and purity of code vs task, variation and
     expert phase beside a shuffled-code chance baseline; code x phase and code x task heatmaps."""
-    from backend.analysis import analyze as run_analyze
-    from backend.analysis import to_markdown
+    from backend.lab.analysis import analyze as run_analyze
+    from backend.lab.analysis import to_markdown
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError
 
@@ -57,9 +57,9 @@ def fit(
     if not data.is_dir():
         fail(f"--data {data} is not a directory of demos")
     decoding_or_fail(readout=readout, grasp_axis=grasp_axis)
-    from backend.card import checkpoint_identity
-    from backend.fit import fit as run_fit
-    from backend.fit import to_markdown
+    from backend.evaluation.card import checkpoint_identity
+    from backend.lab.fit import fit as run_fit
+    from backend.lab.fit import to_markdown
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError
     try:
@@ -85,7 +85,7 @@ def replay(
     does not reproduce the logged outcome."""
     from tqdm import tqdm
 
-    from backend import replay as replaying
+    from backend.lab import replay as replaying
 
     try:
         rows = replaying.load_episodes(episodes)
@@ -128,7 +128,7 @@ def words(
     changes, how far the action moves, and whether it moves toward the expert's new target."""
     names = tasks_or_fail(tasks)  # the cheap checks first: the imports below take seconds
     checkpoint_or_fail(checkpoint)
-    from backend.grounding import EVAL_SEED_BASE, grounding, to_markdown
+    from backend.lab.words import EVAL_SEED_BASE, grounding, to_markdown
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError
 
@@ -149,7 +149,7 @@ def curves(
 ) -> None:
     """Training runs side by side: translation loss against steps and against wall-clock hours
     (a plot), and per run its steps, seconds per step and final losses."""
-    from backend import curves as training_curves
+    from backend.lab import curves as training_curves
 
     try:
         logs = {run: training_curves.load_metrics(run) for run in runs}  # each log read once
@@ -182,7 +182,7 @@ def compare(
     chart), optionally beside a row of the paper's Table 1; says whether they share seeds, and
     where they do and their episode logs are there, compares each with the first episode by
     episode (wins, losses, sign test)."""
-    from backend import compare as comparing
+    from backend.lab import compare as comparing
 
     labels = list(label or [])
     if labels and len(labels) != len(evaluations):

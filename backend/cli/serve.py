@@ -30,8 +30,8 @@ def serve(
     """
     import uvicorn
 
-    from backend.app import create_app
-    from backend.service import DEFAULT_DB_URL, Settings
+    from backend.service.app import create_app
+    from backend.service.settings import DEFAULT_DB_URL, Settings
 
     if checkpoint is not None and untrained is not None:
         fail("give --checkpoint or --untrained, not both")
@@ -59,7 +59,7 @@ def serve(
         print(f"  viewer     {viewer + ' (this machine only)' if viewer and host != '127.0.0.1' else viewer or 'off'}")
         print(f"  database   {db_url}", flush=True)
 
-    from backend.service import load_agent
+    from backend.service.settings import load_agent
     from db import DatabaseError, Store
     from model.checkpoint import CheckpointError
 

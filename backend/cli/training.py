@@ -63,7 +63,7 @@ def train(
 
 @app.command()
 def recipe(
-    name: str = typer.Argument("default", help="Which recipe (backend/recipe.py): default, tiny."),
+    name: str = typer.Argument("default", help="Which recipe (backend/evaluation/recipe.py): default, tiny."),
     out: Path = typer.Option(None, help="Working folder (default runs/recipe-NAME); a killed run resumes from it."),
     ship: Path = typer.Option(None, help="Also copy the finished agent (checkpoint.pt, card.json, its report "
                                          "episodes) into this folder, e.g. checkpoints/default."),
@@ -75,7 +75,7 @@ def recipe(
     write its model card. Every stage resumes."""
     import shutil
 
-    from backend.recipe import RECIPES, run as run_recipe
+    from backend.evaluation.recipe import RECIPES, run as run_recipe
 
     if name not in RECIPES:
         fail(f"unknown recipe {name!r}; choose from {', '.join(RECIPES)}")
@@ -117,7 +117,7 @@ def export(
         fail("--out must differ from --checkpoint")
     decoding_or_fail(readout=readout, grasp_axis=grasp_axis)  # a bad value fails before any slow work
     checkpoint_or_fail(checkpoint)
-    from backend.card import checkpoint_identity, for_file, model_card
+    from backend.evaluation.card import checkpoint_identity, for_file, model_card
     from model.checkpoint import CheckpointError, export_for_inference
 
     try:

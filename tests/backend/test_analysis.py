@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.analysis import baselines, chance, conditional_mi, nmi, purity, verdict, word_stability
+from backend.lab.analysis import baselines, chance, conditional_mi, nmi, purity, verdict, word_stability
 
 pytestmark = pytest.mark.unit
 

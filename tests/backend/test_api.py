@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from backend.app import create_app
-from backend.codec import encode_depth, encode_observation, encode_rgb
-from backend.service import Settings
+from backend.service.app import create_app
+from backend.service.codec import encode_depth, encode_observation, encode_rgb
+from backend.service.settings import Settings
 from db import Store
 from sim.actions import Failure
 from sim.env import TaskEnv
@@ -284,7 +284,7 @@ def test_a_step_probe_replays_the_episode_to_the_logged_state(client, db_url):
     """Probing step t rebuilds it by replaying the logged actions: the camera image matches
     the logged one, every code and word variant is reported, and at step 0 the probe agrees
     with a direct /predict on the same observation."""
-    from backend.codec import png_bytes
+    from backend.service.codec import png_bytes
 
     store = Store(db_url)  # an episode of the scripted expert's actions, logged as evaluation would
     with TaskEnv("open_drawer", image_size=64) as env:

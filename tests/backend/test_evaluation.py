@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from backend.evaluation import AgentSpec, EpisodeResult, OracleAgent, evaluate, summarize, to_markdown, wilson_interval
+from backend.evaluation.rollout import AgentSpec, EpisodeResult, OracleAgent, evaluate, summarize, to_markdown, wilson_interval
 from sim.collect import EVAL_SEED_BASE
 from sim.tasks import PHASES, TASK_NAMES
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.grounding_levels import HIT_RADIUS, held_out_pair, variation_for
+from backend.lab.grounding_levels import HIT_RADIUS, held_out_pair, variation_for
 from sim.env import TaskEnv
 from sim.tasks import TASK_NAMES, get_task
 from sim.tasks.grounding import COLOR_PAIRS

@@ -15,9 +15,9 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from backend.app import create_app
-from backend.codec import encode_observation
-from backend.service import Settings
+from backend.service.app import create_app
+from backend.service.codec import encode_observation
+from backend.service.settings import Settings
 from db import Store
 from sim.env import TaskEnv
 

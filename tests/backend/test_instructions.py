@@ -2,7 +2,7 @@
 
 import pytest
 
-from backend.instructions import TASK_WORDS, NoMatchingTaskError, match_instruction
+from backend.service.instructions import TASK_WORDS, NoMatchingTaskError, match_instruction
 from model.text import MiniLMTextEncoder
 from sim.tasks import TASK_NAMES, get_task
 

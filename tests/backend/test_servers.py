@@ -15,8 +15,8 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import update
 
-from backend.app import create_app
-from backend.service import Settings
+from backend.service.app import create_app
+from backend.service.settings import Settings
 from db import Store
 from db.models import Server, utcnow
 

@@ -9,9 +9,9 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from backend.app import create_app
-from backend.service import DEFAULT_CHECKPOINT, Settings, public_path
-from backend.card import decoding_in
+from backend.service.app import create_app
+from backend.service.settings import DEFAULT_CHECKPOINT, Settings, public_path
+from backend.evaluation.card import decoding_in
 from model.agent import Agent
 from model.checkpoint import load_checkpoint
 from model.config import Config

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from backend.viewer import StepScene, Viewer, scene_from_voxels
+from backend.service.viewer import StepScene, Viewer, scene_from_voxels
 from model.agent import SkillTrace
 from model.voxel import Voxelizer
 from sim.actions import Action

@@ -2,7 +2,7 @@
 
 import pytest
 
-from backend.word_odds import log_odds_z, specific_words
+from backend.service.word_odds import log_odds_z, specific_words
 
 pytestmark = pytest.mark.unit
 
@@ -32,8 +32,8 @@ def test_a_word_seen_twice_is_not_called_specific_by_chance():
 def test_the_skills_api_sizes_clouds_by_specificity_with_counts_as_a_toggle(tmp_path):
     from fastapi.testclient import TestClient
 
-    from backend.app import create_app
-    from backend.service import Settings
+    from backend.service.app import create_app
+    from backend.service.settings import Settings
     from db import Store
 
     db_url = f"sqlite:///{tmp_path / 'log.db'}"

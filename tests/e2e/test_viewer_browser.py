@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from backend.viewer import StepScene, Viewer
+from backend.service.viewer import StepScene, Viewer
 
 pytestmark = [pytest.mark.e2e,
               pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"),

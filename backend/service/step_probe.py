@@ -14,7 +14,7 @@ import io
 import numpy as np
 from PIL import Image
 
-from backend.attribution import attribute
+from backend.evaluation.attribution import attribute
 from model.agent import Agent
 from sim.actions import Action
 from sim.env import TaskEnv
@@ -69,7 +69,7 @@ def predict_request(agent: Agent, episode: dict, t: int, logged_png: bytes | Non
     """The body of a POST /predict for step `t` of a logged episode (its instruction and the
     replayed observation, depth as float32: lossless, so /predict sees what the agent saw), and the
     replay's check against the log."""
-    from backend.codec import encode_observation  # the wire format is the service's
+    from backend.service.codec import encode_observation  # the wire format is the service's
 
     with TaskEnv(episode["task"], image_size=image_size) as env:
         observation = replay_to(env, agent, episode, t)

@@ -12,10 +12,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from backend import compare
-from backend import evaluation as ev
-from backend.card import checkpoint_identity
-from backend.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
+from backend.lab import compare
+from backend.evaluation import rollout as ev
+from backend.evaluation.card import checkpoint_identity
+from backend.evaluation.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
 from model.config import ABLATIONS, get_config
 from model.text import load_text_encoder
 from model.train import train, with_steps

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import Request
 
-from backend.resources import Services
+from backend.service.resources import Services
 
 
 def services(request: Request) -> Services:

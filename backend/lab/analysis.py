@@ -25,7 +25,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from sklearn.metrics import mutual_info_score, normalized_mutual_info_score
 
-from backend.figures import heatmap_png
+from backend.evaluation.figures import heatmap_png
 from db import instruction_words
 from model.agent import Agent
 from model.checkpoint import load_checkpoint

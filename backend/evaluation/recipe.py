@@ -72,7 +72,8 @@ def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: in
     """The summary of one evaluation (multi-language, on `seed_set`'s seeds) kept at `path`: read
     back when a run made the same way is there, else run (its episode log written afresh) and
     written atomically. With `demos`, the colours seen in them and not (`colours`)."""
-    from backend import card as card_facts, evaluation as ev
+    from backend.evaluation import card as card_facts
+    from backend.evaluation import rollout as ev
 
     if path.is_file():
         summary = json.loads(path.read_text())
@@ -95,7 +96,8 @@ def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: in
 
 
 def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print) -> dict:
-    from backend import card as card_facts, evaluation as ev
+    from backend.evaluation import card as card_facts
+    from backend.evaluation import rollout as ev
     from model.checkpoint import export_for_inference
     from model.config import get_config
     from model.text import load_text_encoder

@@ -10,8 +10,8 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from backend.runner import EpisodeRunner
-from backend.service import Settings, load_agent, model_info, sibling
+from backend.service.runner import EpisodeRunner
+from backend.service.settings import Settings, load_agent, model_info, sibling
 from db import Store
 from model.agent import Agent
 
@@ -25,8 +25,8 @@ def seed_skill_log(store: Store, agent: Agent) -> int:
     log_path = Path(agent.source).parent / SHIPPED_EVAL_LOG if agent.trained_steps else None
     if log_path is None or not log_path.is_file() or store.count_episodes() > 0:
         return 0
-    from backend.card import checkpoint_identity
-    from backend.evaluation import AgentSpec, log_to_store, read_episode_log
+    from backend.evaluation.card import checkpoint_identity
+    from backend.evaluation.rollout import AgentSpec, log_to_store, read_episode_log
 
     results = read_episode_log(log_path)
     spec = AgentSpec("checkpoint", path=agent.source)
@@ -46,7 +46,7 @@ class Services:
     runner: EpisodeRunner
     predictor: Agent  # its own history, used under `predict_lock`
     predict_lock: threading.Lock
-    viewer: object | None  # backend.viewer.Viewer when enabled
+    viewer: object | None  # backend.service.viewer.Viewer when enabled
     # step probes replay episodes in their own simulators: at most this many at once
     probe_slots: threading.BoundedSemaphore = field(default_factory=lambda: threading.BoundedSemaphore(2))
     server_id: int | None = None  # this server's row in the log's servers table
@@ -78,13 +78,13 @@ def open_services(settings: Settings, agent: Agent | None = None) -> Services:
     seed_skill_log(store, agent)
     runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue, server_id=server_id)
     runner.start()
-    from backend import instructions
+    from backend.service import instructions
 
     # the phrasings' sentence features for task=auto, off the request path (seconds on a CPU)
     threading.Thread(target=instructions.warm, args=(agent.encoder,), name="match-warm", daemon=True).start()
     view = None
     if settings.viewer:
-        from backend.viewer import Viewer
+        from backend.service.viewer import Viewer
 
         # Viser has no authentication: off loopback anyone could watch, so the viewer stays on
         # loopback whatever the API binds (the banner says so).

@@ -7,12 +7,12 @@ from typing import Callable, TypeVar
 
 from fastapi import APIRouter, Depends, HTTPException
 
-from backend.attribution import attribute
-from backend.codec import CodecError, decode_observation
-from backend.resources import Services
-from backend.routers.deps import services
-from backend.schemas import PredictIn, PredictOut, WhatIfIn
-from backend.security import require_token
+from backend.evaluation.attribution import attribute
+from backend.service.codec import CodecError, decode_observation
+from backend.service.resources import Services
+from backend.service.routers.deps import services
+from backend.service.schemas import PredictIn, PredictOut, WhatIfIn
+from backend.service.security import require_token
 from model.agent import Agent
 from sim.observation import Observation
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from backend.attribution import attribute, kind_of
+from backend.evaluation.attribution import attribute, kind_of
 from model.agent import Agent
 from sim.collect import EVAL_SEED_BASE
 from sim.env import TaskEnv

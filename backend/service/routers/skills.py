@@ -9,11 +9,11 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import Response
 
-from backend import figures
-from backend.resources import Services
-from backend.routers.deps import services
-from backend.schemas import SkillCode
-from backend.word_odds import log_odds_z
+from backend.evaluation import figures
+from backend.service.resources import Services
+from backend.service.routers.deps import services
+from backend.service.schemas import SkillCode
+from backend.service.word_odds import log_odds_z
 
 router = APIRouter(prefix="/skills", tags=["skills"])
 TOP_WORDS = 12

@@ -469,7 +469,7 @@ def to_csv(summary: dict) -> str:
 
 
 def bar_chart(summary: dict, path: str | os.PathLike) -> Path:
-    from backend.figures import plt, save_figure  # matplotlib, Agg backend (no display)
+    from backend.evaluation.figures import plt, save_figure  # matplotlib, Agg backend (no display)
 
     tasks = list(summary["tasks"])
     rates = [summary["tasks"][t]["success"] * 100 for t in tasks]

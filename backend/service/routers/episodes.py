@@ -9,14 +9,14 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 
-from backend.instructions import NoMatchingTaskError, match_instruction
-from backend.probe import COMPARE_CAMERA, predict_request, probe_step
-from backend.resources import Services
-from backend.routers.deps import services
-from backend.runner import QueueFullError
-from backend.schemas import MAX_ID, EpisodeId, EpisodeIn, EpisodeQueued, StepIndex
-from backend.security import require_token
-from backend.service import sibling
+from backend.service.instructions import NoMatchingTaskError, match_instruction
+from backend.service.step_probe import COMPARE_CAMERA, predict_request, probe_step
+from backend.service.resources import Services
+from backend.service.routers.deps import services
+from backend.service.runner import QueueFullError
+from backend.service.schemas import MAX_ID, EpisodeId, EpisodeIn, EpisodeQueued, StepIndex
+from backend.service.security import require_token
+from backend.service.settings import sibling
 from sim.cameras import CAMERA_NAMES
 from sim import seeds
 from sim.env import default_variation

@@ -9,9 +9,9 @@ import time
 import httpx
 import numpy as np
 
-from backend.codec import encode_observation
-from backend.live_server import running_server
-from backend.service import Settings
+from backend.service.codec import encode_observation
+from backend.service.live_server import running_server
+from backend.service.settings import Settings
 from sim.env import TaskEnv
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from backend.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
+from backend.evaluation.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
 
 
 def load_results(path: str | Path) -> dict:
@@ -38,7 +38,7 @@ def load_results(path: str | Path) -> dict:
 def load_episodes(path: str | Path) -> dict[tuple[str, int], bool] | None:
     """The episode log beside a summary (`episodes.jsonl`, written by `experact eval`) as
     (task, seed) -> success, or None where the folder has none."""
-    from backend.evaluation import read_episode_log
+    from backend.evaluation.rollout import read_episode_log
 
     path = Path(path)
     file = (path if path.is_dir() else path.parent) / "episodes.jsonl"
@@ -173,7 +173,7 @@ def plot(comparison: dict, path: str | Path) -> Path:
     """Grouped bars per task, one colour per evaluation, whiskers for the 95% intervals."""
     import numpy as np
 
-    from backend.figures import plt, save_figure  # matplotlib, Agg backend (no display)
+    from backend.evaluation.figures import plt, save_figure  # matplotlib, Agg backend (no display)
 
     tasks, rows, paper = comparison["tasks"], comparison["rows"], comparison["paper"]
     groups = len(rows) + (1 if paper else 0)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends
 
-from backend.resources import Services
-from backend.routers.deps import services
-from backend.service import model_info
+from backend.service.resources import Services
+from backend.service.routers.deps import services
+from backend.service.settings import model_info
 from db import url_kind
 from sim.tasks import TASK_NAMES, get_task
 

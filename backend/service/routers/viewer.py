@@ -4,17 +4,17 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, HTTPException
 
-from backend.resources import Services
-from backend.routers.deps import services
-from backend.schemas import ViewerIn
-from backend.security import require_token
+from backend.service.resources import Services
+from backend.service.routers.deps import services
+from backend.service.schemas import ViewerIn
+from backend.service.security import require_token
 
 router = APIRouter(prefix="/viewer", tags=["viewer"])
 
 
 @router.post("/show", dependencies=[Depends(require_token)])
 def show(body: ViewerIn, s: Services = Depends(services)) -> dict:
-    from backend.viewer import StepScene
+    from backend.service.viewer import StepScene
 
     if s.viewer is None:
         raise HTTPException(status_code=503, detail="the viewer is off (experact serve --no-viewer)")

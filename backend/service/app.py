@@ -14,10 +14,10 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 
-from backend.routers import episodes, health, pages, predict, skills, viewer
-from backend.resources import Services, close_services, open_services
-from backend.security import BodySizeLimit
-from backend.service import Settings
+from backend.service.routers import episodes, health, pages, predict, skills, viewer
+from backend.service.resources import Services, close_services, open_services
+from backend.service.security import BodySizeLimit
+from backend.service.settings import Settings
 from db import DatabaseError
 
 FRONTEND = Path(__file__).resolve().parent.parent / "frontend"

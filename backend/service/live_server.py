@@ -11,8 +11,8 @@ from dataclasses import replace
 
 import uvicorn
 
-from backend.app import create_app
-from backend.service import Settings
+from backend.service.app import create_app
+from backend.service.settings import Settings
 
 
 def free_port() -> int:

@@ -13,9 +13,9 @@ import queue
 import threading
 from dataclasses import dataclass
 
-from backend.codec import png_bytes
-from backend.evaluation import play
-from backend.service import sibling
+from backend.service.codec import png_bytes
+from backend.evaluation.rollout import play
+from backend.service.settings import sibling
 from db import Store
 from model.agent import Agent
 from sim.env import TaskEnv
@@ -107,7 +107,7 @@ class EpisodeRunner:
                 env.close()
 
     def _play(self, job: EpisodeJob, env: TaskEnv, agent: Agent) -> None:
-        from backend.viewer import scene_from_voxels  # viser is heavy: import it on first use
+        from backend.service.viewer import scene_from_voxels  # viser is heavy: import it on first use
 
         self.store.start_episode(job.id)
         observation = env.reset(job.seed, job.variation)

@@ -46,7 +46,7 @@ def _smooth(values: list[float], window: int) -> np.ndarray:
 
 def plot(logs: dict[str, list[dict]], path: str | Path, window: int = 20) -> Path:
     """`logs`: each run's label and its rows from `load_metrics`."""
-    from backend.figures import plt, save_figure  # matplotlib, Agg backend (no display)
+    from backend.evaluation.figures import plt, save_figure  # matplotlib, Agg backend (no display)
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for label, rows in logs.items():
