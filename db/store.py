@@ -392,6 +392,15 @@ class Store:
         with self._reader() as s:
             return s.scalar(query)
 
+    def activity(self) -> dict[str, int]:
+        """What the pages watch change: episodes by status and steps logged (three counts, no scans
+        beyond the status index and the steps' row count)."""
+        with self._reader() as s:
+            by_status = dict(s.execute(select(Episode.status, func.count()).group_by(Episode.status)).all())
+            steps = s.scalar(select(func.count()).select_from(Step))
+        return {"episodes": sum(by_status.values()), "running": by_status.get("running", 0),
+                "queued": by_status.get("queued", 0), "steps": steps}
+
     def skill_words(self, code: int | None = None) -> dict[int, dict[str, int]]:
         """{code: {word: count}}, words most counted first; only codes with counts."""
         return self._counts(SkillWord, SkillWord.word, code)

@@ -1,26 +1,10 @@
-// Shared page furniture: the model banner, DOM helpers and skill-code chips.
+// Shared page furniture: the model banner, skill-code chips, a step of an episode, the probes.
 // Every piece of server or user text goes in through textContent (never innerHTML).
 import { getJSON, postJSON } from "./api.js";
+import { el, safeUrl } from "./dom.js";
+import { frameButton } from "./frames.js";
 
 export const PALETTE_SIZE = 20;
-
-// el("div", {class: "x", text: "y"}, child, ...): a small DOM builder.
-export function el(tag, attrs = {}, ...children) {
-  const node = document.createElement(tag);
-  for (const [key, value] of Object.entries(attrs)) {
-    if (value === null || value === undefined || value === false) continue;
-    if (key === "text") node.textContent = String(value);
-    else if (key === "class") node.className = value;
-    else if (key === "dataset") Object.assign(node.dataset, value);
-    else if (key.startsWith("on") && typeof value === "function") node.addEventListener(key.slice(2), value);
-    else node.setAttribute(key, value === true ? "" : String(value));
-  }
-  for (const child of children) {
-    if (child === null || child === undefined || child === false) continue;
-    node.append(child instanceof Node ? child : document.createTextNode(String(child)));
-  }
-  return node;
-}
 
 export function chip(code, { forced = false, title = null } = {}) {
   if (code === null || code === undefined) return el("span", { class: "chip none", text: "-", title: title || "no code" });
@@ -43,16 +27,6 @@ export function formatSeconds(value) {
   return value === null || value === undefined ? "" : Number(value).toFixed(1);
 }
 
-// Only http(s) URLs (absolute, or relative to this page) go into src attributes.
-export function safeUrl(value) {
-  if (typeof value !== "string" || !value) return null;
-  try {
-    const url = new URL(value, window.location.href);
-    return url.protocol === "http:" || url.protocol === "https:" ? url.href : null;
-  } catch {
-    return null;
-  }
-}
 
 export function outcomeText(episode) {
   if (episode.success === true) return "success";
@@ -126,9 +100,48 @@ function renderBanner(banner, health) {
   if (model.codebook_size != null) tags.push(el("span", { class: "tag", text: `${model.codebook_size} skill codes` }));
   if (health.database && health.database.kind) tags.push(el("span", { class: "tag", text: `db: ${health.database.kind}` }));
   if (health.workers != null) {
-    tags.push(el("span", { class: "tag", text: `workers: ${health.workers}, queued: ${health.queued ?? 0}` }));
+    tags.push(el("span", { id: "queue-badge", class: "tag", text: queueText(health.workers, health.queued),
+      title: "this server's simulator workers and its queue (kept up to date)" }));
   }
   banner.replaceChildren(...tags);
+}
+
+function queueText(workers, queued) {
+  return `workers: ${workers}, queued: ${queued ?? 0}`;
+}
+
+// Watch the skill log (GET /events): the banner's queue badge follows it, and `onChange(activity,
+// previous)` runs on every change (episodes, running, queued, steps logged), for pages that list them.
+export function watchActivity(onChange = null) {
+  let previous = null;
+  const source = new EventSource("/events");
+  source.addEventListener("activity", (event) => {
+    let activity;
+    try { activity = JSON.parse(event.data); } catch { return; }
+    const badge = document.getElementById("queue-badge");
+    if (badge) badge.textContent = queueText(activity.workers, activity.server_queued);
+    if (onChange && previous !== null) onChange(activity, previous);
+    previous = activity;
+  });
+  return source;
+}
+
+// The step t of a list of steps, marked and scrolled to (a link's `&t=`); false when it is not there.
+export function selectStep(list, t) {
+  let found = false;
+  for (const item of list.querySelectorAll(".step[data-t]")) {
+    const here = item.dataset.t === String(t);
+    item.classList.toggle("selected", here);
+    if (here) { item.scrollIntoView({ block: "nearest" }); found = true; }
+  }
+  return found;
+}
+
+// The step named by the page's URL (`?episode=ID&t=T`, `&view=3d`: its 3D view too), or null.
+export function linkedStep() {
+  const params = new URLSearchParams(location.search);
+  const t = params.get("t");
+  return t !== null && /^\d+$/.test(t) ? { t: Number(t), view3d: params.get("view") === "3d" } : null;
 }
 
 // "open in 3D": POST /viewer/show and point the iframe at the returned viewer URL.
@@ -153,13 +166,11 @@ export function stepItem(step, onOpen3d, onProbe = null, episodeId = null) {
   const forced = Boolean(step.forced);
   const action = step.action || {};
   const open = action.gripper_open;
-  const frameUrl = safeUrl(step.frame_url);
   const confText = Object.entries(step.confidences || {})
     .map(([head, value]) => `${head} ${typeof value === "number" ? value.toFixed(2) : value}`).join(" | ");
   const position = Array.isArray(action.position) ? action.position.map((v) => Number(v).toFixed(3)).join(", ") : null;
   return el("li", { class: "step", dataset: { t: String(step.t) } },
-    frameUrl ? el("img", { class: "frame", src: frameUrl, alt: `front camera before step ${step.t}`, width: 96, height: 96 })
-      : el("div", { class: "frame" }),
+    frameButton(step.frame_urls, step.frame_url, `before step ${step.t}`),
     el("div", {},
       el("div", { class: "meta" },
         el("span", { class: "t", text: `t = ${step.t}` }),
@@ -172,6 +183,8 @@ export function stepItem(step, onOpen3d, onProbe = null, episodeId = null) {
         onProbe ? el("button", { type: "button", class: "small secondary probe-button", text: "what if / words",
           title: "replay the episode to this step, force every skill code and vary every word",
           onclick: () => onProbe(step.t) }) : null,
+        episodeId !== null ? el("a", { class: "small step-link", text: "link", title: "a link to this step",
+          href: `${location.pathname}?episode=${encodeURIComponent(episodeId)}&t=${encodeURIComponent(step.t)}` }) : null,
         episodeId !== null ? requestLinks(episodeId, step.t) : null),
       position ? el("div", { class: "conf", text: `target (${position})${action.ignore_collisions ? ", ignoring collisions" : ""}` }) : null,
       confText ? el("div", { class: "conf", text: `confidence: ${confText}` }) : null,
@@ -226,24 +239,38 @@ export function probeView(probe) {
     const maxT = Math.max(0.01, ...whatIf.codes.map((r) => r.translation_m));
     const maxR = Math.max(1, ...whatIf.codes.map((r) => r.rotation_deg));
     parts.push(el("h4", { text: "What if skill k: each code forced into the bottom level" }),
-      el("table", { class: "data probe-codes" },
-        el("thead", {}, el("tr", {}, ...["code", "translation change", "rotation change", "gripper"].map((h) => el("th", { text: h })))),
+      whatIf.reading ? el("p", { class: "reading", text: whatIf.reading }) : null,
+      whereLine(whatIf.own),
+      el("div", { class: "table-scroll" }, el("table", { class: "data probe-codes" },
+        el("thead", {}, el("tr", {}, ...["code", "translation change", "rotation change", "gripper", "move", "ends nearest"]
+          .map((h) => el("th", { text: h })))),
         el("tbody", {}, ...whatIf.codes.map((row) => el("tr", { class: row.code === own ? "selected" : null },
-          el("td", {}, chip(row.code), row.code === own ? " agent's own" : ""), ...deltaCells(row, maxT, maxR))))));
+          el("td", {}, chip(row.code), row.code === own ? " agent's own" : ""), ...deltaCells(row, maxT, maxR),
+          el("td", { text: row.move ?? "" }), el("td", { text: row.nearest ?? "" })))))));
   }
   const words = probe.words;
   if (words) {
     const maxT = Math.max(0.01, ...words.variants.map((r) => r.translation_m));
     const maxR = Math.max(1, ...words.variants.map((r) => r.rotation_deg));
     parts.push(el("h4", { text: "Words: each left out or swapped for one of its kind" }),
+      words.reading ? el("p", { class: "reading", text: words.reading }) : null,
       el("p", { class: "muted" }, "original code ", chip(words.code), ` for "${words.instruction}"`),
-      el("table", { class: "data probe-words" },
-        el("thead", {}, el("tr", {}, ...["word", "change", "code", "translation change", "rotation change", "gripper"].map((h) => el("th", { text: h })))),
+      whatIf ? null : whereLine(words),
+      el("div", { class: "table-scroll" }, el("table", { class: "data probe-words" },
+        el("thead", {}, el("tr", {}, ...["word", "change", "code", "translation change", "rotation change", "gripper", "move",
+          "ends nearest"].map((h) => el("th", { text: h })))),
         el("tbody", {}, ...words.variants.map((row) => el("tr", { class: row.code_changed ? "selected" : null },
           el("td", { text: row.word }), el("td", { text: row.change }), el("td", {}, chip(row.code)),
-          ...deltaCells(row, maxT, maxR))))));
+          ...deltaCells(row, maxT, maxR), el("td", { text: row.move ?? "" }), el("td", { text: row.nearest ?? "" })))))));
   }
   return parts;
+}
+
+// Where the agent's own action ends, and where the gripper was before it.
+function whereLine(own) {
+  if (!own || !own.nearest) return null;
+  return el("p", { class: "muted", text: `the agent's own action ends nearest ${own.nearest}` +
+    (own.nearest_before ? `; the gripper was nearest ${own.nearest_before}` : "") });
 }
 
 export async function probeStep(box, errorBox, episodeId, t) {

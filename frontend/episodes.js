@@ -1,8 +1,11 @@
 // Episodes page: GET /episodes with filters and pagination; a row opens GET /episodes/{id}.
 import { getJSON, query } from "./api.js";
 import {
-  chip, el, formatDate, formatSeconds, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, safeUrl, showError, stepItem,
+  chip, formatDate, formatSeconds, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep,
+  showError, stepItem, watchActivity,
 } from "./common.js";
+import { el, safeUrl } from "./dom.js";
+import { FilmPlayer, episodeFrames, frameButton } from "./frames.js";
 
 const $ = (id) => document.getElementById(id);
 const errorBox = $("error");
@@ -18,7 +21,7 @@ function filters() {
 }
 
 function syncUrl() {
-  const url = `${window.location.pathname}${query({ ...filters(), offset: offset || "" })}`;
+  const url = `${window.location.pathname}${query({ ...filters(), offset: offset || "", episode: selectedId ?? "" })}`;
   window.history.replaceState(null, "", url);
 }
 
@@ -82,8 +85,9 @@ async function loadList() {
   }
 }
 
-async function showEpisode(id) {
+async function showEpisode(id, t = null) {
   selectedId = id;
+  syncUrl();
   for (const tr of document.querySelectorAll("#episodes tbody tr")) {
     tr.classList.toggle("selected", tr.dataset.id === String(id));
   }
@@ -106,15 +110,17 @@ async function showEpisode(id) {
       .then(() => $("viewer-note").classList.add("hidden")), (t) => probeStep($("probe"), errorBox, episode.id, t), episode.id));
     $("probe").replaceChildren();
     $("probe").classList.add("hidden");
-    const finalUrl = safeUrl(episode.final_frame_url);
-    if (finalUrl) {
+    if (safeUrl(episode.final_frame_url)) {
       items.push(el("li", { class: "step" },
-        el("img", { class: "frame", src: finalUrl, alt: "front camera after the last step", width: 96, height: 96 }),
+        frameButton(episode.final_frame_urls, episode.final_frame_url, "after the last step"),
         el("div", { class: "meta" }, el("span", { class: "t", text: "final observation" }))));
     }
+    const film = new FilmPlayer($("detail-film"));
+    film.setFrames(episodeFrames(episode));
     $("detail-steps").replaceChildren(...items);
     if (!steps.length) $("detail-steps").append(el("li", { class: "muted", text: "no steps recorded" }));
-    $("detail").scrollIntoView({ behavior: "smooth", block: "start" });
+    if (t !== null && selectStep($("detail-steps"), t)) film.showStep(t);  // a link to one step
+    else $("detail").scrollIntoView({ behavior: "smooth", block: "start" });
   } catch (err) {
     showError(errorBox, err);
   }
@@ -129,6 +135,10 @@ async function init() {
   $("prev").addEventListener("click", () => { offset = Math.max(0, offset - Number(filters().limit)); loadList(); });
   $("next").addEventListener("click", () => { offset += Number(filters().limit); loadList(); });
   const list = loadList();
+  // episodes queued, started, finished or stepped elsewhere: the list follows without a reload
+  watchActivity((now, before) => {
+    if (["episodes", "running", "queued", "steps"].some((key) => now[key] !== before[key])) loadList();
+  });
   try {
     const tasks = await getJSON("/tasks");
     const select = $("filter-task");
@@ -143,6 +153,8 @@ async function init() {
     showError(errorBox, err);
   }
   await list;
+  const linked = new URLSearchParams(window.location.search).get("episode");
+  if (linked !== null && /^\d+$/.test(linked)) await showEpisode(Number(linked), linkedStep()?.t ?? null);
 }
 
 init();

@@ -1,7 +1,12 @@
 // Live page: start an episode (POST /episodes), stream its steps (GET /episodes/{id}/events),
 // show the skill-code timeline, the outcome, and a forced-code re-run side by side.
 import { getJSON, postJSON } from "./api.js";
-import { chip, el, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, safeUrl, showError, stepItem } from "./common.js";
+import {
+  chip, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep, showError, stepItem,
+  watchActivity,
+} from "./common.js";
+import { el, safeUrl } from "./dom.js";
+import { FilmPlayer, stepFrame } from "./frames.js";
 
 const $ = (id) => document.getElementById(id);
 const form = $("run-form");
@@ -45,6 +50,8 @@ function formRequest() {
 }
 
 function open3d(episodeId, t) {
+  remember({ id: episodeId }, t, true);
+  selectStep($("steps"), t);
   return openInViewer($("viewer"), errorBox, episodeId, t).then(() => $("viewer-note").classList.add("hidden"));
 }
 
@@ -69,7 +76,9 @@ function describe(run) {
   return parts.join(", ");
 }
 
-// Show `run` in the main panel (timeline, steps, status, outcome).
+let film = null;  // the episode's frames as a film (frames.js), built once the page is up
+
+// Show `run` in the main panel (timeline, steps, film, status, outcome).
 function display(run) {
   shownRun = run;
   $("run-panel").classList.remove("hidden");
@@ -83,6 +92,7 @@ function display(run) {
   $("final-frame").replaceChildren();
   $("timeline").replaceChildren(...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
   $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(s, (t) => open3d(run.id, t), (t) => probe(run.id, t), run.id)));
+  film.setFrames([...run.steps.values()].map(stepFrame));
   $("probe").replaceChildren();
   $("probe").classList.add("hidden");
   if (run.episode) renderDone(run);
@@ -95,6 +105,7 @@ function addStep(run, step) {
   if (shownRun === run) {
     $("timeline").append(chip(step.skill_code, { forced: step.forced }));
     $("steps").append(stepItem(step, (t) => open3d(run.id, t), (t) => probe(run.id, t), run.id));
+    film.add(stepFrame(step));
   }
 }
 
@@ -109,6 +120,10 @@ function renderDone(run) {
   const outcome = $("outcome");
   outcome.textContent = outcomeText(episode);
   outcome.className = `outcome ${outcomeClass(episode)}`;
+  if (episode.final_frame_urls) {
+    film.add({ t: (episode.steps || []).length, urls: episode.final_frame_urls, label: "after the last step", final: true },
+      false);
+  }
   const finalUrl = safeUrl(episode.final_frame_url);
   $("final-frame").replaceChildren(...(finalUrl ? [
     el("h3", { text: "Final frame" }),
@@ -192,8 +207,9 @@ function compareColumn(run, title) {
 }
 
 // The page's URL names the episode shown (/live?episode=ID): a reload or a shared link shows it again.
-function remember(run) {
-  history.replaceState(null, "", `/live?episode=${encodeURIComponent(run.id)}`);
+function remember(run, t = null, view3d = false) {
+  const step = t === null ? "" : `&t=${encodeURIComponent(t)}${view3d ? "&view=3d" : ""}`;
+  history.replaceState(null, "", `/live?episode=${encodeURIComponent(run.id)}${step}`);
 }
 
 // An episode already logged (a reload, a link): shown as it stands, streamed on if it still runs.
@@ -247,7 +263,9 @@ rerunButton.addEventListener("click", async () => {
 });
 
 async function init() {
+  film = new FilmPlayer($("film"));
   const health = await loadHealth();
+  watchActivity();  // the queue badge follows the server
   const size = (health && health.model && Number(health.model.codebook_size)) || 20;
   const force = $("force-code");
   const rerun = $("rerun-code");
@@ -272,7 +290,13 @@ async function init() {
   const linked = new URLSearchParams(location.search).get("episode");
   if (linked !== null) {
     try {
+      const step = linkedStep();
       await restore(linked);
+      if (step && selectStep($("steps"), step.t)) {  // a link to one step (and its 3D view)
+        film.showStep(step.t);
+        remember({ id: linked }, step.t, step.view3d);
+        if (step.view3d) await open3d(linked, step.t);
+      }
     } catch (err) {
       showError(errorBox, err);
     }

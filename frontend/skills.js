@@ -1,6 +1,7 @@
 // Skills page: a gallery of skill codes (GET /skills) and the word/task x code heatmaps.
 import { getJSON } from "./api.js";
-import { chip, el, loadHealth, showError } from "./common.js";
+import { chip, loadHealth, showError, watchActivity } from "./common.js";
+import { el } from "./dom.js";
 
 const MAX_TASKS = 3;
 const MAX_EXAMPLES = 3;
@@ -33,7 +34,8 @@ function card(entry) {
   const image = cloud(code);
 
   return el("article", { class: "card", dataset: { code: String(code) } },
-    el("div", { class: "card-head" }, chip(code), el("h3", { text: `code ${code}` }),
+    el("div", { class: "card-head" }, chip(code),
+      el("h3", {}, el("a", { href: `/?code=${code}`, text: `code ${code}`, title: "a link to this code's card" })),
       el("span", { class: "count", text: `${count} use${count === 1 ? "" : "s"}` })),
     image,
     specific.length ? el("div", {},
@@ -91,9 +93,9 @@ async function loadAnalysis() {
   document.getElementById("analysis-section").classList.remove("hidden");
 }
 
-async function main() {
-  loadHealth();
-  loadAnalysis();
+// The codes' cards, summary and matrices from GET /skills; `version` busts the matrices' cache
+// when the log has grown.
+async function loadCodes(version = "") {
   const errorBox = document.getElementById("error");
   const gallery = document.getElementById("gallery");
   const empty = document.getElementById("empty");
@@ -108,21 +110,44 @@ async function main() {
       summary.textContent = `codebook of ${skills.codebook_size} codes; none used yet`;
       return;
     }
+    empty.classList.add("hidden");
+    matrices.classList.remove("hidden");
     const total = codes.reduce((sum, entry) => sum + (Number(entry.count) || 0), 0);
     summary.textContent = `${codes.length} of ${skills.codebook_size} codes used, ${total} logged use${total === 1 ? "" : "s"}` +
       (skills.trained === false ? " (untrained agent: the codes carry no learned meaning yet)" : "");
     gallery.replaceChildren(...codes.map(card));
-    document.getElementById("weighting").addEventListener("change", () => {
-      for (const image of gallery.querySelectorAll("article.card")) {
-        image.querySelector(".wordcloud, .empty").replaceWith(cloud(Number(image.dataset.code)));
-      }
-    });
-    loadMatrix("matrix-words", "/skills/matrix/words.png");
-    loadMatrix("matrix-tasks", "/skills/matrix/tasks.png");
+    const bust = version ? `?v=${encodeURIComponent(version)}` : "";
+    loadMatrix("matrix-words", `/skills/matrix/words.png${bust}`);
+    loadMatrix("matrix-tasks", `/skills/matrix/tasks.png${bust}`);
   } catch (err) {
     showError(errorBox, err);
     matrices.classList.add("hidden");
   }
+}
+
+const REFRESH_MS = 3000;  // while episodes run, the cards are redrawn at most this often
+
+async function main() {
+  loadHealth();
+  loadAnalysis();
+  const gallery = document.getElementById("gallery");
+  document.getElementById("weighting").addEventListener("change", () => {
+    for (const image of gallery.querySelectorAll("article.card")) {
+      image.querySelector(".wordcloud, .empty").replaceWith(cloud(Number(image.dataset.code)));
+    }
+  });
+  await loadCodes();
+  const linked = new URLSearchParams(location.search).get("code");  // /?code=K: that code's card
+  const chosen = linked !== null && gallery.querySelector(`article.card[data-code="${CSS.escape(linked)}"]`);
+  if (chosen) {
+    chosen.classList.add("selected");
+    chosen.scrollIntoView({ block: "center" });
+  }
+  let pending = null;
+  watchActivity((now, before) => {  // new steps were logged: the clouds and counts change
+    if (now.steps === before.steps || pending) return;
+    pending = setTimeout(() => { pending = null; loadCodes(String(now.steps)); }, REFRESH_MS);
+  });
 }
 
 main();

@@ -7,6 +7,7 @@ from itertools import islice
 from typing import Iterator
 
 import numpy as np
+import pybullet as p
 
 from sim.actions import Action, Failure
 from sim.cameras import CAMERA_NAMES
@@ -154,6 +155,24 @@ class TaskEnv:
         except NotInLayoutError:
             return False
         return same_layout(reference, self.layout())
+
+    def part_name(self, body: int, link: int = -1) -> str:
+        """A body by the name the task gave it, `name#link` for a link other than the base."""
+        name = self.scene.body_name(body) or f"body {body}"
+        return name if link < 0 else f"{name}#{link}"
+
+    def nearest_part(self, point) -> tuple[str, float]:
+        """The task's body (or link) whose bounding box lies nearest `point` (3,), and how far (m; 0 inside)."""
+        self._require_reset()
+        point, client, best = np.asarray(point, dtype=float), self.scene.client, (float("inf"), -1, -1)
+        for body in self.scene.bodies.values():
+            for link in range(-1, p.getNumJoints(body, physicsClientId=client)):
+                low, high = (np.asarray(corner) for corner in p.getAABB(body, link, physicsClientId=client))
+                distance = float(np.linalg.norm(np.maximum(0.0, np.maximum(low - point, point - high))))
+                if distance < best[0]:
+                    best = (distance, body, link)
+        distance, body, link = best
+        return self.part_name(body, link), distance
 
     def close(self) -> None:
         self.scene.close()

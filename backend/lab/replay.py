@@ -15,7 +15,6 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
 
 from sim.actions import Action, InvalidActionError
 from sim.env import TaskEnv
@@ -54,37 +53,18 @@ def load_episodes(path: str | Path) -> list[dict]:
     return rows
 
 
-def part_name(env: TaskEnv, body: int, link: int = -1) -> str:
-    """A body by the name the task gave it, `name#link` for a link other than the base."""
-    name = env.scene.body_name(body) or f"body {body}"
-    return name if link < 0 else f"{name}#{link}"
-
-
-def nearest_part(env: TaskEnv, point: np.ndarray) -> tuple[str, float]:
-    """The task's body (or link) whose bounding box lies nearest `point`, and how far (m; 0 inside)."""
-    client, best = env.scene.client, (float("inf"), -1, -1)
-    for body in env.scene.bodies.values():
-        for link in range(-1, p.getNumJoints(body, physicsClientId=client)):
-            low, high = (np.asarray(corner) for corner in p.getAABB(body, link, physicsClientId=client))
-            distance = float(np.linalg.norm(np.maximum(0.0, np.maximum(low - point, point - high))))
-            if distance < best[0]:
-                best = (distance, body, link)
-    distance, body, link = best
-    return part_name(env, body, link), distance
-
-
 def replay_episode(env: TaskEnv, row: dict) -> dict:
     """Step one logged episode again; per step the action, what it went to and what is held after."""
     env.reset(int(row["seed"]), int(row["variation"]), render=False)
     steps = []
     for index, action in enumerate(row["actions"]):
-        near, distance = nearest_part(env, np.asarray(action.position))
+        near, distance = env.nearest_part(np.asarray(action.position))
         result = env.step(action, render=False)
         grasp = env.scene.grasp
         steps.append({
             "step": index, "gripper_open": action.gripper_open, "position": list(action.position),
             "nearest": near, "nearest_m": round(distance, 4),
-            "held": part_name(env, grasp.body, grasp.link) if grasp is not None else None,
+            "held": env.part_name(grasp.body, grasp.link) if grasp is not None else None,
             "success": bool(result.success), "failure": result.failure.value if result.failure else None,
         })
         if result.done:

@@ -20,7 +20,7 @@ from backend.service.security import BodySizeLimit
 from backend.service.settings import Settings
 from db import DatabaseError
 
-FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
+FRONTEND = Path(__file__).resolve().parents[2] / "frontend"  # backend/service/ -> the repository
 
 
 def create_app(settings: Settings | None = None, on_ready: Callable[[Services], None] | None = None,

@@ -20,7 +20,7 @@ from model.config import get_config
 from model.network import ExPerActNet
 from model.text import load_text_encoder
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]  # backend/service/ -> the repository
 DEFAULT_CHECKPOINT = REPO / "checkpoints" / "default" / "checkpoint.pt"  # the shipped agent (issue 6)
 DEFAULT_DB_URL = f"sqlite:///{REPO / 'data' / 'experact.db'}"
 DEFAULT_MAX_BODY_BYTES = 16 * 1024 * 1024

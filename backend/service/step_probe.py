@@ -76,15 +76,64 @@ def predict_request(agent: Agent, episode: dict, t: int, logged_png: bytes | Non
     return {"instruction": episode["instruction"], "observation": encode_observation(observation, "float32")}, replay_check(observation, logged_png)
 
 
+MOVES_M = 0.05  # an intervention that moves the action farther than this changes what the agent does
+BARELY_M = 0.02  # ...and one under this, for every code or word, barely matters
+
+
 def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, image_size: int) -> dict:
-    """Replay `episode` to step `t`, then force every code in turn and vary every word there."""
+    """Replay `episode` to step `t`, then force every code in turn and vary every word there; each
+    answer says where its action ends (the nearest part of the scene) and how it moved, and each
+    kind of probe gets a one-line reading."""
     with TaskEnv(episode["task"], image_size=image_size) as env:
         observation = replay_to(env, agent, episode, t)
-    step = episode["steps_detail"][t]
+        step = episode["steps_detail"][t]
+        what_if = agent.what_if(observation, episode["instruction"]) if agent.codebook_size else None
+        words = attribute(agent, observation, episode["instruction"])
+        own = (what_if or {}).get("own", {}).get("action") or words["action"]
+        gripper = observation.gripper_pose[:3]
+        for answer in [*((what_if or {}).get("codes") or []), *words["variants"]]:
+            answer.update(explain(env, own, answer["action"]))
+        where = {"nearest": env.nearest_part(own["position"])[0],
+                 "nearest_before": env.nearest_part(gripper)[0]}
+    if what_if:
+        what_if["own"].update(where)
+        what_if["reading"] = reading(what_if["codes"], "code", "the skill code", plural=False)
+    words.update(where)
+    words["reading"] = reading(words["variants"], "change of word", "the words")
     return {
         "episode_id": episode["id"], "t": t, "instruction": episode["instruction"],
         "logged": {"skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"]},
         "replay": replay_check(observation, logged_png),
-        "what_if": agent.what_if(observation, episode["instruction"]) if agent.codebook_size else None,
-        "words": attribute(agent, observation, episode["instruction"]),
+        "what_if": what_if, "words": words,
     }
+
+
+def explain(env: TaskEnv, own: dict, other: dict) -> dict:
+    """Where `other` (an action's dict) ends, and its move from the agent's own action in words."""
+    nearest, _ = env.nearest_part(other["position"])
+    delta = np.subtract(other["position"], own["position"])
+    parts = []
+    if abs(delta[2]) >= 0.01:
+        parts.append(f"{abs(delta[2]) * 100:.0f} cm {'up' if delta[2] > 0 else 'down'}")
+    if np.linalg.norm(delta[:2]) >= 0.01:
+        parts.append(f"{np.linalg.norm(delta[:2]) * 100:.0f} cm across")
+    if nearest != env.nearest_part(own["position"])[0]:
+        parts.append(f"toward {nearest}")
+    return {"nearest": nearest, "move": ", ".join(parts) or "in place"}
+
+
+def reading(rows: list[dict], unit: str, what: str, plural: bool = True) -> str:
+    """One line on what the probe found: how many of the interventions move the action, by how much."""
+    verb = {"decide": "decide", "matter": "matter"} if plural else {"decide": "decides", "matter": "matters"}
+    if not rows:
+        return f"no {unit} to try here"
+    moved = [r for r in rows if r["translation_m"] > MOVES_M or r["gripper_flip"]]
+    largest = max(r["translation_m"] for r in rows)
+    if not moved:
+        if largest < BARELY_M:
+            return f"{what} barely {verb['matter']} here: no {unit} moves the action {BARELY_M * 100:.0f} cm"
+        return (f"{what} {verb['matter']} little here: no {unit} moves the action {MOVES_M * 100:.0f} cm "
+                f"(at most {largest * 100:.1f} cm)")
+    toward = sorted({r["nearest"] for r in moved})
+    return (f"{what} {verb['decide']} here: {len(moved)} of {len(rows)} ({unit}) move the action over "
+            f"{MOVES_M * 100:.0f} cm or flip the gripper, toward {', '.join(toward[:4])}{', ...' if len(toward) > 4 else ''}")

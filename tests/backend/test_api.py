@@ -310,6 +310,15 @@ def test_a_step_probe_replays_the_episode_to_the_logged_state(client, db_url):
     words = probe["words"]  # the same history, so the same code as the what-if's own
     assert words["code"] == own["code"] and words["instruction"] == "open the middle drawer"
     assert {"dropped", "swapped for top"} <= {row["change"] for row in words["variants"] if row["word"] == "middle"}
+    # each answer says where it ends and how it moved, and each probe has its reading
+    assert own["nearest"] and own["nearest_before"] and rows[own["code"]]["move"] == "in place"
+    assert all(row["nearest"] and row["move"] for row in rows + words["variants"])
+    for reading, rows_read in ((probe["what_if"]["reading"], rows), (words["reading"], words["variants"])):
+        moved = [r for r in rows_read if r["translation_m"] > 0.05 or r["gripper_flip"]]
+        assert reading.split(" here:")[0].endswith(("decides", "decide") if moved else ("matters little", "matter little",
+                                                                                        "barely matters", "barely matter"))
+        if moved:
+            assert f"{len(moved)} of {len(rows_read)}" in reading
 
     at_start = client.post(f"/episodes/{episode_id}/steps/0/probe").json()
     direct = client.post("/predict", json={"observation": encode_observation(first),
@@ -335,3 +344,28 @@ def test_a_logged_step_comes_back_as_a_ready_predict_body(client):
     # /predict has no history, as at step 0: the same action the episode logged there
     assert answer.json()["action"]["position"] == pytest.approx(episode["steps"][0]["action"]["position"], abs=1e-6)
     assert client.get(f"/episodes/{episode['id']}/steps/{len(episode['steps']) + 5}/request").status_code == 422
+
+
+def first_activity(client) -> dict:
+    """The first `activity` event of GET /events (the stream is then closed)."""
+    with client.stream("GET", "/events") as response:
+        assert response.status_code == 200 and response.headers["content-type"].startswith("text/event-stream")
+        event = None
+        for line in response.iter_lines():
+            if line.startswith("event: "):
+                event = line.removeprefix("event: ")
+            elif line.startswith("data: ") and event == "activity":
+                return json.loads(line.removeprefix("data: "))
+    raise AssertionError("no activity event")
+
+
+def test_events_stream_what_the_log_holds_and_follow_a_new_episode(client):
+    before = first_activity(client)
+    assert set(before) == {"episodes", "running", "queued", "steps", "server_queued", "workers"}
+    assert before["workers"] == 2 and before["episodes"] == client.get("/episodes").json()["total"]
+    queued = client.post("/episodes", json={"instruction": "open the top drawer", "task": "auto", "max_steps": 2})
+    assert queued.status_code == 202
+    wait_finished(client, queued.json()["id"])
+    after = first_activity(client)
+    assert after["episodes"] == before["episodes"] + 1 and after["steps"] > before["steps"]
+    assert after["running"] == after["queued"] == after["server_queued"] == 0

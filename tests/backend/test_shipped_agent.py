@@ -60,3 +60,19 @@ def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
     # a success names no failure; anything else says why it ended
     assert (episode["success"], episode["failure"]) == (True, None) or (
         episode["success"] is False and episode["failure"] in {failure.value for failure in Failure}), episode
+
+
+def test_the_example_request_in_the_docs_is_current_and_the_shipped_agent_answers_it(tmp_path):
+    import runpy
+    import shutil
+
+    example = DEFAULT_CHECKPOINT.parents[2] / "docs" / "examples" / "predict-request.json"
+    script = example.with_name("make_predict_request.py")
+    shutil.copy(script, tmp_path / script.name)  # made again beside a copy of its script: the same bytes
+    runpy.run_path(str(tmp_path / script.name), run_name="__main__")
+    assert (tmp_path / example.name).read_bytes() == example.read_bytes()
+    url = f"sqlite:///{tmp_path / 'example.db'}"
+    with TestClient(create_app(Settings(db_url=url, viewer=False, workers=1))) as client:
+        answer = client.post("/predict", content=example.read_bytes(), headers={"Content-Type": "application/json"})
+        assert answer.status_code == 200, answer.text
+        assert len(answer.json()["action"]["position"]) == 3

@@ -169,6 +169,14 @@ def test_live_runs_an_episode_and_streams_its_steps(page, server, artifacts_dir)
     assert own == str(first["skill_code"])  # replayed to step 0, the agent chooses what it logged
     words = page.locator("#probe table.probe-words tbody tr td:first-child").all_text_contents()
     assert {"open", "top", "drawer"} <= set(words)
+    body = probed.value.json()  # each probe's one-line reading, and where each answer ends, are on the page
+    assert page.locator("#probe p.reading").all_text_contents() == [body["what_if"]["reading"], body["words"]["reading"]]
+    assert page.locator("#probe table.probe-codes tbody tr td:last-child").all_text_contents() == [
+        row["nearest"] for row in body["what_if"]["codes"]]
+    panel = page.locator("#probe").bounding_box()  # the tables scroll inside their panel, never past it
+    for table in page.locator("#probe .table-scroll").all():
+        box = table.bounding_box()
+        assert box["x"] + box["width"] <= panel["x"] + panel["width"] + 1
 
     # Re-run with a forced code: same task, variation and seed; both timelines side by side.
     forced = 1
@@ -366,4 +374,84 @@ def test_a_live_episode_has_a_link_that_survives_a_reload(page, server):
     assert page.locator("#detail-title a").get_attribute("href") == f"/live?episode={episode_id}"
     page.goto(f"{server['base']}/live?episode=999999")
     page.wait_for_function("() => document.querySelector('#error').textContent.includes('no episode 999999')")
+    assert not page.js_errors, page.js_errors
+
+
+def test_a_step_shows_all_four_cameras_and_the_episode_plays_as_a_film(page, server, artifacts_dir):
+    episode_id = finished_episode(server)
+    episode = api(server["base"], f"/episodes/{episode_id}")
+    cameras = ["front", "left_shoulder", "right_shoulder", "wrist"]
+    assert list(episode["steps"][0]["frame_urls"]) == cameras and list(episode["final_frame_urls"]) == cameras
+    page.goto(f"{server['base']}/live?episode={episode_id}")
+    page.wait_for_function("() => document.querySelector('#outcome').textContent.trim().length > 0")
+
+    # a step's picture opens its four cameras, every one a real image, larger than the thumbnail
+    page.locator("#steps .step .frame-button").first.click()
+    page.wait_for_function("""() => {
+        const images = [...document.querySelectorAll('dialog.cameras-dialog img')];
+        return images.length === 4 && images.every((i) => i.complete && i.naturalWidth > 0);
+    }""")
+    assert page.locator("dialog.cameras-dialog figcaption").all_text_contents() == [
+        "front", "left shoulder", "right shoulder", "wrist"]
+    assert page.locator("dialog.cameras-dialog img").first.bounding_box()["width"] > 200
+    page.screenshot(path=os.path.join(artifacts_dir, "live-cameras.png"))
+    page.keyboard.press("Escape")
+    page.wait_for_selector("dialog.cameras-dialog", state="detached")
+
+    # the film: a step counter, play runs through every frame to the observation after the last step
+    steps = len(episode["steps"])
+    counter = page.locator("#film .film-counter")
+    assert counter.text_content() == f"step 1 of {steps}"
+    page.select_option("#film .film-camera", "wrist")
+    assert page.get_attribute("#film .film-image", "src").endswith(f"/episodes/{episode_id}/frames/0/wrist.png")
+    page.click("#film .film-play")
+    page.wait_for_function("() => document.querySelector('#film .film-counter').textContent.startsWith('after the last')",
+                           timeout=(steps + 2) * 2000)
+    assert page.get_attribute("#film .film-image", "src").endswith(f"/frames/{steps}/wrist.png")
+    assert page.text_content("#film .film-play") == "play"  # it stops at the end
+    page.evaluate("""() => { const s = document.querySelector('#film .film-slider');
+                             s.value = '0'; s.dispatchEvent(new Event('input')); }""")
+    assert counter.text_content() == f"step 1 of {steps}"
+    assert not page.js_errors, page.js_errors
+
+
+def test_lists_and_badges_follow_the_log_without_a_reload(page, server):
+    finished_episode(server)  # the Skills page has codes to show
+    page.goto(server["base"] + "/")
+    page.wait_for_selector("article.card")
+    summary = page.text_content("#summary")
+    history = page.context.new_page()  # a second tab on the Episodes page, also never reloaded
+    history.goto(server["base"] + "/history")
+    history.wait_for_selector("#episodes tbody tr")
+    answer = api(server["base"], "/episodes", {"instruction": "open the bottom drawer", "task": "auto", "max_steps": 2})
+    history.wait_for_selector(f"#episodes tbody tr[data-id='{answer['id']}']", timeout=30_000)
+    wait_episode(server["base"], answer["id"])
+    page.wait_for_function("before => document.querySelector('#summary').textContent !== before", arg=summary,
+                           timeout=30_000)  # more logged uses of the codes
+    assert page.text_content("#queue-badge") == "workers: 2, queued: 0"
+    history.wait_for_function(
+        "id => document.querySelector(`#episodes tbody tr[data-id='${id}'] td:nth-child(5)`).textContent === 'finished'",
+        arg=answer["id"], timeout=30_000)
+    history.close()
+    assert not page.js_errors, page.js_errors
+
+
+def test_a_step_and_a_code_have_links_that_restore_them(page, server):
+    episode_id = finished_episode(server)
+    episode = api(server["base"], f"/episodes/{episode_id}")
+    last = len(episode["steps"]) - 1
+    page.goto(f"{server['base']}/live?episode={episode_id}&t={last}&view=3d")
+    page.wait_for_selector(f"#steps .step.selected[data-t='{last}']")
+    page.wait_for_function("() => document.querySelector('#viewer').src.startsWith('http')")  # its 3D view
+    assert page.text_content("#film .film-counter") == f"step {last + 1} of {len(episode['steps'])}"
+    assert page.url.endswith(f"/live?episode={episode_id}&t={last}&view=3d")
+    href = page.locator("#steps .step[data-t='0'] a.step-link").get_attribute("href")
+    assert href == f"/live?episode={episode_id}&t=0"
+    page.goto(f"{server['base']}/history?episode={episode_id}&t={last}")  # the Episodes page opens it too
+    page.wait_for_selector(f"#detail-steps .step.selected[data-t='{last}']")
+    assert f"Episode #{episode_id}" in page.text_content("#detail-title")
+    code = next(s["skill_code"] for s in episode["steps"] if s["skill_code"] is not None)
+    page.goto(f"{server['base']}/?code={code}")
+    page.wait_for_selector(f"article.card.selected[data-code='{code}']")
+    assert page.locator("article.card.selected").count() == 1
     assert not page.js_errors, page.js_errors

@@ -78,10 +78,16 @@ def variation_instruction(task: str, variation: int | None) -> str | None:
         return None
 
 
+def _frame_urls(episode_id: int, t: int) -> dict[str, str]:
+    """The observation before step t (t = the step count: after the last), one PNG per camera."""
+    return {camera: f"/episodes/{episode_id}/frames/{t}/{camera}.png" for camera in CAMERA_NAMES}
+
+
 def _step_view(episode_id: int, step: dict) -> dict:
     return {"t": step["t"], "skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"],
             "confidences": step["confidences"], "phase": step["phase"],
-            "frame_url": f"/episodes/{episode_id}/frames/{step['t']}/front.png"}
+            "frame_url": f"/episodes/{episode_id}/frames/{step['t']}/front.png",
+            "frame_urls": _frame_urls(episode_id, step["t"])}
 
 
 def _episode_view(episode: dict) -> dict:
@@ -92,6 +98,7 @@ def _episode_view(episode: dict) -> dict:
     view["variation_instruction"] = variation_instruction(episode["task"], episode.get("variation"))
     done = episode["status"] in ("finished", "failed") and len(steps) in frame_ts
     view["final_frame_url"] = f"/episodes/{episode['id']}/frames/{len(steps)}/front.png" if done else None
+    view["final_frame_urls"] = _frame_urls(episode["id"], len(steps)) if done else None
     return view
 
 

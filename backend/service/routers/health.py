@@ -1,8 +1,12 @@
-"""Model identity, service state, and the task list."""
+"""Model identity, service state (once, or as a stream the pages watch), and the task list."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+import asyncio
+import json
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import StreamingResponse
 
 from backend.service.resources import Services
 from backend.service.routers.deps import services
@@ -11,6 +15,10 @@ from db import url_kind
 from sim.tasks import TASK_NAMES, get_task
 
 router = APIRouter(tags=["model"])
+ACTIVITY_POLL_S = 1.0
+# A stream ends after this and the browser reconnects (EventSource does, after `retry`): no
+# connection outlives a server's shutdown by more than this.
+ACTIVITY_STREAM_S = 30.0
 
 
 @router.get("/health")
@@ -20,6 +28,27 @@ def health(s: Services = Depends(services)) -> dict:
         "viewer_url": s.viewer_url, "auth_required": bool(s.settings.api_token),
         "workers": s.runner.workers, "queued": s.runner.queued,
     }
+
+
+@router.get("/events")
+async def activity(request: Request, s: Services = Depends(services)) -> StreamingResponse:
+    """Server-sent `activity` events whenever the log changes: episodes in all and by state
+    (queued, running), steps logged, and this server's queue; the pages update their badges and
+    lists from it without a reload."""
+
+    async def stream():
+        yield "retry: 2000\n\n"
+        last, waited = None, 0.0
+        while waited < ACTIVITY_STREAM_S and not await request.is_disconnected():
+            now = {**await asyncio.to_thread(s.store.activity), "server_queued": s.runner.queued,
+                   "workers": s.runner.workers}
+            if now != last:
+                last = now
+                yield f"event: activity\ndata: {json.dumps(now)}\n\n"
+            await asyncio.sleep(ACTIVITY_POLL_S)
+            waited += ACTIVITY_POLL_S
+
+    return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
 
 
 @router.get("/tasks")

@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
 router = APIRouter(include_in_schema=False)
-FRONTEND = Path(__file__).resolve().parent.parent.parent / "frontend"
+FRONTEND = Path(__file__).resolve().parents[3] / "frontend"  # backend/service/routers/ -> the repository
 
 
 @router.get("/")
