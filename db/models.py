@@ -137,14 +137,18 @@ class Prediction(Base):
     trace: Mapped[dict] = mapped_column(JSON)
     latency_ms: Mapped[float]
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    forced: Mapped[bool] = mapped_column(default=False)  # a forced code: the agent did not choose it
+    task: Mapped[str | None]  # the task the caller named, if any
 
 
 # Counts kept pre-aggregated (bumped with each step/prediction) so the skills page is a cheap read.
+# Per source (live, eval, predict), so that /predict probes can be kept apart from episodes.
 class SkillWord(Base):
     __tablename__ = "skill_words"
 
     code: Mapped[int] = mapped_column(primary_key=True, autoincrement=False)
     word: Mapped[str] = mapped_column(primary_key=True)
+    source: Mapped[str] = mapped_column(primary_key=True)
     count: Mapped[int] = mapped_column(default=0)
 
 
@@ -153,6 +157,7 @@ class SkillTask(Base):
 
     code: Mapped[int] = mapped_column(primary_key=True, autoincrement=False)
     task: Mapped[str] = mapped_column(primary_key=True)
+    source: Mapped[str] = mapped_column(primary_key=True)
     count: Mapped[int] = mapped_column(default=0)
 
 

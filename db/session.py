@@ -2,6 +2,7 @@
 
 import json
 import re
+from collections import Counter
 from collections.abc import Callable
 
 from sqlalchemy import (
@@ -16,7 +17,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import URL, make_url
 
-from .models import Base, SchemaVersion, Server
+from .models import Base, SchemaVersion, Server, SkillTask, SkillWord
+from .words import instruction_words
 
 
 class DatabaseError(RuntimeError):
@@ -120,7 +122,49 @@ def _v1_to_v2(conn: Connection) -> None:
         conn.exec_driver_sql("ALTER TABLE episodes ADD COLUMN server_id INTEGER REFERENCES servers(id) ON DELETE SET NULL")
 
 
-MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2]
+def _v2_to_v3(conn: Connection) -> None:
+    # Word and task counts per source, /predict's forced flag and task (issue: forced codes and
+    # /predict probes kept apart from what episodes chose). The counts are rebuilt from the steps
+    # and predictions they were made from; /predict's task counts (no task was kept with a
+    # prediction) are what the old totals hold beyond the steps'.
+    columns = {column["name"] for column in inspect(conn).get_columns("predictions")}
+    if "forced" not in columns:
+        conn.exec_driver_sql("ALTER TABLE predictions ADD COLUMN forced BOOLEAN NOT NULL DEFAULT FALSE")
+    if "task" not in columns:
+        conn.exec_driver_sql("ALTER TABLE predictions ADD COLUMN task VARCHAR")
+    if "source" in {column["name"] for column in inspect(conn).get_columns("skill_words")}:
+        return  # made by a version-0 database's create_all, already per source
+    old_tasks = Counter({(code, task): n for code, task, n in conn.exec_driver_sql(
+        "SELECT code, task, count FROM skill_tasks")})
+    conn.exec_driver_sql("DROP TABLE skill_words")
+    conn.exec_driver_sql("DROP TABLE skill_tasks")
+    SkillWord.__table__.create(conn)
+    SkillTask.__table__.create(conn)
+    words, tasks = Counter(), Counter()
+    steps = conn.exec_driver_sql(
+        "SELECT s.skill_code, e.instruction, e.task, e.source FROM steps s JOIN episodes e ON e.id = s.episode_id "
+        "WHERE s.skill_code IS NOT NULL AND NOT s.forced")
+    for code, instruction, task, source in steps:
+        words.update({(code, word, source): n for word, n in Counter(instruction_words(instruction)).items()})
+        tasks[(code, task, source)] += 1
+    for code, instruction in conn.exec_driver_sql(
+            "SELECT skill_code, instruction FROM predictions WHERE skill_code IS NOT NULL"):
+        words.update({(code, word, "predict"): n for word, n in Counter(instruction_words(instruction)).items()})
+    from_steps = Counter()
+    for (code, task, _), n in tasks.items():
+        from_steps[(code, task)] += n
+    for (code, task), n in old_tasks.items():
+        if n > from_steps[(code, task)]:
+            tasks[(code, task, "predict")] = n - from_steps[(code, task)]
+    if words:
+        conn.execute(SkillWord.__table__.insert(), [{"code": c, "word": w, "source": s, "count": n}
+                                                    for (c, w, s), n in words.items()])
+    if tasks:
+        conn.execute(SkillTask.__table__.insert(), [{"code": c, "task": t, "source": s, "count": n}
+                                                    for (c, t, s), n in tasks.items()])
+
+
+MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3]
 
 
 def _stamp(conn: Connection, version: int) -> None:

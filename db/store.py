@@ -167,7 +167,7 @@ class Store:
             self._put_frames(s, episode_id, t, frames or {})
             # A forced code was not chosen by the agent from these words: it does not count.
             if skill_code is not None and not forced:
-                self._count(s, skill_code, ep.instruction, ep.task)
+                self._count(s, skill_code, ep.instruction, ep.task, ep.source)
 
     def add_frames(self, episode_id: int, t: int, frames: dict[str, bytes]) -> None:
         """Frames without a step: the final observation, after the last action."""
@@ -194,16 +194,18 @@ class Store:
         latency_ms: float,
         run_id: int | None = None,
         task: str | None = None,
+        forced: bool = False,
     ) -> int:
+        """A /predict answer; its code counts for its words (source "predict") unless it was forced."""
         with self._tx() as s:
             p = Prediction(
                 instruction=instruction, skill_code=skill_code, action=action, trace=trace,
-                latency_ms=latency_ms, run_id=run_id,
+                latency_ms=latency_ms, run_id=run_id, forced=bool(forced), task=task,
             )
             s.add(p)
             s.flush()
-            if skill_code is not None:
-                self._count(s, skill_code, instruction, task)
+            if skill_code is not None and not forced:
+                self._count(s, skill_code, instruction, task, "predict")
             return p.id
 
     def record_episode(
@@ -237,7 +239,7 @@ class Store:
                            confidences=step.get("confidences", {}), trace=step.get("trace", {}),
                            phase=step.get("phase")))
                 if step.get("skill_code") is not None and not step.get("forced", False):
-                    self._count(s, step["skill_code"], instruction, task)
+                    self._count(s, step["skill_code"], instruction, task, source)
             return ep.id
 
     # --- servers: who runs which episode ------------------------------------------------------
@@ -290,25 +292,25 @@ class Store:
             s.add(Frame(episode_id=episode_id, t=t, camera=camera, png=bytes(png)))
         s.flush()  # constraint errors surface here, inside the transaction
 
-    def _count(self, s: Session, code: int, instruction: str, task: str | None) -> None:
-        self._bump(s, SkillWord, "word", code, Counter(instruction_words(instruction)))
+    def _count(self, s: Session, code: int, instruction: str, task: str | None, source: str) -> None:
+        self._bump(s, SkillWord, "word", code, Counter(instruction_words(instruction)), source)
         if task:
-            self._bump(s, SkillTask, "task", code, Counter({task: 1}))
+            self._bump(s, SkillTask, "task", code, Counter({task: 1}), source)
 
-    def _bump(self, s: Session, model, key: str, code: int, counts: Counter) -> None:
-        """Add `counts` to (code, key) rows; an upsert, so concurrent writers never collide."""
+    def _bump(self, s: Session, model, key: str, code: int, counts: Counter, source: str) -> None:
+        """Add `counts` to (code, key, source) rows; an upsert, so concurrent writers never collide."""
         if not counts:
             return
         s.flush()
-        rows = [{"code": code, key: k, "count": n} for k, n in counts.items()]
+        rows = [{"code": code, key: k, "source": source, "count": n} for k, n in counts.items()]
         if self.kind in _UPSERT:
             ins = _UPSERT[self.kind](model.__table__)
             s.execute(ins.on_conflict_do_update(
-                index_elements=["code", key], set_={"count": model.__table__.c.count + ins.excluded["count"]},
+                index_elements=["code", key, "source"], set_={"count": model.__table__.c.count + ins.excluded["count"]},
             ), rows)
             return
         for row in rows:  # other databases: read-modify-write inside this transaction
-            existing = s.get(model, {"code": code, key: row[key]})
+            existing = s.get(model, {"code": code, key: row[key], "source": source})
             if existing is None:
                 s.add(model(**row))
             else:
@@ -401,32 +403,42 @@ class Store:
         return {"episodes": sum(by_status.values()), "running": by_status.get("running", 0),
                 "queued": by_status.get("queued", 0), "steps": steps}
 
-    def skill_words(self, code: int | None = None) -> dict[int, dict[str, int]]:
-        """{code: {word: count}}, words most counted first; only codes with counts."""
-        return self._counts(SkillWord, SkillWord.word, code)
+    def skill_words(self, code: int | None = None, sources: tuple[str, ...] | None = None) -> dict[int, dict[str, int]]:
+        """{code: {word: count}}, words most counted first; only codes with counts. `sources` (of
+        SOURCES; None: all) picks which uses count: the episodes' (live, eval), /predict's."""
+        return self._counts(SkillWord, SkillWord.word, code, sources)
 
-    def skill_tasks(self) -> dict[int, dict[str, int]]:
-        return self._counts(SkillTask, SkillTask.task, None)
+    def skill_tasks(self, sources: tuple[str, ...] | None = None) -> dict[int, dict[str, int]]:
+        return self._counts(SkillTask, SkillTask.task, None, sources)
 
-    def _counts(self, model, key, code: int | None) -> dict[int, dict[str, int]]:
-        query = select(model.code, key, model.count).order_by(model.code, model.count.desc(), key)
+    def _counts(self, model, key, code: int | None, sources: tuple[str, ...] | None) -> dict[int, dict[str, int]]:
+        total = func.sum(model.count).label("total")
+        query = select(model.code, key, total).group_by(model.code, key).order_by(model.code, total.desc(), key)
         if code is not None:
             query = query.where(model.code == code)
+        if sources is not None:
+            for source in sources:
+                _check(source, SOURCES, "source")
+            query = query.where(model.source.in_(sources))
         out: dict[int, dict[str, int]] = {}
         with self._reader() as s:
             for c, k, n in s.execute(query):
-                out.setdefault(c, {})[k] = n
+                out.setdefault(c, {})[k] = int(n)
         return out
 
-    def skill_examples(self, code: int, limit: int = 5) -> list[str]:
-        """Distinct instructions of episodes (via their steps) and predictions using `code`, newest first."""
-        used = select(Step.episode_id).where(Step.skill_code == code)
-        queries = [
-            select(Episode.instruction, func.max(Episode.created_at).label("at"))
-            .where(Episode.id.in_(used)).group_by(Episode.instruction),
-            select(Prediction.instruction, func.max(Prediction.created_at).label("at"))
-            .where(Prediction.skill_code == code).group_by(Prediction.instruction),
-        ]
+    def skill_examples(self, code: int, limit: int = 5, sources: tuple[str, ...] | None = None) -> list[str]:
+        """Distinct instructions of episodes (via their steps) and predictions using `code` (their own
+        choice, not a forced one), newest first; `sources` as for `skill_words`."""
+        sources = SOURCES if sources is None else sources
+        used = select(Step.episode_id).where(Step.skill_code == code, Step.forced.is_(False))
+        queries = []
+        if set(sources) - {"predict"}:
+            queries.append(select(Episode.instruction, func.max(Episode.created_at).label("at"))
+                           .where(Episode.id.in_(used), Episode.source.in_(sources)).group_by(Episode.instruction))
+        if "predict" in sources:
+            queries.append(select(Prediction.instruction, func.max(Prediction.created_at).label("at"))
+                           .where(Prediction.skill_code == code, Prediction.forced.is_(False))
+                           .group_by(Prediction.instruction))
         latest: dict[str, datetime] = {}
         with self._reader() as s:
             for query in queries:  # the newest `limit` of each side hold the newest `limit` overall

@@ -13,8 +13,13 @@ function weighting() {
   return document.getElementById("weighting").value;
 }
 
+// Whose uses of a code count: the episodes' (the default), /predict's, or both (GET /skills?source=).
+function source() {
+  return document.getElementById("source").value;
+}
+
 function cloud(code) {
-  const src = (kind) => `/skills/${encodeURIComponent(code)}/wordcloud.png?weighting=${kind}`;
+  const src = (kind) => `/skills/${encodeURIComponent(code)}/wordcloud.png?source=${source()}&weighting=${kind}`;
   const image = el("img", { class: "wordcloud", src: src(weighting()), alt: `word cloud of skill code ${code}`,
     width: 400, height: 200 });
   image.addEventListener("error", () => {
@@ -102,12 +107,14 @@ async function loadCodes(version = "") {
   const summary = document.getElementById("summary");
   const matrices = document.getElementById("matrices-section");
   try {
-    const skills = await getJSON("/skills");
+    const skills = await getJSON(`/skills?source=${encodeURIComponent(source())}`);
     const codes = skills.codes || [];
     if (!codes.length) {
       empty.classList.remove("hidden");
       matrices.classList.add("hidden");
-      summary.textContent = `codebook of ${skills.codebook_size} codes; none used yet`;
+      gallery.replaceChildren();
+      summary.textContent = `codebook of ${skills.codebook_size} codes; none used yet` +
+        (source() === "episodes" ? "" : ` by ${document.getElementById("source").selectedOptions[0].text}`);
       return;
     }
     empty.classList.add("hidden");
@@ -116,9 +123,9 @@ async function loadCodes(version = "") {
     summary.textContent = `${codes.length} of ${skills.codebook_size} codes used, ${total} logged use${total === 1 ? "" : "s"}` +
       (skills.trained === false ? " (untrained agent: the codes carry no learned meaning yet)" : "");
     gallery.replaceChildren(...codes.map(card));
-    const bust = version ? `?v=${encodeURIComponent(version)}` : "";
-    loadMatrix("matrix-words", `/skills/matrix/words.png${bust}`);
-    loadMatrix("matrix-tasks", `/skills/matrix/tasks.png${bust}`);
+    const query = `?source=${encodeURIComponent(source())}${version ? `&v=${encodeURIComponent(version)}` : ""}`;
+    loadMatrix("matrix-words", `/skills/matrix/words.png${query}`);
+    loadMatrix("matrix-tasks", `/skills/matrix/tasks.png${query}`);
   } catch (err) {
     showError(errorBox, err);
     matrices.classList.add("hidden");
@@ -136,6 +143,7 @@ async function main() {
       image.querySelector(".wordcloud, .empty").replaceWith(cloud(Number(image.dataset.code)));
     }
   });
+  document.getElementById("source").addEventListener("change", () => loadCodes());
   await loadCodes();
   const linked = new URLSearchParams(location.search).get("code");  // /?code=K: that code's card
   const chosen = linked !== null && gallery.querySelector(`article.card[data-code="${CSS.escape(linked)}"]`);

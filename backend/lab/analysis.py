@@ -183,6 +183,12 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
         }
     report["baselines"] = baselines(rows)
     report["verdict"] = verdict(report["alignment"], report["baselines"])
+    # the headline figures, each beside its shuffled baseline
+    for label in ("step", "phase", "task"):
+        row = report["alignment"][label]
+        report[f"nmi_code_{label}"] = {"value": row["nmi"], "shuffled": row["nmi_chance"]}
+    report["cmi_code_phase_given_step"] = {"value": report["baselines"]["phase_given_step_cmi"],
+                                           "shuffled": report["baselines"]["phase_given_step_cmi_chance"]}
     for label in ("phase", "task"):
         names, used, table = _table(rows, label)
         path = out / f"code_x_{label}.png"

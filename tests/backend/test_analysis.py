@@ -100,6 +100,10 @@ def test_analyze_runs_end_to_end_on_a_trained_tiny_agent(tmp_path):
     assert set(report["baselines"]) == {"phase_given_step_cmi", "phase_given_step_cmi_chance", "word_information",
                                         "word_information_task_shuffled"}
     assert report["verdict"] and "Verdict:" in result.stdout
+    for key, label in (("nmi_code_step", "step"), ("nmi_code_phase", "phase"), ("nmi_code_task", "task")):
+        assert report[key] == {"value": report["alignment"][label]["nmi"], "shuffled": report["alignment"][label]["nmi_chance"]}
+    assert report["cmi_code_phase_given_step"] == {"value": report["baselines"]["phase_given_step_cmi"],
+                                                   "shuffled": report["baselines"]["phase_given_step_cmi_chance"]}
     assert report["alignment"]["task"]["classes"] == 2 and report["alignment"]["phase"]["classes"] >= 3
     assert 0.0 <= report["alignment"]["phase"]["nmi"] <= 1.0
     assert report["stability"]["mean_overlap"] == 1.0  # a run against itself

@@ -235,7 +235,7 @@ def test_reopen_keeps_data(url):
     store.close()
     store = Store(url)
     assert store.get_episode(ep)["steps"] == 1 and store.skill_words() == {1: {"push": 1}}
-    assert _version(url) == len(db_session.MIGRATIONS) == 2
+    assert _version(url) == len(db_session.MIGRATIONS) == 3
     store.close()
 
 
@@ -255,9 +255,66 @@ def test_a_version_1_log_gains_servers_and_keeps_its_episodes(sqlite_url):
         conn.exec_driver_sql("INSERT INTO schema_version VALUES (1)")
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 2 and "server_id" in _columns(url, "episodes")
+    assert _version(url) == 3 and "server_id" in _columns(url, "episodes")
     server = store.register_server("lab", 1)
     assert store.mark_interrupted(server) == 1 and store.get_episode(1)["status"] == "failed"
+    store.close()
+
+
+def test_a_version_2_log_gets_its_counts_per_source_rebuilt_from_its_steps(sqlite_url):
+    url = sqlite_url  # version 2's DDL as SQLite wrote it: counts without a source, predictions unforced
+    engine = make_engine(url)
+    old = ("skill_words", "skill_tasks", "predictions", "schema_version")
+    with engine.begin() as conn:
+        Base.metadata.create_all(conn, tables=[t for t in Base.metadata.sorted_tables if t.name not in old])
+        conn.exec_driver_sql("CREATE TABLE predictions (id INTEGER PRIMARY KEY, run_id INTEGER, instruction TEXT NOT "
+                             "NULL, skill_code INTEGER, action JSON NOT NULL, trace JSON NOT NULL, latency_ms FLOAT "
+                             "NOT NULL, created_at DATETIME)")
+        conn.exec_driver_sql("CREATE TABLE skill_words (code INTEGER NOT NULL, word VARCHAR NOT NULL, count INTEGER "
+                             "NOT NULL, PRIMARY KEY (code, word))")
+        conn.exec_driver_sql("CREATE TABLE skill_tasks (code INTEGER NOT NULL, task VARCHAR NOT NULL, count INTEGER "
+                             "NOT NULL, PRIMARY KEY (code, task))")
+        conn.exec_driver_sql("CREATE TABLE schema_version (version INTEGER NOT NULL PRIMARY KEY)")
+        conn.exec_driver_sql("INSERT INTO schema_version VALUES (2)")
+        conn.exec_driver_sql("INSERT INTO episodes (id, task, instruction, source, status, created_at) VALUES "
+                             "(1, 'open_drawer', 'open the top drawer', 'live', 'finished', '2026-12-01 00:00:00'), "
+                             "(2, 'open_drawer', 'open the bottom drawer', 'eval', 'finished', '2026-12-01 00:00:00')")
+        conn.exec_driver_sql("INSERT INTO steps (episode_id, t, skill_code, forced, action, confidences, trace) VALUES "
+                             "(1, 0, 3, 0, '{}', '{}', '{}'), (1, 1, 3, 1, '{}', '{}', '{}'), "
+                             "(2, 0, 3, 0, '{}', '{}', '{}')")
+        conn.exec_driver_sql("INSERT INTO predictions (instruction, skill_code, action, trace, latency_ms) VALUES "
+                             "('turn the tap', 3, '{}', '{}', 1.0)")
+        # the old totals: the two unforced steps, and the prediction (named task turn_tap)
+        conn.exec_driver_sql("INSERT INTO skill_words VALUES (3, 'open', 2), (3, 'drawer', 2), (3, 'top', 1), "
+                             "(3, 'bottom', 1), (3, 'turn', 1), (3, 'tap', 1)")
+        conn.exec_driver_sql("INSERT INTO skill_tasks VALUES (3, 'open_drawer', 2), (3, 'turn_tap', 1)")
+    engine.dispose()
+    store = Store(url)
+    assert _version(url) == 3 and {"forced", "task"} <= _columns(url, "predictions")
+    assert store.skill_words(sources=("live",)) == {3: {"drawer": 1, "open": 1, "top": 1}}
+    assert store.skill_words(sources=("eval",)) == {3: {"bottom": 1, "drawer": 1, "open": 1}}
+    assert store.skill_words(sources=("predict",)) == {3: {"tap": 1, "turn": 1}}
+    assert store.skill_tasks() == {3: {"open_drawer": 2, "turn_tap": 1}}
+    assert store.skill_tasks(sources=("predict",)) == {3: {"turn_tap": 1}}  # what the totals held beyond the steps
+    assert store.skill_words()[3] == {"open": 2, "drawer": 2, "top": 1, "bottom": 1, "turn": 1, "tap": 1}
+    store.close()
+
+
+def test_counts_are_kept_per_source_and_a_forced_prediction_counts_nothing(url):
+    store = Store(url)
+    action = {"position": [0, 0, 0], "quaternion": [0, 0, 0, 1], "gripper_open": True}
+    store.record_episode("turn_tap", "turn the tap", "eval", [{"t": 0, "skill_code": 1, "action": action}], True,
+                         None, 1.0)
+    store.add_prediction("turn the left tap", 1, action, {}, 1.0, task="turn_tap")
+    store.add_prediction("turn the right tap", 1, action, {}, 1.0, task="turn_tap", forced=True)
+    assert store.skill_words(sources=("eval",)) == {1: {"turn": 1, "tap": 1}}
+    assert store.skill_words(sources=("predict",)) == {1: {"turn": 1, "left": 1, "tap": 1}}
+    assert store.skill_tasks() == {1: {"turn_tap": 2}}
+    assert "right" not in store.skill_words()[1]  # the forced one
+    assert store.skill_examples(1, sources=("eval",)) == ["turn the tap"]
+    assert store.skill_examples(1, sources=("predict",)) == ["turn the left tap"]
+    with pytest.raises(ValueError, match="source"):
+        store.skill_words(sources=("elsewhere",))
     store.close()
 
 
@@ -268,22 +325,22 @@ def test_migrates_version_0_database(url):
         conn.execute(Run.__table__.insert().values(name="old", checkpoint="c.pt", identity={}))
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 2
+    assert _version(url) == 3
     assert store.ensure_run("old", "c.pt", {}) == 1
     assert store.create_episode("push_button", "push", "live") == 1
     store.close()
 
 
 def test_migrations_apply_in_order_each_atomic(url, monkeypatch):
-    Store(url).close()  # a version-2 database
+    Store(url).close()  # a version-3 database
     calls = []
 
     def add_note(conn):
-        calls.append(3)
+        calls.append(4)
         conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN note TEXT")
 
     def broken(conn):
-        calls.append(4)
+        calls.append(5)
         conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN other TEXT")
         raise RuntimeError("migration bug")
 
@@ -292,7 +349,7 @@ def test_migrations_apply_in_order_each_atomic(url, monkeypatch):
     with pytest.raises(RuntimeError):
         init_db(engine)
     engine.dispose()
-    assert calls == [3, 4] and _version(url) == 3
+    assert calls == [4, 5] and _version(url) == 4
     assert "note" in _columns(url, "runs") and "other" not in _columns(url, "runs")  # step 4 rolled back
 
     monkeypatch.setattr(db_session, "MIGRATIONS", db_session.MIGRATIONS[:1])

@@ -455,3 +455,21 @@ def test_a_step_and_a_code_have_links_that_restore_them(page, server):
     page.wait_for_selector(f"article.card.selected[data-code='{code}']")
     assert page.locator("article.card.selected").count() == 1
     assert not page.js_errors, page.js_errors
+
+
+def test_the_skills_page_counts_the_uses_the_reader_picks(page, server):
+    finished_episode(server)
+    page.goto(server["base"] + "/")
+    page.wait_for_selector("article.card")
+    for source in ("predict", "eval", "all", "episodes"):
+        expected = api(server["base"], f"/skills?source={source}")["codes"]
+        page.select_option("#source", source)
+        if expected:
+            page.wait_for_function("n => document.querySelectorAll('article.card').length === n", arg=len(expected))
+            first = page.locator("article.card img.wordcloud").first.get_attribute("src")
+            assert f"source={source}" in first
+            assert page.locator("article.card").first.get_attribute("data-code") == str(expected[0]["code"])
+        else:  # no uses of that kind logged: said, not an empty gallery without a word
+            page.wait_for_selector("#empty", state="visible")
+            assert page.locator("article.card").count() == 0
+    assert not page.js_errors, page.js_errors

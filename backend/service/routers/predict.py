@@ -58,8 +58,9 @@ def predict(body: PredictIn, s: Services = Depends(services)) -> dict:
     timing = {"decode": (decoded - start) * 1e3, "act": (acted - decoded) * 1e3}
     timing["total"] = (time.perf_counter() - start) * 1e3
     action_dict, trace_dict = action.to_dict(), trace.to_dict()
+    # a forced code is kept as forced and counts for no word (the agent did not choose it)
     prediction_id = s.store.add_prediction(body.instruction, trace.code, action_dict, trace_dict, timing["total"],
-                                           run_id=s.run_id)
+                                           run_id=s.run_id, forced=trace.forced)
     return {"id": prediction_id, "action": action_dict, "skill_code": trace.code, "trace": trace_dict,
             "timing_ms": timing}
 

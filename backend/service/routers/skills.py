@@ -28,9 +28,18 @@ def _check_code(s: Services, code: int) -> None:
         raise HTTPException(status_code=404, detail=detail)
 
 
+# Which uses of a code count: the episodes' (live and evaluation) unless /predict's are mixed in.
+SOURCE_CHOICES = {"episodes": ("live", "eval"), "all": ("live", "eval", "predict"), "live": ("live",),
+                  "eval": ("eval",), "predict": ("predict",)}
+Source = Query("episodes", pattern="^(episodes|all|live|eval|predict)$",
+               description="whose uses count: episodes (live and evaluation, the default), all (with /predict's), "
+                           "live, eval or predict")
+
+
 @router.get("")
-def skills(s: Services = Depends(services)) -> dict:
-    words, tasks = s.store.skill_words(), s.store.skill_tasks()
+def skills(source: str = Source, s: Services = Depends(services)) -> dict:
+    sources = SOURCE_CHOICES[source]
+    words, tasks = s.store.skill_words(sources=sources), s.store.skill_tasks(sources=sources)
     specificity = log_odds_z(words)
     codes = []
     for code in sorted(set(words) | set(tasks)):
@@ -41,9 +50,28 @@ def skills(s: Services = Depends(services)) -> dict:
         codes.append({"code": code, "count": sum(counts.values()) or sum(words.get(code, {}).values()),
                       "top_words": top, "specific_words": specific,
                       "tasks": dict(sorted(counts.items(), key=lambda kv: -kv[1])),
-                      "examples": s.store.skill_examples(code, limit=5)})
+                      "examples": s.store.skill_examples(code, limit=5, sources=sources)})
     codes.sort(key=lambda row: -row["count"])
-    return {"codebook_size": s.agent.codebook_size, "trained": s.agent.trained_steps > 0, "codes": codes}
+    return {"codebook_size": s.agent.codebook_size, "trained": s.agent.trained_steps > 0, "source": source,
+            "codes": codes}
+
+
+@router.get("/words")
+def words(rank: str = Query("specificity", pattern="^(specificity|count)$",
+                            description="specificity: the word's log-odds z-score for the code against all others "
+                                        "(Monroe et al. 2008); count: how often it came with the code"),
+          source: str = Source, limit: int = Query(TOP_WORDS, ge=1, le=200),
+          s: Services = Depends(services)) -> dict:
+    """Per code, its top words, each with its `score` (the log-odds z; for rank=count too) and `count`."""
+    counts = s.store.skill_words(sources=SOURCE_CHOICES[source])
+    z = log_odds_z(counts)
+    codes = {}
+    for code, words_of in counts.items():
+        rows = [{"word": w, "score": round(z.get(code, {}).get(w, 0.0), 3), "count": n} for w, n in words_of.items()]
+        key = (lambda r: (-r["score"], -r["count"], r["word"])) if rank == "specificity" else (
+            lambda r: (-r["count"], -r["score"], r["word"]))
+        codes[str(code)] = sorted(rows, key=key)[:limit]
+    return {"rank": rank, "source": source, "codes": codes}
 
 
 Weighting = Query("specific", pattern="^(specific|count)$",
@@ -51,9 +79,9 @@ Weighting = Query("specific", pattern="^(specific|count)$",
                               "(Monroe et al. 2008); count: by raw count")
 
 
-def _frequencies(s: Services, code: int, weighting: str) -> dict[str, float]:
+def _frequencies(s: Services, code: int, weighting: str, source: str) -> dict[str, float]:
     _check_code(s, code)
-    words = s.store.skill_words()
+    words = s.store.skill_words(sources=SOURCE_CHOICES[source])
     frequencies = words.get(code, {})
     if not frequencies:
         raise HTTPException(status_code=404, detail=f"no words logged for skill code {code} yet")
@@ -99,13 +127,15 @@ def analysis_image(kind: str, s: Services = Depends(services)) -> Response:
 
 
 @router.get("/{code}/wordcloud.png", response_class=Response)
-def wordcloud_png(code: SkillCode, weighting: str = Weighting, s: Services = Depends(services)) -> Response:
-    return Response(figures.wordcloud_png(_frequencies(s, code, weighting), code), media_type="image/png")
+def wordcloud_png(code: SkillCode, weighting: str = Weighting, source: str = Source,
+                  s: Services = Depends(services)) -> Response:
+    return Response(figures.wordcloud_png(_frequencies(s, code, weighting, source), code), media_type="image/png")
 
 
 @router.get("/{code}/wordcloud.svg", response_class=Response)
-def wordcloud_svg(code: SkillCode, weighting: str = Weighting, s: Services = Depends(services)) -> Response:
-    return Response(figures.wordcloud_svg(_frequencies(s, code, weighting), code), media_type="image/svg+xml")
+def wordcloud_svg(code: SkillCode, weighting: str = Weighting, source: str = Source,
+                  s: Services = Depends(services)) -> Response:
+    return Response(figures.wordcloud_svg(_frequencies(s, code, weighting, source), code), media_type="image/svg+xml")
 
 
 def _matrix(counts: dict[int, dict[str, int]], limit: int | None = None) -> tuple[list[int], list[str], list[list[int]]]:
@@ -119,8 +149,9 @@ def _matrix(counts: dict[int, dict[str, int]], limit: int | None = None) -> tupl
 
 
 @router.get("/matrix")
-def matrix(s: Services = Depends(services)) -> dict:
-    words, tasks = s.store.skill_words(), s.store.skill_tasks()
+def matrix(source: str = Source, s: Services = Depends(services)) -> dict:
+    sources = SOURCE_CHOICES[source]
+    words, tasks = s.store.skill_words(sources=sources), s.store.skill_tasks(sources=sources)
     codes = sorted(set(words) | set(tasks))
     _, word_keys, _ = _matrix(words)
     _, task_keys, _ = _matrix(tasks)
@@ -139,10 +170,10 @@ def _heatmap(counts: dict[int, dict[str, int]], what: str, limit: int | None) ->
 
 
 @router.get("/matrix/words.png", response_class=Response)
-def word_heatmap(s: Services = Depends(services)) -> Response:
-    return _heatmap(s.store.skill_words(), "word", MATRIX_WORDS)
+def word_heatmap(source: str = Source, s: Services = Depends(services)) -> Response:
+    return _heatmap(s.store.skill_words(sources=SOURCE_CHOICES[source]), "word", MATRIX_WORDS)
 
 
 @router.get("/matrix/tasks.png", response_class=Response)
-def task_heatmap(s: Services = Depends(services)) -> Response:
-    return _heatmap(s.store.skill_tasks(), "task", None)
+def task_heatmap(source: str = Source, s: Services = Depends(services)) -> Response:
+    return _heatmap(s.store.skill_tasks(sources=SOURCE_CHOICES[source]), "task", None)
