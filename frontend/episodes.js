@@ -127,6 +127,9 @@ async function showEpisode(id, t = null) {
 }
 
 async function init() {
+  // a link to an episode (and a step), read before the list rewrites the URL with the filters
+  const linked = new URLSearchParams(window.location.search).get("episode");
+  const linkedT = linkedStep()?.t ?? null;
   loadHealth();
   restoreFromUrl();
   $("filters").addEventListener("submit", (event) => { event.preventDefault(); offset = 0; loadList(); });
@@ -153,8 +156,7 @@ async function init() {
     showError(errorBox, err);
   }
   await list;
-  const linked = new URLSearchParams(window.location.search).get("episode");
-  if (linked !== null && /^\d+$/.test(linked)) await showEpisode(Number(linked), linkedStep()?.t ?? null);
+  if (linked !== null && /^\d+$/.test(linked)) await showEpisode(Number(linked), linkedT);
 }
 
 init();

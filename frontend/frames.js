@@ -96,8 +96,8 @@ export class FilmPlayer {
     if (this.index >= this.frames.length - 1) this.show(0);
     this.play.textContent = "pause";
     this.timer = setInterval(() => {
-      if (this.index >= this.frames.length - 1) { this.stop(); return; }
       this.show(this.index + 1);
+      if (this.index >= this.frames.length - 1) this.stop();  // the last frame stays up
     }, FILM_MS);
   }
 

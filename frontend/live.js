@@ -294,8 +294,8 @@ async function init() {
       await restore(linked);
       if (step && selectStep($("steps"), step.t)) {  // a link to one step (and its 3D view)
         film.showStep(step.t);
-        remember({ id: linked }, step.t, step.view3d);
-        if (step.view3d) await open3d(linked, step.t);
+        remember({ id: Number(linked) }, step.t, step.view3d);
+        if (step.view3d) await open3d(Number(linked), step.t);
       }
     } catch (err) {
       showError(errorBox, err);

@@ -63,11 +63,13 @@ function card(entry) {
 function loadMatrix(id, url) {
   const image = document.getElementById(id);
   const figure = image.closest("figure");
+  image.classList.remove("hidden");  // a reload after another source: try again
+  figure.querySelector(".empty")?.remove();
   image.addEventListener("error", () => {
     image.classList.add("hidden");
     if (!figure.querySelector(".empty")) figure.prepend(el("div", { class: "empty", text: "no heatmap yet" }));
   }, { once: true });
-  image.src = `${url}?n=${Date.now()}`;  // the matrices change as codes are logged
+  image.src = `${url}${url.includes("?") ? "&" : "?"}n=${Date.now()}`;  // the matrices change as codes are logged
 }
 
 async function loadAnalysis() {
@@ -98,9 +100,8 @@ async function loadAnalysis() {
   document.getElementById("analysis-section").classList.remove("hidden");
 }
 
-// The codes' cards, summary and matrices from GET /skills; `version` busts the matrices' cache
-// when the log has grown.
-async function loadCodes(version = "") {
+// The codes' cards, summary and matrices from GET /skills (of the uses the source filter picks).
+async function loadCodes() {
   const errorBox = document.getElementById("error");
   const gallery = document.getElementById("gallery");
   const empty = document.getElementById("empty");
@@ -123,7 +124,7 @@ async function loadCodes(version = "") {
     summary.textContent = `${codes.length} of ${skills.codebook_size} codes used, ${total} logged use${total === 1 ? "" : "s"}` +
       (skills.trained === false ? " (untrained agent: the codes carry no learned meaning yet)" : "");
     gallery.replaceChildren(...codes.map(card));
-    const query = `?source=${encodeURIComponent(source())}${version ? `&v=${encodeURIComponent(version)}` : ""}`;
+    const query = `?source=${encodeURIComponent(source())}`;
     loadMatrix("matrix-words", `/skills/matrix/words.png${query}`);
     loadMatrix("matrix-tasks", `/skills/matrix/tasks.png${query}`);
   } catch (err) {
@@ -154,7 +155,7 @@ async function main() {
   let pending = null;
   watchActivity((now, before) => {  // new steps were logged: the clouds and counts change
     if (now.steps === before.steps || pending) return;
-    pending = setTimeout(() => { pending = null; loadCodes(String(now.steps)); }, REFRESH_MS);
+    pending = setTimeout(() => { pending = null; loadCodes(); }, REFRESH_MS);
   });
 }
 

@@ -464,10 +464,12 @@ def test_the_skills_page_counts_the_uses_the_reader_picks(page, server):
     for source in ("predict", "eval", "all", "episodes"):
         expected = api(server["base"], f"/skills?source={source}")["codes"]
         page.select_option("#source", source)
-        if expected:
-            page.wait_for_function("n => document.querySelectorAll('article.card').length === n", arg=len(expected))
-            first = page.locator("article.card img.wordcloud").first.get_attribute("src")
-            assert f"source={source}" in first
+        if expected:  # the gallery redrawn from that source's counts
+            page.wait_for_function("""([n, source]) => {
+                const cards = document.querySelectorAll('article.card');
+                const cloud = document.querySelector('article.card img.wordcloud');
+                return cards.length === n && cloud && cloud.getAttribute('src').includes(`source=${source}&`);
+            }""", arg=[len(expected), source])
             assert page.locator("article.card").first.get_attribute("data-code") == str(expected[0]["code"])
         else:  # no uses of that kind logged: said, not an empty gallery without a word
             page.wait_for_selector("#empty", state="visible")
