@@ -1,7 +1,7 @@
 """Colour swaps: a demo with its nameable colours permuted, in the pixels and in the words alike.
 
-With ten demos per task each colour word is seen in one or two of them (docs/results.md, "The
-agent goes to an object, not the named one"), too few to learn what it looks like. A demo of a
+With ten demos per task each colour word is seen in one or two of them (docs/lab/language.md, "Colour
+swaps and layout partners"), too few to learn what it looks like. A demo of a
 task whose instructions name colours records, per pixel, which of those colours is painted there
 (sim/demo.py, `CAMERA_palette`), so a training sample can repaint the scene under a permutation of
 the colours and say the permuted words. PyBullet's TinyRenderer shades a pixel as its paint times
