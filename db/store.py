@@ -426,19 +426,48 @@ class Store:
                 out.setdefault(c, {})[k] = int(n)
         return out
 
-    def skill_examples(self, code: int, limit: int = 5, sources: tuple[str, ...] | None = None) -> list[str]:
+    def skill_usage(self, sources: tuple[str, ...] | None = None) -> dict[int, dict]:
+        """Per code, what the episodes' own uses of it were (forced ones left out; /predict calls have
+        no episode): steps, episodes, the expert phases they matched, the step indices (a histogram),
+        the share of its actions that close the gripper and their mean height (m)."""
+        sources = tuple(src for src in (SOURCES if sources is None else sources) if src != "predict")
+        if not sources:
+            return {}
+        query = (select(Step.skill_code, Step.t, Step.phase, Step.episode_id, Step.action)
+                 .join(Episode, Episode.id == Step.episode_id)
+                 .where(Step.skill_code.is_not(None), Step.forced.is_(False), Episode.source.in_(sources)))
+        usage: dict[int, dict] = {}
+        with self._reader() as s:
+            for code, t, phase, episode_id, action in s.execute(query):
+                row = usage.setdefault(code, {"steps": 0, "episodes": set(), "phases": Counter(), "step_index": Counter(),
+                                              "closes": 0, "height": 0.0})
+                row["steps"] += 1
+                row["episodes"].add(episode_id)
+                row["phases"][phase or "unlabelled"] += 1
+                row["step_index"][t] += 1
+                row["closes"] += not (action or {}).get("gripper_open", True)
+                row["height"] += float(((action or {}).get("position") or (0, 0, 0))[2])
+        return {code: {"steps": row["steps"], "episodes": len(row["episodes"]),
+                       "phases": dict(row["phases"].most_common()),
+                       "step_index": {int(t): n for t, n in sorted(row["step_index"].items())},
+                       "closes_gripper": round(row["closes"] / row["steps"], 3),
+                       "mean_height_m": round(row["height"] / row["steps"], 4)} for code, row in usage.items()}
+
+    def skill_examples(self, code: int, limit: int = 5, sources: tuple[str, ...] | None = None,
+                       task: str | None = None) -> list[str]:
         """Distinct instructions of episodes (via their steps) and predictions using `code` (their own
-        choice, not a forced one), newest first; `sources` as for `skill_words`."""
+        choice, not a forced one), newest first; `sources` as for `skill_words`; `task`: of that task only."""
         sources = SOURCES if sources is None else sources
         used = select(Step.episode_id).where(Step.skill_code == code, Step.forced.is_(False))
         queries = []
         if set(sources) - {"predict"}:
-            queries.append(select(Episode.instruction, func.max(Episode.created_at).label("at"))
-                           .where(Episode.id.in_(used), Episode.source.in_(sources)).group_by(Episode.instruction))
+            query = select(Episode.instruction, func.max(Episode.created_at).label("at")).where(
+                Episode.id.in_(used), Episode.source.in_(sources))
+            queries.append((query.where(Episode.task == task) if task else query).group_by(Episode.instruction))
         if "predict" in sources:
-            queries.append(select(Prediction.instruction, func.max(Prediction.created_at).label("at"))
-                           .where(Prediction.skill_code == code, Prediction.forced.is_(False))
-                           .group_by(Prediction.instruction))
+            query = select(Prediction.instruction, func.max(Prediction.created_at).label("at")).where(
+                Prediction.skill_code == code, Prediction.forced.is_(False))
+            queries.append((query.where(Prediction.task == task) if task else query).group_by(Prediction.instruction))
         latest: dict[str, datetime] = {}
         with self._reader() as s:
             for query in queries:  # the newest `limit` of each side hold the newest `limit` overall

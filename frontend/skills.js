@@ -29,12 +29,37 @@ function cloud(code) {
   return image;
 }
 
+// What the code's episode steps were (GET /skills `usage`): how many, the phases they matched, a
+// histogram of the step index where it is used, and what its actions do.
+function usageView(usage) {
+  if (!usage) return null;
+  const phases = Object.entries(usage.phases).slice(0, 3)
+    .map(([phase, n]) => `${phase} ${Math.round((100 * n) / usage.steps)}%`).join(", ");
+  const indices = Object.entries(usage.step_index).map(([t, n]) => [Number(t), n]);
+  const last = Math.max(...indices.map(([t]) => t));
+  const most = Math.max(...indices.map(([, n]) => n));
+  const counts = new Map(indices);
+  const bars = [];
+  for (let t = 0; t <= last; t += 1) {
+    const n = counts.get(t) || 0;
+    bars.push(el("span", { class: "step-bar", style: `height: ${Math.max(1, Math.round((24 * n) / most))}px`,
+      title: `step ${t}: ${n} use${n === 1 ? "" : "s"}` }));
+  }
+  return el("div", { class: "usage" },
+    el("div", { class: "label", text: `${usage.steps} step${usage.steps === 1 ? "" : "s"} in ${usage.episodes} `
+      + `episode${usage.episodes === 1 ? "" : "s"}` }),
+    el("div", { class: "muted", text: `phases: ${phases}` }),
+    el("div", { class: "step-hist", title: "where in the episode it is used: a bar per step index, from step 0" }, ...bars),
+    el("div", { class: "muted", text: `its actions close the gripper ${Math.round(100 * usage.closes_gripper)}% of the time, `
+      + `${(100 * usage.mean_height_above_table_m).toFixed(0)} cm above the table on average` }));
+}
+
 function card(entry) {
   const code = Number(entry.code);
   const tasks = Object.entries(entry.tasks || {}).sort((a, b) => b[1] - a[1]).slice(0, MAX_TASKS);
   const words = (entry.top_words || []).slice(0, MAX_WORDS);
   const specific = (entry.specific_words || []).slice(0, MAX_WORDS);
-  const examples = (entry.examples || []).slice(0, MAX_EXAMPLES);
+  const byTask = entry.examples_by_task || {};
   const count = Number(entry.count) || 0;
   const image = cloud(code);
 
@@ -49,27 +74,50 @@ function card(entry) {
     words.length ? el("div", {},
       el("div", { class: "label", text: "most used words" }),
       el("div", { class: "muted", text: words.map(([word, n]) => `${word} (${n})`).join(", ") })) : null,
+    usageView(entry.usage),
     el("div", {},
-      el("div", { class: "label", text: "top tasks" }),
-      tasks.length ? el("ul", {}, ...tasks.map(([task, n]) => el("li", { text: `${task}: ${n}` })))
-        : el("div", { class: "muted", text: "none" })),
-    el("div", {},
-      el("div", { class: "label", text: "example instructions" }),
-      examples.length ? el("ul", {}, ...examples.map((text) => el("li", { text: `"${text}"` })))
+      el("div", { class: "label", text: "top tasks, with example instructions from each" }),
+      tasks.length ? el("ul", { class: "task-examples" }, ...tasks.map(([task, n]) => el("li", {},
+        el("span", { text: `${task}: ${n}` }),
+        ...(byTask[task] || []).slice(0, MAX_EXAMPLES).map((text) => el("div", { class: "muted example", text: `"${text}"` })))))
         : el("div", { class: "muted", text: "none" })),
   );
 }
 
-function loadMatrix(id, url) {
-  const image = document.getElementById(id);
-  const figure = image.closest("figure");
-  image.classList.remove("hidden");  // a reload after another source: try again
-  figure.querySelector(".empty")?.remove();
-  image.addEventListener("error", () => {
-    image.classList.add("hidden");
-    if (!figure.querySelector(".empty")) figure.prepend(el("div", { class: "empty", text: "no heatmap yet" }));
-  }, { once: true });
-  image.src = `${url}${url.includes("?") ? "&" : "?"}n=${Date.now()}`;  // the matrices change as codes are logged
+// A heatmap as a table: a row per word (or task), a column per code, each cell's colour its share
+// of the row's uses (scaled to the largest share shown, with a colour bar), its count on hover.
+function heatTable(table, what) {
+  const shares = table.counts.map((row) => {
+    const total = row.reduce((sum, n) => sum + n, 0) || 1;
+    return row.map((n) => n / total);
+  });
+  const top = Math.max(1e-9, ...shares.flat());
+  const head = el("tr", {}, el("th", { text: what }), ...table.codes.map((code) => el("th", {}, chip(code))));
+  const rows = table.rows.map((name, i) => el("tr", {}, el("th", { scope: "row", text: name }),
+    ...table.counts[i].map((count, j) => {
+      const share = shares[i][j];
+      return el("td", { class: "heat-cell", style: `--share: ${(share / top).toFixed(3)}`,
+        title: `${name} with code ${table.codes[j]}: ${count} (${(share * 100).toFixed(0)}% of the ${what}'s uses)`,
+        dataset: { count: String(count) } });
+    })));
+  const bar = el("div", { class: "heat-bar" }, el("span", { text: "0%" }), el("span", { class: "heat-gradient" }),
+    el("span", { class: "heat-top", text: `${(top * 100).toFixed(0)}% of a row's uses` }));
+  return [el("div", { class: "table-scroll" }, el("table", { class: "heat-table" }, el("thead", {}, head),
+    el("tbody", {}, ...rows))), bar];
+}
+
+async function loadMatrices() {
+  const query = `?source=${encodeURIComponent(source())}`;
+  document.getElementById("matrix-words-png").href = `/skills/matrix/words.png${query}`;
+  document.getElementById("matrix-tasks-png").href = `/skills/matrix/tasks.png${query}`;
+  const picture = document.getElementById("codebook");
+  picture.src = `/skills/codebook.png${query}&n=${Date.now()}`;
+  picture.onerror = () => document.getElementById("codebook-section").classList.add("hidden");  // no skill level
+  const matrix = await getJSON(`/skills/matrix${query}`);
+  for (const [id, table, what] of [["heat-words", matrix.words, "word"], ["heat-tasks", matrix.tasks, "task"]]) {
+    const box = document.getElementById(id);
+    box.replaceChildren(...(table.rows.length ? heatTable(table, what) : [el("div", { class: "empty", text: "no heatmap yet" })]));
+  }
 }
 
 async function loadAnalysis() {
@@ -124,9 +172,7 @@ async function loadCodes() {
     summary.textContent = `${codes.length} of ${skills.codebook_size} codes used, ${total} logged use${total === 1 ? "" : "s"}` +
       (skills.trained === false ? " (untrained agent: the codes carry no learned meaning yet)" : "");
     gallery.replaceChildren(...codes.map(card));
-    const query = `?source=${encodeURIComponent(source())}`;
-    loadMatrix("matrix-words", `/skills/matrix/words.png${query}`);
-    loadMatrix("matrix-tasks", `/skills/matrix/tasks.png${query}`);
+    await loadMatrices();
   } catch (err) {
     showError(errorBox, err);
     matrices.classList.add("hidden");

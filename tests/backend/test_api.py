@@ -215,15 +215,32 @@ def test_live_episode_runs_streams_and_fills_the_skill_log(client):
     row = next(r for r in skills["codes"] if r["code"] == first["skill_code"])
     assert {"open", "top", "drawer"} <= {word for word, _ in row["top_words"]}
     assert row["tasks"]["open_drawer"] >= 1 and "open the top drawer" in row["examples"]
+    assert "open the top drawer" in row["examples_by_task"]["open_drawer"]  # examples from its own top tasks
+    usage = row["usage"]  # what the code's steps were: they are this episode's steps with that code
+    mine = [step for step in done["steps"] if step["skill_code"] == first["skill_code"]]
+    assert usage["steps"] >= len(mine) >= 1 and usage["episodes"] >= 1 and sum(usage["phases"].values()) == usage["steps"]
+    assert sum(usage["step_index"].values()) == usage["steps"] and 0 <= usage["closes_gripper"] <= 1
     cloud = client.get(f"/skills/{first['skill_code']}/wordcloud.png", params={"weighting": "count"})
     assert cloud.status_code == 200 and cloud.headers["content-type"] == "image/png"
     assert "<svg" in client.get(f"/skills/{first['skill_code']}/wordcloud.svg", params={"weighting": "count"}).text
     assert client.get(f"/skills/{first['skill_code']}/wordcloud.png", params={"weighting": "size"}).status_code == 422
     matrix = client.get("/skills/matrix").json()
-    assert "drawer" in matrix["words"] and matrix["tasks"] == ["open_drawer"]
-    assert len(matrix["word_counts"][0]) == len(matrix["codes"])
+    assert "drawer" in matrix["words"]["rows"] and matrix["tasks"]["rows"] == ["open_drawer"]
+    for table in (matrix["words"], matrix["tasks"]):  # every code and row once, in the clustered order
+        assert sorted(table["codes"]) == sorted(int(c["code"]) for c in skills["codes"])
+        assert len(table["counts"]) == len(table["rows"]) and all(len(r) == len(table["codes"]) for r in table["counts"])
+    words = client.get("/skills").json()["codes"]
+    counted = {(row["code"], w): n for row in words for w, n in row["top_words"]}
+    for i, word in enumerate(matrix["words"]["rows"]):
+        for j, code in enumerate(matrix["words"]["codes"]):
+            if (code, word) in counted:
+                assert matrix["words"]["counts"][i][j] == counted[code, word]
     for kind in ("words", "tasks"):
         assert client.get(f"/skills/matrix/{kind}.png").headers["content-type"] == "image/png"
+    book = client.get("/skills/codebook").json()["codes"]  # every code, at its 2D point, with its uses
+    assert [row["code"] for row in book] == list(range(8))
+    assert {row["code"]: row["uses"] for row in book}[first["skill_code"]] == row["count"]
+    assert client.get("/skills/codebook.png").content[:8] == b"\x89PNG\r\n\x1a\n"
     unused = next(code for code in range(8) if code not in used) if len(used) < 8 else None
     if unused is not None:
         assert client.get(f"/skills/{unused}/wordcloud.png").status_code == 404

@@ -394,3 +394,19 @@ def test_forced_codes_are_not_counted_as_the_agents_choice(store):
     assert store.skill_words() == {}
     store.add_step(ep, 1, 3, False, ACTION, {}, {})
     assert store.skill_words() == {3: {"turn": 1, "left": 1, "tap": 1}}
+
+
+def test_a_codes_usage_counts_its_episode_steps_and_what_their_actions_do(url):
+    store = Store(url)
+    closing = {"position": [0.0, 0.0, 0.8], "quaternion": [0, 0, 0, 1], "gripper_open": False}
+    opening = {"position": [0.0, 0.0, 1.0], "quaternion": [0, 0, 0, 1], "gripper_open": True}
+    steps = [{"t": 0, "skill_code": 2, "action": opening, "phase": "approach"},
+             {"t": 1, "skill_code": 2, "action": closing, "phase": "grasp"},
+             {"t": 2, "skill_code": 2, "action": closing, "phase": "grasp", "forced": True}]  # not its own choice
+    store.record_episode("open_drawer", "open the top drawer", "eval", steps, True, None, 1.0)
+    store.record_episode("open_drawer", "open the top drawer", "live", steps[:1], True, None, 1.0)
+    usage = store.skill_usage()[2]
+    assert usage == {"steps": 3, "episodes": 2, "phases": {"approach": 2, "grasp": 1}, "step_index": {0: 2, 1: 1},
+                     "closes_gripper": round(1 / 3, 3), "mean_height_m": round((1.0 + 0.8 + 1.0) / 3, 4)}
+    assert store.skill_usage(sources=("live",))[2]["steps"] == 1 and store.skill_usage(sources=("predict",)) == {}
+    store.close()

@@ -27,6 +27,11 @@ LIVE_MAX_STEPS = 8  # bounds the run time; the untrained agent usually fails soo
 XSS = "<img src=x onerror=alert(1)>"
 
 
+def api_bytes(base: str, path: str) -> bytes:
+    with urllib.request.urlopen(base + path, timeout=10) as response:
+        return response.read()
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -212,8 +217,22 @@ def test_skills_page_shows_word_clouds(page, server, artifacts_dir):
     assert page.locator("#empty").is_hidden()
     # "drawer" was logged with the codes of the episode: it is among the first card's words or examples.
     assert "drawer" in page.text_content("#gallery")
-    page.wait_for_function("() => ['matrix-words', 'matrix-tasks'].every(id => {"
-                           " const i = document.getElementById(id); return i.complete && i.naturalWidth > 0; })")
+    # the heatmaps: the server's clustered order, each cell's count on hover, a colour bar to the largest share
+    matrix = api(server["base"], "/skills/matrix")
+    page.wait_for_selector("#heat-words table.heat-table td.heat-cell")
+    assert page.locator("#heat-words tbody th").all_text_contents() == matrix["words"]["rows"]
+    assert page.locator("#heat-words thead .chip").all_text_contents() == [str(c) for c in matrix["words"]["codes"]]
+    word, code, count = matrix["words"]["rows"][0], matrix["words"]["codes"][0], matrix["words"]["counts"][0][0]
+    cell = page.locator("#heat-words tbody tr").first.locator("td.heat-cell").first
+    cell.hover()
+    assert cell.get_attribute("title").startswith(f"{word} with code {code}: {count} (")
+    shares = [n / sum(row) for row in matrix["words"]["counts"] for n in row]
+    top = page.text_content("#heat-words .heat-top")
+    assert top.endswith("% of a row's uses") and abs(float(top.split("%")[0]) - max(shares) * 100) <= 0.5
+    assert page.locator("#heat-tasks tbody th").all_text_contents() == matrix["tasks"]["rows"]
+    page.wait_for_function("() => { const i = document.getElementById('codebook'); return i.complete && i.naturalWidth > 0; }")
+    png = page.get_attribute("#matrix-words-png", "href")
+    assert api_bytes(server["base"], png)[:8] == b"\x89PNG\r\n\x1a\n"
     assert not page.js_errors, page.js_errors
     page.screenshot(path=os.path.join(artifacts_dir, "skills.png"), full_page=True)
 

@@ -14,6 +14,7 @@ from backend.service.resources import Services
 from backend.service.routers.deps import services
 from backend.service.schemas import SkillCode
 from backend.service.word_odds import log_odds_z
+from sim.geometry import TABLE_HEIGHT
 
 router = APIRouter(prefix="/skills", tags=["skills"])
 TOP_WORDS = 12
@@ -28,6 +29,13 @@ def _check_code(s: Services, code: int) -> None:
         raise HTTPException(status_code=404, detail=detail)
 
 
+def _above_table(usage: dict | None) -> dict | None:
+    """The store's usage with the actions' mean height measured from the table top, as people read it."""
+    if usage is None:
+        return None
+    return {**usage, "mean_height_above_table_m": round(usage["mean_height_m"] - TABLE_HEIGHT, 4)}
+
+
 # Which uses of a code count: the episodes' (live and evaluation) unless /predict's are mixed in.
 SOURCE_CHOICES = {"episodes": ("live", "eval"), "all": ("live", "eval", "predict"), "live": ("live",),
                   "eval": ("eval",), "predict": ("predict",)}
@@ -40,6 +48,7 @@ Source = Query("episodes", pattern="^(episodes|all|live|eval|predict)$",
 def skills(source: str = Source, s: Services = Depends(services)) -> dict:
     sources = SOURCE_CHOICES[source]
     words, tasks = s.store.skill_words(sources=sources), s.store.skill_tasks(sources=sources)
+    usage = s.store.skill_usage(sources=sources)
     specificity = log_odds_z(words)
     codes = []
     for code in sorted(set(words) | set(tasks)):
@@ -50,7 +59,11 @@ def skills(source: str = Source, s: Services = Depends(services)) -> dict:
         codes.append({"code": code, "count": sum(counts.values()) or sum(words.get(code, {}).values()),
                       "top_words": top, "specific_words": specific,
                       "tasks": dict(sorted(counts.items(), key=lambda kv: -kv[1])),
-                      "examples": s.store.skill_examples(code, limit=5, sources=sources)})
+                      "examples": s.store.skill_examples(code, limit=5, sources=sources),
+                      # examples drawn from its top tasks, so that they never contradict them
+                      "examples_by_task": {task: s.store.skill_examples(code, limit=2, sources=sources, task=task)
+                                           for task, _ in sorted(counts.items(), key=lambda kv: -kv[1])[:3]},
+                      "usage": _above_table(usage.get(code))})
     codes.sort(key=lambda row: -row["count"])
     return {"codebook_size": s.agent.codebook_size, "trained": s.agent.trained_steps > 0, "source": source,
             "codes": codes}
@@ -148,20 +161,62 @@ def _matrix(counts: dict[int, dict[str, int]], limit: int | None = None) -> tupl
     return codes, keys, [[counts[c].get(k, 0) for c in codes] for k in keys]
 
 
+def _ordered(counts: dict[int, dict[str, int]], limit: int | None = None) -> tuple[list[int], list[str], list[list[int]]]:
+    """The codes x keys table with alike rows and alike columns side by side (figures.cluster_order)."""
+    codes, keys, table = _matrix(counts, limit)
+    if not keys:
+        return codes, keys, table
+    rows, columns = figures.cluster_order(table)
+    return ([codes[j] for j in columns], [keys[i] for i in rows],
+            [[table[i][j] for j in columns] for i in rows])
+
+
+def _codebook(s: Services, source: str) -> list[dict]:
+    """Each code's vector projected to 2D, its uses and its two most specific words."""
+    skill = getattr(s.agent.net, "skill", None)
+    if skill is None:
+        raise HTTPException(status_code=404, detail="this model has no skill level (no codebook)")
+    sources = SOURCE_CHOICES[source]
+    points = figures.project_2d(skill.codebook.detach().cpu().numpy())
+    tasks, words = s.store.skill_tasks(sources=sources), s.store.skill_words(sources=sources)
+    z = log_odds_z(words)
+    rows = []
+    for code, (x, y) in enumerate(points):
+        specific = sorted(((w, v) for w, v in z.get(code, {}).items() if v > 0), key=lambda kv: (-kv[1], kv[0]))[:2]
+        rows.append({"code": code, "x": round(float(x), 4), "y": round(float(y), 4),
+                     "uses": sum(tasks.get(code, {}).values()) or sum(words.get(code, {}).values()),
+                     "words": [w for w, _ in specific]})
+    return rows
+
+
+@router.get("/codebook")
+def codebook(source: str = Source, s: Services = Depends(services)) -> dict:
+    """The codebook's vectors projected to 2D (first two principal components), each code with its
+    uses and its most specific words: codes that sit together have near vectors."""
+    return {"source": source, "codes": _codebook(s, source)}
+
+
+@router.get("/codebook.png", response_class=Response)
+def codebook_png(source: str = Source, s: Services = Depends(services)) -> Response:
+    rows = _codebook(s, source)
+    png = figures.codebook_png(np.array([[r["x"], r["y"]] for r in rows]), [r["uses"] for r in rows],
+                               [", ".join(r["words"]) for r in rows])
+    return Response(png, media_type="image/png")
+
+
 @router.get("/matrix")
 def matrix(source: str = Source, s: Services = Depends(services)) -> dict:
+    """Words and tasks by code, rows and columns ordered by clustering (alike ones side by side)."""
     sources = SOURCE_CHOICES[source]
     words, tasks = s.store.skill_words(sources=sources), s.store.skill_tasks(sources=sources)
-    codes = sorted(set(words) | set(tasks))
-    _, word_keys, _ = _matrix(words)
-    _, task_keys, _ = _matrix(tasks)
-    return {"codes": codes, "words": word_keys,
-            "word_counts": [[words.get(c, {}).get(w, 0) for c in codes] for w in word_keys],
-            "tasks": task_keys, "task_counts": [[tasks.get(c, {}).get(t, 0) for c in codes] for t in task_keys]}
+    word_codes, word_keys, word_counts = _ordered(words, MATRIX_WORDS)
+    task_codes, task_keys, task_counts = _ordered(tasks)
+    return {"source": source, "words": {"codes": word_codes, "rows": word_keys, "counts": word_counts},
+            "tasks": {"codes": task_codes, "rows": task_keys, "counts": task_counts}}
 
 
 def _heatmap(counts: dict[int, dict[str, int]], what: str, limit: int | None) -> Response:
-    codes, keys, table = _matrix(counts, limit)
+    codes, keys, table = _ordered(counts, limit)
     if not keys:
         raise HTTPException(status_code=404, detail="no skill codes logged yet")
     png = figures.heatmap_png(np.array(table), keys, [str(c) for c in codes], f"{what} x skill code",
