@@ -138,7 +138,7 @@ class TrainConfig:
 
 # Settings measured and left off (docs/lab/), with the value that meant "off": a checkpoint's config
 # holding that value loads as before; one that used the setting needs the code at PRUNED_AT.
-PRUNED_AT = "lab/before-prune-48"
+PRUNED_AT = "lab/before-prune-48 (commit d68176b)"
 REMOVED = {
     "ModelConfig": {"language_pool": "mean", "decoder_language": False, "language_match": False,
                     "language_match_dim": 32, "hover_axis": "up", "translation_offset": False,

@@ -138,7 +138,7 @@ class TextEncoder:
         if trained_features != "tower":
             raise TextEncoderMismatchError(
                 f"the checkpoint was trained on the text encoder's {trained_features!r} features, measured and "
-                "left off: the code that reads them is at the git tag lab/before-prune-48")
+                "left off: the code that reads them is at the git tag lab/before-prune-48 (commit d68176b)")
         theirs_sha = expected.get("weights_sha256") or ""
         if (expected.get("name") != self.identity.name
                 or (theirs_sha and self.identity.weights_sha256 and theirs_sha != self.identity.weights_sha256)

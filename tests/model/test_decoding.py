@@ -1,6 +1,7 @@
 """The one decoder (model/decoding.py) on synthetic heads: each readout, the hover lift, the
 grasp-axis prior, the no-op rule and the shifted read, with no network and no simulator."""
 
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -142,5 +143,5 @@ def test_a_setting_measured_and_left_off_loads_at_its_off_value_and_is_refused_o
     saved["train"].update(paired_batches=False, num_workers=0)
     assert Config.from_dict(saved) == CONFIGS["tiny"]  # a checkpoint from before the prune, as it was
     saved["model"]["language_pool"] = "attention"
-    with pytest.raises(ValueError, match=f"language_pool, measured and left off.*{PRUNED_AT}"):
+    with pytest.raises(ValueError, match=f"language_pool, measured and left off.*{re.escape(PRUNED_AT)}"):
         Config.from_dict(saved)
