@@ -84,8 +84,9 @@ def decoding_in(summary: dict) -> dict:
     value kept "readout", "grasp_axis" and "no_op_radius" at the top)."""
     if "decoding" in summary:
         return summary["decoding"]
-    return {"readout": summary.get("readout", "argmax"), "grasp_axis": summary.get("grasp_axis", 0.0),
-            "no_op_radius": summary.get("no_op_radius", 0.0)}
+    from model.decoding import Decoding
+
+    return Decoding.from_dict(summary).to_dict()  # from_dict reads just those keys, PerAct's where missing
 
 
 def for_file(card: dict, path: str | os.PathLike) -> dict:

@@ -387,6 +387,13 @@ def repeats_itself(result: EpisodeResult, radius: float = STUCK_RADIUS_M, times:
     return False
 
 
+def _decoding_of(spec: AgentSpec, identity: dict | None) -> dict:
+    """The decoding a checkpoint agent acted with: the spec's, else the checkpoint's own (its identity's)."""
+    from model.decoding import Decoding
+
+    return (spec.decoding or Decoding.from_dict((identity or {}).get("decoding"))).to_dict()
+
+
 def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | None = None) -> dict:
     tasks = list(dict.fromkeys(r.task for r in results))
     table = {}
@@ -403,9 +410,7 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
                        "seeds": [r.seed for r in rows]}
     return {
         "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(),
-        **({"decoding": spec.decoding.to_dict() if spec.decoding is not None
-            else (identity or {}).get("decoding", {"readout": "argmax", "grasp_axis": 0.0, "no_op_radius": 0.0})}
-           if spec.kind == "checkpoint" else {}),
+        **({"decoding": _decoding_of(spec, identity)} if spec.kind == "checkpoint" else {}),
         "tasks": table,
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,
         "episodes": len(results),

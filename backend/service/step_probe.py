@@ -90,11 +90,10 @@ def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, im
         what_if = agent.what_if(observation, episode["instruction"]) if agent.codebook_size else None
         words = attribute(agent, observation, episode["instruction"])
         own = (what_if or {}).get("own", {}).get("action") or words["action"]
-        gripper = observation.gripper_pose[:3]
-        for answer in [*((what_if or {}).get("codes") or []), *words["variants"]]:
-            answer.update(explain(env, own, answer["action"]))
         where = {"nearest": env.nearest_part(own["position"])[0],
-                 "nearest_before": env.nearest_part(gripper)[0]}
+                 "nearest_before": env.nearest_part(observation.gripper_pose[:3])[0]}
+        for answer in [*((what_if or {}).get("codes") or []), *words["variants"]]:
+            answer.update(explain(env, own, where["nearest"], answer["action"]))
     if what_if:
         what_if["own"].update(where)
         what_if["reading"] = reading(what_if["codes"], "code", "the skill code", plural=False)
@@ -108,8 +107,9 @@ def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, im
     }
 
 
-def explain(env: TaskEnv, own: dict, other: dict) -> dict:
-    """Where `other` (an action's dict) ends, and its move from the agent's own action in words."""
+def explain(env: TaskEnv, own: dict, own_nearest: str, other: dict) -> dict:
+    """Where `other` (an action's dict) ends, and its move from the agent's own action (`own`, which
+    ends nearest `own_nearest`) in words."""
     nearest, _ = env.nearest_part(other["position"])
     delta = np.subtract(other["position"], own["position"])
     parts = []
@@ -117,7 +117,7 @@ def explain(env: TaskEnv, own: dict, other: dict) -> dict:
         parts.append(f"{abs(delta[2]) * 100:.0f} cm {'up' if delta[2] > 0 else 'down'}")
     if np.linalg.norm(delta[:2]) >= 0.01:
         parts.append(f"{np.linalg.norm(delta[:2]) * 100:.0f} cm across")
-    if nearest != env.nearest_part(own["position"])[0]:
+    if nearest != own_nearest:
         parts.append(f"toward {nearest}")
     return {"nearest": nearest, "move": ", ".join(parts) or "in place"}
 
