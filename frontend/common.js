@@ -144,11 +144,22 @@ export function linkedStep() {
   return t !== null && /^\d+$/.test(t) ? { t: Number(t), view3d: params.get("view") === "3d" } : null;
 }
 
-// "open in 3D": POST /viewer/show and point the iframe at the returned viewer URL.
+// This tab's own view in the 3D viewer: sessionStorage is per tab and survives a reload, so
+// "open in 3D" here never changes what another tab shows.
+export function tabView() {
+  let view = sessionStorage.getItem("experact-viewer-view");
+  if (!view) {
+    view = `tab-${Date.now().toString(36)}-${Math.random().toString(36).slice(2, 10)}`;
+    sessionStorage.setItem("experact-viewer-view", view);
+  }
+  return view;
+}
+
+// "open in 3D": POST /viewer/show into this tab's view and point the iframe at its URL.
 export async function openInViewer(iframe, errorBox, episodeId, t) {
   showError(errorBox, null);
   try {
-    const answer = await postJSON("/viewer/show", { episode_id: episodeId, t });
+    const answer = await postJSON("/viewer/show", { episode_id: episodeId, t, view: tabView() });
     const url = safeUrl(answer && answer.viewer_url);
     if (!url) throw new Error("the server gave no viewer URL");
     iframe.classList.remove("hidden");

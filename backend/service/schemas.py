@@ -139,3 +139,5 @@ class EpisodeQueued(BaseModel):
 class ViewerIn(Strict):
     episode_id: int = Field(ge=1, le=MAX_ID)
     t: int = Field(default=0, ge=0, le=MAX_STEP)
+    # Each dashboard tab names its own view, so one tab's "open in 3D" never changes another's.
+    view: str = Field(default="default", pattern=r"^[A-Za-z0-9_-]{1,64}$")

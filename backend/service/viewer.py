@@ -1,4 +1,4 @@
-"""The Viser 3D viewer: one episode's steps, scrubbed with a slider.
+"""The Viser 3D viewer: an episode's steps per view (a dashboard tab's own), scrubbed with a slider.
 
 A step shows the occupied voxels (one batched mesh of boxes, coloured by their RGB), the
 translation heatmap's top voxels (spheres sized by probability), the predicted gripper pose
@@ -10,7 +10,9 @@ store it or send it between processes without pickle.
 from __future__ import annotations
 
 import io
+import re
 import threading
+from collections import OrderedDict
 from dataclasses import MISSING, dataclass, fields
 
 import numpy as np
@@ -166,14 +168,15 @@ _GRIPPER_SCALES = np.array([[FINGER_THICKNESS, PALM_WIDTH, FINGER_THICKNESS],  #
 
 
 class _Pose:
-    """A gripper pose in the scene: a coordinate frame with a two-finger glyph under it."""
+    """A gripper pose in one client's scene: a coordinate frame with a two-finger glyph under it."""
 
-    def __init__(self, server: viser.ViserServer, name: str, color: tuple, box):
-        self.frame = server.scene.add_frame(name, axes_length=0.08, axes_radius=0.004, origin_color=color)
-        self.glyph = server.scene.add_batched_meshes_simple(
+    def __init__(self, scene, name: str, color: tuple, box):
+        self.frame = scene.add_frame(name, axes_length=0.08, axes_radius=0.004, origin_color=color)
+        self.glyph = scene.add_batched_meshes_simple(
             f"{name}/gripper", box.vertices, box.faces,
             batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)), batched_positions=_gripper_boxes(True),
             batched_scales=_GRIPPER_SCALES, batched_colors=color, lod="off")
+        self.update((0, 0, 0), (0, 0, 0, 1), visible=False)
 
     def update(self, position, quaternion_xyzw, gripper_open: bool = True, visible: bool = True) -> None:
         # Property writes send only what changed (viser skips equal values).
@@ -184,18 +187,184 @@ class _Pose:
             self.glyph.batched_positions = _gripper_boxes(gripper_open)
 
 
+@dataclass
+class _Episode:
+    """What one view shows: an episode's steps and the step a show() asked for."""
+
+    title: str
+    scenes: list
+    t: int
+    serial: int  # grows with every show(), so a client can tell a new show from one it has drawn
+
+
+VIEW_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+DEFAULT_VIEW = "default"
+MAX_VIEWS = 64  # views nobody has shown for a while are forgotten (a closed tab's, mostly)
+DEFAULT_OPACITY = 0.6  # voxels translucent by default, so the poses inside the arm's voxels show
+
+
+def check_view(view: str) -> str:
+    if not isinstance(view, str) or not VIEW_ID.match(view):
+        raise ValueError(f"a view id is 1-64 letters, digits, '-' or '_', got {view!r}")
+    return view
+
+
+class _ClientScene:
+    """One browser tab: its own scene nodes and panel (step slider, top-k, voxel opacity), drawing
+    the episode of the view the tab asked for. Every call holds the viewer's lock."""
+
+    def __init__(self, viewer: Viewer, client, view: str):
+        self.viewer, self.client, self.view = viewer, client, view
+        self.t, self.serial = 0, -1
+        gui, scene = client.gui, client.scene
+        self.info = gui.add_markdown("No episode shown yet.")
+        self.slider = gui.add_slider("step", min=0, max=0, step=1, initial_value=0, disabled=True)
+        self.top_k = gui.add_slider("heatmap top-k", min=1, max=1, step=1, initial_value=1, disabled=True)
+        self.opacity = gui.add_slider("voxel opacity", min=0.0, max=1.0, step=0.05, initial_value=DEFAULT_OPACITY)
+        self.colour_bar = gui.add_html("")
+        for control in (self.slider, self.top_k, self.opacity):
+            control.on_update(self._on_control)
+        self.predicted = _Pose(scene, "/predicted", PREDICTED_COLOR, viewer._box)
+        self.expert = _Pose(scene, "/expert", EXPERT_COLOR, viewer._box)
+        # The camera can be aimed only once the tab has reported its own (viser orients a camera
+        # from its up direction, unknown before): until then an aim waits here.
+        self.camera_known, self.pending_aim = False, None
+        client.camera.on_update(self._on_camera)
+
+    def _on_camera(self, _camera) -> None:
+        with self.viewer._lock:
+            self.camera_known = True
+            if self.pending_aim is not None:
+                aim, self.pending_aim = self.pending_aim, None
+                self._apply_aim(*aim)
+
+    def follow(self, episode: _Episode | None) -> None:
+        """Show a view's episode if it is one this client has not drawn yet."""
+        if episode is None or episode.serial == self.serial:
+            return
+        self.serial, self.t = episode.serial, episode.t
+        k = max((len(s.top_positions) for s in episode.scenes), default=0)
+        with self.client.atomic():
+            self.slider.max = len(episode.scenes) - 1
+            self.slider.disabled = len(episode.scenes) == 1
+            self.slider.value = episode.t  # its callback sees t == self.t and does not redraw
+            self.top_k.max = max(k, 1)
+            self.top_k.value = max(k, 1)
+            self.top_k.disabled = k <= 1
+        self._aim_camera(episode.scenes[episode.t])
+        self.draw()
+
+    def _on_control(self, _event) -> None:
+        with self.viewer._lock:
+            episode = self.viewer._views.get(self.view)
+            if episode is None or self.serial != episode.serial:
+                return
+            t = int(self.slider.value)
+            if 0 <= t < len(episode.scenes):
+                self.t = t
+                self.draw()
+
+    def _aim_camera(self, scene: StepScene) -> None:
+        """Frame the workspace around the predicted pose: the voxels' middle 90% (stray points and
+        the arm's far links do not push the camera away) plus the pose and the heatmap's top."""
+        points = [scene.predicted_position[None], scene.top_positions]
+        if len(scene.voxel_centers):
+            points.append(np.quantile(scene.voxel_centers, [0.05, 0.95], axis=0))
+        points = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in points])
+        low, high = points.min(axis=0), points.max(axis=0)
+        size = max(float(np.max(high - low)), 0.25)
+        center = (low + high) / 2
+        aim = (center, center + size * np.array([1.05, -0.8, 0.8]))
+        if self.camera_known:
+            self._apply_aim(*aim)
+        else:
+            self.pending_aim = aim
+
+    def _apply_aim(self, look_at, position) -> None:
+        camera = self.client.camera
+        camera.up_direction = (0.0, 0.0, 1.0)
+        camera.position = position
+        camera.look_at = look_at
+
+    def draw(self) -> None:
+        episode = self.viewer._views[self.view]
+        scene, t = episode.scenes[self.t], self.t
+        client, box = self.client, self.viewer._box
+        with client.atomic():  # the tab applies the whole step at once
+            # The instance count changes between steps, so the voxel node is re-added under the
+            # same name (viser replaces it in place): one message of ~35 bytes per voxel.
+            n = len(scene.voxel_centers)
+            opacity = float(self.opacity.value)
+            client.scene.add_batched_meshes_simple(
+                "/voxels", box.vertices, box.faces,
+                batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), batched_positions=scene.voxel_centers,
+                batched_scales=np.full(n, scene.voxel_edge, dtype=np.float32), batched_colors=scene.voxel_colors,
+                opacity=opacity if opacity < 1 else None, lod="off", cast_shadow=False, receive_shadow=False,
+                visible=n > 0 and opacity > 0)
+            self._draw_top(scene)
+            self.predicted.update(scene.predicted_position, scene.predicted_quaternion, scene.predicted_gripper_open)
+            has_expert = scene.expert_position is not None
+            self.expert.update(scene.expert_position, scene.expert_quaternion, visible=has_expert)
+            self.info.content = _describe(episode, scene, t)
+
+    def _draw_top(self, scene: StepScene) -> None:
+        k = min(len(scene.top_positions), int(self.top_k.value))
+        p = scene.top_probabilities[:k]  # best first
+        share = p / p.max() if k and p.max() > 0 else np.zeros(k, dtype=np.float32)  # (K,) in [0, 1]
+        radius = scene.voxel_edge * (0.6 + 1.4 * np.sqrt(share))  # area grows with probability
+        colors = TOP_LOW_COLOR + share[:, None] * (TOP_HIGH_COLOR - TOP_LOW_COLOR)  # (K, 3)
+        self.client.scene.add_batched_meshes_simple(
+            "/top", self.viewer._sphere.vertices, self.viewer._sphere.faces,
+            batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (k, 1)), batched_positions=scene.top_positions[:k],
+            batched_scales=radius.astype(np.float32), batched_colors=colors.astype(np.uint8),
+            lod="off", cast_shadow=False, receive_shadow=False, visible=k > 0)
+        self.colour_bar.content = _colour_bar(p)
+
+
+def _colour_bar(p: np.ndarray) -> str:
+    """The heatmap spheres' scale: yellow (the K-th shown) to magenta (the best voxel)."""
+    if not len(p):
+        return ""
+    low, high = (f"#{int(c[0]):02x}{int(c[1]):02x}{int(c[2]):02x}" for c in (TOP_LOW_COLOR, TOP_HIGH_COLOR))
+    voxels = f"top {len(p)} voxel" + ("s" if len(p) > 1 else "")
+    return (f'<div style="font-size:12px">heatmap probability, {voxels}'
+            f'<div style="height:10px;margin:3px 0;background:linear-gradient(to right,{low},{high})"></div>'
+            f'<div style="display:flex;justify-content:space-between"><span>p {float(p.min()):.3f}</span>'
+            f'<span>p {float(p.max()):.3f}</span></div></div>')
+
+
+def _describe(episode: _Episode, scene: StepScene, t: int) -> str:
+    code = "none" if scene.skill_code is None else str(scene.skill_code)
+    gripper = "open" if scene.predicted_gripper_open else "closed"
+    n = len(episode.scenes)
+    lines = [f"**{episode.title}**" if episode.title else "", f"step {t} of {n} (0..{n - 1})", f"skill code: {code}",
+             f"predicted gripper: {gripper} (orange)"]
+    if scene.expert_position is not None:
+        lines.append("expert pose: green")
+    if len(scene.top_probabilities):
+        lines.append(f"top voxel p = {float(scene.top_probabilities.max()):.3f} (magenta)")
+    if scene.title:
+        lines.append(scene.title)
+    return "\n\n".join(line for line in lines if line)
+
+
 class Viewer:
-    """A Viser server showing one episode; show() replaces it, the slider scrubs its steps."""
+    """A Viser server whose browser tabs each show their own view.
+
+    A view is an episode put there by show(view=...); a tab opens url_for(view) and sees that
+    view (the view's id rides on the websocket's path, the one thing viser's client lets a page
+    choose). Each tab keeps its own step slider, top-k and opacity, so scrubbing in one tab never
+    moves another; tabs on the same view follow its show()s."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080):
         self.host, self.port = host, port
         self._server: viser.ViserServer | None = None
-        # Re-entrant: assigning the slider's value from show() runs its on_update callback in
-        # the same thread. The callback also runs on viser's thread pool, show() on FastAPI's.
+        # Re-entrant: a control's value set from follow() runs its on_update callback in the same
+        # thread. Callbacks also run on viser's thread pool, show() on FastAPI's.
         self._lock = threading.RLock()
-        self._scenes: list[StepScene] = []
-        self._title = ""
-        self._t = 0
+        self._views: OrderedDict[str, _Episode] = OrderedDict()  # least recently shown first
+        self._clients: dict[int, _ClientScene] = {}
+        self._serial = 0
         self._box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))  # scaled per instance
         self._sphere = trimesh.creation.icosphere(subdivisions=1, radius=1.0)
 
@@ -209,24 +378,30 @@ class Viewer:
             # without a GPU (software WebGL) costs ~20 ms instead of ~800 ms at 5,000 voxels.
             server.scene.configure_environment_map(None)
             server.scene.configure_default_lights(cast_shadow=False)
-            self._info = server.gui.add_markdown("No episode shown yet.")
-            self._slider = server.gui.add_slider("step", min=0, max=0, step=1, initial_value=0, disabled=True)
-            self._slider.on_update(self._on_slider)
-            self._predicted = _Pose(server, "/predicted", PREDICTED_COLOR, self._box)
-            self._expert = _Pose(server, "/expert", EXPERT_COLOR, self._box)
-            self._predicted.update((0, 0, 0), (0, 0, 0, 1), visible=False)
-            self._expert.update((0, 0, 0), (0, 0, 0, 1), visible=False)
+            # A small panel docked at the side, so inside the dashboard's frame it leaves the scene in view.
+            server.gui.configure_theme(control_width="small", show_share_button=False)
+            server.on_client_connect(self._on_connect)
+            server.on_client_disconnect(self._on_disconnect)
             self._server = server
 
     @property
     def url(self) -> str:
+        """The default view's page."""
         if self._server is None:
             raise RuntimeError("the viewer is not started")
         host = "127.0.0.1" if self.host in ("", "0.0.0.0") else self.host
         return f"http://{host}:{self._server.get_port()}"  # the bound port (0 or busy -> another)
 
-    def show(self, title: str, scenes: list[StepScene], t: int = 0) -> None:
-        """Replace the displayed episode and draw step t."""
+    def url_for(self, view: str = DEFAULT_VIEW) -> str:
+        """The page that shows `view`: viser's client connects to the websocket the URL names."""
+        check_view(view)
+        if view == DEFAULT_VIEW:
+            return self.url
+        return f"{self.url}/?websocket={self.url.replace('http://', 'ws://')}/view/{view}"
+
+    def show(self, title: str, scenes: list[StepScene], t: int = 0, view: str = DEFAULT_VIEW) -> None:
+        """Put an episode in `view` at step t; the tabs showing that view draw it."""
+        check_view(view)
         if not scenes:
             raise ValueError("show() needs at least one step")
         if not 0 <= t < len(scenes):
@@ -234,76 +409,42 @@ class Viewer:
         with self._lock:
             if self._server is None:
                 raise RuntimeError("call start() before show()")
-            self._scenes, self._title, self._t = list(scenes), title, t
-            self._aim_camera(scenes[t])
-            with self._server.atomic():
-                self._slider.max = len(scenes) - 1
-                self._slider.disabled = len(scenes) == 1
-                self._slider.value = t  # its callback sees t == self._t and does not redraw
-            self._draw(t)
+            self._serial += 1
+            self._views[view] = _Episode(title, list(scenes), t, self._serial)
+            self._views.move_to_end(view)
+            while len(self._views) > MAX_VIEWS:
+                self._views.popitem(last=False)
+            for client in list(self._clients.values()):
+                if client.view == view:
+                    client.follow(self._views[view])
 
     def stop(self) -> None:
         with self._lock:
             if self._server is not None:
                 self._server.stop()
                 self._server = None
+                self._clients.clear()
 
-    def _on_slider(self, _event) -> None:
+    def _on_connect(self, client) -> None:
+        view = _view_of(self._server, client)
         with self._lock:
-            t = int(self._slider.value)
-            if self._server is not None and t != self._t and 0 <= t < len(self._scenes):
-                self._t = t
-                self._draw(t)
+            scene = _ClientScene(self, client, view)
+            self._clients[client.client_id] = scene
+            scene.follow(self._views.get(view))
 
-    def _aim_camera(self, scene: StepScene) -> None:
-        """Point new clients' camera (and "Reset View") at the scene, from the front-right."""
-        points = scene.voxel_centers if len(scene.voxel_centers) else scene.predicted_position[None]
-        low, high = points.min(axis=0), points.max(axis=0)
-        size = max(float(np.max(high - low)), 0.3)
-        center = (low + high) / 2
-        self._server.initial_camera.look_at = center
-        self._server.initial_camera.position = center + size * np.array([1.2, -0.9, 0.9])
+    def _on_disconnect(self, client) -> None:
+        with self._lock:
+            self._clients.pop(client.client_id, None)
 
-    def _draw(self, t: int) -> None:
-        """Draw step t into the existing nodes; the caller holds the lock."""
-        scene = self._scenes[t]
-        server = self._server
-        with server.atomic():  # clients apply the whole step at once
-            # The instance count changes between steps, so the voxel node is re-added under the
-            # same name (viser replaces it in place): one message of ~35 bytes per voxel.
-            n = len(scene.voxel_centers)
-            server.scene.add_batched_meshes_simple(
-                "/voxels", self._box.vertices, self._box.faces,
-                batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), batched_positions=scene.voxel_centers,
-                batched_scales=np.full(n, scene.voxel_edge, dtype=np.float32), batched_colors=scene.voxel_colors,
-                lod="off", cast_shadow=False, receive_shadow=False, visible=n > 0)
-            self._draw_top(scene)
-            self._predicted.update(scene.predicted_position, scene.predicted_quaternion, scene.predicted_gripper_open)
-            has_expert = scene.expert_position is not None
-            self._expert.update(scene.expert_position, scene.expert_quaternion, visible=has_expert)
-            self._info.content = self._describe(scene, t)
 
-    def _draw_top(self, scene: StepScene) -> None:
-        k = len(scene.top_positions)
-        p = scene.top_probabilities
-        share = p / p.max() if k and p.max() > 0 else np.zeros(k, dtype=np.float32)  # (K,) in [0, 1]
-        radius = scene.voxel_edge * (0.6 + 1.4 * np.sqrt(share))  # area grows with probability
-        colors = TOP_LOW_COLOR + share[:, None] * (TOP_HIGH_COLOR - TOP_LOW_COLOR)  # (K, 3)
-        self._server.scene.add_batched_meshes_simple(
-            "/top", self._sphere.vertices, self._sphere.faces,
-            batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (k, 1)), batched_positions=scene.top_positions,
-            batched_scales=radius.astype(np.float32), batched_colors=colors.astype(np.uint8),
-            lod="off", cast_shadow=False, receive_shadow=False, visible=k > 0)
+def _view_of(server: viser.ViserServer, client) -> str:
+    """The view a tab asked for: the websocket's path, /view/ID (see Viewer.url_for).
 
-    def _describe(self, scene: StepScene, t: int) -> str:
-        code = "none" if scene.skill_code is None else str(scene.skill_code)
-        gripper = "open" if scene.predicted_gripper_open else "closed"
-        lines = [f"**{self._title}**" if self._title else "", f"step {t} of {len(self._scenes)} (0..{len(self._scenes) - 1})", f"skill code: {code}",
-                 f"predicted gripper: {gripper} (orange)"]
-        if scene.expert_position is not None:
-            lines.append("expert pose: green")
-        if len(scene.top_probabilities):
-            lines.append(f"top voxel p = {float(scene.top_probabilities.max()):.3f} (magenta)")
-        if scene.title:
-            lines.append(scene.title)
-        return "\n\n".join(line for line in lines if line)
+    Viser does not hand its client handles the request they connected with, so this reads it
+    from the websocket server's live connections (viser is pinned below 2 in pyproject.toml,
+    and tests/e2e/test_viewer_browser.py fails if the path stops arriving). A page opened
+    without one shows the default view."""
+    connection = getattr(getattr(server, "_websock_server", None), "_live_connections", {}).get(client.client_id)
+    path = getattr(getattr(connection, "request", None), "path", "") or ""
+    match = re.match(r"^/view/([^/?#]+)", path)
+    return match.group(1) if match and VIEW_ID.match(match.group(1)) else DEFAULT_VIEW

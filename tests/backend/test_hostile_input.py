@@ -113,6 +113,8 @@ def test_integers_past_64_bits_are_a_422_on_every_route_that_takes_one(client):
         refused(client.get(path), 422)
     refused(client.post(f"/episodes/{huge}/steps/0/probe"), 422)
     refused(client.post("/viewer/show", json={"episode_id": huge}), 422, "episode_id")
+    for view in ("", "../x", "a" * 65, "tab 1", "<b>"):  # a view id rides in the viewer's websocket path
+        refused(client.post("/viewer/show", json={"episode_id": 1, "view": view}), 422, "view")
     refused(client.post("/episodes", json={"instruction": "open the drawer", "variation": huge}), 422, "variation")
     assert client.get(f"/episodes/{2**63 - 1}").status_code == 404  # the largest id is a fine question
 

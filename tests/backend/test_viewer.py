@@ -131,3 +131,15 @@ def test_show_before_start_is_an_error():
         Viewer(port=0).show("x", [make_scene(3)])
     with pytest.raises(RuntimeError, match="not started"):
         assert Viewer(port=0).url
+
+
+@pytest.mark.integration
+def test_each_view_has_its_own_page_and_bad_view_ids_are_refused(viewer):
+    assert viewer.url_for() == viewer.url  # the default view: the plain page
+    page = viewer.url_for("tab-1")
+    assert page == f"{viewer.url}/?websocket={viewer.url.replace('http://', 'ws://')}/view/tab-1"
+    for bad in ("", "a/b", "x" * 65, "tab 1"):
+        with pytest.raises(ValueError, match="view id"):
+            viewer.url_for(bad)
+        with pytest.raises(ValueError, match="view id"):
+            viewer.show("episode", [make_scene(3)], view=bad)

@@ -304,8 +304,9 @@ def test_episodes_page_lists_the_episode(page, server, artifacts_dir):
     assert page.locator("#detail-steps .step[data-t]").count() == len(episode["steps"])
     page.locator("#detail-steps .step button", has_text="open in 3D").first.click()
     page.wait_for_function("() => document.querySelector('#viewer').src.startsWith('http')")
-    viewer_url = api(server["base"], "/viewer/show", {"episode_id": episode_id, "t": 0})["viewer_url"]
-    assert page.get_attribute("#viewer", "src").rstrip("/") == viewer_url.rstrip("/")
+    view = page.evaluate("() => sessionStorage.getItem('experact-viewer-view')")  # this tab's own view
+    viewer_url = api(server["base"], "/viewer/show", {"episode_id": episode_id, "t": 0, "view": view})["viewer_url"]
+    assert page.get_attribute("#viewer", "src") == viewer_url and f"/view/{view}" in viewer_url
     assert page.text_content("#error") == ""
     assert page.dialogs == []
     assert not page.js_errors, page.js_errors
@@ -494,3 +495,27 @@ def test_the_skills_page_counts_the_uses_the_reader_picks(page, server):
             page.wait_for_selector("#empty", state="visible")
             assert page.locator("article.card").count() == 0
     assert not page.js_errors, page.js_errors
+
+
+def test_two_tabs_keep_different_3d_views(browser, server):
+    """Each tab's "open in 3D" fills its own view: the tab opened second does not change the first."""
+    first_id = finished_episode(server)
+    second_id = api(server["base"], "/episodes", {"instruction": "turn the tap on the left", "task": "auto",
+                                                  "max_steps": 1})["id"]
+    wait_episode(server["base"], second_id)
+    tabs = [browser.new_context(viewport={"width": 1280, "height": 1000}).new_page() for _ in range(2)]
+    try:
+        for tab, episode_id in zip(tabs, (first_id, second_id)):
+            tab.goto(f"{server['base']}/live?episode={episode_id}&t=0&view=3d")
+            tab.wait_for_function("() => document.querySelector('#viewer').src.startsWith('http')")
+        views = [tab.frame_locator("#viewer") for tab in tabs]
+        views[1].locator(f"text=episode {second_id}: turn the tap on the left").wait_for(timeout=30_000)
+        views[0].locator(f"text=episode {first_id}: open the top drawer").wait_for(timeout=30_000)  # still its own
+        assert tabs[0].get_attribute("#viewer", "src") != tabs[1].get_attribute("#viewer", "src")
+        tabs[0].reload()  # a reload keeps the tab's view
+        tabs[0].wait_for_function("() => document.querySelector('#viewer').src.startsWith('http')")
+        tabs[0].frame_locator("#viewer").locator(f"text=episode {first_id}: open").wait_for(timeout=30_000)
+        assert views[1].locator(f"text=episode {first_id}:").count() == 0
+    finally:
+        for tab in tabs:
+            tab.context.close()

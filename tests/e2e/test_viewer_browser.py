@@ -106,7 +106,7 @@ def test_viewer_renders_voxels_in_chromium(browser, viewer, artifacts_dir):
 
 def shown_step(page) -> tuple[int, int, int]:
     """(the slider's value, its maximum, the step the panel describes), as the page shows them."""
-    slider = page.locator("[role=slider]")  # the thumb; get_by_role would skip a disabled one
+    slider = page.locator("[role=slider]").first  # the step slider's thumb; get_by_role would skip a disabled one
     described = re.search(r"step (\d+) of \d+ \(0\.\.\d+\)", page.inner_text("body"))
     return (int(slider.get_attribute("aria-valuenow")), int(slider.get_attribute("aria-valuemax")),
             int(described.group(1)) if described else -1)
@@ -124,7 +124,7 @@ def test_the_slider_scrubs_the_steps_and_the_panel_describes_the_one_shown(brows
         with_expert = wait_until(lambda: green_share(canvas_pixels(page)))  # the scene arrives after the page
         assert with_expert > 0, "no pose is drawn"
 
-        slider = page.locator("[role=slider]")
+        slider = page.locator("[role=slider]").first
         assert slider.get_attribute("aria-disabled") == "false"
         slider.focus()
         page.keyboard.press("ArrowLeft")  # as a user scrubs: the server draws step 1
@@ -186,9 +186,63 @@ def test_a_30000_voxel_episode_is_drawn_and_scrubbed(browser, viewer):
     try:
         page.goto(viewer.url, timeout=20_000)
         page.wait_for_selector("text=step 0 of 2 (0..1)", timeout=20_000)
-        page.locator("[role=slider]").focus()
+        page.locator("[role=slider]").first.focus()
         page.keyboard.press("ArrowRight")
         page.wait_for_selector("text=step 1 of 2 (0..1)", timeout=20_000)
         assert "skill code: 2" in page.inner_text("body")  # written once the server has drawn the step
+    finally:
+        page.close()
+
+
+def test_two_tabs_keep_their_own_views(browser, viewer):
+    """Each tab opens its own view: a show() into one view, or scrubbing in one tab, leaves the other."""
+    viewer.show("episode A", three_steps(), t=0, view="tab-a")
+    viewer.show("episode B", three_steps()[:2], t=1, view="tab-b")
+    a = browser.new_page(viewport={"width": 900, "height": 700})
+    b = browser.new_page(viewport={"width": 900, "height": 700})
+    try:
+        a.goto(viewer.url_for("tab-a"), timeout=20_000)
+        b.goto(viewer.url_for("tab-b"), timeout=20_000)
+        a.wait_for_selector("text=episode A", timeout=20_000)
+        b.wait_for_selector("text=episode B", timeout=20_000)
+        assert shown_step(a) == (0, 2, 0) and shown_step(b) == (1, 1, 1)
+        assert "episode B" not in a.inner_text("body") and "episode A" not in b.inner_text("body")
+
+        a.locator("[role=slider]").first.focus()
+        a.keyboard.press("ArrowRight")  # scrubbing in one tab
+        a.wait_for_selector("text=step 1 of 3 (0..2)", timeout=10_000)
+        viewer.show("episode C", three_steps(), t=2, view="tab-a")  # and a new episode in its view
+        a.wait_for_selector("text=episode C", timeout=10_000)
+        assert wait_until(lambda: shown_step(a) == (2, 2, 2), timeout=5)
+        time.sleep(1.0)  # give a wrongly shared scene time to arrive
+        assert shown_step(b) == (1, 1, 1) and "episode B" in b.inner_text("body")
+    finally:
+        a.close()
+        b.close()
+
+
+def test_the_panel_sets_top_k_and_voxel_opacity_and_shows_a_colour_bar(browser, viewer):
+    viewer.show("controls", [block_on_slab()], t=0, view="controls")
+    page = browser.new_page(viewport={"width": 1024, "height": 768})
+    try:
+        page.goto(viewer.url_for("controls"), timeout=20_000)
+        page.wait_for_selector("text=heatmap probability, top 3 voxels", timeout=20_000)
+        body = page.inner_text("body")
+        assert "p 0.100" in body and "p 0.600" in body  # the colour bar's ends: the 3rd and the best voxel
+        red = wait_until(lambda: red_share(canvas_pixels(page)))
+        assert red > 0.005, "the red block is not drawn"
+
+        top_k = page.locator("[role=slider]").nth(1)  # step, heatmap top-k, voxel opacity
+        top_k.focus()
+        page.keyboard.press("Home")
+        page.wait_for_selector("text=heatmap probability, top 1 voxel", timeout=10_000)
+        assert "p 0.600" in page.inner_text("body")
+
+        opacity = page.locator("[role=slider]").nth(2)
+        opacity.focus()
+        page.keyboard.press("Home")  # opacity 0: the voxels are hidden
+        assert wait_until(lambda: red_share(canvas_pixels(page)) < 0.2 * red), "the voxels did not hide"
+        page.keyboard.press("End")  # opaque again
+        assert wait_until(lambda: red_share(canvas_pixels(page)) > 0.8 * red), "the voxels did not come back"
     finally:
         page.close()

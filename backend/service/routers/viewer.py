@@ -1,4 +1,4 @@
-"""`POST /viewer/show`: put an episode's steps into the 3D viewer."""
+"""`POST /viewer/show`: put an episode's steps into one view of the 3D viewer (a tab's own)."""
 
 from __future__ import annotations
 
@@ -27,5 +27,5 @@ def show(body: ViewerIn, s: Services = Depends(services)) -> dict:
     if body.t >= len(scenes):
         raise HTTPException(status_code=422, detail=f"episode {body.episode_id} has steps 0..{len(scenes) - 1}")
     title = f"episode {episode['id']}: {episode['instruction']}"
-    s.viewer.show(title, [StepScene.from_bytes(blob) for blob in scenes], body.t)
-    return {"viewer_url": s.viewer_url}
+    s.viewer.show(title, [StepScene.from_bytes(blob) for blob in scenes], body.t, view=body.view)
+    return {"viewer_url": s.viewer.url_for(body.view), "view": body.view}
