@@ -141,14 +141,19 @@ class Prediction(Base):
     task: Mapped[str | None]  # the task the caller named, if any
 
 
+NO_RUN = 0  # the counters' run for uses logged without one (a key column cannot be NULL)
+
+
 # Counts kept pre-aggregated (bumped with each step/prediction) so the skills page is a cheap read.
-# Per source (live, eval, predict), so that /predict probes can be kept apart from episodes.
+# Per source (live, eval, predict), so that /predict probes can be kept apart from episodes, and
+# per run, so that a server with several agents shows each one's codes (codes are per model).
 class SkillWord(Base):
     __tablename__ = "skill_words"
 
     code: Mapped[int] = mapped_column(primary_key=True, autoincrement=False)
     word: Mapped[str] = mapped_column(primary_key=True)
     source: Mapped[str] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(primary_key=True, autoincrement=False, default=NO_RUN)
     count: Mapped[int] = mapped_column(default=0)
 
 
@@ -158,6 +163,7 @@ class SkillTask(Base):
     code: Mapped[int] = mapped_column(primary_key=True, autoincrement=False)
     task: Mapped[str] = mapped_column(primary_key=True)
     source: Mapped[str] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(primary_key=True, autoincrement=False, default=NO_RUN)
     count: Mapped[int] = mapped_column(default=0)
 
 

@@ -17,7 +17,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import URL, make_url
 
-from .models import Base, SchemaVersion, Server, SkillTask, SkillWord
+from .models import NO_RUN, Base, SchemaVersion, Server, SkillTask, SkillWord
 from .words import instruction_words
 
 
@@ -164,7 +164,48 @@ def _v2_to_v3(conn: Connection) -> None:
                                                     for (c, t, s), n in tasks.items()])
 
 
-MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3]
+def _v3_to_v4(conn: Connection) -> None:
+    # Word and task counts per run as well (several agents on one server, each its own codes).
+    # Rebuilt from the steps and predictions they were made from, each under its episode's or
+    # prediction's run; whatever the old totals hold beyond that (counts from before version 3
+    # kept no task with a prediction) stays under NO_RUN, so no total shrinks.
+    # Always rebuilt (idempotent): version 3's step above creates these tables from the current
+    # models, so a run_id column alone does not say the counts are per run.
+    old_words = Counter({(c, w, src): int(n) for c, w, src, n in conn.exec_driver_sql(
+        "SELECT code, word, source, SUM(count) FROM skill_words GROUP BY code, word, source")})
+    old_tasks = Counter({(c, t, src): int(n) for c, t, src, n in conn.exec_driver_sql(
+        "SELECT code, task, source, SUM(count) FROM skill_tasks GROUP BY code, task, source")})
+    conn.exec_driver_sql("DROP TABLE skill_words")
+    conn.exec_driver_sql("DROP TABLE skill_tasks")
+    SkillWord.__table__.create(conn)
+    SkillTask.__table__.create(conn)
+    words, tasks = Counter(), Counter()
+    uses = list(conn.exec_driver_sql(
+        "SELECT s.skill_code, e.instruction, e.task, e.source, e.run_id FROM steps s "
+        "JOIN episodes e ON e.id = s.episode_id WHERE s.skill_code IS NOT NULL AND NOT s.forced"))
+    uses += [(code, instruction, task, "predict", run_id) for code, instruction, task, run_id in conn.exec_driver_sql(
+        "SELECT skill_code, instruction, task, run_id FROM predictions WHERE skill_code IS NOT NULL AND NOT forced")]
+    for code, instruction, task, source, run_id in uses:
+        run = NO_RUN if run_id is None else run_id
+        words.update({(code, word, source, run): n for word, n in Counter(instruction_words(instruction)).items()})
+        if task:
+            tasks[(code, task, source, run)] += 1
+    for counts, old in ((words, old_words), (tasks, old_tasks)):
+        rebuilt = Counter()
+        for (code, key, source, _), n in counts.items():
+            rebuilt[(code, key, source)] += n
+        for (code, key, source), n in old.items():
+            if n > rebuilt[(code, key, source)]:
+                counts[(code, key, source, NO_RUN)] += n - rebuilt[(code, key, source)]
+    if words:
+        conn.execute(SkillWord.__table__.insert(), [{"code": c, "word": w, "source": s, "run_id": r, "count": n}
+                                                    for (c, w, s, r), n in words.items()])
+    if tasks:
+        conn.execute(SkillTask.__table__.insert(), [{"code": c, "task": t, "source": s, "run_id": r, "count": n}
+                                                    for (c, t, s, r), n in tasks.items()])
+
+
+MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3, _v3_to_v4]
 
 
 def _stamp(conn: Connection, version: int) -> None:

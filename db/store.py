@@ -9,6 +9,7 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, sessionmaker
 
 from .models import (
+    NO_RUN,
     SOURCES,
     STATUSES,
     Episode,
@@ -113,6 +114,13 @@ class Store:
             s.flush()
             return run.id
 
+    def runs_of_checkpoint(self, sha256: str) -> tuple[int, ...]:
+        """The runs whose identity names this checkpoint file (by its sha256): what one agent logged,
+        served or evaluated, under whatever path."""
+        with self._reader() as s:
+            return tuple(run_id for run_id, identity in s.execute(select(Run.id, Run.identity).order_by(Run.id))
+                         if isinstance(identity, dict) and identity.get("sha256") == sha256)
+
     def create_episode(
         self,
         task: str,
@@ -167,7 +175,7 @@ class Store:
             self._put_frames(s, episode_id, t, frames or {})
             # A forced code was not chosen by the agent from these words: it does not count.
             if skill_code is not None and not forced:
-                self._count(s, skill_code, ep.instruction, ep.task, ep.source)
+                self._count(s, skill_code, ep.instruction, ep.task, ep.source, ep.run_id)
 
     def add_frames(self, episode_id: int, t: int, frames: dict[str, bytes]) -> None:
         """Frames without a step: the final observation, after the last action."""
@@ -205,7 +213,7 @@ class Store:
             s.add(p)
             s.flush()
             if skill_code is not None and not forced:
-                self._count(s, skill_code, instruction, task, "predict")
+                self._count(s, skill_code, instruction, task, "predict", run_id)
             return p.id
 
     def record_episode(
@@ -239,7 +247,7 @@ class Store:
                            confidences=step.get("confidences", {}), trace=step.get("trace", {}),
                            phase=step.get("phase")))
                 if step.get("skill_code") is not None and not step.get("forced", False):
-                    self._count(s, step["skill_code"], instruction, task, source)
+                    self._count(s, step["skill_code"], instruction, task, source, run_id)
             return ep.id
 
     # --- servers: who runs which episode ------------------------------------------------------
@@ -292,25 +300,28 @@ class Store:
             s.add(Frame(episode_id=episode_id, t=t, camera=camera, png=bytes(png)))
         s.flush()  # constraint errors surface here, inside the transaction
 
-    def _count(self, s: Session, code: int, instruction: str, task: str | None, source: str) -> None:
-        self._bump(s, SkillWord, "word", code, Counter(instruction_words(instruction)), source)
+    def _count(self, s: Session, code: int, instruction: str, task: str | None, source: str,
+               run_id: int | None) -> None:
+        run = NO_RUN if run_id is None else run_id
+        self._bump(s, SkillWord, "word", code, Counter(instruction_words(instruction)), source, run)
         if task:
-            self._bump(s, SkillTask, "task", code, Counter({task: 1}), source)
+            self._bump(s, SkillTask, "task", code, Counter({task: 1}), source, run)
 
-    def _bump(self, s: Session, model, key: str, code: int, counts: Counter, source: str) -> None:
-        """Add `counts` to (code, key, source) rows; an upsert, so concurrent writers never collide."""
+    def _bump(self, s: Session, model, key: str, code: int, counts: Counter, source: str, run_id: int) -> None:
+        """Add `counts` to (code, key, source, run) rows; an upsert, so concurrent writers never collide."""
         if not counts:
             return
         s.flush()
-        rows = [{"code": code, key: k, "source": source, "count": n} for k, n in counts.items()]
+        rows = [{"code": code, key: k, "source": source, "run_id": run_id, "count": n} for k, n in counts.items()]
         if self.kind in _UPSERT:
             ins = _UPSERT[self.kind](model.__table__)
             s.execute(ins.on_conflict_do_update(
-                index_elements=["code", key, "source"], set_={"count": model.__table__.c.count + ins.excluded["count"]},
+                index_elements=["code", key, "source", "run_id"],
+                set_={"count": model.__table__.c.count + ins.excluded["count"]},
             ), rows)
             return
         for row in rows:  # other databases: read-modify-write inside this transaction
-            existing = s.get(model, {"code": code, key: row[key], "source": source})
+            existing = s.get(model, {"code": code, key: row[key], "source": source, "run_id": run_id})
             if existing is None:
                 s.add(model(**row))
             else:
@@ -340,14 +351,17 @@ class Store:
         success: bool | None = None,
         limit: int = 50,
         offset: int = 0,
+        runs: tuple[int, ...] | None = None,
     ) -> tuple[int, list[dict]]:
-        """(total matching, one page of summaries newest first)."""
+        """(total matching, one page of summaries newest first); `runs`: of those runs only."""
         filters = [
             column == value
             for column, value in ((Episode.task, task), (Episode.source, source), (Episode.status, status),
                                   (Episode.success, success))
             if value is not None
         ]
+        if runs is not None:
+            filters.append(Episode.run_id.in_(runs))
         steps = select(func.count(Step.id)).where(Step.episode_id == Episode.id).scalar_subquery()
         with self._reader() as s:
             total = s.scalar(select(func.count()).select_from(Episode).where(*filters))
@@ -403,15 +417,19 @@ class Store:
         return {"episodes": sum(by_status.values()), "running": by_status.get("running", 0),
                 "queued": by_status.get("queued", 0), "steps": steps}
 
-    def skill_words(self, code: int | None = None, sources: tuple[str, ...] | None = None) -> dict[int, dict[str, int]]:
+    def skill_words(self, code: int | None = None, sources: tuple[str, ...] | None = None,
+                    runs: tuple[int, ...] | None = None) -> dict[int, dict[str, int]]:
         """{code: {word: count}}, words most counted first; only codes with counts. `sources` (of
-        SOURCES; None: all) picks which uses count: the episodes' (live, eval), /predict's."""
-        return self._counts(SkillWord, SkillWord.word, code, sources)
+        SOURCES; None: all) picks which uses count: the episodes' (live, eval), /predict's; `runs`
+        (None: all) whose: one agent's runs, since each model has its own codes."""
+        return self._counts(SkillWord, SkillWord.word, code, sources, runs)
 
-    def skill_tasks(self, sources: tuple[str, ...] | None = None) -> dict[int, dict[str, int]]:
-        return self._counts(SkillTask, SkillTask.task, None, sources)
+    def skill_tasks(self, sources: tuple[str, ...] | None = None,
+                    runs: tuple[int, ...] | None = None) -> dict[int, dict[str, int]]:
+        return self._counts(SkillTask, SkillTask.task, None, sources, runs)
 
-    def _counts(self, model, key, code: int | None, sources: tuple[str, ...] | None) -> dict[int, dict[str, int]]:
+    def _counts(self, model, key, code: int | None, sources: tuple[str, ...] | None,
+                runs: tuple[int, ...] | None) -> dict[int, dict[str, int]]:
         total = func.sum(model.count).label("total")
         query = select(model.code, key, total).group_by(model.code, key).order_by(model.code, total.desc(), key)
         if code is not None:
@@ -420,13 +438,15 @@ class Store:
             for source in sources:
                 _check(source, SOURCES, "source")
             query = query.where(model.source.in_(sources))
+        if runs is not None:
+            query = query.where(model.run_id.in_(runs))
         out: dict[int, dict[str, int]] = {}
         with self._reader() as s:
             for c, k, n in s.execute(query):
                 out.setdefault(c, {})[k] = int(n)
         return out
 
-    def skill_usage(self, sources: tuple[str, ...] | None = None) -> dict[int, dict]:
+    def skill_usage(self, sources: tuple[str, ...] | None = None, runs: tuple[int, ...] | None = None) -> dict[int, dict]:
         """Per code, what the episodes' own uses of it were (forced ones left out; /predict calls have
         no episode): steps, episodes, the expert phases they matched, the step indices (a histogram),
         the share of its actions that close the gripper and their mean height (m)."""
@@ -436,6 +456,8 @@ class Store:
         query = (select(Step.skill_code, Step.t, Step.phase, Step.episode_id, Step.action)
                  .join(Episode, Episode.id == Step.episode_id)
                  .where(Step.skill_code.is_not(None), Step.forced.is_(False), Episode.source.in_(sources)))
+        if runs is not None:
+            query = query.where(Episode.run_id.in_(runs))
         usage: dict[int, dict] = {}
         with self._reader() as s:
             for code, t, phase, episode_id, action in s.execute(query):
@@ -454,7 +476,7 @@ class Store:
                        "mean_height_m": round(row["height"] / row["steps"], 4)} for code, row in usage.items()}
 
     def skill_examples(self, code: int, limit: int = 5, sources: tuple[str, ...] | None = None,
-                       task: str | None = None) -> list[str]:
+                       task: str | None = None, runs: tuple[int, ...] | None = None) -> list[str]:
         """Distinct instructions of episodes (via their steps) and predictions using `code` (their own
         choice, not a forced one), newest first; `sources` as for `skill_words`; `task`: of that task only."""
         sources = SOURCES if sources is None else sources
@@ -463,10 +485,14 @@ class Store:
         if set(sources) - {"predict"}:
             query = select(Episode.instruction, func.max(Episode.created_at).label("at")).where(
                 Episode.id.in_(used), Episode.source.in_(sources))
+            if runs is not None:
+                query = query.where(Episode.run_id.in_(runs))
             queries.append((query.where(Episode.task == task) if task else query).group_by(Episode.instruction))
         if "predict" in sources:
             query = select(Prediction.instruction, func.max(Prediction.created_at).label("at")).where(
                 Prediction.skill_code == code, Prediction.forced.is_(False))
+            if runs is not None:
+                query = query.where(Prediction.run_id.in_(runs))
             queries.append((query.where(Prediction.task == task) if task else query).group_by(Prediction.instruction))
         latest: dict[str, datetime] = {}
         with self._reader() as s:

@@ -235,7 +235,7 @@ def test_reopen_keeps_data(url):
     store.close()
     store = Store(url)
     assert store.get_episode(ep)["steps"] == 1 and store.skill_words() == {1: {"push": 1}}
-    assert _version(url) == len(db_session.MIGRATIONS) == 3
+    assert _version(url) == len(db_session.MIGRATIONS) == 4
     store.close()
 
 
@@ -255,7 +255,7 @@ def test_a_version_1_log_gains_servers_and_keeps_its_episodes(sqlite_url):
         conn.exec_driver_sql("INSERT INTO schema_version VALUES (1)")
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 3 and "server_id" in _columns(url, "episodes")
+    assert _version(url) == 4 and "server_id" in _columns(url, "episodes")
     server = store.register_server("lab", 1)
     assert store.mark_interrupted(server) == 1 and store.get_episode(1)["status"] == "failed"
     store.close()
@@ -290,7 +290,7 @@ def test_a_version_2_log_gets_its_counts_per_source_rebuilt_from_its_steps(sqlit
         conn.exec_driver_sql("INSERT INTO skill_tasks VALUES (3, 'open_drawer', 2), (3, 'turn_tap', 1)")
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 3 and {"forced", "task"} <= _columns(url, "predictions")
+    assert _version(url) == 4 and {"forced", "task"} <= _columns(url, "predictions")
     assert store.skill_words(sources=("live",)) == {3: {"drawer": 1, "open": 1, "top": 1}}
     assert store.skill_words(sources=("eval",)) == {3: {"bottom": 1, "drawer": 1, "open": 1}}
     assert store.skill_words(sources=("predict",)) == {3: {"tap": 1, "turn": 1}}
@@ -318,6 +318,66 @@ def test_counts_are_kept_per_source_and_a_forced_prediction_counts_nothing(url):
     store.close()
 
 
+def test_a_version_3_log_gets_its_counts_per_run_rebuilt(sqlite_url):
+    url = sqlite_url  # version 3's DDL as SQLite wrote it: counts per source, not per run
+    engine = make_engine(url)
+    old = ("skill_words", "skill_tasks", "schema_version")
+    with engine.begin() as conn:
+        Base.metadata.create_all(conn, tables=[t for t in Base.metadata.sorted_tables if t.name not in old])
+        conn.exec_driver_sql("CREATE TABLE skill_words (code INTEGER NOT NULL, word VARCHAR NOT NULL, source VARCHAR "
+                             "NOT NULL, count INTEGER NOT NULL, PRIMARY KEY (code, word, source))")
+        conn.exec_driver_sql("CREATE TABLE skill_tasks (code INTEGER NOT NULL, task VARCHAR NOT NULL, source VARCHAR "
+                             "NOT NULL, count INTEGER NOT NULL, PRIMARY KEY (code, task, source))")
+        conn.exec_driver_sql("CREATE TABLE schema_version (version INTEGER NOT NULL PRIMARY KEY)")
+        conn.exec_driver_sql("INSERT INTO schema_version VALUES (3)")
+        conn.exec_driver_sql("INSERT INTO runs (id, name, checkpoint, identity, created_at) VALUES "
+                             "(1, 'a', 'a.pt', '{}', '2026-12-01 00:00:00'), "
+                             "(2, 'b', 'b.pt', '{}', '2026-12-01 00:00:00')")
+        conn.exec_driver_sql("INSERT INTO episodes (id, run_id, task, instruction, source, status, created_at) VALUES "
+                             "(1, 1, 'open_drawer', 'open the top drawer', 'live', 'finished', '2026-12-01 00:00:00'), "
+                             "(2, 2, 'open_drawer', 'open the bottom drawer', 'live', 'finished', '2026-12-01 00:00:00')")
+        conn.exec_driver_sql("INSERT INTO steps (episode_id, t, skill_code, forced, action, confidences, trace) VALUES "
+                             "(1, 0, 3, 0, '{}', '{}', '{}'), (2, 0, 3, 0, '{}', '{}', '{}')")
+        conn.exec_driver_sql("INSERT INTO predictions (run_id, instruction, skill_code, action, trace, latency_ms, "
+                             "forced, task, created_at) VALUES (2, 'turn the tap', 3, '{}', '{}', 1.0, 0, 'turn_tap', "
+                             "'2026-12-01 00:00:00')")
+        # the old totals: both steps, the prediction, and one older 'light' count with no step behind it
+        conn.exec_driver_sql("INSERT INTO skill_words VALUES (3, 'open', 'live', 2), (3, 'drawer', 'live', 2), "
+                             "(3, 'top', 'live', 1), (3, 'bottom', 'live', 1), (3, 'turn', 'predict', 1), "
+                             "(3, 'tap', 'predict', 1), (3, 'light', 'predict', 1)")
+        conn.exec_driver_sql("INSERT INTO skill_tasks VALUES (3, 'open_drawer', 'live', 2), (3, 'turn_tap', 'predict', 1)")
+    engine.dispose()
+    store = Store(url)
+    assert _version(url) == 4
+    assert store.skill_words(runs=(1,)) == {3: {"drawer": 1, "open": 1, "top": 1}}
+    assert store.skill_words(runs=(2,)) == {3: {"bottom": 1, "drawer": 1, "open": 1, "tap": 1, "turn": 1}}
+    assert store.skill_words()[3] == {"open": 2, "drawer": 2, "top": 1, "bottom": 1, "turn": 1, "tap": 1,
+                                      "light": 1}  # no total shrinks
+    assert store.skill_tasks(runs=(2,)) == {3: {"open_drawer": 1, "turn_tap": 1}}
+    store.close()
+
+
+def test_counts_usage_examples_and_episodes_are_kept_per_run(url):
+    store = Store(url)
+    action = {"position": [0, 0, 0.9], "quaternion": [0, 0, 0, 1], "gripper_open": True}
+    a = store.ensure_run("agent a", "a.pt", {"sha256": "aa"})
+    b = store.ensure_run("agent b", "b.pt", {"sha256": "bb"})
+    store.ensure_run("agent a, evaluated", "a.pt", {"sha256": "aa"})
+    store.record_episode("turn_tap", "turn the left tap", "eval", [{"t": 0, "skill_code": 1, "action": action}], True,
+                         None, 1.0, run_id=a)
+    store.record_episode("turn_tap", "turn the right tap", "eval", [{"t": 0, "skill_code": 1, "action": action}],
+                         True, None, 1.0, run_id=b)
+    store.add_prediction("open the drawer", 1, action, {}, 1.0, run_id=b, task="open_drawer")
+    assert store.runs_of_checkpoint("aa") == (a, a + 2) and store.runs_of_checkpoint("cc") == ()
+    assert store.skill_words(runs=(a,)) == {1: {"turn": 1, "left": 1, "tap": 1}}
+    assert set(store.skill_words(runs=(b,))[1]) == {"turn", "right", "tap", "open", "drawer"}
+    assert store.skill_tasks(runs=(a,)) == {1: {"turn_tap": 1}}
+    assert store.skill_usage(runs=(a,))[1]["episodes"] == 1 and store.skill_usage()[1]["episodes"] == 2
+    assert store.skill_examples(1, runs=(a,)) == ["turn the left tap"]
+    assert store.list_episodes(runs=(b,))[0] == 1 and store.list_episodes(runs=())[0] == 0
+    store.close()
+
+
 def test_migrates_version_0_database(url):
     engine = make_engine(url)  # a database from before versioning: only some tables, no version
     Run.__table__.create(engine)
@@ -325,22 +385,22 @@ def test_migrates_version_0_database(url):
         conn.execute(Run.__table__.insert().values(name="old", checkpoint="c.pt", identity={}))
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 3
+    assert _version(url) == 4
     assert store.ensure_run("old", "c.pt", {}) == 1
     assert store.create_episode("push_button", "push", "live") == 1
     store.close()
 
 
 def test_migrations_apply_in_order_each_atomic(url, monkeypatch):
-    Store(url).close()  # a version-3 database
+    Store(url).close()  # a version-4 database
     calls = []
 
     def add_note(conn):
-        calls.append(4)
+        calls.append(5)
         conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN note TEXT")
 
     def broken(conn):
-        calls.append(5)
+        calls.append(6)
         conn.exec_driver_sql("ALTER TABLE runs ADD COLUMN other TEXT")
         raise RuntimeError("migration bug")
 
@@ -349,8 +409,8 @@ def test_migrations_apply_in_order_each_atomic(url, monkeypatch):
     with pytest.raises(RuntimeError):
         init_db(engine)
     engine.dispose()
-    assert calls == [4, 5] and _version(url) == 4
-    assert "note" in _columns(url, "runs") and "other" not in _columns(url, "runs")  # step 4 rolled back
+    assert calls == [5, 6] and _version(url) == 5
+    assert "note" in _columns(url, "runs") and "other" not in _columns(url, "runs")  # step 6 rolled back
 
     monkeypatch.setattr(db_session, "MIGRATIONS", db_session.MIGRATIONS[:1])
     with pytest.raises(DatabaseError, match="newer"):
