@@ -401,10 +401,12 @@ class Store:
         with self._reader() as s:
             return s.scalar(select(func.count()).select_from(Prediction))
 
-    def count_episodes(self, source: str | None = None) -> int:
+    def count_episodes(self, source: str | None = None, runs: tuple[int, ...] | None = None) -> int:
         query = select(func.count()).select_from(Episode)
         if source is not None:
             query = query.where(Episode.source == source)
+        if runs is not None:
+            query = query.where(Episode.run_id.in_(runs))
         with self._reader() as s:
             return s.scalar(query)
 

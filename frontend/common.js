@@ -76,9 +76,41 @@ export function loadHealth() {
   return healthPromise;
 }
 
+// The server's agents (GET /agents), default first; [] when the list cannot be had.
+let agentsPromise = null;
+export function loadAgents() {
+  if (!agentsPromise) agentsPromise = getJSON("/agents").catch(() => []);
+  return agentsPromise;
+}
+
+function agentLabel(agent) {
+  const trained = agent.trained ? `${agent.trained_steps} steps` : "untrained";
+  const words = (agent.text_encoder && agent.text_encoder.name) || "text encoder unknown";
+  return `${agent.name} (${agent.config}, ${trained}, ${words})${agent.default ? ", default" : ""}`;
+}
+
+// Fill `select` with the agents and show its `label` only when there are several (one agent:
+// nothing to choose). `chosen`: the name to select first (a link's), else the default.
+export async function agentPicker(select, label, chosen = null) {
+  const agents = await loadAgents();
+  select.replaceChildren(...agents.map((agent) => el("option", { value: agent.name, text: agentLabel(agent) })));
+  if (chosen && agents.some((agent) => agent.name === chosen)) select.value = chosen;
+  label.classList.toggle("hidden", agents.length < 2);
+  return agents;
+}
+
+// `&agent=NAME` for the API when the page's picker offers a choice, else "" (every run's uses).
+export function agentQuery(select) {
+  return select && select.options.length > 1 && select.value ? `&agent=${encodeURIComponent(select.value)}` : "";
+}
+
 function renderBanner(banner, health) {
   const model = health.model || {};
   const tags = [el("span", { class: "tag", text: `model: ${model.config || "unknown"}` })];
+  if (Array.isArray(health.agents) && health.agents.length > 1) {
+    tags.unshift(el("span", { class: "tag", text: `${health.agents.length} agents: ${health.agents.join(", ")}`,
+      title: "this server serves several agents; the banner describes the default one" }));
+  }
   if (model.trained === false) {
     tags.push(el("span", { class: "tag warning", text: "untrained agent", title: model.source || "" }));
   } else {

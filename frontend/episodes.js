@@ -1,7 +1,7 @@
 // Episodes page: GET /episodes with filters and pagination; a row opens GET /episodes/{id}.
 import { getJSON, query } from "./api.js";
 import {
-  chip, formatDate, formatSeconds, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep,
+  chip, formatDate, formatSeconds, linkedStep, loadAgents, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep,
   showError, stepItem, watchActivity,
 } from "./common.js";
 import { el, safeUrl } from "./dom.js";
@@ -10,6 +10,7 @@ import { FilmPlayer, episodeFrames, frameButton } from "./frames.js";
 const $ = (id) => document.getElementById(id);
 const errorBox = $("error");
 const FILTERS = ["task", "source", "status", "success", "limit"];
+let severalAgents = false;  // the rows name their agent only when the server has more than one
 let offset = 0;
 let total = 0;
 let selectedId = null;
@@ -46,7 +47,8 @@ function row(episode) {
     el("td", { class: "num", text: episode.id }),
     el("td", { text: episode.task ?? "" }),
     el("td", { class: "instruction", text: episode.instruction ?? "" }),
-    el("td", { text: episode.source ?? "" }),
+    el("td", { text: severalAgents && episode.agent ? `${episode.source ?? ""} (agent ${episode.agent})`
+      : episode.source ?? "" }),
     el("td", { text: episode.status ?? "" }),
     el("td", {}, outcome ? el("span", { class: `badge ${outcomeClass(episode)}`, text: outcome }) : ""),
     el("td", { class: "num", text: episode.steps ?? "" }),
@@ -102,7 +104,7 @@ async function showEpisode(id, t = null) {
     const variation = episode.variation_instruction
       ? `variation ${episode.variation}: "${episode.variation_instruction}"` : `variation ${episode.variation}`;
     const parts = [`task ${episode.task}`, variation, `seed ${episode.seed}`,
-      `source ${episode.source}`, outcomeText(episode)];
+      `source ${episode.source}`, episode.agent ? `agent ${episode.agent}` : "", outcomeText(episode)];
     if (episode.forced_code !== null && episode.forced_code !== undefined) parts.push(`forced code ${episode.forced_code}`);
     $("detail-info").replaceChildren(el("span", { text: `"${episode.instruction}"` }), " - ", parts.filter(Boolean).join(", "));
     $("detail-timeline").replaceChildren(...steps.map((s) => chip(s.skill_code, { forced: Boolean(s.forced) })));
@@ -131,6 +133,7 @@ async function init() {
   const linked = new URLSearchParams(window.location.search).get("episode");
   const linkedT = linkedStep()?.t ?? null;
   loadHealth();
+  severalAgents = (await loadAgents()).length > 1;
   restoreFromUrl();
   $("filters").addEventListener("submit", (event) => { event.preventDefault(); offset = 0; loadList(); });
   for (const name of FILTERS) $(`filter-${name}`).addEventListener("change", () => { offset = 0; loadList(); });

@@ -2,8 +2,8 @@
 // show the skill-code timeline, the outcome, and a forced-code re-run side by side.
 import { getJSON, postJSON } from "./api.js";
 import {
-  chip, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep, showError, stepItem,
-  watchActivity,
+  agentPicker, chip, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep, showError,
+  stepItem, watchActivity,
 } from "./common.js";
 import { el, safeUrl } from "./dom.js";
 import { FilmPlayer, stepFrame } from "./frames.js";
@@ -46,6 +46,7 @@ function formRequest() {
   };
   const maxSteps = optionalInt($("max-steps"));
   if (maxSteps !== null) body.max_steps = maxSteps;
+  if ($("agent").value) body.agent = $("agent").value;
   return body;
 }
 
@@ -71,6 +72,7 @@ function describe(run) {
     parts.push(a.variation_instruction ? `variation ${a.variation}: "${a.variation_instruction}"` : `variation ${a.variation}`);
   }
   if (a.seed !== null && a.seed !== undefined) parts.push(`seed ${a.seed}`);
+  if (a.agent) parts.push(`agent ${a.agent}`);
   parts.push(run.request.force_code === null || run.request.force_code === undefined
     ? "agent chooses the codes" : `skill code ${run.request.force_code} forced`);
   return parts.join(", ");
@@ -195,15 +197,16 @@ function stop(run) {
   if (run && run.source && !run.episode) run.source.close();
 }
 
-function compareColumn(run, title) {
+function compareColumn(run, title, link = null) {
   const timeline = el("div", { class: "timeline" },
     ...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
   const outcome = el("span", { class: `outcome ${run.episode ? outcomeClass(run.episode) : ""}`,
     text: run.episode ? outcomeText(run.episode) : "" });
   run.timelines.push(timeline);
   run.outcomes.push(outcome);
-  return el("div", { class: "column" },
-    el("h3", { text: `#${run.id}: ${title}` }), el("p", { class: "muted", text: describe(run) }), timeline, outcome);
+  const heading = link === null ? el("h3", { text: `#${run.id}: ${title}` })
+    : el("h3", {}, el("a", { href: `/live?episode=${encodeURIComponent(link)}`, text: `#${run.id}` }), `: ${title}`);
+  return el("div", { class: "column" }, heading, el("p", { class: "muted", text: describe(run) }), timeline, outcome);
 }
 
 // The page's URL names the episode shown (/live?episode=ID): a reload or a shared link shows it again.
@@ -217,12 +220,18 @@ async function restore(episodeId) {
   const episode = await getJSON(`/episodes/${encodeURIComponent(episodeId)}`);
   const request = { instruction: episode.instruction, task: episode.task, variation: episode.variation,
     seed: episode.seed, force_code: episode.forced_code, max_steps: episode.max_steps };
+  if (episode.agent) request.agent = episode.agent;
   const answer = { id: episode.id, task: episode.task, variation: episode.variation, seed: episode.seed,
-    instruction: episode.instruction, variation_instruction: episode.variation_instruction, match: null };
+    instruction: episode.instruction, variation_instruction: episode.variation_instruction, agent: episode.agent,
+    match: null };
   const run = { id: episode.id, request, answer, status: episode.status, steps: new Map(), timelines: [],
     outcomes: [], episode: null, source: null };
   for (const step of episode.steps || []) run.steps.set(step.t, step);
   $("instruction").value = episode.instruction;
+  if (episode.agent && [...$("agent").options].some((option) => option.value === episode.agent)) {
+    $("agent").value = episode.agent;
+    $("agent").dispatchEvent(new Event("change"));
+  }
   baseRun = run;
   display(run);
   if (episode.status === "finished" || episode.status === "failed") finish(run, episode);
@@ -240,7 +249,23 @@ form.addEventListener("submit", async (event) => {
   $("compare-section").classList.add("hidden");
   $("compare").replaceChildren();
   display(run);
+  if ($("every-agent").checked) await onEveryOtherAgent(run);
 });
+
+// The same instruction, task, variation and seed on each other agent, in parallel (each agent has
+// its own workers); their timelines and outcomes side by side under the first run's.
+async function onEveryOtherAgent(first) {
+  const a = first.answer;
+  const others = [...$("agent").options].map((option) => option.value).filter((name) => name !== a.agent);
+  const runs = [first];
+  for (const name of others) {
+    const run = await start({ ...first.request, task: a.task, variation: a.variation, seed: a.seed, agent: name });
+    if (run) runs.push(run);
+  }
+  $("compare").replaceChildren(...runs.map((run) => compareColumn(run, `agent ${run.answer.agent}`,
+    run === first ? null : run.id)));
+  $("compare-section").classList.remove("hidden");
+}
 
 rerunButton.addEventListener("click", async () => {
   if (!baseRun) return;
@@ -266,16 +291,19 @@ async function init() {
   film = new FilmPlayer($("film"));
   const health = await loadHealth();
   watchActivity();  // the queue badge follows the server
-  const size = (health && health.model && Number(health.model.codebook_size)) || 20;
-  const force = $("force-code");
-  const rerun = $("rerun-code");
-  for (let k = 0; k < size; k += 1) {
-    force.append(el("option", { value: String(k), text: `code ${k}` }));
-    rerun.append(el("option", { value: String(k), text: `code ${k}` }));
-  }
-  if (health && health.model && health.model.use_skill === false) {
-    $("form-note").textContent = "this model has no skill level: forcing a code has no effect";
-  }
+  const agents = await agentPicker($("agent"), $("agent-label"));
+  $("every-agent-label").classList.toggle("hidden", agents.length < 2);
+  // The code choices follow the chosen agent's codebook.
+  const codes = () => {
+    const agent = agents.find((a) => a.name === $("agent").value) || (health && health.model) || {};
+    const size = Number(agent.codebook_size) || 0;
+    const options = () => Array.from({ length: size }, (_, k) => el("option", { value: String(k), text: `code ${k}` }));
+    $("force-code").replaceChildren(el("option", { value: "", text: "none (the agent chooses)" }), ...options());
+    $("rerun-code").replaceChildren(...options());
+    $("form-note").textContent = agent.use_skill === false ? "this model has no skill level: forcing a code has no effect" : "";
+  };
+  codes();
+  $("agent").addEventListener("change", codes);
   try {
     const tasks = await getJSON("/tasks");
     const select = $("task");

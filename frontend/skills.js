@@ -1,6 +1,6 @@
 // Skills page: a gallery of skill codes (GET /skills) and the word/task x code heatmaps.
 import { getJSON } from "./api.js";
-import { chip, loadHealth, showError, watchActivity } from "./common.js";
+import { agentPicker, agentQuery, chip, loadHealth, showError, watchActivity } from "./common.js";
 import { el } from "./dom.js";
 
 const MAX_TASKS = 3;
@@ -13,13 +13,18 @@ function weighting() {
   return document.getElementById("weighting").value;
 }
 
-// Whose uses of a code count: the episodes' (the default), /predict's, or both (GET /skills?source=).
+// Whose uses of a code count: the episodes' (the default), /predict's, or both (GET /skills?source=),
+// and, when the server has several agents, of which one (each model has its own codes).
 function source() {
   return document.getElementById("source").value;
 }
 
+function query() {
+  return `?source=${encodeURIComponent(source())}${agentQuery(document.getElementById("agent"))}`;
+}
+
 function cloud(code) {
-  const src = (kind) => `/skills/${encodeURIComponent(code)}/wordcloud.png?source=${source()}&weighting=${kind}`;
+  const src = (kind) => `/skills/${encodeURIComponent(code)}/wordcloud.png${query()}&weighting=${kind}`;
   const image = el("img", { class: "wordcloud", src: src(weighting()), alt: `word cloud of skill code ${code}`,
     width: 400, height: 200 });
   image.addEventListener("error", () => {
@@ -107,13 +112,14 @@ function heatTable(table, what) {
 }
 
 async function loadMatrices() {
-  const query = `?source=${encodeURIComponent(source())}`;
-  document.getElementById("matrix-words-png").href = `/skills/matrix/words.png${query}`;
-  document.getElementById("matrix-tasks-png").href = `/skills/matrix/tasks.png${query}`;
+  const q = query();
+  document.getElementById("matrix-words-png").href = `/skills/matrix/words.png${q}`;
+  document.getElementById("matrix-tasks-png").href = `/skills/matrix/tasks.png${q}`;
   const picture = document.getElementById("codebook");
-  picture.src = `/skills/codebook.png${query}&n=${Date.now()}`;
+  document.getElementById("codebook-section").classList.remove("hidden");
+  picture.src = `/skills/codebook.png${q}&n=${Date.now()}`;
   picture.onerror = () => document.getElementById("codebook-section").classList.add("hidden");  // no skill level
-  const matrix = await getJSON(`/skills/matrix${query}`);
+  const matrix = await getJSON(`/skills/matrix${q}`);
   for (const [id, table, what] of [["heat-words", matrix.words, "word"], ["heat-tasks", matrix.tasks, "task"]]) {
     const box = document.getElementById(id);
     box.replaceChildren(...(table.rows.length ? heatTable(table, what) : [el("div", { class: "empty", text: "no heatmap yet" })]));
@@ -123,8 +129,9 @@ async function loadMatrices() {
 async function loadAnalysis() {
   let report;
   try {
-    report = await getJSON("/skills/analysis");
+    report = await getJSON(`/skills/analysis${query()}`);
   } catch (err) {
+    document.getElementById("analysis-section").classList.add("hidden");
     return;  // no analysis ships with this agent: the section stays hidden
   }
   const fixed = (v) => (typeof v === "number" ? v.toFixed(3) : "-");
@@ -143,8 +150,8 @@ async function loadAnalysis() {
     `${fixed(extra.word_information)} nats about the code (instructions shuffled within each task: ` +
     `${fixed(extra.word_information_task_shuffled)})`);
   document.getElementById("analysis-verdict").textContent = report.verdict ? `Verdict: ${report.verdict}.` : "";
-  document.getElementById("analysis-phase").src = "/skills/analysis/phase.png";
-  document.getElementById("analysis-task").src = "/skills/analysis/task.png";
+  document.getElementById("analysis-phase").src = `/skills/analysis/phase.png${query()}`;
+  document.getElementById("analysis-task").src = `/skills/analysis/task.png${query()}`;
   document.getElementById("analysis-section").classList.remove("hidden");
 }
 
@@ -156,7 +163,7 @@ async function loadCodes() {
   const summary = document.getElementById("summary");
   const matrices = document.getElementById("matrices-section");
   try {
-    const skills = await getJSON(`/skills?source=${encodeURIComponent(source())}`);
+    const skills = await getJSON(`/skills${query()}`);
     const codes = skills.codes || [];
     if (!codes.length) {
       empty.classList.remove("hidden");
@@ -183,6 +190,8 @@ const REFRESH_MS = 3000;  // while episodes run, the cards are redrawn at most t
 
 async function main() {
   loadHealth();
+  const params = new URLSearchParams(location.search);
+  await agentPicker(document.getElementById("agent"), document.getElementById("agent-label"), params.get("agent"));
   loadAnalysis();
   const gallery = document.getElementById("gallery");
   document.getElementById("weighting").addEventListener("change", () => {
@@ -191,6 +200,13 @@ async function main() {
     }
   });
   document.getElementById("source").addEventListener("change", () => loadCodes());
+  document.getElementById("agent").addEventListener("change", () => {
+    const url = new URL(location.href);  // the agent shown is part of the page's link
+    url.searchParams.set("agent", document.getElementById("agent").value);
+    history.replaceState(null, "", url);
+    loadAnalysis();
+    loadCodes();
+  });
   await loadCodes();
   const linked = new URLSearchParams(location.search).get("code");  // /?code=K: that code's card
   const chosen = linked !== null && gallery.querySelector(`article.card[data-code="${CSS.escape(linked)}"]`);

@@ -115,3 +115,26 @@ def db_url_any(request, tmp_path):
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'experact.db'}"
     return request.getfixturevalue("postgres_server")()
+
+
+def _tiny_checkpoint(path, seed: int, steps: int = 1):
+    """A tiny agent's checkpoint as training writes one, with random weights (for what a served
+    agent logs, not how well it acts)."""
+    import torch
+
+    from model.checkpoint import save_checkpoint
+    from model.config import get_config
+    from model.network import ExPerActNet
+    from model.text import load_text_encoder
+
+    config = get_config("tiny").with_ablation("multi_lang")
+    torch.manual_seed(seed)
+    encoder = load_text_encoder(config.model)
+    return save_checkpoint(path, {"weights": ExPerActNet(config.model).state_dict(), "config": config.to_dict(),
+                                  "text_encoder": encoder.identity.to_dict(), "provenance": {"steps": steps}})
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint():
+    """`tiny_checkpoint(path, seed)`: write a random tiny agent's checkpoint there, return its path."""
+    return _tiny_checkpoint

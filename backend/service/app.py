@@ -24,14 +24,14 @@ FRONTEND = Path(__file__).resolve().parents[2] / "frontend"  # backend/service/ 
 
 
 def create_app(settings: Settings | None = None, on_ready: Callable[[Services], None] | None = None,
-               agent=None) -> FastAPI:
-    """`agent`: already loaded (else the lifespan loads the one `settings` names)."""
+               agents=None) -> FastAPI:
+    """`agents`: {name: Agent} already loaded (else the lifespan loads those `settings` names)."""
     settings = settings or Settings.from_env()
     settings.validate()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        app.state.services = open_services(settings, agent)
+        app.state.services = open_services(settings, agents)
         if on_ready is not None:
             on_ready(app.state.services)
         try:

@@ -1,4 +1,4 @@
-"""The resources the service opens once at start (database, agent, episode workers, viewer)
+"""The resources the service opens once at start (database, agents, episode workers, viewer)
 and closes at shutdown; routers reach them through `routers.deps.services`."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from backend.service.runner import EpisodeRunner
-from backend.service.settings import Settings, load_agent, model_info, sibling
+from backend.service.settings import Settings, load_agents, model_info, sibling
 from db import Store
 from model.agent import Agent
 
@@ -21,18 +21,44 @@ SHIPPED_EVAL_LOG = "eval_episodes.jsonl"  # beside a shipped checkpoint: its eva
 
 def seed_skill_log(store: Store, agent: Agent) -> int:
     """An empty database starts with the evaluation rollouts shipped beside the checkpoint,
-    so the Skills page shows what the codes meant in evaluation from the first start."""
+    so the Skills page shows what the codes meant in evaluation from the first start. With
+    several agents, each one's are logged the first time its checkpoint is served."""
     log_path = Path(agent.source).parent / SHIPPED_EVAL_LOG if agent.trained_steps else None
-    if log_path is None or not log_path.is_file() or store.count_episodes() > 0:
+    if log_path is None or not log_path.is_file():
         return 0
     from backend.evaluation.card import checkpoint_identity
     from backend.evaluation.rollout import AgentSpec, log_to_store, read_episode_log
 
+    identity = checkpoint_identity(agent.source)
+    if any(store.count_episodes(runs=(run,)) for run in store.runs_of_checkpoint(identity["sha256"])):
+        return 0  # this checkpoint's episodes are in the log already
     results = read_episode_log(log_path)
     spec = AgentSpec("checkpoint", path=agent.source)
-    count = log_to_store(store, results, spec, checkpoint_identity(agent.source), max_steps=25)
+    count = log_to_store(store, results, spec, identity, max_steps=25)
     log.info("seeded the skill log with %d evaluation episodes from %s", count, log_path)
     return count
+
+
+class UnknownAgentError(ValueError):
+    """A request named an agent this server does not serve."""
+
+
+@dataclass
+class ServedAgent:
+    """One agent of the server: its model, its run in the log (and every run of its checkpoint,
+    served or evaluated, whose episodes are its own), its live-episode workers and its /predict
+    copy with its own history (one call at a time, under `predict_lock`)."""
+
+    name: str
+    agent: Agent
+    run_id: int
+    runs: tuple[int, ...]
+    runner: EpisodeRunner
+    predictor: Agent
+    predict_lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def info(self) -> dict:
+        return {"name": self.name, **model_info(self.agent)}
 
 
 @dataclass
@@ -41,11 +67,7 @@ class Services:
 
     settings: Settings
     store: Store
-    agent: Agent
-    run_id: int
-    runner: EpisodeRunner
-    predictor: Agent  # its own history, used under `predict_lock`
-    predict_lock: threading.Lock
+    agents: dict[str, ServedAgent]  # in serving order: the first is the default
     viewer: object | None  # backend.service.viewer.Viewer when enabled
     # step probes replay episodes in their own simulators: at most this many at once
     probe_slots: threading.BoundedSemaphore = field(default_factory=lambda: threading.BoundedSemaphore(2))
@@ -53,17 +75,52 @@ class Services:
     heartbeat: "Heartbeat | None" = None
 
     @property
+    def default(self) -> ServedAgent:
+        return next(iter(self.agents.values()))
+
+    def served(self, name: str | None = None) -> ServedAgent:
+        """The agent called `name` (None: the default); UnknownAgentError names the known ones."""
+        if name is None:
+            return self.default
+        if name not in self.agents:
+            raise UnknownAgentError(f"no agent {name!r} on this server; agents: {', '.join(self.agents)}")
+        return self.agents[name]
+
+    def agent_of_run(self, run_id: int | None) -> ServedAgent | None:
+        """The served agent whose episode (or prediction) this run logged, if any."""
+        return next((served for served in self.agents.values() if run_id in served.runs), None)
+
+    def runs_of(self, name: str | None) -> tuple[int, ...] | None:
+        """The log's runs of the agent called `name` (None: no filter, every run's)."""
+        return None if name is None else self.served(name).runs
+
+    @property
     def viewer_url(self) -> str | None:
         return self.viewer.url if self.viewer is not None else None
 
 
-def open_services(settings: Settings, agent: Agent | None = None) -> Services:
-    """Everything a server needs, in an order that harms no one if a step fails: the agent loads
+def _serve(store: Store, settings: Settings, name: str, agent: Agent, server_id: int) -> ServedAgent:
+    info = model_info(agent)
+    identity = dict(info)
+    if agent.trained_steps:  # its checkpoint file's hash ties this run to the checkpoint's evaluation runs
+        from sim.demo import file_sha256
+
+        identity["sha256"] = file_sha256(agent.source)
+    run_id = store.ensure_run(f"serve:{agent.source}:{info['text_encoder']['fingerprint']}", agent.source, identity)
+    seed_skill_log(store, agent)
+    runs = (run_id, *store.runs_of_checkpoint(identity["sha256"])) if "sha256" in identity else (run_id,)
+    runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue, server_id=server_id)
+    runner.start()
+    return ServedAgent(name, agent, run_id, tuple(sorted(set(runs))), runner, sibling(agent))
+
+
+def open_services(settings: Settings, agents: dict[str, Agent] | None = None) -> Services:
+    """Everything a server needs, in an order that harms no one if a step fails: the agents load
     before this server registers, and only then are the episodes of servers that are gone (no
     heartbeat for STALE_AFTER_S) failed; a live server's are never touched."""
     store = Store(settings.db_url)
     try:
-        agent = agent or load_agent(settings)
+        agents = agents or load_agents(settings)
     except BaseException:
         store.close()
         raise
@@ -73,15 +130,12 @@ def open_services(settings: Settings, agent: Agent | None = None) -> Services:
     interrupted = store.mark_interrupted(server_id, STALE_AFTER_S)
     if interrupted:
         log.warning("%d episodes left unfinished by a server that is gone were marked failed", interrupted)
-    info = model_info(agent)
-    run_id = store.ensure_run(f"serve:{agent.source}:{info['text_encoder']['fingerprint']}", agent.source, info)
-    seed_skill_log(store, agent)
-    runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue, server_id=server_id)
-    runner.start()
+    served = {name: _serve(store, settings, name, agent, server_id) for name, agent in agents.items()}
     from backend.service import instructions
 
     # the phrasings' sentence features for task=auto, off the request path (seconds on a CPU)
-    threading.Thread(target=instructions.warm, args=(agent.encoder,), name="match-warm", daemon=True).start()
+    for agent in {id(agent.encoder): agent for agent in agents.values()}.values():
+        threading.Thread(target=instructions.warm, args=(agent.encoder,), name="match-warm", daemon=True).start()
     view = None
     if settings.viewer:
         from backend.service.viewer import Viewer
@@ -90,12 +144,12 @@ def open_services(settings: Settings, agent: Agent | None = None) -> Services:
         # loopback whatever the API binds (the banner says so).
         view = Viewer(host=LOOPBACK, port=settings.viewer_port)
         view.start()
-    return Services(settings, store, agent, run_id, runner, sibling(agent), threading.Lock(), view,
-                    server_id=server_id, heartbeat=heartbeat)
+    return Services(settings, store, served, view, server_id=server_id, heartbeat=heartbeat)
 
 
 def close_services(services: Services) -> None:
-    services.runner.stop()
+    for served in services.agents.values():
+        served.runner.stop()
     if services.viewer is not None:
         services.viewer.stop()
     if services.heartbeat is not None:

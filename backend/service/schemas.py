@@ -76,9 +76,15 @@ class ObservationIn(Strict):
         return value
 
 
+AGENT_NAME = r"^[A-Za-z0-9._-]{1,64}$"
+AgentField = Field(default=None, pattern=AGENT_NAME, description="which of the server's agents (GET /agents) acts; "
+                                                                 "left out, the default one")
+
+
 class PredictIn(Strict):
     instruction: Instruction
     observation: ObservationIn
+    agent: str | None = AgentField
     force_code: StrictInt | None = Field(default=None, ge=0, le=MAX_CODE,
                                          description="force this skill code into the bottom level")
 
@@ -86,6 +92,7 @@ class PredictIn(Strict):
 class WhatIfIn(Strict):
     instruction: Instruction
     observation: ObservationIn
+    agent: str | None = AgentField
 
 
 class ActionOut(BaseModel):
@@ -97,6 +104,7 @@ class ActionOut(BaseModel):
 
 class PredictOut(BaseModel):
     id: int
+    agent: str
     action: ActionOut
     skill_code: int | None
     trace: dict
@@ -110,6 +118,7 @@ class EpisodeIn(Strict):
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
     force_code: int | None = Field(default=None, ge=0, le=MAX_CODE)
     max_steps: int = Field(default=25, ge=1, le=50)
+    agent: str | None = AgentField
 
 
 class MatchCandidate(BaseModel):
@@ -133,6 +142,7 @@ class EpisodeQueued(BaseModel):
     seed: int
     instruction: str
     variation_instruction: str | None = Field(description="the variation's own words, which the episode is scored on")
+    agent: str = Field(description="the agent that runs it")
     match: MatchOut | None = Field(description="how task=auto chose the task and variation; null when named")
 
 

@@ -1,9 +1,9 @@
-"""What the service is configured with, and the agent it serves.
+"""What the service is configured with, and the agents it serves.
 
 `Settings` is the whole configuration of `experact serve` in one place (command-line flags
-fill it; environment variables give the secrets and limits). `load_agent` builds the
-served agent once: a checkpoint, or, when there is none, a randomly initialised agent that
-says so everywhere ("untrained agent") instead of pretending.
+fill it; environment variables give the secrets and limits). `load_agents` builds the
+served agents once: checkpoints (several side by side), or, when there is none, a randomly
+initialised agent that says so everywhere ("untrained agent") instead of pretending.
 """
 
 from __future__ import annotations
@@ -21,7 +21,8 @@ from model.network import ExPerActNet
 from model.text import load_text_encoder
 
 REPO = Path(__file__).resolve().parents[2]  # backend/service/ -> the repository
-DEFAULT_CHECKPOINT = REPO / "checkpoints" / "default" / "checkpoint.pt"  # the shipped agent (issue 6)
+CHECKPOINTS = REPO / "checkpoints"  # the shipped agents: CHECKPOINTS/NAME/checkpoint.pt
+DEFAULT_CHECKPOINT = CHECKPOINTS / "default" / "checkpoint.pt"  # the shipped agent (issue 6)
 DEFAULT_DB_URL = f"sqlite:///{REPO / 'data' / 'experact.db'}"
 DEFAULT_MAX_BODY_BYTES = 16 * 1024 * 1024
 UNTRAINED = "untrained (random init)"
@@ -41,7 +42,8 @@ class Settings:
     host: str = "127.0.0.1"
     port: int = 8000
     db_url: str = DEFAULT_DB_URL
-    checkpoint: str | None = None  # None: the shipped checkpoint if present, else untrained
+    checkpoint: str | None = None  # the one agent to serve; None: every shipped one (CHECKPOINTS), else untrained
+    checkpoints: tuple[str, ...] = ()  # several agents, side by side (the first is the default)
     untrained_config: str | None = None  # serve a random-init agent of this config (tests, demos)
     workers: int = 2  # simulator worker threads for live episodes
     max_queue: int = 64
@@ -67,18 +69,46 @@ class Settings:
             raise ValueError("EXPERACT_MAX_BODY_BYTES must be at least 1024")
 
 
-def load_agent(settings: Settings) -> Agent:
+def checkpoint_paths(settings: Settings) -> list[Path]:
+    """The checkpoints to serve, default first: those named, else every shipped one (default first)."""
+    named = ([settings.checkpoint] if settings.checkpoint else []) + list(settings.checkpoints)
+    if named:
+        return [Path(path) for path in named]
+    shipped = sorted(CHECKPOINTS.glob("*/checkpoint.pt"), key=lambda p: (p != DEFAULT_CHECKPOINT, p.parent.name))
+    return shipped
+
+
+def agent_names(paths: list[Path]) -> list[str]:
+    """A short name per checkpoint: its folder's (checkpoints/default -> "default"), made unique."""
+    names: list[str] = []
+    for path in paths:
+        base = path.parent.name if path.name == "checkpoint.pt" and path.parent.name else path.stem
+        name, n = base, 2
+        while name in names:
+            name, n = f"{base}-{n}", n + 1
+        names.append(name)
+    return names
+
+
+def load_agents(settings: Settings) -> dict[str, Agent]:
+    """{name: agent} in serving order (the first is the default): the checkpoints of
+    `checkpoint_paths`, or one untrained agent when asked for or when none is named or shipped
+    (it says so everywhere instead of pretending)."""
     if settings.untrained_config:
-        config = get_config(settings.untrained_config).with_ablation("multi_lang")
-        torch.manual_seed(0)  # the same untrained agent every start
-        return Agent(ExPerActNet(config.model), config, load_text_encoder(config.model),
-                     source=UNTRAINED, trained_steps=0)
-    path = Path(settings.checkpoint) if settings.checkpoint else DEFAULT_CHECKPOINT
-    if not path.exists():
-        if settings.checkpoint:
+        return {"untrained": untrained_agent(settings.untrained_config)}
+    paths = checkpoint_paths(settings)
+    if not paths:
+        return {"untrained": untrained_agent("cpu")}
+    for path in paths:
+        if not path.exists():
             raise FileNotFoundError(f"checkpoint {path} does not exist")
-        return load_agent(Settings(untrained_config="cpu"))  # nothing shipped yet: say so, do not pretend
-    return Agent.load(path)
+    return {name: Agent.load(path) for name, path in zip(agent_names(paths), paths)}
+
+
+def untrained_agent(config_name: str) -> Agent:
+    config = get_config(config_name).with_ablation("multi_lang")
+    torch.manual_seed(0)  # the same untrained agent every start
+    return Agent(ExPerActNet(config.model), config, load_text_encoder(config.model), source=UNTRAINED, trained_steps=0)
 
 
 def sibling(agent: Agent) -> Agent:

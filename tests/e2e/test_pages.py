@@ -4,83 +4,27 @@ One server for the module; the tests run in file order and share its database: t
 runs an episode, the Skills and Episodes pages then show what it logged.
 """
 
-import json
 import os
-import socket
-import subprocess
-import sys
 import time
-import urllib.error
-import urllib.request
-from pathlib import Path
 
 import pytest
+
+from serving import api, api_bytes, running_server
 
 pytestmark = [pytest.mark.e2e,
               pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"),
                                  reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium")]
 
-REPO = Path(__file__).resolve().parents[2]
-START_TIMEOUT_S = 120
 EPISODE_TIMEOUT_S = 120
 LIVE_MAX_STEPS = 8  # bounds the run time; the untrained agent usually fails sooner
 XSS = "<img src=x onerror=alert(1)>"
 
 
-def api_bytes(base: str, path: str) -> bytes:
-    with urllib.request.urlopen(base + path, timeout=10) as response:
-        return response.read()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def api(base: str, path: str, body: dict | None = None):
-    data = None if body is None else json.dumps(body).encode()
-    request = urllib.request.Request(base + path, data=data, headers={"Content-Type": "application/json"})
-    with urllib.request.urlopen(request, timeout=10) as response:
-        return json.loads(response.read())
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     """The real service on free ports with a fresh sqlite file; its log is shown if it dies."""
-    tmp = tmp_path_factory.mktemp("e2e-server")
-    port, viewer_port = free_port(), free_port()
-    command = [str(Path(sys.executable).parent / "experact"), "serve", "--host", "127.0.0.1", "--port", str(port),
-               "--viewer-port", str(viewer_port), "--db", f"sqlite:///{tmp / 'e2e.db'}", "--untrained", "tiny",
-               "--workers", "2"]
-    log_path = tmp / "server.log"
-    with open(log_path, "wb") as log:
-        process = subprocess.Popen(command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-
-    def log_tail() -> str:
-        return log_path.read_text(errors="replace")[-4000:]
-
-    deadline = time.monotonic() + START_TIMEOUT_S
-    try:
-        while True:
-            if process.poll() is not None:
-                pytest.fail(f"experact serve exited with {process.returncode}:\n{log_tail()}")
-            try:
-                api(base, "/health")
-                break
-            except (urllib.error.URLError, ConnectionError, TimeoutError, json.JSONDecodeError):
-                if time.monotonic() > deadline:
-                    pytest.fail(f"experact serve did not answer /health within {START_TIMEOUT_S} s:\n{log_tail()}")
-                time.sleep(0.5)
-        yield {"base": base, "episodes": {}, "log": log_tail}
-    finally:
-        process.terminate()
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=10)
+    with running_server(tmp_path_factory.mktemp("e2e-server"), "--untrained", "tiny", "--workers", "2") as served:
+        yield served
 
 
 @pytest.fixture

@@ -12,7 +12,7 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from backend.service.instructions import NoMatchingTaskError, match_instruction
 from backend.service.step_probe import COMPARE_CAMERA, predict_request, probe_step
 from backend.service.resources import Services
-from backend.service.routers.deps import services
+from backend.service.routers.deps import AgentQuery, runs, served, services
 from backend.service.runner import QueueFullError
 from backend.service.schemas import MAX_ID, EpisodeId, EpisodeIn, EpisodeQueued, StepIndex
 from backend.service.security import require_token
@@ -28,23 +28,24 @@ STREAM_POLL_S = 0.25
 PROBE_WAIT_S = 30.0  # a probe request waits this long for a free replay slot, then gets a 503
 
 
-def _check_code(s: Services, code: int | None) -> None:
+def _check_code(agent, code: int | None) -> None:
     if code is None:
         return
-    if not s.agent.config.model.use_skill:
+    if not agent.config.model.use_skill:
         raise HTTPException(status_code=422, detail="this model has no skill level: a code cannot be forced")
-    if not 0 <= code < s.agent.codebook_size:
+    if not 0 <= code < agent.codebook_size:
         raise HTTPException(status_code=422, detail=f"skill code {code} out of range: the codebook has codes "
-                                                    f"0..{s.agent.codebook_size - 1}")
+                                                    f"0..{agent.codebook_size - 1}")
 
 
 @router.post("", status_code=202, response_model=EpisodeQueued, dependencies=[Depends(require_token)])
 def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
-    _check_code(s, body.force_code)
+    chosen = served(s, body.agent)
+    _check_code(chosen.agent, body.force_code)
     variation, match = body.variation, None
     try:
         if body.task == "auto":
-            match = match_instruction(body.instruction, encoder=s.agent.encoder)
+            match = match_instruction(body.instruction, encoder=chosen.agent.encoder)
             task = match.task
             variation = match.variation if variation is None else variation
         else:
@@ -59,13 +60,13 @@ def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
     except ValueError as exc:
         raise HTTPException(status_code=422, detail=str(exc)) from None
     try:
-        episode_id = s.runner.submit(task, variation, seed, body.instruction, body.max_steps, body.force_code,
-                                     run_id=s.run_id)
+        episode_id = chosen.runner.submit(task, variation, seed, body.instruction, body.max_steps,
+                                          body.force_code, run_id=chosen.run_id)
     except QueueFullError as exc:
         raise HTTPException(status_code=503, detail=str(exc)) from None
     return {"id": episode_id, "status": "queued", "task": task, "variation": variation, "seed": seed,
             "instruction": body.instruction, "variation_instruction": variation_instruction(task, variation),
-            "match": match.to_dict() if match is not None else None}
+            "agent": chosen.name, "match": match.to_dict() if match is not None else None}
 
 
 def variation_instruction(task: str, variation: int | None) -> str | None:
@@ -90,9 +91,16 @@ def _step_view(episode_id: int, step: dict) -> dict:
             "frame_urls": _frame_urls(episode_id, step["t"])}
 
 
-def _episode_view(episode: dict) -> dict:
+def _agent_name(s: Services, episode: dict) -> str | None:
+    """The name of the served agent whose run logged the episode; None for another model's."""
+    owner = s.agent_of_run(episode.get("run_id"))
+    return owner.name if owner is not None else None
+
+
+def _episode_view(s: Services, episode: dict) -> dict:
     """The summary with `steps` (a count there) replaced by the steps themselves."""
     view = dict(episode)
+    view["agent"] = _agent_name(s, episode)
     steps, frame_ts = view.pop("steps_detail", []), view.pop("frame_ts", [])
     view["steps"] = [_step_view(episode["id"], step) for step in steps]
     view["variation_instruction"] = variation_instruction(episode["task"], episode.get("variation"))
@@ -114,17 +122,17 @@ def list_episodes(s: Services = Depends(services), task: str | None = None,
                   source: str | None = Query(None, pattern="^(live|eval|predict)$"),
                   status: str | None = Query(None, pattern="^(queued|running|finished|failed)$"),
                   success: bool | None = None, limit: int = Query(50, ge=1, le=500),
-                  offset: int = Query(0, ge=0, le=MAX_ID)) -> dict:
+                  offset: int = Query(0, ge=0, le=MAX_ID), agent: AgentQuery = None) -> dict:
     if task is not None and task not in TASK_NAMES:
         raise HTTPException(status_code=422, detail=f"unknown task {task!r}; known tasks: {', '.join(TASK_NAMES)}")
     total, items = s.store.list_episodes(task=task, source=source, status=status, success=success, limit=limit,
-                                         offset=offset)
-    return {"total": total, "items": items}
+                                         offset=offset, runs=runs(s, agent))
+    return {"total": total, "items": [{**item, "agent": _agent_name(s, item)} for item in items]}
 
 
 @router.get("/{episode_id}")
 def get_episode(episode_id: EpisodeId, s: Services = Depends(services)) -> dict:
-    return _episode_view(_get(s, episode_id))
+    return _episode_view(s, _get(s, episode_id))
 
 
 @router.get("/{episode_id}/frames/{t}/{camera}.png", response_class=Response)
@@ -144,11 +152,12 @@ def _replayed(s: Services, episode_id: int, t: int, build):
     episode = _get(s, episode_id)
     if episode["task"] not in TASK_NAMES:
         raise HTTPException(status_code=422, detail=f"episode {episode_id} is of unknown task {episode['task']!r}")
+    owner = s.agent_of_run(episode.get("run_id")) or s.default  # another model's episode: the default replays it
     if not s.probe_slots.acquire(timeout=PROBE_WAIT_S):
         raise HTTPException(status_code=503, detail="other probes are replaying episodes; try again shortly")
     try:
-        return build(sibling(s.agent), episode, t, s.store.get_frame(episode_id, t, COMPARE_CAMERA),
-                     s.agent.config.model.image_size)
+        return build(sibling(owner.agent), episode, t, s.store.get_frame(episode_id, t, COMPARE_CAMERA),
+                     owner.agent.config.model.image_size)
     except ValueError as exc:  # ReplayError, or the agent's own checks
         raise HTTPException(status_code=422, detail=str(exc)) from None
     finally:
@@ -200,7 +209,7 @@ async def events(episode_id: EpisodeId, s: Services = Depends(services)) -> Stre
                 yield _sse("step", _step_view(episode_id, step))
             if episode["status"] in ("finished", "failed"):
                 full = await asyncio.to_thread(s.store.get_episode, episode_id)
-                yield _sse("done", _episode_view(full))
+                yield _sse("done", _episode_view(s, full))
                 return
             await asyncio.sleep(STREAM_POLL_S)
 

@@ -21,13 +21,28 @@ ACTIVITY_POLL_S = 1.0
 ACTIVITY_STREAM_S = 30.0
 
 
+def _queue(s: Services) -> dict:
+    """This server's live-episode workers and waiting episodes, over all its agents."""
+    return {"workers": sum(a.runner.workers for a in s.agents.values()),
+            "queued": sum(a.runner.queued for a in s.agents.values())}
+
+
 @router.get("/health")
 def health(s: Services = Depends(services)) -> dict:
+    """`model`: the default agent's; `agents`: every agent this server serves (GET /agents)."""
     return {
-        "status": "ok", "model": model_info(s.agent), "database": {"kind": url_kind(s.settings.db_url)},
-        "viewer_url": s.viewer_url, "auth_required": bool(s.settings.api_token),
-        "workers": s.runner.workers, "queued": s.runner.queued,
+        "status": "ok", "model": model_info(s.default.agent), "agents": list(s.agents),
+        "database": {"kind": url_kind(s.settings.db_url)},
+        "viewer_url": s.viewer_url, "auth_required": bool(s.settings.api_token), **_queue(s),
     }
+
+
+@router.get("/agents")
+def agents(s: Services = Depends(services)) -> list[dict]:
+    """The agents this server serves, the default first: each one's name (for `agent` in
+    /episodes, /predict and the /skills views), model and live-episode queue."""
+    return [{**served.info(), "default": served is s.default, "workers": served.runner.workers,
+             "queued": served.runner.queued} for served in s.agents.values()]
 
 
 @router.get("/events")
@@ -40,8 +55,9 @@ async def activity(request: Request, s: Services = Depends(services)) -> Streami
         yield "retry: 2000\n\n"
         last, waited = None, 0.0
         while waited < ACTIVITY_STREAM_S and not await request.is_disconnected():
-            now = {**await asyncio.to_thread(s.store.activity), "server_queued": s.runner.queued,
-                   "workers": s.runner.workers}
+            queue = _queue(s)
+            now = {**await asyncio.to_thread(s.store.activity), "server_queued": queue["queued"],
+                   "workers": queue["workers"]}
             if now != last:
                 last = now
                 yield f"event: activity\ndata: {json.dumps(now)}\n\n"

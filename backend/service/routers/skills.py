@@ -11,7 +11,7 @@ from fastapi.responses import Response
 
 from backend.evaluation import figures
 from backend.service.resources import Services
-from backend.service.routers.deps import services
+from backend.service.routers.deps import AgentQuery, runs, served, services
 from backend.service.schemas import SkillCode
 from backend.service.word_odds import log_odds_z
 from sim.geometry import TABLE_HEIGHT
@@ -21,8 +21,8 @@ TOP_WORDS = 12
 MATRIX_WORDS = 40  # the most used words; the long tail would make the heatmap unreadable
 
 
-def _check_code(s: Services, code: int) -> None:
-    size = s.agent.codebook_size
+def _check_code(s: Services, code: int, agent: str | None) -> None:
+    size = served(s, agent).agent.codebook_size
     if not 0 <= code < size:
         detail = (f"skill code {code} out of range: the codebook has codes 0..{size - 1}" if size
                   else "this model has no skill level (no codebook)")
@@ -45,10 +45,11 @@ Source = Query("episodes", pattern="^(episodes|all|live|eval|predict)$",
 
 
 @router.get("")
-def skills(source: str = Source, s: Services = Depends(services)) -> dict:
-    sources = SOURCE_CHOICES[source]
-    words, tasks = s.store.skill_words(sources=sources), s.store.skill_tasks(sources=sources)
-    usage = s.store.skill_usage(sources=sources)
+def skills(source: str = Source, agent: AgentQuery = None, s: Services = Depends(services)) -> dict:
+    """Each logged code's words, tasks, examples and usage; `agent`: that agent's uses only."""
+    sources, of = SOURCE_CHOICES[source], runs(s, agent)
+    words, tasks = s.store.skill_words(sources=sources, runs=of), s.store.skill_tasks(sources=sources, runs=of)
+    usage = s.store.skill_usage(sources=sources, runs=of)
     specificity = log_odds_z(words)
     codes = []
     for code in sorted(set(words) | set(tasks)):
@@ -59,24 +60,26 @@ def skills(source: str = Source, s: Services = Depends(services)) -> dict:
         codes.append({"code": code, "count": sum(counts.values()) or sum(words.get(code, {}).values()),
                       "top_words": top, "specific_words": specific,
                       "tasks": dict(sorted(counts.items(), key=lambda kv: -kv[1])),
-                      "examples": s.store.skill_examples(code, limit=5, sources=sources),
+                      "examples": s.store.skill_examples(code, limit=5, sources=sources, runs=of),
                       # examples drawn from its top tasks, so that they never contradict them
-                      "examples_by_task": {task: s.store.skill_examples(code, limit=2, sources=sources, task=task)
+                      "examples_by_task": {task: s.store.skill_examples(code, limit=2, sources=sources, task=task,
+                                                                        runs=of)
                                            for task, _ in sorted(counts.items(), key=lambda kv: -kv[1])[:3]},
                       "usage": _above_table(usage.get(code))})
     codes.sort(key=lambda row: -row["count"])
-    return {"codebook_size": s.agent.codebook_size, "trained": s.agent.trained_steps > 0, "source": source,
-            "codes": codes}
+    model = served(s, agent)
+    return {"agent": agent, "codebook_size": model.agent.codebook_size, "trained": model.agent.trained_steps > 0,
+            "source": source, "codes": codes}
 
 
 @router.get("/words")
 def words(rank: str = Query("specificity", pattern="^(specificity|count)$",
                             description="specificity: the word's log-odds z-score for the code against all others "
                                         "(Monroe et al. 2008); count: how often it came with the code"),
-          source: str = Source, limit: int = Query(TOP_WORDS, ge=1, le=200),
+          source: str = Source, limit: int = Query(TOP_WORDS, ge=1, le=200), agent: AgentQuery = None,
           s: Services = Depends(services)) -> dict:
     """Per code, its top words, each with its `score` (the log-odds z; for rank=count too) and `count`."""
-    counts = s.store.skill_words(sources=SOURCE_CHOICES[source])
+    counts = s.store.skill_words(sources=SOURCE_CHOICES[source], runs=runs(s, agent))
     z = log_odds_z(counts)
     codes = {}
     for code, words_of in counts.items():
@@ -84,7 +87,7 @@ def words(rank: str = Query("specificity", pattern="^(specificity|count)$",
         key = (lambda r: (-r["score"], -r["count"], r["word"])) if rank == "specificity" else (
             lambda r: (-r["count"], -r["score"], r["word"]))
         codes[str(code)] = sorted(rows, key=key)[:limit]
-    return {"rank": rank, "source": source, "codes": codes}
+    return {"rank": rank, "source": source, "agent": agent, "codes": codes}
 
 
 Weighting = Query("specific", pattern="^(specific|count)$",
@@ -92,9 +95,9 @@ Weighting = Query("specific", pattern="^(specific|count)$",
                               "(Monroe et al. 2008); count: by raw count")
 
 
-def _frequencies(s: Services, code: int, weighting: str, source: str) -> dict[str, float]:
-    _check_code(s, code)
-    words = s.store.skill_words(sources=SOURCE_CHOICES[source])
+def _frequencies(s: Services, code: int, weighting: str, source: str, agent: str | None) -> dict[str, float]:
+    _check_code(s, code, agent)
+    words = s.store.skill_words(sources=SOURCE_CHOICES[source], runs=runs(s, agent))
     frequencies = words.get(code, {})
     if not frequencies:
         raise HTTPException(status_code=404, detail=f"no words logged for skill code {code} yet")
@@ -111,44 +114,48 @@ ANALYSIS_FOLDER = "analysis"  # beside a checkpoint: what `experact analyze --ou
 ANALYSIS_IMAGES = {"phase": "code_x_phase.png", "task": "code_x_task.png"}
 
 
-def _analysis_folder(s: Services) -> Path | None:
-    if not s.agent.trained_steps:
+def _analysis_folder(s: Services, agent: str | None) -> Path | None:
+    model = served(s, agent).agent
+    if not model.trained_steps:
         return None
-    folder = Path(s.agent.source).parent / ANALYSIS_FOLDER
+    folder = Path(model.source).parent / ANALYSIS_FOLDER
     return folder if (folder / "analysis.json").is_file() else None
 
 
 @router.get("/analysis")
-def analysis(s: Services = Depends(services)) -> dict:
-    """The served checkpoint's `experact analyze` report (NMI and purity of code vs task,
+def analysis(agent: AgentQuery = None, s: Services = Depends(services)) -> dict:
+    """The agent's checkpoint's `experact analyze` report (NMI and purity of code vs task,
     variation and expert phase, beside shuffled-code baselines), when one ships beside it."""
-    folder = _analysis_folder(s)
+    folder = _analysis_folder(s, agent)
     if folder is None:
         raise HTTPException(status_code=404, detail="no analysis ships with this agent: run experact analyze "
                                                     "--checkpoint ... --out <checkpoint folder>/analysis")
     report = json.loads((folder / "analysis.json").read_text())
     report.pop("images", None)  # file paths of the machine that wrote it; the API serves the images
-    return {**report, "image_urls": {kind: f"/skills/analysis/{kind}.png" for kind in ANALYSIS_IMAGES}}
+    query = f"?agent={agent}" if agent else ""
+    return {**report, "image_urls": {kind: f"/skills/analysis/{kind}.png{query}" for kind in ANALYSIS_IMAGES}}
 
 
 @router.get("/analysis/{kind}.png", response_class=Response)
-def analysis_image(kind: str, s: Services = Depends(services)) -> Response:
-    folder = _analysis_folder(s)
+def analysis_image(kind: str, agent: AgentQuery = None, s: Services = Depends(services)) -> Response:
+    folder = _analysis_folder(s, agent)
     if kind not in ANALYSIS_IMAGES or folder is None or not (folder / ANALYSIS_IMAGES[kind]).is_file():
         raise HTTPException(status_code=404, detail=f"no analysis image {kind!r}")
     return Response((folder / ANALYSIS_IMAGES[kind]).read_bytes(), media_type="image/png")
 
 
 @router.get("/{code}/wordcloud.png", response_class=Response)
-def wordcloud_png(code: SkillCode, weighting: str = Weighting, source: str = Source,
+def wordcloud_png(code: SkillCode, weighting: str = Weighting, source: str = Source, agent: AgentQuery = None,
                   s: Services = Depends(services)) -> Response:
-    return Response(figures.wordcloud_png(_frequencies(s, code, weighting, source), code), media_type="image/png")
+    return Response(figures.wordcloud_png(_frequencies(s, code, weighting, source, agent), code),
+                    media_type="image/png")
 
 
 @router.get("/{code}/wordcloud.svg", response_class=Response)
-def wordcloud_svg(code: SkillCode, weighting: str = Weighting, source: str = Source,
+def wordcloud_svg(code: SkillCode, weighting: str = Weighting, source: str = Source, agent: AgentQuery = None,
                   s: Services = Depends(services)) -> Response:
-    return Response(figures.wordcloud_svg(_frequencies(s, code, weighting, source), code), media_type="image/svg+xml")
+    return Response(figures.wordcloud_svg(_frequencies(s, code, weighting, source, agent), code),
+                    media_type="image/svg+xml")
 
 
 def _matrix(counts: dict[int, dict[str, int]], limit: int | None = None) -> tuple[list[int], list[str], list[list[int]]]:
@@ -171,14 +178,14 @@ def _ordered(counts: dict[int, dict[str, int]], limit: int | None = None) -> tup
             [[table[i][j] for j in columns] for i in rows])
 
 
-def _codebook(s: Services, source: str) -> list[dict]:
+def _codebook(s: Services, source: str, agent: str | None) -> list[dict]:
     """Each code's vector projected to 2D, its uses and its two most specific words."""
-    skill = getattr(s.agent.net, "skill", None)
+    skill = getattr(served(s, agent).agent.net, "skill", None)
     if skill is None:
         raise HTTPException(status_code=404, detail="this model has no skill level (no codebook)")
-    sources = SOURCE_CHOICES[source]
+    sources, of = SOURCE_CHOICES[source], runs(s, agent)
     points = figures.project_2d(skill.codebook.detach().cpu().numpy())
-    tasks, words = s.store.skill_tasks(sources=sources), s.store.skill_words(sources=sources)
+    tasks, words = s.store.skill_tasks(sources=sources, runs=of), s.store.skill_words(sources=sources, runs=of)
     z = log_odds_z(words)
     rows = []
     for code, (x, y) in enumerate(points):
@@ -190,28 +197,28 @@ def _codebook(s: Services, source: str) -> list[dict]:
 
 
 @router.get("/codebook")
-def codebook(source: str = Source, s: Services = Depends(services)) -> dict:
+def codebook(source: str = Source, agent: AgentQuery = None, s: Services = Depends(services)) -> dict:
     """The codebook's vectors projected to 2D (first two principal components), each code with its
     uses and its most specific words: codes that sit together have near vectors."""
-    return {"source": source, "codes": _codebook(s, source)}
+    return {"source": source, "agent": agent, "codes": _codebook(s, source, agent)}
 
 
 @router.get("/codebook.png", response_class=Response)
-def codebook_png(source: str = Source, s: Services = Depends(services)) -> Response:
-    rows = _codebook(s, source)
+def codebook_png(source: str = Source, agent: AgentQuery = None, s: Services = Depends(services)) -> Response:
+    rows = _codebook(s, source, agent)
     png = figures.codebook_png(np.array([[r["x"], r["y"]] for r in rows]), [r["uses"] for r in rows],
                                [", ".join(r["words"]) for r in rows])
     return Response(png, media_type="image/png")
 
 
 @router.get("/matrix")
-def matrix(source: str = Source, s: Services = Depends(services)) -> dict:
+def matrix(source: str = Source, agent: AgentQuery = None, s: Services = Depends(services)) -> dict:
     """Words and tasks by code, rows and columns ordered by clustering (alike ones side by side)."""
-    sources = SOURCE_CHOICES[source]
-    words, tasks = s.store.skill_words(sources=sources), s.store.skill_tasks(sources=sources)
+    sources, of = SOURCE_CHOICES[source], runs(s, agent)
+    words, tasks = s.store.skill_words(sources=sources, runs=of), s.store.skill_tasks(sources=sources, runs=of)
     word_codes, word_keys, word_counts = _ordered(words, MATRIX_WORDS)
     task_codes, task_keys, task_counts = _ordered(tasks)
-    return {"source": source, "words": {"codes": word_codes, "rows": word_keys, "counts": word_counts},
+    return {"source": source, "agent": agent, "words": {"codes": word_codes, "rows": word_keys, "counts": word_counts},
             "tasks": {"codes": task_codes, "rows": task_keys, "counts": task_counts}}
 
 
@@ -225,10 +232,10 @@ def _heatmap(counts: dict[int, dict[str, int]], what: str, limit: int | None) ->
 
 
 @router.get("/matrix/words.png", response_class=Response)
-def word_heatmap(source: str = Source, s: Services = Depends(services)) -> Response:
-    return _heatmap(s.store.skill_words(sources=SOURCE_CHOICES[source]), "word", MATRIX_WORDS)
+def word_heatmap(source: str = Source, agent: AgentQuery = None, s: Services = Depends(services)) -> Response:
+    return _heatmap(s.store.skill_words(sources=SOURCE_CHOICES[source], runs=runs(s, agent)), "word", MATRIX_WORDS)
 
 
 @router.get("/matrix/tasks.png", response_class=Response)
-def task_heatmap(source: str = Source, s: Services = Depends(services)) -> Response:
-    return _heatmap(s.store.skill_tasks(sources=SOURCE_CHOICES[source]), "task", None)
+def task_heatmap(source: str = Source, agent: AgentQuery = None, s: Services = Depends(services)) -> Response:
+    return _heatmap(s.store.skill_tasks(sources=SOURCE_CHOICES[source], runs=runs(s, agent)), "task", None)
