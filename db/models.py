@@ -112,6 +112,7 @@ class Step(Base):
     trace: Mapped[dict] = mapped_column(JSON)
     phase: Mapped[str | None]
     scene: Mapped[bytes | None] = mapped_column(LargeBinary)
+    nearest: Mapped[str | None]  # the task part the action's target ended nearest to (the simulator's, after it)
 
 
 class Frame(Base):

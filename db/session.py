@@ -165,10 +165,13 @@ def _v2_to_v3(conn: Connection) -> None:
 
 
 def _v3_to_v4(conn: Connection) -> None:
-    # Word and task counts per run as well (several agents on one server, each its own codes).
+    # Word and task counts per run as well (several agents on one server, each its own codes),
     # Rebuilt from the steps and predictions they were made from, each under its episode's or
     # prediction's run; whatever the old totals hold beyond that (counts from before version 3
     # kept no task with a prediction) stays under NO_RUN, so no total shrinks.
+    # and the part each step's action ended nearest to (steps.nearest; unknown for older steps).
+    if "nearest" not in {column["name"] for column in inspect(conn).get_columns("steps")}:
+        conn.exec_driver_sql("ALTER TABLE steps ADD COLUMN nearest VARCHAR")
     # Always rebuilt (idempotent): version 3's step above creates these tables from the current
     # models, so a run_id column alone does not say the counts are per run.
     old_words = Counter({(c, w, src): int(n) for c, w, src, n in conn.exec_driver_sql(

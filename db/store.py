@@ -25,7 +25,8 @@ from .models import (
 from .session import for_writes, init_db, make_engine, mask_url, url_kind
 from .words import instruction_words
 
-_STEP_COLUMNS = (Step.t, Step.skill_code, Step.forced, Step.action, Step.confidences, Step.trace, Step.phase)
+_STEP_COLUMNS = (Step.t, Step.skill_code, Step.forced, Step.action, Step.confidences, Step.trace, Step.phase,
+                 Step.nearest)
 _UPSERT = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
 
 
@@ -164,13 +165,14 @@ class Store:
         frames: dict[str, bytes] | None = None,
         phase: str | None = None,
         scene: bytes | None = None,
+        nearest: str | None = None,
     ) -> None:
         """The step, the frames seen before it (same t) and its code's word/task counts, together."""
         with self._tx() as s:
             ep = self._episode(s, episode_id)
             s.add(Step(
                 episode_id=episode_id, t=t, skill_code=skill_code, forced=bool(forced), action=action,
-                confidences=confidences, trace=trace, phase=phase, scene=scene,
+                confidences=confidences, trace=trace, phase=phase, scene=scene, nearest=nearest,
             ))
             self._put_frames(s, episode_id, t, frames or {})
             # A forced code was not chosen by the agent from these words: it does not count.
@@ -245,7 +247,7 @@ class Store:
                 s.add(Step(episode_id=ep.id, t=int(step["t"]), skill_code=step.get("skill_code"),
                            forced=bool(step.get("forced", False)), action=step["action"],
                            confidences=step.get("confidences", {}), trace=step.get("trace", {}),
-                           phase=step.get("phase")))
+                           phase=step.get("phase"), nearest=step.get("nearest")))
                 if step.get("skill_code") is not None and not step.get("forced", False):
                     self._count(s, step["skill_code"], instruction, task, source, run_id)
             return ep.id
@@ -451,20 +453,23 @@ class Store:
     def skill_usage(self, sources: tuple[str, ...] | None = None, runs: tuple[int, ...] | None = None) -> dict[int, dict]:
         """Per code, what the episodes' own uses of it were (forced ones left out; /predict calls have
         no episode): steps, episodes, the expert phases they matched, the step indices (a histogram),
-        the share of its actions that close the gripper and their mean height (m)."""
+        the share of its actions that close the gripper, their mean height (m) and the task parts
+        they ended nearest to (the three most common, of the steps that recorded one)."""
         sources = tuple(src for src in (SOURCES if sources is None else sources) if src != "predict")
         if not sources:
             return {}
-        query = (select(Step.skill_code, Step.t, Step.phase, Step.episode_id, Step.action)
+        query = (select(Step.skill_code, Step.t, Step.phase, Step.episode_id, Step.action, Step.nearest)
                  .join(Episode, Episode.id == Step.episode_id)
                  .where(Step.skill_code.is_not(None), Step.forced.is_(False), Episode.source.in_(sources)))
         if runs is not None:
             query = query.where(Episode.run_id.in_(runs))
         usage: dict[int, dict] = {}
         with self._reader() as s:
-            for code, t, phase, episode_id, action in s.execute(query):
+            for code, t, phase, episode_id, action, nearest in s.execute(query):
                 row = usage.setdefault(code, {"steps": 0, "episodes": set(), "phases": Counter(), "step_index": Counter(),
-                                              "closes": 0, "height": 0.0})
+                                              "closes": 0, "height": 0.0, "nearest": Counter()})
+                if nearest:
+                    row["nearest"][nearest] += 1
                 row["steps"] += 1
                 row["episodes"].add(episode_id)
                 row["phases"][phase or "unlabelled"] += 1
@@ -475,7 +480,10 @@ class Store:
                        "phases": dict(row["phases"].most_common()),
                        "step_index": {int(t): n for t, n in sorted(row["step_index"].items())},
                        "closes_gripper": round(row["closes"] / row["steps"], 3),
-                       "mean_height_m": round(row["height"] / row["steps"], 4)} for code, row in usage.items()}
+                       "mean_height_m": round(row["height"] / row["steps"], 4),
+                       # of the steps that recorded it (older logs did not)
+                       "ends_nearest": dict(row["nearest"].most_common(3)),
+                       "ends_nearest_known": sum(row["nearest"].values())} for code, row in usage.items()}
 
     def skill_examples(self, code: int, limit: int = 5, sources: tuple[str, ...] | None = None,
                        task: str | None = None, runs: tuple[int, ...] | None = None) -> list[str]:

@@ -56,7 +56,11 @@ function usageView(usage) {
     el("div", { class: "muted", text: `phases: ${phases}` }),
     el("div", { class: "step-hist", title: "where in the episode it is used: a bar per step index, from step 0" }, ...bars),
     el("div", { class: "muted", text: `its actions close the gripper ${Math.round(100 * usage.closes_gripper)}% of the time, `
-      + `${(100 * usage.mean_height_above_table_m).toFixed(0)} cm above the table on average` }));
+      + `${(100 * usage.mean_height_above_table_m).toFixed(0)} cm above the table on average` }),
+    ...(usage.ends_nearest_known ? [el("div", { class: "muted ends-nearest",
+      title: `of the ${usage.ends_nearest_known} steps that recorded it`,
+      text: `they end nearest ${Object.entries(usage.ends_nearest)
+        .map(([part, n]) => `${part} ${Math.round((100 * n) / usage.ends_nearest_known)}%`).join(", ")}` })] : []));
 }
 
 function card(entry) {

@@ -85,6 +85,7 @@ class EpisodeResult:
     phases: list = field(default_factory=list)  # per step: the expert phase it matches (see label_phase)
     no_op_avoided: list = field(default_factory=list)  # per step: a no-op was moved away (Decoding.no_op_radius)
     grasp_axis_prior: list = field(default_factory=list)  # per step: a grasp read under the prior (Decoding.grasp_axis)
+    nearest: list = field(default_factory=list)  # per step: the task part the action's target ended nearest to
     error: str | None = None
 
 
@@ -267,6 +268,7 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
                 result.grasp_axis_prior.append(bool(getattr(trace, "grasp_axis_prior", False)))
                 result.phases.append(label_phase(action, plan) if plan is not None
                                      else first.phase if t == 0 and first is not None else None)
+                result.nearest.append(env.nearest_part(action.position)[0])  # read after the step: where it ended
 
             outcome = play(env, agent, observation, instruction, max_steps, render=render, on_step=record,
                            **spec.act_options())
@@ -340,11 +342,13 @@ def log_to_store(store, results: list[EpisodeResult], spec: AgentSpec, identity:
     name = f"eval:{spec.label()}:{identity.get('text_encoder', {}).get('fingerprint', '-')}"
     run_id = store.ensure_run(name, spec.label(), identity)
     for result in results:
-        count = len(result.actions)  # logs written before the forced and phase fields have neither
+        count = len(result.actions)  # logs written before the forced, phase and nearest fields have none
         forced = result.forced if len(result.forced) == count else [False] * count
         phases = result.phases if len(result.phases) == count else [None] * count
-        steps = [{"t": t, "skill_code": code, "action": action, "forced": was_forced, "phase": phase}
-                 for t, (code, action, was_forced, phase) in enumerate(zip(result.codes, result.actions, forced, phases))]
+        nearest = result.nearest if len(result.nearest) == count else [None] * count
+        steps = [{"t": t, "skill_code": code, "action": action, "forced": was_forced, "phase": phase, "nearest": part}
+                 for t, (code, action, was_forced, phase, part)
+                 in enumerate(zip(result.codes, result.actions, forced, phases, nearest))]
         store.record_episode(result.task, result.instruction or "", "eval", steps, result.success, result.failure,
                              result.seconds, variation=result.variation, seed=result.seed, run_id=run_id,
                              max_steps=max_steps)

@@ -123,7 +123,8 @@ class EpisodeRunner:
                                       title=f"episode {job.id}, step {t}")
             self.store.add_step(job.id, t, trace.code, trace.forced, action.to_dict(), trace.confidences,
                                 trace.to_dict(), frames=frames_of(observation),
-                                phase=first.phase if expert is not None else None, scene=scene.to_bytes())
+                                phase=first.phase if expert is not None else None, scene=scene.to_bytes(),
+                                nearest=env.nearest_part(action.position)[0])  # after the step: where it ended
 
         outcome = play(env, agent, observation, job.instruction, job.max_steps, on_step=record,
                        force_code=job.force_code)

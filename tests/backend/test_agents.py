@@ -55,6 +55,9 @@ def test_one_instruction_and_seed_on_two_agents_is_logged_and_counted_apart(clie
     # the two random networks act differently from the same observation
     first = {name: e["steps"][0]["action"]["position"] for name, e in episodes.items()}
     assert first["left"] != first["right"]
+    # each step names the task part its action ended nearest to, and the code's card counts them
+    parts = [step["nearest"] for e in episodes.values() for step in e["steps"]]
+    assert parts and all(isinstance(part, str) and part for part in parts), parts
 
     listed = client.get("/episodes", params={"agent": "right"}).json()
     assert [item["id"] for item in listed["items"]] == [ids["right"]] and listed["items"][0]["agent"] == "right"
@@ -63,6 +66,7 @@ def test_one_instruction_and_seed_on_two_agents_is_logged_and_counted_apart(clie
         assert skills["agent"] == name
         steps = sum(code["usage"]["steps"] for code in skills["codes"] if code["usage"])
         assert steps == len([s for s in episode["steps"] if s["skill_code"] is not None])
+        assert sum(code["usage"]["ends_nearest_known"] for code in skills["codes"] if code["usage"]) == steps
     together = client.get("/skills").json()  # no agent named: every run's uses
     assert sum(c["usage"]["steps"] for c in together["codes"] if c["usage"]) == sum(
         len(e["steps"]) for e in episodes.values())

@@ -85,7 +85,7 @@ def test_instruction_words():
 def test_step_with_code_counts_words_and_task(store):
     ep = store.create_episode("stack_blocks", "Stack the red block on the red one", "live")
     store.start_episode(ep)
-    _step(store, ep, 0, 4, frames={"front": PNG, "wrist": PNG}, phase="reach", scene=b"scene0")
+    _step(store, ep, 0, 4, frames={"front": PNG, "wrist": PNG}, phase="reach", scene=b"scene0", nearest="drawer#1")
     _step(store, ep, 1, None)  # no code: no counts
     assert store.skill_words() == {4: {"red": 2, "block": 1, "one": 1, "stack": 1}}
     assert store.skill_words(4) == store.skill_words() and store.skill_words(5) == {}
@@ -98,8 +98,10 @@ def test_step_with_code_counts_words_and_task(store):
     assert detail["steps"] == 2 and detail["frame_ts"] == [0]
     assert detail["steps_detail"][0] == {
         "t": 0, "skill_code": 4, "forced": False, "action": ACTION, "confidences": {"translation": 0.9},
-        "trace": {"code": 4}, "phase": "reach",
+        "trace": {"code": 4}, "phase": "reach", "nearest": "drawer#1",
     }
+    usage = store.skill_usage()[4]
+    assert usage["ends_nearest"] == {"drawer#1": 1} and usage["ends_nearest_known"] == 1
     assert [s["t"] for s in store.get_steps_after(ep, 0)] == [1]
     assert "steps_detail" not in store.get_episode(ep, with_steps=False)
     assert store.get_episode(12345) is None
@@ -460,13 +462,14 @@ def test_a_codes_usage_counts_its_episode_steps_and_what_their_actions_do(url):
     store = Store(url)
     closing = {"position": [0.0, 0.0, 0.8], "quaternion": [0, 0, 0, 1], "gripper_open": False}
     opening = {"position": [0.0, 0.0, 1.0], "quaternion": [0, 0, 0, 1], "gripper_open": True}
-    steps = [{"t": 0, "skill_code": 2, "action": opening, "phase": "approach"},
-             {"t": 1, "skill_code": 2, "action": closing, "phase": "grasp"},
+    steps = [{"t": 0, "skill_code": 2, "action": opening, "phase": "approach", "nearest": "drawer#2"},
+             {"t": 1, "skill_code": 2, "action": closing, "phase": "grasp"},  # a step that kept no part
              {"t": 2, "skill_code": 2, "action": closing, "phase": "grasp", "forced": True}]  # not its own choice
     store.record_episode("open_drawer", "open the top drawer", "eval", steps, True, None, 1.0)
     store.record_episode("open_drawer", "open the top drawer", "live", steps[:1], True, None, 1.0)
     usage = store.skill_usage()[2]
     assert usage == {"steps": 3, "episodes": 2, "phases": {"approach": 2, "grasp": 1}, "step_index": {0: 2, 1: 1},
-                     "closes_gripper": round(1 / 3, 3), "mean_height_m": round((1.0 + 0.8 + 1.0) / 3, 4)}
+                     "closes_gripper": round(1 / 3, 3), "mean_height_m": round((1.0 + 0.8 + 1.0) / 3, 4),
+                     "ends_nearest": {"drawer#2": 2}, "ends_nearest_known": 2}
     assert store.skill_usage(sources=("live",))[2]["steps"] == 1 and store.skill_usage(sources=("predict",)) == {}
     store.close()

@@ -86,7 +86,7 @@ def _frame_urls(episode_id: int, t: int) -> dict[str, str]:
 
 def _step_view(episode_id: int, step: dict) -> dict:
     return {"t": step["t"], "skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"],
-            "confidences": step["confidences"], "phase": step["phase"],
+            "confidences": step["confidences"], "phase": step["phase"], "nearest": step.get("nearest"),
             "frame_url": f"/episodes/{episode_id}/frames/{step['t']}/front.png",
             "frame_urls": _frame_urls(episode_id, step["t"])}
 
