@@ -23,6 +23,7 @@ from model.text import load_text_encoder
 REPO = Path(__file__).resolve().parents[2]  # backend/service/ -> the repository
 CHECKPOINTS = REPO / "checkpoints"  # the shipped agents: CHECKPOINTS/NAME/checkpoint.pt
 DEFAULT_CHECKPOINT = CHECKPOINTS / "default" / "checkpoint.pt"  # the shipped agent (issue 6)
+WIP_PREFIX = "wip-"
 DEFAULT_DB_URL = f"sqlite:///{REPO / 'data' / 'experact.db'}"
 DEFAULT_MAX_BODY_BYTES = 16 * 1024 * 1024
 UNTRAINED = "untrained (random init)"
@@ -74,8 +75,9 @@ def checkpoint_paths(settings: Settings) -> list[Path]:
     named = ([settings.checkpoint] if settings.checkpoint else []) + list(settings.checkpoints)
     if named:
         return [Path(path) for path in named]
-    shipped = sorted(CHECKPOINTS.glob("*/checkpoint.pt"), key=lambda p: (p != DEFAULT_CHECKPOINT, p.parent.name))
-    return shipped
+    # wip-* folders are unevaluated training states kept to resume from: never served unasked
+    shipped = [p for p in CHECKPOINTS.glob("*/checkpoint.pt") if not p.parent.name.startswith(WIP_PREFIX)]
+    return sorted(shipped, key=lambda p: (p != DEFAULT_CHECKPOINT, p.parent.name))
 
 
 def agent_names(paths: list[Path]) -> list[str]:
