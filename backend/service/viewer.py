@@ -200,6 +200,7 @@ class _Episode:
 VIEW_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 DEFAULT_VIEW = "default"
 MAX_VIEWS = 64  # views nobody has shown for a while are forgotten (a closed tab's, mostly)
+EMBEDDED_PANEL_PX = 250
 DEFAULT_OPACITY = 0.6  # voxels translucent by default, so the poses inside the arm's voxels show
 
 
@@ -217,6 +218,9 @@ class _ClientScene:
         self.viewer, self.client, self.view = viewer, client, view
         self.t, self.serial = 0, -1
         gui, scene = client.gui, client.scene
+        if view != DEFAULT_VIEW:  # a dashboard tab's frame: the panel docked beside the scene, never over it
+            gui.main_panel.dock_right()
+            gui.main_panel.set_width(EMBEDDED_PANEL_PX)
         self.info = gui.add_markdown("No episode shown yet.")
         self.slider = gui.add_slider("step", min=0, max=0, step=1, initial_value=0, disabled=True)
         self.top_k = gui.add_slider("heatmap top-k", min=1, max=1, step=1, initial_value=1, disabled=True)
