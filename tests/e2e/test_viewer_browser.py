@@ -208,6 +208,7 @@ def test_two_tabs_keep_their_own_views(browser, viewer):
         assert shown_step(a) == (0, 2, 0) and shown_step(b) == (1, 1, 1)
         assert "episode B" not in a.inner_text("body") and "episode A" not in b.inner_text("body")
 
+        a.bring_to_front()  # a background tab gets no animation frames, and the waits below poll on them
         a.locator("[role=slider]").first.focus()
         a.keyboard.press("ArrowRight")  # scrubbing in one tab
         a.wait_for_selector("text=step 1 of 3 (0..2)", timeout=10_000)
@@ -215,6 +216,7 @@ def test_two_tabs_keep_their_own_views(browser, viewer):
         a.wait_for_selector("text=episode C", timeout=10_000)
         assert wait_until(lambda: shown_step(a) == (2, 2, 2), timeout=5)
         time.sleep(1.0)  # give a wrongly shared scene time to arrive
+        b.bring_to_front()
         assert shown_step(b) == (1, 1, 1) and "episode B" in b.inner_text("body")
     finally:
         a.close()
