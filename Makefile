@@ -36,10 +36,11 @@ test-e2e: install
 bench: install
 	$(BIN)/experact bench sim
 
-# The shipped agent from nothing (backend/evaluation/recipe.py): collect, train, choose on the selection
-# seeds, evaluate once on the report seeds, card; resumes where a killed run stopped.
+# The MiniLM agent from nothing (backend/evaluation/recipe.py): collect, train, choose on the selection
+# seeds, evaluate once on the report seeds, card; resumes where a killed run stopped. It ships beside the
+# default agent (served as agent "minilm"), not in its place: it does not yet do the tasks as well.
 agent: install
-	$(BIN)/experact recipe default --out runs/recipe-default --ship checkpoints/default
+	$(BIN)/experact recipe default --out runs/recipe-default --ship checkpoints/minilm
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -153,7 +153,8 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
 
     started = time.perf_counter()
     shipped = out / "agent" / "checkpoint.pt"
-    export_for_inference(trained, shipped, decoding=chosen)
+    if not _is_export_of(shipped, trained, chosen):
+        export_for_inference(trained, shipped, decoding=chosen)
     shipped_identity = card_facts.checkpoint_identity(shipped)
     spec = ev.AgentSpec("checkpoint", path=str(shipped))
     reports = {}
@@ -180,6 +181,22 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
     log(f"card: {out / 'agent' / 'card.json'} (report {reports['templates']['mean']:.1%}, "
         f"paraphrases {reports['paraphrases']['mean']:.1%})")
     return card
+
+
+def _is_export_of(shipped: Path, trained: Path, decoding: Decoding) -> bool:
+    """Whether `shipped` already is the inference copy of `trained` read with `decoding`. A resumed
+    run keeps it rather than export again: the reports are tied to the file's hash, and two saves of
+    the same weights are not byte-identical (torch's archive is named after the temporary file)."""
+    import torch
+
+    from model.checkpoint import decoding_of, load_checkpoint
+
+    if not shipped.is_file():
+        return False
+    have, want = load_checkpoint(shipped), load_checkpoint(trained)
+    return (decoding_of(have) == decoding and have["provenance"] == {**want["provenance"], "exported_from": str(trained)}
+            and have["weights"].keys() == want["weights"].keys()
+            and all(torch.equal(have["weights"][key], value) for key, value in want["weights"].items()))
 
 
 def _card_evaluation(summary: dict) -> dict:

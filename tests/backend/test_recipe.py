@@ -43,9 +43,14 @@ def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
     assert sorted(p.name for p in ship.iterdir()) == ["card.json", "checkpoint.pt", "eval_episodes.jsonl"]
     assert json.loads((ship / "card.json").read_text()) == card
 
-    # run again: every stage's output is there, nothing is redone, the card is the same
+    # run again: every stage's output is there, nothing is redone (not even the export, which the
+    # reports are tied to by its hash), the card is the same
+    exported = (out / "agent" / "checkpoint.pt").read_bytes()
+    reported = (out / "report-templates.json").stat().st_mtime_ns
     again = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout)["report"] == card["report"]
+    assert (out / "agent" / "checkpoint.pt").read_bytes() == exported
+    assert (out / "report-templates.json").stat().st_mtime_ns == reported
     bad = subprocess.run([EXPERACT, "recipe", "huge"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "unknown recipe" in bad.stderr

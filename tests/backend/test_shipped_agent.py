@@ -1,5 +1,6 @@
-"""The agent that ships under checkpoints/default: it loads, is what its model card says, acts
-in an episode end to end, and seeds an empty database with its evaluation rollouts."""
+"""The agents that ship under checkpoints/ (checkpoints/default the default): each loads, is what
+its model card says and seeds an empty database with its evaluation rollouts; the default acts in
+an episode end to end."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from backend.service.app import create_app
-from backend.service.settings import DEFAULT_CHECKPOINT, Settings, public_path
+from backend.service.settings import DEFAULT_CHECKPOINT, Settings, agent_names, checkpoint_paths, public_path
 from backend.evaluation.card import decoding_in
 from model.agent import Agent
 from model.checkpoint import load_checkpoint
@@ -20,33 +21,45 @@ from sim.actions import Failure
 
 pytestmark = pytest.mark.integration
 
-CARD = DEFAULT_CHECKPOINT.parent / "card.json"
+SHIPPED = checkpoint_paths(Settings())  # every checkpoints/*/checkpoint.pt but wip-*, default first
+NAMES = agent_names(SHIPPED)
 
 
-def test_shipped_checkpoint_matches_its_card_and_runs_an_episode(tmp_path):
-    card = json.loads(CARD.read_text())
-    state = load_checkpoint(DEFAULT_CHECKPOINT)
+def shipped_agent(path) -> tuple[dict, Agent]:
+    """The card beside a shipped checkpoint, and the agent, checked against each other."""
+    card = json.loads((path.parent / "card.json").read_text())
+    state = load_checkpoint(path)
     assert state["config"]["name"] == card["config"] and state["provenance"]["steps"] == card["training_steps"]
-    assert "optimizer" not in state and DEFAULT_CHECKPOINT.stat().st_size < 50e6
+    assert "optimizer" not in state and path.stat().st_size < 50e6
     encoder = load_text_encoder(Config.from_dict(state["config"]).model, state["text_encoder"])
     assert state["text_encoder"].get("features", "tower") == encoder.identity.features == "tower"
     assert state["text_encoder"]["fingerprint"] == card["text_encoder"]["fingerprint"]
     encoder.check(state["text_encoder"])  # the same encoder, within float noise across machines
-    agent = Agent.load(DEFAULT_CHECKPOINT, encoder=encoder)
+    agent = Agent.load(path, encoder=encoder)
     assert agent.trained_steps == card["training_steps"] and agent.codebook_size == 20
+    return card, agent
+
+
+def test_shipped_checkpoints_match_their_cards_and_the_default_runs_an_episode(tmp_path):
+    assert SHIPPED[0] == DEFAULT_CHECKPOINT and NAMES[0] == "default"
+    shipped = {name: shipped_agent(path) for name, path in zip(NAMES, SHIPPED)}
 
     url = f"sqlite:///{tmp_path / 'shipped.db'}"
     with TestClient(create_app(Settings(db_url=url, viewer=False, workers=1))) as client:
         health = client.get("/health").json()
         assert health["model"]["trained"] and health["model"]["source"] == public_path(str(DEFAULT_CHECKPOINT))
-        # the server reads the heatmap as the evaluation that the card reports did
-        assert health["model"]["decoding"] == agent.decoding.to_dict() == decoding_in(card["evaluation"])
-        evaluated = client.get("/episodes", params={"source": "eval", "limit": 1}).json()
-        assert evaluated["total"] == card["evaluation"]["episodes"]
-        assert client.get("/skills").json()["codes"], "the Skills page starts filled from the evaluation"
-        analysis = client.get("/skills/analysis").json()
-        assert set(analysis["alignment"]) == {"task", "variation", "phase"} and analysis["codebook_size"] == 20
-        assert client.get(analysis["image_urls"]["phase"]).headers["content-type"] == "image/png"
+        assert health["agents"] == NAMES
+        for name, (card, agent) in shipped.items():
+            served = next(a for a in client.get("/agents").json() if a["name"] == name)
+            # the server reads the heatmap as the evaluation that the card reports did
+            assert served["decoding"] == agent.decoding.to_dict() == decoding_in(card["evaluation"])
+            evaluated = client.get("/episodes", params={"source": "eval", "agent": name, "limit": 1}).json()
+            assert evaluated["total"] == card["evaluation"]["episodes"]
+            assert client.get("/skills", params={"agent": name}).json()["codes"], \
+                "the Skills page starts filled from the evaluation"
+            analysis = client.get("/skills/analysis", params={"agent": name}).json()
+            assert set(analysis["alignment"]) == {"task", "variation", "phase"} and analysis["codebook_size"] == 20
+            assert client.get(analysis["image_urls"]["phase"]).headers["content-type"] == "image/png"
         reply = client.post("/episodes", json={"instruction": "take the steak off the grill", "seed": 3,
                                                "max_steps": 3})
         assert reply.status_code == 202 and reply.json()["task"] == "meat_off_grill"
