@@ -1,7 +1,5 @@
 """Several agents on one server, side by side: each acts, logs and is counted under its own name."""
 
-import time
-
 import pytest
 from fastapi.testclient import TestClient
 
@@ -10,6 +8,7 @@ from backend.service.codec import encode_observation
 from backend.service.settings import Settings
 from model.config import get_config
 from sim.env import TaskEnv
+from test_api import wait_finished
 
 pytestmark = pytest.mark.integration
 
@@ -17,20 +16,10 @@ pytestmark = pytest.mark.integration
 @pytest.fixture(scope="module")
 def client(tmp_path_factory, tiny_checkpoint):
     tmp = tmp_path_factory.mktemp("agents")
-    paths = (str(tiny_checkpoint(tmp / "left" / "checkpoint.pt", 1)), str(tiny_checkpoint(tmp / "right" / "checkpoint.pt", 2)))
+    paths = tuple(str(tiny_checkpoint(tmp / name / "checkpoint.pt", seed)) for name, seed in (("left", 1), ("right", 2)))
     app = create_app(Settings(db_url=f"sqlite:///{tmp / 'agents.db'}", checkpoints=paths, viewer=False, workers=1))
     with TestClient(app) as client:
         yield client
-
-
-def finished(client, episode_id, timeout=180.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        episode = client.get(f"/episodes/{episode_id}").json()
-        if episode["status"] in ("finished", "failed"):
-            return episode
-        time.sleep(0.2)
-    raise AssertionError(f"episode {episode_id} did not finish in {timeout} s")
 
 
 def test_agents_are_listed_default_first(client):
@@ -49,7 +38,7 @@ def test_one_instruction_and_seed_on_two_agents_is_logged_and_counted_apart(clie
         assert answer.status_code == 202, answer.text
         assert answer.json()["agent"] == name
         ids[name] = answer.json()["id"]
-    episodes = {name: finished(client, episode_id) for name, episode_id in ids.items()}
+    episodes = {name: wait_finished(client, episode_id) for name, episode_id in ids.items()}
     assert {name: e["agent"] for name, e in episodes.items()} == {"left": "left", "right": "right"}
     assert episodes["left"]["seed"] == episodes["right"]["seed"] == 7
     # the two random networks act differently from the same observation
