@@ -136,10 +136,6 @@ def _v2_to_v3(conn: Connection) -> None:
         return  # made by a version-0 database's create_all, already per source
     old_tasks = Counter({(code, task): n for code, task, n in conn.exec_driver_sql(
         "SELECT code, task, count FROM skill_tasks")})
-    conn.exec_driver_sql("DROP TABLE skill_words")
-    conn.exec_driver_sql("DROP TABLE skill_tasks")
-    SkillWord.__table__.create(conn)
-    SkillTask.__table__.create(conn)
     words, tasks = Counter(), Counter()
     steps = conn.exec_driver_sql(
         "SELECT s.skill_code, e.instruction, e.task, e.source FROM steps s JOIN episodes e ON e.id = s.episode_id "
@@ -156,20 +152,15 @@ def _v2_to_v3(conn: Connection) -> None:
     for (code, task), n in old_tasks.items():
         if n > from_steps[(code, task)]:
             tasks[(code, task, "predict")] = n - from_steps[(code, task)]
-    if words:
-        conn.execute(SkillWord.__table__.insert(), [{"code": c, "word": w, "source": s, "count": n}
-                                                    for (c, w, s), n in words.items()])
-    if tasks:
-        conn.execute(SkillTask.__table__.insert(), [{"code": c, "task": t, "source": s, "count": n}
-                                                    for (c, t, s), n in tasks.items()])
+    _replace_counts(conn, words, tasks)
 
 
 def _v3_to_v4(conn: Connection) -> None:
-    # Word and task counts per run as well (several agents on one server, each its own codes),
-    # Rebuilt from the steps and predictions they were made from, each under its episode's or
-    # prediction's run; whatever the old totals hold beyond that (counts from before version 3
-    # kept no task with a prediction) stays under NO_RUN, so no total shrinks.
-    # and the part each step's action ended nearest to (steps.nearest; unknown for older steps).
+    # Word and task counts per run as well (several agents on one server, each its own codes), and
+    # the part each step's action ended nearest to (steps.nearest; unknown for older steps). The
+    # counts are rebuilt from the steps and predictions they were made from, each under its
+    # episode's or prediction's run; whatever the old totals hold beyond that (counts from before
+    # version 3 kept no task with a prediction) stays under NO_RUN, so no total shrinks.
     if "nearest" not in {column["name"] for column in inspect(conn).get_columns("steps")}:
         conn.exec_driver_sql("ALTER TABLE steps ADD COLUMN nearest VARCHAR")
     # Always rebuilt (idempotent): version 3's step above creates these tables from the current
@@ -178,10 +169,6 @@ def _v3_to_v4(conn: Connection) -> None:
         "SELECT code, word, source, SUM(count) FROM skill_words GROUP BY code, word, source")})
     old_tasks = Counter({(c, t, src): int(n) for c, t, src, n in conn.exec_driver_sql(
         "SELECT code, task, source, SUM(count) FROM skill_tasks GROUP BY code, task, source")})
-    conn.exec_driver_sql("DROP TABLE skill_words")
-    conn.exec_driver_sql("DROP TABLE skill_tasks")
-    SkillWord.__table__.create(conn)
-    SkillTask.__table__.create(conn)
     words, tasks = Counter(), Counter()
     uses = list(conn.exec_driver_sql(
         "SELECT s.skill_code, e.instruction, e.task, e.source, e.run_id FROM steps s "
@@ -200,12 +187,18 @@ def _v3_to_v4(conn: Connection) -> None:
         for (code, key, source), n in old.items():
             if n > rebuilt[(code, key, source)]:
                 counts[(code, key, source, NO_RUN)] += n - rebuilt[(code, key, source)]
-    if words:
-        conn.execute(SkillWord.__table__.insert(), [{"code": c, "word": w, "source": s, "run_id": r, "count": n}
-                                                    for (c, w, s, r), n in words.items()])
-    if tasks:
-        conn.execute(SkillTask.__table__.insert(), [{"code": c, "task": t, "source": s, "run_id": r, "count": n}
-                                                    for (c, t, s, r), n in tasks.items()])
+    _replace_counts(conn, words, tasks)
+
+
+def _replace_counts(conn: Connection, words: Counter, tasks: Counter) -> None:
+    """Make skill_words and skill_tasks again from the current models, holding `words` and `tasks`
+    ({(code, word or task, source[, run_id]): count}; without a run, the column's default)."""
+    for table, key, counts in ((SkillWord.__table__, "word", words), (SkillTask.__table__, "task", tasks)):
+        conn.exec_driver_sql(f"DROP TABLE {table.name}")
+        table.create(conn)
+        if counts:
+            conn.execute(table.insert(), [dict(zip(("code", key, "source", "run_id"), k), count=n)
+                                          for k, n in counts.items()])
 
 
 MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3, _v3_to_v4]
