@@ -183,6 +183,10 @@ class Config:
             "obs_only": (dict(use_language=False, use_skill=False), dict(multi_language=False)),
             "obs_skill": (dict(use_language=False, use_skill=True), dict(multi_language=False)),
             "obs_lang": (dict(use_language=True, use_skill=False), dict(multi_language=False)),
+            # PerAct itself: the words only as tokens beside the voxels' in the Perceiver (late
+            # fusion), no FiLM; obs_lang is the same network with this configuration's FiLM.
+            "peract": (dict(use_language=True, use_skill=False, film=False, late_film=False),
+                       dict(multi_language=False)),
             "single_lang": (dict(use_language=True, use_skill=True), dict(multi_language=False)),
             "multi_lang": (dict(use_language=True, use_skill=True), dict(multi_language=True)),
             # No SE(3) augmentation: it moves the points and targets, and the images would not follow.
@@ -195,7 +199,7 @@ class Config:
         return Config(f"{self.name}-{ablation}", replace(model, **model_changes), replace(train, **train_changes))
 
 
-ABLATIONS = ("obs_only", "obs_skill", "obs_lang", "single_lang", "multi_lang", "image_bc")
+ABLATIONS = ("obs_only", "obs_skill", "obs_lang", "peract", "single_lang", "multi_lang", "image_bc")
 
 CONFIGS: dict[str, Config] = {
     # Sized by step time on the 2-core machine (docs/benchmarks.md); lr, language_norm, late_film

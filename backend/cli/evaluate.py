@@ -160,9 +160,11 @@ def reproduce(
     budget: int = typer.Option(None, "--budget", "--steps", min=1,
                                help="Training steps per row, the same for every row (default: the config's)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
-    rows: str = typer.Option("all", help="'all' or comma-separated rows: image_bc, obs_only, obs_skill, obs_lang, "
+    rows: str = typer.Option("all", help="'all' or comma-separated rows: image_bc, obs_only, obs_skill, obs_lang, peract, "
                                          "single_lang, multi_lang."),
     episodes: int = typer.Option(25, min=1, help="Evaluation episodes per task and row (held-out seeds)."),
+    seed_set: str = typer.Option("report", help="Which held-out seeds every row is evaluated on (sim/seeds.py): "
+                                 "'report' (3,000,000..: no choice ever saw them), 'selection', 'live'."),
     max_steps: int = typer.Option(25, min=1, help="Keyframe actions per episode."),
     workers: int = typer.Option(2, min=1, help="Parallel simulator processes for demos and evaluation."),
     out: Path = typer.Option(Path("runs/reproduce"), help="One run folder per row, table1.md, table1.json and "
@@ -173,6 +175,7 @@ def reproduce(
     from backend.lab.reproduce import reproduce as run_reproduce
     from backend.lab.reproduce import to_markdown
     from model.config import ABLATIONS, get_config
+    from sim.seeds import SEED_SETS
 
     try:
         get_config(config)
@@ -184,10 +187,13 @@ def reproduce(
         fail(f"unknown rows {unknown}; choose from {', '.join(ABLATIONS)}")
     if data is not None and data.exists() and not data.is_dir():
         fail(f"--data {data} is not a directory of demos")
+    if seed_set not in SEED_SETS:
+        fail(f"unknown --seed-set {seed_set!r}; choose from {', '.join(SEED_SETS)}")
     start = time.perf_counter()
     try:
         report = run_reproduce(config, out, tasks_or_fail(tasks), demos=demos, data=data, steps=budget,
-                               episodes=episodes, max_steps=max_steps, workers=workers, rows=chosen_rows)
+                               episodes=episodes, max_steps=max_steps, workers=workers, rows=chosen_rows,
+                               seeds=seed_set)
     except (RuntimeError, ValueError, FileNotFoundError) as exc:
         fail(str(exc))
     print(to_markdown(report))

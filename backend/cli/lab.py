@@ -173,7 +173,7 @@ def curves(
 def compare(
     evaluations: list[Path] = typer.Argument(..., help="Folders written by `experact eval` (or their results.json)."),
     label: list[str] = typer.Option(None, help="A name per evaluation, in order (default: the folder's name)."),
-    paper: str = typer.Option(None, help="Add a row of the paper's Table 1: obs_only, obs_skill, obs_lang, "
+    paper: str = typer.Option(None, help="Add a row of the paper's Table 1: obs_only, obs_skill, obs_lang, peract, "
                                          "single_lang or multi_lang."),
     out: Path = typer.Option(Path("runs/compare.png"), help="Where to write the grouped bar chart (PNG)."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),

@@ -17,7 +17,7 @@ def train(
                                              "fields may be changed, e.g. cpu:final_conv_kernel=1:lr=0.01."),
     data: Path = typer.Option(..., help="Dataset root written by `experact collect`."),
     out: Path = typer.Option(..., help="Run folder: checkpoint.pt and metrics.jsonl are written here."),
-    ablation: str = typer.Option("multi_lang", help="Table 1 row: obs_only, obs_skill, obs_lang, single_lang, image_bc, "
+    ablation: str = typer.Option("multi_lang", help="Table 1 row: obs_only, obs_skill, obs_lang, peract, single_lang, image_bc, "
                                                     "multi_lang."),
     steps: int = typer.Option(None, min=1, help="Training steps (default: the config's)."),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names to train on."),

@@ -1,10 +1,12 @@
 """`experact reproduce`: the paper's Table 1 on our task suite, every row with the same budget.
 
-Collects (or reuses) the demos, trains each row (obs only, obs + skill, obs + lang = PerAct,
-Ex-PerAct single and multi lang, and the image BC baseline) with the same configuration,
-steps and seed, evaluates them all on the same held-out seeds (first phrasing, so every row
-is asked the same thing), and puts our table beside the paper's. Every stage resumes: a run
-folder that already holds its checkpoint (at the asked steps) or its results is reused.
+Collects (or reuses) the demos, trains each row (obs only, obs + skill, obs + lang with FiLM,
+PerAct's own late fusion, Ex-PerAct single and multi lang, and the image BC baseline) with the
+same configuration, steps and seed, evaluates them all on the same held-out seeds (the report
+set unless told otherwise; first phrasing, so every row is asked the same thing; each row's
+checkpoint's own decoding, the same for all), and puts our table beside the paper's. Every stage
+resumes: a run folder that already holds its checkpoint (at the asked steps) or its results on
+the asked seeds is reused.
 """
 
 from __future__ import annotations
@@ -16,10 +18,12 @@ from backend.lab import compare
 from backend.evaluation import rollout as ev
 from backend.evaluation.card import checkpoint_identity
 from backend.evaluation.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
+from backend.evaluation.rollout import wilson_interval
 from model.config import ABLATIONS, get_config
 from model.text import load_text_encoder
 from model.train import train, with_steps
 from sim.collect import collect
+from sim.seeds import SEED_SETS
 
 
 def _write_json(path: Path, data) -> None:
@@ -30,7 +34,10 @@ def _write_json(path: Path, data) -> None:
 
 def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: Path | None = None,
               steps: int | None = None, episodes: int = 25, max_steps: int = 25, workers: int = 2,
-              rows: tuple[str, ...] = ABLATIONS, progress: bool = True, log=print) -> dict:
+              rows: tuple[str, ...] = ABLATIONS, seeds: str = "report", progress: bool = True, log=print) -> dict:
+    if seeds not in SEED_SETS:
+        raise ValueError(f"unknown seed set {seeds!r}; choose from {', '.join(SEED_SETS)}")
+    seed_base = SEED_SETS[seeds]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     base = get_config(config)
@@ -48,21 +55,21 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
         log(f"{ROW_NAMES[row]}: train {chosen.name} for {chosen.train.steps} steps in {run}")
         trained = train(chosen, data, run, resume=True, progress=progress, tasks=tasks, encoder=encoder)
         result_file = run / "eval.json"
-        if result_file.exists() and json.loads(result_file.read_text()).get("agent_identity", {}).get("steps") == \
-                trained["steps"]:
-            summary = json.loads(result_file.read_text())
-        else:
-            log(f"{ROW_NAMES[row]}: evaluate {episodes} episodes per task")
+        summary = json.loads(result_file.read_text()) if result_file.exists() else {}
+        if summary.get("agent_identity", {}).get("steps") != trained["steps"] or summary.get("seeds") != seeds:
+            log(f"{ROW_NAMES[row]}: evaluate {episodes} episodes per task on the {seeds} seeds")
             spec = ev.AgentSpec("checkpoint", path=str(run / "checkpoint.pt"))
             episodes_run = ev.evaluate(spec, tasks, episodes=episodes, max_steps=max_steps, workers=workers,
-                                       multi_language=False, image_size=chosen.model.image_size,
+                                       multi_language=False, image_size=chosen.model.image_size, seed_base=seed_base,
                                        log_path=run / "episodes.jsonl", progress=progress)
             summary = {**ev.summarize(episodes_run, spec, checkpoint_identity(run / "checkpoint.pt")),
-                       "max_steps": max_steps, "train_seconds": trained["train_seconds"]}
+                       "max_steps": max_steps, "train_seconds": trained["train_seconds"], "seeds": seeds,
+                       "seed_base": seed_base}
             _write_json(result_file, summary)
         results[row] = summary
     report = {"config": config, "steps": with_steps(base, steps).train.steps, "demos_per_task": demos,
-              "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "rows": results}
+              "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "seeds": seeds,
+              "seed_base": seed_base, "rows": results}
     _write_json(out / "table1.json", report)
     (out / "table1.md").write_text(to_markdown(report) + "\n")
     # The rows as grouped bars beside the paper's best row (`experact compare` draws the same).
@@ -73,9 +80,11 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
 
 def to_markdown(report: dict) -> str:
     tasks = report["tasks"]
-    header = "| method | " + " | ".join(tasks) + " | mean |"
-    lines = [header, "|---" * (len(tasks) + 2) + "|"]
+    header = "| method | " + " | ".join(tasks) + " | mean | 95% interval |"
+    lines = [header, "|---" * (len(tasks) + 3) + "|"]
     for row, summary in report["rows"].items():
+        wins = sum(round(v["success"] * v["episodes"]) for v in summary["tasks"].values())
+        low, high = wilson_interval(wins, sum(v["episodes"] for v in summary["tasks"].values()))
         ours = [f"{100 * summary['tasks'][t]['success']:.0f}" for t in tasks]
         paper = PAPER_TABLE1.get(row)
         if paper is not None and list(tasks) == list(PAPER_TASKS):
@@ -83,9 +92,11 @@ def to_markdown(report: dict) -> str:
             mean = f"**{100 * summary['mean']:.1f}** ({paper[-1]:g})"
         else:
             cells, mean = ours, f"**{100 * summary['mean']:.1f}**"
-        lines.append(f"| {ROW_NAMES[row]} | " + " | ".join(cells) + f" | {mean} |")
+        lines.append(f"| {ROW_NAMES[row]} | " + " | ".join(cells) + f" | {mean} | {100 * low:.0f}-{100 * high:.0f}% |")
+    decodings = sorted({json.dumps(s.get("decoding"), sort_keys=True) for s in report["rows"].values()})
     lines.append("")
     lines.append(f"Ours (paper's in brackets), success % over {report['episodes_per_task']} held-out episodes per "
-                 f"task, {report['demos_per_task']} demos per task, {report['steps']} training steps per row, "
-                 f"config `{report['config']}`, at most {report['max_steps']} steps per episode.")
+                 f"task on the {report.get('seeds', 'selection')} seeds, {report['demos_per_task']} demos per task, "
+                 f"{report['steps']} training steps per row, config `{report['config']}`, each row's first phrasing, "
+                 f"at most {report['max_steps']} steps per episode; decoding {', '.join(decodings)}.")
     return "\n".join(lines)

@@ -9,6 +9,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import pytest
+import torch
 
 from backend.evaluation.rollout import AgentSpec, EpisodeResult, OracleAgent, evaluate, summarize, to_markdown, wilson_interval
 from sim.collect import EVAL_SEED_BASE
@@ -295,17 +296,21 @@ def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
     # Three of the six rows keep this test short; `--rows all` (the default) runs the same code for each.
     out = tmp_path / "table"
     args = [EXPERACT, "reproduce", "--config", "tiny", "--demos", "1", "--tasks", "meat_off_grill", "--budget", "3",
-            "--rows", "obs_lang,multi_lang,image_bc", "--episodes", "1", "--max-steps", "1", "--workers", "1",
+            "--rows", "peract,multi_lang,image_bc", "--episodes", "1", "--max-steps", "1", "--workers", "1",
             "--out", str(out)]
     result = subprocess.run(args, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr
     report = json.loads((out / "table1.json").read_text())
-    assert list(report["rows"]) == ["obs_lang", "multi_lang", "image_bc"]
+    assert list(report["rows"]) == ["peract", "multi_lang", "image_bc"] and report["seeds"] == "report"
     for row, summary in report["rows"].items():
         assert summary["agent_identity"]["steps"] == 3 and summary["tasks"]["meat_off_grill"]["episodes"] == 1
         assert summary["agent_identity"]["config"] == f"tiny-{row}"
+        assert summary["tasks"]["meat_off_grill"]["seeds"] == [3_000_000]  # the report set, by default
+    # PerAct's own fusion: the words only as Perceiver tokens, no FiLM anywhere
+    peract = torch.load(out / "peract" / "checkpoint.pt", map_location="cpu", weights_only=False)["config"]["model"]
+    assert (peract["film"], peract["late_film"], peract["use_skill"]) == (False, False, False)
     assert "| Ex-PerAct multi lang |" in result.stdout and "| Image BC (CNN) |" in result.stdout
-    assert "| Obs + lang (PerAct) |" in result.stdout
+    assert "| PerAct (late fusion) |" in result.stdout and "report seeds" in result.stdout
     assert (out / "table1.png").read_bytes()[:4] == b"\x89PNG"
     again = subprocess.run(args, capture_output=True, text=True, timeout=600)  # everything is reused
     assert again.returncode == 0 and "evaluate" not in again.stdout

@@ -54,7 +54,7 @@ def ablation(name):
     return CONFIGS["tiny"].with_ablation(name).model
 
 
-@pytest.mark.parametrize("name", ["multi_lang", "obs_only", "obs_lang", "obs_skill"])
+@pytest.mark.parametrize("name", ["multi_lang", "obs_only", "obs_lang", "peract", "obs_skill"])
 def test_output_shapes(name):
     cfg = ablation(name)
     out = make_policy(cfg)(**make_inputs(cfg))
@@ -64,6 +64,18 @@ def test_output_shapes(name):
     assert out["gripper"].shape == (B, 2)
     assert out["collision"].shape == (B, 2)
     assert all(torch.isfinite(v).all() for v in out.values())
+
+
+def test_peract_row_reads_the_words_without_film():
+    # PerAct's late fusion: no FiLM layer at all, yet other words give another heatmap (they reach
+    # the Perceiver as tokens beside the voxels')
+    cfg = ablation("peract")
+    policy = make_policy(cfg).eval()
+    assert not any("film" in name for name, _ in policy.named_parameters())
+    inputs = make_inputs(cfg)
+    other = {**inputs, "lang_tokens": torch.randn_like(inputs["lang_tokens"])}
+    with torch.no_grad():
+        assert not torch.allclose(policy(**inputs)["translation"], policy(**other)["translation"])
 
 
 def test_losses_are_finite_and_gradients_reach_the_input_conv_and_film():
