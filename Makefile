@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve test test-fast test-unit test-integration test-e2e bench agent clean
+.PHONY: install serve test test-fast test-unit test-integration test-e2e bench agent table1 clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,14 @@ bench: install
 # default agent (served as agent "minilm"), not in its place: it does not yet do the tasks as well.
 agent: install
 	$(BIN)/experact recipe default --out runs/recipe-default --ship checkpoints/minilm
+
+# The paper's Table 1 on MiniLM (backend/lab/reproduce.py): every row at one budget (3,000 steps, half the
+# recipe's) on the recipe's 80 demos, evaluated on the report seeds; then the random tower's multi-lang row
+# on the same demos, budget and seeds. About 7 h on 2 cores; resumes row by row.
+TABLE1 := --data runs/recipe-default/demos --budget 3000 --seed-set report
+table1: install
+	$(BIN)/experact reproduce $(TABLE1) --rows obs_only,obs_skill,obs_lang,peract,single_lang,multi_lang --out runs/table1
+	$(BIN)/experact reproduce $(TABLE1) --config cpu:text_encoder=clip-random --rows multi_lang --out runs/table1-random-tower
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -170,7 +170,9 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
         "recipe": {"name": name, "description": recipe.description,
                    "stages": [stage.__dict__ for stage in recipe.stages], "demos_per_task": recipe.demos,
                    "decoding_candidates": [d.to_dict() for d in recipe.decodings], "chosen_decoding": chosen.to_dict(),
-                   "wall_seconds": {**timings, "total": round(sum(timings.values()), 1)},
+                   "wall_seconds": _stage_seconds(timings, {stage.name: out / stage.name / "checkpoint.pt"
+                                                            for stage in recipe.stages},
+                                                  [c[3] for c in candidates], list(reports.values())),
                    "this_invocation_seconds": round(time.perf_counter() - began, 1)},
         "selection": _card_evaluation(selection_summary),
         "report": {**_card_evaluation(reports["templates"]),
@@ -181,6 +183,21 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
     log(f"card: {out / 'agent' / 'card.json'} (report {reports['templates']['mean']:.1%}, "
         f"paraphrases {reports['paraphrases']['mean']:.1%})")
     return card
+
+
+def _stage_seconds(timings: dict, stage_checkpoints: dict[str, Path], selections: list[dict],
+                   reports: list[dict]) -> dict:
+    """Each stage's wall time over every invocation: training from its checkpoint's own clock and the
+    evaluations from their summaries, which a resumed run reads back (the invocation's timings alone
+    miss the part of a stage done before a kill)."""
+    from model.checkpoint import load_checkpoint
+
+    seconds = {"collect": timings.get("collect", 0.0),
+               **{name: load_checkpoint(path)["provenance"]["train_seconds"] for name, path in stage_checkpoints.items()},
+               "choose": sum(summary["wall_seconds"] for summary in selections),
+               "report": sum(summary["wall_seconds"] for summary in reports)}
+    seconds = {stage: round(value, 1) for stage, value in seconds.items()}
+    return {**seconds, "total": round(sum(seconds.values()), 1)}
 
 
 def _is_export_of(shipped: Path, trained: Path, decoding: Decoding) -> bool:

@@ -34,7 +34,9 @@ def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
     assert card["training_steps"] == 25 and card["init_from"]["steps"] == 20  # the tune started from the train
     assert card["text_encoder"]["name"] == "all-MiniLM-L6-v2" and card["text_encoder"]["weights_sha256"]
     assert card["recipe"]["chosen_decoding"] in card["recipe"]["decoding_candidates"]
-    assert {"collect", "train", "tune", "choose", "report", "total"} <= set(card["recipe"]["wall_seconds"])
+    seconds = card["recipe"]["wall_seconds"]  # every stage over both invocations
+    assert {"collect", "train", "tune", "choose", "report", "total"} <= set(seconds)
+    assert seconds["total"] == pytest.approx(sum(v for k, v in seconds.items() if k != "total"), abs=0.5)
     for part in ("selection", "report"):
         assert set(card[part]) >= {"mean", "per_task", "seeds"} and 0.0 <= card[part]["mean"] <= 1.0
     assert card["selection"]["seeds"]["meat_off_grill"].startswith("1000000")
