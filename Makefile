@@ -36,11 +36,11 @@ test-e2e: install
 bench: install
 	$(BIN)/experact bench sim
 
-# The MiniLM agent from nothing (backend/evaluation/recipe.py): collect, train, choose on the selection
-# seeds, evaluate once on the report seeds, card; resumes where a killed run stopped. It ships beside the
-# default agent (served as agent "minilm"), not in its place: it does not yet do the tasks as well.
+# The shipped default agent from nothing (backend/evaluation/recipe.py): collect, train, choose on the selection
+# seeds, evaluate once on the report seeds, card and analysis, shipped to checkpoints/default; resumes where a
+# killed run stopped.
 agent: install
-	$(BIN)/experact recipe default --out runs/recipe-default --ship checkpoints/minilm
+	$(BIN)/experact recipe default --out runs/recipe-default --ship checkpoints/default
 
 # The paper's Table 1 on MiniLM (backend/lab/reproduce.py): every row at one budget (3,000 steps, half the
 # recipe's) on the recipe's 80 demos, evaluated on the report seeds; then the random tower's multi-lang row

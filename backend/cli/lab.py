@@ -33,9 +33,16 @@ def analyze(
         report = run_analyze(checkpoint, data, out, compare=compare)
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         fail(str(exc))
+    write_analysis(report, out)
+    print(json.dumps(report, indent=2) if as_json else to_markdown(report))
+
+
+def write_analysis(report: dict, out: Path) -> None:
+    """analysis.json and analysis.md beside the heatmaps `analyze` drew: what the Skills page serves."""
+    from backend.lab.analysis import to_markdown
+
     write_atomic(out / "analysis.json", json.dumps(report, indent=2))
     write_atomic(out / "analysis.md", to_markdown(report) + "\n")
-    print(json.dumps(report, indent=2) if as_json else to_markdown(report))
 
 
 @app.command()

@@ -66,16 +66,18 @@ def recipe(
     name: str = typer.Argument("default", help="Which recipe (backend/evaluation/recipe.py): default, tiny."),
     out: Path = typer.Option(None, help="Working folder (default runs/recipe-NAME); a killed run resumes from it."),
     ship: Path = typer.Option(None, help="Also copy the finished agent (checkpoint.pt, card.json, its report "
-                                         "episodes) into this folder, e.g. checkpoints/default."),
+                                         "episodes, analysis/) into this folder, e.g. checkpoints/default."),
     workers: int = typer.Option(2, min=1, help="Parallel simulator processes for collection and evaluation."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Make an agent from nothing: collect the demos, train every stage, choose the decoding on the
-    selection seeds, export, evaluate once on the report seeds (templates and paraphrases), and
-    write its model card. Every stage resumes."""
+    selection seeds, export, evaluate once on the report seeds (templates and paraphrases), write
+    its model card and analyse its codes on the demos (`experact analyze`). Every stage resumes."""
     import shutil
 
     from backend.evaluation.recipe import RECIPES, run as run_recipe
+    from backend.cli.lab import write_analysis
+    from backend.lab.analysis import analyze as run_analyze
 
     if name not in RECIPES:
         fail(f"unknown recipe {name!r}; choose from {', '.join(RECIPES)}")
@@ -85,12 +87,23 @@ def recipe(
                           log=(lambda message: None) if as_json else print)
     except (RuntimeError, ValueError, FileNotFoundError) as exc:
         fail(str(exc))
+    # its codes on the recipe's demos, which the Skills page shows beside the agent (`experact analyze`)
+    analysis = out / "agent" / "analysis"
+    write_analysis(run_analyze(out / "agent" / "checkpoint.pt", out / "demos", analysis), analysis)
     if ship is not None:
         ship.mkdir(parents=True, exist_ok=True)
         for file in ("checkpoint.pt", "card.json", "eval_episodes.jsonl"):
             tmp = ship / f".{file}.tmp"
             shutil.copyfile(out / "agent" / file, tmp)
             tmp.replace(ship / file)
+        staged, old = ship / ".analysis.tmp", ship / ".analysis.old"
+        for folder in (staged, old):
+            shutil.rmtree(folder, ignore_errors=True)
+        shutil.copytree(analysis, staged)
+        if (ship / "analysis").exists():
+            (ship / "analysis").replace(old)
+        staged.replace(ship / "analysis")
+        shutil.rmtree(old, ignore_errors=True)
     if as_json:
         print(json.dumps(card, indent=2))
 

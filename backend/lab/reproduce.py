@@ -5,8 +5,9 @@ PerAct's own late fusion, Ex-PerAct single and multi lang, and the image BC base
 same configuration, steps and seed, evaluates them all on the same held-out seeds (the report
 set unless told otherwise; first phrasing, so every row is asked the same thing; each row's
 checkpoint's own decoding, the same for all), and puts our table beside the paper's. Every stage
-resumes: a run folder that already holds its checkpoint (at the asked steps) or its results on
-the asked seeds is reused.
+resumes: a row whose results answer the same question (configuration, steps, tasks, episodes,
+seeds) is reused without its checkpoint, so finished rows can be kept apart from the training
+state; a row part-way through training resumes from its checkpoint.
 """
 
 from __future__ import annotations
@@ -52,20 +53,23 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
     for row in rows:
         chosen = with_steps(base.with_ablation(row), steps)
         run = out / row
+        result_file = run / "eval.json"
+        summary = _finished(result_file, chosen.name, chosen.train.steps, tasks, episodes, max_steps, seeds)
+        if summary is not None:  # measured before: kept, even where its training state is gone
+            log(f"{ROW_NAMES[row]}: reused {result_file}")
+            results[row] = summary
+            continue
         log(f"{ROW_NAMES[row]}: train {chosen.name} for {chosen.train.steps} steps in {run}")
         trained = train(chosen, data, run, resume=True, progress=progress, tasks=tasks, encoder=encoder)
-        result_file = run / "eval.json"
-        summary = json.loads(result_file.read_text()) if result_file.exists() else {}
-        if summary.get("agent_identity", {}).get("steps") != trained["steps"] or summary.get("seeds") != seeds:
-            log(f"{ROW_NAMES[row]}: evaluate {episodes} episodes per task on the {seeds} seeds")
-            spec = ev.AgentSpec("checkpoint", path=str(run / "checkpoint.pt"))
-            episodes_run = ev.evaluate(spec, tasks, episodes=episodes, max_steps=max_steps, workers=workers,
-                                       multi_language=False, image_size=chosen.model.image_size, seed_base=seed_base,
-                                       log_path=run / "episodes.jsonl", progress=progress)
-            summary = {**ev.summarize(episodes_run, spec, checkpoint_identity(run / "checkpoint.pt")),
-                       "max_steps": max_steps, "train_seconds": trained["train_seconds"], "seeds": seeds,
-                       "seed_base": seed_base}
-            _write_json(result_file, summary)
+        log(f"{ROW_NAMES[row]}: evaluate {episodes} episodes per task on the {seeds} seeds")
+        spec = ev.AgentSpec("checkpoint", path=str(run / "checkpoint.pt"))
+        episodes_run = ev.evaluate(spec, tasks, episodes=episodes, max_steps=max_steps, workers=workers,
+                                   multi_language=False, image_size=chosen.model.image_size, seed_base=seed_base,
+                                   log_path=run / "episodes.jsonl", progress=progress)
+        summary = {**ev.summarize(episodes_run, spec, checkpoint_identity(run / "checkpoint.pt")),
+                   "max_steps": max_steps, "train_seconds": trained["train_seconds"], "seeds": seeds,
+                   "seed_base": seed_base}
+        _write_json(result_file, summary)
         results[row] = summary
     report = {"config": config, "steps": with_steps(base, steps).train.steps, "demos_per_task": demos,
               "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "seeds": seeds,
@@ -76,6 +80,21 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
     compare.plot(compare.compare({ROW_NAMES[row]: summary for row, summary in results.items()},
                                  paper_row="multi_lang"), out / "table1.png")
     return report
+
+
+def _finished(result_file: Path, config_name: str, steps: int, tasks: list[str], episodes: int, max_steps: int,
+              seeds: str) -> dict | None:
+    """A row's results from an earlier run when they answer this one: the same configuration and
+    steps, evaluated on the same tasks, episodes, step limit and seed set."""
+    if not result_file.is_file():
+        return None
+    summary = json.loads(result_file.read_text())
+    identity = summary.get("agent_identity", {})
+    same = (identity.get("config") == config_name and identity.get("steps") == steps
+            and summary.get("seeds") == seeds and summary.get("max_steps") == max_steps
+            and set(summary.get("tasks", {})) == set(tasks)
+            and all(row.get("episodes") == episodes for row in summary["tasks"].values()))
+    return summary if same else None
 
 
 def to_markdown(report: dict) -> str:

@@ -314,6 +314,15 @@ def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
     assert (out / "table1.png").read_bytes()[:4] == b"\x89PNG"
     again = subprocess.run(args, capture_output=True, text=True, timeout=600)  # everything is reused
     assert again.returncode == 0 and "evaluate" not in again.stdout
+    # finished rows are kept by their results alone (their training state may be gone); another
+    # question (more episodes) is answered again, from the row's checkpoint
+    (out / "peract" / "checkpoint.pt").unlink()
+    kept = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert kept.returncode == 0 and ": train " not in kept.stdout and kept.stdout.count("reused") == 3
+    assert json.loads((out / "table1.json").read_text())["rows"] == report["rows"]
+    more = subprocess.run([*args[:args.index("peract,multi_lang,image_bc")], "multi_lang", "--episodes", "2",
+                           *args[args.index("--max-steps"):]], capture_output=True, text=True, timeout=600)
+    assert more.returncode == 0 and "evaluate 2 episodes" in more.stdout, more.stderr
     bad = subprocess.run([EXPERACT, "reproduce", "--rows", "obs_only,teleport", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "teleport" in bad.stderr

@@ -42,8 +42,12 @@ def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
     assert card["selection"]["seeds"]["meat_off_grill"].startswith("1000000")
     assert card["report"]["seeds"]["meat_off_grill"].startswith("3000000")
     assert card["report"]["paraphrases"]["phrasings"] == "paraphrases"
-    assert sorted(p.name for p in ship.iterdir()) == ["card.json", "checkpoint.pt", "eval_episodes.jsonl"]
+    assert sorted(p.name for p in ship.iterdir()) == ["analysis", "card.json", "checkpoint.pt", "eval_episodes.jsonl"]
     assert json.loads((ship / "card.json").read_text()) == card
+    analysis = json.loads((ship / "analysis" / "analysis.json").read_text())  # what the Skills page shows beside it
+    assert analysis["transitions"] > 0 and analysis["codes_in_use"] >= 1
+    assert {"nmi_code_step", "nmi_code_phase", "cmi_code_phase_given_step"} <= set(analysis)
+    assert analysis["checkpoint"].endswith("checkpoint.pt") and (ship / "analysis" / "code_x_phase.png").is_file()
 
     # run again: every stage's output is there, nothing is redone (not even the export, which the
     # reports are tied to by its hash), the card is the same
