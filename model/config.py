@@ -63,6 +63,12 @@ class ModelConfig:
     skill_heads: int = 4
     skill_history: int = 4  # history observations sampled within the current snippet
     max_timestep: int = 32  # positional embedding size for the keyframe timestep
+    # Whether the top level reads the keyframe timestep (its embedding and proprio's entry), and in
+    # training how often a sample's is hidden. A clock is the easiest thing for a code to follow
+    # (issue 46: codes that track the step index more than the sub-skill); without it the top level
+    # still sees its history. On and 0: the paper's.
+    skill_timestep: bool = True
+    skill_timestep_dropout: float = 0.0
     codebook_size: int = 20
     codebook_dim: int = 16
     codebook_decay: float = 0.99
@@ -95,6 +101,8 @@ class ModelConfig:
             raise ValueError("rotation_bins must divide 360")
         if self.text_encoder not in TEXT_ENCODERS:
             raise ValueError(f"unknown text_encoder {self.text_encoder!r}; choose from {tuple(TEXT_ENCODERS)}")
+        if not 0.0 <= self.skill_timestep_dropout <= 1.0:
+            raise ValueError(f"skill_timestep_dropout must be in [0, 1], got {self.skill_timestep_dropout}")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
         if self.policy == "image_bc" and self.use_skill:

@@ -46,8 +46,10 @@ class SkillOutput:
 class ObservationEncoder(nn.Module):
     """images (B, T, 16, H, W), proprio (B, T, 4), timesteps (B, T) -> tokens (B, T, dim)."""
 
-    def __init__(self, channels: tuple[int, ...], dim: int, max_timestep: int):
+    def __init__(self, channels: tuple[int, ...], dim: int, max_timestep: int, reads_timestep: bool = True,
+                 timestep_dropout: float = 0.0):
         super().__init__()
+        self.reads_timestep, self.timestep_dropout = reads_timestep, timestep_dropout
         layers, previous = [], IMAGE_CHANNELS
         for width in channels:
             # No batch norm: statistics across the batch would let padded observations leak in.
@@ -62,8 +64,18 @@ class ObservationEncoder(nn.Module):
         batch = images.shape[0]
         features = self.cnn(rearrange(images, "b t c h w -> (b t) c h w"))
         features = rearrange(features.mean(dim=(-2, -1)), "(b t) c -> b t c", b=batch)  # global average pool
+        clock = self._clock(batch, images.device)  # (B,) 1 where the sample's timestep is read, else 0
+        proprio = torch.cat([proprio[..., :-1], proprio[..., -1:] * clock[:, None, None]], dim=-1)
         tokens = self.to_token(torch.cat([features, proprio], dim=-1))
-        return tokens + self.timestep_embedding(timesteps.long().clamp(0, self.max_timestep - 1))
+        embedding = self.timestep_embedding(timesteps.long().clamp(0, self.max_timestep - 1))
+        return tokens + embedding * clock[:, None, None]
+
+    def _clock(self, batch: int, device) -> torch.Tensor:
+        if not self.reads_timestep:
+            return torch.zeros(batch, device=device)
+        if self.training and self.timestep_dropout > 0:
+            return (torch.rand(batch, device=device) >= self.timestep_dropout).float()
+        return torch.ones(batch, device=device)
 
 
 class Attention(nn.Module):
@@ -146,7 +158,8 @@ class SkillModel(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        self.observations = ObservationEncoder(cfg.skill_cnn_channels, cfg.skill_dim, cfg.max_timestep)
+        self.observations = ObservationEncoder(cfg.skill_cnn_channels, cfg.skill_dim, cfg.max_timestep,
+                                               cfg.skill_timestep, cfg.skill_timestep_dropout)
         self.language = nn.Linear(cfg.language_dim, cfg.skill_dim)  # the paper's trainable linear layer
         self.transformer = TransformerLayer(cfg.skill_dim, cfg.skill_heads, cfg.dropout)
         self.norm = nn.LayerNorm(cfg.skill_dim)

@@ -221,3 +221,33 @@ def test_two_groups_learn_distinct_codes():
     assert codebook_stats(out.codes)["usage"] > 1
     votes = out.vote.view(2, per_group)
     assert set(votes[0].tolist()).isdisjoint(votes[1].tolist())  # the two groups never share a skill
+
+
+@pytest.mark.parametrize("overrides", [{"skill_timestep": False}, {"skill_timestep_dropout": 1.0}])
+def test_a_top_level_without_the_clock_codes_the_same_at_any_timestep(overrides):
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    clockless = SkillModel(replace(CFG, **overrides)).train()
+    batch = make_batch()
+    later = {**batch, "timesteps": batch["timesteps"] + 7,
+             "proprio": torch.cat([batch["proprio"][..., :-1], batch["proprio"][..., -1:] + 0.5], dim=-1)}
+    torch.manual_seed(1)
+    first = clockless(**batch).estimates
+    torch.manual_seed(1)
+    assert torch.equal(first, clockless(**later).estimates)
+
+
+def test_the_paper_top_level_reads_the_timestep_and_dropout_hides_it_only_in_training(model):
+    from dataclasses import replace
+
+    batch = make_batch()
+    later = {**batch, "timesteps": batch["timesteps"] + 7}
+    assert not torch.allclose(model(**batch).estimates, model(**later).estimates)  # eval: the clock is read
+    torch.manual_seed(0)
+    dropped = SkillModel(replace(CFG, skill_timestep_dropout=0.5))
+    dropped.load_state_dict(model.state_dict())
+    dropped.eval()
+    assert torch.equal(dropped(**batch).estimates, model(**batch).estimates)  # inference is the paper's
+    with pytest.raises(ValueError, match="skill_timestep_dropout"):
+        replace(CFG, skill_timestep_dropout=1.5).validate()
