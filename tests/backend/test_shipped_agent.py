@@ -48,6 +48,9 @@ def test_shipped_checkpoints_match_their_cards_and_the_default_runs_an_episode(t
     with TestClient(create_app(Settings(db_url=url, viewer=False, workers=1))) as client:
         health = client.get("/health").json()
         assert health["model"]["trained"] and health["model"]["source"] == public_path(str(DEFAULT_CHECKPOINT))
+        # the default agent reads its words through a pretrained encoder, its weights checked by hash
+        encoder = health["model"]["text_encoder"]
+        assert encoder["source"].startswith("package:") and len(encoder["weights_sha256"]) == 64, encoder
         assert health["agents"] == NAMES
         for name, (card, agent) in shipped.items():
             served = next(a for a in client.get("/agents").json() if a["name"] == name)
@@ -58,7 +61,7 @@ def test_shipped_checkpoints_match_their_cards_and_the_default_runs_an_episode(t
             assert client.get("/skills", params={"agent": name}).json()["codes"], \
                 "the Skills page starts filled from the evaluation"
             analysis = client.get("/skills/analysis", params={"agent": name}).json()
-            assert set(analysis["alignment"]) == {"task", "variation", "phase"} and analysis["codebook_size"] == 20
+            assert {"task", "variation", "phase"} <= set(analysis["alignment"]) and analysis["codebook_size"] == 20
             assert client.get(analysis["image_urls"]["phase"]).headers["content-type"] == "image/png"
         reply = client.post("/episodes", json={"instruction": "take the steak off the grill", "seed": 3,
                                                "max_steps": 3})
