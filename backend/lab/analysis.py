@@ -108,8 +108,9 @@ def verdict(alignment: dict, extra: dict) -> str:
     beyond_clock = extra["phase_given_step_cmi"] > 2 * extra["phase_given_step_cmi_chance"] + 0.01
     beyond_task = extra["word_information"] > 1.1 * extra["word_information_task_shuffled"] + 0.01
     parts = []
-    if step >= phase and not beyond_clock:
-        parts.append("codes here follow the step index more than the phase (a clock)")
+    if step >= phase:
+        parts.append("codes here follow the step index more than the phase (a clock)"
+                     + (", though they say something about the phase beyond it" if beyond_clock else ""))
     elif beyond_clock:
         parts.append("codes say something about the phase beyond the step index")
     else:

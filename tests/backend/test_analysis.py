@@ -59,6 +59,15 @@ def test_a_code_that_counts_steps_is_called_a_clock_and_one_that_reads_the_phase
     alignment = {label: {"nmi": nmi([r["code"] for r in reader], [r[label] for r in reader])} for label in ("phase", "step")}
     assert verdict(alignment, extra).startswith("codes say something about the phase beyond the step index")
 
+    # mostly a clock, with one phase told apart at the last step: both halves are said
+    mostly_clock = clock_rows(rng, lambda step, phase, task: step + 4 * (phase == "grasp" and step == 3))
+    extra = baselines(mostly_clock)
+    alignment = {label: {"nmi": nmi([r["code"] for r in mostly_clock], [r[label] for r in mostly_clock])}
+                 for label in ("phase", "step")}
+    assert alignment["step"]["nmi"] > alignment["phase"]["nmi"]
+    assert verdict(alignment, extra).startswith("codes here follow the step index more than the phase (a clock), "
+                                                "though they say something about the phase beyond it")
+
 
 def test_words_that_only_name_the_task_carry_nothing_beyond_it():
     rng = np.random.default_rng(1)
