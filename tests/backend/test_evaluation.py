@@ -9,9 +9,9 @@ from dataclasses import asdict
 from pathlib import Path
 
 import pytest
-import torch
 
 from backend.evaluation.rollout import AgentSpec, EpisodeResult, OracleAgent, evaluate, summarize, to_markdown, wilson_interval
+from model.checkpoint import load_checkpoint
 from sim.collect import EVAL_SEED_BASE
 from sim.tasks import PHASES, TASK_NAMES
 
@@ -307,7 +307,7 @@ def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
         assert summary["agent_identity"]["config"] == f"tiny-{row}"
         assert summary["tasks"]["meat_off_grill"]["seeds"] == [3_000_000]  # the report set, by default
     # PerAct's own fusion: the words only as Perceiver tokens, no FiLM anywhere
-    peract = torch.load(out / "peract" / "checkpoint.pt", map_location="cpu", weights_only=False)["config"]["model"]
+    peract = load_checkpoint(out / "peract" / "checkpoint.pt")["config"]["model"]
     assert (peract["film"], peract["late_film"], peract["use_skill"]) == (False, False, False)
     assert "| Ex-PerAct multi lang |" in result.stdout and "| Image BC (CNN) |" in result.stdout
     assert "| PerAct (late fusion) |" in result.stdout and "report seeds" in result.stdout

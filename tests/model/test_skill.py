@@ -1,5 +1,7 @@
 """The skill model (top level): shapes, causality, masks, the vote, gradients, the codebook."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -225,8 +227,6 @@ def test_two_groups_learn_distinct_codes():
 
 @pytest.mark.parametrize("overrides", [{"skill_timestep": False}, {"skill_timestep_dropout": 1.0}])
 def test_a_top_level_without_the_clock_codes_the_same_at_any_timestep(overrides):
-    from dataclasses import replace
-
     torch.manual_seed(0)
     clockless = SkillModel(replace(CFG, **overrides)).train()
     batch = make_batch()
@@ -239,8 +239,6 @@ def test_a_top_level_without_the_clock_codes_the_same_at_any_timestep(overrides)
 
 
 def test_the_paper_top_level_reads_the_timestep_and_dropout_hides_it_only_in_training(model):
-    from dataclasses import replace
-
     batch = make_batch()
     later = {**batch, "timesteps": batch["timesteps"] + 7}
     assert not torch.allclose(model(**batch).estimates, model(**later).estimates)  # eval: the clock is read
