@@ -8,7 +8,8 @@ from pathlib import Path
 import typer
 
 from backend.cli import app
-from backend.cli.common import fail, checkpoint_or_fail, decoding_or_fail, tasks_or_fail, write_atomic, JSON_HELP
+from backend.cli.common import (fail, checkpoint_or_fail, copy_atomic, decoding_or_fail, tasks_or_fail, write_atomic,
+                                JSON_HELP)
 
 
 @app.command()
@@ -73,8 +74,6 @@ def recipe(
     """Make an agent from nothing: collect the demos, train every stage, choose the decoding on the
     selection seeds, export, evaluate once on the report seeds (templates and paraphrases), write
     its model card and analyse its codes on the demos (`experact analyze`). Every stage resumes."""
-    import shutil
-
     from backend.evaluation.recipe import RECIPES, run as run_recipe
     from backend.cli.lab import write_analysis
     from backend.lab.analysis import analyze as run_analyze
@@ -87,25 +86,28 @@ def recipe(
                           log=(lambda message: None) if as_json else print)
     except (RuntimeError, ValueError, FileNotFoundError) as exc:
         fail(str(exc))
-    # its codes on the recipe's demos, which the Skills page shows beside the agent (`experact analyze`)
-    analysis = out / "agent" / "analysis"
-    write_analysis(run_analyze(out / "agent" / "checkpoint.pt", out / "demos", analysis), analysis)
+    # its codes on the recipe's demos, which the Skills page shows beside the agent (`experact analyze`);
+    # a resume where the agent did not change keeps the analysis it has
+    agent, analysis = out / "agent" / "checkpoint.pt", out / "agent" / "analysis"
+    if not _analysed(analysis / "analysis.json", agent, out / "demos"):
+        write_analysis(run_analyze(agent, out / "demos", analysis), analysis)
     if ship is not None:
         ship.mkdir(parents=True, exist_ok=True)
-        for file in ("checkpoint.pt", "card.json", "eval_episodes.jsonl"):
-            tmp = ship / f".{file}.tmp"
-            shutil.copyfile(out / "agent" / file, tmp)
-            tmp.replace(ship / file)
-        staged, old = ship / ".analysis.tmp", ship / ".analysis.old"
-        for folder in (staged, old):
-            shutil.rmtree(folder, ignore_errors=True)
-        shutil.copytree(analysis, staged)
-        if (ship / "analysis").exists():
-            (ship / "analysis").replace(old)
-        staged.replace(ship / "analysis")
-        shutil.rmtree(old, ignore_errors=True)
+        for part in ("checkpoint.pt", "card.json", "eval_episodes.jsonl", "analysis"):
+            copy_atomic(out / "agent" / part, ship / part)
     if as_json:
         print(json.dumps(card, indent=2))
+
+
+def _analysed(report: Path, checkpoint: Path, data: Path) -> bool:
+    """Is `report` (an `experact analyze` analysis.json) of this very checkpoint on these demos?"""
+    from sim.demo import file_sha256
+
+    try:
+        done = json.loads(report.read_text())
+    except (OSError, ValueError):
+        return False
+    return done.get("checkpoint_sha256") == file_sha256(checkpoint) and done.get("data") == str(data)
 
 
 @app.command()

@@ -33,6 +33,7 @@ from model.config import Config
 from model.dataset import DemoDataset
 from model.skill import codebook_stats
 from model.train import evaluate
+from sim.demo import file_sha256
 
 LABELS = ("task", "variation", "phase", "step")  # step: the keyframe index, a clock
 CHANCE_REPEATS = 20
@@ -172,7 +173,8 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
     rows = transition_codes(agent, dataset)
     codes = [r["code"] for r in rows]
     stats = codebook_stats(torch.as_tensor(codes))
-    report = {"checkpoint": str(checkpoint), "data": str(data), "transitions": len(rows),
+    report = {"checkpoint": str(checkpoint), "checkpoint_sha256": file_sha256(checkpoint), "data": str(data),
+              "transitions": len(rows),
               "codebook_size": agent.codebook_size, "codes_in_use": int(stats["usage"]),
               "perplexity": float(stats["perplexity"]), "alignment": {}, "top_words": top_words(rows), "images": {}}
     for label in LABELS:

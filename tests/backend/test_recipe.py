@@ -1,5 +1,6 @@
 """`experact recipe`: an agent from nothing by one command, resumable after a kill at any stage."""
 
+import hashlib
 import json
 import os
 import signal
@@ -48,15 +49,18 @@ def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
     assert analysis["transitions"] > 0 and analysis["codes_in_use"] >= 1
     assert {"nmi_code_step", "nmi_code_phase", "cmi_code_phase_given_step"} <= set(analysis)
     assert analysis["checkpoint"].endswith("checkpoint.pt") and (ship / "analysis" / "code_x_phase.png").is_file()
+    assert analysis["checkpoint_sha256"] == hashlib.sha256((ship / "checkpoint.pt").read_bytes()).hexdigest()
 
     # run again: every stage's output is there, nothing is redone (not even the export, which the
     # reports are tied to by its hash), the card is the same
     exported = (out / "agent" / "checkpoint.pt").read_bytes()
     reported = (out / "report-templates.json").stat().st_mtime_ns
+    analysed = (out / "agent" / "analysis" / "analysis.json").stat().st_mtime_ns
     again = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout)["report"] == card["report"]
     assert (out / "agent" / "checkpoint.pt").read_bytes() == exported
     assert (out / "report-templates.json").stat().st_mtime_ns == reported
+    assert (out / "agent" / "analysis" / "analysis.json").stat().st_mtime_ns == analysed  # the same agent's codes
     bad = subprocess.run([EXPERACT, "recipe", "huge"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "unknown recipe" in bad.stderr
