@@ -4,7 +4,7 @@ per source and per run (each model has its own codes). Read-only; the counts are
 from collections import Counter
 from datetime import datetime
 
-from sqlalchemy import desc, func, select
+from sqlalchemy import case, desc, distinct, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from .models import SOURCES, Episode, Prediction, SkillTask, SkillWord, Step
@@ -57,32 +57,38 @@ class SkillLogReads:
         sources = tuple(src for src in (SOURCES if sources is None else sources) if src != "predict")
         if not sources:
             return {}
-        query = (select(Step.skill_code, Step.t, Step.phase, Step.episode_id, Step.action, Step.nearest)
-                 .join(Episode, Episode.id == Step.episode_id)
-                 .where(Step.skill_code.is_not(None), Step.forced.is_(False), Episode.source.in_(sources)))
+        for source in sources:
+            check(source, SOURCES, "source")
+        # counted in the database, a few rows per code back, however long the log
+        own = [Step.skill_code.is_not(None), Step.forced.is_(False), Episode.source.in_(sources)]
         if runs is not None:
-            query = query.where(Episode.run_id.in_(runs))
-        usage: dict[int, dict] = {}
-        with self._reader() as s:
-            for code, t, phase, episode_id, action, nearest in s.execute(query):
-                row = usage.setdefault(code, {"steps": 0, "episodes": set(), "phases": Counter(), "step_index": Counter(),
-                                              "closes": 0, "height": 0.0, "nearest": Counter()})
-                if nearest:
-                    row["nearest"][nearest] += 1
-                row["steps"] += 1
-                row["episodes"].add(episode_id)
-                row["phases"][phase or "unlabelled"] += 1
-                row["step_index"][t] += 1
-                row["closes"] += not (action or {}).get("gripper_open", True)
-                row["height"] += float(((action or {}).get("position") or (0, 0, 0))[2])
-        return {code: {"steps": row["steps"], "episodes": len(row["episodes"]),
-                       "phases": dict(row["phases"].most_common()),
-                       "step_index": {int(t): n for t, n in sorted(row["step_index"].items())},
-                       "closes_gripper": round(row["closes"] / row["steps"], 3),
-                       "mean_height_m": round(row["height"] / row["steps"], 4),
-                       # of the steps that recorded it (older logs did not)
-                       "ends_nearest": dict(row["nearest"].most_common(3)),
-                       "ends_nearest_known": sum(row["nearest"].values())} for code, row in usage.items()}
+            own.append(Episode.run_id.in_(runs))
+
+        def grouped(*columns, by=(), where=()):  # per code (and per `by`)
+            query = select(Step.skill_code, *by, *columns).join(Episode, Episode.id == Step.episode_id)
+            with self._reader() as s:
+                return s.execute(query.where(*own, *where).group_by(Step.skill_code, *by)).all()
+
+        closes = func.sum(case((Step.action["gripper_open"].as_boolean().is_(False), 1), else_=0))
+        height = func.sum(func.coalesce(Step.action[("position", 2)].as_float(), 0.0))
+        usage = {code: {"steps": int(steps), "episodes": int(episodes), "phases": Counter(), "step_index": {},
+                        "closes_gripper": round(int(closed) / steps, 3), "mean_height_m": round(float(up) / steps, 4),
+                        "nearest": Counter()}
+                 for code, steps, episodes, closed, up in grouped(
+                     func.count(), func.count(distinct(Step.episode_id)), closes, height)}
+        for code, phase, n in grouped(func.count(), by=(Step.phase,)):
+            usage[code]["phases"][phase or "unlabelled"] += n
+        for code, t, n in grouped(func.count(), by=(Step.t,)):
+            usage[code]["step_index"][int(t)] = int(n)
+        for code, nearest, n in grouped(func.count(), by=(Step.nearest,), where=(Step.nearest.is_not(None),)):
+            usage[code]["nearest"][nearest] += n
+        for row in usage.values():
+            row["phases"] = dict(row["phases"].most_common())
+            row["step_index"] = dict(sorted(row["step_index"].items()))
+            # of the steps that recorded it (older logs did not)
+            nearest = row.pop("nearest")
+            row["ends_nearest"], row["ends_nearest_known"] = dict(nearest.most_common(3)), sum(nearest.values())
+        return usage
 
     def skill_examples(self, code: int, limit: int = 5, sources: tuple[str, ...] | None = None,
                        task: str | None = None, runs: tuple[int, ...] | None = None) -> list[str]:
