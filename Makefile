@@ -44,11 +44,13 @@ agent: install
 
 # The paper's Table 1 on MiniLM (backend/lab/reproduce.py): every row at one budget (3,000 steps, half the
 # recipe's) on the recipe's 80 demos, evaluated on the report seeds; then the random tower's multi-lang row
-# on the same demos, budget and seeds. About 7 h on 2 cores; resumes row by row.
+# on the same demos, budget and seeds. About 7 h on 2 cores; resumes row by row. Finished rows are kept in
+# docs/table1 (committed), so a lost workspace loses only the row in training.
 TABLE1 := --data runs/recipe-default/demos --budget 3000 --seed-set report
 table1: install
-	$(BIN)/experact reproduce $(TABLE1) --rows obs_only,obs_skill,obs_lang,peract,single_lang,multi_lang --out runs/table1
-	$(BIN)/experact reproduce $(TABLE1) --config cpu:text_encoder=clip-random --rows multi_lang --out runs/table1-random-tower
+	$(BIN)/experact reproduce $(TABLE1) --rows obs_only,obs_skill,obs_lang,peract,single_lang,multi_lang --out runs/table1 --keep docs/table1
+	$(BIN)/experact reproduce $(TABLE1) --config cpu:text_encoder=clip-random --rows multi_lang --out runs/table1-random-tower \
+		--keep docs/table1/random-tower
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

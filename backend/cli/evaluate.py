@@ -169,6 +169,9 @@ def reproduce(
     workers: int = typer.Option(2, min=1, help="Parallel simulator processes for demos and evaluation."),
     out: Path = typer.Option(Path("runs/reproduce"), help="One run folder per row, table1.md, table1.json and "
                                                           "table1.png (bars beside the paper)."),
+    keep: Path = typer.Option(None, help="Also keep each finished row's eval.json and the table here, a folder to "
+                                         "commit (e.g. docs/table1): rows found there are reused, so a finished "
+                                         "row outlives a lost workspace."),
 ) -> None:
     """The paper's Table 1 on our suite: train every row with the same budget, evaluate all,
     print our table beside the paper's. Resumable: finished rows are reused."""
@@ -193,7 +196,7 @@ def reproduce(
     try:
         report = run_reproduce(config, out, tasks_or_fail(tasks), demos=demos, data=data, steps=budget,
                                episodes=episodes, max_steps=max_steps, workers=workers, rows=chosen_rows,
-                               seeds=seed_set)
+                               seeds=seed_set, keep=keep)
     except (RuntimeError, ValueError, FileNotFoundError) as exc:
         fail(str(exc))
     print(to_markdown(report))

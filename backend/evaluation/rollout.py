@@ -411,7 +411,10 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
                 failures[r.failure or "unknown"] = failures.get(r.failure or "unknown", 0) + 1
         table[task] = {"success": wins / len(rows), "episodes": len(rows), "ci95": [low, high],
                        "failures": failures, "stuck": sum(not r.success and repeats_itself(r) for r in rows),
-                       "seeds": [r.seed for r in rows]}
+                       "seeds": [r.seed for r in rows],
+                       # one character per episode, in the order of `seeds` (1: success): enough to pair two
+                       # evaluations episode by episode (`experact compare`) when the episode log is gone
+                       "outcomes": "".join("1" if r.success else "0" for r in rows)}
     return {
         "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(),
         **({"decoding": _decoding_of(spec, identity)} if spec.kind == "checkpoint" else {}),

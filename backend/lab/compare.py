@@ -4,9 +4,9 @@ Reads the `results.json` of several `experact eval` (or `reproduce`) runs, check
 cover the same tasks, and gives one table and one grouped bar chart, optionally beside a row
 of the paper's Table 1. Whether the runs were played on the same seeds is reported: on the
 same seeds two agents met the same layouts, so a difference is a difference of agents, and where
-their episode logs are there too, each is compared with the first episode by episode (wins,
-losses and a two-sided sign test), which tells a real difference from noise far better than
-two overlapping intervals do.
+their episodes' outcomes are known too (the episode logs, or the outcomes a summary records),
+each is compared with the first episode by episode (wins, losses and a two-sided sign test),
+which tells a real difference from noise far better than two overlapping intervals do.
 """
 
 from __future__ import annotations
@@ -36,20 +36,32 @@ def load_results(path: str | Path) -> dict:
 
 
 def load_episodes(path: str | Path) -> dict[tuple[str, int], bool] | None:
-    """The episode log beside a summary (`episodes.jsonl`, written by `experact eval`) as
-    (task, seed) -> success, or None where the folder has none."""
+    """Each episode's outcome as (task, seed) -> success: from the episode log beside a summary
+    (`episodes.jsonl`, written by `experact eval`), else from the summary's own `outcomes` (a kept
+    result without its log), else None."""
     from backend.evaluation.rollout import read_episode_log
 
     path = Path(path)
     file = (path if path.is_dir() else path.parent) / "episodes.jsonl"
     if not file.is_file():
-        return None
+        return _recorded_outcomes(load_results(path))
     outcomes = {}
     for number, episode in enumerate(read_episode_log(file), start=1):
         if not isinstance(episode.seed, int) or not isinstance(episode.success, bool):
             raise ValueError(f"{file}:{number}: seed must be a whole number and success true or false, "
                              f"got {episode.seed!r} and {episode.success!r}")
         outcomes[(episode.task, episode.seed)] = episode.success
+    return outcomes
+
+
+def _recorded_outcomes(summary: dict) -> dict[tuple[str, int], bool] | None:
+    outcomes = {}
+    for task, row in summary["tasks"].items():
+        seeds, marks = row.get("seeds"), row.get("outcomes")
+        if not isinstance(seeds, list) or not isinstance(marks, str) or len(seeds) != len(marks) \
+                or set(marks) - {"0", "1"}:
+            return None  # older results record no outcomes
+        outcomes.update({(task, int(seed)): mark == "1" for seed, mark in zip(seeds, marks)})
     return outcomes
 
 

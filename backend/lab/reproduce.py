@@ -27,15 +27,22 @@ from sim.collect import collect
 from sim.seeds import SEED_SETS
 
 
-def _write_json(path: Path, data) -> None:
+def _write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
+    tmp.write_text(text)
     tmp.replace(path)
+
+
+def _write_json(path: Path, data) -> None:
+    _write_text(path, json.dumps(data, indent=2))
 
 
 def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: Path | None = None,
               steps: int | None = None, episodes: int = 25, max_steps: int = 25, workers: int = 2,
-              rows: tuple[str, ...] = ABLATIONS, seeds: str = "report", progress: bool = True, log=print) -> dict:
+              rows: tuple[str, ...] = ABLATIONS, seeds: str = "report", keep: Path | None = None,
+              progress: bool = True, log=print) -> dict:
+    """`keep`: a folder to commit (a few KB a row): each finished row's eval.json and the table are
+    copied there, and a row found there is reused, so a finished row outlives its workspace."""
     if seeds not in SEED_SETS:
         raise ValueError(f"unknown seed set {seeds!r}; choose from {', '.join(SEED_SETS)}")
     seed_base = SEED_SETS[seeds]
@@ -54,10 +61,15 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
         chosen = with_steps(base.with_ablation(row), steps)
         run = out / row
         result_file = run / "eval.json"
-        summary = _finished(result_file, chosen.name, chosen.train.steps, tasks, episodes, max_steps, seeds)
-        if summary is not None:  # measured before: kept, even where its training state is gone
-            log(f"{ROW_NAMES[row]}: reused {result_file}")
-            results[row] = summary
+        kept = [Path(keep) / row / "eval.json"] if keep is not None else []
+        summary = None
+        for earlier in (result_file, *kept):  # measured before: kept, even where its training state is gone
+            summary = _finished(earlier, chosen.name, chosen.train.steps, tasks, episodes, max_steps, seeds)
+            if summary is not None:
+                log(f"{ROW_NAMES[row]}: reused {earlier}")
+                break
+        if summary is not None:
+            results[row] = _kept(summary, kept)
             continue
         log(f"{ROW_NAMES[row]}: train {chosen.name} for {chosen.train.steps} steps in {run}")
         trained = train(chosen, data, run, resume=True, progress=progress, tasks=tasks, encoder=encoder)
@@ -70,16 +82,25 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
                    "max_steps": max_steps, "train_seconds": trained["train_seconds"], "seeds": seeds,
                    "seed_base": seed_base}
         _write_json(result_file, summary)
-        results[row] = summary
+        results[row] = _kept(summary, kept)
     report = {"config": config, "steps": with_steps(base, steps).train.steps, "demos_per_task": demos,
               "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "seeds": seeds,
               "seed_base": seed_base, "rows": results}
-    _write_json(out / "table1.json", report)
-    (out / "table1.md").write_text(to_markdown(report) + "\n")
-    # The rows as grouped bars beside the paper's best row (`experact compare` draws the same).
-    compare.plot(compare.compare({ROW_NAMES[row]: summary for row, summary in results.items()},
-                                 paper_row="multi_lang"), out / "table1.png")
+    for folder in (out, *([Path(keep)] if keep is not None else [])):
+        _write_json(folder / "table1.json", report)
+        _write_text(folder / "table1.md", to_markdown(report) + "\n")
+        # The rows as grouped bars beside the paper's best row (`experact compare` draws the same).
+        compare.plot(compare.compare({ROW_NAMES[row]: summary for row, summary in results.items()},
+                                     paper_row="multi_lang"), folder / "table1.png")
     return report
+
+
+def _kept(summary: dict, kept: list[Path]) -> dict:
+    for file in kept:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        if not file.is_file() or json.loads(file.read_text()) != summary:
+            _write_json(file, summary)
+    return summary
 
 
 def _finished(result_file: Path, config_name: str, steps: int, tasks: list[str], episodes: int, max_steps: int,

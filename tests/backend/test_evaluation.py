@@ -3,6 +3,7 @@
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 from dataclasses import asdict
@@ -294,10 +295,10 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
 
 def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
     # Three of the six rows keep this test short; `--rows all` (the default) runs the same code for each.
-    out = tmp_path / "table"
+    out, keep = tmp_path / "table", tmp_path / "kept"
     args = [EXPERACT, "reproduce", "--config", "tiny", "--demos", "1", "--tasks", "meat_off_grill", "--budget", "3",
             "--rows", "peract,multi_lang,image_bc", "--episodes", "1", "--max-steps", "1", "--workers", "1",
-            "--out", str(out)]
+            "--out", str(out), "--keep", str(keep)]
     result = subprocess.run(args, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr
     report = json.loads((out / "table1.json").read_text())
@@ -320,6 +321,13 @@ def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
     kept = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert kept.returncode == 0 and ": train " not in kept.stdout and kept.stdout.count("reused") == 3
     assert json.loads((out / "table1.json").read_text())["rows"] == report["rows"]
+    # the kept copy (a folder to commit) holds each row's results and the table, and answers for a lost row
+    assert json.loads((keep / "multi_lang" / "eval.json").read_text()) == report["rows"]["multi_lang"]
+    assert (keep / "table1.md").read_text() == (out / "table1.md").read_text() and (keep / "table1.png").is_file()
+    shutil.rmtree(out / "multi_lang")
+    restored = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert restored.returncode == 0 and f"reused {keep / 'multi_lang' / 'eval.json'}" in restored.stdout
+    assert ": train " not in restored.stdout
     more = subprocess.run([*args[:args.index("peract,multi_lang,image_bc")], "multi_lang", "--episodes", "2",
                            *args[args.index("--max-steps"):]], capture_output=True, text=True, timeout=600)
     assert more.returncode == 0 and "evaluate 2 episodes" in more.stdout, more.stderr
@@ -359,11 +367,20 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
     assert "| task | expert | noise |" in table.stdout and "| meat_off_grill | 100% | 0% |" in table.stdout
     assert "Episode by episode against expert" in table.stdout and "| **all** | **+0 / -2 (p = 0.5)** |" in table.stdout
 
-    # without an episode log there is no paired comparison, and the rest still works
-    unlogged, broken, stale = (tmp_path / name for name in ("unlogged", "broken", "stale"))
-    for folder in (unlogged, broken, stale):
+    # a result kept without its episode log still pairs, by the outcomes it records; one from
+    # before outcomes were recorded does not, and the rest still works
+    kept, unlogged, broken, stale = (tmp_path / name for name in ("kept", "unlogged", "broken", "stale"))
+    for folder in (kept, unlogged, broken, stale):
         folder.mkdir()
         (folder / "results.json").write_bytes((tmp_path / "random" / "results.json").read_bytes())
+    by_outcomes = subprocess.run([EXPERACT, "compare", str(tmp_path / "oracle"), str(kept), "--out", str(png), "--json"],
+                                 capture_output=True, text=True, timeout=120)
+    assert by_outcomes.returncode == 0 and json.loads(by_outcomes.stdout)["paired"] == comparison["paired"] | {
+        "rows": {"kept": paired}}
+    older = json.loads((unlogged / "results.json").read_text())
+    for row in older["tasks"].values():
+        del row["outcomes"]
+    (unlogged / "results.json").write_text(json.dumps(older))
     log = (tmp_path / "random" / "episodes.jsonl").read_text().splitlines()
     (broken / "episodes.jsonl").write_text(log[0] + "\n{not json\n")
     (stale / "episodes.jsonl").write_text("\n".join(line.replace('"success": false', '"success": true') for line in log))
