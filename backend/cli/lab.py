@@ -16,7 +16,8 @@ from backend.cli.common import fail, checkpoint_or_fail, decoding_or_fail, tasks
 def analyze(
     checkpoint: Path = typer.Option(..., help="A checkpoint with a skill level."),
     data: Path = typer.Option(..., help="Demos to read the codes on (the simulator's task, variation, phase labels)."),
-    compare: Path = typer.Option(None, help="A second checkpoint (another training seed): code-to-word stability."),
+    compare: Path = typer.Option(None, help="A second checkpoint (another training seed): how alike the two runs "
+                                            "code the same transitions (NMI) and how stable the code-to-word mapping is."),
     out: Path = typer.Option(Path("runs/analysis"), help="Folder for analysis.json, analysis.md and the heatmaps."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:

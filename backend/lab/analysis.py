@@ -9,9 +9,10 @@ without meaning: the keyframe index alone (a clock: codes that only count steps 
 against phase too), so I(code; phase | step) with codes shuffled within each step as its
 baseline; and the information the instruction's words carry about the code against the same
 instructions shuffled within each task (words that only name the task). A one-line verdict says
-which explains the codes. With a second checkpoint (another training seed),
-how stable the code-to-word mapping is: codes are matched one to one (Hungarian) by the
-overlap of their top instruction words.
+which explains the codes. With a second checkpoint (another training seed), how stable the
+codes are: the NMI of the two runs' codes on the same transitions (beside its shuffled baseline),
+and the code-to-word mapping, codes matched one to one (Hungarian) by the overlap of their top
+instruction words.
 """
 
 from __future__ import annotations
@@ -203,7 +204,11 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
         same = other_model.text_encoder == agent.config.model.text_encoder
         other_agent = Agent.load(compare, encoder=agent.encoder if same else None)
         other = transition_codes(other_agent, dataset)
-        report["stability"] = {"compare": str(compare), **word_stability(report["top_words"], top_words(other))}
+        # the same transitions coded by both runs: do they cut them up alike (whatever the code numbers)?
+        other_codes = [r["code"] for r in other]
+        report["stability"] = {"compare": str(compare), **word_stability(report["top_words"], top_words(other)),
+                               "nmi_between_runs": {"value": nmi(codes, other_codes),
+                                                    "shuffled": chance(nmi, codes, other_codes)}}
     return report
 
 
@@ -221,5 +226,7 @@ def to_markdown(report: dict) -> str:
                   f"{extra['word_information_task_shuffled']:.3f})", "", f"Verdict: {report['verdict']}."]
     if "stability" in report:
         lines += ["", f"code-to-word stability against {report['stability']['compare']}: mean top-{TOP_WORDS} "
-                      f"word overlap of matched codes {report['stability']['mean_overlap']:.2f}"]
+                      f"word overlap of matched codes {report['stability']['mean_overlap']:.2f}; NMI of the two "
+                      f"runs' codes on the same transitions {report['stability']['nmi_between_runs']['value']:.3f} "
+                      f"(shuffled {report['stability']['nmi_between_runs']['shuffled']:.3f})"]
     return "\n".join(lines)

@@ -115,7 +115,9 @@ def test_analyze_runs_end_to_end_on_a_trained_tiny_agent(tmp_path):
                                                    "shuffled": report["baselines"]["phase_given_step_cmi_chance"]}
     assert report["alignment"]["task"]["classes"] == 2 and report["alignment"]["phase"]["classes"] >= 3
     assert 0.0 <= report["alignment"]["phase"]["nmi"] <= 1.0
-    assert report["stability"]["mean_overlap"] == 1.0  # a run against itself
+    assert report["stability"]["mean_overlap"] == 1.0  # a run against itself: the same words, the same codes
+    assert report["stability"]["nmi_between_runs"]["value"] == pytest.approx(1.0)
+    assert report["stability"]["nmi_between_runs"]["shuffled"] <= report["stability"]["nmi_between_runs"]["value"]
     for name in ("code_x_phase.png", "code_x_task.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     assert "NMI (shuffled)" in result.stdout
