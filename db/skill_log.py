@@ -15,6 +15,11 @@ def check(value: str, allowed: tuple[str, ...], what: str) -> None:
         raise ValueError(f"{what} must be one of {', '.join(allowed)}, got {value!r}")
 
 
+def check_sources(sources: tuple[str, ...]) -> None:
+    for source in sources:
+        check(source, SOURCES, "source")
+
+
 class SkillLogReads:
     """The Store's skill-log reads (a mixin: it reads through the Store's `_reader`)."""
 
@@ -38,8 +43,7 @@ class SkillLogReads:
         if code is not None:
             query = query.where(model.code == code)
         if sources is not None:
-            for source in sources:
-                check(source, SOURCES, "source")
+            check_sources(sources)
             query = query.where(model.source.in_(sources))
         if runs is not None:
             query = query.where(model.run_id.in_(runs))
@@ -57,8 +61,7 @@ class SkillLogReads:
         sources = tuple(src for src in (SOURCES if sources is None else sources) if src != "predict")
         if not sources:
             return {}
-        for source in sources:
-            check(source, SOURCES, "source")
+        check_sources(sources)
         # counted in the database, a few rows per code back, however long the log
         own = [Step.skill_code.is_not(None), Step.forced.is_(False), Episode.source.in_(sources)]
         if runs is not None:

@@ -13,6 +13,7 @@ state; a row part-way through training resumes from its checkpoint.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 from backend.lab import compare
@@ -86,20 +87,24 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
     report = {"config": config, "steps": with_steps(base, steps).train.steps, "demos_per_task": demos,
               "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "seeds": seeds,
               "seed_base": seed_base, "rows": results}
-    for folder in (out, *([Path(keep)] if keep is not None else [])):
-        _write_json(folder / "table1.json", report)
-        _write_text(folder / "table1.md", to_markdown(report) + "\n")
-        # The rows as grouped bars beside the paper's best row (`experact compare` draws the same).
-        compare.plot(compare.compare({ROW_NAMES[row]: summary for row, summary in results.items()},
-                                     paper_row="multi_lang"), folder / "table1.png")
+    _write_json(out / "table1.json", report)
+    _write_text(out / "table1.md", to_markdown(report) + "\n")
+    # The rows as grouped bars beside the paper's best row (`experact compare` draws the same).
+    compare.plot(compare.compare({ROW_NAMES[row]: summary for row, summary in results.items()},
+                                 paper_row="multi_lang"), out / "table1.png")
+    if keep is not None:
+        Path(keep).mkdir(parents=True, exist_ok=True)
+        for name in ("table1.json", "table1.md", "table1.png"):
+            staged = Path(keep) / f".{name}.tmp"
+            shutil.copyfile(out / name, staged)
+            staged.replace(Path(keep) / name)
     return report
 
 
 def _kept(summary: dict, kept: list[Path]) -> dict:
     for file in kept:
         file.parent.mkdir(parents=True, exist_ok=True)
-        if not file.is_file() or json.loads(file.read_text()) != summary:
-            _write_json(file, summary)
+        _write_json(file, summary)
     return summary
 
 
