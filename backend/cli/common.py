@@ -1,9 +1,7 @@
-"""What every command shares: one-line errors, the cheap checks made before any slow import, atomic writes."""
+"""What every command shares: one-line errors and the cheap checks made before any slow import."""
 
 from __future__ import annotations
 
-import os
-import shutil
 from pathlib import Path
 
 import typer
@@ -41,26 +39,3 @@ def tasks_or_fail(spec: str) -> list[str]:
         return parse_tasks(spec)
     except UnknownTaskError as exc:
         fail(str(exc))
-
-
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def copy_atomic(source: Path, target: Path) -> None:
-    """Copy a file or a folder to `target`, which is never seen half-written: a reader finds the
-    old one or the new one (a folder's swap leaves it missing only between two renames)."""
-    staged, old = target.with_name(f".{target.name}.tmp"), target.with_name(f".{target.name}.old")
-    for leftover in (staged, old):
-        shutil.rmtree(leftover, ignore_errors=True) if leftover.is_dir() else leftover.unlink(missing_ok=True)
-    if source.is_dir():
-        shutil.copytree(source, staged)
-        if target.exists():
-            target.replace(old)
-        staged.replace(target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        shutil.copyfile(source, staged)
-        staged.replace(target)

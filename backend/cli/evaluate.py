@@ -9,7 +9,8 @@ from pathlib import Path
 import typer
 
 from backend.cli import app
-from backend.cli.common import fail, decoding_or_fail, tasks_or_fail, write_atomic
+from backend.cli.common import fail, decoding_or_fail, tasks_or_fail
+from backend.evaluation.files import write_atomic
 
 
 @app.command("eval")

@@ -9,7 +9,8 @@ from pathlib import Path
 import typer
 
 from backend.cli import app
-from backend.cli.common import fail, checkpoint_or_fail, decoding_or_fail, tasks_or_fail, write_atomic, JSON_HELP
+from backend.cli.common import fail, checkpoint_or_fail, decoding_or_fail, tasks_or_fail, JSON_HELP
+from backend.evaluation.files import write_atomic
 
 
 @app.command()

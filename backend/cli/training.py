@@ -8,8 +8,9 @@ from pathlib import Path
 import typer
 
 from backend.cli import app
-from backend.cli.common import (fail, checkpoint_or_fail, copy_atomic, decoding_or_fail, tasks_or_fail, write_atomic,
+from backend.cli.common import (fail, checkpoint_or_fail, decoding_or_fail, tasks_or_fail,
                                 JSON_HELP)
+from backend.evaluation.files import copy_atomic, write_atomic
 
 
 @app.command()

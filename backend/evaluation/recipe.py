@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from backend.evaluation.files import write_json_atomic
 from model.decoding import Decoding
 from sim import seeds
 
@@ -61,12 +62,6 @@ RECIPES: dict[str, Recipe] = {
 }
 
 
-def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
-
-
 def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: int, seed_set: str, log_path: Path,
                 workers: int, progress: bool, phrasings: str = "templates", demos: Path | None = None) -> dict:
     """The summary of one evaluation (multi-language, on `seed_set`'s seeds) kept at `path`: read
@@ -91,7 +86,7 @@ def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: in
                "phrasings": phrasings, "seed_set": seed_set,
                "wall_seconds": round(time.perf_counter() - started, 1),
                **({"colours": ev.colour_split(results, demos)} if demos is not None else {})}
-    _write_json(path, summary)
+    write_json_atomic(path, summary)
     return summary
 
 
@@ -115,7 +110,7 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
 
     def timed(stage: str, started: float) -> None:
         timings[stage] = round(timings.get(stage, 0.0) + time.perf_counter() - started, 1)
-        _write_json(out / "timings.json", timings)
+        write_json_atomic(out / "timings.json", timings)
 
     started = time.perf_counter()
     log(f"collect: {recipe.demos} demos per task under {out / 'demos'}")
@@ -179,7 +174,7 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
                    "paraphrases": _card_evaluation(reports["paraphrases"]),
                    **reports["templates"].get("colours", {})},
     })
-    _write_json(out / "agent" / "card.json", card)
+    write_json_atomic(out / "agent" / "card.json", card)
     log(f"card: {out / 'agent' / 'card.json'} (report {reports['templates']['mean']:.1%}, "
         f"paraphrases {reports['paraphrases']['mean']:.1%})")
     return card

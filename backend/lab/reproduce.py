@@ -13,12 +13,12 @@ state; a row part-way through training resumes from its checkpoint.
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 from backend.lab import compare
 from backend.evaluation import rollout as ev
 from backend.evaluation.card import checkpoint_identity
+from backend.evaluation.files import copy_atomic, write_atomic, write_json_atomic
 from backend.evaluation.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
 from backend.evaluation.rollout import wilson_interval
 from model.config import ABLATIONS, get_config
@@ -26,16 +26,6 @@ from model.text import load_text_encoder
 from model.train import train, with_steps
 from sim.collect import collect
 from sim.seeds import SEED_SETS
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
-def _write_json(path: Path, data) -> None:
-    _write_text(path, json.dumps(data, indent=2))
 
 
 def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: Path | None = None,
@@ -82,29 +72,27 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
         summary = {**ev.summarize(episodes_run, spec, checkpoint_identity(run / "checkpoint.pt")),
                    "max_steps": max_steps, "train_seconds": trained["train_seconds"], "seeds": seeds,
                    "seed_base": seed_base}
-        _write_json(result_file, summary)
+        write_json_atomic(result_file, summary)
         results[row] = _kept(summary, kept)
     report = {"config": config, "steps": with_steps(base, steps).train.steps, "demos_per_task": demos,
               "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "seeds": seeds,
               "seed_base": seed_base, "rows": results}
-    _write_json(out / "table1.json", report)
-    _write_text(out / "table1.md", to_markdown(report) + "\n")
+    write_json_atomic(out / "table1.json", report)
+    write_atomic(out / "table1.md", to_markdown(report) + "\n")
     # The rows as grouped bars beside the paper's best row (`experact compare` draws the same).
     compare.plot(compare.compare({ROW_NAMES[row]: summary for row, summary in results.items()},
                                  paper_row="multi_lang"), out / "table1.png")
     if keep is not None:
         Path(keep).mkdir(parents=True, exist_ok=True)
         for name in ("table1.json", "table1.md", "table1.png"):
-            staged = Path(keep) / f".{name}.tmp"
-            shutil.copyfile(out / name, staged)
-            staged.replace(Path(keep) / name)
+            copy_atomic(out / name, Path(keep) / name)
     return report
 
 
 def _kept(summary: dict, kept: list[Path]) -> dict:
     for file in kept:
         file.parent.mkdir(parents=True, exist_ok=True)
-        _write_json(file, summary)
+        write_json_atomic(file, summary)
     return summary
 
 
