@@ -64,12 +64,17 @@ function row(episode) {
   return tr;
 }
 
+// Only the latest call draws: an answer for filters the reader has since changed arrives late and is dropped.
+let listRequest = 0;
+
 async function loadList() {
+  const request = ++listRequest;
   showError(errorBox, null);
   syncUrl();
   const f = filters();
   try {
     const page = await getJSON(`/episodes${query({ ...f, offset })}`);
+    if (request !== listRequest) return;
     const items = page.items || [];
     total = Number(page.total) || 0;
     if (!items.length && offset > 0 && total > 0) {  // past the end (e.g. after a filter change)
@@ -83,6 +88,7 @@ async function loadList() {
     $("prev").disabled = offset <= 0;
     $("next").disabled = offset + items.length >= total;
   } catch (err) {
+    if (request !== listRequest) return;
     showError(errorBox, err);
   }
 }

@@ -115,7 +115,7 @@ function heatTable(table, what) {
     el("tbody", {}, ...rows))), bar];
 }
 
-async function loadMatrices() {
+async function loadMatrices(isCurrent) {
   const q = query();
   document.getElementById("matrix-words-png").href = `/skills/matrix/words.png${q}`;
   document.getElementById("matrix-tasks-png").href = `/skills/matrix/tasks.png${q}`;
@@ -124,6 +124,7 @@ async function loadMatrices() {
   picture.src = `/skills/codebook.png${q}&n=${Date.now()}`;
   picture.onerror = () => document.getElementById("codebook-section").classList.add("hidden");  // no skill level
   const matrix = await getJSON(`/skills/matrix${q}`);
+  if (!isCurrent()) return;
   for (const [id, table, what] of [["heat-words", matrix.words, "word"], ["heat-tasks", matrix.tasks, "task"]]) {
     const box = document.getElementById(id);
     box.replaceChildren(...(table.rows.length ? heatTable(table, what) : [el("div", { class: "empty", text: "no heatmap yet" })]));
@@ -160,7 +161,12 @@ async function loadAnalysis() {
 }
 
 // The codes' cards, summary and matrices from GET /skills (of the uses the source filter picks).
+// Only the latest call draws: an answer for a filter the reader has since changed arrives late and is dropped.
+let codesRequest = 0;
+
 async function loadCodes() {
+  const request = ++codesRequest;
+  const isCurrent = () => request === codesRequest;
   const errorBox = document.getElementById("error");
   const gallery = document.getElementById("gallery");
   const empty = document.getElementById("empty");
@@ -168,6 +174,7 @@ async function loadCodes() {
   const matrices = document.getElementById("matrices-section");
   try {
     const skills = await getJSON(`/skills${query()}`);
+    if (!isCurrent()) return;
     const codes = skills.codes || [];
     if (!codes.length) {
       empty.classList.remove("hidden");
@@ -183,8 +190,9 @@ async function loadCodes() {
     summary.textContent = `${codes.length} of ${skills.codebook_size} codes used, ${total} logged use${total === 1 ? "" : "s"}` +
       (skills.trained === false ? " (untrained agent: the codes carry no learned meaning yet)" : "");
     gallery.replaceChildren(...codes.map(card));
-    await loadMatrices();
+    await loadMatrices(isCurrent);
   } catch (err) {
+    if (!isCurrent()) return;
     showError(errorBox, err);
     matrices.classList.add("hidden");
   }

@@ -425,9 +425,9 @@ def test_the_skills_page_counts_the_uses_the_reader_picks(page, server):
     finished_episode(server)
     page.goto(server["base"] + "/")
     page.wait_for_selector("article.card")
-    for source in ("predict", "eval", "all", "episodes"):
+
+    def shows(source):
         expected = api(server["base"], f"/skills?source={source}")["codes"]
-        page.select_option("#source", source)
         if expected:  # the gallery redrawn from that source's counts
             page.wait_for_function("""([n, source]) => {
                 const cards = document.querySelectorAll('article.card');
@@ -435,9 +435,35 @@ def test_the_skills_page_counts_the_uses_the_reader_picks(page, server):
                 return cards.length === n && cloud && cloud.getAttribute('src').includes(`source=${source}&`);
             }""", arg=[len(expected), source])
             assert page.locator("article.card").first.get_attribute("data-code") == str(expected[0]["code"])
-        else:  # no uses of that kind logged: said, not an empty gallery without a word
+            assert page.locator("#empty").is_hidden()
+        else:  # no uses of that kind logged: said (naming the source), not an empty gallery without a word
+            name = page.locator(f"#source option[value='{source}']").text_content()
+            page.wait_for_function("name => document.querySelector('#summary').textContent.endsWith(`by ${name}`)",
+                                   arg=name)
             page.wait_for_selector("#empty", state="visible")
             assert page.locator("article.card").count() == 0
+
+    for source in ("predict", "eval", "all", "episodes"):
+        page.select_option("#source", source)
+        shows(source)
+
+    # An answer for a filter the reader has left arrives after the one now picked: it draws nothing.
+    held = []
+    late = lambda url: "/skills?source=predict" in url  # noqa: E731
+    page.route(late, held.append)
+    page.select_option("#source", "predict")
+    for _ in range(100):  # until the request reaches the route
+        if held:
+            break
+        page.wait_for_timeout(50)
+    assert len(held) == 1
+    page.select_option("#source", "all")
+    shows("all")
+    with page.expect_response(lambda r: "/skills?source=predict" in r.url):
+        held[0].continue_()
+    page.unroute(late)
+    page.wait_for_timeout(500)  # time for the late answer to be drawn, were it drawn
+    shows("all")
     assert not page.js_errors, page.js_errors
 
 

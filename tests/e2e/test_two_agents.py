@@ -53,9 +53,12 @@ def test_the_live_page_runs_one_instruction_on_both_agents_and_skills_shows_eith
         page.select_option("#agent", "right")
         page.wait_for_function("() => location.search.includes('agent=right')")
         right = api(server["base"], "/skills?agent=right")["codes"]
-        page.wait_for_function(f"() => document.querySelectorAll('#gallery .card').length === {len(right)}")
-        cloud = page.locator("#gallery .card img.wordcloud").first.get_attribute("src")
-        assert "agent=right" in cloud
+        page.wait_for_function("""n => {  // redrawn: the right agent's number of cards, each cloud of that agent
+            const clouds = [...document.querySelectorAll('#gallery .card img.wordcloud')];
+            return document.querySelectorAll('#gallery .card').length === n
+                && clouds.length > 0 && clouds.every((c) => c.getAttribute('src').includes('agent=right'));
+        }""", arg=len(right))
+        assert page.locator("#gallery .card").first.get_attribute("data-code") == str(right[0]["code"])
         assert not errors, errors
     finally:
         page.context.close()
