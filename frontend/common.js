@@ -316,14 +316,28 @@ function whereLine(own) {
     (own.nearest_before ? `; the gripper was nearest ${own.nearest_before}` : "") });
 }
 
+// A probe replays the episode (seconds, longer for later steps): only the box's latest probe draws,
+// and clearing the box (another episode shown) drops the one pending.
+let probeRequest = 0;
+
+export function clearProbe(box) {
+  delete box.dataset.request;
+  box.replaceChildren();
+  box.classList.add("hidden");
+}
+
 export async function probeStep(box, errorBox, episodeId, t) {
+  const request = String(++probeRequest);
+  box.dataset.request = request;
   showError(errorBox, null);
   box.classList.remove("hidden");
   box.replaceChildren(el("p", { class: "muted", text: `Replaying episode #${episodeId} to step ${t} and probing it...` }));
   try {
     const probe = await postJSON(`/episodes/${encodeURIComponent(episodeId)}/steps/${encodeURIComponent(t)}/probe`, {});
+    if (box.dataset.request !== request) return;
     box.replaceChildren(...probeView(probe));
   } catch (err) {
+    if (box.dataset.request !== request) return;
     box.replaceChildren();
     showError(errorBox, err);
   }

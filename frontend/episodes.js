@@ -1,8 +1,8 @@
 // Episodes page: GET /episodes with filters and pagination; a row opens GET /episodes/{id}.
 import { getJSON, query } from "./api.js";
 import {
-  chip, formatDate, formatSeconds, linkedStep, loadAgents, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep,
-  showError, stepItem, watchActivity,
+  chip, clearProbe, formatDate, formatSeconds, linkedStep, loadAgents, loadHealth, openInViewer, outcomeClass, outcomeText,
+  probeStep, selectStep, showError, stepItem, watchActivity,
 } from "./common.js";
 import { el, safeUrl } from "./dom.js";
 import { FilmPlayer, episodeFrames, frameButton } from "./frames.js";
@@ -116,8 +116,7 @@ async function showEpisode(id, t = null) {
     $("detail-timeline").replaceChildren(...steps.map((s) => chip(s.skill_code, { forced: Boolean(s.forced) })));
     const items = steps.map((s) => stepItem(s, (t) => openInViewer($("viewer"), errorBox, episode.id, t)
       .then(() => $("viewer-note").classList.add("hidden")), (t) => probeStep($("probe"), errorBox, episode.id, t), episode.id));
-    $("probe").replaceChildren();
-    $("probe").classList.add("hidden");
+    clearProbe($("probe"));
     if (safeUrl(episode.final_frame_url)) {
       items.push(el("li", { class: "step" },
         frameButton(episode.final_frame_urls, episode.final_frame_url, "after the last step"),
@@ -130,6 +129,7 @@ async function showEpisode(id, t = null) {
     if (t !== null && selectStep($("detail-steps"), t)) film.showStep(t);  // a link to one step
     else $("detail").scrollIntoView({ behavior: "smooth", block: "start" });
   } catch (err) {
+    if (selectedId !== id) return;
     showError(errorBox, err);
   }
 }

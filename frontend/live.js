@@ -2,7 +2,7 @@
 // show the skill-code timeline, the outcome, and a forced-code re-run side by side.
 import { getJSON, postJSON } from "./api.js";
 import {
-  agentPicker, chip, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep, showError,
+  agentPicker, chip, clearProbe, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep, showError,
   stepItem, watchActivity,
 } from "./common.js";
 import { el, safeUrl } from "./dom.js";
@@ -95,8 +95,7 @@ function display(run) {
   $("timeline").replaceChildren(...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
   $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(s, (t) => open3d(run.id, t), (t) => probe(run.id, t), run.id)));
   film.setFrames([...run.steps.values()].map(stepFrame));
-  $("probe").replaceChildren();
-  $("probe").classList.add("hidden");
+  clearProbe($("probe"));
   if (run.episode) renderDone(run);
 }
 
@@ -261,6 +260,10 @@ async function onEveryOtherAgent(first) {
   for (const name of others) {
     const run = await start({ ...first.request, task: a.task, variation: a.variation, seed: a.seed, agent: name });
     if (run) runs.push(run);
+    if (baseRun !== first) {  // the reader ran something else meanwhile: this comparison is no longer shown
+      runs.slice(1).forEach(stop);
+      return;
+    }
   }
   $("compare").replaceChildren(...runs.map((run) => compareColumn(run, `agent ${run.answer.agent}`,
     run === first ? null : run.id)));

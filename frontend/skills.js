@@ -24,7 +24,8 @@ function query() {
 }
 
 function cloud(code) {
-  const src = (kind) => `/skills/${encodeURIComponent(code)}/wordcloud.png${query()}&weighting=${kind}`;
+  const q = query();  // the card's own source and agent, even when its fallback loads after a change
+  const src = (kind) => `/skills/${encodeURIComponent(code)}/wordcloud.png${q}&weighting=${kind}`;
   const image = el("img", { class: "wordcloud", src: src(weighting()), alt: `word cloud of skill code ${code}`,
     width: 400, height: 200 });
   image.addEventListener("error", () => {
@@ -131,14 +132,18 @@ async function loadMatrices(isCurrent) {
   }
 }
 
+let analysisRequest = 0;  // as for the gallery: only the latest agent's analysis draws
+
 async function loadAnalysis() {
+  const request = ++analysisRequest;
   let report;
   try {
     report = await getJSON(`/skills/analysis${query()}`);
   } catch (err) {
-    document.getElementById("analysis-section").classList.add("hidden");
+    if (request === analysisRequest) document.getElementById("analysis-section").classList.add("hidden");
     return;  // no analysis ships with this agent: the section stays hidden
   }
+  if (request !== analysisRequest) return;
   const fixed = (v) => (typeof v === "number" ? v.toFixed(3) : "-");
   document.getElementById("analysis-summary").textContent =
     `${report.codes_in_use} of ${report.codebook_size} codes in use over ${report.transitions} demo transitions, ` +

@@ -8,6 +8,7 @@ import os
 import time
 
 import pytest
+from playwright.sync_api import expect
 
 from serving import api, api_bytes, running_server
 
@@ -138,9 +139,11 @@ def test_live_runs_an_episode_and_streams_its_steps(page, server, artifacts_dir)
     assert sent["force_code"] == forced
     assert (rerun["task"], rerun["variation"], rerun["seed"]) == (episode["task"], episode["variation"], episode["seed"])
     columns = page.locator("#compare .column")
-    assert columns.count() == 2
-    page.wait_for_function("() => document.querySelectorAll('#compare .column .outcome')[1].textContent.length > 0",
-                           timeout=EPISODE_TIMEOUT_S * 1000)
+    expect(columns).to_have_count(2)  # drawn once the page has read the POST's answer
+    page.wait_for_function("""() => {
+        const outcome = document.querySelectorAll('#compare .column .outcome')[1];
+        return Boolean(outcome) && outcome.textContent.length > 0;
+    }""", timeout=EPISODE_TIMEOUT_S * 1000)
     assert columns.nth(0).locator(".chip").count() == len(episode["steps"])
     chips = columns.nth(1).locator(".chip").all_text_contents()
     assert chips and set(chips) == {str(forced)}, chips
@@ -216,6 +219,7 @@ def test_bad_input_shows_server_errors_as_text(page, server):
     assert page.dialogs == []
     assert page.text_content("#error") == ""
     assert not page.js_errors, page.js_errors
+    wait_episode(server["base"], server["episodes"]["xss"])  # no later test sees it still logging
 
 
 def test_episodes_page_lists_the_episode(page, server, artifacts_dir):
@@ -318,6 +322,7 @@ def test_live_says_how_auto_matched_and_refuses_what_names_no_task(page, server)
     info = page.text_content("#run-info")
     assert "score" in info and "runner-up" in info and '"stack"' in info
     assert not page.js_errors, page.js_errors
+    wait_episode(server["base"], answer["id"])  # no later test sees it still logging
 
 
 def test_a_live_episode_has_a_link_that_survives_a_reload(page, server):
@@ -392,7 +397,7 @@ def test_lists_and_badges_follow_the_log_without_a_reload(page, server):
     wait_episode(server["base"], answer["id"])
     page.wait_for_function("before => document.querySelector('#summary').textContent !== before", arg=summary,
                            timeout=30_000)  # more logged uses of the codes
-    assert page.text_content("#queue-badge") == "workers: 2, queued: 0"
+    expect(page.locator("#queue-badge")).to_have_text("workers: 2, queued: 0")
     history.wait_for_function(
         "id => document.querySelector(`#episodes tbody tr[data-id='${id}'] td:nth-child(5)`).textContent === 'finished'",
         arg=answer["id"], timeout=30_000)
@@ -459,10 +464,10 @@ def test_the_skills_page_counts_the_uses_the_reader_picks(page, server):
     assert len(held) == 1
     page.select_option("#source", "all")
     shows("all")
-    with page.expect_response(lambda r: "/skills?source=predict" in r.url):
+    with page.expect_event("requestfinished", lambda r: late(r.url)):
         held[0].continue_()
     page.unroute(late)
-    page.wait_for_timeout(500)  # time for the late answer to be drawn, were it drawn
+    page.evaluate("() => new Promise((done) => setTimeout(done, 200))")  # the page's handlers run after it
     shows("all")
     assert not page.js_errors, page.js_errors
 

@@ -58,7 +58,8 @@ def test_the_live_page_runs_one_instruction_on_both_agents_and_skills_shows_eith
             return document.querySelectorAll('#gallery .card').length === n
                 && clouds.length > 0 && clouds.every((c) => c.getAttribute('src').includes('agent=right'));
         }""", arg=len(right))
-        assert page.locator("#gallery .card").first.get_attribute("data-code") == str(right[0]["code"])
+        drawn = [card.get_attribute("data-code") for card in page.locator("#gallery .card").all()]
+        assert drawn == [str(entry["code"]) for entry in right]
         assert not errors, errors
     finally:
         page.context.close()

@@ -238,7 +238,8 @@ def test_the_panel_sets_top_k_and_voxel_opacity_and_shows_a_colour_bar(browser, 
         top_k.focus()
         page.keyboard.press("Home")
         page.wait_for_selector("text=heatmap probability, top 1 voxel", timeout=10_000)
-        assert "p 0.600" in page.inner_text("body")
+        body = page.inner_text("body")
+        assert "p 0.600" in body and "p 0.100" not in body  # the colour bar now ends at the best voxel alone
 
         opacity = page.locator("[role=slider]").nth(2)
         opacity.focus()
