@@ -215,9 +215,12 @@ def test_two_tabs_keep_their_own_views(browser, viewer):
         viewer.show("episode C", three_steps(), t=2, view="tab-a")  # and a new episode in its view
         a.wait_for_selector("text=episode C", timeout=10_000)
         assert wait_until(lambda: shown_step(a) == (2, 2, 2), timeout=5)
-        time.sleep(1.0)  # give a wrongly shared scene time to arrive
         b.bring_to_front()
         assert shown_step(b) == (1, 1, 1) and "episode B" in b.inner_text("body")
+        # A marker sent to b's view after C: a wrongly shared C would have reached b before it.
+        viewer.show("episode D", three_steps()[:2], t=1, view="tab-b")
+        b.wait_for_selector("text=episode D", timeout=10_000)
+        assert "episode C" not in b.inner_text("body") and "episode C" in a.inner_text("body")
     finally:
         a.close()
         b.close()
