@@ -309,6 +309,16 @@ export function probeView(probe) {
   return parts;
 }
 
+// For a view that a reader's actions reload: each call starts a request and returns its check, true
+// until a later call starts another (an answer that arrives after a newer request is dropped, not drawn).
+export function latestOnly() {
+  let newest = 0;
+  return () => {
+    const mine = ++newest;
+    return () => mine === newest;
+  };
+}
+
 // Where the agent's own action ends, and where the gripper was before it.
 function whereLine(own) {
   if (!own || !own.nearest) return null;
@@ -316,28 +326,27 @@ function whereLine(own) {
     (own.nearest_before ? `; the gripper was nearest ${own.nearest_before}` : "") });
 }
 
-// A probe replays the episode (seconds, longer for later steps): only the box's latest probe draws,
+// A probe replays the episode (seconds, longer for later steps): only the latest probe draws,
 // and clearing the box (another episode shown) drops the one pending.
-let probeRequest = 0;
+const probeTurn = latestOnly();
 
 export function clearProbe(box) {
-  delete box.dataset.request;
+  probeTurn();
   box.replaceChildren();
   box.classList.add("hidden");
 }
 
 export async function probeStep(box, errorBox, episodeId, t) {
-  const request = String(++probeRequest);
-  box.dataset.request = request;
+  const isCurrent = probeTurn();
   showError(errorBox, null);
   box.classList.remove("hidden");
   box.replaceChildren(el("p", { class: "muted", text: `Replaying episode #${episodeId} to step ${t} and probing it...` }));
   try {
     const probe = await postJSON(`/episodes/${encodeURIComponent(episodeId)}/steps/${encodeURIComponent(t)}/probe`, {});
-    if (box.dataset.request !== request) return;
+    if (!isCurrent()) return;
     box.replaceChildren(...probeView(probe));
   } catch (err) {
-    if (box.dataset.request !== request) return;
+    if (!isCurrent()) return;
     box.replaceChildren();
     showError(errorBox, err);
   }

@@ -1,8 +1,8 @@
 // Episodes page: GET /episodes with filters and pagination; a row opens GET /episodes/{id}.
 import { getJSON, query } from "./api.js";
 import {
-  chip, clearProbe, formatDate, formatSeconds, linkedStep, loadAgents, loadHealth, openInViewer, outcomeClass, outcomeText,
-  probeStep, selectStep, showError, stepItem, watchActivity,
+  chip, clearProbe, formatDate, formatSeconds, latestOnly, linkedStep, loadAgents, loadHealth, openInViewer, outcomeClass,
+  outcomeText, probeStep, selectStep, showError, stepItem, watchActivity,
 } from "./common.js";
 import { el, safeUrl } from "./dom.js";
 import { FilmPlayer, episodeFrames, frameButton } from "./frames.js";
@@ -64,17 +64,16 @@ function row(episode) {
   return tr;
 }
 
-// Only the latest call draws: an answer for filters the reader has since changed arrives late and is dropped.
-let listRequest = 0;
+const listTurn = latestOnly();  // filters changed quickly: only the newest list draws
 
 async function loadList() {
-  const request = ++listRequest;
+  const isCurrent = listTurn();
   showError(errorBox, null);
   syncUrl();
   const f = filters();
   try {
     const page = await getJSON(`/episodes${query({ ...f, offset })}`);
-    if (request !== listRequest) return;
+    if (!isCurrent()) return;
     const items = page.items || [];
     total = Number(page.total) || 0;
     if (!items.length && offset > 0 && total > 0) {  // past the end (e.g. after a filter change)
@@ -88,7 +87,7 @@ async function loadList() {
     $("prev").disabled = offset <= 0;
     $("next").disabled = offset + items.length >= total;
   } catch (err) {
-    if (request !== listRequest) return;
+    if (!isCurrent()) return;
     showError(errorBox, err);
   }
 }

@@ -1,6 +1,6 @@
 // Skills page: a gallery of skill codes (GET /skills) and the word/task x code heatmaps.
 import { getJSON } from "./api.js";
-import { agentPicker, agentQuery, chip, loadHealth, showError, watchActivity } from "./common.js";
+import { agentPicker, agentQuery, chip, latestOnly, loadHealth, showError, watchActivity } from "./common.js";
 import { el } from "./dom.js";
 
 const MAX_TASKS = 3;
@@ -132,18 +132,18 @@ async function loadMatrices(isCurrent) {
   }
 }
 
-let analysisRequest = 0;  // as for the gallery: only the latest agent's analysis draws
+const analysisTurn = latestOnly();  // agents switched quickly: only the newest agent's analysis draws
 
 async function loadAnalysis() {
-  const request = ++analysisRequest;
+  const isCurrent = analysisTurn();
   let report;
   try {
     report = await getJSON(`/skills/analysis${query()}`);
   } catch (err) {
-    if (request === analysisRequest) document.getElementById("analysis-section").classList.add("hidden");
+    if (isCurrent()) document.getElementById("analysis-section").classList.add("hidden");
     return;  // no analysis ships with this agent: the section stays hidden
   }
-  if (request !== analysisRequest) return;
+  if (!isCurrent()) return;
   const fixed = (v) => (typeof v === "number" ? v.toFixed(3) : "-");
   document.getElementById("analysis-summary").textContent =
     `${report.codes_in_use} of ${report.codebook_size} codes in use over ${report.transitions} demo transitions, ` +
@@ -166,12 +166,10 @@ async function loadAnalysis() {
 }
 
 // The codes' cards, summary and matrices from GET /skills (of the uses the source filter picks).
-// Only the latest call draws: an answer for a filter the reader has since changed arrives late and is dropped.
-let codesRequest = 0;
+const codesTurn = latestOnly();  // the filter changed quickly: only the newest gallery draws
 
 async function loadCodes() {
-  const request = ++codesRequest;
-  const isCurrent = () => request === codesRequest;
+  const isCurrent = codesTurn();
   const errorBox = document.getElementById("error");
   const gallery = document.getElementById("gallery");
   const empty = document.getElementById("empty");
