@@ -13,10 +13,16 @@ from sim.collect import EVAL_SEED_BASE, collect
 from sim.env import TaskEnv
 from sim.keyframes import discover_keyframes
 
+# The mean keyframes of RLBench's demos as PerAct's heuristic finds them (PerAct, Table 3): what
+# our experts' waypoints are matched against.
+RLBENCH_KEYFRAMES = {"open_drawer": 3.0, "meat_off_grill": 5.0, "slide_block_to_color_target": 4.7, "turn_tap": 2.0,
+                     "close_jar": 6.0, "stack_blocks": 14.6, "light_bulb_in": 7.0, "push_buttons": 3.8}
+
 
 def expert_episode(task: str, seed: int, variation: int | None = None) -> dict:
     """Run the expert once without rendering: solved (and why not), its keyframes as PerAct's
-    heuristic finds them in the recorded steps, and how each motion was found."""
+    heuristic finds them in the recorded steps, the actions it took until the success check first
+    held (what an agent must get right: episodes end on success), and how each motion was found."""
     with TaskEnv(task) as env:
         env.reset(seed, variation, render=False)
         steps: list[dict] = []
@@ -24,12 +30,16 @@ def expert_episode(task: str, seed: int, variation: int | None = None) -> dict:
                                                    "velocity": env.scene.robot.arm_qd().tolist()})
         env.scene.record()
         why = "success check true at reset" if env.success() else None
+        actions, until_success = 0, None
         if why is None:
             for waypoint in env.expert():
                 result = env.step(waypoint.action, render=False)
+                actions += 1
                 if result.failure is not None:
                     why = f"{waypoint.phase}: {result.failure.value}"
                     break
+                if result.success and until_success is None:
+                    until_success = actions
         env.scene.recorder = None
         if why is None:
             env.scene.settle(env.task.settle_seconds)
@@ -37,7 +47,7 @@ def expert_episode(task: str, seed: int, variation: int | None = None) -> dict:
         keyframes = discover_keyframes([float(s["open"]) for s in steps], [s["velocity"] for s in steps])
         motions = env.scene.motions
         return {"seed": seed, "variation": env.variation, "solved": why is None, "why": why,
-                "keyframes": len(keyframes), "planned": sum(m.planned for m in motions), "motions": len(motions),
+                "keyframes": len(keyframes), "until_success": until_success or actions, "planned": sum(m.planned for m in motions), "motions": len(motions),
                 "plan_ms": [m.plan_ms for m in motions]}
 
 
@@ -51,7 +61,8 @@ def expert_success(tasks: list[str], seeds: int, workers: int, progress: bool = 
         results = pool.map(expert_episode, [j[0] for j in jobs], [j[1] for j in jobs])
         for (task, _), row in tqdm(zip(jobs, results), total=len(jobs), desc="expert", disable=not progress):
             outcomes[task].append(row)
-    return {task: summarize_episodes(rows) for task, rows in outcomes.items()}
+    return {task: {**summarize_episodes(rows), "rlbench_keyframes": RLBENCH_KEYFRAMES.get(task)}
+            for task, rows in outcomes.items()}
 
 
 def summarize_episodes(rows: list[dict]) -> dict:
@@ -62,6 +73,7 @@ def summarize_episodes(rows: list[dict]) -> dict:
         "expert_success": sum(r["solved"] for r in rows) / len(rows),
         "mean_keyframes": round(float(np.mean(keyframes)), 2),
         "max_keyframes": int(max(keyframes)),
+        "mean_until_success": round(float(np.mean([r["until_success"] for r in rows])), 2),
         "plan_ms_p50": round(float(np.percentile(plan_ms, 50)), 1) if plan_ms else None,
         "plan_ms_p95": round(float(np.percentile(plan_ms, 95)), 1) if plan_ms else None,
         "planned_share": round(sum(r["planned"] for r in rows) / motions, 4) if motions else 0.0,

@@ -193,7 +193,12 @@ class Scene:
         if path is None:
             return Failure.INVALID_PATH
         if not self._already_at(action):
-            self._follow(path)  # a gripper-only action (same pose) neither moves nor waits
+            self._follow(path)
+        elif action.gripper_open != self.gripper_open:
+            # A gripper-only action (same pose) is an action of its own, as RLBench's release
+            # waypoint: one recorded step at rest before the gripper acts, so PerAct's heuristic
+            # finds the stop before it as a keyframe of its own.
+            self.record()
         if action.gripper_open != self.gripper_open:
             self._actuate_gripper(action.gripper_open)
         return None

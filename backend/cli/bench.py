@@ -19,21 +19,22 @@ def bench_sim(
     workers: int = typer.Option(2, min=1, help="Worker processes."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
-    """Expert success per task with its keyframes (mean, most) and motion planning (time p50/p95,
-    share of motions planned), time to render the 4 cameras, wall time to collect demos."""
+    """Expert success per task with its keyframes (mean beside RLBench's, most, actions until the
+    success check holds) and motion planning (time p50/p95, share of motions planned), time to render the 4 cameras, wall time to collect demos."""
     from sim import bench
 
     report = bench.run(tasks_or_fail(tasks), seeds=seeds, demos=demos, workers=workers, progress=not as_json)
     if as_json:
         print(json.dumps(report, indent=2))
         return
-    print(f"{'task':32s} {'expert':>7s} {'keyframes':>9s} {'most':>5s} {'planned':>8s} {'plan p50':>9s} {'p95':>7s}"
-          f"  ({seeds} seeds)")
+    print(f"{'task':32s} {'expert':>7s} {'keyframes':>9s} {'RLBench':>8s} {'most':>5s} {'to success':>10s} "
+          f"{'planned':>8s} {'plan p50':>9s} {'p95':>7s}  ({seeds} seeds)")
     for name, row in report["tasks"].items():
         p50 = f"{row['plan_ms_p50']:.0f} ms" if row["plan_ms_p50"] is not None else "-"
         p95 = f"{row['plan_ms_p95']:.0f} ms" if row["plan_ms_p95"] is not None else "-"
-        print(f"{name:32s} {row['expert_success']:7.0%} {row['mean_keyframes']:9.1f} {row['max_keyframes']:5d} "
-              f"{row['planned_share']:8.0%} {p50:>9s} {p95:>7s}")
+        rlbench = f"{row['rlbench_keyframes']:.1f}" if row["rlbench_keyframes"] is not None else "-"
+        print(f"{name:32s} {row['expert_success']:7.0%} {row['mean_keyframes']:9.2f} {rlbench:>8s} "
+              f"{row['max_keyframes']:5d} {row['mean_until_success']:10.2f} {row['planned_share']:8.0%} {p50:>9s} {p95:>7s}")
         for failure in row["failures"][:3]:
             print(f"{'':34s}seed {failure['seed']}: {failure['reason']}")
     print(f"render 4 cameras: {report['render_ms']:.0f} ms")

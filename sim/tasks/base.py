@@ -190,18 +190,21 @@ class Task(ABC):
         local = Rotation.from_quat(tcp_quat).inv().apply(object_pos - tcp_pos)
         return np.asarray(object_position) - Rotation.from_quat(quat_down(yaw)).apply(local)
 
-    def place_and_twist(self, body: int, seat, yaw: float, twist: float) -> Iterator[Waypoint]:
+    def place_and_twist(self, body: int, seat, yaw: float, twist: float, release_apart: bool = False
+                        ) -> Iterator[Waypoint]:
         """Carry the held `body` above `seat`, lower it there, turn it by `twist` about the
-        vertical while holding it (screwing), let go and back off."""
+        vertical while holding it (screwing) and let go there: at the end of the turn (close_jar's
+        last RLBench waypoint), or with `release_apart` as a waypoint of its own (light_bulb_in's).
+        No retreat: the episode ends on success."""
         seat = np.asarray(seat, dtype=float)
         above = seat + np.array([0.0, 0.0, 0.1])
         yield waypoint("move", self.tcp_for_held(body, above, yaw), quat_down(yaw), False)
         yield waypoint("place", self.tcp_for_held(body, seat, yaw), quat_down(yaw), False, ignore_collisions=True)
         turned = yaw + twist
         tcp = self.tcp_for_held(body, seat, turned)  # same spot, the object turned about its own axis
-        yield waypoint("rotate", tcp, quat_down(turned), False, ignore_collisions=True)
-        yield waypoint("release", tcp, quat_down(turned), True, ignore_collisions=True)
-        yield waypoint("retreat", tcp + np.array([0.0, 0.0, 0.12]), quat_down(turned), True, ignore_collisions=True)
+        yield waypoint("rotate", tcp, quat_down(turned), not release_apart, ignore_collisions=True)
+        if release_apart:
+            yield waypoint("release", tcp, quat_down(turned), True, ignore_collisions=True)
 
     @staticmethod
     def pick(position, yaw: float, approach: float = 0.12, lift: float = 0.15) -> Iterator[Waypoint]:
@@ -214,13 +217,11 @@ class Task(ABC):
         yield waypoint("lift", position + lift * up, quat, False, ignore_collisions=True)
 
     @staticmethod
-    def place(position, yaw: float, approach: float = 0.12, retreat: float | None = 0.12) -> Iterator[Waypoint]:
-        """Carry to above `position`, lower, release, and back off upwards (`retreat` None: stay)."""
+    def place(position, yaw: float, approach: float = 0.12) -> Iterator[Waypoint]:
+        """Carry to above `position`, lower and let go there (the gripper opens at the end of the
+        lowering, as RLBench's place waypoint does; no retreat)."""
         position = np.asarray(position, dtype=float)
         up = np.array([0.0, 0.0, 1.0])
         quat = quat_down(yaw)
         yield waypoint("move", position + approach * up, quat, False)
-        yield waypoint("place", position, quat, False, ignore_collisions=True)
-        yield waypoint("release", position, quat, True, ignore_collisions=True)
-        if retreat is not None:
-            yield waypoint("retreat", position + retreat * up, quat, True, ignore_collisions=True)
+        yield waypoint("place", position, quat, True, ignore_collisions=True)

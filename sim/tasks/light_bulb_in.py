@@ -141,4 +141,4 @@ class LightBulbIn(Task):
         yield from self.pick(bulb_pos + np.array([0.0, 0.0, GLASS_CENTER]), grasp_yaw, lift=0.15)
 
         seat = np.array([*self.lamp_xy, LAMP_FLOOR - BULB_BOTTOM + PLACE_CLEARANCE])
-        yield from self.place_and_twist(self.bulb, seat, grasp_yaw, TWIST)
+        yield from self.place_and_twist(self.bulb, seat, grasp_yaw, TWIST, release_apart=True)

@@ -3,7 +3,8 @@
 The cabinet stands on a plinth on the robot's left, its front facing the robot's right. Each
 drawer is a box on a prismatic joint that slides out along the cabinet's -x axis, with a
 horizontal bar handle on two posts. The expert grips the named handle with the hand horizontal (fingers closing up and
-down on the bar), pulls it straight out along the drawer's axis and lets go.
+down on the bar), pulls it straight out along the drawer's axis
+(RLBench's three waypoints: in front of the handle, on it, pulled).
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ HANDLE_STANDOFF = 0.035  # bar centre in front of the drawer front
 HANDLE_HALF = (0.008, 0.05, 0.008)
 PULL = 0.20  # how far the expert pulls
 PREGRASP = 0.10  # approach distance in front of the handle
-RETREAT = 0.08
 
 CABINET_COLOR = rgba((0.4, 0.24, 0.12))
 DRAWER_COLOR = rgba((0.93, 0.9, 0.82))  # cream fronts: distinct from the wooden table and carcass
@@ -99,6 +99,5 @@ class OpenDrawer(Task):
         yield waypoint("approach", self._handle_position() - PREGRASP * inward, quat, True)
         yield waypoint("grasp", self._handle_position(), quat, False, ignore_collisions=True)
         # Pull straight out along the drawer's axis; the handle moves with the hand.
+        # RLBench's three waypoints end here, the handle still held: the drawer is open.
         yield waypoint("pull", self._handle_position() - PULL * inward, quat, False, ignore_collisions=True)
-        yield waypoint("release", self.scene.robot.tcp_pose()[0], quat, True, ignore_collisions=True)
-        yield waypoint("retreat", self._handle_position() - RETREAT * inward, quat, True, ignore_collisions=True)

@@ -41,7 +41,7 @@ SPRING_FORCE = 3.0  # N: the position motor that brings the cap back up
 LIT_COLOR = "lime"  # RLBench's pressed green, (0, 1, 0)
 
 FINGERTIP_BELOW_TCP = 0.008  # closed Panda fingertips reach this far below the TCP (measured)
-APPROACH_HEIGHT = 0.06  # above the cap top for the approach and the retreat
+APPROACH_HEIGHT = 0.06  # above the cap top for the approach
 
 
 class PushButtons(Task):
@@ -135,5 +135,5 @@ class PushButtons(Task):
             above = top + np.array([0.0, 0.0, APPROACH_HEIGHT])
             # The gripper closes above the first button: the fingers pressed together push the cap.
             yield waypoint("approach", above, quat, False)
+            # RLBench's two waypoints a button: above it, pressed; the next approach leaves the cap.
             yield waypoint("press", top - np.array([0.0, 0.0, PRESS_DEPTH]), quat, False, ignore_collisions=True)
-            yield waypoint("retreat", above, quat, False, ignore_collisions=True)

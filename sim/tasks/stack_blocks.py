@@ -135,6 +135,6 @@ class StackBlocks(Task):
         # 90 deg, so take the wrist yaw nearest 0 that does it: the last joint stays mid-range.
         place_yaw = closest_grasp_yaw(self.gripper_yaw() + target_yaw - yaw_of(block_quat), 0.0)
         block_goal = np.array([*target_xy, support_z + BLOCK_HALF + PLACE_CLEARANCE])
-        # No retreat after the release: the next approach is planned around the stack (as RLBench's
-        # five waypoints a block), so a 4-block stack needs 20 keyframes, within the 25-step limit.
-        yield from self.place(self.tcp_for_held(body, block_goal, place_yaw), place_yaw, retreat=None)
+        # No retreat after the release: the next approach is planned around the stack, so a block
+        # takes five keyframes and a 4-block stack 20, within the 25-step limit.
+        yield from self.place(self.tcp_for_held(body, block_goal, place_yaw), place_yaw)

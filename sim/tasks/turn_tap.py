@@ -3,8 +3,8 @@
 The faucet is a base plate with a central column and spout pointing at the robot, and two
 tap levers on pedestals left and right of it, each on a revolute joint about the vertical.
 "Left" is the robot's left (+y of the faucet, whose spout faces the robot). The expert grips
-the named lever top-down over its axis, turns the gripper yaw by 100 degrees while holding
-it, lets go and backs off upwards.
+the named lever top-down over its axis and turns the gripper yaw by 100 degrees while holding
+it (RLBench's two waypoints: to the handle, turned).
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ TAP_LIMIT = 2.6  # the joint turns either way up to this (rad)
 TURNED = 1.57  # success: the named tap turned further than this from where it started
 TURN = np.radians(100.0)  # how far the expert turns the gripper
 GRASP_DEPTH = 0.004  # the TCP this far above the lever's centre: fingertips stay above the pedestal
-APPROACH = 0.10
 
 BODY_COLOR = rgba("silver")
 LEVER_COLOR = rgba("blue")  # stands out from the silver body, the table and the white arm
@@ -81,10 +80,8 @@ class TurnTap(Task):
         yaw = closest_grasp_yaw(yaw_of(quaternion), 0.0, np.pi)
         turned_yaw = yaw - TURN if yaw > 0 else yaw + TURN
         grasp = position + np.array([0.0, 0.0, GRASP_DEPTH])
-        above = grasp + np.array([0.0, 0.0, APPROACH])
-        yield waypoint("approach", above, quat_down(yaw), True)
-        yield waypoint("grasp", grasp, quat_down(yaw), False, ignore_collisions=True)
-        # Turning about the TCP, which sits on the tap's axis, turns the lever with it.
+        # RLBench's two waypoints: on the handle (the motion layer comes down onto it from above
+        # when the straight path is blocked), then turned. Turning about the TCP, which sits on
+        # the tap's axis, turns the lever with it.
+        yield waypoint("grasp", grasp, quat_down(yaw), False)
         yield waypoint("rotate", grasp, quat_down(turned_yaw), False, ignore_collisions=True)
-        yield waypoint("release", grasp, quat_down(turned_yaw), True, ignore_collisions=True)
-        yield waypoint("retreat", above, quat_down(turned_yaw), True, ignore_collisions=True)

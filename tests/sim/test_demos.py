@@ -43,7 +43,8 @@ def test_every_step_has_an_expert_phase_and_state(demo):
         assert len(step["joint_velocities"]) == 7 and len(step["gripper_pose"]) == 7
         assert set(step["bodies"]) >= {"grill", "chicken", "steak"}
     phases = [w["phase"] for w in demo.meta["waypoints"]]
-    assert phases[:3] == ["approach", "grasp", "lift"] and "release" in phases
+    # RLBench's five waypoints: the gripper opens where the place ends
+    assert phases == ["approach", "grasp", "lift", "move", "place"]
 
 
 def test_keyframe_actions_and_observations(demo):
