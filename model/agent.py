@@ -9,8 +9,9 @@ observations sampled within the snippet vote).
 
 from __future__ import annotations
 
+import unicodedata
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -18,15 +19,38 @@ import torch
 from model.checkpoint import decoding_of, load_checkpoint
 from model.config import Config
 from model.decoding import SHIFTED_READOUTS as SHIFTED
-from model.decoding import Decoder, Decoding, GripperState, action_delta, needs_shifted_pass
+from model.decoding import Decoder, Decoding, GripperState, action_delta, read_outputs
 from model.inputs import MAX_HISTORY, camera_arrays, history_tensors, image_stack, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
-from model.targets import half_voxel_shift
+from model.skill import check_codes
 from model.text import TextEncoder, TextEncoderMismatchError, load_text_encoder
 from sim.actions import Action
 from sim.observation import Observation
 
 MAX_INSTRUCTION_CHARS = 500
+
+
+def clean_instruction(value) -> str:
+    """The one check of an instruction, at the edge and inside alike: a non-empty string of valid
+    Unicode (no lone surrogate) without control characters (NUL and the others), at most
+    MAX_INSTRUCTION_CHARS long; format characters (bidi overrides, zero-width joiners and spaces)
+    are removed and the rest NFKC-normalised, so what is read and logged is what a page shows,
+    never re-ordered. A ValueError says what was wrong without repeating the text."""
+    if not isinstance(value, str):
+        raise ValueError(f"the instruction must be a string, got {type(value).__name__}")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError("the instruction is not valid Unicode (it holds a lone surrogate)") from None
+    controls = sorted({f"U+{ord(c):04X}" for c in value if unicodedata.category(c) == "Cc"})
+    if controls:
+        raise ValueError(f"the instruction holds control characters ({', '.join(controls[:5])}): type plain text")
+    value = unicodedata.normalize("NFKC", "".join(c for c in value if unicodedata.category(c) != "Cf"))
+    if not value.strip():
+        raise ValueError("the instruction is empty")
+    if len(value) > MAX_INSTRUCTION_CHARS:
+        raise ValueError(f"the instruction has {len(value)} characters; at most {MAX_INSTRUCTION_CHARS}")
+    return value
 
 
 @dataclass
@@ -50,7 +74,8 @@ class Agent:
     def __init__(self, net: ExPerActNet, config: Config, encoder: TextEncoder, source: str = "memory",
                  trained_steps: int = 0, decoding: Decoding = Decoding()):
         if decoding.readout in SHIFTED and config.model.policy != "perceiver":
-            raise ValueError(f"the {decoding.readout} readout shifts the voxel grid's scene: this policy reads no voxels")
+            raise ValueError(f"the {decoding.readout} readout reads a second heatmap of the scene shifted by half a "
+                             f"voxel: a perceiver bottom level's, not a {config.model.policy!r} one's")
         if why := encoder.mismatch(config.model):
             raise TextEncoderMismatchError(why)
         self.decoding = decoding
@@ -58,11 +83,7 @@ class Agent:
         self.net = net.eval()
         self.config = config
         self.encoder = encoder
-        self.voxelizer = self.decoder.voxelizer
-        d = config.model.voxel_size
-        self._voxels = torch.empty(1, 10, d, d, d)  # reused every step (see model/voxel.py)
-        self._shifted_voxels = torch.empty(1, 10, d, d, d)  # the shifted readout's second grid
-        self._cloud: tuple[torch.Tensor, torch.Tensor] | None = None  # the last observation's points, colours
+        self.last_outputs: dict = {}  # the bottom level's outputs for the last observation acted on
         self.source = source
         self.trained_steps = trained_steps
         self.reset()
@@ -87,26 +108,16 @@ class Agent:
         self.timestep = 0
 
     @property
-    def last_voxels(self) -> torch.Tensor:
-        """(10, D, D, D): the voxel grid of the last observation acted on (overwritten by the next)."""
-        return self._voxels[0]
-
-    @property
     def codebook_size(self) -> int:
         return self.config.model.codebook_size if self.config.model.use_skill else 0
 
-    def _check(self, observation: Observation, instruction: str, force_code: int | None) -> None:
-        if not isinstance(instruction, str) or not instruction.strip():
-            raise ValueError("the instruction is empty")
-        if len(instruction) > MAX_INSTRUCTION_CHARS:
-            raise ValueError(f"the instruction has {len(instruction)} characters; at most {MAX_INSTRUCTION_CHARS}")
+    def _check(self, observation: Observation, instruction: str, force_code: int | None) -> str:
+        """The instruction as read (`clean_instruction`), once the observation and the code are checked."""
+        instruction = clean_instruction(instruction)
         observation.validate(image_size=self.config.model.image_size)
         if force_code is not None:
-            if not self.config.model.use_skill:
-                raise ValueError("this model has no skill level (use_skill is off): a code cannot be forced")
-            if not 0 <= int(force_code) < self.codebook_size:
-                raise ValueError(f"skill code {force_code} out of range: the codebook has codes "
-                                 f"0..{self.codebook_size - 1}")
+            check_codes(force_code, self.codebook_size)
+        return instruction
 
     @torch.no_grad()
     def act(self, observation: Observation, instruction: str, force_code: int | None = None,
@@ -114,7 +125,7 @@ class Agent:
         """The next keyframe action. `force_code` puts that code into the bottom level; a code in
         `ban_codes` is replaced by the nearest allowed one (both are interventions: the trace
         says `forced`)."""
-        self._check(observation, instruction, force_code)
+        instruction = self._check(observation, instruction, force_code)
         if ban_codes and (force_code is not None or not set(range(self.codebook_size)) - set(ban_codes)):
             raise ValueError("ban_codes needs a skill level, no forced code, and at least one code left")
         batch = self.observe(observation, instruction)
@@ -126,6 +137,7 @@ class Agent:
             force_code = int(distances.argmin())
             outputs, skill = self._forward(batch, torch.tensor([force_code]))
         action, trace = self._decode(outputs, skill, force_code, observation, batch)
+        self.last_outputs = outputs
         self.timestep += 1
         return action, trace
 
@@ -136,7 +148,7 @@ class Agent:
         (translation metres, rotation degrees, gripper flip). The history is left untouched."""
         if not self.config.model.use_skill:
             raise ValueError("this model has no skill level (use_skill is off): there are no codes to force")
-        self._check(observation, instruction, None)
+        instruction = self._check(observation, instruction, None)
         with self.probing():
             batch = self.observe(observation, instruction)
             outputs, skill = self._forward(batch)
@@ -149,21 +161,8 @@ class Agent:
         return {"own": {"code": own_trace.code, "action": own.to_dict()}, "codes": rows}
 
     def _forward(self, batch: Batch, force_code: torch.Tensor | None = None) -> tuple[dict, object]:
-        """The network on the observation `observe` built; where the decoding reads the scene shifted
-        by half a voxel too (`needs_shifted_pass`), also that translation heatmap, from the policy
-        alone (the top level sees camera images, not voxels: its code stands for both)."""
-        if self.decoding.readout not in SHIFTED:
-            return self.net(batch, force_code=force_code)
-        lang_tokens, skill, skill_output = self.net.top_level(batch, force_code)
-        outputs = self.net.bottom_level(batch, lang_tokens, skill)
-        if not bool(needs_shifted_pass(self.decoding, batch.proprio, outputs)[0]):
-            return outputs, skill_output
-        points, colors = self._cloud
-        voxels = self.voxelizer((points + half_voxel_shift(self.voxelizer))[None], colors[None],
-                                out=self._shifted_voxels)
-        outputs["translation_shifted"] = self.net.bottom_level(replace(batch, voxels=voxels), lang_tokens,
-                                                               skill)["translation"]
-        return outputs, skill_output
+        """The network on the observation `observe` built, as the decoding reads it."""
+        return read_outputs(self.net, batch, self.decoding, force_code)
 
     @contextmanager
     def probing(self):
@@ -191,11 +190,10 @@ class Agent:
         images, proprios, times = history_tensors([h[0] for h in self.history], [h[1] for h in self.history],
                                                   [h[2] for h in self.history], cfg.skill_image_size)
         points, colors = point_cloud(cameras)
-        self._cloud = (points, colors)
         tokens, mask = self.encoder.encode([instruction])
         steps = len(self.history)
         batch = Batch(
-            voxels=self.voxelizer(points[None], colors[None], out=self._voxels), proprio=proprio[None],
+            points=points[None], colors=colors[None], proprio=proprio[None],
             lang_tokens=tokens,
             lang_mask=mask, history_images=images[None], history_proprio=proprios[None],
             history_timesteps=times[None], history_mask=torch.ones(1, steps, dtype=torch.bool),
@@ -218,7 +216,7 @@ class Agent:
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
         gripper = outputs["gripper"].softmax(-1)[0]
         collision = outputs["collision"].softmax(-1)[0]
-        top = self.decoder.top_voxels(outputs)
+        top = self.decoder.top_cells(outputs)
         code, distances = None, []
         if skill is not None:
             code = int(force_code) if force_code is not None else int(skill.vote[0])

@@ -18,10 +18,12 @@ from einops import rearrange
 from torch import nn
 
 from model.config import ModelConfig
+from model.bottom import BottomLevel, target_positions
+from model.inputs import CAMERAS, CHANNELS_PER_CAMERA, PROPRIO_DIM
+from model.layers import mean_pool
+from model.policy import accuracy, losses, voxel_targets
+from model.targets import cell_centres, grid_cells
 
-CAMERAS = 4
-CHANNELS_PER_CAMERA = 4  # RGB + depth (model/inputs.image_stack)
-PROPRIO_DIM = 4
 
 
 class SpatialSoftmax(nn.Module):
@@ -36,10 +38,12 @@ class SpatialSoftmax(nn.Module):
         return rearrange(attention @ grid, "b c two -> b (c two)")
 
 
-class ImageBCPolicy(nn.Module):
+class ImageBCPolicy(BottomLevel):
     def __init__(self, cfg: ModelConfig, hidden: int = 256):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
+        bounds = torch.tensor(cfg.bounds, dtype=torch.float32)
+        self.register_buffer("low", bounds[:3], persistent=False)
+        self.register_buffer("cell", (bounds[3:] - bounds[:3]) / cfg.voxel_size, persistent=False)
         layers, previous = [], CHANNELS_PER_CAMERA
         for width in cfg.skill_cnn_channels:
             layers += [nn.Conv2d(previous, width, 3, stride=2, padding=1), nn.GELU()]
@@ -62,17 +66,24 @@ class ImageBCPolicy(nn.Module):
         points = rearrange(self.keypoints(self.cnn(per_camera)), "(b n) k -> b (n k)", b=batch)
         parts = [points, proprio]
         if self.language is not None:
-            weights = lang_mask.float().unsqueeze(-1)
-            pooled = (lang_tokens * weights).sum(1) / weights.sum(1).clamp(min=1.0)
-            parts.append(self.language(pooled))
+            parts.append(self.language(mean_pool(lang_tokens, lang_mask)))
         out = self.mlp(torch.cat(parts, dim=-1))
         d, bins = self.cfg.voxel_size, self.cfg.rotation_bins
         x, y, z = out[:, :d], out[:, d:2 * d], out[:, 2 * d:3 * d]
         rest = out[:, 3 * d:]
         translation = x[:, :, None, None] + y[:, None, :, None] + z[:, None, None, :]
         return {
-            "translation": translation,
+            "translation": translation, "translation_low": self.low.expand(batch, 3),
+            "translation_cell": self.cell.expand(batch, 3),
             "rotation": rearrange(rest[:, :3 * bins], "b (r k) -> b r k", r=3),
             "gripper": rest[:, 3 * bins:3 * bins + 2],
             "collision": rest[:, 3 * bins + 2:],
         }
+
+    def loss(self, outputs: dict, targets: dict) -> tuple[dict, dict]:
+        """The Perceiver's losses on the factorised heatmap's grid."""
+        flat = voxel_targets(outputs, target_positions(targets, outputs["translation"].shape[0]))
+        return losses(outputs, {**targets, "translation": flat}), {"translation_accuracy": accuracy(outputs, flat)}
+
+    def snap(self, positions: torch.Tensor) -> torch.Tensor:
+        return cell_centres(grid_cells(positions, self.low, self.cell, self.cfg.voxel_size), self.low, self.cell)

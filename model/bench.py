@@ -1,5 +1,5 @@
-"""`experact bench model`: voxelize time, train step time and peak memory, act latency,
-parameter counts, per configuration. Each configuration is measured in its own process, so
+"""`experact bench model`: voxelize time, train step time (and seconds per sample) and peak
+memory, act latency, parameter counts, per configuration. Each configuration is measured in its own process, so
 its peak memory (the process's maximum resident set) is its own."""
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from model.agent import Agent
 from model.config import get_config
 from model.inputs import camera_arrays, point_cloud
 from model.network import Batch, ExPerActNet
-from model.policy import losses
 from model.text import load_text_encoder
 from model.voxel import Voxelizer
 from sim.env import TaskEnv
@@ -64,16 +63,16 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
     # The paper size at its batch of 16 needs a GPU; on a CPU one sample per step is measured.
     batch_size = batch_size or (1 if name == "paper" and not torch.cuda.is_available() else config.train.batch_size)
     batch = _repeat_batch(agent.observe(observation, instruction), batch_size)
-    d = cfg.voxel_size
-    targets = {"translation": torch.randint(0, d ** 3, (batch_size,)),
+    low, high = torch.tensor(cfg.bounds[:3]), torch.tensor(cfg.bounds[3:])
+    targets = {"position": low + torch.rand(batch_size, 3) * (high - low),
                "rotation": torch.randint(0, cfg.rotation_bins, (batch_size, 3)),
                "gripper": torch.randint(0, 2, (batch_size,)), "collision": torch.randint(0, 2, (batch_size,))}
     optimizer = Lamb(net.parameters(), lr=config.train.lr)
     net.train()
 
     def train_step():
-        outputs, skill = net(batch)
-        loss = losses(outputs, targets)["total"] + (skill.commit_loss if skill is not None else 0.0)
+        outputs, skill = net(batch, focus=targets["position"])
+        loss, _, _ = net.loss(outputs, skill, targets)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -85,9 +84,11 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
         "skill": sum(p.numel() for p in net.skill.parameters()) if net.skill is not None else 0,
     }
     return {
-        "config": name, "voxel_size": d, "points": int(points.shape[0]), "threads": torch.get_num_threads(),
+        "config": name, "bottom_level": cfg.policy, "voxel_size": cfg.voxel_size, "points": int(points.shape[0]),
+        "threads": torch.get_num_threads(), "action_resolution_m": net.policy.action_resolution(),
         "voxelize_ms": round(voxelize_ms, 2), "voxelize_fresh_grid_ms": round(fresh_ms, 2),
         "train_step_s": round(step_ms / 1000, 3), "train_batch_size": batch_size,
+        "train_seconds_per_sample": round(step_ms / 1000 / batch_size, 4),
         "peak_memory_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "act_ms_p50": round(float(np.percentile(act_times, 50)), 1),
         "act_ms_p95": round(float(np.percentile(act_times, 95)), 1),

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from model.config import Config, get_config
 from model.decoding import Decoding
 
 FORMAT = "experact-checkpoint/1"
@@ -59,7 +60,46 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     for key in ("weights", "config", "text_encoder", "provenance"):
         if key not in payload:
             raise CheckpointError(f"{path}: missing {key!r}")
-    return payload
+    return upgrade(payload)
+
+
+# The Perceiver policy's parameters before its voxel level, conditioning and heads became modules
+# of their own (shared with the other bottom levels): old prefix -> new prefix.
+PERCEIVER_RENAMES = {
+    **{f"policy.{name}": f"policy.level.{name}" for name in (
+        "input_conv", "film", "late_film", "patchify", "pos_embedding", "to_tokens", "upsample", "final_conv",
+        "translation_conv")},
+    **{f"policy.{name}": f"policy.level.core.{name}" for name in (
+        "latents", "encoder_attn", "encoder_ff", "layers", "decoder_attn")},
+    "policy.lang_proj": "policy.conditioning.lang_proj", "policy.skill_proj": "policy.conditioning.skill_proj",
+    "policy.head": "policy.heads.net", "policy.hover_head": "policy.heads.hover",
+}
+
+
+def upgrade(payload: dict) -> dict:
+    """A checkpoint in the current layout, whatever layout it was saved in: the rest of the code
+    sees only this one. Weights named as before the layers were shared are renamed (the maths is
+    the same); such a payload is marked `upgraded_from`, since its optimizer state follows the old
+    parameter order and cannot resume a run."""
+    weights = payload["weights"]
+    if "policy.input_conv.0.weight" not in weights:
+        return payload
+    renamed = {}
+    for key, value in weights.items():
+        for old, new in PERCEIVER_RENAMES.items():
+            if key == old or key.startswith(old + "."):
+                key = new + key[len(old):]
+                break
+        renamed[key] = value
+    return {**payload, "weights": renamed, "upgraded_from": "perceiver parameters before model/layers.py"}
+
+
+def config_of(source: str) -> Config:
+    """A configuration by spec ("cpu", "c2f:c2f_extent=0.16") or, for a path to a checkpoint, the
+    one it was trained with; a ValueError (or CheckpointError) names what is wrong."""
+    if source.endswith(".pt") or Path(source).is_file():
+        return Config.from_dict(load_checkpoint(source)["config"])
+    return get_config(source)
 
 
 def decoding_of(payload: dict) -> Decoding:

@@ -12,7 +12,12 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from sim.geometry import SCENE_BOUNDS
 
 
-POLICIES = ("perceiver", "image_bc")
+# The bottom levels (model/bottom.py's interface): PerAct's Perceiver over one voxel grid
+# (model/policy.py), coarse-to-fine voxel grids (model/c2f.py), virtual orthographic views
+# (model/views.py); and the plain image behaviour-cloning baseline of Table 1 (model/bc.py).
+POLICIES = ("perceiver", "c2f", "views", "image_bc")
+POLICY_NAMES = {"perceiver": "Perceiver over one voxel grid", "c2f": "coarse-to-fine voxels",
+                "views": "virtual views", "image_bc": "image behaviour cloning"}  # as the pages name them
 LR_SCHEDULES = ("constant", "cosine")
 # The text encoders (model/text.py) and their features a token: MiniLM is pretrained and installs
 # with pip; CLIP needs its weights on disk; "clip-random" is CLIP's tower seeded at random (tests,
@@ -47,6 +52,20 @@ class ModelConfig:
     # that next keyframe's position (the heatmap) plus a class "hover this high" (a head beside the
     # gripper's); the agent acts on that position raised by the predicted height. () = off (PerAct).
     hover_heights: tuple[float, ...] = ()
+    # --- coarse-to-fine voxels (policy "c2f", model/c2f.py): two grids of c2f_voxels^3, the coarse
+    # over the bounds, the fine c2f_extent metres a side around the coarse choice (its cells are the
+    # action resolution); in training the fine grid's focus is the target moved by up to
+    # c2f_focus_noise coarse cells along each axis.
+    c2f_voxels: int = 20
+    c2f_patch: int = 4
+    c2f_extent: float = 0.2
+    c2f_focus_noise: float = 1.0
+    # --- virtual views (policy "views", model/views.py): the points rendered orthographically onto
+    # these faces of the bounds' cube, view_size pixels a side (the action resolution: the bounds'
+    # side / view_size), read as patches of view_patch^2 pixels.
+    view_size: int = 100
+    view_patch: int = 10
+    views: tuple[str, ...] = ("top", "front", "right")
     # --- language
     # Which frozen text encoder reads the instruction (TEXT_ENCODERS): "minilm" (all-MiniLM-L6-v2,
     # whose weights ship in a PyPI package), "clip" (the paper's ViT-B-32 tower; its weights must be
@@ -63,12 +82,10 @@ class ModelConfig:
     skill_heads: int = 4
     skill_history: int = 4  # history observations sampled within the current snippet
     max_timestep: int = 32  # positional embedding size for the keyframe timestep
-    # Whether the top level reads the keyframe timestep (its embedding and proprio's entry), and in
-    # training how often a sample's is hidden. A clock is the easiest thing for a code to follow
-    # (issue 46: codes that track the step index more than the sub-skill); without it the top level
-    # still sees its history. On and 0: the paper's.
+    # Whether the top level reads the keyframe timestep (its embedding and proprio's entry). A clock
+    # is the easiest thing for a code to follow, yet without it the codes collapse (docs/lab/skills.md);
+    # without it the top level still sees its history. On: the paper's.
     skill_timestep: bool = True
-    skill_timestep_dropout: float = 0.0
     codebook_size: int = 20
     codebook_dim: int = 16
     codebook_decay: float = 0.99
@@ -101,12 +118,28 @@ class ModelConfig:
             raise ValueError("rotation_bins must divide 360")
         if self.text_encoder not in TEXT_ENCODERS:
             raise ValueError(f"unknown text_encoder {self.text_encoder!r}; choose from {tuple(TEXT_ENCODERS)}")
-        if not 0.0 <= self.skill_timestep_dropout <= 1.0:
-            raise ValueError(f"skill_timestep_dropout must be in [0, 1], got {self.skill_timestep_dropout}")
         if self.policy not in POLICIES:
             raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
         if self.policy == "image_bc" and self.use_skill:
             raise ValueError("the image_bc baseline has no skill level: set use_skill off")
+        if self.hover_heights and self.policy != "perceiver":
+            raise ValueError(f"hover_heights is a head of the perceiver bottom level, not of {self.policy!r}")
+        if self.c2f_voxels % self.c2f_patch:
+            raise ValueError(f"c2f_voxels {self.c2f_voxels} must be a multiple of c2f_patch {self.c2f_patch}")
+        if not 0 < self.c2f_extent <= 1.0 or not 0 <= self.c2f_focus_noise:
+            raise ValueError(f"c2f_extent must be in (0, 1] metres and c2f_focus_noise >= 0, got "
+                             f"{self.c2f_extent}, {self.c2f_focus_noise}")
+        if self.policy == "c2f":  # the fine grid must hold the target wherever the noisy focus puts it
+            coarse = min(h - l for l, h in zip(self.bounds[:3], self.bounds[3:])) / self.c2f_voxels
+            if self.c2f_focus_noise * coarse >= self.c2f_extent / 2:
+                raise ValueError(f"c2f_focus_noise {self.c2f_focus_noise} coarse cells ({self.c2f_focus_noise * coarse:.3f} m) "
+                                 f"must stay inside half the fine grid's extent ({self.c2f_extent / 2:.3f} m)")
+        if self.view_size % self.view_patch:
+            raise ValueError(f"view_size {self.view_size} must be a multiple of view_patch {self.view_patch}")
+        from model.views import VIEWS  # the views' geometry is theirs; names are checked here, at the edge
+
+        if not self.views or len(set(self.views)) != len(self.views) or set(self.views) - set(VIEWS):
+            raise ValueError(f"views must be distinct names from {tuple(VIEWS)}, got {self.views}")
 
 
 @dataclass(frozen=True)
@@ -144,14 +177,18 @@ class TrainConfig:
             raise ValueError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {LR_SCHEDULES}")
 
 
-# Settings measured and left off (docs/lab/), with the value that meant "off": a checkpoint's config
-# holding that value loads as before; one that used the setting needs the code at PRUNED_AT.
+# Settings measured and left off (docs/lab/), with the value that meant "off" and the git tag whose
+# code still reads them: a checkpoint's config holding the "off" value loads as before; one that used
+# the setting needs the code at its tag.
 PRUNED_AT = "lab/before-prune-48 (commit d68176b)"
+PRUNED_AT_50 = "lab/before-prune-50 (commit d65fdac)"
 REMOVED = {
-    "ModelConfig": {"language_pool": "mean", "decoder_language": False, "language_match": False,
-                    "language_match_dim": 32, "hover_axis": "up", "translation_offset": False,
-                    "text_features": "tower", "policy_timestep": False},
-    "TrainConfig": {"paired_batches": False, "translation_sigma": 0.0, "arrived_radius": 0.0, "num_workers": 0},
+    "ModelConfig": {**{name: (off, PRUNED_AT) for name, off in {
+        "language_pool": "mean", "decoder_language": False, "language_match": False, "language_match_dim": 32,
+        "hover_axis": "up", "translation_offset": False, "text_features": "tower", "policy_timestep": False}.items()},
+        "skill_timestep_dropout": (0.0, PRUNED_AT_50)},
+    "TrainConfig": {name: (off, PRUNED_AT) for name, off in {
+        "paired_batches": False, "translation_sigma": 0.0, "arrived_radius": 0.0, "num_workers": 0}.items()},
 }
 
 
@@ -172,10 +209,10 @@ class Config:
                 # before MiniLM, when CLIP's tower was the only encoder
                 values = {"text_encoder": "clip", **{k: v for k, v in values.items() if k != "language_dim"}}
             known = {f.name for f in fields(kind)}
-            for name, off in REMOVED[kind.__name__].items():  # a setting measured and left off, at its "off"
+            for name, (off, tag) in REMOVED[kind.__name__].items():  # measured and left off, at its "off"
                 if name in values and values.pop(name) != off:
                     raise ValueError(f"this config sets {name}, measured and left off; the code that reads it is "
-                                     f"at the git tag {PRUNED_AT}")
+                                     f"at the git tag {tag}")
             unknown = set(values) - known
             if unknown:
                 raise ValueError(f"unknown {kind.__name__} fields: {sorted(unknown)}")
@@ -218,11 +255,27 @@ CONFIGS: dict[str, Config] = {
                     late_film=True),
         TrainConfig(steps=6000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
     ),
+    # The coarse-to-fine and virtual-view bottom levels at the `cpu` widths and recipe.
+    "c2f": Config(
+        "c2f",
+        ModelConfig(policy="c2f", voxel_feature_dim=32, self_attention_layers=2, language_norm=True, late_film=True),
+        TrainConfig(steps=6000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
+    ),
+    "views": Config(
+        "views",
+        ModelConfig(policy="views", voxel_feature_dim=32, self_attention_layers=2, language_norm=True, late_film=True),
+        TrainConfig(steps=6000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
+    ),
     "paper": Config(
         "paper",
         ModelConfig(voxel_size=100, patch_size=5, latents=512, latent_dim=512, self_attention_layers=6, heads=8,
                     head_dim=64, skill_dim=512, skill_heads=8, skill_cnn_channels=(32, 64, 128)),
-        TrainConfig(steps=600_000, batch_size=16),
+        # The Ex-PerAct authors' public configuration (github.com/BryanZ666/ExPERACT: conf/config.yaml,
+        # hex.py): 60,000 iterations of one demo sub-trajectory at batch 1, an optimiser step for each
+        # keyframe in it (about 5.8 a demo over the eight tasks' RLBench demos: some 350,000
+        # single-sample updates), LAMB at 1e-3 falling linearly to 5e-4 over the first 3,000
+        # iterations, then 5e-4. PerAct's own 600,000 x 16 is 27 times the samples.
+        TrainConfig(steps=350_000, batch_size=1, lr=5e-4, warmup_steps=3000),
     ),
     # A minute-scale model for tests and smoke runs.
     "tiny": Config(
@@ -233,6 +286,12 @@ CONFIGS: dict[str, Config] = {
         TrainConfig(steps=50, batch_size=2, warmup_steps=5, checkpoint_every=25, log_every=5),
     ),
 }
+# The tiny model on the other bottom levels: 8^3 coarse and fine grids (12.5 cm, then 5 cm cells), and
+# three views of 20^2 pixels (5 cm).
+CONFIGS["tiny-c2f"] = replace(CONFIGS["tiny"], name="tiny-c2f", model=replace(
+    CONFIGS["tiny"].model, policy="c2f", c2f_voxels=8, c2f_patch=4, c2f_extent=0.4))
+CONFIGS["tiny-views"] = replace(CONFIGS["tiny"], name="tiny-views", model=replace(
+    CONFIGS["tiny"].model, policy="views", view_size=20, view_patch=5))
 
 
 def get_config(spec: str) -> Config:

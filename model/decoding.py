@@ -20,16 +20,15 @@ Measurements behind each option: docs/lab/decoding.md.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
 from model.inputs import closed_on_nothing
-from model.targets import (bins_to_quaternion, fine_heatmap, fine_mean_position, grid_probabilities, hover_height,
-                           index_to_position, local_mean_position)
-from model.voxel import Voxelizer
+from model.targets import (bins_to_quaternion, cell_centres, fine_heatmap, flat_to_grid, grid_probabilities,
+                           hover_height, local_mean_position)
 from sim.actions import Action
 
 READOUTS = ("argmax", "local_mean", "shift_press")
@@ -112,20 +111,45 @@ def needs_shifted_pass(decoding: Decoding, proprio: torch.Tensor, outputs: dict)
     return closed_on_nothing(proprio) & (outputs["gripper"].argmax(-1) == 0)
 
 
+def read_outputs(net, batch, decoding: Decoding, force_code: torch.Tensor | None = None) -> tuple[dict, object]:
+    """The network (an `ExPerActNet`) on `batch` as `decode` reads it under `decoding`: where the
+    decoding reads the scene shifted by half a cell too (`needs_shifted_pass`), also that
+    translation heatmap, from the bottom level alone (the top level sees camera images, not the
+    shifted points: its code stands for both passes)."""
+    if decoding.readout not in SHIFTED_READOUTS:
+        return net(batch, force_code=force_code)
+    lang_tokens, skill, skill_output = net.top_level(batch, force_code)
+    outputs = net.bottom_level(batch, lang_tokens, skill)
+    if bool(needs_shifted_pass(decoding, batch.proprio, outputs).any()):
+        moved = replace(batch, points=batch.points + outputs["translation_cell"][:, None] / 2)
+        outputs["translation_shifted"] = net.bottom_level(moved, lang_tokens, skill)["translation"]
+    return outputs, skill_output
+
+
+def cells_of(outputs: dict, key: str = "translation") -> tuple[torch.Tensor, torch.Tensor, int]:
+    """A translation grid's geometry from a bottom level's outputs: (low (B, 3), cell (B, 3), cells a side)."""
+    return outputs[f"{key}_low"], outputs[f"{key}_cell"], outputs[key].shape[-1]
+
+
+def grid_centres(low: torch.Tensor, cell: torch.Tensor, size: int) -> torch.Tensor:
+    """(D^3, 3) the centres of every cell of one sample's grid (low (3,), cell (3,)), flat-index order."""
+    axis = torch.arange(size)
+    cells = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=-1).reshape(-1, 3)
+    return cell_centres(cells, low, cell)
+
+
 class Decoder:
-    """The voxel grid's geometry the decoding needs (built once per model configuration)."""
+    """Turns a bottom level's outputs into actions; the translation grid's geometry comes with the
+    outputs (model/bottom.py), so one decoder serves every design."""
 
     def __init__(self, model_config):
         self.config = model_config
-        self.voxelizer = Voxelizer(model_config.bounds, model_config.voxel_size)
-        self.fine = Voxelizer(model_config.bounds, 2 * model_config.voxel_size)
-        self._centres: torch.Tensor | None = None
-        self._fine_centres: torch.Tensor | None = None
 
     def decode(self, outputs: dict, state: GripperState, decoding: Decoding) -> list[Decoded]:
-        """The policy's outputs for a batch (logits: "translation" (B, D, D, D), "rotation" (B, 3,
-        bins), "gripper" (B, 2), "collision" (B, 2), optionally "hover" (B, H + 1) and, for the steps
-        `needs_shifted_pass` names, "translation_shifted" (B, D, D, D)) -> one action per sample."""
+        """The policy's outputs for a batch (logits: "translation" (B, D, D, D) with its
+        "translation_low" and "translation_cell", "rotation" (B, 3, bins), "gripper" (B, 2),
+        "collision" (B, 2), optionally "hover" (B, H + 1) and, for the steps `needs_shifted_pass`
+        names, "translation_shifted" (B, D, D, D)) -> one action per sample."""
         fine = needs_shifted_pass(decoding, state.proprio, outputs) & ("translation_shifted" in outputs)
         quaternions = bins_to_quaternion(outputs["rotation"].argmax(-1).numpy(), self.config.rotation_bins)
         quaternions = np.asarray(quaternions).reshape(-1, 4)
@@ -151,38 +175,47 @@ class Decoder:
                                    bool(fine[b])))
         return decoded
 
-    def best_voxels(self, outputs: dict) -> torch.Tensor:
-        """(B, 3) the centre of each sample's most likely voxel (the heatmap alone, no readout)."""
-        return index_to_position(self.voxelizer, outputs["translation"].flatten(1).argmax(1))
+    @staticmethod
+    def best_cells(outputs: dict, key: str = "translation") -> torch.Tensor:
+        """(B, 3) the centre of each sample's most likely cell (the heatmap alone, no readout)."""
+        low, cell, size = cells_of(outputs, key)
+        return cell_centres(flat_to_grid(outputs[key].flatten(1).argmax(1), size), low, cell)
 
-    def top_voxels(self, outputs: dict, k: int = TOP_VOXELS) -> list[dict]:
-        """The first sample's k most likely voxels: {"position": centre [x, y, z], "probability"}, best first."""
-        top = outputs["translation"][:1].flatten(1).softmax(-1)[0].topk(k)
-        return [{"position": p.tolist(), "probability": float(q)}
-                for p, q in zip(index_to_position(self.voxelizer, top.indices), top.values)]
+    @staticmethod
+    def top_cells(outputs: dict, k: int = TOP_VOXELS, key: str = "translation") -> list[dict]:
+        """The first sample's k most likely cells: {"position": centre [x, y, z], "probability"}, best first."""
+        low, cell, size = cells_of(outputs, key)
+        top = outputs[key][:1].flatten(1).softmax(-1)[0].topk(k)
+        centres = cell_centres(flat_to_grid(top.indices, size), low[0], cell[0])
+        return [{"position": p.tolist(), "probability": float(q)} for p, q in zip(centres, top.values)]
 
     def _position(self, outputs: dict, b: int, fine: bool, decoding: Decoding, prior,
                   away_from: torch.Tensor | None = None) -> torch.Tensor:
         """(3,) metres: where sample b's heatmap puts the action (before the hover lift); `prior` adds
-        its log-prior where it leaves any voxel; `away_from` (3,) excludes cells within the no-op radius."""
+        its log-prior where it leaves any cell; `away_from` (3,) excludes cells within the no-op radius."""
         logits = outputs["translation"][b:b + 1]
-        if fine:  # the best fine cell of the two heatmaps
+        low, cell, size = (value[b:b + 1] if torch.is_tensor(value) else value for value in cells_of(outputs))
+        if fine:  # the best cell of the two heatmaps on a grid twice as fine
+            fine_cell = cell / 2
+            centres = grid_centres(low[0], fine_cell[0], 2 * size)
             heat = fine_heatmap(grid_probabilities(logits), grid_probabilities(outputs["translation_shifted"][b:b + 1]))
             scores = heat.flatten(1)[0]
-            if prior is not None and bool(torch.isfinite(log_prior := prior(self.fine_centres)).any()):
+            if prior is not None and bool(torch.isfinite(log_prior := prior(centres)).any()):
                 scores = scores * log_prior.exp()  # probabilities here: the prior multiplies
             if away_from is not None:
-                scores = scores.masked_fill((self.fine_centres - away_from).norm(dim=-1) <= decoding.no_op_radius, -1.0)
-            return fine_mean_position(self.fine, heat, scores.argmax()[None])[0]
+                scores = scores.masked_fill((centres - away_from).norm(dim=-1) <= decoding.no_op_radius, -1.0)
+            return local_mean_position(heat.log(), scores.argmax()[None], low, fine_cell, radius=2)[0]
         scores = logits.flatten(1)[0]
-        if prior is not None and bool(torch.isfinite(log_prior := prior(self.centres)).any()):
-            scores = scores + log_prior  # logits: the log-prior adds
-        if away_from is not None:
-            scores = scores.masked_fill((self.centres - away_from).norm(dim=-1) <= decoding.no_op_radius, float("-inf"))
+        if prior is not None or away_from is not None:
+            centres = grid_centres(low[0], cell[0], size)
+            if prior is not None and bool(torch.isfinite(log_prior := prior(centres)).any()):
+                scores = scores + log_prior  # logits: the log-prior adds
+            if away_from is not None:
+                scores = scores.masked_fill((centres - away_from).norm(dim=-1) <= decoding.no_op_radius, float("-inf"))
         best = scores.argmax()[None]
         if decoding.readout == "argmax":
-            return index_to_position(self.voxelizer, best)[0]
-        return local_mean_position(self.voxelizer, logits, best)[0]
+            return cell_centres(flat_to_grid(best, size), low, cell)[0]
+        return local_mean_position(logits, best, low, cell)[0]
 
     @staticmethod
     def _grasp_prior(pose: torch.Tensor, spread: float):
@@ -198,20 +231,6 @@ class Decoder:
             reach = (along >= -GRASP_AXIS_BEHIND) & (along <= GRASP_AXIS_REACH)
             return (-off_axis.square() / (2 * spread ** 2)).masked_fill(~reach, float("-inf"))
         return log_prior
-
-    @property
-    def centres(self) -> torch.Tensor:
-        """(D^3, 3) every voxel's centre, flat-index order (built once)."""
-        if self._centres is None:
-            self._centres = index_to_position(self.voxelizer, torch.arange(self.voxelizer.size ** 3))
-        return self._centres
-
-    @property
-    def fine_centres(self) -> torch.Tensor:
-        """((2D)^3, 3) every fine cell's centre (built once, when the no-op rule or the grasp prior needs it)."""
-        if self._fine_centres is None:
-            self._fine_centres = index_to_position(self.fine, torch.arange(self.fine.size ** 3))
-        return self._fine_centres
 
 
 def _is_no_op(action: Action, pose: torch.Tensor, gripper_open: bool, radius: float) -> bool:

@@ -12,6 +12,10 @@ from sim.observation import Observation
 
 MAX_DEPTH = 3.0  # metres; farther depth (floor, background) is clipped for the image stacks
 MAX_HISTORY = 8  # decision observations the top level sees
+PROPRIO_DIM = 4  # gripper open, two finger joints, timestep (PerAct's low-dimensional state): proprio_vector
+CAMERAS = len(CAMERA_NAMES)
+CHANNELS_PER_CAMERA = 4  # rgb in [-1, 1] + depth in metres: image_stack
+IMAGE_CHANNELS = CAMERAS * CHANNELS_PER_CAMERA
 
 
 def camera_arrays(observation: Observation) -> dict[str, np.ndarray]:

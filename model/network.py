@@ -1,7 +1,9 @@
-"""The whole Ex-PerAct network: the skill model (top level) feeding the Perceiver policy.
+"""The whole Ex-PerAct network: the skill model (top level) feeding a bottom level.
 
 `Batch` holds what both levels take; training (`model/train.py`) and the acting agent
-(`model/agent.py`) build it from demos and from live observations respectively.
+(`model/agent.py`) build it from demos and from live observations respectively. The bottom level
+is the one `ModelConfig.policy` names (`BOTTOM_LEVELS`, each behind model/bottom.py's interface),
+so nothing above this module branches on which it is.
 """
 
 from __future__ import annotations
@@ -12,14 +14,26 @@ import torch
 from torch import nn
 
 from model.bc import ImageBCPolicy
+from model.bottom import BottomLevel
+from model.c2f import CoarseToFinePolicy
 from model.config import ModelConfig
 from model.policy import PerceiverPolicy
 from model.skill import SkillModel, SkillOutput, majority_vote
+from model.views import VirtualViewsPolicy
+
+BOTTOM_LEVELS: dict[str, type[BottomLevel]] = {"perceiver": PerceiverPolicy, "c2f": CoarseToFinePolicy,
+                                               "views": VirtualViewsPolicy}
+
+
+def bottom_level_of(cfg: ModelConfig) -> nn.Module:
+    """The bottom level a config names, freshly initialised (also what `snap` reads the action resolution from)."""
+    return ImageBCPolicy(cfg) if cfg.policy == "image_bc" else BOTTOM_LEVELS[cfg.policy](cfg)
 
 
 @dataclass
 class Batch:
-    voxels: torch.Tensor  # (B, 10, D, D, D) the current observation
+    points: torch.Tensor  # (B, N, 3) the current observation's point cloud, world metres
+    colors: torch.Tensor  # (B, N, 3) its colours in [0, 1]
     proprio: torch.Tensor  # (B, 4)
     lang_tokens: torch.Tensor  # (B, 77, 512)
     lang_mask: torch.Tensor  # (B, 77) bool
@@ -39,7 +53,7 @@ class ExPerActNet(nn.Module):
         cfg.validate()
         self.cfg = cfg
         self.skill = SkillModel(cfg) if cfg.use_skill else None
-        self.policy = ImageBCPolicy(cfg) if cfg.policy == "image_bc" else PerceiverPolicy(cfg)
+        self.policy = bottom_level_of(cfg)
         if cfg.language_norm:  # the identity until `fit_language_norm` (saved with the weights)
             self.register_buffer("lang_mean", torch.zeros(cfg.language_dim))
             self.register_buffer("lang_std", torch.ones(cfg.language_dim))
@@ -59,9 +73,10 @@ class ExPerActNet(nn.Module):
             return batch.lang_tokens
         return (batch.lang_tokens - self.lang_mean) / self.lang_std
 
-    def forward(self, batch: Batch, force_code: torch.Tensor | None = None
+    def forward(self, batch: Batch, force_code: torch.Tensor | None = None, focus: torch.Tensor | None = None
                 ) -> tuple[dict[str, torch.Tensor], SkillOutput | None]:
-        """Policy logits and the top level's output. `force_code` (B,) replaces the voted skill."""
+        """Policy logits and the top level's output. `force_code` (B,) replaces the voted skill;
+        `focus` (B, 3), the target positions in training, is where the bottom level looks (model/bottom.py)."""
         lang_tokens, skill, skill_output = self.top_level(batch, force_code)
         if self.cfg.policy == "image_bc":
             # The current observation: the last unpadded entry of the (right-padded) history.
@@ -69,7 +84,7 @@ class ExPerActNet(nn.Module):
             current = batch.history_images[torch.arange(len(last)), last]
             language = (lang_tokens, batch.lang_mask) if self.cfg.use_language else (None, None)
             return self.policy(current, batch.proprio, *language), None
-        return self.bottom_level(batch, lang_tokens, skill), skill_output
+        return self.bottom_level(batch, lang_tokens, skill, focus), skill_output
 
     def top_level(self, batch: Batch, force_code: torch.Tensor | None = None
                   ) -> tuple[torch.Tensor, torch.Tensor | None, SkillOutput | None]:
@@ -90,9 +105,16 @@ class ExPerActNet(nn.Module):
             raise ValueError("this model has no skill level (use_skill is off): a code cannot be forced")
         return lang_tokens, skill, skill_output
 
-    def bottom_level(self, batch: Batch, lang_tokens: torch.Tensor, skill: torch.Tensor | None) -> dict[str, torch.Tensor]:
-        """The voxel policy's logits for `batch.voxels`, given what `top_level` returned (so a second
-        pass over other voxels of the same step need not run the top level again)."""
+    def bottom_level(self, batch: Batch, lang_tokens: torch.Tensor, skill: torch.Tensor | None,
+                     focus: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """The bottom level's logits for the batch's point clouds, given what `top_level` returned (so
+        a second pass over other points of the same step need not run the top level again)."""
         use = self.cfg.use_language
-        return self.policy(batch.voxels, batch.proprio, lang_tokens if use else None,
-                           batch.lang_mask if use else None, skill)
+        return self.policy(batch.points, batch.colors, batch.proprio, lang_tokens if use else None,
+                           batch.lang_mask if use else None, skill, focus)
+
+    def loss(self, outputs: dict, skill: SkillOutput | None, targets: dict) -> tuple[torch.Tensor, dict, dict]:
+        """(the training loss: the bottom level's cross-entropies and the VQ commitment, its parts, metrics)."""
+        parts, metrics = self.policy.loss(outputs, targets)
+        total = parts["total"] + (skill.commit_loss if skill is not None else 0.0)
+        return total, parts, metrics

@@ -19,11 +19,8 @@ from torch import nn
 from vector_quantize_pytorch import VectorQuantize
 
 from model.config import ModelConfig
+from model.inputs import IMAGE_CHANNELS, PROPRIO_DIM
 
-CAMERAS = 4
-CHANNELS_PER_CAMERA = 4  # rgb in [-1, 1] + depth in metres
-IMAGE_CHANNELS = CAMERAS * CHANNELS_PER_CAMERA
-PROPRIO_DIM = 4
 KMEANS_ITERS = 5  # k-means runs once, on the first batch: a handful of B*T vectors
 # Dead codes: a step sees only B*T vectors, so a code is "dead" once its EMA usage falls under
 # 10% of the mean usage (threshold_ema_dead_code=2 of 20 codes, in the library's old units), and
@@ -46,10 +43,9 @@ class SkillOutput:
 class ObservationEncoder(nn.Module):
     """images (B, T, 16, H, W), proprio (B, T, 4), timesteps (B, T) -> tokens (B, T, dim)."""
 
-    def __init__(self, channels: tuple[int, ...], dim: int, max_timestep: int, reads_timestep: bool = True,
-                 timestep_dropout: float = 0.0):
+    def __init__(self, channels: tuple[int, ...], dim: int, max_timestep: int, reads_timestep: bool = True):
         super().__init__()
-        self.reads_timestep, self.timestep_dropout = reads_timestep, timestep_dropout
+        self.reads_timestep = reads_timestep
         layers, previous = [], IMAGE_CHANNELS
         for width in channels:
             # No batch norm: statistics across the batch would let padded observations leak in.
@@ -64,18 +60,11 @@ class ObservationEncoder(nn.Module):
         batch = images.shape[0]
         features = self.cnn(rearrange(images, "b t c h w -> (b t) c h w"))
         features = rearrange(features.mean(dim=(-2, -1)), "(b t) c -> b t c", b=batch)  # global average pool
-        clock = self._clock(batch, images.device)  # (B,) 1 where the sample's timestep is read, else 0
+        clock = torch.full((batch,), float(self.reads_timestep), device=images.device)  # 1: the timestep is read
         proprio = torch.cat([proprio[..., :-1], proprio[..., -1:] * clock[:, None, None]], dim=-1)
         tokens = self.to_token(torch.cat([features, proprio], dim=-1))
         embedding = self.timestep_embedding(timesteps.long().clamp(0, self.max_timestep - 1))
         return tokens + embedding * clock[:, None, None]
-
-    def _clock(self, batch: int, device) -> torch.Tensor:
-        if not self.reads_timestep:
-            return torch.zeros(batch, device=device)
-        if self.training and self.timestep_dropout > 0:
-            return (torch.rand(batch, device=device) >= self.timestep_dropout).float()
-        return torch.ones(batch, device=device)
 
 
 class Attention(nn.Module):
@@ -108,6 +97,27 @@ class TransformerLayer(nn.Module):
     def forward(self, x, allowed):
         x = x + self.attention(self.attention_norm(x), allowed)
         return x + self.mlp(x)
+
+
+def check_codes(codes, codebook_size: int) -> None:
+    """The one check of skill codes given from outside (forced, banned, asked about): integers in
+    0..codebook_size-1 of a model that has a codebook (`codebook_size` 0: no skill level)."""
+    codes = [codes] if isinstance(codes, (int, float)) or not hasattr(codes, "__iter__") else list(codes)
+    if not codebook_size:
+        raise ValueError("this model has no skill level (use_skill is off): it has no skill codes")
+    if any(isinstance(c, bool) or int(c) != c for c in codes):
+        raise ValueError(f"skill codes must be integers, got {codes}")
+    bad = sorted({int(c) for c in codes if not 0 <= int(c) < codebook_size})
+    if bad:
+        named = f"skill code {bad[0]}" if len(bad) == 1 else f"skill codes {bad}"
+        raise ValueError(f"{named} out of range: the codebook has codes 0..{codebook_size - 1}")
+
+
+def codebook_initialised(vq: VectorQuantize) -> bool:
+    """Whether the k-means init of `vq`'s codebook has run. vector-quantize-pytorch keeps the flag on
+    its private codebook module and offers no public one (pinned in pyproject.toml;
+    tests/model/test_skill.py fails if the flag moves)."""
+    return bool(vq._codebook.initted)
 
 
 def attention_mask(lang_mask: torch.Tensor, obs_mask: torch.Tensor) -> torch.Tensor:
@@ -159,7 +169,7 @@ class SkillModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.observations = ObservationEncoder(cfg.skill_cnn_channels, cfg.skill_dim, cfg.max_timestep,
-                                               cfg.skill_timestep, cfg.skill_timestep_dropout)
+                                               cfg.skill_timestep)
         self.language = nn.Linear(cfg.language_dim, cfg.skill_dim)  # the paper's trainable linear layer
         self.transformer = TransformerLayer(cfg.skill_dim, cfg.skill_heads, cfg.dropout)
         self.norm = nn.LayerNorm(cfg.skill_dim)
@@ -203,7 +213,7 @@ class SkillModel(nn.Module):
 
         # The mask keeps padding out of the k-means init, the EMA, dead-code restarts and the loss;
         # padded outputs come back as code -1 and a zero vector.
-        if not bool(self.vq._codebook.initted):
+        if not codebook_initialised(self.vq):
             # k-means init on this batch first, frozen, so that the codes and the distances below
             # come from one codebook (the real call's EMA step then moves it in place).
             self.vq(estimates.detach(), mask=obs_mask, freeze_codebook=True)
@@ -230,14 +240,7 @@ class SkillModel(nn.Module):
         codes = torch.as_tensor(codes, device=self.codebook.device)
         if codes.is_floating_point() or codes.is_complex() or codes.dtype == torch.bool:
             raise ValueError(f"skill codes must be integers, got {codes.dtype}")
-        bad = codes[(codes < 0) | (codes >= self.cfg.codebook_size)]
-        if bad.numel():
-            raise ValueError(f"skill code(s) {sorted(set(bad.tolist()))} out of range: the codebook has codes "
-                             f"0..{self.cfg.codebook_size - 1}")
+        check_codes(codes.reshape(-1).tolist(), self.cfg.codebook_size)
         return self.to_skill_embed(self.codebook.detach()[codes.long()])
 
-
-def count_parameters(module: nn.Module) -> int:
-    """Trainable parameters (the codebook is an EMA buffer, so it is not one of them)."""
-    return sum(p.numel() for p in module.parameters() if p.requires_grad)
 

@@ -26,16 +26,30 @@ def bins_to_quaternion(indices, bins: int) -> np.ndarray:
     return Rotation.from_euler("xyz", euler, degrees=True).as_quat()
 
 
-def translation_index(voxelizer: Voxelizer, position: torch.Tensor) -> torch.Tensor:
-    """(B, 3) world positions -> (B,) flat voxel indices (x * D^2 + y * D + z), clamped into the grid."""
-    d = voxelizer.size
-    index = voxelizer.indices(position).clamp(0, d - 1)
-    return (index[:, 0] * d + index[:, 1]) * d + index[:, 2]
+def grid_cells(positions: torch.Tensor, low: torch.Tensor, cell: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, 3) world positions -> (B, 3) integer cells of a size^3 grid whose cells are `cell` (B, 3)
+    or (3,) metres from its `low` corner (B, 3) or (3,), clamped into the grid."""
+    return torch.floor((positions - low) / cell).long().clamp(0, size - 1)
+
+
+def flat_index(cells: torch.Tensor, size: int) -> torch.Tensor:
+    """(..., 3) integer cells -> (...) flat indices x * D^2 + y * D + z (the (B, D, D, D) layout)."""
+    return (cells[..., 0] * size + cells[..., 1]) * size + cells[..., 2]
 
 
 def flat_to_grid(flat: torch.Tensor, size: int) -> torch.Tensor:
-    """(B,) flat voxel indices -> (B, 3) grid indices (x, y, z) of a size^3 grid."""
+    """(B,) flat indices -> (B, 3) integer cells (x, y, z) of a size^3 grid."""
     return torch.stack([flat // (size * size), (flat // size) % size, flat % size], dim=-1)
+
+
+def cell_centres(cells: torch.Tensor, low: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
+    """World positions of the centres of integer cells (..., 3) of a grid from `low` in steps of `cell`."""
+    return low + (cells.float() + 0.5) * cell
+
+
+def translation_index(voxelizer: Voxelizer, position: torch.Tensor) -> torch.Tensor:
+    """(B, 3) world positions -> (B,) flat voxel indices of the voxelizer's grid, clamped into it."""
+    return flat_index(grid_cells(position, voxelizer.bounds[:3], voxelizer.voxel_size, voxelizer.size), voxelizer.size)
 
 
 def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
@@ -43,21 +57,21 @@ def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
     return voxelizer.voxel_centers(flat_to_grid(flat, voxelizer.size))
 
 
-def local_mean_position(voxelizer: Voxelizer, logits: torch.Tensor, flat: torch.Tensor, radius: int = 1
-                        ) -> torch.Tensor:
-    """A sub-voxel position from the heatmap alone: the probability-weighted mean of the voxel
+def local_mean_position(logits: torch.Tensor, flat: torch.Tensor, low: torch.Tensor, cell: torch.Tensor,
+                        radius: int = 1) -> torch.Tensor:
+    """A sub-cell position from the heatmap alone: the probability-weighted mean of the cell
     centres in the (2 radius + 1)^3 window around each flat index (the softmax renormalised
-    over the window's voxels inside the grid). logits (B, D, D, D), flat (B,) -> (B, 3) metres."""
-    d = voxelizer.size
+    over the window's cells inside the grid). logits (B, D, D, D) on a grid from `low` (B, 3) in
+    steps of `cell` (B, 3), flat (B,) -> (B, 3) metres."""
+    d = logits.shape[-1]
     steps = torch.arange(-radius, radius + 1, device=flat.device)
     window = torch.stack(torch.meshgrid(steps, steps, steps, indexing="ij"), dim=-1).reshape(-1, 3)  # (K, 3)
     cells = flat_to_grid(flat, d)[:, None, :] + window[None]  # (B, K, 3)
     inside = ((cells >= 0) & (cells < d)).all(dim=-1)
     cells = cells.clamp(0, d - 1)
-    index = (cells[..., 0] * d + cells[..., 1]) * d + cells[..., 2]
-    scores = torch.gather(logits.flatten(1), 1, index).masked_fill(~inside, float("-inf"))
+    scores = torch.gather(logits.flatten(1), 1, flat_index(cells, d)).masked_fill(~inside, float("-inf"))
     weights = scores.softmax(dim=-1)  # (B, K)
-    return torch.einsum("bk,bkc->bc", weights, voxelizer.voxel_centers(cells))
+    return torch.einsum("bk,bkc->bc", weights, cell_centres(cells, low[:, None], cell[:, None]))
 
 
 def grid_probabilities(logits: torch.Tensor) -> torch.Tensor:
@@ -82,16 +96,6 @@ def fine_heatmap(probabilities: torch.Tensor, shifted: torch.Tensor) -> torch.Te
     heat = fine(probabilities)
     heat[:, :-1, :-1, :-1] += fine(shifted)[:, 1:, 1:, 1:]  # the shifted grid's last half voxel lies outside
     return heat
-
-
-def fine_mean_position(fine_voxelizer: Voxelizer, heat: torch.Tensor, flat: torch.Tensor, radius: int = 2
-                       ) -> torch.Tensor:
-    """(B, 2D, 2D, 2D) a `fine_heatmap` and (B,) flat fine-cell indices -> (B, 3) metres: the
-    probability-weighted mean of the fine cells' centres in the (2 radius + 1)^3 window around
-    each (radius 2: about the 3^3 voxels `local_mean_position` weighs), which is
-    `local_mean_position` on the fine grid (the window's softmax of log-probabilities is the
-    probabilities renormalised over it)."""
-    return local_mean_position(fine_voxelizer, heat.log(), flat, radius)
 
 
 HOVER_TOLERANCE_M = 0.01  # how straight above, and how close to a listed height, a hover keyframe lies

@@ -7,7 +7,6 @@ and DDP when started under torchrun).
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os
@@ -24,25 +23,22 @@ from model.checkpoint import git_commit, load_checkpoint, save_checkpoint
 from model.colors import draw_swap
 from model.config import Config, TrainConfig
 from model.dataset import DemoDataset
-from model.decoding import SHIFTED_READOUTS, Decoder, Decoding, GripperState, needs_shifted_pass
+from model.decoding import Decoder, Decoding, GripperState, read_outputs
 from model.inputs import MAX_HISTORY, history_tensors, pad, point_cloud, proprio_vector
 from model.network import Batch, ExPerActNet
-from model.policy import losses
 from model.runlog import METRICS
 from model.skill import codebook_stats
-from model.targets import (augment_se3, half_voxel_shift, hover_target, index_to_position, quaternion_to_bins,
-                           translation_index)
+from model.targets import augment_se3, hover_target, quaternion_to_bins
 from model.text import TextEncoder, load_text_encoder
-from model.voxel import Voxelizer
 
 CHECKPOINT = "checkpoint.pt"
 
 
 def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generator, config: Config,
-               encoder: TextEncoder, voxelizer: Voxelizer, augment: bool,
-               shift: torch.Tensor | None = None) -> tuple[Batch, dict]:
-    """`shift` (3,) metres moves every point cloud before voxelizing (the shift_press readout's second
-    pass; the targets stay where they are)."""
+               encoder: TextEncoder, augment: bool) -> tuple[Batch, dict]:
+    """The network's input for the sampled transitions (the current point clouds, the top level's
+    history, the words) and the targets: "position" (B, 3) metres, "rotation" (B, 3) Euler bins,
+    "gripper" and "collision" classes (B,), with hover heights "hover" (B,)."""
     cfg, tcfg = config.model, config.train
     points, colors, positions, quaternions, gripper, collide, proprio, texts = [], [], [], [], [], [], [], []
     hovers = []
@@ -95,22 +91,19 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         points_t, positions_np, quaternions_np = augment_se3(
             points_t, positions_np, quaternions_np, cfg.bounds, rng, tcfg.augment_translation,
             tcfg.augment_yaw_degrees, 360 / cfg.rotation_bins)
-    voxels = voxelizer(points_t if shift is None else points_t + shift, torch.stack(colors))
     lang_tokens, lang_mask = encoder.encode(texts, cache=not swapped)  # swapped phrasings are too many to keep
 
     length = max(len(h[0]) for h in histories)
     history_mask = pad([torch.ones(len(h[0]), dtype=torch.bool) for h in histories], length)
     vote_mask = pad([torch.arange(len(h[0])) >= h[3] for h in histories], length)
     batch = Batch(
-        voxels=voxels, proprio=torch.stack(proprio), lang_tokens=lang_tokens, lang_mask=lang_mask,
+        points=points_t, colors=torch.stack(colors), proprio=torch.stack(proprio), lang_tokens=lang_tokens, lang_mask=lang_mask,
         history_images=pad([h[0] for h in histories], length), history_proprio=pad([h[1] for h in histories], length),
         history_timesteps=pad([h[2] for h in histories], length), history_mask=history_mask,
         vote_mask=vote_mask & history_mask,
     )
-    positions_t = torch.as_tensor(positions_np, dtype=torch.float32)
-    flat = translation_index(voxelizer, positions_t)
     targets = {
-        "translation": flat,
+        "position": torch.as_tensor(positions_np, dtype=torch.float32),
         "rotation": torch.as_tensor(np.stack([quaternion_to_bins(q, cfg.rotation_bins) for q in quaternions_np])),
         "gripper": torch.tensor(gripper),
         "collision": torch.tensor(collide),
@@ -125,12 +118,11 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
              batch_size: int = 8, decoding: Decoding = Decoding()) -> dict:
     """Over every transition of `dataset` (eval mode, no augmentation): the mean losses, the
     skill code each transition gets (empty without a skill level), and each transition's
-    translation error in metres: "translation_error" from the most likely voxel's centre to the
-    target voxel's (the heatmap alone); "predicted_position", the action's position as the agent
+    translation error in metres: "translation_error" from the centre of the heatmap's best cell
+    to the target (the heatmap alone); "predicted_position", the action's position as the agent
     decodes it (model/decoding.py, under `decoding`: readout, priors, hover lift, from the recorded
     gripper state of the input step), and "position_error" from there to the demo's own position."""
     decoder = Decoder(config.model)
-    voxelizer = decoder.voxelizer
     rng = np.random.default_rng(0)
     was_training = net.training
     net.eval()
@@ -141,23 +133,14 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
     positions: list[list[float]] = []
     for start in range(0, len(dataset), batch_size):
         indices = list(range(start, min(start + batch_size, len(dataset))))
-        replay = copy.deepcopy(rng)  # the shifted pass samples the same instructions and histories
-        batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, augment=False)
-        if decoding.readout in SHIFTED_READOUTS:  # the top level once: its code stands for both passes
-            lang_tokens, embedding, skill = net.top_level(batch)
-            outputs = net.bottom_level(batch, lang_tokens, embedding)
-        else:
-            outputs, skill = net(batch)
-        for key, value in losses(outputs, targets).items():
+        batch, targets = make_batch(dataset, indices, rng, config, encoder, augment=False)
+        outputs, skill = read_outputs(net, batch, decoding)
+        parts, _ = net.policy.loss(outputs, targets)
+        for key, value in parts.items():
             sums[key] = sums.get(key, 0.0) + float(value) * len(indices)
         if skill is not None:
             codes.extend(skill.vote.tolist())
-        errors.extend((decoder.best_voxels(outputs)
-                       - index_to_position(voxelizer, targets["translation"])).norm(dim=-1).tolist())
-        if needs_shifted_pass(decoding, batch.proprio, outputs).any():
-            shifted, _ = make_batch(dataset, indices, replay, config, encoder, voxelizer, augment=False,
-                                    shift=half_voxel_shift(voxelizer))
-            outputs["translation_shifted"] = net.bottom_level(shifted, lang_tokens, embedding)["translation"]
+        errors.extend((decoder.best_cells(outputs) - targets["position"]).norm(dim=-1).tolist())
         steps = [dataset.demos[dataset.transitions[i].demo].steps[dataset.transitions[i].step] for i in indices]
         state = GripperState.of([s["gripper_pose"] for s in steps], [s["gripper_open"] for s in steps], batch.proprio)
         predicted = torch.tensor([d.action.position for d in decoder.decode(outputs, state, decoding)])
@@ -191,10 +174,14 @@ def make_optimizer(net: torch.nn.Module, tcfg: TrainConfig) -> Lamb:
 
 def train(config: Config, data: str | Path, out: str | Path, resume: bool = False, progress: bool = True,
           encoder: TextEncoder | None = None, tasks: list[str] | None = None, demo_augmentation: bool = True,
-          stop_at: int | None = None, init_from: str | Path | None = None) -> dict:
+          stop_at: int | None = None, init_from: str | Path | None = None,
+          snapshot_minutes: tuple[float, ...] = (), minutes: float | None = None) -> dict:
     """Train `config` on the demos under `data`; checkpoints and metrics go to `out`.
 
-    `stop_at` ends this run early at that step (after checkpointing), as a kill would.
+    `stop_at` ends this run early at that step (after checkpointing), as a kill would; `minutes`
+    ends it (likewise) once it has trained that long. `snapshot_minutes`: after the step at which
+    the training time first reaches each of these minutes, the weights are kept as
+    `snapshot-{M}min.pt` (an agent checkpoint, no optimizer: the points of a learning curve).
     `init_from` starts a new run from another checkpoint's weights (a fine-tune, e.g. with a head
     that run lacked): its parameters are loaded, parameters it does not have start as a fresh
     model's, the optimizer and schedule start afresh, and the provenance says so.
@@ -214,7 +201,6 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     encoder = encoder or load_text_encoder(config.model)
     if why := encoder.mismatch(config.model):
         raise ValueError(why)
-    voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     net = ExPerActNet(config.model)
     optimizer = make_optimizer(net, tcfg)
     start_step, elapsed = 0, 0.0
@@ -225,6 +211,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     if resume and checkpoint_path.exists():
         state = load_checkpoint(checkpoint_path)
         saved = Config.from_dict(state["config"])
+        check_same_bottom_level(saved, config, checkpoint_path)
         # a longer (or shorter) run of the same recipe may resume, under its new name ("cpu:steps=12000"
         # continuing "cpu:steps=6000"); anything else would mix two recipes
         if replace(saved, name=config.name, train=replace(saved.train, steps=tcfg.steps)) != config:
@@ -236,6 +223,9 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
             extended = [*extended, {"config": saved.name, "schedule_steps": saved.train.steps,
                                     "until_step": state["provenance"]["steps"]}]
         encoder.check(state["text_encoder"])
+        if "upgraded_from" in state:
+            raise ValueError(f"{checkpoint_path} was saved in an older parameter layout ({state['upgraded_from']}): "
+                             "its optimizer state cannot resume here; fine-tune from it with --init-from instead")
         net.load_state_dict(state["weights"])
         if len(state["optimizer"]["param_groups"]) != len(optimizer.param_groups):
             raise ValueError(f"{checkpoint_path} was trained with one LAMB group for every parameter (before "
@@ -273,8 +263,10 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
         })
 
+    last_step = tcfg.steps if minutes is None or elapsed < minutes * 60 else start_step  # a run out of time stays
+    done = start_step
     metrics_file = open(out / METRICS, "a") if rank == 0 else None
-    bar = tqdm(range(start_step, tcfg.steps), initial=start_step, total=tcfg.steps, desc=f"train {config.name}",
+    bar = tqdm(range(start_step, last_step), initial=start_step, total=tcfg.steps, desc=f"train {config.name}",
                disable=not progress or rank != 0)
     last = {}
     net.train()
@@ -283,19 +275,25 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(tcfg, step)
         indices = dataset.sample_indices(rng, tcfg.batch_size, tcfg.decision_fraction)
-        batch, targets = make_batch(dataset, indices, rng, config, encoder, voxelizer, tcfg.augment)
-        outputs, skill = model(batch)
-        loss = losses(outputs, targets)
-        total = loss["total"] + (skill.commit_loss if skill is not None else 0.0)
+        batch, targets = make_batch(dataset, indices, rng, config, encoder, tcfg.augment)
+        outputs, skill = model(batch, focus=targets["position"])
+        total, loss, metrics = net.loss(outputs, skill, targets)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
         elapsed += time.perf_counter() - tick
 
         done = step + 1
+        out_of_time = minutes is not None and elapsed >= minutes * 60
+        for mark in snapshot_minutes:
+            snapshot = out / snapshot_name(mark)
+            if elapsed >= mark * 60 and not snapshot.exists() and rank == 0:
+                save_checkpoint(snapshot, {"weights": net.state_dict(), "config": config.to_dict(),
+                                           "text_encoder": encoder.identity.to_dict(),
+                                           "provenance": {**provenance, "steps": done, "train_seconds": elapsed}})
         if done % tcfg.log_every == 0 or done == tcfg.steps:
             last = {"step": done, "loss": float(total.detach()), **{f"loss_{k}": float(v.detach()) for k, v in loss.items() if k != "total"},
-                    "translation_accuracy": float((outputs["translation"].flatten(1).argmax(1) == targets["translation"]).float().mean()),
+                    **metrics,
                     "lr": optimizer.param_groups[0]["lr"], "seconds": round(elapsed, 2)}
             if skill is not None:
                 stats = codebook_stats(skill.codes)
@@ -305,20 +303,21 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
                 metrics_file.write(json.dumps(last) + "\n")
                 metrics_file.flush()
             bar.set_postfix(loss=f"{last['loss']:.3f}", acc=f"{last['translation_accuracy']:.2f}")
-        if done % tcfg.checkpoint_every == 0 or done == tcfg.steps or done == stop_at:
+        if done % tcfg.checkpoint_every == 0 or done == tcfg.steps or done == stop_at or out_of_time:
             checkpoint(done, elapsed)
-        if done == stop_at:
+        if done == stop_at or out_of_time:
             break
     bar.close()
     if metrics_file:
         metrics_file.close()
-    return {"checkpoint": str(checkpoint_path), "steps": tcfg.steps, "train_seconds": elapsed, "last": last}
+    return {"checkpoint": str(checkpoint_path), "steps": done, "train_seconds": elapsed, "last": last}
 
 
 def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict:
     """Load another run's weights into `net` for a fine-tune; what it was, for the provenance.
     The encoder must be the checkpoint's; `net` may add parts (they start as a fresh model's)."""
     state = load_checkpoint(path)
+    check_same_bottom_level(Config.from_dict(state["config"]), Config("this run", net.cfg), path)
     encoder.check(state["text_encoder"])
     weights, own = state["weights"], net.state_dict()
     unexpected = sorted(set(weights) - set(own))
@@ -332,6 +331,17 @@ def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict
     return {"checkpoint": str(path), "config": state["config"]["name"], "steps": saved["steps"],
             "train_seconds": saved["train_seconds"], "fresh_parameters": fresh,
             **{key: saved[key] for key in ("extended_from", "init_from", "git_commit") if key in saved}}
+
+
+def check_same_bottom_level(saved: Config, config: Config, path) -> None:
+    """A checkpoint's weights fit only a network of its own bottom level: say so plainly."""
+    if saved.model.policy != config.model.policy:
+        raise ValueError(f"{path} holds a {saved.model.policy!r} bottom level; the config {config.name!r} asks for "
+                         f"{config.model.policy!r}: its weights fit no other design")
+
+
+def snapshot_name(minutes: float) -> str:
+    return f"snapshot-{minutes:g}min.pt"
 
 
 def learning_rate(tcfg: TrainConfig, step: int) -> float:

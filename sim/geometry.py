@@ -66,6 +66,3 @@ def closest_grasp_yaw(yaw: float, reference_yaw: float, symmetry: float = np.pi 
     k = np.round((reference_yaw - yaw) / symmetry)
     return float(yaw + k * symmetry)
 
-
-def wrap_angle(angle: float) -> float:
-    return float((angle + np.pi) % (2 * np.pi) - np.pi)

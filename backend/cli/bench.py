@@ -45,13 +45,13 @@ def bench_sim(
 @bench_app.command("model")
 def bench_model(
     configs: str = typer.Option("cpu,paper", help="Comma-separated configurations to measure, each "
-                                          "NAME or NAME:FIELD=VALUE[:...] (e.g. cpu,cpu:final_conv_kernel=1)."),
+                                          "NAME or NAME:FIELD=VALUE[:...] (e.g. cpu,c2f,views,cpu:final_conv_kernel=1)."),
     repeats: int = typer.Option(10, min=1, help="Timed repeats for voxelize and act."),
     train_steps: int = typer.Option(3, min=1, help="Timed training steps."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
-    """Voxelize ms (4 x 128 x 128 points), train step seconds and peak memory, act ms p50/p95,
-    parameter counts, for each configuration (each in its own process)."""
+    """Voxelize ms (4 x 128 x 128 points), train step seconds (and per sample) and peak memory, act
+    ms p50/p95, action resolution, parameter counts, for each configuration (each in its own process)."""
     from model import bench
     from model.config import get_config
 
@@ -66,11 +66,12 @@ def bench_model(
         print(json.dumps(report, indent=2))
         return
     for name, row in report["configs"].items():
-        print(f"{name}: {row['voxel_size']}^3 voxels, {row['parameters']['total']:,} parameters "
-              f"(policy {row['parameters']['policy']:,}, skill {row['parameters']['skill']:,})")
-        print(f"  voxelize {row['points']:,} points: {row['voxelize_ms']:.1f} ms")
-        print(f"  train step (batch {row['train_batch_size']}): {row['train_step_s']:.2f} s, "
-              f"peak memory {row['peak_memory_mb']:,.0f} MB")
+        print(f"{name}: {row['bottom_level']} bottom level, action resolution {100 * row['action_resolution_m']:.2f} cm, "
+              f"{row['parameters']['total']:,} parameters (policy {row['parameters']['policy']:,}, "
+              f"skill {row['parameters']['skill']:,})")
+        print(f"  voxelize {row['points']:,} points into {row['voxel_size']}^3: {row['voxelize_ms']:.1f} ms")
+        print(f"  train step (batch {row['train_batch_size']}): {row['train_step_s']:.2f} s "
+              f"({row['train_seconds_per_sample']:.3f} s a sample), peak memory {row['peak_memory_mb']:,.0f} MB")
         print(f"  act: p50 {row['act_ms_p50']:.0f} ms, p95 {row['act_ms_p95']:.0f} ms")
     if report["voxelize_paper_vs_target"] is not None:
         print(f"voxelize at 100^3 is {report['voxelize_paper_vs_target']:.2f} x the {report['voxelize_target_ms']:.0f} "

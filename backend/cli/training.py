@@ -15,8 +15,9 @@ from backend.evaluation.files import copy_atomic, write_atomic
 
 @app.command()
 def train(
-    config: str = typer.Option("cpu", help="Configuration: cpu (the CPU default), paper, or tiny (smoke tests); "
-                                             "fields may be changed, e.g. cpu:final_conv_kernel=1:lr=0.01."),
+    config: str = typer.Option("cpu", help="Configuration: cpu (the Perceiver on 32^3 voxels), c2f (coarse-to-fine "
+                                             "voxels), views (virtual views), paper, or tiny (smoke tests); fields "
+                                             "may be changed, e.g. cpu:final_conv_kernel=1:lr=0.01."),
     data: Path = typer.Option(..., help="Dataset root written by `experact collect`."),
     out: Path = typer.Option(..., help="Run folder: checkpoint.pt and metrics.jsonl are written here."),
     ablation: str = typer.Option("multi_lang", help="Table 1 row: obs_only, obs_skill, obs_lang, peract, single_lang, image_bc, "
@@ -28,6 +29,11 @@ def train(
     init_from: Path = typer.Option(None, help="Fine-tune: start from this checkpoint's weights (parts the config "
                                               "adds, such as hover_heights' head, start fresh) with a new optimizer "
                                               "and schedule; the provenance records it."),
+    minutes: float = typer.Option(None, min=0.1, help="Stop (checkpointed, resumable) once the run has trained "
+                                                      "this many minutes."),
+    snapshot_minutes: str = typer.Option("", help="Comma-separated minutes of training (e.g. 20,60,180) after which "
+                                                  "the weights are kept as OUT/snapshot-Mmin.pt: a learning curve's "
+                                                  "points, each an agent for `experact eval`."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Train an agent configuration on demos (progress bar, metrics log, periodic checkpoints).
@@ -48,12 +54,19 @@ def train(
     if not data.is_dir():
         fail(f"--data {data} is not a directory of demos")
     names = None if tasks == "all" else tasks_or_fail(tasks)
+    try:
+        marks = tuple(float(m) for m in snapshot_minutes.split(",") if m.strip())
+    except ValueError:
+        fail(f"--snapshot-minutes {snapshot_minutes!r}: expected minutes separated by commas, e.g. 20,60,180")
+    if any(m <= 0 for m in marks):
+        fail("--snapshot-minutes: every mark must be a positive number of minutes")
     if (out / "checkpoint.pt").exists() and not resume:
         fail(f"{out / 'checkpoint.pt'} exists: pass --resume to continue it, or choose another --out")
     if init_from is not None:
         checkpoint_or_fail(init_from, "--init-from")
     try:
-        result = run_train(chosen, data, out, resume=resume, progress=not as_json, tasks=names, init_from=init_from)
+        result = run_train(chosen, data, out, resume=resume, progress=not as_json, tasks=names, init_from=init_from,
+                           snapshot_minutes=marks, minutes=minutes)
     except (FileNotFoundError, ValueError, CheckpointError, DemoError) as exc:
         fail(str(exc))
     if as_json:

@@ -90,10 +90,6 @@ class Services:
         """The served agent whose episode (or prediction) this run logged, if any."""
         return next((served for served in self.agents.values() if run_id in served.runs), None)
 
-    def runs_of(self, name: str | None) -> tuple[int, ...] | None:
-        """The log's runs of the agent called `name` (None: no filter, every run's)."""
-        return None if name is None else self.served(name).runs
-
     @property
     def viewer_url(self) -> str | None:
         return self.viewer.url if self.viewer is not None else None

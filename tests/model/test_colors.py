@@ -102,25 +102,25 @@ def test_make_batch_swaps_colours_in_the_voxels_and_the_words(root):
     base = replace(cfg.train, augment_translation=0.0, augment_yaw_degrees=0.0, multi_language=False)
     encoder = load_text_encoder(cfg.model)
     voxelizer = Voxelizer(cfg.model.bounds, cfg.model.voxel_size)
+    voxels = lambda batch: voxelizer(batch.points, batch.colors)  # noqa: E731 (what the Perceiver reads)
     decisions = [i for i, t in enumerate(dataset.transitions) if t.decision][:2]
     batches = {}
     for p in (0.0, 1.0):
         config = replace(cfg, train=replace(base, color_swap=p))
-        batches[p], _ = make_batch(dataset, decisions, np.random.default_rng(0), config, encoder, voxelizer,
-                                   augment=True)
+        batches[p], _ = make_batch(dataset, decisions, np.random.default_rng(0), config, encoder, augment=True)
     plain, swapped = batches[0.0], batches[1.0]
-    assert np.array_equal(plain.voxels[:, 9], swapped.voxels[:, 9])  # the same points
-    assert not np.allclose(plain.voxels[:, 3:6], swapped.voxels[:, 3:6])  # other colours
+    assert np.array_equal(voxels(plain)[:, 9], voxels(swapped)[:, 9])  # the same points
+    assert not np.allclose(voxels(plain)[:, 3:6], voxels(swapped)[:, 3:6])  # other colours
     assert not np.allclose(plain.lang_tokens, swapped.lang_tokens)  # other words
     for b in range(len(decisions)):  # the top level's current view (its last real one) is repainted too
         current = int(swapped.history_mask[b].nonzero().max())
         assert not np.allclose(plain.history_images[b, current], swapped.history_images[b, current])
     # without augmentation (fit, evaluation) nothing is swapped
     config = replace(cfg, train=replace(base, color_swap=1.0))
-    unswapped, _ = make_batch(dataset, decisions, np.random.default_rng(0), config, encoder, voxelizer, augment=False)
+    unswapped, _ = make_batch(dataset, decisions, np.random.default_rng(0), config, encoder, augment=False)
     reference, _ = make_batch(dataset, decisions, np.random.default_rng(0), replace(cfg, train=base), encoder,
-                              voxelizer, augment=False)
-    assert np.array_equal(unswapped.voxels, reference.voxels)
+                              augment=False)
+    assert np.array_equal(voxels(unswapped), voxels(reference))
 
 
 def test_colour_swap_must_be_a_probability_and_needs_palette_images(root, tmp_path):

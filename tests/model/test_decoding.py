@@ -11,11 +11,13 @@ import torch
 from model.config import CONFIGS
 from model.decoding import Decoder, Decoding, GripperState, needs_shifted_pass
 from model.targets import bins_to_quaternion, index_to_position
+from model.voxel import Voxelizer
 
 pytestmark = pytest.mark.unit
 
 CFG = replace(CONFIGS["tiny"].model, hover_heights=(0.05, 0.1))
 D, BINS = CFG.voxel_size, CFG.rotation_bins
+GRID = Voxelizer(CFG.bounds, D)  # the heatmaps' grid: the scene bounds in D^3 voxels (a Perceiver's)
 OPEN = torch.tensor([1.0, 1.0, 1.0, -1.0])  # proprio: open, fingers apart
 EMPTY_CLOSED = torch.tensor([0.0, 0.0, 0.0, -1.0])  # closed on nothing
 
@@ -35,7 +37,8 @@ def heads(peaks: dict[int, float], closes: bool = False, hover: int = 0, batch: 
     gripper = torch.tensor([[2.0, 0.0] if closes else [0.0, 2.0]]).repeat(batch, 1)
     hover_logits = torch.zeros(batch, len(CFG.hover_heights) + 1)
     hover_logits[:, hover] = 3.0
-    return {"translation": translation.reshape(batch, D, D, D), "rotation": rotation, "gripper": gripper,
+    return {"translation": translation.reshape(batch, D, D, D), "translation_low": GRID.bounds[:3].expand(batch, 3),
+            "translation_cell": GRID.voxel_size.expand(batch, 3), "rotation": rotation, "gripper": gripper,
             "collision": torch.tensor([[1.0, 0.0]]).repeat(batch, 1), "hover": hover_logits}
 
 
@@ -49,7 +52,7 @@ def decoder() -> Decoder:
 
 
 def centre(decoder: Decoder, index: int) -> np.ndarray:
-    return index_to_position(decoder.voxelizer, torch.tensor([index]))[0].numpy()
+    return index_to_position(GRID, torch.tensor([index]))[0].numpy()
 
 
 FAR = (0.0, 0.0, 2.0)  # a gripper pose far from every voxel
@@ -65,6 +68,18 @@ def test_argmax_reads_the_best_voxels_centre_and_local_mean_sits_between_two_equ
     (mean,) = decoder.decode(pair, state(FAR), Decoding("local_mean"))
     midway = (centre(decoder, flat(5, 6, 7)) + centre(decoder, flat(6, 6, 7))) / 2
     assert mean.action.position == pytest.approx(midway.tolist(), abs=1e-4)
+
+
+def test_each_sample_is_read_on_its_own_grid_as_a_zoomed_level_gives_it(decoder):
+    outputs = heads({flat(5, 6, 7): 5.0}, batch=2)
+    corner = torch.tensor([[0.1, -0.2, 0.8], [0.3, 0.0, 1.0]])
+    outputs["translation_low"], outputs["translation_cell"] = corner, torch.full((2, 3), 0.01)
+    states = GripperState.of(np.tile([*FAR, 0.0, 0.0, 0.0, 1.0], (2, 1)), [1.0, 1.0], torch.stack([OPEN, OPEN]))
+    for decoding in (Decoding("argmax"), Decoding("local_mean")):
+        first, second = decoder.decode(outputs, states, decoding)
+        assert first.action.position == pytest.approx((corner[0] + 0.01 * torch.tensor([5.5, 6.5, 7.5])).tolist(), abs=1e-5)
+        assert second.action.position == pytest.approx((corner[1] + 0.01 * torch.tensor([5.5, 6.5, 7.5])).tolist(), abs=1e-5)
+    assert Decoder.best_cells(outputs)[1].tolist() == pytest.approx(second.action.position, abs=1e-5)
 
 
 def test_the_predicted_hover_height_lifts_the_action_straight_up(decoder):
@@ -114,7 +129,7 @@ def test_shift_press_reads_the_fine_grid_only_where_an_empty_closed_gripper_stay
     assert not needs_shifted_pass(Decoding("local_mean"), states.proprio, outputs).any()
     pressed, grasped = decoder.decode(outputs, states, shift)
     # the two grids overlap in the voxel's lower fine cell on each axis: a quarter voxel below its centre
-    quarter = decoder.voxelizer.voxel_size.numpy() / 4
+    quarter = GRID.voxel_size.numpy() / 4
     assert pressed.fine and pressed.action.position == pytest.approx((centre(decoder, best) - quarter).tolist(), abs=1e-4)
     (local, _) = decoder.decode(outputs, states, Decoding("local_mean"))
     assert not grasped.fine and grasped.action.position == pytest.approx(local.action.position, abs=1e-6)

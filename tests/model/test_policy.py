@@ -1,4 +1,6 @@
-"""The Perceiver IO policy: shapes, gradients, ablation switches, masks, input checks, and that it learns."""
+"""The bottom levels behind model/bottom.py's one interface (the Perceiver over one voxel grid,
+coarse-to-fine voxels, virtual views): shapes, gradients, ablation switches, masks, input checks,
+each design's geometry, and that each learns."""
 
 from dataclasses import replace
 
@@ -6,21 +8,27 @@ import pytest
 import torch
 
 from model.config import CONFIGS
+from model.network import bottom_level_of
 from model.policy import PerceiverPolicy, losses
 
 pytestmark = pytest.mark.unit
 
-CFG = CONFIGS["tiny"].model
-B = 2
+DESIGNS = {"perceiver": CONFIGS["tiny"].model, "c2f": CONFIGS["tiny-c2f"].model, "views": CONFIGS["tiny-views"].model}
+CFG = DESIGNS["perceiver"]
+B, POINTS = 2, 3000
+LOW, HIGH = torch.tensor(CFG.bounds[:3]), torch.tensor(CFG.bounds[3:])
 
 
 def make_inputs(cfg=CFG, batch=B, seed=0):
+    """A scene of points: a table-like slab and two blobs, coloured at random."""
     g = torch.Generator().manual_seed(seed)
-    d = cfg.voxel_size
+    slab = LOW + torch.rand(batch, POINTS // 2, 3, generator=g) * (HIGH - LOW) * torch.tensor([1.0, 1.0, 0.05])
+    centres = LOW + (0.3 + 0.4 * torch.rand(batch, 2, 3, generator=g)) * (HIGH - LOW)
+    blobs = centres.repeat_interleave(POINTS // 4, 1) + 0.03 * torch.randn(batch, POINTS // 2, 3, generator=g)
     mask = torch.zeros(batch, cfg.language_tokens, dtype=torch.bool)
     mask[:, :7] = True  # a short instruction, the rest padding
     return {
-        "voxels": torch.randn(batch, 10, d, d, d, generator=g),
+        "points": torch.cat([slab, blobs], 1), "colors": torch.rand(batch, POINTS, 3, generator=g),
         "proprio": torch.randn(batch, 4, generator=g),
         "lang_tokens": torch.randn(batch, cfg.language_tokens, cfg.language_dim, generator=g),
         "lang_mask": mask,
@@ -38,7 +46,7 @@ def with_tokens_shifted(inputs, tokens, by=5.0):
 def make_targets(cfg=CFG, batch=B, seed=0):
     g = torch.Generator().manual_seed(seed)
     return {
-        "translation": torch.randint(0, cfg.voxel_size ** 3, (batch,), generator=g),
+        "position": LOW + (0.2 + 0.6 * torch.rand(batch, 3, generator=g)) * (HIGH - LOW),
         "rotation": torch.randint(0, cfg.rotation_bins, (batch, 3), generator=g),
         "gripper": torch.randint(0, 2, (batch,), generator=g),
         "collision": torch.randint(0, 2, (batch,), generator=g),
@@ -47,23 +55,45 @@ def make_targets(cfg=CFG, batch=B, seed=0):
 
 def make_policy(cfg=CFG, seed=0):
     torch.manual_seed(seed)
-    return PerceiverPolicy(cfg)
+    return bottom_level_of(cfg)
 
 
-def ablation(name):
-    return CONFIGS["tiny"].with_ablation(name).model
+def ablation(name, design="perceiver"):
+    return replace(CONFIGS["tiny"].with_ablation(name).model, **{
+        k: getattr(DESIGNS[design], k) for k in ("policy", "c2f_voxels", "c2f_patch", "c2f_extent", "view_size",
+                                                  "view_patch")})
 
 
+@pytest.mark.parametrize("design", DESIGNS)
 @pytest.mark.parametrize("name", ["multi_lang", "obs_only", "obs_lang", "peract", "obs_skill"])
-def test_output_shapes(name):
-    cfg = ablation(name)
-    out = make_policy(cfg)(**make_inputs(cfg))
-    d = cfg.voxel_size
+def test_output_shapes(name, design):
+    cfg = ablation(name, design)
+    out = make_policy(cfg).eval()(**make_inputs(cfg))
+    d = out["translation"].shape[-1]
     assert out["translation"].shape == (B, d, d, d)
+    assert out["translation_low"].shape == out["translation_cell"].shape == (B, 3)
     assert out["rotation"].shape == (B, 3, cfg.rotation_bins)
     assert out["gripper"].shape == (B, 2)
     assert out["collision"].shape == (B, 2)
     assert all(torch.isfinite(v).all() for v in out.values())
+
+
+@pytest.mark.parametrize("design", DESIGNS)
+def test_losses_are_finite_and_gradients_reach_the_input_and_film(design):
+    cfg = DESIGNS[design]
+    policy = make_policy(cfg)
+    inputs, targets = make_inputs(cfg), make_targets(cfg)
+    result, metrics = policy.loss(policy(**inputs, focus=targets["position"]), targets)
+    assert {"translation", "rotation", "gripper", "collision", "total"} <= set(result)
+    assert all(v.dim() == 0 and torch.isfinite(v) for v in result.values())
+    assert torch.allclose(result["total"], sum(v for k, v in result.items() if k != "total"))
+    assert 0.0 <= metrics["translation_accuracy"] <= 1.0
+    result["total"].backward()
+    films = [m for name, m in policy.named_modules() if name.endswith("film") and m is not None]
+    first_convs = [m for m in policy.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Conv3d))][:1]
+    for param in [m.weight for m in films + first_convs] + [policy.conditioning.lang_proj.weight,
+                                                            policy.conditioning.skill_proj.weight]:
+        assert param.grad is not None and torch.isfinite(param.grad).all() and param.grad.abs().sum() > 0
 
 
 def test_peract_row_reads_the_words_without_film():
@@ -78,43 +108,34 @@ def test_peract_row_reads_the_words_without_film():
         assert not torch.allclose(policy(**inputs)["translation"], policy(**other)["translation"])
 
 
-def test_losses_are_finite_and_gradients_reach_the_input_conv_and_film():
-    policy = make_policy()
-    result = losses(policy(**make_inputs()), make_targets())
-    assert set(result) == {"translation", "rotation", "gripper", "collision", "total"}
-    assert all(v.dim() == 0 and torch.isfinite(v) for v in result.values())
-    parts = result["translation"] + result["rotation"] + result["gripper"] + result["collision"]
-    assert torch.allclose(result["total"], parts)
-    result["total"].backward()
-    for param in (policy.input_conv[0].weight, policy.film.weight, policy.lang_proj.weight, policy.skill_proj.weight):
-        assert param.grad is not None and torch.isfinite(param.grad).all() and param.grad.abs().sum() > 0
-
-
-def test_obs_only_ignores_language_and_skill_while_the_full_model_uses_them():
+@pytest.mark.parametrize("design", DESIGNS)
+def test_obs_only_ignores_language_and_skill_while_the_full_model_uses_them(design):
     inputs, changed = make_inputs(seed=0), make_inputs(seed=1)
     swap = dict(inputs, lang_tokens=changed["lang_tokens"])
     swap_skill = dict(inputs, skill=changed["skill"])
 
-    obs_only = make_policy(ablation("obs_only")).eval()
+    obs_only = make_policy(ablation("obs_only", design)).eval()
     with torch.no_grad():
         base = obs_only(**inputs)["translation"]
         assert torch.equal(base, obs_only(**swap)["translation"])
         assert torch.equal(base, obs_only(**swap_skill)["translation"])
-        assert torch.equal(base, obs_only(inputs["voxels"], inputs["proprio"])["translation"])
+        assert torch.equal(base, obs_only(inputs["points"], inputs["colors"], inputs["proprio"])["translation"])
 
-    full = make_policy().eval()
+    full = make_policy(DESIGNS[design]).eval()
     with torch.no_grad():
         base = full(**inputs)
         for other in (full(**swap), full(**swap_skill)):
-            assert not torch.allclose(base["translation"], other["translation"])
+            assert not torch.allclose(base["coarse" if design == "c2f" else "translation"],
+                                      other["coarse" if design == "c2f" else "translation"])
             assert not torch.allclose(base["rotation"], other["rotation"])
 
 
-def test_language_padding_is_masked_out():
+@pytest.mark.parametrize("design", DESIGNS)
+def test_language_padding_is_masked_out(design):
     inputs = make_inputs()
     padded = inputs["lang_tokens"].clone()
     padded[~inputs["lang_mask"]] = 100.0  # garbage where the mask says padding
-    policy = make_policy().eval()
+    policy = make_policy(DESIGNS[design]).eval()
     with torch.no_grad():
         base = policy(**inputs)
         other = policy(**dict(inputs, lang_tokens=padded))
@@ -125,7 +146,7 @@ def test_language_padding_is_masked_out():
 def patchify_input(policy, inputs):
     """The voxel features as they enter the patchify conv (after FiLM)."""
     seen = []
-    handle = policy.patchify.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
+    handle = policy.level.patchify.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
     with torch.no_grad():
         policy(**inputs)
     handle.remove()
@@ -139,19 +160,19 @@ def test_film_conditions_the_voxel_features_before_patchifying():
     # Zero-initialised FiLM is the identity: training starts from the unconditioned features.
     assert torch.equal(patchify_input(policy, inputs), patchify_input(policy, other))
     with torch.no_grad():
-        policy.film.weight.normal_(std=0.1)
+        policy.level.film.weight.normal_(std=0.1)
     assert not torch.allclose(patchify_input(policy, inputs), patchify_input(policy, other))
 
     no_film = make_policy(replace(CFG, film=False)).eval()
-    assert no_film.film is None
+    assert no_film.level.film is None
     assert torch.equal(patchify_input(no_film, inputs), patchify_input(no_film, other))
 
 
-def late_film_effect(policy, inputs):
+def late_film_effect(level, policy, inputs):
     """What the late FiLM did to the full-resolution features: translation conv input - final conv output."""
     seen = {}
-    hooks = [policy.final_conv.register_forward_hook(lambda module, args, out: seen.update(before=out)),
-             policy.translation_conv.register_forward_pre_hook(lambda module, args: seen.update(after=args[0]))]
+    hooks = [level.final_conv.register_forward_hook(lambda module, args, out: seen.update(before=out)),
+             level.translation_conv.register_forward_pre_hook(lambda module, args: seen.update(after=args[0]))]
     with torch.no_grad():
         policy(**inputs)
     for hook in hooks:
@@ -162,74 +183,125 @@ def late_film_effect(policy, inputs):
 def test_late_film_conditions_the_features_the_heatmap_is_read_from():
     inputs, changed = make_inputs(seed=0), make_inputs(seed=1)
     late, plain = make_policy(replace(CFG, late_film=True)).eval(), make_policy().eval()
-    assert plain.late_film is None
+    assert plain.level.late_film is None
     # zero-initialised, the late FiLM is the identity: the same weights give the same heatmap
-    plain.load_state_dict({k: v for k, v in late.state_dict().items() if not k.startswith("late_film.")})
+    plain.load_state_dict({k: v for k, v in late.state_dict().items() if "late_film." not in k})
     with torch.no_grad():
         assert torch.allclose(late(**inputs)["translation"], plain(**inputs)["translation"])
-        late.late_film.weight.normal_(std=0.1)
+        late.level.late_film.weight.normal_(std=0.1)
     other_words = dict(inputs, lang_tokens=changed["lang_tokens"])
-    assert late_film_effect(late, inputs).abs().max() > 0
-    assert not torch.allclose(late_film_effect(late, inputs), late_film_effect(late, other_words))
+    assert late_film_effect(late.level, late, inputs).abs().max() > 0
+    assert not torch.allclose(late_film_effect(late.level, late, inputs),
+                              late_film_effect(late.level, late, other_words))
     late.train()
-    losses(late(**inputs), make_targets())["total"].backward()
-    assert late.late_film.weight.grad.abs().sum() > 0
+    late.loss(late(**inputs), make_targets())[0]["total"].backward()
+    assert late.level.late_film.weight.grad.abs().sum() > 0
 
 
-def film_condition(policy, inputs):
-    """The condition the early FiLM reads: [pooled language, skill]."""
-    seen = {}
-    hook = policy.film.register_forward_hook(lambda module, args, out: seen.update(condition=args[0]))
-    with torch.no_grad():
-        policy(**inputs)
-    hook.remove()
-    return seen["condition"]
-
-
-def test_eval_mode_is_deterministic():
-    policy = make_policy().eval()
+@pytest.mark.parametrize("design", DESIGNS)
+def test_eval_mode_is_deterministic(design):
+    policy = make_policy(DESIGNS[design]).eval()
     inputs = make_inputs()
     with torch.no_grad():
         a, b = policy(**inputs), policy(**inputs)
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.parametrize("design", DESIGNS)
 @pytest.mark.parametrize("change, message", [
     ({"lang_tokens": None}, "lang_tokens is required (the config has use_language=True)"),
     ({"lang_mask": None}, "lang_mask is required"),
     ({"skill": None}, "skill is required (the config has use_skill=True)"),
-    ({"voxels": torch.zeros(B, 10, 8, 8, 8)}, "voxels must have shape"),
-    ({"voxels": torch.zeros(10, 20, 20, 20)}, "voxels must be a"),
+    ({"points": torch.zeros(B, 10, 2)}, "points must be a (B, N, 3) tensor"),
+    ({"colors": torch.zeros(B, 10, 3)}, "colors must have shape (B, 3000, 3)"),
     ({"proprio": torch.zeros(B, 5)}, "proprio must have shape (B, 4)"),
     ({"proprio": torch.zeros(B + 1, 4)}, "proprio must have shape (B, 4) with B=2"),
     ({"lang_tokens": torch.zeros(B, 77, 256)}, "lang_tokens must have shape (B, 77, 384)"),
     ({"skill": torch.zeros(B, 3)}, "skill must have shape"),
 ])
-def test_missing_or_misshapen_input_raises_a_clear_error(change, message):
-    policy = make_policy()
+def test_missing_or_misshapen_input_raises_a_clear_error(change, message, design):
+    policy = make_policy(DESIGNS[design])
     with pytest.raises(ValueError) as error:
         policy(**dict(make_inputs(), **change))
     assert message in str(error.value)
 
 
-def test_losses_reject_misshapen_targets():
-    policy = make_policy()
+@pytest.mark.parametrize("design", DESIGNS)
+def test_losses_reject_misshapen_targets(design):
+    policy = make_policy(DESIGNS[design])
     outputs = policy(**make_inputs())
     with pytest.raises(ValueError, match="rotation"):
-        losses(outputs, dict(make_targets(), rotation=torch.zeros(B, dtype=torch.long)))
+        policy.loss(outputs, dict(make_targets(), rotation=torch.zeros(B, dtype=torch.long)))
     with pytest.raises(ValueError, match="gripper"):
-        losses(outputs, {k: v for k, v in make_targets().items() if k != "gripper"})
+        policy.loss(outputs, {k: v for k, v in make_targets().items() if k != "gripper"})
+    with pytest.raises(ValueError, match="position"):
+        policy.loss(outputs, {k: v for k, v in make_targets().items() if k != "position"})
+
+
+@pytest.mark.parametrize("design", DESIGNS)
+def test_snap_maps_a_known_point_to_itself_within_half_a_fine_cell_and_the_heatmap_holds_it(design):
+    cfg = DESIGNS[design]
+    policy = make_policy(cfg).eval()
+    points = LOW + torch.rand(500, 3, generator=torch.Generator().manual_seed(3)) * (HIGH - LOW)
+    snapped = policy.snap(points)
+    inputs = make_inputs()
+    with torch.no_grad():
+        cell = policy(**inputs)["translation_cell"][0]
+    assert ((snapped - points).abs() <= cell / 2 + 1e-6).all()
+    if design != "c2f":  # (the fine grid moves with the coarse cell: a fine centre may fall in the next one's)
+        assert torch.allclose(policy.snap(snapped), snapped, atol=1e-6)  # a cell centre is its own snap
+    fine = {"perceiver": 1.0 / 20, "c2f": 0.4 / 8, "views": 1.0 / 20}[design]
+    assert cell.tolist() == pytest.approx([fine] * 3)
+
+
+def test_the_fine_grid_of_coarse_to_fine_is_centred_on_the_coarse_choice_or_the_training_focus():
+    cfg = DESIGNS["c2f"]
+    policy = make_policy(cfg).eval()
+    inputs = make_inputs()
+    with torch.no_grad():
+        out = policy(**inputs)
+        coarse = out["coarse"].flatten(1).argmax(1)
+        size = cfg.c2f_voxels
+        cells = torch.stack([coarse // size ** 2, (coarse // size) % size, coarse % size], -1)
+        centre = LOW + (cells + 0.5) * (HIGH - LOW) / size
+        assert torch.allclose(out["translation_low"] + cfg.c2f_extent / 2, centre, atol=1e-5)
+        target = make_targets()["position"]
+        trained = policy.train()(**inputs, focus=target)
+    offset = trained["translation_low"] + cfg.c2f_extent / 2 - target
+    assert (offset.abs() <= cfg.c2f_focus_noise * (HIGH - LOW) / size + 1e-6).all()  # jittered by at most a cell
+
+
+def test_the_views_show_the_nearest_point_and_lift_back_to_the_cell_they_all_see():
+    from model.views import lift, project, render_views
+
+    cfg = DESIGNS["views"]
+    size = cfg.view_size
+    # two points on one vertical line: the top view shows the upper one
+    low_point, high_point = LOW + torch.tensor([0.5, 0.5, 0.2]), LOW + torch.tensor([0.5, 0.5, 0.7])
+    images = render_views(torch.stack([low_point, high_point])[None], torch.tensor([[[1.0, 0, 0], [0, 0, 1.0]]]),
+                          cfg.bounds, size, cfg.views)
+    top = images[0, cfg.views.index("top")]  # (10, R, R)
+    row, column = int(0.5 * size), int(0.5 * size)
+    assert top[7, row, column] == 1 and top[2, row, column] == 1.0  # occupied, blue (the upper point)
+    assert int(top[7].sum()) == 1
+    cell = torch.tensor([[3, 11, 7]])
+    heatmaps = torch.full((1, len(cfg.views), size, size), -20.0)
+    for v, pixel in enumerate(project(cell, cfg.views, size)[0]):
+        heatmaps[0, v].view(-1)[pixel] = 20.0
+    lifted = lift(heatmaps, cfg.views)
+    assert int(lifted.flatten(1).argmax()) == (3 * size + 11) * size + 7
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize("final_conv_kernel", [3, 1])  # PerAct's, and the cheap one
-def test_a_tiny_policy_overfits_one_batch(final_conv_kernel):
-    policy = make_policy(replace(CFG, dropout=0.0, final_conv_kernel=final_conv_kernel))
+@pytest.mark.parametrize("design", DESIGNS)
+def test_a_tiny_policy_overfits_one_batch(design):
+    cfg = replace(DESIGNS[design], dropout=0.0)
+    policy = make_policy(cfg)
     inputs, targets = make_inputs(), make_targets()
     optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
     first = total = None
-    for _ in range(150):
-        result = losses(policy(**inputs), targets)
+    for _ in range(200):
+        result, _ = policy.loss(policy(**inputs, focus=targets["position"]), targets)
         if first is None:
             first, total = result["translation"].item(), result["total"].item()
         if result["translation"].item() < 0.1 * first:
@@ -239,11 +311,43 @@ def test_a_tiny_policy_overfits_one_batch(final_conv_kernel):
         optimizer.step()
     assert result["translation"].item() < 0.1 * first, (first, result["translation"].item())
     assert result["total"].item() < total  # the other heads learn along
+    with torch.no_grad():  # and at inference, looking where it chose, it puts the action in the target's cell
+        out = policy.eval()(**inputs)
+    best = policy.snap(targets["position"])
+    chosen = out["translation_low"] + (torch.stack(torch.unravel_index(
+        out["translation"].flatten(1).argmax(1), out["translation"].shape[1:]), -1) + 0.5) * out["translation_cell"]
+    assert torch.allclose(chosen, best, atol=1e-4)
+
+
+@pytest.mark.integration
+def test_the_perceiver_overfits_with_the_cheap_final_conv_too():
+    policy = make_policy(replace(CFG, dropout=0.0, final_conv_kernel=1))
+    inputs, targets = make_inputs(), make_targets()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    first = None
+    for _ in range(150):
+        result, _ = policy.loss(policy(**inputs), targets)
+        first = first or result["translation"].item()
+        if result["translation"].item() < 0.1 * first:
+            break
+        optimizer.zero_grad()
+        result["total"].backward()
+        optimizer.step()
+    assert result["translation"].item() < 0.1 * first
 
 
 def test_an_unsupported_final_conv_kernel_is_a_clear_error():
     with pytest.raises(ValueError, match="final_conv_kernel"):
         make_policy(replace(CFG, final_conv_kernel=2))
+
+
+def test_a_setting_of_one_design_that_another_lacks_is_a_clear_error():
+    with pytest.raises(ValueError, match="hover_heights is a head of the perceiver"):
+        replace(DESIGNS["views"], hover_heights=(0.1,)).validate()
+    with pytest.raises(ValueError, match="must stay inside half the fine grid"):
+        replace(DESIGNS["c2f"], c2f_extent=0.2).validate()
+    with pytest.raises(ValueError, match="views must be distinct names"):
+        replace(DESIGNS["views"], views=("top", "under")).validate()
 
 
 @pytest.mark.integration
@@ -254,26 +358,22 @@ def test_hover_head_learns_how_high_above_the_voxel_to_act():
     targets["hover"] = torch.tensor([2, 0])
     optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
     for _ in range(60):
-        result = losses(policy(**inputs), targets)
+        result, _ = policy.loss(policy(**inputs), targets)
         optimizer.zero_grad()
         result["total"].backward()
         optimizer.step()
     assert torch.equal(policy(**inputs)["hover"].argmax(-1), targets["hover"])
     assert result["hover"].item() < 0.1
     with pytest.raises(ValueError, match="target 'hover'"):
-        losses(policy(**inputs), make_targets())
+        policy.loss(policy(**inputs), make_targets())
     assert "hover" not in make_policy()(**inputs)  # off by default: earlier checkpoints load as they were
     with pytest.raises(ValueError, match="hover_heights"):
         make_policy(replace(CFG, hover_heights=(0.1, -0.1)))
 
 
-def _fit_translation(policy, inputs, targets, steps=150):
-    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
-    policy.train()
-    for _ in range(steps):
-        result = losses(policy(**inputs), targets)
-        optimizer.zero_grad()
-        result["total"].backward()
-        optimizer.step()
-    with torch.no_grad():
-        return policy.eval()(**inputs)["translation"].flatten(1).argmax(1).tolist()
+def test_the_module_level_losses_read_a_flat_translation_target():
+    policy = make_policy()
+    outputs = policy(**make_inputs())
+    with pytest.raises(ValueError, match="target 'translation'"):
+        losses(outputs, make_targets())
+    assert isinstance(policy, PerceiverPolicy)

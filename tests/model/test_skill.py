@@ -60,9 +60,13 @@ def test_shapes_and_codes(model):
 
 
 def test_first_call_initialises_codebook_consistently():
+    from model.skill import codebook_initialised
+
     torch.manual_seed(1)
     m = SkillModel(CFG).train()
+    assert codebook_initialised(m.vq) is False  # the library's private flag, read in one place
     out = m(**make_batch())
+    assert codebook_initialised(m.vq) is True
     assert torch.equal(out.distances.argmin(dim=-1), out.codes)
     assert m.codebook.abs().sum() > 0
 
@@ -225,10 +229,9 @@ def test_two_groups_learn_distinct_codes():
     assert set(votes[0].tolist()).isdisjoint(votes[1].tolist())  # the two groups never share a skill
 
 
-@pytest.mark.parametrize("overrides", [{"skill_timestep": False}, {"skill_timestep_dropout": 1.0}])
-def test_a_top_level_without_the_clock_codes_the_same_at_any_timestep(overrides):
+def test_a_top_level_without_the_clock_codes_the_same_at_any_timestep():
     torch.manual_seed(0)
-    clockless = SkillModel(replace(CFG, **overrides)).train()
+    clockless = SkillModel(replace(CFG, skill_timestep=False)).train()
     batch = make_batch()
     later = {**batch, "timesteps": batch["timesteps"] + 7,
              "proprio": torch.cat([batch["proprio"][..., :-1], batch["proprio"][..., -1:] + 0.5], dim=-1)}
@@ -238,14 +241,7 @@ def test_a_top_level_without_the_clock_codes_the_same_at_any_timestep(overrides)
     assert torch.equal(first, clockless(**later).estimates)
 
 
-def test_the_paper_top_level_reads_the_timestep_and_dropout_hides_it_only_in_training(model):
+def test_the_paper_top_level_reads_the_timestep(model):
     batch = make_batch()
     later = {**batch, "timesteps": batch["timesteps"] + 7}
-    assert not torch.allclose(model(**batch).estimates, model(**later).estimates)  # eval: the clock is read
-    torch.manual_seed(0)
-    dropped = SkillModel(replace(CFG, skill_timestep_dropout=0.5))
-    dropped.load_state_dict(model.state_dict())
-    dropped.eval()
-    assert torch.equal(dropped(**batch).estimates, model(**batch).estimates)  # inference is the paper's
-    with pytest.raises(ValueError, match="skill_timestep_dropout"):
-        replace(CFG, skill_timestep_dropout=1.5).validate()
+    assert not torch.allclose(model(**batch).estimates, model(**later).estimates)

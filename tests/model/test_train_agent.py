@@ -16,9 +16,7 @@ from model.decoding import Decoding
 from model.text import ClipTextEncoder, MiniLMTextEncoder, TextEncoderMismatchError
 from model.dataset import DemoDataset
 from model.network import ExPerActNet
-from model.targets import translation_index
 from model.train import evaluate, make_batch, train, warm_start
-from model.voxel import Voxelizer
 from sim.demo import record_demo, save_demo
 from sim.env import TaskEnv
 
@@ -128,6 +126,11 @@ def test_forcing_a_code_and_bad_inputs(overfit_run, encoder):
         wrong.close()
 
 
+def voxel_edge(agent) -> float:
+    """The agent's voxel edge, metres (its Perceiver's grid)."""
+    return float(agent.net.policy.voxelizer.voxel_size.max())
+
+
 def test_local_mean_readout_acts_within_a_voxel_of_the_best_voxels_centre(overfit_run, encoder):
     centre_agent = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder)
     local_agent = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder, decoding=Decoding("local_mean"))
@@ -136,7 +139,7 @@ def test_local_mean_readout_acts_within_a_voxel_of_the_best_voxels_centre(overfi
         centre, trace = centre_agent.act(observation, env.instructions[0])
         local, _ = local_agent.act(observation, env.instructions[0])
     assert centre.position == pytest.approx(trace.translation_top[0]["position"])  # argmax: the voxel centre
-    step = float(local_agent.voxelizer.voxel_size.max())
+    step = float(voxel_edge(local_agent))
     assert all(abs(a - b) <= step for a, b in zip(local.position, centre.position))
     assert local.quaternion == pytest.approx(centre.quaternion) and local.gripper_open == centre.gripper_open
 
@@ -159,7 +162,7 @@ def test_shift_press_reads_the_shifted_heatmap_only_where_an_empty_closed_grippe
         opened, instruction = env.reset(0), env.instructions[0]
     pressing = replace(opened, gripper_open=0.0, finger_positions=np.zeros(2))  # closed on nothing
     holding = replace(opened, gripper_open=0.0, finger_positions=np.full(2, 0.01))  # closed on a 2 cm thing
-    voxel = float(shifting.voxelizer.voxel_size.max())
+    voxel = float(voxel_edge(shifting))
     for observation, opens, fine in ((opened, False, False), (pressing, True, False), (pressing, False, True),
                                      (holding, False, False)):
         says["open"] = opens
@@ -191,7 +194,7 @@ def test_shift_press_reads_the_shifted_heatmap_only_where_an_empty_closed_grippe
     assert presses.any() and not presses.all()
     assert as_local[~presses].all() and not as_local[presses].any()  # the two reads differ exactly there
     bc = replace(CONFIGS["tiny"], model=replace(CONFIGS["tiny"].model, policy="image_bc", use_skill=False))
-    with pytest.raises(ValueError, match="reads no voxels"):
+    with pytest.raises(ValueError, match="a perceiver bottom level's, not a 'image_bc' one's"):
         Agent(ExPerActNet(bc.model), bc, encoder, decoding=Decoding("shift_press"))
 
 
@@ -245,7 +248,7 @@ def test_the_grasp_axis_prior_reads_a_grasp_on_the_approach_axis_and_nothing_els
         rel = np.asarray(action.position) - origin
         return float(rel @ axis), float(np.linalg.norm(rel - (rel @ axis) * axis))
     along, off = on_axis(grasp)
-    voxel = float(prior.voxelizer.voxel_size.max())
+    voxel = float(voxel_edge(prior))
     assert -0.02 <= along <= 0.20 and off <= voxel * 3 ** 0.5 / 2  # the voxel nearest the axis, within reach
     assert on_axis(free)[1] > off and trace.grasp_axis_prior and not free_trace.grasp_axis_prior
     assert grasp.quaternion == pytest.approx(free.quaternion) and not grasp.gripper_open
@@ -397,7 +400,7 @@ def test_a_config_variant_trains_and_its_checkpoint_rebuilds_it(demos, encoder, 
     assert CONFIGS["tiny"].model.final_conv_kernel == 3  # the named config is untouched
     train(config, demos, tmp_path, progress=False, encoder=encoder)
     agent = Agent.load(tmp_path / "checkpoint.pt", encoder=encoder)
-    assert agent.config == config and agent.net.policy.final_conv[0].kernel_size == (1, 1, 1)
+    assert agent.config == config and agent.net.policy.level.final_conv[0].kernel_size == (1, 1, 1)
     for spec, message in [("tiny:no_such_field=1", "no_such_field"), ("tiny:lr=fast", "expected float"),
                           ("tiny:augment=maybe", "expected bool"), ("tiny:final_conv_kernel=2", "final_conv_kernel"),
                           ("tiny:steps", "FIELD=VALUE"), ("huge", "unknown config")]:
@@ -432,7 +435,7 @@ def test_a_fine_tune_starts_from_another_runs_weights_and_adds_the_hover_head(de
     with_hover = get_config("tiny:steps=10:log_every=5:hover_heights=0.1/0.12:dropout=0.0")
     net = ExPerActNet(with_hover.model)
     made = warm_start(net, source / "checkpoint.pt", encoder)
-    assert made["fresh_parameters"] == ["policy.hover_head.bias", "policy.hover_head.weight"]
+    assert made["fresh_parameters"] == ["policy.heads.hover.bias", "policy.heads.hover.weight"]
     saved = load_checkpoint(source / "checkpoint.pt")["weights"]
     assert all(torch.equal(value, saved[key]) for key, value in net.state_dict().items() if key in saved)
 
@@ -455,16 +458,15 @@ def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(d
     # and meat_off_grill's carry ends 12 cm above where the meat is put down
     config = get_config("tiny:steps=10:log_every=5:dropout=0.0:hover_heights=0.1/0.12")
     dataset = DemoDataset(demos, demo_augmentation=False)
-    voxelizer = Voxelizer(config.model.bounds, config.model.voxel_size)
     indices = list(range(len(dataset)))
-    _, targets = make_batch(dataset, indices, np.random.default_rng(0), config, encoder, voxelizer, augment=False)
+    _, targets = make_batch(dataset, indices, np.random.default_rng(0), config, encoder, augment=False)
     phases = {}
     for i, transition in enumerate(dataset.transitions):
         demo = dataset.demos[transition.demo]
         phase = demo.steps[transition.target]["phase"]
         own = demo.keyframe_action(transition.target).position
         below = demo.keyframe_action(demo.keyframes[transition.timestep + 1]).position if phase in ("approach", "move") else own
-        assert int(targets["translation"][i]) == int(translation_index(voxelizer, torch.tensor([below]))[0])
+        assert targets["position"][i].tolist() == pytest.approx(list(below), abs=1e-6)
         phases.setdefault(phase, set()).add((demo.task, int(targets["hover"][i])))
     assert phases["approach"] == {("turn_tap", 1), ("meat_off_grill", 2)}
     assert phases["move"] == {("meat_off_grill", 2)}
@@ -481,3 +483,71 @@ def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(d
     assert np.allclose(raised[:2], 0.0, atol=1e-6) and min(abs(raised[2] - h) for h in (0.0, 0.1, 0.12)) < 1e-6
     assert trace.hover_m == pytest.approx(raised[2], abs=1e-6) and 0 < trace.confidences["hover"] <= 1
     assert len(evaluate(agent.net, dataset, agent.config, encoder)["position_error"]) == len(dataset)
+
+
+@pytest.mark.parametrize("name", ["tiny-c2f", "tiny-views"])
+def test_each_bottom_level_trains_and_acts_behind_the_same_agent(name, demos, encoder, tmp_path):
+    config = replace(CONFIGS[name], train=replace(CONFIGS[name].train, steps=6, log_every=3, checkpoint_every=3))
+    train(config, demos, tmp_path, progress=False, encoder=encoder, snapshot_minutes=(1e-4,))
+    assert "loss_translation" in metrics(tmp_path)[-1] and (tmp_path / "snapshot-0.0001min.pt").is_file()
+    agent = Agent.load(tmp_path / "checkpoint.pt", encoder=encoder, decoding=Decoding("local_mean"))
+    assert agent.config.model.policy == config.model.policy
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        observation = env.reset(seed=0)
+        action, trace = agent.act(observation, env.instructions[0])
+        step = env.step(action)
+    assert step.failure is None or step.failure.value in ("invalid_path", "out_of_workspace")
+    outputs = agent.last_outputs
+    low, cell = outputs["translation_low"][0], outputs["translation_cell"][0]
+    best = torch.tensor(trace.translation_top[0]["position"])
+    assert ((best - low) / cell % 1 - 0.5).abs().max() < 1e-3  # the trace's best is a cell centre of that grid
+    result = evaluate(agent.net, DemoDataset(demos, demo_augmentation=False), agent.config, encoder)
+    assert np.isfinite(result["loss"]["total"]) and len(result["position_error"]) == len(result["codes"])
+    with pytest.raises(ValueError, match="shifted by half a voxel"):
+        Agent.load(tmp_path / "checkpoint.pt", encoder=encoder, decoding=Decoding("shift_press"))
+
+
+def test_a_checkpoint_of_one_bottom_level_refuses_another_designs_config(demos, encoder, tmp_path):
+    views = replace(CONFIGS["tiny-views"], train=replace(CONFIGS["tiny-views"].train, steps=2))
+    train(views, demos, tmp_path / "views", progress=False, encoder=encoder)
+    c2f = replace(CONFIGS["tiny-c2f"], train=replace(CONFIGS["tiny-c2f"].train, steps=4))
+    with pytest.raises(ValueError, match="holds a 'views' bottom level; the config 'tiny-c2f' asks for 'c2f'"):
+        train(c2f, demos, tmp_path / "views", resume=True, progress=False, encoder=encoder)
+    with pytest.raises(ValueError, match="holds a 'views' bottom level.*asks for 'c2f'"):
+        train(c2f, demos, tmp_path / "tuned", progress=False, encoder=encoder, init_from=tmp_path / "views" / "checkpoint.pt")
+
+
+def test_a_run_stops_after_its_minutes_and_resumes(demos, encoder, tmp_path):
+    config = tiny(40, checkpoint_every=1000)
+    result = train(config, demos, tmp_path, progress=False, encoder=encoder, minutes=1e-4)
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert 1 <= state["provenance"]["steps"] < 40 and result["train_seconds"] >= 1e-4 * 60
+    train(config, demos, tmp_path, resume=True, progress=False, encoder=encoder)
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["provenance"]["steps"] == 40
+
+
+def test_a_checkpoint_saved_before_the_shared_layers_loads_the_same_weights(overfit_run, demos, encoder, tmp_path):
+    from model.checkpoint import PERCEIVER_RENAMES
+
+    state = load_checkpoint(overfit_run[0] / "checkpoint.pt")
+    old = {}
+    for key, value in state["weights"].items():  # written back under the names they had
+        for old_prefix, new_prefix in PERCEIVER_RENAMES.items():
+            if key.startswith(new_prefix + "."):
+                key = old_prefix + key[len(new_prefix):]
+                break
+        old[key] = value
+    assert "policy.input_conv.0.weight" in old
+    path = save_checkpoint(tmp_path / "old.pt", {**state, "weights": old})
+    again = load_checkpoint(path)
+    assert again["weights"].keys() == state["weights"].keys() and "upgraded_from" in again
+    with TaskEnv("meat_off_grill", image_size=64) as env:
+        observation = env.reset(0)
+        a, _ = Agent.load(path, encoder=encoder).act(observation, env.instructions[0])
+        b, _ = Agent.load(overfit_run[0] / "checkpoint.pt", encoder=encoder).act(observation, env.instructions[0])
+    assert a.position == pytest.approx(b.position) and a.quaternion == pytest.approx(b.quaternion)
+    run = tmp_path / "run"
+    run.mkdir()
+    save_checkpoint(run / "checkpoint.pt", {**state, "weights": old})
+    with pytest.raises(ValueError, match="older parameter layout"):
+        train(overfit_run[1], demos, run, resume=True, progress=False, encoder=encoder)

@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, fine_mean_position, half_voxel_shift,
+from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, half_voxel_shift,
                            index_to_position, local_mean_position, quaternion_to_bins,
                            translation_index)
 from model.voxel import Voxelizer
@@ -52,13 +52,14 @@ def test_local_mean_readout_is_the_centre_of_a_sure_voxel_and_between_two_equal_
     logits = torch.full((2, 10, 10, 10), -50.0)
     logits[0, 3, 5, 4] = 50.0  # sure of one voxel
     logits[1, 0, 0, 0] = logits[1, 1, 0, 0] = 10.0  # split between the corner and its x neighbour
-    sure, split = local_mean_position(vox, logits, flat)
+    low, cell = vox.bounds[:3].expand(2, 3), vox.voxel_size.expand(2, 3)
+    sure, split = local_mean_position(logits, flat, low, cell)
     assert torch.allclose(sure, index_to_position(vox, flat[:1])[0], atol=1e-5)
     corner, neighbour = index_to_position(vox, torch.tensor([0, 100]))
     assert torch.allclose(split, (corner + neighbour) / 2, atol=1e-5)  # half a voxel along x, inside the grid
     far = torch.full((1, 10, 10, 10), -50.0)
     far[0, 9, 9, 9] = 50.0  # outside the window around the corner: it does not count
-    assert torch.allclose(local_mean_position(vox, far, flat[1:])[0], corner, atol=0.06)
+    assert torch.allclose(local_mean_position(far, flat[1:], low[:1], cell[:1])[0], corner, atol=0.06)
 
 
 def test_fine_heatmap_of_a_scene_and_its_half_voxel_shift_finds_the_half_voxel_a_point_lies_in():
@@ -79,7 +80,8 @@ def test_fine_heatmap_of_a_scene_and_its_half_voxel_shift_finds_the_half_voxel_a
     assert torch.equal(heat.flatten(1).max(1).values, torch.full((len(points),), 2.0))  # both agree on one fine cell
     cell = index_to_position(fine, best)
     assert (cell - points).abs().max() <= float(fine.voxel_size.max()) / 2 + 1e-6  # the fine cell holds the point
-    read = fine_mean_position(fine, heat, best)
+    read = local_mean_position(heat.log(), best, fine.bounds[:3].expand(len(points), 3),
+                               fine.voxel_size.expand(len(points), 3), radius=2)
     assert (read - points).abs().max() <= float(vox.voxel_size.max()) / 2  # a quarter voxel better than the plain grid
     assert (index_to_position(vox, translation_index(vox, points)) - points).abs().max() > float(fine.voxel_size.max()) / 2
 
