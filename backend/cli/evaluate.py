@@ -63,10 +63,15 @@ def evaluate(
         "of the expert's demos does: each voxel's log-probability less (its distance from that axis)^2 "
         "/ (2 x this^2), voxels 2 cm behind to 20 cm ahead; 0 is off (PerAct's); default: the "
         "checkpoint's own (`experact export --grasp-axis`; off when it names none).")),
-    discretize: str = typer.Option(None, help="With --agent oracle: snap the expert's actions to this "
-                                              "configuration's voxel centres and rotation bins (cpu, paper, "
-                                              "cpu:voxel_size=48), the ceiling that action representation puts "
-                                              "on any agent of it."),
+    collisions: str = typer.Option("predicted", help="How the agent's collision flag is taken: predicted (as the agent "
+                                                     "predicts it: the project's rule) or ignored (every action "
+                                                     "ignores collisions, as the Ex-PerAct authors' agent acts: the "
+                                                     "rule of the paper's figures)."),
+    discretize: str = typer.Option(None, help="With --agent oracle: snap the expert's actions to the action "
+                                              "resolution of this configuration (cpu, c2f, views, "
+                                              "cpu:voxel_size=48) or of this checkpoint's: its bottom level's "
+                                              "finest cells and rotation bins, the ceiling that action "
+                                              "representation puts on any agent of it."),
 ) -> None:
     """Closed-loop evaluation: success per task with 95% intervals and failures by reason."""
     from backend.evaluation import rollout as ev
@@ -80,6 +85,8 @@ def evaluate(
         fail(f"unknown --seed-set {seed_set!r}; choose from {', '.join(SEED_SETS)}")
     if phrasings not in ev.PHRASINGS:
         fail(f"unknown --phrasings {phrasings!r}; choose from {', '.join(ev.PHRASINGS)}")
+    if collisions not in ev.COLLISION_RULES:
+        fail(f"unknown --collisions {collisions!r}; choose from {', '.join(ev.COLLISION_RULES)}")
     if agent is not None and agent not in ("oracle", "random"):
         fail(f"unknown --agent {agent!r}; use oracle or random")
     flags = {"readout": readout, "grasp_axis": grasp_axis, "no_op_radius": no_op_radius}
@@ -89,11 +96,11 @@ def evaluate(
     if discretize is not None:
         if agent != "oracle":
             fail("--discretize snaps the scripted expert's actions: use it with --agent oracle")
-        from model.config import get_config
+        from model.checkpoint import CheckpointError, config_of
 
         try:
-            get_config(discretize)
-        except ValueError as exc:
+            config_of(discretize)
+        except (ValueError, CheckpointError) as exc:
             fail(str(exc))
     names = tasks_or_fail(tasks)
     identity, image_size = {}, 128
@@ -110,16 +117,17 @@ def evaluate(
         fail("--force-code and --ban-code are interventions on a checkpoint's skill codes")
     if force_code is not None and bans:
         fail("give --force-code or --ban-code, not both")
-    if checkpoint is not None:
-        state_codes = identity.get("codebook_size", 0)
-        out_of_range = [c for c in (*bans, *([force_code] if force_code is not None else [])) if c >= state_codes]
-        if out_of_range:
-            fail(f"skill codes {out_of_range} out of range: the checkpoint has codes 0..{state_codes - 1}"
-                  if state_codes else "this checkpoint has no skill level: there are no codes to force or ban")
+    if checkpoint is not None and (force_code is not None or bans):
+        from model.skill import check_codes
+
+        try:
+            check_codes([*bans, *([force_code] if force_code is not None else [])], identity.get("codebook_size", 0))
+        except ValueError as exc:
+            fail(str(exc))
     spec = (ev.AgentSpec("checkpoint", path=str(checkpoint), force_code=force_code, ban_codes=bans,
-                         decoding=decoding_or_fail(identity["decoding"], **flags))
+                         decoding=decoding_or_fail(identity["decoding"], **flags), collisions=collisions)
             if checkpoint
-            else ev.AgentSpec(agent, discretize=discretize))
+            else ev.AgentSpec(agent, discretize=discretize, collisions=collisions))
     store = None
     if db is not None:
         from db import DatabaseError, Store
@@ -173,6 +181,9 @@ def reproduce(
     keep: Path = typer.Option(None, help="Also keep each finished row's eval.json and the table here, a folder to "
                                          "commit (e.g. docs/table1): rows found there are reused, so a finished "
                                          "row outlives a lost workspace."),
+    collisions: str = typer.Option("ignored", help="How the agents' collision flag is taken: ignored (every action "
+                                                   "ignores collisions, as the authors' agent acts: the paper's "
+                                                   "rule) or predicted (the agent's own flag)."),
 ) -> None:
     """The paper's Table 1 on our suite: train every row with the same budget, evaluate all,
     print our table beside the paper's. Resumable: finished rows are reused."""
@@ -193,11 +204,15 @@ def reproduce(
         fail(f"--data {data} is not a directory of demos")
     if seed_set not in SEED_SETS:
         fail(f"unknown --seed-set {seed_set!r}; choose from {', '.join(SEED_SETS)}")
+    from backend.evaluation.rollout import COLLISION_RULES
+
+    if collisions not in COLLISION_RULES:
+        fail(f"unknown --collisions {collisions!r}; choose from {', '.join(COLLISION_RULES)}")
     start = time.perf_counter()
     try:
         report = run_reproduce(config, out, tasks_or_fail(tasks), demos=demos, data=data, steps=budget,
                                episodes=episodes, max_steps=max_steps, workers=workers, rows=chosen_rows,
-                               seeds=seed_set, keep=keep)
+                               seeds=seed_set, keep=keep, collisions=collisions)
     except (RuntimeError, ValueError, FileNotFoundError) as exc:
         fail(str(exc))
     print(to_markdown(report))

@@ -1,4 +1,4 @@
-"""Looking inside an agent: `experact analyze`, `fit`, `replay`, `words`, `curves`, `compare`."""
+"""Looking inside an agent: `experact analyze`, `fit`, `replay`, `words`, `curves`, `compare`, `efficiency`."""
 
 from __future__ import annotations
 
@@ -211,4 +211,50 @@ def compare(
         print(json.dumps({**comparison, "plot": str(written)}, indent=2))
         return
     print(comparing.to_markdown(comparison))
+    print(f"plot: {written}")
+
+
+@app.command()
+def efficiency(
+    run: list[str] = typer.Option(..., help="LABEL=FOLDER: a design's training run with its snapshots "
+                                            "(`experact train --snapshot-minutes`); repeat for each design."),
+    minutes: str = typer.Option("20,60,180", help="The snapshots to evaluate: minutes of training, comma-separated."),
+    episodes: int = typer.Option(10, min=1, help="Episodes per task on the selection seeds, per snapshot."),
+    collisions: str = typer.Option("ignored", help="The collision rule: ignored (the authors' agent, the paper's "
+                                                   "figures) or predicted (the agent's own flag)."),
+    tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
+    workers: int = typer.Option(2, min=1, help="Parallel episodes."),
+    out: Path = typer.Option(Path("runs/efficiency"), help="Folder for efficiency.json, .md and .png."),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+) -> None:
+    """Which bottom level learns most per CPU-hour: each design's snapshots after given minutes of
+    training evaluated on the selection seeds (kept beside each snapshot and reused), success
+    against training minutes with 95% intervals (a table and a plot)."""
+    from backend.evaluation import rollout as ev
+    from backend.lab import efficiency as curve
+
+    runs = {}
+    for item in run:
+        label, sep, folder = item.partition("=")
+        if not sep or not label or not Path(folder).is_dir():
+            fail(f"--run {item!r}: expected LABEL=FOLDER with an existing run folder")
+        runs[label] = Path(folder)
+    try:
+        marks = [float(m) for m in minutes.split(",") if m.strip()]
+    except ValueError:
+        fail(f"--minutes {minutes!r}: expected minutes separated by commas")
+    if collisions not in ev.COLLISION_RULES:
+        fail(f"unknown --collisions {collisions!r}; choose from {', '.join(ev.COLLISION_RULES)}")
+    names = tasks_or_fail(tasks)
+    report = curve.curve(runs, marks, names, episodes, collisions, workers=workers, progress=not as_json,
+                         log=(lambda m: print(m, file=sys.stderr)) if as_json else print)
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "efficiency.json", json.dumps(report, indent=2) + "\n")
+    markdown = curve.to_markdown(report)
+    write_atomic(out / "efficiency.md", markdown + "\n")
+    written = curve.plot(report, out / "efficiency.png")
+    if as_json:
+        print(json.dumps({**report, "plot": str(written)}, indent=2))
+        return
+    print(markdown)
     print(f"plot: {written}")

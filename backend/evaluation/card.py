@@ -17,6 +17,7 @@ def checkpoint_identity(path: str | os.PathLike) -> dict:
 
     state = load_checkpoint(path)
     return {"path": str(path), "sha256": file_sha256(path), "config": state["config"]["name"],
+            "bottom_level": state["config"]["model"].get("policy", "perceiver"),
             "decoding": decoding_of(state).to_dict(),
             "text_encoder": state["text_encoder"], "steps": state["provenance"]["steps"],
             "image_size": state["config"]["model"]["image_size"],
@@ -45,7 +46,7 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
 
     provenance = load_checkpoint(checkpoint)["provenance"]
     card = {
-        "config": identity["config"], "training_steps": identity["steps"],
+        "config": identity["config"], "bottom_level": identity["bottom_level"], "training_steps": identity["steps"],
         "train_seconds": round(provenance["train_seconds"]),
         "data": {"demos": provenance["demos"], "tasks": provenance["tasks"], "transitions": provenance["transitions"]},
         "seed": provenance["seed"], "git_commit_at_training": provenance.get("git_commit"),
@@ -55,7 +56,7 @@ def model_card(checkpoint: str | os.PathLike, results: dict, metrics_path: str |
         "evaluation": {
             "episodes": results["episodes"], "mean": results["mean"], "max_steps": results["max_steps"],
             "multi_language": results["multi_language"], "wall_seconds": results["wall_seconds"],
-            "decoding": measured,
+            "decoding": measured, "collisions": results.get("collisions", "predicted"),
             "per_task": {task: {"success": row["success"], "episodes": row["episodes"], "failures": row["failures"],
                                 "seeds": f"{min(row['seeds'])}..{max(row['seeds'])}"}
                          for task, row in results["tasks"].items()},

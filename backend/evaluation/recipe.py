@@ -8,10 +8,13 @@ Stages, each skipped when its output is already there (a killed run starts again
    *selection* seeds only;
 4. **export** the inference-only checkpoint with the chosen decoding;
 5. **report**: the one evaluation on the *report* seeds, no choice ever saw them, with the
-   templates and with the paraphrases;
-6. **card**: `card.json` with both evaluations (`selection`, `report`, each with `mean`,
-   `per_task` and `seeds`), the report's success on colours the task's training demos named
-   and on those they did not, and the recipe's wall time.
+   templates and with the paraphrases, under the recipe's collision rule (`collisions`: the rule
+   the paper's figures were made under, every action ignoring collisions as the authors' agent
+   acts), and with the templates under the other rule too;
+6. **card**: `card.json` with the evaluations (`selection`, `report` with its `paraphrases`,
+   `report_<rule>_collisions`, each with `mean`, `per_task`, `seeds` and its collision rule), the
+   report's success on colours the task's training demos named and on those they did not, and the
+   recipe's wall time.
 
 Every figure it writes is measured by this run; nothing is copied from elsewhere.
 """
@@ -46,6 +49,9 @@ class Recipe:
     report_episodes: int = 25  # per task
     tasks: tuple[str, ...] = ()  # () = all eight
     description: str = ""
+    # The collision rule of the choice and of the report (backend/evaluation/rollout.py COLLISION_RULES);
+    # the report is also made under the other rule.
+    collisions: str = "ignored"
 
 
 RECIPES: dict[str, Recipe] = {
@@ -64,17 +70,19 @@ RECIPES: dict[str, Recipe] = {
 
 def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: int, seed_set: str, log_path: Path,
                 workers: int, progress: bool, phrasings: str = "templates", demos: Path | None = None) -> dict:
-    """The summary of one evaluation (multi-language, on `seed_set`'s seeds) kept at `path`: read
-    back when a run made the same way is there, else run (its episode log written afresh) and
-    written atomically. With `demos`, the colours seen in them and not (`colours`)."""
+    """The summary of one evaluation (multi-language, on `seed_set`'s seeds, under the spec's
+    collision rule) kept at `path`: read back when a run made the same way is there, else run (its
+    episode log written afresh) and written atomically. With `demos`, the colours seen in them and
+    not (`colours`)."""
     from backend.evaluation import card as card_facts
     from backend.evaluation import rollout as ev
 
     if path.is_file():
         summary = json.loads(path.read_text())
         decoding = spec.decoding.to_dict() if spec.decoding is not None else identity["decoding"]
-        if (summary.get("agent_identity", {}).get("sha256"), card_facts.decoding_in(summary), summary.get("phrasings")) == (
-                identity["sha256"], decoding, phrasings):
+        made = (summary.get("agent_identity", {}).get("sha256"), card_facts.decoding_in(summary),
+                summary.get("phrasings"), summary.get("collisions", "predicted"))
+        if made == (identity["sha256"], decoding, phrasings, spec.collisions):
             return summary
 
     log_path.unlink(missing_ok=True)  # evaluate appends: a stale log would be counted twice
@@ -138,7 +146,7 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
     for decoding in recipe.decodings:
         label = f"{decoding.readout}-axis{decoding.grasp_axis:g}"
         log(f"choose: {decoding.label} on {recipe.selection_episodes} selection episodes per task")
-        spec = ev.AgentSpec("checkpoint", path=str(trained), decoding=decoding)
+        spec = ev.AgentSpec("checkpoint", path=str(trained), decoding=decoding, collisions=recipe.collisions)
         summary = _evaluation(out / f"selection-{label}.json", spec, identity, tasks, recipe.selection_episodes,
                               "selection", out / f"selection-{label}.jsonl", workers, progress)
         candidates.append((summary["mean"], -len(candidates), decoding, summary))
@@ -151,13 +159,17 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
     if not _is_export_of(shipped, trained, chosen):
         export_for_inference(trained, shipped, decoding=chosen)
     shipped_identity = card_facts.checkpoint_identity(shipped)
-    spec = ev.AgentSpec("checkpoint", path=str(shipped))
+    other = next(rule for rule in ev.COLLISION_RULES if rule != recipe.collisions)
     reports = {}
-    for phrasings, log_name in (("templates", "eval_episodes.jsonl"), ("paraphrases", "eval_paraphrases.jsonl")):
-        log(f"report: {recipe.report_episodes} episodes per task on the report seeds, {phrasings}")
-        reports[phrasings] = _evaluation(out / f"report-{phrasings}.json", spec, shipped_identity, tasks,
-                                         recipe.report_episodes, "report", out / "agent" / log_name, workers,
-                                         progress, phrasings, demos=out / "demos")
+    for key, phrasings, rule, log_name in (
+            ("templates", "templates", recipe.collisions, "eval_episodes.jsonl"),
+            ("paraphrases", "paraphrases", recipe.collisions, "eval_paraphrases.jsonl"),
+            (other, "templates", other, f"eval_episodes_{other}_collisions.jsonl")):
+        log(f"report: {recipe.report_episodes} episodes per task on the report seeds, {phrasings}, collisions {rule}")
+        spec = ev.AgentSpec("checkpoint", path=str(shipped), collisions=rule)
+        name = f"report-{phrasings}.json" if rule == recipe.collisions else f"report-{phrasings}-{rule}-collisions.json"
+        reports[key] = _evaluation(out / name, spec, shipped_identity, tasks, recipe.report_episodes, "report",
+                                   out / "agent" / log_name, workers, progress, phrasings, demos=out / "demos")
     timed("report", started)
 
     card = card_facts.model_card(shipped, reports["templates"], out / recipe.stages[-1].name / "metrics.jsonl")
@@ -173,6 +185,7 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
         "report": {**_card_evaluation(reports["templates"]),
                    "paraphrases": _card_evaluation(reports["paraphrases"]),
                    **reports["templates"].get("colours", {})},
+        f"report_{other}_collisions": _card_evaluation(reports[other]),
     })
     write_json_atomic(out / "agent" / "card.json", card)
     log(f"card: {out / 'agent' / 'card.json'} (report {reports['templates']['mean']:.1%}, "
@@ -214,5 +227,6 @@ def _is_export_of(shipped: Path, trained: Path, decoding: Decoding) -> bool:
 def _card_evaluation(summary: dict) -> dict:
     return {"mean": summary["mean"], "episodes": summary["episodes"], "phrasings": summary.get("phrasings"),
             "seed_set": summary.get("seed_set"),
+            "collisions": summary.get("collisions", "predicted"),
             "per_task": {task: row["success"] for task, row in summary["tasks"].items()},
             "seeds": {task: f"{min(row['seeds'])}..{max(row['seeds'])}" for task, row in summary["tasks"].items()}}

@@ -42,6 +42,13 @@ FAILURE_REASONS = (Failure.MAX_STEPS.value, Failure.INVALID_PATH.value, Failure.
                    Failure.IK_FAILED.value, Failure.COLLISION.value, "agent_finished", "agent_error", "worker_crash")
 
 
+# How an agent's collision flag is taken: "predicted", as the agent predicts it (the project's rule);
+# "ignored", every action ignores collisions (the Ex-PerAct authors' agent: its get_action appends
+# ignore_collisions = 1 to every action, so RLBench plans its paths without a collision check; the
+# rule the paper's figures were made under).
+COLLISION_RULES = ("predicted", "ignored")
+
+
 @dataclass(frozen=True)
 class AgentSpec:
     """How a worker builds its agent: a checkpoint, the scripted expert, uniform random
@@ -52,8 +59,13 @@ class AgentSpec:
     factory: Callable | None = None
     force_code: int | None = None  # interventions over a whole evaluation (checkpoint agents)
     ban_codes: tuple[int, ...] = ()
-    discretize: str | None = None  # oracle only: a config spec whose voxel grid and rotation bins it snaps to
+    discretize: str | None = None  # oracle only: a config spec or checkpoint whose action resolution it snaps to
     decoding: "Decoding | None" = None  # checkpoint agents: how heads become actions (model/decoding.py); None: the checkpoint's
+    collisions: str = "predicted"  # COLLISION_RULES
+
+    def __post_init__(self):
+        if self.collisions not in COLLISION_RULES:
+            raise ValueError(f"unknown collision rule {self.collisions!r}; choose from {', '.join(COLLISION_RULES)}")
 
     def act_options(self) -> dict:
         options = {}
@@ -107,27 +119,28 @@ class OracleAgent:
 
 
 class DiscretizedOracleAgent(OracleAgent):
-    """The scripted expert with each action snapped to what a policy of `config` can output:
-    the centre of the voxel holding its position and the nearest rotation bin per Euler axis.
-    Its success is the ceiling the action representation puts on any agent of that config."""
+    """The scripted expert with each action snapped to what an agent of a configuration (a spec, or
+    a checkpoint's own) can output: the centre of its bottom level's finest cell holding the
+    position (`snap`: a voxel, the fine cell around a perfect coarse choice, a view's pixel cell)
+    and the nearest rotation bin per Euler axis. Its success is the ceiling the action
+    representation puts on any agent of that configuration."""
 
-    def __init__(self, env: TaskEnv, config_spec: str):
-        from model.config import get_config
-        from model.voxel import Voxelizer
+    def __init__(self, env: TaskEnv, source: str):
+        from model.checkpoint import config_of
+        from model.network import bottom_level_of
 
         super().__init__(env)
-        model = get_config(config_spec).model
-        self.voxelizer = Voxelizer(model.bounds, model.voxel_size)
+        model = config_of(source).model
+        self.bottom_level = bottom_level_of(model)
         self.rotation_bins = model.rotation_bins
 
     def act(self, observation, instruction):
         import torch
 
-        from model.targets import bins_to_quaternion, index_to_position, quaternion_to_bins, translation_index
+        from model.targets import bins_to_quaternion, quaternion_to_bins
 
         action = next(self.waypoints).action
-        flat = translation_index(self.voxelizer, torch.tensor([action.position], dtype=torch.float32))
-        position = index_to_position(self.voxelizer, flat)[0].numpy()
+        position = self.bottom_level.snap(torch.tensor([action.position], dtype=torch.float32))[0].numpy()
         quaternion = bins_to_quaternion(quaternion_to_bins(action.quaternion, self.rotation_bins), self.rotation_bins)
         return Action.make(position, quaternion, action.gripper_open, action.ignore_collisions), None
 
@@ -180,9 +193,10 @@ class Outcome:
 
 
 def play(env: TaskEnv, agent, observation, instruction: str, max_steps: int, render: bool = True,
-         on_step: Callable | None = None, **act_options) -> Outcome:
+         on_step: Callable | None = None, collisions: str = "predicted", **act_options) -> Outcome:
     """Let `agent` act keyframe by keyframe from `observation` until success, a failed action
-    or `max_steps`. `on_step(t, observation, action, trace, step_result)` sees every step."""
+    or `max_steps`, its collision flag taken under the rule `collisions` (COLLISION_RULES).
+    `on_step(t, observation, action, trace, step_result)` sees every step (the action as executed)."""
     outcome = Outcome(observation=observation)
     finished = False
     while outcome.steps < max_steps:
@@ -191,6 +205,8 @@ def play(env: TaskEnv, agent, observation, instruction: str, max_steps: int, ren
         except StopIteration:
             finished = True
             break
+        if collisions == "ignored" and not action.ignore_collisions:
+            action = Action.make(action.position, action.quaternion, action.gripper_open, ignore_collisions=True)
         step = env.step(action, render=render)
         if on_step is not None:
             on_step(outcome.steps, observation, action, trace, step)
@@ -271,7 +287,7 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
                 result.nearest.append(env.nearest_part(action.position)[0])  # read after the step: where it ended
 
             outcome = play(env, agent, observation, instruction, max_steps, render=render, on_step=record,
-                           **spec.act_options())
+                           collisions=spec.collisions, **spec.act_options())
             result.success, result.failure, result.steps = outcome.success, outcome.failure, outcome.steps
     except Exception as exc:  # the agent or the simulator broke: this episode fails, the run goes on
         result.success, result.failure, result.error = False, "agent_error", f"{type(exc).__name__}: {exc}"
@@ -422,6 +438,7 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,
         "episodes": len(results),
         "episode_rules": MOTION_RULES,  # how actions were executed (sim/scene.py): figures under other rules differ
+        "collisions": spec.collisions,  # how the agent's collision flag was taken (COLLISION_RULES)
     }
 
 

@@ -31,9 +31,11 @@ from sim.seeds import SEED_SETS
 def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: Path | None = None,
               steps: int | None = None, episodes: int = 25, max_steps: int = 25, workers: int = 2,
               rows: tuple[str, ...] = ABLATIONS, seeds: str = "report", keep: Path | None = None,
-              progress: bool = True, log=print) -> dict:
+              progress: bool = True, log=print, collisions: str = "ignored") -> dict:
     """`keep`: a folder to commit (a few KB a row): each finished row's eval.json and the table are
-    copied there, and a row found there is reused, so a finished row outlives its workspace."""
+    copied there, and a row found there is reused, so a finished row outlives its workspace.
+    `collisions`: the rule the agents act under (rollout.COLLISION_RULES; "ignored", as the paper's
+    figures were made)."""
     if seeds not in SEED_SETS:
         raise ValueError(f"unknown seed set {seeds!r}; choose from {', '.join(SEED_SETS)}")
     seed_base = SEED_SETS[seeds]
@@ -55,7 +57,8 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
         kept = [Path(keep) / row / "eval.json"] if keep is not None else []
         summary = None
         for earlier in (result_file, *kept):  # measured before: kept, even where its training state is gone
-            summary = _finished(earlier, chosen.name, chosen.train.steps, tasks, episodes, max_steps, seeds)
+            summary = _finished(earlier, chosen.name, chosen.train.steps, tasks, episodes, max_steps, seeds,
+                                collisions)
             if summary is not None:
                 log(f"{ROW_NAMES[row]}: reused {earlier}")
                 break
@@ -65,7 +68,7 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
         log(f"{ROW_NAMES[row]}: train {chosen.name} for {chosen.train.steps} steps in {run}")
         trained = train(chosen, data, run, resume=True, progress=progress, tasks=tasks, encoder=encoder)
         log(f"{ROW_NAMES[row]}: evaluate {episodes} episodes per task on the {seeds} seeds")
-        spec = ev.AgentSpec("checkpoint", path=str(run / "checkpoint.pt"))
+        spec = ev.AgentSpec("checkpoint", path=str(run / "checkpoint.pt"), collisions=collisions)
         episodes_run = ev.evaluate(spec, tasks, episodes=episodes, max_steps=max_steps, workers=workers,
                                    multi_language=False, image_size=chosen.model.image_size, seed_base=seed_base,
                                    log_path=run / "episodes.jsonl", progress=progress)
@@ -76,6 +79,7 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
         results[row] = _kept(summary, kept)
     report = {"config": config, "steps": with_steps(base, steps).train.steps, "demos_per_task": demos,
               "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "seeds": seeds,
+              "collisions": collisions,
               "seed_base": seed_base, "rows": results}
     write_json_atomic(out / "table1.json", report)
     write_atomic(out / "table1.md", to_markdown(report) + "\n")
@@ -97,15 +101,17 @@ def _kept(summary: dict, kept: list[Path]) -> dict:
 
 
 def _finished(result_file: Path, config_name: str, steps: int, tasks: list[str], episodes: int, max_steps: int,
-              seeds: str) -> dict | None:
+              seeds: str, collisions: str) -> dict | None:
     """A row's results from an earlier run when they answer this one: the same configuration and
-    steps, evaluated on the same tasks, episodes, step limit and seed set."""
+    steps, evaluated on the same tasks, episodes, step limit, seed set and collision rule (results
+    from before the rule was recorded were made under "predicted")."""
     if not result_file.is_file():
         return None
     summary = json.loads(result_file.read_text())
     identity = summary.get("agent_identity", {})
     same = (identity.get("config") == config_name and identity.get("steps") == steps
             and summary.get("seeds") == seeds and summary.get("max_steps") == max_steps
+            and summary.get("collisions", "predicted") == collisions
             and set(summary.get("tasks", {})) == set(tasks)
             and all(row.get("episodes") == episodes for row in summary["tasks"].values()))
     return summary if same else None
@@ -131,5 +137,7 @@ def to_markdown(report: dict) -> str:
     lines.append(f"Ours (paper's in brackets), success % over {report['episodes_per_task']} held-out episodes per "
                  f"task on the {report.get('seeds', 'selection')} seeds, {report['demos_per_task']} demos per task, "
                  f"{report['steps']} training steps per row, config `{report['config']}`, each row's first phrasing, "
-                 f"at most {report['max_steps']} steps per episode; decoding {', '.join(decodings)}.")
+                 f"at most {report['max_steps']} steps per episode; decoding {', '.join(decodings)}; collisions "
+                 f"{report.get('collisions', 'predicted')} (ignored: every action ignores them, as the authors' agent "
+                 f"acts and the paper's figures were made; predicted: the agent's own flag).")
     return "\n".join(lines)

@@ -117,6 +117,45 @@ def test_discretized_oracle_acts_on_voxel_centres_and_a_coarse_grid_costs_succes
     assert runs["cpu:voxel_size=4:patch_size=1"]["mean"] == 0.0
 
 
+def test_the_discretized_oracle_snaps_to_a_checkpoints_own_bottom_level(tmp_path):
+    from model.checkpoint import save_checkpoint
+    from model.config import CONFIGS
+
+    # a checkpoint's config is all `--discretize` reads: the views' 5 cm pixels of the tiny model
+    path = save_checkpoint(tmp_path / "views.pt", {"weights": {}, "config": CONFIGS["tiny-views"].to_dict(),
+                                                   "text_encoder": {}, "provenance": {}})
+    out = tmp_path / "eval"
+    result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--discretize", str(path), "--tasks", "meat_off_grill",
+                             "--episodes", "1", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    actions = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])["actions"]
+    for action in actions:
+        offsets = [(x - low) / 0.05 - 0.5 for x, low in zip(action["position"], (-0.3, -0.5, 0.6))]
+        assert all(abs(o - round(o)) < 1e-3 for o in offsets), action["position"]
+    missing = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--discretize", str(tmp_path / "none.pt")],
+                             capture_output=True, text=True, timeout=60)
+    assert missing.returncode != 0 and "no such checkpoint" in missing.stderr
+
+
+def test_the_authors_collision_rule_makes_every_action_ignore_collisions(tmp_path):
+    out = tmp_path / "eval"
+    result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--tasks", "meat_off_grill", "--episodes", "1",
+                             "--collisions", "ignored", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert json.loads((out / "results.json").read_text())["collisions"] == "ignored"
+    actions = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])["actions"]
+    assert actions and all(action["ignore_collisions"] for action in actions)
+    plain = tmp_path / "plain"
+    subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--tasks", "meat_off_grill", "--episodes", "1",
+                    "--out", str(plain)], capture_output=True, text=True, timeout=300, check=True)
+    assert json.loads((plain / "results.json").read_text())["collisions"] == "predicted"
+    flags = [a["ignore_collisions"] for a in json.loads((plain / "episodes.jsonl").read_text().splitlines()[0])["actions"]]
+    assert not all(flags)  # the expert's own flags: its approaches check for collisions
+    bad = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--collisions", "sometimes"], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode != 0 and "unknown --collisions 'sometimes'" in bad.stderr
+
+
 @pytest.mark.unit
 def test_wilson_interval():
     low, high = wilson_interval(25, 25)
