@@ -86,7 +86,8 @@ export function loadAgents() {
 function agentLabel(agent) {
   const trained = agent.trained ? `${agent.trained_steps} steps` : "untrained";
   const words = (agent.text_encoder && agent.text_encoder.name) || "text encoder unknown";
-  return `${agent.name} (${agent.config}, ${trained}, ${words})${agent.default ? ", default" : ""}`;
+  const level = agent.bottom_level_name ? `${agent.bottom_level_name}, ` : "";
+  return `${agent.name} (${level}${agent.config}, ${trained}, ${words})${agent.default ? ", default" : ""}`;
 }
 
 // Fill `select` with the agents and show its `label` only when there are several (one agent:
@@ -107,6 +108,11 @@ export function agentQuery(select) {
 function renderBanner(banner, health) {
   const model = health.model || {};
   const tags = [el("span", { class: "tag", text: `model: ${model.config || "unknown"}` })];
+  if (model.bottom_level_name) {
+    const cm = model.action_resolution_m != null ? `, ${(100 * model.action_resolution_m).toFixed(1)} cm cells` : "";
+    tags.push(el("span", { class: "tag", text: `bottom level: ${model.bottom_level_name}${cm}`,
+      title: "the design that turns the observation, the words and the skill code into the next keyframe" }));
+  }
   if (Array.isArray(health.agents) && health.agents.length > 1) {
     tags.unshift(el("span", { class: "tag", text: `${health.agents.length} agents: ${health.agents.join(", ")}`,
       title: "this server serves several agents; the banner describes the default one" }));

@@ -3,7 +3,6 @@ the lifespan opens once (database, agent, episode workers, viewer) and closes at
 
 from __future__ import annotations
 
-import math
 from contextlib import asynccontextmanager
 from typing import Callable
 from pathlib import Path
@@ -16,7 +15,7 @@ from fastapi_offline import FastAPIOffline
 
 from backend.service.routers import episodes, health, pages, predict, skills, viewer
 from backend.service.resources import Services, close_services, open_services
-from backend.service.security import BodySizeLimit
+from backend.service.security import BodySizeLimit, SecurityHeaders
 from backend.service.settings import Settings
 from db import DatabaseError
 
@@ -47,6 +46,7 @@ def create_app(settings: Settings | None = None, on_ready: Callable[[Services], 
                                      "episodes, word clouds, 3D viewer. See docs/api.md.")
     app.state.settings = settings
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(SecurityHeaders)  # outermost: the 413 above carries them too
 
     @app.exception_handler(DatabaseError)
     async def database_error(request: Request, exc: DatabaseError):
@@ -62,22 +62,12 @@ def create_app(settings: Settings | None = None, on_ready: Callable[[Services], 
     return app
 
 
-ECHO_CHARS = 80  # how much of a rejected value a 422 repeats
-
-
 def _validation_error(error: dict) -> dict:
-    """One pydantic error as the client sees it: where, what, and the rejected value only when
-    it is short and plain JSON (a NaN cannot be written back, a 5,000-character paste need not be)."""
+    """One pydantic error as the client sees it: where and what, never the rejected value itself
+    (it may be a script, a lone surrogate or a 5,000-character paste); a location's names are made
+    printable so the answer can always be written."""
     message = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
-    out = {"loc": list(error.get("loc", ())), "msg": message, "type": error.get("type", "value_error")}
-    value = error.get("input")
-    if isinstance(value, bool) or value is None:
-        out["input"] = value
-    elif isinstance(value, int):
-        out["input"] = value if abs(value) < 2**63 else f"{str(value)[:20]}... ({len(str(value))} digits)"
-    elif isinstance(value, float):
-        out["input"] = value if math.isfinite(value) else str(value)
-    elif isinstance(value, str):
-        out["input"] = value if len(value) <= ECHO_CHARS else f"{value[:ECHO_CHARS]}... ({len(value)} characters)"
-    return out
-
+    loc = [part if isinstance(part, int) else str(part).encode("utf-8", "backslashreplace").decode("utf-8")[:80]
+           for part in error.get("loc", ())]
+    return {"loc": loc, "msg": message.encode("utf-8", "backslashreplace").decode("utf-8"),
+            "type": error.get("type", "value_error")}

@@ -7,6 +7,8 @@ from __future__ import annotations
 import base64
 import binascii
 import io
+import struct
+import zlib
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -48,20 +50,59 @@ def encode_depth(depth: np.ndarray, encoding: str = "float32") -> dict:
     return {"encoding": encoding, "data": base64.b64encode(data).decode()}
 
 
-def _open_png(data: bytes, field: str, shape: tuple[int, int] | None) -> Image.Image:
-    """The PNG, decoded only once its header's size is `shape` (rows, columns): a 20000 x 20000
-    image is refused from its first bytes, never decompressed."""
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# PNG colour types -> samples per pixel (gray, RGB, palette index, gray + alpha, RGBA)
+PNG_SAMPLES = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+
+
+def png_header(data: bytes, field: str) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from a PNG's IHDR, checked: a PNG, not interlaced."""
+    if not data.startswith(PNG_SIGNATURE) or len(data) < 33 or data[12:16] != b"IHDR":
+        raise CodecError(f"{field} must be a PNG image (its first bytes are not a PNG header)")
+    width, height = struct.unpack(">II", data[16:24])
+    depth, colour, interlace = data[24], data[25], data[28]
+    if colour not in PNG_SAMPLES or width == 0 or height == 0:
+        raise CodecError(f"{field} has a malformed PNG header")
+    if interlace:
+        raise CodecError(f"{field} is an interlaced PNG: send a plain (non-interlaced) one")
+    return width, height, depth, colour
+
+
+def _complete(data: bytes, field: str, width: int, height: int, depth: int, colour: int) -> None:
+    """Refuse a PNG whose image data holds fewer rows than its header declares (a decoder would
+    fill them in black): the IDAT chunks, inflated, must be one filter byte and the samples of
+    every row."""
+    chunks, offset = [], 8
+    while offset + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", data[offset:offset + 8])
+        if kind == b"IDAT":
+            chunks.append(data[offset + 8:offset + 8 + length])
+        offset += 12 + length
+        if kind == b"IEND":
+            break
+    row = 1 + (width * PNG_SAMPLES[colour] * depth + 7) // 8
+    inflator = zlib.decompressobj()
     try:
-        image = Image.open(io.BytesIO(data))  # lazy: reads the header only
-        if image.format != "PNG":
-            raise CodecError(f"{field} must be a PNG image, got {image.format}")
-        width, height = image.size
-        if shape is not None and (height, width) != tuple(shape):
-            raise CodecError(f"{field} is {height} x {width}; this model takes {shape[0]} x {shape[1]} images")
+        got = len(inflator.decompress(b"".join(chunks), row * height + 1))
+    except zlib.error:
+        raise CodecError(f"{field} has corrupt PNG image data") from None
+    if got < row * height:
+        raise CodecError(f"{field} holds image data for {got // row} of the {height} rows its header declares")
+
+
+def _open_png(data: bytes, field: str, shape: tuple[int, int] | None) -> Image.Image:
+    """The PNG, decoded only once its header's size is `shape` (rows, columns) and its data is
+    complete: a 20000 x 20000 image is refused from its first bytes, never decompressed."""
+    width, height, depth, colour = png_header(data, field)
+    if shape is not None and (height, width) != tuple(shape):
+        raise CodecError(f"{field} is {height} x {width}; this model takes {shape[0]} x {shape[1]} images")
+    _complete(data, field, width, height, depth, colour)
+    try:
+        image = Image.open(io.BytesIO(data))
         image.load()
         return image
     except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as exc:
-        raise CodecError(f"{field} is not a readable PNG image: {exc}") from None
+        raise CodecError(f"{field} is not a readable PNG image ({type(exc).__name__})") from None
 
 
 def decode_rgb(data: str, field: str, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -79,6 +120,8 @@ def decode_depth(depth: dict, shape: tuple[int, int], field: str) -> np.ndarray:
             raise CodecError(f"{field} has {len(raw)} bytes; a {shape[0]} x {shape[1]} float32 depth map has {expected}")
         values = np.frombuffer(raw, dtype="<f4").reshape(shape).astype(np.float32)
     elif encoding == "png16_mm":
+        if png_header(raw, field)[2:] != (16, 0):
+            raise CodecError(f"{field} must be a 16-bit single-channel (grayscale) PNG of millimetres")
         values = np.asarray(_open_png(raw, field, shape), dtype=np.float32) / 1000.0
     else:
         raise CodecError(f"{field}.encoding must be one of {DEPTH_ENCODINGS}, got {encoding!r}")

@@ -107,7 +107,7 @@ class EpisodeRunner:
                 env.close()
 
     def _play(self, job: EpisodeJob, env: TaskEnv, agent: Agent) -> None:
-        from backend.service.viewer import scene_from_voxels  # viser is heavy: import it on first use
+        from backend.service.viewer import scene_from_outputs  # viser is heavy: import it on first use
 
         self.store.start_episode(job.id)
         observation = env.reset(job.seed, job.variation)
@@ -115,12 +115,11 @@ class EpisodeRunner:
         # Only step 0 gets it: after the agent's own moves the expert's plan no longer applies.
         first = next(iter(env.expert()), None)
         agent.reset()
-        bounds = agent.config.model.bounds
 
         def record(t, observation, action, trace, step):
             expert = first.action if first is not None and t == 0 else None
-            scene = scene_from_voxels(agent.last_voxels, bounds, action, trace, expert=expert,
-                                      title=f"episode {job.id}, step {t}")
+            scene = scene_from_outputs(agent.last_outputs, agent.config.model, action, trace, expert=expert,
+                                       title=f"episode {job.id}, step {t}")
             self.store.add_step(job.id, t, trace.code, trace.forced, action.to_dict(), trace.confidences,
                                 trace.to_dict(), frames=frames_of(observation),
                                 phase=first.phase if expert is not None else None, scene=scene.to_bytes(),

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
+import numpy as np
 from fastapi import Path
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictInt, field_validator
 
-from model.agent import MAX_INSTRUCTION_CHARS
+from model.agent import clean_instruction
+from model.inputs import FINGER_OPEN_M
 from sim.cameras import CAMERA_NAMES
+from sim.geometry import SCENE_BOUNDS
 
-
+POSE_MARGIN_M = 0.5  # a gripper pose this far outside the scene bounds is no observation of this robot
+FINGER_MARGIN_M = 0.005
 
 # Every integer the API takes fits the database's 64-bit columns, so none reaches SQLite as an
 # OverflowError: ids and offsets up to this, steps and codes far below.
@@ -28,12 +32,6 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
-def _instruction(value: str) -> str:
-    if not value.strip():
-        raise ValueError("the instruction is empty")
-    if len(value) > MAX_INSTRUCTION_CHARS:
-        raise ValueError(f"the instruction has {len(value)} characters; at most {MAX_INSTRUCTION_CHARS}")
-    return value
 
 
 def _square(n: int):
@@ -45,7 +43,7 @@ def _square(n: int):
 
 
 # The hard cap is far above the agent's limit so that a long instruction gets the agent's sentence.
-Instruction = Annotated[str, Field(max_length=100_000), AfterValidator(_instruction)]
+Instruction = Annotated[str, Field(max_length=100_000), AfterValidator(clean_instruction)]
 
 
 class DepthIn(Strict):
@@ -73,6 +71,25 @@ class ObservationIn(Strict):
     def _cameras(cls, value):
         if set(value) != set(CAMERA_NAMES):
             raise ValueError(f"cameras must be exactly {list(CAMERA_NAMES)}, got {sorted(value)}")
+        return value
+
+    @field_validator("gripper_pose")
+    @classmethod
+    def _pose(cls, value):
+        low, high = np.asarray(SCENE_BOUNDS[:3]) - POSE_MARGIN_M, np.asarray(SCENE_BOUNDS[3:]) + POSE_MARGIN_M
+        if not np.all((low <= value[:3]) & (value[:3] <= high)):
+            raise ValueError(f"gripper_pose's position must lie within the scene bounds plus {POSE_MARGIN_M} m: "
+                             f"x {low[0]:g}..{high[0]:g}, y {low[1]:g}..{high[1]:g}, z {low[2]:g}..{high[2]:g} metres")
+        if not abs(float(np.linalg.norm(value[3:])) - 1.0) <= 0.01:
+            raise ValueError("gripper_pose's quaternion (qx, qy, qz, qw) must have unit length (within 0.01)")
+        return value
+
+    @field_validator("finger_positions")
+    @classmethod
+    def _fingers(cls, value):
+        if not all(-FINGER_MARGIN_M <= v <= FINGER_OPEN_M + FINGER_MARGIN_M for v in value):
+            raise ValueError(f"finger_positions are each finger's joint in metres: 0 (closed) to {FINGER_OPEN_M} "
+                             f"(open), within {FINGER_MARGIN_M} m")
         return value
 
 
@@ -109,6 +126,8 @@ class PredictOut(BaseModel):
     skill_code: int | None
     trace: dict
     timing_ms: dict[str, float]
+    warnings: list[str] = Field(default=[], description="what the agent may have misread: e.g. a word that mixes "
+                                                        "letters of two scripts")
 
 
 class EpisodeIn(Strict):
@@ -144,6 +163,8 @@ class EpisodeQueued(BaseModel):
     variation_instruction: str | None = Field(description="the variation's own words, which the episode is scored on")
     agent: str = Field(description="the agent that runs it")
     match: MatchOut | None = Field(description="how task=auto chose the task and variation; null when named")
+    warnings: list[str] = Field(default=[], description="what the agent may have misread: e.g. a word that mixes "
+                                                        "letters of two scripts")
 
 
 class ViewerIn(Strict):

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from model.agent import Agent
-from model.config import get_config
+from model.config import POLICY_NAMES, get_config
 from model.network import ExPerActNet
 from model.text import load_text_encoder
 
@@ -139,7 +139,9 @@ def model_info(agent: Agent) -> dict:
     if sep and kind == "file":
         identity["source"] = f"file:{public_path(where)}"
     return {
-        "config": agent.config.name, "trained": agent.trained_steps > 0, "trained_steps": agent.trained_steps,
+        "config": agent.config.name, "bottom_level": cfg.policy, "bottom_level_name": POLICY_NAMES[cfg.policy],
+        "action_resolution_m": agent.net.policy.action_resolution(),
+        "trained": agent.trained_steps > 0, "trained_steps": agent.trained_steps,
         "source": public_path(agent.source), "codebook_size": agent.codebook_size, "image_size": cfg.image_size,
         "use_skill": cfg.use_skill, "use_language": cfg.use_language, "text_encoder": identity,
         "decoding": agent.decoding.to_dict(),

@@ -25,6 +25,11 @@ PREDICTED_COLOR = (255, 140, 0)  # orange
 EXPERT_COLOR = (40, 200, 80)  # green
 TOP_HIGH_COLOR = np.array([255, 0, 255], dtype=np.float32)  # magenta: the best voxel
 TOP_LOW_COLOR = np.array([255, 230, 0], dtype=np.float32)  # yellow: the K-th
+COARSE_COLOR = (0, 170, 255)  # light blue: a coarse level's top cells (c2f), drawn as translucent boxes
+# Each virtual view's heatmap is drawn on the face of the scene's cube behind what its camera sees
+# (model/views.py VIEWS: the image's two world axes and the axis it looks along, from which end).
+VIEW_AXES = {"top": ((0, 1), 2, 1.0), "front": ((1, 2), 0, 1.0), "back": ((1, 2), 0, -1.0),
+             "left": ((0, 2), 1, 1.0), "right": ((0, 2), 1, -1.0)}
 
 # Panda-like glyph in the gripper frame (metres): fingers along local y, approach along +z,
 # fingertips at the TCP (the frame origin), as for panda_grasptarget in sim/robot.py.
@@ -48,6 +53,14 @@ class StepScene:
     expert_quaternion: np.ndarray | None = None  # (4,) x, y, z, w
     skill_code: int | None = None
     title: str = ""
+    voxel_edges: np.ndarray | None = None  # (N,) float32 per voxel, where they differ (a coarse and a fine grid)
+    bottom_level: str = ""  # the design whose input and heatmaps these are (model/bottom.py)
+    coarse_positions: np.ndarray | None = None  # (K, 3) float32: a coarse level's top cells (c2f)
+    coarse_probabilities: np.ndarray | None = None  # (K,) float32
+    coarse_edge: float = 0.0  # the coarse level's cell edge, metres
+    view_names: np.ndarray | None = None  # (V,) str: the virtual views (views)
+    view_heatmaps: np.ndarray | None = None  # (V, R, R) float32: each view's translation probabilities
+    view_bounds: np.ndarray | None = None  # (6,) the cube the views look at: x0 y0 z0 x1 y1 z1
 
     def __post_init__(self):
         # Normalise dtypes and check shapes once, so drawing and serialising can trust them.
@@ -73,6 +86,29 @@ class StepScene:
             self.expert_quaternion = _array(self.expert_quaternion, np.float64, (4,), "expert_quaternion")
         self.skill_code = None if self.skill_code is None else int(self.skill_code)
         self.title = str(self.title)
+        if self.voxel_edges is not None:
+            self.voxel_edges = _array(self.voxel_edges, np.float32, (len(self.voxel_centers),), "voxel_edges")
+        self.bottom_level = str(self.bottom_level)
+        if (self.coarse_positions is None) != (self.coarse_probabilities is None):
+            raise ValueError("coarse_positions and coarse_probabilities must be given together")
+        if self.coarse_positions is not None:
+            self.coarse_positions = _array(self.coarse_positions, np.float32, (-1, 3), "coarse_positions")
+            self.coarse_probabilities = _array(self.coarse_probabilities, np.float32,
+                                               (len(self.coarse_positions),), "coarse_probabilities")
+        self.coarse_edge = float(self.coarse_edge)
+        if (self.view_names is None) != (self.view_heatmaps is None):
+            raise ValueError("view_names and view_heatmaps must be given together")
+        if self.view_names is not None:
+            self.view_names = np.asarray(self.view_names, dtype=str).reshape(-1)
+            self.view_heatmaps = _array(self.view_heatmaps, np.float32, (len(self.view_names), -1, -1), "view_heatmaps")
+            self.view_bounds = _array(self.view_bounds, np.float64, (6,), "view_bounds")
+
+    @property
+    def edges(self) -> np.ndarray:
+        """(N,) every voxel's edge, metres."""
+        if self.voxel_edges is not None:
+            return self.voxel_edges
+        return np.full(len(self.voxel_centers), self.voxel_edge, dtype=np.float32)
 
     def to_bytes(self) -> bytes:
         """A compressed npz archive; optional fields that are None are left out."""
@@ -146,6 +182,77 @@ def scene_from_voxels(voxels, bounds, action, trace, expert=None, title: str = "
         skill_code=trace.code,
         title=title,
     )
+
+
+def scene_from_outputs(outputs: dict, model_config, action, trace, expert=None, title: str = "") -> StepScene:
+    """What a bottom level read and predicted for one step (an agent's `last_outputs`, a batch of
+    one), whichever design: the Perceiver's voxel grid; coarse-to-fine's fine voxels inside its crop
+    and coarse voxels around it, with the coarse level's top cells; the virtual views' visible
+    points, with each view's heatmap. model_config: the agent's ModelConfig."""
+    import torch  # the service has torch already; imported here so the viewer alone stays light
+
+    bounds = np.asarray(model_config.bounds, dtype=np.float64)
+    design = model_config.policy
+    if design == "views":
+        centers, colors, edges = _view_points(outputs["views"][0].numpy(), bounds)
+        scene = _scene(centers, colors, edges, action, trace, expert, title)
+        scene.view_names, scene.view_bounds = np.asarray(model_config.views), bounds
+        scene.view_heatmaps = outputs["view_heatmaps"][0].flatten(1).softmax(-1).view_as(
+            outputs["view_heatmaps"][0]).numpy()
+    elif design == "c2f":
+        low = outputs["translation_low"][0].numpy().astype(np.float64)
+        extent = float(model_config.c2f_extent)
+        fine, fine_colors, fine_edges = _occupied(outputs["voxels"][0].numpy(), np.r_[low, low + extent])
+        coarse, coarse_colors, coarse_edges = _occupied(outputs["coarse_voxels"][0].numpy(), bounds)
+        outside = ~np.all((coarse >= low) & (coarse <= low + extent), axis=1)
+        scene = _scene(np.r_[fine, coarse[outside]], np.r_[fine_colors, coarse_colors[outside]],
+                       np.r_[fine_edges, coarse_edges[outside]], action, trace, expert, title)
+        top = outputs["coarse"][:1].flatten(1).softmax(-1)[0].topk(min(10, outputs["coarse"][0].numel()))
+        size = outputs["coarse"].shape[-1]
+        cells = torch.stack([top.indices // (size * size), (top.indices // size) % size, top.indices % size], -1)
+        edge = (bounds[3:] - bounds[:3]) / size
+        scene.coarse_positions = bounds[:3] + (cells.numpy() + 0.5) * edge
+        scene.coarse_probabilities = top.values.numpy()
+        scene.coarse_edge = float(edge.min())
+    else:
+        scene = scene_from_voxels(outputs["voxels"][0], bounds, action, trace, expert=expert, title=title)
+    scene.bottom_level = design
+    scene.__post_init__()
+    return scene
+
+
+def _occupied(grid: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A (10, D, D, D) voxel grid over `bounds` -> the occupied cells' centres, colours (uint8) and edges."""
+    edge = (bounds[3:] - bounds[:3]) / np.array(grid.shape[1:])
+    index = np.argwhere(grid[9] > 0.5)
+    rgb = grid[3:6, index[:, 0], index[:, 1], index[:, 2]].T
+    return (bounds[:3] + (index + 0.5) * edge, np.clip(np.round((rgb + 1.0) * 127.5), 0, 255),
+            np.full(len(index), float(edge.min()), dtype=np.float32))
+
+
+def _view_points(images: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Virtual-view images (V, 10, R, R) -> the points they show (one per view-grid cell), colours, edges."""
+    size = images.shape[-1]
+    occupied = images[:, 7] > 0.5  # (V, R, R)
+    unit = np.moveaxis(images[:, 4:7], 1, -1)[occupied]  # (M, 3) positions in [0, 1]
+    rgb = np.moveaxis(images[:, 0:3], 1, -1)[occupied]
+    cells, first = np.unique(np.clip((unit * size).astype(int), 0, size - 1), axis=0, return_index=True)
+    edge = (bounds[3:] - bounds[:3]) / size
+    return (bounds[:3] + (cells + 0.5) * edge, np.clip(np.round((rgb[first] + 1.0) * 127.5), 0, 255),
+            np.full(len(cells), float(edge.min()), dtype=np.float32))
+
+
+def _scene(centers, colors, edges, action, trace, expert, title) -> StepScene:
+    top = trace.translation_top
+    return StepScene(
+        voxel_centers=centers, voxel_colors=colors, voxel_edge=float(np.min(edges)) if len(edges) else 0.01,
+        voxel_edges=edges,
+        top_positions=np.array([entry["position"] for entry in top], dtype=np.float32).reshape(-1, 3),
+        top_probabilities=np.array([entry["probability"] for entry in top], dtype=np.float32),
+        predicted_position=action.position, predicted_quaternion=action.quaternion,
+        predicted_gripper_open=action.gripper_open,
+        expert_position=None if expert is None else expert.position,
+        expert_quaternion=None if expert is None else expert.quaternion, skill_code=trace.code, title=title)
 
 
 def _wxyz(quaternion_xyzw: np.ndarray) -> np.ndarray:
@@ -302,14 +409,41 @@ class _ClientScene:
             client.scene.add_batched_meshes_simple(
                 "/voxels", box.vertices, box.faces,
                 batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), batched_positions=scene.voxel_centers,
-                batched_scales=np.full(n, scene.voxel_edge, dtype=np.float32), batched_colors=scene.voxel_colors,
+                batched_scales=scene.edges, batched_colors=scene.voxel_colors,
                 opacity=opacity if opacity < 1 else None, lod="off", cast_shadow=False, receive_shadow=False,
                 visible=n > 0 and opacity > 0)
             self._draw_top(scene)
+            self._draw_levels(scene)
             self.predicted.update(scene.predicted_position, scene.predicted_quaternion, scene.predicted_gripper_open)
             has_expert = scene.expert_position is not None
             self.expert.update(scene.expert_position, scene.expert_quaternion, visible=has_expert)
             self.info.content = _describe(episode, scene, t)
+
+    def _draw_levels(self, scene: StepScene) -> None:
+        """The coarse level's top cells (c2f) and each virtual view's heatmap on its face (views)."""
+        scene_api = self.client.scene
+        k = 0 if scene.coarse_positions is None else min(len(scene.coarse_positions), int(self.top_k.value))
+        if k:
+            share = scene.coarse_probabilities[:k] / max(float(scene.coarse_probabilities[0]), 1e-9)
+            scene_api.add_batched_meshes_simple(
+                "/coarse", self.viewer._box.vertices, self.viewer._box.faces,
+                batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (k, 1)), batched_positions=scene.coarse_positions[:k],
+                batched_scales=(scene.coarse_edge * (0.4 + 0.6 * share)).astype(np.float32),
+                batched_colors=np.tile(np.uint8(COARSE_COLOR), (k, 1)), opacity=0.35, lod="off", cast_shadow=False,
+                receive_shadow=False)
+        else:
+            scene_api.add_batched_meshes_simple("/coarse", self.viewer._box.vertices, self.viewer._box.faces,
+                                                batched_wxyzs=np.zeros((0, 4), np.float32),
+                                                batched_positions=np.zeros((0, 3), np.float32), visible=False)
+        names = [] if scene.view_names is None else list(scene.view_names)
+        for name in VIEW_AXES:
+            if name in names and scene.view_bounds is not None:
+                image, position, wxyz, width, height = _view_image(scene.view_heatmaps[names.index(name)], name,
+                                                                   scene.view_bounds)
+                scene_api.add_image(f"/views/{name}", image, width, height, format="png", wxyz=wxyz,
+                                    position=position, cast_shadow=False, receive_shadow=False)
+            else:
+                scene_api.add_image(f"/views/{name}", np.zeros((1, 1, 4), np.uint8), 0.01, 0.01, visible=False)
 
     def _draw_top(self, scene: StepScene) -> None:
         k = min(len(scene.top_positions), int(self.top_k.value))
@@ -323,6 +457,28 @@ class _ClientScene:
             batched_scales=radius.astype(np.float32), batched_colors=colors.astype(np.uint8),
             lod="off", cast_shadow=False, receive_shadow=False, visible=k > 0)
         self.colour_bar.content = _colour_bar(p)
+
+
+def _view_image(probabilities: np.ndarray, name: str, bounds: np.ndarray):
+    """A view's (R, R) probabilities -> (RGBA image, centre, wxyz, width, height) of the picture on
+    the face of the cube behind what the view's camera sees: its row axis and column axis the
+    view's two world axes, transparent where the view put no probability."""
+    from matplotlib import colormaps
+
+    (row, column), along, sign = VIEW_AXES[name]
+    share = probabilities / max(float(probabilities.max()), 1e-12)
+    image = (colormaps["magma"](share) * 255).astype(np.uint8)
+    image[..., 3] = (255 * np.sqrt(share)).astype(np.uint8)
+    low, high = bounds[:3], bounds[3:]
+    centre = (low + high) / 2
+    centre[along] = low[along] if sign > 0 else high[along]  # the far face, as seen from the camera
+    # the picture's x (left to right) along the column axis, its y (up) against the row axis
+    x_axis, y_axis = np.eye(3)[column], -np.eye(3)[row]
+    rotation = np.stack([x_axis, y_axis, np.cross(x_axis, y_axis)], axis=1)
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(rotation).as_quat()
+    return image, centre, (w, x, y, z), float(high[column] - low[column]), float(high[row] - low[row])
 
 
 def _colour_bar(p: np.ndarray) -> str:
@@ -345,8 +501,16 @@ def _describe(episode: _Episode, scene: StepScene, t: int) -> str:
              f"predicted gripper: {gripper} (orange)"]
     if scene.expert_position is not None:
         lines.append("expert pose: green")
+    if scene.bottom_level:
+        from model.config import POLICY_NAMES
+
+        lines.append(f"bottom level: {POLICY_NAMES.get(scene.bottom_level, scene.bottom_level)}")
     if len(scene.top_probabilities):
-        lines.append(f"top voxel p = {float(scene.top_probabilities.max()):.3f} (magenta)")
+        lines.append(f"top cell p = {float(scene.top_probabilities.max()):.3f} (magenta)")
+    if scene.coarse_positions is not None:
+        lines.append("coarse level's top cells: light blue boxes (the fine grid sits around the best)")
+    if scene.view_names is not None:
+        lines.append("each view's heatmap: on the cube's face behind it (" + ", ".join(scene.view_names) + ")")
     if scene.title:
         lines.append(scene.title)
     return "\n\n".join(line for line in lines if line)

@@ -18,8 +18,10 @@ def serve(*args, env=None):
 
 
 def test_serve_refuses_a_public_bind_without_a_token_and_a_file_that_is_not_a_database(tmp_path):
-    public = serve("--host", "0.0.0.0", env={"EXPERACT_API_TOKEN": ""})
+    log = tmp_path / "refused.db"
+    public = serve("--host", "0.0.0.0", "--db", f"sqlite:///{log}", env={"EXPERACT_API_TOKEN": ""})
     assert public.returncode == 2 and "EXPERACT_API_TOKEN" in public.stderr
+    assert not log.exists()  # a refused start creates no skill log
     junk = tmp_path / "junk.db"
     junk.write_text("not a database")
     bad_db = serve("--db", f"sqlite:///{junk}")

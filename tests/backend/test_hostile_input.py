@@ -167,3 +167,61 @@ def test_the_viewer_stays_on_loopback_when_the_api_binds_every_address(tmp_path)
     with TestClient(app) as client:
         assert client.get("/health").json()["viewer_url"].startswith("http://127.0.0.1:")
         assert app.state.services.viewer.host == "127.0.0.1"
+
+
+@pytest.mark.parametrize("instruction, message", [
+    ("open the \ud800 drawer", "not valid Unicode"),
+    ("open the top\x00 drawer", "control characters (U+0000)"),
+    ("open the top\x1b[31m drawer", "control characters (U+001B)"),
+])
+def test_text_that_is_not_plain_unicode_is_refused_without_being_repeated(client, body, db_url, instruction, message):
+    before = logged(db_url)
+    raw = json.dumps({**body, "instruction": instruction})  # \ud800 stays an escape: valid JSON, invalid text
+    response = post_raw(client, "/predict", raw)
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert any(message in error["msg"] for error in detail) and "input" not in json.dumps(detail)
+    assert response.headers["x-content-type-options"] == "nosniff"
+    assert logged(db_url) == before
+
+
+def test_format_characters_are_removed_and_a_word_mixing_scripts_is_flagged(client, body, db_url):
+    tricky = "open the \u202etop drawer\u202c now, d\u0433\u0430wer\u200d"  # RLO ... PDF, Cyrillic г а, a ZWJ
+    response = client.post("/predict", json={**body, "instruction": tricky})
+    assert response.status_code == 200, response.text
+    warnings = response.json()["warnings"]
+    assert len(warnings) == 1 and "CYRILLIC and LATIN" in warnings[0] and "d\u0433\u0430wer" in warnings[0]
+    import sqlite3
+
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as connection:
+        (stored,) = connection.execute("SELECT instruction FROM predictions ORDER BY id DESC LIMIT 1").fetchone()
+    assert stored == "open the top drawer now, d\u0433\u0430wer"  # as typed, in reading order, nothing hidden
+    plain = client.post("/predict", json=body)
+    assert plain.json()["warnings"] == [] and "content-security-policy" in plain.headers
+
+
+def test_an_image_is_what_it_claims_to_be_to_its_last_row(client, body, db_url):
+    before = logged(db_url)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    header = struct.pack(">IIBBBBB", 64, 64, 8, 2, 0, 0, 0)  # 64 x 64 RGB: 64 rows of 1 + 192 bytes
+    short = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * (193 * 10))) + \
+        chunk(b"IEND", b"")
+    refused(client.post("/predict", json=with_camera(body, rgb_png=base64.b64encode(short).decode())), 422,
+            "front.rgb_png holds image data for 10 of the 64 rows")
+    for image in (Image.new("L", (64, 64), 80), Image.new("P", (64, 64)), Image.new("1", (64, 64))):
+        buffer = io.BytesIO()
+        image.save(buffer, format="PNG")  # 8-bit, palette, 1-bit: not millimetres
+        depth = {"encoding": "png16_mm", "data": base64.b64encode(buffer.getvalue()).decode()}
+        refused(client.post("/predict", json=with_camera(body, depth=depth)), 422, "16-bit single-channel")
+    far = copy.deepcopy(body)
+    far["observation"]["gripper_pose"][0] = 1e300
+    refused(client.post("/predict", json=far), 422, "within the scene bounds plus 0.5 m")
+    fingers = copy.deepcopy(body)
+    fingers["observation"]["finger_positions"] = [1e9, -5.0]
+    refused(client.post("/predict", json=fingers), 422, "finger_positions", "0 (closed) to 0.04")
+    garbage = base64.b64encode(b"\x89PNG\r\n\x1a\nnot really").decode()
+    detail = refused(client.post("/predict", json=with_camera(body, rgb_png=garbage)), 422, "front.rgb_png")
+    assert " at 0x" not in detail  # no Python object addresses
+    assert logged(db_url) == before

@@ -96,6 +96,55 @@ def test_scene_from_voxels_gives_cell_centres_and_mean_colours():
     assert_same(again, scene)
 
 
+@pytest.mark.parametrize("name", ["tiny", "tiny-c2f", "tiny-views"])
+def test_each_bottom_level_shows_what_it_read_and_its_heatmaps(name):
+    from backend.service.viewer import scene_from_outputs
+    from model.config import CONFIGS
+    from model.network import bottom_level_of
+
+    cfg = CONFIGS[name].model
+    torch.manual_seed(0)
+    policy = bottom_level_of(cfg).eval()
+    low, high = torch.tensor(cfg.bounds[:3]), torch.tensor(cfg.bounds[3:])
+    points = (low + torch.rand(1, 4000, 3) * (high - low) * torch.tensor([1.0, 1.0, 0.1]))
+    with torch.no_grad():
+        outputs = policy(points, torch.rand(1, 4000, 3), torch.zeros(1, 4), torch.zeros(1, 77, cfg.language_dim),
+                         torch.ones(1, 77, dtype=torch.bool), torch.zeros(1, cfg.skill_embed_dim))
+    action = Action.make((0.2, 0.0, 0.9), (0.0, 0.0, 0.0, 1.0), gripper_open=True)
+    trace = SkillTrace(code=1, forced=False, distances=[], timestep=0, confidences={},
+                       translation_top=[{"position": [0.2, 0.0, 0.9], "probability": 0.5}])
+    scene = scene_from_outputs(outputs, cfg, action, trace, title="t")
+    assert scene.bottom_level == cfg.policy and len(scene.voxel_centers) > 0
+    inside = np.all((scene.voxel_centers >= low.numpy() - 1e-6) & (scene.voxel_centers <= high.numpy() + 1e-6), axis=1)
+    assert inside.all()  # every shown cell lies in the scene, wherever its grid was
+    assert (scene.coarse_positions is not None) == (cfg.policy == "c2f")
+    assert (scene.view_heatmaps is not None) == (cfg.policy == "views")
+    if cfg.policy == "c2f":  # fine voxels inside the crop, coarse ones around it: two sizes
+        assert set(np.round(scene.edges, 4)) == {round(cfg.c2f_extent / cfg.c2f_voxels, 4), round(1.0 / cfg.c2f_voxels, 4)}
+    if cfg.policy == "views":
+        assert scene.view_heatmaps.shape == (len(cfg.views), cfg.view_size, cfg.view_size)
+        np.testing.assert_allclose(scene.view_heatmaps.sum(axis=(1, 2)), 1.0, atol=1e-4)
+    assert_same(StepScene.from_bytes(scene.to_bytes()), scene)
+
+
+def test_a_views_heatmap_lies_on_the_cube_face_behind_its_camera():
+    from backend.service.viewer import _view_image
+
+    bounds = np.array([-0.3, -0.5, 0.6, 0.7, 0.5, 1.6])
+    heat = np.zeros((10, 10), dtype=np.float32)
+    heat[2, 7] = 1.0
+    image, centre, wxyz, width, height = _view_image(heat, "top", bounds)
+    assert image.shape == (10, 10, 4) and image[2, 7, 3] == 255 and image[0, 0, 3] == 0
+    np.testing.assert_allclose(centre, [0.2, 0.0, 0.6])  # the table below, seen from above
+    from scipy.spatial.transform import Rotation
+
+    w, x, y, z = wxyz
+    rotation = Rotation.from_quat([x, y, z, w])
+    # the pixel (row 2, column 7): picture coordinates (column right, row down) -> world x (rows), y (columns)
+    local = np.array([(7.5 / 10 - 0.5) * width, -(2.5 / 10 - 0.5) * height, 0.0])
+    np.testing.assert_allclose(centre + rotation.apply(local), [-0.3 + 0.25, -0.5 + 0.75, 0.6], atol=1e-6)
+
+
 @pytest.fixture(scope="module")
 def viewer():
     viewer = Viewer(port=0)

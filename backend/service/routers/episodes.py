@@ -17,6 +17,8 @@ from backend.service.runner import QueueFullError
 from backend.service.schemas import MAX_ID, EpisodeId, EpisodeIn, EpisodeQueued, StepIndex
 from backend.service.security import require_token
 from backend.service.settings import sibling
+from backend.service.text import text_warnings
+from model.skill import check_codes
 from sim.cameras import CAMERA_NAMES
 from sim import seeds
 from sim.env import default_variation
@@ -31,11 +33,10 @@ PROBE_WAIT_S = 30.0  # a probe request waits this long for a free replay slot, t
 def _check_code(agent, code: int | None) -> None:
     if code is None:
         return
-    if not agent.config.model.use_skill:
-        raise HTTPException(status_code=422, detail="this model has no skill level: a code cannot be forced")
-    if not 0 <= code < agent.codebook_size:
-        raise HTTPException(status_code=422, detail=f"skill code {code} out of range: the codebook has codes "
-                                                    f"0..{agent.codebook_size - 1}")
+    try:
+        check_codes(code, agent.codebook_size)
+    except ValueError as exc:
+        raise HTTPException(status_code=422, detail=str(exc)) from None
 
 
 @router.post("", status_code=202, response_model=EpisodeQueued, dependencies=[Depends(require_token)])
@@ -66,7 +67,8 @@ def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
         raise HTTPException(status_code=503, detail=str(exc)) from None
     return {"id": episode_id, "status": "queued", "task": task, "variation": variation, "seed": seed,
             "instruction": body.instruction, "variation_instruction": variation_instruction(task, variation),
-            "agent": chosen.name, "match": match.to_dict() if match is not None else None}
+            "agent": chosen.name, "match": match.to_dict() if match is not None else None,
+            "warnings": text_warnings(body.instruction)}
 
 
 def variation_instruction(task: str, variation: int | None) -> str | None:

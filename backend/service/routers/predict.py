@@ -13,6 +13,7 @@ from backend.service.resources import ServedAgent, Services
 from backend.service.routers.deps import served, services
 from backend.service.schemas import PredictIn, PredictOut, WhatIfIn
 from backend.service.security import require_token
+from backend.service.text import text_warnings
 from model.agent import Agent
 from sim.observation import Observation
 
@@ -64,7 +65,7 @@ def predict(body: PredictIn, s: Services = Depends(services)) -> dict:
     prediction_id = s.store.add_prediction(body.instruction, trace.code, action_dict, trace_dict, timing["total"],
                                            run_id=chosen.run_id, forced=trace.forced)
     return {"id": prediction_id, "agent": chosen.name, "action": action_dict, "skill_code": trace.code,
-            "trace": trace_dict, "timing_ms": timing}
+            "trace": trace_dict, "timing_ms": timing, "warnings": text_warnings(body.instruction)}
 
 
 @router.post("/predict/what-if", dependencies=[Depends(require_token)])

@@ -14,6 +14,7 @@ from backend.service.resources import Services
 from backend.service.routers.deps import AgentQuery, runs, served, services
 from backend.service.schemas import SkillCode
 from backend.service.word_odds import log_odds_z
+from model.skill import check_codes
 from sim.geometry import TABLE_HEIGHT
 
 router = APIRouter(prefix="/skills", tags=["skills"])
@@ -22,11 +23,10 @@ MATRIX_WORDS = 40  # the most used words; the long tail would make the heatmap u
 
 
 def _check_code(s: Services, code: int, agent: str | None) -> None:
-    size = served(s, agent).agent.codebook_size
-    if not 0 <= code < size:
-        detail = (f"skill code {code} out of range: the codebook has codes 0..{size - 1}" if size
-                  else "this model has no skill level (no codebook)")
-        raise HTTPException(status_code=404, detail=detail)
+    try:
+        check_codes(code, served(s, agent).agent.codebook_size)
+    except ValueError as exc:
+        raise HTTPException(status_code=404, detail=str(exc)) from None
 
 
 def _above_table(usage: dict | None) -> dict | None:
