@@ -47,8 +47,6 @@ def serve(
         if not path.is_file():
             fail(f"checkpoint {path} does not exist")
     db_url = db or DEFAULT_DB_URL
-    if db is None:
-        Path(DEFAULT_DB_URL.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
     settings = Settings.from_env(host=host, port=port, db_url=db_url, workers=workers, max_queue=max_queue,
                                  checkpoints=tuple(str(path) for path in checkpoint), untrained_config=untrained,
                                  viewer=not no_viewer, viewer_port=viewer_port)
@@ -70,11 +68,16 @@ def serve(
     from model.checkpoint import CheckpointError
 
     try:
+        settings.validate()  # a refused start (a public bind without a token) leaves no database file behind
+    except ValueError as exc:
+        fail(str(exc))
+    if db is None:
+        Path(DEFAULT_DB_URL.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    try:
         Store(db_url).close()  # a bad URL or file fails here with a sentence, not in a server traceback
     except DatabaseError as exc:
         fail(str(exc))
     try:
-        settings.validate()
         agents = load_agents(settings)  # a damaged checkpoint fails here, before the port or the log is touched
     except (CheckpointError, ValueError, OSError, RuntimeError) as exc:
         fail(str(exc))
