@@ -136,6 +136,13 @@ function renderBanner(banner, health) {
             text.fingerprint && `fingerprint ${text.fingerprint}`].filter(Boolean).join(" | "),
   }));
   if (model.codebook_size != null) tags.push(el("span", { class: "tag", text: `${model.codebook_size} skill codes` }));
+  const success = model.success || {};
+  const rules = { ignored: "collisions ignored, the paper's rule", predicted: "its own collision flag" };
+  const reported = Object.values(success).map((r) => `${(100 * r.mean).toFixed(1)}% (${rules[r.collisions] || r.collisions})`);
+  if (reported.length) {
+    tags.push(el("span", { class: "tag", text: `report seeds: ${reported.join(" / ")}`,
+      title: "success on the report seeds no choice ever saw, under each rule for the collision flag (the model card)" }));
+  }
   if (health.database && health.database.kind) tags.push(el("span", { class: "tag", text: `db: ${health.database.kind}` }));
   if (health.workers != null) {
     tags.push(el("span", { id: "queue-badge", class: "tag", text: queueText(health.workers, health.queued),

@@ -9,6 +9,7 @@ initialised agent that says so everywhere ("untrained agent") instead of pretend
 from __future__ import annotations
 
 import ipaddress
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -144,5 +145,25 @@ def model_info(agent: Agent) -> dict:
         "trained": agent.trained_steps > 0, "trained_steps": agent.trained_steps,
         "source": public_path(agent.source), "codebook_size": agent.codebook_size, "image_size": cfg.image_size,
         "use_skill": cfg.use_skill, "use_language": cfg.use_language, "text_encoder": identity,
-        "decoding": agent.decoding.to_dict(),
+        "decoding": agent.decoding.to_dict(), "success": card_success(agent),
     }
+
+
+def card_success(agent: Agent) -> dict | None:
+    """The shipped agent's success on the report seeds under each collision rule, from the card.json
+    beside its checkpoint (None for an agent without one): {"report": {"mean", "collisions"},
+    "report_predicted_collisions": ...}."""
+    card_path = Path(agent.source).parent / "card.json" if agent.trained_steps else None
+    if card_path is None or not card_path.is_file():
+        return None
+    try:
+        card = json.loads(card_path.read_text())
+    except (OSError, ValueError):
+        return None
+    found = {}
+    for key in ("report", "report_predicted_collisions", "report_ignored_collisions"):
+        entry = card.get(key)
+        if isinstance(entry, dict) and isinstance(entry.get("mean"), (int, float)):
+            found[key] = {"mean": entry["mean"], "collisions": entry.get("collisions", "predicted"),
+                          "episodes": entry.get("episodes")}
+    return found or None
