@@ -68,6 +68,9 @@ class Server(Base):
     pid: Mapped[int]
     started_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     heartbeat_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # The lease's generation: random per registration, so a server whose row was swept (and whose id a
+    # later server may get again) can never write as the owner of an episode (store.Lease).
+    token: Mapped[str | None] = mapped_column(Text)
 
 
 class Episode(Base):

@@ -201,7 +201,15 @@ def _replace_counts(conn: Connection, words: Counter, tasks: Counter) -> None:
                                           for k, n in counts.items()])
 
 
-MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3, _v3_to_v4]
+def _v4_to_v5(conn: Connection) -> None:
+    # Each server's lease generation (servers.token): an episode's writes are made only while the
+    # server that runs it still holds its lease (issue: a paused server undid its peer's verdict).
+    # Servers of an older version have none: their leases are already void.
+    if "token" not in {column["name"] for column in inspect(conn).get_columns("servers")}:
+        conn.exec_driver_sql("ALTER TABLE servers ADD COLUMN token VARCHAR")
+
+
+MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3, _v3_to_v4, _v4_to_v5]
 
 
 def _stamp(conn: Connection, version: int) -> None:

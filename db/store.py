@@ -1,7 +1,9 @@
 """The store: each write method is one transaction; reads return plain dicts (ISO UTC datetimes)."""
 
+import secrets
 from collections import Counter
 from contextlib import contextmanager
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 from sqlalchemy import delete, exc, func, or_, select, update
@@ -29,6 +31,18 @@ from .words import instruction_words
 _STEP_COLUMNS = (Step.t, Step.skill_code, Step.forced, Step.action, Step.confidences, Step.trace, Step.phase,
                  Step.nearest)
 _UPSERT = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
+
+
+@dataclass(frozen=True)
+class Lease:
+    """A server's claim on the episodes it runs: its row in the servers table and the random token
+    it registered with (a server id alone may be given again to a later server)."""
+    server_id: int
+    token: str
+
+
+class LeaseLostError(RuntimeError):
+    """The server no longer owns the episode: a peer failed it, or swept the server's row as gone."""
 
 
 def _iso(dt: datetime | None) -> str | None:
@@ -144,8 +158,24 @@ class Store(SkillLogReads):
             s.flush()
             return ep.id
 
-    def start_episode(self, episode_id: int) -> None:
+    @staticmethod
+    def _hold(s: Session, episode_id: int, lease: "Lease | None") -> None:
+        """Within a write's transaction: the episode is still unfinished and owned by `lease`'s server,
+        whose row still carries its token (one statement, which also locks the episode's row for the
+        rest of the transaction); else LeaseLostError. No lease: an unfenced write (tests, tools)."""
+        if lease is None:
+            return
+        holder = select(Server.id).where(Server.id == lease.server_id, Server.token == lease.token).exists()
+        owned = s.execute(update(Episode).where(Episode.id == episode_id, Episode.server_id == lease.server_id,
+                                                Episode.status.in_(("queued", "running")), holder)
+                          .values(status=Episode.status)).rowcount
+        if not owned:
+            raise LeaseLostError(f"episode {episode_id} is no longer this server's (a peer failed it, or this "
+                                 f"server's lease {lease.server_id} was swept as gone)")
+
+    def start_episode(self, episode_id: int, lease: "Lease | None" = None) -> None:
         with self._tx() as s:
+            self._hold(s, episode_id, lease)
             ep = self._episode(s, episode_id)
             ep.status, ep.started_at = "running", utcnow()
 
@@ -162,9 +192,12 @@ class Store(SkillLogReads):
         phase: str | None = None,
         scene: bytes | None = None,
         nearest: str | None = None,
+        lease: "Lease | None" = None,
     ) -> None:
-        """The step, the frames seen before it (same t) and its code's word/task counts, together."""
+        """The step, the frames seen before it (same t) and its code's word/task counts, together
+        (with `lease`, only while the episode is still that server's)."""
         with self._tx() as s:
+            self._hold(s, episode_id, lease)
             ep = self._episode(s, episode_id)
             s.add(Step(
                 episode_id=episode_id, t=t, skill_code=skill_code, forced=bool(forced), action=action,
@@ -175,17 +208,21 @@ class Store(SkillLogReads):
             if skill_code is not None and not forced:
                 self._count(s, skill_code, ep.instruction, ep.task, ep.source, ep.run_id)
 
-    def add_frames(self, episode_id: int, t: int, frames: dict[str, bytes]) -> None:
+    def add_frames(self, episode_id: int, t: int, frames: dict[str, bytes], lease: "Lease | None" = None) -> None:
         """Frames without a step: the final observation, after the last action."""
         with self._tx() as s:
+            self._hold(s, episode_id, lease)
             self._episode(s, episode_id)
             self._put_frames(s, episode_id, t, frames)
 
     def finish_episode(
-        self, episode_id: int, success: bool | None, failure: str | None, status: str = "finished"
+        self, episode_id: int, success: bool | None, failure: str | None, status: str = "finished",
+        lease: "Lease | None" = None,
     ) -> None:
+        """The verdict; with `lease`, only while the episode is still that server's (a peer's verdict stands)."""
         check(status, ("finished", "failed"), "final status")
         with self._tx() as s:
+            self._hold(s, episode_id, lease)
             ep = self._episode(s, episode_id)
             now = utcnow()
             ep.status, ep.success, ep.failure, ep.finished_at = status, success, failure, now
@@ -250,44 +287,58 @@ class Store(SkillLogReads):
 
     # --- servers: who runs which episode ------------------------------------------------------
 
-    def register_server(self, host: str, pid: int) -> int:
-        """A new server's id; it must `beat` at least every `stale_after_s` of `mark_interrupted`."""
+    def register_server(self, host: str, pid: int) -> Lease:
+        """A new server's lease; it must `beat` at least every `stale_after_s` of `mark_interrupted`."""
         with self._tx() as s:
-            server = Server(host=host, pid=pid)
+            server = Server(host=host, pid=pid, token=secrets.token_hex(16))
             s.add(server)
             s.flush()
-            return server.id
+            return Lease(server.id, server.token)
 
-    def beat(self, server_id: int) -> None:
+    def beat(self, lease: Lease) -> bool:
+        """This server still lives: True while it holds its lease, False once a peer swept it as gone
+        (it must then take no more work: its episodes are no longer its own)."""
         with self._tx() as s:
-            s.execute(update(Server).where(Server.id == server_id).values(heartbeat_at=utcnow()))
+            return bool(s.execute(update(Server).where(Server.id == lease.server_id, Server.token == lease.token)
+                                  .values(heartbeat_at=utcnow())).rowcount)
 
-    def retire_server(self, server_id: int, failure: str = "server_stopped") -> int:
+    def retire_server(self, lease: Lease, failure: str = "server_stopped") -> int:
         """A server that stops: its unfinished episodes fail now (not at someone's next start), and it
-        leaves the table. Returns how many episodes it failed."""
+        leaves the table. Returns how many episodes it failed (none once its lease is gone)."""
         with self._tx() as s:
-            failed = self._fail_unfinished(s, Episode.server_id == server_id, failure)
-            s.execute(delete(Server).where(Server.id == server_id))
+            if s.scalar(select(Server.id).where(Server.id == lease.server_id, Server.token == lease.token)) is None:
+                return 0
+            failed = self._fail_unfinished(s, Episode.server_id == lease.server_id, failure)
+            s.execute(delete(Server).where(Server.id == lease.server_id))
             return failed
 
-    def mark_interrupted(self, server_id: int | None = None, stale_after_s: float = 30.0) -> int:
+    def mark_interrupted(self, lease: Lease | None = None, stale_after_s: float = 30.0) -> int:
         """Fail the unfinished episodes of servers that are gone: no server, or one whose last beat is
-        older than `stale_after_s` (a live server's, and `server_id`'s own, are left alone). Returns how many."""
+        older than `stale_after_s` (a live server's, and `lease`'s own, are left alone), each timed to
+        its server's last beat; the gone servers leave the table. Every running server calls this on
+        its beat, so a killed one's episodes end within the limit and a beat. Returns how many."""
         with self._tx() as s:
             cutoff = utcnow() - timedelta(seconds=stale_after_s)
-            live = select(Server.id).where(or_(Server.heartbeat_at >= cutoff, Server.id == (server_id or 0)))
+            own = lease.server_id if lease is not None else 0
+            live = select(Server.id).where(or_(Server.heartbeat_at >= cutoff, Server.id == own))
+            last_beats = dict(s.execute(select(Server.id, Server.heartbeat_at).where(Server.id.not_in(live))).all())
             failed = self._fail_unfinished(s, or_(Episode.server_id.is_(None), Episode.server_id.not_in(live)),
-                                           "server_restart")
+                                           "server_restart", last_beats)
             s.execute(delete(Server).where(Server.id.not_in(live)))
             return failed
 
     @staticmethod
-    def _fail_unfinished(s: Session, which, failure: str) -> int:
+    def _fail_unfinished(s: Session, which, failure: str, last_beats: dict | None = None) -> int:
+        """Fail the unfinished episodes `which` selects, ended now, or at their server's last beat
+        where `last_beats` ({server id: time}) knows it (the episode ran no longer than its server)."""
         now = utcnow()
         eps = s.scalars(select(Episode).where(Episode.status.in_(("queued", "running")), which)).all()
         for ep in eps:
-            ep.status, ep.failure, ep.finished_at = "failed", failure, now
-            ep.seconds = (now - ep.started_at).total_seconds() if ep.started_at else None
+            ended = (last_beats or {}).get(ep.server_id, now)
+            if ep.started_at is not None:
+                ended = max(ended, ep.started_at)
+            ep.status, ep.failure, ep.finished_at = "failed", failure, ended
+            ep.seconds = (ended - ep.started_at).total_seconds() if ep.started_at else None
         return len(eps)
 
     @staticmethod

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from backend.service.runner import EpisodeRunner
 from backend.service.settings import Settings, load_agents, model_info, sibling
-from db import Store
+from db import Lease, Store
 from model.agent import Agent
 
 log = logging.getLogger(__name__)
@@ -71,8 +71,13 @@ class Services:
     viewer: object | None  # backend.service.viewer.Viewer when enabled
     # step probes replay episodes in their own simulators: at most this many at once
     probe_slots: threading.BoundedSemaphore = field(default_factory=lambda: threading.BoundedSemaphore(2))
-    server_id: int | None = None  # this server's row in the log's servers table
+    lease: "Lease | None" = None  # this server's row in the log's servers table and its token
     heartbeat: "Heartbeat | None" = None
+    lease_lost: threading.Event = field(default_factory=threading.Event)  # a peer swept this server as gone
+
+    @property
+    def server_id(self) -> int | None:
+        return self.lease.server_id if self.lease is not None else None
 
     @property
     def default(self) -> ServedAgent:
@@ -95,7 +100,8 @@ class Services:
         return self.viewer.url if self.viewer is not None else None
 
 
-def _serve(store: Store, settings: Settings, name: str, agent: Agent, server_id: int) -> ServedAgent:
+def _serve(store: Store, settings: Settings, name: str, agent: Agent, lease: Lease,
+           lease_lost: threading.Event) -> ServedAgent:
     info = model_info(agent)
     identity = dict(info)
     if agent.trained_steps:  # its checkpoint file's hash ties this run to the checkpoint's evaluation runs
@@ -105,7 +111,8 @@ def _serve(store: Store, settings: Settings, name: str, agent: Agent, server_id:
     run_id = store.ensure_run(f"serve:{agent.source}:{info['text_encoder']['fingerprint']}", agent.source, identity)
     seed_skill_log(store, agent)
     runs = (run_id, *store.runs_of_checkpoint(identity["sha256"])) if "sha256" in identity else (run_id,)
-    runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue, server_id=server_id)
+    runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue, lease=lease,
+                           lease_lost=lease_lost)
     runner.start()
     return ServedAgent(name, agent, run_id, tuple(sorted(set(runs))), runner, sibling(agent))
 
@@ -120,13 +127,14 @@ def open_services(settings: Settings, agents: dict[str, Agent] | None = None) ->
     except BaseException:
         store.close()
         raise
-    server_id = store.register_server(socket.gethostname(), os.getpid())
-    heartbeat = Heartbeat(store, server_id)
-    heartbeat.start()
-    interrupted = store.mark_interrupted(server_id, STALE_AFTER_S)
+    lease = store.register_server(socket.gethostname(), os.getpid())
+    lease_lost = threading.Event()
+    heartbeat = Heartbeat(store, lease, lease_lost, every_s=HEARTBEAT_S, stale_after_s=STALE_AFTER_S)
+    interrupted = store.mark_interrupted(lease, STALE_AFTER_S)
     if interrupted:
         log.warning("%d episodes left unfinished by a server that is gone were marked failed", interrupted)
-    served = {name: _serve(store, settings, name, agent, server_id) for name, agent in agents.items()}
+    heartbeat.start()
+    served = {name: _serve(store, settings, name, agent, lease, lease_lost) for name, agent in agents.items()}
     from backend.service import instructions
 
     # the phrasings' sentence features for task=auto, off the request path (seconds on a CPU)
@@ -140,7 +148,7 @@ def open_services(settings: Settings, agents: dict[str, Agent] | None = None) ->
         # loopback whatever the API binds (the banner says so).
         view = Viewer(host=LOOPBACK, port=settings.viewer_port)
         view.start()
-    return Services(settings, store, served, view, server_id=server_id, heartbeat=heartbeat)
+    return Services(settings, store, served, view, lease=lease, heartbeat=heartbeat, lease_lost=lease_lost)
 
 
 def close_services(services: Services) -> None:
@@ -150,8 +158,8 @@ def close_services(services: Services) -> None:
         services.viewer.stop()
     if services.heartbeat is not None:
         services.heartbeat.stop()
-    if services.server_id is not None:
-        services.store.retire_server(services.server_id)
+    if services.lease is not None:
+        services.store.retire_server(services.lease)
     services.store.close()
 
 
@@ -161,10 +169,14 @@ STALE_AFTER_S = 30.0  # six missed beats: the server is gone (killed, or its mac
 
 
 class Heartbeat:
-    """A daemon thread that tells the log this server still lives, every HEARTBEAT_S."""
+    """A daemon thread that tells the log this server still lives, every HEARTBEAT_S, and fails the
+    unfinished episodes of peers silent for STALE_AFTER_S (so a killed server's episodes end within
+    the limit and a beat, whoever starts next). A beat that finds this server's own lease gone (a peer
+    swept it while it was paused) sets `lost`: the server then takes no more work and says so."""
 
-    def __init__(self, store: Store, server_id: int, every_s: float = HEARTBEAT_S):
-        self.store, self.server_id, self.every_s = store, server_id, every_s
+    def __init__(self, store: Store, lease: Lease, lost: threading.Event, every_s: float = HEARTBEAT_S,
+                 stale_after_s: float = STALE_AFTER_S):
+        self.store, self.lease, self.lost, self.every_s, self.stale_after_s = store, lease, lost, every_s, stale_after_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="server-heartbeat", daemon=True)
 
@@ -176,8 +188,15 @@ class Heartbeat:
         self._thread.join(10)
 
     def _run(self) -> None:
-        while not self._stop.wait(self.every_s):
+        while not self._stop.wait(self.every_s) and not self.lost.is_set():
             try:
-                self.store.beat(self.server_id)
+                if not self.store.beat(self.lease):
+                    log.error("server %d lost its lease: a peer found it silent and failed its episodes; it takes "
+                              "no more work", self.lease.server_id)
+                    self.lost.set()
+                    return
+                swept = self.store.mark_interrupted(self.lease, self.stale_after_s)
+                if swept:
+                    log.warning("%d episodes of a silent peer were marked failed", swept)
             except Exception:  # a database hiccup: the next beat tries again
-                log.warning("heartbeat of server %d failed", self.server_id, exc_info=True)
+                log.warning("heartbeat of server %d failed", self.lease.server_id, exc_info=True)

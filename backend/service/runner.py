@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from backend.service.codec import png_bytes
 from backend.evaluation.rollout import play
 from backend.service.settings import sibling
-from db import Store
+from db import Lease, LeaseLostError, Store
 from model.agent import Agent
 from sim.env import TaskEnv
 
@@ -25,6 +25,10 @@ log = logging.getLogger(__name__)
 
 class QueueFullError(RuntimeError):
     pass
+
+
+class LeaseGoneError(RuntimeError):
+    """This server lost its lease on the skill log (a peer swept it as gone): it takes no more work."""
 
 
 @dataclass(frozen=True)
@@ -44,10 +48,11 @@ def frames_of(observation) -> dict[str, bytes]:
 
 class EpisodeRunner:
     def __init__(self, store: Store, agent: Agent, workers: int = 2, max_queue: int = 64,
-                 server_id: int | None = None):
+                 lease: Lease | None = None, lease_lost: threading.Event | None = None):
         self.store = store
         self.agent = agent
-        self.server_id = server_id  # the episodes it queues are this server's (db: servers)
+        self.lease = lease  # the episodes it queues are this server's, and written only while they are (db: servers)
+        self.lease_lost = lease_lost or threading.Event()  # set by the heartbeat when a peer swept this server
         self._queue: queue.Queue[EpisodeJob | None] = queue.Queue(maxsize=max_queue)
         self._threads = [threading.Thread(target=self._work, name=f"episode-worker-{i}", daemon=True)
                          for i in range(workers)]
@@ -80,11 +85,14 @@ class EpisodeRunner:
     def submit(self, task: str, variation: int, seed: int, instruction: str, max_steps: int = 25,
                force_code: int | None = None, run_id: int | None = None) -> int:
         with self._lock:
+            if self.lease_lost.is_set():
+                raise LeaseGoneError("this server lost its lease on the skill log (a peer found it silent and "
+                                     "failed its episodes): it takes no more episodes; restart it")
             if self._queue.full():
                 raise QueueFullError(f"{self._queue.maxsize} episodes are already queued; try again later")
             episode_id = self.store.create_episode(task, instruction, "live", variation=variation, seed=seed,
                                                    run_id=run_id, forced_code=force_code, max_steps=max_steps,
-                                                   server_id=self.server_id)
+                                                   server_id=self.lease.server_id if self.lease else None)
             self._queue.put_nowait(EpisodeJob(episode_id, task, variation, seed, instruction, max_steps, force_code))
         return episode_id
 
@@ -97,11 +105,16 @@ class EpisodeRunner:
                     env = envs.get(job.task) or envs.setdefault(
                         job.task, TaskEnv(job.task, image_size=agent.config.model.image_size))
                     self._play(job, env, agent)
+                except LeaseLostError:  # a peer failed it (this server was silent): its verdict stands
+                    log.warning("episode %s is no longer this server's; left as its peer recorded it", job.id)
                 except Exception as exc:  # this episode fails; the worker serves the next one
                     log.exception("episode %s crashed", job.id)
                     envs.pop(job.task, None)  # the simulator may be in a bad state
-                    self.store.finish_episode(job.id, success=False, failure=f"agent_error: {type(exc).__name__}: {exc}",
-                                              status="failed")
+                    try:
+                        self.store.finish_episode(job.id, success=False, status="failed", lease=self.lease,
+                                                  failure=f"agent_error: {type(exc).__name__}: {exc}")
+                    except LeaseLostError:
+                        pass
         finally:
             for env in envs.values():
                 env.close()
@@ -109,7 +122,9 @@ class EpisodeRunner:
     def _play(self, job: EpisodeJob, env: TaskEnv, agent: Agent) -> None:
         from backend.service.viewer import scene_from_outputs  # viser is heavy: import it on first use
 
-        self.store.start_episode(job.id)
+        if self.lease_lost.is_set():
+            raise LeaseLostError(f"episode {job.id}: this server has lost its lease")
+        self.store.start_episode(job.id, lease=self.lease)
         observation = env.reset(job.seed, job.variation)
         # The expert's first keyframe from this layout (its generator reads the scene, moves nothing).
         # Only step 0 gets it: after the agent's own moves the expert's plan no longer applies.
@@ -123,10 +138,11 @@ class EpisodeRunner:
             self.store.add_step(job.id, t, trace.code, trace.forced, action.to_dict(), trace.confidences,
                                 trace.to_dict(), frames=frames_of(observation),
                                 phase=first.phase if expert is not None else None, scene=scene.to_bytes(),
-                                nearest=env.nearest_part(action.position)[0])  # after the step: where it ended
+                                nearest=env.nearest_part(action.position)[0],  # after the step: where it ended
+                                lease=self.lease)
 
         outcome = play(env, agent, observation, job.instruction, job.max_steps, on_step=record,
                        force_code=job.force_code)
         final = outcome.observation if outcome.observation is not None else env.observe()
-        self.store.add_frames(job.id, outcome.steps, frames_of(final))
-        self.store.finish_episode(job.id, success=outcome.success, failure=outcome.failure)
+        self.store.add_frames(job.id, outcome.steps, frames_of(final), lease=self.lease)
+        self.store.finish_episode(job.id, success=outcome.success, failure=outcome.failure, lease=self.lease)

@@ -3,13 +3,13 @@ counts, filters, migration, errors, threads; SQLite's own settings on SQLite alo
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from datetime import datetime
+from datetime import datetime, timedelta
 
 import pytest
 from sqlalchemy import inspect, text
 from wordcloud import STOPWORDS
 
-from db import DatabaseError, Store, instruction_words, make_engine, url_kind
+from db import DatabaseError, Lease, LeaseLostError, Store, instruction_words, make_engine, url_kind
 from db import session as db_session
 from db.models import Base, Run
 from db.session import init_db
@@ -174,10 +174,10 @@ def test_a_new_server_fails_only_the_episodes_of_servers_that_are_gone(url):
     store = Store(url)
     legacy = store.create_episode("a", "x", "live")  # from before servers were recorded: no owner
     first = store.register_server("lab-1", 101)
-    queued = store.create_episode("a", "x", "live", server_id=first)
-    running = store.create_episode("a", "x", "live", server_id=first)
-    store.start_episode(running)
-    done = store.create_episode("a", "x", "live", server_id=first)
+    queued = store.create_episode("a", "x", "live", server_id=first.server_id)
+    running = store.create_episode("a", "x", "live", server_id=first.server_id)
+    store.start_episode(running, lease=first)
+    done = store.create_episode("a", "x", "live", server_id=first.server_id)
     store.finish_episode(done, True, None)
 
     second = Store(url)  # another server on the same log while the first still beats
@@ -197,11 +197,47 @@ def test_a_new_server_fails_only_the_episodes_of_servers_that_are_gone(url):
     assert second.mark_interrupted(me, stale_after_s=0.02) == 0
     store.close()
 
-    mine = second.create_episode("a", "x", "live", server_id=me)
+    mine = second.create_episode("a", "x", "live", server_id=me.server_id)
     assert second.retire_server(me) == 1  # a clean stop fails what it still had, at once
     e = second.get_episode(mine)
     assert e["failure"] == "server_stopped" and e["finished_at"]
     second.close()
+
+
+def test_an_episode_is_written_only_while_its_server_holds_the_lease(url):
+    """A paused server whose peer swept it cannot undo the peer's verdict, nor write as a new server
+    that got its id: every write of an episode checks the lease in the same statement."""
+    store, peer = Store(url), Store(url)
+    paused = store.register_server("lab-1", 101)
+    episode = store.create_episode("a", "open the drawer", "live", server_id=paused.server_id)
+    store.start_episode(episode, lease=paused)
+    store.add_step(episode, 0, 3, False, {"position": [0, 0, 1]}, {}, {}, lease=paused)
+    time.sleep(0.05)
+    me = peer.register_server("lab-2", 202)
+    started = datetime.fromisoformat(store.get_episode(episode)["started_at"])
+    assert peer.mark_interrupted(me, stale_after_s=0.02) == 1  # lab-1 went silent: its episode fails
+    swept = peer.get_episode(episode)
+    assert swept["status"] == "failed" and swept["failure"] == "server_restart"
+    # timed to lab-1's last beat (its registration here), not to the sweep
+    assert datetime.fromisoformat(swept["finished_at"]) - started < timedelta(seconds=0.05)
+    for write in (lambda: store.add_step(episode, 1, 3, False, {"position": [0, 0, 1]}, {}, {}, lease=paused),
+                  lambda: store.add_frames(episode, 1, {"front": b"png"}, lease=paused),
+                  lambda: store.finish_episode(episode, True, None, lease=paused),
+                  lambda: store.start_episode(episode, lease=paused)):
+        with pytest.raises(LeaseLostError, match=f"episode {episode} is no longer this server's"):
+            write()
+    after = store.get_episode(episode)
+    assert (after["status"], after["failure"], len(after["steps"])) == ("failed", "server_restart", 1)
+    assert store.beat(paused) is False and peer.beat(me) is True  # the paused one learns it is gone
+    assert store.retire_server(paused) == 0  # and stopping fails nothing of anyone's
+    reused = Lease(paused.server_id, "not-the-token")  # its id given again: the token tells them apart
+    other = peer.create_episode("a", "x", "live", server_id=me.server_id)
+    with pytest.raises(LeaseLostError):
+        store.start_episode(other, lease=reused)
+    peer.start_episode(other, lease=me)
+    peer.finish_episode(other, True, None, lease=me)
+    assert peer.get_episode(other)["status"] == "finished"
+    store.close(), peer.close()
 
 
 def test_runs_and_predictions(store):
@@ -237,7 +273,7 @@ def test_reopen_keeps_data(url):
     store.close()
     store = Store(url)
     assert store.get_episode(ep)["steps"] == 1 and store.skill_words() == {1: {"push": 1}}
-    assert _version(url) == len(db_session.MIGRATIONS) == 4
+    assert _version(url) == len(db_session.MIGRATIONS) == 5
     store.close()
 
 
@@ -257,7 +293,7 @@ def test_a_version_1_log_gains_servers_and_keeps_its_episodes(sqlite_url):
         conn.exec_driver_sql("INSERT INTO schema_version VALUES (1)")
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 4 and "server_id" in _columns(url, "episodes")
+    assert _version(url) == 5 and "server_id" in _columns(url, "episodes") and "token" in _columns(url, "servers")
     server = store.register_server("lab", 1)
     assert store.mark_interrupted(server) == 1 and store.get_episode(1)["status"] == "failed"
     store.close()
@@ -292,7 +328,7 @@ def test_a_version_2_log_gets_its_counts_per_source_rebuilt_from_its_steps(sqlit
         conn.exec_driver_sql("INSERT INTO skill_tasks VALUES (3, 'open_drawer', 2), (3, 'turn_tap', 1)")
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 4 and {"forced", "task"} <= _columns(url, "predictions")
+    assert _version(url) == len(db_session.MIGRATIONS) and {"forced", "task"} <= _columns(url, "predictions")
     assert store.skill_words(sources=("live",)) == {3: {"drawer": 1, "open": 1, "top": 1}}
     assert store.skill_words(sources=("eval",)) == {3: {"bottom": 1, "drawer": 1, "open": 1}}
     assert store.skill_words(sources=("predict",)) == {3: {"tap": 1, "turn": 1}}
@@ -350,7 +386,7 @@ def test_a_version_3_log_gets_its_counts_per_run_rebuilt(sqlite_url):
         conn.exec_driver_sql("INSERT INTO skill_tasks VALUES (3, 'open_drawer', 'live', 2), (3, 'turn_tap', 'predict', 1)")
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 4
+    assert _version(url) == len(db_session.MIGRATIONS)
     assert store.skill_words(runs=(1,)) == {3: {"drawer": 1, "open": 1, "top": 1}}
     assert store.skill_words(runs=(2,)) == {3: {"bottom": 1, "drawer": 1, "open": 1, "tap": 1, "turn": 1}}
     assert store.skill_words()[3] == {"open": 2, "drawer": 2, "top": 1, "bottom": 1, "turn": 1, "tap": 1,
@@ -387,7 +423,7 @@ def test_migrates_version_0_database(url):
         conn.execute(Run.__table__.insert().values(name="old", checkpoint="c.pt", identity={}))
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 4
+    assert _version(url) == len(db_session.MIGRATIONS)
     assert store.ensure_run("old", "c.pt", {}) == 1
     assert store.create_episode("push_button", "push", "live") == 1
     store.close()
@@ -411,7 +447,7 @@ def test_migrations_apply_in_order_each_atomic(url, monkeypatch):
     with pytest.raises(RuntimeError):
         init_db(engine)
     engine.dispose()
-    assert calls == [5, 6] and _version(url) == 5
+    assert calls == [5, 6] and _version(url) == 6
     assert "note" in _columns(url, "runs") and "other" not in _columns(url, "runs")  # step 6 rolled back
 
     monkeypatch.setattr(db_session, "MIGRATIONS", db_session.MIGRATIONS[:1])

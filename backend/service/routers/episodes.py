@@ -13,7 +13,7 @@ from backend.service.instructions import NoMatchingTaskError, match_instruction
 from backend.service.step_probe import COMPARE_CAMERA, predict_request, probe_step
 from backend.service.resources import Services
 from backend.service.routers.deps import AgentQuery, runs, served, services
-from backend.service.runner import QueueFullError
+from backend.service.runner import LeaseGoneError, QueueFullError
 from backend.service.schemas import MAX_ID, EpisodeId, EpisodeIn, EpisodeQueued, StepIndex
 from backend.service.security import require_token
 from backend.service.settings import sibling
@@ -63,7 +63,7 @@ def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
     try:
         episode_id = chosen.runner.submit(task, variation, seed, body.instruction, body.max_steps,
                                           body.force_code, run_id=chosen.run_id)
-    except QueueFullError as exc:
+    except (QueueFullError, LeaseGoneError) as exc:
         raise HTTPException(status_code=503, detail=str(exc)) from None
     return {"id": episode_id, "status": "queued", "task": task, "variation": variation, "seed": seed,
             "instruction": body.instruction, "variation_instruction": variation_instruction(task, variation),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import StreamingResponse
 
 from backend.service.resources import Services
@@ -28,10 +28,17 @@ def _queue(s: Services) -> dict:
 
 
 @router.get("/health")
-def health(s: Services = Depends(services)) -> dict:
-    """`model`: the default agent's; `agents`: every agent this server serves (GET /agents)."""
+def health(response: Response, s: Services = Depends(services)) -> dict:
+    """`model`: the default agent's; `agents`: every agent this server serves (GET /agents). A server
+    whose lease a peer swept (it was silent too long) answers 503, status "lease_lost": it takes no
+    more episodes, and a restart gives it a new lease."""
+    lost = s.lease_lost.is_set()
+    if lost:
+        response.status_code = 503
     return {
-        "status": "ok", "model": model_info(s.default.agent), "agents": list(s.agents),
+        "status": "lease_lost" if lost else "ok", "model": model_info(s.default.agent), "agents": list(s.agents),
+        **({"detail": "a peer found this server silent past the limit and failed its episodes: it runs no more "
+                      "episodes; restart it"} if lost else {}),
         "database": {"kind": url_kind(s.settings.db_url)},
         "viewer_url": s.viewer_url, "auth_required": bool(s.settings.api_token), **_queue(s),
     }
