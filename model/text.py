@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 
 from model.config import ModelConfig
-from sim.demo import file_sha256
+from sim.files import file_sha256
 
 CONTEXT_LENGTH = 77  # tokens a instruction is padded or cut to, for every encoder (CLIP's context)
 PROBE = "pick up the red block and put it in the top drawer"

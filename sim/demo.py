@@ -14,11 +14,8 @@ records the SHA-256 of `frames.npz`, so a partial or damaged episode fails on lo
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import shutil
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +25,7 @@ import numpy as np
 from sim.actions import Action
 from sim.cameras import CAMERA_NAMES, CameraFrame, split_segmentation
 from sim.env import TaskEnv
+from sim.files import atomic_folder, file_sha256
 from sim.keyframes import discover_keyframes
 from sim.observation import Observation
 
@@ -201,9 +199,7 @@ def save_demo(demo: Demo, root: str | os.PathLike) -> Path:
     """Write the episode folder atomically: a temporary sibling folder, then one rename."""
     partner = demo.meta["variation"] if demo.meta.get("partner_of") is not None else None
     final = episode_dir(root, demo.task, demo.meta["seed"], partner)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
-    try:
+    with atomic_folder(final) as tmp:
         frames_path = tmp / FRAMES_FILE
         with open(frames_path, "wb") as handle:
             np.savez_compressed(handle, **demo.frames)
@@ -214,22 +210,7 @@ def save_demo(demo: Demo, root: str | os.PathLike) -> Path:
             json.dump(meta, handle)
             handle.flush()
             os.fsync(handle.fileno())
-        if final.exists():
-            shutil.rmtree(final)
-        os.rename(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """SHA-256 of a file, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def read_meta(path: str | os.PathLike) -> dict:

@@ -10,7 +10,7 @@ import typer
 
 from backend.cli import app
 from backend.cli.common import fail, checkpoint_or_fail, decoding_or_fail, tasks_or_fail, JSON_HELP
-from backend.evaluation.files import write_atomic
+from sim.files import write_atomic
 
 
 @app.command()

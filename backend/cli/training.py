@@ -10,7 +10,7 @@ import typer
 from backend.cli import app
 from backend.cli.common import (fail, checkpoint_or_fail, decoding_or_fail, tasks_or_fail,
                                 JSON_HELP)
-from backend.evaluation.files import copy_atomic, write_atomic
+from sim.files import copy_atomic, write_atomic
 
 
 @app.command()
@@ -115,7 +115,7 @@ def recipe(
 
 def _analysed(report: Path, checkpoint: Path, data: Path) -> bool:
     """Is `report` (an `experact analyze` analysis.json) of this very checkpoint on these demos?"""
-    from sim.demo import file_sha256
+    from sim.files import file_sha256
 
     try:
         done = json.loads(report.read_text())

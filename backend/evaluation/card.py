@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.demo import file_sha256
+from sim.files import file_sha256
 
 
 def checkpoint_identity(path: str | os.PathLike) -> dict:

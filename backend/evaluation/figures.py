@@ -14,6 +14,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from wordcloud import WordCloud  # noqa: E402
 
+from sim.files import atomic_file  # noqa: E402
+
 
 def _cloud(frequencies: dict[str, float], code: int) -> WordCloud:
     # A fixed random_state per code: the same counts always draw the same picture.
@@ -100,10 +102,9 @@ def codebook_png(points: np.ndarray, uses: list[int], labels: list[str]) -> byte
 
 def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
     """Write `fig` as a PNG at `path` (folders made as needed) and close it; a reader never sees half a picture."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    try:
+        with atomic_file(path) as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
+    finally:
+        plt.close(fig)
+    return Path(path)

@@ -26,7 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from backend.evaluation.files import write_json_atomic
+from sim.files import write_json_atomic
 from model.decoding import Decoding
 from sim import seeds
 

@@ -34,7 +34,7 @@ from model.config import Config
 from model.dataset import DemoDataset
 from model.skill import codebook_stats
 from model.train import evaluate
-from sim.demo import file_sha256
+from sim.files import file_sha256
 
 LABELS = ("task", "variation", "phase", "step")  # step: the keyframe index, a clock
 CHANCE_REPEATS = 20

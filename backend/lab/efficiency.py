@@ -14,7 +14,7 @@ from pathlib import Path
 
 from backend.evaluation import rollout as ev
 from backend.evaluation.card import checkpoint_identity
-from backend.evaluation.files import write_json_atomic
+from sim.files import write_json_atomic
 from model.train import snapshot_name
 from sim.seeds import SEED_SETS
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from backend.lab import compare
 from backend.evaluation import rollout as ev
 from backend.evaluation.card import checkpoint_identity
-from backend.evaluation.files import copy_atomic, write_atomic, write_json_atomic
+from sim.files import copy_atomic, write_atomic, write_json_atomic
 from backend.evaluation.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
 from backend.evaluation.rollout import wilson_interval
 from model.config import ABLATIONS, get_config

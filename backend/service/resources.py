@@ -105,7 +105,7 @@ def _serve(store: Store, settings: Settings, name: str, agent: Agent, lease: Lea
     info = model_info(agent)
     identity = dict(info)
     if agent.trained_steps:  # its checkpoint file's hash ties this run to the checkpoint's evaluation runs
-        from sim.demo import file_sha256
+        from sim.files import file_sha256
 
         identity["sha256"] = file_sha256(agent.source)
     run_id = store.ensure_run(f"serve:{agent.source}:{info['text_encoder']['fingerprint']}", agent.source, identity)
