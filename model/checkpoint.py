@@ -70,9 +70,13 @@ PERCEIVER_RENAMES = {
 
 def upgrade(payload: dict) -> dict:
     """A checkpoint in the current layout, whatever layout it was saved in: the rest of the code
-    sees only this one. Weights named as before the layers were shared are renamed (the maths is
-    the same); such a payload is marked `upgraded_from`, since its optimizer state follows the old
-    parameter order and cannot resume a run."""
+    sees only this one (the history: docs/lab/README.md). A numpy generator state kept as a
+    one-element list is unwrapped; weights named as before the layers were shared are renamed
+    (the maths is the same), and such a payload is marked `upgraded_from`, since its optimizer
+    state follows the old parameter order and cannot resume a run."""
+    rng = payload.get("rng")
+    if isinstance(rng, dict) and isinstance(rng.get("numpy"), list):  # the generator's state as a one-element list
+        payload = {**payload, "rng": {**rng, "numpy": rng["numpy"][0]}}
     weights = payload["weights"]
     if "policy.input_conv.0.weight" not in weights:
         return payload

@@ -233,9 +233,7 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         optimizer.load_state_dict(state["optimizer"])
         start_step, elapsed = state["provenance"]["steps"], state["provenance"]["train_seconds"]
         if rank == 0:  # the checkpoint holds rank 0's generators; other ranks keep their seeded ones
-            numpy_state = state["rng"]["numpy"]
-            # checkpoints written before 2026-12-13 11:07 hold a one-element list
-            rng.bit_generator.state = numpy_state[0] if isinstance(numpy_state, list) else numpy_state
+            rng.bit_generator.state = state["rng"]["numpy"]
             torch.set_rng_state(state["rng"]["torch"])
 
     elif init_from is not None:
