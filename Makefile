@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve test test-fast test-unit test-integration test-e2e bench agent table1 clean
+.PHONY: install serve test test-fast test-unit test-integration test-e2e bench agent table1 efficiency clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -51,6 +51,16 @@ table1: install
 	$(BIN)/experact reproduce $(TABLE1) --rows obs_only,obs_skill,obs_lang,peract,single_lang,multi_lang --out runs/table1 --keep docs/table1
 	$(BIN)/experact reproduce $(TABLE1) --config cpu:text_encoder=clip-random --rows multi_lang --out runs/table1-random-tower \
 		--keep docs/table1/random-tower
+
+# Which bottom level learns most per CPU-hour (docs/benchmarks.md): each design trained alone on the recipe's
+# 80 demos for 180 minutes, a cosine schedule sized to end there, its weights kept after 20, 60 and 180
+# minutes, each snapshot evaluated once on 10 selection episodes a task (collisions ignored). Resumes.
+CURVE := --data runs/recipe-default/demos --minutes 180 --snapshot-minutes 20,60,180 --resume
+efficiency: install
+	$(BIN)/experact collect --tasks all --demos 10 --out runs/recipe-default/demos --workers 2
+	$(BIN)/experact train --config views:steps=25000 $(CURVE) --out runs/curve/views
+	$(BIN)/experact train --config c2f:steps=$(C2F_CURVE_STEPS) $(CURVE) --out runs/curve/c2f
+	$(BIN)/experact efficiency --run views=runs/curve/views --run c2f=runs/curve/c2f --out docs/efficiency
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

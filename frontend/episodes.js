@@ -104,8 +104,13 @@ async function showEpisode(id, t = null) {
     if (selectedId !== id) return;
     const steps = episode.steps || [];
     $("detail").classList.remove("hidden");
+    const path = `/episodes/${encodeURIComponent(episode.id)}`;
     $("detail-title").replaceChildren(`Episode #${episode.id} `,
-      el("a", { href: `/live?episode=${encodeURIComponent(episode.id)}`, text: "open on the Live page" }));
+      el("a", { href: `/live?episode=${encodeURIComponent(episode.id)}`, text: "open on the Live page" }), " · export ",
+      el("a", { href: `${path}/export.json`, download: "", id: "export-json", text: "JSON",
+        title: "every step (code, action, trace) and every frame, in one file" }), " ",
+      el("a", { href: `${path}/export.h5`, download: "", id: "export-h5", text: "HDF5",
+        title: "images per camera, actions, codes and traces as arrays (docs/api.md)" }));
     const variation = episode.variation_instruction
       ? `variation ${episode.variation}: "${episode.variation_instruction}"` : `variation ${episode.variation}`;
     const parts = [`task ${episode.task}`, variation, `seed ${episode.seed}`,

@@ -9,6 +9,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 
+from backend.service import export
 from backend.service.instructions import NoMatchingTaskError, match_instruction
 from backend.service.step_probe import COMPARE_CAMERA, predict_request, probe_step
 from backend.service.resources import Services
@@ -146,6 +147,34 @@ def frame(episode_id: EpisodeId, t: StepIndex, camera: str, s: Services = Depend
     if png is None:
         raise HTTPException(status_code=404, detail=f"episode {episode_id} has no frame {t} for {camera}")
     return Response(png, media_type="image/png", headers={"Cache-Control": "max-age=86400, immutable"})
+
+
+def _export_parts(s: Services, episode_id: int) -> tuple[dict, list[dict], dict]:
+    episode = _get(s, episode_id)
+    steps = episode.pop("steps_detail", [])
+    episode.pop("frame_ts", None)
+    meta = {**episode, "agent": _agent_name(s, episode),
+            "variation_instruction": variation_instruction(episode["task"], episode.get("variation"))}
+    return meta, steps, export.episode_frames(s.store, episode_id, len(steps))
+
+
+def _attachment(name: str) -> dict:
+    return {"Content-Disposition": f'attachment; filename="{name}"'}
+
+
+@router.get("/{episode_id}/export.json")
+def export_json(episode_id: EpisodeId, s: Services = Depends(services)) -> JSONResponse:
+    """The whole episode as one JSON file: its record, every step (code, action, trace, phase) and
+    every frame (base64 PNG by step and camera)."""
+    return JSONResponse(export.to_json(*_export_parts(s, episode_id)),
+                        headers=_attachment(f"episode-{episode_id}.json"))
+
+
+@router.get("/{episode_id}/export.h5", response_class=Response)
+def export_hdf5(episode_id: EpisodeId, s: Services = Depends(services)) -> Response:
+    """The whole episode as HDF5 (backend/service/export.py: images per camera, actions, codes, traces)."""
+    return Response(export.to_hdf5(*_export_parts(s, episode_id)), media_type="application/x-hdf5",
+                    headers=_attachment(f"episode-{episode_id}.h5"))
 
 
 def _replayed(s: Services, episode_id: int, t: int, build):
