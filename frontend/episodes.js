@@ -107,9 +107,9 @@ async function showEpisode(id, t = null) {
     const path = `/episodes/${encodeURIComponent(episode.id)}`;
     $("detail-title").replaceChildren(`Episode #${episode.id} `,
       el("a", { href: `/live?episode=${encodeURIComponent(episode.id)}`, text: "open on the Live page" }), " · export ",
-      el("a", { href: `${path}/export.json`, download: "", id: "export-json", text: "JSON",
+      el("a", { href: `${path}/export`, download: "", id: "export-json", text: "JSON",
         title: "every step (code, action, trace) and every frame, in one file" }), " ",
-      el("a", { href: `${path}/export.h5`, download: "", id: "export-h5", text: "HDF5",
+      el("a", { href: `${path}/export?format=hdf5`, download: "", id: "export-h5", text: "HDF5",
         title: "images per camera, actions, codes and traces as arrays (docs/api.md)" }));
     const variation = episode.variation_instruction
       ? `variation ${episode.variation}: "${episode.variation_instruction}"` : `variation ${episode.variation}`;

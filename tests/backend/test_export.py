@@ -42,7 +42,7 @@ def logged(tmp_path_factory):
 
 def test_the_json_export_holds_the_record_every_step_and_every_frame(logged):
     client, episode, steps, images = logged
-    response = client.get(f"/episodes/{episode}/export.json")
+    response = client.get(f"/episodes/{episode}/export")
     assert response.status_code == 200 and f"episode-{episode}.json" in response.headers["content-disposition"]
     body = response.json()
     assert body["format"] == "experact-episode/1" and body["episode"]["instruction"] == "open the top drawer"
@@ -59,7 +59,7 @@ def test_the_hdf5_export_reads_as_arrays(logged):
     import h5py
 
     client, episode, steps, images = logged
-    response = client.get(f"/episodes/{episode}/export.h5")
+    response = client.get(f"/episodes/{episode}/export?format=hdf5")
     assert response.status_code == 200 and response.headers["content-type"] == "application/x-hdf5"
     with h5py.File(io.BytesIO(response.content), "r") as f:
         assert json.loads(f.attrs["episode"])["seed"] == 7
@@ -74,5 +74,6 @@ def test_the_hdf5_export_reads_as_arrays(logged):
 
 def test_exporting_an_episode_that_is_not_there_is_a_404(logged):
     client = logged[0]
-    assert client.get("/episodes/999999/export.json").status_code == 404
-    assert client.get("/episodes/999999/export.h5").status_code == 404
+    assert client.get("/episodes/999999/export").status_code == 404
+    assert client.get("/episodes/999999/export?format=hdf5").status_code == 404
+    assert client.get("/episodes/1/export?format=csv").status_code == 422

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+from typing import Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query
@@ -162,19 +163,17 @@ def _attachment(name: str) -> dict:
     return {"Content-Disposition": f'attachment; filename="{name}"'}
 
 
-@router.get("/{episode_id}/export.json")
-def export_json(episode_id: EpisodeId, s: Services = Depends(services)) -> JSONResponse:
-    """The whole episode as one JSON file: its record, every step (code, action, trace, phase) and
-    every frame (base64 PNG by step and camera)."""
-    return JSONResponse(export.to_json(*_export_parts(s, episode_id)),
-                        headers=_attachment(f"episode-{episode_id}.json"))
-
-
-@router.get("/{episode_id}/export.h5", response_class=Response)
-def export_hdf5(episode_id: EpisodeId, s: Services = Depends(services)) -> Response:
-    """The whole episode as HDF5 (backend/service/export.py: images per camera, actions, codes, traces)."""
-    return Response(export.to_hdf5(*_export_parts(s, episode_id)), media_type="application/x-hdf5",
-                    headers=_attachment(f"episode-{episode_id}.h5"))
+@router.get("/{episode_id}/export", response_class=Response)
+def export_episode(episode_id: EpisodeId, format: Literal["json", "hdf5"] = Query(
+        "json", description="json: the record, every step (code, action, trace, phase) and every frame (base64 PNG); "
+                            "hdf5: images per camera, actions, codes and traces as arrays"),
+                   s: Services = Depends(services)) -> Response:
+    """The whole episode as one file a researcher takes away (backend/service/export.py)."""
+    parts = _export_parts(s, episode_id)
+    if format == "hdf5":
+        return Response(export.to_hdf5(*parts), media_type="application/x-hdf5",
+                        headers=_attachment(f"episode-{episode_id}.h5"))
+    return JSONResponse(export.to_json(*parts), headers=_attachment(f"episode-{episode_id}.json"))
 
 
 def _replayed(s: Services, episode_id: int, t: int, build):
