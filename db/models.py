@@ -99,6 +99,9 @@ class Episode(Base):
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     seconds: Mapped[float | None]
+    # what the service said of the request when it queued the episode: how the task and variation
+    # were matched (and what the score means) and its warnings (words the variation lacks, ...)
+    notes: Mapped[dict | None] = mapped_column(JSON)
 
 
 class Step(Base):

@@ -209,7 +209,15 @@ def _v4_to_v5(conn: Connection) -> None:
         conn.exec_driver_sql("ALTER TABLE servers ADD COLUMN token VARCHAR")
 
 
-MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3, _v3_to_v4, _v4_to_v5]
+def _v5_to_v6(conn: Connection) -> None:
+    # What the service said when it queued an episode (episodes.notes: the match, its warnings), so a
+    # reopened episode says what was asked; older episodes have none.
+    if "notes" not in {column["name"] for column in inspect(conn).get_columns("episodes")}:
+        conn.exec_driver_sql("ALTER TABLE episodes ADD COLUMN notes JSON")
+
+
+MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3, _v3_to_v4, _v4_to_v5,
+                                                  _v5_to_v6]
 
 
 def _stamp(conn: Connection, version: int) -> None:

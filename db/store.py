@@ -68,6 +68,7 @@ def _summary(ep: Episode, steps: int) -> dict:
         "seconds": ep.seconds,
         "max_steps": ep.max_steps,
         "run_id": ep.run_id,
+        "notes": ep.notes,
     }
 
 
@@ -144,6 +145,7 @@ class Store(SkillLogReads):
         max_steps: int | None = None,
         status: str = "queued",
         server_id: int | None = None,
+        notes: dict | None = None,
     ) -> int:
         check(source, SOURCES, "source")
         check(status, STATUSES, "status")
@@ -151,6 +153,7 @@ class Store(SkillLogReads):
             ep = Episode(
                 task=task, instruction=instruction, source=source, variation=variation, seed=seed,
                 run_id=run_id, forced_code=forced_code, max_steps=max_steps, status=status, server_id=server_id,
+                notes=notes,
             )
             if status == "running":
                 ep.started_at = utcnow()

@@ -117,6 +117,14 @@ async function showEpisode(id, t = null) {
       `source ${episode.source}`, episode.agent ? `agent ${episode.agent}` : "", outcomeText(episode)];
     if (episode.forced_code !== null && episode.forced_code !== undefined) parts.push(`forced code ${episode.forced_code}`);
     $("detail-info").replaceChildren(el("span", { text: `"${episode.instruction}"` }), " - ", parts.filter(Boolean).join(", "));
+    const notes = episode.notes || {};
+    if (notes.match) {
+      $("detail-info").append(el("div", { class: "muted", text: `matched by ${notes.match.method}, score ` +
+        `${notes.match.score.toFixed(2)} of 1: ${notes.match.score_meaning || ""}` }));
+    }
+    if ((notes.warnings || []).length) {
+      $("detail-info").append(el("ul", { class: "warnings" }, ...notes.warnings.map((w) => el("li", { class: "warning", text: w }))));
+    }
     $("detail-timeline").replaceChildren(...steps.map((s) => chip(s.skill_code, { forced: Boolean(s.forced) })));
     const items = steps.map((s) => stepItem(s, (t) => openInViewer($("viewer"), errorBox, episode.id, t)
       .then(() => $("viewer-note").classList.add("hidden")), (t) => probeStep($("probe"), errorBox, episode.id, t), episode.id));

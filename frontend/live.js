@@ -66,7 +66,7 @@ function describe(run) {
   const m = a.match;
   if (m) {
     const runnerUp = m.runner_up ? `; runner-up ${m.runner_up.task} ${m.runner_up.score.toFixed(2)}` : "";
-    parts[0] += ` (matched on "${m.shared_words.join('", "')}", score ${m.score.toFixed(2)} by ${m.method}${runnerUp})`;
+    parts[0] += ` (matched on "${m.shared_words.join('", "')}", score ${m.score.toFixed(2)} of 1 by ${m.method}${runnerUp})`;
   }
   if (a.variation !== null && a.variation !== undefined) {
     parts.push(a.variation_instruction ? `variation ${a.variation}: "${a.variation_instruction}"` : `variation ${a.variation}`);
@@ -87,6 +87,15 @@ function display(run) {
   $("run-title").textContent = `Episode #${run.id}`;
   $("run-info").replaceChildren(
     el("span", { text: `"${run.answer.instruction ?? run.request.instruction}"` }), " - ", describe(run));
+  const m = run.answer.match;
+  if (m && m.score_meaning) {
+    $("run-info").append(el("div", { class: "muted", id: "match-meaning", text: `score: ${m.score_meaning}` }));
+  }
+  const warnings = run.answer.warnings || [];
+  if (warnings.length) {
+    $("run-info").append(el("ul", { class: "warnings", id: "run-warnings" },
+      ...warnings.map((w) => el("li", { class: "warning", text: w }))));
+  }
   $("status").textContent = run.status;
   const outcome = $("outcome");
   outcome.textContent = "";
@@ -222,7 +231,7 @@ async function restore(episodeId) {
   if (episode.agent) request.agent = episode.agent;
   const answer = { id: episode.id, task: episode.task, variation: episode.variation, seed: episode.seed,
     instruction: episode.instruction, variation_instruction: episode.variation_instruction, agent: episode.agent,
-    match: null };
+    match: (episode.notes && episode.notes.match) || null, warnings: (episode.notes && episode.notes.warnings) || [] };
   const run = { id: episode.id, request, answer, status: episode.status, steps: new Map(), timelines: [],
     outcomes: [], episode: null, source: null };
   for (const step of episode.steps || []) run.steps.set(step.t, step);

@@ -22,7 +22,9 @@ from functools import lru_cache
 import torch
 
 from db import instruction_words
+from sim.objects import COLOR_NAMES
 from sim.tasks import TASK_NAMES, get_task
+from sim.tasks.slide_block_to_color_target import TARGET_NAMES
 
 NUMBER_WORDS = {"one": "1", "two": "2", "three": "3", "four": "4", "five": "5", "six": "6", "seven": "7",
                 "eight": "8", "nine": "9", "ten": "10", "single": "1", "pair": "2", "couple": "2"}
@@ -44,6 +46,15 @@ TASK_WORDS = {
     "push_buttons": {"button"},
 }
 SUGGESTIONS = 3
+COLOR_WORDS = frozenset(COLOR_NAMES) | frozenset(TARGET_NAMES)  # RLBench's 20 and the slide targets' (pink)
+# What a match score is, for the pages and the answer: one sentence.
+SCORE_MEANING = {
+    "words": "the share of words the instruction and the variation's closest phrasing have in common (Jaccard): "
+             "1 is the same words, 0 none",
+    "words+encoder": "half the share of words the instruction and the variation's closest phrasing have in common "
+                     "(Jaccard), half how alike the sentence is to the task's phrasings (cosine of the text "
+                     "encoder's features): 1 is the same sentence",
+}
 
 
 class NoMatchingTaskError(ValueError):
@@ -82,6 +93,54 @@ def _phrasings() -> list[tuple[str, int, str, frozenset[str]]]:
             for phrasing in dict.fromkeys([*task.instructions(variation), *task.paraphrased(variation)]):
                 rows.append((name, variation, phrasing, frozenset(normalised_words(phrasing))))
     return rows
+
+
+@lru_cache(maxsize=1)
+def variation_words() -> dict[str, dict[int, frozenset[str]]]:
+    """Per task and variation, the words that name it (colours, counts, drawers, sides, meats: the
+    values that fill its templates), normalised."""
+    return {name: {v: frozenset(w for value in get_task(name).variation_words(v) for w in normalised_words(str(value)))
+                   for v in range(get_task(name).variation_count())} for name in TASK_NAMES}
+
+
+def naming_words() -> frozenset[str]:
+    """Every word that names some variation of some task."""
+    return frozenset(w for by_variation in variation_words().values() for words in by_variation.values() for w in words)
+
+
+def _kind(word: str) -> str:
+    """What a naming word names: a colour, a count, or (a drawer, a side, a meat) its own tasks' thing."""
+    if word in COLOR_WORDS:
+        return "colour"
+    if word.isdigit():
+        return "count"
+    return "+".join(name for name in TASK_NAMES if any(word in v for v in variation_words()[name].values()))
+
+
+def _kinds(task: str) -> set[str]:
+    return {_kind(w) for words in variation_words()[task].values() for w in words}
+
+
+def unmet_words(instruction: str, task: str, variation: int) -> list[str]:
+    """Where the instruction and the variation run disagree on what they name (a colour, a count, a
+    drawer, a side): each word the instruction names that the variation lacks (and whether any
+    variation of the task has it), and each the variation names that the instruction does not ask
+    for. The honest side of a match: said before the episode runs, kept with it."""
+    kinds = _kinds(task)  # "on top of the jar" names no drawer: only words of the task's own kinds count
+    asked = [w for w in dict.fromkeys(normalised_words(instruction)) if w in naming_words() and _kind(w) in kinds]
+    own = variation_words()[task][variation]
+    text = get_task(task).instructions(variation)[0]
+    notes = []
+    for word in asked:
+        if word not in own:
+            anywhere = any(word in v for v in variation_words()[task].values())
+            notes.append(f"the instruction names {word!r}, which {task} variation {variation} ({text!r}) does not "
+                         "have" + ("" if anywhere else f"; no {task} variation has it"))
+    if asked:  # an instruction that names nothing leaves the choice to the variation: nothing to warn
+        for word in sorted(own - set(asked)):
+            notes.append(f"{task} variation {variation} ({text!r}) also names {word!r}, which the instruction does "
+                         "not ask for")
+    return notes
 
 
 @lru_cache(maxsize=1)

@@ -83,7 +83,7 @@ class EpisodeRunner:
             thread.join(timeout)
 
     def submit(self, task: str, variation: int, seed: int, instruction: str, max_steps: int = 25,
-               force_code: int | None = None, run_id: int | None = None) -> int:
+               force_code: int | None = None, run_id: int | None = None, notes: dict | None = None) -> int:
         with self._lock:
             if self.lease_lost.is_set():
                 raise LeaseGoneError("this server lost its lease on the skill log (a peer found it silent and "
@@ -92,6 +92,7 @@ class EpisodeRunner:
                 raise QueueFullError(f"{self._queue.maxsize} episodes are already queued; try again later")
             episode_id = self.store.create_episode(task, instruction, "live", variation=variation, seed=seed,
                                                    run_id=run_id, forced_code=force_code, max_steps=max_steps,
+                                                   notes=notes,
                                                    server_id=self.lease.server_id if self.lease else None)
             self._queue.put_nowait(EpisodeJob(episode_id, task, variation, seed, instruction, max_steps, force_code))
         return episode_id

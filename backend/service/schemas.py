@@ -126,8 +126,9 @@ class PredictOut(BaseModel):
     skill_code: int | None
     trace: dict
     timing_ms: dict[str, float]
-    warnings: list[str] = Field(default=[], description="what the agent may have misread: e.g. a word that mixes "
-                                                        "letters of two scripts")
+    warnings: list[str] = Field(default=[], description="what the agent may have misread or cannot do: a word "
+                                                        "that mixes letters of two scripts, a colour or count "
+                                                        "the variation run does not have")
 
 
 class EpisodeIn(Strict):
@@ -150,6 +151,7 @@ class MatchCandidate(BaseModel):
 class MatchOut(MatchCandidate):
     runner_up: MatchCandidate | None
     method: str = Field(description="words, or words+encoder where the agent reads a pretrained text encoder")
+    score_meaning: str = Field(description="what the score measures, in one sentence (0 to 1)")
     shared_words: list[str] = Field(description="the instruction's words that name this task (drawer, jar, button, ...)")
 
 
@@ -163,8 +165,9 @@ class EpisodeQueued(BaseModel):
     variation_instruction: str | None = Field(description="the variation's own words, which the episode is scored on")
     agent: str = Field(description="the agent that runs it")
     match: MatchOut | None = Field(description="how task=auto chose the task and variation; null when named")
-    warnings: list[str] = Field(default=[], description="what the agent may have misread: e.g. a word that mixes "
-                                                        "letters of two scripts")
+    warnings: list[str] = Field(default=[], description="what the agent may have misread or cannot do: a word "
+                                                        "that mixes letters of two scripts, a colour or count "
+                                                        "the variation run does not have")
 
 
 class ViewerIn(Strict):

@@ -51,3 +51,20 @@ def test_a_shared_table_or_the_is_no_match_and_the_refusal_suggests(minilm):
 def test_press_is_push_and_the_match_says_which_variation_it_took():
     match = match_instruction("press the blue button")
     assert match.task == "push_buttons" and "blue button" in match.instruction and 0 < match.score <= 1
+
+
+def test_a_variation_that_lacks_what_the_instruction_names_is_said_before_it_runs():
+    from backend.service.instructions import unmet_words
+
+    red = match_instruction("hit the red button")
+    notes = unmet_words("hit the red button", red.task, red.variation)
+    assert red.task == "push_buttons" and any("names 'red'" in n and "no push_buttons variation has it" in n
+                                              for n in notes)
+    blue = match_instruction("press the blue button")
+    notes = unmet_words("press the blue button", blue.task, blue.variation)
+    assert any("also names 'maroon'" in n for n in notes)  # every push_buttons variation presses maroon first
+    drawer = match_instruction("open the top drawer")
+    assert unmet_words("open the top drawer", drawer.task, drawer.variation) == []
+    assert unmet_words("open the drawer", "open_drawer", 1) == []  # nothing named: the variation's choice
+    assert any("names 'top'" in n for n in unmet_words("open the top drawer", "open_drawer", 0))
+    assert unmet_words("put the lid on top of the red jar", "close_jar", 0) == []  # "top" names no jar

@@ -273,7 +273,7 @@ def test_reopen_keeps_data(url):
     store.close()
     store = Store(url)
     assert store.get_episode(ep)["steps"] == 1 and store.skill_words() == {1: {"push": 1}}
-    assert _version(url) == len(db_session.MIGRATIONS) == 5
+    assert _version(url) == len(db_session.MIGRATIONS) == 6
     store.close()
 
 
@@ -293,7 +293,7 @@ def test_a_version_1_log_gains_servers_and_keeps_its_episodes(sqlite_url):
         conn.exec_driver_sql("INSERT INTO schema_version VALUES (1)")
     engine.dispose()
     store = Store(url)
-    assert _version(url) == 5 and "server_id" in _columns(url, "episodes") and "token" in _columns(url, "servers")
+    assert _version(url) == len(db_session.MIGRATIONS) and "server_id" in _columns(url, "episodes") and "token" in _columns(url, "servers")
     server = store.register_server("lab", 1)
     assert store.mark_interrupted(server) == 1 and store.get_episode(1)["status"] == "failed"
     store.close()
@@ -447,7 +447,7 @@ def test_migrations_apply_in_order_each_atomic(url, monkeypatch):
     with pytest.raises(RuntimeError):
         init_db(engine)
     engine.dispose()
-    assert calls == [5, 6] and _version(url) == 6
+    assert calls == [5, 6] and _version(url) == 7  # the current 6, then add_note
     assert "note" in _columns(url, "runs") and "other" not in _columns(url, "runs")  # step 6 rolled back
 
     monkeypatch.setattr(db_session, "MIGRATIONS", db_session.MIGRATIONS[:1])

@@ -11,7 +11,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 
 from backend.service import export
-from backend.service.instructions import NoMatchingTaskError, match_instruction
+from backend.service.instructions import SCORE_MEANING, NoMatchingTaskError, match_instruction, unmet_words
 from backend.service.step_probe import COMPARE_CAMERA, predict_request, probe_step
 from backend.service.resources import Services
 from backend.service.routers.deps import AgentQuery, runs, served, services
@@ -62,15 +62,17 @@ def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
         get_task(task).check_variation(variation)
     except ValueError as exc:
         raise HTTPException(status_code=422, detail=str(exc)) from None
-    try:
+    warnings = [*text_warnings(body.instruction), *unmet_words(body.instruction, task, variation)]
+    matched = ({**match.to_dict(), "score_meaning": SCORE_MEANING[match.method]} if match is not None else None)
+    try:  # the match and the warnings are kept with the episode: reopened, it says what was asked
         episode_id = chosen.runner.submit(task, variation, seed, body.instruction, body.max_steps,
-                                          body.force_code, run_id=chosen.run_id)
+                                          body.force_code, run_id=chosen.run_id,
+                                          notes={"match": matched, "warnings": warnings})
     except (QueueFullError, LeaseGoneError) as exc:
         raise HTTPException(status_code=503, detail=str(exc)) from None
     return {"id": episode_id, "status": "queued", "task": task, "variation": variation, "seed": seed,
             "instruction": body.instruction, "variation_instruction": variation_instruction(task, variation),
-            "agent": chosen.name, "match": match.to_dict() if match is not None else None,
-            "warnings": text_warnings(body.instruction)}
+            "agent": chosen.name, "match": matched, "warnings": warnings}
 
 
 def variation_instruction(task: str, variation: int | None) -> str | None:
