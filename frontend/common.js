@@ -1,7 +1,7 @@
 // Shared page furniture: the model banner, skill-code chips, a step of an episode, the probes.
 // Every piece of server or user text goes in through textContent (never innerHTML).
 import { getJSON, postJSON } from "./api.js";
-import { el, safeUrl } from "./dom.js";
+import { el, safeUrl, stepLabel } from "./dom.js";
 import { frameButton } from "./frames.js";
 
 export const PALETTE_SIZE = 20;
@@ -229,7 +229,7 @@ export function stepItem(step, onOpen3d, onProbe = null, episodeId = null) {
     frameButton(step.frame_urls, step.frame_url, `before step ${step.t}`),
     el("div", {},
       el("div", { class: "meta" },
-        el("span", { class: "t", text: `t = ${step.t}` }),
+        el("span", { class: "t", text: stepLabel(step.t) }),
         chip(step.skill_code, { forced }),
         forced ? el("span", { class: "muted", text: "forced" }) : null,
         open === undefined || open === null ? null

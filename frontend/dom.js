@@ -29,3 +29,9 @@ export function safeUrl(value) {
     return null;
   }
 }
+
+// One step numbering on every page and in the 3D viewer: the API's t, from 0; with the episode's
+// length, "step 3 of 25 (0..24)".
+export function stepLabel(t, total = null) {
+  return total === null ? `step ${t}` : `step ${t} of ${total} (0..${total - 1})`;
+}

@@ -1,7 +1,7 @@
 // The episode's camera frames: every step's four cameras, larger on click, and a player that
 // plays the episode as a film with a step counter. Frames come from
 // /episodes/{id}/frames/{t}/{camera}.png (the observation the agent acted on at step t).
-import { el, safeUrl } from "./dom.js";
+import { el, safeUrl, stepLabel } from "./dom.js";
 
 export const CAMERAS = ["front", "left_shoulder", "right_shoulder", "wrist"];
 const FILM_MS = 600;  // a frame every 0.6 s: slow enough to follow the arm, the way a step is watched
@@ -82,7 +82,7 @@ export class FilmPlayer {
     this.image.alt = `${camera} camera, ${frame.label}`;
     this.slider.value = String(this.index);
     const steps = this.frames.filter((f) => !f.final).length;
-    this.counter.textContent = frame.final ? `after the last step (${steps} steps)` : `step ${frame.t + 1} of ${steps}`;
+    this.counter.textContent = frame.final ? `after the last step (${steps} steps)` : stepLabel(frame.t, steps);
   }
 
   // The frame of step t (the observation the agent acted on there).

@@ -5,7 +5,7 @@ import {
   agentPicker, chip, clearProbe, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep, showError,
   stepItem, watchActivity,
 } from "./common.js";
-import { el, safeUrl } from "./dom.js";
+import { el, safeUrl, stepLabel } from "./dom.js";
 import { FilmPlayer, stepFrame } from "./frames.js";
 
 const $ = (id) => document.getElementById(id);
@@ -113,10 +113,18 @@ function addStep(run, step) {
   run.steps.set(step.t, step);
   for (const timeline of run.timelines) timeline.append(chip(step.skill_code, { forced: step.forced }));
   if (shownRun === run) {
+    if (run.status === "running") $("status").textContent = runningText(run);
     $("timeline").append(chip(step.skill_code, { forced: step.forced }));
     $("steps").append(stepItem(step, (t) => open3d(run.id, t), (t) => probe(run.id, t), run.id));
     film.add(stepFrame(step));
   }
+}
+
+// While an episode runs: how far it is, in the one step numbering (the last step taken, of at most N).
+function runningText(run) {
+  const taken = run.steps.size;
+  const most = run.request.max_steps || 25;
+  return taken ? `running: ${stepLabel(taken - 1)} done, of at most ${most}` : "running";
 }
 
 function renderDone(run) {
@@ -162,7 +170,7 @@ function subscribe(run) {
     const data = parse(event);
     if (!data || !data.status) return;
     run.status = data.status;
-    if (shownRun === run) $("status").textContent = data.status;
+    if (shownRun === run) $("status").textContent = data.status === "running" ? runningText(run) : data.status;
   });
   source.addEventListener("done", (event) => {
     const episode = parse(event);

@@ -370,7 +370,7 @@ def test_a_step_shows_all_four_cameras_and_the_episode_plays_as_a_film(page, ser
     # the film: a step counter, play runs through every frame to the observation after the last step
     steps = len(episode["steps"])
     counter = page.locator("#film .film-counter")
-    assert counter.text_content() == f"step 1 of {steps}"
+    assert counter.text_content() == f"step 0 of {steps} (0..{steps - 1})"
     page.select_option("#film .film-camera", "wrist")
     assert page.get_attribute("#film .film-image", "src").endswith(f"/episodes/{episode_id}/frames/0/wrist.png")
     page.click("#film .film-play")
@@ -380,7 +380,7 @@ def test_a_step_shows_all_four_cameras_and_the_episode_plays_as_a_film(page, ser
     assert page.text_content("#film .film-play") == "play"  # it stops at the end
     page.evaluate("""() => { const s = document.querySelector('#film .film-slider');
                              s.value = '0'; s.dispatchEvent(new Event('input')); }""")
-    assert counter.text_content() == f"step 1 of {steps}"
+    assert counter.text_content() == f"step 0 of {steps} (0..{steps - 1})"
     assert not page.js_errors, page.js_errors
 
 
@@ -412,7 +412,10 @@ def test_a_step_and_a_code_have_links_that_restore_them(page, server):
     page.goto(f"{server['base']}/live?episode={episode_id}&t={last}&view=3d")
     page.wait_for_selector(f"#steps .step.selected[data-t='{last}']")
     page.wait_for_function("() => document.querySelector('#viewer').src.startsWith('http')")  # its 3D view
-    assert page.text_content("#film .film-counter") == f"step {last + 1} of {len(episode['steps'])}"
+    steps = len(episode["steps"])
+    # one numbering: the film, the step's own line and the 3D viewer say the same for one step
+    assert page.text_content("#film .film-counter") == f"step {last} of {steps} (0..{steps - 1})"
+    assert page.text_content(f"#steps .step[data-t='{last}'] .t") == f"step {last}"
     assert page.url.endswith(f"/live?episode={episode_id}&t={last}&view=3d")
     href = page.locator("#steps .step[data-t='0'] a.step-link").get_attribute("href")
     assert href == f"/live?episode={episode_id}&t=0"
