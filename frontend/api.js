@@ -1,10 +1,11 @@
 // Fetch helpers for the Ex-PerAct API (docs/api.md). Errors carry the server's `detail` text.
 
 export class ApiError extends Error {
-  constructor(status, message) {
+  constructor(status, message, suggestions = []) {
     super(message);
     this.name = "ApiError";
     this.status = status;
+    this.suggestions = suggestions;  // a refusal's "did you mean" phrasings (POST /episodes)
   }
 }
 
@@ -44,7 +45,8 @@ export async function request(method, url, body) {
   }
   if (!response.ok) {
     const detail = data && typeof data === "object" ? detailText(data.detail) : "";
-    throw new ApiError(response.status, detail || `${response.status} ${response.statusText || "error"}`);
+    const suggestions = data && Array.isArray(data.suggestions) ? data.suggestions.filter((s) => typeof s === "string") : [];
+    throw new ApiError(response.status, detail || `${response.status} ${response.statusText || "error"}`, suggestions);
   }
   return data;
 }

@@ -182,6 +182,32 @@ export function selectStep(list, t) {
   return found;
 }
 
+// Step through an episode's steps with the arrow keys (left: the one before, right: the next), as
+// the reader looks at a film, unless a text field has the keyboard. `show(t)` shows step t.
+export function arrowKeysStep(list, show) {
+  document.addEventListener("keydown", (event) => {
+    if (event.defaultPrevented || event.altKey || event.ctrlKey || event.metaKey) return;
+    if (!["ArrowLeft", "ArrowRight"].includes(event.key)) return;
+    const tag = (document.activeElement && document.activeElement.tagName) || "";
+    if (["INPUT", "TEXTAREA", "SELECT"].includes(tag)) return;
+    const items = [...list.querySelectorAll(".step[data-t]")];
+    if (!items.length) return;
+    const at = items.findIndex((item) => item.classList.contains("selected"));
+    const next = at < 0 ? 0 : Math.max(0, Math.min(items.length - 1, at + (event.key === "ArrowRight" ? 1 : -1)));
+    event.preventDefault();
+    show(Number(items[next].dataset.t));
+  });
+}
+
+// A timeline chip that opens its step when clicked.
+export function stepChip(chipElement, t, show) {
+  chipElement.classList.add("clickable");
+  chipElement.dataset.t = String(t);
+  chipElement.title = `${chipElement.title ? `${chipElement.title}; ` : ""}click: show ${stepLabel(t)}`;
+  chipElement.addEventListener("click", () => show(t));
+  return chipElement;
+}
+
 // The step named by the page's URL (`?episode=ID&t=T`, `&view=3d`: its 3D view too), or null.
 export function linkedStep() {
   const params = new URLSearchParams(location.search);

@@ -1,19 +1,20 @@
 // Episodes page: GET /episodes with filters and pagination; a row opens GET /episodes/{id}.
 import { getJSON, query } from "./api.js";
 import {
-  chip, clearProbe, formatDate, formatSeconds, latestOnly, linkedStep, loadAgents, loadHealth, openInViewer, outcomeClass,
-  outcomeText, probeStep, selectStep, showError, stepItem, watchActivity,
+  arrowKeysStep, chip, clearProbe, formatDate, formatSeconds, latestOnly, linkedStep, loadAgents, loadHealth, openInViewer,
+  outcomeClass, outcomeText, probeStep, selectStep, showError, stepChip, stepItem, watchActivity,
 } from "./common.js";
 import { el, safeUrl } from "./dom.js";
 import { FilmPlayer, episodeFrames, frameButton } from "./frames.js";
 
 const $ = (id) => document.getElementById(id);
 const errorBox = $("error");
-const FILTERS = ["task", "source", "status", "success", "limit"];
+const FILTERS = ["task", "source", "status", "success", "agent", "limit"];
 let severalAgents = false;  // the rows name their agent only when the server has more than one
 let offset = 0;
 let total = 0;
 let selectedId = null;
+let selectedT = null;  // the step shown, kept in the URL (&t=)
 
 function filters() {
   const values = {};
@@ -22,7 +23,8 @@ function filters() {
 }
 
 function syncUrl() {
-  const url = `${window.location.pathname}${query({ ...filters(), offset: offset || "", episode: selectedId ?? "" })}`;
+  const url = `${window.location.pathname}${query({ ...filters(), offset: offset || "", episode: selectedId ?? "",
+    t: selectedId !== null && selectedT !== null ? selectedT : "" })}`;
   window.history.replaceState(null, "", url);
 }
 
@@ -92,8 +94,19 @@ async function loadList() {
   }
 }
 
+let detailFilm = null;  // the shown episode's film
+
+// Show step t of the shown episode: its line selected, its frame in the film (a chip, the arrow keys).
+function showDetailStep(t) {
+  if (selectStep($("detail-steps"), t) && detailFilm) detailFilm.showStep(t);
+  selectedT = t;
+  syncUrl();
+}
+arrowKeysStep($("detail-steps"), showDetailStep);
+
 async function showEpisode(id, t = null) {
   selectedId = id;
+  selectedT = t;
   syncUrl();
   for (const tr of document.querySelectorAll("#episodes tbody tr")) {
     tr.classList.toggle("selected", tr.dataset.id === String(id));
@@ -125,7 +138,8 @@ async function showEpisode(id, t = null) {
     if ((notes.warnings || []).length) {
       $("detail-info").append(el("ul", { class: "warnings" }, ...notes.warnings.map((w) => el("li", { class: "warning", text: w }))));
     }
-    $("detail-timeline").replaceChildren(...steps.map((s) => chip(s.skill_code, { forced: Boolean(s.forced) })));
+    $("detail-timeline").replaceChildren(...steps.map((s) =>
+      stepChip(chip(s.skill_code, { forced: Boolean(s.forced) }), s.t, showDetailStep)));
     const items = steps.map((s) => stepItem(s, (t) => openInViewer($("viewer"), errorBox, episode.id, t)
       .then(() => $("viewer-note").classList.add("hidden")), (t) => probeStep($("probe"), errorBox, episode.id, t), episode.id));
     clearProbe($("probe"));
@@ -135,6 +149,7 @@ async function showEpisode(id, t = null) {
         el("div", { class: "meta" }, el("span", { class: "t", text: "final observation" }))));
     }
     const film = new FilmPlayer($("detail-film"));
+    detailFilm = film;
     film.setFrames(episodeFrames(episode));
     $("detail-steps").replaceChildren(...items);
     if (!steps.length) $("detail-steps").append(el("li", { class: "muted", text: "no steps recorded" }));
@@ -151,7 +166,10 @@ async function init() {
   const linked = new URLSearchParams(window.location.search).get("episode");
   const linkedT = linkedStep()?.t ?? null;
   loadHealth();
-  severalAgents = (await loadAgents()).length > 1;
+  const agents = await loadAgents();
+  severalAgents = agents.length > 1;
+  $("filter-agent").append(...agents.map((agent) => el("option", { value: agent.name, text: agent.name })));
+  $("filter-agent-label").classList.toggle("hidden", !severalAgents);
   restoreFromUrl();
   $("filters").addEventListener("submit", (event) => { event.preventDefault(); offset = 0; loadList(); });
   for (const name of FILTERS) $(`filter-${name}`).addEventListener("change", () => { offset = 0; loadList(); });

@@ -2,8 +2,8 @@
 // show the skill-code timeline, the outcome, and a forced-code re-run side by side.
 import { getJSON, postJSON } from "./api.js";
 import {
-  agentPicker, chip, clearProbe, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep, selectStep, showError,
-  stepItem, watchActivity,
+  agentPicker, arrowKeysStep, chip, clearProbe, linkedStep, loadHealth, openInViewer, outcomeClass, outcomeText, probeStep,
+  selectStep, showError, stepChip, stepItem, watchActivity,
 } from "./common.js";
 import { el, safeUrl, stepLabel } from "./dom.js";
 import { FilmPlayer, stepFrame } from "./frames.js";
@@ -80,6 +80,12 @@ function describe(run) {
 
 let film = null;  // the episode's frames as a film (frames.js), built once the page is up
 
+// Show step t: its line in the list selected and its frame in the film (a chip's click, the arrow keys).
+function showStep(t) {
+  if (selectStep($("steps"), t) && film) film.showStep(t);
+}
+arrowKeysStep($("steps"), showStep);
+
 // Show `run` in the main panel (timeline, steps, film, status, outcome).
 function display(run) {
   shownRun = run;
@@ -101,7 +107,8 @@ function display(run) {
   outcome.textContent = "";
   outcome.className = "outcome";
   $("final-frame").replaceChildren();
-  $("timeline").replaceChildren(...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
+  $("timeline").replaceChildren(...[...run.steps.values()].map((s) =>
+    stepChip(chip(s.skill_code, { forced: s.forced }), s.t, showStep)));
   $("steps").replaceChildren(...[...run.steps.values()].map((s) => stepItem(s, (t) => open3d(run.id, t), (t) => probe(run.id, t), run.id)));
   film.setFrames([...run.steps.values()].map(stepFrame));
   clearProbe($("probe"));
@@ -114,7 +121,7 @@ function addStep(run, step) {
   for (const timeline of run.timelines) timeline.append(chip(step.skill_code, { forced: step.forced }));
   if (shownRun === run) {
     if (run.status === "running") $("status").textContent = runningText(run);
-    $("timeline").append(chip(step.skill_code, { forced: step.forced }));
+    $("timeline").append(stepChip(chip(step.skill_code, { forced: step.forced }), step.t, showStep));
     $("steps").append(stepItem(step, (t) => open3d(run.id, t), (t) => probe(run.id, t), run.id));
     film.add(stepFrame(step));
   }
@@ -138,6 +145,8 @@ function renderDone(run) {
   const outcome = $("outcome");
   outcome.textContent = outcomeText(episode);
   outcome.className = `outcome ${outcomeClass(episode)}`;
+  outcome.append(" ", el("a", { href: `/history?episode=${encodeURIComponent(episode.id)}`, id: "episodes-link",
+    text: "its entry on the Episodes page" }));
   if (episode.final_frame_urls) {
     film.add({ t: (episode.steps || []).length, urls: episode.final_frame_urls, label: "after the last step", final: true },
       false);
@@ -189,6 +198,15 @@ function subscribe(run) {
   });
 }
 
+// A refusal's "did you mean": each phrasing a button that puts it in the box and runs it.
+function offerSuggestions(suggestions) {
+  if (!suggestions.length) return;
+  errorBox.append(el("div", { class: "suggestions" }, "try: ", ...suggestions.map((text) => el("button", {
+    type: "button", class: "suggestion", text,
+    onclick: () => { $("instruction").value = text; $("task").value = "auto"; form.requestSubmit(); },
+  }))));
+}
+
 async function start(request) {
   showError(errorBox, null);
   runButton.disabled = true;
@@ -201,6 +219,7 @@ async function start(request) {
     return run;
   } catch (err) {
     showError(errorBox, err);
+    offerSuggestions(err.suggestions || []);
     return null;
   } finally {
     runButton.disabled = false;

@@ -43,7 +43,8 @@ def create_app(settings: Settings | None = None, on_ready: Callable[[Services], 
     app = FastAPIOffline(title="Ex-PerAct workbench", version="0.1.0", lifespan=lifespan,
                          favicon_url="/favicon.ico", static_url="/static-docs",
                          description="Skill codes of a language-conditioned manipulation agent: predict, live "
-                                     "episodes, word clouds, 3D viewer. See docs/api.md.")
+                                     "episodes, word clouds, 3D viewer. See docs/api.md.\n\n"
+                                     "[Back to the dashboard](/) · [Live](/live) · [Episodes](/history)")
     app.state.settings = settings
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(SecurityHeaders)  # outermost: the 413 above carries them too

@@ -58,7 +58,11 @@ SCORE_MEANING = {
 
 
 class NoMatchingTaskError(ValueError):
-    pass
+    """No task is named; `suggestions`: phrasings of the nearest tasks, for the page to offer."""
+
+    def __init__(self, message: str, suggestions: tuple[str, ...] = ()):
+        super().__init__(message)
+        self.suggestions = suggestions
 
 
 @dataclass(frozen=True)
@@ -218,7 +222,8 @@ def match_instruction(instruction: str, task: str | None = None, encoder=None) -
         what = f"task {task} (its words: {', '.join(sorted(TASK_WORDS[task]))})" if task else "a task"
         raise NoMatchingTaskError(
             f"no word of {instruction[:80]!r} names {what}; a shared 'the' or 'table' is not a match; "
-            f"did you mean: " + "; ".join(f"'{s.instruction}'" for s in suggestions))
+            f"did you mean: " + "; ".join(f"'{s.instruction}'" for s in suggestions),
+            tuple(s.instruction for s in suggestions))
     runner_up = next((c for c in ranked if c.task != chosen.task), None)
     return Match(chosen.task, chosen.variation, chosen.instruction, chosen.score, runner_up,
                  "words+encoder" if use_encoder else "words", tuple(sorted(shared[chosen.task])))

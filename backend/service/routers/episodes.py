@@ -53,7 +53,9 @@ def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
             variation = match.variation if variation is None else variation
         else:
             task = get_task(body.task).name
-    except (NoMatchingTaskError, UnknownTaskError) as exc:
+    except NoMatchingTaskError as exc:  # the sentence, and the suggestions as a list the page offers as buttons
+        return JSONResponse(status_code=422, content={"detail": str(exc), "suggestions": list(exc.suggestions)})
+    except UnknownTaskError as exc:
         raise HTTPException(status_code=422, detail=str(exc)) from None
     seed = body.seed if body.seed is not None else LIVE_SEED_BASE + int(np.random.default_rng().integers(1_000_000))
     if variation is None:
