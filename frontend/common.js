@@ -313,14 +313,14 @@ export function probeView(probe) {
   const replayText = replay.matches_log === true ? "the replay reproduced the logged camera image exactly"
     : replay.matches_log === false ? `the replay differs from the log (mean ${replay.mean_abs_difference.toFixed(2)} of 255 per pixel)`
       : "no logged image to compare the replay with";
-  const parts = [el("h3", { text: `Step ${probe.t}: what the agent would do` }),
+  const parts = [el("h3", { text: `${stepLabel(probe.t)[0].toUpperCase()}${stepLabel(probe.t).slice(1)}: what the agent would do` }),
     el("p", { class: "muted", text: replayText })];
   const whatIf = probe.what_if;
   if (whatIf) {
     const own = whatIf.own.code;
     const maxT = Math.max(0.01, ...whatIf.codes.map((r) => r.translation_m));
     const maxR = Math.max(1, ...whatIf.codes.map((r) => r.rotation_deg));
-    parts.push(el("h4", { text: "What if skill k: each code forced into the bottom level" }),
+    parts.push(el("h4", { text: "What if skill k: each skill code forced in turn (the agent acts on it as if it had chosen it)" }),
       whatIf.reading ? el("p", { class: "reading", text: whatIf.reading }) : null,
       whereLine(whatIf.own),
       el("div", { class: "table-scroll" }, el("table", { class: "data probe-codes" },
@@ -336,7 +336,8 @@ export function probeView(probe) {
     const maxR = Math.max(1, ...words.variants.map((r) => r.rotation_deg));
     parts.push(el("h4", { text: "Words: each left out or swapped for one of its kind" }),
       words.reading ? el("p", { class: "reading", text: words.reading }) : null,
-      el("p", { class: "muted" }, "original code ", chip(words.code), ` for "${words.instruction}"`),
+      el("p", { class: "muted" }, ...(words.code === null || words.code === undefined
+        ? ["no skill level"] : ["original code ", chip(words.code)]), ` for "${words.instruction}"`),
       whatIf ? null : whereLine(words),
       el("div", { class: "table-scroll" }, el("table", { class: "data probe-words" },
         el("thead", {}, el("tr", {}, ...["word", "change", "code", "translation change", "rotation change", "gripper", "move",
@@ -379,11 +380,13 @@ export async function probeStep(box, errorBox, episodeId, t) {
   const isCurrent = probeTurn();
   showError(errorBox, null);
   box.classList.remove("hidden");
-  box.replaceChildren(el("p", { class: "muted", text: `Replaying episode #${episodeId} to step ${t} and probing it...` }));
+  box.replaceChildren(el("p", { class: "muted", text: `Replaying episode #${episodeId} to ${stepLabel(t)} and probing it...` }));
+  box.scrollIntoView({ block: "start" });  // the answer shows where the reader looks, not pages below
   try {
     const probe = await postJSON(`/episodes/${encodeURIComponent(episodeId)}/steps/${encodeURIComponent(t)}/probe`, {});
     if (!isCurrent()) return;
     box.replaceChildren(...probeView(probe));
+    box.scrollIntoView({ block: "start" });
   } catch (err) {
     if (!isCurrent()) return;
     box.replaceChildren();

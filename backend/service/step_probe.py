@@ -77,7 +77,8 @@ def predict_request(agent: Agent, episode: dict, t: int, logged_png: bytes | Non
 
 
 MOVES_M = 0.05  # an intervention that moves the action farther than this changes what the agent does
-BARELY_M = 0.02  # ...and one under this, for every code or word, barely matters
+TURNS_DEG = 15.0  # ...or turns it more than this
+BARELY_M, BARELY_DEG = 0.02, 5.0  # ...and one under both, for every code or word, barely matters
 
 
 def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, image_size: int) -> dict:
@@ -96,9 +97,11 @@ def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, im
             answer.update(explain(env, own, where["nearest"], answer["action"]))
     if what_if:
         what_if["own"].update(where)
-        what_if["reading"] = reading(what_if["codes"], "code", "the skill code", plural=False)
+        what_if["reading"] = reading(what_if["codes"], "code", "the skill code", plural=False,
+                                     label=lambda row: f"forcing code {row['code']}")
     words.update(where)
-    words["reading"] = reading(words["variants"], "change of word", "the words")
+    words["reading"] = reading(words["variants"], "change of word", "the words",
+                               label=lambda row: f"{row['change']} ({row['word']!r})")
     return {
         "episode_id": episode["id"], "t": t, "instruction": episode["instruction"],
         "logged": {"skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"]},
@@ -122,18 +125,27 @@ def explain(env: TaskEnv, own: dict, own_nearest: str, other: dict) -> dict:
     return {"nearest": nearest, "move": ", ".join(parts) or "in place"}
 
 
-def reading(rows: list[dict], unit: str, what: str, plural: bool = True) -> str:
-    """One line on what the probe found: how many of the interventions move the action, by how much."""
+def _change(row: dict) -> str:
+    """How far one intervention moved the action, in the table's own numbers."""
+    parts = [f"{row['translation_m'] * 100:.1f} cm", f"{row['rotation_deg']:.0f} degrees"]
+    return ", ".join(parts) + (", and the gripper flips" if row["gripper_flip"] else "")
+
+
+def reading(rows: list[dict], unit: str, what: str, plural: bool = True, label=lambda row: "one") -> str:
+    """One line on what the probe found, from the same numbers as its table: how many of the
+    interventions change the action (move it over MOVES_M, turn it over TURNS_DEG or flip the
+    gripper), and which changes it most and by how much (`label(row)` names an intervention)."""
     verb = {"decide": "decide", "matter": "matter"} if plural else {"decide": "decides", "matter": "matters"}
     if not rows:
         return f"no {unit} to try here"
-    moved = [r for r in rows if r["translation_m"] > MOVES_M or r["gripper_flip"]]
-    largest = max(r["translation_m"] for r in rows)
-    if not moved:
-        if largest < BARELY_M:
-            return f"{what} barely {verb['matter']} here: no {unit} moves the action {BARELY_M * 100:.0f} cm"
-        return (f"{what} {verb['matter']} little here: no {unit} moves the action {MOVES_M * 100:.0f} cm "
-                f"(at most {largest * 100:.1f} cm)")
-    toward = sorted({r["nearest"] for r in moved})
-    return (f"{what} {verb['decide']} here: {len(moved)} of {len(rows)} ({unit}) move the action over "
-            f"{MOVES_M * 100:.0f} cm or flip the gripper, toward {', '.join(toward[:4])}{', ...' if len(toward) > 4 else ''}")
+    biggest = max(rows, key=lambda r: (r["gripper_flip"], max(r["translation_m"] / MOVES_M, r["rotation_deg"] / TURNS_DEG)))
+    most = f"{label(biggest)} changes it most: {_change(biggest)}"
+    changed = [r for r in rows if r["translation_m"] > MOVES_M or r["rotation_deg"] > TURNS_DEG or r["gripper_flip"]]
+    if not changed:
+        barely = all(r["translation_m"] < BARELY_M and r["rotation_deg"] < BARELY_DEG for r in rows)
+        return (f"{what} {'barely ' + verb['matter'] if barely else verb['matter'] + ' little'} here: no {unit} moves "
+                f"the action {MOVES_M * 100:.0f} cm or turns it {TURNS_DEG:.0f} degrees; {most}")
+    toward = sorted({r["nearest"] for r in changed})
+    return (f"{what} {verb['decide']} here: {len(changed)} of {len(rows)} ({unit}) move the action over "
+            f"{MOVES_M * 100:.0f} cm, turn it over {TURNS_DEG:.0f} degrees or flip the gripper, toward "
+            f"{', '.join(toward[:4])}{', ...' if len(toward) > 4 else ''}; {most}")

@@ -331,11 +331,14 @@ def test_a_step_probe_replays_the_episode_to_the_logged_state(client, db_url):
     assert own["nearest"] and own["nearest_before"] and rows[own["code"]]["move"] == "in place"
     assert all(row["nearest"] and row["move"] for row in rows + words["variants"])
     for reading, rows_read in ((probe["what_if"]["reading"], rows), (words["reading"], words["variants"])):
-        moved = [r for r in rows_read if r["translation_m"] > 0.05 or r["gripper_flip"]]
+        moved = [r for r in rows_read if r["translation_m"] > 0.05 or r["rotation_deg"] > 15 or r["gripper_flip"]]
         assert reading.split(" here:")[0].endswith(("decides", "decide") if moved else ("matters little", "matter little",
                                                                                         "barely matters", "barely matter"))
         if moved:
             assert f"{len(moved)} of {len(rows_read)}" in reading
+        # the reading names the largest change in the table's own numbers
+        biggest = max(rows_read, key=lambda r: (r["gripper_flip"], max(r["translation_m"] / 0.05, r["rotation_deg"] / 15)))
+        assert f"changes it most: {biggest['translation_m'] * 100:.1f} cm, {biggest['rotation_deg']:.0f} degrees" in reading
 
     at_start = client.post(f"/episodes/{episode_id}/steps/0/probe").json()
     direct = client.post("/predict", json={"observation": encode_observation(first),
