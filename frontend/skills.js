@@ -203,18 +203,37 @@ async function loadCodes() {
 
 const REFRESH_MS = 3000;  // while episodes run, the cards are redrawn at most this often
 
+// The page's choices (agent, "count the uses of", word size) live in its URL: a link restores them.
+const CHOICES = ["source", "weighting"];
+
+function keepChoice(name, value) {
+  const url = new URL(location.href);
+  url.searchParams.set(name, value);
+  history.replaceState(null, "", url);
+}
+
+function restoreChoices(params) {
+  for (const name of CHOICES) {
+    const select = document.getElementById(name);
+    const value = params.get(name);
+    if (value !== null && [...select.options].some((option) => option.value === value)) select.value = value;
+  }
+}
+
 async function main() {
   loadHealth();
   const params = new URLSearchParams(location.search);
+  restoreChoices(params);
   await agentPicker(document.getElementById("agent"), document.getElementById("agent-label"), params.get("agent"));
   loadAnalysis();
   const gallery = document.getElementById("gallery");
   document.getElementById("weighting").addEventListener("change", () => {
+    keepChoice("weighting", weighting());
     for (const image of gallery.querySelectorAll("article.card")) {
       image.querySelector(".wordcloud, .empty").replaceWith(cloud(Number(image.dataset.code)));
     }
   });
-  document.getElementById("source").addEventListener("change", () => loadCodes());
+  document.getElementById("source").addEventListener("change", () => { keepChoice("source", source()); loadCodes(); });
   document.getElementById("agent").addEventListener("change", () => {
     const url = new URL(location.href);  // the agent shown is part of the page's link
     url.searchParams.set("agent", document.getElementById("agent").value);
