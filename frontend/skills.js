@@ -54,7 +54,9 @@ function usageView(usage) {
   return el("div", { class: "usage" },
     el("div", { class: "label", text: `${usage.steps} step${usage.steps === 1 ? "" : "s"} in ${usage.episodes} `
       + `episode${usage.episodes === 1 ? "" : "s"}` }),
-    el("div", { class: "muted", text: `phases: ${phases}` }),
+    // live episodes carry no expert phase: the line only where some step has one
+    Object.keys(usage.phases).some((phase) => phase !== "unlabelled")
+      ? el("div", { class: "muted phases", text: `phases: ${phases}` }) : null,
     el("div", { class: "step-hist", title: "where in the episode it is used: a bar per step index, from step 0" }, ...bars),
     el("div", { class: "muted", text: `its actions close the gripper ${Math.round(100 * usage.closes_gripper)}% of the time, `
       + `${(100 * usage.mean_height_above_table_m).toFixed(0)} cm above the table on average` }),
@@ -79,7 +81,9 @@ function card(entry) {
       el("span", { class: "count", text: `${count} use${count === 1 ? "" : "s"}` })),
     image,
     specific.length ? el("div", {},
-      el("div", { class: "label", text: "most specific words (log-odds z)" }),
+      el("div", { class: "label", text: "most specific words (log-odds z)",
+        title: "z: how much more often the word comes with this code than with the others, in standard errors " +
+          "(weighted log-odds, Monroe et al. 2008); 2 or more is clearly this code's" }),
       el("div", { class: "muted", text: specific.map(([word, z]) => `${word} (${Number(z).toFixed(1)})`).join(", ") })) : null,
     words.length ? el("div", {},
       el("div", { class: "label", text: "most used words" }),

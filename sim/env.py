@@ -11,6 +11,7 @@ import pybullet as p
 
 from sim.actions import Action, Failure
 from sim.cameras import CAMERA_NAMES
+from sim.objects import link_name
 from sim.observation import Observation
 from sim.scene import Scene
 from sim.tasks import get_task
@@ -157,9 +158,10 @@ class TaskEnv:
         return same_layout(reference, self.layout())
 
     def part_name(self, body: int, link: int = -1) -> str:
-        """A body by the name the task gave it, `name#link` for a link other than the base."""
-        name = self.scene.body_name(body) or f"body {body}"
-        return name if link < 0 else f"{name}#{link}"
+        """A part as a person names it: the link's name where the task gave one (the "top handle",
+        the "left tap"), else its body's ("faucet", "red jar"), underscores as spaces."""
+        name = link_name(self.scene.client, body, link) if link >= 0 else ""
+        return (name or self.scene.body_name(body) or f"body {body}").replace("_", " ")
 
     def nearest_part(self, point) -> tuple[str, float]:
         """The task's body (or link) whose bounding box lies nearest `point` (3,), and how far (m; 0 inside)."""

@@ -103,6 +103,15 @@ def _shapes(client: int, part: Part) -> tuple[int, int]:
     return collision, visual
 
 
+_LINK_NAMES: dict[tuple[int, int], tuple[str, ...]] = {}  # (client, body) -> its links' names ("" unnamed)
+
+
+def link_name(client: int, body: int, link: int) -> str:
+    """The name a task gave link `link` of `body` ("" if none, or for the base)."""
+    names = _LINK_NAMES.get((client, body), ())
+    return names[link] if 0 <= link < len(names) else ""
+
+
 def make_body(client: int, base: Part, position, yaw: float = 0.0, base_mass: float = 0.0,
               links: Sequence[Link] = (), lateral_friction: float = 1.0) -> int:
     """Create a body; `base_mass` 0 makes the base static (links may still move)."""
@@ -126,6 +135,7 @@ def make_body(client: int, base: Part, position, yaw: float = 0.0, base_mass: fl
         linkJointAxis=[list(link.axis) for link in links],
         physicsClientId=client,
     )
+    _LINK_NAMES[(client, body)] = tuple(link.name for link in links)
     p.changeDynamics(body, -1, lateralFriction=lateral_friction, physicsClientId=client)
     for index, link in enumerate(links):
         p.changeDynamics(body, index, lateralFriction=lateral_friction, physicsClientId=client)
