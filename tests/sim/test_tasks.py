@@ -213,3 +213,22 @@ def test_each_task_has_three_paraphrases_that_no_template_says(task):
         assert len(said) >= 3 and not set(said) & set(cls.instructions(variation))
         words = [str(w) for w in cls.variation_words(variation)]
         assert all(all(word in phrase for word in words) for phrase in said), said
+
+
+# RLBench's waypoints (its task files, PerAct's Table 3 keyframes): the actions each expert takes,
+# given the variation (buttons: 2 a button; stack: 5 a block).
+RLBENCH_ACTIONS = {"open_drawer": lambda v: 3, "meat_off_grill": lambda v: 5, "turn_tap": lambda v: 2,
+                   "close_jar": lambda v: 6, "light_bulb_in": lambda v: 7,
+                   "push_buttons": lambda v: 2 * get_task("push_buttons").presses(v),
+                   "stack_blocks": lambda v: 5 * get_task("stack_blocks").variation_words(v)[0]}
+
+
+@pytest.mark.parametrize("task", sorted(RLBENCH_ACTIONS))
+def test_each_expert_takes_rlbenchs_waypoints_and_its_demo_as_many_keyframes(task):
+    from sim.bench import expert_episode
+
+    row = expert_episode(task, EVAL_SEED_BASE + 3)
+    expected = RLBENCH_ACTIONS[task](row["variation"])
+    assert row["solved"], row["why"]
+    assert row["motions"] == expected and row["keyframes"] == expected, row
+    assert row["until_success"] == expected  # no retreat after the success: the last action succeeds
