@@ -25,7 +25,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-from filelock import FileLock
+from filelock import FileLock, Timeout
 from tqdm import tqdm
 
 from sim.demo import ExpertFailedError, episode_dir, is_complete, read_meta, record_demo, save_demo
@@ -81,14 +81,17 @@ def collect_one(task: str, index: int, root: str, image_size: int, frame_every: 
         return _collect_locked(task, index, root_path, image_size, frame_every, variation, partners)
 
 
-def _clean_leftovers(root: Path, task: str, index: int) -> None:
+def _clean_leftovers(root: Path, task: str, index: int) -> int:
     """Temporary folders of this index's seeds that a killed writer left (under the lock no one
-    else is writing them)."""
+    else is writing them); how many."""
+    cleared = 0
     for seed in candidate_seeds(index):
         final = episode_dir(root, task, seed)
         for pattern in (f".{final.name}.*.tmp", f".{final.name}_v*.tmp"):  # its own and its partners'
             for leftover in final.parent.glob(pattern):
                 shutil.rmtree(leftover, ignore_errors=True)
+                cleared += 1
+    return cleared
 
 
 def _collect_locked(task: str, index: int, root_path: Path, image_size: int, frame_every: int,
@@ -153,6 +156,9 @@ def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_siz
     (uniformly); else every demo uses that one. `partners`: up to that many same-scene variations
     of each layout too."""
     check_indices(first, demos)
+    swept = sweep_stale(Path(root))
+    if swept and progress:
+        print(f"cleared {swept} lock files and unfinished demo folders a killed collect left under {root}")
     jobs = [(task, index) for task in tasks for index in range(first, first + demos)]
     results: list[CollectResult] = []
     bar = tqdm(total=len(jobs), desc="collect", unit="demo", disable=not progress)
@@ -170,6 +176,33 @@ def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_siz
                 bar.update()
     bar.close()
     return sorted(results, key=lambda r: (tasks.index(r.task), r.index))
+
+
+def sweep_stale(root: Path) -> int:
+    """Clear what a killed `collect` left under `root`: each demo index's lock file that nobody holds
+    (a live collect holds its own, and keeps them) with the unfinished `.tmp` folders of that index,
+    and `.tmp` folders whose index has no lock at all. Returns how many files and folders went."""
+    cleared = 0
+    locks = root / LOCKS
+    for lock_file in sorted(locks.glob("*/index_*.lock")) if locks.is_dir() else []:
+        task, index = lock_file.parent.name, int(lock_file.stem.removeprefix("index_"))
+        lock = FileLock(lock_file, timeout=0)
+        try:
+            lock.acquire()
+        except Timeout:  # a running collect is recording this index
+            continue
+        try:
+            cleared += _clean_leftovers(root, task, index)
+            lock_file.unlink(missing_ok=True)
+            cleared += 1
+        finally:
+            lock.release()
+    for leftover in sorted(root.glob("*/.seed_*.tmp")):  # no lock file left to say whose they were
+        index = int(leftover.name.removeprefix(".seed_").split(".")[0].split("_")[0]) % RETRY_STRIDE
+        if not (locks / leftover.parent.name / f"index_{index:06d}.lock").exists():
+            shutil.rmtree(leftover, ignore_errors=True)
+            cleared += 1
+    return cleared
 
 
 def _die_with(parent: int) -> None:

@@ -115,3 +115,26 @@ def test_colour_changes_are_recorded_and_restored():
         scene.restore_visual_state(after)
         assert np.array_equal(scene.render(("front",))["front"].rgb, green)
         assert not np.array_equal(restored, green)
+
+
+@pytest.mark.unit
+def test_what_a_killed_collect_left_is_cleared_but_a_running_ones_locks_are_kept(tmp_path):
+    from filelock import FileLock
+
+    from sim.collect import LOCKS, sweep_stale
+
+    stale_lock = tmp_path / LOCKS / "open_drawer" / "index_000003.lock"
+    stale_lock.parent.mkdir(parents=True)
+    stale_lock.touch()  # nobody holds it: its collect was killed
+    stale_tmp = tmp_path / "open_drawer" / ".seed_010003.k2j4.tmp"  # a retry seed of index 3, half written
+    orphan_tmp = tmp_path / "turn_tap" / ".seed_000004_v1.a8b7.tmp"  # a partner's, with no lock file at all
+    held_lock = tmp_path / LOCKS / "open_drawer" / "index_000005.lock"
+    held_tmp = tmp_path / "open_drawer" / ".seed_000005.zz11.tmp"
+    for folder in (stale_tmp, orphan_tmp, held_tmp):
+        folder.mkdir(parents=True)
+    with FileLock(held_lock):  # a live collect is recording index 5
+        assert sweep_stale(tmp_path) == 3
+        assert held_lock.exists() and held_tmp.exists()
+    assert not stale_lock.exists() and not stale_tmp.exists() and not orphan_tmp.exists()
+    assert sweep_stale(tmp_path) == 2  # once nobody holds it, index 5's lock and folder go too
+    assert sweep_stale(tmp_path) == 0
