@@ -118,7 +118,7 @@ def compare(summaries: dict[str, dict], paper_row: str | None = None,
         per_task = {t: {"success": table[t]["success"], "ci95": table[t]["ci95"], "episodes": table[t]["episodes"],
                         "successes": round(table[t]["success"] * table[t]["episodes"])} for t in tasks}
         rows[label] = {
-            "agent": summary.get("agent"), "tasks": per_task,
+            "agent": summary.get("agent"), "tasks": per_task, "collisions": summary.get("collisions", "predicted"),
             "mean": sum(row["success"] for row in per_task.values()) / len(tasks),
             "successes": sum(row["successes"] for row in per_task.values()),
             "episodes": sum(row["episodes"] for row in per_task.values()),
@@ -164,6 +164,9 @@ def to_markdown(comparison: dict) -> str:
     lines.append("")
     lines.append("The same seeds in every evaluation." if comparison["same_seeds"] else
                  "Not the same seeds in every evaluation: the agents met different layouts.")
+    rules = {label: row.get("collisions", "predicted") for label, row in comparison["rows"].items()}
+    lines.append("Collisions: " + ", ".join(f"{label} {rule}" for label, rule in rules.items())
+                 + (" (the paper's figures: ignored, as the authors' agent acts)" if paper else "") + ".")
     paired = comparison.get("paired")
     if paired:
         others = list(paired["rows"])
