@@ -23,6 +23,7 @@ LR_SCHEDULES = ("constant", "cosine")
 # with pip; CLIP needs its weights on disk; "clip-random" is CLIP's tower seeded at random (tests,
 # comparisons, and the agents trained before MiniLM).
 TEXT_ENCODERS = {"minilm": 384, "clip": 512, "clip-random": 512}
+LANGUAGE_TOKENS = 77  # tokens an instruction is padded or cut to, for every encoder (CLIP's context)
 @dataclass(frozen=True)
 class ModelConfig:
     # --- observation and voxels
@@ -71,7 +72,6 @@ class ModelConfig:
     # whose weights ship in a PyPI package), "clip" (the paper's ViT-B-32 tower; its weights must be
     # on disk) or "clip-random" (that tower seeded at random: its words carry no meaning).
     text_encoder: str = "minilm"
-    language_tokens: int = 77
     # Standardise each token feature by its mean and spread over the training instructions (stats
     # kept with the weights). On in `cpu`.
     language_norm: bool = False
@@ -99,6 +99,11 @@ class ModelConfig:
     @property
     def tokens_per_side(self) -> int:
         return self.voxel_size // self.patch_size
+
+    @property
+    def language_tokens(self) -> int:
+        """Tokens an instruction is read as: the encoders' shared context length."""
+        return LANGUAGE_TOKENS
 
     @property
     def language_dim(self) -> int:
@@ -186,7 +191,7 @@ REMOVED = {
     "ModelConfig": {**{name: (off, PRUNED_AT) for name, off in {
         "language_pool": "mean", "decoder_language": False, "language_match": False, "language_match_dim": 32,
         "hover_axis": "up", "translation_offset": False, "text_features": "tower", "policy_timestep": False}.items()},
-        "skill_timestep_dropout": (0.0, PRUNED_AT_50)},
+        "skill_timestep_dropout": (0.0, PRUNED_AT_50), "language_tokens": (77, PRUNED_AT_50)},
     "TrainConfig": {name: (off, PRUNED_AT) for name, off in {
         "paired_batches": False, "translation_sigma": 0.0, "arrived_radius": 0.0, "num_workers": 0}.items()},
 }
