@@ -56,10 +56,11 @@ table1: install
 # 80 demos for 180 minutes, a cosine schedule sized to end there, its weights kept after 20, 60 and 180
 # minutes, each snapshot evaluated once on 10 selection episodes a task (collisions ignored). Resumes.
 CURVE := --data runs/recipe-default/demos --minutes 180 --snapshot-minutes 20,60,180 --resume
+# steps sized so each design's cosine ends near 180 minutes at its measured step time (0.42 and 0.44 s), a little past it
 efficiency: install
 	$(BIN)/experact collect --tasks all --demos 10 --out runs/recipe-default/demos --workers 2
-	$(BIN)/experact train --config views:steps=25000 $(CURVE) --out runs/curve/views
-	$(BIN)/experact train --config c2f:steps=$(C2F_CURVE_STEPS) $(CURVE) --out runs/curve/c2f
+	$(BIN)/experact train --config views:steps=26500 $(CURVE) --out runs/curve/views
+	$(BIN)/experact train --config c2f:steps=25000 $(CURVE) --out runs/curve/c2f
 	$(BIN)/experact efficiency --run views=runs/curve/views --run c2f=runs/curve/c2f --out docs/efficiency
 
 clean:
