@@ -92,13 +92,13 @@ def test_a_start_fails_the_episodes_of_a_server_that_stopped_beating(tmp_path):
         assert gone["seconds"] is not None
 
 
-def test_a_paused_server_cannot_undo_its_peers_verdict_and_says_it_lost_its_lease(tmp_path):
+def test_a_paused_server_cannot_undo_its_peers_verdict_and_says_it_lost_its_lease(db_url_any):
     """B runs an episode, then is silent past the limit (paused); C starts and fails B's episode;
     B resumes: its writes are refused (C's verdict stands), its /health is 503 lease_lost, and it
-    refuses new episodes with a 503, never a 500."""
+    refuses new episodes with a 503, never a 500. On SQLite and on a real PostgreSQL server."""
     from backend.service import resources
 
-    db_url = f"sqlite:///{tmp_path / 'shared.db'}"
+    db_url = db_url_any
     with TestClient(create_app(settings(db_url)), raise_server_exceptions=False) as b:
         services_b = b.app.state.services
         episode = b.post("/episodes", json={"instruction": "open the top drawer", "task": "open_drawer", "seed": 1,
@@ -130,12 +130,12 @@ def test_a_paused_server_cannot_undo_its_peers_verdict_and_says_it_lost_its_leas
             assert c.get("/health").status_code == 200
 
 
-def test_a_running_peer_fails_a_killed_servers_episodes_within_the_limit_and_a_beat(tmp_path, monkeypatch):
+def test_a_running_peer_fails_a_killed_servers_episodes_within_the_limit_and_a_beat(db_url_any, monkeypatch):
     from backend.service import resources
 
     monkeypatch.setattr(resources, "HEARTBEAT_S", 0.2)
     monkeypatch.setattr(resources, "STALE_AFTER_S", 1.0)
-    db_url = f"sqlite:///{tmp_path / 'shared.db'}"
+    db_url = db_url_any
     with TestClient(create_app(settings(db_url))) as peer:
         killed, episode = a_running_episode_of_a_live_server(db_url)  # it never beats again: killed
         store = Store(db_url)
