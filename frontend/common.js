@@ -6,11 +6,15 @@ import { frameButton } from "./frames.js";
 
 export const PALETTE_SIZE = 20;
 
-export function chip(code, { forced = false, title = null } = {}) {
+// `agent`: the name of an agent other than the page's first, whose codebook is its own: its chips are
+// square, so its code 3 is never read as the first agent's code 3.
+export function chip(code, { forced = false, title = null, agent = null } = {}) {
   if (code === null || code === undefined) return el("span", { class: "chip none", text: "-", title: title || "no code" });
   const n = Number(code);
-  const cls = `chip code-${((n % PALETTE_SIZE) + PALETTE_SIZE) % PALETTE_SIZE}${forced ? " forced" : ""}`;
-  return el("span", { class: cls, text: String(n), title: title || `skill code ${n}${forced ? " (forced)" : ""}` });
+  const cls = `chip code-${((n % PALETTE_SIZE) + PALETTE_SIZE) % PALETTE_SIZE}${forced ? " forced" : ""}` +
+    (agent ? " other-codebook" : "");
+  const whose = agent ? ` of agent ${agent} (its own codebook)` : "";
+  return el("span", { class: cls, text: String(n), title: title || `skill code ${n}${whose}${forced ? " (forced)" : ""}` });
 }
 
 export function showError(box, err) {

@@ -118,7 +118,9 @@ function display(run) {
 function addStep(run, step) {
   if (step === null || typeof step !== "object" || run.steps.has(step.t)) return;  // replays are skipped
   run.steps.set(step.t, step);
-  for (const timeline of run.timelines) timeline.append(chip(step.skill_code, { forced: step.forced }));
+  for (const timeline of run.timelines) {
+    timeline.append(chip(step.skill_code, { forced: step.forced, agent: timeline.dataset.agent || null }));
+  }
   if (shownRun === run) {
     if (run.status === "running") $("status").textContent = runningText(run);
     $("timeline").append(stepChip(chip(step.skill_code, { forced: step.forced }), step.t, showStep));
@@ -233,8 +235,9 @@ function stop(run) {
 }
 
 function compareColumn(run, title, link = null) {
-  const timeline = el("div", { class: "timeline" },
-    ...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced })));
+  const agent = link === null ? null : run.answer.agent;  // the first run's codes are plain, another agent's square
+  const timeline = el("div", { class: "timeline", dataset: { agent: agent || "" } },
+    ...[...run.steps.values()].map((s) => chip(s.skill_code, { forced: s.forced, agent })));
   const outcome = el("span", { class: `outcome ${run.episode ? outcomeClass(run.episode) : ""}`,
     text: run.episode ? outcomeText(run.episode) : "" });
   run.timelines.push(timeline);
