@@ -248,14 +248,16 @@ function compareColumn(run, title, link = null) {
 }
 
 // The page's URL names the episode shown (/live?episode=ID): a reload or a shared link shows it again.
+let comparedIds = [];  // the other agents' episodes beside the shown one (&compare=B,C in the URL)
+
 function remember(run, t = null, view3d = false) {
   const step = t === null ? "" : `&t=${encodeURIComponent(t)}${view3d ? "&view=3d" : ""}`;
-  history.replaceState(null, "", `/live?episode=${encodeURIComponent(run.id)}${step}`);
+  const compare = comparedIds.length ? `&compare=${comparedIds.map((id) => encodeURIComponent(id)).join(",")}` : "";
+  history.replaceState(null, "", `/live?episode=${encodeURIComponent(run.id)}${compare}${step}`);
 }
 
-// An episode already logged (a reload, a link): shown as it stands, streamed on if it still runs.
-async function restore(episodeId) {
-  const episode = await getJSON(`/episodes/${encodeURIComponent(episodeId)}`);
+// A run object for an episode already logged, as `start` makes one for a new episode.
+function loggedRun(episode) {
   const request = { instruction: episode.instruction, task: episode.task, variation: episode.variation,
     seed: episode.seed, force_code: episode.forced_code, max_steps: episode.max_steps };
   if (episode.agent) request.agent = episode.agent;
@@ -265,6 +267,13 @@ async function restore(episodeId) {
   const run = { id: episode.id, request, answer, status: episode.status, steps: new Map(), timelines: [],
     outcomes: [], episode: null, source: null };
   for (const step of episode.steps || []) run.steps.set(step.t, step);
+  return run;
+}
+
+// An episode already logged (a reload, a link): shown as it stands, streamed on if it still runs.
+async function restore(episodeId, compareIds = []) {
+  const episode = await getJSON(`/episodes/${encodeURIComponent(episodeId)}`);
+  const run = loggedRun(episode);
   $("instruction").value = episode.instruction;
   if (episode.agent && [...$("agent").options].some((option) => option.value === episode.agent)) {
     $("agent").value = episode.agent;
@@ -274,6 +283,20 @@ async function restore(episodeId) {
   display(run);
   if (episode.status === "finished" || episode.status === "failed") finish(run, episode);
   else subscribe(run);
+  if (compareIds.length) {  // a shared comparison: the other agents' episodes beside it, as they were run
+    const others = [];
+    for (const id of compareIds) {
+      const other = await getJSON(`/episodes/${encodeURIComponent(id)}`);
+      const otherRun = loggedRun(other);
+      if (other.status === "finished" || other.status === "failed") otherRun.episode = other;
+      others.push(otherRun);
+    }
+    comparedIds = others.map((other) => other.id);
+    $("compare").replaceChildren(compareColumn(run, `agent ${run.answer.agent}`),
+      ...others.map((other) => compareColumn(other, `agent ${other.answer.agent}`, other.id)));
+    for (const other of others) if (!other.episode) subscribe(other);
+    $("compare-section").classList.remove("hidden");
+  }
 }
 
 form.addEventListener("submit", async (event) => {
@@ -282,6 +305,7 @@ form.addEventListener("submit", async (event) => {
   const run = await start(request);
   if (!run) return;
   for (const old of new Set([baseRun, shownRun])) stop(old);
+  comparedIds = [];
   remember(run);
   baseRun = run;
   $("compare-section").classList.add("hidden");
@@ -307,6 +331,8 @@ async function onEveryOtherAgent(first) {
   $("compare").replaceChildren(...runs.map((run) => compareColumn(run, `agent ${run.answer.agent}`,
     run === first ? null : run.id)));
   $("compare-section").classList.remove("hidden");
+  comparedIds = runs.slice(1).map((run) => run.id);
+  remember(first);  // the comparison in the page's link
 }
 
 rerunButton.addEventListener("click", async () => {
@@ -325,6 +351,7 @@ rerunButton.addEventListener("click", async () => {
     compareColumn(base, base.request.force_code == null ? "agent's own codes" : `forced code ${base.request.force_code}`),
     compareColumn(run, `forced code ${code}`));
   $("compare-section").classList.remove("hidden");
+  comparedIds = [];
   remember(run);
   display(run);
 });
@@ -361,7 +388,8 @@ async function init() {
   if (linked !== null) {
     try {
       const step = linkedStep();
-      await restore(linked);
+      const compare = (new URLSearchParams(location.search).get("compare") || "").split(",").filter((id) => /^\d+$/.test(id));
+      await restore(linked, compare);
       if (step && selectStep($("steps"), step.t)) {  // a link to one step (and its 3D view)
         film.showStep(step.t);
         remember({ id: Number(linked) }, step.t, step.view3d);
