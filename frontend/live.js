@@ -90,6 +90,7 @@ arrowKeysStep($("steps"), showStep);
 function display(run) {
   shownRun = run;
   $("run-panel").classList.remove("hidden");
+  $("episodes-link").classList.add("hidden");  // shown once the episode has ended
   $("run-title").textContent = `Episode #${run.id}`;
   $("run-info").replaceChildren(
     el("span", { text: `"${run.answer.instruction ?? run.request.instruction}"` }), " - ", describe(run));
@@ -147,8 +148,9 @@ function renderDone(run) {
   const outcome = $("outcome");
   outcome.textContent = outcomeText(episode);
   outcome.className = `outcome ${outcomeClass(episode)}`;
-  outcome.append(" ", el("a", { href: `/history?episode=${encodeURIComponent(episode.id)}`, id: "episodes-link",
-    text: "its entry on the Episodes page" }));
+  const entry = $("episodes-link");  // beside the outcome, not in it: the outcome says only how it ended
+  entry.href = `/history?episode=${encodeURIComponent(episode.id)}`;
+  entry.classList.remove("hidden");
   if (episode.final_frame_urls) {
     film.add({ t: (episode.steps || []).length, urls: episode.final_frame_urls, label: "after the last step", final: true },
       false);
