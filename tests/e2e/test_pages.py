@@ -497,3 +497,115 @@ def test_two_tabs_keep_different_3d_views(browser, server):
     finally:
         for tab in tabs:
             tab.context.close()
+
+
+def test_a_probe_answers_in_view_with_every_column_and_a_reading_from_its_numbers(page, server, artifacts_dir):
+    episode_id = finished_episode(server)
+    page.goto(f"{server['base']}/live?episode={episode_id}")
+    page.wait_for_selector("#steps .step .probe-button")
+    page.locator("#steps .step .probe-button").first.click()
+    page.wait_for_selector("#probe table.probe-words", timeout=120_000)
+    box = page.locator("#probe").bounding_box()
+    viewport = page.viewport_size
+    assert box["y"] < viewport["height"] and box["y"] + 40 > 0, box  # its answer in view, not pages below
+    for table in ("probe-codes", "probe-words"):  # every column shows (the table fits the page's width)
+        width = page.evaluate(f"() => document.querySelector('table.{table}').getBoundingClientRect().right")
+        assert width <= viewport["width"], (table, width)
+    text = page.text_content("#probe")
+    assert "null" not in text and "acros s" not in text
+    assert "changes it most:" in page.text_content("#probe .reading")
+    page.screenshot(path=os.path.join(artifacts_dir, "probe.png"))
+    assert not page.js_errors, page.js_errors
+
+
+def test_a_colour_no_variation_has_is_said_before_the_run_and_kept_with_it(page, server):
+    page.goto(server["base"] + "/live")
+    page.fill("#instruction", "hit the red button")
+    page.select_option("#task", "auto")
+    page.fill("#max-steps", "1")
+    with page.expect_response(lambda r: r.url.endswith("/episodes") and r.request.method == "POST") as posted:
+        page.click("#run")
+    answer = posted.value.json()
+    assert any("'red'" in w and "no push_buttons variation has it" in w for w in answer["warnings"])
+    page.wait_for_selector("#run-warnings li")
+    assert "'red'" in page.text_content("#run-warnings")
+    assert "score:" in page.text_content("#match-meaning")
+    wait_episode(server["base"], answer["id"])
+    page.goto(f"{server['base']}/live?episode={answer['id']}")  # reopened: the warning and the score's meaning stay
+    page.wait_for_selector("#run-warnings li")
+    assert "'red'" in page.text_content("#run-warnings") and "of 1" in page.text_content("#run-info")
+    assert not page.js_errors, page.js_errors
+
+
+def test_one_step_has_one_number_in_the_list_the_film_and_the_viewer(page, server):
+    episode_id = finished_episode(server)
+    episode = api(server["base"], f"/episodes/{episode_id}")
+    steps, t = len(episode["steps"]), len(episode["steps"]) - 1
+    page.goto(f"{server['base']}/live?episode={episode_id}&t={t}&view=3d")
+    page.wait_for_selector(f"#steps .step.selected[data-t='{t}']")
+    assert page.text_content(f"#steps .step[data-t='{t}'] .t") == f"step {t}"
+    assert page.text_content("#film .film-counter") == f"step {t} of {steps} (0..{steps - 1})"
+    page.frame_locator("#viewer").locator(f"text=step {t} of {steps} (0..{steps - 1})").wait_for(timeout=30_000)
+    page.keyboard.press("ArrowLeft")  # the arrow keys step through, in the same numbering
+    if t > 0:
+        page.wait_for_selector(f"#steps .step.selected[data-t='{t - 1}']")
+        assert page.text_content("#film .film-counter") == f"step {t - 1} of {steps} (0..{steps - 1})"
+    page.locator("#timeline .chip").first.click()  # a chip opens its step
+    page.wait_for_selector("#steps .step.selected[data-t='0']")
+    assert not page.js_errors, page.js_errors
+
+
+def test_every_view_is_in_its_url_and_restored_from_it(page, server):
+    episode_id = finished_episode(server)
+    episode = api(server["base"], f"/episodes/{episode_id}")
+    t = len(episode["steps"]) - 1
+    page.goto(f"{server['base']}/history?episode={episode_id}&t={t}")
+    page.wait_for_selector(f"#detail-steps .step.selected[data-t='{t}']")
+    assert f"t={t}" in page.url and f"episode={episode_id}" in page.url  # kept after the page rewrote it
+    page.goto(f"{server['base']}/?source=all&weighting=count")
+    page.wait_for_selector("article.card")
+    assert page.input_value("#source") == "all" and page.input_value("#weighting") == "count"
+    page.select_option("#weighting", "specific")
+    assert "weighting=specific" in page.url and "source=all" in page.url
+    other = api(server["base"], "/episodes", {"instruction": "open the top drawer", "task": "open_drawer",
+                                              "variation": episode["variation"], "seed": episode["seed"], "max_steps": 1})
+    wait_episode(server["base"], other["id"])
+    page.goto(f"{server['base']}/live?episode={episode_id}&compare={other['id']}")
+    page.wait_for_selector("#compare-section:not(.hidden) .column")
+    assert page.locator("#compare .column").count() == 2 and f"#{other['id']}" in page.text_content("#compare")
+    assert not page.js_errors, page.js_errors
+
+
+def test_an_exported_episode_loads_back_with_the_same_steps(page, server):
+    episode_id = finished_episode(server)
+    page.goto(f"{server['base']}/history?episode={episode_id}")
+    page.wait_for_selector("#export-json")
+    with page.expect_download() as download:
+        page.click("#export-json")
+    import json as json_module
+
+    exported = json_module.loads(open(download.value.path()).read())
+    logged = api(server["base"], f"/episodes/{episode_id}")
+    assert [s["t"] for s in exported["steps"]] == [s["t"] for s in logged["steps"]]
+    assert [s["skill_code"] for s in exported["steps"]] == [s["skill_code"] for s in logged["steps"]]
+    assert [s["action"] for s in exported["steps"]] == [s["action"] for s in logged["steps"]]
+    assert set(exported["frames"]["0"]) == {"front", "left_shoulder", "right_shoulder", "wrist"}
+    assert not page.js_errors, page.js_errors
+
+
+def test_a_refusal_offers_its_suggestions_as_buttons(page, server, artifacts_dir):
+    page.goto(server["base"] + "/live")
+    page.fill("#instruction", "make me a sandwich")
+    page.select_option("#task", "auto")
+    page.fill("#max-steps", "2")
+    page.click("#run")
+    page.wait_for_selector("#error .suggestion")
+    suggestions = page.locator("#error .suggestion")
+    assert suggestions.count() == 3
+    page.screenshot(path=os.path.join(artifacts_dir, "refusal.png"))
+    first = suggestions.first.text_content()
+    with page.expect_response(lambda r: r.url.endswith("/episodes") and r.request.method == "POST") as posted:
+        suggestions.first.click()
+    assert posted.value.status == 202 and page.input_value("#instruction") == first
+    wait_episode(server["base"], posted.value.json()["id"])
+    assert not page.js_errors, page.js_errors
