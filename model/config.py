@@ -40,7 +40,7 @@ class ModelConfig:
     heads: int = 4
     head_dim: int = 32
     dropout: float = 0.1
-    film: bool = True  # condition voxel features on language and skill before patchifying (docs/architecture.md)
+    film: bool = True  # condition the features on language and skill before patchifying (docs/lab/language.md)
     # FiLM the full-resolution features the translation heatmap is read from, on the same
     # condition: the language then selects among the candidate targets right where they are scored.
     late_film: bool = False
