@@ -214,8 +214,10 @@ def scene_from_outputs(outputs: dict, model_config, action, trace, expert=None, 
         scene.coarse_positions = bounds[:3] + (cells.numpy() + 0.5) * edge
         scene.coarse_probabilities = top.values.numpy()
         scene.coarse_edge = float(edge.min())
-    else:
+    elif "voxels" in outputs:
         scene = scene_from_voxels(outputs["voxels"][0], bounds, action, trace, expert=expert, title=title)
+    else:  # the image baseline reads no points: the poses and its heatmap's best cells alone
+        scene = _scene(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.float32), action, trace, expert, title)
     scene.bottom_level = design
     scene.__post_init__()
     return scene
