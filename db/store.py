@@ -146,10 +146,17 @@ class Store(SkillLogReads):
         status: str = "queued",
         server_id: int | None = None,
         notes: dict | None = None,
+        lease: "Lease | None" = None,
     ) -> int:
+        """A new episode; with `lease`, queued as that server's only while its lease holds."""
         check(source, SOURCES, "source")
         check(status, STATUSES, "status")
         with self._tx() as s:
+            if lease is not None:
+                server_id = lease.server_id
+                if s.scalar(select(Server.id).where(Server.id == lease.server_id, Server.token == lease.token)
+                            .with_for_update()) is None:
+                    raise LeaseLostError(f"server {lease.server_id}'s lease is gone: it cannot queue episodes")
             ep = Episode(
                 task=task, instruction=instruction, source=source, variation=variation, seed=seed,
                 run_id=run_id, forced_code=forced_code, max_steps=max_steps, status=status, server_id=server_id,
@@ -335,7 +342,10 @@ class Store(SkillLogReads):
         """Fail the unfinished episodes `which` selects, ended now, or at their server's last beat
         where `last_beats` ({server id: time}) knows it (the episode ran no longer than its server)."""
         now = utcnow()
-        eps = s.scalars(select(Episode).where(Episode.status.in_(("queued", "running")), which)).all()
+        # locked as they are read (PostgreSQL; SQLite's writer already holds the database): an owner's
+        # verdict committed meanwhile is seen, not overwritten
+        eps = s.scalars(select(Episode).where(Episode.status.in_(("queued", "running")), which)
+                        .with_for_update()).all()
         for ep in eps:
             ended = (last_beats or {}).get(ep.server_id, now)
             if ep.started_at is not None:

@@ -32,7 +32,8 @@ MAX_INSTRUCTION_CHARS = 500
 
 def clean_instruction(value) -> str:
     """The one check of an instruction, at the edge and inside alike: a non-empty string of valid
-    Unicode (no lone surrogate) without control characters (NUL and the others), at most
+    Unicode (no lone surrogate) without control characters (NUL and the others; tabs and line breaks
+    become spaces), at most
     MAX_INSTRUCTION_CHARS long; format characters (bidi overrides, zero-width joiners and spaces)
     are removed and the rest NFKC-normalised, so what is read and logged is what a page shows,
     never re-ordered. A ValueError says what was wrong without repeating the text."""
@@ -42,6 +43,7 @@ def clean_instruction(value) -> str:
         value.encode("utf-8")
     except UnicodeEncodeError:
         raise ValueError("the instruction is not valid Unicode (it holds a lone surrogate)") from None
+    value = value.replace("\t", " ").replace("\r", " ").replace("\n", " ")  # a pasted line break is a space
     controls = sorted({f"U+{ord(c):04X}" for c in value if unicodedata.category(c) == "Cc"})
     if controls:
         raise ValueError(f"the instruction holds control characters ({', '.join(controls[:5])}): type plain text")

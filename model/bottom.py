@@ -62,8 +62,9 @@ class BottomLevel(nn.Module):
     def action_resolution(self) -> float:
         """The edge of the finest cell an action can be placed in, metres (the largest over the axes):
         twice the farthest any of a fixed spread of positions in the bounds moves when snapped."""
+        device = next(self.buffers(), torch.empty(0)).device
         low, high = torch.tensor(self.cfg.bounds[:3]), torch.tensor(self.cfg.bounds[3:])
-        probe = low + torch.rand(256, 3, generator=torch.Generator().manual_seed(0)) * (high - low)
+        probe = (low + torch.rand(256, 3, generator=torch.Generator().manual_seed(0)) * (high - low)).to(device)
         return round(float((self.snap(probe) - probe).abs().max() * 2), 4)
 
 

@@ -135,7 +135,7 @@ class ModelConfig:
             raise ValueError(f"c2f_extent must be in (0, 1] metres and c2f_focus_noise >= 0, got "
                              f"{self.c2f_extent}, {self.c2f_focus_noise}")
         if self.policy == "c2f":  # the fine grid must hold the target wherever the noisy focus puts it
-            coarse = min(h - l for l, h in zip(self.bounds[:3], self.bounds[3:])) / self.c2f_voxels
+            coarse = max(h - l for l, h in zip(self.bounds[:3], self.bounds[3:])) / self.c2f_voxels  # the widest axis
             if self.c2f_focus_noise * coarse >= self.c2f_extent / 2:
                 raise ValueError(f"c2f_focus_noise {self.c2f_focus_noise} coarse cells ({self.c2f_focus_noise * coarse:.3f} m) "
                                  f"must stay inside half the fine grid's extent ({self.c2f_extent / 2:.3f} m)")

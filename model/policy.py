@@ -115,6 +115,9 @@ class PerceiverPolicy(BottomLevel):
         super().__init__(cfg)
         feat, dim = cfg.voxel_feature_dim, cfg.latent_dim
         self.voxelizer = Voxelizer(cfg.bounds, cfg.voxel_size)
+        # the grid's geometry as buffers, so it moves with the module (the Voxelizer is no module)
+        self.register_buffer("low", self.voxelizer.bounds[:3].clone(), persistent=False)
+        self.register_buffer("cell", self.voxelizer.voxel_size.clone(), persistent=False)
         self.conditioning = Conditioning(cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill)
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), act())
         self.level = VoxelLevel(cfg, cfg.voxel_size, cfg.patch_size, self.conditioning.condition_dim)
@@ -136,9 +139,8 @@ class PerceiverPolicy(BottomLevel):
         translation, features, latents = self.level(voxels, proprio_features, context, context_mask, condition)
         pooled = torch.cat([self.spatial_softmax(features), features.amax(dim=(2, 3, 4)), latents.mean(dim=1),
                             proprio_features], dim=-1)
-        low = self.voxelizer.bounds[:3].expand(batch, 3)
-        cell = self.voxelizer.voxel_size.expand(batch, 3)
-        return {"translation": translation, "translation_low": low, "translation_cell": cell, "voxels": voxels,
+        return {"translation": translation, "translation_low": self.low.expand(batch, 3),
+                "translation_cell": self.cell.expand(batch, 3), "voxels": voxels,
                 **self.heads(pooled)}
 
     def loss(self, outputs: dict, targets: dict) -> tuple[dict, dict]:
@@ -147,8 +149,7 @@ class PerceiverPolicy(BottomLevel):
         return losses(outputs, {**targets, "translation": flat}), {"translation_accuracy": accuracy(outputs, flat)}
 
     def snap(self, positions: torch.Tensor) -> torch.Tensor:
-        v = self.voxelizer
-        return cell_centres(grid_cells(positions, v.bounds[:3], v.voxel_size, v.size), v.bounds[:3], v.voxel_size)
+        return cell_centres(grid_cells(positions, self.low, self.cell, self.cfg.voxel_size), self.low, self.cell)
 
 
 def voxel_targets(outputs: dict, positions: torch.Tensor) -> torch.Tensor:

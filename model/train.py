@@ -283,6 +283,10 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
 
         done = step + 1
         out_of_time = minutes is not None and elapsed >= minutes * 60
+        if minutes is not None and world > 1:  # every rank stops at the same step, or the others would wait forever
+            flag = torch.tensor([float(out_of_time)])
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+            out_of_time = bool(flag.item())
         for mark in snapshot_minutes:
             snapshot = out / snapshot_name(mark)
             if elapsed >= mark * 60 and not snapshot.exists() and rank == 0:

@@ -158,7 +158,7 @@ def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_siz
     check_indices(first, demos)
     swept = sweep_stale(Path(root))
     if swept and progress:
-        print(f"cleared {swept} lock files and unfinished demo folders a killed collect left under {root}")
+        print(f"cleared {swept} unfinished demo folders a killed collect left under {root}")
     jobs = [(task, index) for task in tasks for index in range(first, first + demos)]
     results: list[CollectResult] = []
     bar = tqdm(total=len(jobs), desc="collect", unit="demo", disable=not progress)
@@ -179,9 +179,11 @@ def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_siz
 
 
 def sweep_stale(root: Path) -> int:
-    """Clear what a killed `collect` left under `root`: each demo index's lock file that nobody holds
-    (a live collect holds its own, and keeps them) with the unfinished `.tmp` folders of that index,
-    and `.tmp` folders whose index has no lock at all. Returns how many files and folders went."""
+    """Clear what a killed `collect` left under `root`: the unfinished `.tmp` folders of each demo
+    index whose lock nobody holds (a kill releases a lock: flock dies with its process; a live
+    collect holds its own), and those of an index without a lock file. The lock files stay: removing
+    one that another collect is about to open would let two writers hold "the" lock. Returns how
+    many folders went."""
     cleared = 0
     locks = root / LOCKS
     for lock_file in sorted(locks.glob("*/index_*.lock")) if locks.is_dir() else []:
@@ -193,8 +195,6 @@ def sweep_stale(root: Path) -> int:
             continue
         try:
             cleared += _clean_leftovers(root, task, index)
-            lock_file.unlink(missing_ok=True)
-            cleared += 1
         finally:
             lock.release()
     for leftover in sorted(root.glob("*/.seed_*.tmp")):  # no lock file left to say whose they were

@@ -90,10 +90,14 @@ class EpisodeRunner:
                                      "failed its episodes): it takes no more episodes; restart it")
             if self._queue.full():
                 raise QueueFullError(f"{self._queue.maxsize} episodes are already queued; try again later")
-            episode_id = self.store.create_episode(task, instruction, "live", variation=variation, seed=seed,
-                                                   run_id=run_id, forced_code=force_code, max_steps=max_steps,
-                                                   notes=notes,
-                                                   server_id=self.lease.server_id if self.lease else None)
+            try:
+                episode_id = self.store.create_episode(task, instruction, "live", variation=variation, seed=seed,
+                                                       run_id=run_id, forced_code=force_code, max_steps=max_steps,
+                                                       notes=notes, lease=self.lease)
+            except LeaseLostError:  # swept before the next beat could say so
+                self.lease_lost.set()
+                raise LeaseGoneError("this server lost its lease on the skill log (a peer found it silent and "
+                                     "failed its episodes): it takes no more episodes; restart it") from None
             self._queue.put_nowait(EpisodeJob(episode_id, task, variation, seed, instruction, max_steps, force_code))
         return episode_id
 

@@ -230,6 +230,8 @@ def test_an_episode_is_written_only_while_its_server_holds_the_lease(url):
     assert (after["status"], after["failure"], len(after["steps"])) == ("failed", "server_restart", 1)
     assert store.beat(paused) is False and peer.beat(me) is True  # the paused one learns it is gone
     assert store.retire_server(paused) == 0  # and stopping fails nothing of anyone's
+    with pytest.raises(LeaseLostError, match="cannot queue episodes"):  # nor can it queue one
+        store.create_episode("a", "x", "live", lease=paused)
     reused = Lease(paused.server_id, "not-the-token")  # its id given again: the token tells them apart
     other = peer.create_episode("a", "x", "live", server_id=me.server_id)
     with pytest.raises(LeaseLostError):

@@ -133,8 +133,9 @@ def test_what_a_killed_collect_left_is_cleared_but_a_running_ones_locks_are_kept
     for folder in (stale_tmp, orphan_tmp, held_tmp):
         folder.mkdir(parents=True)
     with FileLock(held_lock):  # a live collect is recording index 5
-        assert sweep_stale(tmp_path) == 3
-        assert held_lock.exists() and held_tmp.exists()
-    assert not stale_lock.exists() and not stale_tmp.exists() and not orphan_tmp.exists()
-    assert sweep_stale(tmp_path) == 2  # once nobody holds it, index 5's lock and folder go too
+        assert sweep_stale(tmp_path) == 2
+        assert held_tmp.exists()
+    assert not stale_tmp.exists() and not orphan_tmp.exists()
+    assert stale_lock.exists()  # an unheld lock file is no lock; removing it could let two writers in
+    assert sweep_stale(tmp_path) == 1  # once nobody holds it, index 5's unfinished folder goes too
     assert sweep_stale(tmp_path) == 0
