@@ -350,7 +350,7 @@ export function probeView(probe) {
           el("td", { text: row.word }), el("td", { text: row.change }), el("td", {}, chip(row.code)),
           ...deltaCells(row, maxT, maxR), el("td", { text: row.move ?? "" }), el("td", { text: row.nearest ?? "" })))))));
   }
-  return parts;
+  return parts.filter((part) => part);  // replaceChildren would write a null as the text "null"
 }
 
 // For a view that a reader's actions reload: each call starts a request and returns its check, true

@@ -55,11 +55,13 @@ class Recipe:
 
 
 RECIPES: dict[str, Recipe] = {
-    # The shipped agent's recipe on the pretrained text encoder (MiniLM, the cpu default).
+    # The shipped agent's recipe: the coarse-to-fine bottom level, chosen over views on the selection seeds at
+    # 20 and 60 training minutes (docs/lab/bottom-levels.md), on the pretrained text encoder (MiniLM).
     "default": Recipe(
-        stages=(Stage("train", "cpu", 6000),),
-        decodings=(Decoding("local_mean"), Decoding("argmax"), Decoding("shift_press", grasp_axis=0.05)),
-        description="cpu (MiniLM) for 6,000 steps on 80 demos; decoding chosen on the selection seeds"),
+        stages=(Stage("train", "c2f", 25000),),
+        decodings=(Decoding("local_mean"), Decoding("argmax")),
+        description="c2f (two 32^3 grids, 1 cm; MiniLM) for 25,000 steps on 80 demos; decoding chosen on the "
+                    "selection seeds"),
     # Minutes, for tests and smoke runs.
     "tiny": Recipe(stages=(Stage("train", "tiny", 20), Stage("tune", "tiny:lr=0.0002", 25)), demos=1,
                    decodings=(Decoding("argmax"), Decoding("local_mean")),

@@ -68,6 +68,8 @@ def _validation_error(error: dict) -> dict:
     (it may be a script, a lone surrogate or a 5,000-character paste); a location's names are made
     printable so the answer can always be written."""
     message = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
+    if error.get("type") == "string_unicode":  # pydantic's words for a lone surrogate read as a parser's
+        message = "not valid Unicode (the text holds a lone surrogate)"
     loc = [part if isinstance(part, int) else str(part).encode("utf-8", "backslashreplace").decode("utf-8")[:80]
            for part in error.get("loc", ())]
     return {"loc": loc, "msg": message.encode("utf-8", "backslashreplace").decode("utf-8"),

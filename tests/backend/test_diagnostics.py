@@ -40,11 +40,13 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
     expected = {demo.steps[k]["phase"] for k in demo.keyframes}
     assert set(row["phases"]) == expected and len(expected) > 1
     assert sum(p["transitions"] for p in row["phases"].values()) == keyframes
-    # the scene-blind guess: with two demos, each target guessed as the other demo's
+    # the scene-blind guess: with two demos, each target guessed as the mean of the other demo's in its phase
     phase = demo.steps[demo.keyframes[0]]["phase"]
-    (a,), (b,) = ([k for k in d.keyframes if d.steps[k]["phase"] == phase] for d in demos)
-    apart = np.linalg.norm(np.subtract(demos[0].keyframe_action(a).position, demos[1].keyframe_action(b).position))
-    assert row["phases"][phase]["guess_median_m"] == pytest.approx(apart, abs=1e-4)
+    first, other = ([np.asarray(d.keyframe_action(k).position) for k in d.keyframes if d.steps[k]["phase"] == phase]
+                    for d in demos)
+    errors = [np.linalg.norm(p - np.mean(other, axis=0)) for p in first] + \
+             [np.linalg.norm(p - np.mean(first, axis=0)) for p in other]
+    assert row["phases"][phase]["guess_median_m"] == pytest.approx(np.median(errors), abs=1e-4)
     # stays put: counted over the transitions whose target is over 5 cm from the gripper at the input
     for name, values in row["phases"].items():
         moves = sum(np.linalg.norm(np.subtract(d.keyframe_action(k).position, d.steps[s]["gripper_pose"][:3])) > 0.05

@@ -115,12 +115,13 @@ def test_each_bottom_level_shows_what_it_read_and_its_heatmaps(name):
                        translation_top=[{"position": [0.2, 0.0, 0.9], "probability": 0.5}])
     scene = scene_from_outputs(outputs, cfg, action, trace, title="t")
     assert scene.bottom_level == cfg.policy and len(scene.voxel_centers) > 0
-    inside = np.all((scene.voxel_centers >= low.numpy() - 1e-6) & (scene.voxel_centers <= high.numpy() + 1e-6), axis=1)
-    assert inside.all()  # every shown cell lies in the scene, wherever its grid was
+    half = scene.edges[:, None] / 2 + 1e-6  # a cell holding a point near the edge may straddle it
+    inside = np.all((scene.voxel_centers >= low.numpy() - half) & (scene.voxel_centers <= high.numpy() + half), axis=1)
+    assert inside.all()  # every shown cell holds a point of the scene, wherever its grid was
     assert (scene.coarse_positions is not None) == (cfg.policy == "c2f")
     assert (scene.view_heatmaps is not None) == (cfg.policy == "views")
     if cfg.policy == "c2f":  # fine voxels inside the crop, coarse ones around it: two sizes
-        assert set(np.round(scene.edges, 4)) == {round(cfg.c2f_extent / cfg.c2f_voxels, 4), round(1.0 / cfg.c2f_voxels, 4)}
+        assert {round(float(e), 4) for e in scene.edges} == {round(cfg.c2f_extent / cfg.c2f_voxels, 4), round(1.0 / cfg.c2f_voxels, 4)}
     if cfg.policy == "views":
         assert scene.view_heatmaps.shape == (len(cfg.views), cfg.view_size, cfg.view_size)
         np.testing.assert_allclose(scene.view_heatmaps.sum(axis=(1, 2)), 1.0, atol=1e-4)

@@ -227,7 +227,7 @@ def test_an_episode_is_written_only_while_its_server_holds_the_lease(url):
         with pytest.raises(LeaseLostError, match=f"episode {episode} is no longer this server's"):
             write()
     after = store.get_episode(episode)
-    assert (after["status"], after["failure"], len(after["steps"])) == ("failed", "server_restart", 1)
+    assert (after["status"], after["failure"], after["steps"]) == ("failed", "server_restart", 1)
     assert store.beat(paused) is False and peer.beat(me) is True  # the paused one learns it is gone
     assert store.retire_server(paused) == 0  # and stopping fails nothing of anyone's
     with pytest.raises(LeaseLostError, match="cannot queue episodes"):  # nor can it queue one

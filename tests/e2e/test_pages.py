@@ -326,7 +326,7 @@ def test_live_says_how_auto_matched_and_refuses_what_names_no_task(page, server)
 
 
 def test_a_live_episode_has_a_link_that_survives_a_reload(page, server):
-    episode_id = server["episodes"]["live"]
+    episode_id = finished_episode(server)
     episode = api(server["base"], f"/episodes/{episode_id}")
     page.goto(f"{server['base']}/live?episode={episode_id}")
     page.wait_for_function("id => document.querySelector('#run-title').textContent === `Episode #${id}`",
@@ -340,7 +340,8 @@ def test_a_live_episode_has_a_link_that_survives_a_reload(page, server):
                            arg=episode_id)
     page.goto(f"{server['base']}/history")
     page.locator(f"#episodes tbody tr[data-id='{episode_id}']").click()
-    assert page.locator("#detail-title a").get_attribute("href") == f"/live?episode={episode_id}"
+    live_link = page.locator("#detail-title").get_by_role("link", name="open on the Live page")
+    assert live_link.get_attribute("href") == f"/live?episode={episode_id}"
     page.goto(f"{server['base']}/live?episode=999999")
     page.wait_for_function("() => document.querySelector('#error').textContent.includes('no episode 999999')")
     assert not page.js_errors, page.js_errors

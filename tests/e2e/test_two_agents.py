@@ -28,7 +28,7 @@ def test_the_live_page_runs_one_instruction_on_both_agents_and_skills_shows_eith
     try:
         page.goto(server["base"] + "/live")
         page.wait_for_selector("#agent-label:not(.hidden)")
-        assert page.locator("#agent option").all_inner_texts()[0].startswith("left (tiny-multi_lang")
+        assert page.locator("#agent option").all_inner_texts()[0].startswith("left (Perceiver over one voxel grid, tiny-multi_lang")
         assert page.locator("#agent option").count() == 2
         page.fill("#instruction", "open the top drawer")
         page.fill("#max-steps", "2")

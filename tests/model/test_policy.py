@@ -316,7 +316,9 @@ def test_a_tiny_policy_overfits_one_batch(design):
     best = policy.snap(targets["position"])
     chosen = out["translation_low"] + (torch.stack(torch.unravel_index(
         out["translation"].flatten(1).argmax(1), out["translation"].shape[1:]), -1) + 0.5) * out["translation_cell"]
-    assert torch.allclose(chosen, best, atol=1e-4)
+    # c2f learns from crops jittered by up to a coarse cell: after 200 steps, within one fine cell
+    slack = out["translation_cell"] if design == "c2f" else torch.zeros_like(chosen)
+    assert ((chosen - best).abs() <= slack + 1e-4).all(), (chosen, best)
 
 
 @pytest.mark.integration

@@ -320,7 +320,7 @@ def test_parameters_that_start_at_zero_learn(overfit_run):
     run, config, _ = overfit_run
     trained = load_checkpoint(run / "checkpoint.pt")["weights"]
     zero_start = [name for name, p in ExPerActNet(config.model).named_parameters() if not p.detach().any()]
-    assert "policy.film.weight" in zero_start
+    assert "policy.level.film.weight" in zero_start
     # 500 steps here move each of them to at least 0.15 somewhere; with the trust ratio none passed 0.003
     stuck = {name: float(trained[name].abs().max()) for name in zero_start if trained[name].abs().max() < 0.02}
     assert not stuck, stuck
@@ -454,8 +454,8 @@ def test_a_fine_tune_starts_from_another_runs_weights_and_adds_the_hover_head(de
 
 
 def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(demos, encoder, tmp_path):
-    # both tasks' experts approach 10 (turn_tap) or 12 cm (meat_off_grill) straight above the grasp,
-    # and meat_off_grill's carry ends 12 cm above where the meat is put down
+    # meat_off_grill's expert approaches 12 cm straight above the grasp and its carry ends 12 cm above
+    # where the meat is put down; turn_tap's (RLBench's two waypoints) grasps at once, without a hover
     config = get_config("tiny:steps=10:log_every=5:dropout=0.0:hover_heights=0.1/0.12")
     dataset = DemoDataset(demos, demo_augmentation=False)
     indices = list(range(len(dataset)))
@@ -468,7 +468,7 @@ def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(d
         below = demo.keyframe_action(demo.keyframes[transition.timestep + 1]).position if phase in ("approach", "move") else own
         assert targets["position"][i].tolist() == pytest.approx(list(below), abs=1e-6)
         phases.setdefault(phase, set()).add((demo.task, int(targets["hover"][i])))
-    assert phases["approach"] == {("turn_tap", 1), ("meat_off_grill", 2)}
+    assert phases["approach"] == {("meat_off_grill", 2)}
     assert phases["move"] == {("meat_off_grill", 2)}
     assert phases["grasp"] == {("turn_tap", 0), ("meat_off_grill", 0)}
 
