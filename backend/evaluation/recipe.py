@@ -60,7 +60,7 @@ RECIPES: dict[str, Recipe] = {
     "default": Recipe(
         stages=(Stage("train", "c2f", 25000),),
         decodings=(Decoding("local_mean"), Decoding("argmax")),
-        description="c2f (two 32^3 grids, 1 cm; MiniLM) for 25,000 steps on 80 demos; decoding chosen on the "
+        description="c2f (two 20^3 grids, 1 cm; MiniLM) for 25,000 steps on 80 demos; decoding chosen on the "
                     "selection seeds"),
     # Minutes, for tests and smoke runs.
     "tiny": Recipe(stages=(Stage("train", "tiny", 20), Stage("tune", "tiny:lr=0.0002", 25)), demos=1,

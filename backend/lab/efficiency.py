@@ -83,6 +83,8 @@ def to_markdown(report: dict) -> str:
 
 
 def plot(report: dict, path: str | Path) -> Path:
+    from matplotlib.ticker import NullLocator
+
     from backend.evaluation.figures import plt, save_figure
 
     fig, ax = plt.subplots(figsize=(6.5, 4))
@@ -97,6 +99,7 @@ def plot(report: dict, path: str | Path) -> Path:
     ax.set_xscale("log")
     marks = sorted({p["minutes"] for points in report["points"].values() for p in points})
     ax.set_xticks(marks, [f"{m:g}" for m in marks])
+    ax.xaxis.set_minor_locator(NullLocator())  # a log axis labels 30, 40 as 3x10^1
     ax.set_xlabel("minutes of training on this 2-core machine")
     ax.set_ylabel(f"success on the selection seeds (%), {report['episodes_per_task']} a task")
     ax.set_ylim(0, 100)
