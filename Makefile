@@ -4,18 +4,23 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install serve test test-fast test-unit test-integration test-e2e bench agent table1 efficiency clean
+.PHONY: install serve lint test test-fast test-unit test-integration test-e2e bench agent table1 efficiency clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[test,dev]'
 	touch $@
 
 install: $(BIN)/.installed
 
 serve: install
 	$(BIN)/experact serve
+
+# ruff's lint and format check (pyproject.toml [tool.ruff]); `ruff format .` fixes the second.
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 # The whole suite, all three tiers (tests/conftest.py): what CI runs (.ci/run).
 test: install
