@@ -4,5 +4,13 @@ from .session import DatabaseError, init_db, make_engine, url_kind
 from .store import Lease, LeaseLostError, Store
 from .words import instruction_words
 
-__all__ = ["DatabaseError", "Lease", "LeaseLostError", "Store", "init_db", "instruction_words", "make_engine",
-           "url_kind"]
+__all__ = [
+    "DatabaseError",
+    "Lease",
+    "LeaseLostError",
+    "Store",
+    "init_db",
+    "instruction_words",
+    "make_engine",
+    "url_kind",
+]

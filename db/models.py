@@ -84,7 +84,9 @@ class Episode(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="SET NULL"))
-    server_id: Mapped[int | None] = mapped_column(ForeignKey("servers.id", ondelete="SET NULL"))  # who runs it
+    server_id: Mapped[int | None] = mapped_column(
+        ForeignKey("servers.id", ondelete="SET NULL")
+    )  # who runs it
     task: Mapped[str]
     variation: Mapped[int | None]
     seed: Mapped[int | None]
@@ -118,7 +120,9 @@ class Step(Base):
     trace: Mapped[dict] = mapped_column(JSON)
     phase: Mapped[str | None]
     scene: Mapped[bytes | None] = mapped_column(LargeBinary)
-    nearest: Mapped[str | None]  # the task part the action's target ended nearest to (the simulator's, after it)
+    nearest: Mapped[
+        str | None
+    ]  # the task part the action's target ended nearest to (the simulator's, after it)
 
 
 class Frame(Base):

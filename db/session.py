@@ -119,7 +119,9 @@ def _v1_to_v2(conn: Connection) -> None:
     if "servers" not in tables:
         Server.__table__.create(conn)
     if "server_id" not in {column["name"] for column in inspect(conn).get_columns("episodes")}:
-        conn.exec_driver_sql("ALTER TABLE episodes ADD COLUMN server_id INTEGER REFERENCES servers(id) ON DELETE SET NULL")
+        conn.exec_driver_sql(
+            "ALTER TABLE episodes ADD COLUMN server_id INTEGER REFERENCES servers(id) ON DELETE SET NULL"
+        )
 
 
 def _v2_to_v3(conn: Connection) -> None:
@@ -134,18 +136,26 @@ def _v2_to_v3(conn: Connection) -> None:
         conn.exec_driver_sql("ALTER TABLE predictions ADD COLUMN task VARCHAR")
     if "source" in {column["name"] for column in inspect(conn).get_columns("skill_words")}:
         return  # made by a version-0 database's create_all, already per source
-    old_tasks = Counter({(code, task): n for code, task, n in conn.exec_driver_sql(
-        "SELECT code, task, count FROM skill_tasks")})
+    old_tasks = Counter(
+        {
+            (code, task): n
+            for code, task, n in conn.exec_driver_sql("SELECT code, task, count FROM skill_tasks")
+        }
+    )
     words, tasks = Counter(), Counter()
     steps = conn.exec_driver_sql(
         "SELECT s.skill_code, e.instruction, e.task, e.source FROM steps s JOIN episodes e ON e.id = s.episode_id "
-        "WHERE s.skill_code IS NOT NULL AND NOT s.forced")
+        "WHERE s.skill_code IS NOT NULL AND NOT s.forced"
+    )
     for code, instruction, task, source in steps:
         words.update({(code, word, source): n for word, n in Counter(instruction_words(instruction)).items()})
         tasks[(code, task, source)] += 1
     for code, instruction in conn.exec_driver_sql(
-            "SELECT skill_code, instruction FROM predictions WHERE skill_code IS NOT NULL"):
-        words.update({(code, word, "predict"): n for word, n in Counter(instruction_words(instruction)).items()})
+        "SELECT skill_code, instruction FROM predictions WHERE skill_code IS NOT NULL"
+    ):
+        words.update(
+            {(code, word, "predict"): n for word, n in Counter(instruction_words(instruction)).items()}
+        )
     from_steps = Counter()
     for (code, task, _), n in tasks.items():
         from_steps[(code, task)] += n
@@ -165,19 +175,40 @@ def _v3_to_v4(conn: Connection) -> None:
         conn.exec_driver_sql("ALTER TABLE steps ADD COLUMN nearest VARCHAR")
     # Always rebuilt (idempotent): version 3's step above creates these tables from the current
     # models, so a run_id column alone does not say the counts are per run.
-    old_words = Counter({(c, w, src): int(n) for c, w, src, n in conn.exec_driver_sql(
-        "SELECT code, word, source, SUM(count) FROM skill_words GROUP BY code, word, source")})
-    old_tasks = Counter({(c, t, src): int(n) for c, t, src, n in conn.exec_driver_sql(
-        "SELECT code, task, source, SUM(count) FROM skill_tasks GROUP BY code, task, source")})
+    old_words = Counter(
+        {
+            (c, w, src): int(n)
+            for c, w, src, n in conn.exec_driver_sql(
+                "SELECT code, word, source, SUM(count) FROM skill_words GROUP BY code, word, source"
+            )
+        }
+    )
+    old_tasks = Counter(
+        {
+            (c, t, src): int(n)
+            for c, t, src, n in conn.exec_driver_sql(
+                "SELECT code, task, source, SUM(count) FROM skill_tasks GROUP BY code, task, source"
+            )
+        }
+    )
     words, tasks = Counter(), Counter()
-    uses = list(conn.exec_driver_sql(
-        "SELECT s.skill_code, e.instruction, e.task, e.source, e.run_id FROM steps s "
-        "JOIN episodes e ON e.id = s.episode_id WHERE s.skill_code IS NOT NULL AND NOT s.forced"))
-    uses += [(code, instruction, task, "predict", run_id) for code, instruction, task, run_id in conn.exec_driver_sql(
-        "SELECT skill_code, instruction, task, run_id FROM predictions WHERE skill_code IS NOT NULL AND NOT forced")]
+    uses = list(
+        conn.exec_driver_sql(
+            "SELECT s.skill_code, e.instruction, e.task, e.source, e.run_id FROM steps s "
+            "JOIN episodes e ON e.id = s.episode_id WHERE s.skill_code IS NOT NULL AND NOT s.forced"
+        )
+    )
+    uses += [
+        (code, instruction, task, "predict", run_id)
+        for code, instruction, task, run_id in conn.exec_driver_sql(
+            "SELECT skill_code, instruction, task, run_id FROM predictions WHERE skill_code IS NOT NULL AND NOT forced"
+        )
+    ]
     for code, instruction, task, source, run_id in uses:
         run = NO_RUN if run_id is None else run_id
-        words.update({(code, word, source, run): n for word, n in Counter(instruction_words(instruction)).items()})
+        words.update(
+            {(code, word, source, run): n for word, n in Counter(instruction_words(instruction)).items()}
+        )
         if task:
             tasks[(code, task, source, run)] += 1
     for counts, old in ((words, old_words), (tasks, old_tasks)):
@@ -197,8 +228,10 @@ def _replace_counts(conn: Connection, words: Counter, tasks: Counter) -> None:
         conn.exec_driver_sql(f"DROP TABLE {table.name}")
         table.create(conn)
         if counts:
-            conn.execute(table.insert(), [dict(zip(("code", key, "source", "run_id"), k), count=n)
-                                          for k, n in counts.items()])
+            conn.execute(
+                table.insert(),
+                [dict(zip(("code", key, "source", "run_id"), k), count=n) for k, n in counts.items()],
+            )
 
 
 def _v4_to_v5(conn: Connection) -> None:
@@ -216,8 +249,14 @@ def _v5_to_v6(conn: Connection) -> None:
         conn.exec_driver_sql("ALTER TABLE episodes ADD COLUMN notes JSON")
 
 
-MIGRATIONS: list[Callable[[Connection], None]] = [_v0_to_v1, _v1_to_v2, _v2_to_v3, _v3_to_v4, _v4_to_v5,
-                                                  _v5_to_v6]
+MIGRATIONS: list[Callable[[Connection], None]] = [
+    _v0_to_v1,
+    _v1_to_v2,
+    _v2_to_v3,
+    _v3_to_v4,
+    _v4_to_v5,
+    _v5_to_v6,
+]
 
 
 def _stamp(conn: Connection, version: int) -> None:

@@ -25,21 +25,29 @@ class SkillLogReads:
 
     _reader: sessionmaker[Session]
 
-    def skill_words(self, code: int | None = None, sources: tuple[str, ...] | None = None,
-                    runs: tuple[int, ...] | None = None) -> dict[int, dict[str, int]]:
+    def skill_words(
+        self,
+        code: int | None = None,
+        sources: tuple[str, ...] | None = None,
+        runs: tuple[int, ...] | None = None,
+    ) -> dict[int, dict[str, int]]:
         """{code: {word: count}}, words most counted first; only codes with counts. `sources` (of
         SOURCES; None: all) picks which uses count: the episodes' (live, eval), /predict's; `runs`
         (None: all) whose: one agent's runs, since each model has its own codes."""
         return self._counts(SkillWord, SkillWord.word, code, sources, runs)
 
-    def skill_tasks(self, sources: tuple[str, ...] | None = None,
-                    runs: tuple[int, ...] | None = None) -> dict[int, dict[str, int]]:
+    def skill_tasks(
+        self, sources: tuple[str, ...] | None = None, runs: tuple[int, ...] | None = None
+    ) -> dict[int, dict[str, int]]:
         return self._counts(SkillTask, SkillTask.task, None, sources, runs)
 
-    def _counts(self, model, key, code: int | None, sources: tuple[str, ...] | None,
-                runs: tuple[int, ...] | None) -> dict[int, dict[str, int]]:
+    def _counts(
+        self, model, key, code: int | None, sources: tuple[str, ...] | None, runs: tuple[int, ...] | None
+    ) -> dict[int, dict[str, int]]:
         total = func.sum(model.count).label("total")
-        query = select(model.code, key, total).group_by(model.code, key).order_by(model.code, total.desc(), key)
+        query = (
+            select(model.code, key, total).group_by(model.code, key).order_by(model.code, total.desc(), key)
+        )
         if code is not None:
             query = query.where(model.code == code)
         if sources is not None:
@@ -53,7 +61,9 @@ class SkillLogReads:
                 out.setdefault(c, {})[k] = int(n)
         return out
 
-    def skill_usage(self, sources: tuple[str, ...] | None = None, runs: tuple[int, ...] | None = None) -> dict[int, dict]:
+    def skill_usage(
+        self, sources: tuple[str, ...] | None = None, runs: tuple[int, ...] | None = None
+    ) -> dict[int, dict]:
         """Per code, what the episodes' own uses of it were (forced ones left out; /predict calls have
         no episode): steps, episodes, the expert phases they matched, the step indices (a histogram),
         the share of its actions that close the gripper, their mean height (m) and the task parts
@@ -74,11 +84,20 @@ class SkillLogReads:
 
         closes = func.sum(case((Step.action["gripper_open"].as_boolean().is_(False), 1), else_=0))
         height = func.sum(func.coalesce(Step.action[("position", 2)].as_float(), 0.0))
-        usage = {code: {"steps": int(steps), "episodes": int(episodes), "phases": Counter(), "step_index": {},
-                        "closes_gripper": round(int(closed) / steps, 3), "mean_height_m": round(float(up) / steps, 4),
-                        "nearest": Counter()}
-                 for code, steps, episodes, closed, up in grouped(
-                     func.count(), func.count(distinct(Step.episode_id)), closes, height)}
+        usage = {
+            code: {
+                "steps": int(steps),
+                "episodes": int(episodes),
+                "phases": Counter(),
+                "step_index": {},
+                "closes_gripper": round(int(closed) / steps, 3),
+                "mean_height_m": round(float(up) / steps, 4),
+                "nearest": Counter(),
+            }
+            for code, steps, episodes, closed, up in grouped(
+                func.count(), func.count(distinct(Step.episode_id)), closes, height
+            )
+        }
         for code, phase, n in grouped(func.count(), by=(Step.phase,)):
             usage[code]["phases"][phase or "unlabelled"] += n
         for code, t, n in grouped(func.count(), by=(Step.t,)):
@@ -90,11 +109,20 @@ class SkillLogReads:
             row["step_index"] = dict(sorted(row["step_index"].items()))
             # of the steps that recorded it (older logs did not)
             nearest = row.pop("nearest")
-            row["ends_nearest"], row["ends_nearest_known"] = dict(nearest.most_common(3)), sum(nearest.values())
+            row["ends_nearest"], row["ends_nearest_known"] = (
+                dict(nearest.most_common(3)),
+                sum(nearest.values()),
+            )
         return usage
 
-    def skill_examples(self, code: int, limit: int = 5, sources: tuple[str, ...] | None = None,
-                       task: str | None = None, runs: tuple[int, ...] | None = None) -> list[str]:
+    def skill_examples(
+        self,
+        code: int,
+        limit: int = 5,
+        sources: tuple[str, ...] | None = None,
+        task: str | None = None,
+        runs: tuple[int, ...] | None = None,
+    ) -> list[str]:
         """Distinct instructions of episodes (via their steps) and predictions using `code` (their own
         choice, not a forced one), newest first; `sources` as for `skill_words`; `task`: of that task only."""
         sources = SOURCES if sources is None else sources
@@ -102,16 +130,22 @@ class SkillLogReads:
         queries = []
         if set(sources) - {"predict"}:
             query = select(Episode.instruction, func.max(Episode.created_at).label("at")).where(
-                Episode.id.in_(used), Episode.source.in_(sources))
+                Episode.id.in_(used), Episode.source.in_(sources)
+            )
             if runs is not None:
                 query = query.where(Episode.run_id.in_(runs))
-            queries.append((query.where(Episode.task == task) if task else query).group_by(Episode.instruction))
+            queries.append(
+                (query.where(Episode.task == task) if task else query).group_by(Episode.instruction)
+            )
         if "predict" in sources:
             query = select(Prediction.instruction, func.max(Prediction.created_at).label("at")).where(
-                Prediction.skill_code == code, Prediction.forced.is_(False))
+                Prediction.skill_code == code, Prediction.forced.is_(False)
+            )
             if runs is not None:
                 query = query.where(Prediction.run_id.in_(runs))
-            queries.append((query.where(Prediction.task == task) if task else query).group_by(Prediction.instruction))
+            queries.append(
+                (query.where(Prediction.task == task) if task else query).group_by(Prediction.instruction)
+            )
         latest: dict[str, datetime] = {}
         with self._reader() as s:
             for query in queries:  # the newest `limit` of each side hold the newest `limit` overall

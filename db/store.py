@@ -28,8 +28,16 @@ from .session import for_writes, init_db, make_engine, mask_url, url_kind
 from .skill_log import SkillLogReads, check
 from .words import instruction_words
 
-_STEP_COLUMNS = (Step.t, Step.skill_code, Step.forced, Step.action, Step.confidences, Step.trace, Step.phase,
-                 Step.nearest)
+_STEP_COLUMNS = (
+    Step.t,
+    Step.skill_code,
+    Step.forced,
+    Step.action,
+    Step.confidences,
+    Step.trace,
+    Step.phase,
+    Step.nearest,
+)
 _UPSERT = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
 
 
@@ -37,6 +45,7 @@ _UPSERT = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
 class Lease:
     """A server's claim on the episodes it runs: its row in the servers table and the random token
     it registered with (a server id alone may be given again to a later server)."""
+
     server_id: int
     token: str
 
@@ -130,8 +139,11 @@ class Store(SkillLogReads):
         """The runs whose identity names this checkpoint file (by its sha256): what one agent logged,
         served or evaluated, under whatever path."""
         with self._reader() as s:
-            return tuple(run_id for run_id, identity in s.execute(select(Run.id, Run.identity).order_by(Run.id))
-                         if isinstance(identity, dict) and identity.get("sha256") == sha256)
+            return tuple(
+                run_id
+                for run_id, identity in s.execute(select(Run.id, Run.identity).order_by(Run.id))
+                if isinstance(identity, dict) and identity.get("sha256") == sha256
+            )
 
     def create_episode(
         self,
@@ -154,12 +166,28 @@ class Store(SkillLogReads):
         with self._tx() as s:
             if lease is not None:
                 server_id = lease.server_id
-                if s.scalar(select(Server.id).where(Server.id == lease.server_id, Server.token == lease.token)
-                            .with_for_update()) is None:
-                    raise LeaseLostError(f"server {lease.server_id}'s lease is gone: it cannot queue episodes")
+                if (
+                    s.scalar(
+                        select(Server.id)
+                        .where(Server.id == lease.server_id, Server.token == lease.token)
+                        .with_for_update()
+                    )
+                    is None
+                ):
+                    raise LeaseLostError(
+                        f"server {lease.server_id}'s lease is gone: it cannot queue episodes"
+                    )
             ep = Episode(
-                task=task, instruction=instruction, source=source, variation=variation, seed=seed,
-                run_id=run_id, forced_code=forced_code, max_steps=max_steps, status=status, server_id=server_id,
+                task=task,
+                instruction=instruction,
+                source=source,
+                variation=variation,
+                seed=seed,
+                run_id=run_id,
+                forced_code=forced_code,
+                max_steps=max_steps,
+                status=status,
+                server_id=server_id,
                 notes=notes,
             )
             if status == "running":
@@ -176,12 +204,21 @@ class Store(SkillLogReads):
         if lease is None:
             return
         holder = select(Server.id).where(Server.id == lease.server_id, Server.token == lease.token).exists()
-        owned = s.execute(update(Episode).where(Episode.id == episode_id, Episode.server_id == lease.server_id,
-                                                Episode.status.in_(("queued", "running")), holder)
-                          .values(status=Episode.status)).rowcount
+        owned = s.execute(
+            update(Episode)
+            .where(
+                Episode.id == episode_id,
+                Episode.server_id == lease.server_id,
+                Episode.status.in_(("queued", "running")),
+                holder,
+            )
+            .values(status=Episode.status)
+        ).rowcount
         if not owned:
-            raise LeaseLostError(f"episode {episode_id} is no longer this server's (a peer failed it, or this "
-                                 f"server's lease {lease.server_id} was swept as gone)")
+            raise LeaseLostError(
+                f"episode {episode_id} is no longer this server's (a peer failed it, or this "
+                f"server's lease {lease.server_id} was swept as gone)"
+            )
 
     def start_episode(self, episode_id: int, lease: "Lease | None" = None) -> None:
         with self._tx() as s:
@@ -209,16 +246,28 @@ class Store(SkillLogReads):
         with self._tx() as s:
             self._hold(s, episode_id, lease)
             ep = self._episode(s, episode_id)
-            s.add(Step(
-                episode_id=episode_id, t=t, skill_code=skill_code, forced=bool(forced), action=action,
-                confidences=confidences, trace=trace, phase=phase, scene=scene, nearest=nearest,
-            ))
+            s.add(
+                Step(
+                    episode_id=episode_id,
+                    t=t,
+                    skill_code=skill_code,
+                    forced=bool(forced),
+                    action=action,
+                    confidences=confidences,
+                    trace=trace,
+                    phase=phase,
+                    scene=scene,
+                    nearest=nearest,
+                )
+            )
             self._put_frames(s, episode_id, t, frames or {})
             # A forced code was not chosen by the agent from these words: it does not count.
             if skill_code is not None and not forced:
                 self._count(s, skill_code, ep.instruction, ep.task, ep.source, ep.run_id)
 
-    def add_frames(self, episode_id: int, t: int, frames: dict[str, bytes], lease: "Lease | None" = None) -> None:
+    def add_frames(
+        self, episode_id: int, t: int, frames: dict[str, bytes], lease: "Lease | None" = None
+    ) -> None:
         """Frames without a step: the final observation, after the last action."""
         with self._tx() as s:
             self._hold(s, episode_id, lease)
@@ -226,7 +275,11 @@ class Store(SkillLogReads):
             self._put_frames(s, episode_id, t, frames)
 
     def finish_episode(
-        self, episode_id: int, success: bool | None, failure: str | None, status: str = "finished",
+        self,
+        episode_id: int,
+        success: bool | None,
+        failure: str | None,
+        status: str = "finished",
         lease: "Lease | None" = None,
     ) -> None:
         """The verdict; with `lease`, only while the episode is still that server's (a peer's verdict stands)."""
@@ -252,8 +305,14 @@ class Store(SkillLogReads):
         """A /predict answer; its code counts for its words (source "predict") unless it was forced."""
         with self._tx() as s:
             p = Prediction(
-                instruction=instruction, skill_code=skill_code, action=action, trace=trace,
-                latency_ms=latency_ms, run_id=run_id, forced=bool(forced), task=task,
+                instruction=instruction,
+                skill_code=skill_code,
+                action=action,
+                trace=trace,
+                latency_ms=latency_ms,
+                run_id=run_id,
+                forced=bool(forced),
+                task=task,
             )
             s.add(p)
             s.flush()
@@ -280,17 +339,38 @@ class Store(SkillLogReads):
         check(source, SOURCES, "source")
         with self._tx() as s:
             now = utcnow()
-            ep = Episode(task=task, instruction=instruction, source=source, variation=variation, seed=seed,
-                         run_id=run_id, max_steps=max_steps, status="finished", success=success, failure=failure,
-                         created_at=now, started_at=now - timedelta(seconds=seconds), finished_at=now,
-                         seconds=seconds)
+            ep = Episode(
+                task=task,
+                instruction=instruction,
+                source=source,
+                variation=variation,
+                seed=seed,
+                run_id=run_id,
+                max_steps=max_steps,
+                status="finished",
+                success=success,
+                failure=failure,
+                created_at=now,
+                started_at=now - timedelta(seconds=seconds),
+                finished_at=now,
+                seconds=seconds,
+            )
             s.add(ep)
             s.flush()
             for step in steps:
-                s.add(Step(episode_id=ep.id, t=int(step["t"]), skill_code=step.get("skill_code"),
-                           forced=bool(step.get("forced", False)), action=step["action"],
-                           confidences=step.get("confidences", {}), trace=step.get("trace", {}),
-                           phase=step.get("phase"), nearest=step.get("nearest")))
+                s.add(
+                    Step(
+                        episode_id=ep.id,
+                        t=int(step["t"]),
+                        skill_code=step.get("skill_code"),
+                        forced=bool(step.get("forced", False)),
+                        action=step["action"],
+                        confidences=step.get("confidences", {}),
+                        trace=step.get("trace", {}),
+                        phase=step.get("phase"),
+                        nearest=step.get("nearest"),
+                    )
+                )
                 if step.get("skill_code") is not None and not step.get("forced", False):
                     self._count(s, step["skill_code"], instruction, task, source, run_id)
             return ep.id
@@ -309,14 +389,22 @@ class Store(SkillLogReads):
         """This server still lives: True while it holds its lease, False once a peer swept it as gone
         (it must then take no more work: its episodes are no longer its own)."""
         with self._tx() as s:
-            return bool(s.execute(update(Server).where(Server.id == lease.server_id, Server.token == lease.token)
-                                  .values(heartbeat_at=utcnow())).rowcount)
+            return bool(
+                s.execute(
+                    update(Server)
+                    .where(Server.id == lease.server_id, Server.token == lease.token)
+                    .values(heartbeat_at=utcnow())
+                ).rowcount
+            )
 
     def retire_server(self, lease: Lease, failure: str = "server_stopped") -> int:
         """A server that stops: its unfinished episodes fail now (not at someone's next start), and it
         leaves the table. Returns how many episodes it failed (none once its lease is gone)."""
         with self._tx() as s:
-            if s.scalar(select(Server.id).where(Server.id == lease.server_id, Server.token == lease.token)) is None:
+            if (
+                s.scalar(select(Server.id).where(Server.id == lease.server_id, Server.token == lease.token))
+                is None
+            ):
                 return 0
             failed = self._fail_unfinished(s, Episode.server_id == lease.server_id, failure)
             s.execute(delete(Server).where(Server.id == lease.server_id))
@@ -331,9 +419,15 @@ class Store(SkillLogReads):
             cutoff = utcnow() - timedelta(seconds=stale_after_s)
             own = lease.server_id if lease is not None else 0
             live = select(Server.id).where(or_(Server.heartbeat_at >= cutoff, Server.id == own))
-            last_beats = dict(s.execute(select(Server.id, Server.heartbeat_at).where(Server.id.not_in(live))).all())
-            failed = self._fail_unfinished(s, or_(Episode.server_id.is_(None), Episode.server_id.not_in(live)),
-                                           "server_restart", last_beats)
+            last_beats = dict(
+                s.execute(select(Server.id, Server.heartbeat_at).where(Server.id.not_in(live))).all()
+            )
+            failed = self._fail_unfinished(
+                s,
+                or_(Episode.server_id.is_(None), Episode.server_id.not_in(live)),
+                "server_restart",
+                last_beats,
+            )
             s.execute(delete(Server).where(Server.id.not_in(live)))
             return failed
 
@@ -344,8 +438,9 @@ class Store(SkillLogReads):
         now = utcnow()
         # locked as they are read (PostgreSQL; SQLite's writer already holds the database): an owner's
         # verdict committed meanwhile is seen, not overwritten
-        eps = s.scalars(select(Episode).where(Episode.status.in_(("queued", "running")), which)
-                        .with_for_update()).all()
+        eps = s.scalars(
+            select(Episode).where(Episode.status.in_(("queued", "running")), which).with_for_update()
+        ).all()
         for ep in eps:
             ended = (last_beats or {}).get(ep.server_id, now)
             if ep.started_at is not None:
@@ -362,25 +457,33 @@ class Store(SkillLogReads):
             s.add(Frame(episode_id=episode_id, t=t, camera=camera, png=bytes(png)))
         s.flush()  # constraint errors surface here, inside the transaction
 
-    def _count(self, s: Session, code: int, instruction: str, task: str | None, source: str,
-               run_id: int | None) -> None:
+    def _count(
+        self, s: Session, code: int, instruction: str, task: str | None, source: str, run_id: int | None
+    ) -> None:
         run = NO_RUN if run_id is None else run_id
         self._bump(s, SkillWord, "word", code, Counter(instruction_words(instruction)), source, run)
         if task:
             self._bump(s, SkillTask, "task", code, Counter({task: 1}), source, run)
 
-    def _bump(self, s: Session, model, key: str, code: int, counts: Counter, source: str, run_id: int) -> None:
+    def _bump(
+        self, s: Session, model, key: str, code: int, counts: Counter, source: str, run_id: int
+    ) -> None:
         """Add `counts` to (code, key, source, run) rows; an upsert, so concurrent writers never collide."""
         if not counts:
             return
         s.flush()
-        rows = [{"code": code, key: k, "source": source, "run_id": run_id, "count": n} for k, n in counts.items()]
+        rows = [
+            {"code": code, key: k, "source": source, "run_id": run_id, "count": n} for k, n in counts.items()
+        ]
         if self.kind in _UPSERT:
             ins = _UPSERT[self.kind](model.__table__)
-            s.execute(ins.on_conflict_do_update(
-                index_elements=["code", key, "source", "run_id"],
-                set_={"count": model.__table__.c.count + ins.excluded["count"]},
-            ), rows)
+            s.execute(
+                ins.on_conflict_do_update(
+                    index_elements=["code", key, "source", "run_id"],
+                    set_={"count": model.__table__.c.count + ins.excluded["count"]},
+                ),
+                rows,
+            )
             return
         for row in rows:  # other databases: read-modify-write inside this transaction
             existing = s.get(model, {"code": code, key: row[key], "source": source, "run_id": run_id})
@@ -400,9 +503,11 @@ class Store(SkillLogReads):
             out = _summary(ep, n)
             if with_steps:
                 out["steps_detail"] = self._steps(s, episode_id, -1)
-                out["frame_ts"] = list(s.scalars(
-                    select(Frame.t).where(Frame.episode_id == episode_id).distinct().order_by(Frame.t)
-                ))
+                out["frame_ts"] = list(
+                    s.scalars(
+                        select(Frame.t).where(Frame.episode_id == episode_id).distinct().order_by(Frame.t)
+                    )
+                )
             return out
 
     def list_episodes(
@@ -418,8 +523,12 @@ class Store(SkillLogReads):
         """(total matching, one page of summaries newest first); `runs`: of those runs only."""
         filters = [
             column == value
-            for column, value in ((Episode.task, task), (Episode.source, source), (Episode.status, status),
-                                  (Episode.success, success))
+            for column, value in (
+                (Episode.task, task),
+                (Episode.source, source),
+                (Episode.status, status),
+                (Episode.success, success),
+            )
             if value is not None
         ]
         if runs is not None:
@@ -478,5 +587,9 @@ class Store(SkillLogReads):
         with self._reader() as s:
             by_status = dict(s.execute(select(Episode.status, func.count()).group_by(Episode.status)).all())
             steps = s.scalar(select(func.count()).select_from(Step))
-        return {"episodes": sum(by_status.values()), "running": by_status.get("running", 0),
-                "queued": by_status.get("queued", 0), "steps": steps}
+        return {
+            "episodes": sum(by_status.values()),
+            "running": by_status.get("running", 0),
+            "queued": by_status.get("queued", 0),
+            "steps": steps,
+        }

@@ -46,7 +46,9 @@ def clean_instruction(value) -> str:
     value = value.replace("\t", " ").replace("\r", " ").replace("\n", " ")  # a pasted line break is a space
     controls = sorted({f"U+{ord(c):04X}" for c in value if unicodedata.category(c) == "Cc"})
     if controls:
-        raise ValueError(f"the instruction holds control characters ({', '.join(controls[:5])}): type plain text")
+        raise ValueError(
+            f"the instruction holds control characters ({', '.join(controls[:5])}): type plain text"
+        )
     value = unicodedata.normalize("NFKC", "".join(c for c in value if unicodedata.category(c) != "Cf"))
     if not value.strip():
         raise ValueError("the instruction is empty")
@@ -73,11 +75,20 @@ class SkillTrace:
 
 
 class Agent:
-    def __init__(self, net: ExPerActNet, config: Config, encoder: TextEncoder, source: str = "memory",
-                 trained_steps: int = 0, decoding: Decoding = Decoding()):
+    def __init__(
+        self,
+        net: ExPerActNet,
+        config: Config,
+        encoder: TextEncoder,
+        source: str = "memory",
+        trained_steps: int = 0,
+        decoding: Decoding = Decoding(),
+    ):
         if decoding.readout in SHIFTED and config.model.policy != "perceiver":
-            raise ValueError(f"the {decoding.readout} readout reads a second heatmap of the scene shifted by half a "
-                             f"voxel: a perceiver bottom level's, not a {config.model.policy!r} one's")
+            raise ValueError(
+                f"the {decoding.readout} readout reads a second heatmap of the scene shifted by half a "
+                f"voxel: a perceiver bottom level's, not a {config.model.policy!r} one's"
+            )
         if why := encoder.mismatch(config.model):
             raise TextEncoderMismatchError(why)
         self.decoding = decoding
@@ -91,7 +102,9 @@ class Agent:
         self.reset()
 
     @classmethod
-    def load(cls, path: str | Path, encoder: TextEncoder | None = None, decoding: Decoding | None = None) -> "Agent":
+    def load(
+        cls, path: str | Path, encoder: TextEncoder | None = None, decoding: Decoding | None = None
+    ) -> Agent:
         """Load a checkpoint; the text encoder must be the one it was trained with. `decoding` None
         is the checkpoint's own (`experact export --readout --grasp-axis`; PerAct's when it has none)."""
         state = load_checkpoint(path)
@@ -100,8 +113,14 @@ class Agent:
         encoder.check(state["text_encoder"])
         net = ExPerActNet(config.model)
         net.load_state_dict(state["weights"])
-        return cls(net, config, encoder, source=str(path), trained_steps=int(state["provenance"]["steps"]),
-                   decoding=decoding or decoding_of(state))
+        return cls(
+            net,
+            config,
+            encoder,
+            source=str(path),
+            trained_steps=int(state["provenance"]["steps"]),
+            decoding=decoding or decoding_of(state),
+        )
 
     def reset(self) -> None:
         """Forget the episode: a new instruction and scene follow."""
@@ -122,8 +141,13 @@ class Agent:
         return instruction
 
     @torch.no_grad()
-    def act(self, observation: Observation, instruction: str, force_code: int | None = None,
-            ban_codes: tuple[int, ...] = ()) -> tuple[Action, SkillTrace]:
+    def act(
+        self,
+        observation: Observation,
+        instruction: str,
+        force_code: int | None = None,
+        ban_codes: tuple[int, ...] = (),
+    ) -> tuple[Action, SkillTrace]:
         """The next keyframe action. `force_code` puts that code into the bottom level; a code in
         `ban_codes` is replaced by the nearest allowed one (both are interventions: the trace
         says `forced`)."""
@@ -189,16 +213,25 @@ class Agent:
         cfg = self.config.model
         cameras = camera_arrays(observation)
         proprio = self._remember(cameras, observation)
-        images, proprios, times = history_tensors([h[0] for h in self.history], [h[1] for h in self.history],
-                                                  [h[2] for h in self.history], cfg.skill_image_size)
+        images, proprios, times = history_tensors(
+            [h[0] for h in self.history],
+            [h[1] for h in self.history],
+            [h[2] for h in self.history],
+            cfg.skill_image_size,
+        )
         points, colors = point_cloud(cameras)
         tokens, mask = self.encoder.encode([instruction])
         steps = len(self.history)
         batch = Batch(
-            points=points[None], colors=colors[None], proprio=proprio[None],
+            points=points[None],
+            colors=colors[None],
+            proprio=proprio[None],
             lang_tokens=tokens,
-            lang_mask=mask, history_images=images[None], history_proprio=proprios[None],
-            history_timesteps=times[None], history_mask=torch.ones(1, steps, dtype=torch.bool),
+            lang_mask=mask,
+            history_images=images[None],
+            history_proprio=proprios[None],
+            history_timesteps=times[None],
+            history_mask=torch.ones(1, steps, dtype=torch.bool),
             vote_mask=torch.arange(steps)[None] == steps - 1,
         )
         return batch
@@ -206,13 +239,15 @@ class Agent:
     def _remember(self, cameras: dict, observation: Observation) -> torch.Tensor:
         """Append the observation to the top level's history; its proprioception vector."""
         cfg = self.config.model
-        proprio = proprio_vector(observation.gripper_open, observation.finger_positions, self.timestep,
-                                 cfg.max_timestep)
+        proprio = proprio_vector(
+            observation.gripper_open, observation.finger_positions, self.timestep, cfg.max_timestep
+        )
         self.history = (self.history + [(image_stack(cameras), proprio, self.timestep)])[-MAX_HISTORY:]
         return proprio
 
-    def _decode(self, outputs: dict, skill, force_code, observation: Observation, batch: Batch
-                ) -> tuple[Action, SkillTrace]:
+    def _decode(
+        self, outputs: dict, skill, force_code, observation: Observation, batch: Batch
+    ) -> tuple[Action, SkillTrace]:
         state = GripperState.of(observation.gripper_pose, observation.gripper_open, batch.proprio)
         decoded = self.decoder.decode(outputs, state, self.decoding)[0]
         rotation = outputs["rotation"].softmax(-1)[0]  # (3, bins)
@@ -225,11 +260,21 @@ class Agent:
             distances = skill.distances[0, -1].tolist()
             self.codes.append(code)
         trace = SkillTrace(
-            code=code, forced=force_code is not None, distances=distances, translation_top=top,
-            confidences={"translation": top[0]["probability"], "rotation": float(rotation.max(-1).values.mean()),
-                         "gripper": float(gripper.max()), "collision": float(collision.max()),
-                         **({"hover": float(outputs["hover"].softmax(-1)[0].max())} if "hover" in outputs else {})},
-            timestep=self.timestep, history_codes=list(self.codes), no_op_avoided=decoded.no_op_avoided,
-            grasp_axis_prior=decoded.grasp_axis_prior, hover_m=decoded.hover_m,
+            code=code,
+            forced=force_code is not None,
+            distances=distances,
+            translation_top=top,
+            confidences={
+                "translation": top[0]["probability"],
+                "rotation": float(rotation.max(-1).values.mean()),
+                "gripper": float(gripper.max()),
+                "collision": float(collision.max()),
+                **({"hover": float(outputs["hover"].softmax(-1)[0].max())} if "hover" in outputs else {}),
+            },
+            timestep=self.timestep,
+            history_codes=list(self.codes),
+            no_op_avoided=decoded.no_op_avoided,
+            grasp_axis_prior=decoded.grasp_axis_prior,
+            hover_m=decoded.hover_m,
         )
         return decoded.action, trace

@@ -17,13 +17,12 @@ import torch
 from einops import rearrange
 from torch import nn
 
-from model.config import ModelConfig
 from model.bottom import BottomLevel, target_positions
+from model.config import ModelConfig
 from model.inputs import CAMERAS, CHANNELS_PER_CAMERA, PROPRIO_DIM
 from model.layers import mean_pool
 from model.policy import accuracy, losses, voxel_targets
 from model.targets import cell_centres, grid_cells
-
 
 
 class SpatialSoftmax(nn.Module):
@@ -32,8 +31,11 @@ class SpatialSoftmax(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         _, _, h, w = features.shape
         attention = rearrange(features, "b c h w -> b c (h w)").softmax(-1)
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=features.device),
-                                torch.linspace(-1, 1, w, device=features.device), indexing="ij")
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, device=features.device),
+            torch.linspace(-1, 1, w, device=features.device),
+            indexing="ij",
+        )
         grid = torch.stack([xs.flatten(), ys.flatten()], dim=-1)  # (h w, 2)
         return rearrange(attention @ grid, "b c two -> b (c two)")
 
@@ -54,12 +56,22 @@ class ImageBCPolicy(BottomLevel):
         self.language = nn.Linear(cfg.language_dim, hidden) if cfg.use_language else None
         inputs = CAMERAS * 2 * previous + PROPRIO_DIM + (hidden if cfg.use_language else 0)
         bins, d = cfg.rotation_bins, cfg.voxel_size
-        self.mlp = nn.Sequential(nn.Linear(inputs, hidden), nn.GELU(), nn.Dropout(cfg.dropout),
-                                 nn.Linear(hidden, hidden), nn.GELU(),
-                                 nn.Linear(hidden, 3 * d + 3 * bins + 2 + 2))
+        self.mlp = nn.Sequential(
+            nn.Linear(inputs, hidden),
+            nn.GELU(),
+            nn.Dropout(cfg.dropout),
+            nn.Linear(hidden, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, 3 * d + 3 * bins + 2 + 2),
+        )
 
-    def forward(self, images: torch.Tensor, proprio: torch.Tensor, lang_tokens: torch.Tensor | None,
-                lang_mask: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        images: torch.Tensor,
+        proprio: torch.Tensor,
+        lang_tokens: torch.Tensor | None,
+        lang_mask: torch.Tensor | None,
+    ) -> dict[str, torch.Tensor]:
         """images (B, 16, h, w) the current observation; proprio (B, 4); tokens (B, 77, 512)."""
         batch = images.shape[0]
         per_camera = rearrange(images, "b (n c) h w -> (b n) c h w", n=CAMERAS)
@@ -69,21 +81,26 @@ class ImageBCPolicy(BottomLevel):
             parts.append(self.language(mean_pool(lang_tokens, lang_mask)))
         out = self.mlp(torch.cat(parts, dim=-1))
         d, bins = self.cfg.voxel_size, self.cfg.rotation_bins
-        x, y, z = out[:, :d], out[:, d:2 * d], out[:, 2 * d:3 * d]
-        rest = out[:, 3 * d:]
+        x, y, z = out[:, :d], out[:, d : 2 * d], out[:, 2 * d : 3 * d]
+        rest = out[:, 3 * d :]
         translation = x[:, :, None, None] + y[:, None, :, None] + z[:, None, None, :]
         return {
-            "translation": translation, "translation_low": self.low.expand(batch, 3),
+            "translation": translation,
+            "translation_low": self.low.expand(batch, 3),
             "translation_cell": self.cell.expand(batch, 3),
-            "rotation": rearrange(rest[:, :3 * bins], "b (r k) -> b r k", r=3),
-            "gripper": rest[:, 3 * bins:3 * bins + 2],
-            "collision": rest[:, 3 * bins + 2:],
+            "rotation": rearrange(rest[:, : 3 * bins], "b (r k) -> b r k", r=3),
+            "gripper": rest[:, 3 * bins : 3 * bins + 2],
+            "collision": rest[:, 3 * bins + 2 :],
         }
 
     def loss(self, outputs: dict, targets: dict) -> tuple[dict, dict]:
         """The Perceiver's losses on the factorised heatmap's grid."""
         flat = voxel_targets(outputs, target_positions(targets, outputs["translation"].shape[0]))
-        return losses(outputs, {**targets, "translation": flat}), {"translation_accuracy": accuracy(outputs, flat)}
+        return losses(outputs, {**targets, "translation": flat}), {
+            "translation_accuracy": accuracy(outputs, flat)
+        }
 
     def snap(self, positions: torch.Tensor) -> torch.Tensor:
-        return cell_centres(grid_cells(positions, self.low, self.cell, self.cfg.voxel_size), self.low, self.cell)
+        return cell_centres(
+            grid_cells(positions, self.low, self.cell, self.cfg.voxel_size), self.low, self.cell
+        )

@@ -61,12 +61,17 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
     _, act_times = _median_ms(act, repeats)
 
     # The paper size at its batch of 16 needs a GPU; on a CPU one sample per step is measured.
-    batch_size = batch_size or (1 if name == "paper" and not torch.cuda.is_available() else config.train.batch_size)
+    batch_size = batch_size or (
+        1 if name == "paper" and not torch.cuda.is_available() else config.train.batch_size
+    )
     batch = _repeat_batch(agent.observe(observation, instruction), batch_size)
     low, high = torch.tensor(cfg.bounds[:3]), torch.tensor(cfg.bounds[3:])
-    targets = {"position": low + torch.rand(batch_size, 3) * (high - low),
-               "rotation": torch.randint(0, cfg.rotation_bins, (batch_size, 3)),
-               "gripper": torch.randint(0, 2, (batch_size,)), "collision": torch.randint(0, 2, (batch_size,))}
+    targets = {
+        "position": low + torch.rand(batch_size, 3) * (high - low),
+        "rotation": torch.randint(0, cfg.rotation_bins, (batch_size, 3)),
+        "gripper": torch.randint(0, 2, (batch_size,)),
+        "collision": torch.randint(0, 2, (batch_size,)),
+    }
     optimizer = Lamb(net.parameters(), lr=config.train.lr)
     net.train()
 
@@ -84,10 +89,16 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
         "skill": sum(p.numel() for p in net.skill.parameters()) if net.skill is not None else 0,
     }
     return {
-        "config": name, "bottom_level": cfg.policy, "voxel_size": cfg.voxel_size, "points": int(points.shape[0]),
-        "threads": torch.get_num_threads(), "action_resolution_m": net.policy.action_resolution(),
-        "voxelize_ms": round(voxelize_ms, 2), "voxelize_fresh_grid_ms": round(fresh_ms, 2),
-        "train_step_s": round(step_ms / 1000, 3), "train_batch_size": batch_size,
+        "config": name,
+        "bottom_level": cfg.policy,
+        "voxel_size": cfg.voxel_size,
+        "points": int(points.shape[0]),
+        "threads": torch.get_num_threads(),
+        "action_resolution_m": net.policy.action_resolution(),
+        "voxelize_ms": round(voxelize_ms, 2),
+        "voxelize_fresh_grid_ms": round(fresh_ms, 2),
+        "train_step_s": round(step_ms / 1000, 3),
+        "train_batch_size": batch_size,
         "train_seconds_per_sample": round(step_ms / 1000 / batch_size, 4),
         "peak_memory_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "act_ms_p50": round(float(np.percentile(act_times, 50)), 1),
@@ -102,5 +113,8 @@ def run(configs: list[str], repeats: int = 10, train_steps: int = 3) -> dict:
         with ProcessPoolExecutor(max_workers=1) as pool:
             results[name] = pool.submit(measure, name, repeats, train_steps).result()
     paper = results.get("paper")
-    return {"configs": results, "voxelize_target_ms": VOXELIZE_TARGET_MS,
-            "voxelize_paper_vs_target": round(paper["voxelize_ms"] / VOXELIZE_TARGET_MS, 2) if paper else None}
+    return {
+        "configs": results,
+        "voxelize_target_ms": VOXELIZE_TARGET_MS,
+        "voxelize_paper_vs_target": round(paper["voxelize_ms"] / VOXELIZE_TARGET_MS, 2) if paper else None,
+    }

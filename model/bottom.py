@@ -40,8 +40,10 @@ class BottomLevel(nn.Module):
     def check_inputs(self, points, colors, proprio, lang_tokens, lang_mask, skill) -> int:
         cfg = self.cfg
         if not isinstance(points, torch.Tensor) or points.dim() != 3 or points.shape[-1] != 3:
-            raise ValueError(f"points must be a (B, N, 3) tensor, got "
-                             f"{tuple(points.shape) if isinstance(points, torch.Tensor) else type(points).__name__}")
+            raise ValueError(
+                f"points must be a (B, N, 3) tensor, got "
+                f"{tuple(points.shape) if isinstance(points, torch.Tensor) else type(points).__name__}"
+            )
         batch, count = points.shape[:2]
         _check("colors", colors, (batch, count, 3))
         _check("proprio", proprio, (batch, PROPRIO_DIM))
@@ -64,7 +66,9 @@ class BottomLevel(nn.Module):
         twice the farthest any of a fixed spread of positions in the bounds moves when snapped."""
         device = next(self.buffers(), torch.empty(0)).device
         low, high = torch.tensor(self.cfg.bounds[:3]), torch.tensor(self.cfg.bounds[3:])
-        probe = (low + torch.rand(256, 3, generator=torch.Generator().manual_seed(0)) * (high - low)).to(device)
+        probe = (low + torch.rand(256, 3, generator=torch.Generator().manual_seed(0)) * (high - low)).to(
+            device
+        )
         return round(float((self.snap(probe) - probe).abs().max() * 2), 4)
 
 
@@ -81,6 +85,8 @@ def target_positions(targets: dict, batch: int) -> torch.Tensor:
     """targets["position"] (B, 3) metres, checked."""
     position = targets.get("position")
     if position is None or tuple(position.shape) != (batch, 3):
-        raise ValueError(f"target 'position' must have shape {(batch, 3)}, got "
-                         f"{None if position is None else tuple(position.shape)}")
+        raise ValueError(
+            f"target 'position' must have shape {(batch, 3)}, got "
+            f"{None if position is None else tuple(position.shape)}"
+        )
     return position.float()

@@ -39,65 +39,117 @@ class CoarseToFinePolicy(BottomLevel):
         self.register_buffer("fine_cell", torch.full((3,), cfg.c2f_extent / size), persistent=False)
         self.coarse_voxelizer = Voxelizer(cfg.bounds, size)
         self.fine_voxelizer = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), size)  # crop-relative points
-        self.conditioning = Conditioning(cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill)
+        self.conditioning = Conditioning(
+            cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill
+        )
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), act())
         self.coarse = VoxelLevel(cfg, size, cfg.c2f_patch, self.conditioning.condition_dim)
         self.fine = VoxelLevel(cfg, size, cfg.c2f_patch, self.conditioning.condition_dim)
         self.spatial_softmax = SpatialSoftmax3D(size)
         self.heads = ActionHeads(feat * 5 + 2 * dim + feat, feat, cfg.rotation_bins)
 
-    def forward(self, points: torch.Tensor, colors: torch.Tensor, proprio: torch.Tensor,
-                lang_tokens: torch.Tensor | None = None, lang_mask: torch.Tensor | None = None,
-                skill: torch.Tensor | None = None, focus: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        points: torch.Tensor,
+        colors: torch.Tensor,
+        proprio: torch.Tensor,
+        lang_tokens: torch.Tensor | None = None,
+        lang_mask: torch.Tensor | None = None,
+        skill: torch.Tensor | None = None,
+        focus: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         batch = self.check_inputs(points, colors, proprio, lang_tokens, lang_mask, skill)
         cfg, size = self.cfg, self.cfg.c2f_voxels
         context, context_mask, condition = self.conditioning(lang_tokens, lang_mask, skill)
         proprio_features = self.proprio(proprio)
 
         coarse_voxels = self.coarse_voxelizer(points, colors)
-        coarse, _, coarse_latents = self.coarse(coarse_voxels, proprio_features, context, context_mask, condition)
+        coarse, _, coarse_latents = self.coarse(
+            coarse_voxels, proprio_features, context, context_mask, condition
+        )
         if focus is None:  # inference: the centre of the coarse heatmap's best cell
             best = flat_to_grid(coarse.flatten(1).argmax(1), size)
             centre = cell_centres(best, self.low, self.coarse_cell)
         else:  # training: the target, moved by up to `c2f_focus_noise` coarse cells along each axis
-            jitter = (torch.rand(batch, 3, device=points.device) * 2 - 1) * cfg.c2f_focus_noise * self.coarse_cell
+            jitter = (
+                (torch.rand(batch, 3, device=points.device) * 2 - 1) * cfg.c2f_focus_noise * self.coarse_cell
+            )
             centre = focus.float() + jitter
         crop_low = centre - cfg.c2f_extent / 2  # (B, 3)
 
         relative = (points - crop_low[:, None]) / cfg.c2f_extent
         fine_voxels = self.fine_voxelizer(relative, colors)
-        fine, features, fine_latents = self.fine(fine_voxels, proprio_features, context, context_mask, condition)
+        fine, features, fine_latents = self.fine(
+            fine_voxels, proprio_features, context, context_mask, condition
+        )
 
         cell = self.fine_cell.expand(batch, 3)
         # the heads read the fine features where the action is: the target's cell in training
-        where = (grid_cells(focus.float(), crop_low, cell, size) if focus is not None
-                 else flat_to_grid(fine.flatten(1).argmax(1), size))
-        at_point = features.flatten(2).gather(2, flat_index(where, size)[:, None, None].expand(-1, features.shape[1], 1))
-        pooled = torch.cat([at_point[..., 0], self.spatial_softmax(features), features.amax(dim=(2, 3, 4)),
-                            fine_latents.mean(dim=1), coarse_latents.mean(dim=1), proprio_features], dim=-1)
-        return {"translation": fine, "translation_low": crop_low, "translation_cell": cell,
-                "coarse": coarse, "coarse_low": self.low.expand(batch, 3), "coarse_cell": self.coarse_cell.expand(batch, 3),
-                "coarse_voxels": coarse_voxels, "voxels": fine_voxels, **self.heads(pooled)}
+        where = (
+            grid_cells(focus.float(), crop_low, cell, size)
+            if focus is not None
+            else flat_to_grid(fine.flatten(1).argmax(1), size)
+        )
+        at_point = features.flatten(2).gather(
+            2, flat_index(where, size)[:, None, None].expand(-1, features.shape[1], 1)
+        )
+        pooled = torch.cat(
+            [
+                at_point[..., 0],
+                self.spatial_softmax(features),
+                features.amax(dim=(2, 3, 4)),
+                fine_latents.mean(dim=1),
+                coarse_latents.mean(dim=1),
+                proprio_features,
+            ],
+            dim=-1,
+        )
+        return {
+            "translation": fine,
+            "translation_low": crop_low,
+            "translation_cell": cell,
+            "coarse": coarse,
+            "coarse_low": self.low.expand(batch, 3),
+            "coarse_cell": self.coarse_cell.expand(batch, 3),
+            "coarse_voxels": coarse_voxels,
+            "voxels": fine_voxels,
+            **self.heads(pooled),
+        }
 
     def loss(self, outputs: dict, targets: dict) -> tuple[dict, dict]:
         """Cross-entropy over each level's cells (the fine level's target is always inside its crop
         in training: the focus is within one coarse cell of it) and the heads'."""
         size = self.cfg.c2f_voxels
         position = target_positions(targets, outputs["translation"].shape[0])
-        coarse_flat = flat_index(grid_cells(position, outputs["coarse_low"], outputs["coarse_cell"], size), size)
-        fine_flat = flat_index(grid_cells(position, outputs["translation_low"], outputs["translation_cell"], size), size)
-        result = {"translation_coarse": F.cross_entropy(rearrange(outputs["coarse"], "b x y z -> b (x y z)"), coarse_flat),
-                  "translation": F.cross_entropy(rearrange(outputs["translation"], "b x y z -> b (x y z)"), fine_flat),
-                  **ActionHeads.losses(outputs, targets)}
+        coarse_flat = flat_index(
+            grid_cells(position, outputs["coarse_low"], outputs["coarse_cell"], size), size
+        )
+        fine_flat = flat_index(
+            grid_cells(position, outputs["translation_low"], outputs["translation_cell"], size), size
+        )
+        result = {
+            "translation_coarse": F.cross_entropy(
+                rearrange(outputs["coarse"], "b x y z -> b (x y z)"), coarse_flat
+            ),
+            "translation": F.cross_entropy(
+                rearrange(outputs["translation"], "b x y z -> b (x y z)"), fine_flat
+            ),
+            **ActionHeads.losses(outputs, targets),
+        }
         result["total"] = sum(result.values())
         coarse_accuracy = float((outputs["coarse"].flatten(1).argmax(1) == coarse_flat).float().mean())
-        return result, {"translation_accuracy": accuracy(outputs, fine_flat), "coarse_accuracy": coarse_accuracy}
+        return result, {
+            "translation_accuracy": accuracy(outputs, fine_flat),
+            "coarse_accuracy": coarse_accuracy,
+        }
 
     def snap(self, positions: torch.Tensor) -> torch.Tensor:
         """The centre of the fine cell holding each position, the fine grid around the centre of
         the coarse cell that holds it (a perfect coarse choice)."""
         size, batch = self.cfg.c2f_voxels, positions.shape[0]
-        centre = cell_centres(grid_cells(positions, self.low, self.coarse_cell, size), self.low, self.coarse_cell)
+        centre = cell_centres(
+            grid_cells(positions, self.low, self.coarse_cell, size), self.low, self.coarse_cell
+        )
         crop_low = centre - self.cfg.c2f_extent / 2
         cell = self.fine_cell.expand(batch, 3)
         return cell_centres(grid_cells(positions, crop_low, cell, size), crop_low, cell)

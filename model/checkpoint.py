@@ -26,8 +26,13 @@ class CheckpointError(RuntimeError):
 
 def git_commit() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -58,13 +63,28 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
 # The Perceiver policy's parameters before its voxel level, conditioning and heads became modules
 # of their own (shared with the other bottom levels): old prefix -> new prefix.
 PERCEIVER_RENAMES = {
-    **{f"policy.{name}": f"policy.level.{name}" for name in (
-        "input_conv", "film", "late_film", "patchify", "pos_embedding", "to_tokens", "upsample", "final_conv",
-        "translation_conv")},
-    **{f"policy.{name}": f"policy.level.core.{name}" for name in (
-        "latents", "encoder_attn", "encoder_ff", "layers", "decoder_attn")},
-    "policy.lang_proj": "policy.conditioning.lang_proj", "policy.skill_proj": "policy.conditioning.skill_proj",
-    "policy.head": "policy.heads.net", "policy.hover_head": "policy.heads.hover",
+    **{
+        f"policy.{name}": f"policy.level.{name}"
+        for name in (
+            "input_conv",
+            "film",
+            "late_film",
+            "patchify",
+            "pos_embedding",
+            "to_tokens",
+            "upsample",
+            "final_conv",
+            "translation_conv",
+        )
+    },
+    **{
+        f"policy.{name}": f"policy.level.core.{name}"
+        for name in ("latents", "encoder_attn", "encoder_ff", "layers", "decoder_attn")
+    },
+    "policy.lang_proj": "policy.conditioning.lang_proj",
+    "policy.skill_proj": "policy.conditioning.skill_proj",
+    "policy.head": "policy.heads.net",
+    "policy.hover_head": "policy.heads.hover",
 }
 
 
@@ -75,7 +95,9 @@ def upgrade(payload: dict) -> dict:
     (the maths is the same), and such a payload is marked `upgraded_from`, since its optimizer
     state follows the old parameter order and cannot resume a run."""
     rng = payload.get("rng")
-    if isinstance(rng, dict) and isinstance(rng.get("numpy"), list):  # the generator's state as a one-element list
+    if isinstance(rng, dict) and isinstance(
+        rng.get("numpy"), list
+    ):  # the generator's state as a one-element list
         payload = {**payload, "rng": {**rng, "numpy": rng["numpy"][0]}}
     weights = payload["weights"]
     if "policy.input_conv.0.weight" not in weights:
@@ -84,7 +106,7 @@ def upgrade(payload: dict) -> dict:
     for key, value in weights.items():
         for old, new in PERCEIVER_RENAMES.items():
             if key == old or key.startswith(old + "."):
-                key = new + key[len(old):]
+                key = new + key[len(old) :]
                 break
         renamed[key] = value
     return {**payload, "weights": renamed, "upgraded_from": "perceiver parameters before model/layers.py"}
@@ -104,8 +126,9 @@ def decoding_of(payload: dict) -> Decoding:
     return Decoding.from_dict(payload.get("decoding"))
 
 
-def export_for_inference(source: str | os.PathLike, target: str | os.PathLike,
-                         decoding: Decoding | None = None) -> Path:
+def export_for_inference(
+    source: str | os.PathLike, target: str | os.PathLike, decoding: Decoding | None = None
+) -> Path:
     """A copy without the optimizer and generator state (what resuming needs, acting does not):
     about a third of the size, for shipping an agent. `decoding` is how the agent loaded from the
     copy reads its heads unless told otherwise (`decoding_of`); without it the source's is kept."""
@@ -116,4 +139,3 @@ def export_for_inference(source: str | os.PathLike, target: str | os.PathLike,
     if chosen != Decoding():
         kept["decoding"] = chosen.to_dict()
     return save_checkpoint(target, kept)
-

@@ -58,4 +58,6 @@ def draw_swap(palette: dict, rng: np.random.Generator) -> ColorSwap:
     names = list(palette["names"])
     rgb = np.asarray(palette["rgb"], dtype=np.float32).reshape(len(names), 3)
     order = rng.permutation(len(names))
-    return ColorSwap(mapping={names[i]: names[j] for i, j in enumerate(order)}, old_rgb=rgb, new_rgb=rgb[order])
+    return ColorSwap(
+        mapping={names[i]: names[j] for i, j in enumerate(order)}, old_rgb=rgb, new_rgb=rgb[order]
+    )

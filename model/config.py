@@ -11,19 +11,24 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 from sim.geometry import SCENE_BOUNDS
 
-
 # The bottom levels (model/bottom.py's interface): PerAct's Perceiver over one voxel grid
 # (model/policy.py), coarse-to-fine voxel grids (model/c2f.py), virtual orthographic views
 # (model/views.py); and the plain image behaviour-cloning baseline of Table 1 (model/bc.py).
 POLICIES = ("perceiver", "c2f", "views", "image_bc")
-POLICY_NAMES = {"perceiver": "Perceiver over one voxel grid", "c2f": "coarse-to-fine voxels",
-                "views": "virtual views", "image_bc": "image behaviour cloning"}  # as the pages name them
+POLICY_NAMES = {
+    "perceiver": "Perceiver over one voxel grid",
+    "c2f": "coarse-to-fine voxels",
+    "views": "virtual views",
+    "image_bc": "image behaviour cloning",
+}  # as the pages name them
 LR_SCHEDULES = ("constant", "cosine")
 # The text encoders (model/text.py) and their features a token: MiniLM is pretrained and installs
 # with pip; CLIP needs its weights on disk; "clip-random" is CLIP's tower seeded at random (tests,
 # comparisons, and the agents trained before MiniLM).
 TEXT_ENCODERS = {"minilm": 384, "clip": 512, "clip-random": 512}
 LANGUAGE_TOKENS = 77  # tokens an instruction is padded or cut to, for every encoder (CLIP's context)
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     # --- observation and voxels
@@ -40,7 +45,9 @@ class ModelConfig:
     heads: int = 4
     head_dim: int = 32
     dropout: float = 0.1
-    film: bool = True  # condition the features on language and skill before patchifying (docs/lab/language.md)
+    film: bool = (
+        True  # condition the features on language and skill before patchifying (docs/lab/language.md)
+    )
     # FiLM the full-resolution features the translation heatmap is read from, on the same
     # condition: the language then selects among the candidate targets right where they are scored.
     late_film: bool = False
@@ -112,17 +119,25 @@ class ModelConfig:
 
     def validate(self) -> None:
         if self.voxel_size % self.patch_size:
-            raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
+            raise ValueError(
+                f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}"
+            )
         if len(self.bounds) != 6:
             raise ValueError("bounds must have 6 values (x0, y0, z0, x1, y1, z1)")
         if self.final_conv_kernel not in (1, 3, 5):
             raise ValueError(f"final_conv_kernel must be 1, 3 or 5, got {self.final_conv_kernel}")
-        if any(not 0 < h <= 0.5 for h in self.hover_heights) or len(set(self.hover_heights)) != len(self.hover_heights):
-            raise ValueError(f"hover_heights must be distinct heights in metres in (0, 0.5], got {self.hover_heights}")
+        if any(not 0 < h <= 0.5 for h in self.hover_heights) or len(set(self.hover_heights)) != len(
+            self.hover_heights
+        ):
+            raise ValueError(
+                f"hover_heights must be distinct heights in metres in (0, 0.5], got {self.hover_heights}"
+            )
         if 360 % self.rotation_bins:
             raise ValueError("rotation_bins must divide 360")
         if self.text_encoder not in TEXT_ENCODERS:
-            raise ValueError(f"unknown text_encoder {self.text_encoder!r}; choose from {tuple(TEXT_ENCODERS)}")
+            raise ValueError(
+                f"unknown text_encoder {self.text_encoder!r}; choose from {tuple(TEXT_ENCODERS)}"
+            )
         if self.policy not in POLICIES:
             raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
         if self.policy == "image_bc" and self.use_skill:
@@ -132,13 +147,19 @@ class ModelConfig:
         if self.c2f_voxels % self.c2f_patch:
             raise ValueError(f"c2f_voxels {self.c2f_voxels} must be a multiple of c2f_patch {self.c2f_patch}")
         if not 0 < self.c2f_extent <= 1.0 or not 0 <= self.c2f_focus_noise:
-            raise ValueError(f"c2f_extent must be in (0, 1] metres and c2f_focus_noise >= 0, got "
-                             f"{self.c2f_extent}, {self.c2f_focus_noise}")
+            raise ValueError(
+                f"c2f_extent must be in (0, 1] metres and c2f_focus_noise >= 0, got "
+                f"{self.c2f_extent}, {self.c2f_focus_noise}"
+            )
         if self.policy == "c2f":  # the fine grid must hold the target wherever the noisy focus puts it
-            coarse = max(h - l for l, h in zip(self.bounds[:3], self.bounds[3:])) / self.c2f_voxels  # the widest axis
+            coarse = (
+                max(high - low for low, high in zip(self.bounds[:3], self.bounds[3:])) / self.c2f_voxels
+            )  # the widest axis
             if self.c2f_focus_noise * coarse >= self.c2f_extent / 2:
-                raise ValueError(f"c2f_focus_noise {self.c2f_focus_noise} coarse cells ({self.c2f_focus_noise * coarse:.3f} m) "
-                                 f"must stay inside half the fine grid's extent ({self.c2f_extent / 2:.3f} m)")
+                raise ValueError(
+                    f"c2f_focus_noise {self.c2f_focus_noise} coarse cells ({self.c2f_focus_noise * coarse:.3f} m) "
+                    f"must stay inside half the fine grid's extent ({self.c2f_extent / 2:.3f} m)"
+                )
         if self.view_size % self.view_patch:
             raise ValueError(f"view_size {self.view_size} must be a multiple of view_patch {self.view_patch}")
         from model.views import VIEWS  # the views' geometry is theirs; names are checked here, at the edge
@@ -188,12 +209,32 @@ class TrainConfig:
 PRUNED_AT = "lab/before-prune-48 (commit d68176b)"
 PRUNED_AT_50 = "lab/before-prune-50 (commit d65fdac)"
 REMOVED = {
-    "ModelConfig": {**{name: (off, PRUNED_AT) for name, off in {
-        "language_pool": "mean", "decoder_language": False, "language_match": False, "language_match_dim": 32,
-        "hover_axis": "up", "translation_offset": False, "text_features": "tower", "policy_timestep": False}.items()},
-        "skill_timestep_dropout": (0.0, PRUNED_AT_50), "language_tokens": (77, PRUNED_AT_50)},
-    "TrainConfig": {name: (off, PRUNED_AT) for name, off in {
-        "paired_batches": False, "translation_sigma": 0.0, "arrived_radius": 0.0, "num_workers": 0}.items()},
+    "ModelConfig": {
+        **{
+            name: (off, PRUNED_AT)
+            for name, off in {
+                "language_pool": "mean",
+                "decoder_language": False,
+                "language_match": False,
+                "language_match_dim": 32,
+                "hover_axis": "up",
+                "translation_offset": False,
+                "text_features": "tower",
+                "policy_timestep": False,
+            }.items()
+        },
+        "skill_timestep_dropout": (0.0, PRUNED_AT_50),
+        "language_tokens": (77, PRUNED_AT_50),
+    },
+    "TrainConfig": {
+        name: (off, PRUNED_AT)
+        for name, off in {
+            "paired_batches": False,
+            "translation_sigma": 0.0,
+            "arrived_radius": 0.0,
+            "num_workers": 0,
+        }.items()
+    },
 }
 
 
@@ -207,7 +248,7 @@ class Config:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Config":
+    def from_dict(cls, data: dict) -> Config:
         def build(kind, values):
             if kind is ModelConfig:
                 # language_dim follows from the encoder now; a config without text_encoder is from
@@ -216,18 +257,23 @@ class Config:
             known = {f.name for f in fields(kind)}
             for name, (off, tag) in REMOVED[kind.__name__].items():  # measured and left off, at its "off"
                 if name in values and values.pop(name) != off:
-                    raise ValueError(f"this config sets {name}, measured and left off; the code that reads it is "
-                                     f"at the git tag {tag}")
+                    raise ValueError(
+                        f"this config sets {name}, measured and left off; the code that reads it is "
+                        f"at the git tag {tag}"
+                    )
             unknown = set(values) - known
             if unknown:
                 raise ValueError(f"unknown {kind.__name__} fields: {sorted(unknown)}")
             values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
             return kind(**values)
 
-        return cls(name=data["name"], model=build(ModelConfig, data.get("model", {})),
-                   train=build(TrainConfig, data.get("train", {})))
+        return cls(
+            name=data["name"],
+            model=build(ModelConfig, data.get("model", {})),
+            train=build(TrainConfig, data.get("train", {})),
+        )
 
-    def with_ablation(self, ablation: str) -> "Config":
+    def with_ablation(self, ablation: str) -> Config:
         model, train = self.model, self.train
         rows = {
             "obs_only": (dict(use_language=False, use_skill=False), dict(multi_language=False)),
@@ -235,18 +281,24 @@ class Config:
             "obs_lang": (dict(use_language=True, use_skill=False), dict(multi_language=False)),
             # PerAct itself: the words only as tokens beside the voxels' in the Perceiver (late
             # fusion), no FiLM; obs_lang is the same network with this configuration's FiLM.
-            "peract": (dict(use_language=True, use_skill=False, film=False, late_film=False),
-                       dict(multi_language=False)),
+            "peract": (
+                dict(use_language=True, use_skill=False, film=False, late_film=False),
+                dict(multi_language=False),
+            ),
             "single_lang": (dict(use_language=True, use_skill=True), dict(multi_language=False)),
             "multi_lang": (dict(use_language=True, use_skill=True), dict(multi_language=True)),
             # No SE(3) augmentation: it moves the points and targets, and the images would not follow.
-            "image_bc": (dict(policy="image_bc", use_language=True, use_skill=False),
-                         dict(multi_language=False, augment=False)),
+            "image_bc": (
+                dict(policy="image_bc", use_language=True, use_skill=False),
+                dict(multi_language=False, augment=False),
+            ),
         }
         if ablation not in rows:
             raise ValueError(f"unknown ablation {ablation!r}; choose from {sorted(rows)}")
         model_changes, train_changes = rows[ablation]
-        return Config(f"{self.name}-{ablation}", replace(model, **model_changes), replace(train, **train_changes))
+        return Config(
+            f"{self.name}-{ablation}", replace(model, **model_changes), replace(train, **train_changes)
+        )
 
 
 ABLATIONS = ("obs_only", "obs_skill", "obs_lang", "peract", "single_lang", "multi_lang", "image_bc")
@@ -256,25 +308,45 @@ CONFIGS: dict[str, Config] = {
     # and the 6,000 steps each chosen by measurement (docs/lab/training.md, language.md).
     "cpu": Config(
         "cpu",
-        ModelConfig(voxel_size=32, patch_size=4, voxel_feature_dim=32, self_attention_layers=2, language_norm=True,
-                    late_film=True),
+        ModelConfig(
+            voxel_size=32,
+            patch_size=4,
+            voxel_feature_dim=32,
+            self_attention_layers=2,
+            language_norm=True,
+            late_film=True,
+        ),
         TrainConfig(steps=6000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
     ),
     # The coarse-to-fine and virtual-view bottom levels at the `cpu` widths and recipe.
     "c2f": Config(
         "c2f",
-        ModelConfig(policy="c2f", voxel_feature_dim=32, self_attention_layers=2, language_norm=True, late_film=True),
+        ModelConfig(
+            policy="c2f", voxel_feature_dim=32, self_attention_layers=2, language_norm=True, late_film=True
+        ),
         TrainConfig(steps=6000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
     ),
     "views": Config(
         "views",
-        ModelConfig(policy="views", voxel_feature_dim=32, self_attention_layers=2, language_norm=True, late_film=True),
+        ModelConfig(
+            policy="views", voxel_feature_dim=32, self_attention_layers=2, language_norm=True, late_film=True
+        ),
         TrainConfig(steps=6000, batch_size=4, lr=5e-3, warmup_steps=200, lr_schedule="cosine"),
     ),
     "paper": Config(
         "paper",
-        ModelConfig(voxel_size=100, patch_size=5, latents=512, latent_dim=512, self_attention_layers=6, heads=8,
-                    head_dim=64, skill_dim=512, skill_heads=8, skill_cnn_channels=(32, 64, 128)),
+        ModelConfig(
+            voxel_size=100,
+            patch_size=5,
+            latents=512,
+            latent_dim=512,
+            self_attention_layers=6,
+            heads=8,
+            head_dim=64,
+            skill_dim=512,
+            skill_heads=8,
+            skill_cnn_channels=(32, 64, 128),
+        ),
         # The Ex-PerAct authors' public configuration (github.com/BryanZ666/ExPERACT: conf/config.yaml,
         # hex.py): 60,000 iterations of one demo sub-trajectory at batch 1, an optimiser step for each
         # keyframe in it (about 5.8 a demo over the eight tasks' RLBench demos: some 350,000
@@ -285,18 +357,39 @@ CONFIGS: dict[str, Config] = {
     # A minute-scale model for tests and smoke runs.
     "tiny": Config(
         "tiny",
-        ModelConfig(image_size=64, voxel_size=20, patch_size=5, voxel_feature_dim=16, latents=16, latent_dim=32,
-                    self_attention_layers=1, heads=2, head_dim=16, skill_image_size=32, skill_cnn_channels=(8, 16), skill_dim=32,
-                    skill_heads=2, codebook_size=8, codebook_dim=8, skill_embed_dim=16),
+        ModelConfig(
+            image_size=64,
+            voxel_size=20,
+            patch_size=5,
+            voxel_feature_dim=16,
+            latents=16,
+            latent_dim=32,
+            self_attention_layers=1,
+            heads=2,
+            head_dim=16,
+            skill_image_size=32,
+            skill_cnn_channels=(8, 16),
+            skill_dim=32,
+            skill_heads=2,
+            codebook_size=8,
+            codebook_dim=8,
+            skill_embed_dim=16,
+        ),
         TrainConfig(steps=50, batch_size=2, warmup_steps=5, checkpoint_every=25, log_every=5),
     ),
 }
 # The tiny model on the other bottom levels: 8^3 coarse and fine grids (12.5 cm, then 5 cm cells), and
 # three views of 20^2 pixels (5 cm).
-CONFIGS["tiny-c2f"] = replace(CONFIGS["tiny"], name="tiny-c2f", model=replace(
-    CONFIGS["tiny"].model, policy="c2f", c2f_voxels=8, c2f_patch=4, c2f_extent=0.4))
-CONFIGS["tiny-views"] = replace(CONFIGS["tiny"], name="tiny-views", model=replace(
-    CONFIGS["tiny"].model, policy="views", view_size=20, view_patch=5))
+CONFIGS["tiny-c2f"] = replace(
+    CONFIGS["tiny"],
+    name="tiny-c2f",
+    model=replace(CONFIGS["tiny"].model, policy="c2f", c2f_voxels=8, c2f_patch=4, c2f_extent=0.4),
+)
+CONFIGS["tiny-views"] = replace(
+    CONFIGS["tiny"],
+    name="tiny-views",
+    model=replace(CONFIGS["tiny"].model, policy="views", view_size=20, view_patch=5),
+)
 
 
 def get_config(spec: str) -> Config:
@@ -314,10 +407,18 @@ def get_config(spec: str) -> Config:
     changes: dict[str, dict] = {"model": {}, "train": {}}
     for item in overrides:
         key, sep, raw = item.partition("=")
-        part = next((p for p, kind in (("model", ModelConfig), ("train", TrainConfig))
-                     if key in {f.name for f in fields(kind)}), None)
+        part = next(
+            (
+                p
+                for p, kind in (("model", ModelConfig), ("train", TrainConfig))
+                if key in {f.name for f in fields(kind)}
+            ),
+            None,
+        )
         if not sep or part is None:
-            raise ValueError(f"config change {item!r} must be FIELD=VALUE with a field of ModelConfig or TrainConfig")
+            raise ValueError(
+                f"config change {item!r} must be FIELD=VALUE with a field of ModelConfig or TrainConfig"
+            )
         changes[part][key] = _parse_value(key, raw, getattr(getattr(config, part), key))
     model, train = replace(config.model, **changes["model"]), replace(config.train, **changes["train"])
     model.validate()
@@ -331,7 +432,9 @@ def _parse_value(key: str, raw: str, current):
                 raise ValueError
             return raw.lower() in ("true", "1")
         if isinstance(current, tuple):
-            element = type(current[0]) if current else float  # the one empty default, hover_heights, holds floats
+            element = (
+                type(current[0]) if current else float
+            )  # the one empty default, hover_heights, holds floats
             return tuple(element(v) for v in raw.split("/")) if raw else ()  # "name=" clears it
         return type(current)(raw)
     except ValueError:

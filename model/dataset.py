@@ -27,6 +27,7 @@ from model.inputs import image_stack, resize_stacks
 from sim.cameras import CAMERA_NAMES
 from sim.demo import Demo, list_episodes, load_demo
 
+
 @dataclass(frozen=True)
 class Transition:
     demo: int
@@ -55,25 +56,37 @@ def transitions(demo: Demo, index: int, demo_augmentation: bool = True) -> list[
 class DemoDataset:
     """All demos of the given tasks under `root`, held in memory."""
 
-    def __init__(self, root: str | Path, tasks: list[str] | None = None, demos_per_task: int | None = None,
-                 demo_augmentation: bool = True):
+    def __init__(
+        self,
+        root: str | Path,
+        tasks: list[str] | None = None,
+        demos_per_task: int | None = None,
+        demo_augmentation: bool = True,
+    ):
         self.root = Path(root)
         paths: list[Path] = []
-        for task in tasks or sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        for task in tasks or sorted(
+            p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")
+        ):
             found = list_episodes(self.root, task)[:demos_per_task]
             if not found:
                 raise FileNotFoundError(f"no demos of task {task!r} under {self.root}")
             paths.extend(found)
         if not paths:
-            raise FileNotFoundError(f"no demos under {self.root}: record some with `experact collect --out {self.root}`")
+            raise FileNotFoundError(
+                f"no demos under {self.root}: record some with `experact collect --out {self.root}`"
+            )
         self.demos = [load_demo(path) for path in paths]
         self.tasks = sorted({d.task for d in self.demos})
         self.transitions = [t for i, d in enumerate(self.demos) for t in transitions(d, i, demo_augmentation)]
         self._skill_images: dict[tuple[int, int, int], torch.Tensor] = {}
-        self._by_task = {task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
-                         for task in self.tasks}
-        self._decisions_by_task = {task: [i for i in found if self.transitions[i].decision]
-                                   for task, found in self._by_task.items()}
+        self._by_task = {
+            task: [i for i, t in enumerate(self.transitions) if self.demos[t.demo].task == task]
+            for task in self.tasks
+        }
+        self._decisions_by_task = {
+            task: [i for i in found if self.transitions[i].decision] for task, found in self._by_task.items()
+        }
 
     def all_instructions(self) -> list[str]:
         """Every phrasing of every demo's variation, once each."""
@@ -83,14 +96,18 @@ class DemoDataset:
         """Raise unless every demo was rendered at the image size `config` (a Config) takes."""
         sizes = {d.meta["image_size"] for d in self.demos}
         if sizes != {config.model.image_size}:
-            raise ValueError(f"the demos under {self.root} have images of size {sorted(sizes)}, the config "
-                             f"{config.name!r} expects {config.model.image_size}: collect with --image-size "
-                             f"{config.model.image_size}")
+            raise ValueError(
+                f"the demos under {self.root} have images of size {sorted(sizes)}, the config "
+                f"{config.name!r} expects {config.model.image_size}: collect with --image-size "
+                f"{config.model.image_size}"
+            )
 
     def __len__(self) -> int:
         return len(self.transitions)
 
-    def sample_indices(self, rng: np.random.Generator, batch_size: int, decision_fraction: float = 0.0) -> list[int]:
+    def sample_indices(
+        self, rng: np.random.Generator, batch_size: int, decision_fraction: float = 0.0
+    ) -> list[int]:
         """Task-balanced: each sample draws a task uniformly, then one of its transitions (with
         probability `decision_fraction`, one of its decision transitions)."""
         tasks = rng.choice(len(self.tasks), size=batch_size)
@@ -119,7 +136,11 @@ class DemoDataset:
         demo = self.demos[transition.demo]
         start = ([0] + demo.keyframes)[transition.timestep]
         earlier = [s for s in demo.frame_steps if start <= s < transition.step]
-        picked = sorted(rng.choice(earlier, size=min(count - 1, len(earlier)), replace=False).tolist()) if earlier else []
+        picked = (
+            sorted(rng.choice(earlier, size=min(count - 1, len(earlier)), replace=False).tolist())
+            if earlier
+            else []
+        )
         return picked + [transition.step]
 
     def cameras(self, demo_index: int, step: int, swap: ColorSwap | None = None) -> dict[str, np.ndarray]:
@@ -127,15 +148,23 @@ class DemoDataset:
         with `swap`, the rgb repainted under it (demos without palette images stay as they are)."""
         demo = self.demos[demo_index]
         frame = demo.frame_steps.index(step)
-        arrays = {kind: np.stack([demo.frames[f"{name}_{kind}"][frame] for name in CAMERA_NAMES])
-                  for kind in ("rgb", "depth", "intrinsics", "extrinsics")}
+        arrays = {
+            kind: np.stack([demo.frames[f"{name}_{kind}"][frame] for name in CAMERA_NAMES])
+            for kind in ("rgb", "depth", "intrinsics", "extrinsics")
+        }
         if swap is not None and "palette" in demo.meta:
             palette = np.stack([demo.frames[f"{name}_palette"][frame] for name in CAMERA_NAMES])
             arrays["rgb"] = swap.repaint(arrays["rgb"], palette)
         return arrays
 
-    def skill_image(self, demo_index: int, step: int, size: int, swap: ColorSwap | None = None,
-                    cameras: dict[str, np.ndarray] | None = None) -> torch.Tensor:
+    def skill_image(
+        self,
+        demo_index: int,
+        step: int,
+        size: int,
+        swap: ColorSwap | None = None,
+        cameras: dict[str, np.ndarray] | None = None,
+    ) -> torch.Tensor:
         """The top level's view of one rendered step, (16, size, size): built once, then reused
         (each is read ~10 times a run, and resizing is a tenth of a CPU training step); a
         colour-swapped view is built each time, from `cameras` where the caller has already
@@ -145,5 +174,7 @@ class DemoDataset:
             return resize_stacks(image_stack(seen)[None], size)[0]
         key = (demo_index, step, size)
         if key not in self._skill_images:
-            self._skill_images[key] = resize_stacks(image_stack(self.cameras(demo_index, step))[None], size)[0]
+            self._skill_images[key] = resize_stacks(image_stack(self.cameras(demo_index, step))[None], size)[
+                0
+            ]
         return self._skill_images[key]

@@ -27,12 +27,21 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from model.inputs import closed_on_nothing
-from model.targets import (bins_to_quaternion, cell_centres, fine_heatmap, flat_to_grid, grid_probabilities,
-                           hover_height, local_mean_position)
+from model.targets import (
+    bins_to_quaternion,
+    cell_centres,
+    fine_heatmap,
+    flat_to_grid,
+    grid_probabilities,
+    hover_height,
+    local_mean_position,
+)
 from sim.actions import Action
 
 READOUTS = ("argmax", "local_mean", "shift_press")
-SHIFTED_READOUTS = ("shift_press",)  # those that may read a second heatmap, of the scene shifted by half a voxel
+SHIFTED_READOUTS = (
+    "shift_press",
+)  # those that may read a second heatmap, of the scene shifted by half a voxel
 TOP_VOXELS = 10  # the trace's best voxels
 # A keyframe action never leaves the arm where it is: every expert keyframe that keeps the gripper
 # state and turns less than this moves at least 7 cm (the no-op rule's other two conditions).
@@ -46,6 +55,7 @@ GRASP_AXIS_REACH = 0.20
 @dataclass(frozen=True)
 class Decoding:
     """How heatmaps become an action: recorded by the checkpoint, passed around as one value."""
+
     readout: str = "argmax"
     grasp_axis: float = 0.0  # metres of spread of the approach-axis prior on grasps; 0: off (PerAct)
     no_op_radius: float = 0.0  # metres; 0: act on the heatmap's best voxel always (PerAct)
@@ -60,41 +70,51 @@ class Decoding:
             object.__setattr__(self, name, float(value))
 
     @classmethod
-    def from_dict(cls, data: dict | None) -> "Decoding":
+    def from_dict(cls, data: dict | None) -> Decoding:
         """A checkpoint's record; checkpoints from before the no-op rule was recorded have none."""
-        return cls(**{k: v for k, v in (data or {}).items() if k in ("readout", "grasp_axis", "no_op_radius")})
+        return cls(
+            **{k: v for k, v in (data or {}).items() if k in ("readout", "grasp_axis", "no_op_radius")}
+        )
 
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def replace(self, **changes) -> "Decoding":
+    def replace(self, **changes) -> Decoding:
         """A copy with the options that are not None changed (command-line flags left unset keep the checkpoint's)."""
         return Decoding(**{**self.to_dict(), **{k: v for k, v in changes.items() if v is not None}})
 
     @property
     def label(self) -> str:
         """How reports name it: "argmax", "shift_press, grasp-axis 0.05 m", ..."""
-        return ", ".join([self.readout] + ([f"grasp-axis {self.grasp_axis:g} m"] if self.grasp_axis else [])
-                         + ([f"no-op radius {self.no_op_radius:g} m"] if self.no_op_radius else []))
+        return ", ".join(
+            [self.readout]
+            + ([f"grasp-axis {self.grasp_axis:g} m"] if self.grasp_axis else [])
+            + ([f"no-op radius {self.no_op_radius:g} m"] if self.no_op_radius else [])
+        )
 
 
 @dataclass(frozen=True)
 class GripperState:
     """What the decoding reads of the robot before the action, for a batch: (B, 7) poses (position,
     quaternion xyzw), (B,) open, and (B, 4) the policy's proprioception vectors."""
+
     pose: torch.Tensor
     open: torch.Tensor
     proprio: torch.Tensor
 
     @classmethod
-    def of(cls, poses, opens, proprio: torch.Tensor) -> "GripperState":
-        return cls(torch.as_tensor(np.asarray(poses, dtype=np.float32).reshape(-1, 7)),
-                   torch.as_tensor(np.asarray(opens, dtype=float).reshape(-1) > 0.5), proprio)
+    def of(cls, poses, opens, proprio: torch.Tensor) -> GripperState:
+        return cls(
+            torch.as_tensor(np.asarray(poses, dtype=np.float32).reshape(-1, 7)),
+            torch.as_tensor(np.asarray(opens, dtype=float).reshape(-1) > 0.5),
+            proprio,
+        )
 
 
 @dataclass
 class Decoded:
     """One decoded action and how it was read."""
+
     action: Action
     heatmap_position: list[float]  # where the heatmap put it, before the hover lift
     hover_m: float  # metres the action lies above that (the predicted hover height)
@@ -111,7 +131,9 @@ def needs_shifted_pass(decoding: Decoding, proprio: torch.Tensor, outputs: dict)
     return closed_on_nothing(proprio) & (outputs["gripper"].argmax(-1) == 0)
 
 
-def read_outputs(net, batch, decoding: Decoding, force_code: torch.Tensor | None = None) -> tuple[dict, object]:
+def read_outputs(
+    net, batch, decoding: Decoding, force_code: torch.Tensor | None = None
+) -> tuple[dict, object]:
     """The network (an `ExPerActNet`) on `batch` as `decode` reads it under `decoding`: where the
     decoding reads the scene shifted by half a cell too (`needs_shifted_pass`), also that
     translation heatmap, from the bottom level alone (the top level sees camera images, not the
@@ -155,24 +177,41 @@ class Decoder:
         quaternions = np.asarray(quaternions).reshape(-1, 4)
         closes = outputs["gripper"].argmax(-1) == 0
         ignore = outputs["collision"].argmax(-1) == 1
-        hovers = (hover_height(self.config.hover_heights, outputs["hover"].argmax(-1)) if "hover" in outputs
-                  else torch.zeros(len(closes)))
+        hovers = (
+            hover_height(self.config.hover_heights, outputs["hover"].argmax(-1))
+            if "hover" in outputs
+            else torch.zeros(len(closes))
+        )
         decoded = []
         for b in range(len(closes)):
             grasp = decoding.grasp_axis > 0 and bool(state.open[b]) and bool(closes[b])
             prior = self._grasp_prior(state.pose[b], decoding.grasp_axis) if grasp else None
             position = self._position(outputs, b, bool(fine[b]), decoding, prior)
             lift = torch.tensor([0.0, 0.0, float(hovers[b])])
-            action = Action.make((position + lift).tolist(), quaternions[b], gripper_open=not bool(closes[b]),
-                                 ignore_collisions=bool(ignore[b]))
-            avoided = decoding.no_op_radius > 0 and _is_no_op(action, state.pose[b], bool(state.open[b]),
-                                                              decoding.no_op_radius)
+            action = Action.make(
+                (position + lift).tolist(),
+                quaternions[b],
+                gripper_open=not bool(closes[b]),
+                ignore_collisions=bool(ignore[b]),
+            )
+            avoided = decoding.no_op_radius > 0 and _is_no_op(
+                action, state.pose[b], bool(state.open[b]), decoding.no_op_radius
+            )
             if avoided:
-                position = self._position(outputs, b, bool(fine[b]), decoding, prior, away_from=state.pose[b, :3])
-                action = Action.make((position + lift).tolist(), action.quaternion, action.gripper_open,
-                                     action.ignore_collisions)
-            decoded.append(Decoded(action, position.tolist(), float(hovers[b]), prior is not None, avoided,
-                                   bool(fine[b])))
+                position = self._position(
+                    outputs, b, bool(fine[b]), decoding, prior, away_from=state.pose[b, :3]
+                )
+                action = Action.make(
+                    (position + lift).tolist(),
+                    action.quaternion,
+                    action.gripper_open,
+                    action.ignore_collisions,
+                )
+            decoded.append(
+                Decoded(
+                    action, position.tolist(), float(hovers[b]), prior is not None, avoided, bool(fine[b])
+                )
+            )
         return decoded
 
     @staticmethod
@@ -189,16 +228,27 @@ class Decoder:
         centres = cell_centres(flat_to_grid(top.indices, size), low[0], cell[0])
         return [{"position": p.tolist(), "probability": float(q)} for p, q in zip(centres, top.values)]
 
-    def _position(self, outputs: dict, b: int, fine: bool, decoding: Decoding, prior,
-                  away_from: torch.Tensor | None = None) -> torch.Tensor:
+    def _position(
+        self,
+        outputs: dict,
+        b: int,
+        fine: bool,
+        decoding: Decoding,
+        prior,
+        away_from: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """(3,) metres: where sample b's heatmap puts the action (before the hover lift); `prior` adds
         its log-prior where it leaves any cell; `away_from` (3,) excludes cells within the no-op radius."""
-        logits = outputs["translation"][b:b + 1]
-        low, cell, size = (value[b:b + 1] if torch.is_tensor(value) else value for value in cells_of(outputs))
+        logits = outputs["translation"][b : b + 1]
+        low, cell, size = (
+            value[b : b + 1] if torch.is_tensor(value) else value for value in cells_of(outputs)
+        )
         if fine:  # the best cell of the two heatmaps on a grid twice as fine
             fine_cell = cell / 2
             centres = grid_centres(low[0], fine_cell[0], 2 * size)
-            heat = fine_heatmap(grid_probabilities(logits), grid_probabilities(outputs["translation_shifted"][b:b + 1]))
+            heat = fine_heatmap(
+                grid_probabilities(logits), grid_probabilities(outputs["translation_shifted"][b : b + 1])
+            )
             scores = heat.flatten(1)[0]
             if prior is not None and bool(torch.isfinite(log_prior := prior(centres)).any()):
                 scores = scores * log_prior.exp()  # probabilities here: the prior multiplies
@@ -211,7 +261,9 @@ class Decoder:
             if prior is not None and bool(torch.isfinite(log_prior := prior(centres)).any()):
                 scores = scores + log_prior  # logits: the log-prior adds
             if away_from is not None:
-                scores = scores.masked_fill((centres - away_from).norm(dim=-1) <= decoding.no_op_radius, float("-inf"))
+                scores = scores.masked_fill(
+                    (centres - away_from).norm(dim=-1) <= decoding.no_op_radius, float("-inf")
+                )
         best = scores.argmax()[None]
         if decoding.readout == "argmax":
             return cell_centres(flat_to_grid(best, size), low, cell)[0]
@@ -222,26 +274,35 @@ class Decoder:
         """The approach-axis prior of a grasp from the gripper's (7,) pose: (N, 3) centres -> (N,)
         log-prior, -inf outside the reach."""
         origin = pose[:3]
-        axis = torch.as_tensor(Rotation.from_quat(pose[3:].numpy()).apply([0.0, 0.0, 1.0]), dtype=torch.float32)
+        axis = torch.as_tensor(
+            Rotation.from_quat(pose[3:].numpy()).apply([0.0, 0.0, 1.0]), dtype=torch.float32
+        )
 
         def log_prior(centres: torch.Tensor) -> torch.Tensor:
             rel = centres - origin
             along = rel @ axis
             off_axis = (rel - along[:, None] * axis).norm(dim=-1)
             reach = (along >= -GRASP_AXIS_BEHIND) & (along <= GRASP_AXIS_REACH)
-            return (-off_axis.square() / (2 * spread ** 2)).masked_fill(~reach, float("-inf"))
+            return (-off_axis.square() / (2 * spread**2)).masked_fill(~reach, float("-inf"))
+
         return log_prior
 
 
 def _is_no_op(action: Action, pose: torch.Tensor, gripper_open: bool, radius: float) -> bool:
     """An action that moves less than `radius`, turns less than NO_OP_DEGREES and keeps the gripper state."""
     delta = action_delta(Action.make(pose[:3].tolist(), pose[3:].tolist(), gripper_open), action)
-    return delta["translation_m"] < radius and delta["rotation_deg"] < NO_OP_DEGREES and not delta["gripper_flip"]
+    return (
+        delta["translation_m"] < radius
+        and delta["rotation_deg"] < NO_OP_DEGREES
+        and not delta["gripper_flip"]
+    )
 
 
 def action_delta(a: Action, b: Action) -> dict:
     """How far action b is from action a: translation (m), rotation (degrees), gripper flip."""
     rotation = Rotation.from_quat(a.quaternion).inv() * Rotation.from_quat(b.quaternion)
-    return {"translation_m": float(np.linalg.norm(np.subtract(b.position, a.position))),
-            "rotation_deg": float(np.degrees(rotation.magnitude())),
-            "gripper_flip": bool(a.gripper_open != b.gripper_open)}
+    return {
+        "translation_m": float(np.linalg.norm(np.subtract(b.position, a.position))),
+        "rotation_deg": float(np.degrees(rotation.magnitude())),
+        "gripper_flip": bool(a.gripper_open != b.gripper_open),
+    }

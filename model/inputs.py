@@ -31,10 +31,14 @@ def camera_arrays(observation: Observation) -> dict[str, np.ndarray]:
 
 def point_cloud(cameras: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
     """World points (N, 3) and colours in [0, 1] (N, 3) of all four cameras."""
-    points = np.concatenate([
-        depth_to_world(depth, intrinsics, extrinsics).reshape(-1, 3)
-        for depth, intrinsics, extrinsics in zip(cameras["depth"], cameras["intrinsics"], cameras["extrinsics"])
-    ])
+    points = np.concatenate(
+        [
+            depth_to_world(depth, intrinsics, extrinsics).reshape(-1, 3)
+            for depth, intrinsics, extrinsics in zip(
+                cameras["depth"], cameras["intrinsics"], cameras["extrinsics"]
+            )
+        ]
+    )
     colors = cameras["rgb"].reshape(-1, 3).astype(np.float32) / 255.0
     return torch.from_numpy(points.astype(np.float32)), torch.from_numpy(colors)
 
@@ -72,9 +76,14 @@ def resize_stacks(images: torch.Tensor, image_size: int) -> torch.Tensor:
     return F.interpolate(images, size=(image_size, image_size), mode="area")
 
 
-def history_tensors(stacks: list[torch.Tensor], proprios: list[torch.Tensor], timesteps: list[int],
-                    image_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    return resize_stacks(torch.stack(stacks), image_size), torch.stack(proprios), torch.tensor(timesteps, dtype=torch.long)
+def history_tensors(
+    stacks: list[torch.Tensor], proprios: list[torch.Tensor], timesteps: list[int], image_size: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return (
+        resize_stacks(torch.stack(stacks), image_size),
+        torch.stack(proprios),
+        torch.tensor(timesteps, dtype=torch.long),
+    )
 
 
 def pad(tensors: list[torch.Tensor], length: int) -> torch.Tensor:

@@ -25,8 +25,14 @@ class Attention(nn.Module):
     may be attended to (False = padding).
     """
 
-    def __init__(self, dim: int, context_dim: int | None = None, heads: int = 1, dim_head: int = 64,
-                 dropout: float = 0.0):
+    def __init__(
+        self,
+        dim: int,
+        context_dim: int | None = None,
+        heads: int = 1,
+        dim_head: int = 64,
+        dropout: float = 0.0,
+    ):
         super().__init__()
         inner = heads * dim_head
         self.heads, self.dropout = heads, dropout
@@ -36,16 +42,18 @@ class Attention(nn.Module):
         self.to_kv = nn.Linear(context_dim or dim, inner * 2, bias=False)
         self.to_out = nn.Linear(inner, dim)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
-                mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         x = self.norm(x)
         context = x if context is None else self.norm_context(context)
         q = self.to_q(x)
         k, v = self.to_kv(context).chunk(2, dim=-1)
         q, k, v = (rearrange(t, "b n (h d) -> b h n d", h=self.heads) for t in (q, k, v))
         attn_mask = rearrange(mask, "b m -> b 1 1 m") if mask is not None else None
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
-                                             dropout_p=self.dropout if self.training else 0.0)
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+        )
         return self.to_out(rearrange(out, "b h n d -> b n (h d)"))
 
 
@@ -54,8 +62,13 @@ class FeedForward(nn.Module):
 
     def __init__(self, dim: int, mult: int = 4, dropout: float = 0.0):
         super().__init__()
-        self.net = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim * mult), nn.GELU(), nn.Dropout(dropout),
-                                 nn.Linear(dim * mult, dim))
+        self.net = nn.Sequential(
+            nn.LayerNorm(dim),
+            nn.Linear(dim, dim * mult),
+            nn.GELU(),
+            nn.Dropout(dropout),
+            nn.Linear(dim * mult, dim),
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
@@ -67,20 +80,32 @@ class PerceiverCore(nn.Module):
     queries (no residual, as PerAct: the caller's skip features bring the local detail back).
     forward -> (decoded (B, N, dim), latents (B, L, dim))."""
 
-    def __init__(self, dim: int, latents: int, layers: int, heads: int, head_dim: int, cross_heads: int,
-                 dropout: float):
+    def __init__(
+        self, dim: int, latents: int, layers: int, heads: int, head_dim: int, cross_heads: int, dropout: float
+    ):
         super().__init__()
         self.latents = nn.Parameter(torch.randn(latents, dim) * 0.02)
         self.encoder_attn = Attention(dim, dim, heads=cross_heads, dim_head=head_dim, dropout=dropout)
         self.encoder_ff = FeedForward(dim, dropout=dropout)
-        self.layers = nn.ModuleList([
-            nn.ModuleList([Attention(dim, heads=heads, dim_head=head_dim, dropout=dropout),
-                           FeedForward(dim, dropout=dropout)])
-            for _ in range(layers)])
+        self.layers = nn.ModuleList(
+            [
+                nn.ModuleList(
+                    [
+                        Attention(dim, heads=heads, dim_head=head_dim, dropout=dropout),
+                        FeedForward(dim, dropout=dropout),
+                    ]
+                )
+                for _ in range(layers)
+            ]
+        )
         self.decoder_attn = Attention(dim, dim, heads=cross_heads, dim_head=head_dim, dropout=dropout)
 
-    def forward(self, tokens: torch.Tensor, context: torch.Tensor | None = None,
-                context_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        tokens: torch.Tensor,
+        context: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         batch = tokens.shape[0]
         sequence, mask = tokens, None
         if context is not None:
@@ -106,7 +131,9 @@ def film_layer(condition_dim: int, channels: int) -> nn.Linear:
     return layer
 
 
-def apply_film(layer: nn.Linear | None, features: torch.Tensor, condition: torch.Tensor | None) -> torch.Tensor:
+def apply_film(
+    layer: nn.Linear | None, features: torch.Tensor, condition: torch.Tensor | None
+) -> torch.Tensor:
     """features (B, C, ...) * (1 + scale) + shift over any spatial dimensions, or unchanged without a layer."""
     if layer is None:
         return features
@@ -132,8 +159,9 @@ class Conditioning(nn.Module):
         self.skill_proj = nn.Linear(skill_dim, dim) if use_skill else None
         self.condition_dim = (dim if use_language else 0) + (skill_dim if use_skill else 0)
 
-    def forward(self, lang_tokens: torch.Tensor | None, lang_mask: torch.Tensor | None,
-                skill: torch.Tensor | None) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+    def forward(
+        self, lang_tokens: torch.Tensor | None, lang_mask: torch.Tensor | None, skill: torch.Tensor | None
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
         tokens, masks, condition = [], [], []
         if self.lang_proj is not None:
             lang_mask = lang_mask.bool()
@@ -158,16 +186,24 @@ class ActionHeads(nn.Module):
     def __init__(self, in_dim: int, width: int, rotation_bins: int, hover_classes: int = 0):
         super().__init__()
         self.bins = rotation_bins
-        self.net = nn.Sequential(nn.Linear(in_dim, width * 4), act(), nn.Linear(width * 4, width), act(),
-                                 nn.Linear(width, rotation_bins * 3 + 4))
+        self.net = nn.Sequential(
+            nn.Linear(in_dim, width * 4),
+            act(),
+            nn.Linear(width * 4, width),
+            act(),
+            nn.Linear(width, rotation_bins * 3 + 4),
+        )
         self.hover = nn.Linear(width, hover_classes) if hover_classes else None
 
     def forward(self, pooled: torch.Tensor) -> dict[str, torch.Tensor]:
         hidden = self.net[:-1](pooled)
         logits = self.net[-1](hidden)
         bins = self.bins * 3
-        outputs = {"rotation": rearrange(logits[:, :bins], "b (r k) -> b r k", r=3),
-                   "gripper": logits[:, bins:bins + 2], "collision": logits[:, bins + 2:bins + 4]}
+        outputs = {
+            "rotation": rearrange(logits[:, :bins], "b (r k) -> b r k", r=3),
+            "gripper": logits[:, bins : bins + 2],
+            "collision": logits[:, bins + 2 : bins + 4],
+        }
         if self.hover is not None:
             outputs["hover"] = self.hover(hidden)
         return outputs
@@ -186,8 +222,10 @@ class ActionHeads(nn.Module):
                 got = None if target is None else tuple(target.shape)
                 raise ValueError(f"target {name!r} must have shape {shape}, got {got}")
         result = {
-            "rotation": sum(F.cross_entropy(outputs["rotation"][:, axis], targets["rotation"][:, axis].long())
-                            for axis in range(3)),
+            "rotation": sum(
+                F.cross_entropy(outputs["rotation"][:, axis], targets["rotation"][:, axis].long())
+                for axis in range(3)
+            ),
             "gripper": F.cross_entropy(outputs["gripper"], targets["gripper"].long()),
             "collision": F.cross_entropy(outputs["collision"], targets["collision"].long()),
         }

@@ -21,8 +21,11 @@ from model.policy import PerceiverPolicy
 from model.skill import SkillModel, SkillOutput, majority_vote
 from model.views import VirtualViewsPolicy
 
-BOTTOM_LEVELS: dict[str, type[BottomLevel]] = {"perceiver": PerceiverPolicy, "c2f": CoarseToFinePolicy,
-                                               "views": VirtualViewsPolicy}
+BOTTOM_LEVELS: dict[str, type[BottomLevel]] = {
+    "perceiver": PerceiverPolicy,
+    "c2f": CoarseToFinePolicy,
+    "views": VirtualViewsPolicy,
+}
 
 
 def bottom_level_of(cfg: ModelConfig) -> nn.Module:
@@ -43,7 +46,7 @@ class Batch:
     history_mask: torch.Tensor  # (B, T) bool, False for padding
     vote_mask: torch.Tensor  # (B, T) bool: the observations within the current snippet
 
-    def to(self, device) -> "Batch":
+    def to(self, device) -> Batch:
         return Batch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
 
@@ -73,8 +76,9 @@ class ExPerActNet(nn.Module):
             return batch.lang_tokens
         return (batch.lang_tokens - self.lang_mean) / self.lang_std
 
-    def forward(self, batch: Batch, force_code: torch.Tensor | None = None, focus: torch.Tensor | None = None
-                ) -> tuple[dict[str, torch.Tensor], SkillOutput | None]:
+    def forward(
+        self, batch: Batch, force_code: torch.Tensor | None = None, focus: torch.Tensor | None = None
+    ) -> tuple[dict[str, torch.Tensor], SkillOutput | None]:
         """Policy logits and the top level's output. `force_code` (B,) replaces the voted skill;
         `focus` (B, 3), the target positions in training, is where the bottom level looks (model/bottom.py)."""
         lang_tokens, skill, skill_output = self.top_level(batch, force_code)
@@ -86,34 +90,61 @@ class ExPerActNet(nn.Module):
             return self.policy(current, batch.proprio, *language), None
         return self.bottom_level(batch, lang_tokens, skill, focus), skill_output
 
-    def top_level(self, batch: Batch, force_code: torch.Tensor | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor | None, SkillOutput | None]:
+    def top_level(
+        self, batch: Batch, force_code: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None, SkillOutput | None]:
         """(the standardised language tokens, the skill embedding the policy is given, the top
         level's output); the two skill values are None without a skill level."""
         skill_output, skill = None, None
         lang_tokens = self._language(batch)
         if self.skill is not None:
-            skill_output = self.skill(batch.history_images, batch.history_proprio, batch.history_timesteps,
-                                      lang_tokens, batch.lang_mask, batch.history_mask)
+            skill_output = self.skill(
+                batch.history_images,
+                batch.history_proprio,
+                batch.history_timesteps,
+                lang_tokens,
+                batch.lang_mask,
+                batch.history_mask,
+            )
             # The skill of this step: the majority over the observations of the current snippet.
-            in_snippet = torch.where(batch.vote_mask & batch.history_mask, skill_output.codes,
-                                     torch.full_like(skill_output.codes, -1))
+            in_snippet = torch.where(
+                batch.vote_mask & batch.history_mask,
+                skill_output.codes,
+                torch.full_like(skill_output.codes, -1),
+            )
             skill_output.vote = majority_vote(in_snippet, self.cfg.codebook_size)
-            skill = (self.skill.embed_code(force_code) if force_code is not None
-                     else self.skill.skill_embedding(skill_output))
+            skill = (
+                self.skill.embed_code(force_code)
+                if force_code is not None
+                else self.skill.skill_embedding(skill_output)
+            )
         elif force_code is not None:
             raise ValueError("this model has no skill level (use_skill is off): a code cannot be forced")
         return lang_tokens, skill, skill_output
 
-    def bottom_level(self, batch: Batch, lang_tokens: torch.Tensor, skill: torch.Tensor | None,
-                     focus: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def bottom_level(
+        self,
+        batch: Batch,
+        lang_tokens: torch.Tensor,
+        skill: torch.Tensor | None,
+        focus: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """The bottom level's logits for the batch's point clouds, given what `top_level` returned (so
         a second pass over other points of the same step need not run the top level again)."""
         use = self.cfg.use_language
-        return self.policy(batch.points, batch.colors, batch.proprio, lang_tokens if use else None,
-                           batch.lang_mask if use else None, skill, focus)
+        return self.policy(
+            batch.points,
+            batch.colors,
+            batch.proprio,
+            lang_tokens if use else None,
+            batch.lang_mask if use else None,
+            skill,
+            focus,
+        )
 
-    def loss(self, outputs: dict, skill: SkillOutput | None, targets: dict) -> tuple[torch.Tensor, dict, dict]:
+    def loss(
+        self, outputs: dict, skill: SkillOutput | None, targets: dict
+    ) -> tuple[torch.Tensor, dict, dict]:
         """(the training loss: the bottom level's cross-entropies and the VQ commitment, its parts, metrics)."""
         parts, metrics = self.policy.loss(outputs, targets)
         total = parts["total"] + (skill.commit_loss if skill is not None else 0.0)

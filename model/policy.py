@@ -81,19 +81,27 @@ class VoxelLevel(nn.Module):
         self.film = film_layer(condition_dim, feat) if cfg.film and condition_dim else None
         self.late_film = film_layer(condition_dim, feat) if cfg.late_film and condition_dim else None
         self.patchify = nn.Sequential(nn.Conv3d(feat, feat, kernel_size=patch, stride=patch), act())
-        self.pos_embedding = nn.Parameter(torch.randn(side ** 3, feat * 2) * 0.02)
+        self.pos_embedding = nn.Parameter(torch.randn(side**3, feat * 2) * 0.02)
         self.to_tokens = nn.Linear(feat * 2, dim)
-        self.core = PerceiverCore(dim, cfg.latents, cfg.self_attention_layers, cfg.heads, cfg.head_dim,
-                                  cfg.cross_heads, cfg.dropout)
+        self.core = PerceiverCore(
+            dim, cfg.latents, cfg.self_attention_layers, cfg.heads, cfg.head_dim, cfg.cross_heads, cfg.dropout
+        )
         self.upsample = nn.Sequential(nn.ConvTranspose3d(dim, feat, kernel_size=patch, stride=patch), act())
-        self.final_conv = nn.Sequential(nn.Conv3d(feat * 2, feat, kernel_size=cfg.final_conv_kernel,
-                                                  padding=cfg.final_conv_kernel // 2), act())
+        self.final_conv = nn.Sequential(
+            nn.Conv3d(feat * 2, feat, kernel_size=cfg.final_conv_kernel, padding=cfg.final_conv_kernel // 2),
+            act(),
+        )
         self.translation_conv = nn.Conv3d(feat, 1, kernel_size=3, padding=1)
         channels_last(self)
 
-    def forward(self, voxels: torch.Tensor, proprio_features: torch.Tensor, context: torch.Tensor | None,
-                context_mask: torch.Tensor | None, condition: torch.Tensor | None
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        voxels: torch.Tensor,
+        proprio_features: torch.Tensor,
+        context: torch.Tensor | None,
+        context_mask: torch.Tensor | None,
+        condition: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         skip = self.input_conv(voxels.contiguous(memory_format=CONV_FORMAT))  # (B, F, D, D, D)
         features = apply_film(self.film, skip, condition)
         patches = rearrange(self.patchify(features), "b c x y z -> b (x y z) c")  # (B, N, F)
@@ -118,7 +126,9 @@ class PerceiverPolicy(BottomLevel):
         # the grid's geometry as buffers, so it moves with the module (the Voxelizer is no module)
         self.register_buffer("low", self.voxelizer.bounds[:3].clone(), persistent=False)
         self.register_buffer("cell", self.voxelizer.voxel_size.clone(), persistent=False)
-        self.conditioning = Conditioning(cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill)
+        self.conditioning = Conditioning(
+            cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill
+        )
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), act())
         self.level = VoxelLevel(cfg, cfg.voxel_size, cfg.patch_size, self.conditioning.condition_dim)
         self.spatial_softmax = SpatialSoftmax3D(cfg.voxel_size)
@@ -126,36 +136,66 @@ class PerceiverPolicy(BottomLevel):
         # latent and the proprioception: from the pooled voxel features alone a small model could not
         # tell the gripper and collision targets apart. "hover this high above the heatmap's voxel"
         # (class 0: not at all) is read from the same hidden features.
-        self.heads = ActionHeads(feat * 4 + dim + feat, feat, cfg.rotation_bins,
-                                 len(cfg.hover_heights) + 1 if cfg.hover_heights else 0)
+        self.heads = ActionHeads(
+            feat * 4 + dim + feat,
+            feat,
+            cfg.rotation_bins,
+            len(cfg.hover_heights) + 1 if cfg.hover_heights else 0,
+        )
 
-    def forward(self, points: torch.Tensor, colors: torch.Tensor, proprio: torch.Tensor,
-                lang_tokens: torch.Tensor | None = None, lang_mask: torch.Tensor | None = None,
-                skill: torch.Tensor | None = None, focus: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        points: torch.Tensor,
+        colors: torch.Tensor,
+        proprio: torch.Tensor,
+        lang_tokens: torch.Tensor | None = None,
+        lang_mask: torch.Tensor | None = None,
+        skill: torch.Tensor | None = None,
+        focus: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         batch = self.check_inputs(points, colors, proprio, lang_tokens, lang_mask, skill)
         voxels = self.voxelizer(points, colors)
         context, context_mask, condition = self.conditioning(lang_tokens, lang_mask, skill)
         proprio_features = self.proprio(proprio)
-        translation, features, latents = self.level(voxels, proprio_features, context, context_mask, condition)
-        pooled = torch.cat([self.spatial_softmax(features), features.amax(dim=(2, 3, 4)), latents.mean(dim=1),
-                            proprio_features], dim=-1)
-        return {"translation": translation, "translation_low": self.low.expand(batch, 3),
-                "translation_cell": self.cell.expand(batch, 3), "voxels": voxels,
-                **self.heads(pooled)}
+        translation, features, latents = self.level(
+            voxels, proprio_features, context, context_mask, condition
+        )
+        pooled = torch.cat(
+            [
+                self.spatial_softmax(features),
+                features.amax(dim=(2, 3, 4)),
+                latents.mean(dim=1),
+                proprio_features,
+            ],
+            dim=-1,
+        )
+        return {
+            "translation": translation,
+            "translation_low": self.low.expand(batch, 3),
+            "translation_cell": self.cell.expand(batch, 3),
+            "voxels": voxels,
+            **self.heads(pooled),
+        }
 
     def loss(self, outputs: dict, targets: dict) -> tuple[dict, dict]:
         """Cross-entropy over the grid's voxels for translation, and the heads' (PerAct's, equally weighted)."""
         flat = voxel_targets(outputs, target_positions(targets, outputs["translation"].shape[0]))
-        return losses(outputs, {**targets, "translation": flat}), {"translation_accuracy": accuracy(outputs, flat)}
+        return losses(outputs, {**targets, "translation": flat}), {
+            "translation_accuracy": accuracy(outputs, flat)
+        }
 
     def snap(self, positions: torch.Tensor) -> torch.Tensor:
-        return cell_centres(grid_cells(positions, self.low, self.cell, self.cfg.voxel_size), self.low, self.cell)
+        return cell_centres(
+            grid_cells(positions, self.low, self.cell, self.cfg.voxel_size), self.low, self.cell
+        )
 
 
 def voxel_targets(outputs: dict, positions: torch.Tensor) -> torch.Tensor:
     """(B,) flat indices of the cells of the outputs' translation grid that hold `positions` (B, 3), clamped."""
     size = outputs["translation"].shape[-1]
-    return flat_index(grid_cells(positions, outputs["translation_low"], outputs["translation_cell"], size), size)
+    return flat_index(
+        grid_cells(positions, outputs["translation_low"], outputs["translation_cell"], size), size
+    )
 
 
 def accuracy(outputs: dict, flat: torch.Tensor) -> float:
@@ -170,9 +210,15 @@ def losses(outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -
     batch = outputs["translation"].shape[0]
     target = targets.get("translation")
     if target is None or tuple(target.shape) != (batch,):
-        raise ValueError(f"target 'translation' must have shape {(batch,)}, got "
-                         f"{None if target is None else tuple(target.shape)}")
-    result = {"translation": F.cross_entropy(rearrange(outputs["translation"], "b x y z -> b (x y z)"), target.long()),
-              **ActionHeads.losses(outputs, targets)}
+        raise ValueError(
+            f"target 'translation' must have shape {(batch,)}, got "
+            f"{None if target is None else tuple(target.shape)}"
+        )
+    result = {
+        "translation": F.cross_entropy(
+            rearrange(outputs["translation"], "b x y z -> b (x y z)"), target.long()
+        ),
+        **ActionHeads.losses(outputs, targets),
+    }
     result["total"] = sum(result.values())
     return result

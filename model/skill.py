@@ -33,7 +33,9 @@ RESET_CLUSTER_RATIO = 1.0
 @dataclass
 class SkillOutput:
     codes: torch.Tensor  # (B, T) long, -1 where the observation is padding
-    quantized: torch.Tensor  # (B, T, codebook_dim) codebook vectors; straight-through in training, 0 where padded
+    quantized: (
+        torch.Tensor
+    )  # (B, T, codebook_dim) codebook vectors; straight-through in training, 0 where padded
     estimates: torch.Tensor  # (B, T, codebook_dim) continuous skill estimates
     distances: torch.Tensor  # (B, T, codebook_size) Euclidean, to the codebook the codes were chosen from
     commit_loss: torch.Tensor  # () commitment MSE x weight (0 outside training)
@@ -60,7 +62,9 @@ class ObservationEncoder(nn.Module):
         batch = images.shape[0]
         features = self.cnn(rearrange(images, "b t c h w -> (b t) c h w"))
         features = rearrange(features.mean(dim=(-2, -1)), "(b t) c -> b t c", b=batch)  # global average pool
-        clock = torch.full((batch,), float(self.reads_timestep), device=images.device)  # 1: the timestep is read
+        clock = torch.full(
+            (batch,), float(self.reads_timestep), device=images.device
+        )  # 1: the timestep is read
         proprio = torch.cat([proprio[..., :-1], proprio[..., -1:] * clock[:, None, None]], dim=-1)
         tokens = self.to_token(torch.cat([features, proprio], dim=-1))
         embedding = self.timestep_embedding(timesteps.long().clamp(0, self.max_timestep - 1))
@@ -91,8 +95,14 @@ class TransformerLayer(nn.Module):
         super().__init__()
         self.attention_norm = nn.LayerNorm(dim)
         self.attention = Attention(dim, heads, dropout)
-        self.mlp = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim * mult), nn.GELU(), nn.Dropout(dropout),
-                                 nn.Linear(dim * mult, dim), nn.Dropout(dropout))
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(dim),
+            nn.Linear(dim, dim * mult),
+            nn.GELU(),
+            nn.Dropout(dropout),
+            nn.Linear(dim * mult, dim),
+            nn.Dropout(dropout),
+        )
 
     def forward(self, x, allowed):
         x = x + self.attention(self.attention_norm(x), allowed)
@@ -168,8 +178,9 @@ class SkillModel(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        self.observations = ObservationEncoder(cfg.skill_cnn_channels, cfg.skill_dim, cfg.max_timestep,
-                                               cfg.skill_timestep)
+        self.observations = ObservationEncoder(
+            cfg.skill_cnn_channels, cfg.skill_dim, cfg.max_timestep, cfg.skill_timestep
+        )
         self.language = nn.Linear(cfg.language_dim, cfg.skill_dim)  # the paper's trainable linear layer
         self.transformer = TransformerLayer(cfg.skill_dim, cfg.skill_heads, cfg.dropout)
         self.norm = nn.LayerNorm(cfg.skill_dim)
@@ -208,8 +219,10 @@ class SkillModel(nn.Module):
 
         language = self.language(lang_tokens)  # (B, L, dim)
         observations = self.observations(images, proprio, timesteps)  # (B, T, dim)
-        tokens = self.transformer(torch.cat([language, observations], dim=1), attention_mask(lang_mask, obs_mask))
-        estimates = self.to_estimate(self.norm(tokens[:, language.shape[1]:]))  # (B, T, codebook_dim)
+        tokens = self.transformer(
+            torch.cat([language, observations], dim=1), attention_mask(lang_mask, obs_mask)
+        )
+        estimates = self.to_estimate(self.norm(tokens[:, language.shape[1] :]))  # (B, T, codebook_dim)
 
         # The mask keeps padding out of the k-means init, the EMA, dead-code restarts and the loss;
         # padded outputs come back as code -1 and a zero vector.
@@ -242,5 +255,3 @@ class SkillModel(nn.Module):
             raise ValueError(f"skill codes must be integers, got {codes.dtype}")
         check_codes(codes.reshape(-1).tolist(), self.cfg.codebook_size)
         return self.to_skill_embed(self.codebook.detach()[codes.long()])
-
-

@@ -17,7 +17,7 @@ def quaternion_to_bins(quaternion, bins: int) -> np.ndarray:
     """(4,) x, y, z, w -> (3,) Euler bin indices."""
     resolution = 360 / bins
     euler = Rotation.from_quat(quaternion).as_euler("xyz", degrees=True) + 180.0
-    return (np.round(euler / resolution).astype(int) % bins)
+    return np.round(euler / resolution).astype(int) % bins
 
 
 def bins_to_quaternion(indices, bins: int) -> np.ndarray:
@@ -49,7 +49,9 @@ def cell_centres(cells: torch.Tensor, low: torch.Tensor, cell: torch.Tensor) -> 
 
 def translation_index(voxelizer: Voxelizer, position: torch.Tensor) -> torch.Tensor:
     """(B, 3) world positions -> (B,) flat voxel indices of the voxelizer's grid, clamped into it."""
-    return flat_index(grid_cells(position, voxelizer.bounds[:3], voxelizer.voxel_size, voxelizer.size), voxelizer.size)
+    return flat_index(
+        grid_cells(position, voxelizer.bounds[:3], voxelizer.voxel_size, voxelizer.size), voxelizer.size
+    )
 
 
 def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
@@ -57,8 +59,9 @@ def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
     return voxelizer.voxel_centers(flat_to_grid(flat, voxelizer.size))
 
 
-def local_mean_position(logits: torch.Tensor, flat: torch.Tensor, low: torch.Tensor, cell: torch.Tensor,
-                        radius: int = 1) -> torch.Tensor:
+def local_mean_position(
+    logits: torch.Tensor, flat: torch.Tensor, low: torch.Tensor, cell: torch.Tensor, radius: int = 1
+) -> torch.Tensor:
     """A sub-cell position from the heatmap alone: the probability-weighted mean of the cell
     centres in the (2 radius + 1)^3 window around each flat index (the softmax renormalised
     over the window's cells inside the grid). logits (B, D, D, D) on a grid from `low` (B, 3) in
@@ -90,6 +93,7 @@ def fine_heatmap(probabilities: torch.Tensor, shifted: torch.Tensor) -> torch.Te
     fine (each voxel covers 2^3 fine cells; the shifted grid's voxels straddle the plain grid's,
     so the two together tell which half of a voxel the target lies in). A point p lands in the
     shifted grid's voxel i when p + h is in voxel i, i.e. fine cells 2i - 1 and 2i."""
+
     def fine(p: torch.Tensor) -> torch.Tensor:
         return p.repeat_interleave(2, 1).repeat_interleave(2, 2).repeat_interleave(2, 3)
 
@@ -130,9 +134,17 @@ def hover_height(heights: tuple[float, ...], hover_class: torch.Tensor) -> torch
     return table[hover_class.long()]
 
 
-def augment_se3(points: torch.Tensor, positions: np.ndarray, quaternions: np.ndarray, bounds,
-                rng: np.random.Generator, max_translation: float, max_yaw_degrees: float, yaw_step: float,
-                tries: int = 10) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+def augment_se3(
+    points: torch.Tensor,
+    positions: np.ndarray,
+    quaternions: np.ndarray,
+    bounds,
+    rng: np.random.Generator,
+    max_translation: float,
+    max_yaw_degrees: float,
+    yaw_step: float,
+    tries: int = 10,
+) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """PerAct's augmentation: a random shift and yaw about the bounds' centre, applied to the
     point clouds (B, N, 3) and the target poses (B, 3), (B, 4) alike, so the target stays
     inside the bounds (a sample whose tries all leave them is kept as it is), each its own transform.

@@ -34,8 +34,14 @@ from model.text import TextEncoder, load_text_encoder
 CHECKPOINT = "checkpoint.pt"
 
 
-def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generator, config: Config,
-               encoder: TextEncoder, augment: bool) -> tuple[Batch, dict]:
+def make_batch(
+    dataset: DemoDataset,
+    indices: list[int],
+    rng: np.random.Generator,
+    config: Config,
+    encoder: TextEncoder,
+    augment: bool,
+) -> tuple[Batch, dict]:
     """The network's input for the sampled transitions (the current point clouds, the top level's
     history, the words) and the targets: "position" (B, 3) metres, "rotation" (B, 3) Euler bins,
     "gripper" and "collision" classes (B,), with hover heights "hover" (B,)."""
@@ -60,7 +66,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         action = demo.keyframe_action(transition.target)
         position = action.position
         if cfg.hover_heights:  # a hover keyframe: the heatmap learns the keyframe below it
-            following = demo.keyframes[transition.timestep + 1:transition.timestep + 2]
+            following = demo.keyframes[transition.timestep + 1 : transition.timestep + 2]
             below = demo.keyframe_action(following[0]).position if following else None
             position, hover = hover_target(action.position, below, cfg.hover_heights)
             hovers.append(hover)
@@ -69,8 +75,11 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         gripper.append(int(action.gripper_open))
         collide.append(int(action.ignore_collisions))
         state = demo.steps[transition.step]
-        proprio.append(proprio_vector(state["gripper_open"], state["finger_positions"], transition.timestep,
-                                      cfg.max_timestep))
+        proprio.append(
+            proprio_vector(
+                state["gripper_open"], state["finger_positions"], transition.timestep, cfg.max_timestep
+            )
+        )
         # The top level: earlier decisions, then observations sampled within the current snippet.
         decisions = dataset.history_steps(transition, MAX_HISTORY)[:-1]
         snippet = dataset.snippet_steps(transition, cfg.skill_history, rng)
@@ -79,32 +88,57 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
         steps = decisions + snippet
         times = list(range(len(decisions))) + [transition.timestep] * len(snippet)
         # a swapped current view is repainted once, for the voxels and the top level alike
-        stacks = [dataset.skill_image(transition.demo, s, cfg.skill_image_size, swap,
-                                      seen if s == transition.step else None) for s in steps]
-        proprios = [proprio_vector(demo.steps[s]["gripper_open"], demo.steps[s]["finger_positions"], t,
-                                   cfg.max_timestep) for s, t in zip(steps, times)]
+        stacks = [
+            dataset.skill_image(
+                transition.demo, s, cfg.skill_image_size, swap, seen if s == transition.step else None
+            )
+            for s in steps
+        ]
+        proprios = [
+            proprio_vector(
+                demo.steps[s]["gripper_open"], demo.steps[s]["finger_positions"], t, cfg.max_timestep
+            )
+            for s, t in zip(steps, times)
+        ]
         histories.append((*history_tensors(stacks, proprios, times, cfg.skill_image_size), len(decisions)))
 
     points_t = torch.stack(points)
     positions_np, quaternions_np = np.asarray(positions), np.asarray(quaternions)
     if augment:
         points_t, positions_np, quaternions_np = augment_se3(
-            points_t, positions_np, quaternions_np, cfg.bounds, rng, tcfg.augment_translation,
-            tcfg.augment_yaw_degrees, 360 / cfg.rotation_bins)
-    lang_tokens, lang_mask = encoder.encode(texts, cache=not swapped)  # swapped phrasings are too many to keep
+            points_t,
+            positions_np,
+            quaternions_np,
+            cfg.bounds,
+            rng,
+            tcfg.augment_translation,
+            tcfg.augment_yaw_degrees,
+            360 / cfg.rotation_bins,
+        )
+    lang_tokens, lang_mask = encoder.encode(
+        texts, cache=not swapped
+    )  # swapped phrasings are too many to keep
 
     length = max(len(h[0]) for h in histories)
     history_mask = pad([torch.ones(len(h[0]), dtype=torch.bool) for h in histories], length)
     vote_mask = pad([torch.arange(len(h[0])) >= h[3] for h in histories], length)
     batch = Batch(
-        points=points_t, colors=torch.stack(colors), proprio=torch.stack(proprio), lang_tokens=lang_tokens, lang_mask=lang_mask,
-        history_images=pad([h[0] for h in histories], length), history_proprio=pad([h[1] for h in histories], length),
-        history_timesteps=pad([h[2] for h in histories], length), history_mask=history_mask,
+        points=points_t,
+        colors=torch.stack(colors),
+        proprio=torch.stack(proprio),
+        lang_tokens=lang_tokens,
+        lang_mask=lang_mask,
+        history_images=pad([h[0] for h in histories], length),
+        history_proprio=pad([h[1] for h in histories], length),
+        history_timesteps=pad([h[2] for h in histories], length),
+        history_mask=history_mask,
         vote_mask=vote_mask & history_mask,
     )
     targets = {
         "position": torch.as_tensor(positions_np, dtype=torch.float32),
-        "rotation": torch.as_tensor(np.stack([quaternion_to_bins(q, cfg.rotation_bins) for q in quaternions_np])),
+        "rotation": torch.as_tensor(
+            np.stack([quaternion_to_bins(q, cfg.rotation_bins) for q in quaternions_np])
+        ),
         "gripper": torch.tensor(gripper),
         "collision": torch.tensor(collide),
     }
@@ -114,8 +148,14 @@ def make_batch(dataset: DemoDataset, indices: list[int], rng: np.random.Generato
 
 
 @torch.no_grad()
-def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: TextEncoder,
-             batch_size: int = 8, decoding: Decoding = Decoding()) -> dict:
+def evaluate(
+    net: ExPerActNet,
+    dataset: DemoDataset,
+    config: Config,
+    encoder: TextEncoder,
+    batch_size: int = 8,
+    decoding: Decoding = Decoding(),
+) -> dict:
     """Over every transition of `dataset` (eval mode, no augmentation): the mean losses, the
     skill code each transition gets (empty without a skill level), and each transition's
     translation error in metres: "translation_error" from the centre of the heatmap's best cell
@@ -141,16 +181,34 @@ def evaluate(net: ExPerActNet, dataset: DemoDataset, config: Config, encoder: Te
         if skill is not None:
             codes.extend(skill.vote.tolist())
         errors.extend((decoder.best_cells(outputs) - targets["position"]).norm(dim=-1).tolist())
-        steps = [dataset.demos[dataset.transitions[i].demo].steps[dataset.transitions[i].step] for i in indices]
-        state = GripperState.of([s["gripper_pose"] for s in steps], [s["gripper_open"] for s in steps], batch.proprio)
+        steps = [
+            dataset.demos[dataset.transitions[i].demo].steps[dataset.transitions[i].step] for i in indices
+        ]
+        state = GripperState.of(
+            [s["gripper_pose"] for s in steps], [s["gripper_open"] for s in steps], batch.proprio
+        )
         predicted = torch.tensor([d.action.position for d in decoder.decode(outputs, state, decoding)])
-        truth = torch.tensor(np.asarray([dataset.demos[dataset.transitions[i].demo].keyframe_action(
-            dataset.transitions[i].target).position for i in indices]), dtype=torch.float32)
+        truth = torch.tensor(
+            np.asarray(
+                [
+                    dataset.demos[dataset.transitions[i].demo]
+                    .keyframe_action(dataset.transitions[i].target)
+                    .position
+                    for i in indices
+                ]
+            ),
+            dtype=torch.float32,
+        )
         position_errors.extend((predicted - truth).norm(dim=-1).tolist())
         positions.extend(predicted.tolist())
     net.train(was_training)
-    return {"loss": {key: value / len(dataset) for key, value in sums.items()}, "codes": codes,
-            "translation_error": errors, "position_error": position_errors, "predicted_position": positions}
+    return {
+        "loss": {key: value / len(dataset) for key, value in sums.items()},
+        "codes": codes,
+        "translation_error": errors,
+        "position_error": position_errors,
+        "predicted_position": positions,
+    }
 
 
 def _distributed() -> tuple[int, int]:
@@ -167,15 +225,27 @@ def make_optimizer(net: torch.nn.Module, tcfg: TrainConfig) -> Lamb:
     timm's LAMB then skips their trust ratio. Under the trust ratio an update is scaled by the
     parameter's own norm, so one that starts at zero stays there: trained that way, the shipped
     agents' FiLM weights ended at most 2e-4 and every zero-initialised LayerNorm bias at 1e-4."""
-    zero_start = [name for name, p in net.named_parameters() if not p.detach().any()]  # call before loading weights
+    zero_start = [
+        name for name, p in net.named_parameters() if not p.detach().any()
+    ]  # call before loading weights
     groups = param_groups_weight_decay(net, tcfg.weight_decay, no_weight_decay_list=zero_start)
     return Lamb(groups, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
 
 
-def train(config: Config, data: str | Path, out: str | Path, resume: bool = False, progress: bool = True,
-          encoder: TextEncoder | None = None, tasks: list[str] | None = None, demo_augmentation: bool = True,
-          stop_at: int | None = None, init_from: str | Path | None = None,
-          snapshot_minutes: tuple[float, ...] = (), minutes: float | None = None) -> dict:
+def train(
+    config: Config,
+    data: str | Path,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    encoder: TextEncoder | None = None,
+    tasks: list[str] | None = None,
+    demo_augmentation: bool = True,
+    stop_at: int | None = None,
+    init_from: str | Path | None = None,
+    snapshot_minutes: tuple[float, ...] = (),
+    minutes: float | None = None,
+) -> dict:
     """Train `config` on the demos under `data`; checkpoints and metrics go to `out`.
 
     `stop_at` ends this run early at that step (after checkpointing), as a kill would; `minutes`
@@ -195,9 +265,11 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     dataset = DemoDataset(data, tasks=tasks, demo_augmentation=demo_augmentation)
     dataset.require_image_size(config)
     if tcfg.color_swap > 0 and not any("palette" in demo.meta for demo in dataset.demos):
-        raise ValueError(f"color_swap needs demos that record where their colours are painted; none under {data} "
-                         "does (demos collected before the palette images, or tasks that name no colour): "
-                         "collect them again")
+        raise ValueError(
+            f"color_swap needs demos that record where their colours are painted; none under {data} "
+            "does (demos collected before the palette images, or tasks that name no colour): "
+            "collect them again"
+        )
     encoder = encoder or load_text_encoder(config.model)
     if why := encoder.mismatch(config.model):
         raise ValueError(why)
@@ -220,16 +292,26 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
         initialised_from = state["provenance"].get("init_from")
         if saved.train.steps != tcfg.steps:
             # its schedule so far was shaped for saved.train.steps: a warm restart, not one long cosine
-            extended = [*extended, {"config": saved.name, "schedule_steps": saved.train.steps,
-                                    "until_step": state["provenance"]["steps"]}]
+            extended = [
+                *extended,
+                {
+                    "config": saved.name,
+                    "schedule_steps": saved.train.steps,
+                    "until_step": state["provenance"]["steps"],
+                },
+            ]
         encoder.check(state["text_encoder"])
         if "upgraded_from" in state:
-            raise ValueError(f"{checkpoint_path} was saved in an older parameter layout ({state['upgraded_from']}): "
-                             "its optimizer state cannot resume here; fine-tune from it with --init-from instead")
+            raise ValueError(
+                f"{checkpoint_path} was saved in an older parameter layout ({state['upgraded_from']}): "
+                "its optimizer state cannot resume here; fine-tune from it with --init-from instead"
+            )
         net.load_state_dict(state["weights"])
         if len(state["optimizer"]["param_groups"]) != len(optimizer.param_groups):
-            raise ValueError(f"{checkpoint_path} was trained with one LAMB group for every parameter (before "
-                             "2026-12-14, see make_optimizer); this code would train it differently: start afresh")
+            raise ValueError(
+                f"{checkpoint_path} was trained with one LAMB group for every parameter (before "
+                "2026-12-14, see make_optimizer); this code would train it differently: start afresh"
+            )
         optimizer.load_state_dict(state["optimizer"])
         start_step, elapsed = state["provenance"]["steps"], state["provenance"]["train_seconds"]
         if rank == 0:  # the checkpoint holds rank 0's generators; other ranks keep their seeded ones
@@ -245,8 +327,13 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
 
     model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     provenance = {
-        "data": str(Path(data).resolve()), "demos": len(dataset.demos), "tasks": dataset.tasks,
-        "transitions": len(dataset), "seed": tcfg.seed, "world_size": world, "git_commit": git_commit(),
+        "data": str(Path(data).resolve()),
+        "demos": len(dataset.demos),
+        "tasks": dataset.tasks,
+        "transitions": len(dataset),
+        "seed": tcfg.seed,
+        "world_size": world,
+        "git_commit": git_commit(),
         **({"extended_from": extended} if extended else {}),
         **({"init_from": initialised_from} if initialised_from else {}),
     }
@@ -254,18 +341,30 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
     def checkpoint(step: int, seconds: float) -> None:
         if rank != 0:
             return
-        save_checkpoint(checkpoint_path, {
-            "weights": net.state_dict(), "optimizer": optimizer.state_dict(), "config": config.to_dict(),
-            "text_encoder": encoder.identity.to_dict(),
-            "provenance": {**provenance, "steps": step, "train_seconds": seconds},
-            "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
-        })
+        save_checkpoint(
+            checkpoint_path,
+            {
+                "weights": net.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "config": config.to_dict(),
+                "text_encoder": encoder.identity.to_dict(),
+                "provenance": {**provenance, "steps": step, "train_seconds": seconds},
+                "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
+            },
+        )
 
-    last_step = tcfg.steps if minutes is None or elapsed < minutes * 60 else start_step  # a run out of time stays
+    last_step = (
+        tcfg.steps if minutes is None or elapsed < minutes * 60 else start_step
+    )  # a run out of time stays
     done = start_step
     metrics_file = open(out / METRICS, "a") if rank == 0 else None
-    bar = tqdm(range(start_step, last_step), initial=start_step, total=tcfg.steps, desc=f"train {config.name}",
-               disable=not progress or rank != 0)
+    bar = tqdm(
+        range(start_step, last_step),
+        initial=start_step,
+        total=tcfg.steps,
+        desc=f"train {config.name}",
+        disable=not progress or rank != 0,
+    )
     last = {}
     net.train()
     for step in bar:
@@ -283,24 +382,40 @@ def train(config: Config, data: str | Path, out: str | Path, resume: bool = Fals
 
         done = step + 1
         out_of_time = minutes is not None and elapsed >= minutes * 60
-        if minutes is not None and world > 1:  # every rank stops at the same step, or the others would wait forever
+        if (
+            minutes is not None and world > 1
+        ):  # every rank stops at the same step, or the others would wait forever
             flag = torch.tensor([float(out_of_time)])
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             out_of_time = bool(flag.item())
         for mark in snapshot_minutes:
             snapshot = out / snapshot_name(mark)
             if elapsed >= mark * 60 and not snapshot.exists() and rank == 0:
-                save_checkpoint(snapshot, {"weights": net.state_dict(), "config": config.to_dict(),
-                                           "text_encoder": encoder.identity.to_dict(),
-                                           "provenance": {**provenance, "steps": done, "train_seconds": elapsed}})
+                save_checkpoint(
+                    snapshot,
+                    {
+                        "weights": net.state_dict(),
+                        "config": config.to_dict(),
+                        "text_encoder": encoder.identity.to_dict(),
+                        "provenance": {**provenance, "steps": done, "train_seconds": elapsed},
+                    },
+                )
         if done % tcfg.log_every == 0 or done == tcfg.steps:
-            last = {"step": done, "loss": float(total.detach()), **{f"loss_{k}": float(v.detach()) for k, v in loss.items() if k != "total"},
-                    **metrics,
-                    "lr": optimizer.param_groups[0]["lr"], "seconds": round(elapsed, 2)}
+            last = {
+                "step": done,
+                "loss": float(total.detach()),
+                **{f"loss_{k}": float(v.detach()) for k, v in loss.items() if k != "total"},
+                **metrics,
+                "lr": optimizer.param_groups[0]["lr"],
+                "seconds": round(elapsed, 2),
+            }
             if skill is not None:
                 stats = codebook_stats(skill.codes)
-                last.update(commit_loss=float(skill.commit_loss.detach()), codebook_usage=stats["usage"],
-                            codebook_perplexity=stats["perplexity"])
+                last.update(
+                    commit_loss=float(skill.commit_loss.detach()),
+                    codebook_usage=stats["usage"],
+                    codebook_perplexity=stats["perplexity"],
+                )
             if metrics_file:
                 metrics_file.write(json.dumps(last) + "\n")
                 metrics_file.flush()
@@ -325,21 +440,30 @@ def warm_start(net: ExPerActNet, path: str | Path, encoder: TextEncoder) -> dict
     unexpected = sorted(set(weights) - set(own))
     mismatched = sorted(k for k in weights if k in own and weights[k].shape != own[k].shape)
     if unexpected or mismatched:
-        raise ValueError(f"--init-from {path}: its weights do not fit this config (parameters this model lacks: "
-                         f"{unexpected[:5]}, of another shape: {mismatched[:5]}); a fine-tune may only add parts")
+        raise ValueError(
+            f"--init-from {path}: its weights do not fit this config (parameters this model lacks: "
+            f"{unexpected[:5]}, of another shape: {mismatched[:5]}); a fine-tune may only add parts"
+        )
     fresh = sorted(set(own) - set(weights))
     net.load_state_dict(weights, strict=False)
     saved = state["provenance"]
-    return {"checkpoint": str(path), "config": state["config"]["name"], "steps": saved["steps"],
-            "train_seconds": saved["train_seconds"], "fresh_parameters": fresh,
-            **{key: saved[key] for key in ("extended_from", "init_from", "git_commit") if key in saved}}
+    return {
+        "checkpoint": str(path),
+        "config": state["config"]["name"],
+        "steps": saved["steps"],
+        "train_seconds": saved["train_seconds"],
+        "fresh_parameters": fresh,
+        **{key: saved[key] for key in ("extended_from", "init_from", "git_commit") if key in saved},
+    }
 
 
 def check_same_bottom_level(saved: Config, config: Config, path) -> None:
     """A checkpoint's weights fit only a network of its own bottom level: say so plainly."""
     if saved.model.policy != config.model.policy:
-        raise ValueError(f"{path} holds a {saved.model.policy!r} bottom level; the config {config.name!r} asks for "
-                         f"{config.model.policy!r}: its weights fit no other design")
+        raise ValueError(
+            f"{path} holds a {saved.model.policy!r} bottom level; the config {config.name!r} asks for "
+            f"{config.model.policy!r}: its weights fit no other design"
+        )
 
 
 def snapshot_name(minutes: float) -> str:

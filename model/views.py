@@ -43,8 +43,9 @@ VIEWS = {
 VIEW_CHANNELS = 10  # RGB 3, nearness 1, world position 3, occupancy 1, pixel coordinates 2
 
 
-def render_views(points: torch.Tensor, colors: torch.Tensor, bounds, size: int, views: tuple[str, ...]
-                 ) -> torch.Tensor:
+def render_views(
+    points: torch.Tensor, colors: torch.Tensor, bounds, size: int, views: tuple[str, ...]
+) -> torch.Tensor:
     """points (B, N, 3) world metres, colors (B, N, 3) in [0, 1] -> images (B, V, 10, R, R): each view
     keeps per pixel the point nearest its camera; points outside the bounds are dropped."""
     batch, count = points.shape[:2]
@@ -83,7 +84,9 @@ def render_views(points: torch.Tensor, colors: torch.Tensor, bounds, size: int, 
 
 def project(cells: torch.Tensor, views: tuple[str, ...], size: int) -> torch.Tensor:
     """(B, 3) integer cells of the R^3 grid -> (B, V) flat pixel indices in each view's image."""
-    return torch.stack([cells[:, VIEWS[name][0][0]] * size + cells[:, VIEWS[name][0][1]] for name in views], dim=1)
+    return torch.stack(
+        [cells[:, VIEWS[name][0][0]] * size + cells[:, VIEWS[name][0][1]] for name in views], dim=1
+    )
 
 
 def lift(heatmaps: torch.Tensor, views: tuple[str, ...]) -> torch.Tensor:
@@ -109,7 +112,9 @@ class VirtualViewsPolicy(BottomLevel):
         bounds = torch.tensor(cfg.bounds, dtype=torch.float32)
         self.register_buffer("low", bounds[:3], persistent=False)
         self.register_buffer("cell", (bounds[3:] - bounds[:3]) / size, persistent=False)
-        self.conditioning = Conditioning(cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill)
+        self.conditioning = Conditioning(
+            cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill
+        )
         condition_dim = self.conditioning.condition_dim
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), act())
         self.stem = nn.Sequential(nn.Conv2d(VIEW_CHANNELS, feat, kernel_size=1), act())
@@ -118,16 +123,24 @@ class VirtualViewsPolicy(BottomLevel):
         self.patchify = nn.Sequential(nn.Conv2d(feat, feat, kernel_size=patch, stride=patch), act())
         self.pos_embedding = nn.Parameter(torch.randn(len(self.views) * side * side, feat * 2) * 0.02)
         self.to_tokens = nn.Linear(feat * 2, dim)
-        self.core = PerceiverCore(dim, cfg.latents, cfg.self_attention_layers, cfg.heads, cfg.head_dim,
-                                  cfg.cross_heads, cfg.dropout)
+        self.core = PerceiverCore(
+            dim, cfg.latents, cfg.self_attention_layers, cfg.heads, cfg.head_dim, cfg.cross_heads, cfg.dropout
+        )
         self.upsample = nn.Sequential(nn.ConvTranspose2d(dim, feat, kernel_size=patch, stride=patch), act())
         self.final_conv = nn.Sequential(nn.Conv2d(feat * 2, feat, kernel_size=3, padding=1), act())
         self.heatmap_conv = nn.Conv2d(feat, 1, kernel_size=3, padding=1)
         self.heads = ActionHeads(2 * len(self.views) * feat + dim + feat, feat, cfg.rotation_bins)
 
-    def forward(self, points: torch.Tensor, colors: torch.Tensor, proprio: torch.Tensor,
-                lang_tokens: torch.Tensor | None = None, lang_mask: torch.Tensor | None = None,
-                skill: torch.Tensor | None = None, focus: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        points: torch.Tensor,
+        colors: torch.Tensor,
+        proprio: torch.Tensor,
+        lang_tokens: torch.Tensor | None = None,
+        lang_mask: torch.Tensor | None = None,
+        skill: torch.Tensor | None = None,
+        focus: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         batch = self.check_inputs(points, colors, proprio, lang_tokens, lang_mask, skill)
         cfg, size, count = self.cfg, self.cfg.view_size, len(self.views)
         context, context_mask, condition = self.conditioning(lang_tokens, lang_mask, skill)
@@ -147,16 +160,31 @@ class VirtualViewsPolicy(BottomLevel):
         heatmaps = rearrange(self.heatmap_conv(upsampled), "(b v) 1 h w -> b v h w", b=batch)
         translation = lift(heatmaps, self.views)
 
-        cells = (grid_cells(focus.float(), self.low, self.cell, size) if focus is not None
-                 else flat_to_grid(translation.flatten(1).argmax(1), size))
+        cells = (
+            grid_cells(focus.float(), self.low, self.cell, size)
+            if focus is not None
+            else flat_to_grid(translation.flatten(1).argmax(1), size)
+        )
         features = rearrange(upsampled, "(b v) c h w -> b v c (h w)", b=batch)
         index = repeat(project(cells, self.views, size), "b v -> b v c 1", c=features.shape[2])
         at_point = rearrange(features.gather(3, index), "b v c 1 -> b (v c)")
-        pooled = torch.cat([at_point, rearrange(features.amax(-1), "b v c -> b (v c)"), latents.mean(dim=1),
-                            proprio_features], dim=-1)
-        return {"translation": translation, "translation_low": self.low.expand(batch, 3),
-                "translation_cell": self.cell.expand(batch, 3), "view_heatmaps": heatmaps, "views": images,
-                **self.heads(pooled)}
+        pooled = torch.cat(
+            [
+                at_point,
+                rearrange(features.amax(-1), "b v c -> b (v c)"),
+                latents.mean(dim=1),
+                proprio_features,
+            ],
+            dim=-1,
+        )
+        return {
+            "translation": translation,
+            "translation_low": self.low.expand(batch, 3),
+            "translation_cell": self.cell.expand(batch, 3),
+            "view_heatmaps": heatmaps,
+            "views": images,
+            **self.heads(pooled),
+        }
 
     def loss(self, outputs: dict, targets: dict) -> tuple[dict, dict]:
         """Cross-entropy over each view's pixels at the target's projection (summed over the views), and the heads'."""
@@ -164,14 +192,25 @@ class VirtualViewsPolicy(BottomLevel):
         heatmaps = outputs["view_heatmaps"]
         cells = grid_cells(target_positions(targets, heatmaps.shape[0]), self.low, self.cell, size)
         pixels = project(cells, self.views, size)  # (B, V)
-        per_view = F.cross_entropy(rearrange(heatmaps, "b v h w -> (b v) (h w)"), pixels.flatten(), reduction="none")
-        result = {"translation": per_view.view(pixels.shape).mean(0).sum(), **ActionHeads.losses(outputs, targets)}
+        per_view = F.cross_entropy(
+            rearrange(heatmaps, "b v h w -> (b v) (h w)"), pixels.flatten(), reduction="none"
+        )
+        result = {
+            "translation": per_view.view(pixels.shape).mean(0).sum(),
+            **ActionHeads.losses(outputs, targets),
+        }
         result["total"] = sum(result.values())
         flat = flat_index(cells, size)
         view_accuracy = float((heatmaps.flatten(2).argmax(-1) == pixels).float().mean())
-        return result, {"translation_accuracy": float((outputs["translation"].flatten(1).argmax(1) == flat).float().mean()),
-                        "view_accuracy": view_accuracy}
+        return result, {
+            "translation_accuracy": float(
+                (outputs["translation"].flatten(1).argmax(1) == flat).float().mean()
+            ),
+            "view_accuracy": view_accuracy,
+        }
 
     def snap(self, positions: torch.Tensor) -> torch.Tensor:
         """The centre of the R^3 cell holding each position."""
-        return cell_centres(grid_cells(positions, self.low, self.cell, self.cfg.view_size), self.low, self.cell)
+        return cell_centres(
+            grid_cells(positions, self.low, self.cell, self.cfg.view_size), self.low, self.cell
+        )

@@ -32,7 +32,9 @@ class Voxelizer:
         bounds = self.bounds.to(index.device)
         return bounds[:3] + (index.float() + 0.5) * self.voxel_size.to(index.device)
 
-    def __call__(self, points: torch.Tensor, colors: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    def __call__(
+        self, points: torch.Tensor, colors: torch.Tensor, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """points (B, N, 3) world metres, colors (B, N, 3) in [0, 1] -> grid (B, 10, D, D, D).
 
         `out`, a grid of that shape, is overwritten and returned: allocating a fresh 100^3 grid
@@ -43,7 +45,7 @@ class Voxelizer:
         index = self.indices(points)
         valid = ((index >= 0) & (index < d)).all(dim=-1) & torch.isfinite(points).all(dim=-1)
         cell = (index[..., 0] * d + index[..., 1]) * d + index[..., 2]
-        cell = cell + torch.arange(batch, device=points.device)[:, None] * d ** 3  # one grid per sample
+        cell = cell + torch.arange(batch, device=points.device)[:, None] * d**3  # one grid per sample
         features = torch.cat([points, colors * 2.0 - 1.0, torch.ones_like(points[..., :1])], dim=-1)
         cell, features = cell[valid], features[valid]
         # Average over the occupied voxels only: most of the grid is empty.
@@ -52,7 +54,7 @@ class Voxelizer:
         sums.index_add_(0, inverse, features)
         values = torch.cat([sums[:, :6] / sums[:, 6:], torch.ones_like(sums[:, 6:])], dim=1)  # (M, 7)
         grid = self._empty_grid(batch, points.device, points.dtype, out)  # (B, 10, D^3)
-        sample, position = occupied // d ** 3, occupied % d ** 3
+        sample, position = occupied // d**3, occupied % d**3
         channels = torch.tensor([0, 1, 2, 3, 4, 5, 9], device=points.device)
         grid[sample[:, None], channels[None, :], position[:, None]] = values
         return grid.view(batch, CHANNELS, d, d, d)
@@ -62,7 +64,7 @@ class Voxelizer:
         d = self.size
         key = (str(device), dtype)
         if key not in self._templates:
-            template = torch.zeros(CHANNELS, d ** 3, device=device, dtype=dtype)
+            template = torch.zeros(CHANNELS, d**3, device=device, dtype=dtype)
             template[6:9] = self._index_channels.to(device, dtype).reshape(3, -1)
             self._templates[key] = template
         template = self._templates[key].expand(batch, -1, -1)

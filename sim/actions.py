@@ -12,7 +12,7 @@ class InvalidActionError(ValueError):
     """The action itself is malformed (NaN, wrong shape, zero quaternion): a caller's bug."""
 
 
-class Failure(str, Enum):
+class Failure(str, Enum):  # noqa: UP042 (a StrEnum's str() and format() differ from this one's)
     """Why executing an action ended the episode (the paper's failure classes)."""
 
     # No path reaches the pose: out of the arm's reach, reached only in collision, or no
@@ -35,7 +35,7 @@ class Action:
     ignore_collisions: bool = False
 
     @classmethod
-    def make(cls, position, quaternion, gripper_open, ignore_collisions=False) -> "Action":
+    def make(cls, position, quaternion, gripper_open, ignore_collisions=False) -> Action:
         """Validate and normalise: floats, a unit quaternion, finite values."""
         pos = np.asarray(position, dtype=float).reshape(-1)
         quat = np.asarray(quaternion, dtype=float).reshape(-1)
@@ -65,5 +65,7 @@ class Action:
         }
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Action":
-        return cls.make(data["position"], data["quaternion"], data["gripper_open"], data.get("ignore_collisions", False))
+    def from_dict(cls, data: dict) -> Action:
+        return cls.make(
+            data["position"], data["quaternion"], data["gripper_open"], data.get("ignore_collisions", False)
+        )

@@ -15,8 +15,16 @@ from sim.keyframes import discover_keyframes
 
 # The mean keyframes of RLBench's demos as PerAct's heuristic finds them (PerAct, Table 3): what
 # our experts' waypoints are matched against.
-RLBENCH_KEYFRAMES = {"open_drawer": 3.0, "meat_off_grill": 5.0, "slide_block_to_color_target": 4.7, "turn_tap": 2.0,
-                     "close_jar": 6.0, "stack_blocks": 14.6, "light_bulb_in": 7.0, "push_buttons": 3.8}
+RLBENCH_KEYFRAMES = {
+    "open_drawer": 3.0,
+    "meat_off_grill": 5.0,
+    "slide_block_to_color_target": 4.7,
+    "turn_tap": 2.0,
+    "close_jar": 6.0,
+    "stack_blocks": 14.6,
+    "light_bulb_in": 7.0,
+    "push_buttons": 3.8,
+}
 
 
 def expert_episode(task: str, seed: int, variation: int | None = None) -> dict:
@@ -26,8 +34,9 @@ def expert_episode(task: str, seed: int, variation: int | None = None) -> dict:
     with TaskEnv(task) as env:
         env.reset(seed, variation, render=False)
         steps: list[dict] = []
-        env.scene.recorder = lambda: steps.append({"open": env.scene.gripper_open,
-                                                   "velocity": env.scene.robot.arm_qd().tolist()})
+        env.scene.recorder = lambda: steps.append(
+            {"open": env.scene.gripper_open, "velocity": env.scene.robot.arm_qd().tolist()}
+        )
         env.scene.record()
         why = "success check true at reset" if env.success() else None
         actions, until_success = 0, None
@@ -46,9 +55,17 @@ def expert_episode(task: str, seed: int, variation: int | None = None) -> dict:
             why = None if env.success() else "success check false after the expert"
         keyframes = discover_keyframes([float(s["open"]) for s in steps], [s["velocity"] for s in steps])
         motions = env.scene.motions
-        return {"seed": seed, "variation": env.variation, "solved": why is None, "why": why,
-                "keyframes": len(keyframes), "until_success": until_success or actions, "planned": sum(m.planned for m in motions), "motions": len(motions),
-                "plan_ms": [m.plan_ms for m in motions]}
+        return {
+            "seed": seed,
+            "variation": env.variation,
+            "solved": why is None,
+            "why": why,
+            "keyframes": len(keyframes),
+            "until_success": until_success or actions,
+            "planned": sum(m.planned for m in motions),
+            "motions": len(motions),
+            "plan_ms": [m.plan_ms for m in motions],
+        }
 
 
 def expert_success(tasks: list[str], seeds: int, workers: int, progress: bool = True) -> dict[str, dict]:
@@ -61,8 +78,10 @@ def expert_success(tasks: list[str], seeds: int, workers: int, progress: bool = 
         results = pool.map(expert_episode, [j[0] for j in jobs], [j[1] for j in jobs])
         for (task, _), row in tqdm(zip(jobs, results), total=len(jobs), desc="expert", disable=not progress):
             outcomes[task].append(row)
-    return {task: {**summarize_episodes(rows), "rlbench_keyframes": RLBENCH_KEYFRAMES.get(task)}
-            for task, rows in outcomes.items()}
+    return {
+        task: {**summarize_episodes(rows), "rlbench_keyframes": RLBENCH_KEYFRAMES.get(task)}
+        for task, rows in outcomes.items()
+    }
 
 
 def summarize_episodes(rows: list[dict]) -> dict:

@@ -84,20 +84,34 @@ def _view_matrix(extrinsics: np.ndarray) -> list[float]:
     return (opencv_to_opengl @ world_to_cam).T.reshape(-1).tolist()
 
 
-def render(client: int, extrinsics: np.ndarray, intrinsics: np.ndarray, width: int, height: int,
-           renderer: int, segmentation: bool = False) -> CameraFrame:
+def render(
+    client: int,
+    extrinsics: np.ndarray,
+    intrinsics: np.ndarray,
+    width: int,
+    height: int,
+    renderer: int,
+    segmentation: bool = False,
+) -> CameraFrame:
     fov = np.degrees(2 * np.arctan(0.5 * height / intrinsics[1, 1]))
     projection = p.computeProjectionMatrixFOV(fov, width / height, NEAR, FAR, physicsClientId=client)
     flags = p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation else p.ER_NO_SEGMENTATION_MASK
     _, _, rgba, zbuffer, mask = p.getCameraImage(
-        width, height, _view_matrix(extrinsics), projection, renderer=renderer, flags=flags, physicsClientId=client,
+        width,
+        height,
+        _view_matrix(extrinsics),
+        projection,
+        renderer=renderer,
+        flags=flags,
+        physicsClientId=client,
     )
     rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
     zbuffer = np.asarray(zbuffer, dtype=np.float32).reshape(height, width)
     depth = (FAR * NEAR / (FAR - (FAR - NEAR) * zbuffer)).astype(np.float32)
     seg = np.asarray(mask, dtype=np.int32).reshape(height, width) if segmentation else None
-    return CameraFrame(rgb=rgb, depth=depth, intrinsics=intrinsics.copy(), extrinsics=extrinsics.copy(),
-                       segmentation=seg)
+    return CameraFrame(
+        rgb=rgb, depth=depth, intrinsics=intrinsics.copy(), extrinsics=extrinsics.copy(), segmentation=seg
+    )
 
 
 def split_segmentation(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -28,8 +28,8 @@ from pathlib import Path
 from filelock import FileLock, Timeout
 from tqdm import tqdm
 
-from sim.demo import ExpertFailedError, episode_dir, is_complete, read_meta, record_demo, save_demo
 from sim import seeds
+from sim.demo import ExpertFailedError, episode_dir, is_complete, read_meta, record_demo, save_demo
 from sim.env import TaskEnv
 
 EVAL_SEED_BASE = seeds.SELECTION  # held-out seeds start here (sim/seeds.py)
@@ -69,8 +69,15 @@ def existing_episode(root: Path, task: str, index: int) -> Path | None:
     return None
 
 
-def collect_one(task: str, index: int, root: str, image_size: int, frame_every: int,
-                variation: int | None = None, partners: int = 0) -> CollectResult:
+def collect_one(
+    task: str,
+    index: int,
+    root: str,
+    image_size: int,
+    frame_every: int,
+    variation: int | None = None,
+    partners: int = 0,
+) -> CollectResult:
     """Demo `index` of `task` (and its partners), unless complete already. One process at a time
     records a given index (a lock file under OUT/.locks), so two runs never write one seed."""
     root_path = Path(root)
@@ -94,8 +101,15 @@ def _clean_leftovers(root: Path, task: str, index: int) -> int:
     return cleared
 
 
-def _collect_locked(task: str, index: int, root_path: Path, image_size: int, frame_every: int,
-                    variation: int | None, partners: int) -> CollectResult:
+def _collect_locked(
+    task: str,
+    index: int,
+    root_path: Path,
+    image_size: int,
+    frame_every: int,
+    variation: int | None,
+    partners: int,
+) -> CollectResult:
     start = time.perf_counter()
     found = existing_episode(root_path, task, index)
     if found is not None and partners == 0:  # nothing to record: no simulator needed
@@ -112,8 +126,9 @@ def _collect_locked(task: str, index: int, root_path: Path, image_size: int, fra
     return result
 
 
-def _record_layout(env: TaskEnv, task: str, index: int, root: Path, image_size: int, frame_every: int,
-                   variation: int | None) -> CollectResult:
+def _record_layout(
+    env: TaskEnv, task: str, index: int, root: Path, image_size: int, frame_every: int, variation: int | None
+) -> CollectResult:
     errors = []
     for attempt, seed in enumerate(candidate_seeds(index), start=1):
         try:
@@ -125,8 +140,9 @@ def _record_layout(env: TaskEnv, task: str, index: int, root: Path, image_size: 
     return CollectResult(task, index, None, None, False, MAX_ATTEMPTS, 0.0, error="; ".join(errors))
 
 
-def _record_partners(env: TaskEnv, meta: dict, root: Path, image_size: int, frame_every: int,
-                     limit: int) -> list[str]:
+def _record_partners(
+    env: TaskEnv, meta: dict, root: Path, image_size: int, frame_every: int, limit: int
+) -> list[str]:
     """Up to `limit` demos of other variations on the layout's seed and scene; a variation the
     expert fails on is passed over for the next one."""
     seed, own = meta["seed"], meta["variation"]
@@ -137,8 +153,15 @@ def _record_partners(env: TaskEnv, meta: dict, root: Path, image_size: int, fram
         if not is_complete(path):
             try:
                 # the iterator left the env reset as this partner: its layout_variation is the one to build
-                demo = record_demo(meta["task"], seed, other, image_size=image_size, frame_every=frame_every, env=env,
-                                   layout_variation=env.layout_variation)
+                demo = record_demo(
+                    meta["task"],
+                    seed,
+                    other,
+                    image_size=image_size,
+                    frame_every=frame_every,
+                    env=env,
+                    layout_variation=env.layout_variation,
+                )
             except ExpertFailedError:
                 continue
             demo.meta["partner_of"] = own
@@ -149,9 +172,18 @@ def _record_partners(env: TaskEnv, meta: dict, root: Path, image_size: int, fram
     return paths
 
 
-def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_size: int = 128,
-            frame_every: int = 10, progress: bool = True, variation: int | None = None,
-            first: int = 0, partners: int = 0) -> list[CollectResult]:
+def collect(
+    tasks: list[str],
+    demos: int,
+    root: str,
+    workers: int = 2,
+    image_size: int = 128,
+    frame_every: int = 10,
+    progress: bool = True,
+    variation: int | None = None,
+    first: int = 0,
+    partners: int = 0,
+) -> list[CollectResult]:
     """Demos `first .. first + demos - 1` of each task. `variation` None: each seed picks its own
     (uniformly); else every demo uses that one. `partners`: up to that many same-scene variations
     of each layout too."""
@@ -168,8 +200,10 @@ def collect(tasks: list[str], demos: int, root: str, workers: int = 2, image_siz
             bar.update()
     else:
         with ProcessPoolExecutor(max_workers=workers, initializer=_die_with, initargs=(os.getpid(),)) as pool:
-            futures = [pool.submit(collect_one, task, index, root, image_size, frame_every, variation, partners)
-                       for task, index in jobs]
+            futures = [
+                pool.submit(collect_one, task, index, root, image_size, frame_every, variation, partners)
+                for task, index in jobs
+            ]
             for future in as_completed(futures):
                 results.append(future.result())
                 bar.set_postfix_str(results[-1].task)
@@ -208,10 +242,10 @@ def sweep_stale(root: Path) -> int:
 def _die_with(parent: int) -> None:
     """In each worker: exit when the collecting process is gone (killed with -9, it cannot stop
     its pool), rather than record on with no one to report to."""
+
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(1.0)
         os._exit(1)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-

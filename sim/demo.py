@@ -93,8 +93,15 @@ class Demo:
         return Action.make(pose[:3], pose[3:], state["gripper_open"] > 0.5, state["ignore_collisions"])
 
 
-def record_demo(task: str, seed: int, variation: int | None = None, image_size: int = 128,
-                frame_every: int = 10, env: TaskEnv | None = None, layout_variation: int | None = None) -> Demo:
+def record_demo(
+    task: str,
+    seed: int,
+    variation: int | None = None,
+    image_size: int = 128,
+    frame_every: int = 10,
+    env: TaskEnv | None = None,
+    layout_variation: int | None = None,
+) -> Demo:
     """Run the scripted expert on (task, seed) and return the demo; raise if it fails.
     `layout_variation`: in that variation's scene (a layout partner, `TaskEnv.reset`)."""
     own_env = env is None
@@ -115,19 +122,29 @@ def record_demo(task: str, seed: int, variation: int | None = None, image_size: 
             current = {"phase": waypoint.phase, "ignore_collisions": waypoint.action.ignore_collisions}
             result = env.step(waypoint.action, render=False)
             if result.failure is not None:
-                raise ExpertFailedError(f"{task} seed {seed}: expert {waypoint.phase} waypoint failed "
-                                        f"({result.failure.value})")
+                raise ExpertFailedError(
+                    f"{task} seed {seed}: expert {waypoint.phase} waypoint failed ({result.failure.value})"
+                )
             motion = scene.motions[-1]
-            waypoints.append({"step": len(steps) - 1, "phase": waypoint.phase, "action": waypoint.action.to_dict(),
-                              "planned": motion.planned, "plan_ms": motion.plan_ms,
-                              **({"path": [list(q) for q in motion.path]} if motion.planned else {})})
+            waypoints.append(
+                {
+                    "step": len(steps) - 1,
+                    "phase": waypoint.phase,
+                    "action": waypoint.action.to_dict(),
+                    "planned": motion.planned,
+                    "plan_ms": motion.plan_ms,
+                    **({"path": [list(q) for q in motion.path]} if motion.planned else {}),
+                }
+            )
         scene.recorder = None  # the last step is the end of the last waypoint, as in RLBench's keyframes
         scene.settle(env.task.settle_seconds)
         success = env.success()
         if not success:
             raise ExpertFailedError(f"{task} seed {seed}: the expert ran but the success check is false")
 
-        keyframes = discover_keyframes([s["gripper_open"] for s in steps], [s["joint_velocities"] for s in steps])
+        keyframes = discover_keyframes(
+            [s["gripper_open"] for s in steps], [s["joint_velocities"] for s in steps]
+        )
         frame_steps = sorted({0, *keyframes, *range(0, len(steps), max(1, frame_every))})
         colors = env.task_cls.colors
         frames = _render_steps(env, steps, frame_steps, colors)
@@ -148,15 +165,19 @@ def record_demo(task: str, seed: int, variation: int | None = None, image_size: 
             "frames": {"file": FRAMES_FILE, "steps": frame_steps},
         }
         if colors:
-            meta["palette"] = {"names": list(colors), "rgb": [list(map(float, rgb)) for rgb in colors.values()]}
+            meta["palette"] = {
+                "names": list(colors),
+                "rgb": [list(map(float, rgb)) for rgb in colors.values()],
+            }
         return Demo(meta=meta, frames=frames)
     finally:
         if own_env:
             env.close()
 
 
-def _render_steps(env: TaskEnv, steps: list[dict], frame_steps: list[int],
-                  colors: dict[str, tuple] | None = None) -> dict[str, np.ndarray]:
+def _render_steps(
+    env: TaskEnv, steps: list[dict], frame_steps: list[int], colors: dict[str, tuple] | None = None
+) -> dict[str, np.ndarray]:
     """Re-render recorded steps by restoring each step's poses (the episode is over by now);
     with `colors`, also where each of them is painted (`CAMERA_palette`)."""
     out: dict[str, list] = {}
@@ -177,15 +198,18 @@ def _painted_links(scene, colors: dict[str, tuple]) -> dict[tuple[int, int], int
     """(body, link) -> 1 + index in `colors` of the task bodies' links painted in one of them now
     (a pressed button's or a lit bulb's new paint is not one: it is looked up at every step)."""
     wanted = {tuple(np.round(rgb, 6)): k + 1 for k, rgb in enumerate(colors.values())}
-    return {link: wanted[key] for link, rgba in scene.link_colors().items()
-            if (key := tuple(np.round(rgba[:3], 6))) in wanted and rgba[3] > 0}
+    return {
+        link: wanted[key]
+        for link, rgba in scene.link_colors().items()
+        if (key := tuple(np.round(rgba[:3], 6))) in wanted and rgba[3] > 0
+    }
 
 
 def _palette_image(segmentation: np.ndarray, painted: dict[tuple[int, int], int]) -> np.ndarray:
     body, link = split_segmentation(segmentation)
     index = np.zeros(segmentation.shape, dtype=np.uint8)
-    for (b, l), k in painted.items():
-        index[(body == b) & (link == l)] = k
+    for (painted_body, painted_link), k in painted.items():
+        index[(body == painted_body) & (link == painted_link)] = k
     return index
 
 

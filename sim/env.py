@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import islice
-from typing import Iterator
 
 import numpy as np
 import pybullet as p
@@ -63,8 +63,13 @@ class TaskEnv:
         """The variation whose scene this is (the variation itself unless reset as a layout partner)."""
         return self.task.layout_variation
 
-    def reset(self, seed: int, variation: int | None = None, render: bool = True,
-              layout_variation: int | None = None) -> Observation | None:
+    def reset(
+        self,
+        seed: int,
+        variation: int | None = None,
+        render: bool = True,
+        layout_variation: int | None = None,
+    ) -> Observation | None:
         """`layout_variation`: the scene `layout_variation` gets on this seed, with `variation`'s
         instruction and target in it (a layout partner); `NotInLayoutError` where that scene has
         nothing the variation names."""
@@ -151,8 +156,12 @@ class TaskEnv:
         each variation's own scene: in its own); whether that is the scene `reference` (a
         `layout()`) records. False, too, where the scene has nothing the variation names."""
         try:
-            self.reset(seed, variation, render=False,
-                       layout_variation=layout_variation if self.task_cls.partners_by_name else None)
+            self.reset(
+                seed,
+                variation,
+                render=False,
+                layout_variation=layout_variation if self.task_cls.partners_by_name else None,
+            )
         except NotInLayoutError:
             return False
         return same_layout(reference, self.layout())
@@ -179,7 +188,7 @@ class TaskEnv:
     def close(self) -> None:
         self.scene.close()
 
-    def __enter__(self) -> "TaskEnv":
+    def __enter__(self) -> TaskEnv:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -194,7 +203,10 @@ def same_layout(a: dict, b: dict, atol: float = 1e-6) -> bool:
         return False
     for name, body in a["bodies"].items():
         other = b["bodies"][name]
-        if len(body["joints"]) != len(other["joints"]) or not np.allclose(body["pose"], other["pose"], atol=atol) \
-                or not np.allclose(body["joints"], other["joints"], atol=atol):
+        if (
+            len(body["joints"]) != len(other["joints"])
+            or not np.allclose(body["pose"], other["pose"], atol=atol)
+            or not np.allclose(body["joints"], other["joints"], atol=atol)
+        ):
             return False
     return all(np.allclose(a["colors"][key], b["colors"][key]) for key in a["colors"])

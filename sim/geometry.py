@@ -65,4 +65,3 @@ def closest_grasp_yaw(yaw: float, reference_yaw: float, symmetry: float = np.pi 
     """
     k = np.round((reference_yaw - yaw) / symmetry)
     return float(yaw + k * symmetry)
-

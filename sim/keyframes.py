@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 
-def _is_stopped(gripper_open: Sequence[float], velocities: np.ndarray, i: int, stopped_buffer: int,
-                delta: float) -> bool:
+def _is_stopped(
+    gripper_open: Sequence[float], velocities: np.ndarray, i: int, stopped_buffer: int, delta: float
+) -> bool:
     n = len(gripper_open)
     second_to_last = i == n - 2
     gripper_unchanged = (
@@ -21,7 +22,9 @@ def _is_stopped(gripper_open: Sequence[float], velocities: np.ndarray, i: int, s
     return stopped_buffer <= 0 and small_delta and not second_to_last and gripper_unchanged
 
 
-def discover_keyframes(gripper_open: Sequence[float], joint_velocities, stopping_delta: float = 0.1) -> list[int]:
+def discover_keyframes(
+    gripper_open: Sequence[float], joint_velocities, stopping_delta: float = 0.1
+) -> list[int]:
     """Step indices of keyframes: the gripper changed, it is the last step, or the arm stopped
     (all joint velocities within `stopping_delta` with the gripper unchanged over i-2..i+1,
     not the second-to-last step, at least 4 steps after the previous stop, and the arm moved

@@ -9,8 +9,8 @@ fixed, prismatic or revolute joint. Movable joints are held by a small velocity-
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import pybullet as p
@@ -93,12 +93,19 @@ def _shapes(client: int, part: Part) -> tuple[int, int]:
         # PyBullet names a cylinder's length `height` for collision shapes, `length` for visual ones.
         collision_kwargs = {("height" if k == "length" else k): v for k, v in kwargs.items()}
         collision = p.createCollisionShape(
-            geom, collisionFramePosition=part.offset, collisionFrameOrientation=part.orientation,
-            physicsClientId=client, **collision_kwargs,
+            geom,
+            collisionFramePosition=part.offset,
+            collisionFrameOrientation=part.orientation,
+            physicsClientId=client,
+            **collision_kwargs,
         )
     visual = p.createVisualShape(
-        geom, rgbaColor=part.color, visualFramePosition=part.offset, visualFrameOrientation=part.orientation,
-        physicsClientId=client, **kwargs,
+        geom,
+        rgbaColor=part.color,
+        visualFramePosition=part.offset,
+        visualFrameOrientation=part.orientation,
+        physicsClientId=client,
+        **kwargs,
     )
     return collision, visual
 
@@ -112,8 +119,15 @@ def link_name(client: int, body: int, link: int) -> str:
     return names[link] if 0 <= link < len(names) else ""
 
 
-def make_body(client: int, base: Part, position, yaw: float = 0.0, base_mass: float = 0.0,
-              links: Sequence[Link] = (), lateral_friction: float = 1.0) -> int:
+def make_body(
+    client: int,
+    base: Part,
+    position,
+    yaw: float = 0.0,
+    base_mass: float = 0.0,
+    links: Sequence[Link] = (),
+    lateral_friction: float = 1.0,
+) -> int:
     """Create a body; `base_mass` 0 makes the base static (links may still move)."""
     base_collision, base_visual = _shapes(client, base)
     link_shapes = [_shapes(client, link.part) for link in links]
@@ -142,21 +156,41 @@ def make_body(client: int, base: Part, position, yaw: float = 0.0, base_mass: fl
         if link.joint == "fixed":
             continue
         if link.limits is not None:
-            p.changeDynamics(body, index, jointLowerLimit=link.limits[0], jointUpperLimit=link.limits[1],
-                             physicsClientId=client)
-        p.setJointMotorControl2(body, index, p.VELOCITY_CONTROL, targetVelocity=0.0, force=link.friction,
-                                physicsClientId=client)
+            p.changeDynamics(
+                body,
+                index,
+                jointLowerLimit=link.limits[0],
+                jointUpperLimit=link.limits[1],
+                physicsClientId=client,
+            )
+        p.setJointMotorControl2(
+            body, index, p.VELOCITY_CONTROL, targetVelocity=0.0, force=link.friction, physicsClientId=client
+        )
     return body
 
 
-def box(client: int, half_extents, position, color, yaw: float = 0.0, mass: float = 0.1,
-        lateral_friction: float = 1.0) -> int:
-    return make_body(client, Part("box", tuple(half_extents), rgba(color)), position, yaw, mass,
-                     lateral_friction=lateral_friction)
+def box(
+    client: int,
+    half_extents,
+    position,
+    color,
+    yaw: float = 0.0,
+    mass: float = 0.1,
+    lateral_friction: float = 1.0,
+) -> int:
+    return make_body(
+        client,
+        Part("box", tuple(half_extents), rgba(color)),
+        position,
+        yaw,
+        mass,
+        lateral_friction=lateral_friction,
+    )
 
 
-def cylinder(client: int, radius: float, height: float, position, color, yaw: float = 0.0,
-             mass: float = 0.1) -> int:
+def cylinder(
+    client: int, radius: float, height: float, position, color, yaw: float = 0.0, mass: float = 0.1
+) -> int:
     return make_body(client, Part("cylinder", (radius, height), rgba(color)), position, yaw, mass)
 
 
@@ -193,7 +227,9 @@ class Placement:
                 return xy
         raise RuntimeError("could not place an object without overlap; enlarge the area")
 
-    def sample_many(self, rng: np.random.Generator, radii, tries: int = 200, restarts: int = 50) -> list[np.ndarray]:
+    def sample_many(
+        self, rng: np.random.Generator, radii, tries: int = 200, restarts: int = 50
+    ) -> list[np.ndarray]:
         """One position per radius. Placed one after another, the first few can leave no room for
         the next: then the whole set starts again (a set placed at the first attempt draws exactly
         what `sample` one by one would, so only layouts that used to fail change)."""

@@ -26,11 +26,17 @@ class Observation:
         for name in CAMERA_NAMES:
             frame = self.cameras[name]
             if frame.rgb.ndim != 3 or frame.rgb.shape[2] != 3 or frame.rgb.dtype != np.uint8:
-                raise ValueError(f"{name}.rgb must be uint8 (H, W, 3), got {frame.rgb.dtype} {frame.rgb.shape}")
+                raise ValueError(
+                    f"{name}.rgb must be uint8 (H, W, 3), got {frame.rgb.dtype} {frame.rgb.shape}"
+                )
             if frame.depth.shape != frame.rgb.shape[:2]:
-                raise ValueError(f"{name}.depth shape {frame.depth.shape} differs from rgb {frame.rgb.shape[:2]}")
+                raise ValueError(
+                    f"{name}.depth shape {frame.depth.shape} differs from rgb {frame.rgb.shape[:2]}"
+                )
             if image_size is not None and frame.rgb.shape[:2] != (image_size, image_size):
-                raise ValueError(f"{name} images must be {image_size} x {image_size}, got {frame.rgb.shape[:2]}")
+                raise ValueError(
+                    f"{name} images must be {image_size} x {image_size}, got {frame.rgb.shape[:2]}"
+                )
             if not np.all(np.isfinite(frame.depth)):
                 raise ValueError(f"{name}.depth has non-finite values")
             if frame.intrinsics.shape != (3, 3) or frame.extrinsics.shape != (4, 4):
@@ -42,8 +48,10 @@ class Observation:
         if not np.all(np.isfinite(pose)):
             raise ValueError("gripper_pose has non-finite values")
         if abs(np.linalg.norm(pose[3:]) - 1.0) > QUATERNION_TOLERANCE:
-            raise ValueError(f"gripper_pose's quaternion must have norm 1 (within {QUATERNION_TOLERANCE}), "
-                             f"got {np.linalg.norm(pose[3:]):.4g}")
+            raise ValueError(
+                f"gripper_pose's quaternion must have norm 1 (within {QUATERNION_TOLERANCE}), "
+                f"got {np.linalg.norm(pose[3:]):.4g}"
+            )
         fingers = np.asarray(self.finger_positions, dtype=np.float64)
         if fingers.shape != (2,):
             raise ValueError("finger_positions must have 2 values")
@@ -66,13 +74,18 @@ def _check_camera(name: str, frame: CameraFrame) -> None:
     if not np.all(np.isfinite(intrinsics)):
         raise ValueError(f"{name}.intrinsics has non-finite values")
     if intrinsics[0, 0] <= 0 or intrinsics[1, 1] <= 0 or abs(np.linalg.det(intrinsics)) < 1e-9:
-        raise ValueError(f"{name}.intrinsics must be an invertible pinhole matrix with positive focal lengths")
+        raise ValueError(
+            f"{name}.intrinsics must be an invertible pinhole matrix with positive focal lengths"
+        )
     extrinsics = np.asarray(frame.extrinsics, dtype=np.float64)
     if not np.all(np.isfinite(extrinsics)) or np.abs(extrinsics).max() > 1e6:
         raise ValueError(f"{name}.extrinsics has non-finite or absurd values")
     rotation = extrinsics[:3, :3]
-    if (not np.allclose(extrinsics[3], [0.0, 0.0, 0.0, 1.0], atol=RIGID_TOLERANCE)
-            or not np.allclose(rotation.T @ rotation, np.eye(3), atol=RIGID_TOLERANCE)
-            or np.linalg.det(rotation) <= 0):
-        raise ValueError(f"{name}.extrinsics must be a rigid transform (a rotation and a translation, last row 0 0 0 1)")
-
+    if (
+        not np.allclose(extrinsics[3], [0.0, 0.0, 0.0, 1.0], atol=RIGID_TOLERANCE)
+        or not np.allclose(rotation.T @ rotation, np.eye(3), atol=RIGID_TOLERANCE)
+        or np.linalg.det(rotation) <= 0
+    ):
+        raise ValueError(
+            f"{name}.extrinsics must be a rigid transform (a rotation and a translation, last row 0 0 0 1)"
+        )

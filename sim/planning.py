@@ -16,7 +16,7 @@ the global `random`).
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -47,10 +47,16 @@ def shortcut(path: list[np.ndarray], collides: Callable[[np.ndarray], bool]) -> 
     return kept
 
 
-def plan_joint_path(start: Sequence[float], goal: Sequence[float], lower: Sequence[float], upper: Sequence[float],
-                    collides: Callable[[np.ndarray], bool], seed: int | Sequence[int],
-                    max_iterations: int = MAX_ITERATIONS,
-                    max_seconds: float = MAX_SECONDS) -> list[np.ndarray] | None:
+def plan_joint_path(
+    start: Sequence[float],
+    goal: Sequence[float],
+    lower: Sequence[float],
+    upper: Sequence[float],
+    collides: Callable[[np.ndarray], bool],
+    seed: int | Sequence[int],
+    max_iterations: int = MAX_ITERATIONS,
+    max_seconds: float = MAX_SECONDS,
+) -> list[np.ndarray] | None:
     """A collision-free joint path from `start` to `goal` within the joint limits, densified to
     JOINT_STEP, or None when RRT-Connect finds none within its budget."""
     from pybullet_planning.motion_planners.rrt_connect import rrt_connect
@@ -71,8 +77,9 @@ def plan_joint_path(start: Sequence[float], goal: Sequence[float], lower: Sequen
     def check(q) -> bool:
         return bool(collides(np.asarray(q, dtype=float)))
 
-    raw = rrt_connect(start, goal, distance, sample, extend, check, max_iterations=max_iterations,
-                      max_time=max_seconds)
+    raw = rrt_connect(
+        start, goal, distance, sample, extend, check, max_iterations=max_iterations, max_time=max_seconds
+    )
     if raw is None:
         return None
     waypoints = shortcut([np.asarray(q, dtype=float) for q in raw], check)

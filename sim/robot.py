@@ -29,8 +29,13 @@ IK_ROTATION_TOL = np.radians(3.0)
 
 def load_panda(client: int, base_position) -> int:
     p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=client)
-    robot = p.loadURDF(PANDA_URDF, list(base_position), useFixedBase=True,
-                       flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+    robot = p.loadURDF(
+        PANDA_URDF,
+        list(base_position),
+        useFixedBase=True,
+        flags=p.URDF_USE_INERTIA_FROM_FILE,
+        physicsClientId=client,
+    )
     return robot
 
 
@@ -40,7 +45,10 @@ class PandaKinematics:
     def __init__(self, base_position):
         self.client = p.connect(p.DIRECT)
         self.robot = load_panda(self.client, base_position)
-        info = [p.getJointInfo(self.robot, j, physicsClientId=self.client) for j in range(p.getNumJoints(self.robot, physicsClientId=self.client))]
+        info = [
+            p.getJointInfo(self.robot, j, physicsClientId=self.client)
+            for j in range(p.getNumJoints(self.robot, physicsClientId=self.client))
+        ]
         movable = [i for i in info if i[2] != p.JOINT_FIXED]
         self.lower = [float(i[8]) for i in movable]
         self.upper = [float(i[9]) for i in movable]
@@ -57,22 +65,30 @@ class PandaKinematics:
 
     def fk(self, q) -> tuple[np.ndarray, np.ndarray]:
         self._set(q)
-        state = p.getLinkState(self.robot, TCP_LINK, computeForwardKinematics=True, physicsClientId=self.client)
+        state = p.getLinkState(
+            self.robot, TCP_LINK, computeForwardKinematics=True, physicsClientId=self.client
+        )
         return np.asarray(state[4]), np.asarray(state[5])
 
     def ik(self, position, quaternion, seed) -> tuple[np.ndarray, float, float]:
         """Joint angles reaching the pose from `seed`, with the remaining position and angle error."""
         q = np.asarray(seed, dtype=float)
         best = (q, np.inf, np.inf)
-        null_space = dict(lowerLimits=self.lower, upperLimits=self.upper, jointRanges=self.ranges,
-                          restPoses=self.rest)
+        null_space = dict(
+            lowerLimits=self.lower, upperLimits=self.upper, jointRanges=self.ranges, restPoses=self.rest
+        )
         for attempt in range(8):
             self._set(q)
             # The null-space pull toward the rest pose keeps the arm tidy but costs millimetres;
             # later rounds refine from the current solution without it.
             solution = p.calculateInverseKinematics(
-                self.robot, TCP_LINK, list(position), list(quaternion),
-                maxNumIterations=100, residualThreshold=1e-6, physicsClientId=self.client,
+                self.robot,
+                TCP_LINK,
+                list(position),
+                list(quaternion),
+                maxNumIterations=100,
+                residualThreshold=1e-6,
+                physicsClientId=self.client,
                 **(null_space if attempt < 3 else {}),
             )
             q = np.clip(np.asarray(solution[:7]), self.lower[:7], self.upper[:7])
@@ -94,7 +110,9 @@ class Panda:
         self.base_position = tuple(base_position)
         self.id = load_panda(client, base_position)
         for joint in FINGER_JOINTS:
-            p.changeDynamics(self.id, joint, lateralFriction=2.0, spinningFriction=0.01, physicsClientId=client)
+            p.changeDynamics(
+                self.id, joint, lateralFriction=2.0, spinningFriction=0.01, physicsClientId=client
+            )
         self.reset()
 
     def reset(self, q=HOME) -> None:
@@ -120,15 +138,25 @@ class Panda:
 
     def command_arm(self, q, qd=None) -> None:
         p.setJointMotorControlArray(
-            self.id, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=list(q),
+            self.id,
+            ARM_JOINTS,
+            p.POSITION_CONTROL,
+            targetPositions=list(q),
             targetVelocities=list(qd) if qd is not None else [0.0] * 7,
-            forces=ARM_FORCES, positionGains=[0.3] * 7, velocityGains=[1.0] * 7,
+            forces=ARM_FORCES,
+            positionGains=[0.3] * 7,
+            velocityGains=[1.0] * 7,
             physicsClientId=self.client,
         )
 
     def command_fingers(self, width_per_finger: float, force: float = FINGER_FORCE) -> None:
         # Both fingers get the same target: they stay symmetric about the TCP.
         p.setJointMotorControlArray(
-            self.id, FINGER_JOINTS, p.POSITION_CONTROL, targetPositions=[width_per_finger] * 2,
-            forces=[force] * 2, positionGains=[0.2] * 2, physicsClientId=self.client,
+            self.id,
+            FINGER_JOINTS,
+            p.POSITION_CONTROL,
+            targetPositions=[width_per_finger] * 2,
+            forces=[force] * 2,
+            positionGains=[0.2] * 2,
+            physicsClientId=self.client,
         )

@@ -12,9 +12,9 @@ from __future__ import annotations
 import importlib.util
 import os
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable, Iterator
 
 import numpy as np
 import pybullet as p
@@ -25,8 +25,17 @@ from sim.actions import Action, Failure
 from sim.geometry import SCENE_BOUNDS, TABLE_HEIGHT, angle_between, in_bounds
 from sim.objects import Part, make_body, rgba
 from sim.planning import plan_joint_path
-from sim.robot import (FINGER_CLOSED, FINGER_JOINTS, FINGER_OPEN, HOME, IK_POSITION_TOL, IK_ROTATION_TOL,
-                       TCP_LINK, Panda, PandaKinematics)
+from sim.robot import (
+    FINGER_CLOSED,
+    FINGER_JOINTS,
+    FINGER_OPEN,
+    HOME,
+    IK_POSITION_TOL,
+    IK_ROTATION_TOL,
+    TCP_LINK,
+    Panda,
+    PandaKinematics,
+)
 
 PHYSICS_HZ = 240
 RECORD_EVERY = 12  # physics steps per recorded step: 20 Hz, about RLBench's path-step rate
@@ -101,10 +110,13 @@ class Scene:
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(1.0 / PHYSICS_HZ, physicsClientId=c)
-        p.setPhysicsEngineParameter(numSolverIterations=80, deterministicOverlappingPairs=1, physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            numSolverIterations=80, deterministicOverlappingPairs=1, physicsClientId=c
+        )
         make_body(c, Part("box", (5.0, 5.0, 0.01), (0.35, 0.33, 0.3, 1.0)), (0.0, 0.0, -0.01))  # floor
-        make_body(c, Part("box", (0.75, 0.8, 0.025), (0.72, 0.58, 0.42, 1.0)),
-                  (0.15, 0.0, TABLE_HEIGHT - 0.025))
+        make_body(
+            c, Part("box", (0.75, 0.8, 0.025), (0.72, 0.58, 0.42, 1.0)), (0.15, 0.0, TABLE_HEIGHT - 0.025)
+        )
         self.robot = Panda(c, ROBOT_BASE)
         self._clear_episode()
         self.seed = int(seed)
@@ -144,13 +156,18 @@ class Scene:
 
     def visual_colors(self) -> dict[str, list[list[float]]]:
         """Every task body's colours as drawn now, one rgba per visual shape (build-time paint included)."""
-        return {name: [list(shape[7]) for shape in p.getVisualShapeData(body, physicsClientId=self.client)]
-                for name, body in self.bodies.items()}
+        return {
+            name: [list(shape[7]) for shape in p.getVisualShapeData(body, physicsClientId=self.client)]
+            for name, body in self.bodies.items()
+        }
 
     def link_colors(self) -> dict[tuple[int, int], list[float]]:
         """(body id, link index) -> rgba of each task body's visual shapes as drawn now (-1: the base)."""
-        return {(int(shape[0]), int(shape[1])): list(shape[7]) for body in self.bodies.values()
-                for shape in p.getVisualShapeData(body, physicsClientId=self.client)}
+        return {
+            (int(shape[0]), int(shape[1])): list(shape[7])
+            for body in self.bodies.values()
+            for shape in p.getVisualShapeData(body, physicsClientId=self.client)
+        }
 
     # ----------------------------------------------------------------- physics
     def step(self, n: int = 1, record: bool = False) -> None:
@@ -187,8 +204,12 @@ class Scene:
         planned = path is None or (not action.ignore_collisions and self._path_collides(path))
         if planned:
             path = self._plan_around(position, quaternion, action.ignore_collisions)
-        motion = Motion(planned, round(1000 * (time.perf_counter() - began), 2), path is not None,
-                        tuple(tuple(float(v) for v in q) for q in path) if planned and path is not None else ())
+        motion = Motion(
+            planned,
+            round(1000 * (time.perf_counter() - began), 2),
+            path is not None,
+            tuple(tuple(float(v) for v in q) for q in path) if planned and path is not None else (),
+        )
         self.motions.append(motion)
         if path is None:
             return Failure.INVALID_PATH
@@ -203,8 +224,9 @@ class Scene:
             self._actuate_gripper(action.gripper_open)
         return None
 
-    def _plan_around(self, position: np.ndarray, quaternion: np.ndarray,
-                     ignore_collisions: bool) -> list[np.ndarray] | None:
+    def _plan_around(
+        self, position: np.ndarray, quaternion: np.ndarray, ignore_collisions: bool
+    ) -> list[np.ndarray] | None:
         """A path to the pose when the straight one is blocked: first straight up, across and down
         (the way over what stands between), if that is free; else a joint path, an IK goal (seeded
         from the current joints, home, then random configurations) that is free and RRT-Connect
@@ -230,14 +252,22 @@ class Scene:
 
     def _already_at(self, action: Action) -> bool:
         position, quaternion = self.robot.tcp_pose()
-        return (float(np.linalg.norm(position - np.asarray(action.position))) < 1.5 * IK_POSITION_TOL
-                and angle_between(quaternion, action.quaternion) < IK_ROTATION_TOL)
+        return (
+            float(np.linalg.norm(position - np.asarray(action.position))) < 1.5 * IK_POSITION_TOL
+            and angle_between(quaternion, action.quaternion) < IK_ROTATION_TOL
+        )
 
-    def _plan(self, position: np.ndarray, quaternion: np.ndarray,
-              start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> list[np.ndarray] | None:
+    def _plan(
+        self,
+        position: np.ndarray,
+        quaternion: np.ndarray,
+        start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> list[np.ndarray] | None:
         """The straight Cartesian path by IK, from the arm as it is or from `start` (position,
         quaternion, joints); None where IK loses the path."""
-        start_pos, start_quat, q = start if start is not None else (*self.robot.tcp_pose(), self.robot.arm_q())
+        start_pos, start_quat, q = (
+            start if start is not None else (*self.robot.tcp_pose(), self.robot.arm_q())
+        )
         distance = float(np.linalg.norm(position - start_pos))
         angle = angle_between(start_quat, quaternion)
         n = max(2, int(np.ceil(max(distance / PATH_STEP, angle / np.radians(4.0)))) + 1)
@@ -248,7 +278,11 @@ class Scene:
             target_quat = slerp([s]).as_quat()[0]
             q_next, pos_err, rot_err = self.kinematics.ik(target_pos, target_quat, q)
             # A big jump between neighbouring solutions is a branch flip, not a path.
-            if pos_err > 2 * IK_POSITION_TOL or rot_err > 2 * IK_ROTATION_TOL or np.max(np.abs(q_next - q)) > 0.6:
+            if (
+                pos_err > 2 * IK_POSITION_TOL
+                or rot_err > 2 * IK_ROTATION_TOL
+                or np.max(np.abs(q_next - q)) > 0.6
+            ):
                 return None
             q = q_next
             path.append(q)
@@ -261,8 +295,11 @@ class Scene:
         to the target; the joint path when every leg is found and free, else None."""
         start_pos, start_quat = self.robot.tcp_pose()
         height = min(max(start_pos[2], position[2]) + OVER_LIFT, SCENE_BOUNDS[5] - 0.02)
-        legs = ((np.array([*start_pos[:2], height]), start_quat), (np.array([*position[:2], height]), quaternion),
-                (position, quaternion))
+        legs = (
+            (np.array([*start_pos[:2], height]), start_quat),
+            (np.array([*position[:2], height]), quaternion),
+            (position, quaternion),
+        )
         path, pose, q = [self.robot.arm_q()], (start_pos, start_quat), self.robot.arm_q()
         for leg_pos, leg_quat in legs:
             leg = self._plan(leg_pos, leg_quat, start=(*pose, q))
@@ -285,17 +322,23 @@ class Scene:
         c, robot = self.client, self.robot.id
         saved = p.saveState(physicsClientId=c)
         try:
-            others = [p.getBodyUniqueId(i, physicsClientId=c) for i in range(p.getNumBodies(physicsClientId=c))]
+            others = [
+                p.getBodyUniqueId(i, physicsClientId=c) for i in range(p.getNumBodies(physicsClientId=c))
+            ]
             held = self.grasp.body if self.grasp else None
             others = [body for body in others if body not in (robot, held)]
-            carried = held is not None and self.grasp.link < 0  # a free body moves with the hand, a link does not
+            carried = (
+                held is not None and self.grasp.link < 0
+            )  # a free body moves with the hand, a link does not
 
             def collides(q: np.ndarray) -> bool:
                 for joint, value in enumerate(q):
                     p.resetJointState(robot, joint, value, physicsClientId=c)
                 if carried:
                     tcp = p.getLinkState(robot, TCP_LINK, computeForwardKinematics=True, physicsClientId=c)
-                    pose = p.multiplyTransforms(tcp[0], tcp[1], *self.grasp.relative)  # as _attach_grasped took it
+                    pose = p.multiplyTransforms(
+                        tcp[0], tcp[1], *self.grasp.relative
+                    )  # as _attach_grasped took it
                     p.resetBasePositionAndOrientation(held, pose[0], pose[1], physicsClientId=c)
                 p.performCollisionDetection(physicsClientId=c)
                 for body in others:
@@ -330,7 +373,9 @@ class Scene:
             s = 0.5 - 0.5 * np.cos(np.pi * k / steps)  # smooth start and stop
             ds = 0.5 * np.pi / steps * np.sin(np.pi * k / steps) * PHYSICS_HZ
             q = np.array([np.interp(s, knots, waypoints[:, j]) for j in range(7)])
-            dq_ds = np.array([np.interp(s, knots[1:], np.diff(waypoints[:, j]) / np.diff(knots)) for j in range(7)])
+            dq_ds = np.array(
+                [np.interp(s, knots[1:], np.diff(waypoints[:, j]) / np.diff(knots)) for j in range(7)]
+            )
             self.robot.command_arm(q, dq_ds * ds)
             # The slow last stretch is not recorded: the one step recorded at the rest stands for
             # it, so the heuristic finds one stop there, not a near-stop and then a gripper change.
@@ -376,9 +421,16 @@ class Scene:
                 inv_pos, inv_quat = p.invertTransform(tcp[0], tcp[1])
                 rel_pos, rel_quat = p.multiplyTransforms(inv_pos, inv_quat, obj_pos, obj_quat)
                 constraint = p.createConstraint(
-                    robot, TCP_LINK, body, link, p.JOINT_FIXED, [0, 0, 0],
-                    parentFramePosition=rel_pos, childFramePosition=[0, 0, 0],
-                    parentFrameOrientation=rel_quat, physicsClientId=c,
+                    robot,
+                    TCP_LINK,
+                    body,
+                    link,
+                    p.JOINT_FIXED,
+                    [0, 0, 0],
+                    parentFramePosition=rel_pos,
+                    childFramePosition=[0, 0, 0],
+                    parentFrameOrientation=rel_quat,
+                    physicsClientId=c,
                 )
                 p.changeConstraint(constraint, maxForce=400, physicsClientId=c)
                 self.grasp = Grasp(body, link, constraint, (tuple(rel_pos), tuple(rel_quat)))
@@ -395,7 +447,10 @@ class Scene:
         bodies = {}
         for name, body in self.bodies.items():
             base_pos, base_quat = p.getBasePositionAndOrientation(body, physicsClientId=c)
-            joints = [p.getJointState(body, j, physicsClientId=c)[0] for j in range(p.getNumJoints(body, physicsClientId=c))]
+            joints = [
+                p.getJointState(body, j, physicsClientId=c)[0]
+                for j in range(p.getNumJoints(body, physicsClientId=c))
+            ]
             bodies[name] = {"pose": list(base_pos) + list(base_quat), "joints": joints}
         return {
             "joint_positions": self.robot.arm_q().tolist(),
@@ -443,8 +498,15 @@ class Scene:
         frames = {}
         for name in names:
             fov = cams.WRIST_FOV_DEG if name == "wrist" else cams.STATIC_CAMERAS[name].fov_deg
-            frames[name] = cams.render(self.client, poses[name], cams.intrinsics_for(fov, size, size), size, size,
-                                       self.renderer, segmentation)
+            frames[name] = cams.render(
+                self.client,
+                poses[name],
+                cams.intrinsics_for(fov, size, size),
+                size,
+                size,
+                self.renderer,
+                segmentation,
+            )
         return frames
 
 

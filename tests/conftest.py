@@ -33,8 +33,10 @@ def _tier_of(item) -> str:
             raise pytest.UsageError(f"{item.nodeid} is marked {' and '.join(names)}: a test has one tier")
         if names:
             return names[0]
-    raise pytest.UsageError(f"{item.nodeid} has no tier: give its module `pytestmark = pytest.mark.unit` "
-                            "(or integration, or e2e), or the test its own mark")
+    raise pytest.UsageError(
+        f"{item.nodeid} has no tier: give its module `pytestmark = pytest.mark.unit` "
+        "(or integration, or e2e), or the test its own mark"
+    )
 
 
 @pytest.hookimpl(tryfirst=True)  # before -m deselects, so that -m sees each test's one tier
@@ -60,7 +62,11 @@ def artifacts_dir():
 
 def _postgres_bin() -> str | None:
     found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
-    return os.path.dirname(found[-1]) if found else (os.path.dirname(shutil.which("initdb")) if shutil.which("initdb") else None)
+    return (
+        os.path.dirname(found[-1])
+        if found
+        else (os.path.dirname(shutil.which("initdb")) if shutil.which("initdb") else None)
+    )
 
 
 @pytest.fixture(scope="session")
@@ -71,7 +77,9 @@ def postgres_server():
     binaries = _postgres_bin()
     if binaries is None:
         if REQUIRE_POSTGRES:
-            pytest.fail("PostgreSQL is required here (EXPERACT_REQUIRE_POSTGRES=1) but initdb is not installed")
+            pytest.fail(
+                "PostgreSQL is required here (EXPERACT_REQUIRE_POSTGRES=1) but initdb is not installed"
+            )
         pytest.skip("PostgreSQL is not installed (apt-get install postgresql); .ci/run installs it")
     pytest.importorskip("psycopg")
     folder = tempfile.mkdtemp(prefix="experact-pg-")
@@ -89,7 +97,17 @@ def postgres_server():
 
     run(os.path.join(binaries, "initdb"), "-D", data, "-U", "postgres", "--auth=trust", "-E", "UTF8")
     options = f"-p {port} -c listen_addresses=127.0.0.1 -k {folder} -c fsync=off"
-    run(os.path.join(binaries, "pg_ctl"), "-D", data, "-o", options, "-l", os.path.join(folder, "log"), "-w", "start")
+    run(
+        os.path.join(binaries, "pg_ctl"),
+        "-D",
+        data,
+        "-o",
+        options,
+        "-l",
+        os.path.join(folder, "log"),
+        "-w",
+        "start",
+    )
     base = f"postgresql+psycopg://postgres@127.0.0.1:{port}"
     counter = itertools.count()
 
@@ -97,15 +115,20 @@ def postgres_server():
         import psycopg
 
         name = f"experact_{next(counter)}"
-        with psycopg.connect(f"host=127.0.0.1 port={port} user=postgres dbname=postgres", autocommit=True) as conn:
+        with psycopg.connect(
+            f"host=127.0.0.1 port={port} user=postgres dbname=postgres", autocommit=True
+        ) as conn:
             conn.execute(f"CREATE DATABASE {name}")
         return f"{base}/{name}"
 
     try:
         yield new_database
     finally:
-        subprocess.run([*as_user, os.path.join(binaries, "pg_ctl"), "-D", data, "-m", "immediate", "stop"],
-                       capture_output=True, timeout=60)
+        subprocess.run(
+            [*as_user, os.path.join(binaries, "pg_ctl"), "-D", data, "-m", "immediate", "stop"],
+            capture_output=True,
+            timeout=60,
+        )
         shutil.rmtree(folder, ignore_errors=True)
 
 
@@ -130,8 +153,15 @@ def _tiny_checkpoint(path, seed: int, steps: int = 1):
     config = get_config("tiny").with_ablation("multi_lang")
     torch.manual_seed(seed)
     encoder = load_text_encoder(config.model)
-    return save_checkpoint(path, {"weights": ExPerActNet(config.model).state_dict(), "config": config.to_dict(),
-                                  "text_encoder": encoder.identity.to_dict(), "provenance": {"steps": steps}})
+    return save_checkpoint(
+        path,
+        {
+            "weights": ExPerActNet(config.model).state_dict(),
+            "config": config.to_dict(),
+            "text_encoder": encoder.identity.to_dict(),
+            "provenance": {"steps": steps},
+        },
+    )
 
 
 @pytest.fixture(scope="session")

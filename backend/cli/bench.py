@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from backend.cli import bench_app
-from backend.cli.common import fail, tasks_or_fail, JSON_HELP
+from backend.cli.common import JSON_HELP, fail, tasks_or_fail
 
 
 @bench_app.command("sim")
@@ -27,25 +27,34 @@ def bench_sim(
     if as_json:
         print(json.dumps(report, indent=2))
         return
-    print(f"{'task':32s} {'expert':>7s} {'keyframes':>9s} {'RLBench':>8s} {'most':>5s} {'to success':>10s} "
-          f"{'planned':>8s} {'plan p50':>9s} {'p95':>7s}  ({seeds} seeds)")
+    print(
+        f"{'task':32s} {'expert':>7s} {'keyframes':>9s} {'RLBench':>8s} {'most':>5s} {'to success':>10s} "
+        f"{'planned':>8s} {'plan p50':>9s} {'p95':>7s}  ({seeds} seeds)"
+    )
     for name, row in report["tasks"].items():
         p50 = f"{row['plan_ms_p50']:.0f} ms" if row["plan_ms_p50"] is not None else "-"
         p95 = f"{row['plan_ms_p95']:.0f} ms" if row["plan_ms_p95"] is not None else "-"
         rlbench = f"{row['rlbench_keyframes']:.1f}" if row["rlbench_keyframes"] is not None else "-"
-        print(f"{name:32s} {row['expert_success']:7.0%} {row['mean_keyframes']:9.2f} {rlbench:>8s} "
-              f"{row['max_keyframes']:5d} {row['mean_until_success']:10.2f} {row['planned_share']:8.0%} {p50:>9s} {p95:>7s}")
+        print(
+            f"{name:32s} {row['expert_success']:7.0%} {row['mean_keyframes']:9.2f} {rlbench:>8s} "
+            f"{row['max_keyframes']:5d} {row['mean_until_success']:10.2f} {row['planned_share']:8.0%} {p50:>9s} {p95:>7s}"
+        )
         for failure in row["failures"][:3]:
             print(f"{'':34s}seed {failure['seed']}: {failure['reason']}")
     print(f"render 4 cameras: {report['render_ms']:.0f} ms")
     if report["collect_s"] is not None:
-        print(f"collect {len(report['tasks'])} tasks x {demos} demos with {workers} workers: {report['collect_s']:.0f} s")
+        print(
+            f"collect {len(report['tasks'])} tasks x {demos} demos with {workers} workers: {report['collect_s']:.0f} s"
+        )
 
 
 @bench_app.command("model")
 def bench_model(
-    configs: str = typer.Option("cpu,paper", help="Comma-separated configurations to measure, each "
-                                          "NAME or NAME:FIELD=VALUE[:...] (e.g. cpu,c2f,views,cpu:final_conv_kernel=1)."),
+    configs: str = typer.Option(
+        "cpu,paper",
+        help="Comma-separated configurations to measure, each "
+        "NAME or NAME:FIELD=VALUE[:...] (e.g. cpu,c2f,views,cpu:final_conv_kernel=1).",
+    ),
     repeats: int = typer.Option(10, min=1, help="Timed repeats for voxelize and act."),
     train_steps: int = typer.Option(3, min=1, help="Timed training steps."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
@@ -66,22 +75,31 @@ def bench_model(
         print(json.dumps(report, indent=2))
         return
     for name, row in report["configs"].items():
-        print(f"{name}: {row['bottom_level']} bottom level, action resolution {100 * row['action_resolution_m']:.2f} cm, "
-              f"{row['parameters']['total']:,} parameters (policy {row['parameters']['policy']:,}, "
-              f"skill {row['parameters']['skill']:,})")
+        print(
+            f"{name}: {row['bottom_level']} bottom level, action resolution {100 * row['action_resolution_m']:.2f} cm, "
+            f"{row['parameters']['total']:,} parameters (policy {row['parameters']['policy']:,}, "
+            f"skill {row['parameters']['skill']:,})"
+        )
         print(f"  voxelize {row['points']:,} points into {row['voxel_size']}^3: {row['voxelize_ms']:.1f} ms")
-        print(f"  train step (batch {row['train_batch_size']}): {row['train_step_s']:.2f} s "
-              f"({row['train_seconds_per_sample']:.3f} s a sample), peak memory {row['peak_memory_mb']:,.0f} MB")
+        print(
+            f"  train step (batch {row['train_batch_size']}): {row['train_step_s']:.2f} s "
+            f"({row['train_seconds_per_sample']:.3f} s a sample), peak memory {row['peak_memory_mb']:,.0f} MB"
+        )
         print(f"  act: p50 {row['act_ms_p50']:.0f} ms, p95 {row['act_ms_p95']:.0f} ms")
     if report["voxelize_paper_vs_target"] is not None:
-        print(f"voxelize at 100^3 is {report['voxelize_paper_vs_target']:.2f} x the {report['voxelize_target_ms']:.0f} "
-              "ms target")
+        print(
+            f"voxelize at 100^3 is {report['voxelize_paper_vs_target']:.2f} x the {report['voxelize_target_ms']:.0f} "
+            "ms target"
+        )
 
 
 @bench_app.command("text")
 def bench_text(
-    encoders: str = typer.Option("available", help="Comma-separated text encoders: minilm, clip, clip-random, or "
-                                                   "'available' (every one this machine has weights for)."),
+    encoders: str = typer.Option(
+        "available",
+        help="Comma-separated text encoders: minilm, clip, clip-random, or "
+        "'available' (every one this machine has weights for).",
+    ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Does each text encoder keep a word the same across phrasings? Per word kind (colour, drawer,
@@ -104,8 +122,13 @@ def bench_text(
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # the random tower's warning: it is asked for here
-                built[name] = (MiniLMTextEncoder() if name == "minilm" else
-                               ClipTextEncoder(random_seed=0) if name == "clip-random" else ClipTextEncoder())
+                built[name] = (
+                    MiniLMTextEncoder()
+                    if name == "minilm"
+                    else ClipTextEncoder(random_seed=0)
+                    if name == "clip-random"
+                    else ClipTextEncoder()
+                )
         except (TextEncoderWeightsError, FileNotFoundError) as exc:
             fail(str(exc))
     report = word_probe.run(built)
@@ -117,8 +140,10 @@ def bench_text(
         typer.secho(f"{name}: {identity['name']} from {identity['source']}", bold=True)
         print(f"  {'kind':8s} {'words':>5s} {'same word':>10s} {'other word':>11s} {'nearest = same':>15s}")
         for kind, cells in row["kinds"].items():
-            print(f"  {kind:8s} {cells['words']:5d} {cells['same_word_cos']:10.2f} {cells['other_word_cos']:11.2f} "
-                  f"{cells['nearest_neighbour_accuracy']:15.0%}")
+            print(
+                f"  {kind:8s} {cells['words']:5d} {cells['same_word_cos']:10.2f} {cells['other_word_cos']:11.2f} "
+                f"{cells['nearest_neighbour_accuracy']:15.0%}"
+            )
 
 
 @bench_app.command("grounding")
@@ -126,11 +151,17 @@ def bench_grounding(
     levels: str = typer.Option("direct,relational", help="Comma-separated levels: direct, relational."),
     config: str = typer.Option("cpu", help="Configuration to train (NAME or NAME:FIELD=VALUE[:...])."),
     demos: int = typer.Option(40, min=1, help="Training layouts per level."),
-    partners: int = typer.Option(0, min=0, help="Per layout, up to this many more demos of the same scene with "
-                                                "another block (or target) named: the words the only difference."),
+    partners: int = typer.Option(
+        0,
+        min=0,
+        help="Per layout, up to this many more demos of the same scene with "
+        "another block (or target) named: the words the only difference.",
+    ),
     steps: int = typer.Option(600, min=1, help="Training steps per level."),
     episodes: int = typer.Option(40, min=1, help="Held-out layouts scored per level."),
-    out: Path = typer.Option(Path("runs/grounding"), help="Folder for the demos and runs (resumed if there)."),
+    out: Path = typer.Option(
+        Path("runs/grounding"), help="Folder for the demos and runs (resumed if there)."
+    ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Can the policy pick its target by the words? Per level (direct: the named block;
@@ -149,22 +180,27 @@ def bench_grounding(
         fail(str(exc))
     from backend.lab import grounding_levels
 
-    report = grounding_levels.run(chosen, out, spec.with_ablation("multi_lang"), demos, episodes, partners,
-                                  progress=not as_json)
+    report = grounding_levels.run(
+        chosen, out, spec.with_ablation("multi_lang"), demos, episodes, partners, progress=not as_json
+    )
     if as_json:
         print(json.dumps(report, indent=2))
         return
     for level, row in report.items():
-        print(f"{level}: {row['accuracy']:.0%} of {row['episodes']} held-out layouts within {row['hit_radius_m'] * 100:.0f} cm "
-              f"(median error {row['median_error_m'] * 100:.1f} cm; nearest the named one: {row['chose_named']:.0%}), "
-              f"{row['demos']} demos ({row['layouts']} layouts), "
-              f"{row['steps']} steps of "
-              f"{row['config']} on {row['text_encoder']}, {row['seconds']:.0f} s")
+        print(
+            f"{level}: {row['accuracy']:.0%} of {row['episodes']} held-out layouts within {row['hit_radius_m'] * 100:.0f} cm "
+            f"(median error {row['median_error_m'] * 100:.1f} cm; nearest the named one: {row['chose_named']:.0%}), "
+            f"{row['demos']} demos ({row['layouts']} layouts), "
+            f"{row['steps']} steps of "
+            f"{row['config']} on {row['text_encoder']}, {row['seconds']:.0f} s"
+        )
 
 
 @bench_app.command("api")
 def bench_api(
-    checkpoint: Path = typer.Option(None, help="Agent checkpoint (default: the shipped one, else untrained cpu)."),
+    checkpoint: Path = typer.Option(
+        None, help="Agent checkpoint (default: the shipped one, else untrained cpu)."
+    ),
     untrained: str = typer.Option(None, help="Measure a randomly initialised agent of this config instead."),
     predicts: int = typer.Option(50, min=1, help="/predict calls per measurement."),
     concurrency: int = typer.Option(10, min=1, help="Calls in flight for the concurrent measurement."),
@@ -183,17 +219,28 @@ def bench_api(
     if checkpoint is not None and not checkpoint.is_file():
         fail(f"checkpoint {checkpoint} does not exist")
     with tempfile.TemporaryDirectory() as folder:
-        settings = Settings(db_url=f"sqlite:///{folder}/bench.db", checkpoint=str(checkpoint) if checkpoint else None,
-                            untrained_config=untrained, viewer=False, workers=workers, port=0)
-        report = bench.run(settings, predicts=predicts, concurrency=concurrency, episodes=episodes,
-                           max_steps=max_steps)
+        settings = Settings(
+            db_url=f"sqlite:///{folder}/bench.db",
+            checkpoint=str(checkpoint) if checkpoint else None,
+            untrained_config=untrained,
+            viewer=False,
+            workers=workers,
+            port=0,
+        )
+        report = bench.run(
+            settings, predicts=predicts, concurrency=concurrency, episodes=episodes, max_steps=max_steps
+        )
     if as_json:
         print(json.dumps(report, indent=2))
         return
     p, c, e = report["predict_ms"], report["predict_concurrent_ms"], report["episodes"]
     print(f"{report['model']} ({'trained' if report['trained'] else 'untrained'}, {report['image_size']} px)")
     print(f"  /predict sequential: p50 {p['p50']:.0f} ms, p95 {p['p95']:.0f} ms ({p['n']} calls)")
-    print(f"  /predict {c['concurrency']} in flight: p50 {c['p50']:.0f} ms, p95 {c['p95']:.0f} ms, "
-          f"{c['per_second']:.1f} calls/s")
-    print(f"  live episodes: {e['count']} x <= {e['max_steps']} steps ({e['steps']} steps) in {e['seconds']:.1f} s "
-          f"with {e['workers']} workers = {e['per_minute']:.1f} episodes/min")
+    print(
+        f"  /predict {c['concurrency']} in flight: p50 {c['p50']:.0f} ms, p95 {c['p95']:.0f} ms, "
+        f"{c['per_second']:.1f} calls/s"
+    )
+    print(
+        f"  live episodes: {e['count']} x <= {e['max_steps']} steps ({e['steps']} steps) in {e['seconds']:.1f} s "
+        f"with {e['workers']} workers = {e['per_minute']:.1f} episodes/min"
+    )

@@ -28,8 +28,12 @@ def decoding_or_fail(base: dict | None = None, **flags):
     try:  # typer's min= lets inf through
         return Decoding.from_dict(base).replace(**flags)
     except ValueError as exc:
-        fail(str(exc).replace("grasp_axis", "--grasp-axis").replace("no_op_radius", "--no-op-radius")
-              .replace("unknown readout", "unknown --readout"))
+        fail(
+            str(exc)
+            .replace("grasp_axis", "--grasp-axis")
+            .replace("no_op_radius", "--no-op-radius")
+            .replace("unknown readout", "unknown --readout")
+        )
 
 
 def tasks_or_fail(spec: str) -> list[str]:

@@ -9,17 +9,24 @@ from pathlib import Path
 import typer
 
 from backend.cli import app
-from backend.cli.common import fail, checkpoint_or_fail, decoding_or_fail, tasks_or_fail, JSON_HELP
+from backend.cli.common import JSON_HELP, checkpoint_or_fail, decoding_or_fail, fail, tasks_or_fail
 from sim.files import write_atomic
 
 
 @app.command()
 def analyze(
     checkpoint: Path = typer.Option(..., help="A checkpoint with a skill level."),
-    data: Path = typer.Option(..., help="Demos to read the codes on (the simulator's task, variation, phase labels)."),
-    compare: Path = typer.Option(None, help="A second checkpoint (another training seed): how alike the two runs "
-                                            "code the same transitions (NMI) and how stable the code-to-word mapping is."),
-    out: Path = typer.Option(Path("runs/analysis"), help="Folder for analysis.json, analysis.md and the heatmaps."),
+    data: Path = typer.Option(
+        ..., help="Demos to read the codes on (the simulator's task, variation, phase labels)."
+    ),
+    compare: Path = typer.Option(
+        None,
+        help="A second checkpoint (another training seed): how alike the two runs "
+        "code the same transitions (NMI) and how stable the code-to-word mapping is.",
+    ),
+    out: Path = typer.Option(
+        Path("runs/analysis"), help="Folder for analysis.json, analysis.md and the heatmaps."
+    ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Skill codes measured: usage and perplexity; NMI and purity of code vs task, variation and
@@ -50,13 +57,22 @@ def write_analysis(report: dict, out: Path) -> None:
 @app.command()
 def fit(
     checkpoint: Path = typer.Option(..., help="A checkpoint from `experact train` (or an exported one)."),
-    data: Path = typer.Option(..., help="Demos to measure on: the training demos (does it fit them?) or held-out "
-                                        "ones, e.g. `collect --first 10` (does it generalise?)."),
+    data: Path = typer.Option(
+        ...,
+        help="Demos to measure on: the training demos (does it fit them?) or held-out "
+        "ones, e.g. `collect --first 10` (does it generalise?).",
+    ),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
-    readout: str = typer.Option(None, help="How the position error reads the heatmap: argmax, local_mean or "
-                                           "shift_press (as `experact eval --readout`); default: the checkpoint's own."),
-    grasp_axis: float = typer.Option(None, min=0.0, help="The grasp-axis prior (as `experact eval --grasp-axis`); "
-                                                         "default: the checkpoint's own."),
+    readout: str = typer.Option(
+        None,
+        help="How the position error reads the heatmap: argmax, local_mean or "
+        "shift_press (as `experact eval --readout`); default: the checkpoint's own.",
+    ),
+    grasp_axis: float = typer.Option(
+        None,
+        min=0.0,
+        help="The grasp-axis prior (as `experact eval --grasp-axis`); default: the checkpoint's own.",
+    ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Does the agent fit its training demos? Loss per head and translation error (median,
@@ -71,9 +87,14 @@ def fit(
     from backend.lab.fit import to_markdown
     from model.checkpoint import CheckpointError
     from model.text import TextEncoderMismatchError
+
     try:
-        decoding = decoding_or_fail(checkpoint_identity(checkpoint)["decoding"], readout=readout, grasp_axis=grasp_axis)
-        report = run_fit(checkpoint, data, tasks=None if tasks == "all" else tasks_or_fail(tasks), decoding=decoding)
+        decoding = decoding_or_fail(
+            checkpoint_identity(checkpoint)["decoding"], readout=readout, grasp_axis=grasp_axis
+        )
+        report = run_fit(
+            checkpoint, data, tasks=None if tasks == "all" else tasks_or_fail(tasks), decoding=decoding
+        )
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         fail(str(exc))
     print(json.dumps(report, indent=2) if as_json else to_markdown(report))
@@ -81,11 +102,14 @@ def fit(
 
 @app.command()
 def replay(
-    episodes: Path = typer.Argument(..., help="An episode log: `experact eval`'s episodes.jsonl (or its folder)."),
+    episodes: Path = typer.Argument(
+        ..., help="An episode log: `experact eval`'s episodes.jsonl (or its folder)."
+    ),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names: replay only these."),
     seed: list[int] = typer.Option(None, help="Replay only the episode(s) with this seed (repeatable)."),
-    steps: bool = typer.Option(True, "--steps/--summary", help="Print every step of every episode, or the "
-                                                               "per-task summary alone."),
+    steps: bool = typer.Option(
+        True, "--steps/--summary", help="Print every step of every episode, or the per-task summary alone."
+    ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """What logged episodes did in the scene: each is stepped again in the simulator from its seed
@@ -108,8 +132,9 @@ def replay(
         rows = [row for row in rows if int(row["seed"]) in seeds]
     if not rows:
         fail(f"{episodes}: no episode of the tasks and seeds asked for")
-    replayed = replaying.replay(rows, progress=lambda items, desc: tqdm(items, desc=desc, unit="episode",
-                                                                         file=sys.stderr))
+    replayed = replaying.replay(
+        rows, progress=lambda items, desc: tqdm(items, desc=desc, unit="episode", file=sys.stderr)
+    )
     if as_json:
         print(json.dumps({"summary": replaying.summary(replayed), "episodes": replayed}, indent=2))
         return
@@ -122,12 +147,18 @@ def words(
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
     layouts: int = typer.Option(10, min=1, help="Held-out layouts per task (the evaluation's first seeds)."),
     first_seed: int = typer.Option(
-        None, min=0, help="Probe the layouts from this seed on instead: 0 gives the training demos' "
-        "layouts (demo i has seed i). Default: the held-out evaluation seeds."),
+        None,
+        min=0,
+        help="Probe the layouts from this seed on instead: 0 gives the training demos' "
+        "layouts (demo i has seed i). Default: the held-out evaluation seeds.",
+    ),
     expert_steps: int = typer.Option(
-        0, min=0, help="Probe a later decision: execute the scripted expert's first K waypoints (the agent "
+        0,
+        min=0,
+        help="Probe a later decision: execute the scripted expert's first K waypoints (the agent "
         "acting on each observation before them) and probe the observation after them. 1 asks about the "
-        "grasp, where the named object must be picked out; 0 (default) the first observation, mostly an approach."),
+        "grasp, where the named object must be picked out; 0 (default) the first observation, mostly an approach.",
+    ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
     """Do the instruction's words reach the agent? On each task's first observation of held-out
@@ -142,8 +173,14 @@ def words(
     from model.text import TextEncoderMismatchError
 
     try:
-        report = grounding(checkpoint, names, layouts, EVAL_SEED_BASE if first_seed is None else first_seed,
-                           progress=not as_json, expert_steps=expert_steps)
+        report = grounding(
+            checkpoint,
+            names,
+            layouts,
+            EVAL_SEED_BASE if first_seed is None else first_seed,
+            progress=not as_json,
+            expert_steps=expert_steps,
+        )
     except (CheckpointError, TextEncoderMismatchError, ValueError, FileNotFoundError) as exc:
         fail(str(exc))
     print(json.dumps(report, indent=2) if as_json else to_markdown(report))
@@ -151,7 +188,9 @@ def words(
 
 @app.command()
 def curves(
-    runs: list[Path] = typer.Argument(..., help="Run folders written by `experact train` (their metrics.jsonl)."),
+    runs: list[Path] = typer.Argument(
+        ..., help="Run folders written by `experact train` (their metrics.jsonl)."
+    ),
     out: Path = typer.Option(Path("runs/curves.png"), help="Where to write the plot (PNG)."),
     window: int = typer.Option(20, min=1, help="Rolling mean over this many log rows."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
@@ -172,18 +211,27 @@ def curves(
         print(json.dumps({"runs": summaries, "plot": str(written)}, indent=2))
         return
     for row in summaries:
-        print(f"{row['run']}: {row['steps']} steps in {row['seconds']:.0f} s ({row['seconds_per_step']:.2f} s/step); "
-              f"loss {row['final_loss']:.2f}, translation {row['final_translation_loss']:.2f} "
-              f"(mean of steps {row['tail_steps'][0]}-{row['tail_steps'][1]})")
+        print(
+            f"{row['run']}: {row['steps']} steps in {row['seconds']:.0f} s ({row['seconds_per_step']:.2f} s/step); "
+            f"loss {row['final_loss']:.2f}, translation {row['final_translation_loss']:.2f} "
+            f"(mean of steps {row['tail_steps'][0]}-{row['tail_steps'][1]})"
+        )
     print(f"plot: {written}")
 
 
 @app.command()
 def compare(
-    evaluations: list[Path] = typer.Argument(..., help="Folders written by `experact eval` (or their results.json)."),
-    label: list[str] = typer.Option(None, help="A name per evaluation, in order (default: the folder's name)."),
-    paper: str = typer.Option(None, help="Add a row of the paper's Table 1: obs_only, obs_skill, obs_lang, peract, "
-                                         "single_lang or multi_lang."),
+    evaluations: list[Path] = typer.Argument(
+        ..., help="Folders written by `experact eval` (or their results.json)."
+    ),
+    label: list[str] = typer.Option(
+        None, help="A name per evaluation, in order (default: the folder's name)."
+    ),
+    paper: str = typer.Option(
+        None,
+        help="Add a row of the paper's Table 1: obs_only, obs_skill, obs_lang, peract, "
+        "single_lang or multi_lang.",
+    ),
     out: Path = typer.Option(Path("runs/compare.png"), help="Where to write the grouped bar chart (PNG)."),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
@@ -200,10 +248,11 @@ def compare(
     if len(set(labels)) != len(labels):
         fail(f"the evaluations need distinct names, got {labels}: give --label for each")
     try:
-        comparison = comparing.compare({name: comparing.load_results(path) for name, path in zip(labels, evaluations)},
-                                       paper_row=paper,
-                                       episodes={name: comparing.load_episodes(path)
-                                                 for name, path in zip(labels, evaluations)})
+        comparison = comparing.compare(
+            {name: comparing.load_results(path) for name, path in zip(labels, evaluations)},
+            paper_row=paper,
+            episodes={name: comparing.load_episodes(path) for name, path in zip(labels, evaluations)},
+        )
     except (FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     written = comparing.plot(comparison, out)
@@ -216,12 +265,20 @@ def compare(
 
 @app.command()
 def efficiency(
-    run: list[str] = typer.Option(..., help="LABEL=FOLDER: a design's training run with its snapshots "
-                                            "(`experact train --snapshot-minutes`); repeat for each design."),
-    minutes: str = typer.Option("20,60,180", help="The snapshots to evaluate: minutes of training, comma-separated."),
+    run: list[str] = typer.Option(
+        ...,
+        help="LABEL=FOLDER: a design's training run with its snapshots "
+        "(`experact train --snapshot-minutes`); repeat for each design.",
+    ),
+    minutes: str = typer.Option(
+        "20,60,180", help="The snapshots to evaluate: minutes of training, comma-separated."
+    ),
     episodes: int = typer.Option(10, min=1, help="Episodes per task on the selection seeds, per snapshot."),
-    collisions: str = typer.Option("ignored", help="The collision rule: ignored (the authors' agent, the paper's "
-                                                   "figures) or predicted (the agent's own flag)."),
+    collisions: str = typer.Option(
+        "ignored",
+        help="The collision rule: ignored (the authors' agent, the paper's "
+        "figures) or predicted (the agent's own flag).",
+    ),
     tasks: str = typer.Option("all", help="'all' or comma-separated task names."),
     workers: int = typer.Option(2, min=1, help="Parallel episodes."),
     out: Path = typer.Option(Path("runs/efficiency"), help="Folder for efficiency.json, .md and .png."),
@@ -246,8 +303,16 @@ def efficiency(
     if collisions not in ev.COLLISION_RULES:
         fail(f"unknown --collisions {collisions!r}; choose from {', '.join(ev.COLLISION_RULES)}")
     names = tasks_or_fail(tasks)
-    report = curve.curve(runs, marks, names, episodes, collisions, workers=workers, progress=not as_json,
-                         log=(lambda m: print(m, file=sys.stderr)) if as_json else print)
+    report = curve.curve(
+        runs,
+        marks,
+        names,
+        episodes,
+        collisions,
+        workers=workers,
+        progress=not as_json,
+        log=(lambda m: print(m, file=sys.stderr)) if as_json else print,
+    )
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "efficiency.json", json.dumps(report, indent=2) + "\n")
     markdown = curve.to_markdown(report)

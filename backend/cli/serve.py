@@ -14,13 +14,22 @@ from backend.cli.common import fail
 
 @app.command()
 def serve(
-    host: str = typer.Option("127.0.0.1", help="Address to bind. Anything but loopback needs $EXPERACT_API_TOKEN."),
+    host: str = typer.Option(
+        "127.0.0.1", help="Address to bind. Anything but loopback needs $EXPERACT_API_TOKEN."
+    ),
     port: int = typer.Option(8000, min=0, max=65535, help="Port of the dashboard and API."),
-    db: str = typer.Option(None, help="SQLAlchemy URL of the skill log (default: sqlite file data/experact.db)."),
-    checkpoint: list[Path] = typer.Option(None, help="Agent checkpoint; repeat it to serve several side by side "
-                                                     "(the first is the default). Default: every checkpoint under "
-                                                     "checkpoints/ (checkpoints/default first), else an untrained agent."),
-    untrained: str = typer.Option(None, help="Serve a randomly initialised agent of this config (cpu, tiny) instead."),
+    db: str = typer.Option(
+        None, help="SQLAlchemy URL of the skill log (default: sqlite file data/experact.db)."
+    ),
+    checkpoint: list[Path] = typer.Option(
+        None,
+        help="Agent checkpoint; repeat it to serve several side by side "
+        "(the first is the default). Default: every checkpoint under "
+        "checkpoints/ (checkpoints/default first), else an untrained agent.",
+    ),
+    untrained: str = typer.Option(
+        None, help="Serve a randomly initialised agent of this config (cpu, tiny) instead."
+    ),
     workers: int = typer.Option(2, min=1, max=16, help="Simulator worker threads for live episodes."),
     max_queue: int = typer.Option(64, min=1, help="Live episodes that may wait; more are refused with 503."),
     viewer_port: int = typer.Option(8080, min=0, max=65535, help="Port of the Viser 3D viewer."),
@@ -47,9 +56,18 @@ def serve(
         if not path.is_file():
             fail(f"checkpoint {path} does not exist")
     db_url = db or DEFAULT_DB_URL
-    settings = Settings.from_env(host=host, port=port, db_url=db_url, workers=workers, max_queue=max_queue,
-                                 checkpoints=tuple(str(path) for path in checkpoint), untrained_config=untrained,
-                                 viewer=not no_viewer, viewer_port=viewer_port)
+    settings = Settings.from_env(
+        host=host,
+        port=port,
+        db_url=db_url,
+        workers=workers,
+        max_queue=max_queue,
+        checkpoints=tuple(str(path) for path in checkpoint),
+        untrained_config=untrained,
+        viewer=not no_viewer,
+        viewer_port=viewer_port,
+    )
+
     def announce(services) -> None:
         shown = "localhost" if host == "127.0.0.1" else host
         for n, (name, served) in enumerate(services.agents.items()):
@@ -60,7 +78,9 @@ def serve(
         print(f"  dashboard  http://{shown}:{port}/")
         print(f"  API docs   http://{shown}:{port}/docs")
         viewer = services.viewer_url
-        print(f"  viewer     {viewer + ' (this machine only)' if viewer and host != '127.0.0.1' else viewer or 'off'}")
+        print(
+            f"  viewer     {viewer + ' (this machine only)' if viewer and host != '127.0.0.1' else viewer or 'off'}"
+        )
         print(f"  database   {db_url}", flush=True)
 
     from backend.service.settings import load_agents
@@ -78,7 +98,9 @@ def serve(
     except DatabaseError as exc:
         fail(str(exc))
     try:
-        agents = load_agents(settings)  # a damaged checkpoint fails here, before the port or the log is touched
+        agents = load_agents(
+            settings
+        )  # a damaged checkpoint fails here, before the port or the log is touched
     except (CheckpointError, ValueError, OSError, RuntimeError) as exc:
         fail(str(exc))
     try:  # bound before the server registers in the log: a second server on a busy port changes nothing there

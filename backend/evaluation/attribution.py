@@ -29,7 +29,7 @@ def kind_of(word: str) -> str | None:
 
 
 def _substitute(instruction: str, span: tuple[int, int], replacement: str) -> str:
-    text = instruction[:span[0]] + replacement + instruction[span[1]:]
+    text = instruction[: span[0]] + replacement + instruction[span[1] :]
     return " ".join(text.split())
 
 
@@ -45,8 +45,14 @@ def variants(instruction: str) -> list[dict]:
         if kind is not None:
             options = WORD_KINDS[kind]
             other = options[(options.index(word.lower()) + 1) % len(options)]
-            rows.append({"word": word, "change": f"swapped for {other}", "kind": kind,
-                         "instruction": _substitute(instruction, match.span(), other)})
+            rows.append(
+                {
+                    "word": word,
+                    "change": f"swapped for {other}",
+                    "kind": kind,
+                    "instruction": _substitute(instruction, match.span(), other),
+                }
+            )
     return rows
 
 
@@ -56,6 +62,7 @@ def attribute(agent: Agent, observation, instruction: str, extra: list[dict] = (
 
     Every variant sees the same history (the agent's, which is left as it was): a fresh agent
     makes each variant a one-observation episode, a replayed one probes a later step."""
+
     def act(text: str):
         with agent.probing():
             return agent.act(observation, text)
@@ -66,6 +73,13 @@ def attribute(agent: Agent, observation, instruction: str, extra: list[dict] = (
     seen = {variant["instruction"] for variant in own}
     for variant in [*own, *(v for v in extra if v["instruction"] not in seen)]:  # no variant twice
         other, other_trace = act(variant["instruction"])
-        rows.append({**variant, "code": other_trace.code, "code_changed": other_trace.code != trace.code,
-                     "action": other.to_dict(), **action_delta(action, other)})
+        rows.append(
+            {
+                **variant,
+                "code": other_trace.code,
+                "code_changed": other_trace.code != trace.code,
+                "action": other.to_dict(),
+                **action_delta(action, other),
+            }
+        )
     return {"instruction": instruction, "code": trace.code, "action": action.to_dict(), "variants": rows}

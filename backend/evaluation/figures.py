@@ -19,8 +19,15 @@ from sim.files import atomic_file  # noqa: E402
 
 def _cloud(frequencies: dict[str, float], code: int) -> WordCloud:
     # A fixed random_state per code: the same counts always draw the same picture.
-    cloud = WordCloud(width=480, height=320, background_color="white", random_state=code, prefer_horizontal=0.9,
-                      max_words=60, colormap="viridis")
+    cloud = WordCloud(
+        width=480,
+        height=320,
+        background_color="white",
+        random_state=code,
+        prefer_horizontal=0.9,
+        max_words=60,
+        colormap="viridis",
+    )
     return cloud.generate_from_frequencies(frequencies)
 
 
@@ -89,7 +96,13 @@ def codebook_png(points: np.ndarray, uses: list[int], labels: list[str]) -> byte
     for k, ((x, y), n, label) in enumerate(zip(points, uses, labels)):
         size = 40 + 900 * n / top
         ax.scatter([x], [y], s=size, facecolors="#5b3fa0" if n else "none", edgecolors="#3b1f6b", alpha=0.75)
-        ax.annotate(f"{k}: {label}" if label else str(k), (x, y), xytext=(6, 6), textcoords="offset points", fontsize=9)
+        ax.annotate(
+            f"{k}: {label}" if label else str(k),
+            (x, y),
+            xytext=(6, 6),
+            textcoords="offset points",
+            fontsize=9,
+        )
     ax.set_xlabel("first principal component of the code vectors")
     ax.set_ylabel("second")
     ax.set_title("the codebook: codes near each other have near vectors; size = uses")

@@ -26,11 +26,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.files import write_json_atomic
 from model.decoding import Decoding
 from sim import seeds
+from sim.files import write_json_atomic
 
 MAX_STEPS = 25  # keyframe actions per episode, the paper's limit
+
 
 @dataclass(frozen=True)
 class Stage:
@@ -61,17 +62,34 @@ RECIPES: dict[str, Recipe] = {
         stages=(Stage("train", "c2f", 25000),),
         decodings=(Decoding("local_mean"), Decoding("argmax")),
         description="c2f (two 20^3 grids, 1 cm; MiniLM) for 25,000 steps on 80 demos; decoding chosen on the "
-                    "selection seeds"),
+        "selection seeds",
+    ),
     # Minutes, for tests and smoke runs.
-    "tiny": Recipe(stages=(Stage("train", "tiny", 20), Stage("tune", "tiny:lr=0.0002", 25)), demos=1,
-                   decodings=(Decoding("argmax"), Decoding("local_mean")),
-                   selection_episodes=1, report_episodes=1, tasks=("meat_off_grill",),
-                   description="tiny, two stages, one task: the recipe machinery end to end"),
+    "tiny": Recipe(
+        stages=(Stage("train", "tiny", 20), Stage("tune", "tiny:lr=0.0002", 25)),
+        demos=1,
+        decodings=(Decoding("argmax"), Decoding("local_mean")),
+        selection_episodes=1,
+        report_episodes=1,
+        tasks=("meat_off_grill",),
+        description="tiny, two stages, one task: the recipe machinery end to end",
+    ),
 }
 
 
-def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: int, seed_set: str, log_path: Path,
-                workers: int, progress: bool, phrasings: str = "templates", demos: Path | None = None) -> dict:
+def _evaluation(
+    path: Path,
+    spec,
+    identity: dict,
+    tasks: list[str],
+    episodes: int,
+    seed_set: str,
+    log_path: Path,
+    workers: int,
+    progress: bool,
+    phrasings: str = "templates",
+    demos: Path | None = None,
+) -> dict:
     """The summary of one evaluation (multi-language, on `seed_set`'s seeds, under the spec's
     collision rule) kept at `path`: read back when a run made the same way is there, else run (its
     episode log written afresh) and written atomically. With `demos`, the colours seen in them and
@@ -82,20 +100,38 @@ def _evaluation(path: Path, spec, identity: dict, tasks: list[str], episodes: in
     if path.is_file():
         summary = json.loads(path.read_text())
         decoding = spec.decoding.to_dict() if spec.decoding is not None else identity["decoding"]
-        made = (summary.get("agent_identity", {}).get("sha256"), card_facts.decoding_in(summary),
-                summary.get("phrasings"), summary.get("collisions", "predicted"))
+        made = (
+            summary.get("agent_identity", {}).get("sha256"),
+            card_facts.decoding_in(summary),
+            summary.get("phrasings"),
+            summary.get("collisions", "predicted"),
+        )
         if made == (identity["sha256"], decoding, phrasings, spec.collisions):
             return summary
 
     log_path.unlink(missing_ok=True)  # evaluate appends: a stale log would be counted twice
     started = time.perf_counter()
-    results = ev.evaluate(spec, tasks, episodes=episodes, max_steps=MAX_STEPS, workers=workers, multi_language=True,
-                          seed_base=seeds.SEED_SETS[seed_set], progress=progress, log_path=log_path,
-                          phrasings=phrasings)
-    summary = {**ev.summarize(results, spec, identity), "max_steps": MAX_STEPS, "multi_language": True,
-               "phrasings": phrasings, "seed_set": seed_set,
-               "wall_seconds": round(time.perf_counter() - started, 1),
-               **({"colours": ev.colour_split(results, demos)} if demos is not None else {})}
+    results = ev.evaluate(
+        spec,
+        tasks,
+        episodes=episodes,
+        max_steps=MAX_STEPS,
+        workers=workers,
+        multi_language=True,
+        seed_base=seeds.SEED_SETS[seed_set],
+        progress=progress,
+        log_path=log_path,
+        phrasings=phrasings,
+    )
+    summary = {
+        **ev.summarize(results, spec, identity),
+        "max_steps": MAX_STEPS,
+        "multi_language": True,
+        "phrasings": phrasings,
+        "seed_set": seed_set,
+        "wall_seconds": round(time.perf_counter() - started, 1),
+        **({"colours": ev.colour_split(results, demos)} if demos is not None else {}),
+    }
     write_json_atomic(path, summary)
     return summary
 
@@ -124,8 +160,18 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
 
     started = time.perf_counter()
     log(f"collect: {recipe.demos} demos per task under {out / 'demos'}")
-    failed = [r for r in collect(tasks, recipe.demos, str(out / "demos"), workers=workers,
-                                 image_size=configs[0].model.image_size, progress=progress) if r.path is None]
+    failed = [
+        r
+        for r in collect(
+            tasks,
+            recipe.demos,
+            str(out / "demos"),
+            workers=workers,
+            image_size=configs[0].model.image_size,
+            progress=progress,
+        )
+        if r.path is None
+    ]
     if failed:
         raise RuntimeError(f"{len(failed)} demos could not be recorded: {failed[0].error}")
     timed("collect", started)
@@ -136,8 +182,16 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
         started = time.perf_counter()
         config = with_steps(config.with_ablation("multi_lang"), stage.steps)
         log(f"{stage.name}: {config.name} for {stage.steps} steps in {out / stage.name}")
-        train(config, out / "demos", out / stage.name, resume=True, progress=progress, tasks=tasks, encoder=encoder,
-              init_from=previous)
+        train(
+            config,
+            out / "demos",
+            out / stage.name,
+            resume=True,
+            progress=progress,
+            tasks=tasks,
+            encoder=encoder,
+            init_from=previous,
+        )
         previous = out / stage.name / "checkpoint.pt"
         timed(stage.name, started)
     trained = previous
@@ -149,8 +203,17 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
         label = f"{decoding.readout}-axis{decoding.grasp_axis:g}"
         log(f"choose: {decoding.label} on {recipe.selection_episodes} selection episodes per task")
         spec = ev.AgentSpec("checkpoint", path=str(trained), decoding=decoding, collisions=recipe.collisions)
-        summary = _evaluation(out / f"selection-{label}.json", spec, identity, tasks, recipe.selection_episodes,
-                              "selection", out / f"selection-{label}.jsonl", workers, progress)
+        summary = _evaluation(
+            out / f"selection-{label}.json",
+            spec,
+            identity,
+            tasks,
+            recipe.selection_episodes,
+            "selection",
+            out / f"selection-{label}.jsonl",
+            workers,
+            progress,
+        )
         candidates.append((summary["mean"], -len(candidates), decoding, summary))
     best_mean, _, chosen, selection_summary = max(candidates, key=lambda c: (c[0], c[1]))
     log(f"choose: {chosen.label} ({best_mean:.1%} on the selection seeds)")
@@ -164,48 +227,88 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
     other = next(rule for rule in ev.COLLISION_RULES if rule != recipe.collisions)
     reports = {}
     for key, phrasings, rule, log_name in (
-            ("templates", "templates", recipe.collisions, "eval_episodes.jsonl"),
-            ("paraphrases", "paraphrases", recipe.collisions, "eval_paraphrases.jsonl"),
-            (other, "templates", other, f"eval_episodes_{other}_collisions.jsonl")):
-        log(f"report: {recipe.report_episodes} episodes per task on the report seeds, {phrasings}, collisions {rule}")
+        ("templates", "templates", recipe.collisions, "eval_episodes.jsonl"),
+        ("paraphrases", "paraphrases", recipe.collisions, "eval_paraphrases.jsonl"),
+        (other, "templates", other, f"eval_episodes_{other}_collisions.jsonl"),
+    ):
+        log(
+            f"report: {recipe.report_episodes} episodes per task on the report seeds, {phrasings}, collisions {rule}"
+        )
         spec = ev.AgentSpec("checkpoint", path=str(shipped), collisions=rule)
-        name = f"report-{phrasings}.json" if rule == recipe.collisions else f"report-{phrasings}-{rule}-collisions.json"
-        reports[key] = _evaluation(out / name, spec, shipped_identity, tasks, recipe.report_episodes, "report",
-                                   out / "agent" / log_name, workers, progress, phrasings, demos=out / "demos")
+        name = (
+            f"report-{phrasings}.json"
+            if rule == recipe.collisions
+            else f"report-{phrasings}-{rule}-collisions.json"
+        )
+        reports[key] = _evaluation(
+            out / name,
+            spec,
+            shipped_identity,
+            tasks,
+            recipe.report_episodes,
+            "report",
+            out / "agent" / log_name,
+            workers,
+            progress,
+            phrasings,
+            demos=out / "demos",
+        )
     timed("report", started)
 
-    card = card_facts.model_card(shipped, reports["templates"], out / recipe.stages[-1].name / "metrics.jsonl")
-    card.update({
-        "recipe": {"name": name, "description": recipe.description,
-                   "stages": [stage.__dict__ for stage in recipe.stages], "demos_per_task": recipe.demos,
-                   "decoding_candidates": [d.to_dict() for d in recipe.decodings], "chosen_decoding": chosen.to_dict(),
-                   "wall_seconds": _stage_seconds(timings, {stage.name: out / stage.name / "checkpoint.pt"
-                                                            for stage in recipe.stages},
-                                                  [c[3] for c in candidates], list(reports.values())),
-                   "this_invocation_seconds": round(time.perf_counter() - began, 1)},
-        "selection": _card_evaluation(selection_summary),
-        "report": {**_card_evaluation(reports["templates"]),
-                   "paraphrases": _card_evaluation(reports["paraphrases"]),
-                   **reports["templates"].get("colours", {})},
-        f"report_{other}_collisions": _card_evaluation(reports[other]),
-    })
+    card = card_facts.model_card(
+        shipped, reports["templates"], out / recipe.stages[-1].name / "metrics.jsonl"
+    )
+    card.update(
+        {
+            "recipe": {
+                "name": name,
+                "description": recipe.description,
+                "stages": [stage.__dict__ for stage in recipe.stages],
+                "demos_per_task": recipe.demos,
+                "decoding_candidates": [d.to_dict() for d in recipe.decodings],
+                "chosen_decoding": chosen.to_dict(),
+                "wall_seconds": _stage_seconds(
+                    timings,
+                    {stage.name: out / stage.name / "checkpoint.pt" for stage in recipe.stages},
+                    [c[3] for c in candidates],
+                    list(reports.values()),
+                ),
+                "this_invocation_seconds": round(time.perf_counter() - began, 1),
+            },
+            "selection": _card_evaluation(selection_summary),
+            "report": {
+                **_card_evaluation(reports["templates"]),
+                "paraphrases": _card_evaluation(reports["paraphrases"]),
+                **reports["templates"].get("colours", {}),
+            },
+            f"report_{other}_collisions": _card_evaluation(reports[other]),
+        }
+    )
     write_json_atomic(out / "agent" / "card.json", card)
-    log(f"card: {out / 'agent' / 'card.json'} (report {reports['templates']['mean']:.1%}, "
-        f"paraphrases {reports['paraphrases']['mean']:.1%})")
+    log(
+        f"card: {out / 'agent' / 'card.json'} (report {reports['templates']['mean']:.1%}, "
+        f"paraphrases {reports['paraphrases']['mean']:.1%})"
+    )
     return card
 
 
-def _stage_seconds(timings: dict, stage_checkpoints: dict[str, Path], selections: list[dict],
-                   reports: list[dict]) -> dict:
+def _stage_seconds(
+    timings: dict, stage_checkpoints: dict[str, Path], selections: list[dict], reports: list[dict]
+) -> dict:
     """Each stage's wall time over every invocation: training from its checkpoint's own clock and the
     evaluations from their summaries, which a resumed run reads back (the invocation's timings alone
     miss the part of a stage done before a kill)."""
     from model.checkpoint import load_checkpoint
 
-    seconds = {"collect": timings.get("collect", 0.0),
-               **{name: load_checkpoint(path)["provenance"]["train_seconds"] for name, path in stage_checkpoints.items()},
-               "choose": sum(summary["wall_seconds"] for summary in selections),
-               "report": sum(summary["wall_seconds"] for summary in reports)}
+    seconds = {
+        "collect": timings.get("collect", 0.0),
+        **{
+            name: load_checkpoint(path)["provenance"]["train_seconds"]
+            for name, path in stage_checkpoints.items()
+        },
+        "choose": sum(summary["wall_seconds"] for summary in selections),
+        "report": sum(summary["wall_seconds"] for summary in reports),
+    }
     seconds = {stage: round(value, 1) for stage, value in seconds.items()}
     return {**seconds, "total": round(sum(seconds.values()), 1)}
 
@@ -221,14 +324,23 @@ def _is_export_of(shipped: Path, trained: Path, decoding: Decoding) -> bool:
     if not shipped.is_file():
         return False
     have, want = load_checkpoint(shipped), load_checkpoint(trained)
-    return (decoding_of(have) == decoding and have["provenance"] == {**want["provenance"], "exported_from": str(trained)}
-            and have["weights"].keys() == want["weights"].keys()
-            and all(torch.equal(have["weights"][key], value) for key, value in want["weights"].items()))
+    return (
+        decoding_of(have) == decoding
+        and have["provenance"] == {**want["provenance"], "exported_from": str(trained)}
+        and have["weights"].keys() == want["weights"].keys()
+        and all(torch.equal(have["weights"][key], value) for key, value in want["weights"].items())
+    )
 
 
 def _card_evaluation(summary: dict) -> dict:
-    return {"mean": summary["mean"], "episodes": summary["episodes"], "phrasings": summary.get("phrasings"),
-            "seed_set": summary.get("seed_set"),
-            "collisions": summary.get("collisions", "predicted"),
-            "per_task": {task: row["success"] for task, row in summary["tasks"].items()},
-            "seeds": {task: f"{min(row['seeds'])}..{max(row['seeds'])}" for task, row in summary["tasks"].items()}}
+    return {
+        "mean": summary["mean"],
+        "episodes": summary["episodes"],
+        "phrasings": summary.get("phrasings"),
+        "seed_set": summary.get("seed_set"),
+        "collisions": summary.get("collisions", "predicted"),
+        "per_task": {task: row["success"] for task, row in summary["tasks"].items()},
+        "seeds": {
+            task: f"{min(row['seeds'])}..{max(row['seeds'])}" for task, row in summary["tasks"].items()
+        },
+    }

@@ -17,20 +17,21 @@ import math
 import multiprocessing
 import os
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from sim.actions import Action, Failure
 from sim.collect import EVAL_SEED_BASE
-from sim.scene import MOTION_RULES
 from sim.env import TaskEnv
 from sim.geometry import SCENE_BOUNDS
+from sim.scene import MOTION_RULES
 from sim.tasks import Waypoint, get_task
 
 if TYPE_CHECKING:
@@ -38,8 +39,16 @@ if TYPE_CHECKING:
 
 # An episode is "stuck" when the agent repeats its position (within a cpu voxel) this many times in a row.
 STUCK_RADIUS_M, STUCK_REPEATS = 0.03, 3
-FAILURE_REASONS = (Failure.MAX_STEPS.value, Failure.INVALID_PATH.value, Failure.OUT_OF_WORKSPACE.value,
-                   Failure.IK_FAILED.value, Failure.COLLISION.value, "agent_finished", "agent_error", "worker_crash")
+FAILURE_REASONS = (
+    Failure.MAX_STEPS.value,
+    Failure.INVALID_PATH.value,
+    Failure.OUT_OF_WORKSPACE.value,
+    Failure.IK_FAILED.value,
+    Failure.COLLISION.value,
+    "agent_finished",
+    "agent_error",
+    "worker_crash",
+)
 
 
 # How an agent's collision flag is taken: "predicted", as the agent predicts it (the project's rule);
@@ -59,13 +68,19 @@ class AgentSpec:
     factory: Callable | None = None
     force_code: int | None = None  # interventions over a whole evaluation (checkpoint agents)
     ban_codes: tuple[int, ...] = ()
-    discretize: str | None = None  # oracle only: a config spec or checkpoint whose action resolution it snaps to
-    decoding: "Decoding | None" = None  # checkpoint agents: how heads become actions (model/decoding.py); None: the checkpoint's
+    discretize: str | None = (
+        None  # oracle only: a config spec or checkpoint whose action resolution it snaps to
+    )
+    decoding: Decoding | None = (
+        None  # checkpoint agents: how heads become actions (model/decoding.py); None: the checkpoint's
+    )
     collisions: str = "predicted"  # COLLISION_RULES
 
     def __post_init__(self):
         if self.collisions not in COLLISION_RULES:
-            raise ValueError(f"unknown collision rule {self.collisions!r}; choose from {', '.join(COLLISION_RULES)}")
+            raise ValueError(
+                f"unknown collision rule {self.collisions!r}; choose from {', '.join(COLLISION_RULES)}"
+            )
 
     def act_options(self) -> dict:
         options = {}
@@ -95,9 +110,15 @@ class EpisodeResult:
     actions: list = field(default_factory=list)
     forced: list = field(default_factory=list)  # per step: the code was an intervention, not the agent's
     phases: list = field(default_factory=list)  # per step: the expert phase it matches (see label_phase)
-    no_op_avoided: list = field(default_factory=list)  # per step: a no-op was moved away (Decoding.no_op_radius)
-    grasp_axis_prior: list = field(default_factory=list)  # per step: a grasp read under the prior (Decoding.grasp_axis)
-    nearest: list = field(default_factory=list)  # per step: the task part the action's target ended nearest to
+    no_op_avoided: list = field(
+        default_factory=list
+    )  # per step: a no-op was moved away (Decoding.no_op_radius)
+    grasp_axis_prior: list = field(
+        default_factory=list
+    )  # per step: a grasp read under the prior (Decoding.grasp_axis)
+    nearest: list = field(
+        default_factory=list
+    )  # per step: the task part the action's target ended nearest to
     error: str | None = None
 
 
@@ -141,7 +162,9 @@ class DiscretizedOracleAgent(OracleAgent):
 
         action = next(self.waypoints).action
         position = self.bottom_level.snap(torch.tensor([action.position], dtype=torch.float32))[0].numpy()
-        quaternion = bins_to_quaternion(quaternion_to_bins(action.quaternion, self.rotation_bins), self.rotation_bins)
+        quaternion = bins_to_quaternion(
+            quaternion_to_bins(action.quaternion, self.rotation_bins), self.rotation_bins
+        )
         return Action.make(position, quaternion, action.gripper_open, action.ignore_collisions), None
 
 
@@ -159,8 +182,9 @@ class RandomAgent:
     def act(self, observation, instruction):
         low, high = np.asarray(SCENE_BOUNDS[:3]), np.asarray(SCENE_BOUNDS[3:])
         quaternion = self.rng.normal(size=4)
-        action = Action.make(self.rng.uniform(low, high), quaternion, bool(self.rng.integers(2)),
-                             bool(self.rng.integers(2)))
+        action = Action.make(
+            self.rng.uniform(low, high), quaternion, bool(self.rng.integers(2)), bool(self.rng.integers(2))
+        )
         return action, None
 
 
@@ -192,8 +216,17 @@ class Outcome:
     observation: object = None  # the last observation (None after a failed action)
 
 
-def play(env: TaskEnv, agent, observation, instruction: str, max_steps: int, render: bool = True,
-         on_step: Callable | None = None, collisions: str = "predicted", **act_options) -> Outcome:
+def play(
+    env: TaskEnv,
+    agent,
+    observation,
+    instruction: str,
+    max_steps: int,
+    render: bool = True,
+    on_step: Callable | None = None,
+    collisions: str = "predicted",
+    **act_options,
+) -> Outcome:
     """Let `agent` act keyframe by keyframe from `observation` until success, a failed action
     or `max_steps`, its collision flag taken under the rule `collisions` (COLLISION_RULES).
     `on_step(t, observation, action, trace, step_result)` sees every step (the action as executed)."""
@@ -206,7 +239,9 @@ def play(env: TaskEnv, agent, observation, instruction: str, max_steps: int, ren
             finished = True
             break
         if collisions == "ignored" and not action.ignore_collisions:
-            action = Action.make(action.position, action.quaternion, action.gripper_open, ignore_collisions=True)
+            action = Action.make(
+                action.position, action.quaternion, action.gripper_open, ignore_collisions=True
+            )
         step = env.step(action, render=render)
         if on_step is not None:
             on_step(outcome.steps, observation, action, trace, step)
@@ -257,8 +292,16 @@ def label_phase(action: Action, plan: list[Waypoint], radius: float = PHASE_RADI
 PHRASINGS = ("templates", "paraphrases")  # the instructions an evaluation gives (sim/tasks: Task.paraphrases)
 
 
-def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_language: bool,
-                image_size: int, expert_phases: bool = False, phrasings: str = "templates") -> EpisodeResult:
+def run_episode(
+    spec: AgentSpec,
+    task: str,
+    seed: int,
+    max_steps: int,
+    multi_language: bool,
+    image_size: int,
+    expert_phases: bool = False,
+    phrasings: str = "templates",
+) -> EpisodeResult:
     start = time.perf_counter()
     result = EpisodeResult(task=task, seed=seed)
     try:
@@ -282,12 +325,28 @@ def run_episode(spec: AgentSpec, task: str, seed: int, max_steps: int, multi_lan
                 result.forced.append(bool(getattr(trace, "forced", False)))
                 result.no_op_avoided.append(bool(getattr(trace, "no_op_avoided", False)))
                 result.grasp_axis_prior.append(bool(getattr(trace, "grasp_axis_prior", False)))
-                result.phases.append(label_phase(action, plan) if plan is not None
-                                     else first.phase if t == 0 and first is not None else None)
-                result.nearest.append(env.nearest_part(action.position)[0])  # read after the step: where it ended
+                result.phases.append(
+                    label_phase(action, plan)
+                    if plan is not None
+                    else first.phase
+                    if t == 0 and first is not None
+                    else None
+                )
+                result.nearest.append(
+                    env.nearest_part(action.position)[0]
+                )  # read after the step: where it ended
 
-            outcome = play(env, agent, observation, instruction, max_steps, render=render, on_step=record,
-                           collisions=spec.collisions, **spec.act_options())
+            outcome = play(
+                env,
+                agent,
+                observation,
+                instruction,
+                max_steps,
+                render=render,
+                on_step=record,
+                collisions=spec.collisions,
+                **spec.act_options(),
+            )
             result.success, result.failure, result.steps = outcome.success, outcome.failure, outcome.steps
     except Exception as exc:  # the agent or the simulator broke: this episode fails, the run goes on
         result.success, result.failure, result.error = False, "agent_error", f"{type(exc).__name__}: {exc}"
@@ -299,10 +358,20 @@ def episode_plan(tasks: list[str], episodes: int, seed_base: int = EVAL_SEED_BAS
     return [(task, seed_base + i) for task in tasks for i in range(episodes)]
 
 
-def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: int = 25, workers: int = 2,
-             multi_language: bool = False, image_size: int = 128, seed_base: int = EVAL_SEED_BASE,
-             progress: bool = True, log_path: str | os.PathLike | None = None,
-             expert_phases: bool = False, phrasings: str = "templates") -> list[EpisodeResult]:
+def evaluate(
+    spec: AgentSpec,
+    tasks: list[str],
+    episodes: int = 25,
+    max_steps: int = 25,
+    workers: int = 2,
+    multi_language: bool = False,
+    image_size: int = 128,
+    seed_base: int = EVAL_SEED_BASE,
+    progress: bool = True,
+    log_path: str | os.PathLike | None = None,
+    expert_phases: bool = False,
+    phrasings: str = "templates",
+) -> list[EpisodeResult]:
     """Run every (task, seed) of the plan; results in plan order (deterministic for a seed list).
     `expert_phases` labels every step with the expert phase it matches (one expert run per episode);
     `phrasings` "paraphrases" gives each task's paraphrases instead of its templates."""
@@ -328,9 +397,22 @@ def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: i
         broken = []
         # Fresh worker processes (forkserver, not fork): forking a process that has already run
         # torch's thread pools (e.g. `reproduce`, which trains first) can deadlock the child.
-        with ProcessPoolExecutor(max_workers=pool_workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
-            futures = {i: pool.submit(run_episode, spec, *plan[i], max_steps, multi_language, image_size,
-                                      expert_phases, phrasings) for i in indices}
+        with ProcessPoolExecutor(
+            max_workers=pool_workers, mp_context=multiprocessing.get_context("forkserver")
+        ) as pool:
+            futures = {
+                i: pool.submit(
+                    run_episode,
+                    spec,
+                    *plan[i],
+                    max_steps,
+                    multi_language,
+                    image_size,
+                    expert_phases,
+                    phrasings,
+                )
+                for i in indices
+            }
             for i, future in futures.items():
                 try:
                     record(i, future.result())
@@ -344,8 +426,15 @@ def evaluate(spec: AgentSpec, tasks: list[str], episodes: int = 25, max_steps: i
         for i in submit_all(list(range(len(plan))), max(1, workers)):
             if submit_all([i], 1):
                 task, seed = plan[i]
-                record(i, EpisodeResult(task=task, seed=seed, failure="worker_crash",
-                                        error="the worker process died during this episode"))
+                record(
+                    i,
+                    EpisodeResult(
+                        task=task,
+                        seed=seed,
+                        failure="worker_crash",
+                        error="the worker process died during this episode",
+                    ),
+                )
     finally:
         bar.close()
         if log:
@@ -362,12 +451,32 @@ def log_to_store(store, results: list[EpisodeResult], spec: AgentSpec, identity:
         forced = result.forced if len(result.forced) == count else [False] * count
         phases = result.phases if len(result.phases) == count else [None] * count
         nearest = result.nearest if len(result.nearest) == count else [None] * count
-        steps = [{"t": t, "skill_code": code, "action": action, "forced": was_forced, "phase": phase, "nearest": part}
-                 for t, (code, action, was_forced, phase, part)
-                 in enumerate(zip(result.codes, result.actions, forced, phases, nearest))]
-        store.record_episode(result.task, result.instruction or "", "eval", steps, result.success, result.failure,
-                             result.seconds, variation=result.variation, seed=result.seed, run_id=run_id,
-                             max_steps=max_steps)
+        steps = [
+            {
+                "t": t,
+                "skill_code": code,
+                "action": action,
+                "forced": was_forced,
+                "phase": phase,
+                "nearest": part,
+            }
+            for t, (code, action, was_forced, phase, part) in enumerate(
+                zip(result.codes, result.actions, forced, phases, nearest)
+            )
+        ]
+        store.record_episode(
+            result.task,
+            result.instruction or "",
+            "eval",
+            steps,
+            result.success,
+            result.failure,
+            result.seconds,
+            variation=result.variation,
+            seed=result.seed,
+            run_id=run_id,
+            max_steps=max_steps,
+        )
     return len(results)
 
 
@@ -425,14 +534,21 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
         for r in rows:
             if not r.success:
                 failures[r.failure or "unknown"] = failures.get(r.failure or "unknown", 0) + 1
-        table[task] = {"success": wins / len(rows), "episodes": len(rows), "ci95": [low, high],
-                       "failures": failures, "stuck": sum(not r.success and repeats_itself(r) for r in rows),
-                       "seeds": [r.seed for r in rows],
-                       # one character per episode, in the order of `seeds` (1: success): enough to pair two
-                       # evaluations episode by episode (`experact compare`) when the episode log is gone
-                       "outcomes": "".join("1" if r.success else "0" for r in rows)}
+        table[task] = {
+            "success": wins / len(rows),
+            "episodes": len(rows),
+            "ci95": [low, high],
+            "failures": failures,
+            "stuck": sum(not r.success and repeats_itself(r) for r in rows),
+            "seeds": [r.seed for r in rows],
+            # one character per episode, in the order of `seeds` (1: success): enough to pair two
+            # evaluations episode by episode (`experact compare`) when the episode log is gone
+            "outcomes": "".join("1" if r.success else "0" for r in rows),
+        }
     return {
-        "agent": spec.label(), "agent_identity": identity or {}, "interventions": spec.act_options(),
+        "agent": spec.label(),
+        "agent_identity": identity or {},
+        "interventions": spec.act_options(),
         **({"decoding": _decoding_of(spec, identity)} if spec.kind == "checkpoint" else {}),
         "tasks": table,
         "mean": float(np.mean([row["success"] for row in table.values()])) if table else 0.0,
@@ -477,13 +593,19 @@ def to_markdown(summary: dict) -> str:
     lines = ["| task | success | 95% CI | episodes | failures | stuck |", "|---|---|---|---|---|---|"]
     for task, row in summary["tasks"].items():
         failures = ", ".join(f"{k} {v}" for k, v in sorted(row["failures"].items())) or "-"
-        lines.append(f"| {task} | {row['success']:.0%} | {row['ci95'][0]:.0%}-{row['ci95'][1]:.0%} | "
-                     f"{row['episodes']} | {failures} | {row.get('stuck', '-')} |")
-    lines.append(f"| **mean** | **{summary['mean']:.1%}** | | {summary['episodes']} | | "
-                 f"{sum(row.get('stuck', 0) for row in summary['tasks'].values())} |")
+        lines.append(
+            f"| {task} | {row['success']:.0%} | {row['ci95'][0]:.0%}-{row['ci95'][1]:.0%} | "
+            f"{row['episodes']} | {failures} | {row.get('stuck', '-')} |"
+        )
+    lines.append(
+        f"| **mean** | **{summary['mean']:.1%}** | | {summary['episodes']} | | "
+        f"{sum(row.get('stuck', 0) for row in summary['tasks'].values())} |"
+    )
     lines.append("")
-    lines.append(f"stuck: failed episodes in which the agent answered {STUCK_REPEATS} times in a row with a position "
-                 f"within {STUCK_RADIUS_M * 100:.0f} cm of its previous one (among the failures; they may end in any of them).")
+    lines.append(
+        f"stuck: failed episodes in which the agent answered {STUCK_REPEATS} times in a row with a position "
+        f"within {STUCK_RADIUS_M * 100:.0f} cm of its previous one (among the failures; they may end in any of them)."
+    )
     return "\n".join(lines)
 
 
@@ -492,8 +614,15 @@ def to_csv(summary: dict) -> str:
     writer = csv.writer(buffer)
     writer.writerow(["task", "success", "ci95_low", "ci95_high", "episodes", *FAILURE_REASONS])
     for task, row in summary["tasks"].items():
-        writer.writerow([task, row["success"], *row["ci95"], row["episodes"],
-                         *[row["failures"].get(r, 0) for r in FAILURE_REASONS]])
+        writer.writerow(
+            [
+                task,
+                row["success"],
+                *row["ci95"],
+                row["episodes"],
+                *[row["failures"].get(r, 0) for r in FAILURE_REASONS],
+            ]
+        )
     return buffer.getvalue()
 
 

@@ -95,13 +95,19 @@ def baselines(rows: list[dict], seed: int = 0, repeats: int = CHANCE_REPEATS) ->
     phase, step, task = ([r[k] for r in rows] for k in ("phase", "step", "task"))
     instructions = [r["instruction"] for r in rows]
     cmi = conditional_mi(codes, phase, step)
-    cmi_chance = float(np.mean([conditional_mi(shuffled_within(codes, step, rng), phase, step)
-                                for _ in range(repeats)]))
+    cmi_chance = float(
+        np.mean([conditional_mi(shuffled_within(codes, step, rng), phase, step) for _ in range(repeats)])
+    )
     words = word_information(codes, instructions)
-    words_chance = float(np.mean([word_information(codes, shuffled_within(instructions, task, rng))
-                                  for _ in range(repeats)]))
-    return {"phase_given_step_cmi": cmi, "phase_given_step_cmi_chance": cmi_chance,
-            "word_information": words, "word_information_task_shuffled": words_chance}
+    words_chance = float(
+        np.mean([word_information(codes, shuffled_within(instructions, task, rng)) for _ in range(repeats)])
+    )
+    return {
+        "phase_given_step_cmi": cmi,
+        "phase_given_step_cmi_chance": cmi_chance,
+        "word_information": words,
+        "word_information_task_shuffled": words_chance,
+    }
 
 
 def verdict(alignment: dict, extra: dict) -> str:
@@ -111,14 +117,19 @@ def verdict(alignment: dict, extra: dict) -> str:
     beyond_task = extra["word_information"] > 1.1 * extra["word_information_task_shuffled"] + 0.01
     parts = []
     if step >= phase:
-        parts.append("codes here follow the step index more than the phase (a clock)"
-                     + (", though they say something about the phase beyond it" if beyond_clock else ""))
+        parts.append(
+            "codes here follow the step index more than the phase (a clock)"
+            + (", though they say something about the phase beyond it" if beyond_clock else "")
+        )
     elif beyond_clock:
         parts.append("codes say something about the phase beyond the step index")
     else:
         parts.append("codes follow the phase, but barely beyond what the step index gives")
-    parts.append("the words say more about the code than the task alone does" if beyond_task
-                 else "the words say no more about the code than the task they name")
+    parts.append(
+        "the words say more about the code than the task alone does"
+        if beyond_task
+        else "the words say no more about the code than the task they name"
+    )
     return "; ".join(parts)
 
 
@@ -131,9 +142,16 @@ def transition_codes(agent: Agent, dataset: DemoDataset) -> list[dict]:
     rows = []
     for transition, code in zip(dataset.transitions, codes):
         demo = dataset.demos[transition.demo]
-        rows.append({"code": int(code), "task": demo.task, "variation": f"{demo.task}/{demo.meta['variation']}",
-                     "phase": demo.steps[transition.target]["phase"], "step": transition.timestep,
-                     "instruction": demo.meta["instructions"][0]})
+        rows.append(
+            {
+                "code": int(code),
+                "task": demo.task,
+                "variation": f"{demo.task}/{demo.meta['variation']}",
+                "phase": demo.steps[transition.target]["phase"],
+                "step": transition.timestep,
+                "instruction": demo.meta["instructions"][0],
+            }
+        )
     return rows
 
 
@@ -141,8 +159,10 @@ def top_words(rows: list[dict], limit: int = TOP_WORDS) -> dict[int, list[str]]:
     counts: dict[int, Counter] = {}
     for row in rows:
         counts.setdefault(row["code"], Counter()).update(instruction_words(row["instruction"]))
-    return {code: [w for w, _ in sorted(c.items(), key=lambda kv: (-kv[1], kv[0]))[:limit]]
-            for code, c in sorted(counts.items())}
+    return {
+        code: [w for w, _ in sorted(c.items(), key=lambda kv: (-kv[1], kv[0]))[:limit]]
+        for code, c in sorted(counts.items())
+    }
 
 
 def word_stability(words_a: dict[int, list[str]], words_b: dict[int, list[str]]) -> dict:
@@ -150,10 +170,20 @@ def word_stability(words_a: dict[int, list[str]], words_b: dict[int, list[str]])
     codes_a, codes_b = list(words_a), list(words_b)
     if not codes_a or not codes_b:
         return {"mean_overlap": 0.0, "pairs": []}
-    overlap = np.array([[len(set(words_a[a]) & set(words_b[b])) / max(1, len(set(words_a[a]) | set(words_b[b])))
-                         for b in codes_b] for a in codes_a])
+    overlap = np.array(
+        [
+            [
+                len(set(words_a[a]) & set(words_b[b])) / max(1, len(set(words_a[a]) | set(words_b[b])))
+                for b in codes_b
+            ]
+            for a in codes_a
+        ]
+    )
     rows, cols = linear_sum_assignment(-overlap)
-    pairs = [{"code_a": codes_a[r], "code_b": codes_b[c], "overlap": float(overlap[r, c])} for r, c in zip(rows, cols)]
+    pairs = [
+        {"code_a": codes_a[r], "code_b": codes_b[c], "overlap": float(overlap[r, c])}
+        for r, c in zip(rows, cols)
+    ]
     return {"mean_overlap": float(np.mean([p["overlap"] for p in pairs])), "pairs": pairs}
 
 
@@ -166,7 +196,9 @@ def _table(rows: list[dict], label: str) -> tuple[list[str], list[int], np.ndarr
     return labels, codes, table
 
 
-def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: str | Path | None = None) -> dict:
+def analyze(
+    checkpoint: str | Path, data: str | Path, out: str | Path, compare: str | Path | None = None
+) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     agent = Agent.load(checkpoint)
@@ -174,15 +206,25 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
     rows = transition_codes(agent, dataset)
     codes = [r["code"] for r in rows]
     stats = codebook_stats(torch.as_tensor(codes))
-    report = {"checkpoint": str(checkpoint), "checkpoint_sha256": file_sha256(checkpoint), "data": str(data),
-              "transitions": len(rows),
-              "codebook_size": agent.codebook_size, "codes_in_use": int(stats["usage"]),
-              "perplexity": float(stats["perplexity"]), "alignment": {}, "top_words": top_words(rows), "images": {}}
+    report = {
+        "checkpoint": str(checkpoint),
+        "checkpoint_sha256": file_sha256(checkpoint),
+        "data": str(data),
+        "transitions": len(rows),
+        "codebook_size": agent.codebook_size,
+        "codes_in_use": int(stats["usage"]),
+        "perplexity": float(stats["perplexity"]),
+        "alignment": {},
+        "top_words": top_words(rows),
+        "images": {},
+    }
     for label in LABELS:
         labels = [r[label] for r in rows]
         report["alignment"][label] = {
-            "nmi": nmi(codes, labels), "nmi_chance": chance(nmi, codes, labels),
-            "purity": purity(codes, labels), "purity_chance": chance(purity, codes, labels),
+            "nmi": nmi(codes, labels),
+            "nmi_chance": chance(nmi, codes, labels),
+            "purity": purity(codes, labels),
+            "purity_chance": chance(purity, codes, labels),
             "classes": len(set(labels)),
         }
     report["baselines"] = baselines(rows)
@@ -191,12 +233,16 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
     for label in ("step", "phase", "task"):
         row = report["alignment"][label]
         report[f"nmi_code_{label}"] = {"value": row["nmi"], "shuffled": row["nmi_chance"]}
-    report["cmi_code_phase_given_step"] = {"value": report["baselines"]["phase_given_step_cmi"],
-                                           "shuffled": report["baselines"]["phase_given_step_cmi_chance"]}
+    report["cmi_code_phase_given_step"] = {
+        "value": report["baselines"]["phase_given_step_cmi"],
+        "shuffled": report["baselines"]["phase_given_step_cmi_chance"],
+    }
     for label in ("phase", "task"):
         names, used, table = _table(rows, label)
         path = out / f"code_x_{label}.png"
-        path.write_bytes(heatmap_png(table, names, [str(c) for c in used], f"{label} x skill code", "skill code"))
+        path.write_bytes(
+            heatmap_png(table, names, [str(c) for c in used], f"{label} x skill code", "skill code")
+        )
         report["images"][label] = str(path)
     if compare is not None:
         other_model = Config.from_dict(load_checkpoint(compare)["config"]).model
@@ -206,27 +252,46 @@ def analyze(checkpoint: str | Path, data: str | Path, out: str | Path, compare: 
         other = transition_codes(other_agent, dataset)
         # the same transitions coded by both runs: do they cut them up alike (whatever the code numbers)?
         other_codes = [r["code"] for r in other]
-        report["stability"] = {"compare": str(compare), **word_stability(report["top_words"], top_words(other)),
-                               "nmi_between_runs": {"value": nmi(codes, other_codes),
-                                                    "shuffled": chance(nmi, codes, other_codes)}}
+        report["stability"] = {
+            "compare": str(compare),
+            **word_stability(report["top_words"], top_words(other)),
+            "nmi_between_runs": {
+                "value": nmi(codes, other_codes),
+                "shuffled": chance(nmi, codes, other_codes),
+            },
+        }
     return report
 
 
 def to_markdown(report: dict) -> str:
-    lines = [f"{report['codes_in_use']} of {report['codebook_size']} codes in use over {report['transitions']} "
-             f"demo transitions, perplexity {report['perplexity']:.2f}", "",
-             "| code vs | classes | NMI | NMI (shuffled) | purity | purity (shuffled) |", "|---|---|---|---|---|---|"]
+    lines = [
+        f"{report['codes_in_use']} of {report['codebook_size']} codes in use over {report['transitions']} "
+        f"demo transitions, perplexity {report['perplexity']:.2f}",
+        "",
+        "| code vs | classes | NMI | NMI (shuffled) | purity | purity (shuffled) |",
+        "|---|---|---|---|---|---|",
+    ]
     for label, row in report["alignment"].items():
-        lines.append(f"| {label} | {row['classes']} | {row['nmi']:.3f} | {row['nmi_chance']:.3f} | "
-                     f"{row['purity']:.3f} | {row['purity_chance']:.3f} |")
+        lines.append(
+            f"| {label} | {row['classes']} | {row['nmi']:.3f} | {row['nmi_chance']:.3f} | "
+            f"{row['purity']:.3f} | {row['purity_chance']:.3f} |"
+        )
     extra = report["baselines"]
-    lines += ["", f"I(code; phase | step) = {extra['phase_given_step_cmi']:.3f} nats (codes shuffled within each "
-                  f"step: {extra['phase_given_step_cmi_chance']:.3f}); information of the words about the code "
-                  f"{extra['word_information']:.3f} nats (instructions shuffled within each task: "
-                  f"{extra['word_information_task_shuffled']:.3f})", "", f"Verdict: {report['verdict']}."]
+    lines += [
+        "",
+        f"I(code; phase | step) = {extra['phase_given_step_cmi']:.3f} nats (codes shuffled within each "
+        f"step: {extra['phase_given_step_cmi_chance']:.3f}); information of the words about the code "
+        f"{extra['word_information']:.3f} nats (instructions shuffled within each task: "
+        f"{extra['word_information_task_shuffled']:.3f})",
+        "",
+        f"Verdict: {report['verdict']}.",
+    ]
     if "stability" in report:
-        lines += ["", f"code-to-word stability against {report['stability']['compare']}: mean top-{TOP_WORDS} "
-                      f"word overlap of matched codes {report['stability']['mean_overlap']:.2f}; NMI of the two "
-                      f"runs' codes on the same transitions {report['stability']['nmi_between_runs']['value']:.3f} "
-                      f"(shuffled {report['stability']['nmi_between_runs']['shuffled']:.3f})"]
+        lines += [
+            "",
+            f"code-to-word stability against {report['stability']['compare']}: mean top-{TOP_WORDS} "
+            f"word overlap of matched codes {report['stability']['mean_overlap']:.2f}; NMI of the two "
+            f"runs' codes on the same transitions {report['stability']['nmi_between_runs']['value']:.3f} "
+            f"(shuffled {report['stability']['nmi_between_runs']['shuffled']:.3f})",
+        ]
     return "\n".join(lines)

@@ -22,7 +22,9 @@ def load_results(path: str | Path) -> dict:
     path = Path(path)
     file = path / "results.json" if path.is_dir() else path
     if not file.is_file():
-        raise FileNotFoundError(f"no evaluation results at {path} (expected results.json from `experact eval`)")
+        raise FileNotFoundError(
+            f"no evaluation results at {path} (expected results.json from `experact eval`)"
+        )
     try:
         summary = json.loads(file.read_text())
     except json.JSONDecodeError as exc:
@@ -48,8 +50,10 @@ def load_episodes(path: str | Path) -> dict[tuple[str, int], bool] | None:
     outcomes = {}
     for number, episode in enumerate(read_episode_log(file), start=1):
         if not isinstance(episode.seed, int) or not isinstance(episode.success, bool):
-            raise ValueError(f"{file}:{number}: seed must be a whole number and success true or false, "
-                             f"got {episode.seed!r} and {episode.success!r}")
+            raise ValueError(
+                f"{file}:{number}: seed must be a whole number and success true or false, "
+                f"got {episode.seed!r} and {episode.success!r}"
+            )
         outcomes[(episode.task, episode.seed)] = episode.success
     return outcomes
 
@@ -58,8 +62,12 @@ def _recorded_outcomes(summary: dict) -> dict[tuple[str, int], bool] | None:
     outcomes = {}
     for task, row in summary["tasks"].items():
         seeds, marks = row.get("seeds"), row.get("outcomes")
-        if not isinstance(seeds, list) or not isinstance(marks, str) or len(seeds) != len(marks) \
-                or set(marks) - {"0", "1"}:
+        if (
+            not isinstance(seeds, list)
+            or not isinstance(marks, str)
+            or len(seeds) != len(marks)
+            or set(marks) - {"0", "1"}
+        ):
             return None  # older results record no outcomes
         outcomes.update({(task, int(seed)): mark == "1" for seed, mark in zip(seeds, marks)})
     return outcomes
@@ -82,8 +90,9 @@ def _paired(baseline: dict, other: dict, keys_by_task: dict[str, list]) -> dict:
     return {"wins": wins, "losses": losses, "sign_test_p": _sign_test(wins, losses), "tasks": per_task}
 
 
-def compare(summaries: dict[str, dict], paper_row: str | None = None,
-            episodes: dict[str, dict | None] | None = None) -> dict:
+def compare(
+    summaries: dict[str, dict], paper_row: str | None = None, episodes: dict[str, dict | None] | None = None
+) -> dict:
     """`summaries`: label -> a loaded result. Every result must cover the same tasks.
     `episodes`: label -> its episode log (`load_episodes`), for the paired comparison."""
     if not summaries:
@@ -93,8 +102,10 @@ def compare(summaries: dict[str, dict], paper_row: str | None = None,
     for label in labels[1:]:
         other = list(summaries[label]["tasks"])
         if set(other) != set(tasks):
-            raise ValueError(f"{label!r} covers tasks {sorted(other)}, {labels[0]!r} covers {sorted(tasks)}: "
-                             "compare evaluations of the same tasks")
+            raise ValueError(
+                f"{label!r} covers tasks {sorted(other)}, {labels[0]!r} covers {sorted(tasks)}: "
+                "compare evaluations of the same tasks"
+            )
     paper = None
     if paper_row is not None:
         if paper_row not in PAPER_TABLE1:
@@ -103,31 +114,52 @@ def compare(summaries: dict[str, dict], paper_row: str | None = None,
         missing = [t for t in tasks if t not in values]
         if missing:
             raise ValueError(f"the paper's table has no task {missing[0]!r}")
-        paper = {"row": paper_row, "name": ROW_NAMES[paper_row], "tasks": {t: values[t] / 100 for t in tasks},
-                 "mean": PAPER_TABLE1[paper_row][-1] / 100 if set(tasks) == set(PAPER_TASKS) else None}
+        paper = {
+            "row": paper_row,
+            "name": ROW_NAMES[paper_row],
+            "tasks": {t: values[t] / 100 for t in tasks},
+            "mean": PAPER_TABLE1[paper_row][-1] / 100 if set(tasks) == set(PAPER_TASKS) else None,
+        }
 
     def seeds(summary, task):
         return summary["tasks"][task].get("seeds")
 
     first = summaries[labels[0]]
-    same_seeds = all(seeds(s, t) is not None and seeds(s, t) == seeds(first, t)
-                     for s in summaries.values() for t in tasks)
+    same_seeds = all(
+        seeds(s, t) is not None and seeds(s, t) == seeds(first, t) for s in summaries.values() for t in tasks
+    )
     rows = {}
     for label, summary in summaries.items():
         table = summary["tasks"]
-        per_task = {t: {"success": table[t]["success"], "ci95": table[t]["ci95"], "episodes": table[t]["episodes"],
-                        "successes": round(table[t]["success"] * table[t]["episodes"])} for t in tasks}
+        per_task = {
+            t: {
+                "success": table[t]["success"],
+                "ci95": table[t]["ci95"],
+                "episodes": table[t]["episodes"],
+                "successes": round(table[t]["success"] * table[t]["episodes"]),
+            }
+            for t in tasks
+        }
         rows[label] = {
-            "agent": summary.get("agent"), "tasks": per_task, "collisions": summary.get("collisions", "predicted"),
+            "agent": summary.get("agent"),
+            "tasks": per_task,
+            "collisions": summary.get("collisions", "predicted"),
             "mean": sum(row["success"] for row in per_task.values()) / len(tasks),
             "successes": sum(row["successes"] for row in per_task.values()),
             "episodes": sum(row["episodes"] for row in per_task.values()),
         }
-    return {"tasks": tasks, "rows": rows, "same_seeds": same_seeds, "paper": paper,
-            "paired": _paired_rows(summaries, episodes or {}, tasks) if same_seeds else None}
+    return {
+        "tasks": tasks,
+        "rows": rows,
+        "same_seeds": same_seeds,
+        "paper": paper,
+        "paired": _paired_rows(summaries, episodes or {}, tasks) if same_seeds else None,
+    }
 
 
-def _paired_rows(summaries: dict[str, dict], episodes: dict[str, dict | None], tasks: list[str]) -> dict | None:
+def _paired_rows(
+    summaries: dict[str, dict], episodes: dict[str, dict | None], tasks: list[str]
+) -> dict | None:
     """Each evaluation against the first, episode by episode; None unless every one has its log."""
     labels = list(summaries)
     if len(labels) < 2 or any(episodes.get(label) is None for label in labels):
@@ -139,13 +171,19 @@ def _paired_rows(summaries: dict[str, dict], episodes: dict[str, dict | None], t
         for task, keys in keys_by_task.items():
             missing = [k for k in keys if k not in log]
             if missing:
-                raise ValueError(f"{label!r}: its episodes.jsonl lacks {len(missing)} of the {task} episodes its "
-                                 f"results.json counts (seed {missing[0][1]} first)")
+                raise ValueError(
+                    f"{label!r}: its episodes.jsonl lacks {len(missing)} of the {task} episodes its "
+                    f"results.json counts (seed {missing[0][1]} first)"
+                )
             if sum(log[k] for k in keys) != round(table[task]["success"] * table[task]["episodes"]):
-                raise ValueError(f"{label!r}: its episodes.jsonl and results.json disagree on {task}'s successes")
+                raise ValueError(
+                    f"{label!r}: its episodes.jsonl and results.json disagree on {task}'s successes"
+                )
     baseline = episodes[labels[0]]
-    return {"baseline": labels[0],
-            "rows": {label: _paired(baseline, episodes[label], keys_by_task) for label in labels[1:]}}
+    return {
+        "baseline": labels[0],
+        "rows": {label: _paired(baseline, episodes[label], keys_by_task) for label in labels[1:]},
+    }
 
 
 def to_markdown(comparison: dict) -> str:
@@ -157,26 +195,43 @@ def to_markdown(comparison: dict) -> str:
         if paper:
             cells.append(f"{paper['tasks'][task]:.0%}")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    means = [f"**{row['mean']:.1%}** ({row['successes']} of {row['episodes']})" for row in comparison["rows"].values()]
+    means = [
+        f"**{row['mean']:.1%}** ({row['successes']} of {row['episodes']})"
+        for row in comparison["rows"].values()
+    ]
     if paper:
         means.append(f"{paper['mean']:.1%}" if paper["mean"] is not None else "-")
     lines.append("| **mean** | " + " | ".join(means) + " |")
     lines.append("")
-    lines.append("The same seeds in every evaluation." if comparison["same_seeds"] else
-                 "Not the same seeds in every evaluation: the agents met different layouts.")
+    lines.append(
+        "The same seeds in every evaluation."
+        if comparison["same_seeds"]
+        else "Not the same seeds in every evaluation: the agents met different layouts."
+    )
     rules = {label: row.get("collisions", "predicted") for label, row in comparison["rows"].items()}
-    lines.append("Collisions: " + ", ".join(f"{label} {rule}" for label, rule in rules.items())
-                 + (" (the paper's figures: ignored, as the authors' agent acts)" if paper else "") + ".")
+    lines.append(
+        "Collisions: "
+        + ", ".join(f"{label} {rule}" for label, rule in rules.items())
+        + (" (the paper's figures: ignored, as the authors' agent acts)" if paper else "")
+        + "."
+    )
     paired = comparison.get("paired")
     if paired:
         others = list(paired["rows"])
-        lines += ["", f"Episode by episode against {paired['baseline']}: episodes won (+) and lost (-) where "
-                      "it lost or won them, two-sided sign test p.", "",
-                  "| task | " + " | ".join(others) + " |", "|---" * (len(others) + 1) + "|"]
+        lines += [
+            "",
+            f"Episode by episode against {paired['baseline']}: episodes won (+) and lost (-) where "
+            "it lost or won them, two-sided sign test p.",
+            "",
+            "| task | " + " | ".join(others) + " |",
+            "|---" * (len(others) + 1) + "|",
+        ]
         for task in tasks:
             cells = [_wins_losses(paired["rows"][o]["tasks"][task]) for o in others]
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
-        lines.append("| **all** | " + " | ".join(f"**{_wins_losses(paired['rows'][o])}**" for o in others) + " |")
+        lines.append(
+            "| **all** | " + " | ".join(f"**{_wins_losses(paired['rows'][o])}**" for o in others) + " |"
+        )
     return "\n".join(lines)
 
 
@@ -199,17 +254,32 @@ def plot(comparison: dict, path: str | Path) -> Path:
         rates = np.array([row["tasks"][t]["success"] for t in tasks]) * 100
         low = rates - np.array([row["tasks"][t]["ci95"][0] for t in tasks]) * 100
         high = np.array([row["tasks"][t]["ci95"][1] for t in tasks]) * 100 - rates
-        ax.bar(x + (i - (groups - 1) / 2) * width, rates, width, yerr=[low, high], capsize=2,
-               label=f"{label} (mean {row['mean']:.1%})")
+        ax.bar(
+            x + (i - (groups - 1) / 2) * width,
+            rates,
+            width,
+            yerr=[low, high],
+            capsize=2,
+            label=f"{label} (mean {row['mean']:.1%})",
+        )
     if paper:
         values = [paper["tasks"][t] * 100 for t in tasks]
         mean = f" (mean {paper['mean']:.1%})" if paper["mean"] is not None else ""
-        ax.bar(x + (groups - 1) / 2 * width, values, width, color="white", edgecolor="0.4", hatch="//",
-               label=f"paper: {paper['name']}{mean}")
+        ax.bar(
+            x + (groups - 1) / 2 * width,
+            values,
+            width,
+            color="white",
+            edgecolor="0.4",
+            hatch="//",
+            label=f"paper: {paper['name']}{mean}",
+        )
     ax.set_xticks(x, tasks, rotation=30, ha="right")
     ax.set_ylim(0, 100)
     ax.set_ylabel("success (%), 95% interval")
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, frameon=False)  # above the bars
+    ax.legend(
+        fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, frameon=False
+    )  # above the bars
     fig.tight_layout()
     return save_figure(fig, path)

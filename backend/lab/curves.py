@@ -25,10 +25,12 @@ def load_metrics(run: str | Path) -> list[dict]:
 
 def summarize(run: str | Path, rows: list[dict]) -> dict:
     """`rows`: the run's log as `load_metrics` reads it."""
-    tail = rows[-max(1, int(len(rows) * TAIL)):]
+    tail = rows[-max(1, int(len(rows) * TAIL)) :]
     last = rows[-1]
     return {
-        "run": str(run), "steps": last["step"], "seconds": last["seconds"],
+        "run": str(run),
+        "steps": last["step"],
+        "seconds": last["seconds"],
         "seconds_per_step": round(last["seconds"] / last["step"], 3),
         "final_loss": round(float(np.mean([r["loss"] for r in tail])), 3),
         "final_translation_loss": round(float(np.mean([r["loss_translation"] for r in tail])), 3),

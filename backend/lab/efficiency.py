@@ -14,15 +14,16 @@ from pathlib import Path
 
 from backend.evaluation import rollout as ev
 from backend.evaluation.card import checkpoint_identity
-from sim.files import write_json_atomic
 from model.train import snapshot_name
+from sim.files import write_json_atomic
 from sim.seeds import SEED_SETS
 
 MAX_STEPS = 25
 
 
-def snapshot_results(run: Path, minutes: float, tasks: list[str], episodes: int, collisions: str, workers: int,
-                     progress: bool) -> dict | None:
+def snapshot_results(
+    run: Path, minutes: float, tasks: list[str], episodes: int, collisions: str, workers: int, progress: bool
+) -> dict | None:
     """The evaluation of `run`'s snapshot after `minutes` of training (None while there is none yet)."""
     snapshot = run / snapshot_name(minutes)
     if not snapshot.is_file():
@@ -32,24 +33,50 @@ def snapshot_results(run: Path, minutes: float, tasks: list[str], episodes: int,
     if path.is_file():
         kept = json.loads(path.read_text())
         if (kept.get("agent_identity", {}).get("sha256"), kept.get("collisions"), kept.get("episodes")) == (
-                identity["sha256"], collisions, episodes * len(tasks)):
+            identity["sha256"],
+            collisions,
+            episodes * len(tasks),
+        ):
             return kept
     spec = ev.AgentSpec("checkpoint", path=str(snapshot), collisions=collisions)
-    results = ev.evaluate(spec, tasks, episodes=episodes, max_steps=MAX_STEPS, workers=workers, multi_language=True,
-                          image_size=identity["image_size"], seed_base=SEED_SETS["selection"], progress=progress,
-                          log_path=None)
+    results = ev.evaluate(
+        spec,
+        tasks,
+        episodes=episodes,
+        max_steps=MAX_STEPS,
+        workers=workers,
+        multi_language=True,
+        image_size=identity["image_size"],
+        seed_base=SEED_SETS["selection"],
+        progress=progress,
+        log_path=None,
+    )
     from model.checkpoint import load_checkpoint
 
     provenance = load_checkpoint(snapshot)["provenance"]
-    summary = {**ev.summarize(results, spec, identity), "max_steps": MAX_STEPS, "multi_language": True,
-               "seed_set": "selection", "minutes": minutes, "train_seconds": provenance["train_seconds"],
-               "steps": provenance["steps"]}
+    summary = {
+        **ev.summarize(results, spec, identity),
+        "max_steps": MAX_STEPS,
+        "multi_language": True,
+        "seed_set": "selection",
+        "minutes": minutes,
+        "train_seconds": provenance["train_seconds"],
+        "steps": provenance["steps"],
+    }
     write_json_atomic(path, summary)
     return summary
 
 
-def curve(runs: dict[str, Path], minutes: list[float], tasks: list[str], episodes: int, collisions: str,
-          workers: int = 2, progress: bool = True, log=print) -> dict:
+def curve(
+    runs: dict[str, Path],
+    minutes: list[float],
+    tasks: list[str],
+    episodes: int,
+    collisions: str,
+    workers: int = 2,
+    progress: bool = True,
+    log=print,
+) -> dict:
     """Per design (label -> run folder): per mark, the snapshot's success with its interval."""
     table: dict[str, list[dict]] = {}
     for label, run in runs.items():
@@ -62,23 +89,41 @@ def curve(runs: dict[str, Path], minutes: list[float], tasks: list[str], episode
                 continue
             wins = sum(round(row["success"] * row["episodes"]) for row in summary["tasks"].values())
             low, high = ev.wilson_interval(wins, summary["episodes"])
-            table[label].append({"minutes": mark, "train_seconds": summary["train_seconds"], "steps": summary["steps"],
-                                 "success": summary["mean"], "ci95": [low, high], "episodes": summary["episodes"],
-                                 "per_task": {t: row["success"] for t, row in summary["tasks"].items()},
-                                 "outcomes": {t: row["outcomes"] for t, row in summary["tasks"].items()}})
-    return {"designs": {label: str(run) for label, run in runs.items()}, "collisions": collisions,
-            "episodes_per_task": episodes, "seed_set": "selection", "points": table}
+            table[label].append(
+                {
+                    "minutes": mark,
+                    "train_seconds": summary["train_seconds"],
+                    "steps": summary["steps"],
+                    "success": summary["mean"],
+                    "ci95": [low, high],
+                    "episodes": summary["episodes"],
+                    "per_task": {t: row["success"] for t, row in summary["tasks"].items()},
+                    "outcomes": {t: row["outcomes"] for t, row in summary["tasks"].items()},
+                }
+            )
+    return {
+        "designs": {label: str(run) for label, run in runs.items()},
+        "collisions": collisions,
+        "episodes_per_task": episodes,
+        "seed_set": "selection",
+        "points": table,
+    }
 
 
 def to_markdown(report: dict) -> str:
     tasks = list(next((p["per_task"] for points in report["points"].values() for p in points), {}))
-    lines = ["| design | minutes | steps | success | 95% CI | " + " | ".join(tasks) + " |",
-             "|---|---|---|---|---|" + "---|" * len(tasks)]
+    lines = [
+        "| design | minutes | steps | success | 95% CI | " + " | ".join(tasks) + " |",
+        "|---|---|---|---|---|" + "---|" * len(tasks),
+    ]
     for label, points in report["points"].items():
         for p in points:
-            lines.append(f"| {label} | {p['minutes']:g} | {p['steps']:,} | {p['success']:.1%} | "
-                         f"{p['ci95'][0]:.0%}-{p['ci95'][1]:.0%} | "
-                         + " | ".join(f"{p['per_task'][t]:.0%}" for t in tasks) + " |")
+            lines.append(
+                f"| {label} | {p['minutes']:g} | {p['steps']:,} | {p['success']:.1%} | "
+                f"{p['ci95'][0]:.0%}-{p['ci95'][1]:.0%} | "
+                + " | ".join(f"{p['per_task'][t]:.0%}" for t in tasks)
+                + " |"
+            )
     return "\n".join(lines)
 
 

@@ -36,12 +36,16 @@ STAYS_M = 0.03  # ...and an answer within this of the gripper (about a cpu voxel
 
 def _errors(errors: list[float]) -> dict:
     values = np.asarray(errors, dtype=float)
-    return {"transitions": int(values.size), "median_m": round(float(np.median(values)), 4),
-            **{f"within_{int(limit * 100)}cm": round(float((values < limit).mean()), 3) for limit in WITHIN_M}}
+    return {
+        "transitions": int(values.size),
+        "median_m": round(float(np.median(values)), 4),
+        **{f"within_{int(limit * 100)}cm": round(float((values < limit).mean()), 3) for limit in WITHIN_M},
+    }
 
 
-def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None,
-        decoding: Decoding | None = None) -> dict:
+def fit(
+    checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None, decoding: Decoding | None = None
+) -> dict:
     agent = Agent.load(checkpoint, decoding=decoding)  # None: the checkpoint's own
     dataset = DemoDataset(data, tasks=tasks, demo_augmentation=False)
     dataset.require_image_size(agent.config)
@@ -52,9 +56,15 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
     # and per expert phase of the target keyframe (approach, grasp, pull...): which step it misses
     by_phase: dict[str, dict[str, list[float]]] = {}
     targets: dict[tuple[str, str], list[tuple[int, np.ndarray]]] = {}  # (task, phase) -> (demo, position)
-    stays: dict[tuple[str, str], list[bool]] = {}  # (task, phase) -> stayed put, for targets away from the gripper
-    for transition, error, position_error, predicted in zip(dataset.transitions, result["translation_error"],
-                                                            result["position_error"], result["predicted_position"]):
+    stays: dict[
+        tuple[str, str], list[bool]
+    ] = {}  # (task, phase) -> stayed put, for targets away from the gripper
+    for transition, error, position_error, predicted in zip(
+        dataset.transitions,
+        result["translation_error"],
+        result["position_error"],
+        result["predicted_position"],
+    ):
         demo = dataset.demos[transition.demo]
         phase = demo.steps[transition.target]["phase"]
         by_task.setdefault(demo.task, []).append(error)
@@ -69,56 +79,94 @@ def fit(checkpoint: str | Path, data: str | Path, tasks: list[str] | None = None
         if np.linalg.norm(target - gripper) > MOVES_M:
             stays[demo.task, phase].append(bool(np.linalg.norm(np.asarray(predicted) - gripper) < STAYS_M))
     return {
-        "checkpoint": str(checkpoint), "config": agent.config.name, "data": str(data), "demos": len(dataset.demos),
+        "checkpoint": str(checkpoint),
+        "config": agent.config.name,
+        "data": str(data),
+        "demos": len(dataset.demos),
         "decoding": agent.decoding.to_dict(),
         "loss": {key: round(value, 3) for key, value in result["loss"].items()},
         "translation_error": _errors(result["translation_error"]),
         "position_error": _errors(result["position_error"]),
-        "tasks": {task: {**_errors(errors), "position_error": _errors(positions[task]),
-                         "phases": {phase: {**_errors(values), "guess_median_m": _mean_guess(targets[task, phase]),
-                                            **_stays(stays[task, phase])}
-                                    for phase, values in by_phase[task].items()}}
-                  for task, errors in sorted(by_task.items())},
+        "tasks": {
+            task: {
+                **_errors(errors),
+                "position_error": _errors(positions[task]),
+                "phases": {
+                    phase: {
+                        **_errors(values),
+                        "guess_median_m": _mean_guess(targets[task, phase]),
+                        **_stays(stays[task, phase]),
+                    }
+                    for phase, values in by_phase[task].items()
+                },
+            }
+            for task, errors in sorted(by_task.items())
+        },
     }
 
 
 def _stays(stayed: list[bool]) -> dict:
     """Of the transitions asking the gripper to move ("moves"), the share answered in place."""
-    return {"moves": len(stayed), "stayed": int(sum(stayed)),
-            "stays_put": round(float(np.mean(stayed)), 3) if stayed else None}
+    return {
+        "moves": len(stayed),
+        "stayed": int(sum(stayed)),
+        "stays_put": round(float(np.mean(stayed)), 3) if stayed else None,
+    }
 
 
 def _mean_guess(targets: list[tuple[int, np.ndarray]]) -> float | None:
     """Median error of guessing each target as the mean of the other demos' (None with one demo)."""
-    errors = [float(np.linalg.norm(np.mean([p for d, p in targets if d != demo], axis=0) - position))
-              for demo, position in targets if any(d != demo for d, _ in targets)]
+    errors = [
+        float(np.linalg.norm(np.mean([p for d, p in targets if d != demo], axis=0) - position))
+        for demo, position in targets
+        if any(d != demo for d, _ in targets)
+    ]
     return round(float(np.median(errors)), 4) if errors else None
 
 
 def to_markdown(report: dict) -> str:
     loss, overall = report["loss"], report["translation_error"]
-    lines = [f"`{report['checkpoint']}` ({report['config']}) on {report['demos']} demos under `{report['data']}`, "
-             f"{overall['transitions']} keyframe transitions, no augmentation:", "",
-             "loss: " + ", ".join(f"{key} {value:.3f}" for key, value in loss.items()), "",
-             "| task | transitions | median translation error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
+    lines = [
+        f"`{report['checkpoint']}` ({report['config']}) on {report['demos']} demos under `{report['data']}`, "
+        f"{overall['transitions']} keyframe transitions, no augmentation:",
+        "",
+        "loss: " + ", ".join(f"{key} {value:.3f}" for key, value in loss.items()),
+        "",
+        "| task | transitions | median translation error | within 2 cm | within 5 cm |",
+        "|---|---|---|---|---|",
+    ]
     for task, row in [*report["tasks"].items(), ("**all**", overall)]:
         lines.append(_row(task, row))
     decoding = Decoding.from_dict(report["decoding"])
-    lines += ["", f"Position error (the position it would act on, decoded as the agent does: {decoding.label}, "
-              "against the demo's own):", "",
-              "| task | transitions | median position error | within 2 cm | within 5 cm |", "|---|---|---|---|---|"]
-    for task, row in [*((t, r["position_error"]) for t, r in report["tasks"].items()),
-                      ("**all**", report["position_error"])]:
+    lines += [
+        "",
+        f"Position error (the position it would act on, decoded as the agent does: {decoding.label}, "
+        "against the demo's own):",
+        "",
+        "| task | transitions | median position error | within 2 cm | within 5 cm |",
+        "|---|---|---|---|---|",
+    ]
+    for task, row in [
+        *((t, r["position_error"]) for t, r in report["tasks"].items()),
+        ("**all**", report["position_error"]),
+    ]:
         lines.append(_row(task, row))
-    lines += ["", "Per phase of the target keyframe (the expert's plan; the mean-target guess ignores the scene: "
-              "each target guessed as the mean of the other demos' for that task and phase; stays put: of the "
-              f"transitions whose target is over {MOVES_M * 100:.0f} cm from the gripper, those answered within "
-              f"{STAYS_M * 100:.0f} cm of it):", "",
-              "| task | phase | transitions | median position error | within 2 cm | within 5 cm | mean-target guess "
-              "| stays put |", "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "Per phase of the target keyframe (the expert's plan; the mean-target guess ignores the scene: "
+        "each target guessed as the mean of the other demos' for that task and phase; stays put: of the "
+        f"transitions whose target is over {MOVES_M * 100:.0f} cm from the gripper, those answered within "
+        f"{STAYS_M * 100:.0f} cm of it):",
+        "",
+        "| task | phase | transitions | median position error | within 2 cm | within 5 cm | mean-target guess "
+        "| stays put |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for task, row in report["tasks"].items():
-        lines.extend(f"{_row(f'{task} | {phase}', values)} {_cm(values['guess_median_m'])} | {_stayed(values)} |"
-                     for phase, values in row["phases"].items())
+        lines.extend(
+            f"{_row(f'{task} | {phase}', values)} {_cm(values['guess_median_m'])} | {_stayed(values)} |"
+            for phase, values in row["phases"].items()
+        )
     return "\n".join(lines)
 
 
@@ -133,5 +181,7 @@ def _cm(metres: float | None) -> str:
 
 
 def _row(label: str, row: dict) -> str:
-    return (f"| {label} | {row['transitions']} | {100 * row['median_m']:.1f} cm | {row['within_2cm']:.0%} | "
-            f"{row['within_5cm']:.0%} |")
+    return (
+        f"| {label} | {row['transitions']} | {100 * row['median_m']:.1f} cm | {row['within_2cm']:.0%} | "
+        f"{row['within_5cm']:.0%} |"
+    )

@@ -48,15 +48,23 @@ def variation_for(level: str, seed: int, held_out: bool) -> int:
     return pool[int(rng.integers(len(pool)))]
 
 
-def collect_level(level: str, root: Path, demos: int, image_size: int, partners: int = 0,
-                  progress: bool = True) -> list[str]:
+def collect_level(
+    level: str, root: Path, demos: int, image_size: int, partners: int = 0, progress: bool = True
+) -> list[str]:
     """The level's training demos under `root`, each layout with up to `partners` more demos of
     the same scene with another block (or target) named (resumable: demos already there are kept)."""
     task = LEVELS[level]
     paths = []
     for index in tqdm(range(demos), desc=f"{level}: demos", disable=not progress):
-        result = collect_one(task, index, str(root), image_size, FRAME_EVERY, variation_for(level, index, False),
-                             partners=partners)
+        result = collect_one(
+            task,
+            index,
+            str(root),
+            image_size,
+            FRAME_EVERY,
+            variation_for(level, index, False),
+            partners=partners,
+        )
         if result.path is None:
             raise RuntimeError(f"{task} demo {index}: the expert failed ({result.error})")
         paths += [result.path, *(result.partners or [])]
@@ -86,13 +94,25 @@ def score(agent, level: str, episodes: int, first_seed: int = EVAL_SEED_BASE, pr
     errors = np.asarray(errors)
     # a miss nearest the named keyframe is imprecision; one nearer another block's (or pairing's) is
     # the wrong choice
-    return {"episodes": episodes, "accuracy": round(float((errors <= HIT_RADIUS).mean()), 4),
-            "median_error_m": round(float(np.median(errors)), 4), "hit_radius_m": HIT_RADIUS,
-            "chose_named": round(float(np.mean(named)), 4)}
+    return {
+        "episodes": episodes,
+        "accuracy": round(float((errors <= HIT_RADIUS).mean()), 4),
+        "median_error_m": round(float(np.median(errors)), 4),
+        "hit_radius_m": HIT_RADIUS,
+        "chose_named": round(float(np.mean(named)), 4),
+    }
 
 
-def run_level(level: str, out: Path, config, demos: int, episodes: int, partners: int = 0, progress: bool = True,
-              encoder=None) -> dict:
+def run_level(
+    level: str,
+    out: Path,
+    config,
+    demos: int,
+    episodes: int,
+    partners: int = 0,
+    progress: bool = True,
+    encoder=None,
+) -> dict:
     """Collect, train and score one level; `seconds` is the whole of it, wall clock."""
     from model.agent import Agent
     from model.train import train
@@ -106,16 +126,28 @@ def run_level(level: str, out: Path, config, demos: int, episodes: int, partners
     trained = time.perf_counter() - start - collected
     agent = Agent.load(run / "checkpoint.pt", encoder=encoder)
     result = score(agent, level, episodes, progress=progress)
-    return {**result, "task": LEVELS[level], "layouts": demos, "demos": collected_demos, "partners": partners,
-            "steps": config.train.steps, "config": config.name,
-            "text_encoder": agent.encoder.identity.name, "collect_seconds": round(collected, 1),
-            "train_seconds": round(trained, 1), "seconds": round(time.perf_counter() - start, 1)}
+    return {
+        **result,
+        "task": LEVELS[level],
+        "layouts": demos,
+        "demos": collected_demos,
+        "partners": partners,
+        "steps": config.train.steps,
+        "config": config.name,
+        "text_encoder": agent.encoder.identity.name,
+        "collect_seconds": round(collected, 1),
+        "train_seconds": round(trained, 1),
+        "seconds": round(time.perf_counter() - start, 1),
+    }
 
 
-def run(levels: list[str], out: Path, config, demos: int, episodes: int, partners: int = 0,
-        progress: bool = True) -> dict:
+def run(
+    levels: list[str], out: Path, config, demos: int, episodes: int, partners: int = 0, progress: bool = True
+) -> dict:
     from model.text import load_text_encoder
 
     encoder = load_text_encoder(config.model)
     config = replace(config, train=replace(config.train, checkpoint_every=max(50, config.train.steps // 4)))
-    return {level: run_level(level, out, config, demos, episodes, partners, progress, encoder) for level in levels}
+    return {
+        level: run_level(level, out, config, demos, episodes, partners, progress, encoder) for level in levels
+    }

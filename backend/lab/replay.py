@@ -61,21 +61,32 @@ def replay_episode(env: TaskEnv, row: dict) -> dict:
         near, distance = env.nearest_part(np.asarray(action.position))
         result = env.step(action, render=False)
         grasp = env.scene.grasp
-        steps.append({
-            "step": index, "gripper_open": action.gripper_open, "position": list(action.position),
-            "nearest": near, "nearest_m": round(distance, 4),
-            "held": env.part_name(grasp.body, grasp.link) if grasp is not None else None,
-            "success": bool(result.success), "failure": result.failure.value if result.failure else None,
-        })
+        steps.append(
+            {
+                "step": index,
+                "gripper_open": action.gripper_open,
+                "position": list(action.position),
+                "nearest": near,
+                "nearest_m": round(distance, 4),
+                "held": env.part_name(grasp.body, grasp.link) if grasp is not None else None,
+                "success": bool(result.success),
+                "failure": result.failure.value if result.failure else None,
+            }
+        )
         if result.done:
             break
     replayed = bool(steps and steps[-1]["success"])
     logged = row.get("success")
     return {
-        "task": row["task"], "seed": int(row["seed"]), "variation": int(row["variation"]),
-        "instruction": row.get("instruction"), "logged_success": logged, "replayed_success": replayed,
+        "task": row["task"],
+        "seed": int(row["seed"]),
+        "variation": int(row["variation"]),
+        "instruction": row.get("instruction"),
+        "logged_success": logged,
+        "replayed_success": replayed,
         "reproduced": None if logged is None else bool(logged) == replayed,
-        "first_held": next((s["held"] for s in steps if s["held"]), None), "steps": steps,
+        "first_held": next((s["held"] for s in steps if s["held"]), None),
+        "steps": steps,
     }
 
 
@@ -85,7 +96,7 @@ def replay(rows: list[dict], progress=None) -> list[dict]:
     for task in dict.fromkeys(row["task"] for row in rows):
         mine = [row for row in rows if row["task"] == task]
         with TaskEnv(task) as env:
-            for row in (progress(mine, desc=task) if progress else mine):
+            for row in progress(mine, desc=task) if progress else mine:
                 out.append(replay_episode(env, row))
     return out
 
@@ -94,30 +105,54 @@ def summary(episodes: list[dict]) -> dict:
     """Per task: episodes, how many the replay reproduced, successes, and the first body held."""
     tasks = {}
     for episode in episodes:
-        entry = tasks.setdefault(episode["task"], {"episodes": 0, "reproduced": 0, "successes": 0,
-                                                   "first_held": Counter()})
+        entry = tasks.setdefault(
+            episode["task"], {"episodes": 0, "reproduced": 0, "successes": 0, "first_held": Counter()}
+        )
         entry["episodes"] += 1
         entry["reproduced"] += bool(episode["reproduced"])
         entry["successes"] += episode["replayed_success"]
         entry["first_held"][episode["first_held"] or "nothing"] += 1
-    return {task: {**entry, "first_held": dict(entry["first_held"].most_common())} for task, entry in tasks.items()}
+    return {
+        task: {**entry, "first_held": dict(entry["first_held"].most_common())}
+        for task, entry in tasks.items()
+    }
 
 
 def to_markdown(episodes: list[dict], show_steps: bool = True) -> str:
-    lines = ["| task | episodes | replay reproduces the log | successes | first body held |", "|---|---|---|---|---|"]
+    lines = [
+        "| task | episodes | replay reproduces the log | successes | first body held |",
+        "|---|---|---|---|---|",
+    ]
     for task, entry in summary(episodes).items():
         held = ", ".join(f"{name} {count}" for name, count in entry["first_held"].items())
-        lines.append(f"| {task} | {entry['episodes']} | {entry['reproduced']} | {entry['successes']} | {held} |")
+        lines.append(
+            f"| {task} | {entry['episodes']} | {entry['reproduced']} | {entry['successes']} | {held} |"
+        )
     if show_steps:
         for episode in episodes:
-            outcome = "success" if episode["replayed_success"] else (episode["steps"][-1]["failure"] or "no success")
-            drift = "" if episode["reproduced"] in (True, None) else " (the log says otherwise: the replay drifted)"
-            lines += ["", f"{episode['task']} seed {episode['seed']} variation {episode['variation']}: "
-                          f"\"{episode['instruction']}\", {outcome}{drift}", "",
-                      "| step | gripper | position (m) | nearest body (m) | held after |", "|---|---|---|---|---|"]
+            outcome = (
+                "success"
+                if episode["replayed_success"]
+                else (episode["steps"][-1]["failure"] or "no success")
+            )
+            drift = (
+                ""
+                if episode["reproduced"] in (True, None)
+                else " (the log says otherwise: the replay drifted)"
+            )
+            lines += [
+                "",
+                f"{episode['task']} seed {episode['seed']} variation {episode['variation']}: "
+                f'"{episode["instruction"]}", {outcome}{drift}',
+                "",
+                "| step | gripper | position (m) | nearest body (m) | held after |",
+                "|---|---|---|---|---|",
+            ]
             for step in episode["steps"]:
                 x, y, z = step["position"]
-                lines.append(f"| {step['step']} | {'open' if step['gripper_open'] else 'close'} | "
-                             f"{x:.3f}, {y:.3f}, {z:.3f} | {step['nearest']} ({step['nearest_m']:.3f}) | "
-                             f"{step['held'] or '-'} |")
+                lines.append(
+                    f"| {step['step']} | {'open' if step['gripper_open'] else 'close'} | "
+                    f"{x:.3f}, {y:.3f}, {z:.3f} | {step['nearest']} ({step['nearest_m']:.3f}) | "
+                    f"{step['held'] or '-'} |"
+                )
     return "\n".join(lines)

@@ -15,23 +15,36 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from backend.lab import compare
 from backend.evaluation import rollout as ev
 from backend.evaluation.card import checkpoint_identity
-from sim.files import copy_atomic, write_atomic, write_json_atomic
 from backend.evaluation.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
 from backend.evaluation.rollout import wilson_interval
+from backend.lab import compare
 from model.config import ABLATIONS, get_config
 from model.text import load_text_encoder
 from model.train import train, with_steps
 from sim.collect import collect
+from sim.files import copy_atomic, write_atomic, write_json_atomic
 from sim.seeds import SEED_SETS
 
 
-def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: Path | None = None,
-              steps: int | None = None, episodes: int = 25, max_steps: int = 25, workers: int = 2,
-              rows: tuple[str, ...] = ABLATIONS, seeds: str = "report", keep: Path | None = None,
-              progress: bool = True, log=print, collisions: str = "ignored") -> dict:
+def reproduce(
+    config: str,
+    out: Path,
+    tasks: list[str],
+    demos: int = 10,
+    data: Path | None = None,
+    steps: int | None = None,
+    episodes: int = 25,
+    max_steps: int = 25,
+    workers: int = 2,
+    rows: tuple[str, ...] = ABLATIONS,
+    seeds: str = "report",
+    keep: Path | None = None,
+    progress: bool = True,
+    log=print,
+    collisions: str = "ignored",
+) -> dict:
     """`keep`: a folder to commit (a few KB a row): each finished row's eval.json and the table are
     copied there, and a row found there is reused, so a finished row outlives its workspace.
     `collisions`: the rule the agents act under (rollout.COLLISION_RULES; "ignored", as the paper's
@@ -44,8 +57,13 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
     base = get_config(config)
     data = Path(data) if data is not None else out / "demos"
     log(f"demos: {demos} per task under {data}")
-    failed = [r for r in collect(tasks, demos, str(data), workers=workers, image_size=base.model.image_size,
-                                 progress=progress) if r.path is None]
+    failed = [
+        r
+        for r in collect(
+            tasks, demos, str(data), workers=workers, image_size=base.model.image_size, progress=progress
+        )
+        if r.path is None
+    ]
     if failed:
         raise RuntimeError(f"{len(failed)} demos could not be recorded: {failed[0].error}")
     encoder = load_text_encoder(base.model)  # one for every row (building it is the slow part)
@@ -57,8 +75,9 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
         kept = [Path(keep) / row / "eval.json"] if keep is not None else []
         summary = None
         for earlier in (result_file, *kept):  # measured before: kept, even where its training state is gone
-            summary = _finished(earlier, chosen.name, chosen.train.steps, tasks, episodes, max_steps, seeds,
-                                collisions)
+            summary = _finished(
+                earlier, chosen.name, chosen.train.steps, tasks, episodes, max_steps, seeds, collisions
+            )
             if summary is not None:
                 log(f"{ROW_NAMES[row]}: reused {earlier}")
                 break
@@ -69,23 +88,48 @@ def reproduce(config: str, out: Path, tasks: list[str], demos: int = 10, data: P
         trained = train(chosen, data, run, resume=True, progress=progress, tasks=tasks, encoder=encoder)
         log(f"{ROW_NAMES[row]}: evaluate {episodes} episodes per task on the {seeds} seeds")
         spec = ev.AgentSpec("checkpoint", path=str(run / "checkpoint.pt"), collisions=collisions)
-        episodes_run = ev.evaluate(spec, tasks, episodes=episodes, max_steps=max_steps, workers=workers,
-                                   multi_language=False, image_size=chosen.model.image_size, seed_base=seed_base,
-                                   log_path=run / "episodes.jsonl", progress=progress)
-        summary = {**ev.summarize(episodes_run, spec, checkpoint_identity(run / "checkpoint.pt")),
-                   "max_steps": max_steps, "train_seconds": trained["train_seconds"], "seeds": seeds,
-                   "seed_base": seed_base}
+        episodes_run = ev.evaluate(
+            spec,
+            tasks,
+            episodes=episodes,
+            max_steps=max_steps,
+            workers=workers,
+            multi_language=False,
+            image_size=chosen.model.image_size,
+            seed_base=seed_base,
+            log_path=run / "episodes.jsonl",
+            progress=progress,
+        )
+        summary = {
+            **ev.summarize(episodes_run, spec, checkpoint_identity(run / "checkpoint.pt")),
+            "max_steps": max_steps,
+            "train_seconds": trained["train_seconds"],
+            "seeds": seeds,
+            "seed_base": seed_base,
+        }
         write_json_atomic(result_file, summary)
         results[row] = _kept(summary, kept)
-    report = {"config": config, "steps": with_steps(base, steps).train.steps, "demos_per_task": demos,
-              "episodes_per_task": episodes, "max_steps": max_steps, "tasks": tasks, "seeds": seeds,
-              "collisions": collisions,
-              "seed_base": seed_base, "rows": results}
+    report = {
+        "config": config,
+        "steps": with_steps(base, steps).train.steps,
+        "demos_per_task": demos,
+        "episodes_per_task": episodes,
+        "max_steps": max_steps,
+        "tasks": tasks,
+        "seeds": seeds,
+        "collisions": collisions,
+        "seed_base": seed_base,
+        "rows": results,
+    }
     write_json_atomic(out / "table1.json", report)
     write_atomic(out / "table1.md", to_markdown(report) + "\n")
     # The rows as grouped bars beside the paper's best row (`experact compare` draws the same).
-    compare.plot(compare.compare({ROW_NAMES[row]: summary for row, summary in results.items()},
-                                 paper_row="multi_lang"), out / "table1.png")
+    compare.plot(
+        compare.compare(
+            {ROW_NAMES[row]: summary for row, summary in results.items()}, paper_row="multi_lang"
+        ),
+        out / "table1.png",
+    )
     if keep is not None:
         Path(keep).mkdir(parents=True, exist_ok=True)
         for name in ("table1.json", "table1.md", "table1.png"):
@@ -100,8 +144,16 @@ def _kept(summary: dict, kept: list[Path]) -> dict:
     return summary
 
 
-def _finished(result_file: Path, config_name: str, steps: int, tasks: list[str], episodes: int, max_steps: int,
-              seeds: str, collisions: str) -> dict | None:
+def _finished(
+    result_file: Path,
+    config_name: str,
+    steps: int,
+    tasks: list[str],
+    episodes: int,
+    max_steps: int,
+    seeds: str,
+    collisions: str,
+) -> dict | None:
     """A row's results from an earlier run when they answer this one: the same configuration and
     steps, evaluated on the same tasks, episodes, step limit, seed set and collision rule (results
     from before the rule was recorded were made under "predicted")."""
@@ -109,11 +161,15 @@ def _finished(result_file: Path, config_name: str, steps: int, tasks: list[str],
         return None
     summary = json.loads(result_file.read_text())
     identity = summary.get("agent_identity", {})
-    same = (identity.get("config") == config_name and identity.get("steps") == steps
-            and summary.get("seeds") == seeds and summary.get("max_steps") == max_steps
-            and summary.get("collisions", "predicted") == collisions
-            and set(summary.get("tasks", {})) == set(tasks)
-            and all(row.get("episodes") == episodes for row in summary["tasks"].values()))
+    same = (
+        identity.get("config") == config_name
+        and identity.get("steps") == steps
+        and summary.get("seeds") == seeds
+        and summary.get("max_steps") == max_steps
+        and summary.get("collisions", "predicted") == collisions
+        and set(summary.get("tasks", {})) == set(tasks)
+        and all(row.get("episodes") == episodes for row in summary["tasks"].values())
+    )
     return summary if same else None
 
 
@@ -131,13 +187,17 @@ def to_markdown(report: dict) -> str:
             mean = f"**{100 * summary['mean']:.1f}** ({paper[-1]:g})"
         else:
             cells, mean = ours, f"**{100 * summary['mean']:.1f}**"
-        lines.append(f"| {ROW_NAMES[row]} | " + " | ".join(cells) + f" | {mean} | {100 * low:.0f}-{100 * high:.0f}% |")
+        lines.append(
+            f"| {ROW_NAMES[row]} | " + " | ".join(cells) + f" | {mean} | {100 * low:.0f}-{100 * high:.0f}% |"
+        )
     decodings = sorted({json.dumps(s.get("decoding"), sort_keys=True) for s in report["rows"].values()})
     lines.append("")
-    lines.append(f"Ours (paper's in brackets), success % over {report['episodes_per_task']} held-out episodes per "
-                 f"task on the {report.get('seeds', 'selection')} seeds, {report['demos_per_task']} demos per task, "
-                 f"{report['steps']} training steps per row, config `{report['config']}`, each row's first phrasing, "
-                 f"at most {report['max_steps']} steps per episode; decoding {', '.join(decodings)}; collisions "
-                 f"{report.get('collisions', 'predicted')} (ignored: every action ignores them, as the authors' agent "
-                 f"acts and the paper's figures were made; predicted: the agent's own flag).")
+    lines.append(
+        f"Ours (paper's in brackets), success % over {report['episodes_per_task']} held-out episodes per "
+        f"task on the {report.get('seeds', 'selection')} seeds, {report['demos_per_task']} demos per task, "
+        f"{report['steps']} training steps per row, config `{report['config']}`, each row's first phrasing, "
+        f"at most {report['max_steps']} steps per episode; decoding {', '.join(decodings)}; collisions "
+        f"{report.get('collisions', 'predicted')} (ignored: every action ignores them, as the authors' agent "
+        f"acts and the paper's figures were made; predicted: the agent's own flag)."
+    )
     return "\n".join(lines)

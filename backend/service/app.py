@@ -3,8 +3,8 @@ the lifespan opens once (database, agent, episode workers, viewer) and closes at
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from contextlib import asynccontextmanager
-from typing import Callable
 from pathlib import Path
 
 from fastapi import FastAPI, Request
@@ -13,8 +13,8 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 
-from backend.service.routers import episodes, health, pages, predict, skills, viewer
 from backend.service.resources import Services, close_services, open_services
+from backend.service.routers import episodes, health, pages, predict, skills, viewer
 from backend.service.security import BodySizeLimit, SecurityHeaders
 from backend.service.settings import Settings
 from db import DatabaseError
@@ -22,8 +22,9 @@ from db import DatabaseError
 FRONTEND = Path(__file__).resolve().parents[2] / "frontend"  # backend/service/ -> the repository
 
 
-def create_app(settings: Settings | None = None, on_ready: Callable[[Services], None] | None = None,
-               agents=None) -> FastAPI:
+def create_app(
+    settings: Settings | None = None, on_ready: Callable[[Services], None] | None = None, agents=None
+) -> FastAPI:
     """`agents`: {name: Agent} already loaded (else the lifespan loads those `settings` names)."""
     settings = settings or Settings.from_env()
     settings.validate()
@@ -40,11 +41,16 @@ def create_app(settings: Settings | None = None, on_ready: Callable[[Services], 
 
     # Swagger UI and ReDoc from the assets fastapi-offline installs, never a CDN: /docs and /redoc
     # render on a machine without a network, as the lab machines are.
-    app = FastAPIOffline(title="Ex-PerAct workbench", version="0.1.0", lifespan=lifespan,
-                         favicon_url="/favicon.ico", static_url="/static-docs",
-                         description="Skill codes of a language-conditioned manipulation agent: predict, live "
-                                     "episodes, word clouds, 3D viewer. See docs/api.md.\n\n"
-                                     "[Back to the dashboard](/) · [Live](/live) · [Episodes](/history)")
+    app = FastAPIOffline(
+        title="Ex-PerAct workbench",
+        version="0.1.0",
+        lifespan=lifespan,
+        favicon_url="/favicon.ico",
+        static_url="/static-docs",
+        description="Skill codes of a language-conditioned manipulation agent: predict, live "
+        "episodes, word clouds, 3D viewer. See docs/api.md.\n\n"
+        "[Back to the dashboard](/) · [Live](/live) · [Episodes](/history)",
+    )
     app.state.settings = settings
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(SecurityHeaders)  # outermost: the 413 above carries them too
@@ -70,7 +76,12 @@ def _validation_error(error: dict) -> dict:
     message = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
     if error.get("type") == "string_unicode":  # pydantic's words for a lone surrogate read as a parser's
         message = "not valid Unicode (the text holds a lone surrogate)"
-    loc = [part if isinstance(part, int) else str(part).encode("utf-8", "backslashreplace").decode("utf-8")[:80]
-           for part in error.get("loc", ())]
-    return {"loc": loc, "msg": message.encode("utf-8", "backslashreplace").decode("utf-8"),
-            "type": error.get("type", "value_error")}
+    loc = [
+        part if isinstance(part, int) else str(part).encode("utf-8", "backslashreplace").decode("utf-8")[:80]
+        for part in error.get("loc", ())
+    ]
+    return {
+        "loc": loc,
+        "msg": message.encode("utf-8", "backslashreplace").decode("utf-8"),
+        "type": error.get("type", "value_error"),
+    }

@@ -74,9 +74,9 @@ def _complete(data: bytes, field: str, width: int, height: int, depth: int, colo
     every row."""
     chunks, offset = [], 8
     while offset + 8 <= len(data):
-        length, kind = struct.unpack(">I4s", data[offset:offset + 8])
+        length, kind = struct.unpack(">I4s", data[offset : offset + 8])
         if kind == b"IDAT":
-            chunks.append(data[offset + 8:offset + 8 + length])
+            chunks.append(data[offset + 8 : offset + 8 + length])
         offset += 12 + length
         if kind == b"IEND":
             break
@@ -87,7 +87,9 @@ def _complete(data: bytes, field: str, width: int, height: int, depth: int, colo
     except zlib.error:
         raise CodecError(f"{field} has corrupt PNG image data") from None
     if got < row * height:
-        raise CodecError(f"{field} holds image data for {got // row} of the {height} rows its header declares")
+        raise CodecError(
+            f"{field} holds image data for {got // row} of the {height} rows its header declares"
+        )
 
 
 def _open_png(data: bytes, field: str, shape: tuple[int, int] | None) -> Image.Image:
@@ -117,7 +119,9 @@ def decode_depth(depth: dict, shape: tuple[int, int], field: str) -> np.ndarray:
     if encoding == "float32":
         expected = shape[0] * shape[1] * 4
         if len(raw) != expected:
-            raise CodecError(f"{field} has {len(raw)} bytes; a {shape[0]} x {shape[1]} float32 depth map has {expected}")
+            raise CodecError(
+                f"{field} has {len(raw)} bytes; a {shape[0]} x {shape[1]} float32 depth map has {expected}"
+            )
         values = np.frombuffer(raw, dtype="<f4").reshape(shape).astype(np.float32)
     elif encoding == "png16_mm":
         if png_header(raw, field)[2:] != (16, 0):
@@ -139,21 +143,33 @@ def decode_observation(payload: dict, image_size: int | None = None) -> Observat
     for name, camera in payload["cameras"].items():
         rgb = decode_rgb(camera["rgb_png"], f"observation.cameras.{name}.rgb_png", shape)
         depth = decode_depth(camera["depth"], rgb.shape[:2], f"observation.cameras.{name}.depth")
-        cameras[name] = CameraFrame(rgb=rgb, depth=depth, intrinsics=np.asarray(camera["intrinsics"], dtype=np.float64),
-                                    extrinsics=np.asarray(camera["extrinsics"], dtype=np.float64))
-    return Observation(cameras=cameras, gripper_pose=np.asarray(payload["gripper_pose"], dtype=np.float64),
-                       gripper_open=float(payload["gripper_open"]),
-                       finger_positions=np.asarray(payload["finger_positions"], dtype=np.float64),
-                       timestep=int(payload["timestep"]))
+        cameras[name] = CameraFrame(
+            rgb=rgb,
+            depth=depth,
+            intrinsics=np.asarray(camera["intrinsics"], dtype=np.float64),
+            extrinsics=np.asarray(camera["extrinsics"], dtype=np.float64),
+        )
+    return Observation(
+        cameras=cameras,
+        gripper_pose=np.asarray(payload["gripper_pose"], dtype=np.float64),
+        gripper_open=float(payload["gripper_open"]),
+        finger_positions=np.asarray(payload["finger_positions"], dtype=np.float64),
+        timestep=int(payload["timestep"]),
+    )
 
 
 def encode_observation(observation: Observation, depth_encoding: str = "float32") -> dict:
     """An Observation -> the API's JSON (what a client of `/predict` sends)."""
     return {
-        "cameras": {name: {"rgb_png": encode_rgb(frame.rgb), "depth": encode_depth(frame.depth, depth_encoding),
-                           "intrinsics": np.asarray(frame.intrinsics).tolist(),
-                           "extrinsics": np.asarray(frame.extrinsics).tolist()}
-                    for name, frame in observation.cameras.items()},
+        "cameras": {
+            name: {
+                "rgb_png": encode_rgb(frame.rgb),
+                "depth": encode_depth(frame.depth, depth_encoding),
+                "intrinsics": np.asarray(frame.intrinsics).tolist(),
+                "extrinsics": np.asarray(frame.extrinsics).tolist(),
+            }
+            for name, frame in observation.cameras.items()
+        },
         "gripper_pose": np.asarray(observation.gripper_pose).tolist(),
         "gripper_open": float(observation.gripper_open),
         "finger_positions": np.asarray(observation.finger_positions).tolist(),

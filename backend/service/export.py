@@ -47,9 +47,15 @@ def episode_frames(store, episode_id: int, steps: int) -> dict[int, dict[str, by
 
 def to_json(episode: dict, steps: list[dict], frames: dict[int, dict[str, bytes]]) -> dict:
     """Everything the log holds of the episode; frames as base64 PNG by step and camera."""
-    return {"format": FORMAT, "episode": episode, "steps": steps,
-            "frames": {str(t): {camera: base64.b64encode(png).decode() for camera, png in by_camera.items()}
-                       for t, by_camera in sorted(frames.items())}}
+    return {
+        "format": FORMAT,
+        "episode": episode,
+        "steps": steps,
+        "frames": {
+            str(t): {camera: base64.b64encode(png).decode() for camera, png in by_camera.items()}
+            for t, by_camera in sorted(frames.items())
+        },
+    }
 
 
 def to_hdf5(episode: dict, steps: list[dict], frames: dict[int, dict[str, bytes]]) -> bytes:
@@ -64,7 +70,9 @@ def to_hdf5(episode: dict, steps: list[dict], frames: dict[int, dict[str, bytes]
         for camera in CAMERA_NAMES:
             ts = [t for t in sorted(frames) if camera in frames[t]]
             if ts and ts == list(range(len(ts))):  # a full run of frames from t = 0
-                stack = np.stack([np.asarray(Image.open(io.BytesIO(frames[t][camera])).convert("RGB")) for t in ts])
+                stack = np.stack(
+                    [np.asarray(Image.open(io.BytesIO(frames[t][camera])).convert("RGB")) for t in ts]
+                )
                 images.create_dataset(camera, data=stack, compression="gzip", compression_opts=4)
         actions = [step["action"] for step in steps]
         group = f.create_group("action")
@@ -73,7 +81,9 @@ def to_hdf5(episode: dict, steps: list[dict], frames: dict[int, dict[str, bytes]
         group["gripper_open"] = np.asarray([bool(a["gripper_open"]) for a in actions], dtype=bool)
         group["ignore_collisions"] = np.asarray([bool(a["ignore_collisions"]) for a in actions], dtype=bool)
         skill = f.create_group("skill")
-        skill["code"] = np.asarray([-1 if s["skill_code"] is None else s["skill_code"] for s in steps], dtype=np.int32)
+        skill["code"] = np.asarray(
+            [-1 if s["skill_code"] is None else s["skill_code"] for s in steps], dtype=np.int32
+        )
         skill["forced"] = np.asarray([bool(s["forced"]) for s in steps], dtype=bool)
         strings = h5py.string_dtype()
         step = f.create_group("step")

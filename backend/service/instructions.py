@@ -26,13 +26,47 @@ from sim.objects import COLOR_NAMES
 from sim.tasks import TASK_NAMES, get_task
 from sim.tasks.slide_block_to_color_target import TARGET_NAMES
 
-NUMBER_WORDS = {"one": "1", "two": "2", "three": "3", "four": "4", "five": "5", "six": "6", "seven": "7",
-                "eight": "8", "nine": "9", "ten": "10", "single": "1", "pair": "2", "couple": "2"}
-SYNONYMS = {"press": "push", "cube": "block", "cubes": "blocks", "highest": "top", "upper": "top",
-            "uppermost": "top", "topmost": "top", "lowest": "bottom", "lower": "bottom", "bottommost": "bottom",
-            "centre": "middle", "center": "middle", "faucet": "tap", "valve": "tap", "lightbulb": "bulb",
-            "beef": "steak", "square": "target", "shut": "close", "seal": "close", "drawers": "drawer",
-            "buttons": "button", "jars": "jar", "taps": "tap", "bulbs": "bulb"}
+NUMBER_WORDS = {
+    "one": "1",
+    "two": "2",
+    "three": "3",
+    "four": "4",
+    "five": "5",
+    "six": "6",
+    "seven": "7",
+    "eight": "8",
+    "nine": "9",
+    "ten": "10",
+    "single": "1",
+    "pair": "2",
+    "couple": "2",
+}
+SYNONYMS = {
+    "press": "push",
+    "cube": "block",
+    "cubes": "blocks",
+    "highest": "top",
+    "upper": "top",
+    "uppermost": "top",
+    "topmost": "top",
+    "lowest": "bottom",
+    "lower": "bottom",
+    "bottommost": "bottom",
+    "centre": "middle",
+    "center": "middle",
+    "faucet": "tap",
+    "valve": "tap",
+    "lightbulb": "bulb",
+    "beef": "steak",
+    "square": "target",
+    "shut": "close",
+    "seal": "close",
+    "drawers": "drawer",
+    "buttons": "button",
+    "jars": "jar",
+    "taps": "tap",
+    "bulbs": "bulb",
+}
 # The words that name each task (after SYNONYMS); every phrasing of a task has one of them
 # (tests/backend/test_instructions.py keeps it so).
 TASK_WORDS = {
@@ -50,10 +84,10 @@ COLOR_WORDS = frozenset(COLOR_NAMES) | frozenset(TARGET_NAMES)  # RLBench's 20 a
 # What a match score is, for the pages and the answer: one sentence.
 SCORE_MEANING = {
     "words": "the share of words the instruction and the variation's closest phrasing have in common (Jaccard): "
-             "1 is the same words, 0 none",
+    "1 is the same words, 0 none",
     "words+encoder": "half the share of words the instruction and the variation's closest phrasing have in common "
-                     "(Jaccard), half how alike the sentence is to the task's phrasings (cosine of the text "
-                     "encoder's features): 1 is the same sentence",
+    "(Jaccard), half how alike the sentence is to the task's phrasings (cosine of the text "
+    "encoder's features): 1 is the same sentence",
 }
 
 
@@ -103,13 +137,22 @@ def _phrasings() -> list[tuple[str, int, str, frozenset[str]]]:
 def variation_words() -> dict[str, dict[int, frozenset[str]]]:
     """Per task and variation, the words that name it (colours, counts, drawers, sides, meats: the
     values that fill its templates), normalised."""
-    return {name: {v: frozenset(w for value in get_task(name).variation_words(v) for w in normalised_words(str(value)))
-                   for v in range(get_task(name).variation_count())} for name in TASK_NAMES}
+    return {
+        name: {
+            v: frozenset(
+                w for value in get_task(name).variation_words(v) for w in normalised_words(str(value))
+            )
+            for v in range(get_task(name).variation_count())
+        }
+        for name in TASK_NAMES
+    }
 
 
 def naming_words() -> frozenset[str]:
     """Every word that names some variation of some task."""
-    return frozenset(w for by_variation in variation_words().values() for words in by_variation.values() for w in words)
+    return frozenset(
+        w for by_variation in variation_words().values() for words in by_variation.values() for w in words
+    )
 
 
 def _kind(word: str) -> str:
@@ -131,19 +174,25 @@ def unmet_words(instruction: str, task: str, variation: int) -> list[str]:
     variation of the task has it), and each the variation names that the instruction does not ask
     for. The honest side of a match: said before the episode runs, kept with it."""
     kinds = _kinds(task)  # "on top of the jar" names no drawer: only words of the task's own kinds count
-    asked = [w for w in dict.fromkeys(normalised_words(instruction)) if w in naming_words() and _kind(w) in kinds]
+    asked = [
+        w for w in dict.fromkeys(normalised_words(instruction)) if w in naming_words() and _kind(w) in kinds
+    ]
     own = variation_words()[task][variation]
     text = get_task(task).instructions(variation)[0]
     notes = []
     for word in asked:
         if word not in own:
             anywhere = any(word in v for v in variation_words()[task].values())
-            notes.append(f"the instruction names {word!r}, which {task} variation {variation} ({text!r}) does not "
-                         "have" + ("" if anywhere else f"; no {task} variation has it"))
+            notes.append(
+                f"the instruction names {word!r}, which {task} variation {variation} ({text!r}) does not "
+                "have" + ("" if anywhere else f"; no {task} variation has it")
+            )
     if asked:  # an instruction that names nothing leaves the choice to the variation: nothing to warn
         for word in sorted(own - set(asked)):
-            notes.append(f"{task} variation {variation} ({text!r}) also names {word!r}, which the instruction does "
-                         "not ask for")
+            notes.append(
+                f"{task} variation {variation} ({text!r}) also names {word!r}, which the instruction does "
+                "not ask for"
+            )
     return notes
 
 
@@ -202,7 +251,7 @@ def match_instruction(instruction: str, task: str | None = None, encoder=None) -
         for (name, _), cosine in zip(_task_phrasings(), cosines):
             task_cosine[name] = max(task_cosine.get(name, 0.0), cosine)
     best: dict[tuple[str, int], Candidate] = {}
-    for name, variation, phrasing, phrasing_words in rows:
+    for name, variation, _phrasing, phrasing_words in rows:
         if task is not None and name != task:
             continue
         overlap = len(words & phrasing_words) / max(1, len(words | phrasing_words))
@@ -223,7 +272,15 @@ def match_instruction(instruction: str, task: str | None = None, encoder=None) -
         raise NoMatchingTaskError(
             f"no word of {instruction[:80]!r} names {what}; a shared 'the' or 'table' is not a match; "
             f"did you mean: " + "; ".join(f"'{s.instruction}'" for s in suggestions),
-            tuple(s.instruction for s in suggestions))
+            tuple(s.instruction for s in suggestions),
+        )
     runner_up = next((c for c in ranked if c.task != chosen.task), None)
-    return Match(chosen.task, chosen.variation, chosen.instruction, chosen.score, runner_up,
-                 "words+encoder" if use_encoder else "words", tuple(sorted(shared[chosen.task])))
+    return Match(
+        chosen.task,
+        chosen.variation,
+        chosen.instruction,
+        chosen.score,
+        runner_up,
+        "words+encoder" if use_encoder else "words",
+        tuple(sorted(shared[chosen.task])),
+    )

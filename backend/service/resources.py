@@ -71,8 +71,8 @@ class Services:
     viewer: object | None  # backend.service.viewer.Viewer when enabled
     # step probes replay episodes in their own simulators: at most this many at once
     probe_slots: threading.BoundedSemaphore = field(default_factory=lambda: threading.BoundedSemaphore(2))
-    lease: "Lease | None" = None  # this server's row in the log's servers table and its token
-    heartbeat: "Heartbeat | None" = None
+    lease: Lease | None = None  # this server's row in the log's servers table and its token
+    heartbeat: Heartbeat | None = None
     lease_lost: threading.Event = field(default_factory=threading.Event)  # a peer swept this server as gone
 
     @property
@@ -100,19 +100,28 @@ class Services:
         return self.viewer.url if self.viewer is not None else None
 
 
-def _serve(store: Store, settings: Settings, name: str, agent: Agent, lease: Lease,
-           lease_lost: threading.Event) -> ServedAgent:
+def _serve(
+    store: Store, settings: Settings, name: str, agent: Agent, lease: Lease, lease_lost: threading.Event
+) -> ServedAgent:
     info = model_info(agent)
     identity = dict(info)
     if agent.trained_steps:  # its checkpoint file's hash ties this run to the checkpoint's evaluation runs
         from sim.files import file_sha256
 
         identity["sha256"] = file_sha256(agent.source)
-    run_id = store.ensure_run(f"serve:{agent.source}:{info['text_encoder']['fingerprint']}", agent.source, identity)
+    run_id = store.ensure_run(
+        f"serve:{agent.source}:{info['text_encoder']['fingerprint']}", agent.source, identity
+    )
     seed_skill_log(store, agent)
     runs = (run_id, *store.runs_of_checkpoint(identity["sha256"])) if "sha256" in identity else (run_id,)
-    runner = EpisodeRunner(store, agent, workers=settings.workers, max_queue=settings.max_queue, lease=lease,
-                           lease_lost=lease_lost)
+    runner = EpisodeRunner(
+        store,
+        agent,
+        workers=settings.workers,
+        max_queue=settings.max_queue,
+        lease=lease,
+        lease_lost=lease_lost,
+    )
     runner.start()
     return ServedAgent(name, agent, run_id, tuple(sorted(set(runs))), runner, sibling(agent))
 
@@ -139,7 +148,9 @@ def open_services(settings: Settings, agents: dict[str, Agent] | None = None) ->
 
     # the phrasings' sentence features for task=auto, off the request path (seconds on a CPU)
     for agent in {id(agent.encoder): agent for agent in agents.values()}.values():
-        threading.Thread(target=instructions.warm, args=(agent.encoder,), name="match-warm", daemon=True).start()
+        threading.Thread(
+            target=instructions.warm, args=(agent.encoder,), name="match-warm", daemon=True
+        ).start()
     view = None
     if settings.viewer:
         from backend.service.viewer import Viewer
@@ -174,9 +185,21 @@ class Heartbeat:
     the limit and a beat, whoever starts next). A beat that finds this server's own lease gone (a peer
     swept it while it was paused) sets `lost`: the server then takes no more work and says so."""
 
-    def __init__(self, store: Store, lease: Lease, lost: threading.Event, every_s: float = HEARTBEAT_S,
-                 stale_after_s: float = STALE_AFTER_S):
-        self.store, self.lease, self.lost, self.every_s, self.stale_after_s = store, lease, lost, every_s, stale_after_s
+    def __init__(
+        self,
+        store: Store,
+        lease: Lease,
+        lost: threading.Event,
+        every_s: float = HEARTBEAT_S,
+        stale_after_s: float = STALE_AFTER_S,
+    ):
+        self.store, self.lease, self.lost, self.every_s, self.stale_after_s = (
+            store,
+            lease,
+            lost,
+            every_s,
+            stale_after_s,
+        )
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="server-heartbeat", daemon=True)
 
@@ -191,8 +214,11 @@ class Heartbeat:
         while not self._stop.wait(self.every_s) and not self.lost.is_set():
             try:
                 if not self.store.beat(self.lease):
-                    log.error("server %d lost its lease: a peer found it silent and failed its episodes; it takes "
-                              "no more work", self.lease.server_id)
+                    log.error(
+                        "server %d lost its lease: a peer found it silent and failed its episodes; it takes "
+                        "no more work",
+                        self.lease.server_id,
+                    )
                     self.lost.set()
                     return
                 swept = self.store.mark_interrupted(self.lease, self.stale_after_s)

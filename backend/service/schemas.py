@@ -32,13 +32,12 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
-
-
 def _square(n: int):
     def check(rows: list[list[float]]) -> list[list[float]]:
         if len(rows) != n or any(len(row) != n for row in rows):
             raise ValueError(f"must be {n} x {n}")
         return rows
+
     return AfterValidator(check)
 
 
@@ -47,8 +46,9 @@ Instruction = Annotated[str, Field(max_length=100_000), AfterValidator(clean_ins
 
 
 class DepthIn(Strict):
-    encoding: Literal["float32", "png16_mm"] = Field(description="float32: raw little-endian float32 metres; "
-                                                                  "png16_mm: 16-bit grayscale PNG in millimetres")
+    encoding: Literal["float32", "png16_mm"] = Field(
+        description="float32: raw little-endian float32 metres; png16_mm: 16-bit grayscale PNG in millimetres"
+    )
     data: str = Field(description="base64")
 
 
@@ -78,8 +78,10 @@ class ObservationIn(Strict):
     def _pose(cls, value):
         low, high = np.asarray(SCENE_BOUNDS[:3]) - POSE_MARGIN_M, np.asarray(SCENE_BOUNDS[3:]) + POSE_MARGIN_M
         if not np.all((low <= value[:3]) & (value[:3] <= high)):
-            raise ValueError(f"gripper_pose's position must lie within the scene bounds plus {POSE_MARGIN_M} m: "
-                             f"x {low[0]:g}..{high[0]:g}, y {low[1]:g}..{high[1]:g}, z {low[2]:g}..{high[2]:g} metres")
+            raise ValueError(
+                f"gripper_pose's position must lie within the scene bounds plus {POSE_MARGIN_M} m: "
+                f"x {low[0]:g}..{high[0]:g}, y {low[1]:g}..{high[1]:g}, z {low[2]:g}..{high[2]:g} metres"
+            )
         if not abs(float(np.linalg.norm(value[3:])) - 1.0) <= 0.01:
             raise ValueError("gripper_pose's quaternion (qx, qy, qz, qw) must have unit length (within 0.01)")
         return value
@@ -88,22 +90,28 @@ class ObservationIn(Strict):
     @classmethod
     def _fingers(cls, value):
         if not all(-FINGER_MARGIN_M <= v <= FINGER_OPEN_M + FINGER_MARGIN_M for v in value):
-            raise ValueError(f"finger_positions are each finger's joint in metres: 0 (closed) to {FINGER_OPEN_M} "
-                             f"(open), within {FINGER_MARGIN_M} m")
+            raise ValueError(
+                f"finger_positions are each finger's joint in metres: 0 (closed) to {FINGER_OPEN_M} "
+                f"(open), within {FINGER_MARGIN_M} m"
+            )
         return value
 
 
 AGENT_NAME = r"^[A-Za-z0-9._-]{1,64}$"
-AgentField = Field(default=None, pattern=AGENT_NAME, description="which of the server's agents (GET /agents) acts; "
-                                                                 "left out, the default one")
+AgentField = Field(
+    default=None,
+    pattern=AGENT_NAME,
+    description="which of the server's agents (GET /agents) acts; left out, the default one",
+)
 
 
 class PredictIn(Strict):
     instruction: Instruction
     observation: ObservationIn
     agent: str | None = AgentField
-    force_code: StrictInt | None = Field(default=None, ge=0, le=MAX_CODE,
-                                         description="force this skill code into the bottom level")
+    force_code: StrictInt | None = Field(
+        default=None, ge=0, le=MAX_CODE, description="force this skill code into the bottom level"
+    )
 
 
 class WhatIfIn(Strict):
@@ -126,9 +134,12 @@ class PredictOut(BaseModel):
     skill_code: int | None
     trace: dict
     timing_ms: dict[str, float]
-    warnings: list[str] = Field(default=[], description="what the agent may have misread or cannot do: a word "
-                                                        "that mixes letters of two scripts, a colour or count "
-                                                        "the variation run does not have")
+    warnings: list[str] = Field(
+        default=[],
+        description="what the agent may have misread or cannot do: a word "
+        "that mixes letters of two scripts, a colour or count "
+        "the variation run does not have",
+    )
 
 
 class EpisodeIn(Strict):
@@ -152,7 +163,9 @@ class MatchOut(MatchCandidate):
     runner_up: MatchCandidate | None
     method: str = Field(description="words, or words+encoder where the agent reads a pretrained text encoder")
     score_meaning: str = Field(description="what the score measures, in one sentence (0 to 1)")
-    shared_words: list[str] = Field(description="the instruction's words that name this task (drawer, jar, button, ...)")
+    shared_words: list[str] = Field(
+        description="the instruction's words that name this task (drawer, jar, button, ...)"
+    )
 
 
 class EpisodeQueued(BaseModel):
@@ -162,12 +175,17 @@ class EpisodeQueued(BaseModel):
     variation: int
     seed: int
     instruction: str
-    variation_instruction: str | None = Field(description="the variation's own words, which the episode is scored on")
+    variation_instruction: str | None = Field(
+        description="the variation's own words, which the episode is scored on"
+    )
     agent: str = Field(description="the agent that runs it")
     match: MatchOut | None = Field(description="how task=auto chose the task and variation; null when named")
-    warnings: list[str] = Field(default=[], description="what the agent may have misread or cannot do: a word "
-                                                        "that mixes letters of two scripts, a colour or count "
-                                                        "the variation run does not have")
+    warnings: list[str] = Field(
+        default=[],
+        description="what the agent may have misread or cannot do: a word "
+        "that mixes letters of two scripts, a colour or count "
+        "the variation run does not have",
+    )
 
 
 class ViewerIn(Strict):

@@ -50,9 +50,17 @@ class BodySizeLimit:
         # Connection: close, so the server stops reading the rest of a body it has refused (an
         # endless chunked one would be read for as long as it is sent)
         body = f'{{"detail": "request body larger than {self.max_bytes} bytes"}}'.encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
 
@@ -61,9 +69,12 @@ class BodySizeLimit:
 # server (and the viewer's frame, a port of its own on the same host), data: images (the frames).
 SECURITY_HEADERS = [
     (b"x-content-type-options", b"nosniff"),
-    (b"content-security-policy", b"default-src 'self'; img-src 'self' data: blob:; style-src 'self' 'unsafe-inline'; "
-                                 b"script-src 'self' 'unsafe-inline'; frame-src *; connect-src 'self' ws: wss:; "
-                                 b"object-src 'none'; base-uri 'self'"),
+    (
+        b"content-security-policy",
+        b"default-src 'self'; img-src 'self' data: blob:; style-src 'self' 'unsafe-inline'; "
+        b"script-src 'self' 'unsafe-inline'; frame-src *; connect-src 'self' ws: wss:; "
+        b"object-src 'none'; base-uri 'self'",
+    ),
 ]
 
 
@@ -80,8 +91,13 @@ class SecurityHeaders:
         async def with_headers(message: dict) -> None:
             if message["type"] == "http.response.start":
                 present = {name.lower() for name, _ in message.get("headers", [])}
-                message = {**message, "headers": [*message.get("headers", []),
-                                                  *[(k, v) for k, v in SECURITY_HEADERS if k not in present]]}
+                message = {
+                    **message,
+                    "headers": [
+                        *message.get("headers", []),
+                        *[(k, v) for k, v in SECURITY_HEADERS if k not in present],
+                    ],
+                }
             await send(message)
 
         await self.app(scope, receive, with_headers)
@@ -94,4 +110,6 @@ def require_token(request: Request) -> None:
         return
     given = request.headers.get("authorization", "")
     if not given.startswith("Bearer ") or not secrets.compare_digest(given[7:].encode(), token.encode()):
-        raise HTTPException(status_code=401, detail="missing or wrong API token (send Authorization: Bearer <token>)")
+        raise HTTPException(
+            status_code=401, detail="missing or wrong API token (send Authorization: Bearer <token>)"
+        )

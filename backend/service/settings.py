@@ -44,7 +44,9 @@ class Settings:
     host: str = "127.0.0.1"
     port: int = 8000
     db_url: str = DEFAULT_DB_URL
-    checkpoint: str | None = None  # the one agent to serve; None: every shipped one (CHECKPOINTS), else untrained
+    checkpoint: str | None = (
+        None  # the one agent to serve; None: every shipped one (CHECKPOINTS), else untrained
+    )
     checkpoints: tuple[str, ...] = ()  # several agents, side by side (the first is the default)
     untrained_config: str | None = None  # serve a random-init agent of this config (tests, demos)
     workers: int = 2  # simulator worker threads for live episodes
@@ -56,15 +58,17 @@ class Settings:
     run_name: str = "serve"
 
     @classmethod
-    def from_env(cls, **values) -> "Settings":
+    def from_env(cls, **values) -> Settings:
         token = os.environ.get("EXPERACT_API_TOKEN") or None
         limit = int(os.environ.get("EXPERACT_MAX_BODY_BYTES", DEFAULT_MAX_BODY_BYTES))
         return cls(api_token=token, max_body_bytes=limit, **values)
 
     def validate(self) -> None:
         if not is_loopback(self.host) and not self.api_token:
-            raise ValueError(f"binding {self.host} exposes the service beyond this machine: set "
-                             "EXPERACT_API_TOKEN so that every mutating request must carry it")
+            raise ValueError(
+                f"binding {self.host} exposes the service beyond this machine: set "
+                "EXPERACT_API_TOKEN so that every mutating request must carry it"
+            )
         if self.workers < 1 or self.max_queue < 1:
             raise ValueError("workers and max_queue must be at least 1")
         if self.max_body_bytes < 1024:
@@ -111,13 +115,21 @@ def load_agents(settings: Settings) -> dict[str, Agent]:
 def untrained_agent(config_name: str) -> Agent:
     config = get_config(config_name).with_ablation("multi_lang")
     torch.manual_seed(0)  # the same untrained agent every start
-    return Agent(ExPerActNet(config.model), config, load_text_encoder(config.model), source=UNTRAINED, trained_steps=0)
+    return Agent(
+        ExPerActNet(config.model), config, load_text_encoder(config.model), source=UNTRAINED, trained_steps=0
+    )
 
 
 def sibling(agent: Agent) -> Agent:
     """Another agent over the same (read-only) network: own history, own buffers."""
-    return Agent(agent.net, agent.config, agent.encoder, source=agent.source, trained_steps=agent.trained_steps,
-                 decoding=agent.decoding)
+    return Agent(
+        agent.net,
+        agent.config,
+        agent.encoder,
+        source=agent.source,
+        trained_steps=agent.trained_steps,
+        decoding=agent.decoding,
+    )
 
 
 def public_path(value: str) -> str:
@@ -140,12 +152,20 @@ def model_info(agent: Agent) -> dict:
     if sep and kind == "file":
         identity["source"] = f"file:{public_path(where)}"
     return {
-        "config": agent.config.name, "bottom_level": cfg.policy, "bottom_level_name": POLICY_NAMES[cfg.policy],
+        "config": agent.config.name,
+        "bottom_level": cfg.policy,
+        "bottom_level_name": POLICY_NAMES[cfg.policy],
         "action_resolution_m": agent.net.policy.action_resolution(),
-        "trained": agent.trained_steps > 0, "trained_steps": agent.trained_steps,
-        "source": public_path(agent.source), "codebook_size": agent.codebook_size, "image_size": cfg.image_size,
-        "use_skill": cfg.use_skill, "use_language": cfg.use_language, "text_encoder": identity,
-        "decoding": agent.decoding.to_dict(), "success": card_success(agent),
+        "trained": agent.trained_steps > 0,
+        "trained_steps": agent.trained_steps,
+        "source": public_path(agent.source),
+        "codebook_size": agent.codebook_size,
+        "image_size": cfg.image_size,
+        "use_skill": cfg.use_skill,
+        "use_language": cfg.use_language,
+        "text_encoder": identity,
+        "decoding": agent.decoding.to_dict(),
+        "success": card_success(agent),
     }
 
 
@@ -164,6 +184,9 @@ def card_success(agent: Agent) -> dict | None:
     for key in ("report", "report_predicted_collisions", "report_ignored_collisions"):
         entry = card.get(key)
         if isinstance(entry, dict) and isinstance(entry.get("mean"), (int, float)):
-            found[key] = {"mean": entry["mean"], "collisions": entry.get("collisions", "predicted"),
-                          "episodes": entry.get("episodes")}
+            found[key] = {
+                "mean": entry["mean"],
+                "collisions": entry.get("collisions", "predicted"),
+                "episodes": entry.get("episodes"),
+            }
     return found or None

@@ -41,8 +41,10 @@ def replay_to(env: TaskEnv, agent: Agent, episode: dict, t: int) -> Observation:
         agent.advance(observation, step["skill_code"])
         result = env.step(Action.from_dict(step["action"]))
         if result.failure is not None:  # the logged episode went on, so the replay has diverged
-            raise ReplayError(f"replaying step {step['t']} of episode {episode['id']} failed "
-                              f"({result.failure.value}): the replay does not reach step {t}")
+            raise ReplayError(
+                f"replaying step {step['t']} of episode {episode['id']} failed "
+                f"({result.failure.value}): the replay does not reach step {t}"
+            )
         observation = result.observation
     return observation
 
@@ -61,11 +63,16 @@ def frame_difference(observation: Observation, logged_png: bytes | None) -> floa
 def replay_check(observation: Observation, logged_png: bytes | None) -> dict:
     """How the replayed camera image compares with the logged one (0 and True: identical)."""
     difference = frame_difference(observation, logged_png)
-    return {"camera": COMPARE_CAMERA, "mean_abs_difference": difference,
-            "matches_log": None if difference is None else difference == 0.0}
+    return {
+        "camera": COMPARE_CAMERA,
+        "mean_abs_difference": difference,
+        "matches_log": None if difference is None else difference == 0.0,
+    }
 
 
-def predict_request(agent: Agent, episode: dict, t: int, logged_png: bytes | None, image_size: int) -> tuple[dict, dict]:
+def predict_request(
+    agent: Agent, episode: dict, t: int, logged_png: bytes | None, image_size: int
+) -> tuple[dict, dict]:
     """The body of a POST /predict for step `t` of a logged episode (its instruction and the
     replayed observation, depth as float32: lossless, so /predict sees what the agent saw), and the
     replay's check against the log."""
@@ -73,7 +80,10 @@ def predict_request(agent: Agent, episode: dict, t: int, logged_png: bytes | Non
 
     with TaskEnv(episode["task"], image_size=image_size) as env:
         observation = replay_to(env, agent, episode, t)
-    return {"instruction": episode["instruction"], "observation": encode_observation(observation, "float32")}, replay_check(observation, logged_png)
+    return {
+        "instruction": episode["instruction"],
+        "observation": encode_observation(observation, "float32"),
+    }, replay_check(observation, logged_png)
 
 
 MOVES_M = 0.05  # an intervention that moves the action farther than this changes what the agent does
@@ -91,22 +101,36 @@ def probe_step(agent: Agent, episode: dict, t: int, logged_png: bytes | None, im
         what_if = agent.what_if(observation, episode["instruction"]) if agent.codebook_size else None
         words = attribute(agent, observation, episode["instruction"])
         own = (what_if or {}).get("own", {}).get("action") or words["action"]
-        where = {"nearest": env.nearest_part(own["position"])[0],
-                 "nearest_before": env.nearest_part(observation.gripper_pose[:3])[0]}
+        where = {
+            "nearest": env.nearest_part(own["position"])[0],
+            "nearest_before": env.nearest_part(observation.gripper_pose[:3])[0],
+        }
         for answer in [*((what_if or {}).get("codes") or []), *words["variants"]]:
             answer.update(explain(env, own, where["nearest"], answer["action"]))
     if what_if:
         what_if["own"].update(where)
-        what_if["reading"] = reading(what_if["codes"], "code", "the skill code", plural=False,
-                                     label=lambda row: f"forcing code {row['code']}")
+        what_if["reading"] = reading(
+            what_if["codes"],
+            "code",
+            "the skill code",
+            plural=False,
+            label=lambda row: f"forcing code {row['code']}",
+        )
     words.update(where)
-    words["reading"] = reading(words["variants"], "change of word", "the words",
-                               label=lambda row: f"{row['change']} ({row['word']!r})")
+    words["reading"] = reading(
+        words["variants"],
+        "change of word",
+        "the words",
+        label=lambda row: f"{row['change']} ({row['word']!r})",
+    )
     return {
-        "episode_id": episode["id"], "t": t, "instruction": episode["instruction"],
+        "episode_id": episode["id"],
+        "t": t,
+        "instruction": episode["instruction"],
         "logged": {"skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"]},
         "replay": replay_check(observation, logged_png),
-        "what_if": what_if, "words": words,
+        "what_if": what_if,
+        "words": words,
     }
 
 
@@ -138,14 +162,23 @@ def reading(rows: list[dict], unit: str, what: str, plural: bool = True, label=l
     verb = {"decide": "decide", "matter": "matter"} if plural else {"decide": "decides", "matter": "matters"}
     if not rows:
         return f"no {unit} to try here"
-    biggest = max(rows, key=lambda r: (r["gripper_flip"], max(r["translation_m"] / MOVES_M, r["rotation_deg"] / TURNS_DEG)))
+    biggest = max(
+        rows,
+        key=lambda r: (r["gripper_flip"], max(r["translation_m"] / MOVES_M, r["rotation_deg"] / TURNS_DEG)),
+    )
     most = f"{label(biggest)} changes it most: {_change(biggest)}"
-    changed = [r for r in rows if r["translation_m"] > MOVES_M or r["rotation_deg"] > TURNS_DEG or r["gripper_flip"]]
+    changed = [
+        r for r in rows if r["translation_m"] > MOVES_M or r["rotation_deg"] > TURNS_DEG or r["gripper_flip"]
+    ]
     if not changed:
         barely = all(r["translation_m"] < BARELY_M and r["rotation_deg"] < BARELY_DEG for r in rows)
-        return (f"{what} {'barely ' + verb['matter'] if barely else verb['matter'] + ' little'} here: no {unit} moves "
-                f"the action {MOVES_M * 100:.0f} cm or turns it {TURNS_DEG:.0f} degrees; {most}")
+        return (
+            f"{what} {'barely ' + verb['matter'] if barely else verb['matter'] + ' little'} here: no {unit} moves "
+            f"the action {MOVES_M * 100:.0f} cm or turns it {TURNS_DEG:.0f} degrees; {most}"
+        )
     toward = sorted({r["nearest"] for r in changed})
-    return (f"{what} {verb['decide']} here: {len(changed)} of {len(rows)} ({unit}) move the action over "
-            f"{MOVES_M * 100:.0f} cm, turn it over {TURNS_DEG:.0f} degrees or flip the gripper, toward "
-            f"{', '.join(toward[:4])}{', ...' if len(toward) > 4 else ''}; {most}")
+    return (
+        f"{what} {verb['decide']} here: {len(changed)} of {len(rows)} ({unit}) move the action over "
+        f"{MOVES_M * 100:.0f} cm, turn it over {TURNS_DEG:.0f} degrees or flip the gripper, toward "
+        f"{', '.join(toward[:4])}{', ...' if len(toward) > 4 else ''}; {most}"
+    )

@@ -33,5 +33,8 @@ def mixed_script_words(text: str) -> list[str]:
 
 def text_warnings(text: str) -> list[str]:
     """What the answer says of a (clean) instruction: each word that mixes scripts."""
-    return [f"the word {word!r} mixes {' and '.join(sorted({s for s in map(_script, word) if s}))} letters: "
-            "it may only look like the word it resembles" for word in mixed_script_words(text)]
+    return [
+        f"the word {word!r} mixes {' and '.join(sorted({s for s in map(_script, word) if s}))} letters: "
+        "it may only look like the word it resembles"
+        for word in mixed_script_words(text)
+    ]

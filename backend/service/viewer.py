@@ -28,8 +28,13 @@ TOP_LOW_COLOR = np.array([255, 230, 0], dtype=np.float32)  # yellow: the K-th
 COARSE_COLOR = (0, 170, 255)  # light blue: a coarse level's top cells (c2f), drawn as translucent boxes
 # Each virtual view's heatmap is drawn on the face of the scene's cube behind what its camera sees
 # (model/views.py VIEWS: the image's two world axes and the axis it looks along, from which end).
-VIEW_AXES = {"top": ((0, 1), 2, 1.0), "front": ((1, 2), 0, 1.0), "back": ((1, 2), 0, -1.0),
-             "left": ((0, 2), 1, 1.0), "right": ((0, 2), 1, -1.0)}
+VIEW_AXES = {
+    "top": ((0, 1), 2, 1.0),
+    "front": ((1, 2), 0, 1.0),
+    "back": ((1, 2), 0, -1.0),
+    "left": ((0, 2), 1, 1.0),
+    "right": ((0, 2), 1, -1.0),
+}
 
 # Panda-like glyph in the gripper frame (metres): fingers along local y, approach along +z,
 # fingertips at the TCP (the frame origin), as for panda_grasptarget in sim/robot.py.
@@ -53,7 +58,9 @@ class StepScene:
     expert_quaternion: np.ndarray | None = None  # (4,) x, y, z, w
     skill_code: int | None = None
     title: str = ""
-    voxel_edges: np.ndarray | None = None  # (N,) float32 per voxel, where they differ (a coarse and a fine grid)
+    voxel_edges: np.ndarray | None = (
+        None  # (N,) float32 per voxel, where they differ (a coarse and a fine grid)
+    )
     bottom_level: str = ""  # the design whose input and heatmaps these are (model/bottom.py)
     coarse_positions: np.ndarray | None = None  # (K, 3) float32: a coarse level's top cells (c2f)
     coarse_probabilities: np.ndarray | None = None  # (K,) float32
@@ -67,17 +74,23 @@ class StepScene:
         self.voxel_centers = _array(self.voxel_centers, np.float32, (-1, 3), "voxel_centers")
         self.voxel_colors = _array(self.voxel_colors, np.uint8, (-1, 3), "voxel_colors")
         if len(self.voxel_colors) != len(self.voxel_centers):
-            raise ValueError(f"voxel_colors has {len(self.voxel_colors)} rows, voxel_centers {len(self.voxel_centers)}")
+            raise ValueError(
+                f"voxel_colors has {len(self.voxel_colors)} rows, voxel_centers {len(self.voxel_centers)}"
+            )
         self.voxel_edge = float(self.voxel_edge)
         if not self.voxel_edge > 0:
             raise ValueError(f"voxel_edge must be positive, got {self.voxel_edge}")
         self.top_positions = _array(self.top_positions, np.float32, (-1, 3), "top_positions")
         self.top_probabilities = _array(self.top_probabilities, np.float32, (-1,), "top_probabilities")
         if len(self.top_probabilities) != len(self.top_positions):
-            raise ValueError(f"top_probabilities has {len(self.top_probabilities)} values, "
-                             f"top_positions {len(self.top_positions)}")
+            raise ValueError(
+                f"top_probabilities has {len(self.top_probabilities)} values, "
+                f"top_positions {len(self.top_positions)}"
+            )
         self.predicted_position = _array(self.predicted_position, np.float64, (3,), "predicted_position")
-        self.predicted_quaternion = _array(self.predicted_quaternion, np.float64, (4,), "predicted_quaternion")
+        self.predicted_quaternion = _array(
+            self.predicted_quaternion, np.float64, (4,), "predicted_quaternion"
+        )
         self.predicted_gripper_open = bool(self.predicted_gripper_open)
         if (self.expert_position is None) != (self.expert_quaternion is None):
             raise ValueError("expert_position and expert_quaternion must be given together")
@@ -93,14 +106,17 @@ class StepScene:
             raise ValueError("coarse_positions and coarse_probabilities must be given together")
         if self.coarse_positions is not None:
             self.coarse_positions = _array(self.coarse_positions, np.float32, (-1, 3), "coarse_positions")
-            self.coarse_probabilities = _array(self.coarse_probabilities, np.float32,
-                                               (len(self.coarse_positions),), "coarse_probabilities")
+            self.coarse_probabilities = _array(
+                self.coarse_probabilities, np.float32, (len(self.coarse_positions),), "coarse_probabilities"
+            )
         self.coarse_edge = float(self.coarse_edge)
         if (self.view_names is None) != (self.view_heatmaps is None):
             raise ValueError("view_names and view_heatmaps must be given together")
         if self.view_names is not None:
             self.view_names = np.asarray(self.view_names, dtype=str).reshape(-1)
-            self.view_heatmaps = _array(self.view_heatmaps, np.float32, (len(self.view_names), -1, -1), "view_heatmaps")
+            self.view_heatmaps = _array(
+                self.view_heatmaps, np.float32, (len(self.view_names), -1, -1), "view_heatmaps"
+            )
             self.view_bounds = _array(self.view_bounds, np.float64, (6,), "view_bounds")
 
     @property
@@ -197,19 +213,29 @@ def scene_from_outputs(outputs: dict, model_config, action, trace, expert=None, 
         centers, colors, edges = _view_points(outputs["views"][0].numpy(), bounds)
         scene = _scene(centers, colors, edges, action, trace, expert, title)
         scene.view_names, scene.view_bounds = np.asarray(model_config.views), bounds
-        scene.view_heatmaps = outputs["view_heatmaps"][0].flatten(1).softmax(-1).view_as(
-            outputs["view_heatmaps"][0]).numpy()
+        scene.view_heatmaps = (
+            outputs["view_heatmaps"][0].flatten(1).softmax(-1).view_as(outputs["view_heatmaps"][0]).numpy()
+        )
     elif design == "c2f":
         low = outputs["translation_low"][0].numpy().astype(np.float64)
         extent = float(model_config.c2f_extent)
         fine, fine_colors, fine_edges = _occupied(outputs["voxels"][0].numpy(), np.r_[low, low + extent])
         coarse, coarse_colors, coarse_edges = _occupied(outputs["coarse_voxels"][0].numpy(), bounds)
         outside = ~np.all((coarse >= low) & (coarse <= low + extent), axis=1)
-        scene = _scene(np.r_[fine, coarse[outside]], np.r_[fine_colors, coarse_colors[outside]],
-                       np.r_[fine_edges, coarse_edges[outside]], action, trace, expert, title)
+        scene = _scene(
+            np.r_[fine, coarse[outside]],
+            np.r_[fine_colors, coarse_colors[outside]],
+            np.r_[fine_edges, coarse_edges[outside]],
+            action,
+            trace,
+            expert,
+            title,
+        )
         top = outputs["coarse"][:1].flatten(1).softmax(-1)[0].topk(min(10, outputs["coarse"][0].numel()))
         size = outputs["coarse"].shape[-1]
-        cells = torch.stack([top.indices // (size * size), (top.indices // size) % size, top.indices % size], -1)
+        cells = torch.stack(
+            [top.indices // (size * size), (top.indices // size) % size, top.indices % size], -1
+        )
         edge = (bounds[3:] - bounds[:3]) / size
         scene.coarse_positions = bounds[:3] + (cells.numpy() + 0.5) * edge
         scene.coarse_probabilities = top.values.numpy()
@@ -217,7 +243,9 @@ def scene_from_outputs(outputs: dict, model_config, action, trace, expert=None, 
     elif "voxels" in outputs:
         scene = scene_from_voxels(outputs["voxels"][0], bounds, action, trace, expert=expert, title=title)
     else:  # the image baseline reads no points: the poses and its heatmap's best cells alone
-        scene = _scene(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.float32), action, trace, expert, title)
+        scene = _scene(
+            np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.float32), action, trace, expert, title
+        )
     scene.bottom_level = design
     scene.__post_init__()
     return scene
@@ -228,8 +256,11 @@ def _occupied(grid: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndar
     edge = (bounds[3:] - bounds[:3]) / np.array(grid.shape[1:])
     index = np.argwhere(grid[9] > 0.5)
     rgb = grid[3:6, index[:, 0], index[:, 1], index[:, 2]].T
-    return (bounds[:3] + (index + 0.5) * edge, np.clip(np.round((rgb + 1.0) * 127.5), 0, 255),
-            np.full(len(index), float(edge.min()), dtype=np.float32))
+    return (
+        bounds[:3] + (index + 0.5) * edge,
+        np.clip(np.round((rgb + 1.0) * 127.5), 0, 255),
+        np.full(len(index), float(edge.min()), dtype=np.float32),
+    )
 
 
 def _view_points(images: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -240,21 +271,30 @@ def _view_points(images: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np
     rgb = np.moveaxis(images[:, 0:3], 1, -1)[occupied]
     cells, first = np.unique(np.clip((unit * size).astype(int), 0, size - 1), axis=0, return_index=True)
     edge = (bounds[3:] - bounds[:3]) / size
-    return (bounds[:3] + (cells + 0.5) * edge, np.clip(np.round((rgb[first] + 1.0) * 127.5), 0, 255),
-            np.full(len(cells), float(edge.min()), dtype=np.float32))
+    return (
+        bounds[:3] + (cells + 0.5) * edge,
+        np.clip(np.round((rgb[first] + 1.0) * 127.5), 0, 255),
+        np.full(len(cells), float(edge.min()), dtype=np.float32),
+    )
 
 
 def _scene(centers, colors, edges, action, trace, expert, title) -> StepScene:
     top = trace.translation_top
     return StepScene(
-        voxel_centers=centers, voxel_colors=colors, voxel_edge=float(np.min(edges)) if len(edges) else 0.01,
+        voxel_centers=centers,
+        voxel_colors=colors,
+        voxel_edge=float(np.min(edges)) if len(edges) else 0.01,
         voxel_edges=edges,
         top_positions=np.array([entry["position"] for entry in top], dtype=np.float32).reshape(-1, 3),
         top_probabilities=np.array([entry["probability"] for entry in top], dtype=np.float32),
-        predicted_position=action.position, predicted_quaternion=action.quaternion,
+        predicted_position=action.position,
+        predicted_quaternion=action.quaternion,
         predicted_gripper_open=action.gripper_open,
         expert_position=None if expert is None else expert.position,
-        expert_quaternion=None if expert is None else expert.quaternion, skill_code=trace.code, title=title)
+        expert_quaternion=None if expert is None else expert.quaternion,
+        skill_code=trace.code,
+        title=title,
+    )
 
 
 def _wxyz(quaternion_xyzw: np.ndarray) -> np.ndarray:
@@ -267,13 +307,22 @@ def _gripper_boxes(gripper_open: bool) -> np.ndarray:
     gap = FINGER_GAP[gripper_open]
     finger_z = -FINGER_LENGTH / 2
     palm_z = -FINGER_LENGTH - FINGER_THICKNESS / 2
-    return np.array([[0.0, 0.0, palm_z], [0.0, gap + FINGER_THICKNESS / 2, finger_z],
-                     [0.0, -gap - FINGER_THICKNESS / 2, finger_z]])
+    return np.array(
+        [
+            [0.0, 0.0, palm_z],
+            [0.0, gap + FINGER_THICKNESS / 2, finger_z],
+            [0.0, -gap - FINGER_THICKNESS / 2, finger_z],
+        ]
+    )
 
 
-_GRIPPER_SCALES = np.array([[FINGER_THICKNESS, PALM_WIDTH, FINGER_THICKNESS],  # palm
-                            [FINGER_THICKNESS, FINGER_THICKNESS, FINGER_LENGTH],  # fingers
-                            [FINGER_THICKNESS, FINGER_THICKNESS, FINGER_LENGTH]])
+_GRIPPER_SCALES = np.array(
+    [
+        [FINGER_THICKNESS, PALM_WIDTH, FINGER_THICKNESS],  # palm
+        [FINGER_THICKNESS, FINGER_THICKNESS, FINGER_LENGTH],  # fingers
+        [FINGER_THICKNESS, FINGER_THICKNESS, FINGER_LENGTH],
+    ]
+)
 
 
 class _Pose:
@@ -282,9 +331,15 @@ class _Pose:
     def __init__(self, scene, name: str, color: tuple, box):
         self.frame = scene.add_frame(name, axes_length=0.08, axes_radius=0.004, origin_color=color)
         self.glyph = scene.add_batched_meshes_simple(
-            f"{name}/gripper", box.vertices, box.faces,
-            batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)), batched_positions=_gripper_boxes(True),
-            batched_scales=_GRIPPER_SCALES, batched_colors=color, lod="off")
+            f"{name}/gripper",
+            box.vertices,
+            box.faces,
+            batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)),
+            batched_positions=_gripper_boxes(True),
+            batched_scales=_GRIPPER_SCALES,
+            batched_colors=color,
+            lod="off",
+        )
         self.update((0, 0, 0), (0, 0, 0, 1), visible=False)
 
     def update(self, position, quaternion_xyzw, gripper_open: bool = True, visible: bool = True) -> None:
@@ -333,7 +388,9 @@ class _ClientScene:
         self.info = gui.add_markdown("No episode shown yet.")
         self.slider = gui.add_slider("step", min=0, max=0, step=1, initial_value=0, disabled=True)
         self.top_k = gui.add_slider("heatmap top-k", min=1, max=1, step=1, initial_value=1, disabled=True)
-        self.opacity = gui.add_slider("voxel opacity", min=0.0, max=1.0, step=0.05, initial_value=DEFAULT_OPACITY)
+        self.opacity = gui.add_slider(
+            "voxel opacity", min=0.0, max=1.0, step=0.05, initial_value=DEFAULT_OPACITY
+        )
         self.colour_bar = gui.add_html("")
         for control in (self.slider, self.top_k, self.opacity):
             control.on_update(self._on_control)
@@ -409,14 +466,24 @@ class _ClientScene:
             n = len(scene.voxel_centers)
             opacity = float(self.opacity.value)
             client.scene.add_batched_meshes_simple(
-                "/voxels", box.vertices, box.faces,
-                batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), batched_positions=scene.voxel_centers,
-                batched_scales=scene.edges, batched_colors=scene.voxel_colors,
-                opacity=opacity if opacity < 1 else None, lod="off", cast_shadow=False, receive_shadow=False,
-                visible=n > 0 and opacity > 0)
+                "/voxels",
+                box.vertices,
+                box.faces,
+                batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+                batched_positions=scene.voxel_centers,
+                batched_scales=scene.edges,
+                batched_colors=scene.voxel_colors,
+                opacity=opacity if opacity < 1 else None,
+                lod="off",
+                cast_shadow=False,
+                receive_shadow=False,
+                visible=n > 0 and opacity > 0,
+            )
             self._draw_top(scene)
             self._draw_levels(scene)
-            self.predicted.update(scene.predicted_position, scene.predicted_quaternion, scene.predicted_gripper_open)
+            self.predicted.update(
+                scene.predicted_position, scene.predicted_quaternion, scene.predicted_gripper_open
+            )
             has_expert = scene.expert_position is not None
             self.expert.update(scene.expert_position, scene.expert_quaternion, visible=has_expert)
             self.info.content = _describe(episode, scene, t)
@@ -428,24 +495,48 @@ class _ClientScene:
         if k:
             share = scene.coarse_probabilities[:k] / max(float(scene.coarse_probabilities[0]), 1e-9)
             scene_api.add_batched_meshes_simple(
-                "/coarse", self.viewer._box.vertices, self.viewer._box.faces,
-                batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (k, 1)), batched_positions=scene.coarse_positions[:k],
+                "/coarse",
+                self.viewer._box.vertices,
+                self.viewer._box.faces,
+                batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (k, 1)),
+                batched_positions=scene.coarse_positions[:k],
                 batched_scales=(scene.coarse_edge * (0.4 + 0.6 * share)).astype(np.float32),
-                batched_colors=np.tile(np.uint8(COARSE_COLOR), (k, 1)), opacity=0.35, lod="off", cast_shadow=False,
-                receive_shadow=False)
+                batched_colors=np.tile(np.uint8(COARSE_COLOR), (k, 1)),
+                opacity=0.35,
+                lod="off",
+                cast_shadow=False,
+                receive_shadow=False,
+            )
         else:
-            scene_api.add_batched_meshes_simple("/coarse", self.viewer._box.vertices, self.viewer._box.faces,
-                                                batched_wxyzs=np.zeros((0, 4), np.float32),
-                                                batched_positions=np.zeros((0, 3), np.float32), visible=False)
+            scene_api.add_batched_meshes_simple(
+                "/coarse",
+                self.viewer._box.vertices,
+                self.viewer._box.faces,
+                batched_wxyzs=np.zeros((0, 4), np.float32),
+                batched_positions=np.zeros((0, 3), np.float32),
+                visible=False,
+            )
         names = [] if scene.view_names is None else list(scene.view_names)
         for name in VIEW_AXES:
             if name in names and scene.view_bounds is not None:
-                image, position, wxyz, width, height = _view_image(scene.view_heatmaps[names.index(name)], name,
-                                                                   scene.view_bounds)
-                scene_api.add_image(f"/views/{name}", image, width, height, format="png", wxyz=wxyz,
-                                    position=position, cast_shadow=False, receive_shadow=False)
+                image, position, wxyz, width, height = _view_image(
+                    scene.view_heatmaps[names.index(name)], name, scene.view_bounds
+                )
+                scene_api.add_image(
+                    f"/views/{name}",
+                    image,
+                    width,
+                    height,
+                    format="png",
+                    wxyz=wxyz,
+                    position=position,
+                    cast_shadow=False,
+                    receive_shadow=False,
+                )
             else:
-                scene_api.add_image(f"/views/{name}", np.zeros((1, 1, 4), np.uint8), 0.01, 0.01, visible=False)
+                scene_api.add_image(
+                    f"/views/{name}", np.zeros((1, 1, 4), np.uint8), 0.01, 0.01, visible=False
+                )
 
     def _draw_top(self, scene: StepScene) -> None:
         k = min(len(scene.top_positions), int(self.top_k.value))
@@ -454,10 +545,18 @@ class _ClientScene:
         radius = scene.voxel_edge * (0.6 + 1.4 * np.sqrt(share))  # area grows with probability
         colors = TOP_LOW_COLOR + share[:, None] * (TOP_HIGH_COLOR - TOP_LOW_COLOR)  # (K, 3)
         self.client.scene.add_batched_meshes_simple(
-            "/top", self.viewer._sphere.vertices, self.viewer._sphere.faces,
-            batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (k, 1)), batched_positions=scene.top_positions[:k],
-            batched_scales=radius.astype(np.float32), batched_colors=colors.astype(np.uint8),
-            lod="off", cast_shadow=False, receive_shadow=False, visible=k > 0)
+            "/top",
+            self.viewer._sphere.vertices,
+            self.viewer._sphere.faces,
+            batched_wxyzs=np.tile(np.float32([1, 0, 0, 0]), (k, 1)),
+            batched_positions=scene.top_positions[:k],
+            batched_scales=radius.astype(np.float32),
+            batched_colors=colors.astype(np.uint8),
+            lod="off",
+            cast_shadow=False,
+            receive_shadow=False,
+            visible=k > 0,
+        )
         self.colour_bar.content = _colour_bar(p)
 
 
@@ -489,18 +588,24 @@ def _colour_bar(p: np.ndarray) -> str:
         return ""
     low, high = (f"#{int(c[0]):02x}{int(c[1]):02x}{int(c[2]):02x}" for c in (TOP_LOW_COLOR, TOP_HIGH_COLOR))
     voxels = f"top {len(p)} voxel" + ("s" if len(p) > 1 else "")
-    return (f'<div style="font-size:12px">heatmap probability, {voxels}'
-            f'<div style="height:10px;margin:3px 0;background:linear-gradient(to right,{low},{high})"></div>'
-            f'<div style="display:flex;justify-content:space-between"><span>p {float(p.min()):.3f}</span>'
-            f'<span>p {float(p.max()):.3f}</span></div></div>')
+    return (
+        f'<div style="font-size:12px">heatmap probability, {voxels}'
+        f'<div style="height:10px;margin:3px 0;background:linear-gradient(to right,{low},{high})"></div>'
+        f'<div style="display:flex;justify-content:space-between"><span>p {float(p.min()):.3f}</span>'
+        f"<span>p {float(p.max()):.3f}</span></div></div>"
+    )
 
 
 def _describe(episode: _Episode, scene: StepScene, t: int) -> str:
     code = "none" if scene.skill_code is None else str(scene.skill_code)
     gripper = "open" if scene.predicted_gripper_open else "closed"
     n = len(episode.scenes)
-    lines = [f"**{episode.title}**" if episode.title else "", f"step {t} of {n} (0..{n - 1})", f"skill code: {code}",
-             f"predicted gripper: {gripper} (orange)"]
+    lines = [
+        f"**{episode.title}**" if episode.title else "",
+        f"step {t} of {n} (0..{n - 1})",
+        f"skill code: {code}",
+        f"predicted gripper: {gripper} (orange)",
+    ]
     if scene.expert_position is not None:
         lines.append("expert pose: green")
     if scene.bottom_level:
@@ -512,7 +617,9 @@ def _describe(episode: _Episode, scene: StepScene, t: int) -> str:
     if scene.coarse_positions is not None:
         lines.append("coarse level's top cells: light blue boxes (the fine grid sits around the best)")
     if scene.view_names is not None:
-        lines.append("each view's heatmap: on the cube's face behind it (" + ", ".join(scene.view_names) + ")")
+        lines.append(
+            "each view's heatmap: on the cube's face behind it (" + ", ".join(scene.view_names) + ")"
+        )
     if scene.title:
         lines.append(scene.title)
     return "\n\n".join(line for line in lines if line)
@@ -542,7 +649,9 @@ class Viewer:
         with self._lock:
             if self._server is not None:
                 return
-            server = viser.ViserServer(host=self.host, port=self.port, label="Ex-PerAct viewer", verbose=False)
+            server = viser.ViserServer(
+                host=self.host, port=self.port, label="Ex-PerAct viewer", verbose=False
+            )
             server.scene.set_up_direction("+z")  # the simulator's world is z-up
             # No HDRI environment and no shadow pass: voxels keep their true RGB, and a frame
             # without a GPU (software WebGL) costs ~20 ms instead of ~800 ms at 5,000 voxels.
@@ -614,7 +723,9 @@ def _view_of(server: viser.ViserServer, client) -> str:
     from the websocket server's live connections (viser is pinned below 2 in pyproject.toml,
     and tests/e2e/test_viewer_browser.py fails if the path stops arriving). A page opened
     without one shows the default view."""
-    connection = getattr(getattr(server, "_websock_server", None), "_live_connections", {}).get(client.client_id)
+    connection = getattr(getattr(server, "_websock_server", None), "_live_connections", {}).get(
+        client.client_id
+    )
     path = getattr(getattr(connection, "request", None), "path", "") or ""
     match = re.match(r"^/view/([^/?#]+)", path)
     return match.group(1) if match and VIEW_ID.match(match.group(1)) else DEFAULT_VIEW

@@ -16,7 +16,9 @@ import math
 PRIOR_STRENGTH = 100.0  # alpha_0: the prior counts, spread over the words by their share of the log
 
 
-def log_odds_z(counts: dict[int, dict[str, int]], prior_strength: float = PRIOR_STRENGTH) -> dict[int, dict[str, float]]:
+def log_odds_z(
+    counts: dict[int, dict[str, int]], prior_strength: float = PRIOR_STRENGTH
+) -> dict[int, dict[str, float]]:
     """counts: code -> word -> uses. Returns code -> word -> z (positive: more this code's)."""
     totals: dict[str, int] = {}
     for words in counts.values():
@@ -34,17 +36,22 @@ def log_odds_z(counts: dict[int, dict[str, int]], prior_strength: float = PRIOR_
         for word, a in alpha.items():
             y_code = words.get(word, 0)
             y_rest = totals[word] - y_code
-            delta = (math.log((y_code + a) / (n_code + prior_strength - y_code - a))
-                     - math.log((y_rest + a) / (n_rest + prior_strength - y_rest - a)))
+            delta = math.log((y_code + a) / (n_code + prior_strength - y_code - a)) - math.log(
+                (y_rest + a) / (n_rest + prior_strength - y_rest - a)
+            )
             variance = 1.0 / (y_code + a) + 1.0 / (y_rest + a)
             scores[word] = delta / math.sqrt(variance)
         out[code] = scores
     return out
 
 
-def specific_words(counts: dict[int, dict[str, int]], code: int, limit: int | None = None) -> list[tuple[str, float]]:
+def specific_words(
+    counts: dict[int, dict[str, int]], code: int, limit: int | None = None
+) -> list[tuple[str, float]]:
     """The code's words with z > 0, most specific first (only words the code used)."""
     scores = log_odds_z(counts).get(code, {})
     used = counts.get(code, {})
-    ranked = sorted(((w, z) for w, z in scores.items() if z > 0 and used.get(w)), key=lambda kv: (-kv[1], kv[0]))
+    ranked = sorted(
+        ((w, z) for w, z in scores.items() if z > 0 and used.get(w)), key=lambda kv: (-kv[1], kv[0])
+    )
     return ranked[:limit] if limit else ranked

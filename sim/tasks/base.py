@@ -8,8 +8,8 @@ as a generator of waypoints. Waypoints are computed from the live scene when the
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -20,7 +20,19 @@ from sim.objects import Placement, base_pose
 from sim.scene import ROBOT_BASE, Scene
 
 # The shared vocabulary of expert sub-steps (stored per step in demos).
-PHASES = ("approach", "grasp", "lift", "move", "place", "release", "push", "rotate", "press", "pull", "retreat")
+PHASES = (
+    "approach",
+    "grasp",
+    "lift",
+    "move",
+    "place",
+    "release",
+    "push",
+    "rotate",
+    "press",
+    "pull",
+    "retreat",
+)
 
 
 @dataclass(frozen=True)
@@ -48,17 +60,22 @@ def sample_layout(rng: np.random.Generator, radii, area, yaw_range: float):
         yaw = float(rng.uniform(-yaw_range, yaw_range))
         center = np.array([rng.uniform(0.12, 0.24), rng.uniform(-0.08, 0.08)])
         try:
-            spots = [center + rotate_z((*xy, 0.0), yaw)[:2] for xy in Placement(*area).sample_many(rng, radii)]
+            spots = [
+                center + rotate_z((*xy, 0.0), yaw)[:2] for xy in Placement(*area).sample_many(rng, radii)
+            ]
         except RuntimeError:  # no room for them all: another centre and yaw
             continue
         reach = [np.linalg.norm(xy - np.asarray(ROBOT_BASE[:2])) for xy in spots]
-        if all(COMFORTABLE_REACH[0] <= r <= COMFORTABLE_REACH[1] for r in reach) and \
-                all(abs(xy[1]) <= MAX_ABS_Y for xy in spots):
+        if all(COMFORTABLE_REACH[0] <= r <= COMFORTABLE_REACH[1] for r in reach) and all(
+            abs(xy[1]) <= MAX_ABS_Y for xy in spots
+        ):
             return yaw, spots
     raise RuntimeError("no reachable layout found")
 
 
-def waypoint(phase: str, position, quaternion, gripper_open: bool, ignore_collisions: bool = False) -> Waypoint:
+def waypoint(
+    phase: str, position, quaternion, gripper_open: bool, ignore_collisions: bool = False
+) -> Waypoint:
     return Waypoint(Action.make(position, quaternion, gripper_open, ignore_collisions), phase)
 
 
@@ -66,7 +83,7 @@ class NotInLayoutError(ValueError):
     """The variation names a body the layout's scene does not have (a jar colour not on the table)."""
 
 
-def two_colors(task: "Task") -> tuple[tuple[str, str], str]:
+def two_colors(task: Task) -> tuple[tuple[str, str], str]:
     """The two jars' (holders') paints, in placement order, and the one the variation names: the
     layout's variation paints the first, the seed draws the second, and a layout partner names
     the second (`NotInLayoutError` for a colour that is neither)."""
@@ -76,8 +93,10 @@ def two_colors(task: "Task") -> tuple[tuple[str, str], str]:
     named = task.variation_names[task.variation]
     task.painted = pair  # for `partner_candidates`
     if named not in pair:
-        raise NotInLayoutError(f"{task.name} variation {task.variation} names {named}, but the layout of "
-                               f"variation {task.layout_variation} has only {', '.join(pair)}")
+        raise NotInLayoutError(
+            f"{task.name} variation {task.variation} names {named}, but the layout of "
+            f"variation {task.layout_variation} has only {', '.join(pair)}"
+        )
     return pair, named
 
 
@@ -139,7 +158,9 @@ class Task(ABC):
         if not isinstance(variation, (int, np.integer)) or not 0 <= variation < count:
             raise ValueError(f"task {cls.name!r} has variations 0..{count - 1}, got {variation!r}")
 
-    def __init__(self, scene: Scene, variation: int, rng: np.random.Generator, layout_variation: int | None = None):
+    def __init__(
+        self, scene: Scene, variation: int, rng: np.random.Generator, layout_variation: int | None = None
+    ):
         """`layout_variation`: build the scene that variation gets on this seed, and name in it the
         body `variation` names (a layout partner; see `NotInLayoutError`); only for tasks whose
         scene depends on the variation (`partners_by_name`)."""
@@ -147,8 +168,10 @@ class Task(ABC):
         if layout_variation is not None:
             self.check_variation(layout_variation)
             if layout_variation != variation and not self.partners_by_name:
-                raise ValueError(f"task {self.name!r} builds each variation's own scene: layout_variation "
-                                 f"{layout_variation} for variation {variation} would name nothing")
+                raise ValueError(
+                    f"task {self.name!r} builds each variation's own scene: layout_variation "
+                    f"{layout_variation} for variation {variation} would name nothing"
+                )
         self.scene = scene
         self.client = scene.client
         self.variation = int(variation)
@@ -190,8 +213,9 @@ class Task(ABC):
         local = Rotation.from_quat(tcp_quat).inv().apply(object_pos - tcp_pos)
         return np.asarray(object_position) - Rotation.from_quat(quat_down(yaw)).apply(local)
 
-    def place_and_twist(self, body: int, seat, yaw: float, twist: float, release_apart: bool = False
-                        ) -> Iterator[Waypoint]:
+    def place_and_twist(
+        self, body: int, seat, yaw: float, twist: float, release_apart: bool = False
+    ) -> Iterator[Waypoint]:
         """Carry the held `body` above `seat`, lower it there, turn it by `twist` about the
         vertical while holding it (screwing) and let go there: at the end of the turn (close_jar's
         last RLBench waypoint), or with `release_apart` as a waypoint of its own (light_bulb_in's).
@@ -199,7 +223,9 @@ class Task(ABC):
         seat = np.asarray(seat, dtype=float)
         above = seat + np.array([0.0, 0.0, 0.1])
         yield waypoint("move", self.tcp_for_held(body, above, yaw), quat_down(yaw), False)
-        yield waypoint("place", self.tcp_for_held(body, seat, yaw), quat_down(yaw), False, ignore_collisions=True)
+        yield waypoint(
+            "place", self.tcp_for_held(body, seat, yaw), quat_down(yaw), False, ignore_collisions=True
+        )
         turned = yaw + twist
         tcp = self.tcp_for_held(body, seat, turned)  # same spot, the object turned about its own axis
         yield waypoint("rotate", tcp, quat_down(turned), not release_apart, ignore_collisions=True)

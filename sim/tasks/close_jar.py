@@ -42,7 +42,6 @@ TWIST = -np.pi / 2  # clockwise seen from above
 PLACE_CLEARANCE = 0.002  # the lid is twisted just above the neck, then dropped
 
 
-
 class CloseJar(Task):
     name = "close_jar"
     variation_names = COLOR_NAMES
@@ -69,19 +68,37 @@ class CloseJar(Task):
 
         self.jars = {}
         for color, xy in zip((first_color, distractor_color), spots):
-            neck = Link(Part("cylinder", (NECK_RADIUS, NECK_HEIGHT), rgba((0.55, 0.55, 0.58))),
-                        origin=(0.0, 0.0, JAR_HEIGHT / 2 + NECK_HEIGHT / 2))
-            body = make_body(c, Part("cylinder", (JAR_RADIUS, JAR_HEIGHT), rgba(color)),
-                             (*xy, TABLE_HEIGHT + JAR_HEIGHT / 2), yaw, links=[neck])
+            neck = Link(
+                Part("cylinder", (NECK_RADIUS, NECK_HEIGHT), rgba((0.55, 0.55, 0.58))),
+                origin=(0.0, 0.0, JAR_HEIGHT / 2 + NECK_HEIGHT / 2),
+            )
+            body = make_body(
+                c,
+                Part("cylinder", (JAR_RADIUS, JAR_HEIGHT), rgba(color)),
+                (*xy, TABLE_HEIGHT + JAR_HEIGHT / 2),
+                yaw,
+                links=[neck],
+            )
             self.jars[color] = self.scene.add(f"{color}_jar", body)
         self.target_jar = self.jars[target_color]
 
-        knob = Link(Part("cylinder", (KNOB_RADIUS, KNOB_HEIGHT), rgba(KNOB_COLOR)), mass=0.02,
-                    origin=(0.0, 0.0, LID_THICKNESS / 2 + KNOB_HEIGHT / 2))
-        self.lid = self.scene.add("lid", make_body(
-            c, Part("cylinder", (LID_RADIUS, LID_THICKNESS), rgba(LID_COLOR)),
-            (*spots[2], TABLE_HEIGHT + LID_THICKNESS / 2 + 0.001), float(rng.uniform(-np.pi, np.pi)),
-            base_mass=0.05, links=[knob]), graspable=True)
+        knob = Link(
+            Part("cylinder", (KNOB_RADIUS, KNOB_HEIGHT), rgba(KNOB_COLOR)),
+            mass=0.02,
+            origin=(0.0, 0.0, LID_THICKNESS / 2 + KNOB_HEIGHT / 2),
+        )
+        self.lid = self.scene.add(
+            "lid",
+            make_body(
+                c,
+                Part("cylinder", (LID_RADIUS, LID_THICKNESS), rgba(LID_COLOR)),
+                (*spots[2], TABLE_HEIGHT + LID_THICKNESS / 2 + 0.001),
+                float(rng.uniform(-np.pi, np.pi)),
+                base_mass=0.05,
+                links=[knob],
+            ),
+            graspable=True,
+        )
 
     # ------------------------------------------------------------------ success
     def lid_on(self, jar: int) -> bool:
@@ -90,8 +107,11 @@ class CloseJar(Task):
         off_axis = np.linalg.norm(lid_pos[:2] - jar_pos[:2])
         height = lid_pos[2] - LID_THICKNESS / 2 - JAR_TOP  # the lid's underside above the neck
         tilt = np.arccos(np.clip(Rotation.from_quat(lid_quat).as_matrix()[2, 2], -1.0, 1.0))
-        return bool(off_axis < AXIS_TOLERANCE and HEIGHT_TOLERANCE[0] < height < HEIGHT_TOLERANCE[1]
-                    and tilt < TILT_TOLERANCE)
+        return bool(
+            off_axis < AXIS_TOLERANCE
+            and HEIGHT_TOLERANCE[0] < height < HEIGHT_TOLERANCE[1]
+            and tilt < TILT_TOLERANCE
+        )
 
     def success(self) -> bool:
         return self.lid_on(self.target_jar) and self.nothing_grasped()

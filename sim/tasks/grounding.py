@@ -36,13 +36,22 @@ class _Blocks(Task):
     goal: np.ndarray
 
     def _block(self, color: str, xy, yaw: float) -> int:
-        return self.scene.add(f"{color}_block", make_body(
-            self.client, Part("box", (BLOCK_HALF,) * 3, rgba(color)),
-            (*xy, TABLE_HEIGHT + BLOCK_HALF + 0.001), yaw, base_mass=0.1))
+        return self.scene.add(
+            f"{color}_block",
+            make_body(
+                self.client,
+                Part("box", (BLOCK_HALF,) * 3, rgba(color)),
+                (*xy, TABLE_HEIGHT + BLOCK_HALF + 0.001),
+                yaw,
+                base_mass=0.1,
+            ),
+        )
 
     def _target(self, color: str, xy, yaw: float) -> int:
         plate = Part("box", (TARGET_HALF, TARGET_HALF, 0.0005), rgba(color), collide=False)
-        return self.scene.add(f"{color}_target", make_body(self.client, plate, (*xy, TABLE_HEIGHT + 0.0005), yaw))
+        return self.scene.add(
+            f"{color}_target", make_body(self.client, plate, (*xy, TABLE_HEIGHT + 0.0005), yaw)
+        )
 
     def _others(self, exclude: set[str], count: int) -> list[str]:
         pool = [name for name in COLOR_NAMES if name not in exclude]
@@ -73,7 +82,9 @@ class ReachNamedBlock(_Blocks):
         if named not in colors:
             raise NotInLayoutError(f"{self.name} variation {self.variation} names {named}, not on the table")
         yaw, spots = sample_layout(self.rng, [0.055] * count, ((-0.14, -0.14), (0.14, 0.14)), np.pi)
-        self.blocks = {c: self._block(c, xy, yaw + float(self.rng.uniform(-0.6, 0.6))) for c, xy in zip(colors, spots)}
+        self.blocks = {
+            c: self._block(c, xy, yaw + float(self.rng.uniform(-0.6, 0.6))) for c, xy in zip(colors, spots)
+        }
         self.named = named
         self.goal = self._above(named)
 
@@ -86,13 +97,18 @@ class ReachNamedBlock(_Blocks):
 
     def expert(self):
         _, quat = base_pose(self.client, self.blocks[self.named])
-        yield waypoint("approach", self.goal, quat_down(closest_grasp_yaw(yaw_of(quat), self.gripper_yaw())), True)
+        yield waypoint(
+            "approach", self.goal, quat_down(closest_grasp_yaw(yaw_of(quat), self.gripper_yaw())), True
+        )
 
 
 class ReachBehindBlock(_Blocks):
     name = "reach_behind_block"
-    templates = ("push the %s block toward the %s target", "slide the %s cube to the %s square",
-                 "move the %s block onto the %s target")
+    templates = (
+        "push the %s block toward the %s target",
+        "slide the %s cube to the %s square",
+        "move the %s block onto the %s target",
+    )
 
     partners_by_name = True  # the same two blocks and two targets, another block or target named
 
@@ -107,7 +123,9 @@ class ReachBehindBlock(_Blocks):
 
     def partner_candidates(self) -> list[int]:
         index = COLOR_NAMES.index
-        return [COLOR_PAIRS.index((index(b), index(t))) for b in self.block_colors for t in self.target_colors]
+        return [
+            COLOR_PAIRS.index((index(b), index(t))) for b in self.block_colors for t in self.target_colors
+        ]
 
     def build(self) -> None:
         first_block, first_target = self.variation_words(self.layout_variation)
@@ -115,12 +133,16 @@ class ReachBehindBlock(_Blocks):
         self.block_colors, self.target_colors = (first_block, other_block), (first_target, other_target)
         block, target = self.variation_words(self.variation)
         if block not in self.block_colors or target not in self.target_colors:
-            raise NotInLayoutError(f"{self.name} variation {self.variation} names the {block} block and the "
-                                   f"{target} target, not both on the table")
+            raise NotInLayoutError(
+                f"{self.name} variation {self.variation} names the {block} block and the "
+                f"{target} target, not both on the table"
+            )
         yaw, spots = sample_layout(self.rng, [0.06] * 4, ((-0.16, -0.16), (0.16, 0.16)), np.pi)
         blocks = {first_block: spots[0], other_block: spots[1]}
         targets = {first_target: spots[2], other_target: spots[3]}
-        self.blocks = {c: self._block(c, xy, yaw + float(self.rng.uniform(-0.6, 0.6))) for c, xy in blocks.items()}
+        self.blocks = {
+            c: self._block(c, xy, yaw + float(self.rng.uniform(-0.6, 0.6))) for c, xy in blocks.items()
+        }
         for color, xy in targets.items():
             self._target(color, xy, yaw)
         self.spots = blocks, targets
@@ -136,8 +158,9 @@ class ReachBehindBlock(_Blocks):
 
     def candidate_goals(self) -> list[np.ndarray]:
         named = self.variation_words(self.variation)
-        return [self.goal] + [self._behind(b, t)[0] for b in self.block_colors for t in self.target_colors
-                              if (b, t) != named]
+        return [self.goal] + [
+            self._behind(b, t)[0] for b in self.block_colors for t in self.target_colors if (b, t) != named
+        ]
 
     def expert(self):
         quat = quat_down(closest_grasp_yaw(self.heading, 0.0, np.pi))

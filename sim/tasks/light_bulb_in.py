@@ -47,7 +47,6 @@ TWIST = -np.pi / 2  # clockwise seen from above
 PLACE_CLEARANCE = 0.003  # the bulb is screwed just above the floor, then dropped
 
 
-
 def socket_ring(floor_z: float, color, parent: int = -1) -> list[Link]:
     """Wall segments standing on `floor_z` (in the parent's frame) around its z axis."""
     radius = SOCKET_INNER + SOCKET_WALL / 2
@@ -55,10 +54,19 @@ def socket_ring(floor_z: float, color, parent: int = -1) -> list[Link]:
     links = []
     for k in range(SOCKET_SEGMENTS):
         angle = 2 * np.pi * k / SOCKET_SEGMENTS
-        part = Part("box", (SOCKET_WALL / 2, half_length, SOCKET_HEIGHT / 2), rgba(color),
-                    orientation=tuple(quat_yaw(angle)))
-        links.append(Link(part, parent=parent,
-                          origin=(radius * np.cos(angle), radius * np.sin(angle), floor_z + SOCKET_HEIGHT / 2)))
+        part = Part(
+            "box",
+            (SOCKET_WALL / 2, half_length, SOCKET_HEIGHT / 2),
+            rgba(color),
+            orientation=tuple(quat_yaw(angle)),
+        )
+        links.append(
+            Link(
+                part,
+                parent=parent,
+                origin=(radius * np.cos(angle), radius * np.sin(angle), floor_z + SOCKET_HEIGHT / 2),
+            )
+        )
     return links
 
 
@@ -85,29 +93,55 @@ class LightBulbIn(Task):
         (first_color, distractor_color), target_color = two_colors(self)
 
         # The layout turns freely about z; the lamp needs a little more room than a holder.
-        yaw, (lamp_xy, *holder_xys) = sample_layout(rng, (0.07, 0.06, 0.06), ((-0.11, -0.14), (0.11, 0.14)), np.pi)
+        yaw, (lamp_xy, *holder_xys) = sample_layout(
+            rng, (0.07, 0.06, 0.06), ((-0.11, -0.14), (0.11, 0.14)), np.pi
+        )
 
         self.lamp_xy = lamp_xy  # the lamp is static: its socket stays on this axis
         column_top = LAMP_FOOT_HALF[2] + LAMP_COLUMN[1]
         lamp_links = [
-            Link(Part("cylinder", LAMP_COLUMN, rgba(LAMP_COLOR)),
-                 origin=(0.0, 0.0, LAMP_FOOT_HALF[2] + LAMP_COLUMN[1] / 2)),
-            Link(Part("cylinder", LAMP_CUP, rgba(SOCKET_COLOR)), origin=(0.0, 0.0, column_top + LAMP_CUP[1] / 2)),
+            Link(
+                Part("cylinder", LAMP_COLUMN, rgba(LAMP_COLOR)),
+                origin=(0.0, 0.0, LAMP_FOOT_HALF[2] + LAMP_COLUMN[1] / 2),
+            ),
+            Link(
+                Part("cylinder", LAMP_CUP, rgba(SOCKET_COLOR)),
+                origin=(0.0, 0.0, column_top + LAMP_CUP[1] / 2),
+            ),
             *socket_ring(column_top + LAMP_CUP[1], SOCKET_COLOR),
         ]
-        self.lamp = self.scene.add("lamp", make_body(
-            c, Part("box", LAMP_FOOT_HALF, rgba(LAMP_COLOR)), (*lamp_xy, TABLE_HEIGHT + LAMP_FOOT_HALF[2]), yaw,
-            links=lamp_links))
+        self.lamp = self.scene.add(
+            "lamp",
+            make_body(
+                c,
+                Part("box", LAMP_FOOT_HALF, rgba(LAMP_COLOR)),
+                (*lamp_xy, TABLE_HEIGHT + LAMP_FOOT_HALF[2]),
+                yaw,
+                links=lamp_links,
+            ),
+        )
 
         self.bulbs = {}
         for color, xy in zip((first_color, distractor_color), holder_xys):
-            holder = make_body(c, Part("box", HOLDER_HALF, rgba(color)), (*xy, TABLE_HEIGHT + HOLDER_HALF[2]),
-                               yaw + float(rng.uniform(-0.4, 0.4)), links=socket_ring(HOLDER_HALF[2], color))
+            holder = make_body(
+                c,
+                Part("box", HOLDER_HALF, rgba(color)),
+                (*xy, TABLE_HEIGHT + HOLDER_HALF[2]),
+                yaw + float(rng.uniform(-0.4, 0.4)),
+                links=socket_ring(HOLDER_HALF[2], color),
+            )
             self.scene.add(f"{color}_holder", holder)
-            glass = Link(Part("sphere", (GLASS_RADIUS,), rgba(GLASS_COLOR)), mass=0.03, origin=(0.0, 0.0, GLASS_CENTER))
-            bulb = make_body(c, Part("cylinder", (SCREW_RADIUS, SCREW_HEIGHT), rgba(SCREW_COLOR)),
-                             (*xy, TABLE_HEIGHT + 2 * HOLDER_HALF[2] - BULB_BOTTOM + 0.001),
-                             float(rng.uniform(-np.pi, np.pi)), base_mass=0.03, links=[glass])
+            glass = Link(
+                Part("sphere", (GLASS_RADIUS,), rgba(GLASS_COLOR)), mass=0.03, origin=(0.0, 0.0, GLASS_CENTER)
+            )
+            bulb = make_body(
+                c,
+                Part("cylinder", (SCREW_RADIUS, SCREW_HEIGHT), rgba(SCREW_COLOR)),
+                (*xy, TABLE_HEIGHT + 2 * HOLDER_HALF[2] - BULB_BOTTOM + 0.001),
+                float(rng.uniform(-np.pi, np.pi)),
+                base_mass=0.03,
+                links=[glass],
+            )
             self.bulbs[color] = self.scene.add(f"{color}_bulb", bulb, graspable=True)
         self.bulb = self.bulbs[target_color]
 
@@ -120,8 +154,11 @@ class LightBulbIn(Task):
         off_axis = np.linalg.norm(position[:2] - self.lamp_xy)
         height = position[2] + BULB_BOTTOM - LAMP_FLOOR
         tilt = np.arccos(np.clip(Rotation.from_quat(quaternion).as_matrix()[2, 2], -1.0, 1.0))
-        return bool(off_axis < AXIS_TOLERANCE and HEIGHT_TOLERANCE[0] < height < HEIGHT_TOLERANCE[1]
-                    and tilt < TILT_TOLERANCE)
+        return bool(
+            off_axis < AXIS_TOLERANCE
+            and HEIGHT_TOLERANCE[0] < height < HEIGHT_TOLERANCE[1]
+            and tilt < TILT_TOLERANCE
+        )
 
     def success(self) -> bool:
         return self.seated(self.bulb) and self.nothing_grasped()

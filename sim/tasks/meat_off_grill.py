@@ -32,11 +32,23 @@ class MeatOffGrill(Task):
         c, rng = self.client, self.rng
         self.yaw = float(rng.uniform(-np.pi / 6, np.pi / 6))
         self.center = np.array([rng.uniform(0.12, 0.26), rng.uniform(-0.12, 0.12)])
-        grate = [Link(Part("box", (GRILL_HALF[0] * 0.95, 0.004, 0.003), rgba((0.15, 0.15, 0.15))),
-                      origin=(0.0, y, GRILL_HALF[2] + 0.002)) for y in np.linspace(-0.13, 0.13, 7)]
-        self.grill = self.scene.add("grill", make_body(
-            c, Part("box", GRILL_HALF, rgba((0.25, 0.25, 0.28))),
-            (*self.center, TABLE_HEIGHT + GRILL_HALF[2]), self.yaw, links=grate))
+        grate = [
+            Link(
+                Part("box", (GRILL_HALF[0] * 0.95, 0.004, 0.003), rgba((0.15, 0.15, 0.15))),
+                origin=(0.0, y, GRILL_HALF[2] + 0.002),
+            )
+            for y in np.linspace(-0.13, 0.13, 7)
+        ]
+        self.grill = self.scene.add(
+            "grill",
+            make_body(
+                c,
+                Part("box", GRILL_HALF, rgba((0.25, 0.25, 0.28))),
+                (*self.center, TABLE_HEIGHT + GRILL_HALF[2]),
+                self.yaw,
+                links=grate,
+            ),
+        )
         self.meats = {}
         for meat, slot_y in MEAT_SLOTS.items():
             xy = self.center + rotate_z((rng.uniform(-0.02, 0.02), slot_y, 0.0), self.yaw)[:2]
@@ -47,8 +59,9 @@ class MeatOffGrill(Task):
             else:
                 part = Part("box", (0.045, 0.028, 0.016), rgba((0.45, 0.08, 0.06)))
                 z = GRILL_TOP + 0.016 + 0.004
-            self.meats[meat] = self.scene.add(meat, make_body(c, part, (*xy, z), meat_yaw, base_mass=0.1),
-                                              graspable=True)
+            self.meats[meat] = self.scene.add(
+                meat, make_body(c, part, (*xy, z), meat_yaw, base_mass=0.1), graspable=True
+            )
         self.target = MEATS[self.variation]
         # Beside the grill, on the side away from the robot's reach limit.
         side = 1.0 if self.center[1] < 0 else -1.0

@@ -65,23 +65,53 @@ class OpenDrawer(Task):
         self.drawer_joints: list[int] = []
         self.handle_links: list[int] = []
         front = -DRAWER_HALF[0]  # the drawer front in the drawer's own frame
-        drawer_x = -CABINET_HALF[0] - DRAWER_PROUD + DRAWER_HALF[0]  # drawer centre in the carcass frame, closed
+        drawer_x = (
+            -CABINET_HALF[0] - DRAWER_PROUD + DRAWER_HALF[0]
+        )  # drawer centre in the carcass frame, closed
         for index in range(len(DRAWERS)):
             self.drawer_joints.append(len(links))
-            links.append(Link(Part("box", DRAWER_HALF, DRAWER_COLOR), mass=0.3, joint="prismatic",
-                              axis=(-1.0, 0.0, 0.0), origin=(drawer_x, 0.0, _drawer_z(index)),
-                              limits=(0.0, DRAWER_TRAVEL), friction=1.0, name=f"{DRAWERS[index]}_drawer"))
+            links.append(
+                Link(
+                    Part("box", DRAWER_HALF, DRAWER_COLOR),
+                    mass=0.3,
+                    joint="prismatic",
+                    axis=(-1.0, 0.0, 0.0),
+                    origin=(drawer_x, 0.0, _drawer_z(index)),
+                    limits=(0.0, DRAWER_TRAVEL),
+                    friction=1.0,
+                    name=f"{DRAWERS[index]}_drawer",
+                )
+            )
             drawer = self.drawer_joints[-1]
             for post_y in (-0.04, 0.04):
-                links.append(Link(Part("box", (HANDLE_STANDOFF / 2, 0.006, 0.006), HANDLE_COLOR), parent=drawer,
-                                  origin=(front - HANDLE_STANDOFF / 2, post_y, 0.0)))
+                links.append(
+                    Link(
+                        Part("box", (HANDLE_STANDOFF / 2, 0.006, 0.006), HANDLE_COLOR),
+                        parent=drawer,
+                        origin=(front - HANDLE_STANDOFF / 2, post_y, 0.0),
+                    )
+                )
             self.handle_links.append(len(links))
-            links.append(Link(Part("box", HANDLE_HALF, HANDLE_COLOR), parent=drawer,
-                              origin=(front - HANDLE_STANDOFF, 0.0, 0.0), name=f"{DRAWERS[index]}_handle"))
+            links.append(
+                Link(
+                    Part("box", HANDLE_HALF, HANDLE_COLOR),
+                    parent=drawer,
+                    origin=(front - HANDLE_STANDOFF, 0.0, 0.0),
+                    name=f"{DRAWERS[index]}_handle",
+                )
+            )
         # The drawer and handle links overlap the carcass; links of one body do not collide.
-        self.cabinet = self.scene.add("cabinet", make_body(
-            self.client, Part("box", CABINET_HALF, CABINET_COLOR),
-            (*self.center, TABLE_HEIGHT + CABINET_HALF[2]), self.yaw, links=links), graspable=True)
+        self.cabinet = self.scene.add(
+            "cabinet",
+            make_body(
+                self.client,
+                Part("box", CABINET_HALF, CABINET_COLOR),
+                (*self.center, TABLE_HEIGHT + CABINET_HALF[2]),
+                self.yaw,
+                links=links,
+            ),
+            graspable=True,
+        )
 
     def opening(self, index: int) -> float:
         return joint_position(self.client, self.cabinet, self.drawer_joints[index])

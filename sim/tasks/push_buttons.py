@@ -24,7 +24,11 @@ VARIATIONS = 50  # RLBench caps the 18 * 17 * 16 * 3 combinations at 50
 
 FIRST_TEMPLATES = ("push the %s button", "press the %s button", "push down the button with the %s base")
 NEXT_TEMPLATES = (", then push the %s button", ", then press the %s button", ", then the %s one")
-PARAPHRASE_FIRST = ("could you hit the %s button", "I need the %s button pressed", "press down on the %s button")
+PARAPHRASE_FIRST = (
+    "could you hit the %s button",
+    "I need the %s button pressed",
+    "press down on the %s button",
+)
 PARAPHRASE_NEXT = (", and after that the %s one", ", followed by the %s button", " and next the %s button")
 
 PLATE_HALF = (0.035, 0.035, 0.008)  # the coloured base plate (half extents)
@@ -48,7 +52,9 @@ class PushButtons(Task):
     name = "push_buttons"
     templates = FIRST_TEMPLATES + NEXT_TEMPLATES
     paraphrases = PARAPHRASE_FIRST + PARAPHRASE_NEXT
-    colors = {name: COLORS[name] for name in BUTTON_COLORS}  # the plates under the buttons (red caps and the pressed lime stay)
+    colors = {
+        name: COLORS[name] for name in BUTTON_COLORS
+    }  # the plates under the buttons (red caps and the pressed lime stay)
 
     @classmethod
     def variation_count(cls) -> int:
@@ -102,14 +108,26 @@ class PushButtons(Task):
 
     def _make_button(self, xy, color: str) -> int:
         c = self.client
-        cap = Link(Part("cylinder", (CAP_RADIUS, CAP_HEIGHT), rgba("red"), offset=(0.0, 0.0, CAP_HEIGHT / 2)),
-                   mass=0.02, joint="prismatic", axis=(0.0, 0.0, 1.0), origin=(0.0, 0.0, PLATE_TOP + CAP_GAP),
-                   limits=(-TRAVEL, 0.0), name="cap")
-        body = make_body(c, Part("box", PLATE_HALF, rgba(color), offset=(0.0, 0.0, PLATE_HALF[2])),
-                         (*xy, TABLE_HEIGHT), self.yaw, links=[cap])
+        cap = Link(
+            Part("cylinder", (CAP_RADIUS, CAP_HEIGHT), rgba("red"), offset=(0.0, 0.0, CAP_HEIGHT / 2)),
+            mass=0.02,
+            joint="prismatic",
+            axis=(0.0, 0.0, 1.0),
+            origin=(0.0, 0.0, PLATE_TOP + CAP_GAP),
+            limits=(-TRAVEL, 0.0),
+            name="cap",
+        )
+        body = make_body(
+            c,
+            Part("box", PLATE_HALF, rgba(color), offset=(0.0, 0.0, PLATE_HALF[2])),
+            (*xy, TABLE_HEIGHT),
+            self.yaw,
+            links=[cap],
+        )
         # The spring: a weak position motor pulls the cap back up; the arm easily overpowers it.
-        p.setJointMotorControl2(body, 0, p.POSITION_CONTROL, targetPosition=0.0, force=SPRING_FORCE,
-                                physicsClientId=c)
+        p.setJointMotorControl2(
+            body, 0, p.POSITION_CONTROL, targetPosition=0.0, force=SPRING_FORCE, physicsClientId=c
+        )
         return body
 
     def _cap_depth(self, color: str) -> float:
@@ -136,4 +154,6 @@ class PushButtons(Task):
             # The gripper closes above the first button: the fingers pressed together push the cap.
             yield waypoint("approach", above, quat, False)
             # RLBench's two waypoints a button: above it, pressed; the next approach leaves the cap.
-            yield waypoint("press", top - np.array([0.0, 0.0, PRESS_DEPTH]), quat, False, ignore_collisions=True)
+            yield waypoint(
+                "press", top - np.array([0.0, 0.0, PRESS_DEPTH]), quat, False, ignore_collisions=True
+            )

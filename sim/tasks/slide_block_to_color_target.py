@@ -62,14 +62,27 @@ class SlideBlockToColorTarget(Task):
             xy = center + rotate_z((distance, 0.0, 0.0), self.yaw + slot * np.pi / 2)[:2]
             self.targets[str(color)] = xy
             # A flat plate without collision: the block slides over its neighbours' edges freely.
-            plate = Part("box", (TARGET_HALF, TARGET_HALF, TARGET_THICKNESS / 2), rgba(TARGET_COLORS[color]),
-                         collide=False)
-            self.scene.add(f"{color}_target", make_body(c, plate, (*xy, TABLE_HEIGHT + TARGET_THICKNESS / 2),
-                                                        self.yaw))
+            plate = Part(
+                "box",
+                (TARGET_HALF, TARGET_HALF, TARGET_THICKNESS / 2),
+                rgba(TARGET_COLORS[color]),
+                collide=False,
+            )
+            self.scene.add(
+                f"{color}_target", make_body(c, plate, (*xy, TABLE_HEIGHT + TARGET_THICKNESS / 2), self.yaw)
+            )
         block_yaw = self.yaw + float(rng.uniform(-np.pi / 4, np.pi / 4))
-        self.block = self.scene.add("block", make_body(
-            c, Part("box", (BLOCK_HALF,) * 3, rgba(BLOCK_COLOR)),
-            (*center, TABLE_HEIGHT + BLOCK_HALF + 0.001), block_yaw, base_mass=0.1, lateral_friction=0.6))
+        self.block = self.scene.add(
+            "block",
+            make_body(
+                c,
+                Part("box", (BLOCK_HALF,) * 3, rgba(BLOCK_COLOR)),
+                (*center, TABLE_HEIGHT + BLOCK_HALF + 0.001),
+                block_yaw,
+                base_mass=0.1,
+                lateral_friction=0.6,
+            ),
+        )
         self.goal_xy = self.targets[TARGET_NAMES[self.variation]]
 
     def success(self) -> bool:

@@ -69,20 +69,32 @@ class StackBlocks(Task):
         placement = Placement(low=(0.0, -0.26), high=(0.36, 0.26))
         self.area_xy = placement.sample(rng, AREA_RADIUS)
         self.area_yaw = layout_yaw
-        self.area = self.scene.add("target_area", make_body(
-            c, Part("box", (AREA_HALF, AREA_HALF, AREA_THICKNESS / 2), rgba(AREA_COLOR)),
-            (*self.area_xy, TABLE_HEIGHT + AREA_THICKNESS / 2), layout_yaw))
+        self.area = self.scene.add(
+            "target_area",
+            make_body(
+                c,
+                Part("box", (AREA_HALF, AREA_HALF, AREA_THICKNESS / 2), rgba(AREA_COLOR)),
+                (*self.area_xy, TABLE_HEIGHT + AREA_THICKNESS / 2),
+                layout_yaw,
+            ),
+        )
 
-        colors = [self.color] * TARGET_BLOCKS + [name for name in distractor_colors
-                                                  for _ in range(DISTRACTORS_PER_COLOR)]
+        colors = [self.color] * TARGET_BLOCKS + [
+            name for name in distractor_colors for _ in range(DISTRACTORS_PER_COLOR)
+        ]
         self.targets: list[int] = []
         self.distractors: list[int] = []
         counter: dict[str, int] = {}
         for color in colors:
             xy = placement.sample(rng, BLOCK_RADIUS)
             yaw = layout_yaw + float(rng.uniform(-np.pi / 4, np.pi / 4))
-            body = make_body(c, Part("box", (BLOCK_HALF,) * 3, rgba(color)),
-                             (*xy, TABLE_HEIGHT + BLOCK_HALF + 0.001), yaw, base_mass=0.1)
+            body = make_body(
+                c,
+                Part("box", (BLOCK_HALF,) * 3, rgba(color)),
+                (*xy, TABLE_HEIGHT + BLOCK_HALF + 0.001),
+                yaw,
+                base_mass=0.1,
+            )
             kind = "target" if color == self.color else "distractor"
             counter[kind] = counter.get(kind, 0) + 1
             self.scene.add(f"{kind}_block_{counter[kind] - 1}", body, graspable=True)
@@ -96,7 +108,9 @@ class StackBlocks(Task):
     def _stack(self) -> list[int]:
         """Target blocks on the area forming a tower from its surface up, bottom first."""
         positions = {body: base_pose(self.client, body)[0] for body in self.targets}
-        on_area = sorted((b for b, pos in positions.items() if self._in_footprint(pos)), key=lambda b: positions[b][2])
+        on_area = sorted(
+            (b for b, pos in positions.items() if self._in_footprint(pos)), key=lambda b: positions[b][2]
+        )
         stack = []
         for level, body in enumerate(on_area):
             # Level k rests k blocks above the area's surface.

@@ -57,12 +57,29 @@ class TurnTap(Task):
         for tap, y in TAP_Y.items():
             links.append(Link(Part("cylinder", PEDESTAL, BODY_COLOR), origin=(0.0, y, top + PEDESTAL[1] / 2)))
             self.tap_joints[tap] = len(links)
-            links.append(Link(Part("box", LEVER_HALF, LEVER_COLOR), mass=0.05, joint="revolute", axis=(0.0, 0.0, 1.0),
-                              origin=(0.0, y, top + PEDESTAL[1] + LEVER_HALF[2]),
-                              limits=(-TAP_LIMIT, TAP_LIMIT), friction=0.3, name=f"{tap}_tap"))
-        self.faucet = self.scene.add("faucet", make_body(
-            self.client, Part("box", BASE_HALF, BODY_COLOR), (*center, TABLE_HEIGHT + BASE_HALF[2]), self.yaw,
-            links=links), graspable=True)
+            links.append(
+                Link(
+                    Part("box", LEVER_HALF, LEVER_COLOR),
+                    mass=0.05,
+                    joint="revolute",
+                    axis=(0.0, 0.0, 1.0),
+                    origin=(0.0, y, top + PEDESTAL[1] + LEVER_HALF[2]),
+                    limits=(-TAP_LIMIT, TAP_LIMIT),
+                    friction=0.3,
+                    name=f"{tap}_tap",
+                )
+            )
+        self.faucet = self.scene.add(
+            "faucet",
+            make_body(
+                self.client,
+                Part("box", BASE_HALF, BODY_COLOR),
+                (*center, TABLE_HEIGHT + BASE_HALF[2]),
+                self.yaw,
+                links=links,
+            ),
+            graspable=True,
+        )
         self.start_angle = {tap: self.angle(tap) for tap in TAPS}
 
     def angle(self, tap: str) -> float:

@@ -36,8 +36,15 @@ def clock_rows(rng, code_of):
         task = ["open_drawer", "turn_tap"][episode % 2]
         for step in range(4):
             phase = ["approach", "grasp", "lift", "place"][step] if rng.random() < 0.7 else "grasp"
-            rows.append({"code": code_of(step, phase, task), "phase": phase, "step": step, "task": task,
-                         "instruction": f"{task.replace('_', ' ')} {'left' if rng.random() < 0.5 else 'top'}"})
+            rows.append(
+                {
+                    "code": code_of(step, phase, task),
+                    "phase": phase,
+                    "step": step,
+                    "task": task,
+                    "instruction": f"{task.replace('_', ' ')} {'left' if rng.random() < 0.5 else 'top'}",
+                }
+            )
     return rows
 
 
@@ -47,26 +54,38 @@ def test_a_code_that_counts_steps_is_called_a_clock_and_one_that_reads_the_phase
     extra = baselines(clock)
     # beyond the step index a clock says nothing about the phase: as much as codes shuffled within steps
     assert extra["phase_given_step_cmi"] < 1e-9 and extra["phase_given_step_cmi_chance"] < 1e-9
-    alignment = {label: {"nmi": nmi([r["code"] for r in clock], [r[label] for r in clock])} for label in ("phase", "step")}
+    alignment = {
+        label: {"nmi": nmi([r["code"] for r in clock], [r[label] for r in clock])}
+        for label in ("phase", "step")
+    }
     assert alignment["step"]["nmi"] == 1.0 and alignment["phase"]["nmi"] < 1.0
     assert verdict(alignment, extra).startswith("codes here follow the step index more than the phase")
 
     reader = clock_rows(rng, lambda step, phase, task: ["approach", "grasp", "lift", "place"].index(phase))
     extra = baselines(reader)
     assert extra["phase_given_step_cmi"] > 0.2 > extra["phase_given_step_cmi_chance"]
-    assert conditional_mi([r["code"] for r in reader], [r["phase"] for r in reader],
-                          [r["step"] for r in reader]) == extra["phase_given_step_cmi"]
-    alignment = {label: {"nmi": nmi([r["code"] for r in reader], [r[label] for r in reader])} for label in ("phase", "step")}
+    assert (
+        conditional_mi([r["code"] for r in reader], [r["phase"] for r in reader], [r["step"] for r in reader])
+        == extra["phase_given_step_cmi"]
+    )
+    alignment = {
+        label: {"nmi": nmi([r["code"] for r in reader], [r[label] for r in reader])}
+        for label in ("phase", "step")
+    }
     assert verdict(alignment, extra).startswith("codes say something about the phase beyond the step index")
 
     # mostly a clock, with one phase told apart at the last step: both halves are said
     mostly_clock = clock_rows(rng, lambda step, phase, task: step + 4 * (phase == "grasp" and step == 3))
     extra = baselines(mostly_clock)
-    alignment = {label: {"nmi": nmi([r["code"] for r in mostly_clock], [r[label] for r in mostly_clock])}
-                 for label in ("phase", "step")}
+    alignment = {
+        label: {"nmi": nmi([r["code"] for r in mostly_clock], [r[label] for r in mostly_clock])}
+        for label in ("phase", "step")
+    }
     assert alignment["step"]["nmi"] > alignment["phase"]["nmi"]
-    assert verdict(alignment, extra).startswith("codes here follow the step index more than the phase (a clock), "
-                                                "though they say something about the phase beyond it")
+    assert verdict(alignment, extra).startswith(
+        "codes here follow the step index more than the phase (a clock), "
+        "though they say something about the phase beyond it"
+    )
 
 
 def test_words_that_only_name_the_task_carry_nothing_beyond_it():
@@ -95,32 +114,78 @@ def test_analyze_runs_end_to_end_on_a_trained_tiny_agent(tmp_path):
     for task in ("meat_off_grill", "turn_tap"):
         save_demo(record_demo(task, 0, image_size=64, frame_every=20), data)
     run = tmp_path / "run"
-    trained = subprocess.run([EXPERACT, "train", "--config", "tiny", "--data", str(data), "--out", str(run),
-                              "--steps", "20", "--json"], capture_output=True, text=True, timeout=600)
+    trained = subprocess.run(
+        [
+            EXPERACT,
+            "train",
+            "--config",
+            "tiny",
+            "--data",
+            str(data),
+            "--out",
+            str(run),
+            "--steps",
+            "20",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert trained.returncode == 0, trained.stderr
     out = tmp_path / "analysis"
-    result = subprocess.run([EXPERACT, "analyze", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data),
-                             "--compare", str(run / "checkpoint.pt"), "--out", str(out)],
-                            capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [
+            EXPERACT,
+            "analyze",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--data",
+            str(data),
+            "--compare",
+            str(run / "checkpoint.pt"),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr
     report = json.loads((out / "analysis.json").read_text())
     assert report["transitions"] > 4 and 1 <= report["codes_in_use"] <= 8
     assert set(report["alignment"]) == {"task", "variation", "phase", "step"}
-    assert set(report["baselines"]) == {"phase_given_step_cmi", "phase_given_step_cmi_chance", "word_information",
-                                        "word_information_task_shuffled"}
+    assert set(report["baselines"]) == {
+        "phase_given_step_cmi",
+        "phase_given_step_cmi_chance",
+        "word_information",
+        "word_information_task_shuffled",
+    }
     assert report["verdict"] and "Verdict:" in result.stdout
     for key, label in (("nmi_code_step", "step"), ("nmi_code_phase", "phase"), ("nmi_code_task", "task")):
-        assert report[key] == {"value": report["alignment"][label]["nmi"], "shuffled": report["alignment"][label]["nmi_chance"]}
-    assert report["cmi_code_phase_given_step"] == {"value": report["baselines"]["phase_given_step_cmi"],
-                                                   "shuffled": report["baselines"]["phase_given_step_cmi_chance"]}
+        assert report[key] == {
+            "value": report["alignment"][label]["nmi"],
+            "shuffled": report["alignment"][label]["nmi_chance"],
+        }
+    assert report["cmi_code_phase_given_step"] == {
+        "value": report["baselines"]["phase_given_step_cmi"],
+        "shuffled": report["baselines"]["phase_given_step_cmi_chance"],
+    }
     assert report["alignment"]["task"]["classes"] == 2 and report["alignment"]["phase"]["classes"] >= 3
     assert 0.0 <= report["alignment"]["phase"]["nmi"] <= 1.0
     assert report["stability"]["mean_overlap"] == 1.0  # a run against itself: the same words, the same codes
     assert report["stability"]["nmi_between_runs"]["value"] == pytest.approx(1.0)
-    assert report["stability"]["nmi_between_runs"]["shuffled"] <= report["stability"]["nmi_between_runs"]["value"]
+    assert (
+        report["stability"]["nmi_between_runs"]["shuffled"]
+        <= report["stability"]["nmi_between_runs"]["value"]
+    )
     for name in ("code_x_phase.png", "code_x_task.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     assert "NMI (shuffled)" in result.stdout
-    bad = subprocess.run([EXPERACT, "analyze", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data)],
-                         capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [EXPERACT, "analyze", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "no such checkpoint" in bad.stderr

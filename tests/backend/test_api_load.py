@@ -37,14 +37,18 @@ def test_50_concurrent_predicts_and_20_queued_episodes(tmp_path):
         with httpx.Client(base_url=base, timeout=60) as client:
             ids = []
             for i in range(20):
-                reply = client.post("/episodes", json={"instruction": "push the red button", "seed": i,
-                                                       "max_steps": 2})
+                reply = client.post(
+                    "/episodes", json={"instruction": "push the red button", "seed": i, "max_steps": 2}
+                )
                 assert reply.status_code == 202, reply.text
                 ids.append(reply.json()["id"])
             deadline = time.monotonic() + 600
             while time.monotonic() < deadline:
                 listed = client.get("/episodes", params={"source": "live", "limit": 50}).json()
-                if all(item["status"] in ("finished", "failed") for item in listed["items"]) and listed["total"] == 20:
+                if (
+                    all(item["status"] in ("finished", "failed") for item in listed["items"])
+                    and listed["total"] == 20
+                ):
                     break
                 time.sleep(0.5)
             statuses = {item["id"]: item for item in listed["items"]}
@@ -53,7 +57,8 @@ def test_50_concurrent_predicts_and_20_queued_episodes(tmp_path):
     # each ended one way: a success with no failure, or a failure that says why (2 steps: max_steps at most)
     for item in statuses.values():
         assert (item["success"], item["failure"]) == (True, None) or (
-            item["success"] is False and item["failure"] in {failure.value for failure in Failure}), item
+            item["success"] is False and item["failure"] in {failure.value for failure in Failure}
+        ), item
     store = Store(url)
     assert store.count_predictions() == 50 and store.count_episodes(source="live") == 20
     store.close()

@@ -13,8 +13,13 @@ EXPERACT = str(Path(sys.executable).parent / "experact")
 
 
 def serve(*args, env=None):
-    return subprocess.run([EXPERACT, "serve", "--no-viewer", *args], capture_output=True, text=True, timeout=120,
-                          env={**os.environ, **(env or {})})
+    return subprocess.run(
+        [EXPERACT, "serve", "--no-viewer", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, **(env or {})},
+    )
 
 
 def test_serve_refuses_a_public_bind_without_a_token_and_a_file_that_is_not_a_database(tmp_path):

@@ -42,15 +42,22 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
     assert sum(p["transitions"] for p in row["phases"].values()) == keyframes
     # the scene-blind guess: with two demos, each target guessed as the mean of the other demo's in its phase
     phase = demo.steps[demo.keyframes[0]]["phase"]
-    first, other = ([np.asarray(d.keyframe_action(k).position) for k in d.keyframes if d.steps[k]["phase"] == phase]
-                    for d in demos)
-    errors = [np.linalg.norm(p - np.mean(other, axis=0)) for p in first] + \
-             [np.linalg.norm(p - np.mean(first, axis=0)) for p in other]
+    first, other = (
+        [np.asarray(d.keyframe_action(k).position) for k in d.keyframes if d.steps[k]["phase"] == phase]
+        for d in demos
+    )
+    errors = [np.linalg.norm(p - np.mean(other, axis=0)) for p in first] + [
+        np.linalg.norm(p - np.mean(first, axis=0)) for p in other
+    ]
     assert row["phases"][phase]["guess_median_m"] == pytest.approx(np.median(errors), abs=1e-4)
     # stays put: counted over the transitions whose target is over 5 cm from the gripper at the input
     for name, values in row["phases"].items():
-        moves = sum(np.linalg.norm(np.subtract(d.keyframe_action(k).position, d.steps[s]["gripper_pose"][:3])) > 0.05
-                    for d in demos for s, k in zip([0, *d.keyframes[:-1]], d.keyframes) if d.steps[k]["phase"] == name)
+        moves = sum(
+            np.linalg.norm(np.subtract(d.keyframe_action(k).position, d.steps[s]["gripper_pose"][:3])) > 0.05
+            for d in demos
+            for s, k in zip([0, *d.keyframes[:-1]], d.keyframes)
+            if d.steps[k]["phase"] == name
+        )
         assert values["moves"] == moves
         assert (values["stays_put"] is None) == (moves == 0) and 0 <= values["stayed"] <= moves
         assert moves == 0 or values["stays_put"] == pytest.approx(values["stayed"] / moves, abs=1e-3)
@@ -60,18 +67,48 @@ def test_fit_measures_every_keyframe_transition_per_task(tmp_path):
     assert all(f"| turn_tap | {phase} | " in table.stdout for phase in expected)
     assert "mean-target guess" in table.stdout and "| stays put |" in table.stdout
     # the position error, against the demo's own position, as the agent reads the heatmap
-    local = json.loads(experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data),
-                                "--readout", "local_mean", "--json").stdout)
+    local = json.loads(
+        experact(
+            "fit",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--data",
+            str(data),
+            "--readout",
+            "local_mean",
+            "--json",
+        ).stdout
+    )
     assert report["decoding"]["readout"] == "argmax" and local["decoding"]["readout"] == "local_mean"
-    assert local["position_error"]["transitions"] == keyframes and local["translation_error"] == report["translation_error"]
-    voxel_diagonal = 3 ** 0.5 / 20  # tiny: 20 voxels over the 1 m cube; the local mean stays near its voxel
+    assert (
+        local["position_error"]["transitions"] == keyframes
+        and local["translation_error"] == report["translation_error"]
+    )
+    voxel_diagonal = 3**0.5 / 20  # tiny: 20 voxels over the 1 m cube; the local mean stays near its voxel
     assert abs(local["position_error"]["median_m"] - report["position_error"]["median_m"]) <= voxel_diagonal
-    shifted = json.loads(experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data),
-                                  "--readout", "shift_press", "--json").stdout)  # presses: a second pass, half a voxel over
-    assert shifted["decoding"]["readout"] == "shift_press" and shifted["position_error"]["transitions"] == keyframes
-    assert shifted["translation_error"] == report["translation_error"]  # the plain heatmap's best voxel, as before
+    shifted = json.loads(
+        experact(
+            "fit",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--data",
+            str(data),
+            "--readout",
+            "shift_press",
+            "--json",
+        ).stdout
+    )  # presses: a second pass, half a voxel over
+    assert (
+        shifted["decoding"]["readout"] == "shift_press"
+        and shifted["position_error"]["transitions"] == keyframes
+    )
+    assert (
+        shifted["translation_error"] == report["translation_error"]
+    )  # the plain heatmap's best voxel, as before
     assert abs(shifted["position_error"]["median_m"] - report["position_error"]["median_m"]) <= voxel_diagonal
-    bad = experact("fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--readout", "mode")
+    bad = experact(
+        "fit", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--readout", "mode"
+    )
     assert bad.returncode == 2 and "unknown --readout" in bad.stderr
 
     missing = experact("fit", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data))
@@ -97,8 +134,10 @@ def row(step, loss, seconds):
 def test_curves_plot_runs_side_by_side_and_keep_the_last_of_repeated_steps(tmp_path):
     fast = write_log(tmp_path / "fast", [row(s, 10.0 - s / 10, s * 0.5) for s in range(10, 110, 10)])
     # killed after step 30 and resumed from the step-20 checkpoint: step 30 is logged twice
-    slow = write_log(tmp_path / "slow", [row(10, 10.0, 1.0), row(20, 9.0, 2.0), row(30, 99.0, 3.0),
-                                         row(30, 8.0, 3.1), row(40, 7.0, 4.0)])
+    slow = write_log(
+        tmp_path / "slow",
+        [row(10, 10.0, 1.0), row(20, 9.0, 2.0), row(30, 99.0, 3.0), row(30, 8.0, 3.1), row(40, 7.0, 4.0)],
+    )
     plot = tmp_path / "plots" / "curves.png"
     result = experact("curves", str(fast), str(slow), "--out", str(plot), "--window", "2", "--json")
     assert result.returncode == 0, result.stderr
@@ -126,13 +165,32 @@ def test_words_finds_no_word_moves_an_agent_without_language_and_knows_where_the
     runs = {}
     for ablation in ("obs_only", "multi_lang"):
         runs[ablation] = tmp_path / ablation
-        trained = experact("train", "--config", "tiny", "--ablation", ablation, "--data", str(data),
-                           "--out", str(runs[ablation]), "--steps", "2")
+        trained = experact(
+            "train",
+            "--config",
+            "tiny",
+            "--ablation",
+            ablation,
+            "--data",
+            str(data),
+            "--out",
+            str(runs[ablation]),
+            "--steps",
+            "2",
+        )
         assert trained.returncode == 0, trained.stderr
     reports = {}
     for ablation, run in runs.items():
-        result = experact("words", "--checkpoint", str(run / "checkpoint.pt"), "--tasks", "turn_tap",
-                          "--layouts", "2", "--json")
+        result = experact(
+            "words",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--tasks",
+            "turn_tap",
+            "--layouts",
+            "2",
+            "--json",
+        )
         assert result.returncode == 0, result.stderr
         reports[ablation] = json.loads(result.stdout)["tasks"]["turn_tap"]
     blind = reports["obs_only"]
@@ -146,36 +204,83 @@ def test_words_finds_no_word_moves_an_agent_without_language_and_knows_where_the
     assert swapped["toward_new_target"] == 0  # an agent blind to the word never comes nearer the other tap
     assert blind["changes"]["side dropped"]["expert_move_m"] is None
     # the language agent sees the same variants (one per changed word, per layout)
-    assert {k: v["variants"] for k, v in reports["multi_lang"]["changes"].items()} == \
-        {k: v["variants"] for k, v in blind["changes"].items()}
+    assert {k: v["variants"] for k, v in reports["multi_lang"]["changes"].items()} == {
+        k: v["variants"] for k, v in blind["changes"].items()
+    }
 
-    table = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
-                     "--layouts", "1")
+    table = experact(
+        "words",
+        "--checkpoint",
+        str(runs["obs_only"] / "checkpoint.pt"),
+        "--tasks",
+        "turn_tap",
+        "--layouts",
+        "1",
+    )
     assert table.returncode == 0 and "| turn_tap | side swapped | 1 |" in table.stdout
-    training = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
-                        "--layouts", "1", "--first-seed", "0", "--json")  # the training demo's own layout
+    training = experact(
+        "words",
+        "--checkpoint",
+        str(runs["obs_only"] / "checkpoint.pt"),
+        "--tasks",
+        "turn_tap",
+        "--layouts",
+        "1",
+        "--first-seed",
+        "0",
+        "--json",
+    )  # the training demo's own layout
     assert training.returncode == 0 and json.loads(training.stdout)["seeds"] == "0..0"
     # a later decision: after the expert's approach the agent is asked for the grasp of the named tap
-    later = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
-                     "--layouts", "2", "--expert-steps", "1", "--json")
+    later = experact(
+        "words",
+        "--checkpoint",
+        str(runs["obs_only"] / "checkpoint.pt"),
+        "--tasks",
+        "turn_tap",
+        "--layouts",
+        "2",
+        "--expert-steps",
+        "1",
+        "--json",
+    )
     assert later.returncode == 0, later.stderr
     later = json.loads(later.stdout)
     assert later["expert_steps"] == 1
     grasp = later["tasks"]["turn_tap"]["changes"]["side swapped"]
-    assert grasp["expert_known"] == 2 and 0.1 < grasp["expert_move_m"] < 0.4 and grasp["toward_new_target"] == 0
+    assert (
+        grasp["expert_known"] == 2 and 0.1 < grasp["expert_move_m"] < 0.4 and grasp["toward_new_target"] == 0
+    )
     assert grasp["max_move_m"] == 0
     # the jars, after the lid's pick-up (approach, grasp, lift): a colour swap names a jar not on the
     # table, the layout's partner the other jar, where the expert now carries the lid instead
-    jars = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "close_jar",
-                    "--layouts", "1", "--expert-steps", "3", "--json")
+    jars = experact(
+        "words",
+        "--checkpoint",
+        str(runs["obs_only"] / "checkpoint.pt"),
+        "--tasks",
+        "close_jar",
+        "--layouts",
+        "1",
+        "--expert-steps",
+        "3",
+        "--json",
+    )
     assert jars.returncode == 0, jars.stderr
     jars = json.loads(jars.stdout)["tasks"]["close_jar"]["changes"]
     assert jars["colour swapped"]["expert_known"] == 0
     partner = jars["partner named"]
     assert partner["variants"] == 1 and partner["expert_known"] == 1 and partner["toward_new_target"] == 0
     assert partner["expert_move_m"] > 0.06 and partner["max_move_m"] == 0  # another jar; a blind agent stays
-    negative = experact("words", "--checkpoint", str(runs["obs_only"] / "checkpoint.pt"), "--tasks", "turn_tap",
-                        "--expert-steps", "-1")
+    negative = experact(
+        "words",
+        "--checkpoint",
+        str(runs["obs_only"] / "checkpoint.pt"),
+        "--tasks",
+        "turn_tap",
+        "--expert-steps",
+        "-1",
+    )
     assert negative.returncode == 2 and "expert-steps" in negative.stderr
     missing = experact("words", "--checkpoint", str(tmp_path / "none.pt"), "--tasks", "turn_tap")
     assert missing.returncode == 2 and "none.pt" in missing.stderr

@@ -11,15 +11,26 @@ pytestmark = pytest.mark.unit
 
 
 def point(minutes, success, tasks=("open_drawer", "turn_tap")):
-    return {"minutes": minutes, "train_seconds": 60.0 * minutes, "steps": int(100 * minutes), "success": success,
-            "ci95": [max(0.0, success - 0.1), min(1.0, success + 0.1)], "episodes": 20,
-            "per_task": {t: success for t in tasks}, "outcomes": {t: "1" * int(10 * success) for t in tasks}}
+    return {
+        "minutes": minutes,
+        "train_seconds": 60.0 * minutes,
+        "steps": int(100 * minutes),
+        "success": success,
+        "ci95": [max(0.0, success - 0.1), min(1.0, success + 0.1)],
+        "episodes": 20,
+        "per_task": {t: success for t in tasks},
+        "outcomes": {t: "1" * int(10 * success) for t in tasks},
+    }
 
 
 def test_the_table_and_plot_show_each_design_at_each_mark(tmp_path):
-    report = {"designs": {"views": "runs/v", "c2f": "runs/c"}, "collisions": "ignored", "episodes_per_task": 10,
-              "seed_set": "selection",
-              "points": {"views": [point(20, 0.2), point(60, 0.4)], "c2f": [point(20, 0.1)]}}
+    report = {
+        "designs": {"views": "runs/v", "c2f": "runs/c"},
+        "collisions": "ignored",
+        "episodes_per_task": 10,
+        "seed_set": "selection",
+        "points": {"views": [point(20, 0.2), point(60, 0.4)], "c2f": [point(20, 0.1)]},
+    }
     table = efficiency.to_markdown(report)
     assert "| views | 60 | 6,000 | 40.0% | 30%-50% | 40% | 40% |" in table
     assert "| c2f | 20 | 2,000 | 10.0% |" in table and table.count("\n") == 4

@@ -11,7 +11,15 @@ from pathlib import Path
 
 import pytest
 
-from backend.evaluation.rollout import AgentSpec, EpisodeResult, OracleAgent, evaluate, summarize, to_markdown, wilson_interval
+from backend.evaluation.rollout import (
+    AgentSpec,
+    EpisodeResult,
+    OracleAgent,
+    evaluate,
+    summarize,
+    to_markdown,
+    wilson_interval,
+)
 from model.checkpoint import load_checkpoint
 from sim.collect import EVAL_SEED_BASE
 from sim.tasks import PHASES, TASK_NAMES
@@ -43,8 +51,14 @@ def test_oracle_agent_solves_every_task():
 
 @pytest.mark.integration
 def test_random_agent_fails_with_reasons():
-    results = evaluate(AgentSpec("random"), ["meat_off_grill", "open_drawer"], episodes=3, max_steps=5,
-                       workers=2, progress=False)
+    results = evaluate(
+        AgentSpec("random"),
+        ["meat_off_grill", "open_drawer"],
+        episodes=3,
+        max_steps=5,
+        workers=2,
+        progress=False,
+    )
     summary = summarize(results, AgentSpec("random"))
     assert summary["mean"] == 0.0
     for row in summary["tasks"].values():
@@ -55,10 +69,24 @@ def test_random_agent_fails_with_reasons():
 @pytest.mark.unit
 def test_an_agent_repeating_its_position_is_counted_stuck():
     def episode(positions, success=False):
-        actions = [{"position": list(p), "quaternion": [0, 0, 0, 1], "gripper_open": True, "ignore_collisions": False}
-                   for p in positions]
-        return EpisodeResult(task="close_jar", seed=1, success=success, failure=None if success else "max_steps",
-                             steps=len(actions), actions=actions)
+        actions = [
+            {
+                "position": list(p),
+                "quaternion": [0, 0, 0, 1],
+                "gripper_open": True,
+                "ignore_collisions": False,
+            }
+            for p in positions
+        ]
+        return EpisodeResult(
+            task="close_jar",
+            seed=1,
+            success=success,
+            failure=None if success else "max_steps",
+            steps=len(actions),
+            actions=actions,
+        )
+
     here, there = (0.2, 0.0, 0.9), (0.2, 0.2, 0.9)
     nudged = (0.21, 0.01, 0.9)  # within 3 cm of `here`: the same place for a 3.1 cm voxel grid
     results = [
@@ -74,28 +102,40 @@ def test_an_agent_repeating_its_position_is_counted_stuck():
 
 @pytest.mark.integration
 def test_a_worker_crash_fails_that_episode_and_the_run_goes_on():
-    results = evaluate(AgentSpec("factory", factory=crash_on_second_seed), ["meat_off_grill"], episodes=3,
-                       workers=2, progress=False)
+    results = evaluate(
+        AgentSpec("factory", factory=crash_on_second_seed),
+        ["meat_off_grill"],
+        episodes=3,
+        workers=2,
+        progress=False,
+    )
     assert [r.failure for r in results] == [None, "worker_crash", None]
     assert [r.success for r in results] == [True, False, True]
 
 
 @pytest.mark.integration
 def test_results_are_identical_for_the_same_seeds():
-    runs = [evaluate(AgentSpec("oracle"), ["slide_block_to_color_target"], episodes=2, workers=w, progress=False)
-            for w in (1, 2)]
+    runs = [
+        evaluate(AgentSpec("oracle"), ["slide_block_to_color_target"], episodes=2, workers=w, progress=False)
+        for w in (1, 2)
+    ]
     strip = [[{k: v for k, v in asdict(r).items() if k != "seconds"} for r in run] for run in runs]
     assert strip[0] == strip[1]
 
 
 @pytest.mark.integration
 def test_expert_phases_label_the_steps_that_match_the_expert():
-    oracle = evaluate(AgentSpec("oracle"), ["open_drawer"], episodes=1, workers=1, progress=False,
-                      expert_phases=True)[0]
+    oracle = evaluate(
+        AgentSpec("oracle"), ["open_drawer"], episodes=1, workers=1, progress=False, expert_phases=True
+    )[0]
     assert oracle.success and len(oracle.phases) == oracle.steps  # its actions are the expert's own waypoints
     assert all(phase in PHASES for phase in oracle.phases) and "pull" in oracle.phases
-    random = evaluate(AgentSpec("random"), ["open_drawer"], episodes=1, max_steps=3, workers=1, progress=False)[0]
-    assert len(random.phases) == random.steps and random.phases[0] in PHASES  # step 0: the expert's first phase
+    random = evaluate(
+        AgentSpec("random"), ["open_drawer"], episodes=1, max_steps=3, workers=1, progress=False
+    )[0]
+    assert (
+        len(random.phases) == random.steps and random.phases[0] in PHASES
+    )  # step 0: the expert's first phase
     assert all(phase is None for phase in random.phases[1:])
 
 
@@ -104,8 +144,25 @@ def test_discretized_oracle_acts_on_voxel_centres_and_a_coarse_grid_costs_succes
     runs = {}
     for grid in ("cpu", "cpu:voxel_size=4:patch_size=1"):
         out = tmp_path / grid.replace(":", "-")
-        result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--discretize", grid, "--tasks", "open_drawer",
-                                 "--episodes", "2", "--out", str(out)], capture_output=True, text=True, timeout=300)
+        result = subprocess.run(
+            [
+                EXPERACT,
+                "eval",
+                "--agent",
+                "oracle",
+                "--discretize",
+                grid,
+                "--tasks",
+                "open_drawer",
+                "--episodes",
+                "2",
+                "--out",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert result.returncode == 0, result.stderr
         runs[grid] = json.loads((out / "results.json").read_text())
         episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
@@ -122,37 +179,100 @@ def test_the_discretized_oracle_snaps_to_a_checkpoints_own_bottom_level(tmp_path
     from model.config import CONFIGS
 
     # a checkpoint's config is all `--discretize` reads: the views' 5 cm pixels of the tiny model
-    path = save_checkpoint(tmp_path / "views.pt", {"weights": {}, "config": CONFIGS["tiny-views"].to_dict(),
-                                                   "text_encoder": {}, "provenance": {}})
+    path = save_checkpoint(
+        tmp_path / "views.pt",
+        {"weights": {}, "config": CONFIGS["tiny-views"].to_dict(), "text_encoder": {}, "provenance": {}},
+    )
     out = tmp_path / "eval"
-    result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--discretize", str(path), "--tasks", "meat_off_grill",
-                             "--episodes", "1", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            EXPERACT,
+            "eval",
+            "--agent",
+            "oracle",
+            "--discretize",
+            str(path),
+            "--tasks",
+            "meat_off_grill",
+            "--episodes",
+            "1",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     actions = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])["actions"]
     for action in actions:
         offsets = [(x - low) / 0.05 - 0.5 for x, low in zip(action["position"], (-0.3, -0.5, 0.6))]
         assert all(abs(o - round(o)) < 1e-3 for o in offsets), action["position"]
-    missing = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--discretize", str(tmp_path / "none.pt")],
-                             capture_output=True, text=True, timeout=60)
+    missing = subprocess.run(
+        [EXPERACT, "eval", "--agent", "oracle", "--discretize", str(tmp_path / "none.pt")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert missing.returncode != 0 and "no such checkpoint" in missing.stderr
 
 
 def test_the_authors_collision_rule_makes_every_action_ignore_collisions(tmp_path):
     out = tmp_path / "eval"
-    result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--tasks", "meat_off_grill", "--episodes", "1",
-                             "--collisions", "ignored", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            EXPERACT,
+            "eval",
+            "--agent",
+            "oracle",
+            "--tasks",
+            "meat_off_grill",
+            "--episodes",
+            "1",
+            "--collisions",
+            "ignored",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     assert json.loads((out / "results.json").read_text())["collisions"] == "ignored"
     actions = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])["actions"]
     assert actions and all(action["ignore_collisions"] for action in actions)
     plain = tmp_path / "plain"
-    subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--tasks", "meat_off_grill", "--episodes", "1",
-                    "--out", str(plain)], capture_output=True, text=True, timeout=300, check=True)
+    subprocess.run(
+        [
+            EXPERACT,
+            "eval",
+            "--agent",
+            "oracle",
+            "--tasks",
+            "meat_off_grill",
+            "--episodes",
+            "1",
+            "--out",
+            str(plain),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
     assert json.loads((plain / "results.json").read_text())["collisions"] == "predicted"
-    flags = [a["ignore_collisions"] for a in json.loads((plain / "episodes.jsonl").read_text().splitlines()[0])["actions"]]
+    flags = [
+        a["ignore_collisions"]
+        for a in json.loads((plain / "episodes.jsonl").read_text().splitlines()[0])["actions"]
+    ]
     assert not all(flags)  # the expert's own flags: its approaches check for collisions
-    bad = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--collisions", "sometimes"], capture_output=True,
-                         text=True, timeout=60)
+    bad = subprocess.run(
+        [EXPERACT, "eval", "--agent", "oracle", "--collisions", "sometimes"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode != 0 and "unknown --collisions 'sometimes'" in bad.stderr
 
 
@@ -165,12 +285,33 @@ def test_wilson_interval():
 
 def test_eval_command_writes_tables_chart_and_json(tmp_path):
     out, json_path = tmp_path / "eval", tmp_path / "result.json"
-    result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--tasks", "meat_off_grill", "--episodes", "2",
-                             "--out", str(out), "--json", str(json_path)], capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            EXPERACT,
+            "eval",
+            "--agent",
+            "oracle",
+            "--tasks",
+            "meat_off_grill",
+            "--episodes",
+            "2",
+            "--out",
+            str(out),
+            "--json",
+            str(json_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     data = json.loads(json_path.read_text())
-    assert data["tasks"]["meat_off_grill"] == {**data["tasks"]["meat_off_grill"], "success": 1.0, "episodes": 2,
-                                               "failures": {}}
+    assert data["tasks"]["meat_off_grill"] == {
+        **data["tasks"]["meat_off_grill"],
+        "success": 1.0,
+        "episodes": 2,
+        "failures": {},
+    }
     assert data["mean"] == 1.0
     assert (out / "success.png").stat().st_size > 1000
     assert "| meat_off_grill | 100% |" in (out / "results.md").read_text()
@@ -179,33 +320,61 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
     assert seeds == [1_000_000, 1_000_001]
     # a second held-out set, to check a choice made on the first
     other = tmp_path / "other"
-    result = subprocess.run([EXPERACT, "eval", "--agent", "random", "--tasks", "meat_off_grill", "--episodes", "2",
-                             "--max-steps", "1", "--first-seed", "2000000", "--out", str(other)],
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            EXPERACT,
+            "eval",
+            "--agent",
+            "random",
+            "--tasks",
+            "meat_off_grill",
+            "--episodes",
+            "2",
+            "--max-steps",
+            "1",
+            "--first-seed",
+            "2000000",
+            "--out",
+            str(other),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     assert json.loads((other / "results.json").read_text())["tasks"]["meat_off_grill"]["seeds"] == [
-        2_000_000, 2_000_001]
+        2_000_000,
+        2_000_001,
+    ]
 
 
-@pytest.mark.parametrize("args, message", [
-    ((), "either --checkpoint"),
-    (("--agent", "oracle", "--checkpoint", "x.pt"), "either --checkpoint"),
-    (("--agent", "clever"), "unknown --agent"),
-    (("--checkpoint", "missing.pt"), "no such checkpoint"),
-    (("--agent", "oracle", "--tasks", "fly"), "unknown task"),
-    (("--agent", "oracle", "--db", "nosuchdialect://x"), "nosuchdialect"),
-    (("--agent", "random", "--discretize", "cpu"), "use it with --agent oracle"),
-    (("--agent", "oracle", "--readout", "local_mean"), "use it with --checkpoint"),
-    (("--agent", "oracle", "--readout", "mode"), "unknown --readout"),
-    (("--agent", "oracle", "--no-op-radius", "0.05"), "use it with --checkpoint"),
-    (("--agent", "oracle", "--grasp-axis", "0.05"), "use it with --checkpoint"),
-    (("--agent", "oracle", "--grasp-axis", "inf"), "--grasp-axis must be a finite distance"),
-    (("--agent", "oracle", "--discretize", "cpu:voxel_size=33"), "multiple of patch_size"),
-    (("--agent", "oracle", "--first-seed", "-1"), "--first-seed"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ((), "either --checkpoint"),
+        (("--agent", "oracle", "--checkpoint", "x.pt"), "either --checkpoint"),
+        (("--agent", "clever"), "unknown --agent"),
+        (("--checkpoint", "missing.pt"), "no such checkpoint"),
+        (("--agent", "oracle", "--tasks", "fly"), "unknown task"),
+        (("--agent", "oracle", "--db", "nosuchdialect://x"), "nosuchdialect"),
+        (("--agent", "random", "--discretize", "cpu"), "use it with --agent oracle"),
+        (("--agent", "oracle", "--readout", "local_mean"), "use it with --checkpoint"),
+        (("--agent", "oracle", "--readout", "mode"), "unknown --readout"),
+        (("--agent", "oracle", "--no-op-radius", "0.05"), "use it with --checkpoint"),
+        (("--agent", "oracle", "--grasp-axis", "0.05"), "use it with --checkpoint"),
+        (("--agent", "oracle", "--grasp-axis", "inf"), "--grasp-axis must be a finite distance"),
+        (("--agent", "oracle", "--discretize", "cpu:voxel_size=33"), "multiple of patch_size"),
+        (("--agent", "oracle", "--first-seed", "-1"), "--first-seed"),
+    ],
+)
 def test_eval_bad_input(tmp_path, args, message):
-    result = subprocess.run([EXPERACT, "eval", *args, "--out", str(tmp_path / "out")], capture_output=True,
-                            text=True, cwd=tmp_path, timeout=120)
+    result = subprocess.run(
+        [EXPERACT, "eval", *args, "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
     assert result.returncode != 0 and message in result.stderr
     assert not (tmp_path / "out").exists()
 
@@ -216,16 +385,54 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
     data = tmp_path / "demos"
     save_demo(record_demo("meat_off_grill", 0, image_size=64, frame_every=20), data)
     run = tmp_path / "run"
-    trained = subprocess.run([EXPERACT, "train", "--config", "tiny", "--data", str(data), "--out", str(run),
-                              "--steps", "4", "--json"], capture_output=True, text=True, timeout=300)
+    trained = subprocess.run(
+        [
+            EXPERACT,
+            "train",
+            "--config",
+            "tiny",
+            "--data",
+            str(data),
+            "--out",
+            str(run),
+            "--steps",
+            "4",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert trained.returncode == 0, trained.stderr
     json_path, db_url = tmp_path / "result.json", f"sqlite:///{tmp_path / 'log.db'}"
-    result = subprocess.run([EXPERACT, "eval", "--checkpoint", str(run / "checkpoint.pt"), "--tasks", "meat_off_grill",
-                             "--episodes", "1", "--max-steps", "2", "--out", str(tmp_path / "eval"),
-                             "--json", str(json_path), "--db", db_url], capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            EXPERACT,
+            "eval",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--tasks",
+            "meat_off_grill",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "2",
+            "--out",
+            str(tmp_path / "eval"),
+            "--json",
+            str(json_path),
+            "--db",
+            db_url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     data = json.loads(json_path.read_text())
-    assert data["agent_identity"]["config"] == "tiny-multi_lang" and len(data["agent_identity"]["sha256"]) == 64
+    assert (
+        data["agent_identity"]["config"] == "tiny-multi_lang" and len(data["agent_identity"]["sha256"]) == 64
+    )
     row = data["tasks"]["meat_off_grill"]
     assert row["episodes"] == 1 and "agent_error" not in row["failures"]
 
@@ -243,9 +450,21 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
 
     # Shipping: the inference-only copy and its card.json, checked against the evaluation's checkpoint.
     ship = tmp_path / "ship"
-    exported = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
-                               str(ship / "checkpoint.pt"), "--results", str(json_path)],
-                              capture_output=True, text=True, timeout=120)
+    exported = subprocess.run(
+        [
+            EXPERACT,
+            "export",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--out",
+            str(ship / "checkpoint.pt"),
+            "--results",
+            str(json_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert exported.returncode == 0, exported.stderr
     card = json.loads((ship / "card.json").read_text())
     assert card["training_steps"] == 4 and card["evaluation"]["episodes"] == 1
@@ -254,63 +473,210 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
     assert "final_training_loss_mean_last_200_steps" in card
     other = dict(data, agent_identity={**data["agent_identity"], "sha256": "0" * 64})
     (tmp_path / "other.json").write_text(json.dumps(other))
-    refused = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
-                              str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(tmp_path / "other.json")],
-                             capture_output=True, text=True, timeout=120)
+    refused = subprocess.run(
+        [
+            EXPERACT,
+            "export",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--out",
+            str(tmp_path / "nowhere" / "checkpoint.pt"),
+            "--results",
+            str(tmp_path / "other.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert refused.returncode == 2 and "another checkpoint" in refused.stderr
     assert not (tmp_path / "nowhere").exists()
     (tmp_path / "list.json").write_text("[1, 2]")  # valid JSON, not a results object
-    refused = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
-                              str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(tmp_path / "list.json")],
-                             capture_output=True, text=True, timeout=120)
+    refused = subprocess.run(
+        [
+            EXPERACT,
+            "export",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--out",
+            str(tmp_path / "nowhere" / "checkpoint.pt"),
+            "--results",
+            str(tmp_path / "list.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert refused.returncode == 2 and "not an `experact eval` results.json" in refused.stderr
     assert not (tmp_path / "nowhere").exists()
-    assert card["evaluation"]["decoding"] == data["decoding"] == {"readout": "argmax", "grasp_axis": 0.0, "no_op_radius": 0.0}
-    mismatched = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
-                                 str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(json_path),
-                                 "--readout", "local_mean"], capture_output=True, text=True, timeout=120)
-    assert mismatched.returncode == 2 and "measured with argmax, the export acts with local_mean" in mismatched.stderr
+    assert (
+        card["evaluation"]["decoding"]
+        == data["decoding"]
+        == {"readout": "argmax", "grasp_axis": 0.0, "no_op_radius": 0.0}
+    )
+    mismatched = subprocess.run(
+        [
+            EXPERACT,
+            "export",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--out",
+            str(tmp_path / "nowhere" / "checkpoint.pt"),
+            "--results",
+            str(json_path),
+            "--readout",
+            "local_mean",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert (
+        mismatched.returncode == 2
+        and "measured with argmax, the export acts with local_mean" in mismatched.stderr
+    )
     assert not (tmp_path / "nowhere").exists()
-    mismatched = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out",
-                                 str(tmp_path / "nowhere" / "checkpoint.pt"), "--results", str(json_path),
-                                 "--grasp-axis", "0.05"], capture_output=True, text=True, timeout=120)
-    assert mismatched.returncode == 2 and "the export acts with argmax, grasp-axis 0.05 m" in mismatched.stderr
+    mismatched = subprocess.run(
+        [
+            EXPERACT,
+            "export",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--out",
+            str(tmp_path / "nowhere" / "checkpoint.pt"),
+            "--results",
+            str(json_path),
+            "--grasp-axis",
+            "0.05",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert (
+        mismatched.returncode == 2 and "the export acts with argmax, grasp-axis 0.05 m" in mismatched.stderr
+    )
     assert not (tmp_path / "nowhere").exists()
     # An export that names its readout is evaluated with it unless --readout says otherwise.
     local = tmp_path / "local" / "checkpoint.pt"
-    exported = subprocess.run([EXPERACT, "export", "--checkpoint", str(run / "checkpoint.pt"), "--out", str(local),
-                               "--readout", "local_mean", "--grasp-axis", "0.05"], capture_output=True, text=True,
-                              timeout=120)
+    exported = subprocess.run(
+        [
+            EXPERACT,
+            "export",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--out",
+            str(local),
+            "--readout",
+            "local_mean",
+            "--grasp-axis",
+            "0.05",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert exported.returncode == 0, exported.stderr
-    for options, expected, axis in (((), "local_mean", 0.05), (("--readout", "argmax", "--grasp-axis", "0"),
-                                                               "argmax", 0.0)):
-        done = subprocess.run([EXPERACT, "eval", "--checkpoint", str(local), "--tasks", "meat_off_grill",
-                               "--episodes", "1", "--max-steps", "1", "--out", str(tmp_path / f"eval-{expected}"),
-                               *options], capture_output=True, text=True, timeout=300)
+    for options, expected, axis in (
+        ((), "local_mean", 0.05),
+        (("--readout", "argmax", "--grasp-axis", "0"), "argmax", 0.0),
+    ):
+        done = subprocess.run(
+            [
+                EXPERACT,
+                "eval",
+                "--checkpoint",
+                str(local),
+                "--tasks",
+                "meat_off_grill",
+                "--episodes",
+                "1",
+                "--max-steps",
+                "1",
+                "--out",
+                str(tmp_path / f"eval-{expected}"),
+                *options,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert done.returncode == 0, done.stderr
         results = json.loads((tmp_path / f"eval-{expected}" / "results.json").read_text())
         assert results["decoding"] == {"readout": expected, "grasp_axis": axis, "no_op_radius": 0.0}
-        episodes = [json.loads(line) for line in (tmp_path / f"eval-{expected}" / "episodes.jsonl").read_text().splitlines()]
+        episodes = [
+            json.loads(line)
+            for line in (tmp_path / f"eval-{expected}" / "episodes.jsonl").read_text().splitlines()
+        ]
         assert all(len(e["grasp_axis_prior"]) == len(e["actions"]) for e in episodes)
     # A shipped copy exported again with another readout keeps its card's training-log facts
-    done = subprocess.run([EXPERACT, "eval", "--checkpoint", str(ship / "checkpoint.pt"), "--tasks", "meat_off_grill",
-                           "--episodes", "1", "--max-steps", "1", "--readout", "local_mean", "--out",
-                           str(tmp_path / "eval-ship-local")], capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            EXPERACT,
+            "eval",
+            "--checkpoint",
+            str(ship / "checkpoint.pt"),
+            "--tasks",
+            "meat_off_grill",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "1",
+            "--readout",
+            "local_mean",
+            "--out",
+            str(tmp_path / "eval-ship-local"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
-    again = subprocess.run([EXPERACT, "export", "--checkpoint", str(ship / "checkpoint.pt"), "--out",
-                            str(tmp_path / "reship" / "checkpoint.pt"), "--readout", "local_mean", "--results",
-                            str(tmp_path / "eval-ship-local" / "results.json")], capture_output=True, text=True,
-                           timeout=120)
+    again = subprocess.run(
+        [
+            EXPERACT,
+            "export",
+            "--checkpoint",
+            str(ship / "checkpoint.pt"),
+            "--out",
+            str(tmp_path / "reship" / "checkpoint.pt"),
+            "--readout",
+            "local_mean",
+            "--results",
+            str(tmp_path / "eval-ship-local" / "results.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert again.returncode == 0, again.stderr
     recard = json.loads((tmp_path / "reship" / "card.json").read_text())
     assert recard["evaluation"]["decoding"]["readout"] == "local_mean" and recard["sha256"] != card["sha256"]
-    assert recard["final_training_loss_mean_last_200_steps"] == card["final_training_loss_mean_last_200_steps"]
+    assert (
+        recard["final_training_loss_mean_last_200_steps"] == card["final_training_loss_mean_last_200_steps"]
+    )
 
     def codes_with(*options):  # interventions over the evaluation: every code forced, or one banned
         out = tmp_path / f"eval{'_'.join(options)}"
-        done = subprocess.run([EXPERACT, "eval", "--checkpoint", str(run / "checkpoint.pt"), "--tasks",
-                               "meat_off_grill", "--episodes", "1", "--max-steps", "2", "--out", str(out), *options],
-                              capture_output=True, text=True, timeout=300)
+        done = subprocess.run(
+            [
+                EXPERACT,
+                "eval",
+                "--checkpoint",
+                str(run / "checkpoint.pt"),
+                "--tasks",
+                "meat_off_grill",
+                "--episodes",
+                "1",
+                "--max-steps",
+                "2",
+                "--out",
+                str(out),
+                *options,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert done.returncode == 0, done.stderr
         results = json.loads((out / "results.json").read_text())
         assert results["interventions"]
@@ -323,21 +689,58 @@ def test_eval_runs_a_trained_checkpoint(tmp_path):
     assert set(codes_with("--force-code", "5", "--db", forced_db)) == {5}  # one evaluation for both checks
     store = Store(forced_db)  # a forced code is logged as forced, and its words are not counted for it
     _, items = store.list_episodes(source="eval")
-    assert all(step["forced"] and step["skill_code"] == 5 for step in store.get_episode(items[0]["id"])["steps_detail"])
+    assert all(
+        step["forced"] and step["skill_code"] == 5
+        for step in store.get_episode(items[0]["id"])["steps_detail"]
+    )
     assert 5 not in store.skill_words()
     store.close()
     assert codes[0] not in codes_with("--ban-code", str(codes[0]), "--no-op-radius", "0.05")
-    bad = subprocess.run([EXPERACT, "eval", "--checkpoint", str(run / "checkpoint.pt"), "--force-code", "8",
-                          "--out", str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [
+            EXPERACT,
+            "eval",
+            "--checkpoint",
+            str(run / "checkpoint.pt"),
+            "--force-code",
+            "8",
+            "--out",
+            str(tmp_path / "bad"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "out of range" in bad.stderr
 
 
 def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
     # Three of the six rows keep this test short; `--rows all` (the default) runs the same code for each.
     out, keep = tmp_path / "table", tmp_path / "kept"
-    args = [EXPERACT, "reproduce", "--config", "tiny", "--demos", "1", "--tasks", "meat_off_grill", "--budget", "3",
-            "--rows", "peract,multi_lang,image_bc", "--episodes", "1", "--max-steps", "1", "--workers", "1",
-            "--out", str(out), "--keep", str(keep)]
+    args = [
+        EXPERACT,
+        "reproduce",
+        "--config",
+        "tiny",
+        "--demos",
+        "1",
+        "--tasks",
+        "meat_off_grill",
+        "--budget",
+        "3",
+        "--rows",
+        "peract,multi_lang,image_bc",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "1",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+        "--keep",
+        str(keep),
+    ]
     result = subprocess.run(args, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr
     report = json.loads((out / "table1.json").read_text())
@@ -362,33 +765,80 @@ def test_reproduce_trains_and_evaluates_rows_beside_the_paper(tmp_path):
     assert json.loads((out / "table1.json").read_text())["rows"] == report["rows"]
     # the kept copy (a folder to commit) holds each row's results and the table, and answers for a lost row
     assert json.loads((keep / "multi_lang" / "eval.json").read_text()) == report["rows"]["multi_lang"]
-    assert (keep / "table1.md").read_text() == (out / "table1.md").read_text() and (keep / "table1.png").is_file()
+    assert (keep / "table1.md").read_text() == (out / "table1.md").read_text() and (
+        keep / "table1.png"
+    ).is_file()
     shutil.rmtree(out / "multi_lang")
     restored = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert restored.returncode == 0 and f"reused {keep / 'multi_lang' / 'eval.json'}" in restored.stdout
     assert ": train " not in restored.stdout
-    more = subprocess.run([*args[:args.index("peract,multi_lang,image_bc")], "multi_lang", "--episodes", "2",
-                           *args[args.index("--max-steps"):]], capture_output=True, text=True, timeout=600)
+    more = subprocess.run(
+        [
+            *args[: args.index("peract,multi_lang,image_bc")],
+            "multi_lang",
+            "--episodes",
+            "2",
+            *args[args.index("--max-steps") :],
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert more.returncode == 0 and "evaluate 2 episodes" in more.stdout, more.stderr
-    bad = subprocess.run([EXPERACT, "reproduce", "--rows", "obs_only,teleport", "--out", str(tmp_path / "x")],
-                         capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [EXPERACT, "reproduce", "--rows", "obs_only,teleport", "--out", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "teleport" in bad.stderr
 
 
 def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
     def evaluate_cli(agent, task, out):  # the random agent never succeeds: three steps are enough
         steps = "25" if agent == "oracle" else "3"
-        done = subprocess.run([EXPERACT, "eval", "--agent", agent, "--tasks", task, "--episodes", "2", "--max-steps",
-                               steps, "--workers", "1", "--out", str(tmp_path / out)], capture_output=True, text=True,
-                              timeout=300)
+        done = subprocess.run(
+            [
+                EXPERACT,
+                "eval",
+                "--agent",
+                agent,
+                "--tasks",
+                task,
+                "--episodes",
+                "2",
+                "--max-steps",
+                steps,
+                "--workers",
+                "1",
+                "--out",
+                str(tmp_path / out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert done.returncode == 0, done.stderr
 
     evaluate_cli("oracle", "meat_off_grill", "oracle")
     evaluate_cli("random", "meat_off_grill", "random")
     png = tmp_path / "compare.png"
-    result = subprocess.run([EXPERACT, "compare", str(tmp_path / "oracle"), str(tmp_path / "random" / "results.json"),
-                             "--paper", "multi_lang", "--out", str(png), "--json"], capture_output=True, text=True,
-                            timeout=120)
+    result = subprocess.run(
+        [
+            EXPERACT,
+            "compare",
+            str(tmp_path / "oracle"),
+            str(tmp_path / "random" / "results.json"),
+            "--paper",
+            "multi_lang",
+            "--out",
+            str(png),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 0, result.stderr
     comparison = json.loads(result.stdout)
     assert list(comparison["rows"]) == ["oracle", "random"] and comparison["same_seeds"]
@@ -401,10 +851,28 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
     paired = comparison["paired"]["rows"]["random"]
     assert (paired["wins"], paired["losses"]) == (0, 2) and paired["sign_test_p"] == pytest.approx(0.5)
     assert paired["tasks"]["meat_off_grill"]["losses"] == 2
-    table = subprocess.run([EXPERACT, "compare", str(tmp_path / "oracle"), str(tmp_path / "random"), "--label", "expert",
-                            "--label", "noise", "--out", str(png)], capture_output=True, text=True, timeout=120)
+    table = subprocess.run(
+        [
+            EXPERACT,
+            "compare",
+            str(tmp_path / "oracle"),
+            str(tmp_path / "random"),
+            "--label",
+            "expert",
+            "--label",
+            "noise",
+            "--out",
+            str(png),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert "| task | expert | noise |" in table.stdout and "| meat_off_grill | 100% | 0% |" in table.stdout
-    assert "Episode by episode against expert" in table.stdout and "| **all** | **+0 / -2 (p = 0.5)** |" in table.stdout
+    assert (
+        "Episode by episode against expert" in table.stdout
+        and "| **all** | **+0 / -2 (p = 0.5)** |" in table.stdout
+    )
 
     # a result kept without its episode log still pairs, by the outcomes it records; one from
     # before outcomes were recorded does not, and the rest still works
@@ -412,19 +880,30 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
     for folder in (kept, unlogged, broken, stale):
         folder.mkdir()
         (folder / "results.json").write_bytes((tmp_path / "random" / "results.json").read_bytes())
-    by_outcomes = subprocess.run([EXPERACT, "compare", str(tmp_path / "oracle"), str(kept), "--out", str(png), "--json"],
-                                 capture_output=True, text=True, timeout=120)
-    assert by_outcomes.returncode == 0 and json.loads(by_outcomes.stdout)["paired"] == comparison["paired"] | {
-        "rows": {"kept": paired}}
+    by_outcomes = subprocess.run(
+        [EXPERACT, "compare", str(tmp_path / "oracle"), str(kept), "--out", str(png), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert by_outcomes.returncode == 0 and json.loads(by_outcomes.stdout)["paired"] == comparison[
+        "paired"
+    ] | {"rows": {"kept": paired}}
     older = json.loads((unlogged / "results.json").read_text())
     for row in older["tasks"].values():
         del row["outcomes"]
     (unlogged / "results.json").write_text(json.dumps(older))
     log = (tmp_path / "random" / "episodes.jsonl").read_text().splitlines()
     (broken / "episodes.jsonl").write_text(log[0] + "\n{not json\n")
-    (stale / "episodes.jsonl").write_text("\n".join(line.replace('"success": false', '"success": true') for line in log))
-    alone = subprocess.run([EXPERACT, "compare", str(tmp_path / "oracle"), str(unlogged), "--out", str(png), "--json"],
-                           capture_output=True, text=True, timeout=120)
+    (stale / "episodes.jsonl").write_text(
+        "\n".join(line.replace('"success": false', '"success": true') for line in log)
+    )
+    alone = subprocess.run(
+        [EXPERACT, "compare", str(tmp_path / "oracle"), str(unlogged), "--out", str(png), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert alone.returncode == 0 and json.loads(alone.stdout)["paired"] is None
 
     evaluate_cli("oracle", "turn_tap", "other")
@@ -436,8 +915,12 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
         ((str(tmp_path / "oracle"), str(broken)), "episodes.jsonl:2: not an episode record"),
         ((str(tmp_path / "oracle"), str(stale)), "disagree on meat_off_grill's successes"),
     ]:
-        refused = subprocess.run([EXPERACT, "compare", *args, "--out", str(tmp_path / "refused.png")],
-                                 capture_output=True, text=True, timeout=120)
+        refused = subprocess.run(
+            [EXPERACT, "compare", *args, "--out", str(tmp_path / "refused.png")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
     assert not (tmp_path / "refused.png").exists()
 
@@ -445,12 +928,33 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
 def test_paraphrases_are_given_instead_of_the_templates_when_asked(tmp_path):
     from sim.tasks import get_task
 
-    result = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--tasks", "meat_off_grill,push_buttons",
-                             "--episodes", "2", "--multi-lang", "--phrasings", "paraphrases", "--seed-set", "report",
-                             "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [
+            EXPERACT,
+            "eval",
+            "--agent",
+            "oracle",
+            "--tasks",
+            "meat_off_grill,push_buttons",
+            "--episodes",
+            "2",
+            "--multi-lang",
+            "--phrasings",
+            "paraphrases",
+            "--seed-set",
+            "report",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr
     summary = json.loads((tmp_path / "results.json").read_text())
-    assert summary["phrasings"] == "paraphrases" and summary["seed_set"] == "report" and summary["mean"] == 1.0
+    assert (
+        summary["phrasings"] == "paraphrases" and summary["seed_set"] == "report" and summary["mean"] == 1.0
+    )
     assert summary["episode_rules"] == "planned"
     for line in (tmp_path / "episodes.jsonl").read_text().splitlines():
         row = json.loads(line)
@@ -458,6 +962,10 @@ def test_paraphrases_are_given_instead_of_the_templates_when_asked(tmp_path):
         assert row["seed"] >= 3_000_000
         assert row["instruction"] in task.paraphrased(row["variation"])
         assert row["instruction"] not in task.instructions(row["variation"])
-    bad = subprocess.run([EXPERACT, "eval", "--agent", "oracle", "--phrasings", "poetry"], capture_output=True,
-                         text=True, timeout=60)
+    bad = subprocess.run(
+        [EXPERACT, "eval", "--agent", "oracle", "--phrasings", "poetry"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "--phrasings" in bad.stderr

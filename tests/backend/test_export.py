@@ -23,15 +23,33 @@ pytestmark = pytest.mark.integration
 def logged(tmp_path_factory):
     db_url = f"sqlite:///{tmp_path_factory.mktemp('export') / 'experact.db'}"
     store = Store(db_url)
-    steps = [{"t": t, "skill_code": [3, 7][t], "forced": t == 1,
-              "action": {"position": [0.1 * t, 0.0, 0.9], "quaternion": [0.0, 0.0, 0.0, 1.0], "gripper_open": t == 0,
-                         "ignore_collisions": True},
-              "trace": {"code": [3, 7][t], "translation_top": [{"position": [0.1 * t, 0.0, 0.9], "probability": 0.5}]},
-              "phase": ["approach", None][t], "nearest": "drawer"} for t in range(2)]
-    episode = store.record_episode("open_drawer", "open the top drawer", "live", steps, True, None, 3.5,
-                                   variation=2, seed=7)
-    images = {t: {camera: np.full((8, 8, 3), 10 * t + c, dtype=np.uint8) for c, camera in enumerate(CAMERA_NAMES)}
-              for t in range(3)}
+    steps = [
+        {
+            "t": t,
+            "skill_code": [3, 7][t],
+            "forced": t == 1,
+            "action": {
+                "position": [0.1 * t, 0.0, 0.9],
+                "quaternion": [0.0, 0.0, 0.0, 1.0],
+                "gripper_open": t == 0,
+                "ignore_collisions": True,
+            },
+            "trace": {
+                "code": [3, 7][t],
+                "translation_top": [{"position": [0.1 * t, 0.0, 0.9], "probability": 0.5}],
+            },
+            "phase": ["approach", None][t],
+            "nearest": "drawer",
+        }
+        for t in range(2)
+    ]
+    episode = store.record_episode(
+        "open_drawer", "open the top drawer", "live", steps, True, None, 3.5, variation=2, seed=7
+    )
+    images = {
+        t: {camera: np.full((8, 8, 3), 10 * t + c, dtype=np.uint8) for c, camera in enumerate(CAMERA_NAMES)}
+        for t in range(3)
+    }
     for t, by_camera in images.items():
         store.add_frames(episode, t, {camera: png_bytes(image) for camera, image in by_camera.items()})
     store.close()
@@ -43,10 +61,15 @@ def logged(tmp_path_factory):
 def test_the_json_export_holds_the_record_every_step_and_every_frame(logged):
     client, episode, steps, images = logged
     response = client.get(f"/episodes/{episode}/export")
-    assert response.status_code == 200 and f"episode-{episode}.json" in response.headers["content-disposition"]
+    assert (
+        response.status_code == 200 and f"episode-{episode}.json" in response.headers["content-disposition"]
+    )
     body = response.json()
     assert body["format"] == "experact-episode/1" and body["episode"]["instruction"] == "open the top drawer"
-    assert body["episode"]["variation_instruction"] == "open the top drawer" and body["episode"]["success"] is True
+    assert (
+        body["episode"]["variation_instruction"] == "open the top drawer"
+        and body["episode"]["success"] is True
+    )
     assert [s["skill_code"] for s in body["steps"]] == [3, 7] and body["steps"][1]["forced"] is True
     assert body["steps"][0]["trace"]["translation_top"][0]["probability"] == 0.5
     from PIL import Image

@@ -22,11 +22,20 @@ pytestmark = pytest.mark.integration
 # Text with everything a client might send: lone surrogates, NUL and other controls, bidi and
 # zero-width characters, look-alikes.
 TEXT = st.text(st.characters(exclude_categories=[]), max_size=40) | st.sampled_from(
-    ["open the \ud800 drawer", "open\x00 the drawer", "\u202eopen the drawer", "d\u0433\u0430wer", ""])
-SCALARS = (st.none() | st.booleans() | st.integers(min_value=-(2**70), max_value=2**70)
-           | st.floats(allow_nan=True, allow_infinity=True) | TEXT)
-JSONISH = st.recursive(SCALARS, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(TEXT, inner, max_size=4),
-                       max_leaves=12)
+    ["open the \ud800 drawer", "open\x00 the drawer", "\u202eopen the drawer", "d\u0433\u0430wer", ""]
+)
+SCALARS = (
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**70), max_value=2**70)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | TEXT
+)
+JSONISH = st.recursive(
+    SCALARS,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(TEXT, inner, max_size=4),
+    max_leaves=12,
+)
 
 
 @pytest.fixture(scope="module")
@@ -58,14 +67,26 @@ def _mutate(body: dict, path: list, value):
     return changed
 
 
-FIELDS = st.sampled_from([
-    ["instruction"], ["force_code"], ["agent"], ["observation", "gripper_pose"], ["observation", "gripper_pose", 0],
-    ["observation", "gripper_open"], ["observation", "finger_positions"], ["observation", "timestep"],
-    ["observation", "cameras"], ["observation", "cameras", "front", "rgb_png"],
-    ["observation", "cameras", "front", "depth", "encoding"], ["observation", "cameras", "front", "depth", "data"],
-    ["observation", "cameras", "wrist", "intrinsics", 0], ["observation", "cameras", "left_shoulder", "extrinsics"],
-    ["observation", "extra"], ["extra"],
-])
+FIELDS = st.sampled_from(
+    [
+        ["instruction"],
+        ["force_code"],
+        ["agent"],
+        ["observation", "gripper_pose"],
+        ["observation", "gripper_pose", 0],
+        ["observation", "gripper_open"],
+        ["observation", "finger_positions"],
+        ["observation", "timestep"],
+        ["observation", "cameras"],
+        ["observation", "cameras", "front", "rgb_png"],
+        ["observation", "cameras", "front", "depth", "encoding"],
+        ["observation", "cameras", "front", "depth", "data"],
+        ["observation", "cameras", "wrist", "intrinsics", 0],
+        ["observation", "cameras", "left_shoulder", "extrinsics"],
+        ["observation", "extra"],
+        ["extra"],
+    ]
+)
 
 
 def _post(client, path: str, payload) -> int:
@@ -73,14 +94,18 @@ def _post(client, path: str, payload) -> int:
         text = json.dumps(payload, allow_nan=True)
     except (UnicodeEncodeError, ValueError):
         return 0
-    response = client.post(path, content=text.encode("utf-8", "surrogatepass"),
-                           headers={"content-type": "application/json"})
+    response = client.post(
+        path, content=text.encode("utf-8", "surrogatepass"), headers={"content-type": "application/json"}
+    )
     assert response.status_code < 500, (path, response.status_code, response.text[:300])
     return response.status_code
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                  HealthCheck.too_slow])
+@settings(
+    max_examples=120,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(field=FIELDS, value=JSONISH)
 def test_predict_never_answers_5xx_to_a_hostile_body(served, field, value):
     client, _, body, answered = served
@@ -88,10 +113,20 @@ def test_predict_never_answers_5xx_to_a_hostile_body(served, field, value):
         answered["predict"] += 1
 
 
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                  HealthCheck.too_slow])
-@given(body=st.dictionaries(st.sampled_from(["instruction", "task", "variation", "seed", "force_code", "max_steps",
-                                             "agent", "extra"]), JSONISH, max_size=5))
+@settings(
+    max_examples=100,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+@given(
+    body=st.dictionaries(
+        st.sampled_from(
+            ["instruction", "task", "variation", "seed", "force_code", "max_steps", "agent", "extra"]
+        ),
+        JSONISH,
+        max_size=5,
+    )
+)
 def test_episodes_never_answers_5xx_to_a_hostile_body(served, body):
     client, _, _, answered = served
     if _post(client, "/episodes", body) == 202:

@@ -41,7 +41,9 @@ def test_each_probe_is_one_keyframe_that_only_the_named_block_is_a_hit_for(task)
             goal = env.task.goal
             blocks = {color: base_pose(env.scene.client, body)[0] for color, body in env.task.blocks.items()}
             # every other block is more than a hit away from the keyframe: the words must pick it
-            assert all(np.linalg.norm(goal - xyz) > HIT_RADIUS for color, xyz in blocks.items() if color != named[0])
+            assert all(
+                np.linalg.norm(goal - xyz) > HIT_RADIUS for color, xyz in blocks.items() if color != named[0]
+            )
             if task == "reach_named_block":
                 assert np.linalg.norm(goal[:2] - blocks[named[0]][:2]) < 1e-3
             else:  # behind the named block, on the far side from the named target
@@ -55,15 +57,33 @@ def test_relational_held_out_pairings_never_appear_in_training():
     training = {variation_for("relational", seed, held_out=False) for seed in range(200)}
     held = {variation_for("relational", seed, held_out=True) for seed in range(1_000_000, 1_000_200)}
     assert training and held and not training & held
-    assert all(held_out_pair(v) for v in held) and 0.1 < np.mean([held_out_pair(v) for v in range(len(COLOR_PAIRS))]) < 0.3
+    assert (
+        all(held_out_pair(v) for v in held)
+        and 0.1 < np.mean([held_out_pair(v) for v in range(len(COLOR_PAIRS))]) < 0.3
+    )
     direct = [variation_for("direct", seed, held_out=False) for seed in range(20)]
     assert sorted(direct) == list(range(20))  # training names every colour
 
 
 def test_bench_grounding_collects_trains_and_scores_held_out_layouts(tmp_path):
     out = tmp_path / "grounding"
-    args = ("bench", "grounding", "--config", "tiny", "--levels", "direct", "--demos", "3", "--steps", "4",
-            "--episodes", "3", "--out", str(out), "--json")
+    args = (
+        "bench",
+        "grounding",
+        "--config",
+        "tiny",
+        "--levels",
+        "direct",
+        "--demos",
+        "3",
+        "--steps",
+        "4",
+        "--episodes",
+        "3",
+        "--out",
+        str(out),
+        "--json",
+    )
     report = json.loads(run(*args).stdout)["direct"]
     assert report["episodes"] == 3 and 0.0 <= report["accuracy"] <= 1.0 and report["median_error_m"] > 0
     assert report["text_encoder"] == "all-MiniLM-L6-v2" and report["seconds"] > 0
@@ -71,7 +91,9 @@ def test_bench_grounding_collects_trains_and_scores_held_out_layouts(tmp_path):
     assert (out / "direct" / "run" / "checkpoint.pt").is_file()
     again = json.loads(run(*args).stdout)["direct"]  # resumed: nothing recollected or retrained
     assert again["accuracy"] == report["accuracy"] and again["collect_seconds"] < report["collect_seconds"]
-    bad = subprocess.run([EXPERACT, "bench", "grounding", "--levels", "sideways"], capture_output=True, text=True)
+    bad = subprocess.run(
+        [EXPERACT, "bench", "grounding", "--levels", "sideways"], capture_output=True, text=True
+    )
     assert bad.returncode == 2 and "--levels" in bad.stderr
 
 

@@ -33,8 +33,9 @@ def db_url(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def client(db_url):
-    app = create_app(Settings(db_url=db_url, untrained_config="tiny", viewer=False, workers=1,
-                              max_body_bytes=MAX_BODY))
+    app = create_app(
+        Settings(db_url=db_url, untrained_config="tiny", viewer=False, workers=1, max_body_bytes=MAX_BODY)
+    )
     with TestClient(app, raise_server_exceptions=False) as client:
         yield client
 
@@ -69,10 +70,17 @@ def refused(response, status=422, *fragments):
 def png_header_only(width: int, height: int) -> bytes:
     """A PNG that claims width x height (RGB) with one tiny IDAT: what a decompression bomb looks
     like before anyone decodes it."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+        + chunk(b"IEND", b"")
+    )
 
 
 def with_camera(body, **changes):
@@ -96,10 +104,15 @@ def test_nan_and_infinity_literals_get_a_422_that_is_valid_json(client, body, db
     text = json.dumps(body)
     for literal in ("NaN", "Infinity", "-Infinity"):
         bad = text.replace('"timestep": 0', f'"timestep": {literal}').replace(
-            '"gripper_open": 1.0', f'"gripper_open": {literal}')
+            '"gripper_open": 1.0', f'"gripper_open": {literal}'
+        )
         assert bad != text
         refused(post_raw(client, "/predict", bad), 422, "gripper_open")
-        refused(post_raw(client, "/episodes", f'{{"instruction": "open the drawer", "seed": {literal}}}'), 422, "seed")
+        refused(
+            post_raw(client, "/episodes", f'{{"instruction": "open the drawer", "seed": {literal}}}'),
+            422,
+            "seed",
+        )
     extrinsics = copy.deepcopy(body)
     extrinsics["observation"]["cameras"]["front"]["extrinsics"][0][3] = 1e308
     refused(client.post("/predict", json=extrinsics), 422, "front.extrinsics")
@@ -108,14 +121,22 @@ def test_nan_and_infinity_literals_get_a_422_that_is_valid_json(client, body, db
 
 def test_integers_past_64_bits_are_a_422_on_every_route_that_takes_one(client):
     huge = 10**30
-    for path in (f"/episodes/{huge}", f"/episodes/{huge}/events", f"/episodes/1/frames/{huge}/front.png",
-                 f"/episodes?offset={huge}", f"/skills/{huge}/wordcloud.png", f"/skills/{huge}/wordcloud.svg"):
+    for path in (
+        f"/episodes/{huge}",
+        f"/episodes/{huge}/events",
+        f"/episodes/1/frames/{huge}/front.png",
+        f"/episodes?offset={huge}",
+        f"/skills/{huge}/wordcloud.png",
+        f"/skills/{huge}/wordcloud.svg",
+    ):
         refused(client.get(path), 422)
     refused(client.post(f"/episodes/{huge}/steps/0/probe"), 422)
     refused(client.post("/viewer/show", json={"episode_id": huge}), 422, "episode_id")
     for view in ("", "../x", "a" * 65, "tab 1", "<b>"):  # a view id rides in the viewer's websocket path
         refused(client.post("/viewer/show", json={"episode_id": 1, "view": view}), 422, "view")
-    refused(client.post("/episodes", json={"instruction": "open the drawer", "variation": huge}), 422, "variation")
+    refused(
+        client.post("/episodes", json={"instruction": "open the drawer", "variation": huge}), 422, "variation"
+    )
     assert client.get(f"/episodes/{2**63 - 1}").status_code == 404  # the largest id is a fine question
 
 
@@ -137,7 +158,9 @@ def test_observations_that_no_camera_or_gripper_gives_are_refused(client, body, 
     for code in (True, "3", 2.5):
         refused(client.post("/predict", json={**body, "force_code": code}), 422, "force_code")
     assert logged(db_url) == 0
-    assert client.post("/predict", json={**body, "force_code": 3}).status_code == 200  # the real thing still works
+    assert (
+        client.post("/predict", json={**body, "force_code": 3}).status_code == 200
+    )  # the real thing still works
 
 
 def test_a_422_neither_echoes_a_long_paste_nor_says_value_error(client):
@@ -150,6 +173,7 @@ def test_a_chunked_body_over_the_limit_is_a_413(client):
     def chunks():
         for _ in range(40):
             yield b" " * (128 * 1024)
+
     response = client.post("/predict", content=chunks(), headers={"content-type": "application/json"})
     assert response.status_code == 413 and str(MAX_BODY) in response.json()["detail"]
     assert client.get("/health").status_code == 200
@@ -157,24 +181,40 @@ def test_a_chunked_body_over_the_limit_is_a_413(client):
 
 def test_health_shows_no_absolute_paths(client):
     text = json.dumps(client.get("/health").json())
-    assert "/work/" not in text and "/home/" not in text and "/usr/" not in text and "site-packages" not in text
+    assert (
+        "/work/" not in text and "/home/" not in text and "/usr/" not in text and "site-packages" not in text
+    )
 
 
 def test_the_viewer_stays_on_loopback_when_the_api_binds_every_address(tmp_path):
     # Viser has no authentication: the API's token cannot guard it, so it must not listen off loopback
-    app = create_app(Settings(host="0.0.0.0", api_token="secret", db_url=f"sqlite:///{tmp_path / 'v.db'}",
-                              untrained_config="tiny", viewer=True, viewer_port=0, workers=1))
+    app = create_app(
+        Settings(
+            host="0.0.0.0",
+            api_token="secret",
+            db_url=f"sqlite:///{tmp_path / 'v.db'}",
+            untrained_config="tiny",
+            viewer=True,
+            viewer_port=0,
+            workers=1,
+        )
+    )
     with TestClient(app) as client:
         assert client.get("/health").json()["viewer_url"].startswith("http://127.0.0.1:")
         assert app.state.services.viewer.host == "127.0.0.1"
 
 
-@pytest.mark.parametrize("instruction, message", [
-    ("open the \ud800 drawer", "not valid Unicode"),
-    ("open the top\x00 drawer", "control characters (U+0000)"),
-    ("open the top\x1b[31m drawer", "control characters (U+001B)"),
-])
-def test_text_that_is_not_plain_unicode_is_refused_without_being_repeated(client, body, db_url, instruction, message):
+@pytest.mark.parametrize(
+    "instruction, message",
+    [
+        ("open the \ud800 drawer", "not valid Unicode"),
+        ("open the top\x00 drawer", "control characters (U+0000)"),
+        ("open the top\x1b[31m drawer", "control characters (U+001B)"),
+    ],
+)
+def test_text_that_is_not_plain_unicode_is_refused_without_being_repeated(
+    client, body, db_url, instruction, message
+):
     before = logged(db_url)
     raw = json.dumps({**body, "instruction": instruction})  # \ud800 stays an escape: valid JSON, invalid text
     response = post_raw(client, "/predict", raw)
@@ -194,7 +234,9 @@ def test_format_characters_are_removed_and_a_word_mixing_scripts_is_flagged(clie
     import sqlite3
 
     with sqlite3.connect(db_url.removeprefix("sqlite:///")) as connection:
-        (stored,) = connection.execute("SELECT instruction FROM predictions ORDER BY id DESC LIMIT 1").fetchone()
+        (stored,) = connection.execute(
+            "SELECT instruction FROM predictions ORDER BY id DESC LIMIT 1"
+        ).fetchone()
     assert stored == "open the top drawer now, d\u0433\u0430wer"  # as typed, in reading order, nothing hidden
     plain = client.post("/predict", json=body)
     assert plain.json()["warnings"] == [] and "content-security-policy" in plain.headers
@@ -205,11 +247,19 @@ def test_an_image_is_what_it_claims_to_be_to_its_last_row(client, body, db_url):
 
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
     header = struct.pack(">IIBBBBB", 64, 64, 8, 2, 0, 0, 0)  # 64 x 64 RGB: 64 rows of 1 + 192 bytes
-    short = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * (193 * 10))) + \
-        chunk(b"IEND", b"")
-    refused(client.post("/predict", json=with_camera(body, rgb_png=base64.b64encode(short).decode())), 422,
-            "front.rgb_png holds image data for 10 of the 64 rows")
+    short = (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(b"\0" * (193 * 10)))
+        + chunk(b"IEND", b"")
+    )
+    refused(
+        client.post("/predict", json=with_camera(body, rgb_png=base64.b64encode(short).decode())),
+        422,
+        "front.rgb_png holds image data for 10 of the 64 rows",
+    )
     for image in (Image.new("L", (64, 64), 80), Image.new("P", (64, 64)), Image.new("1", (64, 64))):
         buffer = io.BytesIO()
         image.save(buffer, format="PNG")  # 8-bit, palette, 1-bit: not millimetres

@@ -24,19 +24,24 @@ def test_every_phrasing_of_every_task_has_a_word_that_names_it():
 
 
 @pytest.mark.parametrize("use_encoder", [False, pytest.param(True, marks=pytest.mark.integration)])
-@pytest.mark.parametrize("instruction, task, variation_text", [
-    ("make a stack of three red blocks", "stack_blocks", "stack 3 red blocks"),
-    ("open the highest drawer", "open_drawer", "open the top drawer"),
-    ("could you pull the top drawer open", "open_drawer", "open the top drawer"),
-    ("put the lid on the green jar", "close_jar", "close the green jar"),
-    ("take the steak off the grill", "meat_off_grill", "take the steak off the grill"),
-])
+@pytest.mark.parametrize(
+    "instruction, task, variation_text",
+    [
+        ("make a stack of three red blocks", "stack_blocks", "stack 3 red blocks"),
+        ("open the highest drawer", "open_drawer", "open the top drawer"),
+        ("could you pull the top drawer open", "open_drawer", "open the top drawer"),
+        ("put the lid on the green jar", "close_jar", "close the green jar"),
+        ("take the steak off the grill", "meat_off_grill", "take the steak off the grill"),
+    ],
+)
 def test_number_words_and_synonyms_are_understood(instruction, task, variation_text, use_encoder, request):
     encoder = request.getfixturevalue("minilm") if use_encoder else None
     match = match_instruction(instruction, encoder=encoder)
     assert (match.task, match.instruction) == (task, variation_text)
     assert match.method == ("words+encoder" if use_encoder else "words")
-    assert match.runner_up is not None and match.runner_up.task != task and match.runner_up.score < match.score
+    assert (
+        match.runner_up is not None and match.runner_up.task != task and match.runner_up.score < match.score
+    )
 
 
 @pytest.mark.integration
@@ -58,8 +63,9 @@ def test_a_variation_that_lacks_what_the_instruction_names_is_said_before_it_run
 
     red = match_instruction("hit the red button")
     notes = unmet_words("hit the red button", red.task, red.variation)
-    assert red.task == "push_buttons" and any("names 'red'" in n and "no push_buttons variation has it" in n
-                                              for n in notes)
+    assert red.task == "push_buttons" and any(
+        "names 'red'" in n and "no push_buttons variation has it" in n for n in notes
+    )
     blue = match_instruction("press the blue button")
     notes = unmet_words("press the blue button", blue.task, blue.variation)
     assert any("also names 'maroon'" in n for n in notes)  # every push_buttons variation presses maroon first

@@ -23,7 +23,9 @@ def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300
     while not (out / "tune" / "checkpoint.pt").exists():
-        assert process.poll() is None and time.monotonic() < deadline, "the recipe ended before its second stage"
+        assert process.poll() is None and time.monotonic() < deadline, (
+            "the recipe ended before its second stage"
+        )
         time.sleep(0.2)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
@@ -32,7 +34,9 @@ def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
     assert finished.returncode == 0, finished.stderr
     card = json.loads(finished.stdout)
 
-    assert card["training_steps"] == 25 and card["init_from"]["steps"] == 20  # the tune started from the train
+    assert (
+        card["training_steps"] == 25 and card["init_from"]["steps"] == 20
+    )  # the tune started from the train
     assert card["text_encoder"]["name"] == "all-MiniLM-L6-v2" and card["text_encoder"]["weights_sha256"]
     assert card["recipe"]["chosen_decoding"] in card["recipe"]["decoding_candidates"]
     seconds = card["recipe"]["wall_seconds"]  # every stage over both invocations
@@ -43,12 +47,22 @@ def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
     assert card["selection"]["seeds"]["meat_off_grill"].startswith("1000000")
     assert card["report"]["seeds"]["meat_off_grill"].startswith("3000000")
     assert card["report"]["paraphrases"]["phrasings"] == "paraphrases"
-    assert sorted(p.name for p in ship.iterdir()) == ["analysis", "card.json", "checkpoint.pt", "eval_episodes.jsonl"]
+    assert sorted(p.name for p in ship.iterdir()) == [
+        "analysis",
+        "card.json",
+        "checkpoint.pt",
+        "eval_episodes.jsonl",
+    ]
     assert json.loads((ship / "card.json").read_text()) == card
-    analysis = json.loads((ship / "analysis" / "analysis.json").read_text())  # what the Skills page shows beside it
+    analysis = json.loads(
+        (ship / "analysis" / "analysis.json").read_text()
+    )  # what the Skills page shows beside it
     assert analysis["transitions"] > 0 and analysis["codes_in_use"] >= 1
     assert {"nmi_code_step", "nmi_code_phase", "cmi_code_phase_given_step"} <= set(analysis)
-    assert analysis["checkpoint"].endswith("checkpoint.pt") and (ship / "analysis" / "code_x_phase.png").is_file()
+    assert (
+        analysis["checkpoint"].endswith("checkpoint.pt")
+        and (ship / "analysis" / "code_x_phase.png").is_file()
+    )
     assert analysis["checkpoint_sha256"] == hashlib.sha256((ship / "checkpoint.pt").read_bytes()).hexdigest()
 
     # run again: every stage's output is there, nothing is redone (not even the export, which the
@@ -61,6 +75,8 @@ def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
     assert json.loads(again.stdout)["report"] == card["report"]
     assert (out / "agent" / "checkpoint.pt").read_bytes() == exported
     assert (out / "report-templates.json").stat().st_mtime_ns == reported
-    assert (out / "agent" / "analysis" / "analysis.json").stat().st_mtime_ns == analysed  # the same agent's codes
+    assert (
+        out / "agent" / "analysis" / "analysis.json"
+    ).stat().st_mtime_ns == analysed  # the same agent's codes
     bad = subprocess.run([EXPERACT, "recipe", "huge"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "unknown recipe" in bad.stderr

@@ -20,8 +20,19 @@ def run(*args, cwd=None):
 def oracle_log(tmp_path_factory):
     """The scripted expert's evaluation log: two meat_off_grill episodes, both successes."""
     out = tmp_path_factory.mktemp("oracle")
-    result = run("eval", "--agent", "oracle", "--tasks", "meat_off_grill", "--episodes", "2", "--workers", "1",
-                 "--out", str(out))
+    result = run(
+        "eval",
+        "--agent",
+        "oracle",
+        "--tasks",
+        "meat_off_grill",
+        "--episodes",
+        "2",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+    )
     assert result.returncode == 0, result.stderr
     return out / "episodes.jsonl"
 
@@ -32,7 +43,11 @@ def test_replay_reproduces_the_log_and_names_what_was_held(oracle_log):
     assert report["summary"]["meat_off_grill"]["episodes"] == 2
     assert report["summary"]["meat_off_grill"]["reproduced"] == 2
     for row, episode in zip(rows, report["episodes"]):
-        assert (episode["seed"], episode["replayed_success"], episode["reproduced"]) == (row["seed"], True, True)
+        assert (episode["seed"], episode["replayed_success"], episode["reproduced"]) == (
+            row["seed"],
+            True,
+            True,
+        )
         assert len(episode["steps"]) == row["steps"]
         # The expert holds the meat its instruction names, and nothing once it has let go.
         meat = "chicken" if "chicken" in row["instruction"] else "steak"
@@ -54,14 +69,22 @@ def test_a_log_the_replay_does_not_reproduce_says_so(oracle_log, tmp_path):
     assert "the replay drifted" in result.stdout and "| 1 | close |" in result.stdout
 
 
-@pytest.mark.parametrize("content, message", [
-    (None, "no such episode log"),
-    ("not json\n", ":1: not JSON"),
-    ('{"task": "meat_off_grill", "seed": 0}\n', ":1: an episode needs variation, actions"),
-    ('{"task": "open_the_fridge", "seed": 0, "variation": 0, "actions": []}\n', "unknown task 'open_the_fridge'"),
-    ('{"task": "meat_off_grill", "seed": 0, "variation": 0, "actions": [{"position": [0, 0]}]}\n',
-     ":1: a malformed action"),
-])
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (None, "no such episode log"),
+        ("not json\n", ":1: not JSON"),
+        ('{"task": "meat_off_grill", "seed": 0}\n', ":1: an episode needs variation, actions"),
+        (
+            '{"task": "open_the_fridge", "seed": 0, "variation": 0, "actions": []}\n',
+            "unknown task 'open_the_fridge'",
+        ),
+        (
+            '{"task": "meat_off_grill", "seed": 0, "variation": 0, "actions": [{"position": [0, 0]}]}\n',
+            ":1: a malformed action",
+        ),
+    ],
+)
 def test_bad_logs_are_a_clear_error(tmp_path, content, message):
     log = tmp_path / "episodes.jsonl"
     if content is not None:

@@ -60,14 +60,18 @@ def test_two_live_servers_on_one_log_leave_each_other_alone(db_url_any):
     """On SQLite and on a real PostgreSQL server: a lab's shared log."""
     db_url = db_url_any
     with TestClient(create_app(settings(db_url))) as first:
-        episode = first.post("/episodes", json={"instruction": "open the top drawer", "task": "open_drawer",
-                                                "seed": 1, "max_steps": 12}).json()["id"]
+        episode = first.post(
+            "/episodes",
+            json={"instruction": "open the top drawer", "task": "open_drawer", "seed": 1, "max_steps": 12},
+        ).json()["id"]
         wait_status(first, episode, ("running", "finished", "failed"))
         with TestClient(create_app(settings(db_url))) as second:
             assert second.get("/health").status_code == 200
             assert second.get(f"/episodes/{episode}").json()["failure"] != "server_restart"
-            second_episode = second.post("/episodes", json={"instruction": "turn the left tap", "task": "turn_tap",
-                                                            "seed": 2, "max_steps": 3}).json()["id"]
+            second_episode = second.post(
+                "/episodes",
+                json={"instruction": "turn the left tap", "task": "turn_tap", "seed": 2, "max_steps": 3},
+            ).json()["id"]
             done = wait_status(first, episode, ("finished", "failed"))
             assert done["status"] == "finished" and done["finished_at"], done
             assert wait_status(second, second_episode, ("finished", "failed"))["status"] == "finished"
@@ -84,7 +88,11 @@ def test_a_start_fails_the_episodes_of_a_server_that_stopped_beating(tmp_path):
     server, episode = a_running_episode_of_a_live_server(db_url)
     store = Store(db_url)
     with store.engine.begin() as conn:  # its last beat a minute ago: killed, or its machine is gone
-        conn.execute(update(Server).where(Server.id == server.server_id).values(heartbeat_at=utcnow() - timedelta(minutes=1)))
+        conn.execute(
+            update(Server)
+            .where(Server.id == server.server_id)
+            .values(heartbeat_at=utcnow() - timedelta(minutes=1))
+        )
     store.close()
     with TestClient(create_app(settings(db_url))) as client:
         gone = client.get(f"/episodes/{episode}").json()
@@ -101,21 +109,28 @@ def test_a_paused_server_cannot_undo_its_peers_verdict_and_says_it_lost_its_leas
     db_url = db_url_any
     with TestClient(create_app(settings(db_url)), raise_server_exceptions=False) as b:
         services_b = b.app.state.services
-        episode = b.post("/episodes", json={"instruction": "open the top drawer", "task": "open_drawer", "seed": 1,
-                                            "max_steps": 25}).json()["id"]
+        episode = b.post(
+            "/episodes",
+            json={"instruction": "open the top drawer", "task": "open_drawer", "seed": 1, "max_steps": 25},
+        ).json()["id"]
         wait_status(b, episode, ("running", "finished", "failed"))
         services_b.heartbeat.stop()  # paused: no more beats, and its last one long ago
         store = Store(db_url)
         with store.engine.begin() as conn:
-            conn.execute(update(Server).where(Server.id == services_b.server_id)
-                         .values(heartbeat_at=utcnow() - timedelta(minutes=1)))
+            conn.execute(
+                update(Server)
+                .where(Server.id == services_b.server_id)
+                .values(heartbeat_at=utcnow() - timedelta(minutes=1))
+            )
         store.close()
         with TestClient(create_app(settings(db_url))) as c:
             verdict = c.get(f"/episodes/{episode}").json()
             if verdict["status"] == "finished":
                 pytest.skip("the episode ended before B was paused")  # 25 steps of an untrained agent: rare
             assert verdict["failure"] == "server_restart"
-            resumed = resources.Heartbeat(services_b.store, services_b.lease, services_b.lease_lost, every_s=0.05)
+            resumed = resources.Heartbeat(
+                services_b.store, services_b.lease, services_b.lease_lost, every_s=0.05
+            )
             resumed.start()
             deadline = time.monotonic() + 10
             while not services_b.lease_lost.is_set() and time.monotonic() < deadline:
@@ -149,8 +164,13 @@ def test_a_running_peer_fails_a_killed_servers_episodes_within_the_limit_and_a_b
 
 
 def serve(*args):
-    return subprocess.run([EXPERACT, "serve", "--no-viewer", *args], capture_output=True, text=True, timeout=180,
-                          env={**os.environ, "EXPERACT_API_TOKEN": ""})
+    return subprocess.run(
+        [EXPERACT, "serve", "--no-viewer", *args],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env={**os.environ, "EXPERACT_API_TOKEN": ""},
+    )
 
 
 @pytest.mark.e2e

@@ -10,9 +10,9 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
+from backend.evaluation.card import decoding_in
 from backend.service.app import create_app
 from backend.service.settings import DEFAULT_CHECKPOINT, Settings, agent_names, checkpoint_paths, public_path
-from backend.evaluation.card import decoding_in
 from model.agent import Agent
 from model.checkpoint import load_checkpoint
 from model.config import Config
@@ -29,7 +29,9 @@ def shipped_agent(path) -> tuple[dict, Agent]:
     """The card beside a shipped checkpoint, and the agent, checked against each other."""
     card = json.loads((path.parent / "card.json").read_text())
     state = load_checkpoint(path)
-    assert state["config"]["name"] == card["config"] and state["provenance"]["steps"] == card["training_steps"]
+    assert (
+        state["config"]["name"] == card["config"] and state["provenance"]["steps"] == card["training_steps"]
+    )
     assert "optimizer" not in state and path.stat().st_size < 50e6
     encoder = load_text_encoder(Config.from_dict(state["config"]).model, state["text_encoder"])
     assert state["text_encoder"].get("features", "tower") == encoder.identity.features == "tower"
@@ -47,7 +49,9 @@ def test_shipped_checkpoints_match_their_cards_and_the_default_runs_an_episode(t
     url = f"sqlite:///{tmp_path / 'shipped.db'}"
     with TestClient(create_app(Settings(db_url=url, viewer=False, workers=1))) as client:
         health = client.get("/health").json()
-        assert health["model"]["trained"] and health["model"]["source"] == public_path(str(DEFAULT_CHECKPOINT))
+        assert health["model"]["trained"] and health["model"]["source"] == public_path(
+            str(DEFAULT_CHECKPOINT)
+        )
         # the default agent reads its words through a pretrained encoder, its weights checked by hash
         encoder = health["model"]["text_encoder"]
         assert encoder["source"].startswith("package:") and len(encoder["weights_sha256"]) == 64, encoder
@@ -58,13 +62,17 @@ def test_shipped_checkpoints_match_their_cards_and_the_default_runs_an_episode(t
             assert served["decoding"] == agent.decoding.to_dict() == decoding_in(card["evaluation"])
             evaluated = client.get("/episodes", params={"source": "eval", "agent": name, "limit": 1}).json()
             assert evaluated["total"] == card["evaluation"]["episodes"]
-            assert client.get("/skills", params={"agent": name}).json()["codes"], \
+            assert client.get("/skills", params={"agent": name}).json()["codes"], (
                 "the Skills page starts filled from the evaluation"
+            )
             analysis = client.get("/skills/analysis", params={"agent": name}).json()
-            assert {"task", "variation", "phase"} <= set(analysis["alignment"]) and analysis["codebook_size"] == 20
+            assert {"task", "variation", "phase"} <= set(analysis["alignment"]) and analysis[
+                "codebook_size"
+            ] == 20
             assert client.get(analysis["image_urls"]["phase"]).headers["content-type"] == "image/png"
-        reply = client.post("/episodes", json={"instruction": "take the steak off the grill", "seed": 3,
-                                               "max_steps": 3})
+        reply = client.post(
+            "/episodes", json={"instruction": "take the steak off the grill", "seed": 3, "max_steps": 3}
+        )
         assert reply.status_code == 202 and reply.json()["task"] == "meat_off_grill"
         episode_id = reply.json()["id"]
         for _ in range(600):
@@ -75,7 +83,8 @@ def test_shipped_checkpoints_match_their_cards_and_the_default_runs_an_episode(t
     assert episode["status"] == "finished" and 1 <= len(episode["steps"]) <= 3
     # a success names no failure; anything else says why it ended
     assert (episode["success"], episode["failure"]) == (True, None) or (
-        episode["success"] is False and episode["failure"] in {failure.value for failure in Failure}), episode
+        episode["success"] is False and episode["failure"] in {failure.value for failure in Failure}
+    ), episode
 
 
 def test_the_example_request_in_the_docs_is_current_and_the_shipped_agent_answers_it(tmp_path):
@@ -89,6 +98,8 @@ def test_the_example_request_in_the_docs_is_current_and_the_shipped_agent_answer
     assert (tmp_path / example.name).read_bytes() == example.read_bytes()
     url = f"sqlite:///{tmp_path / 'example.db'}"
     with TestClient(create_app(Settings(db_url=url, viewer=False, workers=1))) as client:
-        answer = client.post("/predict", content=example.read_bytes(), headers={"Content-Type": "application/json"})
+        answer = client.post(
+            "/predict", content=example.read_bytes(), headers={"Content-Type": "application/json"}
+        )
         assert answer.status_code == 200, answer.text
         assert len(answer.json()["action"]["position"]) == 3

@@ -64,27 +64,45 @@ def test_from_bytes_rejects_an_archive_with_missing_fields():
 
 def test_step_scene_rejects_bad_shapes():
     with pytest.raises(ValueError, match="voxel_colors"):
-        StepScene(np.zeros((3, 3)), np.zeros((2, 3)), 0.01, np.zeros((0, 3)), np.zeros(0),
-                  np.zeros(3), np.array([0, 0, 0, 1.0]), True)
+        StepScene(
+            np.zeros((3, 3)),
+            np.zeros((2, 3)),
+            0.01,
+            np.zeros((0, 3)),
+            np.zeros(0),
+            np.zeros(3),
+            np.array([0, 0, 0, 1.0]),
+            True,
+        )
 
 
 def test_scene_from_voxels_gives_cell_centres_and_mean_colours():
     voxelizer = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), size=10)  # 10 cm cells
-    points = torch.tensor([[[0.05, 0.05, 0.05], [0.97, 0.55, 0.31],
-                            [0.51, 0.52, 0.53], [0.58, 0.51, 0.54]]])  # the last two share a cell
+    points = torch.tensor(
+        [[[0.05, 0.05, 0.05], [0.97, 0.55, 0.31], [0.51, 0.52, 0.53], [0.58, 0.51, 0.54]]]
+    )  # the last two share a cell
     colors = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]]])
     grid = voxelizer(points, colors)[0]  # (10, 10, 10, 10)
     action = Action.make((0.5, 0.5, 0.5), (1.0, 0.0, 0.0, 0.0), gripper_open=False)
     expert = Action.make((0.4, 0.5, 0.5), (0.0, 0.0, 0.0, 1.0), gripper_open=True)
-    trace = SkillTrace(code=7, forced=False, distances=[0.1] * 20, timestep=3, confidences={},
-                       translation_top=[{"position": [0.55, 0.55, 0.55], "probability": 0.9},
-                                        {"position": [0.05, 0.05, 0.05], "probability": 0.05}])
+    trace = SkillTrace(
+        code=7,
+        forced=False,
+        distances=[0.1] * 20,
+        timestep=3,
+        confidences={},
+        translation_top=[
+            {"position": [0.55, 0.55, 0.55], "probability": 0.9},
+            {"position": [0.05, 0.05, 0.05], "probability": 0.05},
+        ],
+    )
 
     scene = scene_from_voxels(grid, voxelizer.bounds, action, trace, expert=expert, title="t")
 
     order = np.lexsort(scene.voxel_centers.T[::-1])
-    np.testing.assert_allclose(scene.voxel_centers[order],
-                               [[0.05, 0.05, 0.05], [0.55, 0.55, 0.55], [0.95, 0.55, 0.35]], atol=1e-6)
+    np.testing.assert_allclose(
+        scene.voxel_centers[order], [[0.05, 0.05, 0.05], [0.55, 0.55, 0.55], [0.95, 0.55, 0.35]], atol=1e-6
+    )
     np.testing.assert_array_equal(scene.voxel_colors[order], [[255, 0, 0], [128, 128, 255], [0, 255, 0]])
     assert scene.voxel_edge == pytest.approx(0.1)
     np.testing.assert_allclose(scene.top_positions, [[0.55, 0.55, 0.55], [0.05, 0.05, 0.05]])
@@ -106,22 +124,39 @@ def test_each_bottom_level_shows_what_it_read_and_its_heatmaps(name):
     torch.manual_seed(0)
     policy = bottom_level_of(cfg).eval()
     low, high = torch.tensor(cfg.bounds[:3]), torch.tensor(cfg.bounds[3:])
-    points = (low + torch.rand(1, 4000, 3) * (high - low) * torch.tensor([1.0, 1.0, 0.1]))
+    points = low + torch.rand(1, 4000, 3) * (high - low) * torch.tensor([1.0, 1.0, 0.1])
     with torch.no_grad():
-        outputs = policy(points, torch.rand(1, 4000, 3), torch.zeros(1, 4), torch.zeros(1, 77, cfg.language_dim),
-                         torch.ones(1, 77, dtype=torch.bool), torch.zeros(1, cfg.skill_embed_dim))
+        outputs = policy(
+            points,
+            torch.rand(1, 4000, 3),
+            torch.zeros(1, 4),
+            torch.zeros(1, 77, cfg.language_dim),
+            torch.ones(1, 77, dtype=torch.bool),
+            torch.zeros(1, cfg.skill_embed_dim),
+        )
     action = Action.make((0.2, 0.0, 0.9), (0.0, 0.0, 0.0, 1.0), gripper_open=True)
-    trace = SkillTrace(code=1, forced=False, distances=[], timestep=0, confidences={},
-                       translation_top=[{"position": [0.2, 0.0, 0.9], "probability": 0.5}])
+    trace = SkillTrace(
+        code=1,
+        forced=False,
+        distances=[],
+        timestep=0,
+        confidences={},
+        translation_top=[{"position": [0.2, 0.0, 0.9], "probability": 0.5}],
+    )
     scene = scene_from_outputs(outputs, cfg, action, trace, title="t")
     assert scene.bottom_level == cfg.policy and len(scene.voxel_centers) > 0
     half = scene.edges[:, None] / 2 + 1e-6  # a cell holding a point near the edge may straddle it
-    inside = np.all((scene.voxel_centers >= low.numpy() - half) & (scene.voxel_centers <= high.numpy() + half), axis=1)
+    inside = np.all(
+        (scene.voxel_centers >= low.numpy() - half) & (scene.voxel_centers <= high.numpy() + half), axis=1
+    )
     assert inside.all()  # every shown cell holds a point of the scene, wherever its grid was
     assert (scene.coarse_positions is not None) == (cfg.policy == "c2f")
     assert (scene.view_heatmaps is not None) == (cfg.policy == "views")
     if cfg.policy == "c2f":  # fine voxels inside the crop, coarse ones around it: two sizes
-        assert {round(float(e), 4) for e in scene.edges} == {round(cfg.c2f_extent / cfg.c2f_voxels, 4), round(1.0 / cfg.c2f_voxels, 4)}
+        assert {round(float(e), 4) for e in scene.edges} == {
+            round(cfg.c2f_extent / cfg.c2f_voxels, 4),
+            round(1.0 / cfg.c2f_voxels, 4),
+        }
     if cfg.policy == "views":
         assert scene.view_heatmaps.shape == (len(cfg.views), cfg.view_size, cfg.view_size)
         np.testing.assert_allclose(scene.view_heatmaps.sum(axis=(1, 2)), 1.0, atol=1e-4)

@@ -85,7 +85,16 @@ def test_instruction_words():
 def test_step_with_code_counts_words_and_task(store):
     ep = store.create_episode("stack_blocks", "Stack the red block on the red one", "live")
     store.start_episode(ep)
-    _step(store, ep, 0, 4, frames={"front": PNG, "wrist": PNG}, phase="reach", scene=b"scene0", nearest="drawer#1")
+    _step(
+        store,
+        ep,
+        0,
+        4,
+        frames={"front": PNG, "wrist": PNG},
+        phase="reach",
+        scene=b"scene0",
+        nearest="drawer#1",
+    )
     _step(store, ep, 1, None)  # no code: no counts
     assert store.skill_words() == {4: {"red": 2, "block": 1, "one": 1, "stack": 1}}
     assert store.skill_words(4) == store.skill_words() and store.skill_words(5) == {}
@@ -97,8 +106,14 @@ def test_step_with_code_counts_words_and_task(store):
     detail = store.get_episode(ep)
     assert detail["steps"] == 2 and detail["frame_ts"] == [0]
     assert detail["steps_detail"][0] == {
-        "t": 0, "skill_code": 4, "forced": False, "action": ACTION, "confidences": {"translation": 0.9},
-        "trace": {"code": 4}, "phase": "reach", "nearest": "drawer#1",
+        "t": 0,
+        "skill_code": 4,
+        "forced": False,
+        "action": ACTION,
+        "confidences": {"translation": 0.9},
+        "trace": {"code": 4},
+        "phase": "reach",
+        "nearest": "drawer#1",
     }
     usage = store.skill_usage()[4]
     assert usage["ends_nearest"] == {"drawer#1": 1} and usage["ends_nearest_known"] == 1
@@ -140,9 +155,25 @@ def test_list_filters_and_pagination(store):
     total, page = store.list_episodes(limit=3, offset=3)
     assert total == 7 and [e["id"] for e in page] == ids[3:0:-1]
     assert store.list_episodes(status="queued") == (0, [])
-    assert set(items[0]) >= {"id", "task", "variation", "seed", "instruction", "source", "status", "success",
-                             "failure", "forced_code", "steps", "created_at", "started_at", "finished_at",
-                             "seconds", "max_steps", "run_id"}
+    assert set(items[0]) >= {
+        "id",
+        "task",
+        "variation",
+        "seed",
+        "instruction",
+        "source",
+        "status",
+        "success",
+        "failure",
+        "forced_code",
+        "steps",
+        "created_at",
+        "started_at",
+        "finished_at",
+        "seconds",
+        "max_steps",
+        "run_id",
+    }
 
 
 def test_validation(store):
@@ -220,10 +251,12 @@ def test_an_episode_is_written_only_while_its_server_holds_the_lease(url):
     assert swept["status"] == "failed" and swept["failure"] == "server_restart"
     # timed to lab-1's last beat (its registration here), not to the sweep
     assert datetime.fromisoformat(swept["finished_at"]) - started < timedelta(seconds=0.05)
-    for write in (lambda: store.add_step(episode, 1, 3, False, {"position": [0, 0, 1]}, {}, {}, lease=paused),
-                  lambda: store.add_frames(episode, 1, {"front": b"png"}, lease=paused),
-                  lambda: store.finish_episode(episode, True, None, lease=paused),
-                  lambda: store.start_episode(episode, lease=paused)):
+    for write in (
+        lambda: store.add_step(episode, 1, 3, False, {"position": [0, 0, 1]}, {}, {}, lease=paused),
+        lambda: store.add_frames(episode, 1, {"front": b"png"}, lease=paused),
+        lambda: store.finish_episode(episode, True, None, lease=paused),
+        lambda: store.start_episode(episode, lease=paused),
+    ):
         with pytest.raises(LeaseLostError, match=f"episode {episode} is no longer this server's"):
             write()
     after = store.get_episode(episode)
@@ -282,20 +315,30 @@ def test_reopen_keeps_data(url):
 def test_a_version_1_log_gains_servers_and_keeps_its_episodes(sqlite_url):
     url = sqlite_url  # version 1's DDL as SQLite wrote it
     engine = make_engine(url)  # version 1: the episodes table before servers owned them
-    others = [t for t in Base.metadata.sorted_tables if t.name not in ("episodes", "servers", "schema_version")]
+    others = [
+        t for t in Base.metadata.sorted_tables if t.name not in ("episodes", "servers", "schema_version")
+    ]
     with engine.begin() as conn:
         Base.metadata.create_all(conn, tables=others)
-        conn.exec_driver_sql("CREATE TABLE episodes (id INTEGER PRIMARY KEY, run_id INTEGER, task VARCHAR NOT NULL, "
-                             "variation INTEGER, seed INTEGER, instruction TEXT NOT NULL, source VARCHAR NOT NULL, "
-                             "status VARCHAR NOT NULL, success BOOLEAN, failure TEXT, forced_code INTEGER, "
-                             "max_steps INTEGER, created_at DATETIME, started_at DATETIME, finished_at DATETIME, "
-                             "seconds FLOAT)")
-        conn.exec_driver_sql("INSERT INTO episodes (task, instruction, source, status) VALUES ('a', 'x', 'live', 'running')")
+        conn.exec_driver_sql(
+            "CREATE TABLE episodes (id INTEGER PRIMARY KEY, run_id INTEGER, task VARCHAR NOT NULL, "
+            "variation INTEGER, seed INTEGER, instruction TEXT NOT NULL, source VARCHAR NOT NULL, "
+            "status VARCHAR NOT NULL, success BOOLEAN, failure TEXT, forced_code INTEGER, "
+            "max_steps INTEGER, created_at DATETIME, started_at DATETIME, finished_at DATETIME, "
+            "seconds FLOAT)"
+        )
+        conn.exec_driver_sql(
+            "INSERT INTO episodes (task, instruction, source, status) VALUES ('a', 'x', 'live', 'running')"
+        )
         conn.exec_driver_sql("CREATE TABLE schema_version (version INTEGER NOT NULL PRIMARY KEY)")
         conn.exec_driver_sql("INSERT INTO schema_version VALUES (1)")
     engine.dispose()
     store = Store(url)
-    assert _version(url) == len(db_session.MIGRATIONS) and "server_id" in _columns(url, "episodes") and "token" in _columns(url, "servers")
+    assert (
+        _version(url) == len(db_session.MIGRATIONS)
+        and "server_id" in _columns(url, "episodes")
+        and "token" in _columns(url, "servers")
+    )
     server = store.register_server("lab", 1)
     assert store.mark_interrupted(server) == 1 and store.get_episode(1)["status"] == "failed"
     store.close()
@@ -307,26 +350,40 @@ def test_a_version_2_log_gets_its_counts_per_source_rebuilt_from_its_steps(sqlit
     old = ("skill_words", "skill_tasks", "predictions", "schema_version")
     with engine.begin() as conn:
         Base.metadata.create_all(conn, tables=[t for t in Base.metadata.sorted_tables if t.name not in old])
-        conn.exec_driver_sql("CREATE TABLE predictions (id INTEGER PRIMARY KEY, run_id INTEGER, instruction TEXT NOT "
-                             "NULL, skill_code INTEGER, action JSON NOT NULL, trace JSON NOT NULL, latency_ms FLOAT "
-                             "NOT NULL, created_at DATETIME)")
-        conn.exec_driver_sql("CREATE TABLE skill_words (code INTEGER NOT NULL, word VARCHAR NOT NULL, count INTEGER "
-                             "NOT NULL, PRIMARY KEY (code, word))")
-        conn.exec_driver_sql("CREATE TABLE skill_tasks (code INTEGER NOT NULL, task VARCHAR NOT NULL, count INTEGER "
-                             "NOT NULL, PRIMARY KEY (code, task))")
+        conn.exec_driver_sql(
+            "CREATE TABLE predictions (id INTEGER PRIMARY KEY, run_id INTEGER, instruction TEXT NOT "
+            "NULL, skill_code INTEGER, action JSON NOT NULL, trace JSON NOT NULL, latency_ms FLOAT "
+            "NOT NULL, created_at DATETIME)"
+        )
+        conn.exec_driver_sql(
+            "CREATE TABLE skill_words (code INTEGER NOT NULL, word VARCHAR NOT NULL, count INTEGER "
+            "NOT NULL, PRIMARY KEY (code, word))"
+        )
+        conn.exec_driver_sql(
+            "CREATE TABLE skill_tasks (code INTEGER NOT NULL, task VARCHAR NOT NULL, count INTEGER "
+            "NOT NULL, PRIMARY KEY (code, task))"
+        )
         conn.exec_driver_sql("CREATE TABLE schema_version (version INTEGER NOT NULL PRIMARY KEY)")
         conn.exec_driver_sql("INSERT INTO schema_version VALUES (2)")
-        conn.exec_driver_sql("INSERT INTO episodes (id, task, instruction, source, status, created_at) VALUES "
-                             "(1, 'open_drawer', 'open the top drawer', 'live', 'finished', '2026-12-01 00:00:00'), "
-                             "(2, 'open_drawer', 'open the bottom drawer', 'eval', 'finished', '2026-12-01 00:00:00')")
-        conn.exec_driver_sql("INSERT INTO steps (episode_id, t, skill_code, forced, action, confidences, trace) VALUES "
-                             "(1, 0, 3, 0, '{}', '{}', '{}'), (1, 1, 3, 1, '{}', '{}', '{}'), "
-                             "(2, 0, 3, 0, '{}', '{}', '{}')")
-        conn.exec_driver_sql("INSERT INTO predictions (instruction, skill_code, action, trace, latency_ms) VALUES "
-                             "('turn the tap', 3, '{}', '{}', 1.0)")
+        conn.exec_driver_sql(
+            "INSERT INTO episodes (id, task, instruction, source, status, created_at) VALUES "
+            "(1, 'open_drawer', 'open the top drawer', 'live', 'finished', '2026-12-01 00:00:00'), "
+            "(2, 'open_drawer', 'open the bottom drawer', 'eval', 'finished', '2026-12-01 00:00:00')"
+        )
+        conn.exec_driver_sql(
+            "INSERT INTO steps (episode_id, t, skill_code, forced, action, confidences, trace) VALUES "
+            "(1, 0, 3, 0, '{}', '{}', '{}'), (1, 1, 3, 1, '{}', '{}', '{}'), "
+            "(2, 0, 3, 0, '{}', '{}', '{}')"
+        )
+        conn.exec_driver_sql(
+            "INSERT INTO predictions (instruction, skill_code, action, trace, latency_ms) VALUES "
+            "('turn the tap', 3, '{}', '{}', 1.0)"
+        )
         # the old totals: the two unforced steps, and the prediction (named task turn_tap)
-        conn.exec_driver_sql("INSERT INTO skill_words VALUES (3, 'open', 2), (3, 'drawer', 2), (3, 'top', 1), "
-                             "(3, 'bottom', 1), (3, 'turn', 1), (3, 'tap', 1)")
+        conn.exec_driver_sql(
+            "INSERT INTO skill_words VALUES (3, 'open', 2), (3, 'drawer', 2), (3, 'top', 1), "
+            "(3, 'bottom', 1), (3, 'turn', 1), (3, 'tap', 1)"
+        )
         conn.exec_driver_sql("INSERT INTO skill_tasks VALUES (3, 'open_drawer', 2), (3, 'turn_tap', 1)")
     engine.dispose()
     store = Store(url)
@@ -335,7 +392,9 @@ def test_a_version_2_log_gets_its_counts_per_source_rebuilt_from_its_steps(sqlit
     assert store.skill_words(sources=("eval",)) == {3: {"bottom": 1, "drawer": 1, "open": 1}}
     assert store.skill_words(sources=("predict",)) == {3: {"tap": 1, "turn": 1}}
     assert store.skill_tasks() == {3: {"open_drawer": 2, "turn_tap": 1}}
-    assert store.skill_tasks(sources=("predict",)) == {3: {"turn_tap": 1}}  # what the totals held beyond the steps
+    assert store.skill_tasks(sources=("predict",)) == {
+        3: {"turn_tap": 1}
+    }  # what the totals held beyond the steps
     assert store.skill_words()[3] == {"open": 2, "drawer": 2, "top": 1, "bottom": 1, "turn": 1, "tap": 1}
     store.close()
 
@@ -343,8 +402,9 @@ def test_a_version_2_log_gets_its_counts_per_source_rebuilt_from_its_steps(sqlit
 def test_counts_are_kept_per_source_and_a_forced_prediction_counts_nothing(url):
     store = Store(url)
     action = {"position": [0, 0, 0], "quaternion": [0, 0, 0, 1], "gripper_open": True}
-    store.record_episode("turn_tap", "turn the tap", "eval", [{"t": 0, "skill_code": 1, "action": action}], True,
-                         None, 1.0)
+    store.record_episode(
+        "turn_tap", "turn the tap", "eval", [{"t": 0, "skill_code": 1, "action": action}], True, None, 1.0
+    )
     store.add_prediction("turn the left tap", 1, action, {}, 1.0, task="turn_tap")
     store.add_prediction("turn the right tap", 1, action, {}, 1.0, task="turn_tap", forced=True)
     assert store.skill_words(sources=("eval",)) == {1: {"turn": 1, "tap": 1}}
@@ -364,35 +424,58 @@ def test_a_version_3_log_gets_its_counts_per_run_rebuilt(sqlite_url):
     old = ("skill_words", "skill_tasks", "schema_version")
     with engine.begin() as conn:
         Base.metadata.create_all(conn, tables=[t for t in Base.metadata.sorted_tables if t.name not in old])
-        conn.exec_driver_sql("CREATE TABLE skill_words (code INTEGER NOT NULL, word VARCHAR NOT NULL, source VARCHAR "
-                             "NOT NULL, count INTEGER NOT NULL, PRIMARY KEY (code, word, source))")
-        conn.exec_driver_sql("CREATE TABLE skill_tasks (code INTEGER NOT NULL, task VARCHAR NOT NULL, source VARCHAR "
-                             "NOT NULL, count INTEGER NOT NULL, PRIMARY KEY (code, task, source))")
+        conn.exec_driver_sql(
+            "CREATE TABLE skill_words (code INTEGER NOT NULL, word VARCHAR NOT NULL, source VARCHAR "
+            "NOT NULL, count INTEGER NOT NULL, PRIMARY KEY (code, word, source))"
+        )
+        conn.exec_driver_sql(
+            "CREATE TABLE skill_tasks (code INTEGER NOT NULL, task VARCHAR NOT NULL, source VARCHAR "
+            "NOT NULL, count INTEGER NOT NULL, PRIMARY KEY (code, task, source))"
+        )
         conn.exec_driver_sql("CREATE TABLE schema_version (version INTEGER NOT NULL PRIMARY KEY)")
         conn.exec_driver_sql("INSERT INTO schema_version VALUES (3)")
-        conn.exec_driver_sql("INSERT INTO runs (id, name, checkpoint, identity, created_at) VALUES "
-                             "(1, 'a', 'a.pt', '{}', '2026-12-01 00:00:00'), "
-                             "(2, 'b', 'b.pt', '{}', '2026-12-01 00:00:00')")
-        conn.exec_driver_sql("INSERT INTO episodes (id, run_id, task, instruction, source, status, created_at) VALUES "
-                             "(1, 1, 'open_drawer', 'open the top drawer', 'live', 'finished', '2026-12-01 00:00:00'), "
-                             "(2, 2, 'open_drawer', 'open the bottom drawer', 'live', 'finished', '2026-12-01 00:00:00')")
-        conn.exec_driver_sql("INSERT INTO steps (episode_id, t, skill_code, forced, action, confidences, trace) VALUES "
-                             "(1, 0, 3, 0, '{}', '{}', '{}'), (2, 0, 3, 0, '{}', '{}', '{}')")
-        conn.exec_driver_sql("INSERT INTO predictions (run_id, instruction, skill_code, action, trace, latency_ms, "
-                             "forced, task, created_at) VALUES (2, 'turn the tap', 3, '{}', '{}', 1.0, 0, 'turn_tap', "
-                             "'2026-12-01 00:00:00')")
+        conn.exec_driver_sql(
+            "INSERT INTO runs (id, name, checkpoint, identity, created_at) VALUES "
+            "(1, 'a', 'a.pt', '{}', '2026-12-01 00:00:00'), "
+            "(2, 'b', 'b.pt', '{}', '2026-12-01 00:00:00')"
+        )
+        conn.exec_driver_sql(
+            "INSERT INTO episodes (id, run_id, task, instruction, source, status, created_at) VALUES "
+            "(1, 1, 'open_drawer', 'open the top drawer', 'live', 'finished', '2026-12-01 00:00:00'), "
+            "(2, 2, 'open_drawer', 'open the bottom drawer', 'live', 'finished', '2026-12-01 00:00:00')"
+        )
+        conn.exec_driver_sql(
+            "INSERT INTO steps (episode_id, t, skill_code, forced, action, confidences, trace) VALUES "
+            "(1, 0, 3, 0, '{}', '{}', '{}'), (2, 0, 3, 0, '{}', '{}', '{}')"
+        )
+        conn.exec_driver_sql(
+            "INSERT INTO predictions (run_id, instruction, skill_code, action, trace, latency_ms, "
+            "forced, task, created_at) VALUES (2, 'turn the tap', 3, '{}', '{}', 1.0, 0, 'turn_tap', "
+            "'2026-12-01 00:00:00')"
+        )
         # the old totals: both steps, the prediction, and one older 'light' count with no step behind it
-        conn.exec_driver_sql("INSERT INTO skill_words VALUES (3, 'open', 'live', 2), (3, 'drawer', 'live', 2), "
-                             "(3, 'top', 'live', 1), (3, 'bottom', 'live', 1), (3, 'turn', 'predict', 1), "
-                             "(3, 'tap', 'predict', 1), (3, 'light', 'predict', 1)")
-        conn.exec_driver_sql("INSERT INTO skill_tasks VALUES (3, 'open_drawer', 'live', 2), (3, 'turn_tap', 'predict', 1)")
+        conn.exec_driver_sql(
+            "INSERT INTO skill_words VALUES (3, 'open', 'live', 2), (3, 'drawer', 'live', 2), "
+            "(3, 'top', 'live', 1), (3, 'bottom', 'live', 1), (3, 'turn', 'predict', 1), "
+            "(3, 'tap', 'predict', 1), (3, 'light', 'predict', 1)"
+        )
+        conn.exec_driver_sql(
+            "INSERT INTO skill_tasks VALUES (3, 'open_drawer', 'live', 2), (3, 'turn_tap', 'predict', 1)"
+        )
     engine.dispose()
     store = Store(url)
     assert _version(url) == len(db_session.MIGRATIONS)
     assert store.skill_words(runs=(1,)) == {3: {"drawer": 1, "open": 1, "top": 1}}
     assert store.skill_words(runs=(2,)) == {3: {"bottom": 1, "drawer": 1, "open": 1, "tap": 1, "turn": 1}}
-    assert store.skill_words()[3] == {"open": 2, "drawer": 2, "top": 1, "bottom": 1, "turn": 1, "tap": 1,
-                                      "light": 1}  # no total shrinks
+    assert store.skill_words()[3] == {
+        "open": 2,
+        "drawer": 2,
+        "top": 1,
+        "bottom": 1,
+        "turn": 1,
+        "tap": 1,
+        "light": 1,
+    }  # no total shrinks
     assert store.skill_tasks(runs=(2,)) == {3: {"open_drawer": 1, "turn_tap": 1}}
     store.close()
 
@@ -403,10 +486,26 @@ def test_counts_usage_examples_and_episodes_are_kept_per_run(url):
     a = store.ensure_run("agent a", "a.pt", {"sha256": "aa"})
     b = store.ensure_run("agent b", "b.pt", {"sha256": "bb"})
     store.ensure_run("agent a, evaluated", "a.pt", {"sha256": "aa"})
-    store.record_episode("turn_tap", "turn the left tap", "eval", [{"t": 0, "skill_code": 1, "action": action}], True,
-                         None, 1.0, run_id=a)
-    store.record_episode("turn_tap", "turn the right tap", "eval", [{"t": 0, "skill_code": 1, "action": action}],
-                         True, None, 1.0, run_id=b)
+    store.record_episode(
+        "turn_tap",
+        "turn the left tap",
+        "eval",
+        [{"t": 0, "skill_code": 1, "action": action}],
+        True,
+        None,
+        1.0,
+        run_id=a,
+    )
+    store.record_episode(
+        "turn_tap",
+        "turn the right tap",
+        "eval",
+        [{"t": 0, "skill_code": 1, "action": action}],
+        True,
+        None,
+        1.0,
+        run_id=b,
+    )
     store.add_prediction("open the drawer", 1, action, {}, 1.0, run_id=b, task="open_drawer")
     assert store.runs_of_checkpoint("aa") == (a, a + 2) and store.runs_of_checkpoint("cc") == ()
     assert store.skill_words(runs=(a,)) == {1: {"turn": 1, "left": 1, "tap": 1}}
@@ -489,8 +588,15 @@ def test_forced_codes_are_not_counted_as_the_agents_choice(store):
     ep = store.create_episode("turn_tap", "turn the left tap", "live", forced_code=2)
     store.add_step(ep, 0, 2, True, ACTION, {}, {})
     assert store.skill_words() == {} and store.skill_tasks() == {}
-    store.record_episode("turn_tap", "turn the left tap", "eval", [{"t": 0, "skill_code": 2, "forced": True,
-                                                                  "action": ACTION}], False, "max_steps", 1.0)
+    store.record_episode(
+        "turn_tap",
+        "turn the left tap",
+        "eval",
+        [{"t": 0, "skill_code": 2, "forced": True, "action": ACTION}],
+        False,
+        "max_steps",
+        1.0,
+    )
     assert store.skill_words() == {}
     store.add_step(ep, 1, 3, False, ACTION, {}, {})
     assert store.skill_words() == {3: {"turn": 1, "left": 1, "tap": 1}}
@@ -500,14 +606,26 @@ def test_a_codes_usage_counts_its_episode_steps_and_what_their_actions_do(url):
     store = Store(url)
     closing = {"position": [0.0, 0.0, 0.8], "quaternion": [0, 0, 0, 1], "gripper_open": False}
     opening = {"position": [0.0, 0.0, 1.0], "quaternion": [0, 0, 0, 1], "gripper_open": True}
-    steps = [{"t": 0, "skill_code": 2, "action": opening, "phase": "approach", "nearest": "drawer#2"},
-             {"t": 1, "skill_code": 2, "action": closing, "phase": "grasp"},  # a step that kept no part
-             {"t": 2, "skill_code": 2, "action": closing, "phase": "grasp", "forced": True}]  # not its own choice
+    steps = [
+        {"t": 0, "skill_code": 2, "action": opening, "phase": "approach", "nearest": "drawer#2"},
+        {"t": 1, "skill_code": 2, "action": closing, "phase": "grasp"},  # a step that kept no part
+        {"t": 2, "skill_code": 2, "action": closing, "phase": "grasp", "forced": True},
+    ]  # not its own choice
     store.record_episode("open_drawer", "open the top drawer", "eval", steps, True, None, 1.0)
     store.record_episode("open_drawer", "open the top drawer", "live", steps[:1], True, None, 1.0)
     usage = store.skill_usage()[2]
-    assert usage == {"steps": 3, "episodes": 2, "phases": {"approach": 2, "grasp": 1}, "step_index": {0: 2, 1: 1},
-                     "closes_gripper": round(1 / 3, 3), "mean_height_m": round((1.0 + 0.8 + 1.0) / 3, 4),
-                     "ends_nearest": {"drawer#2": 2}, "ends_nearest_known": 2}
-    assert store.skill_usage(sources=("live",))[2]["steps"] == 1 and store.skill_usage(sources=("predict",)) == {}
+    assert usage == {
+        "steps": 3,
+        "episodes": 2,
+        "phases": {"approach": 2, "grasp": 1},
+        "step_index": {0: 2, 1: 1},
+        "closes_gripper": round(1 / 3, 3),
+        "mean_height_m": round((1.0 + 0.8 + 1.0) / 3, 4),
+        "ends_nearest": {"drawer#2": 2},
+        "ends_nearest_known": 2,
+    }
+    assert (
+        store.skill_usage(sources=("live",))[2]["steps"] == 1
+        and store.skill_usage(sources=("predict",)) == {}
+    )
     store.close()

@@ -6,8 +6,15 @@ import pytest
 
 CHROMIUM = "/usr/bin/chromium"
 # Headless software rendering (SwiftShader gives WebGL without a GPU); no network side traffic.
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--no-first-run", "--enable-unsafe-swiftshader"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+    "--enable-unsafe-swiftshader",
+]
 
 
 @pytest.fixture(scope="session")

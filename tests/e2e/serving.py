@@ -38,8 +38,19 @@ def api(base: str, path: str, body: dict | None = None):
 def running_server(tmp: Path, *args: str):
     """`experact serve ARGS` on free ports with a fresh sqlite file in `tmp`; its log is shown if it dies."""
     port, viewer_port = free_port(), free_port()
-    command = [str(Path(sys.executable).parent / "experact"), "serve", "--host", "127.0.0.1", "--port", str(port),
-               "--viewer-port", str(viewer_port), "--db", f"sqlite:///{tmp / 'e2e.db'}", *args]
+    command = [
+        str(Path(sys.executable).parent / "experact"),
+        "serve",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--viewer-port",
+        str(viewer_port),
+        "--db",
+        f"sqlite:///{tmp / 'e2e.db'}",
+        *args,
+    ]
     log_path = tmp / "server.log"
     with open(log_path, "wb") as log:
         process = subprocess.Popen(command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
@@ -58,7 +69,9 @@ def running_server(tmp: Path, *args: str):
                 break
             except (urllib.error.URLError, ConnectionError, TimeoutError, json.JSONDecodeError):
                 if time.monotonic() > deadline:
-                    pytest.fail(f"experact serve did not answer /health within {START_TIMEOUT_S} s:\n{log_tail()}")
+                    pytest.fail(
+                        f"experact serve did not answer /health within {START_TIMEOUT_S} s:\n{log_tail()}"
+                    )
                 time.sleep(0.5)
         yield {"base": base, "episodes": {}, "log": log_tail}
     finally:

@@ -9,12 +9,15 @@ import time
 
 import pytest
 from playwright.sync_api import expect
-
 from serving import api, api_bytes, running_server
 
-pytestmark = [pytest.mark.e2e,
-              pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"),
-                                 reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium")]
+pytestmark = [
+    pytest.mark.e2e,
+    pytest.mark.skipif(
+        not os.path.exists("/usr/bin/chromium"),
+        reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium",
+    ),
+]
 
 EPISODE_TIMEOUT_S = 120
 LIVE_MAX_STEPS = 8  # bounds the run time; the untrained agent usually fails sooner
@@ -24,7 +27,9 @@ XSS = "<img src=x onerror=alert(1)>"
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     """The real service on free ports with a fresh sqlite file; its log is shown if it dies."""
-    with running_server(tmp_path_factory.mktemp("e2e-server"), "--untrained", "tiny", "--workers", "2") as served:
+    with running_server(
+        tmp_path_factory.mktemp("e2e-server"), "--untrained", "tiny", "--workers", "2"
+    ) as served:
         yield served
 
 
@@ -53,15 +58,20 @@ def wait_episode(base: str, episode_id: int, timeout: float = EPISODE_TIMEOUT_S)
         episode = api(base, f"/episodes/{episode_id}")
         if episode["status"] in ("finished", "failed"):
             return episode
-        assert time.monotonic() < deadline, f"episode {episode_id} still {episode['status']} after {timeout} s"
+        assert time.monotonic() < deadline, (
+            f"episode {episode_id} still {episode['status']} after {timeout} s"
+        )
         time.sleep(0.5)
 
 
 def finished_episode(server) -> int:
     """The Live test's episode, or (when that test did not run or failed) one made through the API."""
     if "live" not in server["episodes"]:
-        answer = api(server["base"], "/episodes", {"instruction": "open the top drawer", "task": "auto",
-                                                   "max_steps": 3})
+        answer = api(
+            server["base"],
+            "/episodes",
+            {"instruction": "open the top drawer", "task": "auto", "max_steps": 3},
+        )
         wait_episode(server["base"], answer["id"])
         server["episodes"]["live"] = answer["id"]
     return server["episodes"]["live"]
@@ -88,11 +98,15 @@ def test_live_runs_an_episode_and_streams_its_steps(page, server, artifacts_dir)
     server["episodes"]["live"] = episode_id
 
     page.wait_for_selector("#steps .step", timeout=EPISODE_TIMEOUT_S * 1000)
-    page.wait_for_function("() => document.querySelector('#outcome').textContent.trim().length > 0",
-                           timeout=EPISODE_TIMEOUT_S * 1000)
+    page.wait_for_function(
+        "() => document.querySelector('#outcome').textContent.trim().length > 0",
+        timeout=EPISODE_TIMEOUT_S * 1000,
+    )
     outcome = page.text_content("#outcome").strip()
     assert outcome.startswith(("success", "failure")), outcome
-    assert page.get_attribute("#outcome", "class").split()[-1] == ("success" if outcome == "success" else "failure")
+    assert page.get_attribute("#outcome", "class").split()[-1] == (
+        "success" if outcome == "success" else "failure"
+    )
 
     episode = api(server["base"], f"/episodes/{episode_id}")
     steps = page.locator("#steps .step")
@@ -102,11 +116,15 @@ def test_live_runs_an_episode_and_streams_its_steps(page, server, artifacts_dir)
     if first["skill_code"] is not None:
         assert page.text_content("#timeline .chip") == str(first["skill_code"])
     # The frames the page shows are the server's images, loaded.
-    page.wait_for_function("() => [...document.querySelectorAll('#steps img.frame')].every("
-                           "i => i.complete && i.naturalWidth > 0)")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('#steps img.frame')].every("
+        "i => i.complete && i.naturalWidth > 0)"
+    )
     if episode["final_frame_url"]:
-        page.wait_for_function("() => { const i = document.querySelector('#final-frame img');"
-                               " return i && i.complete && i.naturalWidth > 0; }")
+        page.wait_for_function(
+            "() => { const i = document.querySelector('#final-frame img');"
+            " return i && i.complete && i.naturalWidth > 0; }"
+        )
 
     # "What if / words" on the first step: the episode is replayed to it and probed there.
     with page.expect_response(lambda r: r.url.endswith("/steps/0/probe")) as probed:
@@ -120,9 +138,13 @@ def test_live_runs_an_episode_and_streams_its_steps(page, server, artifacts_dir)
     words = page.locator("#probe table.probe-words tbody tr td:first-child").all_text_contents()
     assert {"open", "top", "drawer"} <= set(words)
     body = probed.value.json()  # each probe's one-line reading, and where each answer ends, are on the page
-    assert page.locator("#probe p.reading").all_text_contents() == [body["what_if"]["reading"], body["words"]["reading"]]
+    assert page.locator("#probe p.reading").all_text_contents() == [
+        body["what_if"]["reading"],
+        body["words"]["reading"],
+    ]
     assert page.locator("#probe table.probe-codes tbody tr td:last-child").all_text_contents() == [
-        row["nearest"] for row in body["what_if"]["codes"]]
+        row["nearest"] for row in body["what_if"]["codes"]
+    ]
     panel = page.locator("#probe").bounding_box()  # the tables scroll inside their panel, never past it
     for table in page.locator("#probe .table-scroll").all():
         box = table.bounding_box()
@@ -137,13 +159,20 @@ def test_live_runs_an_episode_and_streams_its_steps(page, server, artifacts_dir)
     rerun = posted.value.json()
     sent = posted.value.request.post_data_json
     assert sent["force_code"] == forced
-    assert (rerun["task"], rerun["variation"], rerun["seed"]) == (episode["task"], episode["variation"], episode["seed"])
+    assert (rerun["task"], rerun["variation"], rerun["seed"]) == (
+        episode["task"],
+        episode["variation"],
+        episode["seed"],
+    )
     columns = page.locator("#compare .column")
     expect(columns).to_have_count(2)  # drawn once the page has read the POST's answer
-    page.wait_for_function("""() => {
+    page.wait_for_function(
+        """() => {
         const outcome = document.querySelectorAll('#compare .column .outcome')[1];
         return Boolean(outcome) && outcome.textContent.length > 0;
-    }""", timeout=EPISODE_TIMEOUT_S * 1000)
+    }""",
+        timeout=EPISODE_TIMEOUT_S * 1000,
+    )
     assert columns.nth(0).locator(".chip").count() == len(episode["steps"])
     chips = columns.nth(1).locator(".chip").all_text_contents()
     assert chips and set(chips) == {str(forced)}, chips
@@ -157,8 +186,9 @@ def test_skills_page_shows_word_clouds(page, server, artifacts_dir):
     page.goto(server["base"] + "/")
     expect_banner(page)
     page.wait_for_selector("img.wordcloud")
-    page.wait_for_function("() => [...document.querySelectorAll('img.wordcloud')].some("
-                           "i => i.complete && i.naturalWidth > 0)")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('img.wordcloud')].some(i => i.complete && i.naturalWidth > 0)"
+    )
     skills = api(server["base"], "/skills")
     assert page.locator(".card").count() == len(skills["codes"]) >= 1
     assert page.locator("#empty").is_hidden()
@@ -168,8 +198,14 @@ def test_skills_page_shows_word_clouds(page, server, artifacts_dir):
     matrix = api(server["base"], "/skills/matrix")
     page.wait_for_selector("#heat-words table.heat-table td.heat-cell")
     assert page.locator("#heat-words tbody th").all_text_contents() == matrix["words"]["rows"]
-    assert page.locator("#heat-words thead .chip").all_text_contents() == [str(c) for c in matrix["words"]["codes"]]
-    word, code, count = matrix["words"]["rows"][0], matrix["words"]["codes"][0], matrix["words"]["counts"][0][0]
+    assert page.locator("#heat-words thead .chip").all_text_contents() == [
+        str(c) for c in matrix["words"]["codes"]
+    ]
+    word, code, count = (
+        matrix["words"]["rows"][0],
+        matrix["words"]["codes"][0],
+        matrix["words"]["counts"][0][0],
+    )
     cell = page.locator("#heat-words tbody tr").first.locator("td.heat-cell").first
     cell.hover()
     assert cell.get_attribute("title").startswith(f"{word} with code {code}: {count} (")
@@ -177,7 +213,9 @@ def test_skills_page_shows_word_clouds(page, server, artifacts_dir):
     top = page.text_content("#heat-words .heat-top")
     assert top.endswith("% of a row's uses") and abs(float(top.split("%")[0]) - max(shares) * 100) <= 0.5
     assert page.locator("#heat-tasks tbody th").all_text_contents() == matrix["tasks"]["rows"]
-    page.wait_for_function("() => { const i = document.getElementById('codebook'); return i.complete && i.naturalWidth > 0; }")
+    page.wait_for_function(
+        "() => { const i = document.getElementById('codebook'); return i.complete && i.naturalWidth > 0; }"
+    )
     png = page.get_attribute("#matrix-words-png", "href")
     assert api_bytes(server["base"], png)[:8] == b"\x89PNG\r\n\x1a\n"
     assert not page.js_errors, page.js_errors
@@ -253,7 +291,9 @@ def test_episodes_page_lists_the_episode(page, server, artifacts_dir):
     page.locator("#detail-steps .step button", has_text="open in 3D").first.click()
     page.wait_for_function("() => document.querySelector('#viewer').src.startsWith('http')")
     view = page.evaluate("() => sessionStorage.getItem('experact-viewer-view')")  # this tab's own view
-    viewer_url = api(server["base"], "/viewer/show", {"episode_id": episode_id, "t": 0, "view": view})["viewer_url"]
+    viewer_url = api(server["base"], "/viewer/show", {"episode_id": episode_id, "t": 0, "view": view})[
+        "viewer_url"
+    ]
     assert page.get_attribute("#viewer", "src") == viewer_url and f"/view/{view}" in viewer_url
     assert page.text_content("#error") == ""
     assert page.dialogs == []
@@ -280,8 +320,15 @@ def test_api_docs_render_with_the_network_off_and_every_page_links_them(page, se
         return route.abort()
 
     page.route("**/*", route)
-    page.on("response", lambda r: missing.append(r.url) if r.status >= 400 and
-            r.url.startswith((f"{base}/static-docs", f"{base}/favicon", f"{base}/docs", f"{base}/redoc")) else None)
+    page.on(
+        "response",
+        lambda r: (
+            missing.append(r.url)
+            if r.status >= 400
+            and r.url.startswith((f"{base}/static-docs", f"{base}/favicon", f"{base}/docs", f"{base}/redoc"))
+            else None
+        ),
+    )
     page.goto(base + "/docs")
     page.wait_for_selector(".swagger-ui .info .title")
     assert "Ex-PerAct workbench" in page.text_content(".swagger-ui .info .title")
@@ -318,7 +365,9 @@ def test_live_says_how_auto_matched_and_refuses_what_names_no_task(page, server)
     answer = posted.value.json()
     assert answer["task"] == "stack_blocks" and answer["variation_instruction"] == "stack 3 red blocks"
     assert answer["match"]["runner_up"]["task"] != "stack_blocks"
-    page.wait_for_function("() => document.querySelector('#run-info').textContent.includes('stack 3 red blocks')")
+    page.wait_for_function(
+        "() => document.querySelector('#run-info').textContent.includes('stack 3 red blocks')"
+    )
     info = page.text_content("#run-info")
     assert "score" in info and "runner-up" in info and '"stack"' in info
     assert not page.js_errors, page.js_errors
@@ -329,15 +378,17 @@ def test_a_live_episode_has_a_link_that_survives_a_reload(page, server):
     episode_id = finished_episode(server)
     episode = api(server["base"], f"/episodes/{episode_id}")
     page.goto(f"{server['base']}/live?episode={episode_id}")
-    page.wait_for_function("id => document.querySelector('#run-title').textContent === `Episode #${id}`",
-                           arg=episode_id)
+    page.wait_for_function(
+        "id => document.querySelector('#run-title').textContent === `Episode #${id}`", arg=episode_id
+    )
     page.wait_for_function("() => document.querySelector('#outcome').textContent.trim().length > 0")
     assert page.locator("#steps .step").count() == len(episode["steps"])
     assert page.input_value("#instruction") == episode["instruction"]
     assert f'"{episode["variation_instruction"]}"' in page.text_content("#run-info")
     page.reload()  # the page's own URL names it
-    page.wait_for_function("id => document.querySelector('#run-title').textContent === `Episode #${id}`",
-                           arg=episode_id)
+    page.wait_for_function(
+        "id => document.querySelector('#run-title').textContent === `Episode #${id}`", arg=episode_id
+    )
     page.goto(f"{server['base']}/history")
     page.locator(f"#episodes tbody tr[data-id='{episode_id}']").click()
     live_link = page.locator("#detail-title").get_by_role("link", name="open on the Live page")
@@ -362,7 +413,11 @@ def test_a_step_shows_all_four_cameras_and_the_episode_plays_as_a_film(page, ser
         return images.length === 4 && images.every((i) => i.complete && i.naturalWidth > 0);
     }""")
     assert page.locator("dialog.cameras-dialog figcaption").all_text_contents() == [
-        "front", "left shoulder", "right shoulder", "wrist"]
+        "front",
+        "left shoulder",
+        "right shoulder",
+        "wrist",
+    ]
     assert page.locator("dialog.cameras-dialog img").first.bounding_box()["width"] > 200
     page.screenshot(path=os.path.join(artifacts_dir, "live-cameras.png"))
     page.keyboard.press("Escape")
@@ -373,10 +428,14 @@ def test_a_step_shows_all_four_cameras_and_the_episode_plays_as_a_film(page, ser
     counter = page.locator("#film .film-counter")
     assert counter.text_content() == f"step 0 of {steps} (0..{steps - 1})"
     page.select_option("#film .film-camera", "wrist")
-    assert page.get_attribute("#film .film-image", "src").endswith(f"/episodes/{episode_id}/frames/0/wrist.png")
+    assert page.get_attribute("#film .film-image", "src").endswith(
+        f"/episodes/{episode_id}/frames/0/wrist.png"
+    )
     page.click("#film .film-play")
-    page.wait_for_function("() => document.querySelector('#film .film-counter').textContent.startsWith('after the last')",
-                           timeout=(steps + 2) * 2000)
+    page.wait_for_function(
+        "() => document.querySelector('#film .film-counter').textContent.startsWith('after the last')",
+        timeout=(steps + 2) * 2000,
+    )
     assert page.get_attribute("#film .film-image", "src").endswith(f"/frames/{steps}/wrist.png")
     assert page.text_content("#film .film-play") == "play"  # it stops at the end
     page.evaluate("""() => { const s = document.querySelector('#film .film-slider');
@@ -393,15 +452,20 @@ def test_lists_and_badges_follow_the_log_without_a_reload(page, server):
     history = page.context.new_page()  # a second tab on the Episodes page, also never reloaded
     history.goto(server["base"] + "/history")
     history.wait_for_selector("#episodes tbody tr")
-    answer = api(server["base"], "/episodes", {"instruction": "open the bottom drawer", "task": "auto", "max_steps": 2})
+    answer = api(
+        server["base"], "/episodes", {"instruction": "open the bottom drawer", "task": "auto", "max_steps": 2}
+    )
     history.wait_for_selector(f"#episodes tbody tr[data-id='{answer['id']}']", timeout=30_000)
     wait_episode(server["base"], answer["id"])
-    page.wait_for_function("before => document.querySelector('#summary').textContent !== before", arg=summary,
-                           timeout=30_000)  # more logged uses of the codes
+    page.wait_for_function(
+        "before => document.querySelector('#summary').textContent !== before", arg=summary, timeout=30_000
+    )  # more logged uses of the codes
     expect(page.locator("#queue-badge")).to_have_text("workers: 2, queued: 0")
     history.wait_for_function(
         "id => document.querySelector(`#episodes tbody tr[data-id='${id}'] td:nth-child(5)`).textContent === 'finished'",
-        arg=answer["id"], timeout=30_000)
+        arg=answer["id"],
+        timeout=30_000,
+    )
     history.close()
     assert not page.js_errors, page.js_errors
 
@@ -438,17 +502,21 @@ def test_the_skills_page_counts_the_uses_the_reader_picks(page, server):
     def shows(source):
         expected = api(server["base"], f"/skills?source={source}")["codes"]
         if expected:  # the gallery redrawn from that source's counts
-            page.wait_for_function("""([n, source]) => {
+            page.wait_for_function(
+                """([n, source]) => {
                 const cards = document.querySelectorAll('article.card');
                 const cloud = document.querySelector('article.card img.wordcloud');
                 return cards.length === n && cloud && cloud.getAttribute('src').includes(`source=${source}&`);
-            }""", arg=[len(expected), source])
+            }""",
+                arg=[len(expected), source],
+            )
             assert page.locator("article.card").first.get_attribute("data-code") == str(expected[0]["code"])
             assert page.locator("#empty").is_hidden()
         else:  # no uses of that kind logged: said (naming the source), not an empty gallery without a word
             name = page.locator(f"#source option[value='{source}']").text_content()
-            page.wait_for_function("name => document.querySelector('#summary').textContent.endsWith(`by ${name}`)",
-                                   arg=name)
+            page.wait_for_function(
+                "name => document.querySelector('#summary').textContent.endsWith(`by ${name}`)", arg=name
+            )
             page.wait_for_selector("#empty", state="visible")
             assert page.locator("article.card").count() == 0
 
@@ -479,8 +547,11 @@ def test_the_skills_page_counts_the_uses_the_reader_picks(page, server):
 def test_two_tabs_keep_different_3d_views(browser, server):
     """Each tab's "open in 3D" fills its own view: the tab opened second does not change the first."""
     first_id = finished_episode(server)
-    second_id = api(server["base"], "/episodes", {"instruction": "turn the tap on the left", "task": "auto",
-                                                  "max_steps": 1})["id"]
+    second_id = api(
+        server["base"],
+        "/episodes",
+        {"instruction": "turn the tap on the left", "task": "auto", "max_steps": 1},
+    )["id"]
     wait_episode(server["base"], second_id)
     tabs = [browser.new_context(viewport={"width": 1280, "height": 1000}).new_page() for _ in range(2)]
     try:
@@ -489,7 +560,9 @@ def test_two_tabs_keep_different_3d_views(browser, server):
             tab.wait_for_function("() => document.querySelector('#viewer').src.startsWith('http')")
         views = [tab.frame_locator("#viewer") for tab in tabs]
         views[1].locator(f"text=episode {second_id}: turn the tap on the left").wait_for(timeout=30_000)
-        views[0].locator(f"text=episode {first_id}: open the top drawer").wait_for(timeout=30_000)  # still its own
+        views[0].locator(f"text=episode {first_id}: open the top drawer").wait_for(
+            timeout=30_000
+        )  # still its own
         assert tabs[0].get_attribute("#viewer", "src") != tabs[1].get_attribute("#viewer", "src")
         tabs[0].reload()  # a reload keeps the tab's view
         tabs[0].wait_for_function("() => document.querySelector('#viewer').src.startsWith('http')")
@@ -500,7 +573,9 @@ def test_two_tabs_keep_different_3d_views(browser, server):
             tab.context.close()
 
 
-def test_a_probe_answers_in_view_with_every_column_and_a_reading_from_its_numbers(page, server, artifacts_dir):
+def test_a_probe_answers_in_view_with_every_column_and_a_reading_from_its_numbers(
+    page, server, artifacts_dir
+):
     episode_id = finished_episode(server)
     page.goto(f"{server['base']}/live?episode={episode_id}")
     page.wait_for_selector("#steps .step .probe-button")
@@ -532,7 +607,9 @@ def test_a_colour_no_variation_has_is_said_before_the_run_and_kept_with_it(page,
     assert "'red'" in page.text_content("#run-warnings")
     assert "score:" in page.text_content("#match-meaning")
     wait_episode(server["base"], answer["id"])
-    page.goto(f"{server['base']}/live?episode={answer['id']}")  # reopened: the warning and the score's meaning stay
+    page.goto(
+        f"{server['base']}/live?episode={answer['id']}"
+    )  # reopened: the warning and the score's meaning stay
     page.wait_for_selector("#run-warnings li")
     assert "'red'" in page.text_content("#run-warnings") and "of 1" in page.text_content("#run-info")
     assert not page.js_errors, page.js_errors
@@ -546,7 +623,9 @@ def test_one_step_has_one_number_in_the_list_the_film_and_the_viewer(page, serve
     page.wait_for_selector(f"#steps .step.selected[data-t='{t}']")
     assert page.text_content(f"#steps .step[data-t='{t}'] .t") == f"step {t}"
     assert page.text_content("#film .film-counter") == f"step {t} of {steps} (0..{steps - 1})"
-    page.frame_locator("#viewer").locator(f"text=step {t} of {steps} (0..{steps - 1})").wait_for(timeout=30_000)
+    page.frame_locator("#viewer").locator(f"text=step {t} of {steps} (0..{steps - 1})").wait_for(
+        timeout=30_000
+    )
     page.keyboard.press("ArrowLeft")  # the arrow keys step through, in the same numbering
     if t > 0:
         page.wait_for_selector(f"#steps .step.selected[data-t='{t - 1}']")
@@ -568,12 +647,23 @@ def test_every_view_is_in_its_url_and_restored_from_it(page, server):
     assert page.input_value("#source") == "all" and page.input_value("#weighting") == "count"
     page.select_option("#weighting", "specific")
     assert "weighting=specific" in page.url and "source=all" in page.url
-    other = api(server["base"], "/episodes", {"instruction": "open the top drawer", "task": "open_drawer",
-                                              "variation": episode["variation"], "seed": episode["seed"], "max_steps": 1})
+    other = api(
+        server["base"],
+        "/episodes",
+        {
+            "instruction": "open the top drawer",
+            "task": "open_drawer",
+            "variation": episode["variation"],
+            "seed": episode["seed"],
+            "max_steps": 1,
+        },
+    )
     wait_episode(server["base"], other["id"])
     page.goto(f"{server['base']}/live?episode={episode_id}&compare={other['id']}")
     page.wait_for_selector("#compare-section:not(.hidden) .column")
-    assert page.locator("#compare .column").count() == 2 and f"#{other['id']}" in page.text_content("#compare")
+    assert page.locator("#compare .column").count() == 2 and f"#{other['id']}" in page.text_content(
+        "#compare"
+    )
     assert not page.js_errors, page.js_errors
 
 

@@ -14,9 +14,13 @@ from PIL import Image
 
 from backend.service.viewer import StepScene, Viewer
 
-pytestmark = [pytest.mark.e2e,
-              pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"),
-                                 reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium")]
+pytestmark = [
+    pytest.mark.e2e,
+    pytest.mark.skipif(
+        not os.path.exists("/usr/bin/chromium"),
+        reason="/usr/bin/chromium is missing: the browser tests need Debian's chromium",
+    ),
+]
 
 EDGE = 0.01
 
@@ -24,17 +28,26 @@ EDGE = 0.01
 def block_on_slab() -> StepScene:
     """A red 15^3 block on a 40 x 40 blue slab: ~5,000 voxels, colours easy to find in pixels."""
     slab = np.stack(np.meshgrid(np.arange(40), np.arange(40), [0], indexing="ij"), -1).reshape(-1, 3)
-    block = np.stack(np.meshgrid(np.arange(12, 27), np.arange(12, 27), np.arange(1, 16), indexing="ij"),
-                     -1).reshape(-1, 3)
+    block = np.stack(
+        np.meshgrid(np.arange(12, 27), np.arange(12, 27), np.arange(1, 16), indexing="ij"), -1
+    ).reshape(-1, 3)
     index = np.concatenate([slab, block])  # (N, 3)
     colors = np.concatenate([np.tile([40, 60, 220], (len(slab), 1)), np.tile([230, 30, 30], (len(block), 1))])
     centers = np.array([0.0, -0.2, 0.75]) + (index + 0.5) * EDGE
     return StepScene(
-        voxel_centers=centers, voxel_colors=colors, voxel_edge=EDGE,
-        top_positions=centers[-3:], top_probabilities=np.float32([0.6, 0.3, 0.1]),
-        predicted_position=centers[-1] + [0, 0, 0.05], predicted_quaternion=[1.0, 0.0, 0.0, 0.0],
-        predicted_gripper_open=True, expert_position=centers[-1] + [0.03, 0, 0.05],
-        expert_quaternion=[1.0, 0.0, 0.0, 0.0], skill_code=3, title="pick up the red block")
+        voxel_centers=centers,
+        voxel_colors=colors,
+        voxel_edge=EDGE,
+        top_positions=centers[-3:],
+        top_probabilities=np.float32([0.6, 0.3, 0.1]),
+        predicted_position=centers[-1] + [0, 0, 0.05],
+        predicted_quaternion=[1.0, 0.0, 0.0, 0.0],
+        predicted_gripper_open=True,
+        expert_position=centers[-1] + [0.03, 0, 0.05],
+        expert_quaternion=[1.0, 0.0, 0.0, 0.0],
+        skill_code=3,
+        title="pick up the red block",
+    )
 
 
 def red_share(pixels: np.ndarray) -> float:
@@ -66,8 +79,11 @@ def three_steps() -> list[StepScene]:
     base = block_on_slab()
     expert = replace(base, expert_position=base.predicted_position + [0.0, 0.12, 0.03])
     without = replace(base, expert_position=None, expert_quaternion=None)
-    return [replace(expert, skill_code=3, title="reach"), replace(without, skill_code=5, title="grasp"),
-            replace(expert, skill_code=7, title="lift")]
+    return [
+        replace(expert, skill_code=3, title="reach"),
+        replace(without, skill_code=5, title="grasp"),
+        replace(expert, skill_code=7, title="lift"),
+    ]
 
 
 @pytest.fixture
@@ -106,10 +122,15 @@ def test_viewer_renders_voxels_in_chromium(browser, viewer, artifacts_dir):
 
 def shown_step(page) -> tuple[int, int, int]:
     """(the slider's value, its maximum, the step the panel describes), as the page shows them."""
-    slider = page.locator("[role=slider]").first  # the step slider's thumb; get_by_role would skip a disabled one
+    slider = page.locator(
+        "[role=slider]"
+    ).first  # the step slider's thumb; get_by_role would skip a disabled one
     described = re.search(r"step (\d+) of \d+ \(0\.\.\d+\)", page.inner_text("body"))
-    return (int(slider.get_attribute("aria-valuenow")), int(slider.get_attribute("aria-valuemax")),
-            int(described.group(1)) if described else -1)
+    return (
+        int(slider.get_attribute("aria-valuenow")),
+        int(slider.get_attribute("aria-valuemax")),
+        int(described.group(1)) if described else -1,
+    )
 
 
 def test_the_slider_scrubs_the_steps_and_the_panel_describes_the_one_shown(browser, viewer):
@@ -120,7 +141,12 @@ def test_the_slider_scrubs_the_steps_and_the_panel_describes_the_one_shown(brows
         page.wait_for_selector("text=step 2 of 3 (0..2)", timeout=20_000)
         assert shown_step(page) == (2, 2, 2)
         panel = page.inner_text("body")
-        assert "scrub test" in panel and "skill code: 7" in panel and "lift" in panel and "expert pose: green" in panel
+        assert (
+            "scrub test" in panel
+            and "skill code: 7" in panel
+            and "lift" in panel
+            and "expert pose: green" in panel
+        )
         with_expert = wait_until(lambda: green_share(canvas_pixels(page)))  # the scene arrives after the page
         assert with_expert > 0, "no pose is drawn"
 
@@ -133,12 +159,16 @@ def test_the_slider_scrubs_the_steps_and_the_panel_describes_the_one_shown(brows
         panel = page.inner_text("body")
         assert "skill code: 5" in panel and "grasp" in panel and "expert pose" not in panel
         # step 1 has no expert pose: its green glyph and frame are hidden, the predicted frame's axis stays
-        assert wait_until(lambda: green_share(canvas_pixels(page)) < 0.7 * with_expert), "the expert pose stayed"
+        assert wait_until(lambda: green_share(canvas_pixels(page)) < 0.7 * with_expert), (
+            "the expert pose stayed"
+        )
 
         for _ in range(3):
             page.keyboard.press("ArrowRight")
         page.wait_for_selector("text=step 2 of 3 (0..2)", timeout=10_000)
-        assert wait_until(lambda: shown_step(page) == (2, 2, 2), timeout=5)  # the last step is as far as it goes
+        assert wait_until(
+            lambda: shown_step(page) == (2, 2, 2), timeout=5
+        )  # the last step is as far as it goes
 
         # show() from the server side: an open page follows it, and a one-step episode has nothing to scrub
         viewer.show("another episode", three_steps()[:1], t=0)
@@ -178,8 +208,12 @@ def test_a_30000_voxel_episode_is_drawn_and_scrubbed(browser, viewer):
 
     def big(n, code):
         centers = rng.uniform((0.0, -0.3, 0.75), (0.6, 0.3, 1.1), (n, 3))
-        return replace(block_on_slab(), voxel_centers=centers, voxel_colors=rng.integers(0, 256, (n, 3), dtype=np.uint8),
-                       skill_code=code)
+        return replace(
+            block_on_slab(),
+            voxel_centers=centers,
+            voxel_colors=rng.integers(0, 256, (n, 3), dtype=np.uint8),
+            skill_code=code,
+        )
 
     viewer.show("big", [big(30_000, 1), big(20_000, 2)], t=0)
     page = browser.new_page(viewport={"width": 1024, "height": 768})

@@ -58,7 +58,9 @@ def test_a_swap_repaints_only_the_painted_pixels_with_the_new_paint(root):
     swap = draw_swap(demo.meta["palette"], np.random.default_rng(3))
     assert sorted(swap.mapping.values()) == sorted(swap.mapping) != list(swap.mapping.values())
     plain, swapped = dataset.cameras(0, step)["rgb"], dataset.cameras(0, step, swap)["rgb"]
-    palette = np.stack([demo.frames[f"{name}_palette"][demo.frame_steps.index(step)] for name in CAMERA_NAMES])
+    palette = np.stack(
+        [demo.frames[f"{name}_palette"][demo.frame_steps.index(step)] for name in CAMERA_NAMES]
+    )
     assert np.array_equal(swapped[palette == 0], plain[palette == 0])
     names = demo.meta["palette"]["names"]
     for k in np.unique(palette[palette > 0]):
@@ -76,8 +78,10 @@ def test_a_swap_repaints_only_the_painted_pixels_with_the_new_paint(root):
 def test_a_swap_renames_every_colour_word_at_once():
     rgb = np.eye(3, dtype=np.float32)
     swap = ColorSwap({"maroon": "green", "green": "olive", "olive": "maroon"}, rgb, rgb[[1, 2, 0]])
-    assert (swap.instruction("push the maroon button, then push the green button, then the olive one")
-            == "push the green button, then push the olive button, then the maroon one")
+    assert (
+        swap.instruction("push the maroon button, then push the green button, then the olive one")
+        == "push the green button, then push the olive button, then the maroon one"
+    )
     assert swap.instruction("push the greenish maroons") == "push the greenish maroons"  # whole words only
 
 
@@ -107,7 +111,9 @@ def test_make_batch_swaps_colours_in_the_voxels_and_the_words(root):
     batches = {}
     for p in (0.0, 1.0):
         config = replace(cfg, train=replace(base, color_swap=p))
-        batches[p], _ = make_batch(dataset, decisions, np.random.default_rng(0), config, encoder, augment=True)
+        batches[p], _ = make_batch(
+            dataset, decisions, np.random.default_rng(0), config, encoder, augment=True
+        )
     plain, swapped = batches[0.0], batches[1.0]
     assert np.array_equal(voxels(plain)[:, 9], voxels(swapped)[:, 9])  # the same points
     assert not np.allclose(voxels(plain)[:, 3:6], voxels(swapped)[:, 3:6])  # other colours
@@ -118,8 +124,9 @@ def test_make_batch_swaps_colours_in_the_voxels_and_the_words(root):
     # without augmentation (fit, evaluation) nothing is swapped
     config = replace(cfg, train=replace(base, color_swap=1.0))
     unswapped, _ = make_batch(dataset, decisions, np.random.default_rng(0), config, encoder, augment=False)
-    reference, _ = make_batch(dataset, decisions, np.random.default_rng(0), replace(cfg, train=base), encoder,
-                              augment=False)
+    reference, _ = make_batch(
+        dataset, decisions, np.random.default_rng(0), replace(cfg, train=base), encoder, augment=False
+    )
     assert np.array_equal(voxels(unswapped), voxels(reference))
 
 

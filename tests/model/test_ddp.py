@@ -20,9 +20,26 @@ def test_two_gloo_processes_train_and_rank_zero_checkpoints(tmp_path):
     save_demo(record_demo("meat_off_grill", 0, image_size=64, frame_every=20), data)
     out = tmp_path / "run"
     result = subprocess.run(
-        [str(BIN / "torchrun"), "--standalone", "--nproc-per-node", "2", str(BIN / "experact"), "train",
-         "--config", "tiny", "--data", str(data), "--out", str(out), "--steps", "6", "--json"],
-        capture_output=True, text=True, timeout=600,
+        [
+            str(BIN / "torchrun"),
+            "--standalone",
+            "--nproc-per-node",
+            "2",
+            str(BIN / "experact"),
+            "train",
+            "--config",
+            "tiny",
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--steps",
+            "6",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     state = load_checkpoint(out / "checkpoint.pt")

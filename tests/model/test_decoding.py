@@ -29,7 +29,7 @@ def flat(i, j, k) -> int:
 def heads(peaks: dict[int, float], closes: bool = False, hover: int = 0, batch: int = 1) -> dict:
     """Logits: a translation heatmap at -10 but for `peaks` (flat index -> logit), rotation bins
     (10, 20, 30), the gripper closing or not, no collision-ignoring, hover class `hover`."""
-    translation = torch.full((batch, D ** 3), -10.0)
+    translation = torch.full((batch, D**3), -10.0)
     for index, logit in peaks.items():
         translation[:, index] = logit
     rotation = torch.zeros(batch, 3, BINS)
@@ -37,13 +37,21 @@ def heads(peaks: dict[int, float], closes: bool = False, hover: int = 0, batch: 
     gripper = torch.tensor([[2.0, 0.0] if closes else [0.0, 2.0]]).repeat(batch, 1)
     hover_logits = torch.zeros(batch, len(CFG.hover_heights) + 1)
     hover_logits[:, hover] = 3.0
-    return {"translation": translation.reshape(batch, D, D, D), "translation_low": GRID.bounds[:3].expand(batch, 3),
-            "translation_cell": GRID.voxel_size.expand(batch, 3), "rotation": rotation, "gripper": gripper,
-            "collision": torch.tensor([[1.0, 0.0]]).repeat(batch, 1), "hover": hover_logits}
+    return {
+        "translation": translation.reshape(batch, D, D, D),
+        "translation_low": GRID.bounds[:3].expand(batch, 3),
+        "translation_cell": GRID.voxel_size.expand(batch, 3),
+        "rotation": rotation,
+        "gripper": gripper,
+        "collision": torch.tensor([[1.0, 0.0]]).repeat(batch, 1),
+        "hover": hover_logits,
+    }
 
 
 def state(position, quaternion=(0.0, 0.0, 0.0, 1.0), open_: bool = True, proprio=None) -> GripperState:
-    return GripperState.of([*position, *quaternion], [float(open_)], (proprio if proprio is not None else OPEN)[None])
+    return GripperState.of(
+        [*position, *quaternion], [float(open_)], (proprio if proprio is not None else OPEN)[None]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -74,11 +82,17 @@ def test_each_sample_is_read_on_its_own_grid_as_a_zoomed_level_gives_it(decoder)
     outputs = heads({flat(5, 6, 7): 5.0}, batch=2)
     corner = torch.tensor([[0.1, -0.2, 0.8], [0.3, 0.0, 1.0]])
     outputs["translation_low"], outputs["translation_cell"] = corner, torch.full((2, 3), 0.01)
-    states = GripperState.of(np.tile([*FAR, 0.0, 0.0, 0.0, 1.0], (2, 1)), [1.0, 1.0], torch.stack([OPEN, OPEN]))
+    states = GripperState.of(
+        np.tile([*FAR, 0.0, 0.0, 0.0, 1.0], (2, 1)), [1.0, 1.0], torch.stack([OPEN, OPEN])
+    )
     for decoding in (Decoding("argmax"), Decoding("local_mean")):
         first, second = decoder.decode(outputs, states, decoding)
-        assert first.action.position == pytest.approx((corner[0] + 0.01 * torch.tensor([5.5, 6.5, 7.5])).tolist(), abs=1e-5)
-        assert second.action.position == pytest.approx((corner[1] + 0.01 * torch.tensor([5.5, 6.5, 7.5])).tolist(), abs=1e-5)
+        assert first.action.position == pytest.approx(
+            (corner[0] + 0.01 * torch.tensor([5.5, 6.5, 7.5])).tolist(), abs=1e-5
+        )
+        assert second.action.position == pytest.approx(
+            (corner[1] + 0.01 * torch.tensor([5.5, 6.5, 7.5])).tolist(), abs=1e-5
+        )
     assert Decoder.best_cells(outputs)[1].tolist() == pytest.approx(second.action.position, abs=1e-5)
 
 
@@ -87,7 +101,9 @@ def test_the_predicted_hover_height_lifts_the_action_straight_up(decoder):
     (lifted,) = decoder.decode(heads({best: 5.0}, hover=2), state(FAR), Decoding())
     assert lifted.hover_m == pytest.approx(0.1)
     assert lifted.heatmap_position == pytest.approx(centre(decoder, best).tolist(), abs=1e-6)
-    assert np.subtract(lifted.action.position, lifted.heatmap_position) == pytest.approx([0, 0, 0.1], abs=1e-6)
+    assert np.subtract(lifted.action.position, lifted.heatmap_position) == pytest.approx(
+        [0, 0, 0.1], abs=1e-6
+    )
 
 
 def test_a_grasp_reads_the_heatmap_under_the_approach_axis_prior_and_nothing_else_does(decoder):
@@ -100,7 +116,9 @@ def test_a_grasp_reads_the_heatmap_under_the_approach_axis_prior_and_nothing_els
     (grasp,) = decoder.decode(outputs, state(gripper, down), prior)
     assert grasp.grasp_axis_prior and grasp.action.position == pytest.approx(target.tolist(), abs=1e-6)
     (plain,) = decoder.decode(outputs, state(gripper, down), Decoding())
-    assert not plain.grasp_axis_prior and plain.action.position == pytest.approx(centre(decoder, off_axis).tolist())
+    assert not plain.grasp_axis_prior and plain.action.position == pytest.approx(
+        centre(decoder, off_axis).tolist()
+    )
     (closed,) = decoder.decode(outputs, state(gripper, down, open_=False), prior)  # already closed: no grasp
     assert not closed.grasp_axis_prior and closed.action.position == pytest.approx(plain.action.position)
 
@@ -113,7 +131,9 @@ def test_an_action_that_would_leave_the_arm_where_it_is_goes_to_the_best_voxel_b
     (stays,) = decoder.decode(outputs, state(here, quaternion), Decoding())
     (moves,) = decoder.decode(outputs, state(here, quaternion), Decoding(no_op_radius=0.05))
     assert not stays.no_op_avoided and stays.action.position == pytest.approx(here.tolist(), abs=1e-6)
-    assert moves.no_op_avoided and moves.action.position == pytest.approx(centre(decoder, second).tolist(), abs=1e-6)
+    assert moves.no_op_avoided and moves.action.position == pytest.approx(
+        centre(decoder, second).tolist(), abs=1e-6
+    )
     (elsewhere,) = decoder.decode(outputs, state(FAR, quaternion), Decoding(no_op_radius=0.05))
     assert not elsewhere.no_op_avoided  # a real move is left alone
 
@@ -121,23 +141,32 @@ def test_an_action_that_would_leave_the_arm_where_it_is_goes_to_the_best_voxel_b
 def test_shift_press_reads_the_fine_grid_only_where_an_empty_closed_gripper_stays_closed(decoder):
     best = flat(8, 9, 10)
     outputs = heads({best: 8.0}, closes=True, batch=2)
-    outputs["translation_shifted"] = outputs["translation"].clone()  # the shifted grid sure of its voxel 8, 9, 10
-    states = GripperState.of(np.tile([*FAR, 0.0, 0.0, 0.0, 1.0], (2, 1)), [0.0, 1.0],
-                             torch.stack([EMPTY_CLOSED, OPEN]))
+    outputs["translation_shifted"] = outputs[
+        "translation"
+    ].clone()  # the shifted grid sure of its voxel 8, 9, 10
+    states = GripperState.of(
+        np.tile([*FAR, 0.0, 0.0, 0.0, 1.0], (2, 1)), [0.0, 1.0], torch.stack([EMPTY_CLOSED, OPEN])
+    )
     shift = Decoding("shift_press")
     assert needs_shifted_pass(shift, states.proprio, outputs).tolist() == [True, False]
     assert not needs_shifted_pass(Decoding("local_mean"), states.proprio, outputs).any()
     pressed, grasped = decoder.decode(outputs, states, shift)
     # the two grids overlap in the voxel's lower fine cell on each axis: a quarter voxel below its centre
     quarter = GRID.voxel_size.numpy() / 4
-    assert pressed.fine and pressed.action.position == pytest.approx((centre(decoder, best) - quarter).tolist(), abs=1e-4)
+    assert pressed.fine and pressed.action.position == pytest.approx(
+        (centre(decoder, best) - quarter).tolist(), abs=1e-4
+    )
     (local, _) = decoder.decode(outputs, states, Decoding("local_mean"))
     assert not grasped.fine and grasped.action.position == pytest.approx(local.action.position, abs=1e-6)
 
 
 def test_a_decoding_is_one_checked_value_that_checkpoints_and_flags_round_trip():
-    assert Decoding() == Decoding.from_dict(None) == Decoding.from_dict({"readout": "argmax", "grasp_axis": 0.0})
-    recorded = Decoding.from_dict({"readout": "shift_press", "grasp_axis": 0.05})  # before no_op_radius was kept
+    assert (
+        Decoding() == Decoding.from_dict(None) == Decoding.from_dict({"readout": "argmax", "grasp_axis": 0.0})
+    )
+    recorded = Decoding.from_dict(
+        {"readout": "shift_press", "grasp_axis": 0.05}
+    )  # before no_op_radius was kept
     assert recorded.no_op_radius == 0.0 and Decoding.from_dict(recorded.to_dict()) == recorded
     assert recorded.replace(readout=None, grasp_axis=0.0) == Decoding("shift_press")  # None: not given
     assert recorded.label == "shift_press, grasp-axis 0.05 m" and Decoding().label == "argmax"

@@ -13,7 +13,11 @@ from model.policy import PerceiverPolicy, losses
 
 pytestmark = pytest.mark.unit
 
-DESIGNS = {"perceiver": CONFIGS["tiny"].model, "c2f": CONFIGS["tiny-c2f"].model, "views": CONFIGS["tiny-views"].model}
+DESIGNS = {
+    "perceiver": CONFIGS["tiny"].model,
+    "c2f": CONFIGS["tiny-c2f"].model,
+    "views": CONFIGS["tiny-views"].model,
+}
 CFG = DESIGNS["perceiver"]
 B, POINTS = 2, 3000
 LOW, HIGH = torch.tensor(CFG.bounds[:3]), torch.tensor(CFG.bounds[3:])
@@ -22,13 +26,16 @@ LOW, HIGH = torch.tensor(CFG.bounds[:3]), torch.tensor(CFG.bounds[3:])
 def make_inputs(cfg=CFG, batch=B, seed=0):
     """A scene of points: a table-like slab and two blobs, coloured at random."""
     g = torch.Generator().manual_seed(seed)
-    slab = LOW + torch.rand(batch, POINTS // 2, 3, generator=g) * (HIGH - LOW) * torch.tensor([1.0, 1.0, 0.05])
+    slab = LOW + torch.rand(batch, POINTS // 2, 3, generator=g) * (HIGH - LOW) * torch.tensor(
+        [1.0, 1.0, 0.05]
+    )
     centres = LOW + (0.3 + 0.4 * torch.rand(batch, 2, 3, generator=g)) * (HIGH - LOW)
     blobs = centres.repeat_interleave(POINTS // 4, 1) + 0.03 * torch.randn(batch, POINTS // 2, 3, generator=g)
     mask = torch.zeros(batch, cfg.language_tokens, dtype=torch.bool)
     mask[:, :7] = True  # a short instruction, the rest padding
     return {
-        "points": torch.cat([slab, blobs], 1), "colors": torch.rand(batch, POINTS, 3, generator=g),
+        "points": torch.cat([slab, blobs], 1),
+        "colors": torch.rand(batch, POINTS, 3, generator=g),
         "proprio": torch.randn(batch, 4, generator=g),
         "lang_tokens": torch.randn(batch, cfg.language_tokens, cfg.language_dim, generator=g),
         "lang_mask": mask,
@@ -59,9 +66,13 @@ def make_policy(cfg=CFG, seed=0):
 
 
 def ablation(name, design="perceiver"):
-    return replace(CONFIGS["tiny"].with_ablation(name).model, **{
-        k: getattr(DESIGNS[design], k) for k in ("policy", "c2f_voxels", "c2f_patch", "c2f_extent", "view_size",
-                                                  "view_patch")})
+    return replace(
+        CONFIGS["tiny"].with_ablation(name).model,
+        **{
+            k: getattr(DESIGNS[design], k)
+            for k in ("policy", "c2f_voxels", "c2f_patch", "c2f_extent", "view_size", "view_patch")
+        },
+    )
 
 
 @pytest.mark.parametrize("design", DESIGNS)
@@ -91,8 +102,10 @@ def test_losses_are_finite_and_gradients_reach_the_input_and_film(design):
     result["total"].backward()
     films = [m for name, m in policy.named_modules() if name.endswith("film") and m is not None]
     first_convs = [m for m in policy.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Conv3d))][:1]
-    for param in [m.weight for m in films + first_convs] + [policy.conditioning.lang_proj.weight,
-                                                            policy.conditioning.skill_proj.weight]:
+    for param in [m.weight for m in films + first_convs] + [
+        policy.conditioning.lang_proj.weight,
+        policy.conditioning.skill_proj.weight,
+    ]:
         assert param.grad is not None and torch.isfinite(param.grad).all() and param.grad.abs().sum() > 0
 
 
@@ -119,14 +132,18 @@ def test_obs_only_ignores_language_and_skill_while_the_full_model_uses_them(desi
         base = obs_only(**inputs)["translation"]
         assert torch.equal(base, obs_only(**swap)["translation"])
         assert torch.equal(base, obs_only(**swap_skill)["translation"])
-        assert torch.equal(base, obs_only(inputs["points"], inputs["colors"], inputs["proprio"])["translation"])
+        assert torch.equal(
+            base, obs_only(inputs["points"], inputs["colors"], inputs["proprio"])["translation"]
+        )
 
     full = make_policy(DESIGNS[design]).eval()
     with torch.no_grad():
         base = full(**inputs)
         for other in (full(**swap), full(**swap_skill)):
-            assert not torch.allclose(base["coarse" if design == "c2f" else "translation"],
-                                      other["coarse" if design == "c2f" else "translation"])
+            assert not torch.allclose(
+                base["coarse" if design == "c2f" else "translation"],
+                other["coarse" if design == "c2f" else "translation"],
+            )
             assert not torch.allclose(base["rotation"], other["rotation"])
 
 
@@ -171,8 +188,10 @@ def test_film_conditions_the_voxel_features_before_patchifying():
 def late_film_effect(level, policy, inputs):
     """What the late FiLM did to the full-resolution features: translation conv input - final conv output."""
     seen = {}
-    hooks = [level.final_conv.register_forward_hook(lambda module, args, out: seen.update(before=out)),
-             level.translation_conv.register_forward_pre_hook(lambda module, args: seen.update(after=args[0]))]
+    hooks = [
+        level.final_conv.register_forward_hook(lambda module, args, out: seen.update(before=out)),
+        level.translation_conv.register_forward_pre_hook(lambda module, args: seen.update(after=args[0])),
+    ]
     with torch.no_grad():
         policy(**inputs)
     for hook in hooks:
@@ -191,8 +210,9 @@ def test_late_film_conditions_the_features_the_heatmap_is_read_from():
         late.level.late_film.weight.normal_(std=0.1)
     other_words = dict(inputs, lang_tokens=changed["lang_tokens"])
     assert late_film_effect(late.level, late, inputs).abs().max() > 0
-    assert not torch.allclose(late_film_effect(late.level, late, inputs),
-                              late_film_effect(late.level, late, other_words))
+    assert not torch.allclose(
+        late_film_effect(late.level, late, inputs), late_film_effect(late.level, late, other_words)
+    )
     late.train()
     late.loss(late(**inputs), make_targets())[0]["total"].backward()
     assert late.level.late_film.weight.grad.abs().sum() > 0
@@ -208,17 +228,20 @@ def test_eval_mode_is_deterministic(design):
 
 
 @pytest.mark.parametrize("design", DESIGNS)
-@pytest.mark.parametrize("change, message", [
-    ({"lang_tokens": None}, "lang_tokens is required (the config has use_language=True)"),
-    ({"lang_mask": None}, "lang_mask is required"),
-    ({"skill": None}, "skill is required (the config has use_skill=True)"),
-    ({"points": torch.zeros(B, 10, 2)}, "points must be a (B, N, 3) tensor"),
-    ({"colors": torch.zeros(B, 10, 3)}, "colors must have shape (B, 3000, 3)"),
-    ({"proprio": torch.zeros(B, 5)}, "proprio must have shape (B, 4)"),
-    ({"proprio": torch.zeros(B + 1, 4)}, "proprio must have shape (B, 4) with B=2"),
-    ({"lang_tokens": torch.zeros(B, 77, 256)}, "lang_tokens must have shape (B, 77, 384)"),
-    ({"skill": torch.zeros(B, 3)}, "skill must have shape"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"lang_tokens": None}, "lang_tokens is required (the config has use_language=True)"),
+        ({"lang_mask": None}, "lang_mask is required"),
+        ({"skill": None}, "skill is required (the config has use_skill=True)"),
+        ({"points": torch.zeros(B, 10, 2)}, "points must be a (B, N, 3) tensor"),
+        ({"colors": torch.zeros(B, 10, 3)}, "colors must have shape (B, 3000, 3)"),
+        ({"proprio": torch.zeros(B, 5)}, "proprio must have shape (B, 4)"),
+        ({"proprio": torch.zeros(B + 1, 4)}, "proprio must have shape (B, 4) with B=2"),
+        ({"lang_tokens": torch.zeros(B, 77, 256)}, "lang_tokens must have shape (B, 77, 384)"),
+        ({"skill": torch.zeros(B, 3)}, "skill must have shape"),
+    ],
+)
 def test_missing_or_misshapen_input_raises_a_clear_error(change, message, design):
     policy = make_policy(DESIGNS[design])
     with pytest.raises(ValueError) as error:
@@ -248,7 +271,9 @@ def test_snap_maps_a_known_point_to_itself_within_half_a_fine_cell_and_the_heatm
     with torch.no_grad():
         cell = policy(**inputs)["translation_cell"][0]
     assert ((snapped - points).abs() <= cell / 2 + 1e-6).all()
-    if design != "c2f":  # (the fine grid moves with the coarse cell: a fine centre may fall in the next one's)
+    if (
+        design != "c2f"
+    ):  # (the fine grid moves with the coarse cell: a fine centre may fall in the next one's)
         assert torch.allclose(policy.snap(snapped), snapped, atol=1e-6)  # a cell centre is its own snap
     fine = {"perceiver": 1.0 / 20, "c2f": 0.4 / 8, "views": 1.0 / 20}[design]
     assert cell.tolist() == pytest.approx([fine] * 3)
@@ -262,13 +287,15 @@ def test_the_fine_grid_of_coarse_to_fine_is_centred_on_the_coarse_choice_or_the_
         out = policy(**inputs)
         coarse = out["coarse"].flatten(1).argmax(1)
         size = cfg.c2f_voxels
-        cells = torch.stack([coarse // size ** 2, (coarse // size) % size, coarse % size], -1)
+        cells = torch.stack([coarse // size**2, (coarse // size) % size, coarse % size], -1)
         centre = LOW + (cells + 0.5) * (HIGH - LOW) / size
         assert torch.allclose(out["translation_low"] + cfg.c2f_extent / 2, centre, atol=1e-5)
         target = make_targets()["position"]
         trained = policy.train()(**inputs, focus=target)
     offset = trained["translation_low"] + cfg.c2f_extent / 2 - target
-    assert (offset.abs() <= cfg.c2f_focus_noise * (HIGH - LOW) / size + 1e-6).all()  # jittered by at most a cell
+    assert (
+        offset.abs() <= cfg.c2f_focus_noise * (HIGH - LOW) / size + 1e-6
+    ).all()  # jittered by at most a cell
 
 
 def test_the_views_show_the_nearest_point_and_lift_back_to_the_cell_they_all_see():
@@ -278,8 +305,13 @@ def test_the_views_show_the_nearest_point_and_lift_back_to_the_cell_they_all_see
     size = cfg.view_size
     # two points on one vertical line: the top view shows the upper one
     low_point, high_point = LOW + torch.tensor([0.5, 0.5, 0.2]), LOW + torch.tensor([0.5, 0.5, 0.7])
-    images = render_views(torch.stack([low_point, high_point])[None], torch.tensor([[[1.0, 0, 0], [0, 0, 1.0]]]),
-                          cfg.bounds, size, cfg.views)
+    images = render_views(
+        torch.stack([low_point, high_point])[None],
+        torch.tensor([[[1.0, 0, 0], [0, 0, 1.0]]]),
+        cfg.bounds,
+        size,
+        cfg.views,
+    )
     top = images[0, cfg.views.index("top")]  # (10, R, R)
     row, column = int(0.5 * size), int(0.5 * size)
     assert top[7, row, column] == 1 and top[2, row, column] == 1.0  # occupied, blue (the upper point)
@@ -314,8 +346,16 @@ def test_a_tiny_policy_overfits_one_batch(design):
     with torch.no_grad():  # and at inference, looking where it chose, it puts the action in the target's cell
         out = policy.eval()(**inputs)
     best = policy.snap(targets["position"])
-    chosen = out["translation_low"] + (torch.stack(torch.unravel_index(
-        out["translation"].flatten(1).argmax(1), out["translation"].shape[1:]), -1) + 0.5) * out["translation_cell"]
+    chosen = (
+        out["translation_low"]
+        + (
+            torch.stack(
+                torch.unravel_index(out["translation"].flatten(1).argmax(1), out["translation"].shape[1:]), -1
+            )
+            + 0.5
+        )
+        * out["translation_cell"]
+    )
     # c2f learns from crops jittered by up to a coarse cell: after 200 steps, within one fine cell
     slack = out["translation_cell"] if design == "c2f" else torch.zeros_like(chosen)
     assert ((chosen - best).abs() <= slack + 1e-4).all(), (chosen, best)

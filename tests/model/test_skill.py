@@ -24,8 +24,14 @@ def make_batch(seed=0, batch=B, steps=T):
     lang_mask = torch.zeros(batch, L, dtype=torch.bool)
     lang_mask[:, :7] = True
     obs_mask = torch.ones(batch, steps, dtype=torch.bool)
-    return dict(images=images, proprio=proprio, timesteps=timesteps, lang_tokens=lang, lang_mask=lang_mask,
-                obs_mask=obs_mask)
+    return dict(
+        images=images,
+        proprio=proprio,
+        timesteps=timesteps,
+        lang_tokens=lang,
+        lang_mask=lang_mask,
+        obs_mask=obs_mask,
+    )
 
 
 @pytest.fixture(autouse=True)
@@ -90,9 +96,13 @@ def test_attention_mask():
     obs_mask = torch.tensor([[True, False, True]])
     allowed = attention_mask(lang_mask, obs_mask)[0]
     assert allowed[0, :2].all() and not allowed[0, 2] and not allowed[0, 3:].any()  # language: real language
-    assert allowed[5, :2].all() and allowed[5, 3] and not allowed[5, 4] and allowed[5, 5]  # obs 2: not padded obs 1
+    assert (
+        allowed[5, :2].all() and allowed[5, 3] and not allowed[5, 4] and allowed[5, 5]
+    )  # obs 2: not padded obs 1
     assert not allowed[3, 5]  # obs 0 does not see obs 2
-    assert allowed[4, 4] and not allowed[5, 4]  # a padded token sees only itself among padding; nobody sees it
+    assert (
+        allowed[4, 4] and not allowed[5, 4]
+    )  # a padded token sees only itself among padding; nobody sees it
 
 
 def test_padding_does_not_leak(model):
@@ -131,13 +141,15 @@ def test_padding_does_not_touch_codebook():
 
 
 def test_majority_vote():
-    codes = torch.tensor([
-        [1, 1, 2, -1],  # majority
-        [1, 2, 2, 1],  # tie: the latest observation's code
-        [3, 0, 1, -1],  # all tie: latest valid is 1
-        [-1, -1, -1, -1],  # nothing valid
-        [-1, 4, -1, -1],  # one valid
-    ])
+    codes = torch.tensor(
+        [
+            [1, 1, 2, -1],  # majority
+            [1, 2, 2, 1],  # tie: the latest observation's code
+            [3, 0, 1, -1],  # all tie: latest valid is 1
+            [-1, -1, -1, -1],  # nothing valid
+            [-1, 4, -1, -1],  # one valid
+        ]
+    )
     assert majority_vote(codes, 5).tolist() == [1, 1, 1, -1, 4]
 
 
@@ -163,9 +175,12 @@ def test_gradients_flow_straight_through(model):
     model.zero_grad()
     out = model(**make_batch())
     model.skill_embedding(out).square().sum().backward()
-    for name, param in [("cnn", model.observations.cnn[0].weight), ("language", model.language.weight),
-                        ("timestep", model.observations.timestep_embedding.weight),
-                        ("transformer", model.transformer.attention.to_qkv.weight)]:
+    for name, param in [
+        ("cnn", model.observations.cnn[0].weight),
+        ("language", model.language.weight),
+        ("timestep", model.observations.timestep_embedding.weight),
+        ("transformer", model.transformer.attention.to_qkv.weight),
+    ]:
         assert param.grad is not None and param.grad.abs().sum() > 0, name
         assert torch.isfinite(param.grad).all(), name
 
@@ -205,12 +220,18 @@ def test_two_groups_learn_distinct_codes():
     torch.manual_seed(0)
     size, steps, per_group = 32, 2, 4
     lang = torch.randn(2, L, CFG.language_dim)
-    images = torch.stack([torch.full((steps, 16, size, size), 0.8), torch.full((steps, 16, size, size), -0.8)])
+    images = torch.stack(
+        [torch.full((steps, 16, size, size), 0.8), torch.full((steps, 16, size, size), -0.8)]
+    )
     labels = torch.arange(2).repeat_interleave(per_group)  # (8,)
-    batch = dict(images=images[labels], proprio=torch.zeros(len(labels), steps, 4),
-                 timesteps=torch.arange(steps).repeat(len(labels), 1), lang_tokens=lang[labels],
-                 lang_mask=torch.ones(len(labels), L, dtype=torch.bool),
-                 obs_mask=torch.ones(len(labels), steps, dtype=torch.bool))
+    batch = dict(
+        images=images[labels],
+        proprio=torch.zeros(len(labels), steps, 4),
+        timesteps=torch.arange(steps).repeat(len(labels), 1),
+        lang_tokens=lang[labels],
+        lang_mask=torch.ones(len(labels), L, dtype=torch.bool),
+        obs_mask=torch.ones(len(labels), steps, dtype=torch.bool),
+    )
     model = SkillModel(CFG).train()
     head = torch.nn.Linear(CFG.skill_embed_dim, 2)
     optimizer = torch.optim.Adam([*model.parameters(), *head.parameters()], lr=3e-3)
@@ -233,8 +254,11 @@ def test_a_top_level_without_the_clock_codes_the_same_at_any_timestep():
     torch.manual_seed(0)
     clockless = SkillModel(replace(CFG, skill_timestep=False)).train()
     batch = make_batch()
-    later = {**batch, "timesteps": batch["timesteps"] + 7,
-             "proprio": torch.cat([batch["proprio"][..., :-1], batch["proprio"][..., -1:] + 0.5], dim=-1)}
+    later = {
+        **batch,
+        "timesteps": batch["timesteps"] + 7,
+        "proprio": torch.cat([batch["proprio"][..., :-1], batch["proprio"][..., -1:] + 0.5], dim=-1),
+    }
     torch.manual_seed(1)
     first = clockless(**batch).estimates
     torch.manual_seed(1)

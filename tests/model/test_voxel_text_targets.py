@@ -7,9 +7,16 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from model.targets import (augment_se3, bins_to_quaternion, fine_heatmap, half_voxel_shift,
-                           index_to_position, local_mean_position, quaternion_to_bins,
-                           translation_index)
+from model.targets import (
+    augment_se3,
+    bins_to_quaternion,
+    fine_heatmap,
+    half_voxel_shift,
+    index_to_position,
+    local_mean_position,
+    quaternion_to_bins,
+    translation_index,
+)
 from model.voxel import Voxelizer
 
 pytestmark = pytest.mark.unit
@@ -77,13 +84,26 @@ def test_fine_heatmap_of_a_scene_and_its_half_voxel_shift_finds_the_half_voxel_a
     shifted = sure_of(vox.indices(points + half_voxel_shift(vox)))  # where the shifted scene puts it
     heat = fine_heatmap(plain, shifted)
     best = heat.flatten(1).argmax(1)
-    assert torch.equal(heat.flatten(1).max(1).values, torch.full((len(points),), 2.0))  # both agree on one fine cell
+    assert torch.equal(
+        heat.flatten(1).max(1).values, torch.full((len(points),), 2.0)
+    )  # both agree on one fine cell
     cell = index_to_position(fine, best)
-    assert (cell - points).abs().max() <= float(fine.voxel_size.max()) / 2 + 1e-6  # the fine cell holds the point
-    read = local_mean_position(heat.log(), best, fine.bounds[:3].expand(len(points), 3),
-                               fine.voxel_size.expand(len(points), 3), radius=2)
-    assert (read - points).abs().max() <= float(vox.voxel_size.max()) / 2  # a quarter voxel better than the plain grid
-    assert (index_to_position(vox, translation_index(vox, points)) - points).abs().max() > float(fine.voxel_size.max()) / 2
+    assert (cell - points).abs().max() <= float(
+        fine.voxel_size.max()
+    ) / 2 + 1e-6  # the fine cell holds the point
+    read = local_mean_position(
+        heat.log(),
+        best,
+        fine.bounds[:3].expand(len(points), 3),
+        fine.voxel_size.expand(len(points), 3),
+        radius=2,
+    )
+    assert (read - points).abs().max() <= float(
+        vox.voxel_size.max()
+    ) / 2  # a quarter voxel better than the plain grid
+    assert (index_to_position(vox, translation_index(vox, points)) - points).abs().max() > float(
+        fine.voxel_size.max()
+    ) / 2
 
 
 @pytest.mark.parametrize("euler", [(180, 0, 30), (-180, 0, -90), (90, 0, 90), (180, 10, 5)])
@@ -104,7 +124,9 @@ def test_augmentation_moves_points_and_targets_together():
     assert not np.allclose(new_target, target)
     lo, hi = np.array(BOUNDS[:3]), np.array(BOUNDS[3:])
     assert np.all(new_target >= lo) and np.all(new_target <= hi)
-    yaw = (Rotation.from_quat(new_quat[0]) * Rotation.from_quat(quat[0]).inv()).as_euler("xyz", degrees=True)[2]
+    yaw = (Rotation.from_quat(new_quat[0]) * Rotation.from_quat(quat[0]).inv()).as_euler("xyz", degrees=True)[
+        2
+    ]
     assert abs(yaw) <= 45 + 1e-6 and abs(round(yaw / 5) * 5 - yaw) < 1e-6
 
 
@@ -152,7 +174,9 @@ def test_an_older_checkpoint_s_fingerprint_is_matched_within_float_noise(encoder
     rounded = torch.round(scaled).to(torch.int64).flatten()
     rounded[nearest] += -1 if rounded[nearest] > scaled.flatten()[nearest] else 1
     noisy = hashlib.sha256(rounded.reshape(8, -1).numpy().tobytes()).hexdigest()[:16]
-    older = {key: value for key, value in encoder.identity.to_dict().items() if key not in ("probe", "features")}
+    older = {
+        key: value for key, value in encoder.identity.to_dict().items() if key not in ("probe", "features")
+    }
     assert noisy != encoder.identity.fingerprint
     encoder.check({**older, "fingerprint": noisy})
     encoder.check(older)
@@ -166,7 +190,9 @@ def test_a_checkpoint_read_at_another_place_of_the_encoder_is_refused(encoder):
     elsewhere = {**encoder.identity.to_dict(), "features": "embedding"}  # measured and left off
     with pytest.raises(TextEncoderMismatchError, match="'embedding' features, measured and left off"):
         encoder.check(elsewhere)
-    encoder.check({k: v for k, v in encoder.identity.to_dict().items() if k != "features"})  # from before: the tower
+    encoder.check(
+        {k: v for k, v in encoder.identity.to_dict().items() if k != "features"}
+    )  # from before: the tower
 
 
 def test_clip_without_its_weights_is_an_error_not_a_random_tower(monkeypatch, tmp_path):
@@ -203,8 +229,10 @@ def test_minilm_loads_offline_from_its_package_with_the_pinned_weights(minilm, m
     minilm.check(identity.to_dict())
     # a pretrained encoder keeps a word's meaning across sentences: "red" in two phrasings is
     # nearer to itself than to "blue" in the same phrasing
-    red_a, red_b, blue_a = (minilm.encode([t])[0][0, i] for t, i in
-                            (("push the red button", 3), ("the red jar", 2), ("push the blue button", 3)))
+    red_a, red_b, blue_a = (
+        minilm.encode([t])[0][0, i]
+        for t, i in (("push the red button", 3), ("the red jar", 2), ("push the blue button", 3))
+    )
     cos = torch.nn.functional.cosine_similarity
     assert cos(red_a, red_b, dim=0) > cos(red_a, blue_a, dim=0)
 

@@ -46,8 +46,12 @@ def test_depth_back_projection_puts_a_known_cube_at_its_true_position():
         for color, center in cubes.items():
             box(scene.client, (half,) * 3, center, color, mass=0.0)
         frames = scene.render()
-        for name, color in [("front", magenta), ("left_shoulder", magenta), ("right_shoulder", magenta),
-                            ("wrist", cyan)]:
+        for name, color in [
+            ("front", magenta),
+            ("left_shoulder", magenta),
+            ("right_shoulder", magenta),
+            ("wrist", cyan),
+        ]:
             center = cubes[color]
             points = _cube_points(frames[name], color)
             assert len(points) > 10, f"{name} does not see the cube"

@@ -77,8 +77,12 @@ def _poses(env) -> dict:
 def test_a_straight_path_through_the_grill_is_planned_around_it(env):
     env.reset(0, render=False)
     near, far = _beside_the_grill(env, -1.0), _beside_the_grill(env, 1.0)
-    assert env.step(Action.make(near, quat_down(env.task.yaw), True, ignore_collisions=True),
-                    render=False).failure is None
+    assert (
+        env.step(
+            Action.make(near, quat_down(env.task.yaw), True, ignore_collisions=True), render=False
+        ).failure
+        is None
+    )
     before = _poses(env)
     # the same move ignoring collisions would drive through the grill and the meat on it
     result = env.step(Action.make(far, quat_down(env.task.yaw), True), render=False)
@@ -88,7 +92,9 @@ def test_a_straight_path_through_the_grill_is_planned_around_it(env):
     after = _poses(env)
     assert all(np.linalg.norm(after[name] - before[name]) < 0.005 for name in before)  # nothing was pushed
     # on a free straight line no plan is needed
-    assert env.step(Action.make(far + [0, 0, 0.1], quat_down(env.task.yaw), True), render=False).failure is None
+    assert (
+        env.step(Action.make(far + [0, 0, 0.1], quat_down(env.task.yaw), True), render=False).failure is None
+    )
     assert not env.scene.motions[-1].planned
 
 
@@ -98,19 +104,24 @@ def test_a_plan_is_the_same_for_the_same_seed():
         with TaskEnv("meat_off_grill") as fresh:
             fresh.reset(0, render=False)
             near, far = _beside_the_grill(fresh, -1.0), _beside_the_grill(fresh, 1.0)
-            fresh.step(Action.make(near, quat_down(fresh.task.yaw), True, ignore_collisions=True), render=False)
+            fresh.step(
+                Action.make(near, quat_down(fresh.task.yaw), True, ignore_collisions=True), render=False
+            )
             fresh.step(Action.make(far, quat_down(fresh.task.yaw), True), render=False)
             paths.append((fresh.scene.motions[-1].path, fresh.scene.robot.arm_q().tolist()))
     assert paths[0][0] and paths[0] == paths[1]
 
 
 @pytest.mark.unit
-@pytest.mark.parametrize("position, quaternion", [
-    ((np.nan, 0.0, 1.0), (0, 0, 0, 1)),
-    ((0.1, 0.0, 1.0), (0, 0, 0, 0)),
-    ((0.1, 0.0), (0, 0, 0, 1)),
-    ((0.1, 0.0, np.inf), (0, 0, 0, 1)),
-])
+@pytest.mark.parametrize(
+    "position, quaternion",
+    [
+        ((np.nan, 0.0, 1.0), (0, 0, 0, 1)),
+        ((0.1, 0.0, 1.0), (0, 0, 0, 0)),
+        ((0.1, 0.0), (0, 0, 0, 1)),
+        ((0.1, 0.0, np.inf), (0, 0, 0, 1)),
+    ],
+)
 def test_malformed_actions_are_rejected(position, quaternion):
     with pytest.raises(InvalidActionError):
         Action.make(position, quaternion, True)

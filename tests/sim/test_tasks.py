@@ -9,15 +9,21 @@ from sim.collect import EVAL_SEED_BASE
 from sim.demo import record_demo
 from sim.env import TaskEnv, same_layout
 from sim.objects import COLOR_NAMES
-from sim.tasks.base import NotInLayoutError
 from sim.tasks import PHASES, TASK_NAMES, get_task
+from sim.tasks.base import NotInLayoutError
 
 pytestmark = pytest.mark.integration
 
 SEEDS = (0, 1, EVAL_SEED_BASE + 3)
 VARIATION_COUNTS = {
-    "open_drawer": 3, "meat_off_grill": 2, "slide_block_to_color_target": 4, "turn_tap": 2,
-    "close_jar": 20, "stack_blocks": 60, "light_bulb_in": 20, "push_buttons": 50,
+    "open_drawer": 3,
+    "meat_off_grill": 2,
+    "slide_block_to_color_target": 4,
+    "turn_tap": 2,
+    "close_jar": 20,
+    "stack_blocks": 60,
+    "light_bulb_in": 20,
+    "push_buttons": 50,
 }
 
 
@@ -100,7 +106,7 @@ def test_a_crowded_layout_is_placed_again_rather_than_failing_the_reset():
         env.reset(2_000_014, render=False)
         bodies = env.scene.low_dim_state()["bodies"]
         spots = [np.asarray(bodies[f"{color}_button"]["pose"][:2]) for color in env.task.colors]
-    apart = [np.linalg.norm(a - b) for i, a in enumerate(spots) for b in spots[i + 1:]]
+    apart = [np.linalg.norm(a - b) for i, a in enumerate(spots) for b in spots[i + 1 :]]
     assert len(spots) >= 3 and min(apart) >= 0.11 - 1e-6  # the spacing every layout keeps
 
 
@@ -164,7 +170,11 @@ def test_a_two_colour_layout_has_a_partner_naming_the_other_colour(task, bodies)
         first, second = getattr(env.task, bodies)  # colour names, in the order they were placed
         assert first == COLOR_NAMES[5]
         partners = env.same_layout_variations(3)
-        assert partners == [COLOR_NAMES.index(second)] and env.variation == 5 and same_layout(layout, env.layout())
+        assert (
+            partners == [COLOR_NAMES.index(second)]
+            and env.variation == 5
+            and same_layout(layout, env.layout())
+        )
 
         other = partners[0]
         env.reset(3, other, render=False, layout_variation=5)
@@ -177,10 +187,14 @@ def test_a_two_colour_layout_has_a_partner_naming_the_other_colour(task, bodies)
         assert demo.meta["variation"] == other and demo.meta["layout_variation"] == 5
         served = env.task.target_jar if task == "close_jar" else env.task.bulb
         assert served == getattr(env.task, bodies)[second]
-        assert env.reset(3, 5, render=False) is None and same_layout(layout, env.layout())  # the default scene
+        assert env.reset(3, 5, render=False) is None and same_layout(
+            layout, env.layout()
+        )  # the default scene
 
         stranger = next(i for i, name in enumerate(COLOR_NAMES) if name not in (first, second))
-        with pytest.raises(NotInLayoutError, match=f"names {COLOR_NAMES[stranger]}.*has only {first}, {second}"):
+        with pytest.raises(
+            NotInLayoutError, match=f"names {COLOR_NAMES[stranger]}.*has only {first}, {second}"
+        ):
             env.reset(3, stranger, render=False, layout_variation=5)
 
 
@@ -194,10 +208,18 @@ def test_every_stack_blocks_variation_finishes_within_25_keyframes():
 
     task = get_task("stack_blocks")
     variations = [v for v in range(task.variation_count()) if task.variation_words(v)[0] == max(COUNTS)]
-    variations += [v for v in range(len(COUNTS)) if task.variation_words(v)[0] != max(COUNTS)]  # 2 and 3 blocks
+    variations += [
+        v for v in range(len(COUNTS)) if task.variation_words(v)[0] != max(COUNTS)
+    ]  # 2 and 3 blocks
     with ProcessPoolExecutor(max_workers=2) as pool:
-        rows = list(pool.map(expert_episode, ["stack_blocks"] * len(variations), [EVAL_SEED_BASE] * len(variations),
-                             variations))
+        rows = list(
+            pool.map(
+                expert_episode,
+                ["stack_blocks"] * len(variations),
+                [EVAL_SEED_BASE] * len(variations),
+                variations,
+            )
+        )
     assert len(rows) == len(COLOR_NAMES) + 2
     assert all(row["solved"] for row in rows), [row["why"] for row in rows if not row["solved"]]
     assert max(row["keyframes"] for row in rows) <= 25
@@ -217,10 +239,15 @@ def test_each_task_has_three_paraphrases_that_no_template_says(task):
 
 # RLBench's waypoints (its task files, PerAct's Table 3 keyframes): the actions each expert takes,
 # given the variation (buttons: 2 a button; stack: 5 a block).
-RLBENCH_ACTIONS = {"open_drawer": lambda v: 3, "meat_off_grill": lambda v: 5, "turn_tap": lambda v: 2,
-                   "close_jar": lambda v: 6, "light_bulb_in": lambda v: 7,
-                   "push_buttons": lambda v: 2 * get_task("push_buttons").presses(v),
-                   "stack_blocks": lambda v: 5 * get_task("stack_blocks").variation_words(v)[0]}
+RLBENCH_ACTIONS = {
+    "open_drawer": lambda v: 3,
+    "meat_off_grill": lambda v: 5,
+    "turn_tap": lambda v: 2,
+    "close_jar": lambda v: 6,
+    "light_bulb_in": lambda v: 7,
+    "push_buttons": lambda v: 2 * get_task("push_buttons").presses(v),
+    "stack_blocks": lambda v: 5 * get_task("stack_blocks").variation_words(v)[0],
+}
 
 
 @pytest.mark.parametrize("task", sorted(RLBENCH_ACTIONS))

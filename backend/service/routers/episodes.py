@@ -12,17 +12,17 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 
 from backend.service import export
 from backend.service.instructions import SCORE_MEANING, NoMatchingTaskError, match_instruction, unmet_words
-from backend.service.step_probe import COMPARE_CAMERA, predict_request, probe_step
 from backend.service.resources import Services
 from backend.service.routers.deps import AgentQuery, runs, served, services
 from backend.service.runner import LeaseGoneError, QueueFullError
 from backend.service.schemas import MAX_ID, EpisodeId, EpisodeIn, EpisodeQueued, StepIndex
 from backend.service.security import require_token
 from backend.service.settings import sibling
+from backend.service.step_probe import COMPARE_CAMERA, predict_request, probe_step
 from backend.service.text import text_warnings
 from model.skill import check_codes
-from sim.cameras import CAMERA_NAMES
 from sim import seeds
+from sim.cameras import CAMERA_NAMES
 from sim.env import default_variation
 from sim.tasks import TASK_NAMES, UnknownTaskError, get_task
 
@@ -53,11 +53,19 @@ def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
             variation = match.variation if variation is None else variation
         else:
             task = get_task(body.task).name
-    except NoMatchingTaskError as exc:  # the sentence, and the suggestions as a list the page offers as buttons
-        return JSONResponse(status_code=422, content={"detail": str(exc), "suggestions": list(exc.suggestions)})
+    except (
+        NoMatchingTaskError
+    ) as exc:  # the sentence, and the suggestions as a list the page offers as buttons
+        return JSONResponse(
+            status_code=422, content={"detail": str(exc), "suggestions": list(exc.suggestions)}
+        )
     except UnknownTaskError as exc:
         raise HTTPException(status_code=422, detail=str(exc)) from None
-    seed = body.seed if body.seed is not None else LIVE_SEED_BASE + int(np.random.default_rng().integers(1_000_000))
+    seed = (
+        body.seed
+        if body.seed is not None
+        else LIVE_SEED_BASE + int(np.random.default_rng().integers(1_000_000))
+    )
     if variation is None:
         variation = default_variation(get_task(task), seed)
     try:
@@ -65,16 +73,32 @@ def submit(body: EpisodeIn, s: Services = Depends(services)) -> dict:
     except ValueError as exc:
         raise HTTPException(status_code=422, detail=str(exc)) from None
     warnings = [*text_warnings(body.instruction), *unmet_words(body.instruction, task, variation)]
-    matched = ({**match.to_dict(), "score_meaning": SCORE_MEANING[match.method]} if match is not None else None)
+    matched = {**match.to_dict(), "score_meaning": SCORE_MEANING[match.method]} if match is not None else None
     try:  # the match and the warnings are kept with the episode: reopened, it says what was asked
-        episode_id = chosen.runner.submit(task, variation, seed, body.instruction, body.max_steps,
-                                          body.force_code, run_id=chosen.run_id,
-                                          notes={"match": matched, "warnings": warnings})
+        episode_id = chosen.runner.submit(
+            task,
+            variation,
+            seed,
+            body.instruction,
+            body.max_steps,
+            body.force_code,
+            run_id=chosen.run_id,
+            notes={"match": matched, "warnings": warnings},
+        )
     except (QueueFullError, LeaseGoneError) as exc:
         raise HTTPException(status_code=503, detail=str(exc)) from None
-    return {"id": episode_id, "status": "queued", "task": task, "variation": variation, "seed": seed,
-            "instruction": body.instruction, "variation_instruction": variation_instruction(task, variation),
-            "agent": chosen.name, "match": matched, "warnings": warnings}
+    return {
+        "id": episode_id,
+        "status": "queued",
+        "task": task,
+        "variation": variation,
+        "seed": seed,
+        "instruction": body.instruction,
+        "variation_instruction": variation_instruction(task, variation),
+        "agent": chosen.name,
+        "match": matched,
+        "warnings": warnings,
+    }
 
 
 def variation_instruction(task: str, variation: int | None) -> str | None:
@@ -93,10 +117,17 @@ def _frame_urls(episode_id: int, t: int) -> dict[str, str]:
 
 
 def _step_view(episode_id: int, step: dict) -> dict:
-    return {"t": step["t"], "skill_code": step["skill_code"], "forced": step["forced"], "action": step["action"],
-            "confidences": step["confidences"], "phase": step["phase"], "nearest": step.get("nearest"),
-            "frame_url": f"/episodes/{episode_id}/frames/{step['t']}/front.png",
-            "frame_urls": _frame_urls(episode_id, step["t"])}
+    return {
+        "t": step["t"],
+        "skill_code": step["skill_code"],
+        "forced": step["forced"],
+        "action": step["action"],
+        "confidences": step["confidences"],
+        "phase": step["phase"],
+        "nearest": step.get("nearest"),
+        "frame_url": f"/episodes/{episode_id}/frames/{step['t']}/front.png",
+        "frame_urls": _frame_urls(episode_id, step["t"]),
+    }
 
 
 def _agent_name(s: Services, episode: dict) -> str | None:
@@ -126,15 +157,29 @@ def _get(s: Services, episode_id: int) -> dict:
 
 
 @router.get("")
-def list_episodes(s: Services = Depends(services), task: str | None = None,
-                  source: str | None = Query(None, pattern="^(live|eval|predict)$"),
-                  status: str | None = Query(None, pattern="^(queued|running|finished|failed)$"),
-                  success: bool | None = None, limit: int = Query(50, ge=1, le=500),
-                  offset: int = Query(0, ge=0, le=MAX_ID), agent: AgentQuery = None) -> dict:
+def list_episodes(
+    s: Services = Depends(services),
+    task: str | None = None,
+    source: str | None = Query(None, pattern="^(live|eval|predict)$"),
+    status: str | None = Query(None, pattern="^(queued|running|finished|failed)$"),
+    success: bool | None = None,
+    limit: int = Query(50, ge=1, le=500),
+    offset: int = Query(0, ge=0, le=MAX_ID),
+    agent: AgentQuery = None,
+) -> dict:
     if task is not None and task not in TASK_NAMES:
-        raise HTTPException(status_code=422, detail=f"unknown task {task!r}; known tasks: {', '.join(TASK_NAMES)}")
-    total, items = s.store.list_episodes(task=task, source=source, status=status, success=success, limit=limit,
-                                         offset=offset, runs=runs(s, agent))
+        raise HTTPException(
+            status_code=422, detail=f"unknown task {task!r}; known tasks: {', '.join(TASK_NAMES)}"
+        )
+    total, items = s.store.list_episodes(
+        task=task,
+        source=source,
+        status=status,
+        success=success,
+        limit=limit,
+        offset=offset,
+        runs=runs(s, agent),
+    )
     return {"total": total, "items": [{**item, "agent": _agent_name(s, item)} for item in items]}
 
 
@@ -146,7 +191,9 @@ def get_episode(episode_id: EpisodeId, s: Services = Depends(services)) -> dict:
 @router.get("/{episode_id}/frames/{t}/{camera}.png", response_class=Response)
 def frame(episode_id: EpisodeId, t: StepIndex, camera: str, s: Services = Depends(services)) -> Response:
     if camera not in CAMERA_NAMES:  # a name from a fixed list, never a path
-        raise HTTPException(status_code=404, detail=f"unknown camera {camera!r}; cameras: {', '.join(CAMERA_NAMES)}")
+        raise HTTPException(
+            status_code=404, detail=f"unknown camera {camera!r}; cameras: {', '.join(CAMERA_NAMES)}"
+        )
     _get(s, episode_id)
     png = s.store.get_frame(episode_id, t, camera)
     if png is None:
@@ -158,8 +205,11 @@ def _export_parts(s: Services, episode_id: int) -> tuple[dict, list[dict], dict]
     episode = _get(s, episode_id)
     steps = episode.pop("steps_detail", [])
     episode.pop("frame_ts", None)
-    meta = {**episode, "agent": _agent_name(s, episode),
-            "variation_instruction": variation_instruction(episode["task"], episode.get("variation"))}
+    meta = {
+        **episode,
+        "agent": _agent_name(s, episode),
+        "variation_instruction": variation_instruction(episode["task"], episode.get("variation")),
+    }
     return meta, steps, export.episode_frames(s.store, episode_id, len(steps))
 
 
@@ -168,15 +218,23 @@ def _attachment(name: str) -> dict:
 
 
 @router.get("/{episode_id}/export", response_class=Response)
-def export_episode(episode_id: EpisodeId, format: Literal["json", "hdf5"] = Query(
-        "json", description="json: the record, every step (code, action, trace, phase) and every frame (base64 PNG); "
-                            "hdf5: images per camera, actions, codes and traces as arrays"),
-                   s: Services = Depends(services)) -> Response:
+def export_episode(
+    episode_id: EpisodeId,
+    format: Literal["json", "hdf5"] = Query(
+        "json",
+        description="json: the record, every step (code, action, trace, phase) and every frame (base64 PNG); "
+        "hdf5: images per camera, actions, codes and traces as arrays",
+    ),
+    s: Services = Depends(services),
+) -> Response:
     """The whole episode as one file a researcher takes away (backend/service/export.py)."""
     parts = _export_parts(s, episode_id)
     if format == "hdf5":
-        return Response(export.to_hdf5(*parts), media_type="application/x-hdf5",
-                        headers=_attachment(f"episode-{episode_id}.h5"))
+        return Response(
+            export.to_hdf5(*parts),
+            media_type="application/x-hdf5",
+            headers=_attachment(f"episode-{episode_id}.h5"),
+        )
     return JSONResponse(export.to_json(*parts), headers=_attachment(f"episode-{episode_id}.json"))
 
 
@@ -185,13 +243,22 @@ def _replayed(s: Services, episode_id: int, t: int, build):
     one of the probe slots; a failed replay or the agent's own checks become 422s."""
     episode = _get(s, episode_id)
     if episode["task"] not in TASK_NAMES:
-        raise HTTPException(status_code=422, detail=f"episode {episode_id} is of unknown task {episode['task']!r}")
-    owner = s.agent_of_run(episode.get("run_id")) or s.default  # another model's episode: the default replays it
+        raise HTTPException(
+            status_code=422, detail=f"episode {episode_id} is of unknown task {episode['task']!r}"
+        )
+    owner = (
+        s.agent_of_run(episode.get("run_id")) or s.default
+    )  # another model's episode: the default replays it
     if not s.probe_slots.acquire(timeout=PROBE_WAIT_S):
         raise HTTPException(status_code=503, detail="other probes are replaying episodes; try again shortly")
     try:
-        return build(sibling(owner.agent), episode, t, s.store.get_frame(episode_id, t, COMPARE_CAMERA),
-                     owner.agent.config.model.image_size)
+        return build(
+            sibling(owner.agent),
+            episode,
+            t,
+            s.store.get_frame(episode_id, t, COMPARE_CAMERA),
+            owner.agent.config.model.image_size,
+        )
     except ValueError as exc:  # ReplayError, or the agent's own checks
         raise HTTPException(status_code=422, detail=str(exc)) from None
     finally:
@@ -215,9 +282,13 @@ def step_request(episode_id: EpisodeId, t: StepIndex, s: Services = Depends(serv
     say whether the replay matched the logged camera image."""
     body, check = _replayed(s, episode_id, t, predict_request)
     matches = check["matches_log"]
-    return JSONResponse(body, headers={
-        "X-Replay-Matches-Log": "unknown" if matches is None else str(matches).lower(),
-        "Content-Disposition": f'attachment; filename="episode-{episode_id}-step-{t}.json"'})
+    return JSONResponse(
+        body,
+        headers={
+            "X-Replay-Matches-Log": "unknown" if matches is None else str(matches).lower(),
+            "Content-Disposition": f'attachment; filename="episode-{episode_id}-step-{t}.json"',
+        },
+    )
 
 
 def _sse(event: str, data) -> str:

@@ -23,8 +23,10 @@ ACTIVITY_STREAM_S = 30.0
 
 def _queue(s: Services) -> dict:
     """This server's live-episode workers and waiting episodes, over all its agents."""
-    return {"workers": sum(a.runner.workers for a in s.agents.values()),
-            "queued": sum(a.runner.queued for a in s.agents.values())}
+    return {
+        "workers": sum(a.runner.workers for a in s.agents.values()),
+        "queued": sum(a.runner.queued for a in s.agents.values()),
+    }
 
 
 @router.get("/health")
@@ -36,11 +38,21 @@ def health(response: Response, s: Services = Depends(services)) -> dict:
     if lost:
         response.status_code = 503
     return {
-        "status": "lease_lost" if lost else "ok", "model": model_info(s.default.agent), "agents": list(s.agents),
-        **({"detail": "a peer found this server silent past the limit and failed its episodes: it runs no more "
-                      "episodes; restart it"} if lost else {}),
+        "status": "lease_lost" if lost else "ok",
+        "model": model_info(s.default.agent),
+        "agents": list(s.agents),
+        **(
+            {
+                "detail": "a peer found this server silent past the limit and failed its episodes: it runs no more "
+                "episodes; restart it"
+            }
+            if lost
+            else {}
+        ),
         "database": {"kind": url_kind(s.settings.db_url)},
-        "viewer_url": s.viewer_url, "auth_required": bool(s.settings.api_token), **_queue(s),
+        "viewer_url": s.viewer_url,
+        "auth_required": bool(s.settings.api_token),
+        **_queue(s),
     }
 
 
@@ -48,8 +60,15 @@ def health(response: Response, s: Services = Depends(services)) -> dict:
 def agents(s: Services = Depends(services)) -> list[dict]:
     """The agents this server serves, the default first: each one's name (for `agent` in
     /episodes, /predict and the /skills views), model and live-episode queue."""
-    return [{**served.info(), "default": served is s.default, "workers": served.runner.workers,
-             "queued": served.runner.queued} for served in s.agents.values()]
+    return [
+        {
+            **served.info(),
+            "default": served is s.default,
+            "workers": served.runner.workers,
+            "queued": served.runner.queued,
+        }
+        for served in s.agents.values()
+    ]
 
 
 @router.get("/events")
@@ -63,8 +82,11 @@ async def activity(request: Request, s: Services = Depends(services)) -> Streami
         last, waited = None, 0.0
         while waited < ACTIVITY_STREAM_S and not await request.is_disconnected():
             queue = _queue(s)
-            now = {**await asyncio.to_thread(s.store.activity), "server_queued": queue["queued"],
-                   "workers": queue["workers"]}
+            now = {
+                **await asyncio.to_thread(s.store.activity),
+                "server_queued": queue["queued"],
+                "workers": queue["workers"],
+            }
             if now != last:
                 last = now
                 yield f"event: activity\ndata: {json.dumps(now)}\n\n"
@@ -80,6 +102,12 @@ def tasks() -> list[dict]:
     for name in TASK_NAMES:
         task = get_task(name)
         count = task.variation_count()
-        rows.append({"name": name, "variations": count, "templates": list(task.templates),
-                     "instructions": [task.instructions(v)[0] for v in range(min(count, 10))]})
+        rows.append(
+            {
+                "name": name,
+                "variations": count,
+                "templates": list(task.templates),
+                "instructions": [task.instructions(v)[0] for v in range(min(count, 10))],
+            }
+        )
     return rows

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from typing import Callable, TypeVar
+from collections.abc import Callable
+from typing import TypeVar
 
 from fastapi import APIRouter, Depends, HTTPException
 
@@ -62,10 +63,24 @@ def predict(body: PredictIn, s: Services = Depends(services)) -> dict:
     timing["total"] = (time.perf_counter() - start) * 1e3
     action_dict, trace_dict = action.to_dict(), trace.to_dict()
     # a forced code is kept as forced and counts for no word (the agent did not choose it)
-    prediction_id = s.store.add_prediction(body.instruction, trace.code, action_dict, trace_dict, timing["total"],
-                                           run_id=chosen.run_id, forced=trace.forced)
-    return {"id": prediction_id, "agent": chosen.name, "action": action_dict, "skill_code": trace.code,
-            "trace": trace_dict, "timing_ms": timing, "warnings": text_warnings(body.instruction)}
+    prediction_id = s.store.add_prediction(
+        body.instruction,
+        trace.code,
+        action_dict,
+        trace_dict,
+        timing["total"],
+        run_id=chosen.run_id,
+        forced=trace.forced,
+    )
+    return {
+        "id": prediction_id,
+        "agent": chosen.name,
+        "action": action_dict,
+        "skill_code": trace.code,
+        "trace": trace_dict,
+        "timing_ms": timing,
+        "warnings": text_warnings(body.instruction),
+    }
 
 
 @router.post("/predict/what-if", dependencies=[Depends(require_token)])

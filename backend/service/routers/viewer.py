@@ -25,7 +25,9 @@ def show(body: ViewerIn, s: Services = Depends(services)) -> dict:
     if not scenes or any(blob is None for blob in scenes):
         raise HTTPException(status_code=404, detail=f"episode {body.episode_id} has no 3D scenes to show")
     if body.t >= len(scenes):
-        raise HTTPException(status_code=422, detail=f"episode {body.episode_id} has steps 0..{len(scenes) - 1}")
+        raise HTTPException(
+            status_code=422, detail=f"episode {body.episode_id} has steps 0..{len(scenes) - 1}"
+        )
     title = f"episode {episode['id']}: {episode['instruction']}"
     s.viewer.show(title, [StepScene.from_bytes(blob) for blob in scenes], body.t, view=body.view)
     return {"viewer_url": s.viewer.url_for(body.view), "view": body.view}
