@@ -17,7 +17,9 @@ def fail(message: str, code: int = 2) -> None:
 def checkpoint_or_fail(path: Path, flag: str | None = None) -> None:
     """Refuse a checkpoint path that is not a file, before any slow import."""
     if not path.is_file():
-        fail(f"{flag + ' ' if flag else ''}{path}: no such checkpoint")
+        inside = path / "checkpoint.pt"
+        hint = f" (a folder: did you mean {inside}?)" if inside.is_file() else ""
+        fail(f"{flag + ' ' if flag else ''}{path}: no such checkpoint{hint}")
 
 
 def decoding_or_fail(base: dict | None = None, **flags):

@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 
 from backend.cli import app
-from backend.cli.common import decoding_or_fail, fail, tasks_or_fail
+from backend.cli.common import checkpoint_or_fail, decoding_or_fail, fail, tasks_or_fail
 from sim.files import write_atomic
 
 
@@ -123,6 +123,8 @@ def evaluate(
 
     if (checkpoint is None) == (agent is None):
         fail("give either --checkpoint PATH or --agent oracle|random")
+    if checkpoint is not None:
+        checkpoint_or_fail(checkpoint)
     if seed_set not in SEED_SETS:
         fail(f"unknown --seed-set {seed_set!r}; choose from {', '.join(SEED_SETS)}")
     if phrasings not in ev.PHRASINGS:

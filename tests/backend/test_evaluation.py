@@ -379,6 +379,22 @@ def test_eval_bad_input(tmp_path, args, message):
     assert not (tmp_path / "out").exists()
 
 
+def test_a_run_folder_given_as_a_checkpoint_is_refused_with_its_file_named(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")
+    result = subprocess.run(
+        [EXPERACT, "eval", "--checkpoint", "run", "--out", "out"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert (
+        result.returncode == 2
+        and "run: no such checkpoint (a folder: did you mean run/checkpoint.pt?)" in result.stderr
+    )
+
+
 def test_eval_runs_a_trained_checkpoint(tmp_path):
     from sim.demo import record_demo, save_demo
 
