@@ -213,6 +213,9 @@ def test_skills_page_shows_word_clouds(page, server, artifacts_dir):
     top = page.text_content("#heat-words .heat-top")
     assert top.endswith("% of a row's uses") and abs(float(top.split("%")[0]) - max(shares) * 100) <= 0.5
     assert page.locator("#heat-tasks tbody th").all_text_contents() == matrix["tasks"]["rows"]
+    for table in ("#heat-words table", "#heat-tasks table"):  # every code column in view, no sideways scroll
+        right = page.evaluate(f"() => document.querySelector('{table}').getBoundingClientRect().right")
+        assert right <= page.viewport_size["width"], (table, right)
     page.wait_for_function(
         "() => { const i = document.getElementById('codebook'); return i.complete && i.naturalWidth > 0; }"
     )
