@@ -4,6 +4,7 @@ import os
 import shutil
 import socket
 import subprocess
+import sys
 import tempfile
 
 import pytest
@@ -46,6 +47,19 @@ def pytest_collection_modifyitems(config, items):
         for node in item.listchain():
             node.own_markers[:] = [m for m in node.own_markers if m.name not in TIERS]
         item.add_marker(tier)
+
+
+EXPERACT = os.path.join(os.path.dirname(sys.executable), "experact")
+
+
+@pytest.fixture(scope="session")
+def experact():
+    """The `experact` command line as a subprocess: experact(*args, timeout=300) -> CompletedProcess."""
+
+    def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+        return subprocess.run([EXPERACT, *args], capture_output=True, text=True, timeout=timeout)
+
+    return run
 
 
 ARTIFACTS = os.path.join(os.path.dirname(__file__), "..", "artifacts")

@@ -2,7 +2,7 @@
 
 import pytest
 from fastapi.testclient import TestClient
-from test_api import wait_finished
+from test_app import wait_finished
 
 from backend.service.app import create_app
 from backend.service.codec import encode_observation
