@@ -149,7 +149,10 @@ def bench_text(
 @bench_app.command("grounding")
 def bench_grounding(
     levels: str = typer.Option("direct,relational", help="Comma-separated levels: direct, relational."),
-    config: str = typer.Option("cpu", help="Configuration to train (NAME or NAME:FIELD=VALUE[:...])."),
+    config: str = typer.Option(
+        None,
+        help="Configuration to train (NAME or NAME:FIELD=VALUE[:...]); default: the shipped recipe's design.",
+    ),
     demos: int = typer.Option(40, min=1, help="Training layouts per level."),
     partners: int = typer.Option(
         0,
@@ -168,8 +171,11 @@ def bench_grounding(
     relational: behind the named block, away from the named target), demos are collected, the
     policy trained with the training loop, and the first action scored on held-out layouts: the
     share within one block (5 cm) of the expert's keyframe, and the seconds it all took."""
+    from backend.evaluation.recipe import RECIPES
     from backend.lab.grounding_levels import LEVELS
     from model.config import get_config
+
+    config = config or RECIPES["default"].stages[0].config
 
     chosen = [name.strip() for name in levels.split(",") if name.strip()]
     if not chosen or any(name not in LEVELS for name in chosen):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
@@ -30,7 +31,9 @@ def test_50_concurrent_predicts_and_20_queued_episodes(tmp_path):
                 body = {"instruction": "push the red button", "observation": observation}
                 return await asyncio.gather(*[client.post("/predict", json=body) for _ in range(50)])
 
-        replies = asyncio.run(predict_all())
+        # a thread of its own: a session's browser tests (Playwright's sync API) keep a loop running in this one
+        with ThreadPoolExecutor(1) as thread:
+            replies = thread.submit(asyncio.run, predict_all()).result()
         assert [r.status_code for r in replies] == [200] * 50
         assert len({r.json()["id"] for r in replies}) == 50
 
