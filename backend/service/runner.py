@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from backend.evaluation.rollout import play
 from backend.service.codec import png_bytes
 from backend.service.settings import sibling
+from backend.service.step_scene import scene_from_outputs
 from db import Lease, LeaseLostError, Store
 from model.agent import Agent
 from sim.env import TaskEnv
@@ -168,8 +169,6 @@ class EpisodeRunner:
                 env.close()
 
     def _play(self, job: EpisodeJob, env: TaskEnv, agent: Agent) -> None:
-        from backend.service.viewer import scene_from_outputs  # viser is heavy: import it on first use
-
         if self.lease_lost.is_set():
             raise LeaseLostError(f"episode {job.id}: this server has lost its lease")
         self.store.start_episode(job.id, lease=self.lease)

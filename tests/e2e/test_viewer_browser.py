@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from backend.service.viewer import StepScene, Viewer
+from backend.service.step_scene import StepScene
+from backend.service.viewer import Viewer
 
 pytestmark = [
     pytest.mark.e2e,

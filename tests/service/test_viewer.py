@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from backend.service.viewer import StepScene, Viewer, scene_from_voxels
+from backend.service.step_scene import StepScene, scene_from_voxels
+from backend.service.viewer import Viewer
 from model.agent import SkillTrace
 from model.voxel import Voxelizer
 from sim.actions import Action
@@ -116,7 +117,7 @@ def test_scene_from_voxels_gives_cell_centres_and_mean_colours():
 
 @pytest.mark.parametrize("name", ["tiny", "tiny-c2f", "tiny-views"])
 def test_each_bottom_level_shows_what_it_read_and_its_heatmaps(name):
-    from backend.service.viewer import scene_from_outputs
+    from backend.service.step_scene import scene_from_outputs
     from model.config import CONFIGS
     from model.network import bottom_level_of
 

@@ -8,14 +8,13 @@ from backend.service.resources import Services
 from backend.service.routers.deps import services
 from backend.service.schemas import ViewerIn
 from backend.service.security import require_token
+from backend.service.step_scene import StepScene
 
 router = APIRouter(prefix="/viewer", tags=["viewer"])
 
 
 @router.post("/show", dependencies=[Depends(require_token)])
 def show(body: ViewerIn, s: Services = Depends(services)) -> dict:
-    from backend.service.viewer import StepScene
-
     if s.viewer is None:
         raise HTTPException(status_code=503, detail="the viewer is off (experact serve --no-viewer)")
     episode = s.store.get_episode(body.episode_id, with_steps=False)
