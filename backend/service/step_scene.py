@@ -147,27 +147,8 @@ def scene_from_voxels(voxels, bounds, action, trace, expert=None, title: str = "
         grid = grid[0]
     if grid.ndim != 4 or grid.shape[0] != 10:
         raise ValueError(f"voxels must have shape (10, D, D, D), got {grid.shape}")
-    bounds = np.asarray(bounds, dtype=np.float64).reshape(6)
-    edge = (bounds[3:] - bounds[:3]) / np.array(grid.shape[1:])  # (3,) per axis
-    index = np.argwhere(grid[9] > 0.5)  # (N, 3) occupied cells
-    centers = bounds[:3] + (index + 0.5) * edge  # grid-cell centres, so the boxes tile
-    rgb = grid[3:6, index[:, 0], index[:, 1], index[:, 2]].T  # (N, 3) in [-1, 1]
-    colors = np.clip(np.round((rgb + 1.0) * 127.5), 0, 255)
-    top = trace.translation_top
-    return StepScene(
-        voxel_centers=centers,
-        voxel_colors=colors,
-        voxel_edge=float(edge.min()),
-        top_positions=np.array([entry["position"] for entry in top], dtype=np.float32).reshape(-1, 3),
-        top_probabilities=np.array([entry["probability"] for entry in top], dtype=np.float32),
-        predicted_position=action.position,
-        predicted_quaternion=action.quaternion,
-        predicted_gripper_open=action.gripper_open,
-        expert_position=None if expert is None else expert.position,
-        expert_quaternion=None if expert is None else expert.quaternion,
-        skill_code=trace.code,
-        title=title,
-    )
+    centers, colors, edges = _occupied(grid, np.asarray(bounds, dtype=np.float64).reshape(6))
+    return _scene(centers, colors, edges, action, trace, expert, title)
 
 
 def scene_from_outputs(outputs: dict, model_config, action, trace, expert=None, title: str = "") -> StepScene:
@@ -254,7 +235,7 @@ def _scene(centers, colors, edges, action, trace, expert, title) -> StepScene:
         voxel_centers=centers,
         voxel_colors=colors,
         voxel_edge=float(np.min(edges)) if len(edges) else 0.01,
-        voxel_edges=edges,
+        voxel_edges=edges if len(np.unique(edges)) > 1 else None,  # one grid: one edge says it
         top_positions=np.array([entry["position"] for entry in top], dtype=np.float32).reshape(-1, 3),
         top_probabilities=np.array([entry["probability"] for entry in top], dtype=np.float32),
         predicted_position=action.position,
