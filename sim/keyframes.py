@@ -7,9 +7,8 @@ from collections.abc import Sequence
 import numpy as np
 
 
-def _is_stopped(
-    gripper_open: Sequence[float], velocities: np.ndarray, i: int, stopped_buffer: int, delta: float
-) -> bool:
+def _is_stopped(gripper_open: Sequence[float], still: bool, i: int, stopped_buffer: int) -> bool:
+    """`still`: every joint velocity at step i within the stopping delta."""
     n = len(gripper_open)
     second_to_last = i == n - 2
     gripper_unchanged = (
@@ -18,8 +17,7 @@ def _is_stopped(
         and gripper_open[i] == gripper_open[i - 1]
         and gripper_open[i - 2] == gripper_open[i - 1]
     )
-    small_delta = bool(np.allclose(velocities[i], 0.0, atol=delta))
-    return stopped_buffer <= 0 and small_delta and not second_to_last and gripper_unchanged
+    return stopped_buffer <= 0 and still and not second_to_last and gripper_unchanged
 
 
 def discover_keyframes(
@@ -36,7 +34,7 @@ def discover_keyframes(
     moved = False  # since the previous keyframe
     for i in range(len(gripper_open)):
         still = bool(np.allclose(velocities[i], 0.0, atol=stopping_delta))
-        stopped = moved and _is_stopped(gripper_open, velocities, i, stopped_buffer, stopping_delta)
+        stopped = moved and _is_stopped(gripper_open, still, i, stopped_buffer)
         stopped_buffer = 4 if stopped else stopped_buffer - 1
         moved = moved or not still
         last = i == len(gripper_open) - 1
