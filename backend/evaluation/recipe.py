@@ -91,15 +91,16 @@ def _evaluation(
     demos: Path | None = None,
 ) -> dict:
     """The summary of one evaluation (multi-language, on `seed_set`'s seeds, under the spec's
-    collision rule) kept at `path`: read back when a run made the same way is there, else run (its
-    episode log written afresh) and written atomically. With `demos`, the colours seen in them and
-    not (`colours`)."""
+    collision rule) kept at `path`: read back when a run made the same way is there, else run and
+    written atomically. A killed run resumes from its episode log: `path`'s `.started.json` names
+    what the log was made by, and a log made otherwise starts afresh. With `demos`, the colours seen
+    in them and not (`colours`)."""
     from backend.evaluation import card as card_facts
     from backend.evaluation import rollout as ev
 
+    decoding = spec.decoding.to_dict() if spec.decoding is not None else identity["decoding"]
     if path.is_file():
         summary = json.loads(path.read_text())
-        decoding = spec.decoding.to_dict() if spec.decoding is not None else identity["decoding"]
         made = (
             summary.get("agent_identity", {}).get("sha256"),
             card_facts.decoding_in(summary),
@@ -109,7 +110,22 @@ def _evaluation(
         if made == (identity["sha256"], decoding, phrasings, spec.collisions):
             return summary
 
-    log_path.unlink(missing_ok=True)  # evaluate appends: a stale log would be counted twice
+    started_marker = path.with_suffix(".started.json")
+    making = {
+        "sha256": identity["sha256"],
+        "decoding": decoding,
+        "phrasings": phrasings,
+        "collisions": spec.collisions,
+        "seed_set": seed_set,
+        "max_steps": MAX_STEPS,
+    }
+    resume = (
+        log_path.is_file() and started_marker.is_file() and json.loads(started_marker.read_text()) == making
+    )
+    if not resume:
+        log_path.unlink(missing_ok=True)  # evaluate appends: a stale log would be counted twice
+        write_json_atomic(started_marker, making)
+    earlier = ev.finished_episodes(log_path) if resume else []
     started = time.perf_counter()
     results = ev.evaluate(
         spec,
@@ -122,17 +138,23 @@ def _evaluation(
         progress=progress,
         log_path=log_path,
         phrasings=phrasings,
+        resume=resume,
     )
+    # The killed runs' share of the wall time is not on record: their episodes' own time over the
+    # workers stands in for it.
+    wall_seconds = time.perf_counter() - started + sum(r.seconds for r in earlier) / max(1, workers)
     summary = {
         **ev.summarize(results, spec, identity),
         "max_steps": MAX_STEPS,
         "multi_language": True,
         "phrasings": phrasings,
         "seed_set": seed_set,
-        "wall_seconds": round(time.perf_counter() - started, 1),
+        "wall_seconds": round(wall_seconds, 1),
+        **({"resumed_episodes": len(earlier)} if earlier else {}),
         **({"colours": ev.colour_split(results, demos)} if demos is not None else {}),
     }
     write_json_atomic(path, summary)
+    started_marker.unlink(missing_ok=True)
     return summary
 
 
@@ -235,13 +257,13 @@ def run(name: str, out: Path, workers: int = 2, progress: bool = True, log=print
             f"report: {recipe.report_episodes} episodes per task on the report seeds, {phrasings}, collisions {rule}"
         )
         spec = ev.AgentSpec("checkpoint", path=str(shipped), collisions=rule)
-        name = (
+        summary_name = (
             f"report-{phrasings}.json"
             if rule == recipe.collisions
             else f"report-{phrasings}-{rule}-collisions.json"
         )
         reports[key] = _evaluation(
-            out / name,
+            out / summary_name,
             spec,
             shipped_identity,
             tasks,

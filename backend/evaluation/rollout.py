@@ -30,6 +30,7 @@ from tqdm import tqdm
 from sim.actions import Action, Failure
 from sim.collect import EVAL_SEED_BASE
 from sim.env import TaskEnv
+from sim.files import write_atomic
 from sim.geometry import SCENE_BOUNDS
 from sim.scene import MOTION_RULES
 from sim.tasks import Waypoint, get_task
@@ -371,10 +372,13 @@ def evaluate(
     log_path: str | os.PathLike | None = None,
     expert_phases: bool = False,
     phrasings: str = "templates",
+    resume: bool = False,
 ) -> list[EpisodeResult]:
     """Run every (task, seed) of the plan; results in plan order (deterministic for a seed list).
     `expert_phases` labels every step with the expert phase it matches (one expert run per episode);
-    `phrasings` "paraphrases" gives each task's paraphrases instead of its templates."""
+    `phrasings` "paraphrases" gives each task's paraphrases instead of its templates. `resume` keeps
+    the episodes `log_path` already holds and runs only the rest: the caller vouches that the log was
+    written by this same agent and settings (an episode is a pure function of them and its seed)."""
     if phrasings not in PHRASINGS:
         raise ValueError(f"unknown phrasings {phrasings!r}; choose from {PHRASINGS}")
     missing = [task for task in tasks if phrasings == "paraphrases" and not get_task(task).paraphrases]
@@ -382,7 +386,10 @@ def evaluate(
         raise ValueError(f"no paraphrases for {', '.join(missing)}")
     plan = episode_plan(tasks, episodes, seed_base)
     results: dict[int, EpisodeResult] = {}
-    bar = tqdm(total=len(plan), desc="eval", unit="episode", disable=not progress)
+    if resume and log_path and Path(log_path).is_file():
+        finished = {(r.task, r.seed): r for r in finished_episodes(Path(log_path))}
+        results = {i: finished[key] for i, key in enumerate(plan) if key in finished}
+    bar = tqdm(total=len(plan), initial=len(results), desc="eval", unit="episode", disable=not progress)
     log = open(log_path, "a") if log_path else None
 
     def record(index: int, result: EpisodeResult) -> None:
@@ -423,7 +430,8 @@ def evaluate(
     try:
         # A dead worker takes its pool down with every unfinished episode; each of those runs
         # again alone, so the one that kills its worker is told apart from its neighbours.
-        for i in submit_all(list(range(len(plan))), max(1, workers)):
+        todo = [i for i in range(len(plan)) if i not in results]
+        for i in submit_all(todo, max(1, workers)) if todo else ():
             if submit_all([i], 1):
                 task, seed = plan[i]
                 record(
@@ -491,6 +499,18 @@ def read_episode_log(path: str | os.PathLike) -> list[EpisodeResult]:
         except (json.JSONDecodeError, TypeError) as exc:
             raise ValueError(f"{path}:{number}: not an episode record ({exc})") from None
     return results
+
+
+def finished_episodes(path: Path) -> list[EpisodeResult]:
+    """The episodes a killed evaluation logged, for it to resume from. The log is rewritten
+    (atomically) without what the kill may have left: a torn last line, and the episodes marked
+    `worker_crash` (a kill takes the workers down with it), which run again."""
+    lines = path.read_text().splitlines(keepends=True)
+    kept = lines if not lines or lines[-1].endswith("\n") else lines[:-1]
+    kept = [line for line in kept if json.loads(line).get("failure") != "worker_crash"]
+    if kept != lines:
+        write_atomic(path, "".join(kept))
+    return read_episode_log(path)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

@@ -985,3 +985,27 @@ def test_paraphrases_are_given_instead_of_the_templates_when_asked(tmp_path):
         timeout=60,
     )
     assert bad.returncode == 2 and "--phrasings" in bad.stderr
+
+
+@pytest.mark.integration
+def test_a_killed_evaluation_resumes_from_its_episode_log(tmp_path):
+    log = tmp_path / "episodes.jsonl"
+    tasks = ["open_drawer", "turn_tap"]
+    whole = evaluate(AgentSpec("oracle"), tasks, episodes=2, workers=2, progress=False, log_path=log)
+    lines = log.read_text().splitlines(keepends=True)
+    crashed = json.dumps(
+        asdict(EpisodeResult(task=whole[3].task, seed=whole[3].seed, failure="worker_crash"))
+    )
+    # what a kill leaves: two episodes, one a kill took down, and half a line
+    log.write_text(lines[0] + lines[1] + crashed + "\n" + lines[2][: len(lines[2]) // 2])
+    kept = {(row["task"], row["seed"]): row for row in map(json.loads, lines[:2])}
+
+    resumed = evaluate(
+        AgentSpec("oracle"), tasks, episodes=2, workers=2, progress=False, log_path=log, resume=True
+    )
+    assert [(r.task, r.seed, r.success) for r in resumed] == [(r.task, r.seed, r.success) for r in whole]
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    assert sorted((row["task"], row["seed"]) for row in rows) == sorted((r.task, r.seed) for r in whole)
+    assert all(row["failure"] != "worker_crash" for row in rows)
+    for row in rows[:2]:  # the two logged before the kill were kept, not run again
+        assert row["seconds"] == kept[row["task"], row["seed"]]["seconds"]
