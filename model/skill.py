@@ -126,7 +126,7 @@ def check_codes(codes, codebook_size: int) -> None:
 def codebook_initialised(vq: VectorQuantize) -> bool:
     """Whether the k-means init of `vq`'s codebook has run. vector-quantize-pytorch keeps the flag on
     its private codebook module and offers no public one (pinned in pyproject.toml;
-    tests/model/test_skill.py fails if the flag moves)."""
+    tests/unit/model/test_skill.py fails if the flag moves)."""
     return bool(vq._codebook.initted)
 
 

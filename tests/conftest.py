@@ -4,12 +4,15 @@ import os
 import shutil
 import socket
 import subprocess
-import sys
 import tempfile
+from pathlib import Path
 
 import pytest
 
-# Three tiers, one marker each (registered in pyproject.toml); every test has exactly one:
+from tests.support.cli import EXPERACT
+
+# Three tiers, one folder each; a test's tier is the folder under tests/ it lives in, and tests/<tier>/
+# mirrors the source tree (tests/unit/model/test_policy.py tests model/policy.py):
 #   unit         pure: no simulator episodes, no training beyond a few steps, no text encoder
 #                (MiniLM, CLIP's tower), no subprocesses, servers or browsers; the whole tier well
 #                under a minute (make test-fast)
@@ -17,39 +20,26 @@ import pytest
 #                (FastAPI's TestClient, the Viser viewer on a loopback port)
 #   e2e          the `experact` command line as a subprocess, torchrun, uvicorn, a browser
 #                (Playwright), a PostgreSQL server
-# A module names its tier with `pytestmark = pytest.mark.<tier>`; a test of another tier carries its
-# own mark, and a parameter may carry one too (db_url_any's PostgreSQL case is e2e). The nearest
-# mark wins: parameter, then test, then class, then module. `make test` runs all three (CI).
+# The folder's name becomes the test's marker (registered in pyproject.toml), so `-m unit` selects a
+# tier; `make test` runs all three (CI). Helpers that tests of two tiers share live in tests/support.
 TIERS = ("unit", "integration", "e2e")
+TESTS = Path(__file__).parent
 
 
 def _tier_of(item) -> str:
-    """The tier mark nearest to the test; a usage error for none, or two at one level."""
-    callspec = getattr(item, "callspec", None)
-    from_params = list(callspec.marks) if callspec is not None else []
-    from_test = [m for m in item.own_markers if all(m is not p for p in from_params)]
-    for marks in (from_params, from_test, *(node.own_markers for node in reversed(item.listchain()[:-1]))):
-        names = sorted({m.name for m in marks if m.name in TIERS})
-        if len(names) > 1:
-            raise pytest.UsageError(f"{item.nodeid} is marked {' and '.join(names)}: a test has one tier")
-        if names:
-            return names[0]
-    raise pytest.UsageError(
-        f"{item.nodeid} has no tier: give its module `pytestmark = pytest.mark.unit` "
-        "(or integration, or e2e), or the test its own mark"
-    )
+    """The tier folder the test lives in; a usage error for a test outside one."""
+    folder = Path(item.path).relative_to(TESTS).parts[0]
+    if folder not in TIERS:
+        raise pytest.UsageError(
+            f"{item.nodeid} is outside tests/{{{','.join(TIERS)}}}: a test lives in its tier's folder"
+        )
+    return folder
 
 
-@pytest.hookimpl(tryfirst=True)  # before -m deselects, so that -m sees each test's one tier
+@pytest.hookimpl(tryfirst=True)  # before -m deselects, so that -m sees each test's tier
 def pytest_collection_modifyitems(config, items):
-    tiers = [(item, _tier_of(item)) for item in items]
-    for item, tier in tiers:  # the module's (or class's) mark moves down onto each of its tests
-        for node in item.listchain():
-            node.own_markers[:] = [m for m in node.own_markers if m.name not in TIERS]
-        item.add_marker(tier)
-
-
-EXPERACT = os.path.join(os.path.dirname(sys.executable), "experact")
+    for item in items:
+        item.add_marker(_tier_of(item))
 
 
 @pytest.fixture(scope="session")
@@ -60,6 +50,23 @@ def experact():
         return subprocess.run([EXPERACT, *args], capture_output=True, text=True, timeout=timeout)
 
     return run
+
+
+@pytest.fixture(scope="session")
+def random_clip_tower():
+    """The CLIP text tower with random weights (seed 0): what an untrained agent reads through."""
+    from model.text import ClipTextEncoder
+
+    with pytest.warns(UserWarning, match="RANDOMLY INITIALISED"):
+        return ClipTextEncoder(random_seed=0)
+
+
+@pytest.fixture(scope="session")
+def minilm():
+    """The pretrained text encoder the default configs read through (MiniLM, from its wheel)."""
+    from model.text import MiniLMTextEncoder
+
+    return MiniLMTextEncoder()
 
 
 ARTIFACTS = os.path.join(os.path.dirname(__file__), "..", "artifacts")
@@ -146,12 +153,11 @@ def postgres_server():
         shutil.rmtree(folder, ignore_errors=True)
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.e2e)])
-def db_url_any(request, tmp_path):
-    """The same test on a SQLite file (the test's own tier) and on a real PostgreSQL database (e2e)."""
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path / 'experact.db'}"
-    return request.getfixturevalue("postgres_server")()
+@pytest.fixture
+def db_url_any(tmp_path):
+    """A database a test may take of either kind: a SQLite file here; tests/e2e runs the same tests
+    again on a real PostgreSQL server (tests/support/databases.py)."""
+    return f"sqlite:///{tmp_path / 'experact.db'}"
 
 
 def _tiny_checkpoint(path, seed: int, steps: int = 1):

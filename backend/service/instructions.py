@@ -68,7 +68,7 @@ SYNONYMS = {
     "bulbs": "bulb",
 }
 # The words that name each task (after SYNONYMS); every phrasing of a task has one of them
-# (tests/service/test_instructions.py keeps it so).
+# (tests/unit/service/test_instructions.py keeps it so).
 TASK_WORDS = {
     "open_drawer": {"drawer", "handle"},
     "meat_off_grill": {"grill", "chicken", "steak", "meat"},

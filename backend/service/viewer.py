@@ -464,7 +464,7 @@ def _view_of(server: viser.ViserServer, client) -> str:
 
     Viser does not hand its client handles the request they connected with, so this reads it
     from the websocket server's live connections (viser is pinned below 2 in pyproject.toml,
-    and tests/e2e/test_viewer_browser.py fails if the path stops arriving). A page opened
+    and tests/e2e/service/test_viewer.py fails if the path stops arriving). A page opened
     without one shows the default view."""
     connection = getattr(getattr(server, "_websock_server", None), "_live_connections", {}).get(
         client.client_id

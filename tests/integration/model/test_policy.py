@@ -1,0 +1,89 @@
+"""The bottom levels behind model/bottom.py's one interface (the Perceiver over one voxel grid,
+coarse-to-fine voxels, virtual views): shapes, gradients, ablation switches, masks, input checks,
+each design's geometry, and that each learns."""
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from tests.support.policy_inputs import (
+    CFG,
+    DESIGNS,
+    B,
+    make_inputs,
+    make_policy,
+    make_targets,
+)
+
+
+@pytest.mark.parametrize("design", DESIGNS)
+def test_a_tiny_policy_overfits_one_batch(design):
+    cfg = replace(DESIGNS[design], dropout=0.0)
+    policy = make_policy(cfg)
+    inputs, targets = make_inputs(), make_targets()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    first = total = None
+    for _ in range(200):
+        result, _ = policy.loss(policy(**inputs, focus=targets["position"]), targets)
+        if first is None:
+            first, total = result["translation"].item(), result["total"].item()
+        if result["translation"].item() < 0.1 * first:
+            break
+        optimizer.zero_grad()
+        result["total"].backward()
+        optimizer.step()
+    assert result["translation"].item() < 0.1 * first, (first, result["translation"].item())
+    assert result["total"].item() < total  # the other heads learn along
+    with torch.no_grad():  # and at inference, looking where it chose, it puts the action in the target's cell
+        out = policy.eval()(**inputs)
+    best = policy.snap(targets["position"])
+    chosen = (
+        out["translation_low"]
+        + (
+            torch.stack(
+                torch.unravel_index(out["translation"].flatten(1).argmax(1), out["translation"].shape[1:]), -1
+            )
+            + 0.5
+        )
+        * out["translation_cell"]
+    )
+    # c2f learns from crops jittered by up to a coarse cell: after 200 steps, within one fine cell
+    slack = out["translation_cell"] if design == "c2f" else torch.zeros_like(chosen)
+    assert ((chosen - best).abs() <= slack + 1e-4).all(), (chosen, best)
+
+
+def test_the_perceiver_overfits_with_the_cheap_final_conv_too():
+    policy = make_policy(replace(CFG, dropout=0.0, final_conv_kernel=1))
+    inputs, targets = make_inputs(), make_targets()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    first = None
+    for _ in range(150):
+        result, _ = policy.loss(policy(**inputs), targets)
+        first = first or result["translation"].item()
+        if result["translation"].item() < 0.1 * first:
+            break
+        optimizer.zero_grad()
+        result["total"].backward()
+        optimizer.step()
+    assert result["translation"].item() < 0.1 * first
+
+
+def test_hover_head_learns_how_high_above_the_voxel_to_act():
+    policy = make_policy(replace(CFG, dropout=0.0, hover_heights=(0.08, 0.12)))
+    inputs, targets = make_inputs(), make_targets()
+    assert policy(**inputs)["hover"].shape == (B, 3)  # none, 8 cm, 12 cm
+    targets["hover"] = torch.tensor([2, 0])
+    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    for _ in range(60):
+        result, _ = policy.loss(policy(**inputs), targets)
+        optimizer.zero_grad()
+        result["total"].backward()
+        optimizer.step()
+    assert torch.equal(policy(**inputs)["hover"].argmax(-1), targets["hover"])
+    assert result["hover"].item() < 0.1
+    with pytest.raises(ValueError, match="target 'hover'"):
+        policy.loss(policy(**inputs), make_targets())
+    assert "hover" not in make_policy()(**inputs)  # off by default: earlier checkpoints load as they were
+    with pytest.raises(ValueError, match="hover_heights"):
+        make_policy(replace(CFG, hover_heights=(0.1, -0.1)))
