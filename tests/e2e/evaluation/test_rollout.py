@@ -1,4 +1,4 @@
-"""The closed-loop evaluation harness, through its library entry point and `experact eval`."""
+"""The closed-loop evaluation through the command line: `experact eval`, `compare`, `reproduce`."""
 
 import hashlib
 import json

@@ -1,4 +1,4 @@
-"""`experact analyze`: the metrics themselves, and the command on a trained tiny agent."""
+"""`experact analyze` on a trained tiny agent, and its refusals."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`experact bench grounding` and `experact bench text`: the language probes, end to end."""
+"""`experact bench grounding` and `bench text` end to end, and their refusals."""
 
 import json
 import subprocess

@@ -1,4 +1,4 @@
-"""The closed-loop evaluation harness, through its library entry point and `experact eval`."""
+"""The closed-loop evaluation harness through its library entry point: oracle and random agents, crashes, seeds, phases, resuming."""
 
 import json
 import os

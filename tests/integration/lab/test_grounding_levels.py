@@ -1,4 +1,4 @@
-"""`experact bench grounding` and `experact bench text`: the language probes, end to end."""
+"""The grounding probes in the simulator: one keyframe each, a hit only on the named block."""
 
 import numpy as np
 import pytest

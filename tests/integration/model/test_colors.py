@@ -1,4 +1,4 @@
-"""Colour swaps: demos record where each nameable colour is painted; training repaints and renames them."""
+"""Colour swaps on recorded demos: where each colour is painted, repainting, the batch's voxels and words."""
 
 import re
 from dataclasses import replace

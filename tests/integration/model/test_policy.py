@@ -1,6 +1,4 @@
-"""The bottom levels behind model/bottom.py's one interface (the Perceiver over one voxel grid,
-coarse-to-fine voxels, virtual views): shapes, gradients, ablation switches, masks, input checks,
-each design's geometry, and that each learns."""
+"""Each bottom level learns: a tiny policy overfits one batch; the hover head learns its heights."""
 
 from dataclasses import replace
 

@@ -1,4 +1,4 @@
-"""Task matching for typed instructions (task=auto): what it chose, how sure, and refusals."""
+"""Task matching with the MiniLM encoder beside the words, and the refusal that suggests."""
 
 import pytest
 

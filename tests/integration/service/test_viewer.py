@@ -1,4 +1,4 @@
-"""The Viser viewer: the StepScene record, building it from a voxel grid, and the live server's refusals."""
+"""The Viser viewer's live server: its page, each view's page, the refusals."""
 
 import urllib.request
 

@@ -1,4 +1,4 @@
-"""Word specificity per skill code (log-odds with an informative Dirichlet prior)."""
+"""The Skills API sizing word clouds by specificity, through the app."""
 
 
 def test_the_skills_api_sizes_clouds_by_specificity_with_counts_as_a_toggle(tmp_path):

@@ -1,4 +1,4 @@
-"""Demos: deterministic, keyframes at every gripper change, atomic files, clear errors on damage."""
+"""Demos (sim/demo.py): deterministic, keyframes at every gripper change, atomic files, clear errors on damage."""
 
 import json
 

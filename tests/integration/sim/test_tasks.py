@@ -1,4 +1,4 @@
-"""Every task: the expert solves it, the success check is honest, the task metadata is complete."""
+"""The eight tasks in the simulator: each expert succeeds, variations, success checks."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The closed-loop evaluation harness, through its library entry point and `experact eval`."""
+"""The evaluation harness's pure parts: the stuck rule and the success-rate interval."""
 
 from backend.evaluation.rollout import (
     AgentSpec,

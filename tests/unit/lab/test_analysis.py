@@ -1,4 +1,4 @@
-"""`experact analyze`: the metrics themselves, and the command on a trained tiny agent."""
+"""The code-analysis metrics themselves (backend/lab/analysis.py)."""
 
 from __future__ import annotations
 

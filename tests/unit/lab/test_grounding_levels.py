@@ -1,4 +1,4 @@
-"""`experact bench grounding` and `experact bench text`: the language probes, end to end."""
+"""The grounding levels' layouts: the relational level's held-out pairings never reach training."""
 
 import numpy as np
 

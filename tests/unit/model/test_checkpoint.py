@@ -1,4 +1,4 @@
-"""Training end to end on real (small) demos, checkpoints, resume, and the acting agent."""
+"""Checkpoint files (model/checkpoint.py): a damaged one is a clear error."""
 
 import pytest
 

@@ -1,4 +1,4 @@
-"""Colour swaps: demos record where each nameable colour is painted; training repaints and renames them."""
+"""Colour words (model/colors.py): a swap renames every colour word at once; phrasings name only their own colours."""
 
 import re
 

@@ -1,4 +1,4 @@
-"""The text encoders: the random CLIP tower's fingerprint, MiniLM offline with its pinned weights, refusals."""
+"""Text-encoder refusals that need no weights: a checkpoint read elsewhere in the encoder, CLIP without weights."""
 
 import pytest
 

@@ -1,4 +1,4 @@
-"""The Viser viewer: the StepScene record, building it from a voxel grid, and the live server's refusals."""
+"""The viewer's StepScene record and building it from a voxel grid."""
 
 import numpy as np
 import pytest

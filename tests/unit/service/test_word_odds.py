@@ -1,4 +1,4 @@
-"""Word specificity per skill code (log-odds with an informative Dirichlet prior)."""
+"""Word specificity (backend/service/word_odds.py): log-odds z-scores."""
 
 from backend.service.word_odds import log_odds_z, specific_words
 

@@ -1,4 +1,4 @@
-"""Motion to a keyframe: reaching, the failure reasons, and bad actions."""
+"""Keyframe actions (sim/actions.py): malformed ones are refused before any motion."""
 
 import numpy as np
 import pytest

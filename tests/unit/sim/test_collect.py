@@ -1,4 +1,4 @@
-"""Demos: deterministic, keyframes at every gripper change, atomic files, clear errors on damage."""
+"""`collect`'s locks (sim/collect.py): what a killed collect left is cleared, a running one's kept."""
 
 
 def test_what_a_killed_collect_left_is_cleared_but_a_running_ones_locks_are_kept(tmp_path):

@@ -1,4 +1,4 @@
-"""Demos: deterministic, keyframes at every gripper change, atomic files, clear errors on damage."""
+"""The keyframe heuristic (sim/keyframes.py) on a synthetic sequence."""
 
 from sim.keyframes import discover_keyframes
 

@@ -1,4 +1,4 @@
-"""Motion to a keyframe: reaching, the failure reasons, and bad actions."""
+"""The path planner (sim/planning.py): RRT-Connect around an obstacle, the same path for a seed."""
 
 import numpy as np
 

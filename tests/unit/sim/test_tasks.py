@@ -1,4 +1,4 @@
-"""Every task: the expert solves it, the success check is honest, the task metadata is complete."""
+"""The tasks' words: every variation has its instructions and paraphrases; single-language is the first template."""
 
 import re
 

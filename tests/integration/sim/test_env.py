@@ -1,4 +1,4 @@
-"""Motion to a keyframe: reaching, the failure reasons, and bad actions."""
+"""The environment moving the arm to a keyframe (sim/env.py): reaching, and the failure reasons."""
 
 import numpy as np
 import pytest
