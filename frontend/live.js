@@ -149,7 +149,7 @@ function renderDone(run) {
   outcome.textContent = outcomeText(episode);
   outcome.className = `outcome ${outcomeClass(episode)}`;
   const entry = $("episodes-link");  // beside the outcome, not in it: the outcome says only how it ended
-  entry.href = `/history?episode=${encodeURIComponent(episode.id)}`;
+  entry.href = `/episodes?episode=${encodeURIComponent(episode.id)}`;
   entry.classList.remove("hidden");
   if (episode.final_frame_urls) {
     film.add({ t: (episode.steps || []).length, urls: episode.final_frame_urls, label: "after the last step", final: true },

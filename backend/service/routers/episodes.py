@@ -7,13 +7,14 @@ import json
 from typing import Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException, Query
-from fastapi.responses import JSONResponse, Response, StreamingResponse
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 
 from backend.service import export
 from backend.service.instructions import SCORE_MEANING, NoMatchingTaskError, match_instruction, unmet_words
 from backend.service.resources import Services
 from backend.service.routers.deps import AgentQuery, runs, served, services
+from backend.service.routers.pages import episodes_page, wants_page
 from backend.service.runner import LeaseGoneError, QueueFullError
 from backend.service.schemas import MAX_ID, EpisodeId, EpisodeIn, EpisodeQueued, StepIndex
 from backend.service.security import require_token
@@ -156,8 +157,9 @@ def _get(s: Services, episode_id: int) -> dict:
     return episode
 
 
-@router.get("")
+@router.get("", response_model=None)
 def list_episodes(
+    request: Request,
     s: Services = Depends(services),
     task: str | None = None,
     source: str | None = Query(None, pattern="^(live|eval|predict)$"),
@@ -166,7 +168,11 @@ def list_episodes(
     limit: int = Query(50, ge=1, le=500),
     offset: int = Query(0, ge=0, le=MAX_ID),
     agent: AgentQuery = None,
-) -> dict:
+) -> dict | FileResponse:
+    """The episode log, newest first, filtered and paged (JSON); a browser's visit gets the Episodes
+    page, which reads this list."""
+    if wants_page(request):
+        return episodes_page()
     if task is not None and task not in TASK_NAMES:
         raise HTTPException(
             status_code=422, detail=f"unknown task {task!r}; known tasks: {', '.join(TASK_NAMES)}"

@@ -62,6 +62,16 @@ def test_health_says_untrained_and_names_the_model(client):
     assert client.get("/docs").status_code == 200
 
 
+def test_episodes_is_the_list_for_the_api_and_the_page_for_a_browser(client):
+    listed = client.get("/episodes", params={"limit": 1})
+    assert listed.headers["content-type"] == "application/json" and "items" in listed.json()
+    assert client.get("/episodes", headers={"Accept": "application/json"}).json()["total"] >= 0
+    navigated = client.get("/episodes", headers={"Accept": "text/html,application/xhtml+xml,*/*;q=0.8"})
+    assert navigated.headers["content-type"].startswith("text/html") and "<title>" in navigated.text
+    moved = client.get("/history?episode=3&t=1", follow_redirects=False)
+    assert moved.status_code == 308 and moved.headers["location"] == "/episodes?episode=3&t=1"
+
+
 def test_tasks_lists_the_eight(client):
     tasks = client.get("/tasks").json()
     assert len(tasks) == 8 and tasks[0]["name"] == "open_drawer"

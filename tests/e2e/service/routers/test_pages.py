@@ -339,7 +339,7 @@ def test_api_docs_render_with_the_network_off_and_every_page_links_them(page, se
     page.goto(base + "/redoc")
     page.wait_for_selector("text=Ex-PerAct workbench")
     page.wait_for_selector("text=/predict")
-    for path in ("/", "/live", "/history"):
+    for path in ("/", "/live", "/episodes"):
         page.goto(base + path)
         assert page.locator("nav a", has_text="API docs").get_attribute("href") == "/docs"
         # the banner says which text encoder the agent reads (the untrained tiny agent: MiniLM)
@@ -392,7 +392,8 @@ def test_a_live_episode_has_a_link_that_survives_a_reload(page, server):
     page.wait_for_function(
         "id => document.querySelector('#run-title').textContent === `Episode #${id}`", arg=episode_id
     )
-    page.goto(f"{server['base']}/history")
+    page.goto(f"{server['base']}/history")  # the page's old address leads to it
+    assert page.url == f"{server['base']}/episodes"
     page.locator(f"#episodes tbody tr[data-id='{episode_id}']").click()
     live_link = page.locator("#detail-title").get_by_role("link", name="open on the Live page")
     assert live_link.get_attribute("href") == f"/live?episode={episode_id}"
@@ -453,7 +454,7 @@ def test_lists_and_badges_follow_the_log_without_a_reload(page, server):
     page.wait_for_selector("article.card")
     summary = page.text_content("#summary")
     history = page.context.new_page()  # a second tab on the Episodes page, also never reloaded
-    history.goto(server["base"] + "/history")
+    history.goto(server["base"] + "/episodes")
     history.wait_for_selector("#episodes tbody tr")
     answer = api(
         server["base"], "/episodes", {"instruction": "open the bottom drawer", "task": "auto", "max_steps": 2}
@@ -487,7 +488,7 @@ def test_a_step_and_a_code_have_links_that_restore_them(page, server):
     assert page.url.endswith(f"/live?episode={episode_id}&t={last}&view=3d")
     href = page.locator("#steps .step[data-t='0'] a.step-link").get_attribute("href")
     assert href == f"/live?episode={episode_id}&t=0"
-    page.goto(f"{server['base']}/history?episode={episode_id}&t={last}")  # the Episodes page opens it too
+    page.goto(f"{server['base']}/episodes?episode={episode_id}&t={last}")  # the Episodes page opens it too
     page.wait_for_selector(f"#detail-steps .step.selected[data-t='{last}']")
     assert f"Episode #{episode_id}" in page.text_content("#detail-title")
     code = next(s["skill_code"] for s in episode["steps"] if s["skill_code"] is not None)
@@ -642,7 +643,7 @@ def test_every_view_is_in_its_url_and_restored_from_it(page, server):
     episode_id = finished_episode(server)
     episode = api(server["base"], f"/episodes/{episode_id}")
     t = len(episode["steps"]) - 1
-    page.goto(f"{server['base']}/history?episode={episode_id}&t={t}")
+    page.goto(f"{server['base']}/episodes?episode={episode_id}&t={t}")
     page.wait_for_selector(f"#detail-steps .step.selected[data-t='{t}']")
     assert f"t={t}" in page.url and f"episode={episode_id}" in page.url  # kept after the page rewrote it
     page.goto(f"{server['base']}/?source=all&weighting=count")
@@ -672,7 +673,7 @@ def test_every_view_is_in_its_url_and_restored_from_it(page, server):
 
 def test_an_exported_episode_loads_back_with_the_same_steps(page, server):
     episode_id = finished_episode(server)
-    page.goto(f"{server['base']}/history?episode={episode_id}")
+    page.goto(f"{server['base']}/episodes?episode={episode_id}")
     page.wait_for_selector("#export-json")
     with page.expect_download() as download:
         page.click("#export-json")
