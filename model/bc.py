@@ -45,7 +45,7 @@ class ImageBCPolicy(BottomLevel):
         super().__init__(cfg)
         bounds = torch.tensor(cfg.bounds, dtype=torch.float32)
         self.register_buffer("low", bounds[:3], persistent=False)
-        self.register_buffer("cell", (bounds[3:] - bounds[:3]) / cfg.voxel_size, persistent=False)
+        self.register_buffer("cell", (bounds[3:] - bounds[:3]) / cfg.voxels_per_side, persistent=False)
         layers, previous = [], CHANNELS_PER_CAMERA
         for width in cfg.skill_cnn_channels:
             layers += [nn.Conv2d(previous, width, 3, stride=2, padding=1), nn.GELU()]
@@ -55,7 +55,7 @@ class ImageBCPolicy(BottomLevel):
         self.keypoints = SpatialSoftmax()
         self.language = nn.Linear(cfg.language_dim, hidden) if cfg.use_language else None
         inputs = CAMERAS * 2 * previous + PROPRIO_DIM + (hidden if cfg.use_language else 0)
-        bins, d = cfg.rotation_bins, cfg.voxel_size
+        bins, d = cfg.rotation_bins, cfg.voxels_per_side
         self.mlp = nn.Sequential(
             nn.Linear(inputs, hidden),
             nn.GELU(),
@@ -80,7 +80,7 @@ class ImageBCPolicy(BottomLevel):
         if self.language is not None:
             parts.append(self.language(mean_pool(lang_tokens, lang_mask)))
         out = self.mlp(torch.cat(parts, dim=-1))
-        d, bins = self.cfg.voxel_size, self.cfg.rotation_bins
+        d, bins = self.cfg.voxels_per_side, self.cfg.rotation_bins
         x, y, z = out[:, :d], out[:, d : 2 * d], out[:, 2 * d : 3 * d]
         rest = out[:, 3 * d :]
         translation = x[:, :, None, None] + y[:, None, :, None] + z[:, None, None, :]
@@ -102,5 +102,5 @@ class ImageBCPolicy(BottomLevel):
 
     def snap(self, positions: torch.Tensor) -> torch.Tensor:
         return cell_centres(
-            grid_cells(positions, self.low, self.cell, self.cfg.voxel_size), self.low, self.cell
+            grid_cells(positions, self.low, self.cell, self.cfg.voxels_per_side), self.low, self.cell
         )

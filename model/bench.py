@@ -45,9 +45,9 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
         observation = env.reset(0)
         instruction = env.instructions[0]
     points, colors = point_cloud(camera_arrays(observation))
-    voxelizer = Voxelizer(cfg.bounds, cfg.voxel_size)
+    voxelizer = Voxelizer(cfg.bounds, cfg.voxels_per_side)
     fresh_ms, _ = _median_ms(lambda: voxelizer(points[None], colors[None]), repeats)
-    buffer = torch.empty(1, 10, cfg.voxel_size, cfg.voxel_size, cfg.voxel_size)
+    buffer = torch.empty(1, 10, cfg.voxels_per_side, cfg.voxels_per_side, cfg.voxels_per_side)
     voxelize_ms, _ = _median_ms(lambda: voxelizer(points[None], colors[None], out=buffer), repeats)
 
     encoder = load_text_encoder(cfg)
@@ -91,7 +91,7 @@ def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int 
     return {
         "config": name,
         "bottom_level": cfg.policy,
-        "voxel_size": cfg.voxel_size,
+        "voxels_per_side": cfg.voxels_per_side,
         "points": int(points.shape[0]),
         "threads": torch.get_num_threads(),
         "action_resolution_m": net.policy.action_resolution(),

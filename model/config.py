@@ -34,8 +34,8 @@ class ModelConfig:
     # --- observation and voxels
     image_size: int = 128
     bounds: tuple[float, ...] = SCENE_BOUNDS
-    voxel_size: int = 40  # voxels per side
-    patch_size: int = 5  # 3D-conv patchify kernel and stride: (voxel_size / patch_size)^3 tokens
+    voxels_per_side: int = 40
+    patch_size: int = 5  # 3D-conv patchify kernel and stride: (voxels_per_side / patch_size)^3 tokens
     voxel_feature_dim: int = 64  # after the 1x1x1 input conv (PerAct: 64)
     # --- Perceiver IO (bottom level)
     latents: int = 128
@@ -105,7 +105,7 @@ class ModelConfig:
 
     @property
     def tokens_per_side(self) -> int:
-        return self.voxel_size // self.patch_size
+        return self.voxels_per_side // self.patch_size
 
     @property
     def language_tokens(self) -> int:
@@ -118,9 +118,9 @@ class ModelConfig:
         return TEXT_ENCODERS.get(self.text_encoder, 0)
 
     def validate(self) -> None:
-        if self.voxel_size % self.patch_size:
+        if self.voxels_per_side % self.patch_size:
             raise ValueError(
-                f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}"
+                f"voxels_per_side {self.voxels_per_side} must be a multiple of patch_size {self.patch_size}"
             )
         if len(self.bounds) != 6:
             raise ValueError("bounds must have 6 values (x0, y0, z0, x1, y1, z1)")
@@ -236,6 +236,8 @@ REMOVED = {
         }.items()
     },
 }
+# Fields renamed, old name -> new: a checkpoint's config under the old name loads as the new.
+RENAMED = {"ModelConfig": {"voxel_size": "voxels_per_side"}, "TrainConfig": {}}
 
 
 @dataclass(frozen=True)
@@ -254,6 +256,7 @@ class Config:
                 # language_dim follows from the encoder now; a config without text_encoder is from
                 # before MiniLM, when CLIP's tower was the only encoder
                 values = {"text_encoder": "clip", **{k: v for k, v in values.items() if k != "language_dim"}}
+            values = {RENAMED[kind.__name__].get(k, k): v for k, v in values.items()}
             known = {f.name for f in fields(kind)}
             for name, (off, tag) in REMOVED[kind.__name__].items():  # measured and left off, at its "off"
                 if name in values and values.pop(name) != off:
@@ -309,7 +312,7 @@ CONFIGS: dict[str, Config] = {
     "cpu": Config(
         "cpu",
         ModelConfig(
-            voxel_size=32,
+            voxels_per_side=32,
             patch_size=4,
             voxel_feature_dim=32,
             self_attention_layers=2,
@@ -336,7 +339,7 @@ CONFIGS: dict[str, Config] = {
     "paper": Config(
         "paper",
         ModelConfig(
-            voxel_size=100,
+            voxels_per_side=100,
             patch_size=5,
             latents=512,
             latent_dim=512,
@@ -359,7 +362,7 @@ CONFIGS: dict[str, Config] = {
         "tiny",
         ModelConfig(
             image_size=64,
-            voxel_size=20,
+            voxels_per_side=20,
             patch_size=5,
             voxel_feature_dim=16,
             latents=16,
@@ -407,6 +410,9 @@ def get_config(spec: str) -> Config:
     changes: dict[str, dict] = {"model": {}, "train": {}}
     for item in overrides:
         key, sep, raw = item.partition("=")
+        renamed = {**RENAMED["ModelConfig"], **RENAMED["TrainConfig"]}
+        if key in renamed:
+            raise ValueError(f"config field {key} is now called {renamed[key]}")
         part = next(
             (
                 p

@@ -117,21 +117,21 @@ class VoxelLevel(nn.Module):
 
 
 class PerceiverPolicy(BottomLevel):
-    """PerAct's policy: the whole scene in one voxel grid of `voxel_size`^3 (model/bottom.py's interface)."""
+    """PerAct's policy: the whole scene in one voxel grid of `voxels_per_side`^3 (model/bottom.py's interface)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
         feat, dim = cfg.voxel_feature_dim, cfg.latent_dim
-        self.voxelizer = Voxelizer(cfg.bounds, cfg.voxel_size)
+        self.voxelizer = Voxelizer(cfg.bounds, cfg.voxels_per_side)
         # the grid's geometry as buffers, so it moves with the module (the Voxelizer is no module)
         self.register_buffer("low", self.voxelizer.bounds[:3].clone(), persistent=False)
-        self.register_buffer("cell", self.voxelizer.voxel_size.clone(), persistent=False)
+        self.register_buffer("cell", self.voxelizer.cell.clone(), persistent=False)
         self.conditioning = Conditioning(
             cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill
         )
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), act())
-        self.level = VoxelLevel(cfg, cfg.voxel_size, cfg.patch_size, self.conditioning.condition_dim)
-        self.spatial_softmax = SpatialSoftmax3D(cfg.voxel_size)
+        self.level = VoxelLevel(cfg, cfg.voxels_per_side, cfg.patch_size, self.conditioning.condition_dim)
+        self.spatial_softmax = SpatialSoftmax3D(cfg.voxels_per_side)
         # PerAct: (spatial softmax xyz + max-pool) per channel -> MLP. We also give the head the mean
         # latent and the proprioception: from the pooled voxel features alone a small model could not
         # tell the gripper and collision targets apart. "hover this high above the heatmap's voxel"
@@ -186,7 +186,7 @@ class PerceiverPolicy(BottomLevel):
 
     def snap(self, positions: torch.Tensor) -> torch.Tensor:
         return cell_centres(
-            grid_cells(positions, self.low, self.cell, self.cfg.voxel_size), self.low, self.cell
+            grid_cells(positions, self.low, self.cell, self.cfg.voxels_per_side), self.low, self.cell
         )
 
 

@@ -50,7 +50,7 @@ def cell_centres(cells: torch.Tensor, low: torch.Tensor, cell: torch.Tensor) -> 
 def translation_index(voxelizer: Voxelizer, position: torch.Tensor) -> torch.Tensor:
     """(B, 3) world positions -> (B,) flat voxel indices of the voxelizer's grid, clamped into it."""
     return flat_index(
-        grid_cells(position, voxelizer.bounds[:3], voxelizer.voxel_size, voxelizer.size), voxelizer.size
+        grid_cells(position, voxelizer.bounds[:3], voxelizer.cell, voxelizer.size), voxelizer.size
     )
 
 
@@ -84,7 +84,7 @@ def grid_probabilities(logits: torch.Tensor) -> torch.Tensor:
 
 def half_voxel_shift(voxelizer: Voxelizer) -> torch.Tensor:
     """(3,) metres: the shift of the scene the shift_press readout reads a second heatmap of (model/decoding.py)."""
-    return voxelizer.voxel_size / 2
+    return voxelizer.cell / 2
 
 
 def fine_heatmap(probabilities: torch.Tensor, shifted: torch.Tensor) -> torch.Tensor:

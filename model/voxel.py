@@ -14,8 +14,8 @@ CHANNELS = 10
 class Voxelizer:
     def __init__(self, bounds, size: int):
         self.bounds = torch.as_tensor(bounds, dtype=torch.float32)  # (6,) x0 y0 z0 x1 y1 z1
-        self.size = int(size)
-        self.voxel_size = (self.bounds[3:] - self.bounds[:3]) / self.size
+        self.size = int(size)  # voxels per side
+        self.cell = (self.bounds[3:] - self.bounds[:3]) / self.size  # (3,) metres: a voxel's edges
         axis = torch.arange(self.size, dtype=torch.float32) / self.size
         grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=0)  # (3, D, D, D)
         self._index_channels = grid  # a constant positional feature, as in PerAct
@@ -24,13 +24,13 @@ class Voxelizer:
     def indices(self, points: torch.Tensor) -> torch.Tensor:
         """Integer voxel coordinates (..., 3) of world points; may lie outside [0, size)."""
         bounds = self.bounds.to(points.device)
-        voxel = self.voxel_size.to(points.device)
+        voxel = self.cell.to(points.device)
         return torch.floor((points - bounds[:3]) / voxel).long()
 
     def voxel_centers(self, index: torch.Tensor) -> torch.Tensor:
         """World position of voxel centres for integer coordinates (..., 3)."""
         bounds = self.bounds.to(index.device)
-        return bounds[:3] + (index.float() + 0.5) * self.voxel_size.to(index.device)
+        return bounds[:3] + (index.float() + 0.5) * self.cell.to(index.device)
 
     def __call__(
         self, points: torch.Tensor, colors: torch.Tensor, out: torch.Tensor | None = None

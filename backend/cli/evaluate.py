@@ -111,7 +111,7 @@ def evaluate(
         None,
         help="With --agent oracle: snap the expert's actions to the action "
         "resolution of this configuration (cpu, c2f, views, "
-        "cpu:voxel_size=48) or of this checkpoint's: its bottom level's "
+        "cpu:voxels_per_side=48) or of this checkpoint's: its bottom level's "
         "finest cells and rotation bins, the ceiling that action "
         "representation puts on any agent of it.",
     ),

@@ -14,7 +14,7 @@ from tests.support.cli import EXPERACT
 def test_discretized_oracle_acts_on_voxel_centres_and_a_coarse_grid_costs_success(tmp_path):
     # 3.1 cm voxels keep the expert's drawer pull; 25 cm voxels (4 per side) cannot hold a handle.
     runs = {}
-    for grid in ("cpu", "cpu:voxel_size=4:patch_size=1"):
+    for grid in ("cpu", "cpu:voxels_per_side=4:patch_size=1"):
         out = tmp_path / grid.replace(":", "-")
         result = subprocess.run(
             [
@@ -38,12 +38,12 @@ def test_discretized_oracle_acts_on_voxel_centres_and_a_coarse_grid_costs_succes
         assert result.returncode == 0, result.stderr
         runs[grid] = json.loads((out / "results.json").read_text())
         episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-        size = 1.0 / int(grid.split("voxel_size=")[1].split(":")[0]) if "voxel_size" in grid else 1.0 / 32
+        size = 1.0 / int(grid.split("voxels_per_side=")[1].split(":")[0]) if "voxels_per_side" in grid else 1.0 / 32
         for action in episodes[0]["actions"]:  # every position is a voxel centre of the 1 m scene cube
             offsets = [(x - low) / size - 0.5 for x, low in zip(action["position"], (-0.3, -0.5, 0.6))]
             assert all(abs(o - round(o)) < 1e-3 for o in offsets), action["position"]
     assert runs["cpu"]["mean"] == 1.0 and "cpu's grid" in runs["cpu"]["agent"]
-    assert runs["cpu:voxel_size=4:patch_size=1"]["mean"] == 0.0
+    assert runs["cpu:voxels_per_side=4:patch_size=1"]["mean"] == 0.0
 
 
 def test_the_discretized_oracle_snaps_to_a_checkpoints_own_bottom_level(tmp_path):
@@ -228,7 +228,7 @@ def test_eval_command_writes_tables_chart_and_json(tmp_path):
         (("--agent", "oracle", "--no-op-radius", "0.05"), "use it with --checkpoint"),
         (("--agent", "oracle", "--grasp-axis", "0.05"), "use it with --checkpoint"),
         (("--agent", "oracle", "--grasp-axis", "inf"), "--grasp-axis must be a finite distance"),
-        (("--agent", "oracle", "--discretize", "cpu:voxel_size=33"), "multiple of patch_size"),
+        (("--agent", "oracle", "--discretize", "cpu:voxels_per_side=33"), "multiple of patch_size"),
         (("--agent", "oracle", "--first-seed", "-1"), "--first-seed"),
     ],
 )

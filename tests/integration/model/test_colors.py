@@ -75,7 +75,7 @@ def test_make_batch_swaps_colours_in_the_voxels_and_the_words(root):
     # SE(3) augmentation off (its draws would differ), so only the swap tells the batches apart
     base = replace(cfg.train, augment_translation=0.0, augment_yaw_degrees=0.0, multi_language=False)
     encoder = load_text_encoder(cfg.model)
-    voxelizer = Voxelizer(cfg.model.bounds, cfg.model.voxel_size)
+    voxelizer = Voxelizer(cfg.model.bounds, cfg.model.voxels_per_side)
     voxels = lambda batch: voxelizer(batch.points, batch.colors)  # noqa: E731 (what the Perceiver reads)
     decisions = [i for i, t in enumerate(dataset.transitions) if t.decision][:2]
     batches = {}

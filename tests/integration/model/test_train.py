@@ -132,7 +132,7 @@ def test_forcing_a_code_and_bad_inputs(overfit_run, encoder):
 
 def voxel_edge(agent) -> float:
     """The agent's voxel edge, metres (its Perceiver's grid)."""
-    return float(agent.net.policy.voxelizer.voxel_size.max())
+    return float(agent.net.policy.voxelizer.cell.max())
 
 
 def test_local_mean_readout_acts_within_a_voxel_of_the_best_voxels_centre(overfit_run, encoder):

@@ -1,7 +1,6 @@
 """The one decoder (model/decoding.py) on synthetic heads: each readout, the hover lift, the
 grasp-axis prior, the no-op rule and the shifted read, with no network and no simulator."""
 
-import re
 from dataclasses import replace
 
 import numpy as np
@@ -14,7 +13,7 @@ from model.targets import bins_to_quaternion, index_to_position
 from model.voxel import Voxelizer
 
 CFG = replace(CONFIGS["tiny"].model, hover_heights=(0.05, 0.1))
-D, BINS = CFG.voxel_size, CFG.rotation_bins
+D, BINS = CFG.voxels_per_side, CFG.rotation_bins
 GRID = Voxelizer(CFG.bounds, D)  # the heatmaps' grid: the scene bounds in D^3 voxels (a Perceiver's)
 OPEN = torch.tensor([1.0, 1.0, 1.0, -1.0])  # proprio: open, fingers apart
 EMPTY_CLOSED = torch.tensor([0.0, 0.0, 0.0, -1.0])  # closed on nothing
@@ -38,7 +37,7 @@ def heads(peaks: dict[int, float], closes: bool = False, hover: int = 0, batch: 
     return {
         "translation": translation.reshape(batch, D, D, D),
         "translation_low": GRID.bounds[:3].expand(batch, 3),
-        "translation_cell": GRID.voxel_size.expand(batch, 3),
+        "translation_cell": GRID.cell.expand(batch, 3),
         "rotation": rotation,
         "gripper": gripper,
         "collision": torch.tensor([[1.0, 0.0]]).repeat(batch, 1),
@@ -150,7 +149,7 @@ def test_shift_press_reads_the_fine_grid_only_where_an_empty_closed_gripper_stay
     assert not needs_shifted_pass(Decoding("local_mean"), states.proprio, outputs).any()
     pressed, grasped = decoder.decode(outputs, states, shift)
     # the two grids overlap in the voxel's lower fine cell on each axis: a quarter voxel below its centre
-    quarter = GRID.voxel_size.numpy() / 4
+    quarter = GRID.cell.numpy() / 4
     assert pressed.fine and pressed.action.position == pytest.approx(
         (centre(decoder, best) - quarter).tolist(), abs=1e-4
     )
@@ -175,15 +174,3 @@ def test_a_decoding_is_one_checked_value_that_checkpoints_and_flags_round_trip()
             Decoding(grasp_axis=bad)
         with pytest.raises(ValueError, match="no_op_radius"):
             Decoding(no_op_radius=bad)
-
-
-def test_a_setting_measured_and_left_off_loads_at_its_off_value_and_is_refused_otherwise():
-    from model.config import PRUNED_AT, Config
-
-    saved = CONFIGS["tiny"].to_dict()
-    saved["model"].update(language_pool="mean", translation_offset=False, text_features="tower")
-    saved["train"].update(paired_batches=False, num_workers=0)
-    assert Config.from_dict(saved) == CONFIGS["tiny"]  # a checkpoint from before the prune, as it was
-    saved["model"]["language_pool"] = "attention"
-    with pytest.raises(ValueError, match=f"language_pool, measured and left off.*{re.escape(PRUNED_AT)}"):
-        Config.from_dict(saved)

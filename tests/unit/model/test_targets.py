@@ -33,7 +33,7 @@ def test_local_mean_readout_is_the_centre_of_a_sure_voxel_and_between_two_equal_
     logits = torch.full((2, 10, 10, 10), -50.0)
     logits[0, 3, 5, 4] = 50.0  # sure of one voxel
     logits[1, 0, 0, 0] = logits[1, 1, 0, 0] = 10.0  # split between the corner and its x neighbour
-    low, cell = vox.bounds[:3].expand(2, 3), vox.voxel_size.expand(2, 3)
+    low, cell = vox.bounds[:3].expand(2, 3), vox.cell.expand(2, 3)
     sure, split = local_mean_position(logits, flat, low, cell)
     assert torch.allclose(sure, index_to_position(vox, flat[:1])[0], atol=1e-5)
     corner, neighbour = index_to_position(vox, torch.tensor([0, 100]))
@@ -62,21 +62,19 @@ def test_fine_heatmap_of_a_scene_and_its_half_voxel_shift_finds_the_half_voxel_a
         heat.flatten(1).max(1).values, torch.full((len(points),), 2.0)
     )  # both agree on one fine cell
     cell = index_to_position(fine, best)
-    assert (cell - points).abs().max() <= float(
-        fine.voxel_size.max()
-    ) / 2 + 1e-6  # the fine cell holds the point
+    assert (cell - points).abs().max() <= float(fine.cell.max()) / 2 + 1e-6  # the fine cell holds the point
     read = local_mean_position(
         heat.log(),
         best,
         fine.bounds[:3].expand(len(points), 3),
-        fine.voxel_size.expand(len(points), 3),
+        fine.cell.expand(len(points), 3),
         radius=2,
     )
     assert (read - points).abs().max() <= float(
-        vox.voxel_size.max()
+        vox.cell.max()
     ) / 2  # a quarter voxel better than the plain grid
     assert (index_to_position(vox, translation_index(vox, points)) - points).abs().max() > float(
-        fine.voxel_size.max()
+        fine.cell.max()
     ) / 2
 
 
