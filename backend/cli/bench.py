@@ -80,7 +80,9 @@ def bench_model(
             f"{row['parameters']['total']:,} parameters (policy {row['parameters']['policy']:,}, "
             f"skill {row['parameters']['skill']:,})"
         )
-        print(f"  voxelize {row['points']:,} points into {row['voxels_per_side']}^3: {row['voxelize_ms']:.1f} ms")
+        print(
+            f"  voxelize {row['points']:,} points into {row['voxels_per_side']}^3: {row['voxelize_ms']:.1f} ms"
+        )
         print(
             f"  train step (batch {row['train_batch_size']}): {row['train_step_s']:.2f} s "
             f"({row['train_seconds_per_sample']:.3f} s a sample), peak memory {row['peak_memory_mb']:,.0f} MB"

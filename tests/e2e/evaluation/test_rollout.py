@@ -38,7 +38,11 @@ def test_discretized_oracle_acts_on_voxel_centres_and_a_coarse_grid_costs_succes
         assert result.returncode == 0, result.stderr
         runs[grid] = json.loads((out / "results.json").read_text())
         episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-        size = 1.0 / int(grid.split("voxels_per_side=")[1].split(":")[0]) if "voxels_per_side" in grid else 1.0 / 32
+        size = (
+            1.0 / int(grid.split("voxels_per_side=")[1].split(":")[0])
+            if "voxels_per_side" in grid
+            else 1.0 / 32
+        )
         for action in episodes[0]["actions"]:  # every position is a voxel centre of the 1 m scene cube
             offsets = [(x - low) / size - 0.5 for x, low in zip(action["position"], (-0.3, -0.5, 0.6))]
             assert all(abs(o - round(o)) < 1e-3 for o in offsets), action["position"]
