@@ -91,17 +91,27 @@ PERCEIVER_RENAMES = {
 def upgrade(payload: dict) -> dict:
     """A checkpoint in the current layout, whatever layout it was saved in: the rest of the code
     sees only this one (the history: docs/lab/README.md). A numpy generator state kept as a
-    one-element list is unwrapped; weights named as before the layers were shared are renamed
-    (the maths is the same), and such a payload is marked `upgraded_from`, since its optimizer
-    state follows the old parameter order and cannot resume a run."""
+    one-element list is unwrapped; weights named or split as before the layers were shared are
+    renamed and split (the maths is the same), and such a payload is marked `upgraded_from`, since
+    its optimizer state follows the old parameters and cannot resume a run."""
     rng = payload.get("rng")
     if isinstance(rng, dict) and isinstance(
         rng.get("numpy"), list
     ):  # the generator's state as a one-element list
         payload = {**payload, "rng": {**rng, "numpy": rng["numpy"][0]}}
-    weights = payload["weights"]
-    if "policy.input_conv.0.weight" not in weights:
+    weights, upgraded = payload["weights"], []
+    if "policy.input_conv.0.weight" in weights:
+        weights = _perceiver_renamed(weights)
+        upgraded.append("perceiver parameters before model/layers.py")
+    if f"{SKILL_LAYER}.attention.to_qkv.weight" in weights:
+        weights = _skill_layer_upgraded(weights)
+        upgraded.append("skill transformer before model/layers.py")
+    if not upgraded:
         return payload
+    return {**payload, "weights": weights, "upgraded_from": "; ".join(upgraded)}
+
+
+def _perceiver_renamed(weights: dict) -> dict:
     renamed = {}
     for key, value in weights.items():
         for old, new in PERCEIVER_RENAMES.items():
@@ -109,7 +119,33 @@ def upgrade(payload: dict) -> dict:
                 key = new + key[len(old) :]
                 break
         renamed[key] = value
-    return {**payload, "weights": renamed, "upgraded_from": "perceiver parameters before model/layers.py"}
+    return renamed
+
+
+SKILL_LAYER = "skill.transformer"
+# The skill transformer's layer before it was built of model/layers.py's Attention and FeedForward:
+# its norm outside the attention, queries, keys and values in one matrix, the MLP a bare Sequential.
+SKILL_LAYER_RENAMES = {
+    "attention_norm.": "attention.norm.",
+    "attention.to_out.0.": "attention.to_out.",
+    "mlp.": "feed_forward.net.",
+}
+
+
+def _skill_layer_upgraded(weights: dict) -> dict:
+    upgraded = {}
+    for key, value in weights.items():
+        if key == f"{SKILL_LAYER}.attention.to_qkv.weight":  # rows: queries, keys, values
+            dim = value.shape[0] // 3
+            upgraded[f"{SKILL_LAYER}.attention.to_q.weight"] = value[:dim]
+            upgraded[f"{SKILL_LAYER}.attention.to_kv.weight"] = value[dim:]
+            continue
+        for old, new in SKILL_LAYER_RENAMES.items():
+            if key.startswith(f"{SKILL_LAYER}.{old}"):
+                key = f"{SKILL_LAYER}.{new}" + key[len(f"{SKILL_LAYER}.{old}") :]
+                break
+        upgraded[key] = value
+    return upgraded
 
 
 def config_of(source: str) -> Config:

@@ -22,7 +22,7 @@ class Attention(nn.Module):
     """Pre-norm multi-head attention: x (B, N, dim) attends over context (B, M, context_dim) -> (B, N, dim).
 
     Without a context it is self-attention. `mask` (B, M) bool marks the context entries that
-    may be attended to (False = padding).
+    may be attended to (False = padding); (B, N, M) says it per query (a causal or block pattern).
     """
 
     def __init__(
@@ -50,9 +50,12 @@ class Attention(nn.Module):
         q = self.to_q(x)
         k, v = self.to_kv(context).chunk(2, dim=-1)
         q, k, v = (rearrange(t, "b n (h d) -> b h n d", h=self.heads) for t in (q, k, v))
-        attn_mask = rearrange(mask, "b m -> b 1 1 m") if mask is not None else None
+        if mask is not None:
+            mask = (
+                rearrange(mask, "b m -> b 1 1 m") if mask.ndim == 2 else rearrange(mask, "b n m -> b 1 n m")
+            )
         out = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
         )
         return self.to_out(rearrange(out, "b h n d -> b n (h d)"))
 

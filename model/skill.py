@@ -20,6 +20,7 @@ from vector_quantize_pytorch import VectorQuantize
 
 from model.config import ModelConfig
 from model.inputs import IMAGE_CHANNELS, PROPRIO_DIM
+from model.layers import Attention, FeedForward
 
 KMEANS_ITERS = 5  # k-means runs once, on the first batch: a handful of B*T vectors
 # Dead codes: a step sees only B*T vectors, so a code is "dead" once its EMA usage falls under
@@ -71,42 +72,20 @@ class ObservationEncoder(nn.Module):
         return tokens + embedding * clock[:, None, None]
 
 
-class Attention(nn.Module):
-    """x (B, N, dim), allowed (B, N, N) bool (True = may attend) -> (B, N, dim)."""
+class TransformerLayer(nn.Module):
+    """Pre-norm self-attention and feed-forward (model/layers.py's): x (B, N, dim), allowed (B, N, N)
+    bool (True = may attend) -> (B, N, dim)."""
 
     def __init__(self, dim: int, heads: int, dropout: float):
         super().__init__()
         if dim % heads:
             raise ValueError(f"skill_dim {dim} must be a multiple of skill_heads {heads}")
-        self.heads = heads
-        self.to_qkv = nn.Linear(dim, dim * 3, bias=False)
-        self.to_out = nn.Sequential(nn.Linear(dim, dim), nn.Dropout(dropout))
+        self.attention = Attention(dim, heads=heads, dim_head=dim // heads, dropout=dropout)
+        self.feed_forward = FeedForward(dim, dropout=dropout)
 
     def forward(self, x, allowed):
-        q, k, v = rearrange(self.to_qkv(x), "b n (qkv h d) -> qkv b h n d", qkv=3, h=self.heads)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=rearrange(allowed, "b i j -> b 1 i j"))
-        return self.to_out(rearrange(out, "b h n d -> b n (h d)"))
-
-
-class TransformerLayer(nn.Module):
-    """Pre-norm self-attention + MLP: x (B, N, dim), allowed (B, N, N) -> (B, N, dim)."""
-
-    def __init__(self, dim: int, heads: int, dropout: float, mult: int = 4):
-        super().__init__()
-        self.attention_norm = nn.LayerNorm(dim)
-        self.attention = Attention(dim, heads, dropout)
-        self.mlp = nn.Sequential(
-            nn.LayerNorm(dim),
-            nn.Linear(dim, dim * mult),
-            nn.GELU(),
-            nn.Dropout(dropout),
-            nn.Linear(dim * mult, dim),
-            nn.Dropout(dropout),
-        )
-
-    def forward(self, x, allowed):
-        x = x + self.attention(self.attention_norm(x), allowed)
-        return x + self.mlp(x)
+        x = x + self.attention(x, mask=allowed)
+        return x + self.feed_forward(x)
 
 
 def check_codes(codes, codebook_size: int) -> None:

@@ -100,3 +100,26 @@ def test_the_example_request_in_the_docs_is_current_and_the_shipped_agent_answer
         )
         assert answer.status_code == 200, answer.text
         assert len(answer.json()["action"]["position"]) == 3
+
+
+def test_each_shipped_agent_acts_again_as_its_evaluation_log_says():
+    """The first steps of each agent's first logged evaluation episode, played again from its file
+    as it is now (whatever layout it was saved in): the same codes and the same actions."""
+    from backend.evaluation.rollout import AgentSpec, read_episode_log, run_episode
+
+    for path in SHIPPED:
+        card = json.loads((path.parent / "card.json").read_text())
+        logged = read_episode_log(path.parent / "eval_episodes.jsonl")[0]
+        steps = min(2, len(logged.actions))
+        spec = AgentSpec(
+            "checkpoint", path=str(path), collisions=card["evaluation"].get("collisions", "predicted")
+        )
+        image_size = Config.from_dict(load_checkpoint(path)["config"]).model.image_size
+        again = run_episode(
+            spec, logged.task, logged.seed, steps, card["evaluation"]["multi_language"], image_size
+        )
+        assert again.error is None and again.instruction == logged.instruction, again.error
+        assert again.codes[:steps] == logged.codes[:steps], path
+        for now, then in zip(again.actions[:steps], logged.actions[:steps]):
+            assert now["gripper_open"] == then["gripper_open"], path
+            assert max(abs(a - b) for a, b in zip(now["position"], then["position"])) < 1e-4, path

@@ -177,7 +177,7 @@ def test_gradients_flow_straight_through(model):
         ("cnn", model.observations.cnn[0].weight),
         ("language", model.language.weight),
         ("timestep", model.observations.timestep_embedding.weight),
-        ("transformer", model.transformer.attention.to_qkv.weight),
+        ("transformer", model.transformer.attention.to_q.weight),
     ]:
         assert param.grad is not None and param.grad.abs().sum() > 0, name
         assert torch.isfinite(param.grad).all(), name
