@@ -301,18 +301,20 @@ def train(
                 },
             ]
         encoder.check(state["text_encoder"])
-        if "upgraded_from" in state:
+        finished = state["provenance"]["steps"] >= tcfg.steps  # nothing to resume: its weights are all
+        if "upgraded_from" in state and not finished:
             raise ValueError(
                 f"{checkpoint_path} was saved in an older parameter layout ({state['upgraded_from']}): "
                 "its optimizer state cannot resume here; fine-tune from it with --init-from instead"
             )
         net.load_state_dict(state["weights"])
-        if len(state["optimizer"]["param_groups"]) != len(optimizer.param_groups):
+        if not finished and len(state["optimizer"]["param_groups"]) != len(optimizer.param_groups):
             raise ValueError(
                 f"{checkpoint_path} was trained with one LAMB group for every parameter (before "
                 "2026-12-14, see make_optimizer); this code would train it differently: start afresh"
             )
-        optimizer.load_state_dict(state["optimizer"])
+        if not finished:
+            optimizer.load_state_dict(state["optimizer"])
         start_step, elapsed = state["provenance"]["steps"], state["provenance"]["train_seconds"]
         if rank == 0:  # the checkpoint holds rank 0's generators; other ranks keep their seeded ones
             rng.bit_generator.state = state["rng"]["numpy"]

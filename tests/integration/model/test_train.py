@@ -16,7 +16,7 @@ from model.dataset import DemoDataset
 from model.decoding import Decoding
 from model.network import ExPerActNet
 from model.text import ClipTextEncoder, MiniLMTextEncoder, TextEncoderMismatchError
-from model.train import evaluate, make_batch, train, warm_start
+from model.train import evaluate, make_batch, train, warm_start, with_steps
 from sim.demo import record_demo, save_demo
 from sim.env import TaskEnv
 
@@ -651,5 +651,9 @@ def test_a_checkpoint_saved_before_the_shared_layers_loads_the_same_weights(
     run = tmp_path / "run"
     run.mkdir()
     save_checkpoint(run / "checkpoint.pt", {**state, "weights": old})
-    with pytest.raises(ValueError, match="older parameter layout"):
-        train(overfit_run[1], demos, run, resume=True, progress=False, encoder=encoder)
+    finished = (run / "checkpoint.pt").read_bytes()
+    # finished: resuming it has nothing to do and needs no optimizer; the file stays as it is
+    assert train(overfit_run[1], demos, run, resume=True, progress=False, encoder=encoder)["steps"] == 500
+    assert (run / "checkpoint.pt").read_bytes() == finished
+    with pytest.raises(ValueError, match="older parameter layout"):  # more steps: its optimizer is needed
+        train(with_steps(overfit_run[1], 510), demos, run, resume=True, progress=False, encoder=encoder)
