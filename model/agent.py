@@ -28,6 +28,7 @@ from sim.actions import Action
 from sim.observation import Observation
 
 MAX_INSTRUCTION_CHARS = 500
+NOT_UNICODE = "not valid Unicode (it holds a lone surrogate)"  # the words for text that cannot be encoded
 
 
 def clean_instruction(value) -> str:
@@ -42,7 +43,7 @@ def clean_instruction(value) -> str:
     try:
         value.encode("utf-8")
     except UnicodeEncodeError:
-        raise ValueError("the instruction is not valid Unicode (it holds a lone surrogate)") from None
+        raise ValueError(f"the instruction is {NOT_UNICODE}") from None
     value = value.replace("\t", " ").replace("\r", " ").replace("\n", " ")  # a pasted line break is a space
     controls = sorted({f"U+{ord(c):04X}" for c in value if unicodedata.category(c) == "Cc"})
     if controls:

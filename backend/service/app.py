@@ -18,6 +18,7 @@ from backend.service.routers import episodes, health, pages, predict, skills, vi
 from backend.service.security import BodySizeLimit, SecurityHeaders
 from backend.service.settings import Settings
 from db import DatabaseError
+from model.agent import NOT_UNICODE
 
 FRONTEND = Path(__file__).resolve().parents[2] / "frontend"  # backend/service/ -> the repository
 
@@ -75,7 +76,7 @@ def _validation_error(error: dict) -> dict:
     printable so the answer can always be written."""
     message = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
     if error.get("type") == "string_unicode":  # pydantic's words for a lone surrogate read as a parser's
-        message = "not valid Unicode (the text holds a lone surrogate)"
+        message = NOT_UNICODE
     loc = [
         part if isinstance(part, int) else str(part).encode("utf-8", "backslashreplace").decode("utf-8")[:80]
         for part in error.get("loc", ())
