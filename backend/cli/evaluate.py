@@ -118,6 +118,7 @@ def evaluate(
 ) -> None:
     """Closed-loop evaluation: success per task with 95% intervals and failures by reason."""
     from backend.evaluation import rollout as ev
+    from backend.evaluation import summary as tables
     from backend.evaluation.card import checkpoint_identity
     from sim.seeds import SEED_SETS
 
@@ -208,18 +209,18 @@ def evaluate(
         seed_base=SEED_SETS[seed_set] if first_seed is None else first_seed,
     )
     summary = {
-        **ev.summarize(results, spec, identity),
+        **tables.summarize(results, spec, identity),
         "max_steps": max_steps,
         "multi_language": multi_lang,
         "phrasings": phrasings,
         "seed_set": seed_set if first_seed is None else f"from {first_seed}",
         "wall_seconds": round(time.perf_counter() - start, 1),
     }
-    markdown = ev.to_markdown(summary)
+    markdown = tables.to_markdown(summary)
     write_atomic(out / "results.md", markdown + "\n")
-    write_atomic(out / "results.csv", ev.to_csv(summary))
+    write_atomic(out / "results.csv", tables.to_csv(summary))
     write_atomic(out / "results.json", json.dumps(summary, indent=2))
-    ev.bar_chart(summary, out / "success.png")
+    tables.bar_chart(summary, out / "success.png")
     if store is not None:
         logged = ev.log_to_store(store, results, spec, identity, max_steps)
         store.close()

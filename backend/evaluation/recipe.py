@@ -97,6 +97,7 @@ def _evaluation(
     in them and not (`colours`)."""
     from backend.evaluation import card as card_facts
     from backend.evaluation import rollout as ev
+    from backend.evaluation import summary as tables
 
     decoding = spec.decoding.to_dict() if spec.decoding is not None else identity["decoding"]
     if path.is_file():
@@ -144,14 +145,14 @@ def _evaluation(
     # workers stands in for it.
     wall_seconds = time.perf_counter() - started + sum(r.seconds for r in earlier) / max(1, workers)
     summary = {
-        **ev.summarize(results, spec, identity),
+        **tables.summarize(results, spec, identity),
         "max_steps": MAX_STEPS,
         "multi_language": True,
         "phrasings": phrasings,
         "seed_set": seed_set,
         "wall_seconds": round(wall_seconds, 1),
         **({"resumed_episodes": len(earlier)} if earlier else {}),
-        **({"colours": ev.colour_split(results, demos)} if demos is not None else {}),
+        **({"colours": tables.colour_split(results, demos)} if demos is not None else {}),
     }
     write_json_atomic(path, summary)
     started_marker.unlink(missing_ok=True)

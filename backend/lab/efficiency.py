@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 
 from backend.evaluation import rollout as ev
+from backend.evaluation import summary as tables
 from backend.evaluation.card import checkpoint_identity
 from model.train import snapshot_name
 from sim.files import write_json_atomic
@@ -55,7 +56,7 @@ def snapshot_results(
 
     provenance = load_checkpoint(snapshot)["provenance"]
     summary = {
-        **ev.summarize(results, spec, identity),
+        **tables.summarize(results, spec, identity),
         "max_steps": MAX_STEPS,
         "multi_language": True,
         "seed_set": "selection",
@@ -88,7 +89,7 @@ def curve(
                 log(f"{label}: no {snapshot_name(mark)} under {run} yet")
                 continue
             wins = sum(round(row["success"] * row["episodes"]) for row in summary["tasks"].values())
-            low, high = ev.wilson_interval(wins, summary["episodes"])
+            low, high = tables.wilson_interval(wins, summary["episodes"])
             table[label].append(
                 {
                     "minutes": mark,

@@ -18,7 +18,7 @@ from pathlib import Path
 from backend.evaluation import rollout as ev
 from backend.evaluation.card import checkpoint_identity
 from backend.evaluation.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
-from backend.evaluation.rollout import wilson_interval
+from backend.evaluation.summary import summarize, wilson_interval
 from backend.lab import compare
 from model.config import ABLATIONS, get_config
 from model.text import load_text_encoder
@@ -101,7 +101,7 @@ def reproduce(
             progress=progress,
         )
         summary = {
-            **ev.summarize(episodes_run, spec, checkpoint_identity(run / "checkpoint.pt")),
+            **summarize(episodes_run, spec, checkpoint_identity(run / "checkpoint.pt")),
             "max_steps": max_steps,
             "train_seconds": trained["train_seconds"],
             "seeds": seeds,

@@ -4,13 +4,9 @@ import json
 import os
 from dataclasses import asdict
 
-from backend.evaluation.rollout import (
-    AgentSpec,
-    EpisodeResult,
-    OracleAgent,
-    evaluate,
-    summarize,
-)
+from backend.evaluation.baselines import OracleAgent
+from backend.evaluation.rollout import AgentSpec, EpisodeResult, evaluate
+from backend.evaluation.summary import summarize
 from sim.collect import EVAL_SEED_BASE
 from sim.tasks import PHASES, TASK_NAMES
 

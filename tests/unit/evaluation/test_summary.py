@@ -1,12 +1,7 @@
-"""The evaluation harness's pure parts: the stuck rule and the success-rate interval."""
+"""An evaluation's summary (backend/evaluation/summary.py): the stuck rule, the table, the interval."""
 
-from backend.evaluation.rollout import (
-    AgentSpec,
-    EpisodeResult,
-    summarize,
-    to_markdown,
-    wilson_interval,
-)
+from backend.evaluation.rollout import AgentSpec, EpisodeResult
+from backend.evaluation.summary import summarize, to_markdown, wilson_interval
 
 
 def test_an_agent_repeating_its_position_is_counted_stuck():
