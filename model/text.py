@@ -16,7 +16,7 @@ The identity (name, source, weights hash, a probe embedding and its fingerprint)
 checkpoint, so a model trained on one encoder is never silently run on another. The check
 compares the probe's values within a tolerance, not the fingerprint: the same weights on another
 CPU give features a few 1e-7 apart (other matmul kernels), enough to flip a rounded value and so
-the hash (seen 2026-12-17: 3 of the 4,096 rounded values, AVX2 against AVX-512).
+the hash (3 of the 4,096 rounded values, AVX2 against AVX-512).
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ class TextEncoderIdentity:
     fingerprint: str  # names the encoder (a hash of the rounded probe features)
     features: str = "tower"  # where the features are read: the last layer (others were measured and left off)
     # The probe features themselves (PROBE_SHAPE, row-major), compared within PROBE_TOLERANCE;
-    # checkpoints from before 2026-12-17 hold only the fingerprint.
+    # older checkpoints hold only the fingerprint (docs/lab/README.md, checkpoint layouts).
     probe: tuple[float, ...] = field(default=())
     weights_sha256: str = ""  # of the weights file, where one was checked (MiniLM)
 

@@ -19,7 +19,7 @@ class Failure(str, Enum):  # noqa: UP042 (a StrEnum's str() and format() differ 
     # collision-free path found within the planner's budget (RLBench's "invalid path").
     INVALID_PATH = "invalid_path"
     OUT_OF_WORKSPACE = "out_of_workspace"  # the target lies outside the scene bounds
-    # Reasons of episodes from before the planner (2026-12-20), kept so older logs still read:
+    # Reasons of episodes under the "straight" motion rules (sim/scene.py), kept so older logs read:
     IK_FAILED = "ik_failed"  # the straight path had no IK solution
     COLLISION = "collision"  # the straight path hit the scene and collisions were not ignored
     MAX_STEPS = "max_steps"  # the episode ran out of keyframe steps (set by the runner)

@@ -40,9 +40,9 @@ LINEAR_SPEED = 0.35  # m/s, peak along a path
 ANGULAR_SPEED = 1.8  # rad/s
 MAX_JOINT_SPEED = 1.6  # rad/s
 SETTLE_STEPS = 2 * RECORD_EVERY  # the arm rests this long at each keyframe
-# The episode rules a figure was measured under. "planned" (from 2026-12-20): a blocked straight
-# path is planned around, a pose no path reaches is invalid_path. Before it, "straight": the
-# straight path only, and any collision on it ended the episode.
+# The episode rules a figure was measured under, recorded in every summary. "planned": a blocked
+# straight path is planned around, a pose no path reaches is invalid_path. ("straight", of older
+# figures: the straight path only, any collision on it ended the episode.)
 MOTION_RULES = "planned"
 
 

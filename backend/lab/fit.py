@@ -12,9 +12,9 @@ Beside each phase, the error of a guess that ignores the scene: the mean target 
 phase over the other demos. An agent no better than it is not finding the object it is told of.
 And how often it stays put: of the transitions whose target is more than 5 cm from the gripper,
 the share it answers with a position within 3 cm of where the gripper already is. In closed loop
-such an agent repeats the step it has just finished until the episode runs out (the agent shipped
-until 2026-12-17 did so on every carry of close_jar and light_bulb_in: the observation at the end of a lift
-looks like the in-between steps of that lift, whose target is where the gripper now is).
+such an agent repeats the step it has just finished until the episode runs out (an earlier agent did so
+on every carry of close_jar and light_bulb_in: the observation at the end of a lift looks like the
+in-between steps of that lift, whose target is where the gripper now is; docs/lab/tasks.md).
 """
 
 from __future__ import annotations
