@@ -120,6 +120,7 @@ def recipe(
     selection seeds, export, evaluate once on the report seeds (templates and paraphrases), write
     its model card and analyse its codes on the demos (`experact analyze`). Every stage resumes."""
     from backend.cli.lab import write_analysis
+    from backend.evaluation.card_page import model_card_page
     from backend.evaluation.recipe import RECIPES
     from backend.evaluation.recipe import run as run_recipe
     from backend.lab.analysis import analyze as run_analyze
@@ -138,9 +139,13 @@ def recipe(
     agent, analysis = out / "agent" / "checkpoint.pt", out / "agent" / "analysis"
     if not _analysed(analysis / "analysis.json", agent, out / "demos"):
         write_analysis(run_analyze(agent, out / "demos", analysis), analysis)
+    page = model_card_page(
+        card, json.loads((analysis / "analysis.json").read_text()), f"the {name} recipe's agent"
+    )
+    write_atomic(out / "agent" / "README.md", page)
     if ship is not None:
         ship.mkdir(parents=True, exist_ok=True)
-        for part in ("checkpoint.pt", "card.json", "eval_episodes.jsonl", "analysis"):
+        for part in ("checkpoint.pt", "card.json", "README.md", "eval_episodes.jsonl", "analysis"):
             copy_atomic(out / "agent" / part, ship / part)
     if as_json:
         print(json.dumps(card, indent=2))

@@ -44,12 +44,16 @@ def test_the_tiny_recipe_runs_end_to_end_and_resumes_after_a_kill(tmp_path):
     assert card["report"]["seeds"]["meat_off_grill"].startswith("3000000")
     assert card["report"]["paraphrases"]["phrasings"] == "paraphrases"
     assert sorted(p.name for p in ship.iterdir()) == [
+        "README.md",
         "analysis",
         "card.json",
         "checkpoint.pt",
         "eval_episodes.jsonl",
     ]
     assert json.loads((ship / "card.json").read_text()) == card
+    page = (ship / "README.md").read_text()  # the model card a person reads, from the card's own figures
+    assert f"**{card['report']['mean']:.1%}**" in page and card["sha256"][:12] in page
+    assert "meat_off_grill" in page and "paper (Ex-PerAct multi lang)" in page
     analysis = json.loads(
         (ship / "analysis" / "analysis.json").read_text()
     )  # what the Skills page shows beside it
