@@ -252,18 +252,21 @@ class Decoder:
             scores = heat.flatten(1)[0]
             if prior is not None and bool(torch.isfinite(log_prior := prior(centres)).any()):
                 scores = scores * log_prior.exp()  # probabilities here: the prior multiplies
-            if away_from is not None:
-                scores = scores.masked_fill((centres - away_from).norm(dim=-1) <= decoding.no_op_radius, -1.0)
-            return local_mean_position(heat.log(), scores.argmax()[None], low, fine_cell, radius=2)[0]
+            log_heat = heat.log()
+            if away_from is not None:  # the cells near the pose are out of the choice and of the mean
+                near = (centres - away_from).norm(dim=-1) <= decoding.no_op_radius
+                scores = scores.masked_fill(near, -1.0)
+                log_heat = log_heat.flatten(1).masked_fill(near[None], float("-inf")).reshape(log_heat.shape)
+            return local_mean_position(log_heat, scores.argmax()[None], low, fine_cell, radius=2)[0]
         scores = logits.flatten(1)[0]
         if prior is not None or away_from is not None:
             centres = grid_centres(low[0], cell[0], size)
             if prior is not None and bool(torch.isfinite(log_prior := prior(centres)).any()):
                 scores = scores + log_prior  # logits: the log-prior adds
-            if away_from is not None:
-                scores = scores.masked_fill(
-                    (centres - away_from).norm(dim=-1) <= decoding.no_op_radius, float("-inf")
-                )
+            if away_from is not None:  # the cells near the pose are out of the choice and of the mean
+                near = (centres - away_from).norm(dim=-1) <= decoding.no_op_radius
+                scores = scores.masked_fill(near, float("-inf"))
+                logits = logits.flatten(1).masked_fill(near[None], float("-inf")).reshape(logits.shape)
         best = scores.argmax()[None]
         if decoding.readout == "argmax":
             return cell_centres(flat_to_grid(best, size), low, cell)[0]
