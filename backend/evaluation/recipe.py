@@ -139,7 +139,7 @@ def _evaluation(
         progress=progress,
         log_path=log_path,
         phrasings=phrasings,
-        resume=resume,
+        finished=earlier,
     )
     # The killed runs' share of the wall time is not on record: their episodes' own time over the
     # workers stands in for it.

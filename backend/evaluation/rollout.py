@@ -300,23 +300,21 @@ def evaluate(
     log_path: str | os.PathLike | None = None,
     expert_phases: bool = False,
     phrasings: str = "templates",
-    resume: bool = False,
+    finished: list[EpisodeResult] = (),
 ) -> list[EpisodeResult]:
     """Run every (task, seed) of the plan; results in plan order (deterministic for a seed list).
     `expert_phases` labels every step with the expert phase it matches (one expert run per episode);
-    `phrasings` "paraphrases" gives each task's paraphrases instead of its templates. `resume` keeps
-    the episodes `log_path` already holds and runs only the rest: the caller vouches that the log was
-    written by this same agent and settings (an episode is a pure function of them and its seed)."""
+    `phrasings` "paraphrases" gives each task's paraphrases instead of its templates. `finished` are
+    episodes a killed run of this same agent and settings logged (`finished_episodes`): those of the
+    plan are kept, not run again (an episode is a pure function of them and its seed)."""
     if phrasings not in PHRASINGS:
         raise ValueError(f"unknown phrasings {phrasings!r}; choose from {PHRASINGS}")
     missing = [task for task in tasks if phrasings == "paraphrases" and not get_task(task).paraphrases]
     if missing:
         raise ValueError(f"no paraphrases for {', '.join(missing)}")
     plan = episode_plan(tasks, episodes, seed_base)
-    results: dict[int, EpisodeResult] = {}
-    if resume and log_path and Path(log_path).is_file():
-        finished = {(r.task, r.seed): r for r in finished_episodes(Path(log_path))}
-        results = {i: finished[key] for i, key in enumerate(plan) if key in finished}
+    kept = {(r.task, r.seed): r for r in finished}
+    results: dict[int, EpisodeResult] = {i: kept[key] for i, key in enumerate(plan) if key in kept}
     bar = tqdm(total=len(plan), initial=len(results), desc="eval", unit="episode", disable=not progress)
     log = open(log_path, "a") if log_path else None
 

@@ -5,7 +5,7 @@ import os
 from dataclasses import asdict
 
 from backend.evaluation.baselines import OracleAgent
-from backend.evaluation.rollout import AgentSpec, EpisodeResult, evaluate
+from backend.evaluation.rollout import AgentSpec, EpisodeResult, evaluate, finished_episodes
 from backend.evaluation.summary import summarize
 from sim.collect import EVAL_SEED_BASE
 from sim.tasks import PHASES, TASK_NAMES
@@ -95,7 +95,13 @@ def test_a_killed_evaluation_resumes_from_its_episode_log(tmp_path):
     kept = {(row["task"], row["seed"]): row for row in map(json.loads, lines[:2])}
 
     resumed = evaluate(
-        AgentSpec("oracle"), tasks, episodes=2, workers=2, progress=False, log_path=log, resume=True
+        AgentSpec("oracle"),
+        tasks,
+        episodes=2,
+        workers=2,
+        progress=False,
+        log_path=log,
+        finished=finished_episodes(log),
     )
     assert [(r.task, r.seed, r.success) for r in resumed] == [(r.task, r.seed, r.success) for r in whole]
     rows = [json.loads(line) for line in log.read_text().splitlines()]
