@@ -101,20 +101,21 @@ def upgrade(payload: dict) -> dict:
         payload = {**payload, "rng": {**rng, "numpy": rng["numpy"][0]}}
     weights, upgraded = payload["weights"], []
     if "policy.input_conv.0.weight" in weights:
-        weights = _perceiver_renamed(weights)
+        weights = _renamed(weights, PERCEIVER_RENAMES)
         upgraded.append("perceiver parameters before model/layers.py")
     if f"{SKILL_LAYER}.attention.to_qkv.weight" in weights:
-        weights = _skill_layer_upgraded(weights)
+        weights = _renamed(_skill_qkv_split(weights), SKILL_LAYER_RENAMES)
         upgraded.append("skill transformer before model/layers.py")
     if not upgraded:
         return payload
     return {**payload, "weights": weights, "upgraded_from": "; ".join(upgraded)}
 
 
-def _perceiver_renamed(weights: dict) -> dict:
+def _renamed(weights: dict, renames: dict[str, str]) -> dict:
+    """The weights with each key under an old prefix (a module's dotted path) moved under the new."""
     renamed = {}
     for key, value in weights.items():
-        for old, new in PERCEIVER_RENAMES.items():
+        for old, new in renames.items():
             if key == old or key.startswith(old + "."):
                 key = new + key[len(old) :]
                 break
@@ -126,26 +127,23 @@ SKILL_LAYER = "skill.transformer"
 # The skill transformer's layer before it was built of model/layers.py's Attention and FeedForward:
 # its norm outside the attention, queries, keys and values in one matrix, the MLP a bare Sequential.
 SKILL_LAYER_RENAMES = {
-    "attention_norm.": "attention.norm.",
-    "attention.to_out.0.": "attention.to_out.",
-    "mlp.": "feed_forward.net.",
+    f"{SKILL_LAYER}.{old}": f"{SKILL_LAYER}.{new}"
+    for old, new in {
+        "attention_norm": "attention.norm",
+        "attention.to_out.0": "attention.to_out",
+        "mlp": "feed_forward.net",
+    }.items()
 }
 
 
-def _skill_layer_upgraded(weights: dict) -> dict:
-    upgraded = {}
-    for key, value in weights.items():
-        if key == f"{SKILL_LAYER}.attention.to_qkv.weight":  # rows: queries, keys, values
-            dim = value.shape[0] // 3
-            upgraded[f"{SKILL_LAYER}.attention.to_q.weight"] = value[:dim]
-            upgraded[f"{SKILL_LAYER}.attention.to_kv.weight"] = value[dim:]
-            continue
-        for old, new in SKILL_LAYER_RENAMES.items():
-            if key.startswith(f"{SKILL_LAYER}.{old}"):
-                key = f"{SKILL_LAYER}.{new}" + key[len(f"{SKILL_LAYER}.{old}") :]
-                break
-        upgraded[key] = value
-    return upgraded
+def _skill_qkv_split(weights: dict) -> dict:
+    """The one query-key-value matrix (rows: queries, keys, values) as `to_q` and `to_kv`."""
+    weights = dict(weights)
+    qkv = weights.pop(f"{SKILL_LAYER}.attention.to_qkv.weight")
+    dim = qkv.shape[0] // 3
+    weights[f"{SKILL_LAYER}.attention.to_q.weight"] = qkv[:dim]
+    weights[f"{SKILL_LAYER}.attention.to_kv.weight"] = qkv[dim:]
+    return weights
 
 
 def config_of(source: str) -> Config:
