@@ -408,9 +408,9 @@ def get_config(spec: str) -> Config:
     if not overrides:
         return config
     changes: dict[str, dict] = {"model": {}, "train": {}}
+    renamed = {**RENAMED["ModelConfig"], **RENAMED["TrainConfig"]}
     for item in overrides:
         key, sep, raw = item.partition("=")
-        renamed = {**RENAMED["ModelConfig"], **RENAMED["TrainConfig"]}
         if key in renamed:
             raise ValueError(f"config field {key} is now called {renamed[key]}")
         part = next(
