@@ -160,6 +160,11 @@ def grid_centres(low: torch.Tensor, cell: torch.Tensor, size: int) -> torch.Tens
     return cell_centres(cells, low, cell)
 
 
+def _without_cells(grid: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """A (1, ...) grid of log-scores with the flat `cells` (a boolean mask) at -inf."""
+    return grid.flatten(1).masked_fill(cells[None], float("-inf")).reshape(grid.shape)
+
+
 class Decoder:
     """Turns a bottom level's outputs into actions; the translation grid's geometry comes with the
     outputs (model/bottom.py), so one decoder serves every design."""
@@ -256,7 +261,7 @@ class Decoder:
             if away_from is not None:  # the cells near the pose are out of the choice and of the mean
                 near = (centres - away_from).norm(dim=-1) <= decoding.no_op_radius
                 scores = scores.masked_fill(near, -1.0)
-                log_heat = log_heat.flatten(1).masked_fill(near[None], float("-inf")).reshape(log_heat.shape)
+                log_heat = _without_cells(log_heat, near)
             return local_mean_position(log_heat, scores.argmax()[None], low, fine_cell, radius=2)[0]
         scores = logits.flatten(1)[0]
         if prior is not None or away_from is not None:
@@ -266,7 +271,7 @@ class Decoder:
             if away_from is not None:  # the cells near the pose are out of the choice and of the mean
                 near = (centres - away_from).norm(dim=-1) <= decoding.no_op_radius
                 scores = scores.masked_fill(near, float("-inf"))
-                logits = logits.flatten(1).masked_fill(near[None], float("-inf")).reshape(logits.shape)
+                logits = _without_cells(logits, near)
         best = scores.argmax()[None]
         if decoding.readout == "argmax":
             return cell_centres(flat_to_grid(best, size), low, cell)[0]

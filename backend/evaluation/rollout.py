@@ -14,7 +14,7 @@ import json
 import multiprocessing
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields
@@ -300,7 +300,7 @@ def evaluate(
     log_path: str | os.PathLike | None = None,
     expert_phases: bool = False,
     phrasings: str = "templates",
-    finished: list[EpisodeResult] = (),
+    finished: Iterable[EpisodeResult] = (),
 ) -> list[EpisodeResult]:
     """Run every (task, seed) of the plan; results in plan order (deterministic for a seed list).
     `expert_phases` labels every step with the expert phase it matches (one expert run per episode);
