@@ -26,6 +26,7 @@ from model.inputs import PROPRIO_DIM
 from model.layers import ActionHeads, Conditioning, act
 from model.policy import SpatialSoftmax3D, VoxelLevel, accuracy
 from model.targets import cell_centres, flat_index, flat_to_grid, grid_cells
+from model.unet import UNetLevel
 from model.voxel import Voxelizer
 
 
@@ -43,8 +44,12 @@ class CoarseToFinePolicy(BottomLevel):
             cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill
         )
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), act())
-        self.coarse = VoxelLevel(cfg, size, cfg.c2f_patch, self.conditioning.condition_dim)
-        self.fine = VoxelLevel(cfg, size, cfg.c2f_patch, self.conditioning.condition_dim)
+        self.coarse, self.fine = (
+            UNetLevel(cfg, size, self.conditioning.condition_dim)
+            if network == "unet"
+            else VoxelLevel(cfg, size, cfg.c2f_patch, self.conditioning.condition_dim)
+            for network in cfg.c2f_networks
+        )
         self.spatial_softmax = SpatialSoftmax3D(size)
         self.heads = ActionHeads(feat * 5 + 2 * dim + feat, feat, cfg.rotation_bins)
 

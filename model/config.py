@@ -22,6 +22,7 @@ POLICY_NAMES = {
     "image_bc": "image behaviour cloning",
 }  # as the pages name them
 LR_SCHEDULES = ("constant", "cosine")
+C2F_NETWORKS = ("perceiver", "unet")
 # The text encoders (model/text.py) and their features a token: MiniLM is pretrained and installs
 # with pip; CLIP needs its weights on disk; "clip-random" is CLIP's tower seeded at random (tests,
 # comparisons, and the agents trained before MiniLM).
@@ -68,6 +69,9 @@ class ModelConfig:
     c2f_patch: int = 4
     c2f_extent: float = 0.2
     c2f_focus_noise: float = 1.0
+    # the network at the coarse and the fine level: "perceiver" (PerAct's, model/policy.py) or "unet"
+    # (C2F-ARM's 3D U-Net, model/unet.py)
+    c2f_networks: tuple[str, ...] = ("perceiver", "perceiver")
     # --- virtual views (policy "views", model/views.py): the points rendered orthographically onto
     # these faces of the bounds' cube, view_size pixels a side (the action resolution: the bounds'
     # side / view_size), read as patches of view_patch^2 pixels.
@@ -150,6 +154,11 @@ class ModelConfig:
             raise ValueError(
                 f"c2f_extent must be in (0, 1] metres and c2f_focus_noise >= 0, got "
                 f"{self.c2f_extent}, {self.c2f_focus_noise}"
+            )
+        if len(self.c2f_networks) != 2 or set(self.c2f_networks) - set(C2F_NETWORKS):
+            raise ValueError(
+                f"c2f_networks must name the coarse and the fine level's network, each one of "
+                f"{C2F_NETWORKS}, got {self.c2f_networks}"
             )
         if self.policy == "c2f":  # the fine grid must hold the target wherever the noisy focus puts it
             coarse = (
