@@ -1,8 +1,9 @@
 """Coarse-to-fine voxels (C2F-ARM's idea): a coarse grid over the whole scene chooses where to look,
 a second grid of the same size zoomed around that choice places the action within it.
 
-Both levels are PerAct's voxel Perceiver IO (model/policy.py `VoxelLevel`, weights of their own),
-each conditioned on the words and the skill code (FiLM and context tokens). The coarse grid spans
+Each level is PerAct's voxel Perceiver IO (model/policy.py `VoxelLevel`) or C2F-ARM's 3D U-Net
+(model/unet.py `UNetLevel`), as `c2f_networks` says, with weights of its own, each conditioned on
+the words and the skill code (FiLM and context tokens). The coarse grid spans
 the scene bounds in `c2f_voxels`^3 cells; the fine grid spans `c2f_extent` metres a side around
 the focus, in as many cells (the action resolution: `c2f_extent / c2f_voxels`). The fine level's
 points are given relative to its corner, in units of its extent, so it reads every crop alike.

@@ -1,5 +1,7 @@
 """A tiny scene of points and targets for the bottom-level tests of every tier (model/bottom.py)."""
 
+from dataclasses import replace
+
 import torch
 
 from model.config import CONFIGS
@@ -8,6 +10,8 @@ from model.network import bottom_level_of
 DESIGNS = {
     "perceiver": CONFIGS["tiny"].model,
     "c2f": CONFIGS["tiny-c2f"].model,
+    # C2F-ARM's 3D U-Net at the coarse level, the Perceiver at the fine (model/unet.py)
+    "c2f-unet": replace(CONFIGS["tiny-c2f"].model, c2f_networks=("unet", "perceiver")),
     "views": CONFIGS["tiny-views"].model,
 }
 CFG = DESIGNS["perceiver"]

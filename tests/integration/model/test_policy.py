@@ -15,7 +15,8 @@ from tests.support.policy_inputs import (
 )
 
 
-@pytest.mark.parametrize("design", DESIGNS)
+# c2f-unet's fine level is c2f's (tested there); its own part, the U-Net coarse level, has its test below
+@pytest.mark.parametrize("design", ["perceiver", "c2f", "views"])
 def test_a_tiny_policy_overfits_one_batch(design):
     cfg = replace(DESIGNS[design], dropout=0.0)
     policy = make_policy(cfg)
@@ -47,8 +48,33 @@ def test_a_tiny_policy_overfits_one_batch(design):
         * out["translation_cell"]
     )
     # c2f learns from crops jittered by up to a coarse cell: after 200 steps, within one fine cell
-    slack = out["translation_cell"] if design == "c2f" else torch.zeros_like(chosen)
+    slack = out["translation_cell"] if design.startswith("c2f") else torch.zeros_like(chosen)
     assert ((chosen - best).abs() <= slack + 1e-4).all(), (chosen, best)
+
+
+def test_the_u_net_coarse_level_overfits_one_batch_and_centres_the_fine_grid_on_the_target():
+    cfg = replace(DESIGNS["c2f-unet"], dropout=0.0)
+    policy = make_policy(cfg)
+    inputs, targets = make_inputs(), make_targets()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    first = None
+    for _ in range(100):
+        result, _ = policy.loss(policy(**inputs, focus=targets["position"]), targets)
+        first = first or result["translation_coarse"].item()
+        if result["translation_coarse"].item() < 0.05 * first:
+            break
+        optimizer.zero_grad()
+        result["total"].backward()
+        optimizer.step()
+    assert result["translation_coarse"].item() < 0.05 * first, (first, result["translation_coarse"].item())
+    with torch.no_grad():  # acting, the fine grid is centred on the coarse cell that holds the target
+        out = policy.eval()(**inputs)
+    coarse_cell = out["coarse_cell"]
+    centre = out["translation_low"] + cfg.c2f_extent / 2
+    assert ((centre - targets["position"]).abs() <= coarse_cell / 2 + 1e-5).all(), (
+        centre,
+        targets["position"],
+    )
 
 
 def test_the_perceiver_overfits_with_the_cheap_final_conv_too():

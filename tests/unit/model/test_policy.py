@@ -33,7 +33,15 @@ def ablation(name, design="perceiver"):
         CONFIGS["tiny"].with_ablation(name).model,
         **{
             k: getattr(DESIGNS[design], k)
-            for k in ("policy", "c2f_voxels", "c2f_patch", "c2f_extent", "view_size", "view_patch")
+            for k in (
+                "policy",
+                "c2f_voxels",
+                "c2f_patch",
+                "c2f_extent",
+                "c2f_networks",
+                "view_size",
+                "view_patch",
+            )
         },
     )
 
@@ -234,11 +242,10 @@ def test_snap_maps_a_known_point_to_itself_within_half_a_fine_cell_and_the_heatm
     with torch.no_grad():
         cell = policy(**inputs)["translation_cell"][0]
     assert ((snapped - points).abs() <= cell / 2 + 1e-6).all()
-    if (
-        design != "c2f"
-    ):  # (the fine grid moves with the coarse cell: a fine centre may fall in the next one's)
+    # (the fine grid moves with the coarse cell: a fine centre may fall in the next one's)
+    if not design.startswith("c2f"):
         assert torch.allclose(policy.snap(snapped), snapped, atol=1e-6)  # a cell centre is its own snap
-    fine = {"perceiver": 1.0 / 20, "c2f": 0.4 / 8, "views": 1.0 / 20}[design]
+    fine = {"perceiver": 1.0 / 20, "c2f": 0.4 / 8, "c2f-unet": 0.4 / 8, "views": 1.0 / 20}[design]
     assert cell.tolist() == pytest.approx([fine] * 3)
 
 
@@ -299,6 +306,10 @@ def test_a_setting_of_one_design_that_another_lacks_is_a_clear_error():
         replace(DESIGNS["c2f"], c2f_extent=0.2).validate()
     with pytest.raises(ValueError, match="views must be distinct names"):
         replace(DESIGNS["views"], views=("top", "under")).validate()
+    with pytest.raises(ValueError, match="c2f_networks must name the coarse and the fine"):
+        replace(DESIGNS["c2f"], c2f_networks=("unet", "resnet")).validate()
+    with pytest.raises(ValueError, match="a U-Net level of 10\\^3 needs a side divisible by 4"):
+        make_policy(replace(DESIGNS["c2f-unet"], c2f_voxels=10, c2f_patch=5))
 
 
 def test_the_module_level_losses_read_a_flat_translation_target():
