@@ -68,11 +68,14 @@ table1-c2f: install
 # minutes, each snapshot evaluated once on 10 selection episodes a task (collisions ignored). Resumes.
 CURVE := --data runs/recipe-default/demos --minutes 180 --snapshot-minutes 20,60,180 --resume
 # steps sized so each design's cosine ends near 180 minutes at its measured step time (0.42 and 0.44 s), a little past it
+# (the U-Net run keeps c2f's schedule, so the two compare step for step; at 0.54 s a step it ends past 180 minutes)
 efficiency: install
 	$(BIN)/experact collect --tasks all --demos 10 --out runs/recipe-default/demos --workers 2
 	$(BIN)/experact train --config views:steps=26500 $(CURVE) --out runs/curve/views
 	$(BIN)/experact train --config c2f:steps=25000 $(CURVE) --out runs/curve/c2f
-	$(BIN)/experact efficiency --run views=runs/curve/views --run c2f=runs/curve/c2f --out docs/efficiency
+	$(BIN)/experact train --config c2f:steps=25000:c2f_networks=unet/perceiver $(CURVE) --out runs/curve/c2f-unet
+	$(BIN)/experact efficiency --run views=runs/curve/views --run c2f=runs/curve/c2f --run c2f-unet=runs/curve/c2f-unet \
+		--out docs/efficiency
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
