@@ -15,23 +15,30 @@ from tests.support.policy_inputs import (
 )
 
 
+def train_until(policy, inputs, targets, key, fraction, steps, focus=None):
+    """Adam on one batch until the loss `key` is under `fraction` of its first value or `steps` run
+    out: (the first losses as floats, the last losses)."""
+    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    start = None
+    for _ in range(steps):
+        result, _ = policy.loss(policy(**inputs, focus=focus), targets)
+        start = start or {name: value.item() for name, value in result.items()}
+        if result[key].item() < fraction * start[key]:
+            break
+        optimizer.zero_grad()
+        result["total"].backward()
+        optimizer.step()
+    return start, result
+
+
 # c2f-unet's fine level is c2f's (tested there); its own part, the U-Net coarse level, has its test below
 @pytest.mark.parametrize("design", ["perceiver", "c2f", "views"])
 def test_a_tiny_policy_overfits_one_batch(design):
     cfg = replace(DESIGNS[design], dropout=0.0)
     policy = make_policy(cfg)
     inputs, targets = make_inputs(), make_targets()
-    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
-    first = total = None
-    for _ in range(200):
-        result, _ = policy.loss(policy(**inputs, focus=targets["position"]), targets)
-        if first is None:
-            first, total = result["translation"].item(), result["total"].item()
-        if result["translation"].item() < 0.1 * first:
-            break
-        optimizer.zero_grad()
-        result["total"].backward()
-        optimizer.step()
+    start, result = train_until(policy, inputs, targets, "translation", 0.1, 200, focus=targets["position"])
+    first, total = start["translation"], start["total"]
     assert result["translation"].item() < 0.1 * first, (first, result["translation"].item())
     assert result["total"].item() < total  # the other heads learn along
     with torch.no_grad():  # and at inference, looking where it chose, it puts the action in the target's cell
@@ -48,7 +55,7 @@ def test_a_tiny_policy_overfits_one_batch(design):
         * out["translation_cell"]
     )
     # c2f learns from crops jittered by up to a coarse cell: after 200 steps, within one fine cell
-    slack = out["translation_cell"] if design.startswith("c2f") else torch.zeros_like(chosen)
+    slack = out["translation_cell"] if design == "c2f" else torch.zeros_like(chosen)
     assert ((chosen - best).abs() <= slack + 1e-4).all(), (chosen, best)
 
 
@@ -56,16 +63,10 @@ def test_the_u_net_coarse_level_overfits_one_batch_and_centres_the_fine_grid_on_
     cfg = replace(DESIGNS["c2f-unet"], dropout=0.0)
     policy = make_policy(cfg)
     inputs, targets = make_inputs(), make_targets()
-    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
-    first = None
-    for _ in range(100):
-        result, _ = policy.loss(policy(**inputs, focus=targets["position"]), targets)
-        first = first or result["translation_coarse"].item()
-        if result["translation_coarse"].item() < 0.05 * first:
-            break
-        optimizer.zero_grad()
-        result["total"].backward()
-        optimizer.step()
+    start, result = train_until(
+        policy, inputs, targets, "translation_coarse", 0.05, 100, focus=targets["position"]
+    )
+    first = start["translation_coarse"]
     assert result["translation_coarse"].item() < 0.05 * first, (first, result["translation_coarse"].item())
     with torch.no_grad():  # acting, the fine grid is centred on the coarse cell that holds the target
         out = policy.eval()(**inputs)
@@ -80,17 +81,8 @@ def test_the_u_net_coarse_level_overfits_one_batch_and_centres_the_fine_grid_on_
 def test_the_perceiver_overfits_with_the_cheap_final_conv_too():
     policy = make_policy(replace(CFG, dropout=0.0, final_conv_kernel=1))
     inputs, targets = make_inputs(), make_targets()
-    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
-    first = None
-    for _ in range(150):
-        result, _ = policy.loss(policy(**inputs), targets)
-        first = first or result["translation"].item()
-        if result["translation"].item() < 0.1 * first:
-            break
-        optimizer.zero_grad()
-        result["total"].backward()
-        optimizer.step()
-    assert result["translation"].item() < 0.1 * first
+    start, result = train_until(policy, inputs, targets, "translation", 0.1, 150)
+    assert result["translation"].item() < 0.1 * start["translation"]
 
 
 def test_hover_head_learns_how_high_above_the_voxel_to_act():
