@@ -52,7 +52,7 @@ class CoarseToFinePolicy(BottomLevel):
             for network in cfg.c2f_networks
         )
         self.spatial_softmax = SpatialSoftmax3D(size)
-        self.heads = ActionHeads(feat * 5 + 2 * dim + feat, feat, cfg.rotation_bins)
+        self.heads = ActionHeads(feat * 5 + 2 * dim + feat, feat, cfg.rotation_bins, cfg.hover_classes)
 
     def forward(
         self,

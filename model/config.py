@@ -15,6 +15,7 @@ from sim.geometry import SCENE_BOUNDS
 # (model/policy.py), coarse-to-fine voxel grids (model/c2f.py), virtual orthographic views
 # (model/views.py); and the plain image behaviour-cloning baseline of Table 1 (model/bc.py).
 POLICIES = ("perceiver", "c2f", "views", "image_bc")
+HOVER_POLICIES = ("perceiver", "c2f")  # the bottom levels with a hover head (ModelConfig.hover_heights)
 POLICY_NAMES = {
     "perceiver": "Perceiver over one voxel grid",
     "c2f": "coarse-to-fine voxels",
@@ -61,6 +62,10 @@ class ModelConfig:
     # that next keyframe's position (the heatmap) plus a class "hover this high" (a head beside the
     # gripper's); the agent acts on that position raised by the predicted height. () = off (PerAct).
     hover_heights: tuple[float, ...] = ()
+    # Also a keyframe straight above the one before it by one of those heights (the expert's lift off
+    # its grasp): learned as that earlier keyframe's position (where the gripper holds the object)
+    # plus the height's class. Off: PerAct's and the Perceiver agents'.
+    hover_above_previous: bool = False
     # --- coarse-to-fine voxels (policy "c2f", model/c2f.py): two grids of c2f_voxels^3, the coarse
     # over the bounds, the fine c2f_extent metres a side around the coarse choice (its cells are the
     # action resolution); in training the fine grid's focus is the target moved by up to
@@ -112,6 +117,11 @@ class ModelConfig:
         return self.voxels_per_side // self.patch_size
 
     @property
+    def hover_classes(self) -> int:
+        """Classes of the hover head: "not at all" and each of `hover_heights`; 0 = no head."""
+        return len(self.hover_heights) + 1 if self.hover_heights else 0
+
+    @property
     def language_tokens(self) -> int:
         """Tokens an instruction is read as: the encoders' shared context length."""
         return LANGUAGE_TOKENS
@@ -146,8 +156,12 @@ class ModelConfig:
             raise ValueError(f"unknown policy {self.policy!r}; choose from {POLICIES}")
         if self.policy == "image_bc" and self.use_skill:
             raise ValueError("the image_bc baseline has no skill level: set use_skill off")
-        if self.hover_heights and self.policy != "perceiver":
-            raise ValueError(f"hover_heights is a head of the perceiver bottom level, not of {self.policy!r}")
+        if self.hover_heights and self.policy not in HOVER_POLICIES:
+            raise ValueError(
+                f"hover_heights is a head of the {' and '.join(HOVER_POLICIES)} bottom levels, not of {self.policy!r}"
+            )
+        if self.hover_above_previous and not self.hover_heights:
+            raise ValueError("hover_above_previous needs hover_heights (the heights it may hover at)")
         if self.c2f_voxels % self.c2f_patch:
             raise ValueError(f"c2f_voxels {self.c2f_voxels} must be a multiple of c2f_patch {self.c2f_patch}")
         if not 0 < self.c2f_extent <= 1.0 or not 0 <= self.c2f_focus_noise:

@@ -136,12 +136,7 @@ class PerceiverPolicy(BottomLevel):
         # latent and the proprioception: from the pooled voxel features alone a small model could not
         # tell the gripper and collision targets apart. "hover this high above the heatmap's voxel"
         # (class 0: not at all) is read from the same hidden features.
-        self.heads = ActionHeads(
-            feat * 4 + dim + feat,
-            feat,
-            cfg.rotation_bins,
-            len(cfg.hover_heights) + 1 if cfg.hover_heights else 0,
-        )
+        self.heads = ActionHeads(feat * 4 + dim + feat, feat, cfg.rotation_bins, cfg.hover_classes)
 
     def forward(
         self,

@@ -85,18 +85,21 @@ def test_the_perceiver_overfits_with_the_cheap_final_conv_too():
     assert result["translation"].item() < 0.1 * start["translation"]
 
 
-def test_hover_head_learns_how_high_above_the_voxel_to_act():
-    policy = make_policy(replace(CFG, dropout=0.0, hover_heights=(0.08, 0.12)))
-    inputs, targets = make_inputs(), make_targets()
-    assert policy(**inputs)["hover"].shape == (B, 3)  # none, 8 cm, 12 cm
+@pytest.mark.parametrize("design", ["perceiver", "c2f"])
+def test_hover_head_learns_how_high_above_the_voxel_to_act(design):
+    cfg = replace(DESIGNS[design], dropout=0.0, hover_heights=(0.08, 0.12))
+    policy = make_policy(cfg)
+    inputs, targets = make_inputs(cfg), make_targets(cfg)
+    focus = targets["position"] if design == "c2f" else None
+    assert policy(**inputs, focus=focus)["hover"].shape == (B, 3)  # none, 8 cm, 12 cm
     targets["hover"] = torch.tensor([2, 0])
     optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
     for _ in range(60):
-        result, _ = policy.loss(policy(**inputs), targets)
+        result, _ = policy.loss(policy(**inputs, focus=focus), targets)
         optimizer.zero_grad()
         result["total"].backward()
         optimizer.step()
-    assert torch.equal(policy(**inputs)["hover"].argmax(-1), targets["hover"])
+    assert torch.equal(policy(**inputs, focus=focus)["hover"].argmax(-1), targets["hover"])
     assert result["hover"].item() < 0.1
     with pytest.raises(ValueError, match="target 'hover'"):
         policy.loss(policy(**inputs), make_targets())
