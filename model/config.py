@@ -62,10 +62,6 @@ class ModelConfig:
     # that next keyframe's position (the heatmap) plus a class "hover this high" (a head beside the
     # gripper's); the agent acts on that position raised by the predicted height. () = off (PerAct).
     hover_heights: tuple[float, ...] = ()
-    # Also a keyframe straight above the one before it by one of those heights (the expert's lift off
-    # its grasp): learned as that earlier keyframe's position (where the gripper holds the object)
-    # plus the height's class. Off: PerAct's and the Perceiver agents'.
-    hover_above_previous: bool = False
     # --- coarse-to-fine voxels (policy "c2f", model/c2f.py): two grids of c2f_voxels^3, the coarse
     # over the bounds, the fine c2f_extent metres a side around the coarse choice (its cells are the
     # action resolution); in training the fine grid's focus is the target moved by up to
@@ -160,8 +156,6 @@ class ModelConfig:
             raise ValueError(
                 f"hover_heights is a head of the {' and '.join(HOVER_POLICIES)} bottom levels, not of {self.policy!r}"
             )
-        if self.hover_above_previous and not self.hover_heights:
-            raise ValueError("hover_above_previous needs hover_heights (the heights it may hover at)")
         if self.c2f_voxels % self.c2f_patch:
             raise ValueError(f"c2f_voxels {self.c2f_voxels} must be a multiple of c2f_patch {self.c2f_patch}")
         if not 0 < self.c2f_extent <= 1.0 or not 0 <= self.c2f_focus_noise:
@@ -231,6 +225,7 @@ class TrainConfig:
 # the setting needs the code at its tag.
 PRUNED_AT = "lab/before-prune-48 (commit d68176b)"
 PRUNED_AT_50 = "lab/before-prune-50 (commit d65fdac)"
+HOVER_ABOVE_PREVIOUS_AT = "lab/hover-above-previous (commit 5f53f70)"
 REMOVED = {
     "ModelConfig": {
         **{
@@ -248,6 +243,7 @@ REMOVED = {
         },
         "skill_timestep_dropout": (0.0, PRUNED_AT_50),
         "language_tokens": (77, PRUNED_AT_50),
+        "hover_above_previous": (False, HOVER_ABOVE_PREVIOUS_AT),
     },
     "TrainConfig": {
         name: (off, PRUNED_AT)

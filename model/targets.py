@@ -108,21 +108,17 @@ HOVER_TOLERANCE_M = 0.01  # how straight above, and how close to a listed height
 UP = np.array([0.0, 0.0, 1.0])
 
 
-def hover_target(position, following, heights: tuple[float, ...], preceding=None) -> tuple[np.ndarray, int]:
+def hover_target(position, following, heights: tuple[float, ...]) -> tuple[np.ndarray, int]:
     """A keyframe's translation target for a model with hover heights (`ModelConfig.hover_heights`).
 
     A keyframe straight above the `following` one (within 1 cm across) by one of `heights` (within
     1 cm), as the expert's approach above its grasp and its carry above its place, is learned as
-    the following keyframe's position and the class 1 + that height's index; failing that, one
-    straight above the `preceding` keyframe (given when `ModelConfig.hover_above_previous`: the
-    expert's lift off its grasp) likewise as the preceding one's; any other as its own position
-    and class 0. `following` or `preceding` None: there is none.
+    the following keyframe's position and the class 1 + that height's index; any other (or the
+    last, `following` None) as its own position and class 0.
     """
     position = np.asarray(position, dtype=float)
-    for anchor in (following, preceding):
-        if anchor is None or not len(heights):
-            continue
-        below = np.asarray(anchor, dtype=float)
+    if following is not None and len(heights):
+        below = np.asarray(following, dtype=float)
         offset = position - below
         along = float(offset @ UP)
         across = np.linalg.norm(offset - along * UP)

@@ -66,15 +66,9 @@ def make_batch(
         action = demo.keyframe_action(transition.target)
         position = action.position
         if cfg.hover_heights:  # a hover keyframe: the heatmap learns the keyframe below it
-            t = transition.timestep
-            following = demo.keyframes[t + 1 : t + 2]
-            after = demo.keyframe_action(following[0]).position if following else None
-            before = (
-                demo.keyframe_action(demo.keyframes[t - 1]).position
-                if cfg.hover_above_previous and t > 0
-                else None
-            )
-            position, hover = hover_target(action.position, after, cfg.hover_heights, before)
+            following = demo.keyframes[transition.timestep + 1 : transition.timestep + 2]
+            below = demo.keyframe_action(following[0]).position if following else None
+            position, hover = hover_target(action.position, below, cfg.hover_heights)
             hovers.append(hover)
         positions.append(position)
         quaternions.append(action.quaternion)

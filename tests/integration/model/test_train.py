@@ -570,25 +570,6 @@ def test_hover_keyframes_are_learned_as_the_keyframe_below_and_acted_on_raised(d
     assert len(evaluate(agent.net, dataset, agent.config, encoder)["position_error"]) == len(dataset)
 
 
-def test_a_lift_is_learned_as_the_grasp_below_it_with_hover_above_previous(demos, encoder):
-    # meat_off_grill's expert lifts the meat 14 cm straight up from its grasp
-    config = get_config("tiny-c2f:hover_heights=0.12/0.14:hover_above_previous=true")
-    dataset = DemoDataset(demos, demo_augmentation=False)
-    _, targets = make_batch(
-        dataset, list(range(len(dataset))), np.random.default_rng(0), config, encoder, augment=False
-    )
-    lifts = 0
-    for i, transition in enumerate(dataset.transitions):
-        demo = dataset.demos[transition.demo]
-        if demo.steps[transition.target]["phase"] != "lift":
-            continue
-        grasp = demo.keyframe_action(demo.keyframes[transition.timestep - 1]).position
-        assert targets["position"][i].tolist() == pytest.approx(list(grasp), abs=1e-6)
-        assert int(targets["hover"][i]) == 2
-        lifts += 1
-    assert lifts > 0
-
-
 @pytest.mark.parametrize("name", ["tiny-c2f", "tiny-views"])
 def test_each_bottom_level_trains_and_acts_behind_the_same_agent(name, demos, encoder, tmp_path):
     config = replace(

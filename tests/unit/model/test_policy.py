@@ -302,8 +302,6 @@ def test_an_unsupported_final_conv_kernel_is_a_clear_error():
 def test_a_setting_of_one_design_that_another_lacks_is_a_clear_error():
     with pytest.raises(ValueError, match="hover_heights is a head of the perceiver and c2f bottom levels"):
         replace(DESIGNS["views"], hover_heights=(0.1,)).validate()
-    with pytest.raises(ValueError, match="hover_above_previous needs hover_heights"):
-        replace(DESIGNS["c2f"], hover_above_previous=True).validate()
     with pytest.raises(ValueError, match="must stay inside half the fine grid"):
         replace(DESIGNS["c2f"], c2f_extent=0.2).validate()
     with pytest.raises(ValueError, match="views must be distinct names"):

@@ -79,21 +79,13 @@ def test_fine_heatmap_of_a_scene_and_its_half_voxel_shift_finds_the_half_voxel_a
     ) / 2
 
 
-def test_a_hover_keyframe_is_learned_as_the_keyframe_below_it_the_following_first():
+def test_a_hover_keyframe_is_learned_as_the_keyframe_below_it():
     grasp, heights = np.array([0.2, 0.1, 0.8]), (0.1, 0.15)
-    approach, lift = grasp + [0.0, 0.0, 0.1], grasp + [0.004, 0.0, 0.152]
-    position, hover = hover_target(approach, grasp, heights)
-    assert np.allclose(position, grasp) and hover == 1
-    # a lift above the keyframe before it: only when that one is given (hover_above_previous)
-    assert hover_target(lift, grasp + [0.2, 0.0, 0.0], heights)[1] == 0
-    position, hover = hover_target(lift, grasp + [0.2, 0.0, 0.0], heights, preceding=grasp)
+    position, hover = hover_target(grasp + [0.004, 0.0, 0.152], grasp, heights)
     assert np.allclose(position, grasp) and hover == 2
-    # above both: the following keyframe is the anchor
-    position, hover = hover_target(approach, grasp, heights, preceding=grasp - [0.0, 0.0, 0.05])
-    assert np.allclose(position, grasp) and hover == 1
-    # not straight above (2 cm aside), or at no listed height: its own position, class 0
-    for off in ([0.02, 0.0, 0.1], [0.0, 0.0, 0.125]):
-        position, hover = hover_target(grasp + off, grasp, heights, preceding=grasp)
+    # not straight above (2 cm aside), at no listed height, or the last keyframe: its own position, class 0
+    for off, following in (([0.02, 0.0, 0.1], grasp), ([0.0, 0.0, 0.125], grasp), ([0.0, 0.0, 0.1], None)):
+        position, hover = hover_target(grasp + off, following, heights)
         assert np.allclose(position, grasp + off) and hover == 0
 
 
