@@ -93,12 +93,7 @@ def test_hover_head_learns_how_high_above_the_voxel_to_act(design):
     focus = targets["position"] if design == "c2f" else None
     assert policy(**inputs, focus=focus)["hover"].shape == (B, 3)  # none, 8 cm, 12 cm
     targets["hover"] = torch.tensor([2, 0])
-    optimizer = torch.optim.Adam(policy.parameters(), lr=2e-3)
-    for _ in range(60):
-        result, _ = policy.loss(policy(**inputs, focus=focus), targets)
-        optimizer.zero_grad()
-        result["total"].backward()
-        optimizer.step()
+    _, result = train_until(policy, inputs, targets, "hover", 0.0, 60, focus=focus)  # all 60 steps
     assert torch.equal(policy(**inputs, focus=focus)["hover"].argmax(-1), targets["hover"])
     assert result["hover"].item() < 0.1
     with pytest.raises(ValueError, match="target 'hover'"):
