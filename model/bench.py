@@ -34,7 +34,10 @@ def _median_ms(fn, repeats: int) -> tuple[float, list[float]]:
 
 
 def _repeat_batch(batch: Batch, size: int) -> Batch:
-    return Batch(**{name: torch.cat([value] * size) for name, value in vars(batch).items()})
+    """One sample's batch repeated `size` times (the fields a sample lacks stay None)."""
+    return Batch(
+        **{name: None if value is None else torch.cat([value] * size) for name, value in vars(batch).items()}
+    )
 
 
 def measure(name: str, repeats: int = 10, train_steps: int = 3, batch_size: int | None = None) -> dict:
