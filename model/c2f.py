@@ -17,8 +17,6 @@ chosen one at inference), its pooled features, both levels' mean latents and the
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
-from einops import rearrange
 from torch import nn
 
 from model.bottom import BottomLevel, target_positions
@@ -26,7 +24,7 @@ from model.config import ModelConfig
 from model.inputs import PROPRIO_DIM
 from model.layers import ActionHeads, Conditioning, act
 from model.policy import SpatialSoftmax3D, VoxelLevel, accuracy
-from model.targets import cell_centres, flat_index, flat_to_grid, grid_cells
+from model.targets import cell_centres, flat_index, flat_to_grid, grid_cells, heatmap_loss
 from model.unet import UNetLevel
 from model.voxel import Voxelizer
 
@@ -124,7 +122,8 @@ class CoarseToFinePolicy(BottomLevel):
 
     def loss(self, outputs: dict, targets: dict) -> tuple[dict, dict]:
         """Cross-entropy over each level's cells (the fine level's target is always inside its crop
-        in training: the focus is within one coarse cell of it) and the heads'."""
+        in training: the focus is within one coarse cell of it; one cell or a Gaussian over them,
+        `c2f_target_sigma`) and the heads'."""
         size = self.cfg.c2f_voxels
         position = target_positions(targets, outputs["translation"].shape[0])
         coarse_flat = flat_index(
@@ -133,12 +132,17 @@ class CoarseToFinePolicy(BottomLevel):
         fine_flat = flat_index(
             grid_cells(position, outputs["translation_low"], outputs["translation_cell"], size), size
         )
+        sigma = self.cfg.c2f_target_sigma
         result = {
-            "translation_coarse": F.cross_entropy(
-                rearrange(outputs["coarse"], "b x y z -> b (x y z)"), coarse_flat
+            "translation_coarse": heatmap_loss(
+                outputs["coarse"], position, outputs["coarse_low"], outputs["coarse_cell"], sigma
             ),
-            "translation": F.cross_entropy(
-                rearrange(outputs["translation"], "b x y z -> b (x y z)"), fine_flat
+            "translation": heatmap_loss(
+                outputs["translation"],
+                position,
+                outputs["translation_low"],
+                outputs["translation_cell"],
+                sigma,
             ),
             **ActionHeads.losses(outputs, targets),
         }

@@ -74,6 +74,10 @@ class ModelConfig:
     # the network at the coarse and the fine level: "perceiver" (PerAct's, model/policy.py) or "unet"
     # (C2F-ARM's 3D U-Net, model/unet.py)
     c2f_networks: tuple[str, ...] = ("perceiver", "perceiver")
+    # The spread of each level's translation target, in its cells: a Gaussian over the cell
+    # centres around the target (cut at 3 sigma, RVT's heatmap targets) in place of the one cell
+    # holding it, so a neighbour of the right cell costs less than a far one. 0 = one cell (PerAct).
+    c2f_target_sigma: float = 0.0
     # --- virtual views (policy "views", model/views.py): the points rendered orthographically onto
     # these faces of the bounds' cube, view_size pixels a side (the action resolution: the bounds'
     # side / view_size), read as patches of view_patch^2 pixels.
@@ -170,6 +174,8 @@ class ModelConfig:
             raise ValueError(
                 f"hover_heights is a head of the {' and '.join(HOVER_POLICIES)} bottom levels, not of {self.policy!r}"
             )
+        if self.c2f_target_sigma < 0:
+            raise ValueError(f"c2f_target_sigma must be >= 0 cells, got {self.c2f_target_sigma}")
         if self.c2f_voxels % self.c2f_patch:
             raise ValueError(f"c2f_voxels {self.c2f_voxels} must be a multiple of c2f_patch {self.c2f_patch}")
         if not 0 < self.c2f_extent <= 1.0 or not 0 <= self.c2f_focus_noise:
