@@ -222,7 +222,8 @@ def curves(
 @app.command()
 def compare(
     evaluations: list[Path] = typer.Argument(
-        ..., help="Folders written by `experact eval` (or their results.json)."
+        ...,
+        help="Folders written by `experact eval` (or their results.json), or episode logs (.jsonl), such as a shipped agent's eval_episodes.jsonl.",
     ),
     label: list[str] = typer.Option(
         None, help="A name per evaluation, in order (default: the folder's name)."
@@ -244,7 +245,9 @@ def compare(
     labels = list(label or [])
     if labels and len(labels) != len(evaluations):
         fail(f"give one --label per evaluation: {len(labels)} labels for {len(evaluations)} evaluations")
-    labels = labels or [(path.parent if path.suffix == ".json" else path).name for path in evaluations]
+    labels = labels or [
+        (path.parent if path.suffix in (".json", ".jsonl") else path).name for path in evaluations
+    ]
     if len(set(labels)) != len(labels):
         fail(f"the evaluations need distinct names, got {labels}: give --label for each")
     try:

@@ -49,10 +49,11 @@ def _decoding_of(spec: AgentSpec, identity: dict | None) -> dict:
     return (spec.decoding or Decoding.from_dict((identity or {}).get("decoding"))).to_dict()
 
 
-def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | None = None) -> dict:
-    tasks = list(dict.fromkeys(r.task for r in results))
+def task_table(results: list[EpisodeResult]) -> dict:
+    """Per task, in the order first met: success, its Wilson interval, failure reasons, stuck
+    episodes, and each episode's seed and outcome."""
     table = {}
-    for task in tasks:
+    for task in dict.fromkeys(r.task for r in results):
         rows = [r for r in results if r.task == task]
         wins = sum(r.success for r in rows)
         low, high = wilson_interval(wins, len(rows))
@@ -71,6 +72,11 @@ def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | No
             # evaluations episode by episode (`experact compare`) when the episode log is gone
             "outcomes": "".join("1" if r.success else "0" for r in rows),
         }
+    return table
+
+
+def summarize(results: list[EpisodeResult], spec: AgentSpec, identity: dict | None = None) -> dict:
+    table = task_table(results)
     return {
         "agent": spec.label(),
         "agent_identity": identity or {},

@@ -18,8 +18,11 @@ from backend.evaluation.paper import PAPER_TABLE1, PAPER_TASKS, ROW_NAMES
 
 
 def load_results(path: str | Path) -> dict:
-    """A summary written by `experact eval`: the file itself, or the folder holding results.json."""
+    """A summary written by `experact eval`: the file itself, or the folder holding results.json; or
+    an episode log (`.jsonl`, such as a shipped agent's eval_episodes.jsonl), summarised here."""
     path = Path(path)
+    if path.suffix == ".jsonl" and path.is_file():
+        return _log_summary(path)
     file = path / "results.json" if path.is_dir() else path
     if not file.is_file():
         raise FileNotFoundError(
@@ -37,14 +40,30 @@ def load_results(path: str | Path) -> dict:
     return summary
 
 
+def _log_summary(path: Path) -> dict:
+    from backend.evaluation.rollout import read_episode_log
+    from backend.evaluation.summary import task_table
+
+    results = read_episode_log(path)
+    if not results:
+        raise ValueError(f"{path} holds no episodes")
+    table = task_table(results)
+    return {
+        "tasks": table,
+        "mean": sum(r["success"] for r in table.values()) / len(table),
+        "episodes": len(results),
+        "collisions": "not recorded in an episode log",
+    }
+
+
 def load_episodes(path: str | Path) -> dict[tuple[str, int], bool] | None:
-    """Each episode's outcome as (task, seed) -> success: from the episode log beside a summary
-    (`episodes.jsonl`, written by `experact eval`), else from the summary's own `outcomes` (a kept
-    result without its log), else None."""
+    """Each episode's outcome as (task, seed) -> success: from the episode log itself or the one
+    beside a summary (`episodes.jsonl`, written by `experact eval`), else from the summary's own
+    `outcomes` (a kept result without its log), else None."""
     from backend.evaluation.rollout import read_episode_log
 
     path = Path(path)
-    file = (path if path.is_dir() else path.parent) / "episodes.jsonl"
+    file = path if path.suffix == ".jsonl" else (path if path.is_dir() else path.parent) / "episodes.jsonl"
     if not file.is_file():
         return _recorded_outcomes(load_results(path))
     outcomes = {}

@@ -774,6 +774,24 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
     assert by_outcomes.returncode == 0 and json.loads(by_outcomes.stdout)["paired"] == comparison[
         "paired"
     ] | {"rows": {"kept": paired}}
+    # an episode log alone (as a shipped agent's eval_episodes.jsonl) is an evaluation too, named by its folder
+    from_log = subprocess.run(
+        [
+            EXPERACT,
+            "compare",
+            str(tmp_path / "oracle"),
+            str(tmp_path / "random" / "episodes.jsonl"),
+            "--out",
+            str(png),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert from_log.returncode == 0, from_log.stderr
+    logged = json.loads(from_log.stdout)
+    assert logged["rows"]["random"]["mean"] == 0.0 and logged["paired"]["rows"]["random"] == paired
     older = json.loads((unlogged / "results.json").read_text())
     for row in older["tasks"].values():
         del row["outcomes"]
@@ -798,6 +816,10 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
         ((str(tmp_path / "oracle"), "--label", "a", "--label", "b"), "one --label per evaluation"),
         ((str(tmp_path / "oracle"), "--paper", "teleport"), "no row 'teleport'"),
         ((str(tmp_path / "oracle"), str(broken)), "episodes.jsonl:2: not an episode record"),
+        (
+            (str(tmp_path / "oracle"), str(broken / "episodes.jsonl")),
+            "episodes.jsonl:2: not an episode record",
+        ),
         ((str(tmp_path / "oracle"), str(stale)), "disagree on meat_off_grill's successes"),
     ]:
         refused = subprocess.run(
