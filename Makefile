@@ -57,11 +57,11 @@ table1: install
 	$(BIN)/experact reproduce $(TABLE1) --config cpu:text_encoder=clip-random --rows multi_lang --out runs/table1-random-tower \
 		--keep docs/table1/random-tower
 
-# The same rows on the shipped design (coarse-to-fine voxels), at the same budget, demos and seeds, beside the
-# Perceiver's (docs/table1/c2f). About 5 h on 2 cores; resumes row by row.
+# The same rows on the shipped design (coarse-to-fine voxels, a U-Net coarse level), at the same budget, demos and
+# seeds, beside the Perceiver's (docs/table1/c2f-unet). About 4 h on 2 cores; resumes row by row.
 table1-c2f: install
-	$(BIN)/experact reproduce $(TABLE1) --config c2f --rows obs_only,obs_skill,obs_lang,peract,single_lang,multi_lang \
-		--out runs/table1-c2f --keep docs/table1/c2f
+	$(BIN)/experact reproduce $(TABLE1) --config c2f-unet --rows obs_only,obs_skill,obs_lang,peract,single_lang,multi_lang \
+		--out runs/table1-c2f-unet --keep docs/table1/c2f-unet
 
 # Which bottom level learns most per CPU-hour (docs/benchmarks.md): each design trained alone on the recipe's
 # 80 demos for 180 minutes, a cosine schedule sized to end there, its weights kept after 20, 60 and 180

@@ -8,10 +8,8 @@ steps since the last keyframe, up to the input) are the ones whose codes vote.
 Sampling is task-balanced: a task, then one of its transitions, uniformly; optionally a fixed
 fraction of the samples is drawn from the decision transitions only (inputs at the start or at
 a keyframe: what the agent acts from in closed loop), which demo augmentation's in-between
-inputs otherwise outnumber (meat_off_grill: 7 of 17, the first one 1 of 17). Paired
-sampling (for demos recorded with `collect --partners`) draws two at a time: a transition and
-one of the same keyframe step in a demo of the same layout under another variation, so a
-batch holds the same scene with two instructions and two targets.
+inputs otherwise outnumber (meat_off_grill: 7 of 17, the first one 1 of 17). Demos recorded
+with `collect --partners` (the same layout under another variation) are sampled as any other.
 """
 
 from __future__ import annotations

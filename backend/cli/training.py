@@ -104,7 +104,9 @@ def train(
 
 @app.command()
 def recipe(
-    name: str = typer.Argument("default", help="Which recipe (backend/evaluation/recipe.py): default, tiny."),
+    name: str = typer.Argument(
+        "default", help="Which recipe (backend/evaluation/recipe.py): default (the shipped agent), c2f, tiny."
+    ),
     out: Path = typer.Option(
         None, help="Working folder (default runs/recipe-NAME); a killed run resumes from it."
     ),

@@ -56,13 +56,14 @@ class Recipe:
 
 
 RECIPES: dict[str, Recipe] = {
-    # The shipped agent's recipe: the coarse-to-fine bottom level, chosen over views on the selection seeds at
-    # 20 and 60 training minutes (docs/lab/bottom-levels.md), on the pretrained text encoder (MiniLM).
+    # The shipped agent's recipe: the coarse-to-fine bottom level with C2F-ARM's 3D U-Net at the coarse
+    # grid, ahead of the Perceiver there on the selection seeds at 20, 60 and 180 training minutes
+    # (docs/lab/bottom-levels.md), on the pretrained text encoder (MiniLM).
     "default": Recipe(
-        stages=(Stage("train", "c2f", 25000),),
+        stages=(Stage("train", "c2f-unet", 25000),),
         decodings=(Decoding("local_mean"), Decoding("argmax")),
-        description="c2f (two 20^3 grids, 1 cm; MiniLM) for 25,000 steps on 80 demos; decoding chosen on the "
-        "selection seeds",
+        description="c2f-unet (two 20^3 grids, 1 cm, a 3D U-Net at the coarse one; MiniLM) for 25,000 steps "
+        "on 80 demos; decoding chosen on the selection seeds",
     ),
     # Minutes, for tests and smoke runs.
     "tiny": Recipe(
@@ -76,14 +77,12 @@ RECIPES: dict[str, Recipe] = {
     ),
 }
 
-
-# The candidate to succeed the default: the same recipe on a 3D U-Net at the coarse grid, ahead of the
-# Perceiver there on the selection seeds at 20 and 60 training minutes (docs/lab/bottom-levels.md).
-RECIPES["c2f-unet"] = replace(
+# The agent shipped before (docs/results.md): the same recipe with the Perceiver at both levels.
+RECIPES["c2f"] = replace(
     RECIPES["default"],
-    stages=(Stage("train", "c2f-unet", 25000),),
-    description="c2f-unet (two 20^3 grids, 1 cm, a 3D U-Net at the coarse one; MiniLM) for 25,000 steps on "
-    "80 demos; decoding chosen on the selection seeds",
+    stages=(Stage("train", "c2f", 25000),),
+    description="c2f (two 20^3 grids, 1 cm; MiniLM) for 25,000 steps on 80 demos; decoding chosen on the "
+    "selection seeds",
 )
 
 
