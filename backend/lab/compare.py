@@ -47,13 +47,8 @@ def _log_summary(path: Path) -> dict:
     results = read_episode_log(path)
     if not results:
         raise ValueError(f"{path} holds no episodes")
-    table = task_table(results)
-    return {
-        "tasks": table,
-        "mean": sum(r["success"] for r in table.values()) / len(table),
-        "episodes": len(results),
-        "collisions": "not recorded in an episode log",
-    }
+    # compare reads the per-task table alone (its means and counts are derived from it)
+    return {"tasks": task_table(results), "collisions": "not recorded in an episode log"}
 
 
 def load_episodes(path: str | Path) -> dict[tuple[str, int], bool] | None:

@@ -765,30 +765,21 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
     for folder in (kept, unlogged, broken, stale):
         folder.mkdir()
         (folder / "results.json").write_bytes((tmp_path / "random" / "results.json").read_bytes())
-    by_outcomes = subprocess.run(
-        [EXPERACT, "compare", str(tmp_path / "oracle"), str(kept), "--out", str(png), "--json"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+
+    def against_oracle(evaluation):
+        return subprocess.run(
+            [EXPERACT, "compare", str(tmp_path / "oracle"), str(evaluation), "--out", str(png), "--json"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+
+    by_outcomes = against_oracle(kept)
     assert by_outcomes.returncode == 0 and json.loads(by_outcomes.stdout)["paired"] == comparison[
         "paired"
     ] | {"rows": {"kept": paired}}
     # an episode log alone (as a shipped agent's eval_episodes.jsonl) is an evaluation too, named by its folder
-    from_log = subprocess.run(
-        [
-            EXPERACT,
-            "compare",
-            str(tmp_path / "oracle"),
-            str(tmp_path / "random" / "episodes.jsonl"),
-            "--out",
-            str(png),
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    from_log = against_oracle(tmp_path / "random" / "episodes.jsonl")
     assert from_log.returncode == 0, from_log.stderr
     logged = json.loads(from_log.stdout)
     assert logged["rows"]["random"]["mean"] == 0.0 and logged["paired"]["rows"]["random"] == paired
@@ -801,12 +792,7 @@ def test_compare_puts_evaluations_side_by_side_beside_the_paper(tmp_path):
     (stale / "episodes.jsonl").write_text(
         "\n".join(line.replace('"success": false', '"success": true') for line in log)
     )
-    alone = subprocess.run(
-        [EXPERACT, "compare", str(tmp_path / "oracle"), str(unlogged), "--out", str(png), "--json"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    alone = against_oracle(unlogged)
     assert alone.returncode == 0 and json.loads(alone.stdout)["paired"] is None
 
     evaluate_cli("oracle", "turn_tap", "other")
