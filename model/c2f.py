@@ -17,6 +17,7 @@ chosen one at inference), its pooled features, both levels' mean latents and the
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from model.bottom import BottomLevel, target_positions
@@ -24,7 +25,7 @@ from model.config import ModelConfig
 from model.inputs import PROPRIO_DIM
 from model.layers import ActionHeads, Conditioning, act
 from model.policy import SpatialSoftmax3D, VoxelLevel, accuracy
-from model.targets import cell_centres, flat_index, flat_to_grid, grid_cells, heatmap_loss
+from model.targets import cell_centres, flat_index, flat_to_grid, grid_cells
 from model.unet import UNetLevel
 from model.voxel import Voxelizer
 
@@ -121,35 +122,26 @@ class CoarseToFinePolicy(BottomLevel):
         }
 
     def loss(self, outputs: dict, targets: dict) -> tuple[dict, dict]:
-        """Cross-entropy over each level's cells (the fine level's target is always inside its crop
-        in training: the focus is within one coarse cell of it; one cell or a Gaussian over them,
-        `c2f_target_sigma`) and the heads'."""
+        """Cross-entropy over each level's cells against the one holding the target (the fine
+        level's target is always inside its crop in training: the focus is within one coarse cell
+        of it) and the heads'."""
         size = self.cfg.c2f_voxels
         position = target_positions(targets, outputs["translation"].shape[0])
-        coarse_flat = flat_index(
-            grid_cells(position, outputs["coarse_low"], outputs["coarse_cell"], size), size
-        )
-        fine_flat = flat_index(
-            grid_cells(position, outputs["translation_low"], outputs["translation_cell"], size), size
-        )
-        sigma = self.cfg.c2f_target_sigma
+        flat = {
+            level: flat_index(
+                grid_cells(position, outputs[f"{level}_low"], outputs[f"{level}_cell"], size), size
+            )
+            for level in ("coarse", "translation")
+        }
         result = {
-            "translation_coarse": heatmap_loss(
-                outputs["coarse"], position, outputs["coarse_low"], outputs["coarse_cell"], sigma
-            ),
-            "translation": heatmap_loss(
-                outputs["translation"],
-                position,
-                outputs["translation_low"],
-                outputs["translation_cell"],
-                sigma,
-            ),
+            "translation_coarse": F.cross_entropy(outputs["coarse"].flatten(1), flat["coarse"]),
+            "translation": F.cross_entropy(outputs["translation"].flatten(1), flat["translation"]),
             **ActionHeads.losses(outputs, targets),
         }
         result["total"] = sum(result.values())
-        coarse_accuracy = float((outputs["coarse"].flatten(1).argmax(1) == coarse_flat).float().mean())
+        coarse_accuracy = float((outputs["coarse"].flatten(1).argmax(1) == flat["coarse"]).float().mean())
         return result, {
-            "translation_accuracy": accuracy(outputs, fine_flat),
+            "translation_accuracy": accuracy(outputs, flat["translation"]),
             "coarse_accuracy": coarse_accuracy,
         }
 

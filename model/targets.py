@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
 from model.voxel import Voxelizer
@@ -58,32 +57,6 @@ def translation_index(voxelizer: Voxelizer, position: torch.Tensor) -> torch.Ten
 def index_to_position(voxelizer: Voxelizer, flat: torch.Tensor) -> torch.Tensor:
     """(B,) flat voxel indices -> (B, 3) voxel-centre world positions."""
     return voxelizer.voxel_centers(flat_to_grid(flat, voxelizer.size))
-
-
-def heatmap_loss(
-    logits: torch.Tensor,
-    positions: torch.Tensor,
-    low: torch.Tensor,
-    cell: torch.Tensor,
-    sigma: float = 0.0,
-) -> torch.Tensor:
-    """Cross-entropy of translation logits (B, D, D, D), on a grid from `low` (B, 3) in steps of
-    `cell` (B, 3), against the target positions (B, 3) metres: the one cell holding each (sigma 0)
-    or a Gaussian of `sigma` cells over the cell centres around it, cut at 3 sigma (RVT). With a
-    Gaussian the loss includes the target's own entropy, so it is not 0 at best."""
-    d = logits.shape[-1]
-    flat_logits = logits.flatten(1)
-    if sigma == 0:
-        return F.cross_entropy(flat_logits, flat_index(grid_cells(positions, low, cell, d), d))
-    steps = torch.arange(d, device=logits.device)
-    centres = torch.stack(torch.meshgrid(steps, steps, steps, indexing="ij"), dim=-1).reshape(-1, 3)
-    offsets = (cell_centres(centres[None], low[:, None], cell[:, None]) - positions[:, None]) / cell[:, None]
-    squared = offsets.pow(2).sum(-1)  # (B, D^3) squared distances in cells
-    weights = torch.exp(-squared / (2 * sigma**2)) * (squared <= (3 * sigma) ** 2)
-    # a target whose Gaussian misses every centre (sigma far below a cell) falls back to its cell
-    fallback = F.one_hot(flat_index(grid_cells(positions, low, cell, d), d), d**3).float()
-    weights = torch.where(weights.sum(-1, keepdim=True) > 0, weights, fallback)
-    return F.cross_entropy(flat_logits, weights / weights.sum(-1, keepdim=True))
 
 
 def local_mean_position(

@@ -164,6 +164,11 @@ def bench_grounding(
     ),
     steps: int = typer.Option(600, min=1, help="Training steps per level."),
     episodes: int = typer.Option(40, min=1, help="Held-out layouts scored per level."),
+    training_layouts: int = typer.Option(
+        0,
+        min=0,
+        help="Also score this many of the training layouts (what the policy fitted; outside the seconds).",
+    ),
     out: Path = typer.Option(
         Path("runs/grounding"), help="Folder for the demos and runs (resumed if there)."
     ),
@@ -189,7 +194,14 @@ def bench_grounding(
     from backend.lab import grounding_levels
 
     report = grounding_levels.run(
-        chosen, out, spec.with_ablation("multi_lang"), demos, episodes, partners, progress=not as_json
+        chosen,
+        out,
+        spec.with_ablation("multi_lang"),
+        demos,
+        episodes,
+        partners,
+        progress=not as_json,
+        training_layouts=training_layouts,
     )
     if as_json:
         print(json.dumps(report, indent=2))
@@ -204,6 +216,18 @@ def bench_grounding(
             f"{row['steps']} steps of "
             f"{row['config']} on {row['text_encoder']}, {row['seconds']:.0f} s"
         )
+        if "training" in row:
+            fitted = row["training"]
+            print(
+                f"  on {fitted['episodes']} of its training layouts: {fitted['accuracy']:.0%} "
+                f"(nearest the named one: {fitted['chose_named']:.0%}"
+                + (
+                    f", on the named block: {fitted['chose_named_block']:.0%}"
+                    if "chose_named_block" in fitted
+                    else ""
+                )
+                + ")"
+            )
 
 
 @bench_app.command("api")

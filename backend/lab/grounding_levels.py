@@ -78,22 +78,24 @@ def collect_level(
     return paths
 
 
-def score(agent, level: str, episodes: int, first_seed: int = EVAL_SEED_BASE, progress: bool = True) -> dict:
-    """The first action on `episodes` held-out layouts, against the expert's keyframe."""
+def score(agent, level: str, episodes: int, held_out: bool = True, progress: bool = True) -> dict:
+    """The first action on `episodes` held-out layouts (or, `held_out` False, the first training
+    layouts: what the policy fitted), against the expert's keyframe."""
     task = LEVELS[level]
+    first_seed = EVAL_SEED_BASE if held_out else 0
     errors, named, on_block = [], [], []
     with TaskEnv(task, image_size=agent.config.model.image_size) as env:
-        for i in tqdm(range(episodes), desc=f"{level}: held out", disable=not progress):
+        desc = f"{level}: {'held out' if held_out else 'training layouts'}"
+        for i in tqdm(range(episodes), desc=desc, disable=not progress):
             seed = first_seed + i
-            observation = env.reset(seed, variation_for(level, seed, True))
+            observation = env.reset(seed, variation_for(level, seed, held_out))
             instruction = env.instructions[i % len(env.instructions)]  # every phrasing in turn
             agent.reset()
             action, _ = agent.act(observation, instruction)
             position = np.asarray(action.position)
             errors.append(float(np.linalg.norm(position - env.task.goal)))
-            candidates = env.task.candidate_goals()  # the named one first
-            chosen = int(np.argmin([np.linalg.norm(position - goal) for goal in candidates]))
-            blocks = env.task.candidate_blocks()
+            blocks, goals = zip(*env.task.candidates())  # the named one first
+            chosen = int(np.argmin([np.linalg.norm(position - goal) for goal in goals]))
             named.append(chosen == 0)
             on_block.append(blocks[chosen] == blocks[0])
     errors = np.asarray(errors)
@@ -121,8 +123,12 @@ def run_level(
     partners: int = 0,
     progress: bool = True,
     encoder=None,
+    training_layouts: int = 0,
 ) -> dict:
-    """Collect, train and score one level; `seconds` is the whole of it, wall clock."""
+    """Collect, train and score one level; `seconds` is the whole of it, wall clock. With
+    `training_layouts`, the first that many training layouts are scored too ("training", outside
+    `seconds`): a policy that misses those has not fitted the task, one that hits them only has
+    not generalised."""
     from model.agent import Agent
     from model.train import train
 
@@ -135,6 +141,9 @@ def run_level(
     trained = time.perf_counter() - start - collected
     agent = Agent.load(run / "checkpoint.pt", encoder=encoder)
     result = score(agent, level, episodes, progress=progress)
+    seconds = round(time.perf_counter() - start, 1)
+    if training_layouts:
+        result["training"] = score(agent, level, min(training_layouts, demos), False, progress)
     return {
         **result,
         "task": LEVELS[level],
@@ -146,17 +155,25 @@ def run_level(
         "text_encoder": agent.encoder.identity.name,
         "collect_seconds": round(collected, 1),
         "train_seconds": round(trained, 1),
-        "seconds": round(time.perf_counter() - start, 1),
+        "seconds": seconds,
     }
 
 
 def run(
-    levels: list[str], out: Path, config, demos: int, episodes: int, partners: int = 0, progress: bool = True
+    levels: list[str],
+    out: Path,
+    config,
+    demos: int,
+    episodes: int,
+    partners: int = 0,
+    progress: bool = True,
+    training_layouts: int = 0,
 ) -> dict:
     from model.text import load_text_encoder
 
     encoder = load_text_encoder(config.model)
     config = replace(config, train=replace(config.train, checkpoint_every=max(50, config.train.steps // 4)))
     return {
-        level: run_level(level, out, config, demos, episodes, partners, progress, encoder) for level in levels
+        level: run_level(level, out, config, demos, episodes, partners, progress, encoder, training_layouts)
+        for level in levels
     }

@@ -26,6 +26,7 @@ TARGET_HALF = 0.04
 BEHIND = BLOCK_HALF * np.sqrt(2) + 0.035  # the relational keyframe's distance from the block's centre
 HOVER = 0.06  # its height above the table
 DONE_RADIUS = 0.02  # the TCP this close to the keyframe counts as there
+OVER_TARGET = 0.1  # push_behind_block's second keyframe: the TCP this far above the named target
 COLOR_PAIRS = list(itertools.permutations(range(len(COLOR_NAMES)), 2))  # (block, target) colour indices
 
 
@@ -57,14 +58,11 @@ class _Blocks(Task):
         pool = [name for name in COLOR_NAMES if name not in exclude]
         return [pool[i] for i in self.rng.choice(len(pool), size=count, replace=False)]
 
-    def candidate_goals(self) -> list[np.ndarray]:
-        """The keyframe for every block (direct) or block and target (relational) the words could
-        name here, `self.goal` first: the bench tells a wrong choice from an imprecise one by it."""
-        raise NotImplementedError
-
-    def candidate_blocks(self) -> list[str]:
-        """The block each of `candidate_goals` is at, in its order (the named one first): the bench
-        tells a wrong block from a wrong side of the right one by it."""
+    def candidates(self) -> list[tuple[str, np.ndarray]]:
+        """(block, keyframe) for every block (direct) or block and target (relational) the words
+        could name here, the named one first (its keyframe `self.goal`): the bench tells a wrong
+        choice from an imprecise one by the keyframes, and a wrong block from a wrong side of the
+        right one by the blocks."""
         raise NotImplementedError
 
     def success(self) -> bool:
@@ -97,11 +95,8 @@ class ReachNamedBlock(_Blocks):
         position, _ = base_pose(self.client, self.blocks[color])
         return position + np.array([0.0, 0.0, BLOCK_HALF + ABOVE])
 
-    def candidate_goals(self) -> list[np.ndarray]:
-        return [self.goal] + [self._above(c) for c in self.blocks if c != self.named]
-
-    def candidate_blocks(self) -> list[str]:
-        return [self.named] + [c for c in self.blocks if c != self.named]
+    def candidates(self) -> list[tuple[str, np.ndarray]]:
+        return [(self.named, self.goal)] + [(c, self._above(c)) for c in self.blocks if c != self.named]
 
     def expert(self):
         _, quat = base_pose(self.client, self.blocks[self.named])
@@ -164,16 +159,36 @@ class ReachBehindBlock(_Blocks):
         heading = float(np.arctan2(-away[1], -away[0]))
         return np.array([*(np.asarray(blocks[block]) + BEHIND * away), TABLE_HEIGHT + HOVER]), heading
 
-    def candidate_goals(self) -> list[np.ndarray]:
+    def candidates(self) -> list[tuple[str, np.ndarray]]:
         named = self.variation_words(self.variation)
-        return [self.goal] + [
-            self._behind(b, t)[0] for b in self.block_colors for t in self.target_colors if (b, t) != named
+        return [(named[0], self.goal)] + [
+            (b, self._behind(b, t)[0])
+            for b in self.block_colors
+            for t in self.target_colors
+            if (b, t) != named
         ]
-
-    def candidate_blocks(self) -> list[str]:
-        named = self.variation_words(self.variation)
-        return [named[0]] + [b for b in self.block_colors for t in self.target_colors if (b, t) != named]
 
     def expert(self):
         quat = quat_down(closest_grasp_yaw(self.heading, 0.0, np.pi))
         yield waypoint("approach", self.goal, quat, True)
+
+
+class PushBehindBlock(ReachBehindBlock):
+    """The relational probe with slide_block_to_color_target's second move: from behind the named
+    block, on to above the named target. The first keyframe is scored as `reach_behind_block`'s;
+    the second puts the named target in the demos, where every one of the eight tasks' demos
+    reaches what its words name."""
+
+    name = "push_behind_block"
+
+    def _over_target(self) -> np.ndarray:
+        _, targets = self.spots
+        return np.array([*targets[self.variation_words(self.variation)[1]], TABLE_HEIGHT + OVER_TARGET])
+
+    def expert(self):
+        quat = quat_down(closest_grasp_yaw(self.heading, 0.0, np.pi))
+        yield waypoint("approach", self.goal, quat, True)
+        yield waypoint("push", self._over_target(), quat, True, ignore_collisions=True)
+
+    def success(self) -> bool:
+        return bool(np.linalg.norm(self.scene.robot.tcp_pose()[0] - self._over_target()) < DONE_RADIUS)

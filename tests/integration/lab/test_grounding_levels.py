@@ -22,8 +22,8 @@ def test_each_probe_is_one_keyframe_that_only_the_named_block_is_a_hit_for(task)
             named = get_task(task).variation_words(variation)
             assert all(word in env.instructions[0] for word in named)
             goal = env.task.goal
-            candidates, at = env.task.candidate_goals(), env.task.candidate_blocks()
-            assert np.array_equal(candidates[0], goal) and len(at) == len(candidates) and at[0] == named[0]
+            at, candidates = zip(*env.task.candidates())
+            assert np.array_equal(candidates[0], goal) and at[0] == named[0]
             # relational: the named block's two sides (one a target) are candidates, each block once a target
             assert at.count(named[0]) == (1 if task == "reach_named_block" else 2)
             blocks = {color: base_pose(env.scene.client, body)[0] for color, body in env.task.blocks.items()}

@@ -10,7 +10,6 @@ from model.targets import (
     bins_to_quaternion,
     fine_heatmap,
     half_voxel_shift,
-    heatmap_loss,
     hover_target,
     index_to_position,
     local_mean_position,
@@ -78,29 +77,6 @@ def test_fine_heatmap_of_a_scene_and_its_half_voxel_shift_finds_the_half_voxel_a
     assert (index_to_position(vox, translation_index(vox, points)) - points).abs().max() > float(
         fine.cell.max()
     ) / 2
-
-
-def test_gaussian_heatmap_targets_forgive_a_neighbour_cell_and_one_cell_targets_do_not():
-    vox = Voxelizer(BOUNDS, 10)
-    target = index_to_position(vox, torch.tensor([(4 * 10 + 4) * 10 + 4]))  # an inner cell's centre
-    low, cell = vox.bounds[:3].expand(1, 3), vox.cell.expand(1, 3)
-
-    def peaked(x: int) -> torch.Tensor:
-        logits = torch.zeros(1, 10, 10, 10)
-        logits[0, x, 4, 4] = 20.0
-        return logits
-
-    on, beside, far = peaked(4), peaked(5), peaked(8)
-    one_cell = [float(heatmap_loss(h, target, low, cell)) for h in (on, beside, far)]
-    assert one_cell[0] < 1e-3 and one_cell[1] == pytest.approx(one_cell[2], rel=1e-4)
-    gaussian = [float(heatmap_loss(h, target, low, cell, sigma=1.0)) for h in (on, beside, far)]
-    assert gaussian[0] < gaussian[1] < gaussian[2]
-    # 3 sigma cuts the Gaussian: a peak 4 cells off gets no more credit than one 5 cells off
-    assert gaussian[2] == pytest.approx(
-        float(heatmap_loss(peaked(9), target, low, cell, sigma=1.0)), rel=1e-4
-    )
-    # far below a cell, the Gaussian is the one cell holding the target
-    assert float(heatmap_loss(on, target, low, cell, sigma=0.01)) == pytest.approx(one_cell[0], abs=1e-4)
 
 
 def test_a_hover_keyframe_is_learned_as_the_keyframe_below_it():
