@@ -73,9 +73,6 @@ class ModelConfig:
     # the network at the coarse and the fine level: "perceiver" (PerAct's, model/policy.py) or "unet"
     # (C2F-ARM's 3D U-Net, model/unet.py)
     c2f_networks: tuple[str, ...] = ("perceiver", "perceiver")
-    # Word keypoints in each U-Net level (model/keypoints.py): this many points the words pick out,
-    # each voxel's offsets from them added to its features before the heatmap. 0 = off.
-    unet_keypoints: int = 0
     # --- virtual views (policy "views", model/views.py): the points rendered orthographically onto
     # these faces of the bounds' cube, view_size pixels a side (the action resolution: the bounds'
     # side / view_size), read as patches of view_patch^2 pixels.
@@ -172,8 +169,6 @@ class ModelConfig:
             raise ValueError(
                 f"hover_heights is a head of the {' and '.join(HOVER_POLICIES)} bottom levels, not of {self.policy!r}"
             )
-        if self.unet_keypoints < 0:
-            raise ValueError(f"unet_keypoints must be >= 0 (0 = off), got {self.unet_keypoints}")
         if self.c2f_voxels % self.c2f_patch:
             raise ValueError(f"c2f_voxels {self.c2f_voxels} must be a multiple of c2f_patch {self.c2f_patch}")
         if not 0 < self.c2f_extent <= 1.0 or not 0 <= self.c2f_focus_noise:
@@ -247,6 +242,7 @@ HOVER_ABOVE_PREVIOUS_AT = "lab/hover-above-previous (commit 5f53f70)"
 UNET_BOTTLENECK_LAYERS_AT = "lab/unet-bottleneck-layers (commit 0e7fa83)"
 C2F_COARSE_FEATURES_AT = "lab/c2f-coarse-features (commit fdef55e)"
 C2F_TARGET_SIGMA_AT = "lab/c2f-target-sigma (commit d035993)"
+WORD_KEYPOINTS_AT = "lab/word-keypoints (commit dccf48d)"
 REMOVED = {
     "ModelConfig": {
         **{
@@ -268,6 +264,7 @@ REMOVED = {
         "unet_bottleneck_layers": (1, UNET_BOTTLENECK_LAYERS_AT),
         "c2f_coarse_features": (False, C2F_COARSE_FEATURES_AT),
         "c2f_target_sigma": (0.0, C2F_TARGET_SIGMA_AT),
+        "unet_keypoints": (0, WORD_KEYPOINTS_AT),
     },
     "TrainConfig": {
         name: (off, PRUNED_AT)

@@ -18,7 +18,7 @@ TASK_NAMES = (
 )
 
 # Probe tasks, not among the eight (nor in "all"): one keyframe each, for `experact bench grounding`.
-PROBE_TASKS = ("reach_named_block", "reach_behind_block", "push_behind_block")
+PROBE_TASKS = ("reach_named_block", "reach_behind_block")
 _MODULES = {**{name: name for name in TASK_NAMES}, **{name: "grounding" for name in PROBE_TASKS}}
 _CLASS_NAMES = {name: "".join(part.capitalize() for part in name.split("_")) for name in _MODULES}
 

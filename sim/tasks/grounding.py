@@ -26,7 +26,6 @@ TARGET_HALF = 0.04
 BEHIND = BLOCK_HALF * np.sqrt(2) + 0.035  # the relational keyframe's distance from the block's centre
 HOVER = 0.06  # its height above the table
 DONE_RADIUS = 0.02  # the TCP this close to the keyframe counts as there
-OVER_TARGET = 0.1  # push_behind_block's second keyframe: the TCP this far above the named target
 COLOR_PAIRS = list(itertools.permutations(range(len(COLOR_NAMES)), 2))  # (block, target) colour indices
 
 
@@ -171,24 +170,3 @@ class ReachBehindBlock(_Blocks):
     def expert(self):
         quat = quat_down(closest_grasp_yaw(self.heading, 0.0, np.pi))
         yield waypoint("approach", self.goal, quat, True)
-
-
-class PushBehindBlock(ReachBehindBlock):
-    """The relational probe with slide_block_to_color_target's second move: from behind the named
-    block, on to above the named target. The first keyframe is scored as `reach_behind_block`'s;
-    the second puts the named target in the demos, where every one of the eight tasks' demos
-    reaches what its words name."""
-
-    name = "push_behind_block"
-
-    def _over_target(self) -> np.ndarray:
-        _, targets = self.spots
-        return np.array([*targets[self.variation_words(self.variation)[1]], TABLE_HEIGHT + OVER_TARGET])
-
-    def expert(self):
-        quat = quat_down(closest_grasp_yaw(self.heading, 0.0, np.pi))
-        yield waypoint("approach", self.goal, quat, True)
-        yield waypoint("push", self._over_target(), quat, True, ignore_collisions=True)
-
-    def success(self) -> bool:
-        return bool(np.linalg.norm(self.scene.robot.tcp_pose()[0] - self._over_target()) < DONE_RADIUS)
