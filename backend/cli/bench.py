@@ -153,16 +153,17 @@ def bench_grounding(
     levels: str = typer.Option("direct,relational", help="Comma-separated levels: direct, relational."),
     config: str = typer.Option(
         None,
-        help="Configuration to train (NAME or NAME:FIELD=VALUE[:...]); default: the shipped recipe's design.",
+        help="Configuration to train at every level (NAME or NAME:FIELD=VALUE[:...]); default: each "
+        "level's measured recipe on the shipped design (docs/lab/grounding.md).",
     ),
-    demos: int = typer.Option(40, min=1, help="Training layouts per level."),
+    demos: int = typer.Option(None, min=1, help="Training layouts per level; default: the level's recipe's."),
     partners: int = typer.Option(
         0,
         min=0,
         help="Per layout, up to this many more demos of the same scene with "
         "another block (or target) named: the words the only difference.",
     ),
-    steps: int = typer.Option(600, min=1, help="Training steps per level."),
+    steps: int = typer.Option(None, min=1, help="Training steps per level; default: the level's recipe's."),
     episodes: int = typer.Option(40, min=1, help="Held-out layouts scored per level."),
     training_layouts: int = typer.Option(
         0,
@@ -177,31 +178,20 @@ def bench_grounding(
     """Can the policy pick its target by the words? Per level (direct: the named block;
     relational: behind the named block, away from the named target), demos are collected, the
     policy trained with the training loop, and the first action scored on held-out layouts: the
-    share within one block (5 cm) of the expert's keyframe, and the seconds it all took."""
-    from backend.evaluation.recipe import RECIPES
-    from backend.lab.grounding_levels import LEVELS
-    from model.configs import get_config
-
-    config = config or RECIPES["default"].stages[0].config
-
-    chosen = [name.strip() for name in levels.split(",") if name.strip()]
-    if not chosen or any(name not in LEVELS for name in chosen):
-        fail(f"--levels takes names from {', '.join(LEVELS)}, got {levels!r}")
-    try:
-        spec = get_config(f"{config}:steps={steps}")
-    except ValueError as exc:
-        fail(str(exc))
+    share within one block (5 cm) of the expert's keyframe, and the seconds it all took. By
+    default each level trains its recipe (direct: 120 layouts, 1,000 steps; relational: 120,
+    3,000) on the shipped design."""
     from backend.lab import grounding_levels
 
+    chosen = [name.strip() for name in levels.split(",") if name.strip()]
+    if not chosen or any(name not in grounding_levels.LEVELS for name in chosen):
+        fail(f"--levels takes names from {', '.join(grounding_levels.LEVELS)}, got {levels!r}")
+    try:
+        setups = {level: grounding_levels.level_setup(level, config, demos, steps) for level in chosen}
+    except ValueError as exc:
+        fail(str(exc))
     report = grounding_levels.run(
-        chosen,
-        out,
-        spec.with_ablation("multi_lang"),
-        demos,
-        episodes,
-        partners,
-        progress=not as_json,
-        training_layouts=training_layouts,
+        setups, out, episodes, partners, progress=not as_json, training_layouts=training_layouts
     )
     if as_json:
         print(json.dumps(report, indent=2))

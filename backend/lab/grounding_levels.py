@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,24 @@ from sim.objects import COLOR_NAMES
 from sim.tasks.grounding import BLOCK_HALF, COLOR_PAIRS
 
 LEVELS = {"direct": "reach_named_block", "relational": "reach_behind_block"}
+
+
+@dataclass(frozen=True)
+class LevelRecipe:
+    """What a level trains by default: settings on the shipped design, layouts and steps, as measured
+    in docs/lab/grounding.md."""
+
+    settings: str  # FIELD=VALUE[:...]
+    demos: int
+    steps: int
+
+
+LEVEL_RECIPES = {
+    # row 29: 95% in 6.6 minutes with collection
+    "direct": LevelRecipe("color_swap=0.5:lr=0.01", demos=120, steps=1000),
+    # row 25, the best measured (42.5%, about 17 minutes): no design has reached the bar on this level
+    "relational": LevelRecipe("color_swap=0.5", demos=120, steps=3000),
+}
 HIT_RADIUS = 2 * BLOCK_HALF  # one block
 FRAME_EVERY = 10
 
@@ -159,21 +177,39 @@ def run_level(
     }
 
 
+def level_setup(level: str, config: str | None = None, demos: int | None = None, steps: int | None = None):
+    """(config, layouts) a level trains with: its recipe on the shipped design, with `config` (a
+    get_config spec, in place of the recipe's), `demos` or `steps` given instead where not None.
+    The config reads every phrasing and checkpoints each quarter of its steps. ValueError on a
+    bad spec, before any work."""
+    from backend.evaluation.recipe import RECIPES
+    from model.configs import get_config
+
+    recipe = LEVEL_RECIPES[level]
+    spec = config or f"{RECIPES['default'].stages[0].config}:{recipe.settings}"
+    spec = get_config(f"{spec}:steps={steps or recipe.steps}").with_ablation("multi_lang")
+    spec = replace(spec, train=replace(spec.train, checkpoint_every=max(50, spec.train.steps // 4)))
+    return spec, demos or recipe.demos
+
+
 def run(
-    levels: list[str],
+    setups: dict[str, tuple],
     out: Path,
-    config,
-    demos: int,
     episodes: int,
     partners: int = 0,
     progress: bool = True,
     training_layouts: int = 0,
 ) -> dict:
+    """Each level of `setups` ({level: level_setup(...)}) collected, trained and scored in turn."""
     from model.text import load_text_encoder
 
-    encoder = load_text_encoder(config.model)
-    config = replace(config, train=replace(config.train, checkpoint_every=max(50, config.train.steps // 4)))
-    return {
-        level: run_level(level, out, config, demos, episodes, partners, progress, encoder, training_layouts)
-        for level in levels
-    }
+    encoders = {}  # one per text encoder named: the levels usually share it
+    report = {}
+    for level, (config, demos) in setups.items():
+        name = config.model.text_encoder
+        if name not in encoders:
+            encoders[name] = load_text_encoder(config.model)
+        report[level] = run_level(
+            level, out, config, demos, episodes, partners, progress, encoders[name], training_layouts
+        )
+    return report

@@ -27,6 +27,8 @@ def test_bench_grounding_collects_trains_and_scores_held_out_layouts(tmp_path):
         "4",
         "--episodes",
         "3",
+        "--training-layouts",
+        "2",
         "--out",
         str(out),
         "--json",
@@ -37,6 +39,8 @@ def test_bench_grounding_collects_trains_and_scores_held_out_layouts(tmp_path):
     # a relational choice is scored twice: the named block and pairing, and the named block alone
     assert relational["chose_named"] <= relational["chose_named_block"] <= 1.0
     assert "chose_named_block" not in report
+    # the training layouts scored too, with the same fields, apart from the held-out ones
+    assert report["training"]["episodes"] == 2 and set(report["training"]) <= set(report)
     assert report["text_encoder"] == "all-MiniLM-L6-v2" and report["seconds"] > 0
     assert len(list((out / "direct" / "demos" / "reach_named_block").iterdir())) == 3
     assert (out / "direct" / "run" / "checkpoint.pt").is_file()
