@@ -199,9 +199,7 @@ def bench_grounding(
     for level, row in report.items():
         print(
             f"{level}: {row['accuracy']:.0%} of {row['episodes']} held-out layouts within {row['hit_radius_m'] * 100:.0f} cm "
-            f"(median error {row['median_error_m'] * 100:.1f} cm; nearest the named one: {row['chose_named']:.0%}"
-            + (f", on the named block: {row['chose_named_block']:.0%}" if "chose_named_block" in row else "")
-            + "), "
+            f"(median error {row['median_error_m'] * 100:.1f} cm; {_choices(row)}), "
             f"{row['demos']} demos ({row['layouts']} layouts), "
             f"{row['steps']} steps of "
             f"{row['config']} on {row['text_encoder']}, {row['seconds']:.0f} s"
@@ -209,15 +207,16 @@ def bench_grounding(
         if "training" in row:
             fitted = row["training"]
             print(
-                f"  on {fitted['episodes']} of its training layouts: {fitted['accuracy']:.0%} "
-                f"(nearest the named one: {fitted['chose_named']:.0%}"
-                + (
-                    f", on the named block: {fitted['chose_named_block']:.0%}"
-                    if "chose_named_block" in fitted
-                    else ""
-                )
-                + ")"
+                f"  on {fitted['episodes']} of its training layouts: {fitted['accuracy']:.0%} ({_choices(fitted)})"
             )
+
+
+def _choices(scores: dict) -> str:
+    """Which candidate the first actions lay nearest, as `bench grounding` prints it."""
+    named = f"nearest the named one: {scores['chose_named']:.0%}"
+    if "chose_named_block" in scores:
+        named += f", on the named block: {scores['chose_named_block']:.0%}"
+    return named
 
 
 @bench_app.command("api")
