@@ -22,6 +22,7 @@ from model.inputs import (
     point_cloud,
     proprio_vector,
 )
+from model.named import named_pixels, named_voxel_targets
 from model.network import Batch
 from model.targets import augment_se3, hover_target, quaternion_to_bins
 from model.text import TextEncoder
@@ -42,7 +43,7 @@ def make_batch(
     "gripper" and "collision" classes (B,), with hover heights "hover" (B,)."""
     cfg, tcfg = config.model, config.train
     points, colors, positions, quaternions, gripper, collide, proprio, texts = [], [], [], [], [], [], [], []
-    hovers = []
+    hovers, named, named_known = [], [], []
     histories, negatives = [], []
     swapped = False
     for index in indices:
@@ -58,6 +59,18 @@ def make_batch(
         cloud, color = point_cloud(seen)
         points.append(cloud)
         colors.append(color)
+        if cfg.named_voxels:  # which points show a colour the words name (model/named.py)
+            palette = dataset.palette(transition.demo, transition.step)
+            named_known.append(palette is not None)
+            named.append(
+                torch.zeros(len(cloud))
+                if palette is None
+                else torch.from_numpy(
+                    named_pixels(
+                        palette, demo.meta["palette"]["names"], text, swap.mapping if swap else None
+                    ).reshape(-1)
+                )
+            )
         action = demo.keyframe_action(transition.target)
         position = action.position
         if cfg.hover_heights:  # a hover keyframe: the heatmap learns the keyframe below it
@@ -155,6 +168,9 @@ def make_batch(
     }
     if cfg.hover_heights:
         targets["hover"] = torch.tensor(hovers)
+    if cfg.named_voxels:  # on the augmented points: the labels move with them
+        targets["named"] = named_voxel_targets(points_t, torch.stack(named), cfg.bounds, cfg.c2f_voxels)
+        targets["named_known"] = torch.tensor(named_known)
     return batch, targets
 
 

@@ -24,10 +24,11 @@ from model.bottom import BottomLevel, target_positions
 from model.config import ModelConfig
 from model.inputs import PROPRIO_DIM
 from model.layers import ActionHeads, Conditioning, act
+from model.named import NamedVoxels, named_voxel_loss
 from model.policy import SpatialSoftmax3D, VoxelLevel, accuracy
 from model.targets import cell_centres, flat_index, flat_to_grid, grid_cells
 from model.unet import UNetLevel
-from model.voxel import Voxelizer
+from model.voxel import CHANNELS, Voxelizer
 
 
 class CoarseToFinePolicy(BottomLevel):
@@ -44,12 +45,16 @@ class CoarseToFinePolicy(BottomLevel):
             cfg.language_dim, cfg.skill_embed_dim, dim, cfg.use_language, cfg.use_skill
         )
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), act())
-        self.coarse, self.fine = (
-            UNetLevel(cfg, size, self.conditioning.condition_dim)
-            if network == "unet"
-            else VoxelLevel(cfg, size, cfg.c2f_patch, self.conditioning.condition_dim)
-            for network in cfg.c2f_networks
-        )
+        condition_dim = self.conditioning.condition_dim
+        self.named = NamedVoxels(condition_dim, feat) if cfg.named_voxels else None
+
+        def level(index: int, network: str) -> nn.Module:
+            if network == "perceiver":
+                return VoxelLevel(cfg, size, cfg.c2f_patch, condition_dim)
+            named = self.named is not None and index == 0  # the coarse level reads the named channel
+            return UNetLevel(cfg, size, condition_dim, CHANNELS + int(named))
+
+        self.coarse, self.fine = (level(index, network) for index, network in enumerate(cfg.c2f_networks))
         self.spatial_softmax = SpatialSoftmax3D(size)
         self.heads = ActionHeads(feat * 5 + 2 * dim + feat, feat, cfg.rotation_bins, cfg.hover_classes)
 
@@ -69,8 +74,12 @@ class CoarseToFinePolicy(BottomLevel):
         proprio_features = self.proprio(proprio)
 
         coarse_voxels = self.coarse_voxelizer(points, colors)
+        coarse_input, named = coarse_voxels, {}
+        if self.named is not None:  # the named voxels' probability, one more channel
+            named = {"coarse_named": self.named(coarse_voxels, condition)}
+            coarse_input = torch.cat([coarse_voxels, named["coarse_named"].sigmoid()[:, None]], dim=1)
         coarse, _, coarse_latents = self.coarse(
-            coarse_voxels, proprio_features, context, context_mask, condition
+            coarse_input, proprio_features, context, context_mask, condition
         )
         if focus is None:  # inference: the centre of the coarse heatmap's best cell
             best = flat_to_grid(coarse.flatten(1).argmax(1), size)
@@ -117,6 +126,7 @@ class CoarseToFinePolicy(BottomLevel):
             "coarse_low": self.low.expand(batch, 3),
             "coarse_cell": self.coarse_cell.expand(batch, 3),
             "coarse_voxels": coarse_voxels,
+            **named,
             "voxels": fine_voxels,
             **self.heads(pooled),
         }
@@ -138,6 +148,10 @@ class CoarseToFinePolicy(BottomLevel):
             "translation": F.cross_entropy(outputs["translation"].flatten(1), flat["translation"]),
             **ActionHeads.losses(outputs, targets),
         }
+        if "coarse_named" in outputs and "named" in targets:
+            result["named_voxels"] = self.cfg.named_voxels * named_voxel_loss(
+                outputs["coarse_named"], targets["named"], outputs["coarse_voxels"], targets["named_known"]
+            )
         result["total"] = sum(result.values())
         coarse_accuracy = float((outputs["coarse"].flatten(1).argmax(1) == flat["coarse"]).float().mean())
         return result, {

@@ -73,6 +73,10 @@ class ModelConfig:
     # the network at the coarse and the fine level: "perceiver" (PerAct's, model/policy.py) or "unet"
     # (C2F-ARM's 3D U-Net, model/unet.py)
     c2f_networks: tuple[str, ...] = ("perceiver", "perceiver")
+    # The weight of the named-voxel loss (model/named.py): a head tells which coarse voxels hold a
+    # colour the words name, taught by the demos' palette images, and its probability is one more
+    # input channel of the coarse U-Net. 0 = off.
+    named_voxels: float = 0.0
     # --- virtual views (policy "views", model/views.py): the points rendered orthographically onto
     # these faces of the bounds' cube, view_size pixels a side (the action resolution: the bounds'
     # side / view_size), read as patches of view_patch^2 pixels.
@@ -168,6 +172,15 @@ class ModelConfig:
         if self.hover_heights and self.policy not in HOVER_POLICIES:
             raise ValueError(
                 f"hover_heights is a head of the {' and '.join(HOVER_POLICIES)} bottom levels, not of {self.policy!r}"
+            )
+        if self.named_voxels < 0:
+            raise ValueError(f"named_voxels is a loss weight, >= 0 (0 = off), got {self.named_voxels}")
+        if self.named_voxels and (
+            self.policy != "c2f" or self.c2f_networks[0] != "unet" or not self.use_language
+        ):
+            raise ValueError(
+                "named_voxels feeds the coarse U-Net of the c2f bottom level from the words: it needs "
+                "policy c2f, c2f_networks starting with unet, and use_language"
             )
         if self.c2f_voxels % self.c2f_patch:
             raise ValueError(f"c2f_voxels {self.c2f_voxels} must be a multiple of c2f_patch {self.c2f_patch}")

@@ -155,9 +155,18 @@ class DemoDataset:
             for kind in ("rgb", "depth", "intrinsics", "extrinsics")
         }
         if swap is not None and "palette" in demo.meta:
-            palette = np.stack([demo.frames[f"{name}_palette"][frame] for name in CAMERA_NAMES])
-            arrays["rgb"] = swap.repaint(arrays["rgb"], palette)
+            arrays["rgb"] = swap.repaint(arrays["rgb"], self.palette(demo_index, step))
         return arrays
+
+    def palette(self, demo_index: int, step: int) -> np.ndarray | None:
+        """The four cameras' palette images (4, H, W) at a rendered step (1 + the index in
+        `meta["palette"]["names"]` of the colour painted at each pixel, 0 for none), or None for a
+        demo recorded without them."""
+        demo = self.demos[demo_index]
+        if "palette" not in demo.meta:
+            return None
+        frame = demo.frame_steps.index(step)
+        return np.stack([demo.frames[f"{name}_palette"][frame] for name in CAMERA_NAMES])
 
     def skill_image(
         self,

@@ -35,19 +35,19 @@ def conv(channels_in: int, channels_out: int, stride: int = 1) -> nn.Sequential:
 class UNetLevel(nn.Module):
     """One voxel grid read by a 3D U-Net with an attention bottleneck (the module docstring).
 
-    forward(voxels (B, 10, D, D, D), proprio_features (B, F), context (B, M, dim) | None,
+    forward(voxels (B, in_channels, D, D, D): the voxelizer's 10 and any the caller adds, proprio_features (B, F), context (B, M, dim) | None,
     context_mask (B, M) | None, condition (B, C) | None) -> (translation logits (B, D, D, D),
     features (B, F, D, D, D), latents (B, (D/4)^3, dim)).
     """
 
-    def __init__(self, cfg: ModelConfig, size: int, condition_dim: int):
+    def __init__(self, cfg: ModelConfig, size: int, condition_dim: int, in_channels: int = CHANNELS):
         super().__init__()
         if size % 2**STAGES:
             raise ValueError(f"a U-Net level of {size}^3 needs a side divisible by {2**STAGES}")
         feat, dim = cfg.voxel_feature_dim, cfg.latent_dim
         widths = [feat * 2**i for i in range(STAGES + 1)]  # F, 2F, 4F
         bottleneck = widths[-1]
-        self.input_conv = nn.Sequential(nn.Conv3d(CHANNELS, feat, kernel_size=1), act())
+        self.input_conv = nn.Sequential(nn.Conv3d(in_channels, feat, kernel_size=1), act())
         self.encoders = nn.ModuleList(
             [conv(feat, feat)] + [conv(a, b, stride=2) for a, b in zip(widths, widths[1:])]
         )
