@@ -74,12 +74,13 @@ class CoarseToFinePolicy(BottomLevel):
         proprio_features = self.proprio(proprio)
 
         coarse_voxels = self.coarse_voxelizer(points, colors)
-        coarse_input, named = coarse_voxels, {}
-        if self.named is not None:  # the named voxels' probability, one more channel
+        coarse_input, named, prior = coarse_voxels, {}, {}
+        if self.named is not None:  # the named voxels' probability: one more channel, the keypoints' prior
             named = {"coarse_named": self.named(coarse_voxels, condition)}
             coarse_input = torch.cat([coarse_voxels, named["coarse_named"].sigmoid()[:, None]], dim=1)
+            prior = {"keypoint_prior": F.logsigmoid(named["coarse_named"])}
         coarse, _, coarse_latents = self.coarse(
-            coarse_input, proprio_features, context, context_mask, condition
+            coarse_input, proprio_features, context, context_mask, condition, **prior
         )
         if focus is None:  # inference: the centre of the coarse heatmap's best cell
             best = flat_to_grid(coarse.flatten(1).argmax(1), size)

@@ -9,7 +9,8 @@ see the block at each place. Shapes, for a D^3 grid and width F:
 voxels (B, 10, D, D, D) -> 1x1x1 conv (skip) -> FiLM -> [3D conv, FiLM] at D, then twice a
 stride-2 conv (2F at D/2, 4F at D/4) -> bottleneck tokens (B, (D/4)^3, 4F) + learned positions +
 proprio -> attention to the word and code tokens, self-attention, feed-forward -> two transposed
-convs back up, each concatenated with its encoder stage and convolved -> late FiLM -> 3D conv ->
+convs back up, each concatenated with its encoder stage and convolved -> (`unet_keypoints`: each
+voxel's offsets from the word keypoints, model/keypoints.py) -> late FiLM -> 3D conv ->
 translation logits (B, D, D, D). The bottleneck tokens, projected to the latent width, stand in
 for the Perceiver's latents.
 """
@@ -21,6 +22,7 @@ from einops import rearrange, repeat
 from torch import nn
 
 from model.config import ModelConfig
+from model.keypoints import WordKeypoints
 from model.layers import Attention, FeedForward, act, apply_film, film_layer
 from model.policy import CONV_FORMAT, channels_last
 from model.voxel import CHANNELS
@@ -35,9 +37,10 @@ def conv(channels_in: int, channels_out: int, stride: int = 1) -> nn.Sequential:
 class UNetLevel(nn.Module):
     """One voxel grid read by a 3D U-Net with an attention bottleneck (the module docstring).
 
-    forward(voxels (B, in_channels, D, D, D): the voxelizer's 10 and any the caller adds, proprio_features (B, F), context (B, M, dim) | None,
-    context_mask (B, M) | None, condition (B, C) | None) -> (translation logits (B, D, D, D),
-    features (B, F, D, D, D), latents (B, (D/4)^3, dim)).
+    forward(voxels (B, in_channels, D, D, D): the voxelizer's 10 and any the caller adds,
+    proprio_features (B, F), context (B, M, dim) | None, context_mask (B, M) | None, condition
+    (B, C) | None, keypoint_prior (B, D, D, D) | None: the keypoints' log-prior) -> (translation
+    logits (B, D, D, D), features (B, F, D, D, D), latents (B, (D/4)^3, dim)).
     """
 
     def __init__(self, cfg: ModelConfig, size: int, condition_dim: int, in_channels: int = CHANNELS):
@@ -68,6 +71,11 @@ class UNetLevel(nn.Module):
             ]
         )
         self.decoders = nn.ModuleList([conv(a * 2, a) for a in widths[:-1]])
+        self.keypoints = (
+            WordKeypoints(feat, dim, cfg.unet_keypoints, cfg.heads, cfg.head_dim)
+            if cfg.unet_keypoints
+            else None
+        )
         self.translation_conv = nn.Conv3d(feat, 1, kernel_size=3, padding=1)
         channels_last(self)
 
@@ -81,6 +89,7 @@ class UNetLevel(nn.Module):
         context: torch.Tensor | None,
         context_mask: torch.Tensor | None,
         condition: torch.Tensor | None,
+        keypoint_prior: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = self._film(0, self.input_conv(voxels.contiguous(memory_format=CONV_FORMAT)), condition)
         skips = []
@@ -101,6 +110,8 @@ class UNetLevel(nn.Module):
             reversed(self.upsamples), reversed(self.decoders), reversed(skips[:-1])
         ):
             x = decoder(torch.cat([upsample(x), skip], dim=1))
+        if self.keypoints is not None and context is not None:
+            x, _ = self.keypoints(x, voxels, context, context_mask, keypoint_prior)
         features = apply_film(self.late_film, x, condition)
         translation = rearrange(self.translation_conv(features), "b 1 x y z -> b x y z")
         return translation, features, self.to_latents(tokens)

@@ -32,8 +32,9 @@ def test_a_voxel_is_named_when_most_of_its_points_are():
     assert grid.shape == (1, 4, 4, 4) and grid[0, 0, 0, 0] == 1 and grid.sum() == 1
 
 
-def test_the_coarse_u_net_reads_the_named_channel_and_its_loss_reaches_the_head():
-    cfg = replace(DESIGNS["c2f-unet"], named_voxels=0.5)
+@pytest.mark.parametrize("keypoints", [0, 2])  # with keypoints, the named voxels are their prior
+def test_the_coarse_u_net_reads_the_named_channel_and_its_loss_reaches_the_head(keypoints):
+    cfg = replace(DESIGNS["c2f-unet"], named_voxels=0.5, unet_keypoints=keypoints)
     policy = make_policy(cfg)
     inputs, targets = make_inputs(cfg), make_targets(cfg)
     named = torch.zeros(2, inputs["points"].shape[1])
