@@ -26,8 +26,8 @@ from torch import nn
 
 from model.layers import Attention, act
 from model.policy import CONV_FORMAT
+from model.voxel import INDEX, OCCUPANCY
 
-INDEX, OCCUPANCY = slice(6, 9), 9  # the voxelizer's channels (model/voxel.py)
 EMPTY = -1e4  # an empty voxel's logit: never a keypoint's, yet no NaN when a grid is empty
 SCALE = 4.0  # offsets across the grid span about [-1, 1] x SCALE / 4: units near one for the MLP
 

@@ -17,13 +17,12 @@ import re
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
 from model.layers import act, apply_film, film_layer
-from model.voxel import CHANNELS, Voxelizer
-
-OCCUPANCY = 9  # the voxelizer's occupancy channel (model/voxel.py)
+from model.voxel import CHANNELS, COLOR, OCCUPANCY, Voxelizer
 
 
 class NamedVoxels(nn.Module):
@@ -56,7 +55,7 @@ def named_voxel_targets(points: torch.Tensor, named: torch.Tensor, bounds, size:
     """points (B, N, 3) and their named flags (B, N) -> (B, D, D, D): 1 where most of a voxel's
     points are named, 0 elsewhere (empty voxels too)."""
     grid = Voxelizer(bounds, size)(points, named[..., None].expand(-1, -1, 3))
-    return (grid[:, 3] > 0).float()  # the voxel's mean "colour" channel, 2 * share - 1
+    return (grid[:, COLOR.start] > 0).float()  # the voxel's mean "colour" channel, 2 * share - 1
 
 
 def named_voxel_loss(logits: torch.Tensor, targets: torch.Tensor, voxels: torch.Tensor, known: torch.Tensor):
@@ -65,4 +64,4 @@ def named_voxel_loss(logits: torch.Tensor, targets: torch.Tensor, voxels: torch.
     mask = (voxels[:, OCCUPANCY] > 0) & known[:, None, None, None]
     if not mask.any():
         return logits.sum() * 0.0
-    return nn.functional.binary_cross_entropy_with_logits(logits[mask], targets[mask])
+    return F.binary_cross_entropy_with_logits(logits[mask], targets[mask])

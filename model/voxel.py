@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 
 CHANNELS = 10
+COLOR, INDEX, OCCUPANCY = slice(3, 6), slice(6, 9), 9  # where each part of the docstring's channels lies
 
 
 class Voxelizer:
@@ -65,7 +66,7 @@ class Voxelizer:
         key = (str(device), dtype)
         if key not in self._templates:
             template = torch.zeros(CHANNELS, d**3, device=device, dtype=dtype)
-            template[6:9] = self._index_channels.to(device, dtype).reshape(3, -1)
+            template[INDEX] = self._index_channels.to(device, dtype).reshape(3, -1)
             self._templates[key] = template
         template = self._templates[key].expand(batch, -1, -1)
         if out is None:
