@@ -22,7 +22,7 @@ from model.inputs import (
     point_cloud,
     proprio_vector,
 )
-from model.named import named_pixels, named_voxel_targets
+from model.named import NAMED_WORDS, named_pixels, named_voxel_targets
 from model.network import Batch
 from model.targets import augment_se3, hover_target, quaternion_to_bins
 from model.text import TextEncoder
@@ -63,12 +63,12 @@ def make_batch(
             palette = dataset.palette(transition.demo, transition.step)
             named_known.append(palette is not None)
             named.append(
-                torch.zeros(len(cloud))
+                torch.zeros(len(cloud), NAMED_WORDS)
                 if palette is None
                 else torch.from_numpy(
                     named_pixels(
                         palette, demo.meta["palette"]["names"], text, swap.mapping if swap else None
-                    ).reshape(-1)
+                    ).reshape(-1, NAMED_WORDS)
                 )
             )
         action = demo.keyframe_action(transition.target)

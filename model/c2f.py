@@ -24,7 +24,7 @@ from model.bottom import BottomLevel, target_positions
 from model.config import ModelConfig
 from model.inputs import PROPRIO_DIM
 from model.layers import ActionHeads, Conditioning, act
-from model.named import NamedVoxels, named_voxel_loss
+from model.named import NAMED_WORDS, NamedVoxels, named_keypoints, named_voxel_loss
 from model.policy import SpatialSoftmax3D, VoxelLevel, accuracy
 from model.targets import cell_centres, flat_index, flat_to_grid, grid_cells
 from model.unet import UNetLevel
@@ -46,13 +46,19 @@ class CoarseToFinePolicy(BottomLevel):
         )
         self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, feat), act())
         condition_dim = self.conditioning.condition_dim
-        self.named = NamedVoxels(condition_dim, feat) if cfg.named_voxels else None
+        self.named = NamedVoxels(dim, feat, cfg.heads, cfg.head_dim) if cfg.named_voxels else None
 
         def level(index: int, network: str) -> nn.Module:
             if network == "perceiver":
                 return VoxelLevel(cfg, size, cfg.c2f_patch, condition_dim)
-            named = self.named is not None and index == 0  # the coarse level reads the named channel
-            return UNetLevel(cfg, size, condition_dim, CHANNELS + int(named))
+            named = self.named is not None and index == 0  # the coarse level reads the named channels
+            return UNetLevel(
+                cfg,
+                size,
+                condition_dim,
+                CHANNELS + NAMED_WORDS * named,
+                named_points=NAMED_WORDS * (named and cfg.named_keypoints),
+            )
 
         self.coarse, self.fine = (level(index, network) for index, network in enumerate(cfg.c2f_networks))
         self.spatial_softmax = SpatialSoftmax3D(size)
@@ -74,13 +80,17 @@ class CoarseToFinePolicy(BottomLevel):
         proprio_features = self.proprio(proprio)
 
         coarse_voxels = self.coarse_voxelizer(points, colors)
-        coarse_input, named, prior = coarse_voxels, {}, {}
-        if self.named is not None:  # the named voxels' probability: one more channel, the keypoints' prior
-            named = {"coarse_named": self.named(coarse_voxels, condition)}
-            coarse_input = torch.cat([coarse_voxels, named["coarse_named"].sigmoid()[:, None]], dim=1)
-            prior = {"keypoint_prior": F.logsigmoid(named["coarse_named"])}
+        coarse_input, named, word_points = coarse_voxels, {}, {}
+        if (
+            self.named is not None
+        ):  # each named word's voxels: more channels, and with named_keypoints a point
+            logits = self.named(coarse_voxels, context, context_mask)
+            named = {"coarse_named": logits}
+            coarse_input = torch.cat([coarse_voxels, logits.sigmoid()], dim=1)
+            if cfg.named_keypoints:
+                word_points = {"named_points": named_keypoints(logits, coarse_voxels)}
         coarse, _, coarse_latents = self.coarse(
-            coarse_input, proprio_features, context, context_mask, condition, **prior
+            coarse_input, proprio_features, context, context_mask, condition, **word_points
         )
         if focus is None:  # inference: the centre of the coarse heatmap's best cell
             best = flat_to_grid(coarse.flatten(1).argmax(1), size)

@@ -73,13 +73,15 @@ class ModelConfig:
     # the network at the coarse and the fine level: "perceiver" (PerAct's, model/policy.py) or "unet"
     # (C2F-ARM's 3D U-Net, model/unet.py)
     c2f_networks: tuple[str, ...] = ("perceiver", "perceiver")
-    # The weight of the named-voxel loss (model/named.py): a head tells which coarse voxels hold a
-    # colour the words name, taught by the demos' palette images, and its probability is one more
-    # input channel of the coarse U-Net. 0 = off.
+    # The weight of the named-voxel loss (model/named.py): a head tells which coarse voxels hold each
+    # colour the words name, taught by the demos' palette images, and its probabilities are more
+    # input channels of the coarse U-Net. 0 = off.
     named_voxels: float = 0.0
-    # Word keypoints in each U-Net level (model/keypoints.py): this many points the words pick out
-    # (over the named voxels, with named_voxels), each voxel's offsets from them added to its
-    # features before the heatmap. 0 = off.
+    # With named_voxels: each named word's voxels give a point, and every coarse voxel reads its
+    # offsets from those points before the heatmap (model/keypoints.py RelativeFeatures).
+    named_keypoints: bool = False
+    # Word keypoints in each U-Net level (model/keypoints.py): this many points the words pick out,
+    # each voxel's offsets from them added to its features before the heatmap. 0 = off.
     unet_keypoints: int = 0
     # --- virtual views (policy "views", model/views.py): the points rendered orthographically onto
     # these faces of the bounds' cube, view_size pixels a side (the action resolution: the bounds'
@@ -188,6 +190,8 @@ class ModelConfig:
                 "named_voxels feeds the coarse U-Net of the c2f bottom level from the words: it needs "
                 "policy c2f, c2f_networks starting with unet, and use_language"
             )
+        if self.named_keypoints and not self.named_voxels:
+            raise ValueError("named_keypoints are the points of the named voxels: it needs named_voxels > 0")
         if self.c2f_voxels % self.c2f_patch:
             raise ValueError(f"c2f_voxels {self.c2f_voxels} must be a multiple of c2f_patch {self.c2f_patch}")
         if not 0 < self.c2f_extent <= 1.0 or not 0 <= self.c2f_focus_noise:

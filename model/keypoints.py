@@ -1,21 +1,18 @@
-"""Word keypoints: where in the grid the words point, and each voxel's offset from there.
+"""Keypoints in a voxel grid, and each voxel's offset from them.
 
-K learned queries read the word and code tokens (cross-attention), each then picks out the
-occupied voxels its words describe (a softmax over the grid of query . voxel feature) and takes
-their mean position: a keypoint per query, differentiable end to end. Every voxel gets its offset
-from each keypoint and its distance to it, passed through a per-voxel MLP and added to its
-features. Why: a target set by two objects ("behind the red block, away from the blue target")
-is a function of two offsets, which a per-voxel MLP computes directly, where convolutions must
-approximate the product of two positions across the grid (relation networks, Santoro et al.;
-Transporter's keypoints, Kulkarni et al.).
+`RelativeFeatures`: every voxel gets its offset from each keypoint and its distance to it, passed
+through a per-voxel MLP and added to its features. Why: a target set by two objects ("behind the
+red block, away from the blue target") is a function of two offsets, which a per-voxel MLP
+computes directly, where convolutions must approximate the product of two positions across the
+grid (relation networks, Santoro et al.; Transporter's keypoints, Kulkarni et al.).
 
-With a `prior` (B, D, D, D), log-probabilities added to every query's logits (the named voxels',
-model/named.py), the points land on the objects the words name: alone the loss pulls them to the
-answer and to no target (docs/lab/grounding.md row 31).
+`WordKeypoints`: K learned queries read the word and code tokens (cross-attention), each then
+picks out the occupied voxels its words describe (a softmax over the grid of query . voxel
+feature) and takes their mean position: a keypoint per query, differentiable end to end. Alone
+the loss pulls them to the answer, not to the objects (docs/lab/grounding.md row 31); the named
+voxels' points (model/named.py) are the other source of keypoints.
 
-forward(features (B, F, D, D, D), voxels (B, 10.., D, D, D), context (B, M, dim), context_mask
-(B, M) | None, prior (B, D, D, D) | None) -> (features + relative features (B, F, D, D, D),
-keypoints (B, K, 3) in the voxels' index units: 0 to 1 across the grid).
+Keypoints are in the voxels' index units: 0 to 1 across the grid.
 """
 
 from __future__ import annotations
@@ -32,15 +29,47 @@ EMPTY = -1e4  # an empty voxel's logit: never a keypoint's, yet no NaN when a gr
 SCALE = 4.0  # offsets across the grid span about [-1, 1] x SCALE / 4: units near one for the MLP
 
 
+class RelativeFeatures(nn.Module):
+    """forward(features (B, F, D, D, D), voxels (B, 10.., D, D, D), keypoints (B, K, 3), present
+    (B, K) | None: which keypoints are there, 1 or 0) -> features + what each voxel reads from its
+    offsets (B, F, D, D, D)."""
+
+    def __init__(self, feat: int, keypoints: int):
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Conv3d(5 * keypoints, feat, kernel_size=1), act(), nn.Conv3d(feat, feat, kernel_size=1)
+        )
+
+    def forward(
+        self,
+        features: torch.Tensor,
+        voxels: torch.Tensor,
+        keypoints: torch.Tensor,
+        present: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        batch = features.shape[0]
+        if present is None:
+            present = keypoints.new_ones(keypoints.shape[:2])
+        position = voxels[:, INDEX].flatten(2)  # (B, 3, V)
+        offsets = (position[:, None] - keypoints[..., None]) * SCALE  # (B, K, 3, V)
+        distances = offsets.norm(dim=2, keepdim=True)  # (B, K, 1, V)
+        there = present[..., None, None].expand_as(distances)
+        relative = torch.cat([offsets, distances], dim=2) * there
+        relative = rearrange(torch.cat([relative, there], dim=2), "b k c v -> b (k c) v")
+        relative = relative.view(batch, -1, *features.shape[2:]).contiguous(memory_format=CONV_FORMAT)
+        return features + self.mlp(relative)
+
+
 class WordKeypoints(nn.Module):
+    """forward(features (B, F, D, D, D), voxels (B, 10.., D, D, D), context (B, M, dim),
+    context_mask (B, M) | None) -> (features + relative features (B, F, D, D, D), keypoints (B, K, 3))."""
+
     def __init__(self, feat: int, context_dim: int, keypoints: int, heads: int, dim_head: int):
         super().__init__()
         self.queries = nn.Parameter(torch.randn(keypoints, feat) * 0.02)
         self.read = Attention(feat, context_dim, heads=heads, dim_head=dim_head)
         self.to_key = nn.Conv3d(feat, feat, kernel_size=1)
-        self.relative = nn.Sequential(
-            nn.Conv3d(4 * keypoints, feat, kernel_size=1), act(), nn.Conv3d(feat, feat, kernel_size=1)
-        )
+        self.relative = RelativeFeatures(feat, keypoints)
 
     def forward(
         self,
@@ -48,21 +77,13 @@ class WordKeypoints(nn.Module):
         voxels: torch.Tensor,
         context: torch.Tensor,
         context_mask: torch.Tensor | None,
-        prior: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         batch, feat = features.shape[:2]
         queries = self.queries.expand(batch, -1, -1)
         queries = queries + self.read(queries, context, mask=context_mask)  # (B, K, F)
         keys = self.to_key(features).flatten(2)  # (B, F, V)
         logits = torch.einsum("bkf,bfv->bkv", queries, keys) / feat**0.5
-        if prior is not None:
-            logits = logits + prior.flatten(1)[:, None]
         occupied = voxels[:, OCCUPANCY].flatten(1)[:, None] > 0  # (B, 1, V)
         weights = logits.masked_fill(~occupied, EMPTY).softmax(dim=-1)
-        position = voxels[:, INDEX].flatten(2)  # (B, 3, V)
-        keypoints = torch.einsum("bkv,bcv->bkc", weights, position)  # (B, K, 3)
-        offsets = (position[:, None] - keypoints[..., None]) * SCALE  # (B, K, 3, V)
-        distances = offsets.norm(dim=2, keepdim=True)  # (B, K, 1, V)
-        relative = rearrange(torch.cat([offsets, distances], dim=2), "b k c v -> b (k c) v")
-        relative = relative.view(batch, -1, *features.shape[2:]).contiguous(memory_format=CONV_FORMAT)
-        return features + self.relative(relative), keypoints
+        keypoints = torch.einsum("bkv,bcv->bkc", weights, voxels[:, INDEX].flatten(2))  # (B, K, 3)
+        return self.relative(features, voxels, keypoints), keypoints

@@ -1,14 +1,19 @@
-"""Named voxels: which voxels of the coarse grid hold a colour the instruction names.
+"""Named voxels: which voxels of the coarse grid hold each colour the instruction names, and where.
 
-A per-voxel head, conditioned on the words (FiLM), predicts it from the voxel's own channels, and
-its probability enters the coarse network as one more input channel. It is taught by the demos'
-palette images (sim/demo.py: per pixel, which nameable colour is painted there): a voxel is named
-when most of its points are painted a colour whose word the instruction holds. Why: a target set
-by two named objects ("behind the red block, away from the blue target") needs both found, and
-the keyframe rewards finding the second only through the side it sets (docs/lab/grounding.md
-rows 31-32); here every named object is told directly, on every task whose words name colours.
+Per colour word of the instruction, in the order they are said (up to NAMED_WORDS), a per-voxel
+head predicts which voxels are painted that colour. Each word's channel is conditioned on its own
+reading of the word tokens (a learned query per word, attending to them, sets that channel's
+FiLM), since "the red block toward the blue target" and "the blue block toward the red target"
+differ only in the order. The heads' probabilities enter the coarse network as more input
+channels, and with `named_keypoints` each word's voxels give a point (their probability-weighted
+mean) from which every voxel reads its offset (model/keypoints.py `RelativeFeatures`). Taught by
+the demos' palette images (sim/demo.py: per pixel, which nameable colour is painted there): a
+voxel holds a word's colour when most of its points are painted it. Why: a target set by two
+named objects ("behind the red block, away from the blue target") is a function of their two
+positions, which learned keypoints did not find (docs/lab/grounding.md rows 31-35).
 
-NamedVoxels.forward(voxels (B, 10, D, D, D), condition (B, C)) -> logits (B, D, D, D).
+NamedVoxels.forward(voxels (B, 10, D, D, D), context (B, M, dim), context_mask (B, M) | None)
+-> logits (B, NAMED_WORDS, D, D, D).
 """
 
 from __future__ import annotations
@@ -21,22 +26,52 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
-from model.layers import act, apply_film, film_layer
-from model.voxel import CHANNELS, COLOR, OCCUPANCY, Voxelizer
+from model.layers import Attention, act, film_layer
+from model.voxel import CHANNELS, COLOR, INDEX, OCCUPANCY, Voxelizer
+
+NAMED_WORDS = 3  # push_buttons names up to three colours, the relational probe two
+PRESENT = 1.0  # a word's voxels are there when their probabilities sum to at least one voxel's
 
 
 class NamedVoxels(nn.Module):
-    def __init__(self, condition_dim: int, feat: int):
+    def __init__(self, context_dim: int, feat: int, heads: int, dim_head: int):
         super().__init__()
         self.embed = nn.Sequential(nn.Conv3d(CHANNELS, feat, kernel_size=1), act())
-        self.film = film_layer(condition_dim, feat)
+        self.queries = nn.Parameter(torch.randn(NAMED_WORDS, feat) * 0.02)
+        self.read = Attention(feat, context_dim, heads=heads, dim_head=dim_head)
+        self.film = film_layer(feat, feat)  # zero-initialised: each word's channel starts alike
         self.out = nn.Sequential(
             nn.Conv3d(feat, feat, kernel_size=1), act(), nn.Conv3d(feat, 1, kernel_size=1)
         )
 
-    def forward(self, voxels: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
-        features = apply_film(self.film, self.embed(voxels), condition)
-        return rearrange(self.out(features), "b 1 x y z -> b x y z")
+    def forward(
+        self, voxels: torch.Tensor, context: torch.Tensor, context_mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        batch = voxels.shape[0]
+        queries = self.queries.expand(batch, -1, -1)
+        words = queries + self.read(queries, context, mask=context_mask)  # (B, K, F)
+        scale, shift = rearrange(self.film(words), "b k (two f) -> two (b k) f 1 1 1", two=2)
+        features = self.embed(voxels).repeat_interleave(NAMED_WORDS, dim=0)  # (B K, F, D, D, D)
+        logits = self.out(features * (1 + scale) + shift)
+        return rearrange(logits, "(b k) 1 x y z -> b k x y z", k=NAMED_WORDS)
+
+
+def named_keypoints(logits: torch.Tensor, voxels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each word's point: the mean index position of the occupied voxels, weighted by their
+    probability of holding its colour -> (B, K, 3) in the voxels' index units, and whether the
+    word's voxels are there at all (B, K) in {0, 1} (an instruction naming fewer colours)."""
+    weights = logits.sigmoid() * (voxels[:, OCCUPANCY] > 0)[:, None]  # (B, K, D, D, D)
+    mass = weights.flatten(2).sum(-1)  # (B, K)
+    points = torch.einsum("bkv,bcv->bkc", weights.flatten(2), voxels[:, INDEX].flatten(2))
+    return points / mass.clamp(min=1e-6)[..., None], (mass >= PRESENT).to(points.dtype)
+
+
+def colour_words(instruction: str, names: list[str]) -> list[str]:
+    """The colours of `names` the instruction says, in the order it first says them (whole words)."""
+    said = {
+        m.start(): name for name in names for m in [re.search(rf"\b{re.escape(name)}\b", instruction)] if m
+    }
+    return [said[start] for start in sorted(said)][:NAMED_WORDS]
 
 
 def named_pixels(
@@ -44,24 +79,27 @@ def named_pixels(
 ) -> np.ndarray:
     """Per pixel of palette images (..., H, W) (1 + the index in `names` of the colour painted
     there, 0 for none), whether that colour, as shown (`mapping` old name -> new under a colour
-    swap), is one the instruction names: (..., H, W) float32 in {0, 1}."""
+    swap), is the instruction's k-th colour word: (..., H, W, NAMED_WORDS) float32 in {0, 1}."""
     shown = [mapping.get(name, name) if mapping else name for name in names]
-    said = {name for name in shown if re.search(rf"\b{re.escape(name)}\b", instruction)}
-    table = np.array([0.0] + [float(name in said) for name in shown], dtype=np.float32)
+    words = colour_words(instruction, shown)
+    table = np.zeros((len(names) + 1, NAMED_WORDS), dtype=np.float32)
+    for k, word in enumerate(words):
+        table[1 + shown.index(word), k] = 1.0
     return table[palette.astype(np.int64)]
 
 
 def named_voxel_targets(points: torch.Tensor, named: torch.Tensor, bounds, size: int) -> torch.Tensor:
-    """points (B, N, 3) and their named flags (B, N) -> (B, D, D, D): 1 where most of a voxel's
-    points are named, 0 elsewhere (empty voxels too)."""
-    grid = Voxelizer(bounds, size)(points, named[..., None].expand(-1, -1, 3))
-    return (grid[:, COLOR.start] > 0).float()  # the voxel's mean "colour" channel, 2 * share - 1
+    """points (B, N, 3) and their named flags (B, N, NAMED_WORDS) -> (B, NAMED_WORDS, D, D, D):
+    1 where most of a voxel's points show that word's colour, 0 elsewhere (empty voxels too)."""
+    # the flags ride the voxelizer's three colour channels, each averaged as 2 * share - 1
+    assert named.shape[-1] == NAMED_WORDS == COLOR.stop - COLOR.start
+    return (Voxelizer(bounds, size)(points, named)[:, COLOR] > 0).float()
 
 
 def named_voxel_loss(logits: torch.Tensor, targets: torch.Tensor, voxels: torch.Tensor, known: torch.Tensor):
     """Binary cross-entropy over the occupied voxels of the samples whose demos have palette images
-    (`known` (B,) bool); 0 when none has."""
-    mask = (voxels[:, OCCUPANCY] > 0) & known[:, None, None, None]
+    (`known` (B,) bool), every word's channel; 0 when none has."""
+    mask = ((voxels[:, OCCUPANCY] > 0) & known[:, None, None, None])[:, None].expand_as(logits)
     if not mask.any():
         return logits.sum() * 0.0
     return F.binary_cross_entropy_with_logits(logits[mask], targets[mask])

@@ -9,8 +9,9 @@ see the block at each place. Shapes, for a D^3 grid and width F:
 voxels (B, 10, D, D, D) -> 1x1x1 conv (skip) -> FiLM -> [3D conv, FiLM] at D, then twice a
 stride-2 conv (2F at D/2, 4F at D/4) -> bottleneck tokens (B, (D/4)^3, 4F) + learned positions +
 proprio -> attention to the word and code tokens, self-attention, feed-forward -> two transposed
-convs back up, each concatenated with its encoder stage and convolved -> (`unet_keypoints`: each
-voxel's offsets from the word keypoints, model/keypoints.py) -> late FiLM -> 3D conv ->
+convs back up, each concatenated with its encoder stage and convolved -> (each voxel's offsets
+from the word keypoints, `unet_keypoints`, and from the named words' points, `named_keypoints`:
+model/keypoints.py) -> late FiLM -> 3D conv ->
 translation logits (B, D, D, D). The bottleneck tokens, projected to the latent width, stand in
 for the Perceiver's latents.
 """
@@ -22,7 +23,7 @@ from einops import rearrange, repeat
 from torch import nn
 
 from model.config import ModelConfig
-from model.keypoints import WordKeypoints
+from model.keypoints import RelativeFeatures, WordKeypoints
 from model.layers import Attention, FeedForward, act, apply_film, film_layer
 from model.policy import CONV_FORMAT, channels_last
 from model.voxel import CHANNELS
@@ -39,11 +40,19 @@ class UNetLevel(nn.Module):
 
     forward(voxels (B, in_channels, D, D, D): the voxelizer's 10 and any the caller adds,
     proprio_features (B, F), context (B, M, dim) | None, context_mask (B, M) | None, condition
-    (B, C) | None, keypoint_prior (B, D, D, D) | None: the keypoints' log-prior) -> (translation
-    logits (B, D, D, D), features (B, F, D, D, D), latents (B, (D/4)^3, dim)).
+    (B, C) | None, named_points: ((B, K, 3), (B, K)) | None: the named words' points and whether
+    each is there, for a level built with `named_points=K`) -> (translation logits (B, D, D, D),
+    features (B, F, D, D, D), latents (B, (D/4)^3, dim)).
     """
 
-    def __init__(self, cfg: ModelConfig, size: int, condition_dim: int, in_channels: int = CHANNELS):
+    def __init__(
+        self,
+        cfg: ModelConfig,
+        size: int,
+        condition_dim: int,
+        in_channels: int = CHANNELS,
+        named_points: int = 0,
+    ):
         super().__init__()
         if size % 2**STAGES:
             raise ValueError(f"a U-Net level of {size}^3 needs a side divisible by {2**STAGES}")
@@ -76,6 +85,7 @@ class UNetLevel(nn.Module):
             if cfg.unet_keypoints
             else None
         )
+        self.named_points = RelativeFeatures(feat, named_points) if named_points else None
         self.translation_conv = nn.Conv3d(feat, 1, kernel_size=3, padding=1)
         channels_last(self)
 
@@ -89,7 +99,7 @@ class UNetLevel(nn.Module):
         context: torch.Tensor | None,
         context_mask: torch.Tensor | None,
         condition: torch.Tensor | None,
-        keypoint_prior: torch.Tensor | None = None,
+        named_points: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = self._film(0, self.input_conv(voxels.contiguous(memory_format=CONV_FORMAT)), condition)
         skips = []
@@ -111,7 +121,9 @@ class UNetLevel(nn.Module):
         ):
             x = decoder(torch.cat([upsample(x), skip], dim=1))
         if self.keypoints is not None and context is not None:
-            x, _ = self.keypoints(x, voxels, context, context_mask, keypoint_prior)
+            x, _ = self.keypoints(x, voxels, context, context_mask)
+        if self.named_points is not None:
+            x = self.named_points(x, voxels, *named_points)
         features = apply_film(self.late_film, x, condition)
         translation = rearrange(self.translation_conv(features), "b 1 x y z -> b x y z")
         return translation, features, self.to_latents(tokens)

@@ -1,9 +1,9 @@
-"""Word keypoints (model/keypoints.py): each lands on the occupied voxels, and each voxel reads its
-offset from them."""
+"""Keypoints (model/keypoints.py): word keypoints land on the occupied voxels, and each voxel reads
+its offset from them (and nothing from an absent one)."""
 
 import torch
 
-from model.keypoints import WordKeypoints
+from model.keypoints import RelativeFeatures, WordKeypoints
 from model.voxel import Voxelizer
 
 FEAT, DIM, SIZE = 8, 12, 8
@@ -45,10 +45,14 @@ def test_the_features_read_each_voxels_offset_and_gradients_reach_the_queries_an
     assert context.grad.abs().sum() > 0 and module.queries.grad.abs().sum() > 0
 
 
-def test_a_prior_puts_the_keypoints_on_the_voxels_it_favours():
-    module = make_keypoints()
-    voxels = grid_with(torch.tensor([[[0.1, 0.1, 0.1], [0.9, 0.8, 0.7]]]))
-    prior = torch.full((1, SIZE, SIZE, SIZE), -20.0)
-    prior[0, 7, 6, 5] = 0.0  # the second point's voxel: the only named one
-    _, keypoints = module(torch.randn(1, FEAT, SIZE, SIZE, SIZE), voxels, torch.randn(1, 5, DIM), None, prior)
-    assert torch.allclose(keypoints, torch.tensor([7, 6, 5]) / SIZE, atol=1e-4)
+def test_an_absent_keypoint_tells_nothing_wherever_it_lies():
+    torch.manual_seed(0)
+    module = RelativeFeatures(FEAT, keypoints=2)
+    voxels = grid_with(torch.tensor([[[0.1, 0.1, 0.1]]]))
+    features = torch.randn(1, FEAT, SIZE, SIZE, SIZE)
+    present = torch.tensor([[1.0, 0.0]])
+    here = module(features, voxels, torch.tensor([[[0.2, 0.2, 0.2], [0.1, 0.9, 0.5]]]), present)
+    there = module(features, voxels, torch.tensor([[[0.2, 0.2, 0.2], [0.7, 0.0, 0.3]]]), present)
+    assert torch.equal(here, there)
+    moved = module(features, voxels, torch.tensor([[[0.6, 0.2, 0.2], [0.1, 0.9, 0.5]]]), present)
+    assert not torch.equal(here, moved)

@@ -7,46 +7,66 @@ import numpy as np
 import pytest
 import torch
 
-from model.named import named_pixels, named_voxel_targets
+from model.named import NAMED_WORDS, named_keypoints, named_pixels, named_voxel_targets
+from model.voxel import Voxelizer
 from tests.support.policy_inputs import DESIGNS, make_inputs, make_policy, make_targets
 
 NAMES = ["red", "blue", "green"]
 
 
-def test_a_pixel_is_named_when_its_colour_as_shown_is_in_the_words():
+def test_each_colour_word_has_its_channel_in_the_order_the_words_say_them():
     palette = np.array([[0, 1, 2, 3]])  # none, red, blue, green
-    assert named_pixels(palette, NAMES, "push the red block toward the green target").tolist() == [
-        [0, 1, 0, 1]
-    ]
+    named = named_pixels(palette, NAMES, "push the green block toward the red target")
+    assert named.shape == (1, 4, NAMED_WORDS)
+    assert named[0, :, 0].tolist() == [0, 0, 0, 1]  # green, said first
+    assert named[0, :, 1].tolist() == [0, 1, 0, 0]  # then red
+    assert not named[..., 2].any()
     # under a swap the words name the colours shown: red is painted blue, blue red
     swapped = named_pixels(palette, NAMES, "push the blue block", {"red": "blue", "blue": "red"})
-    assert swapped.tolist() == [[0, 1, 0, 0]]
+    assert swapped[0, :, 0].tolist() == [0, 1, 0, 0]
     assert not named_pixels(palette, NAMES, "push the reddish block").any()  # whole words only
 
 
-def test_a_voxel_is_named_when_most_of_its_points_are():
+def test_a_voxel_holds_a_words_colour_when_most_of_its_points_show_it():
     bounds, size = (0.0, 0.0, 0.0, 1.0, 1.0, 1.0), 4
     points = torch.tensor([[[0.1, 0.1, 0.1], [0.12, 0.1, 0.1], [0.15, 0.1, 0.1], [0.9, 0.9, 0.9]]])
-    named = torch.tensor([[1.0, 1.0, 0.0, 0.0]])
+    named = torch.zeros(1, 4, NAMED_WORDS)
+    named[0, :2, 0] = 1.0  # two of the first voxel's three points show the first word's colour
+    named[0, 3, 1] = 1.0  # the far point the second's
     grid = named_voxel_targets(points, named, bounds, size)
-    assert grid.shape == (1, 4, 4, 4) and grid[0, 0, 0, 0] == 1 and grid.sum() == 1
+    assert grid.shape == (1, NAMED_WORDS, 4, 4, 4)
+    assert grid[0, 0, 0, 0, 0] == 1 and grid[0, 1, 3, 3, 3] == 1 and grid.sum() == 2
 
 
-@pytest.mark.parametrize("keypoints", [0, 2])  # with keypoints, the named voxels are their prior
-def test_the_coarse_u_net_reads_the_named_channel_and_its_loss_reaches_the_head(keypoints):
-    cfg = replace(DESIGNS["c2f-unet"], named_voxels=0.5, unet_keypoints=keypoints)
+def test_a_words_point_is_where_its_voxels_are_and_absent_when_none_are():
+    voxels = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), 8)(
+        torch.tensor([[[0.1, 0.1, 0.1], [0.9, 0.8, 0.7]]]), torch.rand(1, 2, 3)
+    )
+    logits = torch.full((1, NAMED_WORDS, 8, 8, 8), -30.0)
+    logits[0, 0, 7, 6, 5] = 30.0  # the first word: the second point's voxel
+    logits[0, 1, 0, 0, 0] = 30.0  # the second word: the first point's
+    points, present = named_keypoints(logits, voxels)
+    assert torch.allclose(points[0, 0], torch.tensor([7, 6, 5]) / 8, atol=1e-4)
+    assert torch.allclose(points[0, 1], torch.zeros(3), atol=1e-4)
+    assert present.tolist() == [[1.0, 1.0, 0.0]]
+
+
+@pytest.mark.parametrize("points", [False, True])  # with named_keypoints, each word's point too
+def test_the_coarse_u_net_reads_the_named_channels_and_their_loss_reaches_the_head(points):
+    cfg = replace(DESIGNS["c2f-unet"], named_voxels=0.5, named_keypoints=points)
     policy = make_policy(cfg)
     inputs, targets = make_inputs(cfg), make_targets(cfg)
-    named = torch.zeros(2, inputs["points"].shape[1])
-    named[:, -100:] = 1.0  # some points of a blob
+    named = torch.zeros(2, inputs["points"].shape[1], NAMED_WORDS)
+    named[:, -100:, 0] = 1.0  # some points of a blob
     targets["named"] = named_voxel_targets(inputs["points"], named, cfg.bounds, cfg.c2f_voxels)
     targets["named_known"] = torch.tensor([True, False])  # the second demo has no palette images
     outputs = policy(**inputs, focus=targets["position"])
-    assert outputs["coarse_named"].shape == (2, *(cfg.c2f_voxels,) * 3)
+    assert outputs["coarse_named"].shape == (2, NAMED_WORDS, *(cfg.c2f_voxels,) * 3)
     result, _ = policy.loss(outputs, targets)
     assert torch.isfinite(result["named_voxels"]) and result["named_voxels"] > 0
-    result["named_voxels"].backward()
-    assert policy.named.film.weight.grad.abs().sum() > 0
+    result["total"].backward()
+    assert policy.named.film.weight.grad.abs().sum() > 0  # each word's reading of the tokens is taught
+    assert (policy.coarse.named_points is not None) == points
 
 
 def test_named_voxels_needs_the_coarse_u_net_and_the_words():
@@ -56,3 +76,5 @@ def test_named_voxels_needs_the_coarse_u_net_and_the_words():
         replace(DESIGNS["c2f-unet"], named_voxels=1.0, use_language=False).validate()
     with pytest.raises(ValueError, match="named_voxels"):
         replace(DESIGNS["c2f-unet"], named_voxels=-1.0).validate()
+    with pytest.raises(ValueError, match="named_keypoints"):
+        replace(DESIGNS["c2f-unet"], named_keypoints=True).validate()
