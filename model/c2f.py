@@ -24,7 +24,7 @@ from model.bottom import BottomLevel, target_positions
 from model.config import ModelConfig
 from model.inputs import PROPRIO_DIM
 from model.layers import ActionHeads, Conditioning, act
-from model.named import NAMED_WORDS, NamedVoxels, named_keypoints, named_voxel_loss
+from model.named import NAMED_WORDS, NamedVoxels, named_keypoints, named_voxel_loss, named_voxel_recall
 from model.policy import SpatialSoftmax3D, VoxelLevel, accuracy
 from model.targets import cell_centres, flat_index, flat_to_grid, grid_cells
 from model.unet import UNetLevel
@@ -159,15 +159,18 @@ class CoarseToFinePolicy(BottomLevel):
             "translation": F.cross_entropy(outputs["translation"].flatten(1), flat["translation"]),
             **ActionHeads.losses(outputs, targets),
         }
+        named = {}
         if "coarse_named" in outputs and "named" in targets:
             result["named_voxels"] = self.cfg.named_voxels * named_voxel_loss(
                 outputs["coarse_named"], targets["named"], outputs["coarse_voxels"], targets["named_known"]
             )
+            named = named_voxel_recall(outputs["coarse_named"], targets["named"], outputs["coarse_voxels"])
         result["total"] = sum(result.values())
         coarse_accuracy = float((outputs["coarse"].flatten(1).argmax(1) == flat["coarse"]).float().mean())
         return result, {
             "translation_accuracy": accuracy(outputs, flat["translation"]),
             "coarse_accuracy": coarse_accuracy,
+            **named,
         }
 
     def snap(self, positions: torch.Tensor) -> torch.Tensor:

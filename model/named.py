@@ -30,7 +30,7 @@ from model.layers import Attention, act, film_layer
 from model.voxel import CHANNELS, COLOR, INDEX, OCCUPANCY, Voxelizer
 
 NAMED_WORDS = 3  # push_buttons names up to three colours, the relational probe two
-PRESENT = 1.0  # a word's voxels are there when their probabilities sum to at least one voxel's
+PRESENT = 0.5  # a word's voxels are there when at least one voxel is called its colour
 
 
 class NamedVoxels(nn.Module):
@@ -57,10 +57,12 @@ class NamedVoxels(nn.Module):
 
 
 def named_keypoints(logits: torch.Tensor, voxels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each word's point: the mean index position of the occupied voxels, weighted by their
-    probability of holding its colour -> (B, K, 3) in the voxels' index units, and whether the
-    word's voxels are there at all (B, K) in {0, 1} (an instruction naming fewer colours)."""
-    weights = logits.sigmoid() * (voxels[:, OCCUPANCY] > 0)[:, None]  # (B, K, D, D, D)
+    """Each word's point: the mean index position of the occupied voxels the head calls its colour's
+    (p > 0.5), weighted by that probability -> (B, K, 3) in the voxels' index units, and whether
+    the word's voxels are there at all (B, K) in {0, 1} (an instruction naming fewer colours).
+    Only the confident voxels: a thousand table voxels at p = 0.01 would outweigh a block's five."""
+    probability = logits.sigmoid()
+    weights = probability * ((probability > 0.5) & (voxels[:, OCCUPANCY] > 0)[:, None])  # (B, K, D, D, D)
     mass = weights.flatten(2).sum(-1)  # (B, K)
     points = torch.einsum("bkv,bcv->bkc", weights.flatten(2), voxels[:, INDEX].flatten(2))
     return points / mass.clamp(min=1e-6)[..., None], (mass >= PRESENT).to(points.dtype)
@@ -98,8 +100,21 @@ def named_voxel_targets(points: torch.Tensor, named: torch.Tensor, bounds, size:
 
 def named_voxel_loss(logits: torch.Tensor, targets: torch.Tensor, voxels: torch.Tensor, known: torch.Tensor):
     """Binary cross-entropy over the occupied voxels of the samples whose demos have palette images
-    (`known` (B,) bool), every word's channel; 0 when none has."""
+    (`known` (B,) bool), every word's channel, the named and the other voxels weighed alike (the
+    mean of each side's): a block is five of some two thousand occupied voxels, so plain
+    cross-entropy is as low (0.017) for a head that calls nothing named; 0 when no sample has
+    palette images."""
     mask = ((voxels[:, OCCUPANCY] > 0) & known[:, None, None, None])[:, None].expand_as(logits)
     if not mask.any():
         return logits.sum() * 0.0
-    return F.binary_cross_entropy_with_logits(logits[mask], targets[mask])
+    losses = F.binary_cross_entropy_with_logits(logits[mask], targets[mask], reduction="none")
+    named = targets[mask] > 0.5
+    sides = [losses[side].mean() for side in (named, ~named) if side.any()]
+    return sum(sides) / len(sides)
+
+
+def named_voxel_recall(logits: torch.Tensor, targets: torch.Tensor, voxels: torch.Tensor) -> dict:
+    """Of the occupied voxels holding a named word's colour, the share the head calls so (p > 0.5),
+    as {"named_recall": share}; {} when the batch has none."""
+    named = (targets > 0.5) & (voxels[:, OCCUPANCY] > 0)[:, None]
+    return {"named_recall": float((logits[named] > 0).float().mean())} if named.any() else {}

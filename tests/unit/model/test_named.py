@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from model.named import NAMED_WORDS, named_keypoints, named_pixels, named_voxel_targets
+from model.named import (
+    NAMED_WORDS,
+    named_keypoints,
+    named_pixels,
+    named_voxel_loss,
+    named_voxel_recall,
+    named_voxel_targets,
+)
 from model.voxel import Voxelizer
 from tests.support.policy_inputs import DESIGNS, make_inputs, make_policy, make_targets
 
@@ -78,3 +85,22 @@ def test_named_voxels_needs_the_coarse_u_net_and_the_words():
         replace(DESIGNS["c2f-unet"], named_voxels=-1.0).validate()
     with pytest.raises(ValueError, match="named_keypoints"):
         replace(DESIGNS["c2f-unet"], named_keypoints=True).validate()
+
+
+def test_a_head_that_calls_nothing_named_is_not_near_the_loss_of_one_that_finds_the_block():
+    voxels = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), 8)(torch.rand(1, 4000, 3), torch.rand(1, 4000, 3))
+    targets = torch.zeros(1, NAMED_WORDS, 8, 8, 8)
+    targets[0, 0, 2, 2, 2] = 1.0  # one named voxel among hundreds
+    known = torch.tensor([True])
+    nothing = named_voxel_loss(torch.full_like(targets, -6.0), targets, voxels, known)
+    found = named_voxel_loss(targets * 12.0 - 6.0, targets, voxels, known)
+    assert nothing > 2.0 > 0.01 > found
+    assert named_voxel_recall(torch.full_like(targets, -6.0), targets, voxels) == {"named_recall": 0.0}
+
+
+def test_a_words_point_is_not_pulled_by_many_unlikely_voxels():
+    voxels = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), 8)(torch.rand(1, 4000, 3), torch.rand(1, 4000, 3))
+    logits = torch.full((1, NAMED_WORDS, 8, 8, 8), -4.0)  # p = 0.018 on the whole occupied grid
+    logits[0, 0, 6, 1, 3] = 4.0
+    points, _ = named_keypoints(logits, voxels)
+    assert torch.allclose(points[0, 0], torch.tensor([6, 1, 3]) / 8, atol=1e-4)
