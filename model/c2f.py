@@ -81,9 +81,8 @@ class CoarseToFinePolicy(BottomLevel):
 
         coarse_voxels = self.coarse_voxelizer(points, colors)
         coarse_input, named, word_points = coarse_voxels, {}, {}
-        if (
-            self.named is not None
-        ):  # each named word's voxels: more channels, and with named_keypoints a point
+        # each named word's voxels: more input channels, and with named_keypoints a point
+        if self.named is not None:
             logits = self.named(coarse_voxels, context, context_mask)
             named = {"coarse_named": logits}
             coarse_input = torch.cat([coarse_voxels, logits.sigmoid()], dim=1)

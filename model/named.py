@@ -5,12 +5,12 @@ head predicts which voxels are painted that colour. Each word's channel is condi
 reading of the word tokens (a learned query per word, attending to them, sets that channel's
 FiLM), since "the red block toward the blue target" and "the blue block toward the red target"
 differ only in the order. The heads' probabilities enter the coarse network as more input
-channels, and with `named_keypoints` each word's voxels give a point (their probability-weighted
-mean) from which every voxel reads its offset (model/keypoints.py `RelativeFeatures`). Taught by
+channels, and with `named_keypoints` each word's voxels give a point (the mean of the voxels it
+calls that colour) from which every voxel reads its offset (model/keypoints.py `RelativeFeatures`). Taught by
 the demos' palette images (sim/demo.py: per pixel, which nameable colour is painted there): a
 voxel holds a word's colour when most of its points are painted it. Why: a target set by two
 named objects ("behind the red block, away from the blue target") is a function of their two
-positions, which learned keypoints did not find (docs/lab/grounding.md rows 31-35).
+positions, which learned keypoints did not find (docs/lab/grounding.md rows 31-36).
 
 NamedVoxels.forward(voxels (B, 10, D, D, D), context (B, M, dim), context_mask (B, M) | None)
 -> logits (B, NAMED_WORDS, D, D, D).
@@ -101,9 +101,9 @@ def named_voxel_targets(points: torch.Tensor, named: torch.Tensor, bounds, size:
 def named_voxel_loss(logits: torch.Tensor, targets: torch.Tensor, voxels: torch.Tensor, known: torch.Tensor):
     """Binary cross-entropy over the occupied voxels of the samples whose demos have palette images
     (`known` (B,) bool), every word's channel, the named and the other voxels weighed alike (the
-    mean of each side's): a block is five of some two thousand occupied voxels, so plain
-    cross-entropy is as low (0.017) for a head that calls nothing named; 0 when no sample has
-    palette images."""
+    mean of each side's): a block is five of some 500 occupied voxels, so plain cross-entropy lets
+    a head spread a block's probability thinly and call no voxel named (docs/lab/grounding.md row
+    35); 0 when no sample has palette images."""
     mask = ((voxels[:, OCCUPANCY] > 0) & known[:, None, None, None])[:, None].expand_as(logits)
     if not mask.any():
         return logits.sum() * 0.0
