@@ -29,6 +29,12 @@ EMPTY = -1e4  # an empty voxel's logit: never a keypoint's, yet no NaN when a gr
 SCALE = 4.0  # offsets across the grid span about [-1, 1] x SCALE / 4: units near one for the MLP
 
 
+def mean_position(weights: torch.Tensor, voxels: torch.Tensor) -> torch.Tensor:
+    """weights (B, K, D, D, D or V) over the grid -> each weighting's position (B, K, 3): the sum of
+    the voxels' index channels under it (a mean when the weights sum to one)."""
+    return torch.einsum("bkv,bcv->bkc", weights.flatten(2), voxels[:, INDEX].flatten(2))
+
+
 class RelativeFeatures(nn.Module):
     """forward(features (B, F, D, D, D), voxels (B, 10.., D, D, D), keypoints (B, K, 3), present
     (B, K) | None: which keypoints are there, 1 or 0) -> features + what each voxel reads from its
@@ -85,5 +91,5 @@ class WordKeypoints(nn.Module):
         logits = torch.einsum("bkf,bfv->bkv", queries, keys) / feat**0.5
         occupied = voxels[:, OCCUPANCY].flatten(1)[:, None] > 0  # (B, 1, V)
         weights = logits.masked_fill(~occupied, EMPTY).softmax(dim=-1)
-        keypoints = torch.einsum("bkv,bcv->bkc", weights, voxels[:, INDEX].flatten(2))  # (B, K, 3)
+        keypoints = mean_position(weights, voxels)  # (B, K, 3)
         return self.relative(features, voxels, keypoints), keypoints

@@ -26,8 +26,9 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
+from model.keypoints import mean_position
 from model.layers import Attention, act, film_layer
-from model.voxel import CHANNELS, COLOR, INDEX, OCCUPANCY, Voxelizer
+from model.voxel import CHANNELS, COLOR, OCCUPANCY, Voxelizer
 
 NAMED_WORDS = 3  # push_buttons names up to three colours, the relational probe two
 PRESENT = 0.5  # a word's voxels are there when at least one voxel is called its colour
@@ -64,8 +65,8 @@ def named_keypoints(logits: torch.Tensor, voxels: torch.Tensor) -> tuple[torch.T
     probability = logits.sigmoid()
     weights = probability * ((probability > 0.5) & (voxels[:, OCCUPANCY] > 0)[:, None])  # (B, K, D, D, D)
     mass = weights.flatten(2).sum(-1)  # (B, K)
-    points = torch.einsum("bkv,bcv->bkc", weights.flatten(2), voxels[:, INDEX].flatten(2))
-    return points / mass.clamp(min=1e-6)[..., None], (mass >= PRESENT).to(points.dtype)
+    points = mean_position(weights, voxels) / mass.clamp(min=1e-6)[..., None]
+    return points, (mass >= PRESENT).to(points.dtype)
 
 
 def colour_words(instruction: str, names: list[str]) -> list[str]:
