@@ -24,7 +24,14 @@ from model.bottom import BottomLevel, target_positions
 from model.config import ModelConfig
 from model.inputs import PROPRIO_DIM
 from model.layers import ActionHeads, Conditioning, act
-from model.named import NAMED_WORDS, NamedVoxels, named_keypoints, named_voxel_loss, named_voxel_recall
+from model.named import (
+    NAMED_WORDS,
+    NamedVoxels,
+    named_channels,
+    named_keypoints,
+    named_point_error,
+    named_voxel_loss,
+)
 from model.policy import SpatialSoftmax3D, VoxelLevel, accuracy
 from model.targets import cell_centres, flat_index, flat_to_grid, grid_cells
 from model.unet import UNetLevel
@@ -83,11 +90,11 @@ class CoarseToFinePolicy(BottomLevel):
         coarse_input, named, word_points = coarse_voxels, {}, {}
         # each named word's voxels: more input channels, and with named_keypoints a point
         if self.named is not None:
-            logits = self.named(coarse_voxels, context, context_mask)
-            named = {"coarse_named": logits}
-            coarse_input = torch.cat([coarse_voxels, logits.sigmoid()], dim=1)
+            logits, presence = self.named(coarse_voxels, context, context_mask)
+            named = {"coarse_named": logits, "coarse_named_presence": presence}
+            coarse_input = torch.cat([coarse_voxels, named_channels(logits, presence, coarse_voxels)], dim=1)
             if cfg.named_keypoints:
-                word_points = {"named_points": named_keypoints(logits, coarse_voxels)}
+                word_points = {"named_points": named_keypoints(logits, presence, coarse_voxels)}
         coarse, _, coarse_latents = self.coarse(
             coarse_input, proprio_features, context, context_mask, condition, **word_points
         )
@@ -161,9 +168,19 @@ class CoarseToFinePolicy(BottomLevel):
         named = {}
         if "coarse_named" in outputs and "named" in targets:
             result["named_voxels"] = self.cfg.named_voxels * named_voxel_loss(
-                outputs["coarse_named"], targets["named"], outputs["coarse_voxels"], targets["named_known"]
+                outputs["coarse_named"],
+                outputs["coarse_named_presence"],
+                targets["named"],
+                outputs["coarse_voxels"],
+                targets["named_known"],
             )
-            named = named_voxel_recall(outputs["coarse_named"], targets["named"], outputs["coarse_voxels"])
+            known = targets["named_known"]
+            named = named_point_error(
+                outputs["coarse_named"][known],
+                targets["named"][known],
+                outputs["coarse_voxels"][known],
+                (outputs["coarse_cell"] * size)[known],
+            )
         result["total"] = sum(result.values())
         coarse_accuracy = float((outputs["coarse"].flatten(1).argmax(1) == flat["coarse"]).float().mean())
         return result, {

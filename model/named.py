@@ -1,19 +1,20 @@
 """Named voxels: which voxels of the coarse grid hold each colour the instruction names, and where.
 
-Per colour word of the instruction, in the order they are said (up to NAMED_WORDS), a per-voxel
-head predicts which voxels are painted that colour. Each word's channel is conditioned on its own
-reading of the word tokens (a learned query per word, attending to them, sets that channel's
-FiLM), since "the red block toward the blue target" and "the blue block toward the red target"
-differ only in the order. The heads' probabilities enter the coarse network as more input
-channels, and with `named_keypoints` each word's voxels give a point (the mean of the voxels it
-calls that colour) from which every voxel reads its offset (model/keypoints.py `RelativeFeatures`). Taught by
-the demos' palette images (sim/demo.py: per pixel, which nameable colour is painted there): a
-voxel holds a word's colour when most of its points are painted it. Why: a target set by two
-named objects ("behind the red block, away from the blue target") is a function of their two
-positions, which learned keypoints did not find (docs/lab/grounding.md rows 31-36).
+Per colour word of the instruction, in the order they are said (up to NAMED_WORDS), a head gives a
+distribution over the occupied voxels of the coarse grid: where that word's colour is painted. Each
+word's channel is conditioned on its own reading of the word tokens (a learned query per word,
+attending to them, sets that channel's FiLM), since "the red block toward the blue target" and "the
+blue block toward the red target" differ only in the order; the same query says whether the word
+is there at all. The distributions enter the coarse network as more input channels, and with
+`named_keypoints` each word's distribution gives a point (its mean) from which every voxel reads
+its offset (model/keypoints.py `RelativeFeatures`). Taught by the demos' palette images
+(sim/demo.py: per pixel, which nameable colour is painted there): a voxel holds a word's colour
+when most of its points are painted it. Why: a target set by two named objects ("behind the red
+block, away from the blue target") is a function of their two positions, which learned keypoints
+did not find (docs/lab/grounding.md rows 31-37).
 
 NamedVoxels.forward(voxels (B, 10, D, D, D), context (B, M, dim), context_mask (B, M) | None)
--> logits (B, NAMED_WORDS, D, D, D).
+-> (logits (B, NAMED_WORDS, D, D, D), presence logits (B, NAMED_WORDS)).
 """
 
 from __future__ import annotations
@@ -26,15 +27,17 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
-from model.keypoints import mean_position
+from model.keypoints import EMPTY, mean_position
 from model.layers import Attention, act, film_layer
 from model.voxel import CHANNELS, COLOR, OCCUPANCY, Voxelizer
 
 NAMED_WORDS = 3  # push_buttons names up to three colours, the relational probe two
-PRESENT = 0.5  # a word's voxels are there when at least one voxel is called its colour
 
 
 class NamedVoxels(nn.Module):
+    """forward -> (logits over the grid (B, K, D, D, D): a softmax over the occupied voxels gives
+    each word's voxels, presence logits (B, K): whether the instruction says a k-th colour)."""
+
     def __init__(self, context_dim: int, feat: int, heads: int, dim_head: int):
         super().__init__()
         self.embed = nn.Sequential(nn.Conv3d(CHANNELS, feat, kernel_size=1), act())
@@ -44,29 +47,43 @@ class NamedVoxels(nn.Module):
         self.out = nn.Sequential(
             nn.Conv3d(feat, feat, kernel_size=1), act(), nn.Conv3d(feat, 1, kernel_size=1)
         )
+        self.presence = nn.Linear(feat, 1)
 
     def forward(
         self, voxels: torch.Tensor, context: torch.Tensor, context_mask: torch.Tensor | None
-    ) -> torch.Tensor:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         batch = voxels.shape[0]
         queries = self.queries.expand(batch, -1, -1)
         words = queries + self.read(queries, context, mask=context_mask)  # (B, K, F)
         scale, shift = rearrange(self.film(words), "b k (two f) -> two (b k) f 1 1 1", two=2)
         features = self.embed(voxels).repeat_interleave(NAMED_WORDS, dim=0)  # (B K, F, D, D, D)
         logits = self.out(features * (1 + scale) + shift)
-        return rearrange(logits, "(b k) 1 x y z -> b k x y z", k=NAMED_WORDS)
+        logits = rearrange(logits, "(b k) 1 x y z -> b k x y z", k=NAMED_WORDS)
+        return logits, self.presence(words)[..., 0]
 
 
-def named_keypoints(logits: torch.Tensor, voxels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each word's point: the mean index position of the occupied voxels the head calls its colour's
-    (p > 0.5), weighted by that probability -> (B, K, 3) in the voxels' index units, and whether
-    the word's voxels are there at all (B, K) in {0, 1} (an instruction naming fewer colours).
-    Only the confident voxels: a thousand table voxels at p = 0.01 would outweigh a block's five."""
-    probability = logits.sigmoid()
-    weights = probability * ((probability > 0.5) & (voxels[:, OCCUPANCY] > 0)[:, None])  # (B, K, D, D, D)
-    mass = weights.flatten(2).sum(-1)  # (B, K)
-    points = mean_position(weights, voxels) / mass.clamp(min=1e-6)[..., None]
-    return points, (mass >= PRESENT).to(points.dtype)
+def named_distribution(logits: torch.Tensor, voxels: torch.Tensor) -> torch.Tensor:
+    """Each word's softmax over the occupied voxels (B, K, D, D, D); empty voxels get none."""
+    occupied = (voxels[:, OCCUPANCY] > 0)[:, None]
+    flat = logits.masked_fill(~occupied, EMPTY).flatten(2).softmax(dim=-1)
+    return flat.view_as(logits)
+
+
+def named_channels(logits: torch.Tensor, presence: torch.Tensor, voxels: torch.Tensor) -> torch.Tensor:
+    """The coarse network's named input channels (B, K, D, D, D) in [0, 1]: each word's distribution
+    over its peak, times the chance the word is said."""
+    distribution = named_distribution(logits, voxels)
+    peak = distribution.flatten(2).amax(-1).clamp(min=1e-12)[..., None, None, None]
+    return distribution / peak * presence.sigmoid()[..., None, None, None]
+
+
+def named_keypoints(
+    logits: torch.Tensor, presence: torch.Tensor, voxels: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each word's point: the mean index position of its distribution over the occupied voxels
+    (B, K, 3), in the voxels' index units, and whether the word is said (B, K) in {0, 1}."""
+    points = mean_position(named_distribution(logits, voxels), voxels)
+    return points, (presence > 0).to(points.dtype)
 
 
 def colour_words(instruction: str, names: list[str]) -> list[str]:
@@ -99,23 +116,47 @@ def named_voxel_targets(points: torch.Tensor, named: torch.Tensor, bounds, size:
     return (Voxelizer(bounds, size)(points, named)[:, COLOR] > 0).float()
 
 
-def named_voxel_loss(logits: torch.Tensor, targets: torch.Tensor, voxels: torch.Tensor, known: torch.Tensor):
-    """Binary cross-entropy over the occupied voxels of the samples whose demos have palette images
-    (`known` (B,) bool), every word's channel, the named and the other voxels weighed alike (the
-    mean of each side's): a block is five of some 500 occupied voxels, so plain cross-entropy lets
-    a head spread a block's probability thinly and call no voxel named (docs/lab/grounding.md row
-    35); 0 when no sample has palette images."""
-    mask = ((voxels[:, OCCUPANCY] > 0) & known[:, None, None, None])[:, None].expand_as(logits)
-    if not mask.any():
-        return logits.sum() * 0.0
-    losses = F.binary_cross_entropy_with_logits(logits[mask], targets[mask], reduction="none")
-    named = targets[mask] > 0.5
-    sides = [losses[side].mean() for side in (named, ~named) if side.any()]
-    return sum(sides) / len(sides)
+def named_voxel_loss(
+    logits: torch.Tensor,
+    presence: torch.Tensor,
+    targets: torch.Tensor,
+    voxels: torch.Tensor,
+    known: torch.Tensor,
+) -> torch.Tensor:
+    """Over the samples whose demos have palette images (`known` (B,) bool): per word said, the
+    KL divergence of its distribution from the uniform one over the occupied voxels holding its
+    colour, so its mean, the word's point, is taught to be their centre; and the binary
+    cross-entropy of presence against whether any voxel holds the colour. 0 when no sample has
+    palette images. Why a distribution, not a per-voxel probability: a block is five of some 500
+    occupied voxels, and per-voxel heads spread it thinly or over-called it, so their points fell
+    centimetres off the block (docs/lab/grounding.md rows 35-36)."""
+    occupied = (voxels[:, OCCUPANCY] > 0)[:, None]
+    target = (targets * occupied).flatten(2)  # (B, K, V)
+    mass = target.sum(-1)  # (B, K)
+    said = (mass > 0) & known[:, None]
+    if not known.any():
+        return logits.sum() * 0.0 + presence.sum() * 0.0
+    log_p = logits.masked_fill(~occupied, EMPTY).flatten(2).log_softmax(dim=-1)
+    # the KL divergence from the uniform target: 0 when the distribution is it
+    divergence = -(target * log_p).sum(-1) / mass.clamp(min=1.0) - mass.clamp(min=1.0).log()  # (B, K)
+    located = divergence[said].mean() if said.any() else logits.sum() * 0.0
+    present = F.binary_cross_entropy_with_logits(presence[known], (mass[known] > 0).float())
+    return located + present
 
 
-def named_voxel_recall(logits: torch.Tensor, targets: torch.Tensor, voxels: torch.Tensor) -> dict:
-    """Of the occupied voxels holding a named word's colour, the share the head calls so (p > 0.5),
-    as {"named_recall": share}; {} when the batch has none."""
-    named = (targets > 0.5) & (voxels[:, OCCUPANCY] > 0)[:, None]
-    return {"named_recall": float((logits[named] > 0).float().mean())} if named.any() else {}
+@torch.no_grad()
+def named_point_error(
+    logits: torch.Tensor, targets: torch.Tensor, voxels: torch.Tensor, span: torch.Tensor
+) -> dict:
+    """How far each said word's point is from the centre of the voxels holding its colour, in metres
+    (`span` (B, 3) the grid's size), as {"named_error_m": mean}; {} when the batch has none."""
+    occupied = (voxels[:, OCCUPANCY] > 0)[:, None]
+    target = (targets * occupied).flatten(2)
+    mass = target.sum(-1)
+    said = mass > 0
+    if not said.any():
+        return {}
+    centre = mean_position(target.view_as(targets), voxels) / mass.clamp(min=1.0)[..., None]
+    points = mean_position(named_distribution(logits, voxels), voxels)
+    error = ((points - centre) * span[:, None]).norm(dim=-1)  # (B, K)
+    return {"named_error_m": float(error[said].mean())}

@@ -9,10 +9,11 @@ import torch
 
 from model.named import (
     NAMED_WORDS,
+    named_channels,
     named_keypoints,
     named_pixels,
+    named_point_error,
     named_voxel_loss,
-    named_voxel_recall,
     named_voxel_targets,
 )
 from model.voxel import Voxelizer
@@ -45,17 +46,30 @@ def test_a_voxel_holds_a_words_colour_when_most_of_its_points_show_it():
     assert grid[0, 0, 0, 0, 0] == 1 and grid[0, 1, 3, 3, 3] == 1 and grid.sum() == 2
 
 
-def test_a_words_point_is_where_its_voxels_are_and_absent_when_none_are():
+def test_a_words_point_is_where_its_voxels_are_and_absent_when_not_said():
     voxels = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), 8)(
         torch.tensor([[[0.1, 0.1, 0.1], [0.9, 0.8, 0.7]]]), torch.rand(1, 2, 3)
     )
-    logits = torch.full((1, NAMED_WORDS, 8, 8, 8), -30.0)
+    logits = torch.zeros((1, NAMED_WORDS, 8, 8, 8))
     logits[0, 0, 7, 6, 5] = 30.0  # the first word: the second point's voxel
     logits[0, 1, 0, 0, 0] = 30.0  # the second word: the first point's
-    points, present = named_keypoints(logits, voxels)
+    presence = torch.tensor([[5.0, 5.0, -5.0]])
+    points, present = named_keypoints(logits, presence, voxels)
     assert torch.allclose(points[0, 0], torch.tensor([7, 6, 5]) / 8, atol=1e-4)
     assert torch.allclose(points[0, 1], torch.zeros(3), atol=1e-4)
     assert present.tolist() == [[1.0, 1.0, 0.0]]
+    channels = named_channels(logits, presence, voxels)
+    assert channels[0, 0, 7, 6, 5] > 0.99 and channels[0, 0, 0, 0, 0] < 1e-6
+    assert channels[0, 2].max() < 0.01  # an unsaid word's channel is dark
+
+
+def test_a_words_point_is_the_mean_of_its_distribution_over_the_occupied_voxels_only():
+    voxels = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), 8)(
+        torch.tensor([[[0.1, 0.1, 0.1], [0.9, 0.1, 0.1]]]), torch.rand(1, 2, 3)
+    )
+    logits = torch.zeros((1, NAMED_WORDS, 8, 8, 8))  # uniform: 510 empty voxels must not count
+    points, _ = named_keypoints(logits, torch.ones(1, NAMED_WORDS), voxels)
+    assert torch.allclose(points[0, 0], torch.tensor([3.5, 0, 0]) / 8, atol=1e-4)
 
 
 @pytest.mark.parametrize("points", [False, True])  # with named_keypoints, each word's point too
@@ -87,20 +101,22 @@ def test_named_voxels_needs_the_coarse_u_net_and_the_words():
         replace(DESIGNS["c2f-unet"], named_keypoints=True).validate()
 
 
-def test_a_head_that_calls_nothing_named_is_not_near_the_loss_of_one_that_finds_the_block():
+def test_the_loss_teaches_the_point_onto_the_words_voxels_and_the_presence_of_each_word():
     voxels = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), 8)(torch.rand(1, 4000, 3), torch.rand(1, 4000, 3))
     targets = torch.zeros(1, NAMED_WORDS, 8, 8, 8)
-    targets[0, 0, 2, 2, 2] = 1.0  # one named voxel among hundreds
-    known = torch.tensor([True])
-    nothing = named_voxel_loss(torch.full_like(targets, -6.0), targets, voxels, known)
-    found = named_voxel_loss(targets * 12.0 - 6.0, targets, voxels, known)
-    assert nothing > 2.0 > 0.01 > found
-    assert named_voxel_recall(torch.full_like(targets, -6.0), targets, voxels) == {"named_recall": 0.0}
-
-
-def test_a_words_point_is_not_pulled_by_many_unlikely_voxels():
-    voxels = Voxelizer((0.0, 0.0, 0.0, 1.0, 1.0, 1.0), 8)(torch.rand(1, 4000, 3), torch.rand(1, 4000, 3))
-    logits = torch.full((1, NAMED_WORDS, 8, 8, 8), -4.0)  # p = 0.018 on the whole occupied grid
-    logits[0, 0, 6, 1, 3] = 4.0
-    points, _ = named_keypoints(logits, voxels)
-    assert torch.allclose(points[0, 0], torch.tensor([6, 1, 3]) / 8, atol=1e-4)
+    targets[0, 0, 2, 2, 2] = targets[0, 0, 2, 2, 3] = 1.0  # the first word: two voxels among hundreds
+    known, said = torch.tensor([True]), torch.tensor([[6.0, -6.0, -6.0]])
+    span = torch.ones(1, 3)
+    flat = torch.zeros_like(targets)
+    found = targets * 12.0
+    assert (
+        named_voxel_loss(flat, said, targets, voxels, known)
+        > 5.0
+        > 0.1
+        > named_voxel_loss(found, said, targets, voxels, known)
+    )
+    # saying a second word that is not there costs; not saying the first costs
+    assert named_voxel_loss(found, -said, targets, voxels, known) > 5.0
+    assert named_point_error(found, targets, voxels, span)["named_error_m"] < 0.01
+    assert named_point_error(flat, targets, voxels, span)["named_error_m"] > 0.1
+    assert named_voxel_loss(found, said, targets, voxels, torch.tensor([False])) == 0.0
