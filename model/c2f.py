@@ -28,6 +28,7 @@ from model.named import (
     NAMED_WORDS,
     NamedVoxels,
     named_channels,
+    named_distribution,
     named_keypoints,
     named_point_error,
     named_voxel_loss,
@@ -92,9 +93,10 @@ class CoarseToFinePolicy(BottomLevel):
         if self.named is not None:
             logits, presence = self.named(coarse_voxels, context, context_mask)
             named = {"coarse_named": logits, "coarse_named_presence": presence}
-            coarse_input = torch.cat([coarse_voxels, named_channels(logits, presence, coarse_voxels)], dim=1)
+            distribution = named_distribution(logits, coarse_voxels)
+            coarse_input = torch.cat([coarse_voxels, named_channels(distribution, presence)], dim=1)
             if cfg.named_keypoints:
-                word_points = {"named_points": named_keypoints(logits, presence, coarse_voxels)}
+                word_points = {"named_points": named_keypoints(distribution, presence, coarse_voxels)}
         coarse, _, coarse_latents = self.coarse(
             coarse_input, proprio_features, context, context_mask, condition, **word_points
         )

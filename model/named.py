@@ -69,20 +69,19 @@ def named_distribution(logits: torch.Tensor, voxels: torch.Tensor) -> torch.Tens
     return flat.view_as(logits)
 
 
-def named_channels(logits: torch.Tensor, presence: torch.Tensor, voxels: torch.Tensor) -> torch.Tensor:
+def named_channels(distribution: torch.Tensor, presence: torch.Tensor) -> torch.Tensor:
     """The coarse network's named input channels (B, K, D, D, D) in [0, 1]: each word's distribution
     over its peak, times the chance the word is said."""
-    distribution = named_distribution(logits, voxels)
     peak = distribution.flatten(2).amax(-1).clamp(min=1e-12)[..., None, None, None]
     return distribution / peak * presence.sigmoid()[..., None, None, None]
 
 
 def named_keypoints(
-    logits: torch.Tensor, presence: torch.Tensor, voxels: torch.Tensor
+    distribution: torch.Tensor, presence: torch.Tensor, voxels: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Each word's point: the mean index position of its distribution over the occupied voxels
     (B, K, 3), in the voxels' index units, and whether the word is said (B, K) in {0, 1}."""
-    points = mean_position(named_distribution(logits, voxels), voxels)
+    points = mean_position(distribution, voxels)
     return points, (presence > 0).to(points.dtype)
 
 

@@ -10,6 +10,7 @@ import torch
 from model.named import (
     NAMED_WORDS,
     named_channels,
+    named_distribution,
     named_keypoints,
     named_pixels,
     named_point_error,
@@ -54,11 +55,12 @@ def test_a_words_point_is_where_its_voxels_are_and_absent_when_not_said():
     logits[0, 0, 7, 6, 5] = 30.0  # the first word: the second point's voxel
     logits[0, 1, 0, 0, 0] = 30.0  # the second word: the first point's
     presence = torch.tensor([[5.0, 5.0, -5.0]])
-    points, present = named_keypoints(logits, presence, voxels)
+    distribution = named_distribution(logits, voxels)
+    points, present = named_keypoints(distribution, presence, voxels)
     assert torch.allclose(points[0, 0], torch.tensor([7, 6, 5]) / 8, atol=1e-4)
     assert torch.allclose(points[0, 1], torch.zeros(3), atol=1e-4)
     assert present.tolist() == [[1.0, 1.0, 0.0]]
-    channels = named_channels(logits, presence, voxels)
+    channels = named_channels(distribution, presence)
     assert channels[0, 0, 7, 6, 5] > 0.99 and channels[0, 0, 0, 0, 0] < 1e-6
     assert channels[0, 2].max() < 0.01  # an unsaid word's channel is dark
 
@@ -68,7 +70,7 @@ def test_a_words_point_is_the_mean_of_its_distribution_over_the_occupied_voxels_
         torch.tensor([[[0.1, 0.1, 0.1], [0.9, 0.1, 0.1]]]), torch.rand(1, 2, 3)
     )
     logits = torch.zeros((1, NAMED_WORDS, 8, 8, 8))  # uniform: 510 empty voxels must not count
-    points, _ = named_keypoints(logits, torch.ones(1, NAMED_WORDS), voxels)
+    points, _ = named_keypoints(named_distribution(logits, voxels), torch.ones(1, NAMED_WORDS), voxels)
     assert torch.allclose(points[0, 0], torch.tensor([3.5, 0, 0]) / 8, atol=1e-4)
 
 
