@@ -80,9 +80,6 @@ class ModelConfig:
     # With named_voxels: each named word's voxels give a point, and every coarse voxel reads its
     # offsets from those points before the heatmap (model/keypoints.py RelativeFeatures).
     named_keypoints: bool = False
-    # Word keypoints in each U-Net level (model/keypoints.py): this many points the words pick out,
-    # each voxel's offsets from them added to its features before the heatmap. 0 = off.
-    unet_keypoints: int = 0
     # --- virtual views (policy "views", model/views.py): the points rendered orthographically onto
     # these faces of the bounds' cube, view_size pixels a side (the action resolution: the bounds'
     # side / view_size), read as patches of view_patch^2 pixels.
@@ -179,8 +176,6 @@ class ModelConfig:
             raise ValueError(
                 f"hover_heights is a head of the {' and '.join(HOVER_POLICIES)} bottom levels, not of {self.policy!r}"
             )
-        if self.unet_keypoints < 0:
-            raise ValueError(f"unet_keypoints must be >= 0 (0 = off), got {self.unet_keypoints}")
         if self.named_voxels < 0:
             raise ValueError(f"named_voxels is a loss weight, >= 0 (0 = off), got {self.named_voxels}")
         if self.named_voxels and (
@@ -265,6 +260,7 @@ HOVER_ABOVE_PREVIOUS_AT = "lab/hover-above-previous (commit 5f53f70)"
 UNET_BOTTLENECK_LAYERS_AT = "lab/unet-bottleneck-layers (commit 0e7fa83)"
 C2F_COARSE_FEATURES_AT = "lab/c2f-coarse-features (commit fdef55e)"
 C2F_TARGET_SIGMA_AT = "lab/c2f-target-sigma (commit d035993)"
+UNET_KEYPOINTS_AT = "lab/unet-keypoints (commit b9d1cbf)"
 REMOVED = {
     "ModelConfig": {
         **{
@@ -286,6 +282,7 @@ REMOVED = {
         "unet_bottleneck_layers": (1, UNET_BOTTLENECK_LAYERS_AT),
         "c2f_coarse_features": (False, C2F_COARSE_FEATURES_AT),
         "c2f_target_sigma": (0.0, C2F_TARGET_SIGMA_AT),
+        "unet_keypoints": (0, UNET_KEYPOINTS_AT),
     },
     "TrainConfig": {
         name: (off, PRUNED_AT)

@@ -6,11 +6,9 @@ red block, away from the blue target") is a function of two offsets, which a per
 computes directly, where convolutions must approximate the product of two positions across the
 grid (relation networks, Santoro et al.; Transporter's keypoints, Kulkarni et al.).
 
-`WordKeypoints`: K learned queries read the word and code tokens (cross-attention), each then
-picks out the occupied voxels its words describe (a softmax over the grid of query . voxel
-feature) and takes their mean position: a keypoint per query, differentiable end to end. Alone
-the loss pulls them to the answer, not to the objects (docs/lab/grounding.md row 31); the named
-voxels' points (model/named.py) are the other source of keypoints.
+The keypoints are the named words' points (model/named.py). Learned keypoints, queries of the
+words each picking out voxels by a softmax and trained only through the action loss, went to the
+answer rather than the objects (docs/lab/grounding.md rows 31 and 34; tag lab/unet-keypoints).
 
 Keypoints are in the voxels' index units: 0 to 1 across the grid.
 """
@@ -21,9 +19,9 @@ import torch
 from einops import rearrange
 from torch import nn
 
-from model.layers import Attention, act
+from model.layers import act
 from model.policy import CONV_FORMAT
-from model.voxel import INDEX, OCCUPANCY
+from model.voxel import INDEX
 
 EMPTY = -1e4  # an empty voxel's logit: never a keypoint's, yet no NaN when a grid is empty
 SCALE = 4.0  # offsets across the grid span about [-1, 1] x SCALE / 4: units near one for the MLP
@@ -64,32 +62,3 @@ class RelativeFeatures(nn.Module):
         relative = rearrange(torch.cat([relative, there], dim=2), "b k c v -> b (k c) v")
         relative = relative.view(batch, -1, *features.shape[2:]).contiguous(memory_format=CONV_FORMAT)
         return features + self.mlp(relative)
-
-
-class WordKeypoints(nn.Module):
-    """forward(features (B, F, D, D, D), voxels (B, 10.., D, D, D), context (B, M, dim),
-    context_mask (B, M) | None) -> (features + relative features (B, F, D, D, D), keypoints (B, K, 3))."""
-
-    def __init__(self, feat: int, context_dim: int, keypoints: int, heads: int, dim_head: int):
-        super().__init__()
-        self.queries = nn.Parameter(torch.randn(keypoints, feat) * 0.02)
-        self.read = Attention(feat, context_dim, heads=heads, dim_head=dim_head)
-        self.to_key = nn.Conv3d(feat, feat, kernel_size=1)
-        self.relative = RelativeFeatures(feat, keypoints)
-
-    def forward(
-        self,
-        features: torch.Tensor,
-        voxels: torch.Tensor,
-        context: torch.Tensor,
-        context_mask: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        batch, feat = features.shape[:2]
-        queries = self.queries.expand(batch, -1, -1)
-        queries = queries + self.read(queries, context, mask=context_mask)  # (B, K, F)
-        keys = self.to_key(features).flatten(2)  # (B, F, V)
-        logits = torch.einsum("bkf,bfv->bkv", queries, keys) / feat**0.5
-        occupied = voxels[:, OCCUPANCY].flatten(1)[:, None] > 0  # (B, 1, V)
-        weights = logits.masked_fill(~occupied, EMPTY).softmax(dim=-1)
-        keypoints = mean_position(weights, voxels)  # (B, K, 3)
-        return self.relative(features, voxels, keypoints), keypoints

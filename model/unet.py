@@ -10,8 +10,7 @@ voxels (B, 10, D, D, D) -> 1x1x1 conv (skip) -> FiLM -> [3D conv, FiLM] at D, th
 stride-2 conv (2F at D/2, 4F at D/4) -> bottleneck tokens (B, (D/4)^3, 4F) + learned positions +
 proprio -> attention to the word and code tokens, self-attention, feed-forward -> two transposed
 convs back up, each concatenated with its encoder stage and convolved -> (each voxel's offsets
-from the word keypoints, `unet_keypoints`, and from the named words' points, `named_keypoints`:
-model/keypoints.py) -> late FiLM -> 3D conv ->
+from the named words' points, `named_keypoints`: model/keypoints.py) -> late FiLM -> 3D conv ->
 translation logits (B, D, D, D). The bottleneck tokens, projected to the latent width, stand in
 for the Perceiver's latents.
 """
@@ -23,7 +22,7 @@ from einops import rearrange, repeat
 from torch import nn
 
 from model.config import ModelConfig
-from model.keypoints import RelativeFeatures, WordKeypoints
+from model.keypoints import RelativeFeatures
 from model.layers import Attention, FeedForward, act, apply_film, film_layer
 from model.policy import CONV_FORMAT, channels_last
 from model.voxel import CHANNELS
@@ -80,11 +79,6 @@ class UNetLevel(nn.Module):
             ]
         )
         self.decoders = nn.ModuleList([conv(a * 2, a) for a in widths[:-1]])
-        self.keypoints = (
-            WordKeypoints(feat, dim, cfg.unet_keypoints, cfg.heads, cfg.head_dim)
-            if cfg.unet_keypoints
-            else None
-        )
         self.named_points = RelativeFeatures(feat, named_points) if named_points else None
         self.translation_conv = nn.Conv3d(feat, 1, kernel_size=3, padding=1)
         channels_last(self)
@@ -120,8 +114,6 @@ class UNetLevel(nn.Module):
             reversed(self.upsamples), reversed(self.decoders), reversed(skips[:-1])
         ):
             x = decoder(torch.cat([upsample(x), skip], dim=1))
-        if self.keypoints is not None and context is not None:
-            x, _ = self.keypoints(x, voxels, context, context_mask)
         if self.named_points is not None:
             x = self.named_points(x, voxels, *named_points)
         features = apply_film(self.late_film, x, condition)
