@@ -89,11 +89,12 @@ class CoarseToFinePolicy(BottomLevel):
 
         coarse_voxels = self.coarse_voxelizer(points, colors)
         coarse_input, named, word_points = coarse_voxels, {}, {}
-        # each named word's voxels: more input channels, and with named_keypoints a point
+        # each named word's voxels: more input channels, and with named_keypoints a point; taught by
+        # their own loss only, since the action's loss pulls such points to the answer, off the objects
         if self.named is not None:
             logits, presence = self.named(coarse_voxels, context, context_mask)
             named = {"coarse_named": logits, "coarse_named_presence": presence}
-            distribution = named_distribution(logits, coarse_voxels)
+            distribution, presence = named_distribution(logits, coarse_voxels).detach(), presence.detach()
             coarse_input = torch.cat([coarse_voxels, named_channels(distribution, presence)], dim=1)
             if cfg.named_keypoints:
                 word_points = {"named_points": named_keypoints(distribution, presence, coarse_voxels)}

@@ -75,18 +75,21 @@ def test_a_words_point_is_the_mean_of_its_distribution_over_the_occupied_voxels_
 
 
 @pytest.mark.parametrize("points", [False, True])  # with named_keypoints, each word's point too
-def test_the_coarse_u_net_reads_the_named_channels_and_their_loss_reaches_the_head(points):
+def test_the_coarse_u_net_reads_the_named_channels_and_only_their_loss_teaches_the_head(points):
     cfg = replace(DESIGNS["c2f-unet"], named_voxels=0.5, named_keypoints=points)
     policy = make_policy(cfg)
     inputs, targets = make_inputs(cfg), make_targets(cfg)
     named = torch.zeros(2, inputs["points"].shape[1], NAMED_WORDS)
-    named[:, -100:, 0] = 1.0  # some points of a blob
+    x = inputs["points"][..., 0]
+    named[..., 0] = (x < x.median()).float()  # the first word's colour painted on one side
     targets["named"] = named_voxel_targets(inputs["points"], named, cfg.bounds, cfg.c2f_voxels)
     targets["named_known"] = torch.tensor([True, False])  # the second demo has no palette images
     outputs = policy(**inputs, focus=targets["position"])
     assert outputs["coarse_named"].shape == (2, NAMED_WORDS, *(cfg.c2f_voxels,) * 3)
     result, _ = policy.loss(outputs, targets)
     assert torch.isfinite(result["named_voxels"]) and result["named_voxels"] > 0
+    result["translation_coarse"].backward(retain_graph=True)  # the action's loss does not move the head
+    assert all(p.grad is None or not p.grad.any() for p in policy.named.parameters())
     result["total"].backward()
     assert policy.named.film.weight.grad.abs().sum() > 0  # each word's reading of the tokens is taught
     assert (policy.coarse.named_points is not None) == points
