@@ -115,6 +115,12 @@ def named_voxel_targets(points: torch.Tensor, named: torch.Tensor, bounds, size:
     return (Voxelizer(bounds, size)(points, named)[:, COLOR] > 0).float()
 
 
+def _occupied_targets(targets: torch.Tensor, voxels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each word's target voxels among the occupied ones (B, K, V), and how many there are (B, K)."""
+    target = (targets * (voxels[:, OCCUPANCY] > 0)[:, None]).flatten(2)
+    return target, target.sum(-1)
+
+
 def named_voxel_loss(
     logits: torch.Tensor,
     presence: torch.Tensor,
@@ -130,8 +136,7 @@ def named_voxel_loss(
     occupied voxels, and per-voxel heads spread it thinly or over-called it, so their points fell
     centimetres off the block (docs/lab/grounding.md rows 35-36)."""
     occupied = (voxels[:, OCCUPANCY] > 0)[:, None]
-    target = (targets * occupied).flatten(2)  # (B, K, V)
-    mass = target.sum(-1)  # (B, K)
+    target, mass = _occupied_targets(targets, voxels)
     said = (mass > 0) & known[:, None]
     if not known.any():
         return logits.sum() * 0.0 + presence.sum() * 0.0
@@ -149,9 +154,7 @@ def named_point_error(
 ) -> dict:
     """How far each said word's point is from the centre of the voxels holding its colour, in metres
     (`span` (B, 3) the grid's size), as {"named_error_m": mean}; {} when the batch has none."""
-    occupied = (voxels[:, OCCUPANCY] > 0)[:, None]
-    target = (targets * occupied).flatten(2)
-    mass = target.sum(-1)
+    target, mass = _occupied_targets(targets, voxels)
     said = mass > 0
     if not said.any():
         return {}
