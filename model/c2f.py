@@ -93,11 +93,15 @@ class CoarseToFinePolicy(BottomLevel):
         # their own loss only, since the action's loss pulls such points to the answer, off the objects
         if self.named is not None:
             logits, presence = self.named(coarse_voxels, context, context_mask)
-            named = {"coarse_named": logits, "coarse_named_presence": presence}
-            distribution, presence = named_distribution(logits, coarse_voxels).detach(), presence.detach()
-            coarse_input = torch.cat([coarse_voxels, named_channels(distribution, presence)], dim=1)
+            distribution, said = named_distribution(logits, coarse_voxels).detach(), presence.detach()
+            named = {
+                "coarse_named": logits,
+                "coarse_named_presence": presence,
+                "coarse_named_distribution": distribution,
+            }
+            coarse_input = torch.cat([coarse_voxels, named_channels(distribution, said)], dim=1)
             if cfg.named_keypoints:
-                word_points = {"named_points": named_keypoints(distribution, presence, coarse_voxels)}
+                word_points = {"named_points": named_keypoints(distribution, said, coarse_voxels)}
         coarse, _, coarse_latents = self.coarse(
             coarse_input, proprio_features, context, context_mask, condition, **word_points
         )
@@ -177,12 +181,12 @@ class CoarseToFinePolicy(BottomLevel):
                 outputs["coarse_voxels"],
                 targets["named_known"],
             )
-            known = targets["named_known"]
             named = named_point_error(
-                outputs["coarse_named"][known],
-                targets["named"][known],
-                outputs["coarse_voxels"][known],
-                (outputs["coarse_cell"] * size)[known],
+                outputs["coarse_named_distribution"],
+                targets["named"],
+                outputs["coarse_voxels"],
+                targets["named_known"],
+                outputs["coarse_cell"] * size,
             )
         result["total"] = sum(result.values())
         coarse_accuracy = float((outputs["coarse"].flatten(1).argmax(1) == flat["coarse"]).float().mean())

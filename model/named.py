@@ -62,11 +62,14 @@ class NamedVoxels(nn.Module):
         return logits, self.presence(words)[..., 0]
 
 
+def _occupied_logits(logits: torch.Tensor, voxels: torch.Tensor) -> torch.Tensor:
+    """Each word's logits over the grid, flattened (B, K, V), empty voxels at EMPTY."""
+    return logits.masked_fill(~(voxels[:, OCCUPANCY] > 0)[:, None], EMPTY).flatten(2)
+
+
 def named_distribution(logits: torch.Tensor, voxels: torch.Tensor) -> torch.Tensor:
     """Each word's softmax over the occupied voxels (B, K, D, D, D); empty voxels get none."""
-    occupied = (voxels[:, OCCUPANCY] > 0)[:, None]
-    flat = logits.masked_fill(~occupied, EMPTY).flatten(2).softmax(dim=-1)
-    return flat.view_as(logits)
+    return _occupied_logits(logits, voxels).softmax(dim=-1).view_as(logits)
 
 
 def named_channels(distribution: torch.Tensor, presence: torch.Tensor) -> torch.Tensor:
@@ -135,12 +138,11 @@ def named_voxel_loss(
     palette images. Why a distribution, not a per-voxel probability: a block is five of some 500
     occupied voxels, and per-voxel heads spread it thinly or over-called it, so their points fell
     centimetres off the block (docs/lab/grounding.md rows 35-36)."""
-    occupied = (voxels[:, OCCUPANCY] > 0)[:, None]
     target, mass = _occupied_targets(targets, voxels)
     said = (mass > 0) & known[:, None]
     if not known.any():
         return logits.sum() * 0.0 + presence.sum() * 0.0
-    log_p = logits.masked_fill(~occupied, EMPTY).flatten(2).log_softmax(dim=-1)
+    log_p = _occupied_logits(logits, voxels).log_softmax(dim=-1)
     # the KL divergence from the uniform target: 0 when the distribution is it
     divergence = -(target * log_p).sum(-1) / mass.clamp(min=1.0) - mass.clamp(min=1.0).log()  # (B, K)
     located = divergence[said].mean() if said.any() else logits.sum() * 0.0
@@ -150,15 +152,20 @@ def named_voxel_loss(
 
 @torch.no_grad()
 def named_point_error(
-    logits: torch.Tensor, targets: torch.Tensor, voxels: torch.Tensor, span: torch.Tensor
+    distribution: torch.Tensor,
+    targets: torch.Tensor,
+    voxels: torch.Tensor,
+    known: torch.Tensor,
+    span: torch.Tensor,
 ) -> dict:
-    """How far each said word's point is from the centre of the voxels holding its colour, in metres
+    """How far each said word's point (the mean of its `distribution`) is from the centre of the
+    voxels holding its colour, over the samples with palette images (`known` (B,) bool), in metres
     (`span` (B, 3) the grid's size), as {"named_error_m": mean}; {} when the batch has none."""
     target, mass = _occupied_targets(targets, voxels)
-    said = mass > 0
+    said = (mass > 0) & known[:, None]
     if not said.any():
         return {}
     centre = mean_position(target.view_as(targets), voxels) / mass.clamp(min=1.0)[..., None]
-    points = mean_position(named_distribution(logits, voxels), voxels)
+    points = mean_position(distribution, voxels)
     error = ((points - centre) * span[:, None]).norm(dim=-1)  # (B, K)
     return {"named_error_m": float(error[said].mean())}

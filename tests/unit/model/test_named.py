@@ -92,6 +92,7 @@ def test_the_coarse_u_net_reads_the_named_channels_and_only_their_loss_teaches_t
     assert all(p.grad is None or not p.grad.any() for p in policy.named.parameters())
     result["total"].backward()
     assert policy.named.film.weight.grad.abs().sum() > 0  # each word's reading of the tokens is taught
+    assert policy.named.presence.weight.grad.abs().sum() > 0  # and whether each word is said
     assert (policy.coarse.named_points is not None) == points
 
 
@@ -122,6 +123,10 @@ def test_the_loss_teaches_the_point_onto_the_words_voxels_and_the_presence_of_ea
     )
     # saying a second word that is not there costs; not saying the first costs
     assert named_voxel_loss(found, -said, targets, voxels, known) > 5.0
-    assert named_point_error(found, targets, voxels, span)["named_error_m"] < 0.01
-    assert named_point_error(flat, targets, voxels, span)["named_error_m"] > 0.1
+    error = {
+        name: named_point_error(named_distribution(logits, voxels), targets, voxels, known, span)
+        for name, logits in (("found", found), ("flat", flat))
+    }
+    assert error["found"]["named_error_m"] < 0.01 < 0.1 < error["flat"]["named_error_m"]
+    assert named_point_error(named_distribution(found, voxels), targets, voxels, ~known, span) == {}
     assert named_voxel_loss(found, said, targets, voxels, torch.tensor([False])) == 0.0
